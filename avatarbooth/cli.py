@@ -1,0 +1,64 @@
+"""The `avatarbooth` command.
+
+Every feature module owns its subcommands: it defines ``register(subparsers)`` which adds
+parsers whose ``func`` attribute is called with the parsed arguments and returns the process
+exit code. Modules keep heavy imports (cv2, dlib, zmq) inside their command functions so that
+``avatarbooth --help`` stays fast. Every subcommand that reports takes ``--json``.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: modules that contribute subcommands, in the order they appear in ``--help``
+COMMAND_MODULES = [
+    "avatarbooth.runtime.commands",      # launch capture status nodes topics echo trace record replay messages reprocess forget
+    "avatarbooth.rig.commands",          # rig build | info | preview
+    "avatarbooth.nodes.landmark_detector",  # landmarks, licences
+    "avatarbooth.nodes.face_fitter",     # fit-face
+    "avatarbooth.nodes.texture_builder",  # texture
+    "avatarbooth.nodes.body_fitter",     # fit-body, gender
+    "avatarbooth.nodes.exporter",        # export, validate
+    "avatarbooth.synth.commands",        # synth
+    "avatarbooth.pipeline",              # process, evaluate, bench
+    "avatarbooth.devices.commands",      # devices, calibrate
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="avatarbooth",
+        description="Capture booth: one snapshot of a person becomes a rigged VR avatar.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            # a feature not built yet in this checkout: say so rather than hide it
+            if exc.name and (exc.name == name or name.startswith(exc.name + ".")):
+                continue
+            raise
+        register = getattr(module, "register", None)
+        if register is not None:
+            register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func = getattr(args, "func", None)
+    if func is None:
+        parser.print_help()
+        return 2
+    try:
+        code = func(args)
+    except KeyboardInterrupt:
+        return 130
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,160 @@
+"""The recording format: one self-contained folder per capture (DESIGN.md, "Recording format").
+
+| file | content |
+|---|---|
+| capture.json | capture_id, subject, captured_at (ISO 8601), device serials, free notes |
+| calibration.json | the station calibration, copied in so the folder replays alone |
+| c1.jpg, c2.jpg | the DSLR JPEGs exactly as the cameras wrote them |
+| depth.png, background.png | 16-bit single-channel PNG, millimetres, 0 = no data |
+| truth.json | synthetic captures only (height_m, ipd_mm, gender, face_weights, body_weights, landmarks_3d) |
+| messages.mcap | optional recording of every message of a station run |
+
+Writers write every file atomically (temporary name, then rename) so a reader never sees half
+a file; readers give errors that name the folder, the file and what to do.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from avatarbooth.cameras import Calibration, CalibrationError, write_json_atomic
+
+DEPTH_SHAPE = (424, 512)  # (height, width) of a Kinect-v2-style depth map
+
+
+class RecordingError(ValueError):
+    """A capture folder is missing a file or holds one that cannot be read."""
+
+
+@dataclass
+class Capture:
+    """One capture folder in memory.
+
+    Attributes:
+        folder: where it was read from (None when built in memory).
+        meta: the capture.json object (capture_id, subject, captured_at, serials, notes).
+        calibration: the station calibration.
+        c1_jpeg, c2_jpeg: the JPEG bytes of the top and bottom camera.
+        depth, background: (H, W) uint16 millimetres, 0 = no reading.
+        truth: truth.json for synthetic captures, else None.
+    """
+
+    meta: dict
+    calibration: Calibration
+    c1_jpeg: bytes
+    c2_jpeg: bytes
+    depth: np.ndarray
+    background: np.ndarray
+    truth: dict | None = None
+    folder: Path | None = field(default=None, compare=False)
+
+    @property
+    def capture_id(self) -> str:
+        return str(self.meta.get("capture_id", ""))
+
+    @property
+    def subject(self) -> str:
+        return str(self.meta.get("subject", ""))
+
+
+def now_iso() -> str:
+    """The current time as ISO 8601 with the UTC offset."""
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def encode_depth_png(depth: np.ndarray) -> bytes:
+    """(H, W) uint16 millimetres -> 16-bit single-channel PNG bytes."""
+    import cv2
+
+    depth = np.asarray(depth)
+    if depth.dtype != np.uint16 or depth.ndim != 2:
+        raise ValueError(f"depth must be a 2-D uint16 array in millimetres, got {depth.dtype} {depth.shape}")
+    ok, buf = cv2.imencode(".png", depth)
+    if not ok:
+        raise ValueError("could not encode depth PNG")
+    return buf.tobytes()
+
+
+def decode_depth_png(data: bytes, where: str = "depth.png") -> np.ndarray:
+    """16-bit single-channel PNG bytes -> (H, W) uint16 millimetres."""
+    import cv2
+
+    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if arr is None:
+        raise RecordingError(f"{where}: not a readable PNG (empty or corrupt file); record the capture again")
+    if arr.dtype != np.uint16 or arr.ndim != 2:
+        raise RecordingError(f"{where}: must be a 16-bit single-channel PNG in millimetres, got {arr.dtype} with shape {arr.shape}")
+    return arr
+
+
+def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+def write_capture(folder: str | os.PathLike, capture: Capture) -> Path:
+    """Write a capture folder (creating it); every file is written atomically. Returns the folder."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    _write_bytes_atomic(folder / "c1.jpg", bytes(capture.c1_jpeg))
+    _write_bytes_atomic(folder / "c2.jpg", bytes(capture.c2_jpeg))
+    _write_bytes_atomic(folder / "depth.png", encode_depth_png(capture.depth))
+    _write_bytes_atomic(folder / "background.png", encode_depth_png(capture.background))
+    capture.calibration.save(folder / "calibration.json")
+    if capture.truth is not None:
+        write_json_atomic(folder / "truth.json", capture.truth)
+    meta = dict(capture.meta)
+    meta.setdefault("captured_at", now_iso())
+    write_json_atomic(folder / "capture.json", meta)  # last: its presence marks a complete folder
+    return folder
+
+
+def read_capture(folder: str | os.PathLike) -> Capture:
+    """Read a capture folder, raising RecordingError that names the folder and the bad file."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise RecordingError(f"{folder}: no such capture folder")
+
+    def need(name: str) -> Path:
+        p = folder / name
+        if not p.is_file():
+            raise RecordingError(f"{folder}: {name} is missing; this folder is not a complete capture")
+        return p
+
+    try:
+        meta = json.loads(need("capture.json").read_text())
+    except json.JSONDecodeError as exc:
+        raise RecordingError(f"{folder}/capture.json: not valid JSON ({exc})") from None
+    if not isinstance(meta, dict):
+        raise RecordingError(f"{folder}/capture.json: expected a JSON object")
+    meta.setdefault("capture_id", folder.name)
+    try:
+        calibration = Calibration.load(need("calibration.json"))
+    except CalibrationError as exc:
+        raise RecordingError(str(exc)) from None
+    c1 = need("c1.jpg").read_bytes()
+    c2 = need("c2.jpg").read_bytes()
+    depth = decode_depth_png(need("depth.png").read_bytes(), f"{folder}/depth.png")
+    background = decode_depth_png(need("background.png").read_bytes(), f"{folder}/background.png")
+    truth = None
+    if (folder / "truth.json").is_file():
+        truth = json.loads((folder / "truth.json").read_text())
+    return Capture(meta, calibration, c1, c2, depth, background, truth, folder)
+
+
+def list_captures(root: str | os.PathLike) -> list[Path]:
+    """Capture folders directly under ``root`` (those holding a capture.json), sorted by name.
+
+    ``root`` may itself be a capture folder, in which case it is the only one listed.
+    """
+    root = Path(root)
+    if (root / "capture.json").is_file():
+        return [root]
+    return sorted(p for p in root.iterdir() if (p / "capture.json").is_file()) if root.is_dir() else []

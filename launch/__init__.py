@@ -1,0 +1,1 @@
+"""launch (see DESIGN.md)."""
