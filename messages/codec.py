@@ -1,0 +1,192 @@
+"""Wire codec: a message is ZeroMQ frames ``[envelope, body, *extra]`` (DESIGN.md Messages rules 1-3).
+
+- ``envelope``: msgpack of :class:`Envelope` (capture_id, producer, schema, version, created_at,
+  trace, overrides, number of extra frames).
+- ``body``: msgpack map of the schema's fields; an array or blob field is replaced by a reference
+  ``{"$frame": i, "dtype": ..., "shape": [...]}`` / ``{"$frame": i, "nbytes": n}``.
+- ``extra``: the raw bytes of each array (C order) and blob, sent without copying.
+
+Decoding is strict: unknown schema, version mismatch, missing or extra frames, wrong dtype or
+shape, wrong field types each raise :class:`MessageError` naming the problem.
+"""
+from __future__ import annotations
+
+import time
+import uuid
+
+import msgspec
+import numpy as np
+
+from .schemas import REGISTRY, ArraySpec, BlobSpec, Envelope, Message, MessageError
+
+_ENV_ENCODER = msgspec.msgpack.Encoder()
+_ENV_DECODER = msgspec.msgpack.Decoder(Envelope)
+_RAW_DECODER = msgspec.msgpack.Decoder()
+
+#: frames of a message are ``bytes``, ``memoryview`` or ``zmq.Frame``-like objects with ``.buffer``
+FRAME_REF = "$frame"
+
+
+def _enc_hook(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()          # a small array nested inside a dict (e.g. a QA value)
+    raise NotImplementedError(f"cannot encode a {type(obj).__name__} in a message body; use numbers, strings, lists, dicts or an array field")
+
+
+_BODY_ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)
+
+
+def _buf(frame) -> memoryview:
+    if isinstance(frame, memoryview):
+        return frame
+    if isinstance(frame, (bytes, bytearray)):
+        return memoryview(frame)
+    buffer = getattr(frame, "buffer", None)   # zmq.Frame
+    if buffer is not None:
+        return buffer
+    return memoryview(frame)
+
+
+def make_envelope(msg: Message, capture_id: str, producer: str = "", run_id: str = "", trace=None,
+                  overrides=None) -> Envelope:
+    """A fresh envelope for ``msg``."""
+    return Envelope(capture_id=capture_id, schema=msg.schema, version=msg.version, producer=producer,
+                    run_id=run_id, created_at=time.time(), trace=list(trace or []),
+                    overrides=dict(overrides or {}), msg_id=uuid.uuid4().hex)
+
+
+def encode(msg: Message, envelope: Envelope) -> list:
+    """Message + envelope -> list of frames (bytes / memoryview); arrays and blobs are not copied."""
+    if not isinstance(msg, Message):
+        raise MessageError(f"can only send avatarbooth.messages schemas, got {type(msg).__name__}")
+    extra: list = []
+    body = {}
+    for f in msgspec.structs.fields(msg):
+        value = getattr(msg, f.name)
+        spec = msg.frame_fields.get(f.name)
+        if isinstance(spec, ArraySpec):
+            arr = np.ascontiguousarray(value)
+            body[f.name] = {FRAME_REF: len(extra), "dtype": arr.dtype.str, "shape": list(arr.shape)}
+            extra.append(memoryview(arr).cast("B") if arr.size else b"")
+        elif isinstance(spec, BlobSpec):
+            body[f.name] = {FRAME_REF: len(extra), "nbytes": len(value)}
+            extra.append(value)
+        else:
+            body[f.name] = value
+    envelope.schema = msg.schema
+    envelope.version = msg.version
+    envelope.frames = len(extra)
+    try:
+        body_bytes = _BODY_ENCODER.encode(body)
+    except (TypeError, NotImplementedError) as exc:
+        raise MessageError(f"{msg.schema}: {exc}") from None
+    return [_ENV_ENCODER.encode(envelope), body_bytes, *extra]
+
+
+def decode_envelope(frame) -> Envelope:
+    """The envelope frame alone (cheap; used for routing)."""
+    try:
+        return _ENV_DECODER.decode(_buf(frame))
+    except msgspec.DecodeError as exc:
+        raise MessageError(f"bad envelope: not an avatarbooth message header ({exc}); the sender must use avatarbooth.messages.encode") from None
+    except msgspec.ValidationError as exc:
+        raise MessageError(f"bad envelope: {exc}") from None
+
+
+def decode(frames, materialize: bool = True):
+    """Frames -> (Envelope, Message). Strict; raises MessageError naming the problem.
+
+    With ``materialize=False`` the arrays and blobs are validated (dtype, shape, size) but not
+    copied out of the frames, and the returned message is None — what the bus does.
+    Arrays come back as writable numpy arrays, blobs as ``bytes``.
+    """
+    frames = list(frames)
+    if len(frames) < 2:
+        raise MessageError(f"truncated message: {len(frames)} frame(s), need at least an envelope and a body")
+    env = decode_envelope(frames[0])
+    cls = REGISTRY.get(env.schema)
+    if cls is None:
+        raise MessageError(f"unknown schema {env.schema!r} from {env.producer or 'an unknown producer'}; known: {', '.join(sorted(REGISTRY))}")
+    if env.version != cls.version:
+        raise MessageError(f"{env.schema} version mismatch: received v{env.version} from {env.producer or '?'}, this node speaks v{cls.version}; run the same avatarbooth version on every node")
+    extra = frames[2:]
+    if len(extra) != env.frames:
+        raise MessageError(f"truncated {env.schema} message: envelope declares {env.frames} extra frame(s), received {len(extra)}")
+    try:
+        raw = _RAW_DECODER.decode(_buf(frames[1]))
+    except msgspec.DecodeError as exc:
+        raise MessageError(f"{env.schema}: body is not msgpack ({exc})") from None
+    if not isinstance(raw, dict):
+        raise MessageError(f"{env.schema}: body must be a map of fields, got {type(raw).__name__}")
+    used = set()
+    for name, spec in cls.frame_fields.items():
+        ref = raw.get(name)
+        if ref is None:
+            continue  # msgspec reports the missing field below
+        if not isinstance(ref, dict) or not isinstance(ref.get(FRAME_REF), int):
+            raise MessageError(f"{env.schema}.{name}: expected a frame reference, got {type(ref).__name__}")
+        idx = ref[FRAME_REF]
+        if not 0 <= idx < len(extra) or idx in used:
+            raise MessageError(f"{env.schema}.{name}: refers to frame {idx}, but the message has {len(extra)} extra frame(s)")
+        used.add(idx)
+        buf = _buf(extra[idx])
+        if isinstance(spec, ArraySpec):
+            try:
+                dtype = np.dtype(ref.get("dtype"))
+                shape = tuple(int(s) for s in ref.get("shape"))
+            except (TypeError, ValueError):
+                raise MessageError(f"{env.schema}.{name}: bad dtype/shape {ref.get('dtype')!r} {ref.get('shape')!r}") from None
+            if dtype.newbyteorder("=") != spec.dtype.newbyteorder("=") or dtype.byteorder not in ("=", "|", "<" if np.little_endian else ">"):
+                raise MessageError(f"{env.schema}.{name}: expected {spec.describe()}, got dtype {dtype.str}")
+            if not spec.check_shape(shape):
+                raise MessageError(f"{env.schema}.{name}: expected {spec.describe()}, got shape {shape}")
+            n = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            if buf.nbytes != n:
+                raise MessageError(f"truncated {env.schema}.{name}: {spec.describe()} {shape} needs {n} bytes, frame has {buf.nbytes}")
+            raw[name] = np.frombuffer(buf, dtype=spec.dtype).reshape(shape).copy() if materialize else np.empty((0,) * len(shape), spec.dtype)
+        else:
+            if ref.get("nbytes") is not None and ref["nbytes"] != buf.nbytes:
+                raise MessageError(f"truncated {env.schema}.{name}: declared {ref['nbytes']} bytes, frame has {buf.nbytes}")
+            raw[name] = bytes(buf) if materialize else b""
+    if not materialize:
+        _check_fields(cls, raw, env)
+        return env, None
+    try:
+        msg = msgspec.convert(raw, cls, dec_hook=_dec_hook)
+    except msgspec.ValidationError as exc:
+        raise MessageError(f"{env.schema}: {exc}") from None
+    except MessageError:
+        raise
+    return env, msg
+
+
+def _check_fields(cls, raw, env):
+    """Validate body types without building arrays (arrays were checked above)."""
+    probe = dict(raw)
+    for name, spec in cls.frame_fields.items():
+        if name in probe:
+            probe[name] = np.zeros(tuple(1 if d is None else d for d in spec.shape), spec.dtype) if isinstance(spec, ArraySpec) else b""
+    try:
+        msgspec.convert(probe, cls, dec_hook=_dec_hook)
+    except msgspec.ValidationError as exc:
+        raise MessageError(f"{env.schema}: {exc}") from None
+
+
+def _dec_hook(typ, obj):
+    if typ is np.ndarray and isinstance(obj, np.ndarray):
+        return obj
+    raise TypeError(f"expected an array frame, got {type(obj).__name__}")
+
+
+def roundtrip(msg: Message, capture_id: str = "test") -> Message:
+    """encode then decode (what a message looks like after one hop); for tests."""
+    env = make_envelope(msg, capture_id)
+    frames = [bytes(f) for f in encode(msg, env)]
+    return decode(frames)[1]
+
+
+def payload_bytes(frames) -> int:
+    """Total size of a message's frames in bytes (for byte-bounded queues)."""
+    return sum(_buf(f).nbytes for f in frames)
