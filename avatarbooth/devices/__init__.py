@@ -1,0 +1,14 @@
+"""Real capture devices of the station (paper §3) and their calibration (paper §3.2).
+
+Modules:
+    ptp_codec   PTP (ISO 15740) USB bulk containers and the datasets an EOS session uses
+    ptp_trace   reader for `gphoto2 --debug` logs (the hex dumps of every USB packet)
+    ptp_usb     PTP transactions over a pyusb device (command, data, response, class requests)
+    eos         Canon EOS remote-capture session logic and the synchronised stereo pair
+    sim_camera  a simulated EOS body as a pyusb backend (usb.backend.IBackend), with faults
+    depth       RealSense / Kinect v2 adapters producing the 512x424 uint16 mm DepthFrame
+    calibrate   chessboard stereo calibration, background plate and floor-plane fit
+    commands    `avatarbooth devices` and `avatarbooth calibrate ...`
+
+Heavy or optional imports (cv2, pyrealsense2, pylibfreenect2) stay inside functions.
+"""
