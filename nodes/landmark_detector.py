@@ -1,0 +1,359 @@
+"""Landmark detector node: 68 points in both photos, 3-D landmarks, best camera, QA (paper §5.1).
+
+Stage function :func:`detect_stereo_landmarks` (what ``avatarbooth process`` and the node call):
+
+1. decode both JPEGs and detect the 68 iBUG points in each, in two threads (dlib and OpenCV
+   release the GIL) — :mod:`avatarbooth.nodes.landmarks.backends`;
+2. triangulate q_i from p_1,i and p_2,i with P_1, P_2 of the calibration, with each point's
+   reprojection error (§5.1 first paragraph);
+3. choose the best camera C_b from the head pose given by the outer eye corners and the nose base:
+   the camera whose viewpoint is closest to the face direction (§5.1, Fig. 8);
+4. capture QA {check, ok, value, limit, advice}; only no face or a second face of at least half the
+   largest's area fails the capture (DESIGN QA);
+5. cut the best camera's full-resolution face crop, so no later stage decodes an 18 MP JPEG again.
+
+Commands: ``avatarbooth landmarks IMAGE... [--backend dlib|mediapipe] --json``,
+``avatarbooth landmarks-eval DIR --json`` (NME per image and backend), ``avatarbooth licences``,
+``avatarbooth bench-face`` (18 MP benchmark of landmarks and the face fit).
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from avatarbooth.nodes.landmarks.backends import (  # noqa: F401  (re-exported)
+    BACKENDS, Face, LandmarkError, decode_image, get_backend, read_image_file,
+)
+from avatarbooth.nodes.landmarks import geometry
+
+#: the default backend, chosen by measured NME on ../shared/data/faces_68pt (landmarks-eval):
+#: dlib 0.029 vs mediapipe 0.063 mean over the 8 photos both found
+DEFAULT_BACKEND = "dlib"
+LICENCE_CLEAN_BACKEND = "mediapipe"
+
+
+@dataclass
+class StereoLandmarks:
+    """Output of :func:`detect_stereo_landmarks` (fields as FaceLandmarks, CONTRACTS.md)."""
+
+    points_2d: np.ndarray            # (2, 68, 2) float pixels, [c1, c2]
+    landmarks_3d: np.ndarray         # (68, 3) station metres
+    reprojection_px: np.ndarray      # (68,)
+    best_camera: str                 # "c1" | "c2"
+    qa: list[dict]
+    crop: np.ndarray                 # (h, w, 3) uint8 BGR, full resolution, from the best camera
+    crop_offset: tuple[int, int]     # (x0, y0) of the crop in the best photo
+    crop_points: np.ndarray          # (68, 2) in crop pixels
+    faces: dict = field(default_factory=dict)       # per camera: [{box, score, points}]
+    view_angles_deg: dict = field(default_factory=dict)
+    head_pose_deg: dict = field(default_factory=dict)
+    backend: str = DEFAULT_BACKEND
+    timings_ms: dict = field(default_factory=dict)
+
+
+def backend_for(params: dict | None) -> str:
+    """Backend from launch parameters: ``backend``, or ``licence_clean: true`` -> mediapipe."""
+    params = params or {}
+    if params.get("licence_clean"):
+        return LICENCE_CLEAN_BACKEND
+    return str(params.get("backend") or DEFAULT_BACKEND)
+
+
+def _detect_photo(data: bytes, where: str, backend_name: str, expected_size: tuple[int, int] | None):
+    """Decode one photo and detect its faces: -> (bgr, faces, timings)."""
+    timings: dict = {}
+    t0 = time.perf_counter()
+    bgr = decode_image(data, where)
+    timings["decode_ms"] = 1000 * (time.perf_counter() - t0)
+    if expected_size is not None:
+        h, w = bgr.shape[:2]
+        if (w, h) != tuple(expected_size):
+            raise LandmarkError(f"{where}: the photo is {w}×{h} but the calibration expects {expected_size[0]}×{expected_size[1]} "
+                                "— the camera's image size or orientation changed; recalibrate (`avatarbooth calibrate stereo`) "
+                                "or set the camera back to the calibrated size")
+    faces = get_backend(backend_name).detect(bgr, timings)
+    return bgr, faces, timings
+
+
+def check_faces(faces: list[Face], where: str, limits: dict) -> float:
+    """Fail on no face or a second face of ≥ ``second_face_area`` of the largest (DESIGN QA), and on a
+    face too small to measure; returns the second face's area ratio (0 when alone)."""
+    L = {**geometry.DEFAULT_LIMITS, **(limits or {})}
+    if not faces:
+        raise LandmarkError(f"no face found in {where} — ask the subject to stand on the mark facing the cameras "
+                            "(nothing covering the face, lights on) and capture again")
+    ratio = faces[1].area / faces[0].area if len(faces) > 1 else 0.0
+    if ratio >= L["second_face_area"]:
+        raise LandmarkError(f"two faces in {where} (the second is {ratio:.0%} the size of the first) — only the subject "
+                            "may be in front of the cameras; ask others to step aside and capture again")
+    p = faces[0].points
+    eye_px = float(np.linalg.norm(p[36] - p[45]))
+    if eye_px < L["hard_min_face_px"]:
+        raise LandmarkError(f"face too small in {where} ({eye_px:.0f} px between the outer eye corners, need ≥ "
+                            f"{L['hard_min_face_px']:.0f}) — ask the subject to step onto the mark, check the zoom")
+    return ratio
+
+
+def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detector: str | None = None,
+                            limits: dict | None = None, names: tuple[str, str] = ("c1.jpg", "c2.jpg"),
+                            pool: ThreadPoolExecutor | None = None) -> StereoLandmarks:
+    """Stereo landmarks, 3-D landmarks, best camera, QA and face crop of one capture (paper §5.1).
+
+    Args:
+        c1_jpeg, c2_jpeg: the JPEG bytes of the top and bottom camera.
+        calibration: :class:`avatarbooth.cameras.Calibration` or its dict.
+        detector: backend name ("dlib" default, "mediapipe").
+        limits: QA limits overriding :data:`geometry.DEFAULT_LIMITS`.
+        names: how errors name the two photos.
+    Raises:
+        LandmarkError: unreadable photo, size not matching the calibration, no face, a second large
+            face, a face too small — the message names the photo.
+    """
+    from avatarbooth.cameras import Calibration, triangulate
+
+    t_all = time.perf_counter()
+    cal = calibration if isinstance(calibration, Calibration) else Calibration.from_dict(calibration)
+    backend_name = detector or DEFAULT_BACKEND
+    get_backend(backend_name)  # load the model before the threads start (once per process)
+    cams = [cal.c1, cal.c2]
+    datas = [c1_jpeg, c2_jpeg]
+    own_pool = pool is None
+    pool = pool or ThreadPoolExecutor(2, thread_name_prefix="landmarks")
+    try:
+        futs = [pool.submit(_detect_photo, datas[k], names[k], backend_name, cams[k].image_size) for k in (0, 1)]
+        results = [f.result() for f in futs]
+    finally:
+        if own_pool:
+            pool.shutdown(wait=False)
+    t_detect = time.perf_counter()
+    ratios = [check_faces(results[k][1], names[k], limits) for k in (0, 1)]
+    p = np.stack([results[k][1][0].points for k in (0, 1)])
+    q, err = triangulate(cal.c1, cal.c2, p[0], p[1])
+    centers = {"c1": cal.c1.center, "c2": cal.c2.center}
+    L = {**geometry.DEFAULT_LIMITS, **(limits or {})}
+    offset_deg = L.get("pitch_offset_deg", geometry.FACE_PLANE_PITCH_OFFSET_DEG)
+    best, angles = geometry.best_camera(q, centers, offset_deg)
+    b = 0 if best == "c1" else 1
+    bgr = results[b][0]
+    x0, y0, x1, y1 = geometry.face_crop_box(p[b], (bgr.shape[1], bgr.shape[0]))
+    crop = np.ascontiguousarray(bgr[y0:y1, x0:x1])
+    crop_points = p[b] - [x0, y0]
+    import cv2
+
+    gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
+    face_w = float(np.ptp(p[b][:, 0]))
+    sharp = geometry.face_sharpness(gray, face_w)
+    n_faces = {"c1": len(results[0][1]), "c2": len(results[1][1])}
+    qa = geometry.qa_checks(p[b], q, n_faces, max(ratios), sharp, err, L)
+    yaw, pitch, roll = geometry.yaw_pitch_roll(geometry.face_frame(q, offset_deg))
+    t_end = time.perf_counter()
+    timings = {
+        "decode_ms": {n: round(results[k][2]["decode_ms"], 2) for k, n in enumerate(("c1", "c2"))},
+        "detect_ms": {n: round(results[k][2].get("detect_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        "predict_ms": {n: round(results[k][2].get("predict_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        "photos_ms": round(1000 * (t_detect - t_all), 2),
+        "geometry_ms": round(1000 * (t_end - t_detect), 2),
+        "total_ms": round(1000 * (t_end - t_all), 2),
+    }
+    return StereoLandmarks(
+        points_2d=p, landmarks_3d=q, reprojection_px=err, best_camera=best, qa=qa, crop=crop,
+        crop_offset=(int(x0), int(y0)), crop_points=crop_points,
+        faces={n: [f.to_json() for f in results[k][1]] for k, n in enumerate(("c1", "c2"))},
+        view_angles_deg={k: round(v, 2) for k, v in angles.items()},
+        head_pose_deg={"yaw": round(yaw, 2), "pitch": round(pitch, 2), "roll": round(roll, 2)},
+        backend=backend_name, timings_ms=timings,
+    )
+
+
+# ----------------------------------------------------------------------------- node
+
+def _node_base():
+    try:
+        from avatarbooth.runtime import Node
+        return Node
+    except ImportError:  # the runtime is not installed in this checkout: a stand-in keeps imports working
+        class Node:  # type: ignore[no-redef]
+            name = ""
+            inputs: list = []
+            outputs: list = []
+
+            def __init__(self, params=None, **kw):
+                self.params = dict(params or {})
+        return Node
+
+
+class LandmarkDetector(_node_base()):
+    """StereoPair -> FaceLandmarks (replicable). Parameters: ``backend`` (dlib|mediapipe),
+    ``licence_clean`` (true selects mediapipe), ``qa`` (limits, see geometry.DEFAULT_LIMITS)."""
+
+    name = "landmark_detector"
+    inputs = ["StereoPair"]
+    outputs = ["FaceLandmarks"]
+
+    def setup(self):
+        self.backend = backend_for(self.params)
+        self.limits = dict(self.params.get("qa") or {})
+        get_backend(self.backend)  # one model load per process
+        self.pool = ThreadPoolExecutor(2, thread_name_prefix="landmarks")
+
+    def teardown(self):
+        self.pool.shutdown(wait=False)
+
+    def process(self, inputs, ctx):
+        from avatarbooth.messages import FaceLandmarks
+        from avatarbooth.runtime import StageFailure
+
+        pair = inputs["StereoPair"]
+        try:
+            r = detect_stereo_landmarks(bytes(pair.c1_jpeg), bytes(pair.c2_jpeg), pair.calibration, self.backend,
+                                        self.limits, pool=self.pool)
+        except LandmarkError as exc:
+            raise StageFailure(str(exc)) from None
+        for item in r.qa:
+            if not item["ok"]:
+                ctx.log(f"QA: {item['advice']}", level="warning", check=item["check"])
+        return [FaceLandmarks(
+            points_2d=r.points_2d.astype(np.float32), landmarks_3d=r.landmarks_3d.astype(np.float64),
+            reprojection_px=r.reprojection_px.astype(np.float32), best_camera=r.best_camera, qa=r.qa,
+            crop=r.crop, crop_offset=[int(v) for v in r.crop_offset], crop_points=r.crop_points.astype(np.float32),
+            calibration=pair.calibration, faces=r.faces,
+            timings_ms={**r.timings_ms, "backend": r.backend, "view_angles_deg": r.view_angles_deg,
+                        "head_pose_deg": r.head_pose_deg},
+        )]
+
+
+# ----------------------------------------------------------------------------- commands
+
+def _print(obj: dict, as_json: bool, human: str) -> None:
+    print(json.dumps(obj) if as_json else human)
+
+
+def cmd_landmarks(args) -> int:
+    """``avatarbooth landmarks IMAGE...``: faces with 68 points per image."""
+    try:
+        backend = get_backend(args.backend)
+    except LandmarkError as exc:
+        print(f"avatarbooth landmarks: {exc}", file=sys.stderr)
+        return 1
+    out = []
+    failed = False
+    for path in args.images:
+        row: dict = {"image": path, "faces": [], "timings_ms": {}}
+        t0 = time.perf_counter()
+        try:
+            img = read_image_file(path)
+            row["timings_ms"]["decode_ms"] = round(1000 * (time.perf_counter() - t0), 2)
+            t = {}
+            faces = backend.detect(img, t)
+            row["timings_ms"].update({k: round(v, 2) if isinstance(v, float) else v for k, v in t.items()})
+            row["faces"] = [f.to_json() for f in faces]
+            row["image_size"] = [int(img.shape[1]), int(img.shape[0])]
+            if not faces:
+                row["error"] = f"no face found in {path}"
+        except LandmarkError as exc:
+            row["error"] = str(exc)
+            failed = True
+        row["timings_ms"]["total_ms"] = round(1000 * (time.perf_counter() - t0), 2)
+        out.append(row)
+    result = {"backend": args.backend, "images": out}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for row in out:
+            if "error" in row:
+                print(f"{row['image']}: {row['error']}")
+            else:
+                for f in row["faces"]:
+                    print(f"{row['image']}: face {f['box']} score {f['score']:.2f}, 68 points "
+                          f"({row['timings_ms']['total_ms']:.0f} ms)")
+    for row in out:
+        if "error" in row and not args.json:
+            print(f"avatarbooth landmarks: {row['error']}", file=sys.stderr)
+    return 1 if failed else 0
+
+
+def cmd_landmarks_eval(args) -> int:
+    """``avatarbooth landmarks-eval DIR``: NME per image and backend."""
+    from avatarbooth.nodes.landmarks.evaluate import evaluate_backends
+
+    try:
+        r = evaluate_backends(args.dir, tuple(args.backend or BACKENDS))
+    except LandmarkError as exc:
+        print(f"avatarbooth landmarks-eval: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(r))
+    else:
+        names = list(r["mean_nme"])
+        print("image".ljust(40) + "".join(n.rjust(12) for n in names))
+        for row in r["images"]:
+            print(row["image"][-40:].ljust(40) + "".join(
+                (f"{row['nme'][n]:.4f}" if row["nme"][n] is not None else "—").rjust(12) for n in names))
+        print("mean (images all found)".ljust(40) + "".join(
+            (f"{r['mean_nme'][n]:.4f}" if r["mean_nme"][n] is not None else "—").rjust(12) for n in names))
+        print(f"most accurate: {r['best']}")
+    return 0
+
+
+def cmd_licences(args) -> int:
+    from avatarbooth.licences import licence_report
+
+    r = licence_report(licence_clean=args.licence_clean)
+    if args.json:
+        print(json.dumps(r))
+    else:
+        print(f"models and assets in use ({'licence-clean set' if r['licence_clean'] else 'default set'}):")
+        for item in r["items"]:
+            flag = "" if item["commercial_use"] else "  [NOT for commercial use]"
+            print(f"- {item['name']} ({item['used_by']}): {item['licence']}{flag}\n    {item['terms']}")
+        if r["warnings"]:
+            print("\n".join(["", *r["warnings"]]))
+    return 0
+
+
+def cmd_bench_face(args) -> int:
+    from avatarbooth.nodes.landmarks.bench import run_bench
+
+    try:
+        r = run_bench(repeats=args.repeats, backend=args.backend)
+    except LandmarkError as exc:
+        print(f"avatarbooth bench-face: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(r))
+    else:
+        for k, v in r["stages"].items():
+            print(f"{k:10s} p50 {v['p50_s']:.3f} s  max {v['max_s']:.3f} s   budget ≤ {v['budget_s']} s   paper {v['paper_s']} s"
+                  f"   {'OK' if v['within_budget'] else 'OVER BUDGET'}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("landmarks", help="68-point facial landmarks of photos (paper §5.1)")
+    p.add_argument("images", nargs="+", metavar="IMAGE")
+    p.add_argument("--backend", choices=BACKENDS, default=DEFAULT_BACKEND,
+                   help=f"landmark detector (default {DEFAULT_BACKEND}; mediapipe is the licence-clean one)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_landmarks)
+
+    p = subparsers.add_parser("landmarks-eval", help="landmark NME per image and backend on annotated photos (.pts/.ljson)")
+    p.add_argument("dir", metavar="DIR")
+    p.add_argument("--backend", choices=BACKENDS, action="append", help="only this backend (repeatable)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_landmarks_eval)
+
+    p = subparsers.add_parser("licences", help="every model and asset in use with its licence terms")
+    p.add_argument("--licence-clean", action="store_true", help="the set used with `licence_clean: true`")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_licences)
+
+    p = subparsers.add_parser("bench-face", help="benchmark landmarks (18 MP JPEGs) and the face fit against the budgets")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--backend", choices=BACKENDS, default=DEFAULT_BACKEND)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench_face)

@@ -1,0 +1,107 @@
+"""Benchmark of the landmark and face-fit stages on 18 MP JPEGs (DESIGN budgets, paper Table 1).
+
+The photos are made by upscaling scikit-image's public-domain astronaut photo (Eileen Collins,
+NASA) to 3456×5184 and JPEG-encoding it at quality 92 (≈ the size class of a DSLR JPEG; the
+upscaled image lacks real DSLR detail, so decode times are a little optimistic). The face fit
+runs on the template rig when it is installed, else on a random stand-in rig of the same size
+(the fit's cost depends only on the 68 landmarks and 15 weights).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from avatarbooth.cameras import Calibration, Camera, intrinsics, look_at
+
+#: DESIGN "The station"
+PHOTO_SIZE = (3456, 5184)
+F_PX = 12790.0
+C1_HEIGHT, C2_HEIGHT, DISTANCE, AIM_HEIGHT = 1.80, 1.55, 2.0, 1.65
+
+BUDGETS = {"landmarks": (0.25, 3.54), "face_fit": (0.02, 2.38)}  # (our budget s, paper s)
+
+
+def station_calibration(aim_height: float = AIM_HEIGHT) -> Calibration:
+    """The reference station (DESIGN): c1 at 1.80 m, c2 at 1.55 m, 2.0 m from the mark, toed in
+    toward ``aim_height``; 3456×5184 portrait, f = 12,790 px; a Kinect-v2-style depth camera."""
+    cams = {}
+    for name, h in (("c1", C1_HEIGHT), ("c2", C2_HEIGHT)):
+        R, t = look_at(np.array([0.0, h, DISTANCE]), np.array([0.0, aim_height, 0.0]))
+        cams[name] = Camera(PHOTO_SIZE, intrinsics(F_PX, PHOTO_SIZE), np.zeros(5), R, t, f"SIM-{name}")
+    Rd, td = look_at(np.array([0.0, 1.0, 1.9]), np.array([0.0, 1.0, 0.0]))
+    depth = Camera((512, 424), intrinsics(365.0, (512, 424)), np.zeros(5), Rd, td, "SIM-depth")
+    return Calibration(cams, depth)
+
+
+def astronaut_photos(quality: int = 92) -> tuple[bytes, bytes]:
+    """Two 18 MP portrait JPEGs (c1, c2) upscaled from the astronaut photo; c2's framing is
+    shifted down a little, as the lower camera sees the face higher in its frame."""
+    import cv2
+    import skimage.data
+
+    img = skimage.data.astronaut()[..., ::-1]  # RGB -> BGR
+    out = []
+    for y0 in (0, 20):
+        crop = np.ascontiguousarray(img[y0:y0 + 450, 70:370])  # 300 × 450: the 2:3 portrait around the face
+        big = cv2.resize(crop, PHOTO_SIZE, interpolation=cv2.INTER_CUBIC)
+        ok, buf = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        out.append(buf.tobytes())
+    return out[0], out[1]
+
+
+def _stats(xs: list[float], budget: float, paper: float) -> dict:
+    a = np.array(xs)
+    return {"p50_s": round(float(np.median(a)), 4), "mean_s": round(float(a.mean()), 4), "max_s": round(float(a.max()), 4),
+            "min_s": round(float(a.min()), 4), "n": len(xs), "budget_s": budget, "paper_s": paper,
+            "within_budget": bool(np.median(a) <= budget), "speedup_vs_paper": round(paper / float(np.median(a)), 1)}
+
+
+def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
+    """Time decode + landmarks of both photos (2 threads) and the face fit, warm, ``repeats`` times."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from avatarbooth.nodes.face_fitter import fit_face_shape, load_rig_or_none
+    from avatarbooth.nodes.landmark_detector import detect_stereo_landmarks
+    from avatarbooth.nodes.landmarks.backends import get_backend
+
+    cal = station_calibration()
+    c1, c2 = astronaut_photos()
+    t0 = time.perf_counter()
+    get_backend(backend)
+    load_s = time.perf_counter() - t0
+    pool = ThreadPoolExecutor(2)
+    detect_stereo_landmarks(c1, c2, cal, backend, pool=pool)  # warm-up
+    lm_times, parts = [], []
+    r = None
+    for _ in range(repeats):
+        t = time.perf_counter()
+        r = detect_stereo_landmarks(c1, c2, cal, backend, pool=pool)
+        lm_times.append(time.perf_counter() - t)
+        parts.append(r.timings_ms)
+    pool.shutdown()
+
+    rig = load_rig_or_none()
+    rig_kind = "template rig"
+    if rig is None:
+        from avatarbooth.nodes.face_fitter import random_rig
+
+        rig, rig_kind = random_rig(), "stand-in rig (avatarbooth.rig not installed)"
+    from avatarbooth.nodes.face_fitter import synthetic_landmarks
+
+    rng = np.random.default_rng(0)
+    fit_times, iters = [], []
+    for _ in range(max(repeats, 20)):
+        q, _ = synthetic_landmarks(rig, rng, cal, noise_px=1.0)
+        t = time.perf_counter()
+        fit = fit_face_shape(q, rig)
+        fit_times.append(time.perf_counter() - t)
+        iters.append(fit.iterations)
+    return {
+        "photos": {"size": list(PHOTO_SIZE), "jpeg_bytes": [len(c1), len(c2)], "source": "skimage.data.astronaut() upscaled"},
+        "backend": backend, "model_load_s": round(load_s, 3), "rig": rig_kind,
+        "stages": {"landmarks": _stats(lm_times, *BUDGETS["landmarks"]), "face_fit": _stats(fit_times, *BUDGETS["face_fit"])},
+        "landmark_parts_ms_last": parts[-1] if parts else {},
+        "face_fit_iterations": {"mean": float(np.mean(iters)), "max": int(np.max(iters))},
+        "best_camera": r.best_camera if r else None,
+    }

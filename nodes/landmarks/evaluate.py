@@ -1,0 +1,98 @@
+"""Landmark accuracy on annotated photos: NME (DESIGN budgets; issue 4 "Show").
+
+NME = mean over the 68 points of the point error, divided by the distance between the outer
+eye corners of the annotation (0-based points 36 and 45, the 1-based 37 and 46 of 300-W).
+Annotations: iBUG ``.pts`` (1-based pixel coordinates: 1 is subtracted) or menpo ``.ljson``
+(version 3, points stored as [row, column], 0-based).
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .backends import OUTER_EYE_CORNERS, Face, LandmarkError, get_backend, read_image_file
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm", ".bmp")
+
+
+def read_pts(path: str | os.PathLike) -> np.ndarray:
+    """iBUG .pts file -> (68, 2) 0-based pixel coordinates."""
+    lines = Path(path).read_text().split("{", 1)[1].split("}", 1)[0].split()
+    pts = np.array(lines, dtype=np.float64).reshape(-1, 2)
+    return pts - 1.0
+
+
+def read_ljson(path: str | os.PathLike) -> np.ndarray:
+    """menpo .ljson (v3: groups -> first group -> landmarks.points as [y, x]) -> (68, 2) [x, y]."""
+    d = json.loads(Path(path).read_text())
+    if "groups" in d:
+        group = next(iter(d["groups"].values()))
+        pts = np.array(group["landmarks"]["points"], dtype=np.float64)
+    else:  # ljson v1/v2
+        pts = np.array(d["landmarks"]["points"], dtype=np.float64)
+    return pts[:, ::-1].copy()
+
+
+def find_annotated_images(root: str | os.PathLike) -> list[tuple[Path, Path]]:
+    """(image, annotation) pairs under ``root`` (recursive), sorted by path."""
+    pairs = []
+    for img in sorted(Path(root).rglob("*")):
+        if img.suffix.lower() not in IMAGE_SUFFIXES:
+            continue
+        for ext in (".pts", ".ljson"):
+            ann = img.with_suffix(ext)
+            if ann.is_file():
+                pairs.append((img, ann))
+                break
+    return pairs
+
+
+def nme(pred: np.ndarray, truth: np.ndarray) -> float:
+    """Normalised mean error of (68, 2) points against truth, by the outer-eye-corner distance."""
+    d = np.linalg.norm(truth[OUTER_EYE_CORNERS[0]] - truth[OUTER_EYE_CORNERS[1]])
+    return float(np.mean(np.linalg.norm(pred - truth, axis=1)) / d)
+
+
+def match_face(faces: list[Face], truth: np.ndarray) -> Face | None:
+    """The detected face whose points lie nearest the annotated ones (photos may show several);
+    None when no detected face has its centre inside the annotation's bounding box."""
+    lo, hi = truth.min(0), truth.max(0)
+    inside = [f for f in faces if np.all((f.points.mean(0) >= lo) & (f.points.mean(0) <= hi))]
+    if not inside:
+        return None
+    return min(inside, key=lambda f: float(np.mean(np.linalg.norm(f.points - truth, axis=1))))
+
+
+def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe")) -> dict:
+    """NME per image and backend over the annotated photos under ``root``.
+
+    Returns ``{"images": [{"image", "nme": {backend: value|None}, "faces": {backend: n},
+    "error": {backend: str}}], "mean_nme": {backend: value}, "detected": {backend: n},
+    "best": backend}``; the mean is over the images every backend detected.
+    """
+    pairs = find_annotated_images(root)
+    if not pairs:
+        raise LandmarkError(f"{root}: no annotated images (IMAGE + IMAGE.pts or .ljson) found")
+    rows = []
+    for img_path, ann_path in pairs:
+        truth = read_pts(ann_path) if ann_path.suffix == ".pts" else read_ljson(ann_path)
+        img = read_image_file(img_path)
+        row = {"image": str(img_path), "nme": {}, "faces": {}, "error": {}}
+        for name in backends:
+            faces = get_backend(name).detect(img)
+            row["faces"][name] = len(faces)
+            f = match_face(faces, truth)
+            row["nme"][name] = None if f is None else round(nme(f.points, truth), 5)
+            if f is None:
+                row["error"][name] = "annotated face not found" if faces else "no face found"
+        rows.append(row)
+    common = [r for r in rows if all(r["nme"][b] is not None for b in backends)]
+    mean = {b: (round(float(np.mean([r["nme"][b] for r in common])), 5) if common else None) for b in backends}
+    detected = {b: sum(r["nme"][b] is not None for r in rows) for b in backends}
+    # the default is chosen by accuracy on the photos every backend found the annotated face in
+    best = min(backends, key=lambda b: mean[b] if mean[b] is not None else 9.0)
+    return {"root": str(root), "images": rows, "mean_nme": mean, "detected": detected,
+            "n_images": len(rows), "n_common": len(common), "best": best}
