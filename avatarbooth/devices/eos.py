@@ -396,8 +396,11 @@ class StereoRig:
             self.cameras[role].transport.close()
         except Exception:  # noqa: BLE001
             pass
+        in_use = {(c.device.bus, c.device.address) for r, c in self.cameras.items() if r != role}
         while time.monotonic() < deadline:
             for dev in find_eos_devices(self.backend):
+                if (dev.bus, dev.address) in in_use:
+                    continue  # the other camera: never touch its session
                 try:
                     cam = EOSCamera(dev, role=role, timeout_ms=self.timeout_ms)
                     cam.open_session()
