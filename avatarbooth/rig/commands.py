@@ -1,0 +1,88 @@
+"""`avatarbooth rig build | info | preview` (paper §4: the template rig)."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+DEFAULT_WHEEL = "/work/cache/anny-0.6.2-py3-none-any.whl"
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("rig", help="template rig: build, info, preview")
+    sub = p.add_subparsers(dest="rig_command", metavar="SUBCOMMAND")
+    b = sub.add_parser("build", help="build assets/rig/ from the anny wheel (MakeHuman CC0 data)")
+    b.add_argument("--wheel", default=DEFAULT_WHEEL, help=f"anny 0.6.2 wheel (default {DEFAULT_WHEEL})")
+    b.add_argument("--out", default=None, help="output folder (default: assets/rig/ of this checkout)")
+    b.add_argument("--json", action="store_true", help="print the build summary as JSON")
+    b.set_defaults(func=cmd_build)
+    i = sub.add_parser("info", help="what the rig holds")
+    i.add_argument("--rig", default=None, help="rig folder (default assets/rig/)")
+    i.add_argument("--json", action="store_true")
+    i.set_defaults(func=cmd_info)
+    v = sub.add_parser("preview", help="render preview PNGs (landmarks, visemes, shapes, textures)")
+    v.add_argument("--out", required=True, help="folder for the PNGs")
+    v.add_argument("--rig", default=None)
+    v.add_argument("--json", action="store_true")
+    v.set_defaults(func=cmd_preview)
+    p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
+
+
+def cmd_build(args) -> int:
+    from . import build, default_asset_dir
+    out = Path(args.out) if args.out else default_asset_dir()
+    try:
+        summary = build.build_rig(args.wheel, out, log=(lambda *a: None) if args.json else
+                                  (lambda *a: print(*a, file=sys.stderr)))
+    except (FileNotFoundError, KeyError, ValueError) as exc:
+        print(f"rig build: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(summary, sort_keys=True))
+    else:
+        print(f"built {out}: version {summary['version']}, {summary['vertices']} vertices, "
+              f"{summary['triangles']} triangles, height {summary['height_measured_m']} m, "
+              f"{summary['build_seconds']} s")
+    return 0
+
+
+def cmd_info(args) -> int:
+    from . import RigError, load_rig
+    try:
+        rig = load_rig(args.rig)
+    except RigError as exc:
+        print(f"rig info: {exc}", file=sys.stderr)
+        return 1
+    info = rig.info()
+    if args.json:
+        print(json.dumps(info, sort_keys=True))
+        return 0
+    print(f"rig {info['version']} at {info['asset_dir']}")
+    print(f"  height {info['height_m']} m (measured {info['height_measured_m']} m), "
+          f"{info['vertices']} vertices, {info['triangles']} triangles")
+    for n, p in info["parts"].items():
+        print(f"  part {n:10s} {p['vertices']:6d} vertices {p['triangles']:6d} triangles ({p['material']})")
+    print(f"  joints ({len(info['joints'])}): {' '.join(info['joints'])}")
+    print(f"  face identity ({len(info['face_identity'])}): {' '.join(info['face_identity'])}")
+    print(f"  body identity ({len(info['body_identity'])}): {' '.join(info['body_identity'])}")
+    print(f"  animation ({len(info['animation'])}): {' '.join(info['animation'])}")
+    print(f"  landmarks {info['landmarks']}, face texture {info['face_texture']}, body texture {info['body_texture']}")
+    print(f"  landmark Jacobian condition {info['landmark_condition']}")
+    return 0
+
+
+def cmd_preview(args) -> int:
+    from . import RigError, load_rig
+    from .preview import write_previews
+    try:
+        rig = load_rig(args.rig)
+    except RigError as exc:
+        print(f"rig preview: {exc}", file=sys.stderr)
+        return 1
+    files = write_previews(rig, Path(args.out))
+    if args.json:
+        print(json.dumps({"files": [str(f) for f in files]}))
+    else:
+        for f in files:
+            print(f)
+    return 0

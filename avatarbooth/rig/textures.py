@@ -1,0 +1,203 @@
+"""Procedural textures of the template rig (paper §4.1, §4.4): the reference face I_ref, the
+feathered face mask I_mask and the generic astronaut-suit body texture.
+
+All images are numpy uint8 BGR (OpenCV); coordinates are texture pixels (x right, y down).
+Deterministic: the noise uses a fixed seed.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+SKIN = (148, 172, 214)      # BGR, a light neutral skin tone
+LIP = (118, 118, 190)
+LIP_DARK = (70, 60, 120)
+BROW = (60, 75, 95)
+SCLERA = (232, 236, 240)
+IRIS = (60, 85, 110)
+PUPIL = (20, 20, 25)
+TEETH = (215, 232, 240)
+TONGUE = (120, 110, 200)
+MOUTH = (55, 45, 110)
+
+
+def rasterize_attribute(px: np.ndarray, tris: np.ndarray, values: np.ndarray, size: int,
+                        fill: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Barycentric interpolation of per-vertex scalars over 2-D triangles.
+
+    px (V, 2) pixel positions, tris (T, 3), values (V,) -> image (size, size) float32 and a
+    coverage mask (size, size) bool. Later triangles overwrite earlier ones.
+    """
+    img = np.full((size, size), fill, np.float32)
+    cov = np.zeros((size, size), bool)
+    P = px[tris]  # (T, 3, 2)
+    lo = np.clip(np.floor(P.min(1)).astype(int), 0, size - 1)
+    hi = np.clip(np.ceil(P.max(1)).astype(int), 0, size - 1)
+    for t in range(len(tris)):
+        x0, y0 = lo[t]
+        x1, y1 = hi[t]
+        if x1 < x0 or y1 < y0:
+            continue
+        xs, ys = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1))
+        a, b, c = P[t]
+        m = np.array([[b[0] - a[0], c[0] - a[0]], [b[1] - a[1], c[1] - a[1]]])
+        det = np.linalg.det(m)
+        if abs(det) < 1e-12:
+            continue
+        inv = np.linalg.inv(m)
+        dx, dy = xs - a[0], ys - a[1]
+        l1 = inv[0, 0] * dx + inv[0, 1] * dy
+        l2 = inv[1, 0] * dx + inv[1, 1] * dy
+        l0 = 1 - l1 - l2
+        inside = (l0 >= -1e-3) & (l1 >= -1e-3) & (l2 >= -1e-3)
+        if not inside.any():
+            continue
+        v = values[tris[t]]
+        val = l0 * v[0] + l1 * v[1] + l2 * v[2]
+        img[ys[inside], xs[inside]] = val[inside]
+        cov[ys[inside], xs[inside]] = True
+    return img, cov
+
+
+def _noise(size: int, scale: float, seed: int) -> np.ndarray:
+    """Smooth value noise in [-1, 1] (fixed seed)."""
+    import cv2
+    rng = np.random.default_rng(seed)
+    n = max(2, int(size / scale))
+    small = rng.standard_normal((n, n)).astype(np.float32)
+    big = cv2.resize(small, (size, size), interpolation=cv2.INTER_CUBIC)
+    return big / (np.abs(big).max() + 1e-6)
+
+
+def reference_face(uv_px: np.ndarray, tris: dict, p_ref: np.ndarray, eye_px: dict,
+                   eye_r_px: dict, patches: dict, size: int = 1024) -> np.ndarray:
+    """I_ref (§4.1): a neutral, evenly lit skin-toned face in the face layout, with darker
+    brows and lips, eye whites and irises, drawn from the landmark layout p_ref (68, 2).
+    Teeth and tongue patches are painted in their reserved rectangles. Returns (size, size, 3)
+    uint8 BGR."""
+    import cv2
+    img = np.zeros((size, size, 3), np.float32)
+    img[:] = SKIN
+    # subtle skin variation and a warmer cheek tone
+    n = _noise(size, 24, 1)[..., None]
+    img += n * 5.0
+    sh = 8  # fixed-point shift for sub-pixel drawing
+
+    def pts(idx):
+        return np.round(p_ref[idx] * (1 << sh)).astype(np.int32)
+
+    for k, cheek in ((0, p_ref[[1, 2, 31, 48]].mean(0)), (1, p_ref[[15, 14, 35, 54]].mean(0))):
+        blob = np.zeros((size, size), np.float32)
+        r = 0.45 * np.linalg.norm(p_ref[31] - p_ref[2])
+        cv2.circle(blob, tuple(np.round(cheek).astype(int)), int(r), 1.0, -1)
+        blob = cv2.GaussianBlur(blob, (0, 0), r * 0.6)
+        img += blob[..., None] * np.array([-6.0, -8.0, 6.0])
+    # brows
+    bw = max(3, int(0.11 * np.linalg.norm(p_ref[21] - p_ref[17])))
+    brows = np.zeros((size, size), np.float32)
+    for seg in (list(range(17, 22)), list(range(22, 27))):
+        cv2.polylines(brows, [pts(seg)], False, 1.0, bw, cv2.LINE_AA, sh)
+    brows = cv2.GaussianBlur(brows, (0, 0), 1.5)
+    img = img * (1 - 0.75 * brows[..., None]) + 0.75 * brows[..., None] * np.array(BROW, np.float32)
+    # lips: outer polygon minus the inner (mouth line)
+    lips = np.zeros((size, size), np.float32)
+    cv2.fillPoly(lips, [pts(list(range(48, 60)))], 1.0, cv2.LINE_AA, sh)
+    lips = cv2.GaussianBlur(lips, (0, 0), 1.2)
+    img = img * (1 - lips[..., None]) + lips[..., None] * np.array(LIP, np.float32)
+    mouth = np.zeros((size, size), np.float32)
+    cv2.polylines(mouth, [pts(list(range(60, 68)))], True, 1.0, 2, cv2.LINE_AA, sh)
+    img = img * (1 - 0.6 * mouth[..., None]) + 0.6 * mouth[..., None] * np.array(LIP_DARK, np.float32)
+    # nostrils
+    for i in (32, 34):
+        c = p_ref[i] + 0.25 * (p_ref[33] - p_ref[i]) - 0.15 * (p_ref[33] - p_ref[30])
+        cv2.ellipse(img, tuple(np.round(c).astype(int)), (max(2, int(0.12 * np.linalg.norm(p_ref[35] - p_ref[31]))), 3),
+                    0, 0, 360, (70, 80, 120), -1, cv2.LINE_AA)
+    # eyes: sclera inside the eye outline, iris + pupil at the eyeball centre
+    for side, idx in (("right", list(range(36, 42))), ("left", list(range(42, 48)))):
+        eye = np.zeros((size, size), np.float32)
+        poly = p_ref[idx]
+        c = poly.mean(0)
+        grown = c + 1.25 * (poly - c)  # sclera reaches under the lids
+        cv2.fillPoly(eye, [np.round(grown * (1 << sh)).astype(np.int32)], 1.0, cv2.LINE_AA, sh)
+        img = img * (1 - eye[..., None]) + eye[..., None] * np.array(SCLERA, np.float32)
+        ec = eye_px[side]
+        r_iris = 0.40 * eye_r_px[side] * 0.82
+        cv2.circle(img, (int(round(ec[0] * 16)), int(round(ec[1] * 16))), int(r_iris * 16),
+                   IRIS, -1, cv2.LINE_AA, 4)
+        cv2.circle(img, (int(round(ec[0] * 16)), int(round(ec[1] * 16))), int(r_iris * 0.45 * 16),
+                   PUPIL, -1, cv2.LINE_AA, 4)
+        lash = np.zeros((size, size), np.float32)
+        cv2.polylines(lash, [pts(idx[:4])], False, 1.0, 2, cv2.LINE_AA, sh)
+        img = img * (1 - 0.7 * lash[..., None]) + 0.7 * lash[..., None] * np.array(BROW, np.float32) * 0.6
+    for name, colour in (("teeth", TEETH), ("tongue", TONGUE)):
+        x, y, w, h = patches[name]
+        img[y:y + h, x:x + w] = colour
+    # the remaining strip (mouth cavity colour for anything unmapped there)
+    img = np.clip(img, 0, 255)
+    return np.round(img).astype(np.uint8)
+
+
+def face_mask(head_px: np.ndarray, head_tris: np.ndarray, vmask: np.ndarray, p_ref: np.ndarray,
+              size: int = 1024, feather_px: float = 10.0) -> np.ndarray:
+    """I_mask (§4.1): the artist face mask (MakeHuman's mpfb_face.jpg, sampled at each head
+    vertex's body UV) carried into the face layout, intersected with the covered head region
+    and feathered. Returns (size, size) float32 in [0, 1]."""
+    import cv2
+    m, cov = rasterize_attribute(head_px, head_tris, vmask.astype(np.float32), size)
+    m = np.clip((m - 0.15) / 0.7, 0, 1) * cov
+    cov_e = cv2.erode(cov.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(np.float32)
+    m = np.minimum(m, cov_e)
+    m = cv2.GaussianBlur(m, (0, 0), feather_px)
+    return np.clip(m, 0, 1).astype(np.float32)
+
+
+def free_patch(uv_px: np.ndarray, tris: np.ndarray, size: int, side: int = 160) -> list:
+    """A square [x, y, w, h] of the body texture that no body triangle uses (for the helmet)."""
+    import cv2
+    occ = np.zeros((size, size), np.uint8)
+    P = np.round(uv_px[tris] * 4).astype(np.int32)
+    cv2.fillPoly(occ, list(P), 255, cv2.LINE_8, 2)
+    occ = cv2.dilate(occ, np.ones((7, 7), np.uint8))
+    free = (occ == 0).astype(np.uint8)
+    free[:4] = free[-4:] = 0
+    free[:, :4] = free[:, -4:] = 0
+    dist = cv2.distanceTransform(free, cv2.DIST_L2, 5)
+    y, x = np.unravel_index(int(np.argmax(dist)), dist.shape)
+    half = int(min(side // 2, dist[y, x] / 1.5))
+    return [int(x - half), int(y - half), 2 * half, 2 * half]
+
+
+def body_suit(uv_px: np.ndarray, tris: np.ndarray, region: np.ndarray, helmet_patch: list,
+              size: int = 2048) -> np.ndarray:
+    """Generic 2048² body texture (§4.4): a white astronaut suit with grey gloves and boots, an
+    orange collar ring, skin-toned head and a dark mouth cavity, with fabric noise and panel
+    seams. Drawn in MakeHuman's body UV layout. Returns (size, size, 3) uint8 BGR."""
+    import cv2
+    colours = {0: (226, 228, 232), 1: (190, 192, 196), 2: (105, 105, 112), 3: SKIN,
+               4: MOUTH, 5: (40, 120, 230)}
+    img = np.zeros((size, size, 3), np.uint8)
+    img[:] = colours[0]
+    reg_t = np.array([np.bincount(r, minlength=6).argmax() for r in region[tris]])
+    sh = 2
+    P = np.round(uv_px[tris] * (1 << sh)).astype(np.int32)
+    for code in (0, 5, 1, 2, 3, 4):
+        sel = reg_t == code
+        if sel.any():
+            polys = list(P[sel])
+            cv2.fillPoly(img, polys, colours[code], cv2.LINE_8, sh)
+            cv2.polylines(img, polys, True, colours[code], 2, cv2.LINE_8, sh)
+    f = img.astype(np.float32)
+    fabric = _noise(size, 6, 2) * 4 + _noise(size, 40, 3) * 6
+    suit = (reg_t == 0)
+    f += fabric[..., None]
+    # panel seams: faint darker lines on a grid in UV space (suit areas only)
+    seams = np.zeros((size, size), np.float32)
+    for k in range(0, size, 96):
+        cv2.line(seams, (k, 0), (k, size - 1), 1.0, 2)
+    seam_mask = np.zeros((size, size), np.uint8)
+    if suit.any():
+        cv2.fillPoly(seam_mask, list(P[suit]), 1, cv2.LINE_8, sh)
+    f -= (seams * seam_mask)[..., None] * 18
+    x, y, w, h = helmet_patch
+    yy = np.linspace(0, 1, max(h, 1))[:, None]
+    f[y:y + h, x:x + w] = np.array([238, 240, 244], np.float32) - 16 * yy[..., None]
+    return np.round(np.clip(f, 0, 255)).astype(np.uint8)
