@@ -1,0 +1,177 @@
+"""Baking a captured identity into the rig's bind pose (paper §4.2, §4.4, §5.3.1).
+
+Pure functions on numpy arrays. Conventions (CONTRACTS.md): metres, +Y up, facing +Z, floor at
+y = 0; the rig's base B0 is 2.00 m tall and the avatar is scaled *down* uniformly about the floor
+origin to the measured height (§4.4). Height is "top of the head over the floor" measured on the
+skin (body + head parts), never on the helmet, which is taller than the head.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+HEAD_SIZE = "head_size"
+
+
+@dataclass
+class BakedIdentity:
+    """The avatar's bind pose for one capture."""
+
+    vertices: np.ndarray        # (V, 3) float32, metres, final scale, soles on y = 0
+    joints: np.ndarray          # (31, 3) float64 joint heads for this identity
+    scale: float                # s: uniform scale applied to the identity mesh (height / rig height)
+    face_weights: np.ndarray    # (15,) final face weights (head_size compensated)
+    body_weights: np.ndarray    # (4,)
+    head_size_fit: float        # the face fit's head_size weight
+    head_size: float            # the final head_size weight
+    head_scale_metric: float    # head scale factor the face fit found (= final head scale × s)
+    head_size_clamped: bool     # True when the weight needed to keep the head metric left [0, 1]
+    anim_scale: float           # factor for the animation deltas (avatar scale × relative head scale)
+    floor_offset: float         # identity mesh sole height removed before scaling (metres, rig frame)
+
+
+def head_scale_mapping(rig):
+    """(scale_of_weight, weight_of_scale) for the rig's `head_size` shape (§5.3.1).
+
+    Uses the rig's own mapping when it provides one (`head_size_scale` / `head_size_weight`);
+    otherwise fits the uniform scale the `head_size` delta represents: delta = a·(F0 − c) over the
+    vertices it moves, so scale(w) = 1 + a·w relative to the base.
+    """
+    for fwd, inv in (("head_size_scale", "head_size_weight"), ("head_scale", "head_scale_weight"),
+                     ("head_scale_of_weight", "head_weight_of_scale")):
+        if callable(getattr(rig, fwd, None)) and callable(getattr(rig, inv, None)):
+            return (lambda w, f=getattr(rig, fwd): float(f(w))), (lambda s, g=getattr(rig, inv): float(g(s)))
+    k = list(rig.face_names).index(HEAD_SIZE)
+    d = np.asarray(rig.face_deltas[k], np.float64)
+    moved = np.abs(d).sum(1) > 1e-9
+    x = np.asarray(rig.neutral, np.float64)[moved]
+    # least squares for a (shared) and b (per axis): d = a x + b
+    xm, dm = x - x.mean(0), d[moved] - d[moved].mean(0)
+    a = float((xm * dm).sum() / max((xm * xm).sum(), 1e-18))
+    base = float(rig.head_size_scale(0.0)) if callable(getattr(rig, "head_size_scale", None)) else 1.0
+    return (lambda w: base * (1.0 + a * float(w))), (lambda s: (float(s) / base - 1.0) / a)
+
+
+def skin_vertex_mask(rig) -> np.ndarray:
+    """(V,) bool: vertices of the skin (body and head parts) — where height is measured."""
+    mask = np.zeros(len(rig.neutral), bool)
+    for name, part in rig.parts.items():
+        if part.material in ("body", "face") and name not in ("teeth", "tongue"):
+            mask[part.vertices] = True
+    return mask
+
+
+def sole_vertex_mask(rig) -> np.ndarray:
+    mask = np.zeros(len(rig.neutral), bool)
+    mask[rig.parts["body"].vertices] = True
+    return mask
+
+
+def bake_identity(rig, face_weights, body_weights, height_m: float, *, basis=None,
+                  skin_mask=None, sole_mask=None, mapping=None, iterations: int = 6) -> BakedIdentity:
+    """Identity mesh M(w) + Σ v_m (B_m − B0), scaled uniformly to `height_m` with the head kept metric.
+
+    §4.2 M(w) = F0 + Σ w_k (F_k − F0); §4.4 body blendshapes and the scale-down to the subject's
+    height; §5.3.1 last paragraph: the face fit found a head of metric scale σ = scale(w_hs) on
+    the 2.00 m rig; scaling the avatar by s would shrink it to s·σ, so the final weight solves
+    scale(w'_hs) = σ / s. Height depends on w'_hs (the head grows about the neck), so s and w'_hs
+    are solved together by fixed-point iteration (it contracts: the head is a small part of the
+    height). `basis` is the precomputed (19, V·3) stack of face and body deltas.
+
+    face_weights (15,), body_weights (4,), height_m metres → BakedIdentity.
+    """
+    w = np.asarray(face_weights, np.float64).copy()
+    v = np.asarray(body_weights, np.float64)
+    if w.shape != (len(rig.face_names),) or v.shape != (len(rig.body_names),):
+        raise ValueError(f"face weights {w.shape} / body weights {v.shape}: expected "
+                         f"({len(rig.face_names)},) and ({len(rig.body_names)},)")
+    if not np.all(np.isfinite(w)) or not np.all(np.isfinite(v)):
+        raise ValueError("face or body weights contain NaN/inf")
+    if not (0.5 <= height_m <= 2.5):
+        raise ValueError(f"height {height_m!r} m is outside 0.5–2.5 m")
+    nv = len(rig.neutral)
+    k = list(rig.face_names).index(HEAD_SIZE)
+    if basis is None:
+        basis = np.concatenate([rig.face_deltas, rig.body_deltas]).reshape(len(w) + len(v), -1)
+    skin_mask = skin_vertex_mask(rig) if skin_mask is None else skin_mask
+    sole_mask = sole_vertex_mask(rig) if sole_mask is None else sole_mask
+    scale_of, weight_of = mapping or head_scale_mapping(rig)
+    w_fit = float(w[k])
+    sigma = scale_of(w_fit)
+    w0 = w.copy()
+    w0[k] = 0.0
+    coeffs = np.concatenate([w0, v]).astype(np.float32)
+    mesh0 = rig.neutral.reshape(-1) + coeffs @ basis          # identity without head_size
+    mesh0 = mesh0.reshape(nv, 3)
+    d_hs = np.asarray(rig.face_deltas[k])
+    y0, dy = mesh0[skin_mask, 1], d_hs[skin_mask, 1]
+    floor = float(mesh0[sole_mask, 1].min() + 0.0)  # head_size does not move the soles
+    w_hs, s, clamped = w_fit, 1.0, False
+    for _ in range(iterations):
+        top = float((y0 + w_hs * dy).max())
+        s = height_m / (top - floor)
+        w_new = weight_of(sigma / s)
+        clamped = not (0.0 <= w_new <= 1.0)
+        w_new = float(np.clip(w_new, 0.0, 1.0))
+        if abs(w_new - w_hs) < 1e-9:
+            w_hs = w_new
+            break
+        w_hs = w_new
+    top = float((y0 + w_hs * dy).max())
+    s = height_m / (top - floor)
+    mesh = mesh0 + np.float32(w_hs) * d_hs
+    mesh[:, 1] -= np.float32(floor)
+    mesh *= np.float32(s)
+    w[k] = w_hs
+    verts = mesh.astype(np.float32)
+    joints = np.asarray(rig.joint_positions(verts), np.float64)
+    anim_scale = s * scale_of(w_hs) / scale_of(0.0)
+    return BakedIdentity(verts, joints, float(s), w, v.copy(), w_fit, float(w_hs), float(sigma),
+                         bool(clamped), float(anim_scale), floor)
+
+
+def measure_avatar(rig, verts: np.ndarray, joints: np.ndarray, skin_mask=None, sole_mask=None) -> dict:
+    """Measurements of the baked bind pose (metres): height, eye height, shoulder width.
+
+    height: top of the skin over the floor (soles); eye_height: mean height of the two eyeball
+    centres; shoulder_width: distance between the upper-arm joints (CMU LeftArm–RightArm, the
+    shoulder joint centres; biacromial breadth is a few cm wider); eye centres (2, 3).
+    """
+    skin_mask = skin_vertex_mask(rig) if skin_mask is None else skin_mask
+    sole_mask = sole_vertex_mask(rig) if sole_mask is None else sole_mask
+    floor = float(verts[sole_mask, 1].min())
+    top = float(verts[skin_mask, 1].max())
+    eyes = np.asarray(rig.eye_centers(verts), float)
+    names = list(rig.joint_names)
+    la, ra = joints[names.index("LeftArm")], joints[names.index("RightArm")]
+    return {
+        "height_m": top - floor,
+        "eye_height_m": float(eyes[:, 1].mean() - floor),
+        "shoulder_width_m": float(np.linalg.norm(la - ra)),
+        "eye_centers_m": eyes.tolist(),
+        "floor_m": floor,
+    }
+
+
+def bare_head_texture(face_texture: np.ndarray, mask: np.ndarray, skin_tone=None) -> np.ndarray:
+    """Face texture for a helmet-less avatar: the region outside the face mask takes the skin tone.
+
+    With the helmet on, scalp, ears and neck-back are hidden; without it they would show the
+    reference texture. I = m·I_face + (1 − m)·tone, m = I_mask (feathered, §5.1). `skin_tone`
+    (3,) BGR from the texture builder; when absent, the median of the texture where m > 0.9.
+    (1024, 1024, 3) uint8 BGR → same.
+    """
+    tex = np.asarray(face_texture)
+    m = np.asarray(mask, np.float32)
+    if m.shape != tex.shape[:2]:
+        import cv2
+
+        m = cv2.resize(m, (tex.shape[1], tex.shape[0]), interpolation=cv2.INTER_LINEAR)
+    if skin_tone is None:
+        inner = m > 0.9
+        tone = np.median(tex[inner], axis=0) if inner.any() else np.median(tex.reshape(-1, 3), axis=0)
+    else:
+        tone = np.asarray(skin_tone, np.float32).reshape(3)
+    out = tex.astype(np.float32) * m[..., None] + tone[None, None, :] * (1.0 - m[..., None])
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)

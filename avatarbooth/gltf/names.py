@@ -1,0 +1,95 @@
+"""Names consumers look up (../shared/notes/avatar-formats.md) and the CMU → VRM bone map."""
+from __future__ import annotations
+
+#: the 31-joint CMU motion-capture skeleton, parent before child
+CMU_JOINTS = [
+    "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",
+    "RHipJoint", "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase",
+    "LowerBack", "Spine", "Spine1", "Neck", "Neck1", "Head",
+    "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "LeftFingerBase", "LeftHandIndex1", "LThumb",
+    "RightShoulder", "RightArm", "RightForeArm", "RightHand", "RightFingerBase", "RightHandIndex1", "RThumb",
+]
+CMU_PARENTS = [-1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 9, 0, 11, 12, 13, 14, 15,
+               13, 17, 18, 19, 20, 21, 20, 13, 24, 25, 26, 27, 28, 27]
+
+#: CMU joint → VRM 1.0 humanoid bone (VRMC_vrm humanoid.md). `Neck1` is left unmapped: VRM
+#: has one neck bone (parent upperChest) and a head (parent neck); non-humanoid nodes may sit
+#: between humanoid bones, so Neck→neck, Neck1 (unmapped), Head→head. LHipJoint/RHipJoint are
+#: likewise unmapped nodes between hips and upperLeg. Fingers: CMU has one thumb bone and a
+#: finger base + index: thumb → *ThumbMetacarpal (its parent is the hand, as required),
+#: FingerBase/HandIndex1 → *IndexProximal/*IndexIntermediate (Intermediate needs Proximal).
+CMU_TO_VRM = {
+    "Hips": "hips", "LowerBack": "spine", "Spine": "chest", "Spine1": "upperChest",
+    "Neck": "neck", "Head": "head",
+    "LeftShoulder": "leftShoulder", "LeftArm": "leftUpperArm", "LeftForeArm": "leftLowerArm",
+    "LeftHand": "leftHand", "RightShoulder": "rightShoulder", "RightArm": "rightUpperArm",
+    "RightForeArm": "rightLowerArm", "RightHand": "rightHand",
+    "LeftUpLeg": "leftUpperLeg", "LeftLeg": "leftLowerLeg", "LeftFoot": "leftFoot", "LeftToeBase": "leftToes",
+    "RightUpLeg": "rightUpperLeg", "RightLeg": "rightLowerLeg", "RightFoot": "rightFoot",
+    "RightToeBase": "rightToes",
+    "LThumb": "leftThumbMetacarpal", "LeftFingerBase": "leftIndexProximal",
+    "LeftHandIndex1": "leftIndexIntermediate",
+    "RThumb": "rightThumbMetacarpal", "RightFingerBase": "rightIndexProximal",
+    "RightHandIndex1": "rightIndexIntermediate",
+}
+VRM_REQUIRED_BONES = [
+    "hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot", "rightUpperLeg",
+    "rightLowerLeg", "rightFoot", "leftUpperArm", "leftLowerArm", "leftHand", "rightUpperArm",
+    "rightLowerArm", "rightHand",
+]
+
+VISEMES = ["viseme_sil", "viseme_PP", "viseme_FF", "viseme_TH", "viseme_DD", "viseme_kk",
+           "viseme_CH", "viseme_SS", "viseme_nn", "viseme_RR", "viseme_aa", "viseme_E",
+           "viseme_I", "viseme_O", "viseme_U"]
+ARKIT = [
+    "eyeBlinkLeft", "eyeLookDownLeft", "eyeLookInLeft", "eyeLookOutLeft", "eyeLookUpLeft",
+    "eyeSquintLeft", "eyeWideLeft", "eyeBlinkRight", "eyeLookDownRight", "eyeLookInRight",
+    "eyeLookOutRight", "eyeLookUpRight", "eyeSquintRight", "eyeWideRight",
+    "jawForward", "jawLeft", "jawRight", "jawOpen",
+    "mouthClose", "mouthFunnel", "mouthPucker", "mouthLeft", "mouthRight",
+    "mouthSmileLeft", "mouthSmileRight", "mouthFrownLeft", "mouthFrownRight",
+    "mouthDimpleLeft", "mouthDimpleRight", "mouthStretchLeft", "mouthStretchRight",
+    "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper",
+    "mouthPressLeft", "mouthPressRight", "mouthLowerDownLeft", "mouthLowerDownRight",
+    "mouthUpperUpLeft", "mouthUpperUpRight",
+    "browDownLeft", "browDownRight", "browInnerUp", "browOuterUpLeft", "browOuterUpRight",
+    "cheekPuff", "cheekSquintLeft", "cheekSquintRight", "noseSneerLeft", "noseSneerRight",
+    "tongueOut",
+]
+ANIM_NAMES = VISEMES + ARKIT
+assert len(ANIM_NAMES) == 67 and len(set(ANIM_NAMES)) == 67
+
+#: stand-in face identity names (the real rig has its own; one of them is `head_size`)
+FACE_NAMES = ["head_size", "head_width", "head_height", "face_width", "jaw_width", "chin_height",
+              "eye_separation", "eye_height", "eye_size", "nose_width", "nose_length",
+              "nose_height", "mouth_width", "mouth_height", "brow_height"]
+BODY_NAMES = ["torso_upper", "torso_middle", "torso_lower", "female"]
+
+#: VRM expression presets → [(morph name, weight)] (VRMC_vrm expressions.md)
+VRM_PRESETS = {
+    "aa": [("viseme_aa", 1.0)], "ih": [("viseme_I", 1.0)], "ou": [("viseme_U", 1.0)],
+    "ee": [("viseme_E", 1.0)], "oh": [("viseme_O", 1.0)],
+    "blink": [("eyeBlinkLeft", 1.0), ("eyeBlinkRight", 1.0)],
+    "blinkLeft": [("eyeBlinkLeft", 1.0)], "blinkRight": [("eyeBlinkRight", 1.0)],
+    # gaze: the subject's left is +X (VRM yaw > 0 = lookLeft): the left eye turns out, the right in
+    "lookUp": [("eyeLookUpLeft", 1.0), ("eyeLookUpRight", 1.0)],
+    "lookDown": [("eyeLookDownLeft", 1.0), ("eyeLookDownRight", 1.0)],
+    "lookLeft": [("eyeLookOutLeft", 1.0), ("eyeLookInRight", 1.0)],
+    "lookRight": [("eyeLookInLeft", 1.0), ("eyeLookOutRight", 1.0)],
+    "happy": [("mouthSmileLeft", 1.0), ("mouthSmileRight", 1.0), ("cheekSquintLeft", 0.5),
+              ("cheekSquintRight", 0.5), ("eyeSquintLeft", 0.3), ("eyeSquintRight", 0.3)],
+    "angry": [("browDownLeft", 1.0), ("browDownRight", 1.0), ("noseSneerLeft", 0.4),
+              ("noseSneerRight", 0.4), ("mouthFrownLeft", 0.5), ("mouthFrownRight", 0.5),
+              ("eyeSquintLeft", 0.4), ("eyeSquintRight", 0.4)],
+    "sad": [("browInnerUp", 1.0), ("mouthFrownLeft", 0.8), ("mouthFrownRight", 0.8),
+            ("mouthShrugLower", 0.3), ("eyeSquintLeft", 0.2), ("eyeSquintRight", 0.2)],
+    "relaxed": [("mouthSmileLeft", 0.4), ("mouthSmileRight", 0.4), ("eyeBlinkLeft", 0.3),
+                ("eyeBlinkRight", 0.3)],
+    "surprised": [("eyeWideLeft", 1.0), ("eyeWideRight", 1.0), ("browInnerUp", 0.8),
+                  ("browOuterUpLeft", 0.8), ("browOuterUpRight", 0.8), ("jawOpen", 0.4)],
+    "neutral": [],
+}
+#: emotions damp the procedural blink (their binds move the eyelids themselves)
+VRM_OVERRIDE_BLINK = {"happy": "blend", "angry": "blend", "sad": "blend", "relaxed": "blend",
+                      "surprised": "block"}
+VRM_OVERRIDE_MOUTH = {"surprised": "blend"}

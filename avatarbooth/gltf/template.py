@@ -1,0 +1,348 @@
+"""The avatar's glTF document: static parts prepared once per rig, per-capture parts per export.
+
+`ExportTemplate(rig)` precomputes everything that does not depend on the captured identity —
+the split of the rig into meshes and primitives, index buffers, UVs, skin joints and weights,
+the sparse index sets of the 67 animation morphs, the normal-accumulation matrix, the body
+texture bytes — so that `build()` for one capture only computes positions, normals, morph
+values, joints and inverse bind matrices and writes JSON (DESIGN.md budget: export ≤ 0.15 s).
+
+Layout of a document (glTF 2.0, metres, +Y up, facing +Z, T-pose bind):
+  nodes 0..30   the CMU joints (translations only: bind rotations are identity)
+  node 31       "Armature", root of the skeleton
+  nodes 32..    "Body", "Head" (head skin, teeth, tongue, eyes) and "Helmet" skinned mesh nodes
+  skin 0        the 31 joints, inverse bind matrices = translate(−J)
+  morph targets the 15 visemes + 52 ARKit units on every mesh they move, names in
+                meshes[i].extras.targetNames, POSITION deltas as sparse accessors
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import glb as G
+from .identity import head_scale_mapping, skin_vertex_mask, sole_vertex_mask
+from .names import ANIM_NAMES
+
+#: mesh groups: node name, materials it takes, VRM firstPerson annotation
+GROUPS = [
+    ("Body", ("body",), "both"),
+    ("Head", ("face", "eye"), "thirdPersonOnly"),
+    ("Helmet", ("helmet",), "thirdPersonOnly"),
+]
+MATERIALS = {
+    "face": {"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0,
+                                      "roughnessFactor": 0.65}},
+    "eye": {"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0,
+                                     "roughnessFactor": 0.15}},
+    "body": {"pbrMetallicRoughness": {"baseColorTexture": {"index": 1}, "metallicFactor": 0.0,
+                                      "roughnessFactor": 0.8}},
+    "helmet": {"pbrMetallicRoughness": {"baseColorFactor": [0.92, 0.93, 0.95, 1.0], "metallicFactor": 0.3,
+                                        "roughnessFactor": 0.3}, "doubleSided": True},
+}
+
+
+@dataclass
+class Primitive:
+    material: str
+    parts: list
+    vidx: np.ndarray              # (n,) global vertex indices
+    indices: bytes                # triangle indices, local
+    index_type: int
+    n_indices: int
+    uv: bytes | None
+    joints: bytes                 # (n, 4) uint8
+    weights: bytes                # (n, 4) float32, rows sum to 1
+    # animation morphs: per target the local sparse indices; values gathered per export
+    sparse_idx_all: bytes = b""                         # local sparse indices, all targets
+    sparse_count: list = field(default_factory=list)    # [int]
+    gather_rows: np.ndarray | None = None               # (nnz_total,) global vertex index
+    gather_targets: np.ndarray | None = None            # (nnz_total,) target index
+    seg_starts: np.ndarray | None = None                # (n_nonempty,) start in the concatenation
+    nonempty: np.ndarray | None = None                  # (n_nonempty,) target indices
+    gather_values: np.ndarray | None = None             # (nnz_total, 3) unscaled deltas
+
+
+@dataclass
+class MeshGroup:
+    name: str
+    first_person: str
+    primitives: list
+    morph_names: list             # [] or the 67 animation names
+
+
+def _clean_skin(joints: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """≤ 4 influences, sorted, unused slots (0 weight) pointing at joint 0, rows summing to 1.
+
+    The validator rejects a joint used twice with weight (ACCESSOR_JOINTS_INDEX_DUPLICATE) and
+    warns on a zero weight with a non-zero joint (ACCESSOR_JOINTS_USED_ZERO_WEIGHT).
+    """
+    j = np.asarray(joints, np.int64).copy()
+    w = np.asarray(weights, np.float64).copy()
+    w[w < 1e-6] = 0.0
+    # merge duplicate joints within a row
+    for a in range(4):
+        for b in range(a + 1, 4):
+            dup = (j[:, a] == j[:, b]) & (w[:, b] > 0) & (w[:, a] > 0)
+            w[dup, a] += w[dup, b]
+            w[dup, b] = 0.0
+    order = np.argsort(-w, axis=1, kind="stable")
+    w = np.take_along_axis(w, order, 1)
+    j = np.take_along_axis(j, order, 1)
+    s = w.sum(1, keepdims=True)
+    if np.any(s <= 0):
+        raise ValueError(f"{int((s <= 0).sum())} rig vertices have no skin weight")
+    w /= s
+    j[w == 0] = 0
+    w32 = w.astype(np.float32)
+    # put the float32 rounding residue on the largest weight
+    w32[:, 0] += (1.0 - w32.astype(np.float64).sum(1)).astype(np.float32)
+    return j.astype(np.uint8), w32
+
+
+def _normal_matrix(verts: np.ndarray, tris: np.ndarray):
+    """Sparse (V, T) matrix summing area-weighted face normals into welded vertex normals."""
+    from scipy import sparse
+
+    nv, nt = len(verts), len(tris)
+    inc = sparse.csr_matrix((np.ones(3 * nt, np.float32), (tris.reshape(-1), np.repeat(np.arange(nt), 3))),
+                            shape=(nv, nt))
+    # weld vertices at identical positions (UV seams, part boundaries) so normals are smooth there
+    _, group = np.unique(np.round(verts.astype(np.float64), 6), axis=0, return_inverse=True)
+    group = group.reshape(-1)
+    W = sparse.csr_matrix((np.ones(nv, np.float32), (np.arange(nv), group)), shape=(nv, group.max() + 1))
+    return (W @ (W.T @ inc)).tocsr()
+
+
+class ExportTemplate:
+    """Everything about the avatar file that is the same for every capture of one rig."""
+
+    def __init__(self, rig, *, body_jpeg_quality: int = 90, max_body_png_bytes: int = 2_000_000):
+        import cv2
+
+        self.rig = rig
+        self.joint_names = list(rig.joint_names)
+        self.joint_parents = [int(p) for p in rig.joint_parents]
+        if len(self.joint_names) != 31:
+            raise ValueError(f"rig has {len(self.joint_names)} joints, expected the 31 CMU joints")
+        nf, nb = len(rig.face_names), len(rig.body_names)
+        nv = len(rig.neutral)
+        self.basis = np.ascontiguousarray(
+            np.concatenate([np.asarray(rig.face_deltas, np.float32), np.asarray(rig.body_deltas, np.float32)])
+            .reshape(nf + nb, nv * 3))
+        self.skin_mask = skin_vertex_mask(rig)
+        self.sole_mask = sole_vertex_mask(rig)
+        self.mapping = head_scale_mapping(rig)
+        self.anim_names = list(rig.anim_names)
+        missing = [n for n in ANIM_NAMES if n not in self.anim_names]
+        if missing:
+            raise ValueError(f"rig lacks animation morphs {missing[:5]}…")
+        anim = np.asarray(rig.anim_deltas, np.float32)
+        anim_moved = np.abs(anim).max(2) > 1e-7          # (67, V)
+        self.anim = anim
+        joints, weights = _clean_skin(rig.skin_joints, rig.skin_weights)
+        uv = np.asarray(rig.uv, np.float32)
+        all_tris = np.concatenate([np.asarray(p.triangles, np.int64) for p in rig.parts.values()])
+        self.normal_matrix = _normal_matrix(np.asarray(rig.neutral), all_tris)
+        self.all_tris = all_tris
+
+        # group the parts into meshes and primitives
+        by_material = {}
+        for part in rig.parts.values():
+            by_material.setdefault(part.material, []).append(part)
+        unknown = set(by_material) - {m for _, ms, _ in GROUPS for m in ms}
+        if unknown:
+            raise ValueError(f"rig parts use unknown materials {sorted(unknown)}")
+        self.groups: list[MeshGroup] = []
+        for gname, materials, fp in GROUPS:
+            prims = []
+            for mat in materials:
+                parts = by_material.get(mat, [])
+                if not parts:
+                    continue
+                vidx = np.concatenate([np.arange(nv)[p.vertices] for p in parts])
+                local = np.full(nv, -1, np.int64)
+                local[vidx] = np.arange(len(vidx))
+                tris = np.concatenate([np.asarray(p.triangles, np.int64) for p in parts])
+                lt = local[tris]
+                if (lt < 0).any():
+                    raise ValueError(f"rig part triangles of material {mat!r} use vertices outside their parts")
+                itype = G.USHORT if len(vidx) < 65535 else G.UINT
+                idx = lt.astype(np.uint16 if itype == G.USHORT else np.uint32).reshape(-1)
+                prims.append(Primitive(
+                    material=mat, parts=[p.name for p in parts], vidx=vidx,
+                    indices=idx.tobytes(), index_type=itype, n_indices=len(idx),
+                    uv=None if mat == "helmet" else uv[vidx].tobytes(),
+                    joints=joints[vidx].tobytes(), weights=weights[vidx].tobytes()))
+            if not prims:
+                continue
+            moved = any(anim_moved[:, p.vidx].any() for p in prims)
+            group = MeshGroup(gname, fp, prims, list(self.anim_names) if moved else [])
+            if moved:
+                for p in prims:
+                    m = anim_moved[:, p.vidx]                     # (67, n)
+                    t_idx, l_idx = np.nonzero(m)                  # sorted by target, then vertex
+                    counts = m.sum(1)
+                    p.sparse_count = [int(c) for c in counts]
+                    itype = np.uint16 if len(p.vidx) < 65535 else np.uint32
+                    starts = np.r_[0, np.cumsum(counts)[:-1]]
+                    p.sparse_idx_all = l_idx.astype(itype).tobytes()
+                    p.gather_rows = p.vidx[l_idx]
+                    p.gather_targets = t_idx
+                    p.nonempty = np.flatnonzero(counts)
+                    p.seg_starts = starts[p.nonempty]
+                    p.gather_values = anim[t_idx, p.gather_rows]  # (nnz, 3) unscaled deltas
+            self.groups.append(group)
+
+        # textures: the body texture is re-encoded once if it is a large PNG
+        body = rig.body_texture_png()
+        mime = "image/png" if body[:8] == b"\x89PNG\r\n\x1a\n" else "image/jpeg"
+        if mime == "image/png" and len(body) > max_body_png_bytes:
+            img = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)
+            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, body_jpeg_quality])
+            body, mime = buf.tobytes(), "image/jpeg"
+        self.body_image = body
+        self.body_mime = mime
+        self.face_mask = np.asarray(rig.face_mask(), np.float32)
+
+    # ----------------------------------------------------------------------------------------
+    def vertex_normals(self, verts: np.ndarray) -> np.ndarray:
+        """(V, 3) float32 unit normals of the baked mesh (area-weighted, welded at seams)."""
+        t = self.all_tris
+        fn = np.cross(verts[t[:, 1]] - verts[t[:, 0]], verts[t[:, 2]] - verts[t[:, 0]])
+        n = self.normal_matrix @ fn
+        ln = np.linalg.norm(n, axis=1, keepdims=True)
+        bad = ln[:, 0] < 1e-20
+        n = n / np.where(ln < 1e-20, 1.0, ln)
+        n[bad] = (0.0, 1.0, 0.0)
+        return n.astype(np.float32)
+
+    def build(self, baked, face_image: bytes, face_mime: str, *, helmet: bool, asset_extras: dict,
+              vrm_ext: dict | None = None, vrm_builder=None) -> tuple[dict, dict, bytes]:
+        """(glb document, vrm document, BIN chunk) for one baked identity.
+
+        `vrm_builder(morph_nodes, first_person, node_of_joint)` returns the VRMC_vrm object.
+        """
+        verts = baked.vertices
+        normals = self.vertex_normals(verts)
+        buf = G.BufferLayout()
+        accessors, meshes, nodes = [], [], []
+        J = baked.joints
+        nj = len(self.joint_names)
+        for i, name in enumerate(self.joint_names):
+            p = self.joint_parents[i]
+            t = J[i] - (J[p] if p >= 0 else 0.0)
+            node = {"name": name, "translation": [float(x) for x in np.float32(t)]}
+            kids = [c for c in range(nj) if self.joint_parents[c] == i]
+            if kids:
+                node["children"] = kids
+            nodes.append(node)
+        root = self.joint_parents.index(-1)
+        nodes.append({"name": "Armature", "children": [root]})
+        ibm = np.zeros((nj, 4, 4), np.float32)
+        ibm[:] = np.eye(4, dtype=np.float32)
+        ibm[:, 3, :3] = -np.float32(J)          # column-major: translation in the last column
+        accessors.append(G.accessor(buf.add(ibm.tobytes()), G.FLOAT, nj, "MAT4"))
+        ibm_acc = 0
+
+        materials, mat_index = [], {}
+        anim_scale = np.float32(baked.anim_scale)
+        morph_nodes, first_person = {}, {}
+        mesh_nodes = []
+        for group in self.groups:
+            if group.name == "Helmet" and not helmet:
+                continue
+            prims_json = []
+            for p in group.primitives:
+                if p.material not in mat_index:
+                    mat_index[p.material] = len(materials)
+                    materials.append({"name": p.material, **MATERIALS[p.material]})
+                pos = verts[p.vidx]
+                attrs = {}
+                accessors.append(G.accessor(buf.add(pos.tobytes(), G.ARRAY_BUFFER), G.FLOAT, len(pos), "VEC3",
+                                            vmin=pos.min(0), vmax=pos.max(0)))
+                attrs["POSITION"] = len(accessors) - 1
+                accessors.append(G.accessor(buf.add(normals[p.vidx].tobytes(), G.ARRAY_BUFFER), G.FLOAT,
+                                            len(pos), "VEC3"))
+                attrs["NORMAL"] = len(accessors) - 1
+                if p.uv is not None:
+                    accessors.append(G.accessor(buf.add(p.uv, G.ARRAY_BUFFER), G.FLOAT, len(pos), "VEC2"))
+                    attrs["TEXCOORD_0"] = len(accessors) - 1
+                accessors.append(G.accessor(buf.add(p.joints, G.ARRAY_BUFFER), G.UBYTE, len(pos), "VEC4"))
+                attrs["JOINTS_0"] = len(accessors) - 1
+                accessors.append(G.accessor(buf.add(p.weights, G.ARRAY_BUFFER), G.FLOAT, len(pos), "VEC4"))
+                attrs["WEIGHTS_0"] = len(accessors) - 1
+                accessors.append(G.accessor(buf.add(p.indices, G.ELEMENT_ARRAY_BUFFER), p.index_type,
+                                            p.n_indices, "SCALAR"))
+                prim = {"attributes": attrs, "indices": len(accessors) - 1, "material": mat_index[p.material],
+                        "mode": 4}
+                if group.morph_names:
+                    prim["targets"] = self._targets(p, anim_scale, buf, accessors)
+                prims_json.append(prim)
+            mesh = {"name": group.name, "primitives": prims_json}
+            if group.morph_names:
+                mesh["extras"] = {"targetNames": list(group.morph_names)}
+            meshes.append(mesh)
+            node_i = len(nodes)
+            nodes.append({"name": group.name, "mesh": len(meshes) - 1, "skin": 0})
+            mesh_nodes.append(node_i)
+            first_person[node_i] = group.first_person
+            if group.morph_names:
+                morph_nodes[node_i] = list(group.morph_names)
+
+        images = [{"name": "face", "mimeType": face_mime, "bufferView": buf.add(face_image)},
+                  {"name": "body", "mimeType": self.body_mime, "bufferView": buf.add(self.body_image)}]
+        binary = buf.tobytes()
+        doc = {
+            "asset": {"version": "2.0", "generator": "avatarbooth exporter",
+                      "extras": {"avatarbooth": asset_extras}},
+            "scene": 0,
+            "scenes": [{"name": "avatar", "nodes": [nj] + mesh_nodes}],
+            "nodes": nodes,
+            "meshes": meshes,
+            "skins": [{"name": "CMU", "inverseBindMatrices": ibm_acc, "joints": list(range(nj)), "skeleton": root}],
+            "materials": materials,
+            "textures": [{"sampler": 0, "source": 0, "name": "face"}, {"sampler": 1, "source": 1, "name": "body"}],
+            "samplers": [{"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071},
+                         {"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497}],
+            "images": images,
+            "accessors": accessors,
+            "bufferViews": buf.views,
+            "buffers": [{"byteLength": len(binary)}],
+        }
+        vrm_doc = None
+        if vrm_builder is not None:
+            vrm_doc = dict(doc)
+            vrm_doc["asset"] = {**doc["asset"], "generator": "avatarbooth exporter (VRM 1.0)"}
+            vrm_doc["extensionsUsed"] = ["VRMC_vrm"]
+            vrm_doc["extensions"] = {"VRMC_vrm": vrm_builder(morph_nodes, first_person)}
+        return doc, vrm_doc, binary
+
+    def _targets(self, p: Primitive, anim_scale, buf, accessors) -> list:
+        """Sparse POSITION morph targets of one primitive (deltas × avatar/head scale)."""
+        n = len(p.vidx)
+        targets = [None] * len(self.anim_names)
+        if p.gather_rows is not None and len(p.gather_rows):
+            vals = (p.gather_values * anim_scale).astype(np.float32)
+            vmin = np.minimum.reduceat(vals, p.seg_starts, axis=0)
+            vmax = np.maximum.reduceat(vals, p.seg_starts, axis=0)
+            vview = buf.add(vals.tobytes())
+            iview = buf.add(p.sparse_idx_all)
+            itype = G.USHORT if n < 65535 else G.UINT
+            isz = 2 if itype == G.USHORT else 4
+            for k, t in enumerate(p.nonempty):
+                c = p.sparse_count[t]
+                lo, hi = vmin[k], vmax[k]
+                if c < n:  # implicit zeros count toward min/max
+                    lo, hi = np.minimum(lo, 0), np.maximum(hi, 0)
+                start = int(p.seg_starts[k])
+                sp = {"count": c,
+                      "indices": {"bufferView": iview, "byteOffset": start * isz, "componentType": itype},
+                      "values": {"bufferView": vview, "byteOffset": start * 12}}
+                accessors.append(G.accessor(None, G.FLOAT, n, "VEC3", vmin=lo, vmax=hi, sparse=sp))
+                targets[t] = {"POSITION": len(accessors) - 1}
+        for t in range(len(targets)):
+            if targets[t] is None:   # a target that does not move this primitive: all zeros
+                accessors.append(G.accessor(None, G.FLOAT, n, "VEC3", vmin=[0, 0, 0], vmax=[0, 0, 0]))
+                targets[t] = {"POSITION": len(accessors) - 1}
+        return targets
