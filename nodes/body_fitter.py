@@ -898,6 +898,13 @@ except ImportError:  # pragma: no cover - until the runtime lands
         pass
 
 
+def _load_rig():
+    """The template rig (a seam for tests)."""
+    from avatarbooth.rig import load_rig
+
+    return load_rig()
+
+
 class BodyFitter(_NodeBase):
     """DepthFrame + FaceLandmarks (joined by capture_id) -> BodyShape (§5.3).
 
@@ -911,14 +918,13 @@ class BodyFitter(_NodeBase):
 
     def setup(self):
         from avatarbooth.nodes.gender import GenderClassifier
-        from avatarbooth.rig import load_rig
 
         params = dict(getattr(self, "params", None) or {})
         self.limits = BodyLimits.from_params(params.get("limits"))
         self.presets = dict(params.get("body_presets") or {})
         for name in self.presets:
             resolve_preset(name, self.presets)   # a bad preset is a launch-file error: say so at start
-        self.rig = load_rig()
+        self.rig = _load_rig()
         self.gender = GenderClassifier(**(params.get("gender") or {}))
         self.gender.warm_up()
         self._ratios: dict[str, RigRatios] = {}
@@ -939,7 +945,6 @@ class BodyFitter(_NodeBase):
             np.asarray(frame.depth), np.asarray(frame.background), frame.depth_camera,
             np.asarray(landmarks.crop), np.asarray(landmarks.crop_points), self.rig, self.limits,
             self.gender, overrides, self.presets, self.ratios_for)
-        result.pop("timings_ms", None)
         return [BodyShape(**result)]
 
 
@@ -1036,10 +1041,9 @@ def fit_capture(folder, limits=None, classifier=None, gender_override_label=None
     """Run the stage on one capture folder -> BodyShape fields + timings_ms (for the commands)."""
     from avatarbooth.nodes.gender import GenderClassifier, GenderError
     from avatarbooth.recording import read_capture
-    from avatarbooth.rig import load_rig
 
     cap = read_capture(folder)
-    rig = load_rig()
+    rig = _load_rig()
     limits = BodyLimits.from_params(limits)
     overrides = {}
     crop = pts = None
@@ -1143,9 +1147,8 @@ def evaluate_heights(rows: list[dict]) -> dict:
 
 def _cmd_bench_body(args) -> int:
     from avatarbooth.nodes.gender import GenderClassifier, GenderError, detect_face_crop
-    from avatarbooth.rig import load_rig
 
-    rig = load_rig()
+    rig = _load_rig()
     limits = BodyLimits()
     classifier = GenderClassifier()
     classifier.warm_up()
