@@ -23,6 +23,7 @@ COMMAND_MODULES = [
     "avatarbooth.synth.commands",        # synth
     "avatarbooth.pipeline",              # process, evaluate, bench
     "avatarbooth.devices.commands",      # devices, calibrate
+    "avatarbooth.avatars",               # avatars (the enrolled avatars of an output folder)
 ]
 
 
