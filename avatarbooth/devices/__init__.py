@@ -7,6 +7,7 @@ Modules:
     eos         Canon EOS remote-capture session logic and the synchronised stereo pair
     sim_camera  a simulated EOS body as a pyusb backend (usb.backend.IBackend), with faults
     depth       RealSense / Kinect v2 adapters producing the 512x424 uint16 mm DepthFrame
+    depth_node  the depth_grabber device nodes' shared body (store writes, DepthFrame)
     calibrate   chessboard stereo calibration, background plate and floor-plane fit
     commands    `avatarbooth devices` and `avatarbooth calibrate ...`
 

@@ -1,0 +1,125 @@
+"""The shared body of the depth_grabber device nodes (``nodes/depth_grabber/{realsense,kinect}.py``).
+
+Trigger -> DepthFrame (paper §3): grab one depth map in the calibration's depth intrinsics, write
+``depth.png`` / ``background.png`` (and ``depth_timing.json`` with the frame's wall time, which the
+DSLR node reads for the trigger skew) into the capture store *before* publishing.
+
+Launch parameters::
+
+    calibration: station/calibration.json   # depth intrinsics + pose (calibrate stereo / background)
+    background: station/background.png      # D_bg from `avatarbooth calibrate background`
+    serial: ""                               # which sensor ("" = the only one)
+    frames: 1                                # >1: median of that many frames (less noise, more latency)
+    timeout_ms: 2000
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from avatarbooth.messages import DepthFrame
+from avatarbooth.runtime import Node, StageFailure
+
+DEPTH_TIMING_FILE = "depth_timing.json"
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def write_depth_to_store(store_dir, depth: np.ndarray, background: np.ndarray, calibration: dict | None,
+                         timing: dict) -> Path:
+    """depth.png, background.png (16-bit mm), calibration.json if absent, depth_timing.json; atomic."""
+    from avatarbooth.recording import encode_depth_png
+
+    folder = Path(store_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    _write_atomic(folder / "depth.png", encode_depth_png(depth))
+    _write_atomic(folder / "background.png", encode_depth_png(background))
+    if calibration and not (folder / "calibration.json").exists():
+        _write_atomic(folder / "calibration.json", json.dumps(calibration, indent=2).encode())
+    _write_atomic(folder / DEPTH_TIMING_FILE, json.dumps(timing).encode())
+    return folder
+
+
+class DepthGrabberDevice(Node):
+    """Base of the device implementations; subclasses set ``kind`` ("realsense" | "kinect")."""
+
+    name = "depth_grabber"
+    inputs = ["Trigger"]
+    outputs = ["DepthFrame"]
+    kind = ""
+
+    def source_kwargs(self) -> dict:
+        return {"timeout_ms": int(self.params.get("timeout_ms", 2000))}
+
+    def setup(self) -> None:
+        from avatarbooth.cameras import Calibration, CalibrationError
+        from avatarbooth.devices.depth import DepthDeviceError, DepthDriverMissing, open_depth_source
+        from avatarbooth.recording import RecordingError, decode_depth_png
+
+        p = self.params
+        where = f"depth_grabber ({self.kind})"
+        if not p.get("calibration"):
+            raise RuntimeError(f"{where}: set the `calibration` parameter to the station's calibration.json")
+        try:
+            self.calibration = Calibration.load(p["calibration"])
+        except CalibrationError as exc:
+            raise RuntimeError(f"{where}: {exc}") from None
+        bg_path = Path(p.get("background") or Path(p["calibration"]).with_name("background.png"))
+        if not bg_path.is_file():
+            raise RuntimeError(f"{where}: no background plate {bg_path}; run `avatarbooth calibrate background` "
+                               "with nobody on the mark")
+        try:
+            self.background = decode_depth_png(bg_path.read_bytes(), str(bg_path))
+        except RecordingError as exc:
+            raise RuntimeError(f"{where}: {exc}") from None
+        dcam = self.calibration.depth
+        if self.background.shape != (dcam.image_size[1], dcam.image_size[0]):
+            raise RuntimeError(f"{where}: background plate {bg_path} is {self.background.shape[::-1]} but the depth camera "
+                               f"is {tuple(dcam.image_size)}; capture the plate again")
+        try:
+            self.source = open_depth_source(self.kind, serial=str(p.get("serial") or ""), K_dst=dcam.K, **self.source_kwargs())
+        except (DepthDriverMissing, DepthDeviceError) as exc:
+            raise RuntimeError(f"{where}: {exc}") from None
+
+    def grab(self) -> tuple[np.ndarray, float]:
+        n = max(1, int(self.params.get("frames", 1)))
+        if n == 1:
+            return self.source.grab()
+        from avatarbooth.devices.calibrate import median_plate
+
+        frames, times = zip(*(self.source.grab() for _ in range(n)))
+        return median_plate(list(frames)), float(np.median(times))
+
+    def process(self, inputs, ctx):
+        from avatarbooth.devices.depth import DepthDeviceError
+
+        trig = inputs["Trigger"]
+        if trig.recording:
+            raise StageFailure(f"the {self.kind} depth_grabber drives a real sensor and cannot replay a recording; "
+                               "launch the replay station for recordings")
+        try:
+            depth, wall = self.grab()
+        except DepthDeviceError as exc:
+            raise StageFailure(f"depth sensor: {exc}") from None
+        if not depth.any():
+            raise StageFailure("depth sensor returned an empty frame: check nothing covers it and the room light")
+        cam = self.calibration.depth.to_dict()
+        cam["serial"] = cam.get("serial") or self.source.serial
+        timing = {"frame_time": wall, "requested_at": trig.requested_at, "serial": self.source.serial, "device": self.kind,
+                  "after_trigger_ms": round((wall - trig.requested_at) * 1e3, 3) if trig.requested_at else None}
+        if trig.store_dir:
+            write_depth_to_store(trig.store_dir, depth, self.background, self.calibration.to_dict(), timing)
+        ctx.log("depth frame captured", **timing)
+        return [DepthFrame(depth=depth, background=self.background, depth_camera=cam, serial=self.source.serial)]
+
+    def teardown(self) -> None:
+        src = getattr(self, "source", None)
+        if src is not None:
+            src.close()
