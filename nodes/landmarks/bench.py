@@ -1,8 +1,9 @@
 """Benchmark of the landmark and face-fit stages on 18 MP JPEGs (DESIGN budgets, paper Table 1).
 
-The photos are made by upscaling scikit-image's public-domain astronaut photo (Eileen Collins,
-NASA) to 3456×5184 and JPEG-encoding it at quality 92 (≈ the size class of a DSLR JPEG; the
-upscaled image lacks real DSLR detail, so decode times are a little optimistic). The face fit
+The photos are made from scikit-image's public-domain astronaut photo (Eileen Collins, NASA),
+upscaled by rendering it as a flat picture at head height into both 3456×5184 station cameras
+with sensor-like grain (σ = 6 grey levels) and JPEG-encoding at quality 92, so the file has a
+DSLR JPEG's size (several MB) and decode cost. The face fit
 runs on the template rig when it is installed, else on a random stand-in rig of the same size
 (the fit's cost depends only on the 68 landmarks and 15 weights).
 """
@@ -34,20 +35,12 @@ def station_calibration(aim_height: float = AIM_HEIGHT) -> Calibration:
     return Calibration(cams, depth)
 
 
-def astronaut_photos(quality: int = 92) -> tuple[bytes, bytes]:
-    """Two 18 MP portrait JPEGs (c1, c2) upscaled from the astronaut photo; c2's framing is
-    shifted down a little, as the lower camera sees the face higher in its frame."""
-    import cv2
-    import skimage.data
+def astronaut_photos(quality: int = 92, grain: float = 6.0) -> tuple[bytes, bytes]:
+    """Two 18 MP JPEGs (c1, c2) of the astronaut photo standing as a flat picture at the
+    subject's head height, rendered into both station cameras (a consistent stereo pair)."""
+    from avatarbooth.nodes.landmarks.synthetic import planar_face_photos
 
-    img = skimage.data.astronaut()[..., ::-1]  # RGB -> BGR
-    out = []
-    for y0 in (0, 20):
-        crop = np.ascontiguousarray(img[y0:y0 + 450, 70:370])  # 300 × 450: the 2:3 portrait around the face
-        big = cv2.resize(crop, PHOTO_SIZE, interpolation=cv2.INTER_CUBIC)
-        ok, buf = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, quality])
-        out.append(buf.tobytes())
-    return out[0], out[1]
+    return planar_face_photos(station_calibration(), quality=quality, grain=grain)
 
 
 def _stats(xs: list[float], budget: float, paper: float) -> dict:
@@ -98,7 +91,7 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
         fit_times.append(time.perf_counter() - t)
         iters.append(fit.iterations)
     return {
-        "photos": {"size": list(PHOTO_SIZE), "jpeg_bytes": [len(c1), len(c2)], "source": "skimage.data.astronaut() upscaled"},
+        "photos": {"size": list(PHOTO_SIZE), "jpeg_bytes": [len(c1), len(c2)], "source": "skimage.data.astronaut() rendered as a plane into both cameras"},
         "backend": backend, "model_load_s": round(load_s, 3), "rig": rig_kind,
         "stages": {"landmarks": _stats(lm_times, *BUDGETS["landmarks"]), "face_fit": _stats(fit_times, *BUDGETS["face_fit"])},
         "landmark_parts_ms_last": parts[-1] if parts else {},

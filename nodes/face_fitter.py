@@ -1,0 +1,417 @@
+"""Face fitter node: the 15 face identity weights from the 3-D landmarks (paper §5.2, Eq. 2).
+
+    E(w, R, t) = Σ_i ‖ S_i · (q_i − (R · M_i(w) + t)) ‖²,   0 ≤ w_k ≤ 1          (Eq. 2)
+
+q_i are the triangulated landmarks (station frame, metres), M_i(w) = F0_i + Σ_k w_k (F_k − F0)_i
+the rig's landmark vertices (§4.2), S_i = diag(1, 1, 1) for the inner landmarks and
+diag(0.5, 0.5, 0) for the outer contour 0–16, whose triangulated depth drifts because the
+detected contour slides along the chin with the viewpoint. The paper applies S_i in "the camera
+coordinate system established during the setup calibration"; we apply it in the station frame,
+whose z axis (toward the cameras) is the stereo pair's common viewing axis to within the toe-in
+of the cameras (≈ 4°), so "x-y" there is the paper's image-plane distance.
+
+Minimised by Levenberg–Marquardt with the exact Jacobian: ∂M_i/∂w_k is the rig's constant
+``landmark_basis``, the rotation is an axis-angle vector whose exact derivative comes from
+``cv2.Rodrigues``; bounds by an active set (a weight on a bound whose gradient points outward is
+held) and projection of the step; stop at a relative cost decrease or step below 1e-10, or 50
+iterations (the paper's Ceres settings). The rigid transform compensates head pose and the
+rig/station offset; it is not an output (§5.2).
+
+IPD (§5.2 last paragraph): ``ipd_mm_landmarks`` is the paper's estimate, the distance between the
+means of the two eyes' six 3-D landmarks; ``ipd_mm_eyeballs`` the distance between the fitted
+rig's eyeball centres. :data:`IPD_METHOD` names the one reported as ``ipd_mm``, chosen by
+measurement against the pupil distance of synthetic truth (tests/test_face_fit.py; fit-face on
+synthetic captures).
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: which IPD estimate becomes ``ipd_mm`` ("eyeballs" or "landmarks"); see the module docstring
+IPD_METHOD = "eyeballs"
+RIGHT_EYE, LEFT_EYE = slice(36, 42), slice(42, 48)
+OUTER_SCALE = (0.5, 0.5, 0.0)
+
+
+@dataclass
+class FaceFit:
+    """Result of :func:`fit_face_shape`.
+
+    weights (15,) in [0, 1]; rotation (3, 3) and translation (3,) map rig to station
+    (q ≈ R M(w) + t); ipd_mm and its two estimates in mm; rms_mm the RMS of the weighted
+    residuals S_i(q_i − R M_i − t) over the 68 points; iterations of LM; cost = E (m²).
+    """
+
+    weights: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    ipd_mm: float
+    ipd_mm_landmarks: float
+    ipd_mm_eyeballs: float
+    rms_mm: float
+    iterations: int
+    cost: float = 0.0
+    converged: bool = True
+    ipd_method: str = IPD_METHOD
+    residuals_mm: np.ndarray | None = None
+    timings_ms: dict = field(default_factory=dict)
+
+
+def landmark_scales(inner: np.ndarray) -> np.ndarray:
+    """(68, 3) diagonals of S_i (Eq. 2): (1, 1, 1) inner, (0.5, 0.5, 0) for the outer contour."""
+    inner = np.asarray(inner, bool)
+    return np.where(inner[:, None], 1.0, np.array(OUTER_SCALE)[None, :])
+
+
+def rodrigues(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-angle (3,) -> R (3, 3) and dR/dr as (3, 3, 3): dR[j] = ∂R/∂r_j (exact, OpenCV)."""
+    import cv2
+
+    R, J = cv2.Rodrigues(np.asarray(r, np.float64).reshape(3, 1))
+    return R, J.reshape(3, 3, 3)  # J is 3×9: row j = ∂vec(R)/∂r_j, row-major 3×3
+
+
+def eq2_residuals(x: np.ndarray, q: np.ndarray, F0: np.ndarray, B: np.ndarray, S: np.ndarray,
+                  jacobian: bool = True):
+    """Residuals of Eq. 2, f = vec(S ⊙ (q − (R M(w) + t))), and their exact Jacobian.
+
+    Args:
+        x: (n + 6,) parameters [w (n), r (3) axis-angle, t (3) metres].
+        q: (68, 3) landmarks; F0: (68, 3) rig landmarks at w = 0; B: (n, 68, 3) landmark_basis;
+        S: (68, 3) diagonals of S_i.
+    Returns:
+        f (204,) and, when asked, J (204, n + 6).
+    """
+    n = B.shape[0]
+    w, r, t = x[:n], x[n:n + 3], x[n + 3:]
+    M = F0 + np.tensordot(w, B, 1)
+    R, dR = rodrigues(r)
+    f = (S * (q - (M @ R.T + t))).ravel()
+    if not jacobian:
+        return f
+    Jw = -(S[None] * (B @ R.T))                    # (n, 68, 3): ∂f/∂w_k = −S R B_k
+    Jr = -(S[None] * np.einsum("jab,ib->jia", dR, M))  # (3, 68, 3): ∂f/∂r_j = −S (∂R/∂r_j) M
+    Jt = -(S[None] * np.eye(3)[:, None, :])        # (3, 68, 3): ∂f/∂t_j = −S e_j
+    J = np.concatenate([Jw, Jr, Jt]).reshape(n + 6, -1).T
+    return f, J
+
+
+def rigid_init(A: np.ndarray, Bp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Kabsch: R, t minimising Σ‖B_i − (R A_i + t)‖² over (N, 3) point sets."""
+    ca, cb = A.mean(0), Bp.mean(0)
+    U, _, Vt = np.linalg.svd((A - ca).T @ (Bp - cb))
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    R = Vt.T @ np.diag([1, 1, d]) @ U.T
+    return R, cb - R @ ca
+
+
+def levenberg_marquardt_bounded(fun, x0: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                                tol: float = 1e-10, max_iter: int = 50) -> tuple[np.ndarray, int, float, bool]:
+    """Minimise ½‖f(x)‖² with lower ≤ x ≤ upper by Levenberg–Marquardt (Marquardt's diagonal
+    scaling; an active set holds a variable on its bound when the gradient pushes it outward;
+    steps are projected onto the box). ``fun(x) -> (f, J)``.
+
+    Stops when the relative cost decrease of an accepted step (Ceres' function tolerance) or the
+    relative step length falls below ``tol``, the cost is ~0, or after ``max_iter`` iterations.
+    Returns (x, iterations, cost, converged).
+    """
+    x = np.clip(np.asarray(x0, float), lower, upper)
+    f, J = fun(x)
+    cost = 0.5 * float(f @ f)
+    lam = 1e-4
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        g = J.T @ f
+        H = J.T @ J
+        at_lo = (x <= lower) & (g > 0)
+        at_hi = (x >= upper) & (g < 0)
+        free = ~(at_lo | at_hi)
+        Hf = H[np.ix_(free, free)]
+        d = np.diag(Hf).copy()
+        d[d <= 0] = 1e-12
+        accepted = False
+        while True:
+            try:
+                step = np.linalg.solve(Hf + lam * np.diag(d), -g[free])
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            x_new = x.copy()
+            x_new[free] += step
+            x_new = np.clip(x_new, lower, upper)
+            f_new, J_new = fun(x_new)
+            cost_new = 0.5 * float(f_new @ f_new)
+            if cost_new <= cost:
+                accepted = True
+                break
+            lam *= 10
+            if lam > 1e12:
+                break
+        if not accepted:
+            converged = True  # no descent possible: a (constrained) minimum to machine precision
+            break
+        dx = float(np.linalg.norm(x_new - x))
+        decrease = cost - cost_new
+        x, f, J, cost = x_new, f_new, J_new, cost_new
+        lam = max(lam / 10, 1e-12)
+        if decrease <= tol * max(cost + decrease, 1e-300) or dx <= tol * (float(np.linalg.norm(x)) + tol) or cost < 1e-28:
+            converged = True
+            break
+    return x, it, cost, converged
+
+
+def ipd_from_landmarks_mm(q: np.ndarray) -> float:
+    """The paper's IPD (§5.2): distance between the mean 3-D landmarks of the two eyes, mm."""
+    return 1000.0 * float(np.linalg.norm(q[RIGHT_EYE].mean(0) - q[LEFT_EYE].mean(0)))
+
+
+def eye_centers_of_weights(rig, w: np.ndarray) -> np.ndarray:
+    """(2, 3) eyeball centres [right, left] of the rig at weights w (rig frame), blending only the
+    eyeball vertices when the rig exposes them."""
+    w = np.asarray(w, np.float32)
+    idx = getattr(rig, "eye_vertices", None)
+    if isinstance(idx, dict) and "left" in idx and "right" in idx:
+        sel = np.concatenate([np.asarray(idx["right"]), np.asarray(idx["left"])])
+        verts = np.array(rig.neutral, np.float32, copy=True)
+        verts[sel] += np.tensordot(w, rig.face_deltas[:, sel], 1)
+        return np.asarray(rig.eye_centers(verts), np.float64)
+    return np.asarray(rig.eye_centers(rig.face_mesh(w)), np.float64)
+
+
+def ipd_from_eyeballs_mm(rig, w: np.ndarray) -> float:
+    """IPD as the distance between the fitted rig's eyeball centres, mm."""
+    c = eye_centers_of_weights(rig, w)
+    return 1000.0 * float(np.linalg.norm(c[0] - c[1]))
+
+
+def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_iter: int = 50,
+                   init_weights: float = 0.5, ipd_method: str | None = None) -> FaceFit:
+    """Fit the face identity weights to the 3-D landmarks (paper §5.2, Eq. 2).
+
+    Args:
+        landmarks_3d: (68, 3) q_i, station metres.
+        rig: the template rig (``landmark_basis``, ``face_landmarks``, ``landmark_inner``,
+            ``eye_centers`` ...; CONTRACTS.md).
+        tol, max_iter: stopping rule (paper: 1e-10, 50).
+        init_weights: starting value of every weight.
+        ipd_method: "eyeballs" or "landmarks" for ``ipd_mm`` (default :data:`IPD_METHOD`).
+    Returns:
+        FaceFit.
+    """
+    t0 = time.perf_counter()
+    q = np.asarray(landmarks_3d, np.float64)
+    if q.shape != (68, 3) or not np.all(np.isfinite(q)):
+        raise ValueError(f"landmarks_3d must be 68 finite 3-D points, got shape {q.shape}")
+    B = np.asarray(rig.landmark_basis, np.float64)
+    n = B.shape[0]
+    F0 = np.asarray(rig.face_landmarks(np.zeros(n)), np.float64)
+    inner = np.asarray(getattr(rig, "landmark_inner", np.arange(68) >= 17), bool)
+    S = landmark_scales(inner)
+    w0 = np.full(n, float(init_weights))
+    M0 = F0 + np.tensordot(w0, B, 1)
+    R0, t_init = rigid_init(M0[inner], q[inner])
+    import cv2
+
+    r0 = cv2.Rodrigues(R0)[0].ravel()
+    x0 = np.concatenate([w0, r0, t_init])
+    lower = np.concatenate([np.zeros(n), np.full(6, -np.inf)])
+    upper = np.concatenate([np.ones(n), np.full(6, np.inf)])
+    x, iters, cost, converged = levenberg_marquardt_bounded(
+        lambda x: eq2_residuals(x, q, F0, B, S), x0, lower, upper, tol=tol, max_iter=max_iter)
+    t_fit = time.perf_counter()
+    w = x[:n]
+    R = rodrigues(x[n:n + 3])[0]
+    t = x[n + 3:]
+    f = eq2_residuals(x, q, F0, B, S, jacobian=False).reshape(68, 3)
+    res_mm = 1000.0 * np.linalg.norm(f, axis=1)
+    ipd_lm = ipd_from_landmarks_mm(q)
+    ipd_eye = ipd_from_eyeballs_mm(rig, w)
+    method = ipd_method or IPD_METHOD
+    t_end = time.perf_counter()
+    return FaceFit(
+        weights=w, rotation=R, translation=t,
+        ipd_mm=ipd_eye if method == "eyeballs" else ipd_lm, ipd_mm_landmarks=ipd_lm, ipd_mm_eyeballs=ipd_eye,
+        rms_mm=float(np.sqrt(np.mean(res_mm ** 2))), iterations=int(iters), cost=float(cost), converged=converged,
+        ipd_method=method, residuals_mm=res_mm,
+        timings_ms={"fit_ms": round(1000 * (t_fit - t0), 3), "total_ms": round(1000 * (t_end - t0), 3)},
+    )
+
+
+def fit_with_scipy(landmarks_3d: np.ndarray, rig, init_weights: float = 0.5):
+    """The same problem by scipy.optimize.least_squares(method='trf', jac=exact) — a reference
+    for tests and the benchmark. Returns (weights, R, t, cost, nfev)."""
+    import cv2
+    from scipy.optimize import least_squares
+
+    q = np.asarray(landmarks_3d, np.float64)
+    B = np.asarray(rig.landmark_basis, np.float64)
+    n = B.shape[0]
+    F0 = np.asarray(rig.face_landmarks(np.zeros(n)), np.float64)
+    inner = np.asarray(getattr(rig, "landmark_inner", np.arange(68) >= 17), bool)
+    S = landmark_scales(inner)
+    w0 = np.full(n, init_weights)
+    R0, t0 = rigid_init((F0 + np.tensordot(w0, B, 1))[inner], q[inner])
+    x0 = np.concatenate([w0, cv2.Rodrigues(R0)[0].ravel(), t0])
+    lo = np.concatenate([np.zeros(n), np.full(6, -np.inf)])
+    hi = np.concatenate([np.ones(n), np.full(6, np.inf)])
+    res = least_squares(lambda x: eq2_residuals(x, q, F0, B, S, False), x0,
+                        jac=lambda x: eq2_residuals(x, q, F0, B, S)[1], bounds=(lo, hi), method="trf",
+                        ftol=1e-10, xtol=1e-10, gtol=1e-10, max_nfev=200)
+    return res.x[:n], rodrigues(res.x[n:n + 3])[0], res.x[n + 3:], float(res.cost), int(res.nfev)
+
+
+def load_rig_or_none():
+    """The template rig, or None when avatarbooth.rig is not installed in this checkout."""
+    try:
+        from avatarbooth.rig import load_rig
+    except ImportError:
+        return None
+    return load_rig()
+
+
+# ----------------------------------------------------------------------------- node
+
+def _node_base():
+    try:
+        from avatarbooth.runtime import Node
+        return Node
+    except ImportError:
+        class Node:  # type: ignore[no-redef]
+            name = ""
+            inputs: list = []
+            outputs: list = []
+
+            def __init__(self, params=None, **kw):
+                self.params = dict(params or {})
+        return Node
+
+
+def face_shape_message(fit: FaceFit, rig):
+    from avatarbooth.messages import FaceShape
+
+    return FaceShape(
+        weights={name: float(v) for name, v in zip(rig.face_names, fit.weights)},
+        rotation=np.asarray(fit.rotation, np.float64), translation=np.asarray(fit.translation, np.float64),
+        ipd_mm=float(fit.ipd_mm), ipd_mm_landmarks=float(fit.ipd_mm_landmarks), ipd_mm_eyeballs=float(fit.ipd_mm_eyeballs),
+        rms_mm=float(fit.rms_mm), iterations=int(fit.iterations), timings_ms=dict(fit.timings_ms),
+    )
+
+
+class FaceFitter(_node_base()):
+    """FaceLandmarks -> FaceShape. Parameters: ``tolerance`` (1e-10), ``max_iterations`` (50),
+    ``ipd_method`` (eyeballs|landmarks), ``max_rms_mm`` (fail the stage above it; default 25)."""
+
+    name = "face_fitter"
+    inputs = ["FaceLandmarks"]
+    outputs = ["FaceShape"]
+
+    def setup(self):
+        from avatarbooth.rig import load_rig
+
+        self.rig = load_rig()
+
+    def process(self, inputs, ctx):
+        from avatarbooth.runtime import StageFailure
+
+        lm = inputs["FaceLandmarks"]
+        q = np.asarray(lm.landmarks_3d, np.float64)
+        if not np.all(np.isfinite(q)):
+            raise StageFailure("the 3-D landmarks hold NaN/inf (triangulation failed) — check the calibration and capture again")
+        fit = fit_face_shape(q, self.rig, tol=float(self.params.get("tolerance", 1e-10)),
+                             max_iter=int(self.params.get("max_iterations", 50)),
+                             ipd_method=self.params.get("ipd_method"))
+        limit = float(self.params.get("max_rms_mm", 25.0))
+        if fit.rms_mm > limit:
+            raise StageFailure(f"the face shape does not fit the landmarks (RMS {fit.rms_mm:.1f} mm > {limit:.0f} mm) — "
+                               "the landmarks are wrong (check the photos' QA) or the calibration is off; capture again")
+        return [face_shape_message(fit, self.rig)]
+
+
+# ----------------------------------------------------------------------------- command
+
+def fit_capture(folder, backend: str | None = None, limits: dict | None = None, rig=None) -> dict:
+    """Landmarks + face fit of one capture folder: the fit-face report (and truth errors when the
+    folder holds truth.json)."""
+    from avatarbooth.nodes.landmark_detector import detect_stereo_landmarks
+    from avatarbooth.recording import read_capture
+
+    cap = read_capture(folder)
+    rig = rig or load_rig_or_none()
+    if rig is None:
+        raise RuntimeError("the template rig (avatarbooth.rig) is not installed; build it with `avatarbooth rig build`")
+    t0 = time.perf_counter()
+    lm = detect_stereo_landmarks(cap.c1_jpeg, cap.c2_jpeg, cap.calibration, backend, limits,
+                                 names=(f"{cap.folder}/c1.jpg", f"{cap.folder}/c2.jpg"))
+    t1 = time.perf_counter()
+    fit = fit_face_shape(lm.landmarks_3d, rig)
+    t2 = time.perf_counter()
+    out = {
+        "capture": str(cap.folder), "capture_id": cap.capture_id, "best_camera": lm.best_camera,
+        "weights": {k: round(float(v), 5) for k, v in zip(rig.face_names, fit.weights)},
+        "rotation": np.round(fit.rotation, 6).tolist(), "translation": np.round(fit.translation, 6).tolist(),
+        "ipd_mm": round(fit.ipd_mm, 3), "ipd_mm_landmarks": round(fit.ipd_mm_landmarks, 3),
+        "ipd_mm_eyeballs": round(fit.ipd_mm_eyeballs, 3), "ipd_method": fit.ipd_method,
+        "rms_mm": round(fit.rms_mm, 4), "iterations": fit.iterations,
+        "reprojection_px": np.round(lm.reprojection_px, 3).tolist(),
+        "reprojection_px_median": round(float(np.median(lm.reprojection_px)), 3),
+        "qa": lm.qa, "view_angles_deg": lm.view_angles_deg, "head_pose_deg": lm.head_pose_deg, "backend": lm.backend,
+        "timings_ms": {"landmarks": lm.timings_ms, "landmarks_ms": round(1000 * (t1 - t0), 2),
+                       "face_fit_ms": round(1000 * (t2 - t1), 3)},
+    }
+    truth = cap.truth or {}
+    if truth:
+        tr: dict = {}
+        if truth.get("ipd_mm") is not None:
+            tr["ipd_mm"] = truth["ipd_mm"]
+            tr["ipd_error_mm"] = {"landmarks": round(fit.ipd_mm_landmarks - truth["ipd_mm"], 3),
+                                  "eyeballs": round(fit.ipd_mm_eyeballs - truth["ipd_mm"], 3)}
+        tw = truth.get("face_weights") or {}
+        if tw and all(k in tw for k in rig.face_names):
+            tv = np.array([tw[k] for k in rig.face_names])
+            tr["weights_rmse"] = round(float(np.sqrt(np.mean((fit.weights - tv) ** 2))), 4)
+        if truth.get("landmarks_3d") is not None:
+            tq = np.asarray(truth["landmarks_3d"], float)
+            if tq.shape == (68, 3):
+                tr["landmarks_3d_error_mm"] = round(1000 * float(np.mean(np.linalg.norm(lm.landmarks_3d - tq, axis=1))), 3)
+        out["truth"] = tr
+    return out
+
+
+def cmd_fit_face(args) -> int:
+    from avatarbooth.nodes.landmarks.backends import LandmarkError
+    from avatarbooth.recording import RecordingError
+
+    try:
+        out = fit_capture(args.capture_dir, args.backend)
+    except (LandmarkError, RecordingError, RuntimeError) as exc:
+        print(f"avatarbooth fit-face: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{out['capture']}: best camera {out['best_camera']}, IPD {out['ipd_mm']:.1f} mm "
+              f"(landmarks {out['ipd_mm_landmarks']:.1f}, eyeballs {out['ipd_mm_eyeballs']:.1f}), "
+              f"RMS {out['rms_mm']:.2f} mm, {out['iterations']} iterations")
+        for k, v in out["weights"].items():
+            print(f"  {k:24s} {v:.3f}")
+        for item in out["qa"]:
+            if not item["ok"]:
+                print(f"  QA {item['check']}: {item['advice']}")
+        if "truth" in out:
+            print(f"  truth: {out['truth']}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("fit-face", help="landmarks + face shape fit of one capture folder (paper §5.2)")
+    p.add_argument("capture_dir", metavar="CAPTURE_DIR")
+    p.add_argument("--backend", choices=("dlib", "mediapipe"), default=None)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_fit_face)
