@@ -1,0 +1,71 @@
+"""dslr_trigger: Trigger -> StereoPair (paper §3). Implementations, chosen by ``impl`` in a launch file:
+
+| impl | module | what |
+|---|---|---|
+| ``player`` | ``player.py`` | replays ``Trigger.recording`` (a capture folder in the recording format) |
+| ``ptp`` | ``ptp.py`` (devices part) | the two Canon EOS bodies over PTP/USB |
+
+Shared helpers: read a StereoPair from a capture folder, write one into the capture store
+(before it is published: DESIGN.md Messages rule 5).
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+from avatarbooth.messages import StereoPair
+
+
+class StereoRecordingError(ValueError):
+    """A capture folder cannot give a StereoPair; the text names the folder and the file."""
+
+
+def stereo_pair_from_folder(folder: str | os.PathLike) -> StereoPair:
+    """c1.jpg, c2.jpg, calibration.json, capture.json (serials, captured_at) of a folder -> StereoPair."""
+    from avatarbooth.cameras import Calibration, CalibrationError
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise StereoRecordingError(f"{folder}: no such capture folder; check the recording path")
+    for name in ("c1.jpg", "c2.jpg", "calibration.json"):
+        if not (folder / name).is_file():
+            raise StereoRecordingError(f"{folder}: {name} is missing; this folder is not a complete capture")
+    try:
+        calibration = Calibration.load(folder / "calibration.json").to_dict()
+    except CalibrationError as exc:
+        raise StereoRecordingError(f"{folder}/calibration.json: {exc}") from None
+    meta = {}
+    if (folder / "capture.json").is_file():
+        try:
+            meta = json.loads((folder / "capture.json").read_text())
+        except ValueError as exc:
+            raise StereoRecordingError(f"{folder}/capture.json: not valid JSON ({exc})") from None
+    serials = meta.get("serials") if isinstance(meta.get("serials"), dict) else {}
+    return StereoPair(c1_jpeg=(folder / "c1.jpg").read_bytes(), c2_jpeg=(folder / "c2.jpg").read_bytes(),
+                      calibration=calibration, serials={k: str(v) for k, v in serials.items() if k in ("c1", "c2")},
+                      captured_at=str(meta.get("captured_at", "")), trigger_skew_ms={})
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+def write_stereo_pair(store_dir: str | os.PathLike, pair: StereoPair) -> Path:
+    """Write c1.jpg, c2.jpg and calibration.json of ``pair`` into a store folder, atomically."""
+    folder = Path(store_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    _write_atomic(folder / "c1.jpg", bytes(pair.c1_jpeg))
+    _write_atomic(folder / "c2.jpg", bytes(pair.c2_jpeg))
+    _write_atomic(folder / "calibration.json", json.dumps(pair.calibration, indent=2).encode())
+    return folder
+
+
+def same_folder(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    try:
+        return Path(a).resolve() == Path(b).resolve()
+    except OSError:
+        return False

@@ -1,0 +1,567 @@
+"""The bus: a broker that makes the station's work edges lose nothing (DESIGN.md Messages rule 4).
+
+Majordomo / Paranoid-Pirate style over ROUTER/DEALER (protocol in ``protocol.py``):
+
+- A producer PUTs each output; the bus validates it strictly (without copying its frames),
+  stores it, and ACKs. A malformed message is NACKed with the reason (and, when its envelope
+  names a capture, a StageError fails that capture) — the bus lives on.
+- Each *group* (the replicas of one node) declares its input schemas. The bus fans every stored
+  message out to every group consuming its schema. A group with several inputs is a *join*: the
+  bus collects one message of each input per run (capture) and delivers the bundle, so workers
+  stay stateless; a join that is not complete within its deadline fails the capture.
+- Within a group, a work item goes to one ready replica with credit (``window`` items in flight
+  per replica, 1 by default). The replica sends DONE only after ``process`` finished and all its
+  outputs were ACKed. When a replica's heartbeats stop (``liveness`` intervals) or it says BYE,
+  its in-flight items are redelivered, first in line; an item that killed ``max_attempts``
+  replicas fails its capture instead of killing more.
+- Idempotency: one work item per (group, run) for join groups, outputs deduplicated per
+  (work item, output index), so a redelivered item never produces a result twice.
+- Backpressure: everything the bus holds is counted in bytes. A source PUT beyond
+  ``queue_bytes`` (or a derived PUT beyond twice that) gets BUSY and is resent by the producer
+  later, so memory stays bounded however slow a consumer is.
+- Every stored message is also published on the PUB telemetry socket for taps (echo, topics,
+  record); the work path never depends on PUB.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import os
+import sys
+import time
+import uuid
+
+from avatarbooth.messages import MessageError, StageError, decode, decode_envelope, encode, make_envelope
+
+from . import protocol as P
+from .lifecycle import Lifecycle
+
+
+class Stored:
+    """One message held by the bus; ``refs`` counts the queue entries that hold it."""
+
+    __slots__ = ("env", "frames", "nbytes", "refs", "run_key", "t")
+
+    def __init__(self, env, frames, nbytes):
+        self.env = env
+        self.frames = frames
+        self.nbytes = nbytes
+        self.refs = 0
+        self.run_key = env.run_id or env.capture_id
+        self.t = time.time()
+
+
+class Item:
+    __slots__ = ("id", "group", "parts", "attempts", "worker", "sent_at", "run_key", "capture_id")
+
+    def __init__(self, group, parts):
+        self.id = uuid.uuid4().hex[:16].encode()
+        self.group = group
+        self.parts = parts
+        self.attempts = 0
+        self.worker = None
+        self.sent_at = 0.0
+        self.run_key = parts[0].run_key
+        self.capture_id = parts[0].env.capture_id
+
+
+class Group:
+    def __init__(self, name, inputs, join=True, window=1, join_deadline_s=None):
+        self.name = name
+        self.inputs = list(inputs)
+        self.join = bool(join) and "*" not in self.inputs
+        self.window = max(1, int(window))
+        self.join_deadline_s = join_deadline_s
+        self.queue: collections.deque[Item] = collections.deque()
+        self.workers: list[bytes] = []
+        self.pending: dict[str, dict] = {}
+        self.rr = 0
+        self.done = 0
+        self.redelivered = 0
+        self.failed = 0
+
+
+class Worker:
+    def __init__(self, key, info):
+        self.key = key
+        self.group = info.get("group") or info.get("node")
+        self.node = info.get("node", self.group)
+        self.replica = int(info.get("replica", 0))
+        self.pid = int(info.get("pid", 0))
+        self.window = max(1, int(info.get("window", 1)))
+        self.inflight: dict[bytes, Item] = {}
+        self.last_seen = time.time()
+        self.stats: dict = {}
+
+
+class LRUSet:
+    def __init__(self, cap=200_000):
+        self.d = collections.OrderedDict()
+        self.cap = cap
+
+    def add(self, k) -> bool:
+        """True when new."""
+        if k in self.d:
+            return False
+        self.d[k] = None
+        if len(self.d) > self.cap:
+            self.d.popitem(last=False)
+        return True
+
+    def __contains__(self, k):
+        return k in self.d
+
+
+class Bus:
+    def __init__(self, endpoints: dict, *, queue_bytes: int = 256 << 20, heartbeat_s: float = 1.0,
+                 liveness: int = 3, join_deadline_s: float = 30.0, max_attempts: int = 3,
+                 groups: list | None = None, hwm: int = 1000):
+        import zmq
+
+        self.zmq = zmq
+        self.ctx = zmq.Context.instance()
+        self.endpoints = endpoints
+        self.queue_bytes = int(queue_bytes)
+        self.heartbeat_s = float(heartbeat_s)
+        self.liveness = int(liveness)
+        self.join_deadline_s = float(join_deadline_s)
+        self.max_attempts = int(max_attempts)
+        self.groups: dict[str, Group] = {}
+        self.workers: dict[bytes, Worker] = {}
+        self.bytes = 0
+        self.peak_bytes = 0
+        self.busy_replies = 0
+        self.nacks = 0
+        self.seen_outputs = LRUSet()
+        self.seen_items = LRUSet()
+        self.done_items = LRUSet()
+        self.failed_runs = LRUSet(20_000)
+        self.topic_count = collections.Counter()
+        self.topic_bytes = collections.Counter()
+        self.topic_times: dict[str, collections.deque] = collections.defaultdict(lambda: collections.deque(maxlen=2000))
+        self.started = time.time()
+        for g in groups or []:
+            self.declare(g["name"], g.get("inputs", []), g.get("join", True), g.get("window", 1), g.get("join_deadline_s"))
+
+        self.work = self.ctx.socket(zmq.ROUTER)
+        self.work.setsockopt(zmq.ROUTER_MANDATORY, 1)
+        self.work.setsockopt(zmq.SNDHWM, 0)
+        self.work.setsockopt(zmq.RCVHWM, 0)
+        self.hb = self.ctx.socket(zmq.ROUTER)
+        self.ctl = self.ctx.socket(zmq.ROUTER)
+        self.pub = self.ctx.socket(zmq.PUB)
+        self.pub.setsockopt(zmq.SNDHWM, hwm)
+        for s in (self.work, self.hb, self.ctl, self.pub):
+            P.set_common(s, 0)
+        self.work.bind(endpoints["work"])
+        self.hb.bind(endpoints["hb"])
+        self.ctl.bind(endpoints["ctl"])
+        self.pub.bind(endpoints["pub"])
+
+    # ------------------------------------------------------------------ groups and workers
+    def declare(self, name, inputs, join=True, window=1, join_deadline_s=None) -> Group:
+        g = self.groups.get(name)
+        if g is None:
+            g = self.groups[name] = Group(name, inputs, join, window, join_deadline_s)
+        elif inputs and list(inputs) != g.inputs:
+            g.inputs = list(inputs)
+            g.join = bool(join) and "*" not in g.inputs
+        return g
+
+    def consumers(self, schema: str) -> list[Group]:
+        return [g for g in self.groups.values() if schema in g.inputs or ("*" in g.inputs)]
+
+    def on_hello(self, key, info):
+        g = self.declare(info.get("group") or info["node"], info.get("inputs", []), info.get("join", True),
+                         info.get("window", 1), info.get("join_deadline_s"))
+        old = self.workers.get(key)
+        w = Worker(key, info)
+        if old is not None:
+            w.inflight = old.inflight
+        self.workers[key] = w
+        if key not in g.workers:
+            g.workers.append(key)
+        self._send(key, [P.WELCOME, json.dumps({"heartbeat_s": self.heartbeat_s}).encode()])
+
+    def drop_worker(self, key, why=""):
+        w = self.workers.pop(key, None)
+        if w is None:
+            return
+        g = self.groups.get(w.group)
+        if g and key in g.workers:
+            g.workers.remove(key)
+        for item in sorted(w.inflight.values(), key=lambda i: i.sent_at, reverse=True):
+            item.worker = None
+            item.attempts += 1
+            if g is None:
+                self.release(item)
+            elif item.attempts >= self.max_attempts:
+                g.failed += 1
+                self.release(item)
+                self.emit_error(item.parts[0], g.name, "exception",
+                                f"{g.name} stopped {item.attempts} times while processing this capture "
+                                f"(crash, kill or out of memory); see the {g.name} log, fix, then reprocess it")
+            else:
+                g.redelivered += 1
+                g.queue.appendleft(item)
+        self.log("info", f"replica {w.node}[{w.replica}] pid {w.pid} gone ({why}); "
+                         f"{len(w.inflight)} item(s) redelivered")
+        w.inflight = {}
+
+    # ------------------------------------------------------------------ storing and routing
+    def hold(self, stored: Stored):
+        if stored.refs == 0:
+            self.bytes += stored.nbytes
+            self.peak_bytes = max(self.peak_bytes, self.bytes)
+        stored.refs += 1
+
+    def unhold(self, stored: Stored):
+        stored.refs -= 1
+        if stored.refs == 0:
+            self.bytes -= stored.nbytes
+            stored.frames = None
+
+    def release(self, item: Item):
+        for s in item.parts:
+            self.unhold(s)
+        item.parts = []
+
+    def route(self, stored: Stored):
+        env = stored.env
+        self.telemetry(env.schema, stored.frames)
+        self.topic_count[env.schema] += 1
+        self.topic_bytes[env.schema] += stored.nbytes
+        self.topic_times[env.schema].append(time.time())
+        if env.schema == "StageError":
+            self.failed_runs.add(stored.run_key)
+            for g in self.groups.values():
+                p = g.pending.pop(stored.run_key, None)
+                if p:
+                    for s in p["parts"].values():
+                        self.unhold(s)
+        for g in self.consumers(env.schema):
+            if g.join and len(g.inputs) > 1:
+                if stored.run_key in self.failed_runs and env.schema != "StageError":
+                    continue
+                p = g.pending.get(stored.run_key)
+                if p is None:
+                    if (g.name, stored.run_key) in self.seen_items:
+                        continue  # this capture's join already ran (duplicate input)
+                    p = g.pending[stored.run_key] = {"t0": time.time(), "parts": {}}
+                if env.schema in p["parts"]:
+                    continue
+                self.hold(stored)
+                p["parts"][env.schema] = stored
+                if all(s in p["parts"] for s in g.inputs):
+                    del g.pending[stored.run_key]
+                    parts = [p["parts"][s] for s in g.inputs]
+                    if self.seen_items.add((g.name, stored.run_key)):
+                        g.queue.append(Item(g.name, parts))
+                    else:
+                        for s in parts:
+                            self.unhold(s)
+            else:
+                key = (g.name, stored.run_key, env.schema) if g.join else (g.name, env.msg_id or id(stored))
+                if not self.seen_items.add(key):
+                    continue
+                self.hold(stored)
+                g.queue.append(Item(g.name, [stored]))
+
+    def telemetry(self, topic: str, frames):
+        try:
+            self.pub.send_multipart([topic.encode(), *frames], copy=False, flags=self.zmq.NOBLOCK)
+        except self.zmq.ZMQError:
+            pass
+
+    def emit_error(self, like: Stored | None, stage: str, kind: str, reason: str, capture_id="", run_id=""):
+        """Fail a capture from inside the bus (deadline, poison item, malformed message)."""
+        msg = StageError(stage=stage, reason=reason, kind=kind, node="bus")
+        if like is not None:
+            capture_id, run_id, overrides = like.env.capture_id, like.env.run_id, like.env.overrides
+        else:
+            overrides = {}
+        env = make_envelope(msg, capture_id, producer="bus", run_id=run_id, overrides=overrides)
+        frames = encode(msg, env)
+        stored = Stored(env, frames, sum(len(f) for f in frames))
+        self.route(stored)
+
+    def log(self, level, message, **fields):
+        rec = {"time": round(time.time(), 3), "node": "bus", "level": level, "message": message, **fields}
+        sys.stderr.write(json.dumps(rec, default=str) + "\n")
+        sys.stderr.flush()
+
+    # ------------------------------------------------------------------ commands
+    def on_put(self, key, frames):
+        if len(frames) < 3:
+            self._send(key, [P.NACK, frames[0] if frames else b"", b"PUT needs seq, work_id and a message"])
+            return
+        seq, work_id, body = frames[0], frames[1], frames[2:]
+        seq_b = seq.bytes if hasattr(seq, "bytes") else bytes(seq)
+        wid = work_id.bytes if hasattr(work_id, "bytes") else bytes(work_id)
+        try:
+            env, _ = decode(body, materialize=False)
+        except MessageError as exc:
+            self.nacks += 1
+            self._send(key, [P.NACK, seq_b, str(exc).encode()])
+            w = self.workers.get(key)
+            try:
+                bad_env = decode_envelope(body[0])
+            except MessageError:
+                bad_env = None
+            if bad_env is not None and bad_env.capture_id:
+                self.emit_error(None, w.group if w else (bad_env.producer or "bus"), "bad_message",
+                                f"a malformed {bad_env.schema} message was refused: {exc}",
+                                capture_id=bad_env.capture_id, run_id=bad_env.run_id)
+            return
+        nbytes = sum(len(f.buffer) if hasattr(f, "buffer") else len(f) for f in body)
+        if wid:
+            out_key = (wid, seq_b.split(b":")[0])
+        else:
+            out_key = env.msg_id or seq_b
+        if out_key in self.seen_outputs:
+            self._send(key, [P.ACK, seq_b])        # a resend or a redelivered item's duplicate
+            return
+        limit = self.queue_bytes * (2 if wid else 1)
+        if self.bytes > 0 and self.bytes + nbytes > limit:
+            self.busy_replies += 1
+            self._send(key, [P.BUSY, seq_b])
+            return
+        self.seen_outputs.add(out_key)
+        self.route(Stored(env, body, nbytes))
+        self._send(key, [P.ACK, seq_b])
+
+    def on_done(self, key, work_id):
+        w = self.workers.get(key)
+        item = w.inflight.pop(work_id, None) if w else None
+        if item is None:   # finished by a replica we had given up on: find it wherever it is now
+            for other in self.workers.values():
+                if work_id in other.inflight:
+                    item = other.inflight.pop(work_id)
+                    break
+            else:
+                for g in self.groups.values():
+                    for it in g.queue:
+                        if it.id == work_id:
+                            item = it
+                            g.queue.remove(it)
+                            break
+                    if item:
+                        break
+        if item is not None and self.done_items.add(work_id):
+            self.groups[item.group].done += 1
+            self.release(item)
+
+    def dispatch(self):
+        for g in self.groups.values():
+            if not g.queue or not g.workers:
+                continue
+            n = len(g.workers)
+            for _ in range(n * 4):
+                if not g.queue:
+                    break
+                sent = False
+                for i in range(n):
+                    key = g.workers[(g.rr + i) % n]
+                    w = self.workers.get(key)
+                    if w is None or len(w.inflight) >= w.window:
+                        continue
+                    item = g.queue.popleft()
+                    if item.id in self.done_items:
+                        self.release(item)
+                        sent = True
+                        break
+                    header = json.dumps({"parts": [len(s.frames) for s in item.parts], "attempt": item.attempts}).encode()
+                    frames = [P.WORK, item.id, header]
+                    for s in item.parts:
+                        frames.extend(s.frames)
+                    if self._send(key, frames):
+                        item.worker, item.sent_at = key, time.time()
+                        w.inflight[item.id] = item
+                        g.rr = (g.rr + i + 1) % n
+                    else:
+                        g.queue.appendleft(item)
+                        self.drop_worker(key, "unreachable")
+                    sent = True
+                    break
+                if not sent or not g.workers:
+                    break
+                n = len(g.workers)
+
+    def check_liveness(self):
+        now = time.time()
+        limit = self.liveness * self.heartbeat_s
+        for key, w in list(self.workers.items()):
+            if now - w.last_seen > limit:
+                self.drop_worker(key, f"no heartbeat for {now - w.last_seen:.1f} s")
+        for g in self.groups.values():
+            deadline = g.join_deadline_s or self.join_deadline_s
+            for run_key, p in list(g.pending.items()):
+                if now - p["t0"] > deadline:
+                    del g.pending[run_key]
+                    parts = list(p["parts"].values())
+                    missing = [s for s in g.inputs if s not in p["parts"]]
+                    self.seen_items.add((g.name, run_key))
+                    g.failed += 1
+                    self.emit_error(parts[0], g.name, "deadline",
+                                    f"{g.name} waited {deadline:.0f} s for {', '.join(missing)} of this capture; "
+                                    f"the stage producing it is down or too slow — check `avatarbooth nodes`, then reprocess")
+                    for s in parts:
+                        self.unhold(s)
+
+    def stats(self) -> dict:
+        now = time.time()
+        topics = {}
+        for t, c in self.topic_count.items():
+            times = self.topic_times[t]
+            recent = [x for x in times if now - x <= 10.0]
+            topics[t] = {"count": c, "bytes": self.topic_bytes[t], "rate_hz": round(len(recent) / 10.0, 3),
+                         "consumers": [g.name for g in self.consumers(t)]}
+        groups = {}
+        for g in self.groups.values():
+            groups[g.name] = {"inputs": g.inputs, "join": g.join, "queued": len(g.queue),
+                              "in_flight": sum(len(self.workers[k].inflight) for k in g.workers if k in self.workers),
+                              "pending_joins": len(g.pending), "replicas": len(g.workers), "done": g.done,
+                              "redelivered": g.redelivered, "failed": g.failed}
+        return {"bytes": self.bytes, "peak_bytes": self.peak_bytes, "queue_bytes": self.queue_bytes,
+                "busy_replies": self.busy_replies, "nacks": self.nacks, "uptime_s": round(now - self.started, 1),
+                "topics": topics, "groups": groups, "pid": os.getpid()}
+
+    def workers_info(self) -> list:
+        now = time.time()
+        return [{"node": w.node, "group": w.group, "replica": w.replica, "pid": w.pid, "in_flight": len(w.inflight),
+                 "last_seen_s": round(now - w.last_seen, 2), **w.stats} for w in self.workers.values()]
+
+    def on_ctl(self, frames):
+        ident, rest = frames[0], frames[1:]
+        delim = []
+        if rest and len(rest[0]) == 0:
+            delim, rest = [b""], rest[1:]
+        try:
+            req = json.loads(bytes(rest[0])) if rest else {}
+            cmd = req.get("cmd")
+            if cmd == "stats":
+                rep = self.stats()
+            elif cmd == "workers":
+                rep = {"workers": self.workers_info()}
+            elif cmd == "ping":
+                rep = {"ok": True}
+            else:
+                rep = {"error": f"unknown bus command {cmd!r}; use stats, workers or ping"}
+        except (ValueError, AttributeError, IndexError) as exc:
+            rep = {"error": f"bad control request: {exc}"}
+        self.ctl.send_multipart([ident, *delim, json.dumps(rep, default=str).encode()])
+
+    def _send(self, key, frames) -> bool:
+        try:
+            self.work.send_multipart([key, *frames], copy=False)
+            return True
+        except self.zmq.ZMQError as exc:
+            if exc.errno == self.zmq.EHOSTUNREACH:
+                return False
+            raise
+
+    # ------------------------------------------------------------------ main loop
+    def serve(self, stop) -> None:
+        zmq = self.zmq
+        poller = zmq.Poller()
+        poller.register(self.work, zmq.POLLIN)
+        poller.register(self.hb, zmq.POLLIN)
+        poller.register(self.ctl, zmq.POLLIN)
+        last_check = 0.0
+        while not stop.is_set():
+            events = dict(poller.poll(100))
+            if self.hb in events:
+                for _ in range(1000):
+                    try:
+                        f = self.hb.recv_multipart(zmq.NOBLOCK)
+                    except zmq.Again:
+                        break
+                    self.on_hb(f)
+            if self.work in events:
+                for _ in range(200):
+                    try:
+                        f = self.work.recv_multipart(zmq.NOBLOCK, copy=False)
+                    except zmq.Again:
+                        break
+                    self.on_work(f)
+            if self.ctl in events:
+                while True:
+                    try:
+                        f = self.ctl.recv_multipart(zmq.NOBLOCK)
+                    except zmq.Again:
+                        break
+                    self.on_ctl(f)
+            now = time.time()
+            if now - last_check > 0.1:
+                last_check = now
+                self.check_liveness()
+            self.dispatch()
+
+    def on_hb(self, f):
+        if len(f) < 3:
+            return
+        ident, key = f[0], f[2]
+        w = self.workers.get(key)
+        if w is not None:
+            w.last_seen = time.time()
+            try:
+                w.stats = json.loads(f[3]) if len(f) > 3 else {}
+            except ValueError:
+                pass
+        self.hb.send_multipart([ident, P.HB, b"ok" if w is not None else b"unknown"])
+
+    def on_work(self, f):
+        key = f[0].bytes
+        if len(f) < 2:
+            return
+        cmd = f[1].bytes
+        w = self.workers.get(key)
+        if w is not None:
+            w.last_seen = time.time()
+        if cmd == P.PUT:
+            self.on_put(key, f[2:])
+        elif cmd == P.DONE and len(f) > 2:
+            self.on_done(key, f[2].bytes)
+        elif cmd == P.HELLO and len(f) > 2:
+            try:
+                info = json.loads(f[2].bytes)
+                if not isinstance(info, dict) or "node" not in info:
+                    raise ValueError("HELLO needs a JSON object with at least 'node'")
+            except ValueError as exc:
+                self._send(key, [P.NACK, b"", f"bad HELLO: {exc}".encode()])
+                return
+            self.on_hello(key, info)
+        elif cmd == P.BYE:
+            self.drop_worker(key, "said goodbye")
+        elif cmd == P.TEL and len(f) > 3:
+            try:
+                env = decode_envelope(f[2])
+                self.telemetry(env.schema, f[2:])
+            except MessageError:
+                pass
+        else:
+            self._send(key, [P.NACK, b"", f"unknown command {cmd[:20]!r}; see avatarbooth.runtime.protocol".encode()])
+
+    def close(self):
+        for s in (self.work, self.hb, self.ctl, self.pub):
+            s.close(0)
+
+
+def main(argv=None) -> int:
+    """``python -m avatarbooth.runtime.bus SPEC_JSON``: run the bus until SIGINT/SIGTERM."""
+    argv = sys.argv[1:] if argv is None else argv
+    spec = json.loads(argv[0])
+    life = Lifecycle(spec.get("parent_pid")).install()
+    bus = Bus(spec["endpoints"], queue_bytes=spec.get("queue_bytes", 256 << 20), heartbeat_s=spec.get("heartbeat_s", 1.0),
+              liveness=spec.get("liveness", 3), join_deadline_s=spec.get("join_deadline_s", 30.0),
+              max_attempts=spec.get("max_attempts", 3), groups=spec.get("groups"))
+    Lifecycle.signal_ready(spec.get("ready_fd"))
+    try:
+        bus.serve(life.stop)
+    finally:
+        bus.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,82 @@
+"""The bus protocol between nodes and the broker (DESIGN.md Messages rule 4; zguide ch. 4 and 7).
+
+Work socket: every node has one DEALER connected to the bus's ROUTER. Frames (after the routing id):
+
+| node -> bus | meaning |
+|---|---|
+| ``HELLO`` json | register: {node, group, replica, pid, inputs, join, window, join_deadline_s} |
+| ``PUT`` seq work_id *message | store this message (``work_id`` = the work item it derives from, or empty) |
+| ``DONE`` work_id | the work item is finished and all its outputs were ACKed: forget it |
+| ``BYE`` | clean disconnect: requeue anything still in flight now |
+
+| bus -> node | meaning |
+|---|---|
+| ``WELCOME`` json | registered; {heartbeat_s} |
+| ``ACK`` seq | the message is stored (and will be delivered to every consuming group) |
+| ``BUSY`` seq | the bus's byte budget is full: send the same message again later (backpressure) |
+| ``NACK`` seq reason | the message is malformed; ``reason`` names the problem (not retried) |
+| ``WORK`` work_id json(parts) *messages | one work item: one message, or a joined bundle (parts = frame counts) |
+
+Heartbeat socket (a second DEALER, driven by a thread, so liveness never waits behind 10 MB
+frames): ``HB`` worker_key json(stats) -> ``HB`` ``ok``|``unknown`` (unknown = register again).
+
+Control socket (ROUTER, REQ clients): one JSON request -> one JSON reply: ``{"cmd": "stats"}``,
+``{"cmd": "workers"}``.
+
+Telemetry socket (PUB): ``topic`` + the message frames, for every message the bus stores
+(topic = schema name) and for ``Log``/``Heartbeat`` records. Lossy by design: taps only.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+HELLO, WELCOME, PUT, ACK, BUSY, NACK, DONE, WORK, BYE, HB, TEL = (
+    b"HELLO", b"WELCOME", b"PUT", b"ACK", b"BUSY", b"NACK", b"DONE", b"WORK", b"BYE", b"HB", b"TEL")
+
+ENDPOINT_NAMES = ("work", "hb", "ctl", "pub", "coordinator")
+
+#: longest path libzmq accepts for ipc:// (sockaddr_un.sun_path minus the NUL)
+IPC_PATH_MAX = 107
+
+
+def default_run_dir() -> Path:
+    """Where a station keeps its sockets and state file: $AVATARBOOTH_RUN or /tmp/avatarbooth-$UID."""
+    env = os.environ.get("AVATARBOOTH_RUN")
+    if env:
+        return Path(env)
+    return Path(tempfile.gettempdir()) / f"avatarbooth-{os.getuid()}"
+
+
+def ipc_endpoints(run_dir: str | os.PathLike) -> dict[str, str]:
+    """ipc:// endpoints of one station under ``run_dir``."""
+    run_dir = Path(run_dir).resolve()
+    out = {}
+    for name in ENDPOINT_NAMES:
+        path = run_dir / f"{name}.sock"
+        if len(str(path)) > IPC_PATH_MAX:
+            raise ValueError(f"{path}: ipc socket path longer than {IPC_PATH_MAX} characters; "
+                             f"use a shorter --run directory or tcp://127.0.0.1 endpoints")
+        out[name] = f"ipc://{path}"
+    return out
+
+
+def check_endpoint(endpoint: str, curve: bool = False) -> str:
+    """DESIGN.md Messages rule 7: ipc:// or tcp://127.0.0.1 unless CURVE is configured."""
+    if endpoint.startswith("ipc://") or endpoint.startswith("inproc://"):
+        return endpoint
+    if endpoint.startswith("tcp://"):
+        host = endpoint[6:].rsplit(":", 1)[0]
+        if host in ("127.0.0.1", "localhost", "[::1]") or curve:
+            return endpoint
+        raise ValueError(f"{endpoint}: a tcp:// endpoint off loopback needs CURVE keys and an allow-list "
+                         f"(set station.curve in the launch file); use ipc:// or tcp://127.0.0.1 otherwise")
+    raise ValueError(f"{endpoint}: endpoints must be ipc://PATH or tcp://127.0.0.1:PORT")
+
+
+def set_common(sock, linger_ms: int = 200) -> None:
+    """Linger on every socket (DESIGN.md rule 6) so ``ctx.term()`` never hangs."""
+    import zmq
+
+    sock.setsockopt(zmq.LINGER, linger_ms)

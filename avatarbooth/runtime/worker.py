@@ -1,0 +1,344 @@
+"""One node process: connects a :class:`Node` to the bus (protocol in ``protocol.py``).
+
+``python -m avatarbooth.runtime.worker SPEC_JSON`` (the launcher does this) with SPEC =
+{node: "module:Class", name, group, replica, params, endpoints: {work, hb}, heartbeat_s, window,
+ready_fd, parent_pid}.
+
+The main loop is a plain loop over incoming work items (dora's style): decode strictly, call
+``process``, PUT each output and wait for its ACK (resending on BUSY: backpressure), then DONE.
+A heartbeat thread with its own socket keeps the bus informed while ``process`` runs.
+"""
+from __future__ import annotations
+
+import collections
+import importlib
+import inspect
+import itertools
+import json
+import os
+import sys
+import threading
+import time
+import traceback
+import uuid
+
+from avatarbooth.messages import (Log, Message, MessageError, StageError, TraceEntry, decode, decode_envelope,
+                                  encode, make_envelope)
+
+from . import protocol as P
+from .lifecycle import Lifecycle, fail
+from .node import Context, Node, StageFailure, check_outputs
+
+
+def resolve_node_class(target: str) -> type[Node]:
+    """"package.module:Class" (or "package.module" holding exactly one Node subclass) -> the class."""
+    mod_name, _, cls_name = target.partition(":")
+    try:
+        module = importlib.import_module(mod_name)
+    except ImportError as exc:
+        raise ImportError(f"node {target!r}: cannot import {mod_name} ({exc})") from exc
+    if cls_name:
+        cls = getattr(module, cls_name, None)
+        if cls is None:
+            raise ImportError(f"node {target!r}: {mod_name} has no {cls_name}")
+        return cls
+    explicit = getattr(module, "NODE", None)
+    if isinstance(explicit, type) and issubclass(explicit, Node):
+        return explicit
+    found = [c for c in vars(module).values() if isinstance(c, type) and issubclass(c, Node) and c is not Node
+             and c.__module__ == module.__name__]
+    if len(found) != 1:
+        raise ImportError(f"node {target!r}: {mod_name} defines {len(found)} Node classes; name one as {mod_name}:Class")
+    return found[0]
+
+
+class Runtime:
+    """The socket side of one node process."""
+
+    def __init__(self, node: Node, spec: dict, life: Lifecycle):
+        import zmq
+
+        self.zmq = zmq
+        self.zmq_context = zmq.Context.instance()
+        self.node = node
+        self.spec = spec
+        self.life = life
+        self.group = spec.get("group") or node.name
+        self.replica = int(spec.get("replica", 0))
+        self.heartbeat_s = float(spec.get("heartbeat_s", 1.0))
+        self.ack_timeout_s = float(spec.get("ack_timeout_s", 10.0))
+        self.key = f"{self.group}.{self.replica}.{os.getpid()}.{uuid.uuid4().hex[:6]}".encode()
+        self.work = self.zmq_context.socket(zmq.DEALER)
+        self.work.setsockopt(zmq.IDENTITY, self.key)
+        self.work.setsockopt(zmq.SNDHWM, 0)
+        self.work.setsockopt(zmq.RCVHWM, 0)
+        P.set_common(self.work, 200)
+        self.work.connect(spec["endpoints"]["work"])
+        self.seq = itertools.count(1)
+        self.backlog: collections.deque = collections.deque()
+        self.rehello = threading.Event()
+        self.stats = {"state": "starting", "processed": 0, "failed": 0, "busy_s": 0.0, "node": node.name,
+                      "replica": self.replica, "pid": os.getpid()}
+        self.hb_thread = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
+
+    # ------------------------------------------------------------------ registration
+    def hello(self, timeout_s: float = 30.0) -> None:
+        info = {"node": self.node.name, "group": self.group, "replica": self.replica, "pid": os.getpid(),
+                "inputs": list(self.node.inputs), "outputs": list(self.node.outputs),
+                "join": getattr(self.node, "join", True), "window": int(self.spec.get("window", 1)),
+                "join_deadline_s": self.node.join_deadline_s}
+        deadline = time.time() + timeout_s
+        while not self.life.stop.is_set():
+            self.work.send_multipart([P.HELLO, json.dumps(info).encode()])
+            t_end = min(deadline, time.time() + 2.0)
+            while time.time() < t_end and not self.life.stop.is_set():
+                if self.work.poll(100):
+                    frames = self.work.recv_multipart(copy=False)
+                    if frames[0].bytes == P.WELCOME:
+                        self.rehello.clear()
+                        return
+                    self.backlog.append(frames)
+            if time.time() >= deadline:
+                raise TimeoutError(f"{self.node.name}: no answer from the bus at {self.spec['endpoints']['work']} "
+                                   f"within {timeout_s:.0f} s; is the station running?")
+
+    def _heartbeat(self):
+        zmq = self.zmq
+        sock = self.zmq_context.socket(zmq.DEALER)
+        P.set_common(sock, 0)
+        sock.connect(self.spec["endpoints"]["hb"])
+        try:
+            while not self.life.stop.is_set():
+                sock.send_multipart([P.HB, self.key, json.dumps(self.stats).encode()])
+                if sock.poll(int(self.heartbeat_s * 1000)):
+                    rep = sock.recv_multipart()
+                    if len(rep) > 1 and rep[1] == b"unknown":
+                        self.rehello.set()
+                    self.life.stop.wait(self.heartbeat_s * 0.5)
+        finally:
+            sock.close(0)
+
+    # ------------------------------------------------------------------ sending
+    def publish(self, msg: Message, capture_id: str, *, run_id: str = "", overrides=None, trace=None,
+                work_id: bytes = b"", k: int | None = None) -> None:
+        """PUT one message and wait for its ACK; BUSY -> wait and resend (backpressure)."""
+        env = make_envelope(msg, capture_id, producer=self.node.name, run_id=run_id, trace=trace, overrides=overrides)
+        frames = encode(msg, env)
+        n = next(self.seq)
+        seq = f"{k if k is not None else 'x'}:{n}".encode()
+        delay = 0.02
+        t_busy = None
+        while True:
+            self.work.send_multipart([P.PUT, seq, work_id, *frames], copy=False)
+            t_sent = time.time()
+            reply = None
+            while reply is None:
+                if self.work.poll(100):
+                    fr = self.work.recv_multipart(copy=False)
+                    cmd = fr[0].bytes
+                    if cmd in (P.ACK, P.BUSY, P.NACK) and len(fr) > 1 and fr[1].bytes == seq:
+                        reply = cmd, fr
+                    elif cmd == P.WORK:
+                        self.backlog.append(fr)
+                elif time.time() - t_sent > self.ack_timeout_s:
+                    break   # resend the same message (the bus deduplicates it)
+                if self.life.stop.is_set() and t_busy is not None:
+                    raise InterruptedError("stopping while the bus was full; the item will be redelivered")
+            if reply is None:
+                continue
+            cmd, fr = reply
+            if cmd == P.ACK:
+                if t_busy is not None:
+                    self.stats["busy_s"] += time.time() - t_busy
+                return
+            if cmd == P.NACK:
+                raise MessageError(f"the bus refused {msg.schema}: {fr[2].bytes.decode(errors='replace')}")
+            t_busy = t_busy or time.time()
+            if self.life.stop.wait(delay):
+                raise InterruptedError("stopping while the bus was full; the item will be redelivered")
+            delay = min(delay * 2, 0.5)
+
+    def telemetry(self, msg: Message, capture_id: str = "") -> None:
+        env = make_envelope(msg, capture_id, producer=self.node.name)
+        try:
+            self.work.send_multipart([P.TEL, b"", *encode(msg, env)], flags=self.zmq.NOBLOCK)
+        except self.zmq.ZMQError:
+            pass
+
+    def logger(self, message, level="info", **fields):
+        rec = {"time": round(time.time(), 3), "node": self.node.name, "replica": self.replica, "level": level,
+               "message": message, **fields}
+        try:
+            sys.stderr.write(json.dumps(rec, default=str) + "\n")
+            sys.stderr.flush()
+        except (OSError, ValueError):
+            pass
+        if threading.current_thread() is threading.main_thread():
+            try:
+                self.telemetry(Log(node=self.node.name, level=level if level in ("debug", "info", "warning", "error") else "info",
+                                   message=str(message), fields={k: v for k, v in fields.items() if isinstance(v, (str, int, float, bool))}),
+                               capture_id=str(fields.get("capture_id", "")))
+            except Exception:
+                pass
+
+    # ------------------------------------------------------------------ work
+    def handle_work(self, frames) -> None:
+        work_id = frames[1].bytes
+        try:
+            header = json.loads(frames[2].bytes)
+            counts = [int(c) for c in header["parts"]]
+        except (ValueError, KeyError, TypeError, IndexError):
+            self.logger("malformed WORK frame from the bus; ignored", level="error")
+            return
+        rest = frames[3:]
+        inputs, envelopes, bad = {}, {}, None
+        first_env = None
+        pos = 0
+        for c in counts:
+            part = rest[pos:pos + c]
+            pos += c
+            try:
+                env, msg = decode(part)
+                first_env = first_env or env
+                inputs[env.schema] = msg
+                envelopes[env.schema] = env
+            except MessageError as exc:
+                bad = str(exc)
+                if first_env is None:
+                    try:
+                        first_env = decode_envelope(part[0])
+                    except (MessageError, IndexError):
+                        pass
+        if first_env is None:
+            self.logger(f"undecodable work item: {bad}", level="error")
+            self.work.send_multipart([P.DONE, work_id])
+            return
+        capture_id, run_id, overrides = first_env.capture_id, first_env.run_id, first_env.overrides
+        trace = merge_traces([e.trace for e in envelopes.values()])
+        t0 = time.time()
+        self.stats["state"] = "busy"
+        outputs: list[Message]
+        k_counter = itertools.count()
+        if bad is not None:
+            outputs = [StageError(stage=self.node.name, reason=f"received a malformed message: {bad}",
+                                  kind="bad_message", node=self.node.name)]
+            self.stats["failed"] += 1
+        else:
+            ctx = Context(capture_id, run_id=run_id, overrides=overrides, params=self.node.params, node=self.node.name,
+                          replica=self.replica, envelopes=envelopes, logger=self.logger,
+                          publisher=lambda m, capture_id, run_id, overrides: self.publish(
+                              m, capture_id, run_id=run_id, overrides=overrides, trace=trace, work_id=work_id, k=next(k_counter)))
+            try:
+                outputs = check_outputs(self.node, self.node.process(inputs, ctx))
+                self.stats["processed"] += 1
+            except StageFailure as exc:
+                outputs = [StageError(stage=exc.stage or self.node.name, reason=exc.reason, kind="failure", node=self.node.name)]
+                self.stats["failed"] += 1
+                self.logger(f"capture failed: {exc.reason}", level="warning", capture_id=capture_id)
+            except Exception as exc:  # noqa: BLE001 — any bug fails the capture, the node lives on
+                tb = traceback.format_exc()
+                outputs = [StageError(stage=self.node.name, reason=f"{type(exc).__name__}: {exc}", kind="exception",
+                                      node=self.node.name, traceback=tb[-4000:])]
+                self.stats["failed"] += 1
+                self.logger(f"process raised {type(exc).__name__}: {exc}", level="error", capture_id=capture_id, traceback=tb)
+        ms = (time.time() - t0) * 1e3
+        trace = trace + [TraceEntry(stage=self.node.name, replica=self.replica, started_at=t0, ms=ms)]
+        for out in outputs:
+            self.publish(out, capture_id, run_id=run_id, overrides=overrides, trace=trace, work_id=work_id, k=next(k_counter))
+        self.work.send_multipart([P.DONE, work_id])
+        self.stats["state"] = "ready"
+
+    def serve(self) -> None:
+        zmq = self.zmq
+        self.hello()
+        self.hb_thread.start()
+        self.stats["state"] = "ready"
+        self.node.start(self)
+        extra = list(self.node.sockets())
+        poller = zmq.Poller()
+        poller.register(self.work, zmq.POLLIN)
+        for sock, _ in extra:
+            poller.register(sock, zmq.POLLIN)
+        handlers = {sock: h for sock, h in extra}
+        Lifecycle.signal_ready(self.spec.get("ready_fd"))
+        last_tick = 0.0
+        while not self.life.stop.is_set():
+            if self.rehello.is_set():
+                self.hello()
+            if self.backlog:
+                frames = self.backlog.popleft()
+                events = {}
+            else:
+                events = dict(poller.poll(100))
+                frames = None
+                if self.work in events:
+                    frames = self.work.recv_multipart(copy=False)
+            try:
+                if frames is not None:
+                    cmd = frames[0].bytes
+                    if cmd == P.WORK and len(frames) >= 3:
+                        self.handle_work(frames)
+                    elif cmd == P.NACK:
+                        self.logger(f"bus: {frames[-1].bytes.decode(errors='replace')}", level="warning")
+                for sock, handler in handlers.items():
+                    if sock in events:
+                        handler(sock)
+                now = time.time()
+                if now - last_tick >= 0.1:
+                    last_tick = now
+                    self.node.tick()
+            except InterruptedError as exc:
+                self.logger(str(exc), level="warning")
+                break
+        try:
+            self.work.send_multipart([P.BYE], flags=zmq.NOBLOCK)
+        except zmq.ZMQError:
+            pass
+
+    def close(self):
+        self.life.stop.set()
+        if self.hb_thread.is_alive():
+            self.hb_thread.join(timeout=2 * self.heartbeat_s + 1)
+        self.work.close(200)
+
+
+def merge_traces(traces) -> list:
+    """Union of the inputs' traces (a join has several), in time order, without duplicates."""
+    seen, out = set(), []
+    for tr in traces:
+        for e in tr:
+            key = (e.stage, e.replica, round(e.started_at, 6))
+            if key not in seen:
+                seen.add(key)
+                out.append(e)
+    out.sort(key=lambda e: e.started_at)
+    return out
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    spec = json.loads(argv[0])
+    life = Lifecycle(spec.get("parent_pid")).install()
+    try:
+        cls = resolve_node_class(spec["node"])
+        node = cls(spec.get("params") or {}, name=spec.get("name"), replica=int(spec.get("replica", 0)))
+        node.setup()
+    except Exception as exc:  # noqa: BLE001
+        traceback.print_exc()
+        fail(f"{spec.get('name') or spec['node']}: setup failed: {type(exc).__name__}: {exc}", 3)
+        return 3
+    rt = Runtime(node, spec, life)
+    try:
+        rt.serve()
+    except TimeoutError as exc:
+        fail(str(exc), 4)
+    finally:
+        try:
+            node.teardown()
+        finally:
+            rt.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,472 @@
+"""The launcher: a YAML launch file -> one supervised process per node (DESIGN.md "Launch files").
+
+Launch file::
+
+    station:
+      name: replay                 # run directory /tmp/avatarbooth-$UID/<name> unless run_dir is given
+      run_dir: null
+      out: out                     # avatars (OUT/<capture_id>/avatar.glb ...), relative to the cwd
+      store: captures              # capture store + catalogue.sqlite
+      capture_deadline_s: 120
+    bus: {queue_bytes: 268435456, heartbeat_s: 1.0, liveness: 3, join_deadline_s: 60, max_attempts: 3}
+    endpoints: {}                  # optional: work/hb/ctl/pub/coordinator -> ipc:// or tcp://127.0.0.1:PORT
+    nodes:
+      - name: dslr_trigger
+        impl: player               # a word of IMPLS[name], or ``module: package.module:Class``
+        replicas: 1
+        restart: on-failure        # always | on-failure | never
+        params: {...}              # strings may use ${out}, ${store}, ${run}
+        ready_timeout_s: 120
+
+The bus starts first; then every node process (``python -m avatarbooth.runtime.worker``), each
+reporting ready over a pipe after ``setup()`` and registration. A node that exits is restarted by
+its policy with exponential backoff. SIGINT/SIGTERM stop everything: SIGTERM to all, SIGKILL to
+whatever is left after ``stop_grace_s`` (3 s), so the station is gone within 5 s. Node processes
+also exit on their own when the launcher dies (PR_SET_PDEATHSIG + a getppid watchdog).
+``RUN/station.json`` lists every process (name, replica, pid, state, restarts) for
+``avatarbooth nodes``.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from avatarbooth.runtime import protocol as P
+
+#: impl words of the device nodes -> implementation (module, or module:Class)
+IMPLS = {
+    "dslr_trigger": {"player": "avatarbooth.nodes.dslr_trigger.player:DslrPlayer",
+                     "ptp": "avatarbooth.nodes.dslr_trigger.ptp"},
+    "depth_grabber": {"player": "avatarbooth.nodes.depth_grabber.player:DepthPlayer",
+                      "realsense": "avatarbooth.nodes.depth_grabber.realsense",
+                      "kinect": "avatarbooth.nodes.depth_grabber.kinect"},
+    "coordinator": {"default": "avatarbooth.nodes.coordinator:Coordinator"},
+    "recorder": {"mcap": "avatarbooth.nodes.recorder:Recorder"},
+}
+
+RESTART_POLICIES = ("always", "on-failure", "never")
+PACKAGE_LAUNCH_DIR = Path(__file__).resolve().parent
+
+
+class LaunchError(ValueError):
+    """A launch file that cannot be started; the text names the file, the node and the field."""
+
+
+@dataclass
+class NodeSpec:
+    name: str
+    target: str
+    replicas: int = 1
+    params: dict = field(default_factory=dict)
+    restart: str = "on-failure"
+    max_restarts: int = 10
+    ready_timeout_s: float = 120.0
+    window: int = 1
+    env: dict = field(default_factory=dict)
+
+
+@dataclass
+class Station:
+    path: Path
+    name: str
+    run_dir: Path
+    out: Path
+    store: Path
+    endpoints: dict
+    bus: dict
+    nodes: list[NodeSpec]
+    capture_deadline_s: float = 120.0
+
+
+def resolve_launch_path(path: str | os.PathLike) -> Path:
+    """A launch file path, or the name of one shipped in avatarbooth.launch ("replay", "station.yaml")."""
+    p = Path(path)
+    if p.is_file():
+        return p
+    for cand in (PACKAGE_LAUNCH_DIR / p.name, PACKAGE_LAUNCH_DIR / f"{p.name}.yaml"):
+        if cand.is_file():
+            return cand
+    raise LaunchError(f"{path}: no such launch file (shipped ones: "
+                      f"{', '.join(sorted(x.name for x in PACKAGE_LAUNCH_DIR.glob('*.yaml')))})")
+
+
+def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str | None = None,
+                run_dir: str | None = None, replace: dict | None = None, drop: list | None = None) -> Station:
+    """Parse and check a launch file. ``replace`` = {node name: implementation}, ``drop`` = node names to leave out."""
+    path = resolve_launch_path(path)
+    try:
+        doc = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise LaunchError(f"{path}: not valid YAML ({exc})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get("nodes"), list):
+        raise LaunchError(f"{path}: a launch file needs a `nodes:` list")
+    st = doc.get("station") or {}
+    name = str(st.get("name") or path.stem)
+    run = Path(run_dir or st.get("run_dir") or (P.default_run_dir() / name))
+    out_dir = Path(out or st.get("out") or "out").resolve()
+    store_dir = Path(store or st.get("store") or "captures").resolve()
+    endpoints = P.ipc_endpoints(run)
+    for k, v in (doc.get("endpoints") or {}).items():
+        if k not in P.ENDPOINT_NAMES:
+            raise LaunchError(f"{path}: endpoints.{k} is not one of {', '.join(P.ENDPOINT_NAMES)}")
+        try:
+            endpoints[k] = P.check_endpoint(str(v), curve=bool(st.get("curve")))
+        except ValueError as exc:
+            raise LaunchError(f"{path}: endpoints.{k}: {exc}") from None
+    subst = {"${out}": str(out_dir), "${store}": str(store_dir), "${run}": str(run)}
+    deadline = float(st.get("capture_deadline_s", 120.0))
+    station_params = {"out": str(out_dir), "store": str(store_dir), "run_dir": str(run), "capture_deadline_s": deadline}
+    nodes, seen = [], set()
+    for i, nd in enumerate(doc["nodes"]):
+        where = f"{path}: nodes[{i}]"
+        if not isinstance(nd, dict) or not nd.get("name"):
+            raise LaunchError(f"{where}: each node needs a `name`")
+        nname = str(nd["name"])
+        where = f"{path}: node {nname}"
+        if nname in seen:
+            raise LaunchError(f"{where}: the name is used twice")
+        seen.add(nname)
+        if drop and nname in drop:
+            continue
+        target = (replace or {}).get(nname) or nd.get("module")
+        impl = nd.get("impl")
+        if (replace or {}).get(nname) in (IMPLS.get(nname) or {}):
+            target, impl = None, replace[nname]
+        if not target:
+            choices = IMPLS.get(nname) or {}
+            impl = impl or ("default" if "default" in choices else None)
+            if impl not in choices:
+                raise LaunchError(f"{where}: give `module: package.module:Class` or `impl:` one of "
+                                  f"{', '.join(choices) or '(none known for this node)'}")
+            target = choices[impl]
+        restart = str(nd.get("restart", "on-failure"))
+        if restart not in RESTART_POLICIES:
+            raise LaunchError(f"{where}: restart must be one of {', '.join(RESTART_POLICIES)}, got {restart!r}")
+        replicas = nd.get("replicas", 1)
+        if not isinstance(replicas, int) or replicas < 1:
+            raise LaunchError(f"{where}: replicas must be a positive integer, got {replicas!r}")
+        params = _substitute(copy.deepcopy(nd.get("params") or {}), subst)
+        if not isinstance(params, dict):
+            raise LaunchError(f"{where}: params must be a mapping")
+        params.setdefault("station", station_params)
+        nodes.append(NodeSpec(name=nname, target=str(target), replicas=replicas, params=params, restart=restart,
+                              max_restarts=int(nd.get("max_restarts", 10)),
+                              ready_timeout_s=float(nd.get("ready_timeout_s", 120.0)),
+                              window=int(nd.get("window", 1)), env={str(k): str(v) for k, v in (nd.get("env") or {}).items()}))
+    bus = dict(doc.get("bus") or {})
+    return Station(path=path, name=name, run_dir=run, out=out_dir, store=store_dir, endpoints=endpoints, bus=bus,
+                   nodes=nodes, capture_deadline_s=deadline)
+
+
+def _substitute(obj, subst):
+    if isinstance(obj, str):
+        for k, v in subst.items():
+            obj = obj.replace(k, v)
+        return obj
+    if isinstance(obj, list):
+        return [_substitute(x, subst) for x in obj]
+    if isinstance(obj, dict):
+        return {k: _substitute(v, subst) for k, v in obj.items()}
+    return obj
+
+
+class Proc:
+    """One supervised process (the bus or one replica of a node)."""
+
+    def __init__(self, name, replica, argv_spec, restart="on-failure", max_restarts=10, ready_timeout_s=120.0, env=None):
+        self.name = name
+        self.replica = replica
+        self.spec = argv_spec
+        self.restart = restart
+        self.max_restarts = max_restarts
+        self.ready_timeout_s = ready_timeout_s
+        self.env = env or {}
+        self.popen: subprocess.Popen | None = None
+        self.ready_r: int | None = None
+        self.state = "stopped"
+        self.restarts = 0
+        self.restart_at = 0.0
+        self.started_at = 0.0
+        self.exit_code = None
+        self.log_path: Path | None = None
+
+    @property
+    def pid(self):
+        return self.popen.pid if self.popen else None
+
+    def to_dict(self):
+        return {"name": self.name, "replica": self.replica, "pid": self.pid, "state": self.state,
+                "restarts": self.restarts, "exit_code": self.exit_code, "log": str(self.log_path or ""),
+                "node": self.spec.get("node", "bus"), "started_at": self.started_at}
+
+
+class Launcher:
+    def __init__(self, station: Station, *, log=None, quiet=False):
+        self.station = station
+        self.procs: list[Proc] = []
+        self.stopping = False
+        self.quiet = quiet
+        self._log = log or (lambda m: None if quiet else sys.stderr.write(f"[launch] {m}\n"))
+        self.state_path = station.run_dir / "station.json"
+
+    def log(self, m):
+        self._log(m)
+
+    # ------------------------------------------------------------------ start
+    def _groups(self):
+        from avatarbooth.runtime.worker import resolve_node_class
+
+        groups = []
+        for nd in self.station.nodes:
+            try:
+                cls = resolve_node_class(nd.target)
+            except ImportError as exc:
+                raise LaunchError(f"{self.station.path}: node {nd.name}: {exc}") from None
+            groups.append({"name": nd.name, "inputs": list(cls.inputs), "join": getattr(cls, "join", True),
+                           "window": nd.window, "join_deadline_s": cls.join_deadline_s})
+        return groups
+
+    def start(self) -> None:
+        st = self.station
+        st.run_dir.mkdir(parents=True, exist_ok=True)
+        (st.run_dir / "logs").mkdir(exist_ok=True)
+        self._check_not_running()
+        for ep in st.endpoints.values():
+            if ep.startswith("ipc://"):
+                try:
+                    os.unlink(ep[6:])
+                except FileNotFoundError:
+                    pass
+        st.out.mkdir(parents=True, exist_ok=True)
+        st.store.mkdir(parents=True, exist_ok=True)
+        groups = self._groups()
+        b = st.bus
+        bus_spec = {"endpoints": st.endpoints, "queue_bytes": int(b.get("queue_bytes", 256 << 20)),
+                    "heartbeat_s": float(b.get("heartbeat_s", 1.0)), "liveness": int(b.get("liveness", 3)),
+                    "join_deadline_s": float(b.get("join_deadline_s", 60.0)), "max_attempts": int(b.get("max_attempts", 3)),
+                    "groups": groups, "node": "bus"}
+        bus = Proc("bus", 0, bus_spec, restart="always", max_restarts=5, ready_timeout_s=20.0)
+        self.procs.append(bus)
+        self._spawn(bus)
+        self._wait_ready([bus])
+        for nd in st.nodes:
+            for r in range(nd.replicas):
+                spec = {"node": nd.target, "name": nd.name, "group": nd.name, "replica": r, "params": nd.params,
+                        "endpoints": st.endpoints, "heartbeat_s": bus_spec["heartbeat_s"], "window": nd.window}
+                self.procs.append(Proc(nd.name, r, spec, nd.restart, nd.max_restarts, nd.ready_timeout_s, nd.env))
+        for p in self.procs[1:]:
+            self._spawn(p)
+        self._wait_ready(self.procs[1:])
+        self.write_state()
+        self.log(f"station {st.name} up: {len(self.procs)} processes, run dir {st.run_dir}, logs in {st.run_dir / 'logs'}")
+
+    def _check_not_running(self):
+        if self.state_path.is_file():
+            try:
+                prev = json.loads(self.state_path.read_text())
+                pid = int(prev.get("launcher_pid", 0))
+                if pid and pid != os.getpid() and _alive(pid):
+                    raise LaunchError(f"a station is already running in {self.station.run_dir} (launcher pid {pid}); "
+                                      f"stop it (Ctrl-C) or use another --run directory")
+            except (ValueError, OSError):
+                pass
+
+    def _spawn(self, p: Proc) -> None:
+        r, w = os.pipe()
+        spec = dict(p.spec, ready_fd=w, parent_pid=os.getpid())
+        module = "avatarbooth.runtime.bus" if p.name == "bus" else "avatarbooth.runtime.worker"
+        p.log_path = self.station.run_dir / "logs" / f"{p.name}.{p.replica}.log"
+        logf = open(p.log_path, "ab")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **p.env)
+        p.popen = subprocess.Popen([sys.executable, "-m", module, json.dumps(spec)], stdin=subprocess.DEVNULL,
+                                   stdout=logf, stderr=subprocess.STDOUT, pass_fds=(w,), env=env, close_fds=True)
+        logf.close()
+        os.close(w)
+        os.set_blocking(r, False)
+        p.ready_r = r
+        p.state = "starting"
+        p.started_at = time.time()
+        p.exit_code = None
+
+    def _wait_ready(self, procs: list[Proc]) -> None:
+        pending = {p.ready_r: p for p in procs if p.ready_r is not None}
+        deadline = {p.ready_r: time.time() + p.ready_timeout_s for p in procs}
+        while pending and not self.stopping:
+            ready, _, _ = select.select(list(pending), [], [], 0.1)
+            for fd in ready:
+                p = pending[fd]
+                try:
+                    data = os.read(fd, 64)
+                except BlockingIOError:
+                    continue
+                os.close(fd)
+                p.ready_r = None
+                del pending[fd]
+                if data.startswith(b"ready"):
+                    p.state = "ready"
+                else:
+                    raise LaunchError(self._died(p))
+            for fd, p in list(pending.items()):
+                if p.popen.poll() is not None:
+                    raise LaunchError(self._died(p))
+                if time.time() > deadline[fd]:
+                    raise LaunchError(f"{p.name}[{p.replica}] did not report ready within {p.ready_timeout_s:.0f} s; "
+                                      f"see {p.log_path}")
+
+    def _died(self, p: Proc) -> str:
+        p.popen.wait(timeout=5)
+        tail = ""
+        try:
+            lines = p.log_path.read_text(errors="replace").strip().splitlines()
+            tail = lines[-1] if lines else ""
+        except OSError:
+            pass
+        return f"{p.name}[{p.replica}] exited with code {p.popen.returncode} before it was ready: {tail} (log: {p.log_path})"
+
+    # ------------------------------------------------------------------ supervise
+    def poll(self) -> None:
+        """One supervision step: notice exits, restart by policy, collect late ready signals."""
+        now = time.time()
+        changed = False
+        for p in self.procs:
+            if p.ready_r is not None:
+                try:
+                    data = os.read(p.ready_r, 64)
+                    if data:
+                        os.close(p.ready_r)
+                        p.ready_r = None
+                        p.state = "ready" if data.startswith(b"ready") else p.state
+                        changed = True
+                except BlockingIOError:
+                    pass
+            if p.state in ("ready", "starting") and p.popen is not None and p.popen.poll() is not None:
+                p.exit_code = p.popen.returncode
+                if p.ready_r is not None:
+                    os.close(p.ready_r)
+                    p.ready_r = None
+                crashed = p.exit_code != 0
+                policy_restart = p.restart == "always" or (p.restart == "on-failure" and crashed)
+                if policy_restart and p.restarts < p.max_restarts and not self.stopping:
+                    delay = min(0.25 * (2 ** p.restarts), 10.0)
+                    p.state, p.restart_at = "restarting", now + delay
+                    self.log(f"{p.name}[{p.replica}] exited ({p.exit_code}); restarting in {delay:.2f} s")
+                else:
+                    p.state = "failed" if crashed else "exited"
+                    self.log(f"{p.name}[{p.replica}] exited ({p.exit_code}); not restarted (policy {p.restart})")
+                changed = True
+            elif p.state == "restarting" and now >= p.restart_at and not self.stopping:
+                p.restarts += 1
+                self._spawn(p)
+                changed = True
+        if changed:
+            self.write_state()
+
+    def write_state(self) -> None:
+        st = self.station
+        state = {"station": st.name, "launch_file": str(st.path), "launcher_pid": os.getpid(), "run_dir": str(st.run_dir),
+                 "endpoints": st.endpoints, "out": str(st.out), "store": str(st.store), "updated_at": time.time(),
+                 "processes": [p.to_dict() for p in self.procs]}
+        tmp = self.state_path.with_name(f".station.json.tmp{os.getpid()}")
+        tmp.write_text(json.dumps(state, indent=2))
+        os.replace(tmp, self.state_path)
+
+    # ------------------------------------------------------------------ stop
+    def stop(self, grace_s: float = 3.0) -> None:
+        """SIGTERM every process, SIGKILL what is left after ``grace_s``; reap all."""
+        self.stopping = True
+        alive = [p for p in self.procs if p.popen is not None and p.popen.poll() is None]
+        for p in alive:
+            try:
+                p.popen.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        deadline = time.time() + grace_s
+        while time.time() < deadline and any(p.popen.poll() is None for p in alive):
+            time.sleep(0.05)
+        for p in alive:
+            if p.popen.poll() is None:
+                self.log(f"{p.name}[{p.replica}] did not stop within {grace_s:.0f} s; killing it")
+                p.popen.kill()
+        for p in self.procs:
+            if p.popen is not None:
+                try:
+                    p.popen.wait(timeout=1.0)
+                except subprocess.TimeoutExpired:
+                    pass
+                p.state = "stopped"
+            if p.ready_r is not None:
+                try:
+                    os.close(p.ready_r)
+                except OSError:
+                    pass
+                p.ready_r = None
+        try:
+            self.state_path.unlink()
+        except FileNotFoundError:
+            pass
+        for ep in self.station.endpoints.values():
+            if ep.startswith("ipc://"):
+                try:
+                    os.unlink(ep[6:])
+                except (FileNotFoundError, IsADirectoryError):
+                    pass
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+        return True
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+
+
+class StopRequested(Exception):
+    pass
+
+
+def run_station(station: Station, *, until=None, quiet: bool = False, poll_s: float = 0.1) -> int:
+    """Start, supervise until SIGINT/SIGTERM (or until ``until(launcher)`` returns a code), stop."""
+    launcher = Launcher(station, quiet=quiet)
+    stop = {"flag": False}
+
+    def on_signal(signum, frame):
+        stop["flag"] = True
+        launcher.stopping = True
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    code = 0
+    try:
+        try:
+            launcher.start()
+        except LaunchError as exc:
+            if not stop["flag"]:
+                sys.stderr.write(f"launch: {exc}\n")
+                code = 1
+        if code == 0 and not stop["flag"]:
+            while not stop["flag"]:
+                launcher.poll()
+                if until is not None:
+                    result = until(launcher)
+                    if result is not None:
+                        code = int(result)
+                        break
+                time.sleep(poll_s)
+            else:
+                code = 130 if until is not None else 0
+    finally:
+        launcher.stop()
+        for s, h in old.items():
+            signal.signal(s, h)
+    return code

@@ -1,0 +1,305 @@
+"""coordinator: CaptureRequest -> Trigger, and every capture to exactly one terminal state (paper §7).
+
+It takes CaptureRequests from the command line / console over a REQ/REP control endpoint, keeps
+the SQLite catalogue (``avatarbooth.store``), sends one Trigger to dslr_trigger and depth_grabber
+together, follows each capture through its stages (StereoPair + DepthFrame = captured,
+FaceLandmarks = processing, AvatarReady = exported, StageError = failed with the stage and the
+reason), collects the QA advice, warns when the devices' serials differ from the calibration's,
+and fails a capture that is not terminal by its deadline. Admission control (``max_in_flight``
+captures between Trigger and a terminal state) keeps the station's memory bounded whatever the
+backlog.
+
+Launch parameters: ``store`` (capture store root), ``out`` (avatar folder), ``calibration``
+(station calibration.json, for the serial check; optional), ``capture_deadline_s`` (120),
+``max_in_flight`` (8).
+
+Control requests (JSON): ``{"cmd": "capture", "subject", "recording"?, "capture_id"?,
+"overrides"?, "notes"?}``, ``{"cmd": "status", "capture_id"? | "subject"? | "ids"?}``,
+``{"cmd": "trace", "capture_id"}``, ``{"cmd": "reprocess", "capture_id"}``,
+``{"cmd": "forget", "subject"}``, ``{"cmd": "ping"}``.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import os
+import time
+from pathlib import Path
+
+from avatarbooth.messages import (CaptureStatus, MessageError, StageError, TraceEntry, Trigger, TERMINAL_STATES,
+                                  validate_overrides)
+from avatarbooth.runtime import Node
+
+#: the stage a capture waits for in each state (named in a deadline failure)
+NEXT_STAGE = {"requested": "dslr_trigger/depth_grabber", "captured": "landmark_detector", "processing": "exporter"}
+
+
+class Coordinator(Node):
+    name = "coordinator"
+    inputs = ["StereoPair", "DepthFrame", "FaceLandmarks", "BodyShape", "AvatarReady", "StageError"]
+    outputs = ["Trigger", "CaptureStatus", "StereoPair", "DepthFrame"]
+    join = False   # every input on its own, not joined
+
+    def setup(self):
+        from avatarbooth.store import CaptureStore
+
+        station = self.params.get("station") or {}
+        self.store = CaptureStore(self.params.get("store") or station.get("store") or "captures")
+        self.out = Path(self.params.get("out") or station.get("out") or "out")
+        self.deadline_s = float(self.params.get("capture_deadline_s", station.get("capture_deadline_s", 120.0)))
+        self.max_in_flight = int(self.params.get("max_in_flight", 8))
+        self.calibration_serials = {}
+        cal = self.params.get("calibration")
+        if cal:
+            from avatarbooth.cameras import Calibration
+
+            c = Calibration.load(cal)
+            self.calibration_serials = {k: cam.serial for k, cam in c.cameras.items()} | {"depth": c.depth.serial}
+        self.live: dict[str, dict] = {}          # capture_id -> state of a capture not yet terminal
+        self.waiting: collections.deque[str] = collections.deque()
+        self.finished: collections.OrderedDict[str, str] = collections.OrderedDict()
+        self.rt = None
+        self.ctl = None
+
+    # ------------------------------------------------------------------ runtime hooks
+    def start(self, runtime):
+        import zmq
+
+        self.rt = runtime
+        endpoint = runtime.spec["endpoints"].get("coordinator")
+        self.ctl = runtime.zmq_context.socket(zmq.ROUTER)
+        self.ctl.setsockopt(zmq.LINGER, 0)
+        self.ctl.bind(endpoint)
+        # captures left non-terminal by a previous run of the station cannot finish any more
+        for row in self.store.catalogue.captures(limit=10_000):
+            if row["state"] not in TERMINAL_STATES:
+                self.store.catalogue.update(row["capture_id"], state="failed", stage=NEXT_STAGE.get(row["state"], ""),
+                                            reason="the station stopped before this capture finished; reprocess it",
+                                            finished_at=time.time())
+
+    def sockets(self):
+        return [(self.ctl, self.on_ctl)] if self.ctl is not None else []
+
+    def teardown(self):
+        if self.ctl is not None:
+            self.ctl.close(0)
+        self.store.close()
+
+    def tick(self):
+        now = time.time()
+        while self.waiting and sum(1 for c in self.live.values() if c["triggered"]) < self.max_in_flight:
+            self.trigger(self.waiting.popleft())
+        for cid, c in list(self.live.items()):
+            if c["triggered"] and now > c["deadline"]:
+                self.finish(cid, "failed", stage=NEXT_STAGE.get(c["state"], c["state"]),
+                            reason=f"not finished within {self.deadline_s:.0f} s (last state: {c['state']}); "
+                                   f"check `avatarbooth nodes` for a stopped stage, then reprocess")
+
+    # ------------------------------------------------------------------ control requests
+    def on_ctl(self, sock):
+        import zmq
+
+        while True:
+            try:
+                frames = sock.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            ident, body = frames[0], frames[-1]
+            try:
+                req = json.loads(body)
+                if not isinstance(req, dict):
+                    raise ValueError("a request is a JSON object")
+                rep = self.handle(req)
+            except (ValueError, MessageError) as exc:
+                rep = {"error": str(exc)}
+            except Exception as exc:  # noqa: BLE001 — a bad request must not kill the coordinator
+                rep = {"error": f"{type(exc).__name__}: {exc}"}
+            sock.send_multipart([ident, b"", json.dumps(rep, default=str).encode()])
+
+    def handle(self, req: dict) -> dict:
+        cmd = req.get("cmd")
+        if cmd == "ping":
+            return {"ok": True, "live": len(self.live), "waiting": len(self.waiting)}
+        if cmd == "capture":
+            return self.request_capture(req)
+        if cmd == "status":
+            cat = self.store.catalogue
+            if req.get("capture_id"):
+                row = cat.get(req["capture_id"])
+                if row is None:
+                    raise ValueError(f"no capture {req['capture_id']!r} in the catalogue")
+                return {"captures": [row]}
+            if req.get("ids"):
+                return {"captures": [r for r in (cat.get(i) for i in req["ids"]) if r is not None]}
+            return {"captures": cat.captures(subject=req.get("subject"), limit=int(req.get("limit", 100)))}
+        if cmd == "reprocess":
+            return self.reprocess(str(req.get("capture_id", "")))
+        if cmd == "forget":
+            subject = str(req.get("subject", ""))
+            for cid in [c for c, v in self.live.items() if v["subject"] == subject]:
+                self.live.pop(cid, None)
+            self.waiting = collections.deque(c for c in self.waiting if c in self.live)
+            return self.store.forget(subject, self.out)
+        raise ValueError(f"unknown command {cmd!r}; use capture, status, trace, reprocess, forget or ping")
+
+    def request_capture(self, req: dict) -> dict:
+        subject = str(req.get("subject") or "").strip()
+        recording = str(req.get("recording") or "")
+        if recording:
+            meta_path = Path(recording) / "capture.json"
+            if not Path(recording).is_dir():
+                raise ValueError(f"recording {recording}: no such folder")
+            meta = {}
+            if meta_path.is_file():
+                try:
+                    meta = json.loads(meta_path.read_text())
+                except ValueError:
+                    meta = {}
+            subject = subject or str(meta.get("subject") or "")
+            hint = str(req.get("capture_id") or meta.get("capture_id") or Path(recording).name)
+        else:
+            hint = str(req.get("capture_id") or "")
+        if not subject:
+            raise ValueError("a capture needs a subject name (avatarbooth capture NAME)")
+        overrides = validate_overrides(req.get("overrides") or {})
+        cid = self.store.new_capture_id(hint)
+        store_dir = str(self.store.capture_dir(cid))
+        self.store.catalogue.add_capture(cid, subject, recording=str(Path(recording).resolve()) if recording else "",
+                                         store_dir=store_dir, overrides=overrides, notes=str(req.get("notes", "")),
+                                         run_id=f"{cid}.1")
+        self.live[cid] = {"subject": subject, "recording": str(Path(recording).resolve()) if recording else "",
+                          "store_dir": store_dir, "overrides": overrides, "notes": str(req.get("notes", "")),
+                          "run_id": f"{cid}.1", "state": "requested", "got": set(), "qa": [], "warnings": [],
+                          "triggered": False, "deadline": 0.0, "mode": "trigger", "serials": {}}
+        self.waiting.append(cid)
+        self.status(cid)
+        return {"capture_id": cid, "state": "requested", "subject": subject, "queued": len(self.waiting)}
+
+    def reprocess(self, cid: str) -> dict:
+        row = self.store.catalogue.get(cid)
+        if row is None:
+            raise ValueError(f"no capture {cid!r} in the catalogue; `avatarbooth status` lists them")
+        if cid in self.live:
+            raise ValueError(f"capture {cid} is still {self.live[cid]['state']}; wait for it to finish")
+        runs = int(row["runs"]) + 1
+        run_id = f"{cid}.{runs}"
+        self.store.catalogue.update(cid, state="requested", stage="", reason="", runs=runs, run_id=run_id, qa=[],
+                                    warnings=[], finished_at=None)
+        self.finished.pop(cid, None)
+        self.live[cid] = {"subject": row["subject"], "recording": row["recording"], "store_dir": row["store_dir"],
+                          "overrides": row["overrides"] or {}, "notes": row["notes"], "run_id": run_id,
+                          "state": "requested", "got": set(), "qa": [], "warnings": [], "triggered": False,
+                          "deadline": 0.0, "mode": "store", "serials": {}}
+        self.waiting.append(cid)
+        self.status(cid)
+        return {"capture_id": cid, "state": "requested", "run": runs}
+
+    # ------------------------------------------------------------------ driving a capture
+    def trigger(self, cid: str):
+        c = self.live.get(cid)
+        if c is None:
+            return
+        now = time.time()
+        c["triggered"], c["deadline"] = True, now + self.deadline_s
+        trace = [TraceEntry(stage="coordinator", started_at=now, ms=0.0)]
+        if c["mode"] == "store":
+            from avatarbooth.nodes.depth_grabber import DepthRecordingError, depth_frame_from_folder
+            from avatarbooth.nodes.dslr_trigger import StereoRecordingError, stereo_pair_from_folder
+
+            try:
+                pair = stereo_pair_from_folder(c["store_dir"])
+                frame = depth_frame_from_folder(c["store_dir"])
+            except (StereoRecordingError, DepthRecordingError) as exc:
+                self.finish(cid, "failed", stage="coordinator", reason=f"cannot reprocess: {exc}")
+                return
+            for msg in (pair, frame):
+                self.rt.publish(msg, cid, run_id=c["run_id"], overrides=c["overrides"], trace=trace)
+            return
+        msg = Trigger(subject=c["subject"], recording=c["recording"], requested_at=now, store_dir=c["store_dir"],
+                      notes=c["notes"])
+        self.rt.publish(msg, cid, run_id=c["run_id"], overrides=c["overrides"], trace=trace)
+
+    def process(self, inputs, ctx):
+        cid = ctx.capture_id
+        c = self.live.get(cid)
+        run = next(iter(ctx.envelopes.values())).run_id if ctx.envelopes else ctx.run_id
+        if c is None or (run and run != c["run_id"]):
+            return []   # a late message of a finished (or forgotten, or older) run
+        for schema, msg in inputs.items():
+            if schema == "StageError":
+                self.finish(cid, "failed", stage=msg.stage, reason=msg.reason)
+                return []
+            if schema == "StereoPair":
+                c["got"].add(schema)
+                c["serials"].update(msg.serials)
+                self.check_serials(c, msg.serials, {k: (v or {}).get("serial", "") for k, v in (msg.calibration.get("cameras") or {}).items()})
+            elif schema == "DepthFrame":
+                c["got"].add(schema)
+                c["serials"]["depth"] = msg.serial
+                self.check_serials(c, {"depth": msg.serial}, {"depth": msg.depth_camera.get("serial", "")})
+            elif schema in ("FaceLandmarks", "BodyShape"):
+                c["qa"].extend(q for q in msg.qa if isinstance(q, dict))
+                if c["state"] in ("requested", "captured"):
+                    c["state"] = "processing"
+                self.store.catalogue.update(cid, state=c["state"], qa=c["qa"], warnings=c["warnings"])
+                self.status(cid)
+            elif schema == "AvatarReady":
+                self.store.catalogue.add_avatar(cid, c["subject"], msg.files, msg.ipd_mm, msg.height_m)
+                self.finish(cid, "exported", trace=ctx.envelopes.get("AvatarReady"), files=msg.files)
+                return []
+        if not c.get("captured") and {"StereoPair", "DepthFrame"} <= c["got"]:
+            c["captured"] = True
+            self.write_capture_json(cid, c)
+            if c["state"] == "requested":
+                c["state"] = "captured"
+            self.store.catalogue.update(cid, state=c["state"], warnings=c["warnings"])
+            self.status(cid)
+        return []
+
+    def check_serials(self, c, device: dict, calibrated: dict):
+        for name, serial in device.items():
+            expected = self.calibration_serials.get(name) or calibrated.get(name, "")
+            if serial and expected and serial != expected:
+                w = (f"{name}: device serial {serial} differs from the calibration's {expected}; "
+                     f"a camera was swapped or moved — recalibrate the station")
+                if w not in c["warnings"]:
+                    c["warnings"].append(w)
+                    self.log(w, level="warning")
+
+    def write_capture_json(self, cid, c):
+        from avatarbooth.cameras import write_json_atomic
+        from avatarbooth.recording import now_iso
+
+        folder = Path(c["store_dir"])
+        if not folder.is_dir() or c["mode"] == "store":
+            return
+        meta = {"capture_id": cid, "subject": c["subject"], "captured_at": now_iso(), "serials": c["serials"],
+                "notes": c["notes"]}
+        if c["recording"]:
+            meta["replayed_from"] = c["recording"]
+        write_json_atomic(folder / "capture.json", meta)
+
+    def finish(self, cid, state, stage="", reason="", trace=None, files=None):
+        c = self.live.pop(cid, None)
+        if c is None:
+            return
+        if cid in self.waiting:
+            self.waiting.remove(cid)
+        fields = dict(state=state, stage=stage, reason=reason, qa=c["qa"], warnings=c["warnings"], finished_at=time.time())
+        if trace is not None:
+            fields["trace"] = [[e.stage, e.replica, e.started_at, e.ms] for e in trace.trace] + [["done", 0, trace.created_at, 0.0]]
+        self.store.catalogue.update(cid, **fields)
+        self.finished[cid] = state
+        while len(self.finished) > 10_000:
+            self.finished.popitem(last=False)
+        c["state"] = state
+        self.status(cid, c, stage=stage, reason=reason, files=files or {})
+        self.log(f"capture {cid} {state}" + (f" at {stage}: {reason}" if reason else ""), level="info" if state == "exported" else "warning")
+
+    def status(self, cid, c=None, stage="", reason="", files=None):
+        c = c or self.live.get(cid)
+        if c is None or self.rt is None:
+            return
+        msg = CaptureStatus(state=c["state"], subject=c["subject"], stage=stage, reason=reason, qa=c["qa"],
+                            warnings=c["warnings"], files=files or {})
+        self.rt.publish(msg, cid, run_id=c["run_id"], overrides=c["overrides"])
