@@ -251,14 +251,38 @@ def place_in_station(res: StereoCalibrationResult, board_c1: Path | None, board_
         res.station_frame = f"station board {board_c1} (top corner row {top_height:.3f} above the floor)"
         if board_c2 is not None:
             k2 = find_board_corners(_read_gray(Path(board_c2)), pattern)
-            if k2 is not None:
-                X = (obj @ R_sb.T) + o
-                R2, t2 = res.R @ R1, res.R @ t1 + res.T
-                proj = Camera(res.cam2.image_size, res.cam2.K, res.cam2.dist, R2, t2).project(X)
-                res.station_check = {"c2_station_board_rms_px": round(float(np.sqrt(((proj - k2) ** 2).sum(1).mean())), 3)}
+            if k2 is None:
+                raise CalibrationInputError(f"{board_c2}: no {pattern[0]}x{pattern[1]} chessboard found in the station-board image")
+            X = (obj @ R_sb.T) + o
+            R1, t1 = _refine_station_pose(R1, t1, res, X, k1, k2)
+            res.station_frame += f" and {board_c2} (pose refined in both cameras)"
+            errs = []
+            for cam_R, cam_t, cam, k in ((R1, t1, res.cam1, k1), (res.R @ R1, res.R @ t1 + res.T, res.cam2, k2)):
+                proj = Camera(cam.image_size, cam.K, cam.dist, cam_R, cam_t).project(X)
+                errs.append(round(float(np.sqrt(((proj - k) ** 2).sum(1).mean())), 3))
+            res.station_check = {"c1_station_board_rms_px": errs[0], "c2_station_board_rms_px": errs[1]}
     res.cam1 = Camera(res.cam1.image_size, res.cam1.K, res.cam1.dist, R1, t1)
     res.cam2 = Camera(res.cam2.image_size, res.cam2.K, res.cam2.dist, res.R @ R1, res.R @ t1 + res.T)
     return res
+
+
+def _refine_station_pose(R1, t1, res: StereoCalibrationResult, X: np.ndarray, k1: np.ndarray, k2: np.ndarray):
+    """Station -> c1 pose minimising the station board's reprojection error in both cameras at once
+    (c2 tied to c1 by the stereo extrinsics): the 25 cm baseline pins down what one view leaves loose."""
+    import cv2
+    from scipy.optimize import least_squares
+
+    def residual(x):
+        Ra = cv2.Rodrigues(x[:3])[0]
+        ta = x[3:]
+        r = []
+        for Rc, tc, cam, k in ((Ra, ta, res.cam1, k1), (res.R @ Ra, res.R @ ta + res.T, res.cam2, k2)):
+            r.append((Camera(cam.image_size, cam.K, cam.dist, Rc, tc).project(X) - k).ravel())
+        return np.concatenate(r)
+
+    x0 = np.concatenate([cv2.Rodrigues(R1)[0].ravel(), t1])
+    sol = least_squares(residual, x0, method="lm")
+    return cv2.Rodrigues(sol.x[:3])[0], sol.x[3:]
 
 
 # --- depth -----------------------------------------------------------------------------------
