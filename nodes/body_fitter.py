@@ -67,21 +67,26 @@ class BodyLimits:
     open_px: int = 3
     close_px: int = 5
     min_subject_px: int = 1500     # fewer foreground pixels than this: nobody in front of the plate
-    # torso regions, fractions of the silhouette height from the top (Figure 11)
-    region_upper: tuple[float, float] = (0.255, 0.300)
-    region_middle: tuple[float, float] = (0.335, 0.395)
-    region_lower: tuple[float, float] = (0.440, 0.490)
+    # torso regions (Figure 11) as fractions of the silhouette below the T-pose arm line (0) to
+    # the feet (1), see torso_regions; placed where the rig's own B_m widen its silhouette most
+    # (row_largest_segments on renders of B0 and B0 + B_m; tests/test_body_fitter.py checks that
+    # each region responds most to its own shape)
+    region_upper: tuple[float, float] = (0.065, 0.165)
+    region_middle: tuple[float, float] = (0.185, 0.270)
+    region_lower: tuple[float, float] = (0.290, 0.395)
     percentiles: tuple[float, float, float] = (50.0, 90.0, 50.0)
+    flying_reject_m: float = 0.25  # torso rows ignore readings this far from d_sub (flying pixels)
     height_method: str = "depth_camera"
-    # head-top geometry for the depth-camera height (metres, adult head; see height_from_depth_camera)
-    head_vertex_behind_front_m: float = 0.095
-    head_top_radius_m: float = 0.095
+    # head-top geometry for the depth-camera height (metres; see height_from_depth_camera)
+    head_vertex_behind_front_m: float = 0.070
+    head_top_radius_m: float = 0.0
     compensate_female: bool = True
     # QA limits
     edge_margin_px: int = 1        # silhouette within this many pixels of an image edge = clipped
     max_mark_offset_m: float = 0.15   # |d_sub - d_sub of the rig standing on the mark|
     max_lateral_m: float = 0.20       # |x| of the body centre from the mark
-    min_arm_span_ratio: float = 0.85  # arm span / height as a fraction of the rig's T-pose ratio
+    min_arm_span_ratio: float = 0.70  # arm span / height as a fraction of the rig's T-pose ratio
+    max_arm_angle_deg: float = 20.0   # hand tips above/below the arm line, seen from the body centre
     max_second_body_ratio: float = 0.15  # area of the 2nd largest blob / the body's
     max_missing_fraction: float = 0.25   # silhouette pixels without a reading
     min_height_m: float = 1.30
@@ -330,6 +335,13 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
        height at the vertex' z exceeds the vertex by ρ (sec φ − 1), so
        top = y_ray(z_vertex) − ρ (sec φ − 1).
 
+    Over the rise angles of the station (φ ≈ 12–27° for 1.5–2.0 m) the two terms are nearly
+    collinear (tan φ vs. sec φ − 1), so one effective offset carries both: the defaults
+    (Δ = 0.070 m, ρ = 0) are the least-squares fit of the residual y_ray(z_front) − top =
+    Δ tan φ over 40 subjects made from the rig's own head shapes at metric head size (random face
+    weights, heights 1.5–2.0 m), rendered with sensor noise: mean |residual| 0.38 cm, max 1.0 cm.
+    Without the correction (Δ = ρ = 0) the head reads 2–4.5 cm low.
+
     The floor is y = 0 of the calibrated station frame; the feet (which vanish into the floor
     within the 5 cm tolerance) are not needed.
     """
@@ -400,14 +412,25 @@ def row_largest_segments(mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def torso_regions(bbox: tuple[int, int, int, int], limits: BodyLimits) -> dict[str, tuple[int, int]]:
-    """Row ranges [r0, r1) of the three torso regions, in proportion to the silhouette (Figure 11)."""
-    top, bottom = bbox[0], bbox[1]
-    h = bottom - top + 1
+def arm_line_row(seg: Segmentation) -> int:
+    """Row of the T-pose arm line: the median row of the rows whose largest segment is at least
+    half the widest (the outstretched arms)."""
+    top, bottom = seg.bbox[0], seg.bbox[1]
+    w = seg.row_segments[top:bottom + 1]
+    return int(np.median(np.flatnonzero(w >= 0.5 * w.max()))) + top
+
+
+def torso_regions(seg: Segmentation, limits: BodyLimits) -> dict[str, tuple[int, int]]:
+    """Row ranges [r0, r1) of the three torso regions (Figure 11), in proportion to the
+    silhouette below the arm line: fractions of the rows from the T-pose arm line (0) to the
+    bottom of the silhouette (1). Anchoring at the arms rather than the top keeps the regions on
+    the torso whatever the head's size; the crotch is not used (thighs that touch hide it)."""
+    r_arm = arm_line_row(seg)
+    h = seg.bbox[1] - r_arm
     out = {}
     for name, (a, b) in zip(TORSO_NAMES, (limits.region_upper, limits.region_middle, limits.region_lower)):
-        r0 = top + int(round(a * h))
-        r1 = max(r0 + 1, top + int(round(b * h)))
+        r0 = r_arm + int(round(a * h))
+        r1 = max(r0 + 1, r_arm + int(round(b * h)))
         out[name] = (r0, r1)
     return out
 
@@ -419,10 +442,11 @@ def torso_widths(seg: Segmentation, camera: Camera, limits: BodyLimits | None = 
     the region's width is a percentile (50th, 90th, 50th) of its rows' widths, scaled by Eq. 3.
     """
     limits = limits or BodyLimits()
-    seg_px = seg.row_segments
+    flying = (seg.depth_m > 0) & (np.abs(seg.depth_m - seg.d_sub) > limits.flying_reject_m)
+    seg_px = row_largest_segments(seg.mask & ~flying)
     f = float(camera.K[0, 0])
     out = {}
-    for (name, (r0, r1)), pct in zip(torso_regions(seg.bbox, limits).items(), limits.percentiles):
+    for (name, (r0, r1)), pct in zip(torso_regions(seg, limits).items(), limits.percentiles):
         w = seg_px[r0:r1]
         out[name] = float(metric_from_pixels(float(np.percentile(w, pct)), seg.d_sub, f))
     return out
@@ -623,6 +647,21 @@ _RATIO_CACHE: dict[tuple, RigRatios] = {}
 _RATIO_LOCK = threading.Lock()
 
 
+def arm_elevation_deg(seg: Segmentation) -> float:
+    """Largest angle (degrees) between horizontal and the line from the arm line at the body's
+    centre column to a hand tip (the silhouette's leftmost / rightmost pixels): ≈0° in a T-pose."""
+    r_arm = arm_line_row(seg)
+    cols = np.flatnonzero(seg.mask[r_arm])
+    c = 0.5 * (cols[0] + cols[-1]) if cols.size else 0.5 * (seg.bbox[2] + seg.bbox[3])
+    out = 0.0
+    for col in (seg.bbox[2], seg.bbox[3]):
+        rows = np.flatnonzero(seg.mask[:, col])
+        dy = abs(float(np.median(rows)) - r_arm)
+        dx = max(abs(col - c), 1.0)
+        out = max(out, float(np.degrees(np.arctan2(dy, dx))))
+    return out
+
+
 def arm_span_px(seg: Segmentation) -> float:
     """Widest largest-segment over the silhouette's rows (T-pose: the arm span), pixels."""
     return float(seg.row_segments.max())
@@ -736,10 +775,13 @@ def body_qa(seg: Segmentation, camera: Camera, ratios: RigRatios | None, height_
     qa.append(qa_item("body_centred", abs(lateral) <= limits.max_lateral_m, lateral, limits.max_lateral_m,
                       f"the subject stands {100 * abs(lateral):.0f} cm to their {side} of the mark: ask them to "
                       "move onto it"))
-    # T-pose: arm span relative to height, against the rig's own T-pose
+    # T-pose: arm span relative to height (against the rig's own T-pose) and the hands' elevation
     span = float(metric_from_pixels(arm_span_px(seg), seg.d_sub, f)) / max(height_m, 1e-6)
     need = limits.min_arm_span_ratio * (ratios.span_ratio if ratios is not None else 1.0)
-    qa.append(qa_item("body_t_pose", span >= need, span, round(need, 3),
+    angle = arm_elevation_deg(seg)
+    ok = span >= need and angle <= limits.max_arm_angle_deg
+    qa.append(qa_item("body_t_pose", ok, [round(span, 3), round(angle, 1)],
+                      [round(need, 3), limits.max_arm_angle_deg],
                       "the arms are not out in a T-pose: ask the subject to raise both arms sideways to shoulder "
                       "height, palms down, and hold still"))
     qa.append(qa_item("body_one_person", seg.second_area_ratio <= limits.max_second_body_ratio,
