@@ -329,7 +329,7 @@ def robust_skin_tone(pixels: np.ndarray) -> np.ndarray:
     return np.median(px[keep] if keep.sum() >= 8 else px, axis=0)
 
 
-def skin_likeness(image_bgr: np.ndarray, tone_bgr: np.ndarray, sigma: float = 18.0) -> np.ndarray:
+def skin_likeness(image_bgr: np.ndarray, tone_bgr: np.ndarray, sigma: float = 12.0) -> np.ndarray:
     """How skin-like each pixel of I_ref is: exp(−ΔE²/2σ²) with ΔE the CIELAB distance to the
     reference skin tone, lightness counted half (so shading stays skin; teeth, lips, the mouth
     interior and eye whites score low and are not recoloured). Returns (H, W) float32 in [0, 1]."""
@@ -479,12 +479,29 @@ def _rig_inputs(rig) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
     return size, ref, np.clip(mask, 0.0, 1.0), p_ref
 
 
+def eye_opening_mask(p_ref: np.ndarray, size: int, grow: float = 1.25, feather_px: float = 2.0) -> np.ndarray:
+    """The eye openings of the layout (the eye contours of p_ref grown by ``grow`` about their
+    centres, feathered), added to I_mask: the eyeballs take their texture from the eye area of
+    the face map (§4.1) and the highlights are removed there (Fig. 10), so the subject's eyes must
+    be composited even where the head mesh has holes for them. Returns (size, size) float32."""
+    import cv2
+
+    m = np.zeros((size, size), np.float32)
+    for first in (36, 42):
+        eye = np.asarray(p_ref, np.float64)[first:first + 6]
+        c = eye.mean(0)
+        poly = c + grow * (eye - c)
+        cv2.fillPoly(m, [np.round(poly * 16).astype(np.int32)], 1.0, cv2.LINE_AA, shift=4)
+    return cv2.GaussianBlur(m, (0, 0), feather_px) if feather_px > 0 else m
+
+
 def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: float = 1.0) -> TexturePlan:
     """Precompute the rig-dependent part of the texture stage (see :class:`TexturePlan`)."""
     import cv2
 
     t0 = time.perf_counter()
     size, ref, mask, p_ref = _rig_inputs(rig)
+    mask = np.maximum(mask, eye_opening_mask(p_ref, size))
     control_ref = augmented_control_points(p_ref)
     check_control_points(control_ref, "the rig's p_ref")
     grid = coarse_grid_positions(size, grid_step)

@@ -1,0 +1,361 @@
+"""Texture builder (paper §5.1): control points, MLS warp, Eq. 1 composite, highlight removal,
+bad input, node, commands. Uses the built-in stand-in layout (mean human face shape, flat I_ref,
+elliptical mask) so the tests do not depend on the rig assets; one test also runs on the rig."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+from avatarbooth.nodes import texture_builder as tb  # noqa: E402
+
+#: dlib's 68 points on scikit-image's astronaut (512², public domain), rounded to pixels
+ASTRONAUT_POINTS = np.array([
+    [179, 104], [179, 116], [180, 128], [181, 139], [185, 151], [191, 160], [200, 169], [209, 176], [221, 178],
+    [232, 177], [243, 171], [253, 164], [260, 154], [265, 144], [268, 132], [270, 121], [272, 109], [186, 94],
+    [192, 88], [200, 87], [208, 89], [216, 92], [236, 94], [244, 91], [252, 91], [260, 92], [265, 98], [226, 102],
+    [225, 111], [225, 119], [225, 127], [214, 131], [219, 133], [224, 134], [229, 133], [234, 132], [195, 101],
+    [200, 98], [207, 98], [212, 104], [206, 104], [200, 104], [237, 105], [243, 100], [250, 100], [255, 104],
+    [250, 106], [244, 106], [200, 139], [209, 139], [218, 139], [223, 141], [230, 140], [237, 140], [245, 141],
+    [237, 151], [229, 155], [222, 155], [216, 154], [208, 149], [203, 140], [218, 143], [223, 144], [229, 143],
+    [243, 142], [229, 150], [223, 150], [217, 149]], float)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return tb.StandInRig()
+
+
+@pytest.fixture(scope="module")
+def plan(rig):
+    return tb.texture_plan(rig)
+
+
+@pytest.fixture(scope="module")
+def astronaut():
+    skdata = pytest.importorskip("skimage.data")
+    img = cv2.cvtColor(skdata.astronaut(), cv2.COLOR_RGB2BGR)
+    x0, y0, x1, y1 = 120, 20, 340, 260  # a crop like the landmark detector's
+    return np.ascontiguousarray(img[y0:y1, x0:x1]), ASTRONAUT_POINTS - [x0, y0]
+
+
+def synthetic_face(size=400, colour=(120, 150, 200)):
+    """A crop with a flat skin colour and dark features drawn at a similarity of the mean shape."""
+    img = np.full((size, size, 3), colour, np.uint8)
+    pts = (tb.MEAN_SHAPE_1024 - 512) * (size / 1024 * 0.8) + size / 2
+    for a, b in tb.SEGMENTS:
+        cv2.line(img, tuple(np.round(pts[a]).astype(int)), tuple(np.round(pts[b]).astype(int)), (40, 50, 70), 2)
+    return img, pts
+
+
+# ------------------------------------------------------------------ control points
+
+def test_control_points_are_the_papers_178():
+    assert tb.N_CONTROL_POINTS == 178 == 68 + 110
+    lm = tb.MEAN_SHAPE_1024
+    cp = tb.augmented_control_points(lm)
+    assert cp.shape == (178, 2)
+    np.testing.assert_array_equal(cp[:68], lm)
+    # no inserted point belongs to the inner lip 60–67
+    assert tb.SEGMENTS.max() < 60
+    # closed contours: eyes and outer lip close back on their first point
+    segs = {tuple(s) for s in tb.SEGMENTS}
+    assert (41, 36) in segs and (47, 42) in segs and (59, 48) in segs
+    assert (16, 0) not in segs and (21, 17) not in segs and (30, 27) not in segs
+    # the two inserted points of a segment sit at 1/3 and 2/3
+    k = list(map(tuple, tb.SEGMENTS)).index((17, 18))
+    np.testing.assert_allclose(cp[68 + 2 * k], lm[17] + (lm[18] - lm[17]) / 3)
+    np.testing.assert_allclose(cp[69 + 2 * k], lm[17] + 2 * (lm[18] - lm[17]) / 3)
+
+
+# ------------------------------------------------------------------ MLS
+
+@pytest.mark.parametrize("kind", tb.MLS_KINDS)
+def test_mls_operator_matches_closed_form_and_interpolates(kind):
+    rng = np.random.default_rng(1)
+    p = tb.augmented_control_points(tb.MEAN_SHAPE_1024)
+    q = 0.4 * p + rng.normal(0, 4, p.shape) + [30, 20]
+    v = rng.uniform(0, 1024, (300, 2))
+    direct = tb.mls_deform_points(v, p, q, kind)
+    op = tb.MLSOperator.build(v, p, kind).apply(q)
+    np.testing.assert_allclose(op, direct, atol=1e-8 if kind == "affine" else 2e-3)
+    # identity and interpolation of the control points (f(p_i) = q_i)
+    np.testing.assert_allclose(tb.mls_deform_points(v, p, p, kind), v, atol=1e-6)
+    np.testing.assert_allclose(tb.mls_deform_points(p[::7], p, q, kind), q[::7], atol=1e-3)
+
+
+def test_mls_reproduces_global_transforms():
+    rng = np.random.default_rng(2)
+    p = tb.augmented_control_points(tb.MEAN_SHAPE_1024)
+    v = rng.uniform(0, 1024, (200, 2))
+    A = np.array([[0.5, 0.1], [-0.05, 0.6]])
+    np.testing.assert_allclose(tb.mls_deform_points(v, p, p @ A.T + [5, 7], "affine"), v @ A.T + [5, 7], atol=1e-6)
+    c, s = np.cos(0.3), np.sin(0.3)
+    R = np.array([[c, -s], [s, c]])
+    np.testing.assert_allclose(tb.mls_deform_points(v, p, 0.7 * p @ R.T + 3, "similarity"), 0.7 * v @ R.T + 3, atol=1e-6)
+    np.testing.assert_allclose(tb.mls_deform_points(v, p, p @ R.T - 9, "rigid"), v @ R.T - 9, atol=1e-6)
+
+
+def test_grid_layout_upsamples_exactly_bilinear():
+    grid = tb.coarse_grid_positions(1024, 8)
+    assert grid.shape == (130, 130, 2)
+    up = tb.upsample_grid_map(grid.astype(np.float32), 1024, 8)
+    # a linear function is reproduced at every texture pixel: the grid is placed for cv2.resize
+    x = np.arange(1024, dtype=np.float32)
+    np.testing.assert_allclose(up[..., 0], np.broadcast_to(x, (1024, 1024)), atol=1e-3)
+    np.testing.assert_allclose(up[..., 1], np.broadcast_to(x[:, None], (1024, 1024)), atol=1e-3)
+
+
+@pytest.mark.parametrize("kind", ["affine", "similarity"])
+def test_grid_warp_matches_exact_mls(rig, astronaut, kind):
+    """The 8 px grid warp vs exact per-pixel MLS on 40 000 texture pixels: mean ≤ 0.1 px, in
+    crop pixels and also in texture pixels (the astronaut's crop is 0.15 crop px per texture px).
+    (Rigid MLS is not smooth enough for an 8 px grid — 0.28 crop px; use grid_step 2–4 for it.)"""
+    crop, pts = astronaut
+    pl = tb.texture_plan(rig, kind)
+    q = tb.check_texture_inputs(crop, pts, pl.control_ref)
+    fmap = tb.upsample_grid_map(pl.operator.apply(q).reshape(pl.grid.shape).astype(np.float32), 1024, 8)
+    rng = np.random.default_rng(3)
+    idx = rng.choice(1024 * 1024, 40000, replace=False)
+    yx = np.stack([idx // 1024, idx % 1024], 1)
+    exact = tb.mls_deform_points(yx[:, ::-1].astype(float), pl.control_ref, q, kind)
+    err = np.linalg.norm(fmap[yx[:, 0], yx[:, 1]] - exact, axis=1)
+    in_mask = pl.mask[yx[:, 0], yx[:, 1]] > 0.5
+    crop_px_per_texture_px = np.linalg.norm(q[36] - q[45]) / np.linalg.norm(pl.control_ref[36] - pl.control_ref[45])
+    assert err.mean() <= 0.1 and err[in_mask].mean() <= 0.1
+    assert err.mean() / crop_px_per_texture_px <= 0.1
+    assert err[in_mask].mean() / crop_px_per_texture_px <= 0.1
+
+
+def test_exact_option_builds_same_texture(rig, astronaut, plan):
+    crop, pts = astronaut
+    small = tb.StandInRig()
+    small.face_texture_size = 256
+    small.p_ref = tb.MEAN_SHAPE_1024 / 4
+    small._ref = cv2.resize(rig.reference_texture(), (256, 256))
+    small._mask = cv2.resize(rig.face_mask(), (256, 256))
+    fast = tb.build_face_texture(crop, pts, small, remove_highlights=False).image
+    exact = tb.build_face_texture(crop, pts, small, remove_highlights=False, exact=True).image
+    assert np.abs(fast.astype(int) - exact.astype(int)).mean() < 1.0
+
+
+# ------------------------------------------------------------------ composite, skin tone
+
+def test_composite_is_eq1_without_skin_blend(rig, plan, astronaut):
+    crop, pts = astronaut
+    res = tb.build_face_texture(crop, pts, rig, skin_blend=0.0, remove_highlights=False, debug=True)
+    warped = res.debug["warped"].astype(np.float64)
+    m = res.debug["mask"][..., None].astype(np.float64)
+    expect = m * warped + (1 - m) * rig.reference_texture()
+    assert np.abs(res.image - expect).max() <= 1.0
+    outside = plan.mask == 0
+    np.testing.assert_array_equal(res.image[outside], rig.reference_texture()[outside])
+
+
+def test_skin_tone_is_sampled_and_outside_blends_to_it(rig, plan):
+    colour = np.array([90, 120, 170])
+    crop, pts = synthetic_face(colour=tuple(int(c) for c in colour))
+    res = tb.build_face_texture(crop, pts, rig)
+    np.testing.assert_allclose(res.skin_tone, colour, atol=2)
+    assert res.image.shape == (1024, 1024, 3) and res.image.dtype == np.uint8
+    outside = plan.mask < 0.01
+    # the stand-in I_ref is all skin: outside the mask it now has the subject's colour -> no seam
+    assert np.abs(res.image[outside].mean(0) - colour).max() < 3
+    ring = (plan.mask > 0.2) & (plan.mask < 0.8)
+    assert np.abs(np.median(res.image[ring], axis=0) - colour).max() < 6
+    # the paper's Eq. 1 alone leaves the foreign skin
+    res0 = tb.build_face_texture(crop, pts, rig, skin_blend=0.0)
+    assert np.abs(res0.image[outside].mean(0) - rig.reference_texture()[0, 0]).max() < 1
+
+
+def test_skin_likeness_spares_teeth_and_eye_whites():
+    tone = np.array([150.0, 170.0, 205.0])
+    img = np.zeros((1, 3, 3), np.uint8)
+    img[0, 0] = tone
+    img[0, 1] = (235, 240, 240)  # teeth / sclera
+    img[0, 2] = (60, 60, 150)    # lip / mouth
+    s = tb.skin_likeness(img, tone)[0]
+    assert s[0] > 0.95 and s[1] < 0.3 and s[2] < 0.3
+
+
+# ------------------------------------------------------------------ highlights
+
+def _iris_centres(p_ref):
+    return [p_ref[36:42].mean(0), p_ref[42:48].mean(0)]
+
+
+def test_highlights_put_on_the_eyes_are_removed_and_the_rest_is_unchanged(rig, plan, astronaut):
+    crop, pts = astronaut
+    clean = tb.build_face_texture(crop, pts, rig, remove_highlights=False).image
+    clean, _ = tb.remove_eye_highlights(clean.copy(), plan.eyes)  # the photo's own glints out first
+    spotted = clean.copy()
+    discs = np.zeros(clean.shape[:2], np.uint8)
+    for c in _iris_centres(rig.p_ref):
+        cv2.circle(discs, tuple(np.round(c + [4, -3]).astype(int)), 6, 1, -1)
+    spotted[discs > 0] = 255
+    out, mask = tb.remove_eye_highlights(spotted.copy(), plan.eyes)
+    sel = discs > 0
+    assert (mask[sel] > 0).all(), "every highlight pixel is in the mask"
+    assert out[sel].max(axis=1).max() < 215, "no white left where the highlights were"
+    assert np.abs(out[sel].astype(int) - clean[sel].astype(int)).mean() < 25, "filled like the iris around it"
+    np.testing.assert_array_equal(out[mask == 0], spotted[mask == 0])  # the rest of the eye is untouched
+    # the mask stays near the highlights (dilation only), it does not take the eye white
+    grown = cv2.dilate(discs, np.ones((2 * plan.eyes[0].dilate + 5,) * 2, np.uint8))
+    assert (mask[grown == 0] > 0).sum() < 0.1 * sel.sum()
+
+
+def test_no_highlight_no_change(rig, plan):
+    crop, pts = synthetic_face()
+    base = tb.build_face_texture(crop, pts, rig, remove_highlights=False).image
+    out, mask = tb.remove_eye_highlights(base.copy(), plan.eyes)
+    assert not mask.any()
+    np.testing.assert_array_equal(out, base)
+
+
+# ------------------------------------------------------------------ bad input
+
+@pytest.mark.parametrize("case, words", [
+    ("outside", "outside"),
+    ("small", "too small"),
+    ("collapsed", "degenerate"),
+    ("collinear", "degenerate"),
+    ("mirrored", "mirrored"),
+    ("nan", "NaN"),
+    ("grey", "uint8 BGR"),
+    ("shape", "(68, 2)"),
+    ("folded", "degenerate"),
+])
+def test_bad_input_is_a_clear_error(rig, astronaut, case, words):
+    crop, pts = astronaut
+    pts = pts.copy()
+    if case == "outside":
+        pts[8, 1] = crop.shape[0] + 40
+    elif case == "small":
+        crop, pts = crop[:40, :40], pts * 0.1
+    elif case == "collapsed":
+        pts[:] = pts[30]
+    elif case == "collinear":
+        pts[:, 1] = 100.0
+    elif case == "mirrored":
+        pts[:, 0] = crop.shape[1] - 1 - pts[:, 0]
+    elif case == "nan":
+        pts[3] = np.nan
+    elif case == "grey":
+        crop = crop[..., 0]
+    elif case == "shape":
+        pts = pts[:60]
+    elif case == "folded":
+        pts[17:27] = pts[17:27] + [0, 25]               # brows pulled below the eyes
+        pts[48:68] = pts[48:68] - [0, 30]               # mouth above the nose tip
+    with pytest.raises(tb.TextureError, match=words if case != "shape" else r"\(68, 2\)"):
+        tb.build_face_texture(crop, pts, rig)
+
+
+def test_bad_rig_layout_is_a_clear_error():
+    bad = tb.StandInRig()
+    bad.p_ref = bad.p_ref.copy()
+    bad.p_ref[:, 1] = 500.0
+    with pytest.raises(tb.TextureError, match="p_ref"):
+        tb.build_texture_plan(bad)
+
+
+# ------------------------------------------------------------------ alignment on real faces
+
+def _alignment(rig, crop, pts):
+    pytest.importorskip("dlib")
+    ev = tb.evaluate_texture_alignment(crop, pts, rig)
+    assert ev["found"], "the landmark detector finds the face on the texture"
+    return ev["mean_pct_width"]
+
+
+def test_landmarks_on_the_texture_fall_on_p_ref_astronaut(rig, astronaut):
+    crop, pts = astronaut
+    assert _alignment(rig, crop, pts) <= 1.5
+
+
+def test_landmarks_on_the_texture_fall_on_p_ref_london(rig, shared_data):
+    files = sorted((shared_data / "faces_london").glob("*.jpg"))[:4]
+    if not files:
+        pytest.skip("no London faces")
+    for f in files:
+        img = cv2.imread(str(f))
+        pts = tb.detect_texture_landmarks(img)
+        assert pts is not None, f
+        crop, cpts = tb._crop_like_detector(img, pts)
+        assert _alignment(rig, crop, cpts) <= 1.5, f.name
+
+
+# ------------------------------------------------------------------ png, node, commands
+
+def test_png_is_srgb_tagged_and_lossless(astronaut, rig):
+    crop, pts = astronaut
+    img = tb.build_face_texture(crop, pts, rig).image
+    data = tb.encode_png(img)
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[37:41] == b"sRGB"
+    back = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    np.testing.assert_array_equal(back, img)
+
+
+def _landmarks_message(crop, pts):
+    messages = pytest.importorskip("avatarbooth.messages")
+    return messages.FaceLandmarks(
+        points_2d=np.zeros((2, 68, 2), np.float32), landmarks_3d=np.zeros((68, 3)),
+        reprojection_px=np.zeros(68, np.float32), best_camera="c2", qa=[], crop=crop,
+        crop_offset=[0, 0], crop_points=pts.astype(np.float32), calibration={})
+
+
+def test_node_builds_a_face_texture_and_keeps_serving(astronaut):
+    testing = pytest.importorskip("avatarbooth.runtime.testing")
+    from avatarbooth.runtime import StageFailure
+
+    crop, pts = astronaut
+    node = testing.InlineNode(tb.TextureBuilder, params={"rig": "stand-in"})
+    try:
+        bad = pts.copy()
+        bad[8, 1] = crop.shape[0] + 50
+        with pytest.raises(StageFailure, match="outside"):
+            node.run({"FaceLandmarks": _landmarks_message(crop, bad)})
+        (out,) = node.run({"FaceLandmarks": _landmarks_message(crop, pts)})
+        assert out.schema == "FaceTexture" and out.camera == "c2" and out.size == 1024
+        img = cv2.imdecode(np.frombuffer(bytes(out.png), np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (1024, 1024, 3)
+        assert len(out.skin_tone) == 3 and "texture" in out.timings_ms
+        (generic,) = node.run({"FaceLandmarks": _landmarks_message(crop, pts)}, overrides={"generic_face": True})
+        img = cv2.imdecode(np.frombuffer(bytes(generic.png), np.uint8), cv2.IMREAD_COLOR)
+        np.testing.assert_array_equal(img, tb.StandInRig().reference_texture())
+    finally:
+        node.close()
+
+
+def test_bench_command_reports_budget_and_paper(capsys):
+    pytest.importorskip("skimage.data")
+    pytest.importorskip("dlib")
+    from avatarbooth.cli import main
+
+    assert main(["bench-texture", "--stand-in-rig", "--repeat", "2", "--warmup", "1", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["budget_ms"] == 80.0 and rep["paper_ms"]["texture"] == 1540.0
+    assert set(rep["stats_ms"]) >= {"warp", "composite", "inpaint", "texture", "png"}
+
+
+def test_texture_command_rejects_a_missing_capture(tmp_path, capsys):
+    from avatarbooth.cli import main
+
+    assert main(["texture", str(tmp_path / "nope"), "--out", str(tmp_path / "f.png"), "--json"]) == 1
+    err = capsys.readouterr().err
+    assert "nope" in err and "\n" == err[-1] and err.count("\n") == 1
+
+
+def test_the_rig_layout_builds_when_present():
+    try:
+        from avatarbooth.rig import load_rig
+        rig = load_rig()
+    except Exception as exc:  # the rig assets are another part's
+        pytest.skip(f"rig not available: {exc}")
+    crop, pts = synthetic_face()
+    res = tb.build_face_texture(crop, pts, rig)
+    assert res.image.shape == (rig.face_texture_size,) * 2 + (3,)
+    assert res.coverage > 0.5
