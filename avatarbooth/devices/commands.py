@@ -1,6 +1,6 @@
 """`avatarbooth devices` and `avatarbooth calibrate stereo|background|depth` (paper §3, §3.2).
 
-    avatarbooth devices --json
+    avatarbooth devices [--check launch/devices.yaml] --json
         {"cameras": [{model, serial, battery_percent, bus, address, ...}], "depth": [{kind, name, serial}]}
     avatarbooth calibrate stereo --c1 DIR --c2 DIR --pattern 9x6 --square MM --out calibration.json --json
         [--station-board C1.jpg C2.jpg --board-top-height M] [--no-distortion]
@@ -81,6 +81,13 @@ def cmd_devices(args) -> int:
         print(f"warning: could not scan USB for cameras: {exc}", file=sys.stderr)
         cameras = []
     depth = list_depth_devices()
+    if args.check:
+        from avatarbooth.devices.preflight import missing_devices_in_file
+
+        problems = missing_devices_in_file(args.check, backend)
+        _emit(args, {"cameras": cameras, "depth": depth, "missing": problems},
+              "\n".join(problems) if problems else f"all devices of {args.check} are present")
+        return 1 if problems else 0
     lines = [f"cameras: {len(cameras)}"] + [f"  {c.get('model', '?')}  serial {c.get('serial', '?')}  "
                                             f"battery {c.get('battery_percent', '?')}%  {c.get('error', '')}" for c in cameras]
     lines += [f"depth sensors: {len(depth)}"] + [f"  {d.get('name', d.get('kind'))}  serial {d.get('serial', '?')}  {d.get('error', '')}"
@@ -220,6 +227,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("devices", help="list the capture devices attached (EOS cameras, depth sensors)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--sim", metavar="CAPTURE_DIR", help="list simulated EOS bodies serving this capture's JPEGs")
+    p.add_argument("--check", metavar="LAUNCH_FILE", help="check the launch file's device nodes; name every missing device")
     p.set_defaults(func=cmd_devices)
 
     cal = subparsers.add_parser("calibrate", help="calibrate the station: stereo DSLRs, background plate, depth intrinsics")

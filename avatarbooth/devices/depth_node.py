@@ -71,6 +71,11 @@ class DepthGrabberDevice(Node):
             self.calibration = Calibration.load(p["calibration"])
         except CalibrationError as exc:
             raise RuntimeError(f"{where}: {exc}") from None
+        dcam = self.calibration.depth
+        try:
+            self.source = open_depth_source(self.kind, serial=str(p.get("serial") or ""), K_dst=dcam.K, **self.source_kwargs())
+        except (DepthDriverMissing, DepthDeviceError) as exc:
+            raise RuntimeError(f"{where}: {exc}") from None
         bg_path = Path(p.get("background") or Path(p["calibration"]).with_name("background.png"))
         if not bg_path.is_file():
             raise RuntimeError(f"{where}: no background plate {bg_path}; run `avatarbooth calibrate background` "
@@ -79,14 +84,9 @@ class DepthGrabberDevice(Node):
             self.background = decode_depth_png(bg_path.read_bytes(), str(bg_path))
         except RecordingError as exc:
             raise RuntimeError(f"{where}: {exc}") from None
-        dcam = self.calibration.depth
         if self.background.shape != (dcam.image_size[1], dcam.image_size[0]):
             raise RuntimeError(f"{where}: background plate {bg_path} is {self.background.shape[::-1]} but the depth camera "
                                f"is {tuple(dcam.image_size)}; capture the plate again")
-        try:
-            self.source = open_depth_source(self.kind, serial=str(p.get("serial") or ""), K_dst=dcam.K, **self.source_kwargs())
-        except (DepthDriverMissing, DepthDeviceError) as exc:
-            raise RuntimeError(f"{where}: {exc}") from None
 
     def grab(self) -> tuple[np.ndarray, float]:
         n = max(1, int(self.params.get("frames", 1)))

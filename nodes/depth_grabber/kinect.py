@@ -17,3 +17,6 @@ class DepthGrabberKinect(DepthGrabberDevice):
         kw = super().source_kwargs()
         kw["pipeline"] = str(self.params.get("pipeline", "auto"))
         return kw
+
+
+NODE = DepthGrabberKinect

@@ -17,3 +17,6 @@ class DepthGrabberRealSense(DepthGrabberDevice):
         if self.params.get("stream"):
             kw["stream"] = tuple(int(v) for v in self.params["stream"])
         return kw
+
+
+NODE = DepthGrabberRealSense

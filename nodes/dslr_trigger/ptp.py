@@ -173,3 +173,6 @@ class DSLRTriggerPTP(Node):
         if rig is not None:
             rig.close()
 
+
+
+NODE = DSLRTriggerPTP

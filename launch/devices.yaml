@@ -1,0 +1,84 @@
+# The capture station on its real devices (paper §3): two Canon EOS bodies over PTP/USB
+# (dslr_trigger · ptp) and a Kinect v2 (depth_grabber · kinect; `impl: realsense` for a RealSense).
+#   avatarbooth devices --json                     # find the serials to put below
+#   avatarbooth calibrate stereo ... --out station/calibration.json
+#   avatarbooth calibrate background --device kinect --calibration station/calibration.json
+#   avatarbooth launch launch/devices.yaml         then   avatarbooth capture "Ada Lovelace"
+# With a device missing, its node's setup() fails at once naming it (e.g. "camera c2 (serial ...)
+# not found on USB: check that it is switched on, its USB cable ..."; "depth_grabber (kinect): the
+# Kinect v2 depth grabber needs the `pylibfreenect2` driver ... pip install avatarbooth[kinect]").
+# (devices part, issue 9; proposed as launch/station.yaml's device section)
+station:
+  name: station
+  out: out
+  store: captures
+  capture_deadline_s: 120
+
+bus:
+  queue_bytes: 268435456
+  heartbeat_s: 1.0
+  liveness: 3
+  join_deadline_s: 60
+  max_attempts: 3
+
+nodes:
+  - name: coordinator
+    impl: default
+    params:
+      store: ${store}
+      out: ${out}
+      calibration: station/calibration.json
+      max_in_flight: 8
+
+  - name: dslr_trigger
+    impl: ptp
+    restart: never             # a missing camera is a setup problem: fail fast, do not loop
+    ready_timeout_s: 30
+    params:
+      serials: {c1: "", c2: ""}          # EOS serial numbers of the top and bottom body
+      calibration: station/calibration.json
+      deadline_s: 10                     # per capture, retries included
+      object_timeout_s: 3
+      usb_timeout_ms: 3000
+      max_skew_ms: 20
+      settings:                          # paper §3.2; null = keep the body's own value (still checked)
+        aperture: null                   # EOS codes, e.g. 0x40 = f/8
+        shutter: null                    # e.g. 0x6D = 1/125 s
+        iso: null                        # e.g. 0x48 = ISO 100
+        white_balance: null              # a fixed preset; auto is warned
+        min_battery_percent: 30
+
+  - name: depth_grabber
+    impl: kinect                         # kinect | realsense | player
+    restart: never
+    ready_timeout_s: 30
+    params:
+      calibration: station/calibration.json
+      background: station/background.png
+      serial: ""
+      frames: 1
+      timeout_ms: 2000
+      pipeline: auto                     # kinect: opengl | opencl | cpu
+
+  - name: landmark_detector
+    module: avatarbooth.nodes.landmark_detector:LandmarkDetector
+    replicas: 2
+    params:
+      limits: {}
+
+  - name: face_fitter
+    module: avatarbooth.nodes.face_fitter:FaceFitter
+
+  - name: texture_builder
+    module: avatarbooth.nodes.texture_builder:TextureBuilder
+
+  - name: body_fitter
+    module: avatarbooth.nodes.body_fitter:BodyFitter
+    params:
+      limits: {}
+
+  - name: exporter
+    module: avatarbooth.nodes.exporter:Exporter
+    params:
+      out_dir: ${out}
+      helmet: true
