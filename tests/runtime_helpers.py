@@ -38,12 +38,12 @@ def fake_graph(tmp: Path, *, landmark_replicas=1, landmark_sleep=0.0, hb=0.2, lo
         {"name": "coordinator", "impl": "default", "params": {"max_in_flight": 8}},
         {"name": "dslr_trigger", "impl": "player"},
         {"name": "depth_grabber", "impl": "player"},
-        {"name": "landmark_detector", "module": "runtime_test_nodes:FakeLandmarks", "replicas": landmark_replicas,
+        {"name": "landmark_detector", "module": "tests.runtime_test_nodes:FakeLandmarks", "replicas": landmark_replicas,
          "params": {"sleep_s": landmark_sleep, "log": str(log or "")}, "restart": "never"},
-        {"name": "face_fitter", "module": "runtime_test_nodes:FakeFace"},
-        {"name": "texture_builder", "module": "runtime_test_nodes:FakeTexture"},
-        {"name": "body_fitter", "module": "runtime_test_nodes:FakeBody"},
-        {"name": "exporter", "module": "runtime_test_nodes:FakeExporter", "params": {"log": str(export_log or "")}},
+        {"name": "face_fitter", "module": "tests.runtime_test_nodes:FakeFace"},
+        {"name": "texture_builder", "module": "tests.runtime_test_nodes:FakeTexture"},
+        {"name": "body_fitter", "module": "tests.runtime_test_nodes:FakeBody"},
+        {"name": "exporter", "module": "tests.runtime_test_nodes:FakeExporter", "params": {"log": str(export_log or "")}},
         *extra_nodes,
     ]
     doc = {"station": {"name": "t", "run_dir": str(short_run_dir(tmp)), "out": str(tmp / "out"), "store": str(tmp / "store"),
@@ -65,7 +65,7 @@ def short_run_dir(tmp: Path) -> Path:
 
 def env() -> dict:
     e = dict(os.environ)
-    e["PYTHONPATH"] = os.pathsep.join([str(TESTS), e.get("PYTHONPATH", "")])
+    e["PYTHONPATH"] = os.pathsep.join([str(TESTS.parent), e.get("PYTHONPATH", "")])
     return e
 
 

@@ -1,0 +1,330 @@
+"""Integration tests over real processes and ipc:// sockets: redelivery, backpressure, bad
+messages, failures, deadlines, shutdown, CLI introspection, record/replay.
+
+Every wait is bounded; the graph uses the real bus, coordinator, players and launcher with the
+test-only stage nodes of tests/runtime_test_nodes.py.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+
+from tests.runtime_helpers import PY, StationProc, alive, env, fake_graph, make_recording, short_run_dir, wait_gone
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def cli(*args, timeout=60, check=True):
+    p = subprocess.run([PY, "-m", "avatarbooth.cli", *map(str, args)], env=env(), capture_output=True, timeout=timeout)
+    if check and p.returncode != 0:
+        raise AssertionError(f"avatarbooth {' '.join(map(str, args))} -> {p.returncode}: {p.stderr.decode()[-2000:]}")
+    return p
+
+
+def submit(client, recording, n=1, **kw):
+    ids = []
+    for _ in range(n):
+        rep = client.request("coordinator", {"cmd": "capture", "recording": str(recording), **kw}, timeout_s=20)
+        assert "error" not in rep, rep
+        ids.append(rep["capture_id"])
+    return ids
+
+
+def lines(path):
+    return Path(path).read_text().split("\n")[:-1] if Path(path).exists() else []
+
+
+def test_two_replicas_one_sigkilled_all_50_exported_none_twice(tmp_path):
+    rec = make_recording(tmp_path / "recs" / "r", capture_id="r")
+    lm_log, ex_log = tmp_path / "lm.log", tmp_path / "ex.log"
+    graph = fake_graph(tmp_path, landmark_replicas=2, landmark_sleep=0.12, log=lm_log, export_log=ex_log)
+    st = StationProc(graph, short_run_dir(tmp_path))
+    try:
+        ids = submit(st.client, rec, 50)
+        assert len(set(ids)) == 50
+        procs = [p for p in st.client.processes() if p["name"] == "landmark_detector"]
+        assert len(procs) == 2
+        victim = procs[0]["pid"]
+        t_end = time.time() + 30
+        while time.time() < t_end:   # kill it while it holds an item, after some captures went through
+            workers = st.client.request("ctl", {"cmd": "workers"})["workers"]
+            busy = [w for w in workers if w["pid"] == victim and w["in_flight"] > 0]
+            if len(lines(lm_log)) >= 8 and busy:
+                break
+            time.sleep(0.01)
+        os.kill(victim, signal.SIGKILL)
+        rows = st.client.wait_terminal(ids, timeout_s=60)
+        states = {r["capture_id"]: r["state"] for r in rows}
+        assert len(states) == 50 and set(states.values()) == {"exported"}, [r for r in rows if r["state"] != "exported"][:3]
+        exported = lines(ex_log)
+        assert sorted(exported) == sorted(ids)            # every capture exported exactly once
+        stats = st.client.request("ctl", {"cmd": "stats"})
+        assert stats["groups"]["landmark_detector"]["redelivered"] >= 1
+        assert stats["groups"]["exporter"]["done"] == 50
+        survivors = {int(l.split()[1]) for l in lines(lm_log)} - {victim}
+        assert len(survivors) == 1
+    finally:
+        st.stop()
+
+
+def source_sink_graph(tmp_path, count, nbytes, queue_bytes, sleep_s):
+    doc = {"station": {"name": "bp", "run_dir": str(short_run_dir(tmp_path)), "out": str(tmp_path / "out"),
+                       "store": str(tmp_path / "store")},
+           "bus": {"heartbeat_s": 0.2, "queue_bytes": queue_bytes},
+           "nodes": [{"name": "source", "module": "tests.runtime_test_nodes:Source",
+                      "params": {"count": count, "nbytes": nbytes, "log": str(tmp_path / "src.log")}},
+                     {"name": "sink", "module": "tests.runtime_test_nodes:SlowSink",
+                      "params": {"sleep_s": sleep_s, "nbytes": nbytes, "log": str(tmp_path / "sink.log")}}]}
+    path = tmp_path / "bp.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def test_slow_consumer_loses_nothing_and_memory_stays_bounded(tmp_path):
+    import psutil
+
+    count, nbytes, limit = 40, 4 << 20, 24 << 20            # 160 MB through a 24 MB bus
+    st = StationProc(source_sink_graph(tmp_path, count, nbytes, limit, 0.04), short_run_dir(tmp_path))
+    try:
+        pids = st.pids()
+        peak_rss = 0
+        t_end = time.time() + 60
+        while len(lines(tmp_path / "sink.log")) < count and time.time() < t_end:
+            for pid in pids:
+                try:
+                    peak_rss = max(peak_rss, psutil.Process(pid).memory_info().rss)
+                except psutil.NoSuchProcess:
+                    pass
+            time.sleep(0.05)
+        got = lines(tmp_path / "sink.log")
+        assert sorted(got) == sorted(f"src-{i:04d} ok" for i in range(count))   # all, intact, once
+        stats = st.client.request("ctl", {"cmd": "stats"})
+        assert stats["peak_bytes"] <= limit
+        assert stats["busy_replies"] > 0                     # the producer was held back
+        assert peak_rss < 1 << 30
+    finally:
+        st.stop()
+
+
+@pytest.fixture(scope="module")
+def station(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("station")
+    ex_log = tmp / "ex.log"
+    graph = fake_graph(tmp, export_log=ex_log, deadline=20.0)
+    st = StationProc(graph, short_run_dir(tmp))
+    st.tmp, st.ex_log = tmp, ex_log
+    st.rec = make_recording(tmp / "recs" / "good", capture_id="good", subject="Ada")
+    yield st
+    st.stop()
+
+
+def test_garbage_truncated_and_wrong_version_get_error_replies_and_bus_keeps_serving(station):
+    import msgspec
+    import zmq
+
+    from avatarbooth.messages import Trigger, encode, make_envelope
+    from avatarbooth.runtime import protocol as P
+
+    sock = zmq.Context.instance().socket(zmq.DEALER)
+    sock.setsockopt(zmq.LINGER, 0)
+    sock.connect(station.client.endpoints["work"])
+
+    def put(frames, seq):
+        sock.send_multipart([P.PUT, seq, b"", *frames])
+        assert sock.poll(5000), "no reply from the bus"
+        return sock.recv_multipart()
+
+    msg = Trigger(subject="x", recording="")
+    good = [bytes(f) for f in encode(msg, make_envelope(msg, "ghost-capture"))]
+    rep = put([b"\x00garbage\xff", b"more garbage"], b"1")
+    assert rep[0] == P.NACK and rep[1] == b"1" and b"bad envelope" in rep[2]
+    rep = put(good[:1], b"2")
+    assert rep[0] == P.NACK and b"truncated" in rep[2]
+    env = msgspec.msgpack.decode(good[0])
+    env["version"] = 7
+    rep = put([msgspec.msgpack.encode(env), good[1]], b"3")
+    assert rep[0] == P.NACK and b"version mismatch" in rep[2] and b"v7" in rep[2]
+    env["version"], env["schema"] = 1, "Bogus"
+    rep = put([msgspec.msgpack.encode(env), good[1]], b"4")
+    assert rep[0] == P.NACK and b"unknown schema" in rep[2]
+    sock.send_multipart([b"NONSENSE"])
+    assert sock.poll(5000) and b"unknown command" in sock.recv_multipart()[-1]
+    sock.close(0)
+    assert station.client.request("ctl", {"cmd": "stats"})["nacks"] >= 4
+    # ... and the station still serves
+    ids = submit(station.client, station.rec)
+    rows = station.client.wait_terminal(ids, 30)
+    assert rows[0]["state"] == "exported"
+
+
+def test_stage_failure_fails_capture_with_reason_and_node_keeps_serving(station):
+    bad = make_recording(station.tmp / "recs" / "noface", capture_id="noface", c1=b"NOFACE")
+    ids = submit(station.client, bad) + submit(station.client, station.rec)
+    rows = {r["capture_id"]: r for r in station.client.wait_terminal(ids, 30)}
+    failed = rows[ids[0]]
+    assert failed["state"] == "failed" and failed["stage"] == "landmark_detector"
+    assert "no face found" in failed["reason"]
+    assert rows[ids[1]]["state"] == "exported"
+
+
+def test_missing_recording_file_fails_at_the_player_naming_the_file(station):
+    broken = make_recording(station.tmp / "recs" / "broken", capture_id="broken")
+    (broken / "depth.png").unlink()
+    ids = submit(station.client, broken)
+    row = station.client.wait_terminal(ids, 30)[0]
+    assert row["state"] == "failed" and row["stage"] == "depth_grabber" and "depth.png is missing" in row["reason"]
+
+
+def test_serial_mismatch_is_warned(station):
+    odd = make_recording(station.tmp / "recs" / "odd", capture_id="odd", serial_c1="OTHER")
+    ids = submit(station.client, odd)
+    row = station.client.wait_terminal(ids, 30)[0]
+    assert row["state"] == "exported"
+    assert any("c1" in w and "OTHER" in w and "recalibrate" in w for w in row["warnings"])
+
+
+def test_cli_capture_status_nodes_topics_trace_reprocess_forget(station):
+    run = str(station.run_dir)
+    p = cli("capture", "Grace", "--recording", station.rec, "--gender", "female", "--wait", 30, "--json", "--run", run)
+    cap = json.loads(p.stdout)
+    cid = cap["capture_id"]
+    assert cap["state"] == "exported" and cap["overrides"] == {"gender": "female"}
+    assert (station.store_dir / cid / "capture.json").is_file() if hasattr(station, "store_dir") else True
+
+    nodes = json.loads(cli("nodes", "--json", "--run", run).stdout)["nodes"]
+    names = {n["name"] for n in nodes}
+    assert {"bus", "coordinator", "dslr_trigger", "depth_grabber", "landmark_detector", "exporter"} <= names
+    assert all(isinstance(n["pid"], int) and n["state"] in ("ready", "busy") for n in nodes), nodes
+
+    topics = json.loads(cli("topics", "--json", "--run", run).stdout)
+    assert topics["topics"]["StereoPair"]["count"] >= 1 and "landmark_detector" in topics["topics"]["StereoPair"]["consumers"]
+
+    trace = json.loads(cli("trace", cid, "--json", "--run", run).stdout)
+    stages = [s["stage"] for s in trace["stages"]]
+    assert stages[0] == "coordinator" and "exporter" in stages and "body_fitter" in stages
+    assert trace["total_ms"] is not None and trace["total_ms"] >= 0
+
+    status = json.loads(cli("status", cid, "--json", "--run", run).stdout)["captures"][0]
+    assert status["subject"] == "Grace" and status["avatar"]["files"]["json"].endswith("avatar.json")
+
+    before = len(lines(station.ex_log))
+    rep = json.loads(cli("reprocess", cid, "--wait", 30, "--json", "--run", run).stdout)
+    assert rep["state"] == "exported" and rep["runs"] == 2
+    assert lines(station.ex_log)[before:] == [cid]         # a new run of the same capture, exported once more
+
+    avatar = Path(status["avatar"]["files"]["json"])
+    store_dir = Path(status["store_dir"])
+    assert avatar.is_file() and store_dir.is_dir()
+    rep = json.loads(cli("forget", "Grace", "--json", "--run", run).stdout)
+    assert cid in rep["captures"]
+    assert not avatar.exists() and not store_dir.exists()
+    assert cli("status", cid, "--run", run, check=False).returncode == 1
+    assert cli("capture", "--run", run, check=False).returncode == 1     # no subject, no recording
+
+
+def test_messages_command_lists_schemas():
+    out = json.loads(cli("messages", "--json").stdout)
+    names = {s["schema"]: s["version"] for s in out["schemas"]}
+    assert names["FaceLandmarks"] == 1 and "StageError" in names
+
+
+def test_join_deadline_fails_capture_naming_the_missing_input(tmp_path):
+    graph = fake_graph(tmp_path, deadline=2.0)
+    doc = yaml.safe_load(graph.read_text())
+    doc["nodes"] = [n for n in doc["nodes"] if n["name"] != "texture_builder"]
+    doc["station"]["capture_deadline_s"] = 30
+    graph.write_text(yaml.safe_dump(doc))
+    rec = make_recording(tmp_path / "r", capture_id="r")
+    st = StationProc(graph, short_run_dir(tmp_path))
+    try:
+        row = st.client.wait_terminal(submit(st.client, rec), 20)[0]
+        assert row["state"] == "failed" and row["stage"] == "exporter" and "FaceTexture" in row["reason"]
+    finally:
+        st.stop()
+
+
+def test_ctrl_c_stops_every_process_within_5_s(tmp_path):
+    st = StationProc(fake_graph(tmp_path), short_run_dir(tmp_path))
+    pids = st.pids()
+    assert len(pids) == 9 and all(alive(p) for p in pids)
+    t0 = time.time()
+    st.p.send_signal(signal.SIGINT)
+    st.p.wait(timeout=10)
+    left = wait_gone(pids + [st.p.pid], 5.0 - (time.time() - t0))
+    assert not left, f"still running after Ctrl-C: {left}"
+    assert st.p.returncode == 0
+    assert not (st.run_dir / "station.json").exists()
+
+
+def test_sigkill_of_the_launcher_leaves_no_orphan(tmp_path):
+    st = StationProc(fake_graph(tmp_path), short_run_dir(tmp_path))
+    pids = st.pids()
+    os.kill(st.p.pid, signal.SIGKILL)
+    st.p.wait(timeout=5)
+    left = wait_gone(pids, 8.0)
+    if left:
+        for p in left:
+            os.kill(p, signal.SIGKILL)
+    assert not left, f"orphans after the launcher was killed: {left}"
+
+
+def test_launch_with_recordings_exits_when_all_terminal(tmp_path):
+    for i in range(3):
+        make_recording(tmp_path / "recs" / f"c{i}", capture_id=f"c{i}")
+    make_recording(tmp_path / "recs" / "bad", capture_id="bad", c1=b"NOFACE")
+    graph = fake_graph(tmp_path)
+    p = cli("launch", graph, "--recordings", tmp_path / "recs", "--json", timeout=90)
+    out = json.loads(p.stdout)
+    assert out["captures"] == 4 and out["exported"] == 3 and out["failed"] == 1
+    bad = [r for r in out["results"] if r["capture_id"] == "bad"][0]
+    assert bad["stage"] == "landmark_detector" and "face" in bad["reason"]
+    assert (tmp_path / "store" / "c0" / "capture.json").is_file() and (tmp_path / "store" / "c0" / "c1.jpg").is_file()
+    assert (tmp_path / "out" / "c1" / "avatar.json").is_file()
+    # the catalogue survives the station: status/trace read the store directly
+    st = json.loads(cli("status", "--store", tmp_path / "store", "--json").stdout)
+    assert len(st["captures"]) == 4
+    tr = json.loads(cli("trace", "c2", "--store", tmp_path / "store", "--json").stdout)
+    assert tr["state"] == "exported" and len(tr["stages"]) >= 7
+
+
+def test_record_then_replay_replacing_a_node(tmp_path):
+    from avatarbooth.runtime.mcaprec import read_recording
+
+    rec = make_recording(tmp_path / "r", capture_id="r")
+    st = StationProc(fake_graph(tmp_path), short_run_dir(tmp_path))
+    mcap = tmp_path / "messages.mcap"
+    try:
+        recorder = subprocess.Popen([PY, "-m", "avatarbooth.cli", "record", "-o", str(mcap), "--run", str(st.run_dir),
+                                     "--json", "--duration", "20"], env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        time.sleep(1.0)   # the SUB must be connected before the messages flow (a tap, not a work edge)
+        ids = submit(st.client, rec, 2)
+        assert {r["state"] for r in st.client.wait_terminal(ids, 30)} == {"exported"}
+        time.sleep(0.3)
+        recorder.send_signal(signal.SIGINT)
+        out = json.loads(recorder.communicate(timeout=20)[0])
+        assert out["messages"] >= 2 * 8
+    finally:
+        st.stop()
+    msgs = list(read_recording(mcap))
+    schemas = {e["schema"] for _, e, _ in msgs}
+    assert {"Trigger", "StereoPair", "DepthFrame", "FaceLandmarks", "AvatarReady", "CaptureStatus"} <= schemas
+    pair = [f for _, e, f in msgs if e["schema"] == "StereoPair"][0]
+    from avatarbooth.messages import decode
+    assert decode(pair)[1].c1_jpeg == b"\xff\xd8fake-jpeg-c1"          # frames included
+
+    # replay into a fresh graph without the landmark detector: its recorded outputs stand in for it
+    tmp2 = tmp_path / "again"
+    tmp2.mkdir()
+    ex_log = tmp2 / "ex.log"
+    graph = fake_graph(tmp2, export_log=ex_log)
+    p = cli("replay", mcap, "--launch", graph, "--replace", "landmark_detector", "depth_grabber", "--json", timeout=90)
+    out = json.loads(p.stdout)
+    assert out["injected"] == 4 and sorted(out["captures"]) == sorted(ids)
+    assert sorted(lines(ex_log)) == sorted(ids)
