@@ -29,6 +29,7 @@ class BakedIdentity:
     head_size_clamped: bool     # True when the weight needed to keep the head metric left [0, 1]
     anim_scale: float           # factor for the animation deltas (avatar scale × relative head scale)
     floor_offset: float         # identity mesh sole height removed before scaling (metres, rig frame)
+    head_rms_m: float = 0.0     # RMS distance of the final (centred) head points to the fitted ones
 
 
 def head_scale_mapping(rig):
@@ -38,7 +39,7 @@ def head_scale_mapping(rig):
     otherwise fits the uniform scale the `head_size` delta represents: delta = a·(F0 − c) over the
     vertices it moves, so scale(w) = 1 + a·w relative to the base.
     """
-    for fwd, inv in (("head_size_scale", "head_size_weight"), ("head_scale", "head_scale_weight"),
+    for fwd, inv in (("head_scale", "head_size_weight"), ("head_size_scale", "head_size_weight"),
                      ("head_scale_of_weight", "head_weight_of_scale")):
         if callable(getattr(rig, fwd, None)) and callable(getattr(rig, inv, None)):
             return (lambda w, f=getattr(rig, fwd): float(f(w))), (lambda s, g=getattr(rig, inv): float(g(s)))
@@ -69,15 +70,23 @@ def sole_vertex_mask(rig) -> np.ndarray:
 
 
 def bake_identity(rig, face_weights, body_weights, height_m: float, *, basis=None,
-                  skin_mask=None, sole_mask=None, mapping=None, iterations: int = 6) -> BakedIdentity:
+                  skin_mask=None, sole_mask=None, mapping=None, iterations: int = 40,
+                  method: str = "landmarks") -> BakedIdentity:
     """Identity mesh M(w) + Σ v_m (B_m − B0), scaled uniformly to `height_m` with the head kept metric.
 
     §4.2 M(w) = F0 + Σ w_k (F_k − F0); §4.4 body blendshapes and the scale-down to the subject's
-    height; §5.3.1 last paragraph: the face fit found a head of metric scale σ = scale(w_hs) on
-    the 2.00 m rig; scaling the avatar by s would shrink it to s·σ, so the final weight solves
-    scale(w'_hs) = σ / s. Height depends on w'_hs (the head grows about the neck), so s and w'_hs
-    are solved together by fixed-point iteration (it contracts: the head is a small part of the
-    height). `basis` is the precomputed (19, V·3) stack of face and body deltas.
+    height; §5.3.1 last paragraph: the face fit found a metric head on the 2.00 m rig; scaling
+    the avatar by s would shrink it by s, so `head_size` is re-set to w' such that the head keeps
+    its metric size:
+      method "landmarks" (default): the fitted head points P_fit (68 landmarks + 2 eyeball
+        centres, centred — what the fit measured) are matched in least squares by the scaled
+        avatar's s·P(w'), P linear in w' → w' = <D, P_fit/s − P0> / <D, D> (closed form);
+      method "mapping": the rig's weight↔scale mapping, scale(w') · s = scale(w_fit). Exact only
+        for the F0 part of the head: the other identity deltas are not scaled by head_size, so
+        e.g. the eye distance drifts by several mm for a 1.55 m avatar — hence not the default.
+    Height depends on w' (the head grows about the neck), so s and w' are solved together by
+    fixed-point iteration (it contracts: the head is a small part of the height). `basis` is the
+    precomputed (19, V·3) stack of face and body deltas.
 
     face_weights (15,), body_weights (4,), height_m metres → BakedIdentity.
     """
@@ -107,11 +116,26 @@ def bake_identity(rig, face_weights, body_weights, height_m: float, *, basis=Non
     d_hs = np.asarray(rig.face_deltas[k])
     y0, dy = mesh0[skin_mask, 1], d_hs[skin_mask, 1]
     floor = float(mesh0[sole_mask, 1].min() + 0.0)  # head_size does not move the soles
+    if method == "landmarks":
+        # the fitted head geometry (68 landmarks + 2 eyeball centres, centred): P_fit; the
+        # scaled avatar's s·(P0 + w' D) should match it in least squares -> closed form in w'
+        P0, D = _head_points(rig, mesh0), _head_points(rig, d_hs)
+        Pf = P0 + w_fit * D
+        P0c, Dc, Pfc = P0 - P0.mean(0), D - D.mean(0), Pf - Pf.mean(0)
+        q = HEAD_POINT_WEIGHTS(len(P0))
+
+        def weight_for(scale):
+            return float((q * Dc * (Pfc / scale - P0c)).sum() / (q * Dc * Dc).sum())
+    elif method == "mapping":
+        def weight_for(scale):
+            return weight_of(sigma / scale)
+    else:
+        raise ValueError(f"head-size method {method!r}: expected 'landmarks' or 'mapping'")
     w_hs, s, clamped = w_fit, 1.0, False
     for _ in range(iterations):
         top = float((y0 + w_hs * dy).max())
         s = height_m / (top - floor)
-        w_new = weight_of(sigma / s)
+        w_new = weight_for(s)
         clamped = not (0.0 <= w_new <= 1.0)
         w_new = float(np.clip(w_new, 0.0, 1.0))
         if abs(w_new - w_hs) < 1e-9:
@@ -125,10 +149,34 @@ def bake_identity(rig, face_weights, body_weights, height_m: float, *, basis=Non
     mesh *= np.float32(s)
     w[k] = w_hs
     verts = mesh.astype(np.float32)
+    if method == "landmarks":
+        err = s * (P0c + w_hs * Dc) - Pfc
+    else:
+        P0, D = _head_points(rig, mesh0), _head_points(rig, d_hs)
+        Pf, Pw = P0 + w_fit * D, P0 + w_hs * D
+        err = s * (Pw - Pw.mean(0)) - (Pf - Pf.mean(0))
+    head_rms = float(np.sqrt((err ** 2).sum(1).mean()))
     joints = np.asarray(rig.joint_positions(verts), np.float64)
-    anim_scale = s * scale_of(w_hs) / scale_of(0.0)
+    # the animation deltas were authored on a head of scale `anim_head_scale` (the real rig: the
+    # source MakeHuman head, scale 1 = head_scale(0.5)); they grow with the head and the avatar
+    anim_scale = s * scale_of(w_hs) / float(getattr(rig, "anim_head_scale", 1.0))
     return BakedIdentity(verts, joints, float(s), w, v.copy(), w_fit, float(w_hs), float(sigma),
-                         bool(clamped), float(anim_scale), floor)
+                         bool(clamped), float(anim_scale), floor, head_rms)
+
+
+def HEAD_POINT_WEIGHTS(n: int) -> np.ndarray:
+    """(n, 1) least-squares weights of the head points: the two eyeball centres (the IPD a VR
+    application relies on) count like 10 landmarks each."""
+    q = np.ones((n, 1))
+    q[-2:] = 10.0
+    return q
+
+
+def _head_points(rig, arr) -> np.ndarray:
+    """(70, 3): the 68 landmark vertices and the 2 eyeball centres of a mesh (or of a delta field)."""
+    arr = np.asarray(arr, np.float64)
+    eyes = [arr[rig.eye_vertices[s]].mean(0) for s in ("right", "left")]
+    return np.concatenate([arr[np.asarray(rig.landmark_vertices)], np.stack(eyes)])
 
 
 def measure_avatar(rig, verts: np.ndarray, joints: np.ndarray, skin_mask=None, sole_mask=None) -> dict:

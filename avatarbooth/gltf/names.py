@@ -28,9 +28,9 @@ CMU_TO_VRM = {
     "RightUpLeg": "rightUpperLeg", "RightLeg": "rightLowerLeg", "RightFoot": "rightFoot",
     "RightToeBase": "rightToes",
     "LThumb": "leftThumbMetacarpal", "LeftFingerBase": "leftIndexProximal",
-    "LeftHandIndex1": "leftIndexIntermediate",
+    "LeftHandIndex1": "leftIndexIntermediate", "LeftHandFinger1": "leftIndexIntermediate",
     "RThumb": "rightThumbMetacarpal", "RightFingerBase": "rightIndexProximal",
-    "RightHandIndex1": "rightIndexIntermediate",
+    "RightHandIndex1": "rightIndexIntermediate", "RightHandFinger1": "rightIndexIntermediate",
 }
 VRM_REQUIRED_BONES = [
     "hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot", "rightUpperLeg",

@@ -106,10 +106,11 @@ def _sphere(center, radii, n_lat=14, n_lon=20):
     return verts, np.array(tris)
 
 
-class TestRig:
+class StandInRig:
     """Attributes and methods of the real rig (CONTRACTS.md) on a box-man."""
 
     height_m = 2.0
+    anim_head_scale = 1.0      # the animation deltas are authored on the modelled head (w_hs = 0.5)
     face_texture_size = 1024
     body_texture_size = 2048
 
@@ -202,14 +203,14 @@ class TestRig:
         hidx = np.flatnonzero(head_like)
         for k, name in enumerate(self.face_names):
             if name == "head_size":
-                # scale(w) = 0.9 + 0.5 w about the neck pivot
-                fd[k, hidx] = 0.5 * (V[hidx] - _NECK_PIVOT)
+                # scale(w) = 0.6 + 0.8 w about the neck pivot (w = 0.5: the modelled head)
+                fd[k, hidx] = 0.8 * (V[hidx] - _NECK_PIVOT)
             else:
                 ax = rng.normal(size=3) * 0.02
                 rel = (V[hidx] - _HEAD_C) / _HEAD_R
                 fd[k, hidx] = rel * ax * 0.5 * np.clip(rel[:, 2:3] + 1, 0, 2)
-        # make the neutral head the w = 0 extreme of head_size (scale 0.9)
-        self.neutral = (V - 0.2 * fd[self.face_names.index("head_size")]).astype(np.float32)
+        # make the neutral head the w = 0 extreme of head_size (scale 0.6)
+        self.neutral = (V - 0.5 * fd[self.face_names.index("head_size")]).astype(np.float32)
         self.face_deltas = fd
         self.body_names = list(BODY_NAMES)
         bd = np.zeros((4, nv, 3), np.float32)
@@ -277,11 +278,11 @@ class TestRig:
 
     def head_size_scale(self, weight):
         """Uniform head scale factor (relative to the 2.00 m base) of a `head_size` weight."""
-        return 0.9 + 0.5 * np.asarray(weight, float)
+        return float(0.6 + 0.8 * np.asarray(weight, float))
 
     def head_size_weight(self, scale):
         """Inverse of `head_size_scale`."""
-        return (np.asarray(scale, float) - 0.9) / 0.5
+        return float((np.asarray(scale, float) - 0.6) / 0.8)
 
     def body_mesh(self, w, v, height_m=None):
         m = self.face_mesh(w) + np.tensordot(np.asarray(v, np.float32), self.body_deltas, 1)
@@ -346,5 +347,5 @@ def _vertex_normals(verts, tris):
 
 
 @lru_cache(maxsize=1)
-def load_test_rig() -> TestRig:
-    return TestRig()
+def load_test_rig() -> "StandInRig":
+    return StandInRig()

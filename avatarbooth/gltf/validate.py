@@ -82,6 +82,14 @@ def avatar_checks(data: bytes, *, expect_vrm: bool | None = None) -> list[dict]:
         _check(checks, "glb_readable", False, str(exc))
         return checks
     _check(checks, "glb_readable", True)
+    try:
+        _content_checks(checks, doc, binary, expect_vrm)
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        _check(checks, "content_readable", False, f"{type(exc).__name__}: {exc}")
+    return checks
+
+
+def _content_checks(checks, doc, binary, expect_vrm):
     meshes = doc.get("meshes", [])
     # morph target names
     names_seen = set()
@@ -130,7 +138,6 @@ def avatar_checks(data: bytes, *, expect_vrm: bool | None = None) -> list[dict]:
                "extensions.VRMC_vrm and extensionsUsed")
         if vrm is not None:
             checks.extend(vrm_checks(doc, vrm))
-    return checks
 
 
 def vrm_checks(doc: dict, vrm: dict) -> list[dict]:

@@ -1,0 +1,458 @@
+"""Exporter (issue 7): .glb/.vrm files read back with an independent reader (pygltflib + numpy).
+
+Runs on the stand-in rig (always) and on the real template rig when `avatarbooth.rig` loads.
+"""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avatarbooth.gltf.names import ANIM_NAMES, VISEMES
+from avatarbooth.gltf.testrig import StandInRig, load_test_rig
+from avatarbooth.nodes import exporter as ex
+
+pygltflib = pytest.importorskip("pygltflib")
+
+
+def _rigs():
+    rigs = [pytest.param("test", id="testrig")]
+    try:
+        from avatarbooth.rig import load_rig  # noqa: F401
+        rigs.append(pytest.param("real", id="realrig"))
+    except ImportError:
+        pass
+    return rigs
+
+
+@pytest.fixture(scope="module", params=_rigs())
+def rig(request):
+    if request.param == "test":
+        return load_test_rig()
+    from avatarbooth.rig import load_rig
+
+    return load_rig()
+
+
+def _inputs(rig, seed=3):
+    rng = np.random.default_rng(seed)
+    w = rng.uniform(0.2, 0.8, len(rig.face_names))
+    v = rng.uniform(0.0, 0.7, len(rig.body_names))
+    tex = rig.reference_texture().copy()
+    tex[480:544, 480:544] = (0, 0, 255)  # a mark to find again in the embedded JPEG
+    return w, v, tex
+
+
+@pytest.fixture(scope="module")
+def exported(rig, tmp_path_factory):
+    out = tmp_path_factory.mktemp("out")
+    w, v, tex = _inputs(rig)
+    res = ex.export_avatar_full(rig, "cap-001", w, v, 1.68, 62.5, tex, out, extras={"subject": "Ada"})
+    return rig, out, res, w, v
+
+
+# --- an independent reader --------------------------------------------------------------------
+
+_DT = {5126: np.float32, 5121: np.uint8, 5123: np.uint16, 5125: np.uint32}
+_N = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+
+
+def _load(path):
+    g = pygltflib.GLTF2().load_binary(str(path))
+    return g, g.binary_blob()
+
+
+def _acc(g, blob, i):
+    a = g.accessors[i]
+    n, dt = _N[a.type], np.dtype(_DT[a.componentType])
+    if a.bufferView is not None:
+        bv = g.bufferViews[a.bufferView]
+        off = (bv.byteOffset or 0) + (a.byteOffset or 0)
+        assert bv.byteStride in (None, n * dt.itemsize)
+        out = np.frombuffer(blob, dt, a.count * n, off).reshape(a.count, n).astype(np.float64)
+    else:
+        out = np.zeros((a.count, n))
+    if a.sparse is not None:
+        sp = a.sparse
+        ib, vb = g.bufferViews[sp.indices.bufferView], g.bufferViews[sp.values.bufferView]
+        idx = np.frombuffer(blob, _DT[sp.indices.componentType], sp.count,
+                            (ib.byteOffset or 0) + (sp.indices.byteOffset or 0))
+        vals = np.frombuffer(blob, dt, sp.count * n, (vb.byteOffset or 0) + (sp.values.byteOffset or 0))
+        out[idx.astype(int)] = vals.reshape(-1, n)
+    return out
+
+
+def _world(g):
+    n = len(g.nodes)
+    parent = {c: i for i, nd in enumerate(g.nodes) for c in (nd.children or [])}
+    W = [None] * n
+
+    def get(i):
+        if W[i] is None:
+            nd = g.nodes[i]
+            assert nd.rotation in (None, [0, 0, 0, 1]) and nd.scale in (None, [1, 1, 1]) and nd.matrix is None
+            L = np.eye(4)
+            L[:3, 3] = nd.translation or [0, 0, 0]
+            W[i] = L if i not in parent else get(parent[i]) @ L
+        return W[i]
+
+    return np.stack([get(i) for i in range(n)])
+
+
+def _skinned(g, blob, prim, world, local_rot=None):
+    """Vertex positions of a primitive skinned by the file's joints and IBMs (optionally posed)."""
+    skin = g.skins[0]
+    ibm = _acc(g, blob, skin.inverseBindMatrices).reshape(-1, 4, 4).transpose(0, 2, 1)
+    if local_rot is not None:
+        world = _posed_world(g, local_rot)
+    M = world[skin.joints] @ ibm
+    pos = _acc(g, blob, prim.attributes.POSITION)
+    j = _acc(g, blob, prim.attributes.JOINTS_0).astype(int)
+    w = _acc(g, blob, prim.attributes.WEIGHTS_0)
+    Mv = np.einsum("vk,vkab->vab", w, M[j])
+    return np.einsum("vab,vb->va", Mv[:, :3, :3], pos) + Mv[:, :3, 3], pos
+
+
+def _posed_world(g, local_rot):
+    n = len(g.nodes)
+    parent = {c: i for i, nd in enumerate(g.nodes) for c in (nd.children or [])}
+    W = [None] * n
+
+    def get(i):
+        if W[i] is None:
+            L = np.eye(4)
+            L[:3, 3] = g.nodes[i].translation or [0, 0, 0]
+            if i in local_rot:
+                L[:3, :3] = local_rot[i]
+            W[i] = L if i not in parent else get(parent[i]) @ L
+        return W[i]
+
+    return np.stack([get(i) for i in range(n)])
+
+
+def _mesh(g, name):
+    for nd in g.nodes:
+        if nd.name == name and nd.mesh is not None:
+            return g.meshes[nd.mesh]
+    return None
+
+
+# --- tests ------------------------------------------------------------------------------------
+
+def test_files_written_atomically_with_index(exported):
+    rig, out, res, *_ = exported
+    cap = out / "cap-001"
+    assert sorted(p.name for p in cap.iterdir()) == ["avatar.glb", "avatar.json", "avatar.vrm"]
+    for k in ("glb", "vrm", "json"):
+        assert Path(res.files[k]).stat().st_size == res.sizes[k] <= ex.MAX_FILE_BYTES
+    idx = json.loads((out / "index.json").read_text())
+    assert [a["capture_id"] for a in idx["avatars"]] == ["cap-001"]
+    assert idx["avatars"][0]["glb"] == "cap-001/avatar.glb" and idx["avatars"][0]["subject"] == "Ada"
+
+
+def test_extras_and_sidecar(exported):
+    rig, out, res, w, v = exported
+    g, _ = _load(res.files["glb"])
+    extras = g.asset.extras["avatarbooth"]
+    side = json.loads(Path(res.files["json"]).read_text())
+    for k in ("capture_id", "rig_version", "height_m", "ipd_mm", "face_weights", "body_weights"):
+        assert extras[k] == side[k]
+    assert extras["capture_id"] == "cap-001" and extras["rig_version"] == rig.version
+    assert extras["ipd_mm"] == 62.5 and abs(extras["height_m"] - 1.68) < 1e-4
+    assert list(extras["face_weights"]) == list(rig.face_names)
+    assert list(extras["body_weights"]) == list(rig.body_names)
+    # all face weights but head_size are the fit's; head_size is re-set (§5.3.1)
+    k = list(rig.face_names).index("head_size")
+    fw = np.array(list(extras["face_weights"].values()))
+    assert np.allclose(np.delete(fw, k), np.delete(w, k))
+    assert np.allclose(list(extras["body_weights"].values()), v)
+    m = side["measurements"]
+    assert 1.2 < m["eye_height_m"] < 1.68 and 0.2 < m["shoulder_width_m"] < 0.6
+    assert side["subject"] == "Ada"
+
+
+def test_skin_morph_names_and_textures(exported):
+    rig, out, res, *_ = exported
+    for path in (res.files["glb"], res.files["vrm"]):
+        g, blob = _load(path)
+        assert len(g.skins) == 1 and len(g.skins[0].joints) == 31
+        assert [g.nodes[j].name for j in g.skins[0].joints] == list(rig.joint_names)
+        head = _mesh(g, "Head")
+        assert head.extras["targetNames"] == list(rig.anim_names)
+        assert set(ANIM_NAMES) <= set(head.extras["targetNames"])
+        for mesh in g.meshes:
+            for prim in mesh.primitives:
+                assert getattr(prim.attributes, "JOINTS_1", None) is None
+                wts = _acc(g, blob, prim.attributes.WEIGHTS_0)
+                assert np.abs(wts.sum(1) - 1).max() < 1e-6 and (wts >= 0).all()
+                if prim.targets:
+                    assert len(prim.targets) == len(mesh.extras["targetNames"]) == 67
+        import cv2
+
+        sizes = {}
+        for img in g.images:
+            bv = g.bufferViews[img.bufferView]
+            data = blob[bv.byteOffset:bv.byteOffset + bv.byteLength]
+            im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+            sizes[img.name] = im.shape[:2]
+            if img.name == "face":
+                assert np.abs(im[500:524, 500:524].astype(int) - (0, 0, 255)).max() < 40
+        assert sizes == {"face": (1024, 1024), "body": (2048, 2048)}
+
+
+def test_bind_pose_skinning_reproduces_baked_mesh(exported):
+    rig, out, res, w, v = exported
+    from avatarbooth.gltf.identity import bake_identity
+
+    baked = bake_identity(rig, w, v, 1.68)
+    g, blob = _load(res.files["glb"])
+    world = _world(g)
+    tpl = ex.get_template(rig)
+    for group in tpl.groups:
+        mesh = _mesh(g, group.name)
+        for p, prim in zip(group.primitives, mesh.primitives):
+            skinned, pos = _skinned(g, blob, prim, world)
+            assert np.abs(skinned - pos).max() < 1e-5
+            assert np.abs(pos - baked.vertices[p.vidx]).max() < 1e-6
+    # joints of the file are the rig's joints for this identity
+    J = world[g.skins[0].joints][:, :3, 3]
+    assert np.abs(J - rig.joint_positions(baked.vertices)).max() < 1e-5
+
+
+def test_posed_skinning_matches_rig_lbs(exported):
+    """A posed arm skinned from the file equals the rig's own linear blend skinning."""
+    rig, out, res, w, v = exported
+    from avatarbooth.gltf.identity import bake_identity
+
+    baked = bake_identity(rig, w, v, 1.68)
+    g, blob = _load(res.files["glb"])
+    names = list(rig.joint_names)
+    rot = np.tile(np.eye(3), (31, 1, 1))
+    a = np.radians(60)
+    rot[names.index("LeftArm")] = [[np.cos(a), np.sin(a), 0], [-np.sin(a), np.cos(a), 0], [0, 0, 1]]
+    rot[names.index("Spine")] = [[np.cos(0.3), 0, np.sin(0.3)], [0, 1, 0], [-np.sin(0.3), 0, np.cos(0.3)]]
+    expect = rig.skin(baked.vertices, baked.joints, rot)
+    local = {j: rot[k] for k, j in enumerate(g.skins[0].joints)}
+    tpl = ex.get_template(rig)
+    moved = 0.0
+    for group in tpl.groups:
+        mesh = _mesh(g, group.name)
+        for p, prim in zip(group.primitives, mesh.primitives):
+            skinned, pos = _skinned(g, blob, prim, None, local_rot=local)
+            assert np.abs(skinned - expect[p.vidx]).max() < 1e-4
+            moved = max(moved, float(np.abs(skinned - pos).max()))
+    assert moved > 0.2  # the hand moved by tens of centimetres
+
+
+def test_height_read_back_within_5mm(exported):
+    rig, out, res, *_ = exported
+    g, blob = _load(res.files["glb"])
+    ys = []
+    for name in ("Body", "Head"):
+        for prim in _mesh(g, name).primitives:
+            ys.append(_acc(g, blob, prim.attributes.POSITION)[:, 1])
+    ys = np.concatenate(ys)
+    assert abs((ys.max() - ys.min()) - 1.68) < 0.005
+    assert abs(ys.min()) < 1e-4  # soles on the floor
+    helmet = _mesh(g, "Helmet")
+    top_helmet = max(_acc(g, blob, p.attributes.POSITION)[:, 1].max() for p in helmet.primitives)
+    assert top_helmet > ys.max()  # the helmet is taller than the head: height is not measured on it
+
+
+def test_each_viseme_moves_the_mouth(exported):
+    rig, out, res, w, v = exported
+    from avatarbooth.gltf.identity import bake_identity
+
+    baked = bake_identity(rig, w, v, 1.68)
+    mouth = baked.vertices[rig.landmark_vertices[48:68]].mean(0)
+    g, blob = _load(res.files["glb"])
+    tpl = ex.get_template(rig)
+    names = _mesh(g, "Head").extras["targetNames"]
+    for vis in VISEMES:
+        t = names.index(vis)
+        disp, where = [], []
+        for group in tpl.groups:
+            if not group.morph_names:
+                continue
+            mesh = _mesh(g, group.name)
+            for p, prim in zip(group.primitives, mesh.primitives):
+                d = _acc(g, blob, prim.targets[t]["POSITION"])
+                disp.append(np.linalg.norm(d, axis=1))
+                where.append(baked.vertices[p.vidx])
+        disp, where = np.concatenate(disp), np.concatenate(where)
+        if vis == "viseme_sil":
+            continue  # silence is the rest mouth (all-zero on the real rig)
+        assert disp.max() > 0.001, vis
+        centre = np.average(where, axis=0, weights=disp)
+        assert np.linalg.norm(centre - mouth) < 0.05, (vis, centre - mouth)
+
+
+def test_head_keeps_metric_size(rig, tmp_path):
+    """§5.3.1: a shorter avatar keeps the face fit's metric head (landmarks + eyeball centres)."""
+    w, v, tex = _inputs(rig, seed=5)
+    from avatarbooth.gltf.identity import _head_points, bake_identity, head_scale_mapping
+
+    k = list(rig.face_names).index("head_size")
+    w[k] = 0.5
+    fit = rig.body_mesh(w, v)                       # the 2.00 m rig the face fit worked on
+    eyes_fit = rig.eye_centers(fit)
+    P_fit = _head_points(rig, fit)
+    scale_of, _ = head_scale_mapping(rig)
+    for h in (1.55, 1.75, 1.95):
+        b = bake_identity(rig, w, v, h)
+        assert not b.head_size_clamped and b.head_size > 0.5
+        eyes = rig.eye_centers(b.vertices)
+        d_fit = np.linalg.norm(eyes_fit[0] - eyes_fit[1])
+        err = abs(np.linalg.norm(eyes[0] - eyes[1]) - d_fit)
+        assert err < 0.5 * d_fit * (1 - b.scale) or h > 1.9   # the uncompensated error is d·(1 − s)
+        if not isinstance(rig, StandInRig):
+            assert err < 0.003
+        P = _head_points(rig, b.vertices)
+        rms = np.sqrt((((P - P.mean(0)) - (P_fit - P_fit.mean(0))) ** 2).sum(1).mean())
+        assert abs(rms - b.head_rms_m) < 1e-5 and rms < 0.004
+        # without the compensation the head would shrink with the body
+        naive = _head_points(rig, rig.body_mesh(w, v) * (h / b.vertices[:, 1].max() * b.scale))
+        nrms = np.sqrt((((naive - naive.mean(0)) * b.scale - (P_fit - P_fit.mean(0))) ** 2).sum(1).mean())
+        assert rms < 0.5 * nrms or h > 1.9
+        top = b.vertices[ex.get_template(rig).skin_mask, 1].max()
+        assert abs(top - h) < 1e-4
+        # the rig's weight<->scale mapping variant: scale(w') * s == scale(w_fit)
+        m = bake_identity(rig, w, v, h, method="mapping")
+        assert abs(scale_of(m.head_size) * m.scale - scale_of(0.5)) < 1e-6
+
+
+def test_helmet_off_carries_skin_tone(rig, tmp_path):
+    w, v, tex = _inputs(rig)
+    res = ex.export_avatar_full(rig, "nohelmet", w, v, 1.8, 64.0, tex, tmp_path, helmet=False,
+                                skin_tone=(60, 110, 180))
+    g, blob = _load(res.files["glb"])
+    assert _mesh(g, "Helmet") is None and "helmet" not in [m.name for m in g.materials]
+    import cv2
+
+    img = next(i for i in g.images if i.name == "face")
+    bv = g.bufferViews[img.bufferView]
+    im = cv2.imdecode(np.frombuffer(blob[bv.byteOffset:bv.byteOffset + bv.byteLength], np.uint8), 1)
+    outside = rig.face_mask() < 0.01
+    assert np.abs(np.median(im[outside], axis=0) - (60, 110, 180)).max() < 6
+    side = json.loads(Path(res.files["json"]).read_text())
+    assert side["helmet"] is False
+    # the VRM first-person annotations no longer mention a helmet node
+    vg, _ = _load(res.files["vrm"])
+    ann = vg.extensions["VRMC_vrm"]["firstPerson"]["meshAnnotations"]
+    assert sorted(vg.nodes[a["node"]].name for a in ann) == ["Body", "Head"]
+
+
+def test_vrm_extension(exported):
+    rig, out, res, *_ = exported
+    g, _ = _load(res.files["vrm"])
+    assert "VRMC_vrm" in g.extensionsUsed
+    vrm = g.extensions["VRMC_vrm"]
+    assert vrm["specVersion"] == "1.0"
+    bones = {b: g.nodes[x["node"]].name for b, x in vrm["humanoid"]["humanBones"].items()}
+    assert bones["hips"] == "Hips" and bones["neck"] == "Neck" and bones["head"] == "Head"
+    assert bones["spine"] == "LowerBack" and bones["chest"] == "Spine" and bones["upperChest"] == "Spine1"
+    assert bones["leftUpperArm"] == "LeftArm" and bones["rightLowerLeg"] == "RightLeg"
+    assert "Neck1" not in bones.values()
+    head_node = next(i for i, n in enumerate(g.nodes) if n.name == "Head" and n.mesh is not None)
+    names = g.meshes[g.nodes[head_node].mesh].extras["targetNames"]
+    pre = vrm["expressions"]["preset"]
+
+    def bound(expr):
+        return sorted(names[b["index"]] for b in pre[expr]["morphTargetBinds"] if b["node"] == head_node)
+
+    assert bound("aa") == ["viseme_aa"] and bound("ih") == ["viseme_I"] and bound("ou") == ["viseme_U"]
+    assert bound("ee") == ["viseme_E"] and bound("oh") == ["viseme_O"]
+    assert bound("blink") == ["eyeBlinkLeft", "eyeBlinkRight"] and bound("blinkLeft") == ["eyeBlinkLeft"]
+    assert bound("lookUp") == ["eyeLookUpLeft", "eyeLookUpRight"]
+    assert bound("lookLeft") == ["eyeLookInRight", "eyeLookOutLeft"]
+    assert bound("lookRight") == ["eyeLookInLeft", "eyeLookOutRight"]
+    assert vrm["lookAt"]["type"] == "expression"
+    off = vrm["lookAt"]["offsetFromHeadBone"]
+    assert 0.02 < off[1] < 0.2 and off[2] > 0.02  # eyes above and in front of the head joint
+    fp = {g.nodes[a["node"]].name: a["type"] for a in vrm["firstPerson"]["meshAnnotations"]}
+    assert fp == {"Body": "both", "Head": "thirdPersonOnly", "Helmet": "thirdPersonOnly"}
+    meta = vrm["meta"]
+    assert meta["licenseUrl"] == "https://vrm.dev/licenses/1.0/"
+    assert meta["avatarPermission"] == "onlyAuthor" and meta["allowRedistribution"] is False
+    assert meta["commercialUsage"] == "personalNonProfit" and meta["modification"] == "prohibited"
+    assert vrm["expressions"]["custom"]["viseme_PP"]["morphTargetBinds"]
+
+
+def test_own_checks_pass_and_catch_breakage(exported):
+    rig, out, res, *_ = exported
+    from avatarbooth.gltf.validate import avatar_checks
+
+    for k in ("glb", "vrm"):
+        checks = avatar_checks(Path(res.files[k]).read_bytes(), expect_vrm=k == "vrm")
+        assert all(c["ok"] for c in checks), [c for c in checks if not c["ok"]]
+    # a file whose targetNames were dropped, and one without extras, fail our checks
+    from avatarbooth.gltf import glb as G
+
+    doc, binary = G.read_glb(Path(res.files["glb"]).read_bytes())
+    for m in doc["meshes"]:
+        m.pop("extras", None)
+    doc["asset"].pop("extras")
+    bad = {c["check"]: c["ok"] for c in avatar_checks(G.pack_glb(doc, binary))}
+    assert bad["morph_target_names"] is False and bad["extras_avatarbooth"] is False
+    assert avatar_checks(b"not a glb")[0]["ok"] is False
+
+
+@pytest.mark.parametrize("case", ["texture_size", "weights_names", "weights_nan", "height"])
+def test_bad_input_names_the_capture(case, tmp_path):
+    rig = load_test_rig()
+    w, v, tex = _inputs(rig)
+    kw = dict(face_weights=w, body_weights=v, height_m=1.7, face_texture=tex)
+    if case == "texture_size":
+        kw["face_texture"] = tex[:512, :512]
+    elif case == "weights_names":
+        kw["face_weights"] = {"no_such_shape": 0.5}
+    elif case == "weights_nan":
+        kw["body_weights"] = np.array([0.1, np.nan, 0.2, 0.3])
+    else:
+        kw["height_m"] = 4.0
+    with pytest.raises(ex.ExportError, match="capture bad-7"):
+        ex.export_avatar(rig, "bad-7", ipd_mm=63.0, out_dir=tmp_path, **kw)
+    assert not (tmp_path / "bad-7").exists() or not any((tmp_path / "bad-7").iterdir())
+
+
+def test_out_dir_may_be_the_capture_folder(tmp_path):
+    rig = load_test_rig()
+    w, v, tex = _inputs(rig)
+    files = ex.export_avatar(rig, "c9", w, v, 1.7, 63.0, tex, tmp_path / "c9")
+    assert Path(files["glb"]) == tmp_path / "c9" / "avatar.glb"
+    assert json.loads((tmp_path / "index.json").read_text())["avatars"][0]["capture_id"] == "c9"
+
+
+def _index_worker(args):
+    root, i = args
+    cap = Path(root) / f"cap{i:02d}"
+    cap.mkdir()
+    (cap / "avatar.glb").write_bytes(b"x")
+    (cap / "avatar.vrm").write_bytes(b"x")
+    (cap / "avatar.json").write_text(json.dumps({"capture_id": cap.name, "exported_at": f"t{i:02d}"}))
+    for _ in range(5):
+        ex.update_index(root)
+    return i
+
+
+def test_index_safe_under_concurrent_exporters(tmp_path):
+    with mp.get_context("fork").Pool(4) as pool:
+        assert sorted(pool.map(_index_worker, [(str(tmp_path), i) for i in range(12)], chunksize=1)) == list(range(12))
+    idx = json.loads((tmp_path / "index.json").read_text())
+    assert [a["capture_id"] for a in idx["avatars"]] == [f"cap{i:02d}" for i in range(12)]
+    assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]
+
+
+def test_glb_container_is_well_formed(exported):
+    rig, out, res, *_ = exported
+    data = Path(res.files["glb"]).read_bytes()
+    magic, version, length = struct.unpack_from("<III", data)
+    assert (magic, version, length) == (0x46546C67, 2, len(data))
+    jlen, jtype = struct.unpack_from("<II", data, 12)
+    assert jtype == 0x4E4F534A and jlen % 4 == 0
+    blen, btype = struct.unpack_from("<II", data, 20 + jlen)
+    assert btype == 0x004E4942 and 28 + jlen + blen == len(data)

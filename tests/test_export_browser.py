@@ -1,0 +1,53 @@
+"""A real consumer: three.js + @pixiv/three-vrm in headless Chromium load the exported .glb and
+.vrm from a local server, find the humanoid bones and expressions, and the rendered pixels change
+when an arm is posed and a viseme is set (issue 7). Skips without Chromium or tools/js packages."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from avatarbooth.gltf.browser import browser_available, browser_check
+from avatarbooth.nodes import exporter as ex
+
+ok, why = browser_available()
+pytestmark = [pytest.mark.browser, pytest.mark.skipif(not ok, reason=why), pytest.mark.timeout(400)]
+
+
+def _rig():
+    try:
+        from avatarbooth.rig import load_rig
+
+        return load_rig()
+    except ImportError:
+        from avatarbooth.gltf.testrig import load_test_rig
+
+        return load_test_rig()
+
+
+def test_three_vrm_loads_poses_and_animates(tmp_path):
+    rig = _rig()
+    rng = np.random.default_rng(11)
+    files = ex.export_avatar(rig, "browser-1", rng.uniform(0.3, 0.7, len(rig.face_names)),
+                             rng.uniform(0, 0.5, len(rig.body_names)), 1.72, 63.0,
+                             rig.reference_texture(), tmp_path / "out")
+    report = browser_check([files["glb"], files["vrm"]], tmp_path / "shots")
+    assert "results" in report, report
+    glb, vrm = report["results"]
+    for r in (glb, vrm):
+        assert "error" not in r, r.get("error")
+        assert r["skinnedMeshes"] >= 2 and r["boneCount"] == 31
+        assert r["morphTargetNames"] == 67 and r["hasVisemeAa"]
+        assert abs(r["bbox"]["min"][1]) < 0.01 and 1.72 <= r["bbox"]["max"][1] < 1.9  # helmet on top
+        assert r["foregroundPixels"] > 5000
+        assert r["armChangedPixels"] > 500, "posing the left upper arm did not change the picture"
+        assert r["visemeChangedPixels"] > 100, "the aa viseme did not change the face"
+        assert r["ok"]
+    assert not glb["isVrm"] and "LeftArm" in glb["boneNames"]
+    assert vrm["isVrm"] and vrm["missingBones"] == [] and vrm["missingPresets"] == []
+    for e in ("aa", "ih", "ou", "ee", "oh", "blink", "lookLeft", "happy", "viseme_PP", "jawOpen"):
+        assert e in vrm["expressions"]
+    assert vrm["lookAtType"] == "VRMLookAtExpressionApplier"
+    assert sorted(vrm["firstPerson"]) == ["both", "thirdPersonOnly", "thirdPersonOnly"]
+    assert vrm["metaAvatarPermission"] == "onlyAuthor"
+    for key in ("shotBody", "shotPosed", "shotFace", "shotViseme"):
+        assert (tmp_path / "shots").joinpath(vrm[key].split("/")[-1]).stat().st_size > 1000

@@ -1,0 +1,78 @@
+"""The exporter node (issue 7): FaceShape + FaceTexture + BodyShape → files + AvatarReady, and bad
+input fails the capture with a reason naming it while the node keeps serving."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+runtime = pytest.importorskip("avatarbooth.runtime")
+from avatarbooth.messages import BodyShape, FaceShape, FaceTexture  # noqa: E402
+from avatarbooth.runtime import StageFailure  # noqa: E402
+from avatarbooth.runtime.testing import InlineNode  # noqa: E402
+
+from avatarbooth.gltf.testrig import load_test_rig  # noqa: E402
+from avatarbooth.nodes.exporter import Exporter  # noqa: E402
+
+
+def _msgs(rig, size=1024, face_names=None):
+    names = face_names or rig.face_names
+    face = FaceShape(weights={n: 0.5 for n in names}, rotation=np.eye(3), translation=np.zeros(3), ipd_mm=63.5,
+                     rms_mm=1.2, iterations=4)
+    tex = rig.reference_texture()
+    if size != 1024:
+        tex = cv2.resize(tex, (size, size))
+    ok, png = cv2.imencode(".png", tex)
+    texture = FaceTexture(png=png.tobytes(), camera="c1", size=size, skin_tone=[70.0, 120.0, 190.0])
+    body = BodyShape(height_m=1.77, height_method="silhouette",
+                     weights={"torso_upper": 0.2, "torso_middle": 0.3, "torso_lower": 0.1, "female": 0.0},
+                     gender={"label": "male", "p_female": 0.1})
+    return {"FaceShape": face, "FaceTexture": texture, "BodyShape": body}
+
+
+@pytest.fixture(scope="module")
+def node(tmp_path_factory):
+    out = tmp_path_factory.mktemp("node-out")
+    n = InlineNode(Exporter, {"out": str(out), "rig": load_test_rig()})
+    yield n, out
+    n.close()
+
+
+def test_node_exports_and_reports(node):
+    n, out = node
+    rig = n.node.rig
+    [ready] = n.run(_msgs(rig), capture_id="cap-n1")
+    assert ready.schema == "AvatarReady"
+    assert set(ready.files) == {"glb", "vrm", "json"} and all(Path(p).is_file() for p in ready.files.values())
+    assert abs(ready.height_m - 1.77) < 1e-4 and ready.ipd_mm == 63.5
+    side = json.loads(Path(ready.files["json"]).read_text())
+    assert side["capture_id"] == "cap-n1" and side["extras"]["height_method"] == "silhouette"
+    idx = json.loads((out / "index.json").read_text())
+    assert "cap-n1" in [a["capture_id"] for a in idx["avatars"]]
+
+
+def test_node_helmet_param(tmp_path):
+    rig = load_test_rig()
+    n = InlineNode(Exporter, {"out": str(tmp_path), "rig": rig, "helmet": "false"})
+    [ready] = n.run(_msgs(rig), capture_id="cap-bare")
+    assert json.loads(Path(ready.files["json"]).read_text())["helmet"] is False
+
+
+@pytest.mark.parametrize("case", ["texture_size", "face_names", "body_names"])
+def test_bad_input_fails_the_capture_and_node_keeps_serving(node, case):
+    n, out = node
+    rig = n.node.rig
+    if case == "texture_size":
+        msgs = _msgs(rig, size=512)
+    elif case == "face_names":
+        msgs = _msgs(rig, face_names=[f"x{i}" for i in range(15)])
+    else:
+        msgs = _msgs(rig)
+        msgs["BodyShape"] = BodyShape(height_m=1.7, weights={"torso_upper": 0.1})
+    with pytest.raises(StageFailure, match="capture cap-bad"):
+        n.run(msgs, capture_id="cap-bad")
+    [ready] = n.run(_msgs(rig), capture_id="cap-after")   # still serving
+    assert Path(ready.files["glb"]).is_file()

@@ -1,0 +1,74 @@
+"""Every exported .glb and .vrm passes the Khronos glTF Validator (npm gltf-validator) with 0
+errors and 0 warnings, and `avatarbooth validate --json` reports it (issue 7)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from avatarbooth.gltf.testrig import load_test_rig
+from avatarbooth.gltf.validate import khronos_available, validate_files
+from avatarbooth.nodes import exporter as ex
+
+ok, why = khronos_available()
+pytestmark = pytest.mark.skipif(not ok, reason=why)
+
+
+def _rigs():
+    out = [load_test_rig]
+    try:
+        from avatarbooth.rig import load_rig
+
+        out.append(load_rig)
+    except ImportError:
+        pass
+    return out
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    out = tmp_path_factory.mktemp("val")
+    paths = []
+    for r, loader in enumerate(_rigs()):
+        rig = loader()
+        rng = np.random.default_rng(r)
+        for helmet in (True, False):
+            w = rng.uniform(0, 1, len(rig.face_names))
+            v = rng.uniform(0, 1, len(rig.body_names))
+            files = ex.export_avatar(rig, f"r{r}-h{int(helmet)}", w, v, 1.62 + 0.2 * helmet, 61.0,
+                                     rig.reference_texture(), out, helmet=helmet, skin_tone=(70, 120, 190))
+            paths += [files["glb"], files["vrm"]]
+    return paths
+
+
+def test_khronos_zero_errors_zero_warnings(files):
+    reports = validate_files(files)
+    for r in reports:
+        k = r["khronos"]
+        msgs = [(m["severity"], m["code"], m["pointer"]) for m in k["messages"] if m["severity"] in ("error", "warning")]
+        assert k["errors"] == 0 and k["warnings"] == 0, (r["file"], msgs)
+        # the only info is VRMC_vrm being an extension the validator does not know
+        infos = {m["code"] for m in k["messages"] if m["severity"] == "info"}
+        assert infos <= {"UNSUPPORTED_EXTENSION"}, infos
+        assert all(c["ok"] for c in r["checks"]), [c for c in r["checks"] if not c["ok"]]
+        assert r["ok"]
+
+
+def test_validate_command_json(files, tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "avatarbooth.cli", "validate", *files[:2], "--json"],
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["ok"] and [f["file"] for f in out["files"]] == files[:2]
+    # a broken file: exit 1 and the validator's error in the report
+    bad = tmp_path / "broken.glb"
+    data = bytearray(open(files[0], "rb").read())
+    bad.write_bytes(bytes(data[: len(data) // 2]))
+    proc = subprocess.run([sys.executable, "-m", "avatarbooth.cli", "validate", str(bad), "--json"],
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 1
+    rep = json.loads(proc.stdout)["files"][0]
+    assert rep["ok"] is False and rep["khronos"]["errors"] > 0
