@@ -124,6 +124,10 @@ class RealSenseSource:
         self.size_dst = tuple(size_dst)
         self.timeout_ms = int(timeout_ms)
 
+    def set_target(self, K_dst: np.ndarray) -> None:
+        """Deliver frames in these (3, 3) intrinsics from now on."""
+        self.K_dst = np.asarray(K_dst, float)
+
     def factory_intrinsics(self) -> dict:
         """The sensor's own (factory-calibrated) depth intrinsics of its stream."""
         K = self.K_src
@@ -207,9 +211,14 @@ class Kinect2Source:
         self.params = {"image_size": [512, 424], "fx": float(ir.fx), "fy": float(ir.fy), "cx": float(ir.cx),
                        "cy": float(ir.cy), "dist": [float(ir.k1), float(ir.k2), float(ir.p1), float(ir.p2), float(ir.k3)]}
         self.K_src = np.array([[ir.fx, 0, ir.cx], [0, ir.fy, ir.cy], [0, 0, 1.0]], float)
-        self.K_dst = self.K_src if K_dst is None else np.asarray(K_dst, float)
-        self.resample = float(np.abs(self.K_dst - self.K_src).max()) > resample_tol_px
+        self.resample_tol_px = resample_tol_px
+        self.set_target(self.K_src if K_dst is None else K_dst)
         self.timeout_ms = int(timeout_ms)
+
+    def set_target(self, K_dst: np.ndarray) -> None:
+        """Deliver frames in these (3, 3) intrinsics (resampled only if they differ from the factory ones)."""
+        self.K_dst = np.asarray(K_dst, float)
+        self.resample = float(np.abs(self.K_dst - self.K_src).max()) > self.resample_tol_px
 
     def factory_intrinsics(self) -> dict:
         return dict(self.params)

@@ -65,6 +65,10 @@ class DepthGrabberDevice(Node):
 
         p = self.params
         where = f"depth_grabber ({self.kind})"
+        try:  # the sensor first: with nothing attached, say so before anything else
+            self.source = open_depth_source(self.kind, serial=str(p.get("serial") or ""), **self.source_kwargs())
+        except (DepthDriverMissing, DepthDeviceError) as exc:
+            raise RuntimeError(f"{where}: {exc}") from None
         if not p.get("calibration"):
             raise RuntimeError(f"{where}: set the `calibration` parameter to the station's calibration.json")
         try:
@@ -72,10 +76,7 @@ class DepthGrabberDevice(Node):
         except CalibrationError as exc:
             raise RuntimeError(f"{where}: {exc}") from None
         dcam = self.calibration.depth
-        try:
-            self.source = open_depth_source(self.kind, serial=str(p.get("serial") or ""), K_dst=dcam.K, **self.source_kwargs())
-        except (DepthDriverMissing, DepthDeviceError) as exc:
-            raise RuntimeError(f"{where}: {exc}") from None
+        self.source.set_target(dcam.K)
         bg_path = Path(p.get("background") or Path(p["calibration"]).with_name("background.png"))
         if not bg_path.is_file():
             raise RuntimeError(f"{where}: no background plate {bg_path}; run `avatarbooth calibrate background` "

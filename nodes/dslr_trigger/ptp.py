@@ -114,10 +114,11 @@ class DSLRTriggerPTP(Node):
         from avatarbooth.devices.eos import CaptureError, StereoRig
 
         p = self.params
+        problems = []
         try:
             self.calibration = Calibration.load(p["calibration"]).to_dict() if p.get("calibration") else {}
         except CalibrationError as exc:
-            raise RuntimeError(f"dslr_trigger (ptp): {exc}") from None
+            problems.append(str(exc))
         serials = dict(p.get("serials") or {})
         self.rig = StereoRig(serials, _settings(p), backend=make_backend(p),
                              timeout_ms=int(p.get("usb_timeout_ms", 3000)),
@@ -125,7 +126,10 @@ class DSLRTriggerPTP(Node):
         try:
             warnings = self.rig.open()
         except CaptureError as exc:
-            raise RuntimeError(f"dslr_trigger (ptp): {exc}") from None
+            raise RuntimeError("dslr_trigger (ptp): " + "; ".join([str(exc)] + problems)) from None
+        if problems:
+            self.rig.close()
+            raise RuntimeError("dslr_trigger (ptp): " + "; ".join(problems))
         for w in warnings:
             self.log(w, level="warning")
         if self.calibration:
@@ -172,7 +176,6 @@ class DSLRTriggerPTP(Node):
         rig = getattr(self, "rig", None)
         if rig is not None:
             rig.close()
-
 
 
 NODE = DSLRTriggerPTP
