@@ -1,0 +1,657 @@
+"""The whole station in one process, its evaluation against ground truth, and its benchmark.
+
+Commands (issue 8):
+
+- ``avatarbooth process CAPTURE_DIR --out DIR --json``: every stage of paper Fig. 2 in one
+  process (no sockets): landmarks (§5.1) → face fit (§5.2) and texture (§5.1) → gender (§5.3.2)
+  and body fit (§5.3.1) → export (§4); writes the avatar files and prints per-stage results and
+  timings.
+- ``avatarbooth evaluate RECORDINGS --json``: runs :func:`run_pipeline` on each capture folder
+  holding a ``truth.json`` and reports absolute errors (height, IPD, face weights, gender,
+  reprojection, landmarks) beside DESIGN.md's targets.
+- ``avatarbooth bench RECORDINGS --json``: per-stage timings beside the paper's Table 1 and our
+  budgets, in process; then latency and throughput through the launched station
+  (``launch/replay.yaml``) when the runtime provides it — and says what it could not measure.
+
+The stage functions come from the nodes (CONTRACTS.md "Stage functions") and are imported
+lazily; a stage that is not in this checkout yet is reported as unavailable, by name.
+"""
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+STAGES = ("landmarks", "face_fit", "texture", "gender", "body_fit", "export")
+
+#: where each stage function lives (module, attribute) — CONTRACTS.md
+STAGE_FUNCTIONS = {
+    "landmarks": ("avatarbooth.nodes.landmark_detector", "detect_stereo_landmarks"),
+    "face_fit": ("avatarbooth.nodes.face_fitter", "fit_face_shape"),
+    "texture": ("avatarbooth.nodes.texture_builder", "build_face_texture"),
+    "gender": ("avatarbooth.nodes.gender", "classify_gender"),
+    "body_fit": ("avatarbooth.nodes.body_fitter", "fit_body_shape"),
+    "export": ("avatarbooth.nodes.exporter", "export_avatar"),
+}
+
+#: paper Table 1 (seconds, unoptimised single-threaded C++ on an i7 3.7 GHz)
+PAPER_TABLE1_S = {"capture_io": 2.1, "landmarks": 3.54, "texture_warp": 0.76, "texture_composite": 0.78,
+                  "texture": 1.54, "face_fit": 2.38, "body_fit": 0.14, "gender": 0.10, "total": 9.8,
+                  "processing": 7.7}
+#: DESIGN.md budgets (ms; throughput per minute)
+BUDGETS_MS = {"landmarks": 250.0, "texture": 80.0, "face_fit": 20.0, "body_fit+gender": 30.0, "export": 150.0,
+              "processing_p50": 600.0, "processing_p95": 1000.0}
+BUDGET_THROUGHPUT_PER_MIN = 100.0
+#: DESIGN.md accuracy targets
+TARGETS = {"height_cm_mean": 1.0, "ipd_mm_mean": 1.0, "face_weights_rmse": 0.15, "landmark_nme": 0.05,
+           "face_weights_rmse_1px": 0.05}
+
+
+class StageUnavailable(RuntimeError):
+    """A stage function is not in this checkout yet."""
+
+
+def stage_function(stage: str):
+    """The stage's function from its node module, or StageUnavailable naming what is missing."""
+    module_name, attr = STAGE_FUNCTIONS[stage]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name and (module_name == exc.name or module_name.startswith(exc.name + ".")):
+            raise StageUnavailable(f"stage {stage} is not available yet: module {module_name} is not in this checkout") from None
+        raise
+    fn = getattr(module, attr, None)
+    if fn is None and stage == "gender" and hasattr(module, "GenderClassifier"):
+        classifier = _gender_classifier(module)
+        fn = classifier.classify
+    if fn is None:
+        raise StageUnavailable(f"stage {stage} is not available yet: {module_name}.{attr} does not exist")
+    return fn
+
+
+_CLASSIFIERS: dict = {}
+
+
+def _gender_classifier(module):
+    if "onnx" not in _CLASSIFIERS:
+        c = module.GenderClassifier()
+        c.warm_up()
+        _CLASSIFIERS["onnx"] = c
+    return _CLASSIFIERS["onnx"]
+
+
+@dataclass
+class PipelineResult:
+    """One capture through every stage.
+
+    Attributes:
+        capture_id, subject: from capture.json.
+        status: "exported" | "failed" | "incomplete" (a stage unavailable).
+        stage: the stage that failed or was unavailable ("" when exported).
+        reason: what went wrong, for a person.
+        results: per-stage JSON-able results.
+        timings_ms: per-stage wall time, plus "processing" (landmarks start → export end).
+        files: avatar files written by the exporter.
+        raw: per-stage Python results (not JSON), for evaluate.
+    """
+
+    capture_id: str
+    subject: str
+    status: str = "exported"
+    stage: str = ""
+    reason: str = ""
+    results: dict = field(default_factory=dict)
+    timings_ms: dict = field(default_factory=dict)
+    files: dict = field(default_factory=dict)
+    unavailable: list = field(default_factory=list)
+    raw: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {"capture_id": self.capture_id, "subject": self.subject, "status": self.status, "stage": self.stage,
+                "reason": self.reason, "files": self.files, "unavailable": self.unavailable,
+                "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()}, "stages": self.results}
+
+
+def _jsonable(x):
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    return x
+
+
+def _failure_types() -> tuple:
+    """Exception types that mean "this capture cannot be processed" (vs a bug)."""
+    types: list = [ValueError]
+    try:
+        from avatarbooth.runtime import StageFailure
+
+        types.append(StageFailure)
+    except Exception:  # noqa: BLE001 - the runtime may not be importable yet
+        pass
+    return tuple(types)
+
+
+def body_weight_vector(rig, torso: dict, female_weight: float) -> np.ndarray:
+    """(4,) body weights in ``rig.body_names`` order from the fit's dict and v_4 (Eq. 5)."""
+    out = np.zeros(len(rig.body_names))
+    for i, name in enumerate(rig.body_names):
+        if name == "female":
+            out[i] = float(torso.get("female", female_weight))
+        else:
+            out[i] = float(torso.get(name, 0.0))
+    return out
+
+
+def run_pipeline(capture, rig, out_dir: str | Path | None, helmet: bool = True, overrides: dict | None = None
+                 ) -> PipelineResult:
+    """Every stage on one in-memory :class:`avatarbooth.recording.Capture` (paper Fig. 2).
+
+    Stages that cannot run (a missing module, a failed upstream stage) are recorded, not raised;
+    ``out_dir`` None skips the export.
+    """
+    overrides = overrides or {}
+    res = PipelineResult(capture.capture_id, capture.subject)
+    failures = _failure_types()
+
+    def run(stage, fn_args):
+        """Run a stage; returns its output or None (and records why)."""
+        try:
+            fn = stage_function(stage)
+        except StageUnavailable as exc:
+            res.unavailable.append(stage)
+            if res.status == "exported":
+                res.status, res.stage, res.reason = "incomplete", stage, str(exc)
+            res.results[stage] = {"status": "unavailable", "reason": str(exc)}
+            return None
+        t0 = time.perf_counter()
+        try:
+            out = fn(*fn_args[0], **fn_args[1])
+        except failures as exc:
+            res.timings_ms[stage] = (time.perf_counter() - t0) * 1e3
+            if res.status in ("exported", "incomplete"):
+                res.status, res.stage, res.reason = "failed", stage, f"{type(exc).__name__}: {exc}"
+            res.results[stage] = {"status": "failed", "reason": str(exc)}
+            return None
+        res.timings_ms[stage] = (time.perf_counter() - t0) * 1e3
+        res.raw[stage] = out
+        return out
+
+    def skipped(stage, why):
+        res.results[stage] = {"status": "skipped", "reason": why}
+
+    t_start = time.perf_counter()
+    cal = capture.calibration
+    lm = run("landmarks", ((capture.c1_jpeg, capture.c2_jpeg, cal), {}))
+    if lm is not None:
+        res.results["landmarks"] = {
+            "status": "ok", "best_camera": lm.best_camera, "landmarks_3d": np.round(lm.landmarks_3d, 5).tolist(),
+            "reprojection_px_mean": float(np.mean(lm.reprojection_px)), "qa": _jsonable(lm.qa),
+            "crop_offset": list(map(int, lm.crop_offset)), "crop_shape": list(lm.crop.shape),
+            "head_pose_deg": _jsonable(getattr(lm, "head_pose_deg", {})), "timings_ms": _jsonable(lm.timings_ms)}
+    face = tex = gender = body = None
+    if lm is not None:
+        face = run("face_fit", ((lm.landmarks_3d, rig), {}))
+        if face is not None:
+            res.results["face_fit"] = {"status": "ok", "weights": dict(zip(rig.face_names, np.round(face.weights, 5).tolist())),
+                                       "ipd_mm": float(face.ipd_mm), "rms_mm": float(face.rms_mm),
+                                       "iterations": int(face.iterations)}
+        if overrides.get("generic_face"):
+            skipped("texture", "generic face requested")
+        else:
+            tex = run("texture", ((lm.crop, lm.crop_points, rig), {}))
+            if tex is not None:
+                res.results["texture"] = {"status": "ok", "skin_tone": _jsonable(tex.skin_tone),
+                                          "timings_ms": _jsonable(tex.timings_ms)}
+        gender = run("gender", ((lm.crop, lm.crop_points), {}))
+        if gender is not None:
+            res.results["gender"] = {"status": "ok", "label": gender.label, "p_female": float(gender.p_female),
+                                     "c_g": float(gender.c_g), "female_weight": float(gender.female_weight)}
+    else:
+        for s in ("face_fit", "texture", "gender"):
+            skipped(s, "no landmarks")
+    female_weight = float(gender.female_weight) if gender is not None else 0.0
+    body = run("body_fit", ((capture.depth, capture.background, cal.depth, rig), {"female_weight": female_weight}))
+    if body is not None:
+        res.results["body_fit"] = {"status": "ok", "height_m": float(body.height_m), "height_method": body.height_method,
+                                   "heights_m": _jsonable(body.heights_m), "weights": _jsonable(body.weights),
+                                   "widths_m": _jsonable(body.widths_m), "qa": _jsonable(body.qa)}
+    if out_dir is None:
+        skipped("export", "no output folder")
+    elif face is None or body is None or (tex is None and not overrides.get("generic_face")):
+        missing = [s for s, x in (("face_fit", face), ("body_fit", body), ("texture", tex)) if x is None]
+        skipped("export", f"needs {', '.join(missing)}")
+    else:
+        texture_image = tex.image if tex is not None else rig.reference_texture()
+        bw = body_weight_vector(rig, body.weights, female_weight)
+        extras = {"gender": res.results.get("gender", {}), "qa": _jsonable((lm.qa if lm else []) + list(body.qa)),
+                  "source": "avatarbooth process"}
+        files = run("export", ((rig, capture.capture_id, np.asarray(face.weights), bw, float(body.height_m),
+                                float(face.ipd_mm), texture_image, str(out_dir)), {"helmet": helmet, "extras": extras}))
+        if files is not None:
+            res.files = {k: str(v) for k, v in dict(files).items()}
+            res.results["export"] = {"status": "ok", "files": res.files}
+            try:
+                from avatarbooth.nodes.exporter import update_index
+
+                update_index(str(Path(out_dir).parent if Path(out_dir).name == capture.capture_id else out_dir))
+            except (ImportError, AttributeError):
+                pass
+    res.timings_ms["processing"] = (time.perf_counter() - t_start) * 1e3
+    if res.status == "exported" and not res.files and out_dir is not None:
+        res.status, res.stage, res.reason = "failed", "export", "no avatar files were written"
+    return res
+
+
+# ------------------------------------------------------------------------------------------ evaluate
+
+
+def _stats(values) -> dict:
+    a = np.abs(np.asarray([v for v in values if v is not None and np.isfinite(v)], float))
+    if a.size == 0:
+        return {"mean": None, "std": None, "max": None, "n": 0}
+    return {"mean": round(float(a.mean()), 4), "std": round(float(a.std()), 4), "max": round(float(a.max()), 4),
+            "n": int(a.size)}
+
+
+def landmark_nme(points: np.ndarray, truth: np.ndarray) -> float:
+    """Mean point-to-point error over 68 points divided by the outer-eye-corner distance (36–45)."""
+    d = float(np.linalg.norm(truth[36] - truth[45]))
+    return float(np.mean(np.linalg.norm(points - truth, axis=1)) / d)
+
+
+def face_weights_from_noisy_landmarks(rig, capture, sigma_px: float, rng: np.random.Generator):
+    """Face-fit weights from the truth landmarks projected into c1 and c2 with ``sigma_px``
+    Gaussian noise and triangulated (DESIGN accuracy: RMSE ≤ 0.05 at 1 px). None if no fitter."""
+    from avatarbooth.cameras import triangulate
+
+    try:
+        fit = stage_function("face_fit")
+    except StageUnavailable:
+        return None
+    q = np.asarray(capture.truth["landmarks_3d"], float)
+    cal = capture.calibration
+    p1 = cal.c1.project(q) + rng.normal(0, sigma_px, (68, 2))
+    p2 = cal.c2.project(q) + rng.normal(0, sigma_px, (68, 2))
+    X, _ = triangulate(cal.c1, cal.c2, p1, p2)
+    return np.asarray(fit(X, rig).weights, float)
+
+
+def evaluate_capture(capture, rig, result: PipelineResult, rng: np.random.Generator) -> dict:
+    """Absolute errors of one processed capture against its truth.json."""
+    t = capture.truth
+    row: dict = {"capture_id": capture.capture_id, "status": result.status, "stage": result.stage,
+                 "reason": result.reason}
+    lm, face, body, gender = (result.raw.get(k) for k in ("landmarks", "face_fit", "body_fit", "gender"))
+    if body is not None:
+        row["height_cm"] = abs(float(body.height_m) - float(t["height_m"])) * 100.0
+        torso = [n for n in rig.body_names if n != "female" and n in body.weights and n in t.get("body_weights", {})]
+        if torso:
+            row["torso_weights_mae"] = float(np.mean([abs(body.weights[n] - t["body_weights"][n]) for n in torso]))
+    if face is not None:
+        row["ipd_mm"] = abs(float(face.ipd_mm) - float(t["ipd_mm"]))
+        tw = t.get("face_weights") or {}
+        if tw:
+            w_true = np.array([tw[n] for n in rig.face_names], float)
+            row["face_weights_se"] = float(np.mean((np.asarray(face.weights, float) - w_true) ** 2))
+    if gender is not None and t.get("gender") in ("female", "male"):
+        row["gender_correct"] = bool(gender.label == t["gender"])
+    if lm is not None:
+        row["reprojection_px"] = float(np.mean(lm.reprojection_px))
+        q_true = np.asarray(t["landmarks_3d"], float)
+        err3 = np.linalg.norm(np.asarray(lm.landmarks_3d, float) - q_true, axis=1) * 1000.0
+        row["landmark_3d_mm"] = float(np.mean(err3))
+        row["landmark_3d_inner_mm"] = float(np.mean(err3[17:]))
+        nmes = []
+        for k, name in enumerate(("c1", "c2")):
+            truth_2d = capture.calibration.cameras[name].project(q_true)
+            nmes.append(landmark_nme(np.asarray(lm.points_2d[k], float), truth_2d))
+        row["landmark_nme"] = float(np.mean(nmes))
+    if t.get("face_weights"):
+        w1 = face_weights_from_noisy_landmarks(rig, capture, 1.0, rng)
+        if w1 is not None:
+            w_true = np.array([t["face_weights"][n] for n in rig.face_names], float)
+            row["face_weights_se_1px"] = float(np.mean((w1 - w_true) ** 2))
+    row["processing_ms"] = result.timings_ms.get("processing")
+    return row
+
+
+def summarize_evaluation(rows: list[dict]) -> dict:
+    """The evaluate JSON: errors over all captures (absolute), beside DESIGN.md's targets."""
+    def col(key):
+        return [r[key] for r in rows if key in r]
+
+    se = col("face_weights_se")
+    se1 = col("face_weights_se_1px")
+    g = col("gender_correct")
+    out = {
+        "count": len(rows),
+        "exported": sum(r["status"] == "exported" for r in rows),
+        "failed": [{k: r[k] for k in ("capture_id", "stage", "reason")} for r in rows if r["status"] == "failed"],
+        "height_cm": _stats(col("height_cm")),
+        "ipd_mm": _stats(col("ipd_mm")),
+        "face_weights_rmse": round(math.sqrt(float(np.mean(se))), 4) if se else None,
+        "face_weights_rmse_1px": round(math.sqrt(float(np.mean(se1))), 4) if se1 else None,
+        "gender_accuracy": round(float(np.mean(g)), 4) if g else None,
+        "reprojection_px": _stats(col("reprojection_px"))["mean"],
+        "landmark_nme": _stats(col("landmark_nme")),
+        "landmark_3d_mm": _stats(col("landmark_3d_mm")),
+        "landmark_3d_inner_mm": _stats(col("landmark_3d_inner_mm")),
+        "torso_weights_mae": _stats(col("torso_weights_mae"))["mean"],
+        "targets": TARGETS,
+    }
+    checks = {}
+    if out["height_cm"]["mean"] is not None:
+        checks["height_cm_mean"] = out["height_cm"]["mean"] <= TARGETS["height_cm_mean"]
+    if out["ipd_mm"]["mean"] is not None:
+        checks["ipd_mm_mean"] = out["ipd_mm"]["mean"] <= TARGETS["ipd_mm_mean"]
+    if out["face_weights_rmse"] is not None:
+        checks["face_weights_rmse"] = out["face_weights_rmse"] <= TARGETS["face_weights_rmse"]
+    if out["face_weights_rmse_1px"] is not None:
+        checks["face_weights_rmse_1px"] = out["face_weights_rmse_1px"] <= TARGETS["face_weights_rmse_1px"]
+    if out["landmark_nme"]["mean"] is not None:
+        checks["landmark_nme"] = out["landmark_nme"]["mean"] <= TARGETS["landmark_nme"]
+    out["met"] = checks
+    return out
+
+
+def evaluate_recordings(recordings: str | Path, out_dir: str | Path | None = None, limit: int | None = None,
+                        progress=None) -> dict:
+    """Process every capture folder with a truth.json under ``recordings`` and compare."""
+    from avatarbooth.recording import list_captures, read_capture
+    from avatarbooth.rig import load_rig
+
+    rig = load_rig()
+    folders = [f for f in list_captures(recordings) if (f / "truth.json").is_file()]
+    if limit:
+        folders = folders[:limit]
+    if not folders:
+        raise FileNotFoundError(f"{recordings}: no capture folder with a truth.json; make some with "
+                                "`avatarbooth synth --out DIR --count 20`")
+    rng = np.random.default_rng(0)
+    rows = []
+    unavailable: set = set()
+    with tempfile.TemporaryDirectory(prefix="avatarbooth-eval-") as tmp:
+        base = Path(out_dir) if out_dir else Path(tmp)
+        for folder in folders:
+            cap = read_capture(folder)
+            result = run_pipeline(cap, rig, base / cap.capture_id)
+            unavailable.update(result.unavailable)
+            row = evaluate_capture(cap, rig, result, rng)
+            rows.append(row)
+            if progress:
+                progress(row)
+    summary = summarize_evaluation(rows)
+    summary["unavailable_stages"] = sorted(unavailable)
+    summary["captures"] = [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()} for r in rows]
+    return summary
+
+
+# ------------------------------------------------------------------------------------------ bench
+
+
+def percentile(values, q) -> float | None:
+    v = [x for x in values if x is not None]
+    return round(float(np.percentile(v, q)), 2) if v else None
+
+
+def bench_in_process(recordings: str | Path, repeats: int = 1, warmup: int = 1, limit: int | None = None,
+                     progress=None) -> dict:
+    """Per-stage wall times of :func:`run_pipeline` on warm models (the first ``warmup`` runs are
+    discarded), one capture at a time, exporting into a temporary folder."""
+    from avatarbooth.recording import list_captures, read_capture
+    from avatarbooth.rig import load_rig
+
+    rig = load_rig()
+    folders = list_captures(recordings)
+    if limit:
+        folders = folders[:limit]
+    if not folders:
+        raise FileNotFoundError(f"{recordings}: no capture folders; make some with `avatarbooth synth --out DIR --count 5`")
+    captures = [read_capture(f) for f in folders]
+    per_stage: dict[str, list[float]] = {s: [] for s in STAGES}
+    processing: list[float] = []
+    statuses: dict[str, int] = {}
+    unavailable: set = set()
+    with tempfile.TemporaryDirectory(prefix="avatarbooth-bench-") as tmp:
+        for i in range(warmup):
+            run_pipeline(captures[i % len(captures)], rig, Path(tmp) / f"warmup-{i}")
+        n = 0
+        for r in range(repeats):
+            for cap in captures:
+                res = run_pipeline(cap, rig, Path(tmp) / f"{cap.capture_id}-{r}")
+                n += 1
+                statuses[res.status] = statuses.get(res.status, 0) + 1
+                unavailable.update(res.unavailable)
+                for s in STAGES:
+                    if s in res.timings_ms and res.results.get(s, {}).get("status") == "ok":
+                        per_stage[s].append(res.timings_ms[s])
+                if res.status == "exported":
+                    processing.append(res.timings_ms["processing"])
+                if progress:
+                    progress(res)
+    stages = {s: {"p50_ms": percentile(v, 50), "p95_ms": percentile(v, 95), "n": len(v)} for s, v in per_stage.items()}
+    bg = [a + b for a, b in zip(per_stage["body_fit"], per_stage["gender"])]
+    stages["body_fit+gender"] = {"p50_ms": percentile(bg, 50), "p95_ms": percentile(bg, 95), "n": len(bg)}
+    p50 = percentile(processing, 50)
+    return {
+        "runs": n, "statuses": statuses, "unavailable_stages": sorted(unavailable), "stages": stages,
+        "processing_ms": {"p50": p50, "p95": percentile(processing, 95), "n": len(processing)},
+        "sequential_throughput_per_min": round(60000.0 / float(np.mean(processing)), 1) if processing else None,
+    }
+
+
+def table1_rows(stages: dict, processing: dict) -> list[dict]:
+    """Rows of the benchmark table: ours (p50) beside paper Table 1 and DESIGN.md's budget."""
+    def ours(key):
+        return (stages.get(key) or {}).get("p50_ms")
+
+    rows = [
+        {"stage": "landmarks (both photos, incl. JPEG decode)", "key": "landmarks", "paper_ms": 3540, "budget_ms": 250},
+        {"stage": "texture warp + composite + inpaint", "key": "texture", "paper_ms": 1540, "budget_ms": 80},
+        {"stage": "face shape fitting", "key": "face_fit", "paper_ms": 2380, "budget_ms": 20},
+        {"stage": "body fitting", "key": "body_fit", "paper_ms": 140, "budget_ms": None},
+        {"stage": "gender", "key": "gender", "paper_ms": 100, "budget_ms": None},
+        {"stage": "body fitting + gender", "key": "body_fit+gender", "paper_ms": 240, "budget_ms": 30},
+        {"stage": "export (.glb, .vrm)", "key": "export", "paper_ms": None, "budget_ms": 150},
+    ]
+    for r in rows:
+        r["ours_p50_ms"] = ours(r["key"])
+        r["met"] = None if r["ours_p50_ms"] is None or r["budget_ms"] is None else r["ours_p50_ms"] <= r["budget_ms"]
+    rows.append({"stage": "processing p50 (snapshot in -> avatar on disk)", "key": "processing_p50", "paper_ms": 7700,
+                 "budget_ms": 600, "ours_p50_ms": processing.get("p50"),
+                 "met": None if processing.get("p50") is None else processing["p50"] <= 600})
+    rows.append({"stage": "processing p95", "key": "processing_p95", "paper_ms": None, "budget_ms": 1000,
+                 "ours_p50_ms": processing.get("p95"),
+                 "met": None if processing.get("p95") is None else processing["p95"] <= 1000})
+    return rows
+
+
+def bench_station(recordings: str | Path, seconds: float, replicas=(1, 2), latency_count: int = 5) -> dict:
+    """Latency and throughput through the launched station (``launch/replay.yaml``).
+
+    Uses ``avatarbooth.runtime.bench`` when the runtime provides it: ``measure_latency(
+    recordings, count)`` and ``measure_throughput(recordings, seconds, landmark_replicas)``.
+    Returns what was measured, and under "not_measured" what could not be and why.
+    """
+    try:
+        station = importlib.import_module("avatarbooth.runtime.bench")
+    except ModuleNotFoundError:
+        station = None
+    launch_file = Path(__file__).resolve().parents[1] / "launch" / "replay.yaml"
+    why = None
+    if station is None:
+        why = "avatarbooth.runtime.bench (the launched station's benchmark driver) is not in this checkout yet"
+    elif not launch_file.is_file():
+        why = f"{launch_file} is not in this checkout yet"
+    if why:
+        return {"latency_ms": None, "throughput_per_min": {str(r): None for r in replicas},
+                "not_measured": [f"station latency and throughput: {why}"]}
+    out: dict = {"not_measured": []}
+    try:
+        out["latency_ms"] = station.measure_latency(str(recordings), latency_count)
+    except Exception as exc:  # noqa: BLE001 - report, do not hide
+        out["latency_ms"] = None
+        out["not_measured"].append(f"station latency: {type(exc).__name__}: {exc}")
+    tp = {}
+    for r in replicas:
+        try:
+            tp[str(r)] = station.measure_throughput(str(recordings), seconds, r)
+        except Exception as exc:  # noqa: BLE001
+            tp[str(r)] = None
+            out["not_measured"].append(f"throughput with {r} landmark replica(s): {type(exc).__name__}: {exc}")
+    out["throughput_per_min"] = {k: (v.get("per_min") if isinstance(v, dict) else v) for k, v in tp.items()}
+    out["throughput_detail"] = tp
+    return out
+
+
+# ------------------------------------------------------------------------------------------ commands
+
+
+def _fail(msg: str, code: int = 1) -> int:
+    print(msg, file=sys.stderr)
+    return code
+
+
+def cmd_process(args) -> int:
+    from avatarbooth.recording import RecordingError, read_capture
+
+    try:
+        cap = read_capture(args.capture)
+    except RecordingError as exc:
+        return _fail(f"process: {exc}")
+    try:
+        from avatarbooth.rig import load_rig
+
+        rig = load_rig()
+    except ModuleNotFoundError:
+        return _fail("process: the template rig (avatarbooth.rig) is not available in this checkout; build it first")
+    out = Path(args.out) / cap.capture_id
+    overrides = {"generic_face": True} if args.generic_face else {}
+    res = run_pipeline(cap, rig, out, helmet=not args.no_helmet, overrides=overrides)
+    doc = res.to_json()
+    if args.json:
+        print(json.dumps(_jsonable(doc)))
+    else:
+        print(f"{res.capture_id} ({res.subject}): {res.status}" + (f" at {res.stage}: {res.reason}" if res.stage else ""))
+        for s in STAGES:
+            r = res.results.get(s, {})
+            ms = res.timings_ms.get(s)
+            print(f"  {s:10s} {r.get('status', '-'):12s} {'' if ms is None else f'{ms:8.1f} ms'}")
+        print(f"  processing {res.timings_ms['processing']:.1f} ms")
+        for k, v in res.files.items():
+            print(f"  {k}: {v}")
+    return 0 if res.status == "exported" else 1
+
+
+def cmd_evaluate(args) -> int:
+    def progress(row):
+        if not args.json:
+            bits = [f"{k} {row[k]:.3f}" for k in ("height_cm", "ipd_mm", "landmark_nme") if k in row]
+            print(f"{row['capture_id']}: {row['status']} {' '.join(bits)}", flush=True)
+
+    try:
+        summary = evaluate_recordings(args.recordings, args.out, args.limit, progress)
+    except FileNotFoundError as exc:
+        return _fail(f"evaluate: {exc}")
+    except ModuleNotFoundError as exc:
+        return _fail(f"evaluate: {exc.name} is not available in this checkout")
+    if args.json:
+        print(json.dumps(_jsonable(summary)))
+    else:
+        s = summary
+        print(f"{s['count']} captures, {s['exported']} exported; unavailable stages: {s['unavailable_stages'] or 'none'}")
+        print(f"  height error cm  {s['height_cm']}   (target mean <= 1.0)")
+        print(f"  IPD error mm     {s['ipd_mm']}   (target mean <= 1.0)")
+        print(f"  face weights RMSE {s['face_weights_rmse']} end to end (target <= 0.15); "
+              f"{s['face_weights_rmse_1px']} from 1 px landmarks (target <= 0.05)")
+        print(f"  gender accuracy  {s['gender_accuracy']}")
+        print(f"  reprojection px  {s['reprojection_px']}")
+        print(f"  landmark NME     {s['landmark_nme']}   (target mean <= 0.05)")
+        for f in s["failed"]:
+            print(f"  failed {f['capture_id']} at {f['stage']}: {f['reason']}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    def progress(res):
+        if not args.json:
+            print(f"  {res.capture_id}: {res.status} {res.timings_ms.get('processing', 0):.0f} ms", flush=True)
+
+    try:
+        local = bench_in_process(args.recordings, args.repeats, 1, args.limit, progress)
+    except FileNotFoundError as exc:
+        return _fail(f"bench: {exc}")
+    except ModuleNotFoundError as exc:
+        return _fail(f"bench: {exc.name} is not available in this checkout")
+    not_measured = [f"stage {s}: not available in this checkout" for s in local["unavailable_stages"]]
+    if args.no_station:
+        station = {"latency_ms": None, "throughput_per_min": {"1": None, "2": None},
+                   "not_measured": ["station latency and throughput: skipped (--no-station)"]}
+    else:
+        station = bench_station(args.recordings, args.seconds)
+    not_measured += station.get("not_measured", [])
+    doc = {
+        "stages": local["stages"],
+        "processing_ms": local["processing_ms"],
+        "in_process": {"runs": local["runs"], "statuses": local["statuses"],
+                       "sequential_throughput_per_min": local["sequential_throughput_per_min"]},
+        "station": {k: v for k, v in station.items() if k != "not_measured"},
+        "throughput_per_min": station.get("throughput_per_min", {"1": None, "2": None}),
+        "table": table1_rows(local["stages"], local["processing_ms"]),
+        "paper_table1_s": PAPER_TABLE1_S,
+        "budgets_ms": BUDGETS_MS,
+        "budget_throughput_per_min": BUDGET_THROUGHPUT_PER_MIN,
+        "not_measured": not_measured,
+    }
+    if args.json:
+        print(json.dumps(_jsonable(doc)))
+        return 0
+    print(f"{'stage':48s} {'paper ms':>9s} {'budget ms':>10s} {'ours p50':>9s}  met")
+    for r in doc["table"]:
+        def f(x):
+            return "-" if x is None else f"{x:.0f}" if x >= 10 else f"{x:.1f}"
+        print(f"{r['stage']:48s} {f(r['paper_ms']):>9s} {f(r['budget_ms']):>10s} {f(r['ours_p50_ms']):>9s}  "
+              f"{'-' if r['met'] is None else 'yes' if r['met'] else 'NO'}")
+    print(f"sequential in-process throughput: {doc['in_process']['sequential_throughput_per_min']} /min")
+    print(f"station throughput per min (landmark replicas): {doc['throughput_per_min']} (budget >= 100)")
+    for m in not_measured:
+        print(f"not measured: {m}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("process", help="run every stage on one capture folder in this process (no sockets)")
+    p.add_argument("capture", help="a capture folder (capture.json, calibration.json, c1.jpg, c2.jpg, depth.png, background.png)")
+    p.add_argument("--out", required=True, help="output root; the avatar goes to OUT/<capture_id>/")
+    p.add_argument("--no-helmet", action="store_true", help="export without the helmet")
+    p.add_argument("--generic-face", action="store_true", help="use the reference texture instead of the photo (paper §7)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_process)
+
+    p = subparsers.add_parser("evaluate", help="process synthetic captures and report errors against truth.json")
+    p.add_argument("recordings", help="a folder of capture folders with truth.json (or one capture folder)")
+    p.add_argument("--out", default=None, help="keep the avatars here (default: a temporary folder)")
+    p.add_argument("--limit", type=int, default=None, help="at most this many captures")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = subparsers.add_parser("bench", help="per-stage timings beside paper Table 1, latency and throughput")
+    p.add_argument("recordings", help="a folder of capture folders")
+    p.add_argument("--repeats", type=int, default=1, help="passes over the captures in process (default 1)")
+    p.add_argument("--limit", type=int, default=None, help="at most this many captures")
+    p.add_argument("--seconds", type=float, default=60.0, help="throughput window through the station (default 60)")
+    p.add_argument("--no-station", action="store_true", help="only the in-process part")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_bench)

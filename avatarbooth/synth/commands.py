@@ -1,0 +1,90 @@
+"""``avatarbooth synth``: write synthetic capture folders with ground truth (issue 8)."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+
+def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = None, dslr_scale: float = 1.0,
+               start: int = 0, progress=None) -> list[dict]:
+    """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
+    summary dict per capture (folder, capture_id, truth highlights, timings)."""
+    from avatarbooth.recording import write_capture
+    from avatarbooth.rig import load_rig
+    from avatarbooth.synth.capture import SynthOptions, synthesize_capture
+    from avatarbooth.synth.faces import load_face_photos
+
+    rig = load_rig()
+    photos = load_face_photos(str(Path(faces).resolve()) if faces else None)
+    options = SynthOptions(dslr_scale=dslr_scale)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i in range(start, start + count):
+        t0 = time.perf_counter()
+        capture, timings = synthesize_capture(i, seed, photos, rig, options)
+        folder = write_capture(out / capture.capture_id, capture)
+        timings["write_ms"] = (time.perf_counter() - t0) * 1e3 - timings["total_ms"]
+        timings["total_ms"] += timings["write_ms"]
+        t = capture.truth
+        row = {"folder": str(folder), "capture_id": capture.capture_id, "subject": capture.subject,
+               "height_m": t["height_m"], "ipd_mm": t["ipd_mm"], "gender": t["gender"],
+               "face_photo": t["extras"]["face_photo"], "timings_ms": {k: round(v, 1) for k, v in timings.items()}}
+        rows.append(row)
+        if progress:
+            progress(row)
+    return rows
+
+
+def cmd_synth(args) -> int:
+    from avatarbooth.synth.faces import FacePhotoError
+
+    if args.count < 1:
+        print(f"synth: --count must be at least 1, got {args.count}", file=sys.stderr)
+        return 2
+    if not (0.05 <= args.scale <= 1.0):
+        print(f"synth: --scale must be in 0.05..1.0 (1.0 = the real 18 MP), got {args.scale}", file=sys.stderr)
+        return 2
+
+    def progress(row):
+        if not args.json:
+            print(f"{row['capture_id']}  {row['gender']:6s} height {row['height_m']:.3f} m  IPD {row['ipd_mm']:.1f} mm"
+                  f"  face {row['face_photo']}  {row['timings_ms']['total_ms'] / 1000:.1f} s", flush=True)
+
+    try:
+        rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress)
+    except FacePhotoError as exc:
+        print(f"synth: {exc}", file=sys.stderr)
+        return 1
+    except ModuleNotFoundError as exc:
+        if exc.name and exc.name.startswith("avatarbooth.rig"):
+            print("synth: the template rig (avatarbooth.rig) is not available in this checkout; build it first",
+                  file=sys.stderr)
+            return 1
+        raise
+    totals = [r["timings_ms"]["total_ms"] for r in rows]
+    if args.json:
+        print(json.dumps({"out": str(Path(args.out).resolve()), "count": len(rows), "seed": args.seed,
+                          "mean_s_per_capture": round(sum(totals) / len(totals) / 1000, 3), "captures": rows}))
+    else:
+        print(f"wrote {len(rows)} captures to {args.out} ({sum(totals) / len(totals) / 1000:.1f} s per capture)")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("synth", help="write synthetic captures with ground truth (truth.json)",
+                              description="Render synthetic captures of rig-made subjects with real face photos "
+                                          "in the station of paper §3, in the recording format, with truth.json.")
+    p.add_argument("--out", required=True, help="folder to write the capture folders into")
+    p.add_argument("--count", type=int, default=1, help="number of captures (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same captures")
+    p.add_argument("--faces", default=None,
+                   help="folder of frontal face photos (e.g. ../shared/data/faces_london); default: "
+                        "scikit-image's public-domain astronaut")
+    p.add_argument("--scale", type=float, default=1.0,
+                   help="DSLR resolution factor (1.0 = 3456x5184, the default; less for fast tests)")
+    p.add_argument("--start", type=int, default=0, help="index of the first capture (default 0)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_synth)
