@@ -341,7 +341,7 @@ class GenderClassifier:
 # detection for whole photos (commands, evaluation; the station gets crops from the detector)
 
 
-def detect_face_crop_image(bgr: np.ndarray, max_side: int = 1400) -> tuple[np.ndarray, np.ndarray]:
+def detect_face_crop_image(bgr: np.ndarray, max_side: int = 800) -> tuple[np.ndarray, np.ndarray]:
     """Largest HOG face in a BGR photo -> (crop BGR, (68, 2) points in crop pixels).
 
     Detects on a copy reduced to ``max_side`` (upsampling once for small photos), predicts the
