@@ -194,7 +194,7 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
     timings["bake_ms"] = (t1 - t0) * 1e3
 
     if not helmet:
-        tex = bare_head_texture(tex, tpl.face_mask, skin_tone)
+        tex = bare_head_texture(tex, tpl.bare_head_keep, skin_tone)
     ok, jpg = cv2.imencode(".jpg", tex, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     if not ok:
         raise ExportError(f"capture {capture_id}: could not encode the face texture")
@@ -252,7 +252,11 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
             },
         },
         "head": {"head_size_fit": baked.head_size_fit, "head_size": baked.head_size,
-                 "head_scale_metric": baked.head_scale_metric, "clamped": baked.head_size_clamped},
+                 "head_scale_metric": baked.head_scale_metric, "clamped": baked.head_size_clamped,
+                 "method": "landmarks",
+                 "rms_to_fit_mm": round(baked.head_rms_m * 1e3, 3),
+                 "note": "head_size re-set so the scaled head matches the fitted 68 landmarks + eyeball "
+                         "centres in least squares (paper §5.3.1); rms_to_fit_mm is the residual"},
         "subject": extras.get("subject", ""),
         "files": {"glb": "avatar.glb", "vrm": "avatar.vrm"},
         "sizes_bytes": dict(sizes),

@@ -336,8 +336,16 @@ def test_helmet_off_carries_skin_tone(rig, tmp_path):
     img = next(i for i in g.images if i.name == "face")
     bv = g.bufferViews[img.bufferView]
     im = cv2.imdecode(np.frombuffer(blob[bv.byteOffset:bv.byteOffset + bv.byteLength], np.uint8), 1)
-    outside = rig.face_mask() < 0.01
+    keep = ex.get_template(rig).bare_head_keep
+    outside = keep < 0.01
+    assert outside.mean() > 0.05
     assert np.abs(np.median(im[outside], axis=0) - (60, 110, 180)).max() < 6
+    # eyeballs, teeth and tongue keep their texels (they lie outside the face mask in the layout)
+    for part in ("eye_left", "teeth"):
+        uv = rig.uv[rig.parts[part].vertices].mean(0) * 1024
+        x, y = int(uv[0]), int(uv[1])
+        assert keep[y, x] == 1.0
+        assert np.abs(im[y - 2:y + 3, x - 2:x + 3].astype(int) - tex[y - 2:y + 3, x - 2:x + 3]).mean() < 12
     side = json.loads(Path(res.files["json"]).read_text())
     assert side["helmet"] is False
     # the VRM first-person annotations no longer mention a helmet node

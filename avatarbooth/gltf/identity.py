@@ -206,8 +206,9 @@ def bare_head_texture(face_texture: np.ndarray, mask: np.ndarray, skin_tone=None
     """Face texture for a helmet-less avatar: the region outside the face mask takes the skin tone.
 
     With the helmet on, scalp, ears and neck-back are hidden; without it they would show the
-    reference texture. I = m·I_face + (1 − m)·tone, m = I_mask (feathered, §5.1). `skin_tone`
-    (3,) BGR from the texture builder; when absent, the median of the texture where m > 0.9.
+    reference texture. I = m·I_face + (1 − m)·tone, m = I_mask (feathered, §5.1) together with the
+    UV islands of eyeballs, teeth and tongue (ExportTemplate.bare_head_keep). `skin_tone` (3,) BGR
+    from the texture builder; when absent, the median of the texture where m > 0.9.
     (1024, 1024, 3) uint8 BGR → same.
     """
     tex = np.asarray(face_texture)

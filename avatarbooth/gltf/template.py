@@ -114,6 +114,24 @@ def _normal_matrix(verts: np.ndarray, tris: np.ndarray):
     return (W @ (W.T @ inc)).tocsr()
 
 
+def _keep_mask(rig, face_mask: np.ndarray) -> np.ndarray:
+    """(H, W) float32 in [0, 1]: texels a bare (helmet-less) head keeps from the face texture.
+
+    The face mask I_mask, plus the UV islands of the face-textured parts that are not head skin
+    (eyeballs, teeth, tongue — they live outside the mask in the layout), dilated by 4 texels.
+    """
+    import cv2
+
+    h, w = face_mask.shape
+    islands = np.zeros((h, w), np.uint8)
+    for name, part in rig.parts.items():
+        if part.material in ("face", "eye") and name != "head":
+            px = (np.asarray(rig.uv, np.float64)[np.asarray(part.triangles)] * (w, h) - 0.5)
+            cv2.fillPoly(islands, np.round(px).astype(np.int32), 255)
+    islands = cv2.dilate(islands, np.ones((9, 9), np.uint8))
+    return np.maximum(face_mask, islands.astype(np.float32) / 255.0)
+
+
 class ExportTemplate:
     """Everything about the avatar file that is the same for every capture of one rig."""
 
@@ -204,6 +222,7 @@ class ExportTemplate:
         self.body_image = body
         self.body_mime = mime
         self.face_mask = np.asarray(rig.face_mask(), np.float32)
+        self.bare_head_keep = _keep_mask(rig, self.face_mask)
 
     # ----------------------------------------------------------------------------------------
     def vertex_normals(self, verts: np.ndarray) -> np.ndarray:
