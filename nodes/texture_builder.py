@@ -285,6 +285,7 @@ class FaceTextureResult:
     highlight_pixels: int = 0
     control_points: np.ndarray | None = None       # (178, 2) in crop pixels
     control_points_ref: np.ndarray | None = None   # (178, 2) in texture pixels
+    pyramid_levels: int = 0                        # times the crop was halved before the warp
     debug: dict = field(default_factory=dict)
 
 
@@ -474,7 +475,9 @@ def _rig_inputs(rig) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
         raise TextureError(f"rig face mask must be ({size}, {size}) float in [0, 1], got {mask.shape}"
                            " — rebuild the rig (avatarbooth rig build)")
     if p_ref.shape != (68, 2) or not np.all(np.isfinite(p_ref)) or p_ref.min() < 0 or p_ref.max() > size - 1:
-        raise TextureError(f"rig p_ref must be (68, 2) finite texture pixels inside {size}², got {p_ref.shape}"
+        rng = f"x {p_ref[:, 0].min():.0f}…{p_ref[:, 0].max():.0f}, y {p_ref[:, 1].min():.0f}…{p_ref[:, 1].max():.0f}" \
+            if p_ref.ndim == 2 and p_ref.shape[-1] == 2 else f"shape {p_ref.shape}"
+        raise TextureError(f"rig p_ref must be (68, 2) finite face-texture pixels inside 0…{size - 1}, got {rng}"
                            " — rebuild the rig (avatarbooth rig build)")
     return size, ref, np.clip(mask, 0.0, 1.0), p_ref
 
@@ -629,6 +632,7 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
                        grid_step: int = 8, alpha: float = 1.0, exact: bool = False,
                        remove_highlights: bool = True, skin_blend: float = 1.0,
                        highlight_min_value: float = 175.0, highlight_min_contrast: float = 40.0,
+                       prefilter: bool = True,
                        debug: bool = False, plan: TexturePlan | None = None) -> FaceTextureResult:
     """The face texture of one capture (§5.1): MLS-warp the crop onto the rig's layout, composite
     by Eq. 1 over I_ref, inpaint the eye highlights.
@@ -638,7 +642,9 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     ``face_mask()``, ``p_ref``. Options: ``kind`` affine | similarity | rigid; ``grid_step``
     coarse grid spacing in texture px; ``exact`` per-pixel MLS (slow, for tests);
     ``skin_blend`` in [0, 1], how far I_ref's skin outside the mask moves to the subject's tone
-    (0 = the paper's Eq. 1). Raises :class:`TextureError` on bad input.
+    (0 = the paper's Eq. 1); ``prefilter`` halves the crop (``cv2.pyrDown``) while it has ≥ 2
+    crop px per texture px, so the bilinear remap does not alias. Raises :class:`TextureError` on
+    bad input.
     """
     import cv2
 
@@ -648,6 +654,12 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     timings = {}
     t0 = time.perf_counter()
     q = check_texture_inputs(crop, crop_points, plan.control_ref)
+    levels = 0
+    if prefilter:  # an 18 MP crop is 2–3 crop px per texture px: halve it first (anti-aliasing)
+        while crop_texture_scale(q, plan.control_ref) >= 2.0 and min(crop.shape[:2]) >= 2 * MIN_CROP_PX:
+            crop = cv2.pyrDown(crop)
+            q = q / 2.0
+            levels += 1
     h, w = crop.shape[:2]
 
     # --- warp: backward map texture → crop
@@ -698,13 +710,22 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     timings["texture"] = timings["warp"] + timings["composite"] + timings["inpaint"]
     result = FaceTextureResult(image=image, skin_tone=skin_tone, timings_ms=timings, coverage=coverage,
                                highlight_pixels=int((hl_mask > 0).sum()) if hl_mask is not None else 0,
-                               control_points=q, control_points_ref=plan.control_ref)
+                               control_points=q * 2.0 ** levels, control_points_ref=plan.control_ref,
+                               pyramid_levels=levels)
     if debug:
         result.debug = {"warped": warped, "map": fmap, "grid_map": grid_map,
                         "mask": (plan.mask if mask3 is None else mask3[..., 0]),
                         "highlight_mask": hl_mask if hl_mask is not None else np.zeros((S, S), np.uint8),
                         "before_inpaint": before if remove_highlights else image.copy()}
     return result
+
+
+def crop_texture_scale(q: np.ndarray, control_ref: np.ndarray) -> float:
+    """Crop pixels per texture pixel: sqrt(|det|) of the best affine map from the texture's
+    control points (178, 2) to the crop's q (178, 2)."""
+    P = np.c_[control_ref, np.ones(len(control_ref))]
+    L = np.linalg.lstsq(P, q, rcond=None)[0][:2]
+    return float(np.sqrt(abs(np.linalg.det(L))))
 
 
 def check_fold_over(grid_map: np.ndarray, mask_grid: np.ndarray, max_fraction: float = 0.02) -> None:
@@ -1057,10 +1078,23 @@ def _crop_like_detector(img: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, n
     return np.ascontiguousarray(img[y0:y1, x0:x1]), pts - [x0, y0]
 
 
+def _capture_face(folder: str) -> tuple[np.ndarray, np.ndarray, str]:
+    """(crop, crop_points, name) of a capture folder, through the landmark detector."""
+    from avatarbooth.nodes.landmark_detector import LandmarkError, detect_stereo_landmarks
+    from avatarbooth.recording import RecordingError, read_capture
+
+    try:
+        cap = read_capture(folder)
+        sl = detect_stereo_landmarks(cap.c1_jpeg, cap.c2_jpeg, cap.calibration)
+    except (RecordingError, LandmarkError, OSError) as exc:
+        raise TextureError(f"{folder}: {exc}") from exc
+    return sl.crop, sl.crop_points, f"{folder} ({sl.best_camera})"
+
+
 def cmd_bench_texture(args) -> int:
     """``avatarbooth bench-texture``: warp + composite + inpaint timings vs budget and paper."""
     try:
-        crop, pts, name = _test_face(args.image)
+        crop, pts, name = _capture_face(args.capture) if args.capture else _test_face(args.image)
         rig = load_texture_rig("stand-in" if args.stand_in_rig else None)
     except TextureError as exc:
         return _fail(str(exc))
@@ -1234,6 +1268,7 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("bench-texture", help="time warp + composite + inpaint against the budget (0.08 s)")
     p.add_argument("--image", help="a face photo (default: scikit-image's astronaut)")
+    p.add_argument("--capture", help="a capture folder: its landmark detector crop (18 MP scale) is timed")
     p.add_argument("--repeat", type=int, default=30)
     p.add_argument("--warmup", type=int, default=3)
     common(p)
