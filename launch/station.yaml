@@ -1,5 +1,13 @@
-# The capture station with real devices: two Canon EOS over PTP/USB and a depth sensor.
+# The capture station on its real devices (paper §3): two Canon EOS bodies over PTP/USB
+# (dslr_trigger · ptp) and a Kinect v2 (depth_grabber · kinect; `impl: realsense` for a RealSense).
+# `launch/replay.yaml` is the same graph with `impl: player` for both device nodes.
+#   avatarbooth devices --json                     # find the serials to put below
+#   avatarbooth calibrate stereo ... --out station/calibration.json
+#   avatarbooth calibrate background --device kinect --calibration station/calibration.json
 #   avatarbooth launch launch/station.yaml         then   avatarbooth capture "Ada Lovelace"
+# With a device missing, its node's setup() fails at once naming it (e.g. "camera c2 (serial ...)
+# not found on USB: check that it is switched on, its USB cable ..."; "depth_grabber (kinect): the
+# Kinect v2 depth grabber needs the `pylibfreenect2` driver ... pip install avatarbooth[kinect]").
 station:
   name: station
   out: out
@@ -19,22 +27,38 @@ nodes:
     params:
       store: ${store}
       out: ${out}
-      calibration: station/calibration.json     # the serial check warns when a device differs
+      calibration: station/calibration.json
       max_in_flight: 8
 
   - name: dslr_trigger
-    impl: ptp                  # player | ptp
-    restart: on-failure
+    impl: ptp
+    restart: never             # a missing camera is a setup problem: fail fast, do not loop
+    ready_timeout_s: 30
     params:
-      serials: {c1: "", c2: ""}
+      serials: {c1: "", c2: ""}          # EOS serial numbers of the top and bottom body
       calibration: station/calibration.json
-      deadline_s: 10
+      deadline_s: 10                     # per capture, retries included
+      object_timeout_s: 3
+      usb_timeout_ms: 3000
+      max_skew_ms: 20
+      settings:                          # paper §3.2; null = keep the body's own value (still checked)
+        aperture: null                   # EOS codes, e.g. 0x40 = f/8
+        shutter: null                    # e.g. 0x6D = 1/125 s
+        iso: null                        # e.g. 0x48 = ISO 100
+        white_balance: null              # a fixed preset; auto is warned
+        min_battery_percent: 30
 
   - name: depth_grabber
-    impl: kinect               # player | realsense | kinect
-    restart: on-failure
+    impl: kinect                         # kinect | realsense | player
+    restart: never
+    ready_timeout_s: 30
     params:
       calibration: station/calibration.json
+      background: station/background.png
+      serial: ""
+      frames: 1
+      timeout_ms: 2000
+      pipeline: auto                     # kinect: opengl | opencl | cpu
 
   - name: landmark_detector
     module: avatarbooth.nodes.landmark_detector:LandmarkDetector

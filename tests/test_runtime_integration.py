@@ -294,29 +294,25 @@ def test_launch_with_recordings_exits_when_all_terminal(tmp_path):
     assert tr["state"] == "exported" and len(tr["stages"]) >= 7
 
 
-def test_record_then_replay_replacing_a_node(tmp_path):
+def test_record_then_replay_replacing_a_node(station, tmp_path):
+    from avatarbooth.messages import decode
     from avatarbooth.runtime.mcaprec import read_recording
 
-    rec = make_recording(tmp_path / "r", capture_id="r")
-    st = StationProc(fake_graph(tmp_path), short_run_dir(tmp_path))
+    st = station
     mcap = tmp_path / "messages.mcap"
-    try:
-        recorder = subprocess.Popen([PY, "-m", "avatarbooth.cli", "record", "-o", str(mcap), "--run", str(st.run_dir),
-                                     "--json", "--duration", "20"], env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        time.sleep(1.0)   # the SUB must be connected before the messages flow (a tap, not a work edge)
-        ids = submit(st.client, rec, 2)
-        assert {r["state"] for r in st.client.wait_terminal(ids, 30)} == {"exported"}
-        time.sleep(0.3)
-        recorder.send_signal(signal.SIGINT)
-        out = json.loads(recorder.communicate(timeout=20)[0])
-        assert out["messages"] >= 2 * 8
-    finally:
-        st.stop()
-    msgs = list(read_recording(mcap))
+    recorder = subprocess.Popen([PY, "-m", "avatarbooth.cli", "record", "-o", str(mcap), "--run", str(st.run_dir),
+                                 "--json", "--duration", "20"], env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    time.sleep(1.0)   # the SUB must be connected before the messages flow (a tap, not a work edge)
+    ids = submit(st.client, st.rec, 2)
+    assert {r["state"] for r in st.client.wait_terminal(ids, 30)} == {"exported"}
+    time.sleep(0.3)
+    recorder.send_signal(signal.SIGINT)
+    out = json.loads(recorder.communicate(timeout=20)[0])
+    assert out["messages"] >= 2 * 8
+    msgs = [m for m in read_recording(mcap) if m[1]["capture_id"] in ids]
     schemas = {e["schema"] for _, e, _ in msgs}
     assert {"Trigger", "StereoPair", "DepthFrame", "FaceLandmarks", "AvatarReady", "CaptureStatus"} <= schemas
     pair = [f for _, e, f in msgs if e["schema"] == "StereoPair"][0]
-    from avatarbooth.messages import decode
     assert decode(pair)[1].c1_jpeg == b"\xff\xd8fake-jpeg-c1"          # frames included
 
     # replay into a fresh graph without the landmark detector: its recorded outputs stand in for it
@@ -326,5 +322,10 @@ def test_record_then_replay_replacing_a_node(tmp_path):
     graph = fake_graph(tmp2, export_log=ex_log)
     p = cli("replay", mcap, "--launch", graph, "--replace", "landmark_detector", "depth_grabber", "--json", timeout=90)
     out = json.loads(p.stdout)
-    assert out["injected"] == 4 and sorted(out["captures"]) == sorted(ids)
-    assert sorted(lines(ex_log)) == sorted(ids)
+    assert out["injected"] >= 4 and set(ids) <= set(out["captures"])
+    assert set(ids) <= set(lines(ex_log))
+
+
+def test_bench_transport_reports_figures():
+    out = json.loads(cli("bench-transport", "--json", "--size-mb", "0.5", "--count", "3", "--small", "50", timeout=60).stdout)
+    assert out["small_messages"] == 50 and out["hop_ms_p50"] > 0 and out["e2e_ms_p50"] >= out["hop_ms_p50"]

@@ -60,3 +60,14 @@ def write_depth_frame(store_dir: str | os.PathLike, frame: DepthFrame) -> Path:
         tmp.write_bytes(encode_depth_png(arr))
         os.replace(tmp, folder / name)
     return folder
+
+
+def copy_recorded_files(recording: str | os.PathLike, store_dir: str | os.PathLike, names) -> Path:
+    """Copy files of a recording into a store folder byte for byte (atomically), e.g. the depth PNGs."""
+    src, folder = Path(recording), Path(store_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in names:
+        tmp = folder / f".{name}.tmp{os.getpid()}"
+        tmp.write_bytes((src / name).read_bytes())
+        os.replace(tmp, folder / name)
+    return folder

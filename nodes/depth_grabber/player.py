@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from avatarbooth.runtime import Node, StageFailure
 
-from . import DepthRecordingError, depth_frame_from_folder, write_depth_frame
+from . import DepthRecordingError, copy_recorded_files, depth_frame_from_folder
 from ..dslr_trigger import same_folder
 
 
@@ -24,5 +24,5 @@ class DepthPlayer(Node):
         except DepthRecordingError as exc:
             raise StageFailure(str(exc)) from None
         if trigger.store_dir and not same_folder(trigger.store_dir, trigger.recording):
-            write_depth_frame(trigger.store_dir, frame)
+            copy_recorded_files(trigger.recording, trigger.store_dir, ("depth.png", "background.png"))
         return [frame]
