@@ -251,7 +251,35 @@ class Kinect2Source:
             pass
 
 
-SOURCES = {"realsense": RealSenseSource, "kinect": Kinect2Source, "kinect2": Kinect2Source}
+class SimulatedDepthSource:
+    """A stand-in sensor serving a recording's ``depth.png`` (for a station demo without hardware)."""
+
+    def __init__(self, serial: str = "", K_dst: np.ndarray | None = None, recording: str = "", **_):
+        from pathlib import Path
+
+        from avatarbooth.recording import decode_depth_png
+
+        path = Path(recording) / "depth.png"
+        if not path.is_file():
+            raise DepthDeviceError(f"simulated depth sensor: {path} not found; set `simulate` to a capture folder")
+        self.frame = decode_depth_png(path.read_bytes(), str(path))
+        self.serial = serial or "SIM-DEPTH"
+        self.K_dst = K_dst
+
+    def set_target(self, K_dst) -> None:
+        self.K_dst = K_dst
+
+    def factory_intrinsics(self) -> dict:
+        return dict(__import__("avatarbooth.devices.calibrate", fromlist=["KINECT2_FACTORY"]).KINECT2_FACTORY)
+
+    def grab(self) -> tuple[np.ndarray, float]:
+        return self.frame.copy(), time.time()
+
+    def close(self) -> None:
+        pass
+
+
+SOURCES = {"realsense": RealSenseSource, "kinect": Kinect2Source, "kinect2": Kinect2Source, "sim": SimulatedDepthSource}
 
 
 def open_depth_source(kind: str, serial: str = "", K_dst: np.ndarray | None = None, **kw):

@@ -11,11 +11,10 @@ Launch parameters::
     serial: ""                               # which sensor ("" = the only one)
     frames: 1                                # >1: median of that many frames (less noise, more latency)
     timeout_ms: 2000
+    simulate: ""                             # a capture folder: serve its depth.png (no sensor; demos, tests)
 """
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -26,24 +25,17 @@ from avatarbooth.runtime import Node, StageFailure
 DEPTH_TIMING_FILE = "depth_timing.json"
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+def write_depth_to_store(store_dir, frame: DepthFrame, calibration: dict | None, timing: dict) -> Path:
+    """depth.png + background.png through the runtime's shared helper
+    (``nodes/depth_grabber/__init__.py: write_depth_frame``), calibration.json if absent, and
+    ``depth_timing.json`` (the frame's wall time, read by the DSLR node for the trigger skew)."""
+    from avatarbooth.cameras import write_json_atomic
+    from avatarbooth.nodes.depth_grabber import write_depth_frame
 
-
-def write_depth_to_store(store_dir, depth: np.ndarray, background: np.ndarray, calibration: dict | None,
-                         timing: dict) -> Path:
-    """depth.png, background.png (16-bit mm), calibration.json if absent, depth_timing.json; atomic."""
-    from avatarbooth.recording import encode_depth_png
-
-    folder = Path(store_dir)
-    folder.mkdir(parents=True, exist_ok=True)
-    _write_atomic(folder / "depth.png", encode_depth_png(depth))
-    _write_atomic(folder / "background.png", encode_depth_png(background))
+    folder = write_depth_frame(store_dir, frame)
     if calibration and not (folder / "calibration.json").exists():
-        _write_atomic(folder / "calibration.json", json.dumps(calibration, indent=2).encode())
-    _write_atomic(folder / DEPTH_TIMING_FILE, json.dumps(timing).encode())
+        write_json_atomic(folder / "calibration.json", calibration)
+    write_json_atomic(folder / DEPTH_TIMING_FILE, timing)
     return folder
 
 
@@ -66,7 +58,10 @@ class DepthGrabberDevice(Node):
         p = self.params
         where = f"depth_grabber ({self.kind})"
         try:  # the sensor first: with nothing attached, say so before anything else
-            self.source = open_depth_source(self.kind, serial=str(p.get("serial") or ""), **self.source_kwargs())
+            if p.get("simulate"):  # a stand-in sensor serving a recording's depth.png
+                self.source = open_depth_source("sim", serial=str(p.get("serial") or ""), recording=str(p["simulate"]))
+            else:
+                self.source = open_depth_source(self.kind, serial=str(p.get("serial") or ""), **self.source_kwargs())
         except (DepthDriverMissing, DepthDeviceError) as exc:
             raise RuntimeError(f"{where}: {exc}") from None
         if not p.get("calibration"):
@@ -77,6 +72,8 @@ class DepthGrabberDevice(Node):
             raise RuntimeError(f"{where}: {exc}") from None
         dcam = self.calibration.depth
         self.source.set_target(dcam.K)
+        if p.get("simulate") and not p.get("serial") and dcam.serial:
+            self.source.serial = dcam.serial  # the stand-in answers as the calibrated sensor
         bg_path = Path(p.get("background") or Path(p["calibration"]).with_name("background.png"))
         if not bg_path.is_file():
             raise RuntimeError(f"{where}: no background plate {bg_path}; run `avatarbooth calibrate background` "
@@ -115,10 +112,11 @@ class DepthGrabberDevice(Node):
         cam["serial"] = cam.get("serial") or self.source.serial
         timing = {"frame_time": wall, "requested_at": trig.requested_at, "serial": self.source.serial, "device": self.kind,
                   "after_trigger_ms": round((wall - trig.requested_at) * 1e3, 3) if trig.requested_at else None}
+        frame = DepthFrame(depth=depth, background=self.background, depth_camera=cam, serial=self.source.serial)
         if trig.store_dir:
-            write_depth_to_store(trig.store_dir, depth, self.background, self.calibration.to_dict(), timing)
+            write_depth_to_store(trig.store_dir, frame, self.calibration.to_dict(), timing)
         ctx.log("depth frame captured", **timing)
-        return [DepthFrame(depth=depth, background=self.background, depth_camera=cam, serial=self.source.serial)]
+        return [frame]
 
     def teardown(self) -> None:
         src = getattr(self, "source", None)

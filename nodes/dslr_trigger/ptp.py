@@ -34,27 +34,16 @@ DEPTH_TIMING_FILE = "depth_timing.json"   # written by the depth_grabber device 
 DSLR_TIMING_FILE = "dslr_timing.json"
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+def write_stereo_to_store(store_dir: str | os.PathLike, pair: StereoPair, extra: dict | None = None) -> Path:
+    """Write the raw DSLR capture into the store folder before it is published (DESIGN rule 5):
+    c1.jpg, c2.jpg, calibration.json through the runtime's shared helper
+    (``nodes/dslr_trigger/__init__.py: write_stereo_pair``), then ``dslr_timing.json``."""
+    from avatarbooth.cameras import write_json_atomic
+    from avatarbooth.nodes.dslr_trigger import write_stereo_pair
 
-
-def write_stereo_to_store(store_dir: str | os.PathLike, c1_jpeg: bytes, c2_jpeg: bytes, calibration: dict,
-                          extra: dict | None = None) -> Path:
-    """Write the raw DSLR capture into the store folder (recording format: c1.jpg, c2.jpg,
-    calibration.json if absent) plus ``dslr_timing.json``; every file atomically. Returns the folder."""
-    folder = Path(store_dir)
-    folder.mkdir(parents=True, exist_ok=True)
-    _write_atomic(folder / "c1.jpg", bytes(c1_jpeg))
-    _write_atomic(folder / "c2.jpg", bytes(c2_jpeg))
-    if calibration and not (folder / "calibration.json").exists():
-        _write_atomic(folder / "calibration.json", json.dumps(calibration, indent=2).encode())
+    folder = write_stereo_pair(store_dir, pair)
     if extra is not None:
-        _write_atomic(folder / DSLR_TIMING_FILE, json.dumps(extra, indent=2, default=str).encode())
+        write_json_atomic(folder / DSLR_TIMING_FILE, json.loads(json.dumps(extra, default=str)))
     return folder
 
 
@@ -164,13 +153,13 @@ class DSLRTriggerPTP(Node):
                     "triangulate well", level="warning")
         serials = {r: s.serial for r, s in shots.items()}
         timings = {r: s.timings_ms for r, s in shots.items()}
+        pair = StereoPair(c1_jpeg=shots["c1"].jpeg, c2_jpeg=shots["c2"].jpeg, calibration=self.calibration,
+                          serials=serials, captured_at=captured_at, trigger_skew_ms=skew)
         if trig.store_dir:
-            write_stereo_to_store(trig.store_dir, shots["c1"].jpeg, shots["c2"].jpeg, self.calibration,
-                                  {"serials": serials, "timings_ms": timings, "trigger_skew_ms": skew,
-                                   "captured_at": captured_at, "warnings": self.session_warnings})
+            write_stereo_to_store(trig.store_dir, pair, {"serials": serials, "timings_ms": timings, "trigger_skew_ms": skew,
+                                                         "captured_at": captured_at, "warnings": self.session_warnings})
         ctx.log("stereo pair captured", serials=serials, timings_ms=timings, trigger_skew_ms=skew)
-        return [StereoPair(c1_jpeg=shots["c1"].jpeg, c2_jpeg=shots["c2"].jpeg, calibration=self.calibration,
-                           serials=serials, captured_at=captured_at, trigger_skew_ms=skew)]
+        return [pair]
 
     def teardown(self) -> None:
         rig = getattr(self, "rig", None)

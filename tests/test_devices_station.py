@@ -1,0 +1,64 @@
+"""The real-device station graph over real processes: the ptp dslr_trigger on simulated EOS bodies and
+the kinect depth_grabber on a stand-in sensor, with the runtime's test stages; and the fail-fast launch."""
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+import yaml
+
+pytest.importorskip("tests.runtime_helpers")
+from tests.runtime_helpers import PY, StationProc, env, fake_graph, make_recording, short_run_dir  # noqa: E402
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _device_graph(tmp_path, rec, ptp_params=None):
+    graph = fake_graph(tmp_path)
+    doc = yaml.safe_load(graph.read_text())
+    (tmp_path / "station").mkdir(exist_ok=True)
+    calib = rec / "calibration.json"
+    for nd in doc["nodes"]:
+        if nd["name"] == "dslr_trigger":
+            nd.update(impl="ptp", restart="never", params={"serials": {"c1": "C1", "c2": "C2"}, "calibration": str(calib),
+                                                         "usb_backend": "sim", "sim_recording": str(rec), "deadline_s": 5,
+                                                         "usb_timeout_ms": 500, **(ptp_params or {})})
+        if nd["name"] == "depth_grabber":
+            nd.update(impl="kinect", restart="never", params={"calibration": str(calib), "background": str(rec / "background.png"),
+                                                            "simulate": str(rec)})
+    graph.write_text(yaml.safe_dump(doc))
+    return graph
+
+
+def test_capture_through_the_device_nodes(tmp_path):
+    rec = make_recording(tmp_path / "rec", c1=b"\xff\xd8" + bytes(range(256)) * 300 + b"\xff\xd9")
+    st = StationProc(_device_graph(tmp_path, rec), short_run_dir(tmp_path))
+    try:
+        rep = st.client.request("coordinator", {"cmd": "capture", "subject": "Live Subject"}, timeout_s=20)
+        assert "error" not in rep, rep
+        row = st.client.wait_terminal([rep["capture_id"]], 60)[0]
+        assert row["state"] == "exported", row
+        store = next((tmp_path / "store").glob(f"*{rep['capture_id']}*"))
+        assert (store / "c1.jpg").read_bytes() == (rec / "c1.jpg").read_bytes()
+        assert (store / "depth.png").is_file() and (store / "background.png").is_file()
+        timing = json.loads((store / "dslr_timing.json").read_text())
+        assert timing["serials"] == {"c1": "C1", "c2": "C2"} and "c1_c2" in timing["trigger_skew_ms"]
+    finally:
+        st.stop()
+
+
+def test_launch_without_devices_fails_fast_naming_the_device(tmp_path):
+    rec = make_recording(tmp_path / "rec")
+    graph = _device_graph(tmp_path, rec)
+    doc = yaml.safe_load(graph.read_text())
+    for nd in doc["nodes"]:
+        if nd["name"] == "dslr_trigger":
+            nd["params"].pop("usb_backend")   # the machine's libusb: no EOS body is attached here
+    graph.write_text(yaml.safe_dump(doc))
+    p = subprocess.run([PY, "-m", "avatarbooth.cli", "launch", str(graph), "--run", str(short_run_dir(tmp_path))],
+                       env=env(), capture_output=True, text=True, timeout=90)
+    assert p.returncode != 0
+    out = p.stdout + p.stderr
+    assert "dslr_trigger" in out and "camera c1 (serial C1) not found on USB" in out and "camera c2 (serial C2)" in out, out[-2000:]
