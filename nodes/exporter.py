@@ -482,7 +482,11 @@ def _cmd_validate(args) -> int:
             k = r.get("khronos") or {}
             print(f"{'OK  ' if r['ok'] else 'FAIL'} {r['file']}: khronos errors={k.get('errors')} "
                   f"warnings={k.get('warnings')} infos={k.get('infos')}; "
-                  f"checks failed={[c['check'] for c in r['checks'] if not c['ok']]}")
+                  f"checks failed={[c['check'] for c in r['checks'] if not c['ok'] and c['severity'] == 'error']} "
+                  f"warned={[c['check'] for c in r['checks'] if not c['ok'] and c['severity'] != 'error']}")
+            for c in r["checks"]:
+                if not c["ok"]:
+                    print(f"      {c['severity']} {c['check']}: {c['detail']}")
             for m in (k.get("messages") or [])[:20]:
                 print(f"      {m['severity']} {m['code']} {m.get('pointer', '')}: {m['message']}")
     return 0 if ok else 1

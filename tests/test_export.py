@@ -396,7 +396,10 @@ def test_own_checks_pass_and_catch_breakage(exported):
 
     for k in ("glb", "vrm"):
         checks = avatar_checks(Path(res.files[k]).read_bytes(), expect_vrm=k == "vrm")
-        assert all(c["ok"] for c in checks), [c for c in checks if not c["ok"]]
+        assert all(c["ok"] for c in checks if c["severity"] == "error"), [c for c in checks if not c["ok"]]
+        if k == "vrm" and isinstance(rig, StandInRig):
+            # the stand-in rig's gaze units move the eyes the way their ARKit names say
+            assert {c["check"]: c["ok"] for c in checks}["vrm_gaze_directions"] is True
     # a file whose targetNames were dropped, and one without extras, fail our checks
     from avatarbooth.gltf import glb as G
 

@@ -15,9 +15,10 @@ CMU_PARENTS = [-1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 9, 0, 11, 12, 13, 14, 15,
 #: CMU joint → VRM 1.0 humanoid bone (VRMC_vrm humanoid.md). `Neck1` is left unmapped: VRM
 #: has one neck bone (parent upperChest) and a head (parent neck); non-humanoid nodes may sit
 #: between humanoid bones, so Neck→neck, Neck1 (unmapped), Head→head. LHipJoint/RHipJoint are
-#: likewise unmapped nodes between hips and upperLeg. Fingers: CMU has one thumb bone and a
-#: finger base + index: thumb → *ThumbMetacarpal (its parent is the hand, as required),
-#: FingerBase/HandIndex1 → *IndexProximal/*IndexIntermediate (Intermediate needs Proximal).
+#: likewise unmapped nodes between hips and upperLeg. Hands: CMU's FingerBase sits in the palm
+#: (a metacarpal, ~4 cm from the wrist on the rig) and is left unmapped; HandIndex1 (the rig
+#: calls it HandFinger1, at the knuckles) → *IndexProximal; the thumb → *ThumbMetacarpal (its
+#: VRM parent is the hand, as in CMU).
 CMU_TO_VRM = {
     "Hips": "hips", "LowerBack": "spine", "Spine": "chest", "Spine1": "upperChest",
     "Neck": "neck", "Head": "head",
@@ -27,10 +28,9 @@ CMU_TO_VRM = {
     "LeftUpLeg": "leftUpperLeg", "LeftLeg": "leftLowerLeg", "LeftFoot": "leftFoot", "LeftToeBase": "leftToes",
     "RightUpLeg": "rightUpperLeg", "RightLeg": "rightLowerLeg", "RightFoot": "rightFoot",
     "RightToeBase": "rightToes",
-    "LThumb": "leftThumbMetacarpal", "LeftFingerBase": "leftIndexProximal",
-    "LeftHandIndex1": "leftIndexIntermediate", "LeftHandFinger1": "leftIndexIntermediate",
-    "RThumb": "rightThumbMetacarpal", "RightFingerBase": "rightIndexProximal",
-    "RightHandIndex1": "rightIndexIntermediate", "RightHandFinger1": "rightIndexIntermediate",
+    "LThumb": "leftThumbMetacarpal", "LeftHandIndex1": "leftIndexProximal", "LeftHandFinger1": "leftIndexProximal",
+    "RThumb": "rightThumbMetacarpal", "RightHandIndex1": "rightIndexProximal",
+    "RightHandFinger1": "rightIndexProximal",
 }
 VRM_REQUIRED_BONES = [
     "hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot", "rightUpperLeg",

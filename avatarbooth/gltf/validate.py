@@ -69,8 +69,9 @@ def run_khronos(files, timeout_s: float = 180.0) -> dict:
     return out
 
 
-def _check(checks, name, ok, detail=""):
-    checks.append({"check": name, "ok": bool(ok), "detail": detail})
+def _check(checks, name, ok, detail="", severity="error"):
+    """A check result; a failed check of severity "warning" is reported but does not fail the file."""
+    checks.append({"check": name, "ok": bool(ok), "detail": detail, "severity": severity})
 
 
 def avatar_checks(data: bytes, *, expect_vrm: bool | None = None) -> list[dict]:
@@ -138,6 +139,7 @@ def _content_checks(checks, doc, binary, expect_vrm):
                "extensions.VRMC_vrm and extensionsUsed")
         if vrm is not None:
             checks.extend(vrm_checks(doc, vrm))
+            checks.extend(gaze_checks(doc, binary, vrm))
 
 
 def vrm_checks(doc: dict, vrm: dict) -> list[dict]:
@@ -182,6 +184,46 @@ def vrm_checks(doc: dict, vrm: dict) -> list[dict]:
     return checks
 
 
+def gaze_checks(doc: dict, binary: bytes, vrm: dict) -> list[dict]:
+    """Do lookUp/Down/Left/Right move the pupils that way? (warning-level semantic check)
+
+    For each look preset, the bound morph deltas (× bind weight) are summed on the primitives
+    whose material is named "eye"; the front (+Z-most 15 %) vertices of each eyeball must move
+    up for lookUp, down for lookDown, toward +X (the avatar's left) for lookLeft and toward −X
+    for lookRight.
+    """
+    checks: list[dict] = []
+    nodes, meshes = doc.get("nodes", []), doc.get("meshes", [])
+    mats = [m.get("name") for m in doc.get("materials", [])]
+    want = {"lookUp": (1, +1), "lookDown": (1, -1), "lookLeft": (0, +1), "lookRight": (0, -1)}
+    preset = (vrm.get("expressions") or {}).get("preset") or {}
+    bad, seen = [], False
+    for expr, (axis, sign) in want.items():
+        moves = []
+        for b in (preset.get(expr) or {}).get("morphTargetBinds", []):
+            mesh = meshes[nodes[b["node"]]["mesh"]]
+            for prim in mesh["primitives"]:
+                if prim.get("material") is None or mats[prim["material"]] != "eye" or not prim.get("targets"):
+                    continue
+                pos = G.read_accessor(doc, binary, prim["attributes"]["POSITION"]).astype(np.float64)
+                d = G.read_accessor(doc, binary, prim["targets"][b["index"]]["POSITION"]) * b["weight"]
+                for side in (pos[:, 0] > 0, pos[:, 0] <= 0):
+                    if side.sum() < 4:
+                        continue
+                    z = pos[side, 2]
+                    front = z >= np.quantile(z, 0.85)
+                    moves.append(float(d[side][front, axis].mean()))
+        if not moves:
+            continue
+        seen = True
+        total = float(np.sum(moves))
+        if not total * sign > 0:
+            bad.append(f"{expr} moves the pupils {'+-'[total < 0]}{'XY'[axis]} ({total * 1e3:+.2f} mm)")
+    if seen:
+        _check(checks, "vrm_gaze_directions", not bad, "; ".join(bad), severity="warning")
+    return checks
+
+
 def validate_files(files, *, khronos: bool = True) -> list[dict]:
     """[{file, ok, khronos: summary | None, checks: [...]}] for each file."""
     files = [str(f) for f in files]
@@ -194,6 +236,6 @@ def validate_files(files, *, khronos: bool = True) -> list[dict]:
         data = Path(f).read_bytes()
         checks = avatar_checks(data, expect_vrm=f.lower().endswith(".vrm"))
         k = kh.get(f)
-        ok = all(c["ok"] for c in checks) and (k is None or k["errors"] == 0)
+        ok = all(c["ok"] for c in checks if c["severity"] == "error") and (k is None or k["errors"] == 0)
         out.append({"file": f, "ok": ok, "bytes": len(data), "khronos": k, "checks": checks})
     return out
