@@ -128,6 +128,18 @@ def test_short_transfer_chunk_is_requested_again():
     rig.close()
 
 
+@pytest.mark.parametrize("no_zlp", [False, True])
+def test_whole_packet_data_phases(no_zlp):
+    """Data containers of exactly N x 512 bytes: with the zero-length packet, and without (response runs on)."""
+    bus, c1, c2 = _bus(f1=Faults(no_zlp=no_zlp), f2=Faults(no_zlp=no_zlp))
+    rig = _rig(bus)
+    for cam in rig.cameras.values():
+        cam.chunk_size = 512 * 100 - 12
+    shots = rig.capture(5.0)
+    assert shots["c1"].jpeg == JPEG1 and shots["c2"].jpeg == JPEG2
+    rig.close()
+
+
 def test_camera_dropping_off_the_bus_and_coming_back():
     bus, c1, c2 = _bus(f2=Faults(drop_on="release", reappear_after_s=0.3))
     rig = _rig(bus)

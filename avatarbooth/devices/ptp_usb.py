@@ -68,6 +68,7 @@ class PTPUSBTransport:
         self.timeout_ms = int(timeout_ms)
         self._lock = threading.Lock()
         self._tid = 0
+        self._surplus = b""
         try:
             try:
                 device.get_active_configuration()
@@ -125,11 +126,18 @@ class PTPUSBTransport:
         return bytes(arr)
 
     def _read_container(self, what: str) -> bytes:
-        """Read one whole container (header first, then the rest by its length field)."""
-        first = self._read(self.max_packet * 64, what)
-        while not first:  # a stray zero-length packet
-            first = self._read(self.max_packet * 64, what)
+        """Read one whole container (header first, then the rest by its length field).
+
+        A device that sends no zero-length packet after a data phase of whole packets lets the
+        response run into the same read; the surplus is kept for the next container."""
+        first, self._surplus = self._surplus, b""
+        while len(first) < pc.HEADER_SIZE:
+            first += self._read(self.max_packet * 64, what)  # (a stray zero-length packet adds nothing)
         length = pc.decode_header(first)[0]
+        if length < pc.HEADER_SIZE:
+            raise PTPError(f"{what}: container length field {length} is shorter than its header")
+        if len(first) > length:
+            first, self._surplus = first[:length], first[length:]
         chunks, got = [first], len(first)
         while got < length:
             chunk = self._read(max(self.max_packet, ((length - got + self.max_packet - 1) // self.max_packet) * self.max_packet),
@@ -141,9 +149,9 @@ class PTPUSBTransport:
         buf = b"".join(chunks)
         if len(buf) != length:
             raise PTPTimeout(f"{what}: transfer cut short ({len(buf)} of {length} bytes)")
-        if length % self.max_packet == 0:
-            try:  # the zero-length packet that ends a transfer of whole packets
-                self._read(self.max_packet, what, timeout_ms=50)
+        if length % self.max_packet == 0 and not self._surplus:
+            try:  # the zero-length packet that ends a transfer of whole packets (or, without one, the next container)
+                self._surplus = self._read(self.max_packet * 64, what, timeout_ms=50)
             except PTPTimeout:
                 pass
         return buf
@@ -194,6 +202,7 @@ class PTPUSBTransport:
                 if c.type != pc.RESPONSE:
                     raise PTPError(f"{name}: expected a response container, got {c.kind}")
             except PTPTimeout:
+                self._surplus = b""
                 self.cancel_and_wait_ready(tid)
                 raise
         if check and c.code != pc.RC.OK:

@@ -16,7 +16,8 @@ Fault injection (:class:`Faults`), one knob per recovery path of the driver:
 * ``missing_object``: that many releases take no picture (no ObjectAddedEx);
 * ``short_transfer``: that many GetPartialObject data phases stop half way (the host times out,
   sends the class Cancel Request and asks again);
-* ``release_delay_s``: shutter latency before the object appears.
+* ``release_delay_s``: shutter latency before the object appears;
+* ``no_zlp``: like some bodies, send no zero-length packet after a data phase of whole packets.
 """
 from __future__ import annotations
 
@@ -71,6 +72,7 @@ class Faults:
     missing_object: int = 0
     short_transfer: int = 0
     release_delay_s: float = 0.03
+    no_zlp: bool = False                # no zero-length packet after whole-packet data: the response runs on
     hang: bool = False                  # never answers anything (a frozen body)
 
 
@@ -188,7 +190,12 @@ class SimulatedEOS:
 
     # -- PTP ---------------------------------------------------------------------------------------
     def _respond(self, code: int, tid: int, *params: int) -> None:
-        self._in.append(pc.response(code, tid, *params))
+        buf = pc.response(code, tid, *params)
+        if getattr(self, "_merge_next", False) and self._in:
+            self._merge_next = False
+            self._in[-1] = self._in[-1] + buf
+            return
+        self._in.append(buf)
 
     def _send_data(self, code: int, tid: int, payload: bytes, cut: bool = False) -> None:
         buf = pc.data(code, tid, payload)
@@ -198,7 +205,10 @@ class SimulatedEOS:
             return
         self._in.append(buf)
         if len(buf) % 512 == 0:
-            self._in.append(b"")  # zero-length packet
+            if self.faults.no_zlp:
+                self._merge_next = True   # the response is appended to this transfer
+            else:
+                self._in.append(b"")  # zero-length packet
 
     def _container(self, c: pc.Container) -> None:
         if c.type == pc.COMMAND:
