@@ -380,7 +380,9 @@ class Exporter(Node):
             raise StageFailure(f"capture {cid}: face texture size {tex.size}, expected {size}")
         try:
             img = _check_texture(bytes(tex.png), size, cid)
-            helmet = _as_bool(ctx.params.get("helmet", self.helmet)) if ctx.params else self.helmet
+            helmet = self.helmet
+            if "helmet" in (ctx.overrides or {}):   # a per-capture choice from the CaptureRequest
+                helmet = _as_bool(ctx.overrides["helmet"])
             tone = list(tex.skin_tone) if len(tex.skin_tone or []) == 3 else None
             extras = {"subject": getattr(ctx, "subject", "") or "", "run_id": getattr(ctx, "run_id", ""),
                       "height_method": body.height_method, "gender": dict(body.gender or {}),

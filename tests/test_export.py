@@ -18,6 +18,15 @@ from avatarbooth.nodes import exporter as ex
 
 pygltflib = pytest.importorskip("pygltflib")
 
+#: every file exported by this module; the last test runs the Khronos validator over all of them
+EXPORTED: list[str] = []
+
+
+def _export(*args, **kw):
+    res = ex.export_avatar_full(*args, **kw)
+    EXPORTED.extend([res.files["glb"], res.files["vrm"]])
+    return res
+
 
 def _rigs():
     rigs = [pytest.param("test", id="testrig")]
@@ -51,7 +60,7 @@ def _inputs(rig, seed=3):
 def exported(rig, tmp_path_factory):
     out = tmp_path_factory.mktemp("out")
     w, v, tex = _inputs(rig)
-    res = ex.export_avatar_full(rig, "cap-001", w, v, 1.68, 62.5, tex, out, extras={"subject": "Ada"})
+    res = _export(rig, "cap-001", w, v, 1.68, 62.5, tex, out, extras={"subject": "Ada"})
     return rig, out, res, w, v
 
 
@@ -327,8 +336,7 @@ def test_head_keeps_metric_size(rig, tmp_path):
 
 def test_helmet_off_carries_skin_tone(rig, tmp_path):
     w, v, tex = _inputs(rig)
-    res = ex.export_avatar_full(rig, "nohelmet", w, v, 1.8, 64.0, tex, tmp_path, helmet=False,
-                                skin_tone=(60, 110, 180))
+    res = _export(rig, "nohelmet", w, v, 1.8, 64.0, tex, tmp_path, helmet=False, skin_tone=(60, 110, 180))
     g, blob = _load(res.files["glb"])
     assert _mesh(g, "Helmet") is None and "helmet" not in [m.name for m in g.materials]
     import cv2
@@ -433,7 +441,7 @@ def test_bad_input_names_the_capture(case, tmp_path):
 def test_out_dir_may_be_the_capture_folder(tmp_path):
     rig = load_test_rig()
     w, v, tex = _inputs(rig)
-    files = ex.export_avatar(rig, "c9", w, v, 1.7, 63.0, tex, tmp_path / "c9")
+    files = _export(rig, "c9", w, v, 1.7, 63.0, tex, tmp_path / "c9").files
     assert Path(files["glb"]) == tmp_path / "c9" / "avatar.glb"
     assert json.loads((tmp_path / "index.json").read_text())["avatars"][0]["capture_id"] == "c9"
 
@@ -467,3 +475,15 @@ def test_glb_container_is_well_formed(exported):
     assert jtype == 0x4E4F534A and jlen % 4 == 0
     blen, btype = struct.unpack_from("<II", data, 20 + jlen)
     assert btype == 0x004E4942 and 28 + jlen + blen == len(data)
+
+
+def test_every_file_exported_here_passes_khronos():
+    from avatarbooth.gltf.validate import khronos_available, validate_files
+
+    ok, why = khronos_available()
+    if not ok:
+        pytest.skip(why)
+    assert len(EXPORTED) >= 6
+    for r in validate_files(EXPORTED):
+        assert r["khronos"]["errors"] == 0 and r["khronos"]["warnings"] == 0, r["khronos"]["messages"][:5]
+        assert r["ok"], [c for c in r["checks"] if not c["ok"]]

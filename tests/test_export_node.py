@@ -76,3 +76,9 @@ def test_bad_input_fails_the_capture_and_node_keeps_serving(node, case):
         n.run(msgs, capture_id="cap-bad")
     [ready] = n.run(_msgs(rig), capture_id="cap-after")   # still serving
     assert Path(ready.files["glb"]).is_file()
+
+
+def test_node_helmet_override_per_capture(node):
+    n, out = node
+    [ready] = n.run(_msgs(n.node.rig), capture_id="cap-ovr", overrides={"helmet": False})
+    assert json.loads(Path(ready.files["json"]).read_text())["helmet"] is False

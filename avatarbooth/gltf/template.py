@@ -314,6 +314,7 @@ class ExportTemplate:
         binary = buf.tobytes()
         doc = {
             "asset": {"version": "2.0", "generator": "avatarbooth exporter",
+                      "copyright": "Likeness of the captured person; template rig from MakeHuman assets (CC0)",
                       "extras": {"avatarbooth": asset_extras}},
             "scene": 0,
             "scenes": [{"name": "avatar", "nodes": [nj] + mesh_nodes}],
