@@ -159,7 +159,8 @@ def run_pipeline(capture, rig, out_dir: str | Path | None, helmet: bool = True, 
     """Every stage on one in-memory :class:`avatarbooth.recording.Capture` (paper Fig. 2).
 
     Stages that cannot run (a missing module, a failed upstream stage) are recorded, not raised;
-    ``out_dir`` None skips the export.
+    ``out_dir`` (the output root; the exporter writes ``out_dir/<capture_id>/`` and
+    ``out_dir/index.json``) None skips the export.
     """
     overrides = overrides or {}
     res = PipelineResult(capture.capture_id, capture.subject)
@@ -235,19 +236,13 @@ def run_pipeline(capture, rig, out_dir: str | Path | None, helmet: bool = True, 
     else:
         texture_image = tex.image if tex is not None else rig.reference_texture()
         bw = body_weight_vector(rig, body.weights, female_weight)
-        extras = {"gender": res.results.get("gender", {}), "qa": _jsonable((lm.qa if lm else []) + list(body.qa)),
-                  "source": "avatarbooth process"}
+        extras = {"subject": capture.subject, "gender": res.results.get("gender", {}),
+                  "qa": _jsonable((lm.qa if lm else []) + list(body.qa)), "source": "avatarbooth process"}
         files = run("export", ((rig, capture.capture_id, np.asarray(face.weights), bw, float(body.height_m),
                                 float(face.ipd_mm), texture_image, str(out_dir)), {"helmet": helmet, "extras": extras}))
         if files is not None:
             res.files = {k: str(v) for k, v in dict(files).items()}
             res.results["export"] = {"status": "ok", "files": res.files}
-            try:
-                from avatarbooth.nodes.exporter import update_index
-
-                update_index(str(Path(out_dir).parent if Path(out_dir).name == capture.capture_id else out_dir))
-            except (ImportError, AttributeError):
-                pass
     res.timings_ms["processing"] = (time.perf_counter() - t_start) * 1e3
     if res.status == "exported" and not res.files and out_dir is not None:
         res.status, res.stage, res.reason = "failed", "export", "no avatar files were written"
@@ -386,7 +381,7 @@ def evaluate_recordings(recordings: str | Path, out_dir: str | Path | None = Non
         base = Path(out_dir) if out_dir else Path(tmp)
         for folder in folders:
             cap = read_capture(folder)
-            result = run_pipeline(cap, rig, base / cap.capture_id)
+            result = run_pipeline(cap, rig, base)
             unavailable.update(result.unavailable)
             row = evaluate_capture(cap, rig, result, rng)
             rows.append(row)
@@ -426,7 +421,7 @@ def bench_in_process(recordings: str | Path, repeats: int = 1, warmup: int = 1, 
     unavailable: set = set()
     with tempfile.TemporaryDirectory(prefix="avatarbooth-bench-") as tmp:
         for i in range(warmup):
-            run_pipeline(captures[i % len(captures)], rig, Path(tmp) / f"warmup-{i}")
+            run_pipeline(captures[i % len(captures)], rig, Path(tmp) / f"warmup-{i}")  # loads every model
         n = 0
         for r in range(repeats):
             for cap in captures:
@@ -537,7 +532,7 @@ def cmd_process(args) -> int:
         rig = load_rig()
     except ModuleNotFoundError:
         return _fail("process: the template rig (avatarbooth.rig) is not available in this checkout; build it first")
-    out = Path(args.out) / cap.capture_id
+    out = Path(args.out)
     overrides = {"generic_face": True} if args.generic_face else {}
     res = run_pipeline(cap, rig, out, helmet=not args.no_helmet, overrides=overrides)
     doc = res.to_json()

@@ -13,8 +13,9 @@ gender), then gets what the rig's four body shapes cannot express:
   skin weights, are translated instead of scaled), so the face is exactly ``face_mesh(w)`` moved
   rigidly and ``w`` is the truth the face fitter should recover.
 
-The head size itself (weight ``head_size``) is set so that the head height (chin to crown) is
-realistic: N(23.2, 1.0) cm for men, N(22.0, 1.0) cm for women.
+The face weights are uniform in [0, 1] except that the head size (weight ``head_size``) is set
+so that the head height (chin to crown) is realistic — N(23.2, 1.0) cm for men, N(22.0, 1.0) cm
+for women — and draws whose IPD falls outside 54–74 mm (adult 1st–99th percentiles) are redrawn.
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ TRUNK_JOINTS = ("Hips", "LowerBack", "Spine", "Spine1", "LHipJoint", "RHipJoint"
 #: the rig's teeth poke through the chin skin
 SUBJECT_PARTS = ("body", "head", "eye_left", "eye_right")
 HEAD_HEIGHT_CM = {"male": (23.2, 1.0), "female": (22.0, 1.0)}
+IPD_RANGE_MM = (54.0, 74.0)
 
 
 @dataclass
@@ -175,10 +177,14 @@ def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | N
     if height_m is None:
         height_m = float(rng.uniform(1.50, 2.00))
     n_face = len(rig.face_names)
-    w = rng.uniform(0.0, 1.0, n_face)
     mu, sd = HEAD_HEIGHT_CM[gender]
-    target_head = float(np.clip(rng.normal(mu, sd), mu - 2.5 * sd, mu + 2.5 * sd)) / 100.0
-    w[rig.face_names.index("head_size")] = choose_head_size(rig, w, target_head)
+    for _ in range(100):  # rejection: adult faces (IPD 54–74 mm, the 1st–99th percentiles)
+        w = rng.uniform(0.0, 1.0, n_face)
+        target_head = float(np.clip(rng.normal(mu, sd), mu - 2.5 * sd, mu + 2.5 * sd)) / 100.0
+        w[rig.face_names.index("head_size")] = choose_head_size(rig, w, target_head)
+        eyes = rig.eye_centers(rig.face_mesh(w))
+        if IPD_RANGE_MM[0] <= np.linalg.norm(eyes[1] - eyes[0]) * 1000.0 <= IPD_RANGE_MM[1]:
+            break
 
     v = np.zeros(len(rig.body_names))
     for i, name in enumerate(rig.body_names):
