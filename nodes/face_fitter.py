@@ -33,8 +33,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-#: which IPD estimate becomes ``ipd_mm`` ("eyeballs" or "landmarks"); see the module docstring
+#: which IPD estimate becomes ``ipd_mm`` ("eyeballs", "landmarks" or "landmarks_rig"); see the module docstring
 IPD_METHOD = "eyeballs"
+#: z weight of the inner landmarks; 1.0 is the paper's Eq. 2 (see landmark_scales)
+DEPTH_WEIGHT = 1.0
 RIGHT_EYE, LEFT_EYE = slice(36, 42), slice(42, 48)
 OUTER_SCALE = (0.5, 0.5, 0.0)
 
@@ -54,6 +56,7 @@ class FaceFit:
     ipd_mm: float
     ipd_mm_landmarks: float
     ipd_mm_eyeballs: float
+    ipd_mm_landmarks_rig: float
     rms_mm: float
     iterations: int
     cost: float = 0.0
@@ -63,10 +66,17 @@ class FaceFit:
     timings_ms: dict = field(default_factory=dict)
 
 
-def landmark_scales(inner: np.ndarray) -> np.ndarray:
-    """(68, 3) diagonals of S_i (Eq. 2): (1, 1, 1) inner, (0.5, 0.5, 0) for the outer contour."""
+def landmark_scales(inner: np.ndarray, depth_weight: float = 1.0) -> np.ndarray:
+    """(68, 3) diagonals of S_i (Eq. 2): (1, 1, 1) inner, (0.5, 0.5, 0) for the outer contour.
+
+    ``depth_weight`` < 1 scales the z (depth) component of the inner landmarks as well — an
+    option beyond the paper: with the station's vertical 0.25 m baseline at 2 m, a triangulated
+    point's depth is ≈ 8× less certain than its x-y (Z/b), so 1/8 is the inverse-σ weight.
+    """
     inner = np.asarray(inner, bool)
-    return np.where(inner[:, None], 1.0, np.array(OUTER_SCALE)[None, :])
+    S = np.where(inner[:, None], 1.0, np.array(OUTER_SCALE)[None, :])
+    S[inner, 2] *= float(depth_weight)
+    return S
 
 
 def rodrigues(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -192,7 +202,8 @@ def ipd_from_eyeballs_mm(rig, w: np.ndarray) -> float:
 
 
 def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_iter: int = 50,
-                   init_weights: float = 0.5, ipd_method: str | None = None) -> FaceFit:
+                   init_weights: float = 0.5, ipd_method: str | None = None,
+                   depth_weight: float | None = None) -> FaceFit:
     """Fit the face identity weights to the 3-D landmarks (paper §5.2, Eq. 2).
 
     Args:
@@ -201,7 +212,9 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
             ``eye_centers`` ...; CONTRACTS.md).
         tol, max_iter: stopping rule (paper: 1e-10, 50).
         init_weights: starting value of every weight.
-        ipd_method: "eyeballs" or "landmarks" for ``ipd_mm`` (default :data:`IPD_METHOD`).
+        ipd_method: which estimate is ``ipd_mm``: "eyeballs", "landmarks" (the paper's) or
+            "landmarks_rig" (default :data:`IPD_METHOD`).
+        depth_weight: z weight of the inner landmarks (default :data:`DEPTH_WEIGHT`; 1 = Eq. 2).
     Returns:
         FaceFit.
     """
@@ -213,7 +226,7 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
     n = B.shape[0]
     F0 = np.asarray(rig.face_landmarks(np.zeros(n)), np.float64)
     inner = np.asarray(getattr(rig, "landmark_inner", np.arange(68) >= 17), bool)
-    S = landmark_scales(inner)
+    S = landmark_scales(inner, DEPTH_WEIGHT if depth_weight is None else depth_weight)
     w0 = np.full(n, float(init_weights))
     M0 = F0 + np.tensordot(w0, B, 1)
     R0, t_init = rigid_init(M0[inner], q[inner])
@@ -233,11 +246,16 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
     res_mm = 1000.0 * np.linalg.norm(f, axis=1)
     ipd_lm = ipd_from_landmarks_mm(q)
     ipd_eye = ipd_from_eyeballs_mm(rig, w)
+    # the paper's estimate, corrected by the fitted rig's own gap between eye-landmark means and pupils
+    ipd_lm_rig = ipd_lm - (ipd_from_landmarks_mm(F0 + np.tensordot(w, B, 1)) - ipd_eye)
+    estimates = {"eyeballs": ipd_eye, "landmarks": ipd_lm, "landmarks_rig": ipd_lm_rig}
     method = ipd_method or IPD_METHOD
+    if method not in estimates:
+        raise ValueError(f"ipd_method must be one of {', '.join(estimates)}, got {method!r}")
     t_end = time.perf_counter()
     return FaceFit(
         weights=w, rotation=R, translation=t,
-        ipd_mm=ipd_eye if method == "eyeballs" else ipd_lm, ipd_mm_landmarks=ipd_lm, ipd_mm_eyeballs=ipd_eye,
+        ipd_mm=estimates[method], ipd_mm_landmarks=ipd_lm, ipd_mm_eyeballs=ipd_eye, ipd_mm_landmarks_rig=ipd_lm_rig,
         rms_mm=float(np.sqrt(np.mean(res_mm ** 2))), iterations=int(iters), cost=float(cost), converged=converged,
         ipd_method=method, residuals_mm=res_mm,
         timings_ms={"fit_ms": round(1000 * (t_fit - t0), 3), "total_ms": round(1000 * (t_end - t0), 3)},
@@ -306,7 +324,8 @@ def face_shape_message(fit: FaceFit, rig):
 
 class FaceFitter(_node_base()):
     """FaceLandmarks -> FaceShape. Parameters: ``tolerance`` (1e-10), ``max_iterations`` (50),
-    ``ipd_method`` (eyeballs|landmarks), ``max_rms_mm`` (fail the stage above it; default 25)."""
+    ``ipd_method`` (eyeballs|landmarks|landmarks_rig), ``depth_weight`` (z weight of the inner
+    landmarks), ``max_rms_mm`` (fail the stage above it; default 25)."""
 
     name = "face_fitter"
     inputs = ["FaceLandmarks"]
@@ -326,7 +345,7 @@ class FaceFitter(_node_base()):
             raise StageFailure("the 3-D landmarks hold NaN/inf (triangulation failed) — check the calibration and capture again")
         fit = fit_face_shape(q, self.rig, tol=float(self.params.get("tolerance", 1e-10)),
                              max_iter=int(self.params.get("max_iterations", 50)),
-                             ipd_method=self.params.get("ipd_method"))
+                             ipd_method=self.params.get("ipd_method"), depth_weight=self.params.get("depth_weight"))
         limit = float(self.params.get("max_rms_mm", 25.0))
         if fit.rms_mm > limit:
             raise StageFailure(f"the face shape does not fit the landmarks (RMS {fit.rms_mm:.1f} mm > {limit:.0f} mm) — "
@@ -336,9 +355,9 @@ class FaceFitter(_node_base()):
 
 # ----------------------------------------------------------------------------- command
 
-def fit_capture(folder, backend: str | None = None, limits: dict | None = None, rig=None) -> dict:
-    """Landmarks + face fit of one capture folder: the fit-face report (and truth errors when the
-    folder holds truth.json)."""
+def fit_capture(folder, backend: str | None = None, limits: dict | None = None, rig=None, **fit_opts) -> dict:
+    """Landmarks + face fit of one capture folder: the fit-face report, plus its errors against
+    truth.json when the folder has one (synthetic captures)."""
     from avatarbooth.nodes.landmark_detector import detect_stereo_landmarks
     from avatarbooth.recording import read_capture
 
@@ -350,14 +369,15 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
     lm = detect_stereo_landmarks(cap.c1_jpeg, cap.c2_jpeg, cap.calibration, backend, limits,
                                  names=(f"{cap.folder}/c1.jpg", f"{cap.folder}/c2.jpg"))
     t1 = time.perf_counter()
-    fit = fit_face_shape(lm.landmarks_3d, rig)
+    fit = fit_face_shape(lm.landmarks_3d, rig, **fit_opts)
     t2 = time.perf_counter()
     out = {
         "capture": str(cap.folder), "capture_id": cap.capture_id, "best_camera": lm.best_camera,
         "weights": {k: round(float(v), 5) for k, v in zip(rig.face_names, fit.weights)},
         "rotation": np.round(fit.rotation, 6).tolist(), "translation": np.round(fit.translation, 6).tolist(),
-        "ipd_mm": round(fit.ipd_mm, 3), "ipd_mm_landmarks": round(fit.ipd_mm_landmarks, 3),
-        "ipd_mm_eyeballs": round(fit.ipd_mm_eyeballs, 3), "ipd_method": fit.ipd_method,
+        "ipd_mm": round(fit.ipd_mm, 3), "ipd_method": fit.ipd_method,
+        "ipd_mm_landmarks": round(fit.ipd_mm_landmarks, 3), "ipd_mm_eyeballs": round(fit.ipd_mm_eyeballs, 3),
+        "ipd_mm_landmarks_rig": round(fit.ipd_mm_landmarks_rig, 3),
         "rms_mm": round(fit.rms_mm, 4), "iterations": fit.iterations,
         "reprojection_px": np.round(lm.reprojection_px, 3).tolist(),
         "reprojection_px_median": round(float(np.median(lm.reprojection_px)), 3),
@@ -368,10 +388,17 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
     truth = cap.truth or {}
     if truth:
         tr: dict = {}
+        made_with = (truth.get("extras") or {}).get("rig_version")
+        if made_with is not None:
+            tr["rig_version_match"] = made_with == getattr(rig, "version", None)
+            if not tr["rig_version_match"]:
+                print(f"fit-face: {cap.folder} was made with rig {made_with}, this rig is {getattr(rig, 'version', '?')}: "
+                      "its weight truth does not apply (run `avatarbooth synth` again)", file=sys.stderr)
         if truth.get("ipd_mm") is not None:
             tr["ipd_mm"] = truth["ipd_mm"]
             tr["ipd_error_mm"] = {"landmarks": round(fit.ipd_mm_landmarks - truth["ipd_mm"], 3),
-                                  "eyeballs": round(fit.ipd_mm_eyeballs - truth["ipd_mm"], 3)}
+                                  "eyeballs": round(fit.ipd_mm_eyeballs - truth["ipd_mm"], 3),
+                                  "landmarks_rig": round(fit.ipd_mm_landmarks_rig - truth["ipd_mm"], 3)}
         tw = truth.get("face_weights") or {}
         if tw and all(k in tw for k in rig.face_names):
             tv = np.array([tw[k] for k in rig.face_names])
@@ -380,38 +407,93 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
             tq = np.asarray(truth["landmarks_3d"], float)
             if tq.shape == (68, 3):
                 tr["landmarks_3d_error_mm"] = round(1000 * float(np.mean(np.linalg.norm(lm.landmarks_3d - tq, axis=1))), 3)
+                # the detector's own accuracy, against the truth landmarks projected into each camera
+                cams = (cap.calibration.c1, cap.calibration.c2)
+                nmes = []
+                for k, cam in enumerate(cams):
+                    tp = cam.project(tq)
+                    nmes.append(float(np.mean(np.linalg.norm(lm.points_2d[k] - tp, axis=1)) / np.linalg.norm(tp[36] - tp[45])))
+                tr["nme_2d"] = {"c1": round(nmes[0], 4), "c2": round(nmes[1], 4)}
         out["truth"] = tr
+    return out
+
+
+def summarise_truth(rows: list[dict]) -> dict:
+    """Mean errors over captures with truth: IPD per estimate, weights RMSE, 3-D landmark error."""
+    rows = [r for r in rows if r.get("truth")]
+    if not rows:
+        return {}
+    out: dict = {"n": len(rows)}
+    ipd = [r["truth"]["ipd_error_mm"] for r in rows if "ipd_error_mm" in r["truth"]]
+    if ipd:
+        out["ipd_mean_abs_error_mm"] = {k: round(float(np.mean([abs(e[k]) for e in ipd])), 3) for k in ipd[0]}
+        out["ipd_mean_error_mm"] = {k: round(float(np.mean([e[k] for e in ipd])), 3) for k in ipd[0]}
+        out["ipd_best_method"] = min(out["ipd_mean_abs_error_mm"], key=out["ipd_mean_abs_error_mm"].get)
+    for key in ("weights_rmse", "landmarks_3d_error_mm"):
+        vals = [r["truth"][key] for r in rows if key in r["truth"]]
+        if vals:
+            out[f"mean_{key}"] = round(float(np.mean(vals)), 4)
     return out
 
 
 def cmd_fit_face(args) -> int:
     from avatarbooth.nodes.landmarks.backends import LandmarkError
-    from avatarbooth.recording import RecordingError
+    from avatarbooth.recording import RecordingError, list_captures
 
-    try:
-        out = fit_capture(args.capture_dir, args.backend)
-    except (LandmarkError, RecordingError, RuntimeError) as exc:
-        print(f"avatarbooth fit-face: {exc}", file=sys.stderr)
+    folders = list_captures(args.capture_dir)
+    if not folders:
+        print(f"avatarbooth fit-face: {args.capture_dir}: no capture folder (capture.json) here", file=sys.stderr)
         return 1
-    if args.json:
-        print(json.dumps(out))
+    opts = {}
+    if args.depth_weight is not None:
+        opts["depth_weight"] = args.depth_weight
+    if args.ipd_method:
+        opts["ipd_method"] = args.ipd_method
+    rows, failed = [], 0
+    for folder in folders:
+        try:
+            rows.append(fit_capture(folder, args.backend, **opts))
+        except (LandmarkError, RecordingError, RuntimeError, ValueError) as exc:
+            failed += 1
+            if len(folders) == 1:
+                print(f"avatarbooth fit-face: {exc}", file=sys.stderr)
+                return 1
+            rows.append({"capture": str(folder), "error": str(exc)})
+    ok = [r for r in rows if "error" not in r]
+    if len(folders) == 1:
+        result = rows[0]
     else:
+        result = {"captures": rows, "failed": failed, "summary": summarise_truth(ok)}
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    for out in rows:
+        if "error" in out:
+            print(f"{out['capture']}: FAILED {out['error']}")
+            continue
         print(f"{out['capture']}: best camera {out['best_camera']}, IPD {out['ipd_mm']:.1f} mm "
-              f"(landmarks {out['ipd_mm_landmarks']:.1f}, eyeballs {out['ipd_mm_eyeballs']:.1f}), "
-              f"RMS {out['rms_mm']:.2f} mm, {out['iterations']} iterations")
-        for k, v in out["weights"].items():
-            print(f"  {k:24s} {v:.3f}")
+              f"(landmarks {out['ipd_mm_landmarks']:.1f}, eyeballs {out['ipd_mm_eyeballs']:.1f}, "
+              f"landmarks_rig {out['ipd_mm_landmarks_rig']:.1f}), RMS {out['rms_mm']:.2f} mm, {out['iterations']} iterations")
+        if len(folders) == 1:
+            for k, v in out["weights"].items():
+                print(f"  {k:24s} {v:.3f}")
         for item in out["qa"]:
             if not item["ok"]:
                 print(f"  QA {item['check']}: {item['advice']}")
         if "truth" in out:
             print(f"  truth: {out['truth']}")
+    if len(folders) > 1:
+        print(f"summary: {result['summary']}")
     return 0
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("fit-face", help="landmarks + face shape fit of one capture folder (paper §5.2)")
+    p = subparsers.add_parser("fit-face", help="landmarks + face shape fit of a capture folder (or a folder of them; paper §5.2)")
     p.add_argument("capture_dir", metavar="CAPTURE_DIR")
     p.add_argument("--backend", choices=("dlib", "mediapipe"), default=None)
+    p.add_argument("--depth-weight", type=float, default=None,
+                   help=f"z weight of the inner landmarks (default {DEPTH_WEIGHT}; 1 = the paper's Eq. 2)")
+    p.add_argument("--ipd-method", choices=("eyeballs", "landmarks", "landmarks_rig"), default=None,
+                   help=f"which IPD estimate is ipd_mm (default {IPD_METHOD})")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_fit_face)

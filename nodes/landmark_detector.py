@@ -143,11 +143,8 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
     x0, y0, x1, y1 = geometry.face_crop_box(p[b], (bgr.shape[1], bgr.shape[0]))
     crop = np.ascontiguousarray(bgr[y0:y1, x0:x1])
     crop_points = p[b] - [x0, y0]
-    import cv2
-
-    gray = cv2.cvtColor(crop, cv2.COLOR_BGR2GRAY)
-    face_w = float(np.ptp(p[b][:, 0]))
-    sharp = geometry.face_sharpness(gray, face_w)
+    lo, hi = np.floor(p[b].min(0)).astype(int), np.ceil(p[b].max(0)).astype(int)
+    sharp = geometry.face_sharpness(bgr[max(0, lo[1]):hi[1] + 1, max(0, lo[0]):hi[0] + 1], float(hi[0] - lo[0]))
     n_faces = {"c1": len(results[0][1]), "c2": len(results[1][1])}
     qa = geometry.qa_checks(p[b], q, n_faces, max(ratios), sharp, err, L)
     yaw, pitch, roll = geometry.yaw_pitch_roll(geometry.face_frame(q, offset_deg))
@@ -189,7 +186,7 @@ def _node_base():
 
 class LandmarkDetector(_node_base()):
     """StereoPair -> FaceLandmarks (replicable). Parameters: ``backend`` (dlib|mediapipe),
-    ``licence_clean`` (true selects mediapipe), ``qa`` (limits, see geometry.DEFAULT_LIMITS)."""
+    ``licence_clean`` (true selects mediapipe), ``limits`` (or ``qa``: QA limits, see geometry.DEFAULT_LIMITS)."""
 
     name = "landmark_detector"
     inputs = ["StereoPair"]
@@ -197,7 +194,7 @@ class LandmarkDetector(_node_base()):
 
     def setup(self):
         self.backend = backend_for(self.params)
-        self.limits = dict(self.params.get("qa") or {})
+        self.limits = dict(self.params.get("limits") or self.params.get("qa") or {})
         get_backend(self.backend)  # one model load per process
         self.pool = ThreadPoolExecutor(2, thread_name_prefix="landmarks")
 

@@ -99,6 +99,30 @@ def test_matches_scipy_trf(fake_rig, cal):
     assert np.abs(fit.weights - w).max() < 1e-4
 
 
+def test_ipd_estimates(fake_rig, cal):
+    """The paper's IPD is the eye-landmark means' distance; landmarks_rig corrects it by the fitted
+    rig's own landmark/pupil gap, so on rig-made landmarks it equals the eyeball distance."""
+    rng = np.random.default_rng(6)
+    q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
+    fit = ff.fit_face_shape(q, fake_rig)
+    assert fit.ipd_mm_landmarks == pytest.approx(1000 * np.linalg.norm(q[36:42].mean(0) - q[42:48].mean(0)))
+    assert fit.ipd_mm_eyeballs == pytest.approx(truth["eyeball_distance_mm"], abs=1e-3)
+    assert fit.ipd_mm_landmarks_rig == pytest.approx(truth["eyeball_distance_mm"], abs=1e-3)
+    for m, v in (("landmarks", fit.ipd_mm_landmarks), ("eyeballs", fit.ipd_mm_eyeballs)):
+        assert ff.fit_face_shape(q, fake_rig, ipd_method=m).ipd_mm == pytest.approx(v)
+    with pytest.raises(ValueError, match="ipd_method"):
+        ff.fit_face_shape(q, fake_rig, ipd_method="guess")
+
+
+def test_depth_weight_option(fake_rig, cal):
+    S = ff.landmark_scales(np.arange(68) >= 17, depth_weight=0.125)
+    assert np.all(S[17:, 2] == 0.125) and np.all(S[17:, :2] == 1) and np.all(S[:17] == [0.5, 0.5, 0])
+    rng = np.random.default_rng(7)
+    q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
+    fit = ff.fit_face_shape(q, fake_rig, depth_weight=0.125)
+    assert np.abs(fit.weights - truth["weights"]).max() < 1e-3
+
+
 def test_bad_landmarks_are_rejected(fake_rig):
     with pytest.raises(ValueError, match="68 finite"):
         ff.fit_face_shape(np.full((68, 3), np.nan), fake_rig)
@@ -108,15 +132,15 @@ def test_bad_landmarks_are_rejected(fake_rig):
 
 def _draws(rig, cal, n, noise_px, seed):
     rng = np.random.default_rng(seed)
-    errs, eye_err, lm_err, iters = [], [], [], []
+    errs, eye_err, rep_err, iters = [], [], [], []
     for _ in range(n):
         q, truth = synthetic_landmarks(rig, rng, cal, noise_px=noise_px)
         fit = ff.fit_face_shape(q, rig)
         errs.append(fit.weights - truth["weights"])
         eye_err.append(fit.ipd_mm_eyeballs - truth["eyeball_distance_mm"])
-        lm_err.append(fit.ipd_mm_landmarks - truth["eyeball_distance_mm"])
+        rep_err.append(fit.ipd_mm - truth["eyeball_distance_mm"])
         iters.append(fit.iterations)
-    return np.array(errs), np.array(eye_err), np.array(lm_err), np.array(iters)
+    return np.array(errs), np.array(eye_err), np.array(rep_err), np.array(iters)
 
 
 def test_rig_noise_free_recovers_truth(cal):
@@ -130,13 +154,11 @@ def test_rig_noise_free_recovers_truth(cal):
 def test_rig_one_pixel_noise(cal):
     """Over many draws: weights RMSE ≤ 0.05, eyeball-distance error mean ≤ 0.5 mm (issue 4)."""
     rig = _template_rig()
-    errs, eye_err, lm_err, _ = _draws(rig, cal, 60, 1.0, seed=11)
+    errs, eye_err, rep_err, _ = _draws(rig, cal, 60, 1.0, seed=11)
     rmse = float(np.sqrt(np.mean(errs ** 2)))
     assert rmse <= 0.05, rmse
     assert float(np.mean(np.abs(eye_err))) <= 0.5
-    # the reported ipd_mm is the estimate that measured better against this truth
-    better = "eyeballs" if np.mean(np.abs(eye_err)) <= np.mean(np.abs(lm_err)) else "landmarks"
-    assert ff.IPD_METHOD == better
+    assert float(np.mean(np.abs(rep_err))) <= 0.5  # the reported ipd_mm, whichever estimate it is
 
 
 def test_node_fits_face_landmarks(cal):

@@ -210,7 +210,6 @@ class DlibBackend:
 
         timings = {} if timings is None else timings
         t0 = time.perf_counter()
-        gray_full = None
         rects: list = []
         scores: list = []
         factor = 1
@@ -227,8 +226,6 @@ class DlibBackend:
         t1 = time.perf_counter()
         faces = []
         if len(rects):
-            gray_full = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
-        if len(rects):
             # weak HOG responses (margin < min_score) are clutter, unless nothing stronger was found
             top = max(scores)
             kept = [(r, s) for r, s in zip(rects, scores) if s >= self.min_score or s == top]
@@ -237,8 +234,14 @@ class DlibBackend:
             # dlib boxes are inclusive pixel ranges at the reduced scale; map their edges
             x0, y0 = r.left() * factor, r.top() * factor
             x1, y1 = (r.right() + 1) * factor - 1, (r.bottom() + 1) * factor - 1
-            shape = self.predictor(gray_full, dlib.rectangle(int(x0), int(y0), int(x1), int(y1)))
-            pts = np.array([[p.x, p.y] for p in shape.parts()], dtype=np.float64)
+            # predict on a grey copy of the box grown by half its size (not the whole 18 MP photo);
+            # the predictor's pixel features lie within that region
+            mx, my = (x1 - x0) // 2, (y1 - y0) // 2
+            rx0, ry0 = max(0, x0 - mx), max(0, y0 - my)
+            rx1, ry1 = min(bgr.shape[1], x1 + mx + 1), min(bgr.shape[0], y1 + my + 1)
+            gray = cv2.cvtColor(bgr[ry0:ry1, rx0:rx1], cv2.COLOR_BGR2GRAY)
+            shape = self.predictor(gray, dlib.rectangle(int(x0 - rx0), int(y0 - ry0), int(x1 - rx0), int(y1 - ry0)))
+            pts = np.array([[p.x + rx0, p.y + ry0] for p in shape.parts()], dtype=np.float64)
             faces.append(Face((float(x0), float(y0), float(x1), float(y1)), float(s), pts))
         timings["predict_ms"] = timings.get("predict_ms", 0.0) + 1000 * (time.perf_counter() - t1)
         faces.sort(key=lambda f: -f.area)

@@ -77,10 +77,10 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
     rig = load_rig_or_none()
     rig_kind = "template rig"
     if rig is None:
-        from avatarbooth.nodes.face_fitter import random_rig
+        from avatarbooth.nodes.landmarks.synthetic import random_rig
 
         rig, rig_kind = random_rig(), "stand-in rig (avatarbooth.rig not installed)"
-    from avatarbooth.nodes.face_fitter import synthetic_landmarks
+    from avatarbooth.nodes.landmarks.synthetic import synthetic_landmarks
 
     rng = np.random.default_rng(0)
     fit_times, iters = [], []

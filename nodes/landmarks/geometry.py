@@ -101,14 +101,16 @@ def mouth_opening(p: np.ndarray) -> float:
     return float(gap / np.linalg.norm(p[48] - p[54]))
 
 
-def face_sharpness(gray_crop: np.ndarray, face_width_px: float) -> float:
-    """Variance of the Laplacian of the face region scaled so the face is 256 px wide."""
+def face_sharpness(face_bgr: np.ndarray, face_width_px: float) -> float:
+    """Variance of the Laplacian over the face (the landmarks' box, BGR) scaled to 256 px wide,
+    so the value does not depend on the photo's resolution."""
     import cv2
 
     s = 256.0 / max(face_width_px, 1.0)
     if s < 1.0:
-        gray_crop = cv2.resize(gray_crop, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-    return float(cv2.Laplacian(gray_crop, cv2.CV_32F).var())
+        face_bgr = cv2.resize(face_bgr, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+    gray = cv2.cvtColor(face_bgr, cv2.COLOR_BGR2GRAY) if face_bgr.ndim == 3 else face_bgr
+    return float(cv2.Laplacian(gray, cv2.CV_32F).var())
 
 
 def qa_check(check: str, ok: bool, value, limit, advice: str) -> dict:
