@@ -113,6 +113,9 @@ class Rig:
         hs = meta["head_scale"]
         self._hs_mid, self._hs_span = float(hs["mid"]), float(hs["span"])
         self.head_size_index: int = self.face_names.index("head_size")
+        for name, value in vars(self).items():  # shared by every caller of load_rig()
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
 
     # --- identity -------------------------------------------------------------------
     def face_mesh(self, w) -> np.ndarray:
@@ -143,6 +146,15 @@ class Rig:
     def head_size_weight(self, scale: float) -> float:
         """Inverse of head_scale: the head_size weight giving head scale `scale` (unclamped)."""
         return 0.5 + (float(scale) - self._hs_mid) / self._hs_span
+
+    #: aliases of the same mapping (names other parts may probe for)
+    def head_size_scale(self, w_head_size: float) -> float:
+        """Alias of head_scale."""
+        return self.head_scale(w_head_size)
+
+    def head_scale_weight(self, scale: float) -> float:
+        """Alias of head_size_weight."""
+        return self.head_size_weight(scale)
 
     def eye_centers(self, verts) -> np.ndarray:
         """(2, 3) eyeball centres [right, left] (subject's right = −x first) of a mesh."""

@@ -118,7 +118,7 @@ JOINT_NAMES = [
 LANDMARKS_HM08 = [
     194, 5178, 5152, 736, 5240, 892, 743, 746, 780, 7466, 7463, 7594, 11849, 7456, 11766, 11790, 6970,
     5262, 232, 222, 205, 209, 6984, 6980, 6996, 7005, 11870,
-    135, 164, 5134, 297, 325, 353, 690, 7114, 7087,
+    132, 131, 201, 5054, 325, 353, 343, 7114, 7087,
     24, 0, 1073, 1078, 47, 41,
     7770, 7765, 6784, 6808, 6825, 6831,
     425, 410, 409, 455, 7169, 7170, 7185, 7166, 7235, 492, 480, 406,
@@ -438,6 +438,17 @@ def fit_sphere(p: np.ndarray) -> tuple[np.ndarray, float]:
     return c, float(np.sqrt(s[3] + c @ c))
 
 
+def eyeball_from_helper(p: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre and radius of the eyeball for MakeHuman's helper eye points p (72, 3). Targets
+    that scale the head unevenly turn the helper sphere into an ellipsoid; the eyeball stays a
+    sphere that fits inside it: radius = the smallest principal half-extent."""
+    c, _ = fit_sphere(p)
+    q = p - c
+    _, _, vt = np.linalg.svd(q, full_matrices=False)
+    ext = np.abs(q @ vt.T).max(0)
+    return c, float(ext.min())
+
+
 def kabsch(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Rotation R minimising ||R (a − ā) − (b − b̄)|| for point sets (N, 3)."""
     a0, b0 = a - a.mean(0), b - b.mean(0)
@@ -650,28 +661,33 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
         face_d.append(isum - dsum)
     face_d = np.array(face_d)
     f0_a = b0_a + decr_sum
+    fmid_a = f0_a + 0.5 * face_d.sum(0)   # the w = 0.5 face: where the layout is designed
 
     # --- assemble the kept vertices (split at UV seams) --------------------------------
     body_idx = np.arange(BODY[0], BODY[1] + 1)
     keep_faces_body = np.all(base.faces <= BODY[1], axis=1)
     face_mask_img = _read_gray(wheel, MPFB + "textures/mpfb_face.jpg")
-    mouth_mask_img = _read_gray(wheel, MPFB + "textures/mpfb_inside-mouth.jpg")
     uv_img = lambda uv, img: _sample(img, uv[:, 0] * img.shape[1] - 0.5, (1 - uv[:, 1]) * img.shape[0] - 0.5)
 
     fq = base.faces[keep_faces_body]
     fu = base.face_uvs[keep_faces_body]
     corner_uv = base.uvs[fu]  # (Q, 4, 2)
     fmask = uv_img(corner_uv.reshape(-1, 2), face_mask_img).reshape(-1, 4).mean(1)
-    mmask = uv_img(corner_uv.reshape(-1, 2), mouth_mask_img).reshape(-1, 4).mean(1)
-    # head part: quads inside the artist face mask (in body-UV space), excluding the mouth
-    # cavity; every vertex mostly bound to the head
+    cavity_v = mouth_cavity_vertices(fmid_a, np.array(LANDMARKS_HM08))
+    # head part: quads inside the artist face mask (in body-UV space), outside the mouth
+    # cavity, mostly bound to the head, facing the front on the w = 0.5 face
     head_w = W[:, jHead] + W[:, skel.names.index("Neck1")]
-    in_head = (fmask > 0.08) & (mmask < 0.5) & np.all(head_w[fq] > 0.5, axis=1)
-    # front-facing only (the layout is a projection from the front)
-    pq = f0_a[fq]
+    pq = fmid_a[fq]
     nq = np.cross(pq[:, 2] - pq[:, 0], pq[:, 3] - pq[:, 1])
-    in_head &= nq[:, 2] > 0.05 * np.linalg.norm(nq, axis=1)
+    cand = (fmask > 0.02) & np.all(head_w[fq] > 0.3, axis=1)
+    visible = front_visible_vertices(fmid_a, fq[cand], n_all)
+    visible[np.array(LANDMARKS_HM08)] = True   # lid-margin landmarks sit on the silhouette
+    cavity_v &= ~visible
+    in_head = ((fmask > 0.08) & np.all(visible[fq], axis=1) & np.all(head_w[fq] > 0.5, axis=1)
+               & (nq[:, 2] > 0.05 * np.linalg.norm(nq, axis=1)))
     in_head = _clean_region(fq, in_head, n_all)
+    # every landmark vertex must carry face-texture UVs (p_ref): keep the quads around it
+    in_head |= np.any(np.isin(fq, np.array(LANDMARKS_HM08)), axis=1) & np.all(head_w[fq] > 0.3, axis=1)
 
     # vertices: body part (split by obj UV), head part (one per hm08 vertex)
     body_q, body_quv = fq[~in_head], fu[~in_head]
@@ -712,7 +728,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
               "right": np.arange(EYE_R_HELPER[0], EYE_R_HELPER[1] + 1)}
     f0_m_all = to_m(f0_t)  # all hm08 vertices, metres (helpers unaffected by the T-pose)
     for side in ("right", "left"):
-        c, r = fit_sphere(f0_m_all[helper[side]])
+        c, r = eyeball_from_helper(f0_m_all[helper[side]])
         ev, et = uv_sphere(c, r)
         eye_verts[side], eye_tris[side] = ev, et
         eye_info[side] = {"centre": c, "radius": r}
@@ -727,14 +743,12 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
         """(Ne, 3) eyeball delta for a target given as a dense (19158, 3) metre delta."""
         c0, r0 = eye_info[side]["centre"], eye_info[side]["radius"]
         hv = helper[side]
-        if np.abs(delta_all_m[hv]).max() > 1e-9:
-            c1, r1 = fit_sphere(f0_m_all[hv] + delta_all_m[hv])
-            Rr = kabsch(f0_m_all[hv], f0_m_all[hv] + delta_all_m[hv])
-        else:
+        if np.abs(delta_all_m[hv]).max() > 1e-9:   # MakeHuman moves the helper eye itself
+            c1, r1 = eyeball_from_helper(f0_m_all[hv] + delta_all_m[hv])
+        else:                                       # follow the eyelid ring
             c1, r1 = c0 + delta_all_m[eye_info[side]["ring"]].mean(0), r0
-            Rr = np.eye(3)
         ev = eye_verts[side]
-        return c1 + (r1 / r0) * ((ev - c0) @ Rr.T) - ev
+        return c1 + (r1 / r0) * (ev - c0) - ev
 
     # --- head_size: uniform scale of the head about the top of the neck ----------------
     pivot_dm = bone_ends(skel, base, f0_a, "Head")[0]
@@ -873,44 +887,50 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     # the regressor over our vertex table: the rig's joints are its prediction on neutral
     joint_pos = np.einsum("jk,jkc->jc", reg_w, neutral[reg_idx])
 
-    # --- face texture layout ----------------------------------------------------------
+    # --- face texture layout (designed on the w = 0.5 face) -----------------------------
     lm_rows = np.array([_row_for(source, v, sl, prefer="head") for v in LANDMARKS_HM08])
+    outside = [i for i, r_ in enumerate(lm_rows) if not sl["head"].start <= r_ < sl["head"].stop]
+    if outside:
+        raise ValueError(f"landmarks {outside} are not on the face-textured head part")
+    mid = neutral + 0.5 * face_deltas.sum(0)
     face_rows = np.arange(sl["head"].start, sl["head"].stop)
-    layout = make_face_layout(neutral[face_rows], neutral[lm_rows])
+    layout = make_face_layout(mid[face_rows], mid[lm_rows])
     uv_px = np.zeros((V, 2))
     uv_px[sl["body"]] = _obj_uv_to_px(base.uvs[body_uvi], BODY_TEX)
-    uv_px[sl["head"]] = layout.project(neutral[sl["head"]])
+    uv_px[sl["head"]] = layout.project(mid[sl["head"]])
     patches = face_patches()
-    uv_px[sl["teeth"]] = _patch_uv(neutral[sl["teeth"]], patches["teeth"])
-    uv_px[sl["tongue"]] = _patch_uv(neutral[sl["tongue"]], patches["tongue"])
+    uv_px[sl["teeth"]] = _patch_uv(mid[sl["teeth"]], patches["teeth"])
+    uv_px[sl["tongue"]] = _patch_uv(mid[sl["tongue"]], patches["tongue"])
+    eye_mid = {}
     for side, pn in (("right", "eye_right"), ("left", "eye_left")):
-        c = eye_info[side]["centre"]
+        ev = mid[sl[pn]]
+        c = ev.mean(0)
+        r_mid = float(np.linalg.norm(ev - c, axis=1).mean())
+        eye_mid[side] = (c, r_mid)
         pc = layout.project(c[None])[0]
-        ev = neutral[sl[pn]]
         front = ev.copy()
         front[:, 2] = np.maximum(ev[:, 2], c[2])  # back hemisphere folds onto the front
         uv_px[sl[pn]] = pc + EYE_UV_SHRINK * (layout.project(front) - pc)
-    p_ref = layout.project(neutral[lm_rows])
+    p_ref = uv_px[lm_rows].copy()
 
     # --- textures ---------------------------------------------------------------------
     from . import textures
     tris_all = {k: v.astype(np.int32) for k, v in tris.items()}
-    eye_px = {s: layout.project(eye_info[s]["centre"][None])[0] for s in ("right", "left")}
-    eye_r_px = {s: layout.focal * eye_info[s]["radius"] /
-                (layout.distance - (eye_info[s]["centre"][2] - layout.origin[2])) for s in eye_px}
+    eye_px = {s: layout.project(eye_mid[s][0][None])[0] for s in ("right", "left")}
+    eye_r_px = {s: layout.focal * eye_mid[s][1] /
+                (layout.distance - (eye_mid[s][0][2] - layout.origin[2])) for s in eye_px}
     i_ref = textures.reference_face(uv_px, tris_all, p_ref, eye_px, eye_r_px, patches, FACE_TEX)
     vmask = np.zeros(V)
     vmask[sl["head"]] = uv_img(base.uvs[_first_uv(base, head_src)], face_mask_img)
     i_mask = textures.face_mask(uv_px[sl["head"]], tris["head"] - starts[1], vmask[sl["head"]],
                                 p_ref, FACE_TEX)
     helmet_patch = textures.free_patch(uv_px[sl["body"]], tris["body"] - starts[0], BODY_TEX)
-    hv = neutral[sl["helmet"]] - helm_centre
+    hv = mid[sl["helmet"]] - helm_centre
     ang = np.arctan2(hv[:, 0], hv[:, 2])
     uv_px[sl["helmet"]] = np.stack([
         helmet_patch[0] + (ang / (2 * np.pi) + 0.5) * helmet_patch[2],
         helmet_patch[1] + np.clip(1 - (hv[:, 1] + 0.15) / 0.3, 0, 1) * helmet_patch[3]], 1)
-    region = body_regions(skin_w[sl["body"]], neutral[sl["body"]], mmask_vertex=uv_img(
-        base.uvs[body_uvi], mouth_mask_img))
+    region = body_regions(skin_w[sl["body"]], neutral[sl["body"]], cavity_v[body_src])
     i_body = textures.body_suit(uv_px[sl["body"]], tris["body"] - starts[0], region,
                                 helmet_patch, BODY_TEX)
     uv = (uv_px + 0.5) / np.where(np.arange(V)[:, None] < sl["body"].stop, BODY_TEX, FACE_TEX)
@@ -1079,6 +1099,45 @@ def _patch_uv(p: np.ndarray, rect) -> np.ndarray:
     cx, cy = x0 + w / 2, y0 + h / 2
     mid = (lo + hi) / 2
     return np.stack([cx + s * (p[:, 0] - mid[0]), cy - s * (p[:, 1] - mid[1])], 1)
+
+
+def front_visible_vertices(verts_dm: np.ndarray, quads: np.ndarray, n_vertices: int,
+                           px_dm: float = 0.004, tol_dm: float = 0.01) -> np.ndarray:
+    """(n_vertices,) bool: vertices of `quads` seen by an orthographic camera looking −Z (the
+    face layout is a frontal projection, so only these get face-texture UVs; the inner lips,
+    mouth cavity, nostrils and eye sockets are hidden and keep body UVs)."""
+    from .preview import rasterize
+    tris = _quads_to_tris(quads)
+    used = np.unique(quads)
+    p = verts_dm[used]
+    lo = p[:, :2].min(0) - 0.05
+    size = tuple(int(x) for x in np.ceil((p[:, :2].max(0) + 0.05 - lo) / px_dm)[::-1] + 1)
+    px = np.zeros((len(verts_dm), 2))
+    px[:, 0] = (verts_dm[:, 0] - lo[0]) / px_dm
+    px[:, 1] = size[0] - 1 - (verts_dm[:, 1] - lo[1]) / px_dm
+    tid, bary = rasterize(px, verts_dm[:, 2], tris, size)
+    zbuf = np.where(tid >= 0, np.einsum("hwk,hwk->hw", bary, verts_dm[:, 2][tris[np.maximum(tid, 0)]]), -np.inf)
+    xi = np.clip(np.round(px[used, 0]).astype(int), 0, size[1] - 1)
+    yi = np.clip(np.round(px[used, 1]).astype(int), 0, size[0] - 1)
+    vis = np.zeros(n_vertices, bool)
+    vis[used] = verts_dm[used, 2] >= np.where(np.isfinite(zbuf[yi, xi]), zbuf[yi, xi], -np.inf) - tol_dm
+    return vis
+
+
+def mouth_cavity_vertices(verts_dm: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+    """(19158,) bool: body vertices inside the mouth — behind the inner-lip contact line
+    (landmarks 60–67 and the corners 48/54, interpolated along x) by more than 2 mm, within
+    the mouth's box. They get the dark cavity colour of the body texture, not the face map."""
+    lm = verts_dm[landmarks]
+    inner = lm[[48, 60, 61, 62, 63, 64, 54]]
+    order = np.argsort(inner[:, 0])
+    zc = np.interp(verts_dm[:, 0], inner[order, 0], inner[order, 2])
+    x0, x1 = lm[48, 0] - 0.1, lm[54, 0] + 0.1
+    y0, y1 = lm[8, 1], lm[33, 1]
+    v = verts_dm
+    sel = (v[:, 0] > x0) & (v[:, 0] < x1) & (v[:, 1] > y0) & (v[:, 1] < y1) & (v[:, 2] < zc - 0.02)
+    sel[BODY[1] + 1:] = False
+    return sel
 
 
 def body_regions(weights: np.ndarray, verts: np.ndarray, mmask_vertex: np.ndarray) -> np.ndarray:

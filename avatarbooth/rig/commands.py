@@ -23,6 +23,8 @@ def register(subparsers) -> None:
     v = sub.add_parser("preview", help="render preview PNGs (landmarks, visemes, shapes, textures)")
     v.add_argument("--out", required=True, help="folder for the PNGs")
     v.add_argument("--rig", default=None)
+    v.add_argument("--only", default=None,
+                   help="comma-separated groups: landmarks,texture,visemes,identity,body (default all)")
     v.add_argument("--json", action="store_true")
     v.set_defaults(func=cmd_preview)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])
@@ -79,7 +81,7 @@ def cmd_preview(args) -> int:
     except RigError as exc:
         print(f"rig preview: {exc}", file=sys.stderr)
         return 1
-    files = write_previews(rig, Path(args.out))
+    files = write_previews(rig, Path(args.out), set(args.only.split(",")) if args.only else None)
     if args.json:
         print(json.dumps({"files": [str(f) for f in files]}))
     else:

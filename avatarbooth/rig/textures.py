@@ -119,7 +119,10 @@ def reference_face(uv_px: np.ndarray, tris: dict, p_ref: np.ndarray, eye_px: dic
         grown = c + 1.25 * (poly - c)  # sclera reaches under the lids
         cv2.fillPoly(eye, [np.round(grown * (1 << sh)).astype(np.int32)], 1.0, cv2.LINE_AA, sh)
         img = img * (1 - eye[..., None]) + eye[..., None] * np.array(SCLERA, np.float32)
-        ec = eye_px[side]
+        # the iris sits at the centre of the lid opening (slightly high), not at the projected
+        # eyeball centre: MakeHuman's helper eyes sit a little above the opening
+        h_open = poly[:, 1].max() - poly[:, 1].min()
+        ec = c - np.array([0.0, 0.12 * h_open])
         r_iris = 0.40 * eye_r_px[side] * 0.82
         cv2.circle(img, (int(round(ec[0] * 16)), int(round(ec[1] * 16))), int(r_iris * 16),
                    IRIS, -1, cv2.LINE_AA, 4)
