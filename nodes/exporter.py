@@ -116,14 +116,9 @@ def write_atomic(path: Path, chunks) -> int:
 
 
 def _glb_chunks(doc: dict, binary: bytes) -> list:
-    import struct
+    from avatarbooth.gltf.glb import glb_chunks
 
-    js = json.dumps(doc, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode("utf-8")
-    js += b" " * ((-len(js)) % 4)
-    pad = (-len(binary)) % 4
-    total = 12 + 8 + len(js) + 8 + len(binary) + pad
-    return [struct.pack("<III", 0x46546C67, 2, total), struct.pack("<II", len(js), 0x4E4F534A), js,
-            struct.pack("<II", len(binary) + pad, 0x004E4942), binary, b"\0" * pad]
+    return glb_chunks(doc, binary)
 
 
 def _now_iso() -> str:
@@ -268,7 +263,7 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
     t4 = time.perf_counter()
     timings["write_ms"] = (t4 - t3) * 1e3
     if update_index:
-        update_index_file(root)
+        update_index_file(root, cap_dir.name)
     timings["index_ms"] = (time.perf_counter() - t4) * 1e3
     timings["export_ms"] = (time.perf_counter() - t0) * 1e3
     for k, n in sizes.items():
@@ -288,17 +283,39 @@ def _json_default(o):
 # ---------------------------------------------------------------------------------------------
 # OUT/index.json
 
-def update_index(out_root) -> dict:
-    """Rewrite OUT/index.json from the avatar.json sidecars under OUT (atomic, under a lock).
+def update_index(out_root, capture_id: str | None = None) -> dict:
+    """Rewrite OUT/index.json listing the enrolled avatars (atomic, under a lock); returns it.
 
-    Safe against concurrent exporters: each rebuilds the whole index from the folder while
-    holding an exclusive lock on OUT/.index.lock, then renames a temporary file into place, so a
-    reader (the VR application watching the folder) never sees a partial index.
+    Safe against concurrent exporters: the index is rewritten while holding an exclusive lock on
+    OUT/.index.lock and renamed into place, so a reader (the VR application watching the folder)
+    never sees a partial index. With `capture_id` (what an export does) only that capture's
+    entry is refreshed and entries whose files are gone are dropped; without it, or when the
+    index is missing or unreadable, the index is rebuilt from every OUT/*/avatar.json.
     """
-    return update_index_file(out_root)
+    return update_index_file(out_root, capture_id)
 
 
-def update_index_file(out_root) -> dict:
+def _index_entry(cap: Path) -> dict | None:
+    try:
+        meta = json.loads((cap / "avatar.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not all((cap / f).is_file() for f in ("avatar.glb", "avatar.vrm")):
+        return None
+    return {
+        "capture_id": meta.get("capture_id", cap.name),
+        "subject": meta.get("subject", ""),
+        "exported_at": meta.get("exported_at", ""),
+        "height_m": meta.get("height_m"),
+        "ipd_mm": meta.get("ipd_mm"),
+        "helmet": meta.get("helmet"),
+        "glb": f"{cap.name}/avatar.glb",
+        "vrm": f"{cap.name}/avatar.vrm",
+        "json": f"{cap.name}/avatar.json",
+    }
+
+
+def update_index_file(out_root, capture_id: str | None = None) -> dict:
     import fcntl
 
     root = Path(out_root)
@@ -314,27 +331,22 @@ def update_index_file(out_root) -> dict:
                     raise TimeoutError(f"{root / '.index.lock'} held for over 10 s by another exporter")
                 time.sleep(0.005)
         try:
-            entries = []
-            for side in sorted(root.glob("*/avatar.json")):
+            old = None
+            if capture_id is not None:
                 try:
-                    meta = json.loads(side.read_text())
-                except (OSError, ValueError):
-                    continue
-                cap = side.parent
-                if not all((cap / f).is_file() for f in ("avatar.glb", "avatar.vrm")):
-                    continue
-                entries.append({
-                    "capture_id": meta.get("capture_id", cap.name),
-                    "subject": meta.get("subject", ""),
-                    "exported_at": meta.get("exported_at", ""),
-                    "height_m": meta.get("height_m"),
-                    "ipd_mm": meta.get("ipd_mm"),
-                    "helmet": meta.get("helmet"),
-                    "glb": f"{cap.name}/avatar.glb",
-                    "vrm": f"{cap.name}/avatar.vrm",
-                    "json": f"{cap.name}/avatar.json",
-                })
-            entries.sort(key=lambda e: (e["exported_at"], e["capture_id"]))
+                    old = json.loads((root / INDEX_NAME).read_text())["avatars"]
+                except (OSError, ValueError, KeyError, TypeError):
+                    old = None
+            if old is not None:
+                entries = [e for e in old if isinstance(e, dict) and e.get("capture_id") != capture_id
+                           and (root / str(e.get("glb", ""))).is_file()]
+                new = _index_entry(root / capture_id)
+                if new is not None:
+                    entries.append(new)
+            else:
+                entries = [e for e in (_index_entry(side.parent) for side in sorted(root.glob("*/avatar.json")))
+                           if e is not None]
+            entries.sort(key=lambda e: (str(e.get("exported_at", "")), str(e.get("capture_id", ""))))
             index = {"version": 1, "updated_at": _now_iso(), "avatars": entries}
             write_atomic(root / INDEX_NAME, [json.dumps(index, indent=1).encode()])
         finally:
@@ -502,21 +514,25 @@ def _cmd_bench(args) -> int:
     _TEMPLATES.clear()
     tpl = get_template(rig)
     setup_s = time.perf_counter() - t0
-    times, sizes, parts = [], None, {}
+    times, cpu, sizes, parts = [], [], None, {}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.n + 1):
             w, v, tex = _demo_inputs(rig, i)
+            c0 = time.process_time()
             res = export_avatar_full(rig, f"bench{i:03d}", w, v, 1.5 + 0.4 * (i % 5) / 4, 63.0, tex, tmp,
                                      helmet=not args.no_helmet, template=tpl)
             if i == 0:
                 continue  # warm-up
             times.append(res.timings_ms["export_ms"] / 1e3)
+            cpu.append(time.process_time() - c0)
             for k, x in res.timings_ms.items():
                 parts.setdefault(k, []).append(x)
             sizes = res.sizes
     t = np.array(times)
     out = {"n": len(t), "template_setup_s": round(setup_s, 3), "export_s_p50": round(float(np.median(t)), 4),
            "export_s_p95": round(float(np.percentile(t, 95)), 4), "export_s_max": round(float(t.max()), 4),
+           "export_cpu_s_p50": round(float(np.median(cpu)), 4),
+           "load_average_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count(),
            "budget_s": EXPORT_BUDGET_S, "within_budget": bool(np.median(t) <= EXPORT_BUDGET_S),
            "stages_ms_p50": {k: round(float(np.median(x)), 2) for k, x in parts.items()},
            "sizes_bytes": sizes, "max_file_bytes": MAX_FILE_BYTES, "rig_version": str(rig.version),
@@ -524,8 +540,9 @@ def _cmd_bench(args) -> int:
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"export p50 {out['export_s_p50'] * 1e3:.1f} ms, p95 {out['export_s_p95'] * 1e3:.1f} ms "
-              f"(budget {EXPORT_BUDGET_S * 1e3:.0f} ms); template setup {setup_s:.2f} s")
+        print(f"export p50 {out['export_s_p50'] * 1e3:.1f} ms, p95 {out['export_s_p95'] * 1e3:.1f} ms, "
+              f"CPU p50 {out['export_cpu_s_p50'] * 1e3:.1f} ms (budget {EXPORT_BUDGET_S * 1e3:.0f} ms); "
+              f"template setup {setup_s:.2f} s; load average {out['load_average_1min']} on {out['cpus']} CPUs")
         print("stages p50 ms: " + ", ".join(f"{k} {x}" for k, x in out["stages_ms_p50"].items()))
         print("sizes: " + ", ".join(f"{k} {n / 1e6:.2f} MB" for k, n in sizes.items()))
     return 0

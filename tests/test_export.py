@@ -453,8 +453,8 @@ def _index_worker(args):
     (cap / "avatar.glb").write_bytes(b"x")
     (cap / "avatar.vrm").write_bytes(b"x")
     (cap / "avatar.json").write_text(json.dumps({"capture_id": cap.name, "exported_at": f"t{i:02d}"}))
-    for _ in range(5):
-        ex.update_index(root)
+    for _ in range(5):   # half the workers refresh their own entry, half rebuild the whole index
+        ex.update_index(root, cap.name if i % 2 else None)
     return i
 
 
@@ -464,6 +464,12 @@ def test_index_safe_under_concurrent_exporters(tmp_path):
     idx = json.loads((tmp_path / "index.json").read_text())
     assert [a["capture_id"] for a in idx["avatars"]] == [f"cap{i:02d}" for i in range(12)]
     assert not [p for p in tmp_path.iterdir() if ".tmp" in p.name]
+    # a forgotten capture drops out of the index on the next (incremental) update
+    import shutil
+
+    shutil.rmtree(tmp_path / "cap03")
+    idx = ex.update_index(tmp_path, "cap05")
+    assert [a["capture_id"] for a in idx["avatars"]] == [f"cap{i:02d}" for i in range(12) if i != 3]
 
 
 def test_glb_container_is_well_formed(exported):

@@ -66,16 +66,36 @@ def accessor(view: int | None, ctype: int, count: int, atype: str, *, vmin=None,
     if normalized:
         a["normalized"] = True
     if vmin is not None:
-        a["min"] = [float(x) for x in vmin]
-        a["max"] = [float(x) for x in vmax]
+        # exact float32 values as doubles: the validator compares them with the data
+        a["min"] = np.asarray(vmin, np.float32).astype(np.float64).tolist()
+        a["max"] = np.asarray(vmax, np.float32).astype(np.float64).tolist()
     if sparse is not None:
         a["sparse"] = sparse
     return a
 
 
+def encode_json(doc: dict) -> bytes:
+    """Compact UTF-8 JSON of a glTF document (msgspec: ~10× faster than json.dumps here)."""
+    try:
+        import msgspec
+    except ImportError:  # pragma: no cover
+        return json.dumps(doc, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode("utf-8")
+    return msgspec.json.encode(doc)
+
+
+def glb_chunks(doc: dict, binary) -> list:
+    """The GLB file as a list of byte chunks (header, JSON chunk, BIN chunk), ready to write."""
+    js = encode_json(doc)
+    js += b" " * ((-len(js)) % 4)
+    pad = (-len(binary)) % 4
+    total = 12 + 8 + len(js) + 8 + len(binary) + pad
+    return [struct.pack("<III", GLB_MAGIC, 2, total), struct.pack("<II", len(js), CHUNK_JSON), js,
+            struct.pack("<II", len(binary) + pad, CHUNK_BIN), binary, b"\0" * pad]
+
+
 def pack_glb(doc: dict, binary: bytes) -> bytes:
     """GLB bytes of a glTF JSON document and its BIN chunk (padded per the spec)."""
-    js = json.dumps(doc, separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode("utf-8")
+    js = encode_json(doc)
     js += b" " * ((-len(js)) % 4)
     binary = bytes(binary) + b"\0" * ((-len(binary)) % 4)
     total = 12 + 8 + len(js) + (8 + len(binary) if binary else 0)

@@ -111,14 +111,30 @@ def meta(capture_id: str, rig_version: str, overrides: dict | None = None) -> di
     return m
 
 
+_STATIC: dict = {}
+
+
+def _static_parts(joint_names, morph_nodes):
+    """humanoid and expressions depend only on the skeleton and the morph layout: built once."""
+    key = (tuple(joint_names), tuple((n, tuple(v)) for n, v in sorted(morph_nodes.items())))
+    parts = _STATIC.get(key)
+    if parts is None:
+        if len(_STATIC) > 16:
+            _STATIC.clear()
+        parts = _STATIC[key] = ({"humanBones": humanoid_bones(joint_names)}, expressions(morph_nodes))
+    return parts
+
+
 def vrmc_vrm(joint_names, morph_nodes: dict[int, list[str]], first_person: dict[int, str],
              look_offset: np.ndarray, capture_id: str, rig_version: str, meta_overrides=None) -> dict:
-    """The complete `extensions.VRMC_vrm` object (specVersion 1.0)."""
+    """The complete `extensions.VRMC_vrm` object (specVersion 1.0). Treat the result as read-only
+    (its humanoid and expressions objects are shared between exports)."""
+    humanoid, exprs = _static_parts(joint_names, morph_nodes)
     return {
         "specVersion": "1.0",
         "meta": meta(capture_id, rig_version, meta_overrides),
-        "humanoid": {"humanBones": humanoid_bones(joint_names)},
+        "humanoid": humanoid,
         "firstPerson": {"meshAnnotations": [{"node": int(n), "type": t} for n, t in first_person.items()]},
         "lookAt": look_at(look_offset),
-        "expressions": expressions(morph_nodes),
+        "expressions": exprs,
     }
