@@ -182,9 +182,12 @@ def test_kinect_source_with_fake(monkeypatch):
     src = D.Kinect2Source(K_dst=K_KIN)
     assert not src.resample  # the calibration holds the factory values: no resampling
     depth, _ = src.grab()
-    assert depth.dtype == np.uint16 and depth[100, 100] == 2100 and depth[0, 0] == 0 and depth[-1, -1] == 0
+    assert depth.dtype == np.uint16 and depth[100, 100] == 2100 and depth[0, 0] == 0
+    assert depth[-1, 0] == 0 and depth[-1, -1] == 2100   # libfreenect2's mirrored frame flipped back
     assert src.listener.released == 1
-    assert src.factory_intrinsics()["cx"] == pytest.approx(254.878)
+    assert src.factory_intrinsics()["cx"] == pytest.approx(511 - 254.878)
+    raw = D.Kinect2Source(K_dst=None, unmirror=False)
+    assert raw.factory_intrinsics()["cx"] == pytest.approx(254.878) and raw.grab()[0][-1, -1] == 0
     with pytest.raises(D.DepthDeviceError, match="serial NOPE not found"):
         D.Kinect2Source(serial="NOPE")
     monkeypatch.setitem(sys.modules, "pylibfreenect2", fake_pylibfreenect2(n_devices=0))

@@ -111,6 +111,20 @@ def test_missing_object_event_releases_the_pair_again():
     rig.close()
 
 
+def test_late_object_event_is_transferred_off_and_the_pair_retaken():
+    bus, c1, c2 = _bus(f2=Faults(late_event=1, late_event_s=0.5))
+    rig = _rig(bus, object_timeout_s=0.3)
+    first = rig.capture(5.0)
+    assert first["c2"].jpeg == JPEG2 and first["c2"].timings_ms["attempts"] == 2   # the pair was released again
+    time.sleep(0.6)                                   # the first release's picture is reported now
+    second = rig.capture(5.0)
+    assert second["c2"].timings_ms["attempts"] == 1
+    done = [p[0] for n, p in c2.log if n == "EOS_TransferComplete"]
+    assert len(done) == 3 and len(set(done)) == 3      # both captures + the stale picture released
+    assert not c2._objects                             # nothing left in the camera's buffer
+    rig.close()
+
+
 def test_missing_object_until_deadline_fails_with_advice():
     bus, c1, c2 = _bus(f2=Faults(missing_object=100))
     rig = _rig(bus, object_timeout_s=0.2)

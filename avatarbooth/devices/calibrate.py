@@ -31,9 +31,11 @@ from avatarbooth.cameras import Calibration, Camera, intrinsics, look_at
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp"}
 
-#: Kinect v2 depth (IR) camera, factory values as libfreenect2 typically reads them from a
-#: device (IrCameraParams); used when no sensor is attached to read its own.
-KINECT2_FACTORY = {"image_size": [512, 424], "fx": 365.456, "fy": 365.456, "cx": 254.878, "cy": 205.395,
+#: Kinect v2 depth (IR) camera, typical factory values as libfreenect2 reads them from a device
+#: (IrCameraParams: fx = fy = 365.456, cx = 254.878, cy = 205.395 for its mirrored image), given
+#: here for the un-mirrored frame the Kinect adapter delivers (cx -> 511 - cx); used when no
+#: sensor is attached to read its own (``avatarbooth calibrate depth`` with the sensor).
+KINECT2_FACTORY = {"image_size": [512, 424], "fx": 365.456, "fy": 365.456, "cx": 511.0 - 254.878, "cy": 205.395,
                    "dist": [0.0905474, -0.26819, 0.0, 0.0, 0.0950862]}
 
 #: reference poses of DESIGN "The station" (metres)

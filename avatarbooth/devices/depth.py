@@ -189,10 +189,13 @@ class Kinect2Source:
 
     The frame is the sensor's own 512x424 image; ``K_dst`` (the calibration's depth K) is used
     to resample only if it differs from the factory intrinsics by more than ``resample_tol_px``.
+    libfreenect2 delivers every image mirrored left-right (OpenKinect/libfreenect2 issue #172; its
+    IR intrinsics describe that mirrored image); with ``unmirror`` (default) the frame is flipped
+    back to a true pinhole view and the factory intrinsics follow (cx -> 511 - cx, p2 -> -p2).
     """
 
     def __init__(self, serial: str = "", K_dst: np.ndarray | None = None, pipeline: str = "auto",
-                 timeout_ms: int = 2000, resample_tol_px: float = 0.5):
+                 timeout_ms: int = 2000, resample_tol_px: float = 0.5, unmirror: bool = True):
         f2 = _import("pylibfreenect2", "kinect", "the Kinect v2 depth grabber")
         self.f2 = f2
         self.fn = f2.Freenect2()
@@ -208,9 +211,11 @@ class Kinect2Source:
         self.device.setIrAndDepthFrameListener(self.listener)
         self.device.startStreams(rgb=False, depth=True)
         ir = self.device.getIrCameraParams()
-        self.params = {"image_size": [512, 424], "fx": float(ir.fx), "fy": float(ir.fy), "cx": float(ir.cx),
-                       "cy": float(ir.cy), "dist": [float(ir.k1), float(ir.k2), float(ir.p1), float(ir.p2), float(ir.k3)]}
-        self.K_src = np.array([[ir.fx, 0, ir.cx], [0, ir.fy, ir.cy], [0, 0, 1.0]], float)
+        self.unmirror = bool(unmirror)
+        cx, p2 = (511.0 - float(ir.cx), -float(ir.p2)) if self.unmirror else (float(ir.cx), float(ir.p2))
+        self.params = {"image_size": [512, 424], "fx": float(ir.fx), "fy": float(ir.fy), "cx": cx,
+                       "cy": float(ir.cy), "dist": [float(ir.k1), float(ir.k2), float(ir.p1), p2, float(ir.k3)]}
+        self.K_src = np.array([[ir.fx, 0, cx], [0, ir.fy, ir.cy], [0, 0, 1.0]], float)
         self.resample_tol_px = resample_tol_px
         self.set_target(self.K_src if K_dst is None else K_dst)
         self.timeout_ms = int(timeout_ms)
@@ -239,6 +244,8 @@ class Kinect2Source:
         finally:
             self.listener.release(frames)
         mm = np.clip(np.rint(np.nan_to_num(arr, nan=0.0, posinf=0.0, neginf=0.0)), 0, 65535).astype(np.uint16)
+        if self.unmirror:
+            mm = np.ascontiguousarray(mm[:, ::-1])
         if self.resample:
             mm = resample_depth(mm, self.K_src, self.K_dst, DEPTH_SIZE)
         return mm, wall

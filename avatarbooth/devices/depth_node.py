@@ -12,6 +12,7 @@ Launch parameters::
     frames: 1                                # >1: median of that many frames (less noise, more latency)
     timeout_ms: 2000
     simulate: ""                             # a capture folder: serve its depth.png (no sensor; demos, tests)
+    unmirror: true                           # kinect: flip libfreenect2's mirrored frames to a true view
 """
 from __future__ import annotations
 

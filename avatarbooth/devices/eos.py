@@ -455,7 +455,8 @@ class StereoRig:
         if not errors:
             return f"capture did not finish within its {deadline_s:.0f} s deadline"
         parts = []
-        for role, exc in sorted(errors.items()):
+        real = {r: e for r, e in errors.items() if not isinstance(e, _PartnerFailed)}
+        for role, exc in sorted((real or errors).items()):
             cam = self.cameras.get(role)
             who = f"camera {role}" + (f" (serial {cam.serial})" if cam and cam.serial else "")
             if isinstance(exc, _NoObject):
@@ -477,11 +478,16 @@ class StereoRig:
         cam.timings_ms = tm
         try:
             cam.drain_events(5)
+            for stale in cam.pending_objects:  # a picture from an earlier attempt: free the camera's buffer
+                try:
+                    cam._tx(pc.OC.EOS_TransferComplete, (stale.object_handle,), busy_deadline=deadline)
+                except PTPError:
+                    pass
             cam.pending_objects.clear()
             try:
                 barrier.wait(timeout=max(0.1, deadline - time.monotonic()))
             except threading.BrokenBarrierError:
-                pass
+                raise _PartnerFailed(f"camera {role} held back: the other camera failed before the release") from None
             wall = time.time()
             t_release = cam.release(deadline)
             t1 = time.perf_counter()
@@ -495,6 +501,7 @@ class StereoRig:
             t3 = time.perf_counter()
             tm["download"] = (t3 - t2) * 1e3
             tm["bytes"] = len(jpeg)
+            tm["MB_per_s"] = round(len(jpeg) / 1e6 / max(t3 - t2, 1e-6), 2)
             tm["total"] = (t3 - t_release) * 1e3
             if not jpeg.startswith(b"\xff\xd8"):
                 raise CaptureError(f"camera {role} sent a file that is not a JPEG ({obj.object_name}); "
@@ -512,6 +519,10 @@ class StereoRig:
 
 class _NoObject(PTPError):
     """A released camera reported no new object in time."""
+
+
+class _PartnerFailed(PTPError):
+    """This camera was not released because the other one failed first (keeps the pair together)."""
 
 
 def trigger_skew_ms(shots: dict[str, CameraShot], requested_wall: float | None = None,

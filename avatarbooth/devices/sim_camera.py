@@ -17,6 +17,8 @@ Fault injection (:class:`Faults`), one knob per recovery path of the driver:
 * ``short_transfer``: that many GetPartialObject data phases stop half way (the host times out,
   sends the class Cancel Request and asks again);
 * ``release_delay_s``: shutter latency before the object appears;
+* ``late_event``: that many pictures are reported only ``late_event_s`` later (after the host
+  gave up waiting: the stale object must be released with TransferComplete);
 * ``no_zlp``: like some bodies, send no zero-length packet after a data phase of whole packets.
 """
 from __future__ import annotations
@@ -72,6 +74,8 @@ class Faults:
     missing_object: int = 0
     short_transfer: int = 0
     release_delay_s: float = 0.03
+    late_event: int = 0                 # that many releases report their object only after late_event_s
+    late_event_s: float = 1.0
     no_zlp: bool = False                # no zero-length packet after whole-packet data: the response runs on
     hang: bool = False                  # never answers anything (a frozen body)
 
@@ -229,6 +233,7 @@ class SimulatedEOS:
     def _command(self, c: pc.Container, payload: bytes) -> None:  # noqa: C901 - one branch per opcode
         op, tid, p = c.code, c.transaction_id, c.params
         OC, RC = pc.OC, pc.RC
+        self._materialise_releases()  # pictures due by now are in the event queue before it is read
         if op == OC.OpenSession:
             if self.session_open:
                 return self._respond(RC.SessionAlreadyOpened, tid)
@@ -277,6 +282,9 @@ class SimulatedEOS:
                 return self._respond(RC.OK, tid, 0) if op == OC.EOS_RemoteRelease else self._respond(RC.OK, tid)
             if self.faults.missing_object > 0:
                 self.faults.missing_object -= 1
+            elif self.faults.late_event > 0:
+                self.faults.late_event -= 1
+                self._pending_release.append(time.monotonic() + self.faults.late_event_s)
             else:
                 self._pending_release.append(time.monotonic() + self.faults.release_delay_s)
             return self._respond(RC.OK, tid, 0) if op == OC.EOS_RemoteRelease else self._respond(RC.OK, tid)

@@ -2,7 +2,8 @@
 ``pip install avatarbooth[kinect]``; libfreenect2 itself must be built on the machine), the paper's
 depth sensor (§3).
 
-Extra launch parameter: ``pipeline: auto | opengl | opencl | cpu`` (libfreenect2 packet pipeline).
+Extra launch parameters: ``pipeline: auto | opengl | opencl | cpu`` (libfreenect2 packet pipeline),
+``unmirror: true`` (libfreenect2 frames are mirrored left-right; they are flipped to a true view).
 See ``avatarbooth.devices.depth_node`` for the others.
 """
 from __future__ import annotations
@@ -16,6 +17,7 @@ class DepthGrabberKinect(DepthGrabberDevice):
     def source_kwargs(self) -> dict:
         kw = super().source_kwargs()
         kw["pipeline"] = str(self.params.get("pipeline", "auto"))
+        kw["unmirror"] = bool(self.params.get("unmirror", True))
         return kw
 
 
