@@ -188,16 +188,16 @@ def check_depth_inputs(depth: np.ndarray, background: np.ndarray, camera: Camera
 
 
 def fill_holes(mask: np.ndarray) -> np.ndarray:
-    """(H, W) bool -> the same with every region of False not connected to the border set True."""
+    """(H, W) bool -> the same with every region of False not connected to the border set True
+    (a flood fill of the background from a 1-pixel frame around the image)."""
     import cv2
 
-    inv = (~mask).astype(np.uint8)
-    _, lab = cv2.connectedComponents(inv, connectivity=4)
-    border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
-    keep = np.zeros(lab.max() + 1, bool)
-    keep[border] = True
-    keep[0] = True   # label 0 = the mask itself
-    return mask | ~keep[lab]
+    h, w = mask.shape
+    pad = np.zeros((h + 2, w + 2), np.uint8)
+    pad[1:-1, 1:-1] = mask
+    ff_mask = np.zeros((h + 4, w + 4), np.uint8)
+    cv2.floodFill(pad, ff_mask, (0, 0), 2, flags=4)
+    return pad[1:-1, 1:-1] != 2
 
 
 def segment_subject(depth: np.ndarray, background: np.ndarray, camera: Camera,
@@ -289,7 +289,7 @@ def pixel_rays(camera: Camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     p = np.stack([np.asarray(u, float), np.asarray(v, float), np.ones(np.shape(u))], axis=-1).reshape(-1, 2 + 1)
     if np.any(camera.dist):
         p[:, :2] = camera.undistort_points(p[:, :2])
-    d = np.linalg.solve(camera.K, p.T).T @ camera.R   # R^T applied to each camera ray
+    d = (p @ np.linalg.inv(camera.K).T) @ camera.R   # K^-1 p, then R^T applied to each camera ray
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
@@ -301,7 +301,7 @@ def backproject(camera: Camera, u: np.ndarray, v: np.ndarray, z_cam: np.ndarray)
     p = np.stack([u, v, np.ones_like(u)], axis=1)
     if np.any(camera.dist):
         p[:, :2] = camera.undistort_points(p[:, :2])
-    xc = np.linalg.solve(camera.K, p.T).T * z[:, None]
+    xc = (p @ np.linalg.inv(camera.K).T) * z[:, None]
     return (xc - camera.t) @ camera.R   # R^T (x_cam - t)
 
 
@@ -400,16 +400,16 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
 
 
 def row_largest_segments(mask: np.ndarray) -> np.ndarray:
-    """(H, W) bool -> (H,) length in pixels of the longest run of True in each row (§5.3.1)."""
-    m = mask.astype(np.int8)
-    pad = np.zeros((m.shape[0], 1), np.int8)
-    diff = np.diff(np.hstack([pad, m, pad]), axis=1)
-    r_start, c_start = np.nonzero(diff == 1)
-    r_end, c_end = np.nonzero(diff == -1)
-    lengths = c_end - c_start   # starts and ends pair up row-major
-    out = np.zeros(m.shape[0], np.int64)
-    np.maximum.at(out, r_start, lengths)
-    return out
+    """(H, W) bool -> (H,) length in pixels of the longest run of True in each row (§5.3.1).
+
+    Vectorised: the run length at a pixel is its column minus the column of the last False
+    before it (a running maximum along the row).
+    """
+    m = np.asarray(mask, bool)
+    h, w = m.shape
+    cols = np.arange(1, w + 1, dtype=np.int32)
+    last_false = np.maximum.accumulate(np.where(m, 0, cols[None, :]), axis=1)
+    return (cols[None, :] - last_false).max(axis=1).astype(np.int64)
 
 
 def arm_line_row(seg: Segmentation) -> int:
@@ -1060,6 +1060,7 @@ def register(subparsers) -> None:
     e = subparsers.add_parser("eval-body", help="height/weight errors of the body fit on captures with truth.json")
     e.add_argument("captures", help="a folder of capture folders (or one)")
     e.add_argument("--json", action="store_true")
+    e.add_argument("--gender", action="store_true", help="also classify gender from c1.jpg and score it")
     e.set_defaults(func=_cmd_eval_body)
     from avatarbooth.nodes import gender as _gender
 
@@ -1080,10 +1081,16 @@ def _face_crop_from_capture(cap):
 
 
 def fit_capture(folder, limits=None, classifier=None, gender_override_label=None, use_gender=True) -> dict:
-    """Run the stage on one capture folder -> BodyShape fields + timings_ms (for the commands)."""
+    """Run the stage on one capture folder -> BodyShape fields + timings_ms (for the commands).
+
+    The face crop comes from c1.jpg (HOG + 68 points, this module's stand-in for the landmark
+    detector's forwarded crop). One-off costs (model loads, the rig ratios for this depth
+    camera) are reported apart as ``setup_ms`` so ``timings_ms`` is the warm per-capture cost.
+    """
     from avatarbooth.nodes.gender import GenderClassifier, GenderError
     from avatarbooth.recording import read_capture
 
+    t0 = time.perf_counter()
     cap = read_capture(folder)
     rig = _load_rig()
     limits = BodyLimits.from_params(limits)
@@ -1099,15 +1106,21 @@ def fit_capture(folder, limits=None, classifier=None, gender_override_label=None
     if not use_gender and not gender_override_label:
         overrides["gender"] = "male"   # female weight 0
     classifier = classifier or GenderClassifier()
+    if crop is not None:
+        classifier.warm_up()
+    ratios = rig_body_ratios(rig, cap.calibration.depth, limits)
+    setup_ms = 1e3 * (time.perf_counter() - t0)
 
     class _NoFace:
         def classify(self, crop, points):
             raise GenderError("no face found in c1.jpg for the gender classifier")
 
     out = body_shape_from_inputs(cap.depth, cap.background, cap.calibration.depth, crop, pts, rig, limits,
-                                 classifier if crop is not None else _NoFace(), overrides)
+                                 classifier if crop is not None else _NoFace(), overrides,
+                                 ratios_for=lambda cam: ratios)
     if not use_gender and not gender_override_label:
         out["gender"] = {"label": "unknown", "p_female": 0.0, "c_g": 0.0, "female_weight": 0.0, "source": "skipped"}
+    out["setup_ms"] = setup_ms
     out["capture_id"] = cap.capture_id
     if cap.truth is not None:
         out["truth"] = {k: cap.truth.get(k) for k in ("height_m", "gender", "body_weights")}
@@ -1154,23 +1167,41 @@ def _cmd_eval_body(args) -> int:
     rows = []
     for f in folders:
         try:
-            out = fit_capture(f, use_gender=False)
+            out = fit_capture(f, use_gender=args.gender)
         except (RecordingError, BodyFitError, StageFailure) as exc:
             rows.append({"capture": str(f), "error": str(exc)})
             continue
         truth = out.get("truth") or {}
         row = {"capture": str(f), "height_m": out["height_m"], "heights_m": out["heights_m"],
                "truth_height_m": truth.get("height_m"), "weights": out["weights"],
-               "truth_weights": truth.get("body_weights")}
+               "truth_weights": truth.get("body_weights"), "gender": out["gender"],
+               "truth_gender": truth.get("gender"), "timings_ms": out["timings_ms"]}
         rows.append(row)
     summary = evaluate_heights(rows)
+    summary["weights"] = evaluate_weights(rows)
+    if args.gender:
+        from avatarbooth.nodes.gender import confusion
+
+        scored = [r for r in rows if r.get("truth_gender") in ("female", "male") and "gender" in r]
+        summary["gender"] = confusion([r["truth_gender"] for r in scored], [r["gender"]["label"] for r in scored])
+        males = [r["gender"]["female_weight"] for r in scored if r["truth_gender"] == "male"]
+        summary["gender"]["max_female_weight_for_male"] = max(males) if males else None
     result = {"captures": rows, "summary": summary}
     if args.json:
         print(json.dumps(result, default=_json_default))
     else:
-        for method, s in summary.items():
+        for method in HEIGHT_METHODS:
+            if method not in summary:
+                continue
+            s = summary[method]
             print(f"{method}: n={s['n']} mean abs error {100 * s['mean_abs_m']:.2f} cm, max {100 * s['max_abs_m']:.2f} cm, "
                   f"mean signed {100 * s['mean_signed_m']:+.2f} cm")
+        for name, w in summary["weights"].items():
+            print(f"weight {name}: n={w['n']} RMSE {w['rmse']:.3f}, correlation {w['corr']:.2f}")
+        if "gender" in summary:
+            g = summary["gender"]
+            print(f"gender: accuracy {100 * g['accuracy']:.1f}% of {g['n']}, confusion {g['confusion']}, "
+                  f"largest female weight for a male {g['max_female_weight_for_male']}")
     return 0
 
 
@@ -1184,6 +1215,19 @@ def evaluate_heights(rows: list[dict]) -> dict:
             e = np.asarray(err)
             out[method] = {"n": int(e.size), "mean_abs_m": float(np.abs(e).mean()), "max_abs_m": float(np.abs(e).max()),
                            "mean_signed_m": float(e.mean())}
+    return out
+
+
+def evaluate_weights(rows: list[dict]) -> dict:
+    """RMSE and correlation of the fitted torso weights against truth body_weights (where given)."""
+    out = {}
+    for name in TORSO_NAMES:
+        pairs = [(r["weights"][name], r["truth_weights"][name]) for r in rows
+                 if "weights" in r and (r.get("truth_weights") or {}).get(name) is not None]
+        if len(pairs) >= 2:
+            a = np.asarray(pairs, float)
+            corr = float(np.corrcoef(a[:, 0], a[:, 1])[0, 1]) if a[:, 0].std() > 0 and a[:, 1].std() > 0 else 0.0
+            out[name] = {"n": len(pairs), "rmse": float(np.sqrt(np.mean((a[:, 0] - a[:, 1]) ** 2))), "corr": corr}
     return out
 
 
@@ -1212,12 +1256,14 @@ def _cmd_bench_body(args) -> int:
         crop, pts = _bench_face()
         frames.append((d, bg, cam, crop, pts))
     t0 = time.perf_counter()
-    cam0 = frames[0][2] if isinstance(frames[0][2], Camera) else Camera.from_dict(frames[0][2])
-    ratios = rig_body_ratios(rig, cam0, limits)
-    setup_ms = 1e3 * (time.perf_counter() - t0)
-    body_ms, gender_ms, total_ms = [], [], []
+    cams = [f[2] if isinstance(f[2], Camera) else Camera.from_dict(f[2]) for f in frames]
+    ratios = [rig_body_ratios(rig, c, limits) for c in cams]
+    setup_ms = 1e3 * (time.perf_counter() - t0) / len(cams)
+    body_ms, gender_ms, total_ms, cpu_ms = [], [], [], []
     for i in range(max(1, args.repeat)):
-        d, bg, cam, crop, pts = frames[i % len(frames)]
+        k = i % len(frames)
+        d, bg, _, crop, pts = frames[k]
+        c0 = time.process_time()
         t0 = time.perf_counter()
         if crop is not None:
             try:
@@ -1225,17 +1271,26 @@ def _cmd_bench_body(args) -> int:
             except GenderError:
                 pass
         t1 = time.perf_counter()
-        fit_body_shape(d, bg, cam, rig, limits, ratios=ratios if cam is cam0 else None)
+        fit_body_shape(d, bg, cams[k], rig, limits, ratios=ratios[k])
         t2 = time.perf_counter()
+        cpu_ms.append(1e3 * (time.process_time() - c0))
         gender_ms.append(1e3 * (t1 - t0))
         body_ms.append(1e3 * (t2 - t1))
         total_ms.append(1e3 * (t2 - t0))
+    try:
+        import os
+
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        load = None
     res = {
         "repeat": len(total_ms), "inputs": "captures" if args.captures else "synthetic",
-        "setup_ms_rig_ratios": setup_ms,
+        "setup_ms_rig_ratios_per_camera": setup_ms,
         "body_fit_ms": {"p50": float(np.median(body_ms)), "max": float(np.max(body_ms))},
         "gender_ms": {"p50": float(np.median(gender_ms)), "max": float(np.max(gender_ms))},
         "total_ms": {"p50": float(np.median(total_ms)), "p95": float(np.percentile(total_ms, 95))},
+        "cpu_ms_per_capture": {"p50": float(np.median(cpu_ms))},
+        "load_average_1min": load, "cores": os.cpu_count(),
         "budget_ms": 30.0, "paper_ms": {"body_fit": 140.0, "gender": 100.0, "total": 240.0},
         "within_budget": bool(np.median(total_ms) <= 30.0),
     }
@@ -1244,7 +1299,8 @@ def _cmd_bench_body(args) -> int:
     else:
         print(f"body fit {res['body_fit_ms']['p50']:.1f} ms (paper 140 ms), gender {res['gender_ms']['p50']:.1f} ms "
               f"(paper 100 ms), total p50 {res['total_ms']['p50']:.1f} ms / p95 {res['total_ms']['p95']:.1f} ms, "
-              f"budget 30 ms; one-off rig ratios {setup_ms:.0f} ms")
+              f"budget 30 ms; CPU {res['cpu_ms_per_capture']['p50']:.1f} ms per capture; one-off rig ratios {setup_ms:.0f} ms "
+              f"per camera; load average {load}")
     return 0
 
 
