@@ -159,3 +159,33 @@ def test_bad_input_is_named():
         pc.decode_container(bytes.fromhex("10000000010014910200000001"))
     with pytest.raises(pc.PTPFormatError, match="terminator"):
         pc.decode_eos_events(pc.encode_eos_events([pc.prop_changed(0xD101, 5)])[:-8])
+
+
+SUMMARIES = ["canon-eos-m50.txt", "canon-eos-r.txt", "canon-eos-r6.txt", "canon-eos5drs.txt", "canon-eos6d.txt",
+             "canon-eos7d.txt", "canon-eos5dmark3.txt"]
+
+
+@pytest.mark.parametrize("name", SUMMARIES)
+def test_every_summarised_eos_body_can_be_driven(shared_data, name):
+    """The operations each real body lists cover the driver's capture sequence (release, events, download)."""
+    from avatarbooth.devices.eos import capture_plan
+    from avatarbooth.devices.ptp_trace import read_summary
+
+    path = shared_data / "ptp" / name
+    if not path.is_file():
+        pytest.skip(f"{path} absent")
+    s = read_summary(path)
+    assert s["model"].startswith("Canon EOS") and len(s["operations"]) > 50
+    plan = capture_plan(s["operations"])
+    assert plan["missing"] == [], (s["model"], plan)
+    assert plan["release"] == "RemoteReleaseOn/Off" and plan["download"] == "GetPartialObject"
+    # (DeviceInfo's EventsSupported lists interrupt events, not the record types of the GetEvent stream)
+    assert pc.EC.RequestGetEvent in s["events"] or pc.EC.ObjectAddedEx in s["events"]
+
+
+def test_capture_plan_names_what_a_body_lacks():
+    from avatarbooth.devices.eos import capture_plan
+
+    plan = capture_plan([pc.OC.OpenSession, pc.OC.GetDeviceInfo, pc.OC.EOS_RemoteRelease])
+    assert plan["release"] == "RemoteRelease" and "EOS_GetEvent" in plan["missing"]
+    assert "GetPartialObject or EOS_GetPartialObject" in plan["missing"]

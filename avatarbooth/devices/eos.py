@@ -37,6 +37,27 @@ _AUTO_VALUES = {pc.DPC.ShutterSpeed: {0x00, 0x0C}, pc.DPC.Aperture: {0x00, 0xFF}
 BUSY_CODES = {pc.RC.DeviceBusy, pc.RC.CANON_ObjectNotReady}
 
 
+def capture_plan(operations) -> dict:
+    """How this driver captures on a body with these PTP operations, and what it lacks.
+
+    Returns {"release": "RemoteReleaseOn/Off" | "RemoteRelease" | None, "download":
+    "GetPartialObject" | "EOS_GetPartialObject" | None, "missing": [names]}.
+    """
+    ops = set(operations)
+    need = [pc.OC.OpenSession, pc.OC.GetDeviceInfo, pc.OC.EOS_SetRemoteMode, pc.OC.EOS_SetEventMode,
+            pc.OC.EOS_GetEvent, pc.OC.EOS_SetDevicePropValueEx, pc.OC.EOS_TransferComplete]
+    missing = [pc.OC_NAMES[o] for o in need if o not in ops]
+    release = ("RemoteReleaseOn/Off" if {pc.OC.EOS_RemoteReleaseOn, pc.OC.EOS_RemoteReleaseOff} <= ops
+               else "RemoteRelease" if pc.OC.EOS_RemoteRelease in ops else None)
+    download = ("GetPartialObject" if pc.OC.GetPartialObject in ops
+                else "EOS_GetPartialObject" if pc.OC.EOS_GetPartialObject in ops else None)
+    if release is None:
+        missing.append("EOS_RemoteRelease or EOS_RemoteReleaseOn/Off")
+    if download is None:
+        missing.append("GetPartialObject or EOS_GetPartialObject")
+    return {"release": release, "download": download, "missing": missing}
+
+
 class CaptureError(RuntimeError):
     """A capture failed; the message names the camera and what the operator should check."""
 
@@ -166,8 +187,11 @@ class EOSCamera:
             if exc.code != pc.RC.SessionAlreadyOpened:
                 raise
         self.info = pc.decode_device_info(self.transport.transaction(pc.OC.GetDeviceInfo, data_in=True).data)
-        if not self.info.supports(pc.OC.EOS_GetEvent):
-            raise CaptureError(f"{self.label} does not speak Canon EOS PTP (no GetEvent 0x9116); use an EOS body")
+        plan = capture_plan(self.info.operations)
+        if plan["missing"]:
+            raise CaptureError(f"{self.label} cannot be driven for remote capture (it lacks {', '.join(plan['missing'])}); "
+                               "use a Canon EOS body with PC remote shooting")
+        self.plan = plan
         deadline = time.monotonic() + 5
         self._tx(pc.OC.EOS_SetRemoteMode, (1,), busy_deadline=deadline)
         self._tx(pc.OC.EOS_SetEventMode, (1,), busy_deadline=deadline)
@@ -253,7 +277,7 @@ class EOSCamera:
         """Press the shutter; returns the perf_counter time the release command went out."""
         self.pending_objects.clear()
         t = time.perf_counter()
-        if self.info.supports(pc.OC.EOS_RemoteReleaseOn):
+        if self.plan["release"] == "RemoteReleaseOn/Off":
             self._tx(pc.OC.EOS_RemoteReleaseOn, (3, 1), busy_deadline=deadline)  # full press, no AF
             self._tx(pc.OC.EOS_RemoteReleaseOff, (3,), busy_deadline=deadline)
         else:
@@ -280,7 +304,7 @@ class EOSCamera:
         """GetPartialObject chunks (Canon 0x9107 when supported, else 0x101B), then TransferComplete."""
         handle, size = obj.object_handle, obj.object_size or 0
         # libgphoto2's EOS capture path uses the standard GetPartialObject; the Canon one is the fallback
-        op = pc.OC.GetPartialObject if self.info.supports(pc.OC.GetPartialObject) else pc.OC.EOS_GetPartialObject
+        op = pc.OC.GetPartialObject if self.plan["download"] == "GetPartialObject" else pc.OC.EOS_GetPartialObject
         out = bytearray()
         retries = 0
         while len(out) < size:

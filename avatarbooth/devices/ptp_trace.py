@@ -132,3 +132,32 @@ def read_transactions(path: str | Path) -> list[Transaction]:
     if cur is not None:
         out.append(cur)
     return out
+
+
+_SECTION = re.compile(r"(Supported operations|Events Supported|Device Properties Supported):\s*$")
+_CODE = re.compile(r"^(?:[\d.]+ \S+: )?\s+(0x[0-9a-fA-F]{4})\b")
+
+
+def read_summary(path: str | Path) -> dict:
+    """A ``gphoto2 --summary`` (or --debug) dump -> {model, operations, events, properties} (first block of each)."""
+    out: dict = {"model": "", "operations": [], "events": [], "properties": []}
+    key = None
+    names = {"Supported operations": "operations", "Events Supported": "events", "Device Properties Supported": "properties"}
+    done: set[str] = set()
+    for line in Path(path).read_text(errors="replace").splitlines():
+        m = re.search(r"Model:\s*(.+?)\s*$", line)
+        if m and not out["model"]:
+            out["model"] = m.group(1)
+        m = _SECTION.search(line)
+        if m:
+            key = names[m.group(1)]
+            key = None if key in done else key
+            continue
+        if key:
+            m = _CODE.match(line)
+            if m:
+                out[key].append(int(m.group(1), 16))
+            else:
+                done.add(key)
+                key = None
+    return out
