@@ -493,3 +493,18 @@ def test_every_file_exported_here_passes_khronos():
     for r in validate_files(EXPORTED):
         assert r["khronos"]["errors"] == 0 and r["khronos"]["warnings"] == 0, r["khronos"]["messages"][:5]
         assert r["ok"], [c for c in r["checks"] if not c["ok"]]
+
+
+def test_morph_normals_are_unit_after_the_morph(exported):
+    rig, out, res, *_ = exported
+    g, blob = _load(res.files["glb"])
+    head = _mesh(g, "Head")
+    t = head.extras["targetNames"].index("viseme_aa")
+    prim = head.primitives[0]
+    n = _acc(g, blob, prim.attributes.NORMAL)
+    dn = _acc(g, blob, prim.targets[t]["NORMAL"])
+    dp = _acc(g, blob, prim.targets[t]["POSITION"])
+    moved = np.linalg.norm(dp, axis=1) > 1e-4
+    assert moved.sum() > 10 and np.abs(dn[moved]).max() > 1e-3
+    assert np.abs(np.linalg.norm(n + dn, axis=1)[moved] - 1).max() < 0.05
+    assert np.abs(dn[~moved]).max() == 0

@@ -61,6 +61,7 @@ class Primitive:
     seg_starts: np.ndarray | None = None                # (n_nonempty,) start in the concatenation
     nonempty: np.ndarray | None = None                  # (n_nonempty,) target indices
     gather_values: np.ndarray | None = None             # (nnz_total, 3) unscaled deltas
+    normal_values: bytes | None = None                  # (nnz_total, 3) float32 normal deltas
 
 
 @dataclass
@@ -135,7 +136,8 @@ def _keep_mask(rig, face_mask: np.ndarray) -> np.ndarray:
 class ExportTemplate:
     """Everything about the avatar file that is the same for every capture of one rig."""
 
-    def __init__(self, rig, *, body_jpeg_quality: int = 90, max_body_png_bytes: int = 2_000_000):
+    def __init__(self, rig, *, body_jpeg_quality: int = 90, max_body_png_bytes: int = 2_000_000,
+                 with_normal_targets: bool = True):
         import cv2
 
         self.rig = rig
@@ -211,6 +213,8 @@ class ExportTemplate:
                     p.seg_starts = starts[p.nonempty]
                     p.gather_values = anim[t_idx, p.gather_rows]  # (nnz, 3) unscaled deltas
             self.groups.append(group)
+        if with_normal_targets:
+            self._normal_deltas(rig, anim)
 
         # textures: the body texture is re-encoded once if it is a large PNG
         body = rig.body_texture_png()
@@ -223,6 +227,29 @@ class ExportTemplate:
         self.body_mime = mime
         self.face_mask = np.asarray(rig.face_mask(), np.float32)
         self.bare_head_keep = _keep_mask(rig, self.face_mask)
+
+    def _normal_deltas(self, rig, anim):
+        """NORMAL morph deltas, once per rig: n(M_ref + Δ_t) − n(M_ref) on each target's sparse set.
+
+        M_ref is a mid identity (all face weights 0.5, no body shape). Normals barely depend on
+        identity and not at all on scale, so these static deltas serve every avatar.
+        """
+        w = np.full(len(rig.face_names), 0.5, np.float32)
+        ref = (np.asarray(rig.neutral, np.float32) + np.tensordot(w, np.asarray(rig.face_deltas, np.float32), 1))
+        n_ref = self.vertex_normals(ref)
+        prims = [p for g in self.groups if g.morph_names for p in g.primitives if p.gather_rows is not None]
+        out = {id(p): np.zeros((len(p.gather_rows), 3), np.float32) for p in prims}
+        for t in range(len(self.anim_names)):
+            rows = [(p, np.flatnonzero(p.gather_targets == t)) for p in prims]
+            if not any(len(r) for _, r in rows):
+                continue
+            n_t = self.vertex_normals(ref + anim[t])
+            for p, r in rows:
+                if len(r):
+                    v = p.gather_rows[r]
+                    out[id(p)][r] = n_t[v] - n_ref[v]
+        for p in prims:
+            p.normal_values = out[id(p)].tobytes()
 
     # ----------------------------------------------------------------------------------------
     def vertex_normals(self, verts: np.ndarray) -> np.ndarray:
@@ -347,6 +374,7 @@ class ExportTemplate:
             vmin = np.minimum.reduceat(vals, p.seg_starts, axis=0)
             vmax = np.maximum.reduceat(vals, p.seg_starts, axis=0)
             vview = buf.add(vals.tobytes())
+            nview = buf.add(p.normal_values) if p.normal_values is not None else None
             iview = buf.add(p.sparse_idx_all)
             itype = G.USHORT if n < 65535 else G.UINT
             isz = 2 if itype == G.USHORT else 4
@@ -361,8 +389,20 @@ class ExportTemplate:
                       "values": {"bufferView": vview, "byteOffset": start * 12}}
                 accessors.append(G.accessor(None, G.FLOAT, n, "VEC3", vmin=lo, vmax=hi, sparse=sp))
                 targets[t] = {"POSITION": len(accessors) - 1}
+                if nview is not None:
+                    spn = {"count": c, "indices": sp["indices"],
+                           "values": {"bufferView": nview, "byteOffset": start * 12}}
+                    accessors.append(G.accessor(None, G.FLOAT, n, "VEC3", sparse=spn))
+                    targets[t]["NORMAL"] = len(accessors) - 1
+        with_normals = p.normal_values is not None
+        zero_n = None
         for t in range(len(targets)):
             if targets[t] is None:   # a target that does not move this primitive: all zeros
                 accessors.append(G.accessor(None, G.FLOAT, n, "VEC3", vmin=[0, 0, 0], vmax=[0, 0, 0]))
                 targets[t] = {"POSITION": len(accessors) - 1}
+                if with_normals:
+                    if zero_n is None:
+                        accessors.append(G.accessor(None, G.FLOAT, n, "VEC3"))
+                        zero_n = len(accessors) - 1
+                    targets[t]["NORMAL"] = zero_n
         return targets
