@@ -504,7 +504,7 @@ def test_morph_normals_are_unit_after_the_morph(exported):
     n = _acc(g, blob, prim.attributes.NORMAL)
     dn = _acc(g, blob, prim.targets[t]["NORMAL"])
     dp = _acc(g, blob, prim.targets[t]["POSITION"])
-    moved = np.linalg.norm(dp, axis=1) > 1e-4
+    moved = np.abs(dp).max(1) > 0           # the sparse set of this target
     assert moved.sum() > 10 and np.abs(dn[moved]).max() > 1e-3
     # the static deltas were made on a mid identity: close to unit on this one (shaders renormalise)
     dev = np.abs(np.linalg.norm(n + dn, axis=1)[moved] - 1)
