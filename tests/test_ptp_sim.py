@@ -85,6 +85,16 @@ def test_missing_cameras_named_at_setup():
     assert "camera c1" in str(exc.value) and "camera c2" in str(exc.value)
 
 
+def test_keep_alive_while_idle():
+    bus, c1, c2 = _bus()
+    rig = _rig(bus)
+    assert rig.keep_alive() == []
+    assert ("EOS_KeepDeviceOn", ()) in c1.log and ("EOS_KeepDeviceOn", ()) in c2.log
+    c2.drop()
+    assert "camera c2 (serial 0311C0FFEE02) did not answer while idle" in rig.keep_alive()[0]
+    rig.close()
+
+
 def test_busy_release_is_retried():
     bus, c1, c2 = _bus(f2=Faults(busy_release=3))
     rig = _rig(bus)

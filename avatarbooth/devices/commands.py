@@ -56,9 +56,13 @@ def list_cameras(backend=None) -> list[dict]:
         try:
             cam = EOSCamera(dev, timeout_ms=2000)
             info = cam.open_session()
+            from avatarbooth.devices.eos import CameraSettings
+
             entry.update({"manufacturer": info.manufacturer, "model": info.model, "serial": info.serial_number,
                           "device_version": info.device_version, "battery_percent": cam.battery_percent(),
-                          "capture_destination": cam.props.get(0xD11C)})
+                          "release": cam.plan["release"], "download": cam.plan["download"],
+                          # paper §3.2 settings as the body reports them (read only; CaptureDestination is set at launch)
+                          "warnings": [w.split(": ", 1)[-1] for w in cam.check(CameraSettings(capture_to_pc=False))]})
             cam.close()
         except (PTPError, CaptureError, Exception) as exc:  # noqa: BLE001 - report, never crash a listing
             entry["error"] = (f"{exc}; is another program (gphoto2, gvfs, EOS Utility, a running station) "

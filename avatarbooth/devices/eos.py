@@ -535,6 +535,20 @@ class StereoRig:
             barrier.abort()
             results[role] = exc
 
+    def keep_alive(self) -> list[str]:
+        """KeepDeviceOn (0x911D) to each body and drain its events, so an idle station's cameras stay
+        awake and their event queues short between captures. Returns problems found (for the log)."""
+        problems = []
+        for role, cam in self.cameras.items():
+            try:
+                if cam.info.supports(pc.OC.EOS_KeepDeviceOn):
+                    cam._tx(pc.OC.EOS_KeepDeviceOn, busy_deadline=time.monotonic() + 0.5)
+                cam.drain_events(3)
+            except PTPError as exc:
+                problems.append(f"camera {role} (serial {cam.serial}) did not answer while idle ({exc}); "
+                                "the next capture will try to reconnect it")
+        return problems
+
     def close(self) -> None:
         for cam in self.cameras.values():
             cam.close()

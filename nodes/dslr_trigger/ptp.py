@@ -16,6 +16,7 @@ Launch parameters::
     object_timeout_s: 3               # wait for the new-object event after a release
     usb_timeout_ms: 3000
     max_skew_ms: 20                   # above it the capture is logged with a warning
+    keepalive_s: 30                   # KeepDeviceOn + event drain while idle
     settings: {aperture: 0x40, shutter: 0x6D, iso: 0x48, white_balance: 1, min_battery_percent: 30}
     usb_backend: null                 # null = libusb; "sim" = simulated bodies serving sim_recording
     sim_recording: ""                 # a capture folder whose c1.jpg / c2.jpg the simulated bodies serve
@@ -160,6 +161,16 @@ class DSLRTriggerPTP(Node):
                                                          "captured_at": captured_at, "warnings": self.session_warnings})
         ctx.log("stereo pair captured", serials=serials, timings_ms=timings, trigger_skew_ms=skew)
         return [pair]
+
+    def tick(self) -> None:
+        """Every ``keepalive_s`` (30 s) while idle: keep both bodies awake (KeepDeviceOn) and drain events."""
+        now = time.monotonic()
+        if now - getattr(self, "_last_keepalive", now) < float(self.params.get("keepalive_s", 30.0)):
+            self._last_keepalive = getattr(self, "_last_keepalive", now)
+            return
+        self._last_keepalive = now
+        for problem in self.rig.keep_alive():
+            self.log(problem, level="warning")
 
     def teardown(self) -> None:
         rig = getattr(self, "rig", None)
