@@ -189,3 +189,37 @@ def test_capture_plan_names_what_a_body_lacks():
     plan = capture_plan([pc.OC.OpenSession, pc.OC.GetDeviceInfo, pc.OC.EOS_RemoteRelease])
     assert plan["release"] == "RemoteRelease" and "EOS_GetEvent" in plan["missing"]
     assert "GetPartialObject or EOS_GetPartialObject" in plan["missing"]
+
+
+def test_simulator_answers_the_traced_session_like_the_60d(shared_data):
+    """Replay the host side of the 60D trace's session start into the simulated body over pyusb: its
+    response containers (and DeviceInfo data) are byte for byte the real camera's."""
+    import usb.core
+
+    from avatarbooth.devices.sim_camera import SimulatedBus, SimulatedEOS
+
+    path = shared_data / "ptp" / "canon-eos60d-debug.log"
+    if not path.is_file():
+        pytest.skip("trace absent")
+    transactions = read_transactions(path)
+    serial = pc.decode_device_info(pc.decode_container(transactions[1].data).payload).serial_number
+    sim = SimulatedEOS(serial)
+    sim.props[pc.DPC.CaptureDestination] = 2
+    dev = usb.core.find(backend=SimulatedBus([sim]), idVendor=pc.CANON_VENDOR_ID)
+    dev.set_configuration()
+    compared = set()
+    for t in transactions:
+        cmd = pc.decode_container(t.command)
+        if cmd.code not in (pc.OC.OpenSession, pc.OC.GetDeviceInfo, pc.OC.EOS_SetRemoteMode, pc.OC.EOS_SetEventMode,
+                            pc.OC.EOS_SetDevicePropValueEx, pc.OC.EOS_PCHDDCapacity, pc.OC.EOS_RequestDevicePropValue,
+                            pc.OC.CloseSession):
+            continue
+        dev.write(0x02, t.command, 1000)
+        if t.data_direction == "out":
+            dev.write(0x02, t.data, 1000)
+        if t.data_direction == "in":
+            assert bytes(dev.read(0x81, 65536, 1000)) == t.data, f"line {t.line}"
+        assert bytes(dev.read(0x81, 512, 1000)) == t.response, f"{pc.OC_NAMES.get(cmd.code)} at line {t.line}"
+        compared.add(cmd.code)
+    assert len(compared) == 8
+    assert sim.props[pc.DPC.CaptureDestination] == 2  # the trace ends by setting the card back

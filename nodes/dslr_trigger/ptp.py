@@ -146,7 +146,7 @@ class DSLRTriggerPTP(Node):
         except CaptureError as exc:
             raise StageFailure(str(exc)) from None
         captured_at = now_iso()
-        depth_time = _read_depth_time(trig.store_dir, wait_s=0.0)
+        depth_time = _read_depth_time(trig.store_dir, wait_s=0.1)
         skew = trigger_skew_ms(shots, trig.requested_at or None, depth_time)
         limit = float(ctx.params.get("max_skew_ms", 20.0))
         if abs(skew.get("c1_c2", 0.0)) > limit:
