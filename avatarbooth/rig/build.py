@@ -532,7 +532,7 @@ def helmet_mesh(head_pts: np.ndarray, centre: np.ndarray, face_front_z: float,
 
     def rim(phi):
         a = np.abs(np.angle(np.exp(1j * phi)))  # |azimuth| in [0, pi]
-        front, side, back = np.radians(52), np.radians(118), np.radians(112)
+        front, side, back = np.radians(52), np.radians(126), np.radians(114)
         s = 1 / (1 + np.exp(-(a - np.radians(58)) / np.radians(5)))
         th = front + (side - front) * s
         return th + (back - side) * np.clip((a - np.radians(100)) / np.radians(80), 0, 1) * s
@@ -667,13 +667,13 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     body_idx = np.arange(BODY[0], BODY[1] + 1)
     keep_faces_body = np.all(base.faces <= BODY[1], axis=1)
     face_mask_img = _read_gray(wheel, MPFB + "textures/mpfb_face.jpg")
+    mouth_mask_img = _read_gray(wheel, MPFB + "textures/mpfb_inside-mouth.jpg")
     uv_img = lambda uv, img: _sample(img, uv[:, 0] * img.shape[1] - 0.5, (1 - uv[:, 1]) * img.shape[0] - 0.5)
 
     fq = base.faces[keep_faces_body]
     fu = base.face_uvs[keep_faces_body]
     corner_uv = base.uvs[fu]  # (Q, 4, 2)
     fmask = uv_img(corner_uv.reshape(-1, 2), face_mask_img).reshape(-1, 4).mean(1)
-    cavity_v = mouth_cavity_vertices(fmid_a, np.array(LANDMARKS_HM08))
     # head part: quads inside the artist face mask (in body-UV space), outside the mouth
     # cavity, mostly bound to the head, facing the front on the w = 0.5 face
     head_w = W[:, jHead] + W[:, skel.names.index("Neck1")]
@@ -682,7 +682,9 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     cand = (fmask > 0.02) & np.all(head_w[fq] > 0.3, axis=1)
     visible = front_visible_vertices(fmid_a, fq[cand], n_all)
     visible[np.array(LANDMARKS_HM08)] = True   # lid-margin landmarks sit on the silhouette
-    cavity_v &= ~visible
+    vmouth = np.zeros(n_all)
+    vmouth[base.faces.ravel()] = uv_img(base.uvs[base.face_uvs.ravel()], mouth_mask_img)
+    cavity_v = mouth_cavity_vertices(fmid_a, np.array(LANDMARKS_HM08), vmouth, visible)
     in_head = ((fmask > 0.08) & np.all(visible[fq], axis=1) & np.all(head_w[fq] > 0.5, axis=1)
                & (nq[:, 2] > 0.05 * np.linalg.norm(nq, axis=1)))
     in_head = _clean_region(fq, in_head, n_all)
@@ -847,9 +849,10 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
                 Rr = kabsch(f0_m_all[hv], f0_m_all[hv] + u[hv] * DM)
                 ang = np.degrees(np.arccos(np.clip((np.trace(Rr) - 1) / 2, -1, 1)))
                 gaze_deg[f"{n}:{side}"] = round(float(ang), 2)
-                c = eye_info[side]["centre"]
-                ev = neutral[sl[pn]]
-                d[sl[pn]] = (ev - c) @ Rr.T + c - ev
+                # d = (R − I)(v − c) on the w = 0.5 eyeball: depends only on v − c, so it
+                # rotates the eyeball of any identity about its own centre
+                ev = neutral[sl[pn]] + 0.5 * face_deltas[:, sl[pn]].sum(0)
+                d[sl[pn]] = (ev - ev.mean(0)) @ (Rr - np.eye(3)).T
         unit_deltas[n] = d
     for i, v in enumerate(VISEME_NAMES):
         for unit, w in VISEME_RECIPES[v].items():
@@ -968,7 +971,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     import cv2
     _write_bytes(out / "face_reference.png", cv2.imencode(".png", i_ref)[1].tobytes())
     _write_bytes(out / "face_mask.png", cv2.imencode(".png", np.round(i_mask * 255).astype(np.uint8))[1].tobytes())
-    _write_bytes(out / "body.png", cv2.imencode(".png", i_body, [cv2.IMWRITE_PNG_COMPRESSION, 9])[1].tobytes())
+    _write_bytes(out / "body.png", cv2.imencode(".png", i_body, [cv2.IMWRITE_PNG_COMPRESSION, 4])[1].tobytes())
     _write_bytes(out / "LICENSES.md", LICENSES_MD.encode())
 
     # landmark Jacobian condition number at w = 0.5 (68·3 × (15 + 6))
@@ -1124,18 +1127,21 @@ def front_visible_vertices(verts_dm: np.ndarray, quads: np.ndarray, n_vertices: 
     return vis
 
 
-def mouth_cavity_vertices(verts_dm: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
-    """(19158,) bool: body vertices inside the mouth — behind the inner-lip contact line
-    (landmarks 60–67 and the corners 48/54, interpolated along x) by more than 2 mm, within
-    the mouth's box. They get the dark cavity colour of the body texture, not the face map."""
+def mouth_cavity_vertices(verts_dm: np.ndarray, landmarks: np.ndarray, mouth_mask: np.ndarray,
+                          visible: np.ndarray) -> np.ndarray:
+    """(19158,) bool: body vertices inside the mouth — MakeHuman's inside-mouth mask (sampled
+    at each vertex's body UV, `mouth_mask` (19158,)) or hidden from the front (`visible`) within
+    the outer lip outline (landmarks 48–59, grown 20 %) and behind the lip corners' depth.
+    They get the dark cavity colour of the body texture instead of face-map UVs."""
+    import cv2
     lm = verts_dm[landmarks]
-    inner = lm[[48, 60, 61, 62, 63, 64, 54]]
-    order = np.argsort(inner[:, 0])
-    zc = np.interp(verts_dm[:, 0], inner[order, 0], inner[order, 2])
-    x0, x1 = lm[48, 0] - 0.1, lm[54, 0] + 0.1
-    y0, y1 = lm[8, 1], lm[33, 1]
-    v = verts_dm
-    sel = (v[:, 0] > x0) & (v[:, 0] < x1) & (v[:, 1] > y0) & (v[:, 1] < y1) & (v[:, 2] < zc - 0.02)
+    outer = lm[48:60, :2]
+    c = outer.mean(0)
+    poly = (c + 1.2 * (outer - c)).astype(np.float32)
+    inside = np.array([cv2.pointPolygonTest(poly, (float(x), float(y)), False) >= 0
+                       for x, y in verts_dm[:, :2]])
+    zc = min(lm[48, 2], lm[54, 2])
+    sel = (mouth_mask > 0.5) | (inside & ~visible & (verts_dm[:, 2] > zc - 0.8))
     sel[BODY[1] + 1:] = False
     return sel
 

@@ -16,7 +16,7 @@ SCLERA = (232, 236, 240)
 IRIS = (60, 85, 110)
 PUPIL = (20, 20, 25)
 TEETH = (215, 232, 240)
-TONGUE = (120, 110, 200)
+TONGUE = (88, 80, 168)
 MOUTH = (55, 45, 110)
 
 
@@ -116,7 +116,7 @@ def reference_face(uv_px: np.ndarray, tris: dict, p_ref: np.ndarray, eye_px: dic
         eye = np.zeros((size, size), np.float32)
         poly = p_ref[idx]
         c = poly.mean(0)
-        grown = c + 1.25 * (poly - c)  # sclera reaches under the lids
+        grown = c + 1.04 * (poly - c)  # sclera just reaches under the lids
         cv2.fillPoly(eye, [np.round(grown * (1 << sh)).astype(np.int32)], 1.0, cv2.LINE_AA, sh)
         img = img * (1 - eye[..., None]) + eye[..., None] * np.array(SCLERA, np.float32)
         # the iris sits at the centre of the lid opening (slightly high), not at the projected
