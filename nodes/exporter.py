@@ -360,7 +360,9 @@ def update_index_file(out_root, capture_id: str | None = None) -> dict:
 class Exporter(Node):
     """FaceShape + FaceTexture + BodyShape (joined by capture id) → avatar files → AvatarReady.
 
-    Params: `out` (OUT folder, default "out"), `helmet` (default true), `jpeg_quality`.
+    Params: `out_dir` (or `out`: the OUT folder, default "out"), `helmet` (default true; a
+    capture's overrides may carry `helmet`), `jpeg_quality`, `store` (optional capture store:
+    the subject's name is read from STORE/<capture_id>/capture.json), `rig` (tests only).
     """
 
     name = "exporter"
@@ -372,8 +374,12 @@ class Exporter(Node):
 
         self.rig = self.params.get("rig") or load_rig()
         self.template = get_template(self.rig)   # static parts once, at node start
-        self.out = Path(self.params.get("out", "out"))
+        self.out = Path(self.params.get("out_dir") or self.params.get("out") or "out")
+        self.store = self.params.get("store")   # optional: the capture store, to name the subject
         self.helmet = _as_bool(self.params.get("helmet", True))
+
+    def _subject(self, capture_id: str) -> str:
+        return _exporter_subject(self.store, capture_id)
 
     def process(self, inputs, ctx):
         from avatarbooth.messages import AvatarReady
@@ -396,7 +402,7 @@ class Exporter(Node):
             if "helmet" in (ctx.overrides or {}):   # a per-capture choice from the CaptureRequest
                 helmet = _as_bool(ctx.overrides["helmet"])
             tone = list(tex.skin_tone) if len(tex.skin_tone or []) == 3 else None
-            extras = {"subject": getattr(ctx, "subject", "") or "", "run_id": getattr(ctx, "run_id", ""),
+            extras = {"subject": self._subject(cid), "run_id": getattr(ctx, "run_id", ""),
                       "height_method": body.height_method, "gender": dict(body.gender or {}),
                       "face_rms_mm": float(face.rms_mm) if np.isfinite(face.rms_mm) else None,
                       "ipd_mm_landmarks": _finite(face.ipd_mm_landmarks),
@@ -410,6 +416,15 @@ class Exporter(Node):
         ctx.log("avatar exported", files=res.files, export_ms=round(res.timings_ms["export_ms"], 1))
         return [AvatarReady(files=res.files, ipd_mm=float(face.ipd_mm), height_m=float(res.sidecar["height_m"]),
                             subject=extras["subject"], timings_ms={"export": res.timings_ms["export_ms"]})]
+
+
+def _exporter_subject(store, capture_id: str) -> str:
+    if not store:
+        return ""
+    try:
+        return str(json.loads((Path(store) / capture_id / "capture.json").read_text()).get("subject", ""))
+    except (OSError, ValueError, AttributeError):
+        return ""
 
 
 def _finite(x):

@@ -36,7 +36,10 @@ def _msgs(rig, size=1024, face_names=None):
 @pytest.fixture(scope="module")
 def node(tmp_path_factory):
     out = tmp_path_factory.mktemp("node-out")
-    n = InlineNode(Exporter, {"out": str(out), "rig": load_test_rig()})
+    store = tmp_path_factory.mktemp("store")
+    (store / "cap-n1").mkdir()
+    (store / "cap-n1" / "capture.json").write_text(json.dumps({"capture_id": "cap-n1", "subject": "Ada"}))
+    n = InlineNode(Exporter, {"out_dir": str(out), "rig": load_test_rig(), "store": str(store)})
     yield n, out
     n.close()
 
@@ -47,7 +50,7 @@ def test_node_exports_and_reports(node):
     [ready] = n.run(_msgs(rig), capture_id="cap-n1")
     assert ready.schema == "AvatarReady"
     assert set(ready.files) == {"glb", "vrm", "json"} and all(Path(p).is_file() for p in ready.files.values())
-    assert abs(ready.height_m - 1.77) < 1e-4 and ready.ipd_mm == 63.5
+    assert abs(ready.height_m - 1.77) < 1e-4 and ready.ipd_mm == 63.5 and ready.subject == "Ada"
     side = json.loads(Path(ready.files["json"]).read_text())
     assert side["capture_id"] == "cap-n1" and side["extras"]["height_method"] == "silhouette"
     idx = json.loads((out / "index.json").read_text())
