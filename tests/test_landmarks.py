@@ -153,6 +153,19 @@ def test_best_camera_follows_the_head_pose():
         assert geometry.best_camera(q, centers, 24.0)[0] == expect
 
 
+def test_pitch_offset_matches_the_rig():
+    """A frontal rig face (w = 0.5) has pitch 0 once the face-plane offset is applied."""
+    try:
+        from avatarbooth.rig import load_rig
+
+        rig = load_rig()
+    except Exception as exc:  # noqa: BLE001
+        pytest.skip(f"template rig not available: {exc}")
+    q = np.asarray(rig.face_landmarks(np.full(len(rig.face_names), 0.5)), float)
+    yaw, pitch, roll = geometry.yaw_pitch_roll(geometry.face_frame(q))
+    assert abs(pitch) < 3 and abs(yaw) < 1 and abs(roll) < 1
+
+
 def test_qa_limits_come_from_the_parameters(pair, cal):
     r = ld.detect_stereo_landmarks(pair[0], pair[1], cal, "dlib", limits={"max_roll_deg": 0.5, "min_face_px": 1e4})
     checks = {q["check"]: q for q in r.qa}

@@ -189,6 +189,8 @@ class DlibBackend:
     name = "dlib"
     #: HOG SVM margin below which a detection besides the strongest is ignored (clutter)
     min_score = 0.25
+    #: when no detection reaches the SVM threshold at any scale, the strongest response above this
+    weak_threshold = -0.35
 
     def __init__(self) -> None:
         import dlib
@@ -197,9 +199,9 @@ class DlibBackend:
         # HOG detectors are not thread-safe and take ≈0.25 s to build: a pool shared by all threads
         self._detectors = ObjectPool(dlib.get_frontal_face_detector)
 
-    def _run_detector(self, gray: np.ndarray, upsample: int):
+    def _run_detector(self, gray: np.ndarray, upsample: int, threshold: float = 0.0):
         with self._detectors.take() as det:
-            return det.run(gray, upsample, 0.0)
+            return det.run(gray, upsample, threshold)
 
     def detect(self, bgr: np.ndarray, timings: dict | None = None) -> list[Face]:
         """(H, W, 3) uint8 BGR -> faces with 68 points, largest first."""
@@ -213,14 +215,24 @@ class DlibBackend:
         rects: list = []
         scores: list = []
         factor = 1
+        first = None
         for factor in detection_factors(bgr.shape):
             small = bgr if factor == 1 else cv2.resize(bgr, (bgr.shape[1] // factor, bgr.shape[0] // factor),
                                                        interpolation=cv2.INTER_AREA)
             small = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
             upsample = 1 if factor == 1 and max(small.shape) < 1000 else 0  # small photos: find small faces
+            first = first or (factor, small, upsample)
             rects, scores, _ = self._run_detector(small, upsample)
             if len(rects):
                 break
+        if not len(rects) and first is not None:
+            # nothing at the SVM's own threshold: take the strongest weak response (down to
+            # weak_threshold) at the first scale — an unusual face is still the subject
+            factor, small, upsample = first
+            rects, scores, _ = self._run_detector(small, upsample, self.weak_threshold)
+            if len(rects):
+                k = int(np.argmax(scores))
+                rects, scores = [rects[k]], [scores[k]]
         timings["detect_ms"] = timings.get("detect_ms", 0.0) + 1000 * (time.perf_counter() - t0)
         timings["detect_factor"] = factor
         t1 = time.perf_counter()

@@ -27,8 +27,9 @@ DEFAULT_LIMITS = {
 
 #: Angle (degrees) by which the normal of the plane through the outer eye corners and the nose
 #: base tilts above the true face direction for a frontal face: the nose base sits in front of
-#: the eye corners. Measured on the template rig's landmarks at w = 0.5 (see tests).
-FACE_PLANE_PITCH_OFFSET_DEG = 20.0
+#: the eye corners. Measured on the template rig's landmarks: 23.3° at w = 0.5 (23.7 ± 3.4° over
+#: random w ∈ [0, 1]^15; tests/test_landmarks.py checks it against the rig).
+FACE_PLANE_PITCH_OFFSET_DEG = 23.3
 
 
 def face_frame(q: np.ndarray, pitch_offset_deg: float = FACE_PLANE_PITCH_OFFSET_DEG) -> np.ndarray:
