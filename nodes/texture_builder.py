@@ -498,13 +498,35 @@ def eye_opening_mask(p_ref: np.ndarray, size: int, grow: float = 1.25, feather_p
     return cv2.GaussianBlur(m, (0, 0), feather_px) if feather_px > 0 else m
 
 
-def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: float = 1.0) -> TexturePlan:
+def face_region_mask(p_ref: np.ndarray, size: int, margin: float = 0.0, feather_px: float = 5.0) -> np.ndarray:
+    """Where the photo shows face (a guard beyond the paper): the convex hull of the jaw contour
+    0–16, the brows, and the band straight above them (forehead and scalp), grown (or, negative, shrunk) by ``margin`` of the texture width and feathered. Beyond the jaw contour the
+    photo shows hair, ears or background, which the artist mask may still let in at the temples;
+    there the skin-toned I_ref is used instead. Returns (size, size) float32 in [0, 1]."""
+    import cv2
+
+    p = np.asarray(p_ref, np.float64)
+    m = np.zeros((size, size), np.uint8)
+    cap = np.array([[p[16, 0], -size], [p[0, 0], -size], [p[17, 0], -size], [p[26, 0], -size]])
+    hull = cv2.convexHull(np.round(np.concatenate([p[0:27], cap]) * 16).astype(np.int32))
+    cv2.fillPoly(m, [hull], 1, cv2.LINE_8, shift=4)
+    r = int(round(abs(margin) * size))
+    if r:
+        se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        m = cv2.dilate(m, se) if margin > 0 else cv2.erode(m, se)
+    return cv2.GaussianBlur(m.astype(np.float32), (0, 0), feather_px)
+
+
+def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: float = 1.0,
+                       contour_guard: bool = True) -> TexturePlan:
     """Precompute the rig-dependent part of the texture stage (see :class:`TexturePlan`)."""
     import cv2
 
     t0 = time.perf_counter()
     size, ref, mask, p_ref = _rig_inputs(rig)
     mask = np.maximum(mask, eye_opening_mask(p_ref, size))
+    if contour_guard:
+        mask = mask * face_region_mask(p_ref, size)
     control_ref = augmented_control_points(p_ref)
     check_control_points(control_ref, "the rig's p_ref")
     grid = coarse_grid_positions(size, grid_step)
@@ -1144,6 +1166,7 @@ def evaluate_texture_alignment(crop: np.ndarray, pts: np.ndarray, rig, plan: Tex
     if found is not None:
         d = np.linalg.norm(found - p_ref, axis=1)
         out.update(mean_px=float(d.mean()), max_px=float(d.max()), mean_pct_width=float(100 * d.mean() / S),
+                   inner_pct_width=float(100 * d[17:].mean() / S), jaw_pct_width=float(100 * d[:17].mean() / S),
                    points=found)
     return out
 
@@ -1182,7 +1205,11 @@ def cmd_eval_texture(args) -> int:
     plan = texture_plan(rig, args.kind, args.grid_step)
     files = []
     for d in args.faces or []:
-        if Path(d).is_dir():
+        if (Path(d) / "capture.json").is_file():
+            files.append(d)
+        elif Path(d).is_dir() and any((c / "capture.json").is_file() for c in Path(d).iterdir()):
+            files += sorted(str(c) for c in Path(d).iterdir() if (c / "capture.json").is_file())
+        elif Path(d).is_dir():
             files += sorted(glob.glob(str(Path(d) / "*.jpg")) + glob.glob(str(Path(d) / "*.png")))
         else:
             files.append(d)
@@ -1195,7 +1222,10 @@ def cmd_eval_texture(args) -> int:
     rows = []
     for name in names:
         try:
-            crop, pts, label = _test_face(None if name == "astronaut" else name)
+            if (Path(name) / "capture.json").is_file():
+                crop, pts, label = _capture_face(name)
+            else:
+                crop, pts, label = _test_face(None if name == "astronaut" else name)
             ev = evaluate_texture_alignment(crop, pts, rig, plan=plan, **_texture_opts(args))
         except TextureError as exc:
             rows.append({"image": name, "error": str(exc)})
@@ -1203,7 +1233,8 @@ def cmd_eval_texture(args) -> int:
         row = {"image": label, "found": ev["found"]}
         if ev["found"]:
             row.update(mean_px=round(ev["mean_px"], 2), max_px=round(ev["max_px"], 2),
-                       mean_pct_width=round(ev["mean_pct_width"], 3))
+                       mean_pct_width=round(ev["mean_pct_width"], 3), inner_pct_width=round(ev["inner_pct_width"], 3),
+                       jaw_pct_width=round(ev["jaw_pct_width"], 3))
         res = ev["result"]
         row.update(highlight_pixels=res.highlight_pixels, coverage=round(res.coverage, 4),
                    texture_ms=round(res.timings_ms["texture"], 1))
@@ -1211,7 +1242,7 @@ def cmd_eval_texture(args) -> int:
             q = check_texture_inputs(crop, pts, plan.control_ref)
             row["map_error"] = map_error_px(plan, q)
         if preview:
-            stem = "astronaut" if name == "astronaut" else Path(label).stem
+            stem = "astronaut" if name == "astronaut" else Path(name).stem
             cv2.imwrite(str(preview / f"{stem}_before_after.png"),
                         _preview(crop, pts, res.image, ev.get("points"), rig.p_ref))
             cv2.imwrite(str(preview / f"{stem}_texture.png"), res.image)
@@ -1223,7 +1254,9 @@ def cmd_eval_texture(args) -> int:
         m = np.array([r["mean_pct_width"] for r in ok])
         summary.update(mean_pct_width=round(float(m.mean()), 3), worst_pct_width=round(float(m.max()), 3),
                        mean_px=round(float(np.mean([r["mean_px"] for r in ok])), 2),
-                       within_limit=int((m <= 1.5).sum()))
+                       within_limit=int((m <= 1.5).sum()),
+                       inner_pct_width=round(float(np.mean([r["inner_pct_width"] for r in ok])), 3),
+                       jaw_pct_width=round(float(np.mean([r["jaw_pct_width"] for r in ok])), 3))
     if args.exact and ok:
         summary["map_error_mean_px"] = round(float(np.mean([r["map_error"]["float"]["mean_px"] for r in ok if "map_error" in r])), 4)
         summary["map_error_mean_px_fixed"] = round(float(np.mean([r["map_error"]["fixed"]["mean_px"] for r in ok if "map_error" in r])), 4)
@@ -1240,7 +1273,8 @@ def cmd_eval_texture(args) -> int:
             else:
                 extra = f", map error {r['map_error']['float']['mean_px']:.3f} px" if "map_error" in r else ""
                 print(f"{Path(r['image']).name}: landmarks on texture vs p_ref mean {r['mean_px']:.1f} px = "
-                      f"{r['mean_pct_width']:.2f} % of the width (max {r['max_px']:.1f} px){extra}")
+                      f"{r['mean_pct_width']:.2f} % of the width (inner 17–67 {r['inner_pct_width']:.2f} %, jaw "
+                      f"{r['jaw_pct_width']:.2f} %, max {r['max_px']:.1f} px){extra}")
         print(json.dumps(summary))
         if preview:
             print(f"previews: {preview}")
@@ -1275,7 +1309,8 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_bench_texture)
 
     p = subparsers.add_parser("eval-texture", help="landmarks on produced textures vs p_ref on real photos")
-    p.add_argument("faces", nargs="*", help="folders or files of face photos (e.g. ../shared/data/faces_london)")
+    p.add_argument("faces", nargs="*", help="face photos, folders of them (e.g. ../shared/data/faces_london), "
+                   "capture folders or folders of captures (avatarbooth synth --faces ...)")
     p.add_argument("--no-astronaut", action="store_true", help="skip scikit-image's astronaut")
     p.add_argument("--exact", action="store_true", help="also measure grid vs exact per-pixel MLS (seconds per image)")
     p.add_argument("--preview", metavar="DIR", help="write before/after pictures here")
