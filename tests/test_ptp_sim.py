@@ -95,6 +95,24 @@ def test_keep_alive_while_idle():
     rig.close()
 
 
+def test_camera_held_by_another_program_is_explained(monkeypatch):
+    import errno as _errno
+
+    import usb.core
+
+    bus, c1, c2 = _bus()
+
+    def busy(self, dev_handle, intf):
+        if dev_handle is c2:
+            raise usb.core.USBError("Resource busy", errno=_errno.EBUSY)
+
+    monkeypatch.setattr(SimulatedBus, "claim_interface", busy)
+    with pytest.raises(CaptureError) as exc:
+        StereoRig(SERIALS, backend=bus, timeout_ms=300).open()
+    msg = str(exc.value)
+    assert "camera c2 (serial 0311C0FFEE02) not found" in msg and "held by another program" in msg and "gvfs" in msg
+
+
 def test_busy_release_is_retried():
     bus, c1, c2 = _bus(f2=Faults(busy_release=3))
     rig = _rig(bus)

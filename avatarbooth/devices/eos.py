@@ -363,11 +363,13 @@ class StereoRig:
     # -- discovery ---------------------------------------------------------------------------
     def _open_all(self) -> dict[str, EOSCamera]:
         found: dict[str, EOSCamera] = {}
+        self.open_errors: list[str] = []
         for dev in find_eos_devices(self.backend):
             try:
                 cam = EOSCamera(dev, timeout_ms=self.timeout_ms)
                 cam.open_session()
-            except (PTPError, CaptureError):
+            except (PTPError, CaptureError) as exc:
+                self.open_errors.append(f"a Canon device at USB bus {dev.bus} address {dev.address} could not be opened: {exc}")
                 continue
             found[cam.serial] = cam
         return found
@@ -404,7 +406,7 @@ class StereoRig:
             extra = ""
             if self.serials and by_serial:
                 extra = f" (found other EOS bodies with serials {', '.join(sorted(by_serial))}; fix the serials in the launch file)"
-            raise CaptureError(self.missing_message(missing) + extra)
+            raise CaptureError("; ".join([self.missing_message(missing) + extra] + getattr(self, "open_errors", [])))
         for role, cam in cams.items():
             cam.role = role
             if configure:

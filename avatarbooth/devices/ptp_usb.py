@@ -106,6 +106,12 @@ class PTPUSBTransport:
     def _wrap(self, exc: Exception, what: str) -> PTPError:
         if _is_timeout(exc):
             return PTPTimeout(f"timed out {what}")
+        if getattr(exc, "errno", None) == errno.EBUSY:
+            return PTPError(f"the camera is held by another program ({exc}): stop gphoto2, EOS Utility or the desktop's "
+                            "camera monitor (gvfs-gphoto2-volume-monitor) and try again")
+        if getattr(exc, "errno", None) in (errno.EACCES, errno.EPERM):
+            return PTPError(f"no permission to use the camera's USB device ({exc}): add a udev rule for vendor 04a9 "
+                            "(libgphoto2 ships one) or add the user to the plugdev group")
         if getattr(exc, "errno", None) in _GONE_ERRNOS or "No such device" in str(exc):
             return PTPDisconnected(f"USB device gone while {what}: {exc}")
         return PTPError(f"USB error while {what}: {exc}")
