@@ -161,6 +161,16 @@ def _ring_points(size: int, n: int = 12) -> np.ndarray:
     return border
 
 
+def face_extension_points(p: np.ndarray) -> np.ndarray:
+    """(43, 2) points beyond the 68 landmarks ``p`` (68, 2): the brows (17–26) pushed up to the
+    hairline and the jaw (0–16) pushed outward, both away from the nose tip (30), at two depths
+    for the forehead. Built the same way in the photo and in the layout, so the warp between
+    them stays one-to-one there."""
+    c = p[30]
+    brows, jaw = p[17:27], p[0:17]
+    return np.concatenate([brows + 0.45 * (brows - c), brows + 0.9 * (brows - c), jaw + 0.18 * (jaw - c)])
+
+
 def warp_photo_to_layout(photo: np.ndarray, points: np.ndarray, p_ref: np.ndarray, size: int,
                          grid_step: int = 4) -> np.ndarray:
     """Warp a face photo into the face-texture layout, piecewise-affinely (paper §5.1's warp,
@@ -179,15 +189,14 @@ def warp_photo_to_layout(photo: np.ndarray, points: np.ndarray, p_ref: np.ndarra
     src = np.asarray(points, np.float64)
     dst = np.asarray(p_ref, np.float64)
     A, _ = cv2.estimateAffinePartial2D(dst.astype(np.float32), src.astype(np.float32))  # layout -> photo
+    # the same construction in both spaces extends the face beyond its 68 points without folds:
+    # forehead above the brows, and a band outside the jaw line, away from the nose tip (30)
+    ext_src = face_extension_points(src)
+    ext_dst = face_extension_points(dst)
     ring_dst = _ring_points(size)
     ring_src = ring_dst @ A[:, :2].T + A[:, 2]
-    # an intermediate ring halfway between the face and the border keeps the forehead smooth
-    centre = dst.mean(axis=0)
-    mid_dst = centre + 0.5 * (ring_dst - centre)
-    mid_dst = mid_dst[Delaunay(dst).find_simplex(mid_dst) < 0]
-    mid_src = mid_dst @ A[:, :2].T + A[:, 2]
-    D = np.concatenate([dst, mid_dst, ring_dst])
-    S = np.concatenate([src, mid_src, ring_src])
+    D = np.concatenate([dst, ext_dst, ring_dst])
+    S = np.concatenate([src, ext_src, ring_src])
     tri = Delaunay(D)
     g = np.arange(0, size + grid_step, grid_step, dtype=np.float64)
     g[-1] = size - 1
