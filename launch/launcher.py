@@ -86,6 +86,7 @@ class Station:
     bus: dict
     nodes: list[NodeSpec]
     capture_deadline_s: float = 120.0
+    curve: dict | None = None
 
 
 def resolve_launch_path(path: str | os.PathLike) -> Path:
@@ -123,6 +124,15 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
             endpoints[k] = P.check_endpoint(str(v), curve=bool(st.get("curve")))
         except ValueError as exc:
             raise LaunchError(f"{path}: endpoints.{k}: {exc}") from None
+    curve = st.get("curve") or None
+    if curve is not None:
+        if not isinstance(curve, dict) or not curve.get("keys"):
+            raise LaunchError(f"{path}: station.curve must be {{keys: DIR}} (a folder made by `avatarbooth keys DIR`)")
+        keys = Path(str(curve["keys"])).resolve()      # relative to the working directory, like out and store
+        for f in ("server.key", "server.key_secret", "client.key", "client.key_secret", "allowed"):
+            if not (keys / f).exists():
+                raise LaunchError(f"{path}: station.curve.keys: {keys / f} is missing; create the folder with `avatarbooth keys {keys}`")
+        curve = {"keys": str(keys.resolve())}
     subst = {"${out}": str(out_dir), "${store}": str(store_dir), "${run}": str(run)}
     deadline = float(st.get("capture_deadline_s", 120.0))
     station_params = {"out": str(out_dir), "store": str(store_dir), "run_dir": str(run), "capture_deadline_s": deadline}
@@ -165,7 +175,7 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
                               window=int(nd.get("window", 1)), env={str(k): str(v) for k, v in (nd.get("env") or {}).items()}))
     bus = dict(doc.get("bus") or {})
     return Station(path=path, name=name, run_dir=run, out=out_dir, store=store_dir, endpoints=endpoints, bus=bus,
-                   nodes=nodes, capture_deadline_s=deadline)
+                   nodes=nodes, capture_deadline_s=deadline, curve=curve)
 
 
 def _substitute(obj, subst):
@@ -254,7 +264,7 @@ class Launcher:
         bus_spec = {"endpoints": st.endpoints, "queue_bytes": int(b.get("queue_bytes", 256 << 20)),
                     "heartbeat_s": float(b.get("heartbeat_s", 1.0)), "liveness": int(b.get("liveness", 3)),
                     "join_deadline_s": float(b.get("join_deadline_s", 60.0)), "max_attempts": int(b.get("max_attempts", 3)),
-                    "groups": groups, "node": "bus"}
+                    "groups": groups, "node": "bus", "curve": st.curve}
         bus = Proc("bus", 0, bus_spec, restart="always", max_restarts=5, ready_timeout_s=20.0)
         self.procs.append(bus)
         self._spawn(bus)
@@ -262,7 +272,8 @@ class Launcher:
         for nd in st.nodes:
             for r in range(nd.replicas):
                 spec = {"node": nd.target, "name": nd.name, "group": nd.name, "replica": r, "params": nd.params,
-                        "endpoints": st.endpoints, "heartbeat_s": bus_spec["heartbeat_s"], "window": nd.window}
+                        "endpoints": st.endpoints, "heartbeat_s": bus_spec["heartbeat_s"], "window": nd.window,
+                        "curve": st.curve}
                 self.procs.append(Proc(nd.name, r, spec, nd.restart, nd.max_restarts, nd.ready_timeout_s, nd.env))
         for p in self.procs[1:]:
             self._spawn(p)
@@ -374,7 +385,7 @@ class Launcher:
     def write_state(self) -> None:
         st = self.station
         state = {"station": st.name, "launch_file": str(st.path), "launcher_pid": os.getpid(), "run_dir": str(st.run_dir),
-                 "endpoints": st.endpoints, "out": str(st.out), "store": str(st.store), "updated_at": time.time(),
+                 "endpoints": st.endpoints, "curve": st.curve, "out": str(st.out), "store": str(st.store), "updated_at": time.time(),
                  "processes": [p.to_dict() for p in self.procs]}
         tmp = self.state_path.with_name(f".station.json.tmp{os.getpid()}")
         tmp.write_text(json.dumps(state, indent=2))

@@ -34,6 +34,13 @@ from avatarbooth.runtime import Node
 NEXT_STAGE = {"requested": "dslr_trigger/depth_grabber", "captured": "landmark_detector", "processing": "exporter"}
 
 
+def new_run_id(capture_id: str, run: int) -> str:
+    """A run id unique for ever (a forgotten capture's id may be given again; its runs must not collide)."""
+    import uuid
+
+    return f"{capture_id}.{run}.{uuid.uuid4().hex[:8]}"
+
+
 class Coordinator(Node):
     name = "coordinator"
     inputs = ["StereoPair", "DepthFrame", "FaceLandmarks", "BodyShape", "AvatarReady", "StageError"]
@@ -69,6 +76,9 @@ class Coordinator(Node):
         endpoint = runtime.spec["endpoints"].get("coordinator")
         self.ctl = runtime.zmq_context.socket(zmq.ROUTER)
         self.ctl.setsockopt(zmq.LINGER, 0)
+        from avatarbooth.runtime.protocol import curve_server
+
+        curve_server(self.ctl, runtime.spec.get("curve"))
         self.ctl.bind(endpoint)
         # captures left non-terminal by a previous run of the station cannot finish any more
         for row in self.store.catalogue.captures(limit=10_000):
@@ -163,13 +173,14 @@ class Coordinator(Node):
             raise ValueError("a capture needs a subject name (avatarbooth capture NAME)")
         overrides = validate_overrides(req.get("overrides") or {})
         cid = self.store.new_capture_id(hint)
+        run_id = new_run_id(cid, 1)
         store_dir = str(self.store.capture_dir(cid))
         self.store.catalogue.add_capture(cid, subject, recording=str(Path(recording).resolve()) if recording else "",
                                          store_dir=store_dir, overrides=overrides, notes=str(req.get("notes", "")),
-                                         run_id=f"{cid}.1")
+                                         run_id=run_id)
         self.live[cid] = {"subject": subject, "recording": str(Path(recording).resolve()) if recording else "",
                           "store_dir": store_dir, "overrides": overrides, "notes": str(req.get("notes", "")),
-                          "run_id": f"{cid}.1", "state": "requested", "got": set(), "qa": [], "warnings": [],
+                          "run_id": run_id, "state": "requested", "got": set(), "qa": [], "warnings": [],
                           "triggered": False, "deadline": 0.0, "mode": "trigger", "serials": {}}
         self.waiting.append(cid)
         self.status(cid)
@@ -182,7 +193,7 @@ class Coordinator(Node):
         if cid in self.live:
             raise ValueError(f"capture {cid} is still {self.live[cid]['state']}; wait for it to finish")
         runs = int(row["runs"]) + 1
-        run_id = f"{cid}.{runs}"
+        run_id = new_run_id(cid, runs)
         self.store.catalogue.update(cid, state="requested", stage="", reason="", runs=runs, run_id=run_id, qa=[],
                                     warnings=[], finished_at=None)
         self.finished.pop(cid, None)

@@ -31,7 +31,7 @@ def make_recording(folder: Path, capture_id="rec", subject="Test Subject", c1=b"
     return folder
 
 
-def fake_graph(tmp: Path, *, landmark_replicas=1, landmark_sleep=0.0, hb=0.2, log=None, export_log=None, extra_nodes=(),
+def fake_graph(tmp: Path, *, landmark_replicas=1, landmark_sleep=0.0, hb=0.4, log=None, export_log=None, extra_nodes=(),
                bus=None, deadline=30.0) -> Path:
     """Launch file of the real coordinator + players with the test-only fake stages."""
     nodes = [

@@ -304,7 +304,8 @@ def test_record_then_replay_replacing_a_node(station, tmp_path):
                                  "--json", "--duration", "20"], env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     time.sleep(1.0)   # the SUB must be connected before the messages flow (a tap, not a work edge)
     ids = submit(st.client, st.rec, 2)
-    assert {r["state"] for r in st.client.wait_terminal(ids, 30)} == {"exported"}
+    rows = st.client.wait_terminal(ids, 30)
+    assert {r["state"] for r in rows} == {"exported"}, rows
     time.sleep(0.3)
     recorder.send_signal(signal.SIGINT)
     out = json.loads(recorder.communicate(timeout=20)[0])
@@ -329,3 +330,49 @@ def test_record_then_replay_replacing_a_node(station, tmp_path):
 def test_bench_transport_reports_figures():
     out = json.loads(cli("bench-transport", "--json", "--size-mb", "0.5", "--count", "3", "--small", "50", timeout=60).stdout)
     assert out["small_messages"] == 50 and out["hop_ms_p50"] > 0 and out["e2e_ms_p50"] >= out["hop_ms_p50"]
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_tcp_endpoints_with_curve_admit_only_allowed_keys(tmp_path):
+    import zmq
+
+    from avatarbooth.runtime import protocol as P
+
+    keys = tmp_path / "keys"
+    P.make_keys(keys)
+    graph = fake_graph(tmp_path)
+    doc = yaml.safe_load(graph.read_text())
+    doc["station"]["curve"] = {"keys": str(keys)}
+    doc["endpoints"] = {k: f"tcp://127.0.0.1:{free_port()}" for k in P.ENDPOINT_NAMES}
+    graph.write_text(yaml.safe_dump(doc))
+    rec = make_recording(tmp_path / "r", capture_id="r")
+    st = StationProc(graph, short_run_dir(tmp_path))
+    try:
+        row = st.client.wait_terminal(submit(st.client, rec), 30)[0]
+        assert row["state"] == "exported"
+        # a client without the allowed key gets nothing from the coordinator
+        sock = zmq.Context.instance().socket(zmq.REQ)
+        sock.setsockopt(zmq.LINGER, 0)
+        intruder = zmq.curve_keypair()
+        sock.setsockopt(zmq.CURVE_SERVERKEY, (keys / "server.key").read_text().split('public-key = "')[1].split('"')[0].encode())
+        sock.setsockopt(zmq.CURVE_PUBLICKEY, intruder[0])
+        sock.setsockopt(zmq.CURVE_SECRETKEY, intruder[1])
+        sock.connect(doc["endpoints"]["coordinator"])
+        sock.send(json.dumps({"cmd": "ping"}).encode())
+        assert sock.poll(1500) == 0
+        sock.close(0)
+    finally:
+        st.stop()
+    bad = yaml.safe_load(graph.read_text())
+    bad["station"].pop("curve")
+    bad["endpoints"] = {"work": "tcp://10.1.2.3:5555"}
+    graph.write_text(yaml.safe_dump(bad))
+    p = cli("launch", graph, check=False)
+    assert p.returncode == 1 and b"CURVE" in p.stderr

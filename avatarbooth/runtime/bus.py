@@ -20,7 +20,9 @@ Majordomo / Paranoid-Pirate style over ROUTER/DEALER (protocol in ``protocol.py`
   ``queue_bytes`` (or a derived PUT beyond twice that) gets BUSY and is resent by the producer
   later, so memory stays bounded however slow a consumer is.
 - Every stored message is also published on the PUB telemetry socket for taps (echo, topics,
-  record); the work path never depends on PUB.
+  record); the work path never depends on PUB. Its send HWM is 16 messages per subscriber (ZeroMQ
+  counts messages, not bytes), so a stalled tap holds at most 16 large messages in the bus and
+  then misses messages — taps are lossy by design; the ``recorder`` node is the lossless way.
 """
 from __future__ import annotations
 
@@ -115,7 +117,7 @@ class LRUSet:
 class Bus:
     def __init__(self, endpoints: dict, *, queue_bytes: int = 256 << 20, heartbeat_s: float = 1.0,
                  liveness: int = 3, join_deadline_s: float = 30.0, max_attempts: int = 3,
-                 groups: list | None = None, hwm: int = 1000):
+                 groups: list | None = None, hwm: int = 16, curve: dict | None = None):
         import zmq
 
         self.zmq = zmq
@@ -153,6 +155,7 @@ class Bus:
         self.pub.setsockopt(zmq.SNDHWM, hwm)
         for s in (self.work, self.hb, self.ctl, self.pub):
             P.set_common(s, 0)
+            P.curve_server(s, curve)
         self.work.bind(endpoints["work"])
         self.hb.bind(endpoints["hb"])
         self.ctl.bind(endpoints["ctl"])
@@ -545,6 +548,7 @@ class Bus:
     def close(self):
         for s in (self.work, self.hb, self.ctl, self.pub):
             s.close(0)
+        P.stop_authenticators()
 
 
 def main(argv=None) -> int:
@@ -554,7 +558,7 @@ def main(argv=None) -> int:
     life = Lifecycle(spec.get("parent_pid")).install()
     bus = Bus(spec["endpoints"], queue_bytes=spec.get("queue_bytes", 256 << 20), heartbeat_s=spec.get("heartbeat_s", 1.0),
               liveness=spec.get("liveness", 3), join_deadline_s=spec.get("join_deadline_s", 30.0),
-              max_attempts=spec.get("max_attempts", 3), groups=spec.get("groups"))
+              max_attempts=spec.get("max_attempts", 3), groups=spec.get("groups"), curve=spec.get("curve"))
     Lifecycle.signal_ready(spec.get("ready_fd"))
     try:
         bus.serve(life.stop)

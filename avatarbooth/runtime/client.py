@@ -19,7 +19,7 @@ class StationNotRunning(RuntimeError):
 
 
 class StationClient:
-    def __init__(self, endpoints: dict, state: dict | None = None, run_dir: Path | None = None):
+    def __init__(self, endpoints: dict, state: dict | None = None, run_dir: Path | None = None, curve: dict | None = None):
         import zmq
 
         self.zmq = zmq
@@ -27,6 +27,7 @@ class StationClient:
         self.endpoints = endpoints
         self.state = state or {}
         self.run_dir = run_dir
+        self.curve = curve if curve is not None else (state or {}).get("curve")
 
     @classmethod
     def find(cls, run_dir: str | os.PathLike | None = None, station: str | None = None) -> "StationClient":
@@ -60,6 +61,7 @@ class StationClient:
         zmq = self.zmq
         sock = self.ctx.socket(zmq.REQ)
         sock.setsockopt(zmq.LINGER, 0)
+        P.curve_client(sock, self.curve)
         try:
             sock.connect(self.endpoints[which])
             sock.send(json.dumps(req).encode())
@@ -74,6 +76,7 @@ class StationClient:
         sock = self.ctx.socket(zmq.SUB)
         sock.setsockopt(zmq.LINGER, 0)
         sock.setsockopt(zmq.RCVHWM, hwm)
+        P.curve_client(sock, self.curve)
         sock.connect(self.endpoints["pub"])
         for t in topics or [""]:
             sock.setsockopt(zmq.SUBSCRIBE, t.encode())

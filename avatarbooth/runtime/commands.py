@@ -127,6 +127,11 @@ def register(subparsers) -> None:
     _station_args(p)
     p.set_defaults(func=cmd_forget)
 
+    p = subparsers.add_parser("keys", help="create CURVE keys for a station spanning hosts (station.curve.keys)")
+    p.add_argument("folder")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_keys)
+
     p = subparsers.add_parser("bench-transport", help="per-hop latency of large payloads and messages/s of one hop")
     p.add_argument("--size-mb", type=float, default=8.0)
     p.add_argument("--count", type=int, default=30, help="large messages timed")
@@ -167,7 +172,7 @@ def cmd_launch(args) -> int:
         from .client import StationClient
 
         if "ids" not in result:
-            client = StationClient(station.endpoints)
+            client = StationClient(station.endpoints, curve=station.curve)
             ids = []
             for f in folders:
                 req = {"cmd": "capture", "recording": str(f)}
@@ -426,7 +431,7 @@ def cmd_record(args) -> int:
     return 0
 
 
-def inject(endpoints: dict, frames_iter, rate: float = 0.0) -> int:
+def inject(endpoints: dict, frames_iter, rate: float = 0.0, curve: dict | None = None) -> int:
     """PUT recorded messages into a station's bus (as a producer without a work item); returns the count."""
     import itertools
 
@@ -439,6 +444,7 @@ def inject(endpoints: dict, frames_iter, rate: float = 0.0) -> int:
     ctx = zmq.Context.instance()
     sock = ctx.socket(zmq.DEALER)
     sock.setsockopt(zmq.LINGER, 0)
+    P.curve_client(sock, curve)
     sock.connect(endpoints["work"])
     n, seq = 0, itertools.count(1)
     t_first = t_wall = None
@@ -492,7 +498,7 @@ def cmd_replay(args) -> int:
             client = _client(args)
         except RuntimeError as exc:
             return _err(f"replay: {exc}")
-        n = inject(client.endpoints, iter(chosen), args.rate)
+        n = inject(client.endpoints, iter(chosen), args.rate, client.curve)
         _out(args, {"injected": n, "captures": captures}, f"replayed {n} messages of {len(captures)} capture(s)")
         return 0
 
@@ -506,13 +512,13 @@ def cmd_replay(args) -> int:
 
     def drive(launcher):
         if "n" not in result:
-            result["n"] = inject(station.endpoints, iter(chosen), args.rate)
+            result["n"] = inject(station.endpoints, iter(chosen), args.rate, station.curve)
             result["t0"] = time.time()
             return None
         if time.time() - result["t0"] > 1.0:
             from .client import StationClient
 
-            stats = StationClient(station.endpoints).request("ctl", {"cmd": "stats"})
+            stats = StationClient(station.endpoints, curve=station.curve).request("ctl", {"cmd": "stats"})
             busy = sum(g["queued"] + g["in_flight"] + g["pending_joins"] for g in stats["groups"].values())
             result["stats"] = stats
             if busy == 0 or time.time() - result["t0"] > args.timeout:
@@ -572,6 +578,18 @@ def cmd_forget(args) -> int:
         _out(args, rep, f"no captures of {args.subject!r} in the catalogue")
         return 0
     _out(args, rep, f"forgot {args.subject}: {len(rep['captures'])} capture(s), {len(rep['removed'])} file(s)/folder(s) removed")
+    return 0
+
+
+def cmd_keys(args) -> int:
+    from .protocol import make_keys
+
+    folder = Path(args.folder)
+    if (folder / "server.key_secret").exists():
+        return _err(f"keys: {folder} already holds keys; remove it or choose another folder")
+    rep = make_keys(folder)
+    _out(args, rep, f"keys in {folder}: copy it to every host of the station (nodes need client.key_secret, "
+                    f"the bus host server.key_secret); add more clients' public keys to {rep['allowed']}")
     return 0
 
 

@@ -80,3 +80,84 @@ def set_common(sock, linger_ms: int = 200) -> None:
     import zmq
 
     sock.setsockopt(zmq.LINGER, linger_ms)
+
+
+# ---------------------------------------------------------------------------- CURVE (rule 7)
+# A station spanning hosts sets ``station.curve: {keys: DIR}`` in its launch file; DIR is made by
+# ``avatarbooth keys DIR``: server.key / server.key_secret (the bus and the coordinator),
+# client.key / client.key_secret (nodes and the CLI) and allowed/ (the public keys admitted).
+# Every socket then uses CURVE, and each server runs a ZAP authenticator that admits only the
+# keys in allowed/ (CURVE alone admits anyone who knows the server key).
+
+def make_keys(folder: str | os.PathLike) -> dict:
+    """Create a server and a client key pair and allow the client; returns the paths."""
+    import shutil
+
+    import zmq.auth
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "allowed").mkdir(exist_ok=True)
+    server_pub, server_sec = zmq.auth.create_certificates(folder, "server")
+    client_pub, client_sec = zmq.auth.create_certificates(folder, "client")
+    shutil.copy(client_pub, folder / "allowed" / "client.key")
+    os.chmod(server_sec, 0o600)
+    os.chmod(client_sec, 0o600)
+    return {"server": server_pub, "client": client_pub, "allowed": str(folder / "allowed")}
+
+
+def _load(path: Path, secret: bool):
+    import zmq.auth
+
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing CURVE key; create the key folder with `avatarbooth keys DIR`")
+    pub, sec = zmq.auth.load_certificate(str(path))
+    if secret and sec is None:
+        raise ValueError(f"{path}: not a secret key file")
+    return pub, sec
+
+
+_AUTHENTICATORS = {}
+
+
+def curve_server(sock, curve: dict | None) -> None:
+    """Make ``sock`` a CURVE server admitting only the allowed client keys (no-op without curve)."""
+    if not curve:
+        return
+    import zmq
+    from zmq.auth.thread import ThreadAuthenticator
+
+    folder = Path(curve["keys"])
+    pub, sec = _load(folder / "server.key_secret", True)
+    ctx = sock.context
+    if id(ctx) not in _AUTHENTICATORS:
+        auth = ThreadAuthenticator(ctx)
+        auth.start()
+        auth.configure_curve(domain="*", location=str(folder / "allowed"))
+        _AUTHENTICATORS[id(ctx)] = auth
+    sock.setsockopt(zmq.CURVE_SERVER, 1)
+    sock.setsockopt(zmq.CURVE_PUBLICKEY, pub)
+    sock.setsockopt(zmq.CURVE_SECRETKEY, sec)
+
+
+def curve_client(sock, curve: dict | None) -> None:
+    """Give ``sock`` the client key pair and the server's public key (no-op without curve)."""
+    if not curve:
+        return
+    import zmq
+
+    folder = Path(curve["keys"])
+    server_pub, _ = _load(folder / "server.key", False)
+    pub, sec = _load(folder / "client.key_secret", True)
+    sock.setsockopt(zmq.CURVE_SERVERKEY, server_pub)
+    sock.setsockopt(zmq.CURVE_PUBLICKEY, pub)
+    sock.setsockopt(zmq.CURVE_SECRETKEY, sec)
+
+
+def stop_authenticators() -> None:
+    for auth in _AUTHENTICATORS.values():
+        try:
+            auth.stop()
+        except Exception:  # noqa: BLE001
+            pass
+    _AUTHENTICATORS.clear()

@@ -73,6 +73,7 @@ class Runtime:
         self.work.setsockopt(zmq.SNDHWM, 0)
         self.work.setsockopt(zmq.RCVHWM, 0)
         P.set_common(self.work, 200)
+        P.curve_client(self.work, spec.get("curve"))
         self.work.connect(spec["endpoints"]["work"])
         self.seq = itertools.count(1)
         self.backlog: collections.deque = collections.deque()
@@ -106,6 +107,7 @@ class Runtime:
         zmq = self.zmq
         sock = self.zmq_context.socket(zmq.DEALER)
         P.set_common(sock, 0)
+        P.curve_client(sock, self.spec.get("curve"))
         sock.connect(self.spec["endpoints"]["hb"])
         try:
             while not self.life.stop.is_set():
@@ -300,6 +302,7 @@ class Runtime:
         if self.hb_thread.is_alive():
             self.hb_thread.join(timeout=2 * self.heartbeat_s + 1)
         self.work.close(200)
+        P.stop_authenticators()
 
 
 def merge_traces(traces) -> list:
