@@ -229,8 +229,12 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
     cap_dir, root = _capture_dir(out_dir, capture_id)
     cap_dir.mkdir(parents=True, exist_ok=True)
     paths = {"glb": cap_dir / "avatar.glb", "vrm": cap_dir / "avatar.vrm", "json": cap_dir / "avatar.json"}
-    sizes = {"glb": write_atomic(paths["glb"], _glb_chunks(glb_doc, binary)),
-             "vrm": write_atomic(paths["vrm"], _glb_chunks(vrm_doc, binary))}
+    chunks = {"glb": _glb_chunks(glb_doc, binary), "vrm": _glb_chunks(vrm_doc, binary)}
+    for k, c in chunks.items():
+        n = sum(len(x) for x in c)
+        if n > MAX_FILE_BYTES:
+            raise ExportError(f"capture {capture_id}: avatar.{k} would be {n / 1e6:.1f} MB, over the 8 MB limit")
+    sizes = {k: write_atomic(paths[k], c) for k, c in chunks.items()}
     extras = dict(extras or {})
     sidecar = {
         **asset_extras,
@@ -266,9 +270,6 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
         update_index_file(root, cap_dir.name)
     timings["index_ms"] = (time.perf_counter() - t4) * 1e3
     timings["export_ms"] = (time.perf_counter() - t0) * 1e3
-    for k, n in sizes.items():
-        if n > MAX_FILE_BYTES:
-            raise ExportError(f"capture {capture_id}: {paths[k].name} is {n / 1e6:.1f} MB, over the 8 MB limit")
     return ExportResult({k: str(p) for k, p in paths.items()}, sidecar, sizes, timings)
 
 
