@@ -217,7 +217,9 @@ class MLSOperator:
         """f(v) at all precomputed positions for deformed points q (N, 2). Returns (G, 2) float64."""
         q = np.asarray(q, np.float64)
         if self.kind == "affine":
-            return self.affine @ q
+            import cv2
+
+            return cv2.gemm(self.affine, np.ascontiguousarray(q), 1.0, None, 0.0)  # faster than numpy for (G, N)·(N, 2)
         f_vec = np.einsum("m,gmj->gj", q.reshape(-1).astype(np.float32), self.rot).astype(np.float64)
         if self.kind == "rigid":
             norm = np.linalg.norm(f_vec, axis=1, keepdims=True)
@@ -1125,14 +1127,24 @@ def cmd_bench_texture(args) -> int:
     setup_ms = (time.perf_counter() - t0) * 1e3
     keys = ("warp", "composite", "inpaint", "texture", "png")
     runs = {k: [] for k in keys}
+    cpu = []
     for i in range(args.warmup + args.repeat):
+        c0 = time.process_time()
         res = build_face_texture(crop, pts, rig, plan=plan, **_texture_opts(args))
+        c1 = time.process_time()
         t1 = time.perf_counter()
         encode_png(res.image)
         if i >= args.warmup:
             for k in keys[:-1]:
                 runs[k].append(res.timings_ms[k])
             runs["png"].append((time.perf_counter() - t1) * 1e3)
+            cpu.append((c1 - c0) * 1e3)
+    try:
+        import os
+
+        load = os.getloadavg()[0]
+    except (AttributeError, OSError):
+        load = float("nan")
     stats = {k: {"median": round(float(np.median(v)), 2), "p95": round(float(np.percentile(v, 95)), 2),
                  "min": round(float(np.min(v)), 2)} for k, v in runs.items()}
     paper = {"warp": 760.0, "composite": 780.0, "texture": 1540.0}
@@ -1140,15 +1152,20 @@ def cmd_bench_texture(args) -> int:
               "kind": args.kind, "grid_step": args.grid_step, "repeat": args.repeat, "setup_ms": round(setup_ms, 1),
               "stats_ms": stats, "budget_ms": 80.0, "paper_ms": paper,
               "within_budget": stats["texture"]["median"] <= 80.0,
-              "speedup_vs_paper": round(paper["texture"] / max(stats["texture"]["median"], 1e-9), 1)}
+              "speedup_vs_paper": round(paper["texture"] / max(stats["texture"]["median"], 1e-9), 1),
+              "cpu_ms_median": round(float(np.median(cpu)), 2), "load_average_1min": round(load, 2),
+              "pyramid_levels": res.pyramid_levels}
     if args.json:
         print(json.dumps(report))
     else:
         print(f"texture stage on {name} ({crop.shape[1]}×{crop.shape[0]} crop), rig {report['rig']}, {args.kind} MLS on a "
               f"{args.grid_step} px grid, {args.repeat} runs; setup (per rig, once) {setup_ms:.0f} ms")
-        print(f"{'step':10s} {'median':>8s} {'p95':>8s}  paper")
+        print(f"{'step':10s} {'median':>8s} {'p95':>8s} {'min':>8s}  paper")
         for k in keys:
-            print(f"{k:10s} {stats[k]['median']:8.1f} {stats[k]['p95']:8.1f}  {paper.get(k, float('nan')):6.0f}")
+            print(f"{k:10s} {stats[k]['median']:8.1f} {stats[k]['p95']:8.1f} {stats[k]['min']:8.1f}  "
+                  f"{paper.get(k, float('nan')):6.0f}")
+        print(f"CPU time (all threads) per texture, median {report['cpu_ms_median']:.1f} ms; load average {load:.1f} "
+              f"on {os.cpu_count()} CPUs (timings are wall clock, shared machine)")
         print(f"budget warp+composite+inpaint ≤ 80 ms: {'OK' if report['within_budget'] else 'OVER'} "
               f"({report['speedup_vs_paper']}× faster than the paper's 1.54 s)")
     return 0
