@@ -112,6 +112,9 @@ def pair_images(dir1: str | Path, dir2: str | Path, glob1: str = "*", glob2: str
             if la and lb:
                 a, b = la, lb
                 break
+        else:
+            raise CalibrationInputError(f"{dir1}: --c1 and --c2 are the same folder; name the images left*/right*, "
+                                        "c1*/c2* or top*/bottom*, or give each camera its own folder")
     kb = {_stem_key(p): p for p in b}
     pairs = [(p, kb[_stem_key(p)]) for p in a if _stem_key(p) in kb]
     if not pairs:
