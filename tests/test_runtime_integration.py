@@ -376,3 +376,15 @@ def test_tcp_endpoints_with_curve_admit_only_allowed_keys(tmp_path):
     graph.write_text(yaml.safe_dump(bad))
     p = cli("launch", graph, check=False)
     assert p.returncode == 1 and b"CURVE" in p.stderr
+
+
+def test_echo_taps_topics_and_structured_logs(station):
+    run = str(station.run_dir)
+    procs = [subprocess.Popen([PY, "-m", "avatarbooth.cli", "echo", topic, "--count", "1", "--timeout", "20", "--json", "--run", run],
+                              env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE) for topic in ("Log", "StereoPair")]
+    time.sleep(1.5)   # a tap: it sees what flows after it connected
+    ids = submit(station.client, station.rec)
+    station.client.wait_terminal(ids, 30)
+    log, pair = (json.loads(p.communicate(timeout=25)[0].decode().strip().splitlines()[0]) for p in procs)
+    assert log["topic"] == "Log" and log["message"]["node"] and log["message"]["message"]
+    assert pair["topic"] == "StereoPair" and pair["capture_id"] == ids[0] and pair["message"]["c1_jpeg"] == {"bytes": len(b"\xff\xd8fake-jpeg-c1")}

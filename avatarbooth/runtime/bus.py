@@ -39,6 +39,20 @@ from . import protocol as P
 from .lifecycle import Lifecycle
 
 
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[-1].split()[0] not in ("Z", "X")
+    except OSError:
+        return True
+
+
 class Stored:
     """One message held by the bus; ``refs`` counts the queue entries that hold it."""
 
@@ -142,6 +156,8 @@ class Bus:
         self.topic_bytes = collections.Counter()
         self.topic_times: dict[str, collections.deque] = collections.defaultdict(lambda: collections.deque(maxlen=2000))
         self.started = time.time()
+        #: the workers run on this host (ipc:// or loopback tcp), so their pids can be checked
+        self.local = endpoints["work"].startswith("ipc://") or "127.0.0.1" in endpoints["work"] or "localhost" in endpoints["work"]
         for g in groups or []:
             self.declare(g["name"], g.get("inputs", []), g.get("join", True), g.get("window", 1), g.get("join_deadline_s"))
 
@@ -193,9 +209,12 @@ class Bus:
         g = self.groups.get(w.group)
         if g and key in g.workers:
             g.workers.remove(key)
+        # a replica presumed dead whose process still runs (a starved heartbeat on a loaded host) is
+        # not counted against the item's attempts; a vanished process is
+        counts = not (self.local and w.pid and _pid_alive(w.pid))
         for item in sorted(w.inflight.values(), key=lambda i: i.sent_at, reverse=True):
             item.worker = None
-            item.attempts += 1
+            item.attempts += 1 if counts else 0
             if g is None:
                 self.release(item)
             elif item.attempts >= self.max_attempts:
@@ -536,10 +555,10 @@ class Bus:
             self.on_hello(key, info)
         elif cmd == P.BYE:
             self.drop_worker(key, "said goodbye")
-        elif cmd == P.TEL and len(f) > 3:
+        elif cmd == P.TEL and len(f) > 4:
             try:
-                env = decode_envelope(f[2])
-                self.telemetry(env.schema, f[2:])
+                env = decode_envelope(f[3])
+                self.telemetry(env.schema, f[3:])
             except MessageError:
                 pass
         else:

@@ -81,6 +81,7 @@ class Runtime:
         self.stats = {"state": "starting", "processed": 0, "failed": 0, "busy_s": 0.0, "node": node.name,
                       "replica": self.replica, "pid": os.getpid()}
         self.hb_thread = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
+        node.log = self.logger   # node.log(...) goes to the log file and the telemetry bus
 
     # ------------------------------------------------------------------ registration
     def hello(self, timeout_s: float = 30.0) -> None:
