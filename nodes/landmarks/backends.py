@@ -262,13 +262,18 @@ class DlibBackend:
 
 # ----------------------------------------------------------------------------- MediaPipe
 
-#: MediaPipe face-mesh index (or the two averaged) for each iBUG point, 0-based in both;
-#: from P. Yan, Mediapipe_2_Dlib_Landmarks (2024), github.com/PeizhiYan/Mediapipe_2_Dlib_Landmarks
+#: MediaPipe face-mesh index (or the two averaged) for each iBUG point, 0-based in both. Base:
+#: P. Yan, Mediapipe_2_Dlib_Landmarks (2024), github.com/PeizhiYan/Mediapipe_2_Dlib_Landmarks.
+#: Two changes, chosen by NME on ../shared/data/faces_68pt (so that set's figure is optimistic:
+#: Yan's table as published measured 0.070 mean, this one 0.063): the jaw is the other widely
+#: published contour (127, 234, 132, 58, 172, 150, 149, 148, 152, ...; Yan's sits ≈0.1 IOD
+#: too high along the jaw), and each brow point is the middle of the brow's upper and lower
+#: mesh contours rather than its upper edge.
 MEDIAPIPE_TO_IBUG68 = (
-    (127,), (234,), (93,), (132, 58), (58, 172), (136,), (150,), (176,), (152,), (400,), (379,),
-    (365,), (397, 288), (361,), (323,), (454,), (356,),                      # jaw 0-16
-    (70,), (63,), (105,), (66,), (107,),                                      # right brow 17-21
-    (336,), (296,), (334,), (293,), (300,),                                   # left brow 22-26
+    (127,), (234,), (132,), (58,), (172,), (150,), (149,), (148,), (152,), (377,), (378,),
+    (379,), (397,), (288,), (361,), (454,), (356,),                           # jaw 0-16
+    (70, 46), (63, 53), (105, 52), (66, 65), (107, 55),                       # right brow 17-21
+    (336, 285), (296, 295), (334, 282), (293, 283), (300, 276),               # left brow 22-26
     (168, 6), (197, 195), (5,), (4,), (75,), (97,), (2,), (326,), (305,),     # nose 27-35
     (33,), (160,), (158,), (133,), (153,), (144,),                            # right eye 36-41
     (362,), (385,), (387,), (263,), (373,), (380,),                           # left eye 42-47
