@@ -211,16 +211,17 @@ def bare_head_texture(face_texture: np.ndarray, mask: np.ndarray, skin_tone=None
     from the texture builder; when absent, the median of the texture where m > 0.9.
     (1024, 1024, 3) uint8 BGR → same.
     """
-    tex = np.asarray(face_texture)
+    import cv2
+
+    tex = np.ascontiguousarray(face_texture, dtype=np.uint8)
     m = np.asarray(mask, np.float32)
     if m.shape != tex.shape[:2]:
-        import cv2
-
         m = cv2.resize(m, (tex.shape[1], tex.shape[0]), interpolation=cv2.INTER_LINEAR)
     if skin_tone is None:
-        inner = m > 0.9
-        tone = np.median(tex[inner], axis=0) if inner.any() else np.median(tex.reshape(-1, 3), axis=0)
+        inner = tex[m > 0.9][::7]          # a subsample is plenty for a median
+        tone = np.median(inner if len(inner) else tex.reshape(-1, 3)[::7], axis=0)
     else:
-        tone = np.asarray(skin_tone, np.float32).reshape(3)
-    out = tex.astype(np.float32) * m[..., None] + tone[None, None, :] * (1.0 - m[..., None])
-    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+        tone = np.asarray(skin_tone, np.float64).reshape(3)
+    flat = np.empty_like(tex)
+    flat[:] = np.clip(np.round(tone), 0, 255).astype(np.uint8)
+    return cv2.blendLinear(tex, flat, m, np.ascontiguousarray(1.0 - m))
