@@ -249,6 +249,17 @@ def test_node_writes_store_then_publishes(tmp_path, calibration_file):
     node.close()
 
 
+def test_node_takes_serials_from_the_calibration(calibration_file):
+    from avatarbooth.nodes.dslr_trigger.ptp import DSLRTriggerPTP
+
+    bus, c1, c2 = _bus()
+    node = DSLRTriggerPTP({"serials": {"c1": "", "c2": ""}, "calibration": str(calibration_file), "usb_backend": bus,
+                           "usb_timeout_ms": 300})
+    node.setup()
+    assert {r: c.serial for r, c in node.rig.cameras.items()} == SERIALS  # not bus order
+    node.teardown()
+
+
 def test_node_setup_fails_fast_naming_missing_cameras(calibration_file):
     from avatarbooth.nodes.dslr_trigger.ptp import DSLRTriggerPTP
 

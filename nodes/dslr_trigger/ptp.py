@@ -10,7 +10,8 @@ reports the trigger skew between c1, c2 and the depth frame.
 
 Launch parameters::
 
-    serials: {c1: "...", c2: "..."}   # EOS serial numbers (``avatarbooth devices --json`` lists them)
+    serials: {c1: "...", c2: "..."}   # EOS serial numbers (``avatarbooth devices --json`` lists them);
+                                      # empty = those in calibration.json (calibrate stereo --serial-c1/-c2)
     calibration: station/calibration.json
     deadline_s: 10                    # per capture, all retries included
     object_timeout_s: 3               # wait for the new-object event after a release
@@ -109,7 +110,10 @@ class DSLRTriggerPTP(Node):
             self.calibration = Calibration.load(p["calibration"]).to_dict() if p.get("calibration") else {}
         except CalibrationError as exc:
             problems.append(str(exc))
-        serials = dict(p.get("serials") or {})
+        serials = {k: str(v) for k, v in (p.get("serials") or {}).items() if v}
+        for role in ("c1", "c2"):  # unset in the launch file: the serials calibrate stereo recorded
+            if not serials.get(role) and getattr(self, "calibration", None):
+                serials[role] = self.calibration["cameras"][role].get("serial", "")
         self.rig = StereoRig(serials, _settings(p), backend=make_backend(p),
                              timeout_ms=int(p.get("usb_timeout_ms", 3000)),
                              object_timeout_s=float(p.get("object_timeout_s", 3.0)))
