@@ -72,3 +72,19 @@ def test_validate_command_json(files, tmp_path):
     assert proc.returncode == 1
     rep = json.loads(proc.stdout)["files"][0]
     assert rep["ok"] is False and rep["khronos"]["errors"] > 0
+
+
+def test_third_party_files_are_valid_gltf_but_not_our_avatars(shared_data):
+    """Third-party samples (read in place from ../shared/data): the Khronos validator accepts
+    them, our avatar checks reject them (no visemes/ARKit names, no 31-joint CMU skin, no extras)."""
+    base = shared_data / "gltf_vrm"
+    files = [base / "VRM-Addon-for-Blender_tests_resources/5.2/out/blend/expression_migration.vrm",
+             base / "three_js_RobotExpressive_via_adibkn1_robot/RobotExpressive.glb"]
+    files = [f for f in files if f.is_file()]
+    if not files:
+        pytest.skip("gltf_vrm samples absent")
+    for r in validate_files(files):
+        assert r["khronos"]["errors"] == 0
+        failed = {c["check"] for c in r["checks"] if not c["ok"]}
+        assert {"morph_target_names", "joint_count", "extras_avatarbooth"} <= failed
+        assert r["ok"] is False
