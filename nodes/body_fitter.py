@@ -81,6 +81,7 @@ class BodyLimits:
     head_vertex_behind_front_m: float = 0.070
     head_top_radius_m: float = 0.0
     compensate_female: bool = True
+    ratio_scale: str = "body"      # Eq. 4 ratios over "body" (arm line to feet) or "height" (h_sub)
     # QA limits
     edge_margin_px: int = 1        # silhouette within this many pixels of an image edge = clipped
     max_mark_offset_m: float = 0.15   # |d_sub - d_sub of the rig standing on the mark|
@@ -110,6 +111,8 @@ class BodyLimits:
             default = getattr(cls, k, None)
             kw[k] = tuple(float(x) for x in v) if isinstance(default, tuple) else type(default)(v) if default is not None else v
         out = cls(**kw)
+        if out.ratio_scale not in ("body", "height"):
+            raise BodyFitError(f"ratio_scale must be 'body' or 'height', got {out.ratio_scale!r}")
         if out.height_method not in HEIGHT_METHODS:
             raise BodyFitError(f"height_method must be one of {HEIGHT_METHODS}, got {out.height_method!r}")
         return out
@@ -459,12 +462,25 @@ def eq4_weight(ratio: float, a0: float, am: float) -> float:
     return float(min(1.0, max(0.0, (ratio - a0) / (am - a0))))
 
 
+def body_scale_m(seg: Segmentation, camera: Camera) -> float:
+    """The body's length below the T-pose arm line to the feet (metres, Eq. 3).
+
+    Eq. 4 divides widths by the height h_sub; but heads keep their metric size while bodies
+    scale (§5.3.1, the head-size compensation), so a person's torso is in proportion to the
+    body below the head, not to the height that includes it. With ``ratio_scale = "body"``
+    (default) Eq. 4's ratios x_m / h_sub become x_m / (this length), on the rig as on the
+    subject; ``"height"`` keeps the paper's h_sub.
+    """
+    return float(metric_from_pixels(seg.bbox[1] - arm_line_row(seg) + 1, seg.d_sub, float(camera.K[1, 1])))
+
+
 def body_weights(widths_m: dict[str, float], height_m: float, ratios: "RigRatios",
                  female_weight: float = 0.0, compensate_female: bool = True) -> dict[str, float]:
     """Eq. 4 for the three torso blendshapes.
 
     Args:
-        widths_m: x_m per torso name (metres); height_m: h_sub (metres).
+        widths_m: x_m per torso name (metres); height_m: h_sub, or the body scale (metres) that
+            the ratios were measured with (:func:`body_scale_m`).
         ratios: a_0 and a_m measured on the rig's own shapes (:func:`rig_body_ratios`).
         female_weight: v_4 from the gender stylization. With ``compensate_female`` the base
             ratio a_0 becomes that of B0 + v_4 (B_4 − B0) (the stylization widens or narrows the
@@ -630,8 +646,8 @@ class RigRatios:
         a0: per torso name, x_m / h of B0; am: of B0 + B_m (v_m = 1); a_female: of B0 + B_4.
         span_ratio: silhouette width / height of B0 in its T-pose (QA reference).
         d_sub_offset_m: d_sub − mark depth for B0 standing on the mark (QA reference).
-        height_m: the height the rig was rendered at.
-        widths_m: the measured widths per shape ("base", names...).
+        height_m: the mean height (rig frame) the rig was rendered at.
+        widths_m: the measured ratios x_m / h per shape ("base", names...).
     """
 
     a0: dict[str, float]
@@ -676,47 +692,68 @@ def render_rig_frame(rig, camera: Camera, height_m: float, v: np.ndarray | None 
     return render_depth(verts, body_triangles(rig), camera)
 
 
-def rig_body_ratios(rig, camera: Camera, limits: BodyLimits | None = None, height_m: float = 1.75) -> RigRatios:
+def _camera_key(camera: Camera) -> str:
+    """Cache key of a depth camera, rounded so that re-calibrations of one station (and the
+    synthesizer's jittered cameras) share their rig ratios: 1 px, 1 cm, 0.005 in R."""
+    return json.dumps([np.round(camera.K, 0).tolist(), np.round(camera.t, 2).tolist(),
+                       np.round(np.asarray(camera.R) / 0.005).astype(int).tolist(), list(camera.image_size)])
+
+
+def rig_body_ratios(rig, camera: Camera, limits: BodyLimits | None = None,
+                    heights_m: tuple[float, ...] = (1.60, 1.75, 1.90)) -> RigRatios:
     """a_0 and a_m of Eq. 4 measured from the rig's own shapes with the fitting code (§5.3.1).
 
-    B0 and B0 + B_m (and B0 + B_female) are rendered into ``camera`` standing on the mark at
-    ``height_m``, without noise, in front of an empty plate, then segmented and measured by
-    :func:`segment_subject` and :func:`torso_widths` exactly as a capture; a = x_m / height.
-    Cached per (rig version, camera, limits); ~0.1–0.3 s the first time.
+    B0 and B0 + B_m (and B0 + B_female) are rendered into ``camera`` standing on the mark,
+    scaled to each of ``heights_m``, without noise, in front of an empty plate, then segmented
+    and measured by :func:`segment_subject` and :func:`torso_widths` exactly as a capture;
+    a = x_m / h with h the rendered mesh's true top of head (the rig's ``height_m`` is the
+    2.00 m frame, not the top of B0's head), averaged over the heights (the sensor's 5 mm
+    pixels quantise a single rendering). Cached per (rig version, camera, limits); ~1 s the
+    first time.
     """
     limits = limits or BodyLimits()
-    key = (getattr(rig, "version", id(rig)), json.dumps(camera.to_dict(), sort_keys=True),
-           json.dumps(asdict(limits), sort_keys=True, default=str), float(height_m))
+    key = (getattr(rig, "version", id(rig)), _camera_key(camera),
+           json.dumps(asdict(limits), sort_keys=True, default=str), tuple(float(h) for h in heights_m))
     with _RATIO_LOCK:
         if key in _RATIO_CACHE:
             return _RATIO_CACHE[key]
     plate = station_plate(camera)
     bg = to_depth_mm(plate)
     names = list(rig.body_names)
+    tris = body_triangles(rig)
+    shown = np.unique(tris)
+    w0 = np.zeros(len(rig.face_names))
+    f = float(camera.K[0, 0])
 
     def measure(v):
-        z = render_rig_frame(rig, camera, height_m, v=v)
-        d, _ = simulate_depth_frame(z, plate, noise=False)
-        seg = segment_subject(d, bg, camera, limits)
-        return seg, torso_widths(seg, camera, limits)
+        ratios, spans, offsets = [], [], []
+        for h in heights_m:
+            verts = rig.body_mesh(w0, v, height_m=h)
+            top = float(verts[shown, 1].max())
+            d, _ = simulate_depth_frame(render_depth(verts, tris, camera), plate, noise=False)
+            seg = segment_subject(d, bg, camera, limits)
+            w = torso_widths(seg, camera, limits)
+            scale = top if limits.ratio_scale == "height" else body_scale_m(seg, camera)
+            ratios.append({n: w[n] / scale for n in TORSO_NAMES})
+            spans.append(metric_from_pixels(arm_span_px(seg), seg.d_sub, f) / top)
+            offsets.append(seg.d_sub - mark_depth(camera))
+        mean = {n: float(np.mean([r[n] for r in ratios])) for n in TORSO_NAMES}
+        return mean, float(np.mean(spans)), float(np.mean(offsets))
 
-    base_seg, base = measure(np.zeros(len(names)))
-    widths = {"base": base}
+    a0, span, offset = measure(np.zeros(len(names)))
+    widths = {"base": a0}
     am = {}
     for name in TORSO_NAMES:
         v = np.zeros(len(names))
         v[names.index(name)] = 1.0
-        widths[name] = measure(v)[1]
-        am[name] = widths[name][name] / height_m
-    a_female = {n: base[n] / height_m for n in TORSO_NAMES}
+        widths[name] = measure(v)[0]
+        am[name] = widths[name][name]
+    a_female = dict(a0)
     if "female" in names:
         v = np.zeros(len(names))
         v[names.index("female")] = 1.0
-        widths["female"] = measure(v)[1]
-        a_female = {n: widths["female"][n] / height_m for n in TORSO_NAMES}
-    a0 = {n: base[n] / height_m for n in TORSO_NAMES}
-    span = metric_from_pixels(arm_span_px(base_seg), base_seg.d_sub, float(camera.K[0, 0])) / height_m
-    out = RigRatios(a0, am, a_female, float(span), base_seg.d_sub - mark_depth(camera), float(height_m), widths)
+        a_female = widths["female"] = measure(v)[0]
+    out = RigRatios(a0, am, a_female, span, offset, float(np.mean(heights_m)), widths)
     with _RATIO_LOCK:
         _RATIO_CACHE[key] = out
     return out
@@ -854,7 +891,8 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
         ratios = rig_body_ratios(rig, camera, limits)
     t3 = time.perf_counter()
     widths = torso_widths(seg, camera, limits)
-    weights = body_weights(widths, height, ratios, female_weight, limits.compensate_female)
+    scale = height if limits.ratio_scale == "height" else body_scale_m(seg, camera)
+    weights = body_weights(widths, scale, ratios, female_weight, limits.compensate_female)
     qa = body_qa(seg, camera, ratios, height, limits)
     t4 = time.perf_counter()
     return BodyFit(
@@ -972,7 +1010,7 @@ class BodyFitter(_NodeBase):
         self._ratios: dict[str, RigRatios] = {}
 
     def ratios_for(self, camera: Camera) -> RigRatios:
-        key = json.dumps(camera.to_dict(), sort_keys=True)
+        key = _camera_key(camera)
         if key not in self._ratios:
             self._ratios[key] = rig_body_ratios(self.rig, camera, self.limits)
         return self._ratios[key]
