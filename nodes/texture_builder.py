@@ -867,6 +867,9 @@ class TextureBuilder(Node):
         self.opts = {k: self.params[k] for k in OPTION_KEYS if k in self.params}
         self.plan = texture_plan(self.rig, self.opts.get("kind", "affine"), self.opts.get("grid_step", 8),
                                  self.opts.get("alpha", 1.0))
+        # warm-up on a drawn face so the first capture does not pay for first-touch allocations
+        crop, pts = _drawn_face()
+        build_face_texture(crop, pts, self.rig, plan=self.plan)
 
     def process(self, inputs, ctx):
         from avatarbooth.messages import FaceTexture
@@ -887,6 +890,17 @@ class TextureBuilder(Node):
         return [FaceTexture(png=png, camera=str(lm.best_camera), size=int(image.shape[0]),
                             skin_tone=[float(x) for x in tone],
                             timings_ms={k: round(float(v), 3) for k, v in timings.items()})]
+
+
+def _drawn_face(size: int = 400) -> tuple[np.ndarray, np.ndarray]:
+    """A flat skin-coloured crop with the contours of :data:`MEAN_SHAPE_1024` drawn in (warm-up)."""
+    import cv2
+
+    img = np.full((size, size, 3), (120, 150, 200), np.uint8)
+    pts = (MEAN_SHAPE_1024 - 512) * (size / 1024 * 0.8) + size / 2
+    for a, b in SEGMENTS:
+        cv2.line(img, tuple(np.round(pts[a]).astype(int)), tuple(np.round(pts[b]).astype(int)), (40, 50, 70), 2)
+    return img, pts
 
 
 # --------------------------------------------------------------------------------------------
@@ -1209,6 +1223,22 @@ def _preview(crop: np.ndarray, pts: np.ndarray, image: np.ndarray, found: np.nda
     return np.concatenate([left, plain, right], axis=1)
 
 
+def _eyes_preview(res: FaceTextureResult, plan: TexturePlan, zoom: int = 3) -> np.ndarray:
+    """Both eye ROIs, zoomed: before inpainting | highlight mask in red | after."""
+    import cv2
+
+    x0 = min(e.box[0] for e in plan.eyes)
+    y0 = min(e.box[1] for e in plan.eyes)
+    x1 = max(e.box[2] for e in plan.eyes)
+    y1 = max(e.box[3] for e in plan.eyes)
+    before = res.debug["before_inpaint"]
+    marked = before.copy()
+    marked[res.debug["highlight_mask"] > 0] = (0, 0, 255)
+    rows = [img[y0:y1, x0:x1] for img in (before, marked, res.image)]
+    out = np.concatenate(rows, axis=0)
+    return cv2.resize(out, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_NEAREST)
+
+
 def cmd_eval_texture(args) -> int:
     """``avatarbooth eval-texture [DIR]``: landmarks on the produced textures vs p_ref on real
     photos (and the astronaut), grid-vs-exact map error, before/after previews."""
@@ -1243,7 +1273,7 @@ def cmd_eval_texture(args) -> int:
                 crop, pts, label = _capture_face(name)
             else:
                 crop, pts, label = _test_face(None if name == "astronaut" else name)
-            ev = evaluate_texture_alignment(crop, pts, rig, plan=plan, **_texture_opts(args))
+            ev = evaluate_texture_alignment(crop, pts, rig, plan=plan, debug=bool(preview), **_texture_opts(args))
         except TextureError as exc:
             rows.append({"image": name, "error": str(exc)})
             continue
@@ -1263,6 +1293,8 @@ def cmd_eval_texture(args) -> int:
             cv2.imwrite(str(preview / f"{stem}_before_after.png"),
                         _preview(crop, pts, res.image, ev.get("points"), rig.p_ref))
             cv2.imwrite(str(preview / f"{stem}_texture.png"), res.image)
+            if res.debug:
+                cv2.imwrite(str(preview / f"{stem}_eyes.png"), _eyes_preview(res, plan))
         rows.append(row)
     ok = [r for r in rows if r.get("found")]
     summary = {"images": len(rows), "found": len(ok), "errors": sum("error" in r for r in rows),

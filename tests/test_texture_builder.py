@@ -44,10 +44,8 @@ def astronaut():
 
 def synthetic_face(size=400, colour=(120, 150, 200)):
     """A crop with a flat skin colour and dark features drawn at a similarity of the mean shape."""
-    img = np.full((size, size, 3), colour, np.uint8)
-    pts = (tb.MEAN_SHAPE_1024 - 512) * (size / 1024 * 0.8) + size / 2
-    for a, b in tb.SEGMENTS:
-        cv2.line(img, tuple(np.round(pts[a]).astype(int)), tuple(np.round(pts[b]).astype(int)), (40, 50, 70), 2)
+    img, pts = tb._drawn_face(size)
+    img[(img == (120, 150, 200)).all(-1)] = colour
     return img, pts
 
 
@@ -359,3 +357,25 @@ def test_the_rig_layout_builds_when_present():
     res = tb.build_face_texture(crop, pts, rig)
     assert res.image.shape == (rig.face_texture_size,) * 2 + (3,)
     assert res.coverage > 0.5
+
+
+@pytest.mark.slow
+def test_texture_command_on_a_synthetic_capture(tmp_path, capsys):
+    """`avatarbooth synth` (astronaut face, small photos) → `avatarbooth texture --debug --json`."""
+    pytest.importorskip("avatarbooth.synth")
+    pytest.importorskip("avatarbooth.nodes.landmark_detector")
+    from avatarbooth.cli import main
+
+    assert main(["synth", "--out", str(tmp_path / "caps"), "--count", "1", "--scale", "0.3", "--json"]) == 0
+    folder = json.loads(capsys.readouterr().out)["captures"][0]["folder"]
+    out = tmp_path / "face.png"
+    assert main(["texture", folder, "--out", str(out), "--debug", str(tmp_path / "dbg"), "--json", "--stand-in-rig"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["camera"] in ("c1", "c2") and rep["size"] == 1024 and out.is_file()
+    assert {"warp", "composite", "inpaint", "texture", "png"} <= set(rep["timings_ms"])
+    for name in ("warped.png", "mask.png", "highlight_mask.png", "points_source.png", "points_result.png"):
+        assert (tmp_path / "dbg" / name).is_file()
+    img = cv2.imread(str(out))
+    found = tb.detect_texture_landmarks(img)
+    assert found is not None
+    assert np.linalg.norm(found - tb.StandInRig().p_ref, axis=1).mean() / 1024 <= 0.015
