@@ -132,3 +132,12 @@ class Crasher(Node):
         if inputs["StereoPair"].c1_jpeg.startswith(b"CRASH"):
             os._exit(9)
         raise ValueError("not a crash item")
+
+
+class FailingSetup(Node):
+    name = "broken"
+    inputs = ["StereoPair"]
+    outputs = []
+
+    def setup(self):
+        raise RuntimeError("camera c2 (serial 123) not found on USB: check that it is switched on")

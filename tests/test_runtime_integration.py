@@ -388,3 +388,35 @@ def test_echo_taps_topics_and_structured_logs(station):
     log, pair = (json.loads(p.communicate(timeout=25)[0].decode().strip().splitlines()[0]) for p in procs)
     assert log["topic"] == "Log" and log["message"]["node"] and log["message"]["message"]
     assert pair["topic"] == "StereoPair" and pair["capture_id"] == ids[0] and pair["message"]["c1_jpeg"] == {"bytes": len(b"\xff\xd8fake-jpeg-c1")}
+
+
+def test_crashed_node_is_restarted_by_policy_and_the_station_recovers(station):
+    procs = {p["name"]: p for p in station.client.processes()}
+    old = procs["face_fitter"]
+    os.kill(old["pid"], signal.SIGKILL)
+    t_end = time.time() + 30
+    new = old
+    while time.time() < t_end:
+        new = {p["name"]: p for p in station.client.processes()}["face_fitter"]
+        if new["pid"] != old["pid"] and new["state"] == "ready":
+            break
+        time.sleep(0.1)
+    assert new["pid"] != old["pid"] and new["state"] == "ready" and new["restarts"] == old["restarts"] + 1
+    assert alive(new["pid"])
+    rows = station.client.wait_terminal(submit(station.client, station.rec), 30)
+    assert rows[0]["state"] == "exported"
+
+
+def test_setup_failure_stops_the_launch_naming_the_problem(tmp_path):
+    doc = {"station": {"name": "bad", "run_dir": str(short_run_dir(tmp_path)), "out": str(tmp_path / "o"), "store": str(tmp_path / "s")},
+           "nodes": [{"name": "broken", "module": "tests.runtime_test_nodes:FailingSetup"}]}
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(doc))
+    p = cli("launch", tmp_path / "bad.yaml", check=False, timeout=60)
+    assert p.returncode == 1
+    assert b"broken[0]" in p.stderr and b"camera c2 (serial 123) not found" in p.stderr
+    p = cli("launch", tmp_path / "nope.yaml", check=False)
+    assert p.returncode == 1 and b"no such launch file" in p.stderr
+    doc["nodes"][0] = {"name": "dslr_trigger", "impl": "polaroid"}
+    (tmp_path / "bad.yaml").write_text(yaml.safe_dump(doc))
+    p = cli("launch", tmp_path / "bad.yaml", check=False)
+    assert p.returncode == 1 and b"player" in p.stderr and b"ptp" in p.stderr

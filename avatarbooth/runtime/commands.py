@@ -45,6 +45,8 @@ def register(subparsers) -> None:
                    help="swap a node's implementation (an impl word or module:Class)")
     p.add_argument("--timeout", type=float, default=None, help="with --recordings: give up after this many seconds")
     p.add_argument("--gender", choices=["female", "male"], help="with --recordings: override for every capture")
+    p.add_argument("--repeat", type=int, default=1, metavar="N",
+                   help="with --recordings: submit every folder N times (new capture ids; a backlog for throughput runs)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_launch)
@@ -162,7 +164,7 @@ def cmd_launch(args) -> int:
     if not args.recordings:
         return run_station(station, quiet=args.quiet)
 
-    folders = list_captures(args.recordings)
+    folders = list_captures(args.recordings) * max(1, args.repeat)
     if not folders:
         return _err(f"launch: {args.recordings}: no capture folders (folders holding capture.json); check the path")
     timeout = args.timeout or max(60.0, station.capture_deadline_s + 2.0 * len(folders))
@@ -198,7 +200,9 @@ def cmd_launch(args) -> int:
 
     code = run_station(station, until=drive, quiet=args.quiet or args.json)
     rows = result.get("rows", [])
-    summary = {"captures": len(folders), "exported": sum(r["state"] == "exported" for r in rows),
+    wall = time.time() - result["t0"] if "t0" in result else None
+    summary = {"captures": len(folders), "wall_s": round(wall, 2) if wall else None,
+               "captures_per_min": round(60.0 * len(rows) / wall, 1) if wall else None, "exported": sum(r["state"] == "exported" for r in rows),
                "failed": sum(r["state"] == "failed" for r in rows),
                "results": [{"capture_id": r["capture_id"], "subject": r["subject"], "state": r["state"], "stage": r["stage"],
                             "reason": r["reason"], "files": (r.get("avatar") or {}).get("files", {}),
