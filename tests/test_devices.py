@@ -284,5 +284,5 @@ def test_check_names_every_missing_device(station, repo_root, monkeypatch):
     problems = missing_devices_in_file(launch, usb_backend=SimulatedBus([]))
     text = "\n".join(problems)
     assert len(problems) == 2
-    assert "camera c1 not found on USB" in text and "camera c2 not found on USB" in text
+    assert "camera c1 (serial A) not found on USB" in text and "camera c2 (serial B) not found on USB" in text
     assert "pip install avatarbooth[kinect]" in text
