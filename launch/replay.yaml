@@ -49,4 +49,5 @@ nodes:
     module: avatarbooth.nodes.exporter:Exporter
     params:
       out_dir: ${out}
+      store: ${store}            # to name the subject in the sidecar
       helmet: true

@@ -81,4 +81,5 @@ nodes:
     module: avatarbooth.nodes.exporter:Exporter
     params:
       out_dir: ${out}
+      store: ${store}            # to name the subject in the sidecar
       helmet: true

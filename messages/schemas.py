@@ -198,7 +198,7 @@ class Envelope(msgspec.Struct, kw_only=True):
 # --------------------------------------------------------------------------------------------
 # Overrides (paper §7)
 
-OVERRIDE_KEYS = {"gender": ("female", "male"), "body_preset": str, "generic_face": bool}
+OVERRIDE_KEYS = {"gender": ("female", "male"), "body_preset": str, "generic_face": bool, "helmet": bool}
 
 
 def validate_overrides(overrides) -> dict:
@@ -210,7 +210,7 @@ def validate_overrides(overrides) -> dict:
     out = {}
     for key, value in overrides.items():
         if key not in OVERRIDE_KEYS:
-            raise MessageError(f"unknown override {key!r}; allowed: gender (female|male), body_preset (name), generic_face (true|false)")
+            raise MessageError(f"unknown override {key!r}; allowed: gender (female|male), body_preset (name), generic_face (true|false), helmet (true|false)")
         allowed = OVERRIDE_KEYS[key]
         if isinstance(allowed, tuple):
             if value not in allowed:

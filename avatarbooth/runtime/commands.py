@@ -58,6 +58,7 @@ def register(subparsers) -> None:
     p.add_argument("--gender", choices=["female", "male"])
     p.add_argument("--body-preset", metavar="NAME")
     p.add_argument("--generic-face", action="store_true", help="use the generic face (subject's face cannot be captured)")
+    p.add_argument("--no-helmet", action="store_true", help="export the avatar without the helmet")
     p.add_argument("--notes", default="")
     p.add_argument("--wait", type=float, default=0.0, metavar="S", help="wait up to S seconds for a terminal state")
     _station_args(p)
@@ -232,6 +233,8 @@ def cmd_capture(args) -> int:
         overrides["body_preset"] = args.body_preset
     if args.generic_face:
         overrides["generic_face"] = True
+    if args.no_helmet:
+        overrides["helmet"] = False
     req = {"cmd": "capture", "subject": args.subject, "overrides": overrides, "notes": args.notes,
            "capture_id": args.capture_id}
     if args.recording:
