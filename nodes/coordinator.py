@@ -98,7 +98,8 @@ class Coordinator(Node):
     def tick(self):
         now = time.time()
         while self.waiting and sum(1 for c in self.live.values() if c["triggered"]) < self.max_in_flight:
-            self.trigger(self.waiting.popleft())
+            if self.trigger(self.waiting.popleft()) is False:
+                break
         for cid, c in list(self.live.items()):
             if c["triggered"] and now > c["deadline"]:
                 self.finish(cid, "failed", stage=NEXT_STAGE.get(c["state"], c["state"]),
@@ -228,7 +229,15 @@ class Coordinator(Node):
             return
         msg = Trigger(subject=c["subject"], recording=c["recording"], requested_at=now, store_dir=c["store_dir"],
                       notes=c["notes"])
-        self.rt.publish(msg, cid, run_id=c["run_id"], overrides=c["overrides"], trace=trace)
+        from avatarbooth.runtime.worker import BusBusy
+
+        try:
+            self.rt.publish(msg, cid, run_id=c["run_id"], overrides=c["overrides"], trace=trace, wait_busy=False)
+        except BusBusy:   # the station is full: keep the capture first in line, stay responsive
+            c["triggered"] = False
+            self.waiting.appendleft(cid)
+            return False
+        return True
 
     def process(self, inputs, ctx):
         cid = ctx.capture_id

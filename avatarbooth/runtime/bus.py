@@ -343,7 +343,9 @@ class Bus:
         if out_key in self.seen_outputs:
             self._send(key, [P.ACK, seq_b])        # a resend or a redelivered item's duplicate
             return
-        limit = self.queue_bytes * (2 if wid else 1)
+        # sources get the budget, outputs of work in progress (and small control messages) twice
+        # that, so a pipeline full of work can always finish it (no backpressure deadlock)
+        limit = self.queue_bytes * (2 if wid or nbytes < 65536 else 1)
         if self.bytes > 0 and self.bytes + nbytes > limit:
             self.busy_replies += 1
             self._send(key, [P.BUSY, seq_b])

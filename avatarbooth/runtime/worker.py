@@ -52,6 +52,10 @@ def resolve_node_class(target: str) -> type[Node]:
     return found[0]
 
 
+class BusBusy(RuntimeError):
+    """The bus's byte budget is full (``publish(..., wait_busy=False)``): try again later."""
+
+
 class Runtime:
     """The socket side of one node process."""
 
@@ -123,8 +127,9 @@ class Runtime:
 
     # ------------------------------------------------------------------ sending
     def publish(self, msg: Message, capture_id: str, *, run_id: str = "", overrides=None, trace=None,
-                work_id: bytes = b"", k: int | None = None) -> None:
-        """PUT one message and wait for its ACK; BUSY -> wait and resend (backpressure)."""
+                work_id: bytes = b"", k: int | None = None, wait_busy: bool = True) -> None:
+        """PUT one message and wait for its ACK; BUSY -> wait and resend (backpressure), or raise
+        :class:`BusBusy` when ``wait_busy`` is False."""
         env = make_envelope(msg, capture_id, producer=self.node.name, run_id=run_id, trace=trace, overrides=overrides)
         frames = encode(msg, env)
         n = next(self.seq)
@@ -156,6 +161,8 @@ class Runtime:
                 return
             if cmd == P.NACK:
                 raise MessageError(f"the bus refused {msg.schema}: {fr[2].bytes.decode(errors='replace')}")
+            if not wait_busy:
+                raise BusBusy(f"the bus is full; {msg.schema} not sent")
             t_busy = t_busy or time.time()
             if self.life.stop.wait(delay):
                 raise InterruptedError("stopping while the bus was full; the item will be redelivered")
