@@ -420,12 +420,29 @@ class Exporter(Node):
 
 
 def _exporter_subject(store, capture_id: str) -> str:
+    """The subject's name for a capture: STORE/<id>/capture.json, else the store's catalogue."""
     if not store:
         return ""
     try:
-        return str(json.loads((Path(store) / capture_id / "capture.json").read_text()).get("subject", ""))
+        subject = json.loads((Path(store) / capture_id / "capture.json").read_text()).get("subject", "")
+        if subject:
+            return str(subject)
     except (OSError, ValueError, AttributeError):
-        return ""
+        pass
+    db = Path(store) / "catalogue.sqlite"
+    if db.is_file():
+        import sqlite3
+
+        try:
+            con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=2.0)
+            try:
+                row = con.execute("SELECT subject FROM captures WHERE capture_id = ?", (capture_id,)).fetchone()
+            finally:
+                con.close()
+            return str(row[0]) if row and row[0] else ""
+        except sqlite3.Error:
+            return ""
+    return ""
 
 
 def _finite(x):

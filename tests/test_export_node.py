@@ -85,3 +85,14 @@ def test_node_helmet_override_per_capture(node):
     n, out = node
     [ready] = n.run(_msgs(n.node.rig), capture_id="cap-ovr", overrides={"helmet": False})
     assert json.loads(Path(ready.files["json"]).read_text())["helmet"] is False
+
+
+def test_subject_from_the_store_catalogue(tmp_path):
+    store_mod = pytest.importorskip("avatarbooth.store")
+    from avatarbooth.nodes.exporter import _exporter_subject
+
+    cat = store_mod.Catalogue(tmp_path / "catalogue.sqlite")
+    cat.add_capture("cap-cat", "Grace Hopper")
+    cat.close()
+    assert _exporter_subject(str(tmp_path), "cap-cat") == "Grace Hopper"
+    assert _exporter_subject(str(tmp_path), "no-such") == ""
