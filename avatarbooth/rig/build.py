@@ -338,7 +338,16 @@ class Skeleton:
     pose: dict                    # bone -> (3,3) local rotation of the T-pose
 
 
-def read_skeleton(wheel: Wheel, n_vertices: int) -> Skeleton:
+def _side(bone: str) -> int:
+    """+1 for the subject's left bones (+x), −1 for the right, 0 for the spine."""
+    if bone.startswith("Left") or bone in ("LHipJoint", "LThumb"):
+        return 1
+    if bone.startswith("Right") or bone in ("RHipJoint", "RThumb"):
+        return -1
+    return 0
+
+
+def read_skeleton(wheel: Wheel, n_vertices: int, verts_dm: np.ndarray | None = None) -> Skeleton:
     rig = wheel.json(MPFB + "rigs/standard/rig.cmu_mb.json")
     if sorted(rig) != sorted(JOINT_NAMES):
         raise ValueError("rig.cmu_mb.json bones differ from the 31 CMU names expected")
@@ -349,6 +358,13 @@ def read_skeleton(wheel: Wheel, n_vertices: int) -> Skeleton:
     for bone, pairs in wj.items():
         a = np.array(pairs, dtype=float)
         dense[a[:, 0].astype(int), JOINT_NAMES.index(bone)] = a[:, 1]
+    if verts_dm is not None:
+        # MakeHuman's weights carry a few stray influences from the other side's bones
+        # (e.g. 0.0006 of LeftHandFinger1 on a right-hand vertex): drop them
+        side = np.array([_side(n) for n in JOINT_NAMES])
+        x = verts_dm[:, 0]
+        dense[np.ix_(x < -0.1, side > 0)] = 0
+        dense[np.ix_(x > 0.1, side < 0)] = 0
     dense = limit_weights(dense, 4)
     pose = {k: euler_xyz(np.array(v)) for k, v in
             wheel.json(MPFB + "poses/cmu_mb_fk/t-pose.json")["bone_rotations"].items()}
@@ -634,7 +650,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     wheel = Wheel(wheel_path)
     base = read_base_mesh(wheel)
     n_all = len(base.verts)
-    skel = read_skeleton(wheel, n_all)
+    skel = read_skeleton(wheel, n_all, base.verts)
     W = skel.weights
     jHead = skel.names.index("Head")
 
@@ -679,13 +695,14 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     head_w = W[:, jHead] + W[:, skel.names.index("Neck1")]
     pq = fmid_a[fq]
     nq = np.cross(pq[:, 2] - pq[:, 0], pq[:, 3] - pq[:, 1])
-    cand = (fmask > 0.02) & np.all(head_w[fq] > 0.3, axis=1)
+    ears = uv_img(corner_uv.reshape(-1, 2), _read_gray(wheel, MPFB + "textures/mpfb_ears.jpg")).reshape(-1, 4).mean(1)
+    cand = np.all(head_w[fq] > 0.3, axis=1)
     visible = front_visible_vertices(fmid_a, fq[cand], n_all)
     visible[np.array(LANDMARKS_HM08)] = True   # lid-margin landmarks sit on the silhouette
     vmouth = np.zeros(n_all)
     vmouth[base.faces.ravel()] = uv_img(base.uvs[base.face_uvs.ravel()], mouth_mask_img)
     cavity_v = mouth_cavity_vertices(fmid_a, np.array(LANDMARKS_HM08), vmouth, visible)
-    in_head = ((fmask > 0.08) & np.all(visible[fq], axis=1) & np.all(head_w[fq] > 0.5, axis=1)
+    in_head = ((ears < 0.3) & np.all(visible[fq], axis=1) & np.all(head_w[fq] > 0.5, axis=1)
                & (nq[:, 2] > 0.05 * np.linalg.norm(nq, axis=1)))
     in_head = _clean_region(fq, in_head, n_all)
     # every landmark vertex must carry face-texture UVs (p_ref): keep the quads around it
@@ -884,9 +901,9 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     for k in range(len(FACE_PAIRS)):
         train.append(pose_full(f0_a + face_d[k]))
     train.append(pose_full(f0_a))
-    reg_idx, reg_w, reg_err = fit_joint_regressor(
+    reg_idx, reg_w, reg_err, reg_per_joint = fit_joint_regressor(
         [to_m(m)[src_all] for m, _ in train], [to_m(j) for _, j in train],
-        body_rows=np.arange(sl["body"].start, sl["head"].stop), k=24)
+        body_rows=np.arange(sl["body"].start, sl["head"].stop))
     # the regressor over our vertex table: the rig's joints are its prediction on neutral
     joint_pos = np.einsum("jk,jkc->jc", reg_w, neutral[reg_idx])
 
@@ -924,7 +941,10 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
                 (layout.distance - (eye_mid[s][0][2] - layout.origin[2])) for s in eye_px}
     i_ref = textures.reference_face(uv_px, tris_all, p_ref, eye_px, eye_r_px, patches, FACE_TEX)
     vmask = np.zeros(V)
-    vmask[sl["head"]] = uv_img(base.uvs[_first_uv(base, head_src)], face_mask_img)
+    head_uv = base.uvs[_first_uv(base, head_src)]
+    vmask[sl["head"]] = np.maximum.reduce([uv_img(head_uv, face_mask_img),
+                                           uv_img(head_uv, _read_gray(wheel, MPFB + "textures/mpfb_lips.jpg")),
+                                           uv_img(head_uv, _read_gray(wheel, MPFB + "textures/mpfb_eyelids.jpg"))])
     i_mask = textures.face_mask(uv_px[sl["head"]], tris["head"] - starts[1], vmask[sl["head"]],
                                 p_ref, FACE_TEX)
     helmet_patch = textures.free_patch(uv_px[sl["body"]], tris["body"] - starts[0], BODY_TEX)
@@ -1002,6 +1022,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
                         "patches": patches},
         "helmet_patch_px": [int(x) for x in helmet_patch],
         "joint_regressor_rms_m": round(reg_err, 6),
+        "joint_regressor_rms_per_joint_mm": {n: round(float(e) * 1000, 2) for n, e in zip(JOINT_NAMES, reg_per_joint)},
         "landmark_condition": cond,
         "b0_macro": b0_macro,
         "source": {"wheel": wheel.path.name, "sha256": _sha256(wheel.path)},
@@ -1023,36 +1044,36 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
 # pieces of the build
 # ----------------------------------------------------------------------------------------
 
-def fit_joint_regressor(meshes: list, joints: list, body_rows: np.ndarray, k: int = 24,
-                        ridge: float = 1e-4):
+def fit_joint_regressor(meshes: list, joints: list, body_rows: np.ndarray, k: int = 64,
+                        ridge: float = 3e-4):
     """Sparse joint regressor (§4.4): each joint = Σ w_i v_i over its k nearest body vertices
-    (on the first mesh), affine (Σ w = 1), fitted by ridge least squares over training shapes
-    whose true joints are MakeHuman's joint-cube means. Returns idx (31, k), w (31, k), rms (m)."""
+    (on the first mesh), affine (Σ w = 1), fitted by ridge least squares (ridge relative to the
+    centred data, toward uniform weights) over training shapes whose true joints are
+    MakeHuman's joint-cube means. Returns idx (31, k), w (31, k), rms 3-D error (m) and the
+    per-joint rms (31,)."""
     from scipy.spatial import cKDTree
-    m0 = meshes[0][body_rows]
-    tree = cKDTree(m0)
+    tree = cKDTree(meshes[0][body_rows])
     nj = len(joints[0])
     idx = np.zeros((nj, k), np.int64)
     w = np.zeros((nj, k))
-    errs = []
+    per_joint = np.zeros(nj)
     for j in range(nj):
         _, nn = tree.query(joints[0][j], k=k)
         rows = body_rows[nn]
-        # stack x, y, z equations over training shapes
         A = np.concatenate([np.stack([m[rows, c] for m in meshes]) for c in range(3)])  # (3S, k)
         b = np.concatenate([np.array([jj[j, c] for jj in joints]) for c in range(3)])
-        lam = ridge * np.trace(A.T @ A) / k
+        Ac = A - A.mean(1, keepdims=True)
+        lam = ridge * np.trace(Ac.T @ Ac) / k
         # KKT for min |A w − b|² + lam |w − 1/k|² s.t. 1ᵀw = 1
         H = np.zeros((k + 1, k + 1))
         H[:k, :k] = A.T @ A + lam * np.eye(k)
         H[:k, k] = 1
         H[k, :k] = 1
-        rhs = np.r_[A.T @ b + lam / k, 1.0]
-        sol = np.linalg.solve(H, rhs)
+        sol = np.linalg.solve(H, np.r_[A.T @ b + lam / k, 1.0])
         idx[j], w[j] = rows, sol[:k]
-        errs.append(A @ sol[:k] - b)
-    err = float(np.sqrt(np.mean(np.concatenate(errs) ** 2)))
-    return idx, w, err
+        r = (A @ sol[:k] - b).reshape(3, -1)
+        per_joint[j] = np.sqrt(np.mean((r ** 2).sum(0)))
+    return idx, w, float(np.sqrt(np.mean(per_joint ** 2))), per_joint
 
 
 def landmark_condition(lm: np.ndarray, basis: np.ndarray) -> dict:

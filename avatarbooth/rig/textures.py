@@ -145,8 +145,20 @@ def face_mask(head_px: np.ndarray, head_tris: np.ndarray, vmask: np.ndarray, p_r
     vertex's body UV) carried into the face layout, intersected with the covered head region
     and feathered. Returns (size, size) float32 in [0, 1]."""
     import cv2
+    from scipy.ndimage import binary_fill_holes
     m, cov = rasterize_attribute(head_px, head_tris, vmask.astype(np.float32), size)
     m = np.clip((m - 0.15) / 0.7, 0, 1) * cov
+    # the eye openings and the mouth line are holes of the head part: the eyeballs' and the
+    # mouth's texture comes from the photo too
+    filled = binary_fill_holes(cov)
+    m[filled & ~cov] = 1.0
+    cov = filled
+    # and the whole landmark region (brows to chin, cheek to cheek) grown by 8 %
+    hull = cv2.convexHull(p_ref.astype(np.float32)).reshape(-1, 2)
+    c = p_ref.mean(0)
+    hull_img = np.zeros((size, size), np.float32)
+    cv2.fillPoly(hull_img, [np.round((c + 1.08 * (hull - c)) * 16).astype(np.int32)], 1.0, cv2.LINE_AA, 4)
+    m = np.maximum(m, hull_img * cov)
     cov_e = cv2.erode(cov.astype(np.uint8), np.ones((9, 9), np.uint8)).astype(np.float32)
     m = np.minimum(m, cov_e)
     m = cv2.GaussianBlur(m, (0, 0), feather_px)
