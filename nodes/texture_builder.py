@@ -502,21 +502,46 @@ def eye_opening_mask(p_ref: np.ndarray, size: int, grow: float = 1.25, feather_p
 
 def face_region_mask(p_ref: np.ndarray, size: int, margin: float = 0.0, feather_px: float = 5.0) -> np.ndarray:
     """Where the photo shows face (a guard beyond the paper): the convex hull of the jaw contour
-    0–16, the brows, and the band straight above them (forehead and scalp), grown (or, negative, shrunk) by ``margin`` of the texture width and feathered. Beyond the jaw contour the
+    0–16 and the band straight above its ends (forehead and scalp), plus a band along each brow,
+    grown (or, negative, shrunk) by ``margin`` of the texture width and feathered. Beyond the jaw contour the
     photo shows hair, ears or background, which the artist mask may still let in at the temples;
     there the skin-toned I_ref is used instead. Returns (size, size) float32 in [0, 1]."""
     import cv2
 
     p = np.asarray(p_ref, np.float64)
     m = np.zeros((size, size), np.uint8)
-    cap = np.array([[p[16, 0], -size], [p[0, 0], -size], [p[17, 0], -size], [p[26, 0], -size]])
-    hull = cv2.convexHull(np.round(np.concatenate([p[0:27], cap]) * 16).astype(np.int32))
+    cap = np.array([[p[16, 0], -size], [p[0, 0], -size]])  # straight up from the jaw's ends
+    hull = cv2.convexHull(np.round(np.concatenate([p[0:17], cap]) * 16).astype(np.int32))
     cv2.fillPoly(m, [hull], 1, cv2.LINE_8, shift=4)
+    # the brows may reach beyond the jaw's ends in the layout: keep them (a band along each brow)
+    thick = max(3, int(round(0.35 * np.linalg.norm(p[19] - p[37]))))
+    for first in (17, 22):
+        cv2.polylines(m, [np.round(p[first:first + 5] * 16).astype(np.int32)], False, 1, thick, cv2.LINE_8, shift=4)
     r = int(round(abs(margin) * size))
     if r:
         se = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
         m = cv2.dilate(m, se) if margin > 0 else cv2.erode(m, se)
     return cv2.GaussianBlur(m.astype(np.float32), (0, 0), feather_px)
+
+
+def non_skin_parts_mask(rig, size: int, parts=("teeth", "tongue"), grow_px: int = 4) -> np.ndarray:
+    """Where the rig's teeth and tongue take their texture (their UV triangles, grown): never
+    recoloured toward the skin tone. Zero when the rig has no such parts. Returns (size, size)
+    float32 in {0, 1}."""
+    import cv2
+
+    m = np.zeros((size, size), np.uint8)
+    rig_parts = getattr(rig, "parts", None) or {}
+    uv = getattr(rig, "uv", None)
+    for name in parts:
+        part = rig_parts.get(name)
+        if part is None or uv is None or getattr(part, "material", "face") != "face":
+            continue
+        px = np.asarray(uv, np.float64)[np.asarray(part.triangles)] * size - 0.5   # (T, 3, 2)
+        cv2.fillPoly(m, list(np.round(px * 16).astype(np.int32)), 1, cv2.LINE_8, shift=4)
+    if grow_px and m.any():
+        m = cv2.dilate(m, np.ones((2 * grow_px + 1,) * 2, np.uint8))
+    return m.astype(np.float32)
 
 
 def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: float = 1.0,
@@ -542,7 +567,8 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
     reference_tone = robust_skin_tone(ref.reshape(-1, 3)[skin_index])
     inv = (1.0 - mask)[..., None]
     ref_f = ref.astype(np.float32)
-    likeness = skin_likeness(ref, reference_tone)[..., None]
+    likeness = skin_likeness(ref, reference_tone) * (1.0 - non_skin_parts_mask(rig, size))
+    likeness = likeness[..., None]
     plan = TexturePlan(
         size=size, kind=kind, grid_step=grid_step, alpha=alpha, p_ref=p_ref, control_ref=control_ref,
         grid=grid, operator=operator, reference=ref, mask=mask, mask_grid=mask_grid,
