@@ -77,7 +77,7 @@ class StationProc:
         state = run_dir / "station.json"
         if state.exists():
             state.unlink()
-        self.p = subprocess.Popen([PY, "-m", "avatarbooth.cli", "launch", str(launch), *args], env=env(),
+        self.p = subprocess.Popen([PY, "-m", "avatarbooth.runtime.commands", "launch", str(launch), *args], env=env(),
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
         t_end = time.time() + timeout
         while not state.exists():

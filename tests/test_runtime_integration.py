@@ -22,7 +22,7 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def cli(*args, timeout=60, check=True):
-    p = subprocess.run([PY, "-m", "avatarbooth.cli", *map(str, args)], env=env(), capture_output=True, timeout=timeout)
+    p = subprocess.run([PY, "-m", "avatarbooth.runtime.commands", *map(str, args)], env=env(), capture_output=True, timeout=timeout)
     if check and p.returncode != 0:
         raise AssertionError(f"avatarbooth {' '.join(map(str, args))} -> {p.returncode}: {p.stderr.decode()[-2000:]}")
     return p
@@ -294,13 +294,14 @@ def test_launch_with_recordings_exits_when_all_terminal(tmp_path):
     assert tr["state"] == "exported" and len(tr["stages"]) >= 7
 
 
+@pytest.mark.slow
 def test_record_then_replay_replacing_a_node(station, tmp_path):
     from avatarbooth.messages import decode
     from avatarbooth.runtime.mcaprec import read_recording
 
     st = station
     mcap = tmp_path / "messages.mcap"
-    recorder = subprocess.Popen([PY, "-m", "avatarbooth.cli", "record", "-o", str(mcap), "--run", str(st.run_dir),
+    recorder = subprocess.Popen([PY, "-m", "avatarbooth.runtime.commands", "record", "-o", str(mcap), "--run", str(st.run_dir),
                                  "--json", "--duration", "20"], env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     time.sleep(1.0)   # the SUB must be connected before the messages flow (a tap, not a work edge)
     ids = submit(st.client, st.rec, 2)
@@ -340,6 +341,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_tcp_endpoints_with_curve_admit_only_allowed_keys(tmp_path):
     import zmq
 
@@ -380,7 +382,7 @@ def test_tcp_endpoints_with_curve_admit_only_allowed_keys(tmp_path):
 
 def test_echo_taps_topics_and_structured_logs(station):
     run = str(station.run_dir)
-    procs = [subprocess.Popen([PY, "-m", "avatarbooth.cli", "echo", topic, "--count", "1", "--timeout", "20", "--json", "--run", run],
+    procs = [subprocess.Popen([PY, "-m", "avatarbooth.runtime.commands", "echo", topic, "--count", "1", "--timeout", "20", "--json", "--run", run],
                               env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE) for topic in ("Log", "StereoPair")]
     time.sleep(1.5)   # a tap: it sees what flows after it connected
     ids = submit(station.client, station.rec)

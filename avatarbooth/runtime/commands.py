@@ -611,3 +611,23 @@ def cmd_bench(args) -> int:
              f"  small messages through one acked hop: {rep['small_msgs_per_s']:.0f} msgs/s"]
     _out(args, rep, "\n".join(lines))
     return 0
+
+
+def main(argv=None) -> int:
+    """``python -m avatarbooth.runtime.commands ...``: the station commands alone (no other part imported)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="avatarbooth", description="station runtime commands")
+    register(parser.add_subparsers(dest="command", metavar="COMMAND"))
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
