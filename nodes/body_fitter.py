@@ -501,7 +501,7 @@ def body_weights(widths_m: dict[str, float], height_m: float, ratios: "RigRatios
 # rendering the rig into the depth camera (for a_0 / a_m, and synthetic inputs)
 
 
-def render_depth(vertices: np.ndarray, triangles: np.ndarray, camera: Camera, max_bbox_px: int = 12) -> np.ndarray:
+def render_depth(vertices: np.ndarray, triangles: np.ndarray, camera: Camera, max_bbox_px: int = 32) -> np.ndarray:
     """Z-buffer rasterization of a triangle mesh into a camera: (H, W) float32 camera z, metres.
 
     0 where no triangle covers a pixel centre. Vectorised: triangles whose pixel bounding box
@@ -551,8 +551,11 @@ def render_depth(vertices: np.ndarray, triangles: np.ndarray, camera: Camera, ma
                 idx = (py * w + px)[inside]
                 np.minimum.at(zbuf, idx, zz)
 
-    if small.any():
-        raster(P[small], Z[small], lo[small], ext[small].max(axis=0))
+    emax = ext.max(axis=1)
+    for lo_e, hi_e in ((0, 2), (3, 4), (5, 8), (9, 16), (17, max_bbox_px)):   # buckets: few offsets for tiny triangles
+        sel = small & (emax >= lo_e) & (emax <= hi_e)
+        if sel.any():
+            raster(P[sel], Z[sel], lo[sel], ext[sel].max(axis=0))
     for i in np.flatnonzero(~small):   # large triangles: the whole box at once
         (x0, y0), e1, e2 = P[i, 0], P[i, 1] - P[i, 0], P[i, 2] - P[i, 0]
         det = e1[0] * e2[1] - e1[1] * e2[0]
@@ -694,9 +697,10 @@ def render_rig_frame(rig, camera: Camera, height_m: float, v: np.ndarray | None 
 
 def _camera_key(camera: Camera) -> str:
     """Cache key of a depth camera, rounded so that re-calibrations of one station (and the
-    synthesizer's jittered cameras) share their rig ratios: 1 px, 1 cm, 0.005 in R."""
-    return json.dumps([np.round(camera.K, 0).tolist(), np.round(camera.t, 2).tolist(),
-                       np.round(np.asarray(camera.R) / 0.005).astype(int).tolist(), list(camera.image_size)])
+    synthesizer's jittered cameras) share their rig ratios: 1 px in K, 5 cm in t, 0.02 in R
+    (the ratios change by far less than the sensor's resolution over such differences)."""
+    return json.dumps([np.round(camera.K, 0).tolist(), np.round(np.asarray(camera.t) / 0.05).astype(int).tolist(),
+                       np.round(np.asarray(camera.R) / 0.02).astype(int).tolist(), list(camera.image_size)])
 
 
 def rig_body_ratios(rig, camera: Camera, limits: BodyLimits | None = None,
@@ -989,7 +993,10 @@ class BodyFitter(_NodeBase):
     """DepthFrame + FaceLandmarks (joined by capture_id) -> BodyShape (§5.3).
 
     Params (launch file): ``limits`` (BodyLimits fields), ``body_presets`` ({name: {height_m,
-    weights}}), ``gender`` (params of :class:`avatarbooth.nodes.gender.GenderClassifier`).
+    weights}}), ``gender`` (params of :class:`avatarbooth.nodes.gender.GenderClassifier`:
+    method, fisher_model, c_max), ``calibration`` (optional path of the station's
+    calibration.json: the rig ratios a_0/a_m for its depth camera are measured at setup; any
+    other depth camera gets its own, measured once on its first capture and cached).
     """
 
     name = "body_fitter"
@@ -1008,6 +1015,10 @@ class BodyFitter(_NodeBase):
         self.gender = GenderClassifier(**(params.get("gender") or {}))
         self.gender.warm_up()
         self._ratios: dict[str, RigRatios] = {}
+        if params.get("calibration"):   # the station's calibration.json: measure a_0/a_m now, not on capture 1
+            from avatarbooth.cameras import Calibration
+
+            self.ratios_for(Calibration.load(params["calibration"]).depth)
 
     def ratios_for(self, camera: Camera) -> RigRatios:
         key = _camera_key(camera)
