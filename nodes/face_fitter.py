@@ -17,11 +17,16 @@ held) and projection of the step; stop at a relative cost decrease or step below
 iterations (the paper's Ceres settings). The rigid transform compensates head pose and the
 rig/station offset; it is not an output (§5.2).
 
-IPD (§5.2 last paragraph): ``ipd_mm_landmarks`` is the paper's estimate, the distance between the
-means of the two eyes' six 3-D landmarks; ``ipd_mm_eyeballs`` the distance between the fitted
-rig's eyeball centres. :data:`IPD_METHOD` names the one reported as ``ipd_mm``, chosen by
-measurement against the pupil distance of synthetic truth (tests/test_face_fit.py; fit-face on
-synthetic captures).
+IPD (§5.2 last paragraph), four estimates, each kept in the output:
+``ipd_mm_landmarks`` the paper's, the distance between the means of the two eyes' six 3-D
+landmarks; ``ipd_mm_eyeballs`` the distance between the fitted rig's eyeball centres;
+``ipd_mm_landmarks_rig`` the paper's corrected by the fitted rig's own gap between eye-landmark
+means and eyeball centres; ``ipd_mm_pupils`` the distance between the pupil centres found by the
+MediaPipe iris model in both photos and triangulated (landmark stage). :data:`IPD_METHOD` names
+the one reported as ``ipd_mm``, chosen by measurement against the pupil distance of synthetic
+truth: on 24 rendered captures (``avatarbooth synth --faces faces_london``, then ``fit-face``)
+the mean absolute errors were pupils 1.42 mm, eyeballs 2.00, landmarks_rig 2.25, landmarks 2.83
+(without rendering, from rig landmarks with 1 px noise, eyeballs: 0.09 mm).
 """
 from __future__ import annotations
 
@@ -33,8 +38,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-#: which IPD estimate becomes ``ipd_mm`` ("eyeballs", "landmarks" or "landmarks_rig"); see the module docstring
-IPD_METHOD = "eyeballs"
+#: which IPD estimate becomes ``ipd_mm`` ("pupils", "eyeballs", "landmarks" or "landmarks_rig");
+#: see the module docstring. "pupils" needs the triangulated pupils (landmark stage, MediaPipe
+#: iris model); without them IPD_FALLBACK is used.
+IPD_METHOD = "pupils"
+IPD_FALLBACK = "eyeballs"
 #: z weight of the inner landmarks; 1.0 is the paper's Eq. 2 (see landmark_scales)
 DEPTH_WEIGHT = 1.0
 RIGHT_EYE, LEFT_EYE = slice(36, 42), slice(42, 48)
@@ -46,7 +54,7 @@ class FaceFit:
     """Result of :func:`fit_face_shape`.
 
     weights (15,) in [0, 1]; rotation (3, 3) and translation (3,) map rig to station
-    (q ≈ R M(w) + t); ipd_mm and its two estimates in mm; rms_mm the RMS of the weighted
+    (q ≈ R M(w) + t); ipd_mm (the estimate named by ipd_method) and each estimate in mm; rms_mm the RMS of the weighted
     residuals S_i(q_i − R M_i − t) over the 68 points; iterations of LM; cost = E (m²).
     """
 
@@ -59,6 +67,7 @@ class FaceFit:
     ipd_mm_landmarks_rig: float
     rms_mm: float
     iterations: int
+    ipd_mm_pupils: float = math.nan
     cost: float = 0.0
     converged: bool = True
     ipd_method: str = IPD_METHOD
@@ -203,7 +212,7 @@ def ipd_from_eyeballs_mm(rig, w: np.ndarray) -> float:
 
 def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_iter: int = 50,
                    init_weights: float = 0.5, ipd_method: str | None = None,
-                   depth_weight: float | None = None) -> FaceFit:
+                   depth_weight: float | None = None, pupils_3d: np.ndarray | None = None) -> FaceFit:
     """Fit the face identity weights to the 3-D landmarks (paper §5.2, Eq. 2).
 
     Args:
@@ -212,9 +221,11 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
             ``eye_centers`` ...; CONTRACTS.md).
         tol, max_iter: stopping rule (paper: 1e-10, 50).
         init_weights: starting value of every weight.
-        ipd_method: which estimate is ``ipd_mm``: "eyeballs", "landmarks" (the paper's) or
-            "landmarks_rig" (default :data:`IPD_METHOD`).
+        ipd_method: which estimate is ``ipd_mm``: "pupils", "eyeballs", "landmarks" (the
+            paper's) or "landmarks_rig" (default :data:`IPD_METHOD`).
         depth_weight: z weight of the inner landmarks (default :data:`DEPTH_WEIGHT`; 1 = Eq. 2).
+        pupils_3d: (2, 3) triangulated pupil centres when the landmark stage found them; gives
+            the "pupils" IPD (the default when present, else "eyeballs").
     Returns:
         FaceFit.
     """
@@ -249,13 +260,21 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
     # the paper's estimate, corrected by the fitted rig's own gap between eye-landmark means and pupils
     ipd_lm_rig = ipd_lm - (ipd_from_landmarks_mm(F0 + np.tensordot(w, B, 1)) - ipd_eye)
     estimates = {"eyeballs": ipd_eye, "landmarks": ipd_lm, "landmarks_rig": ipd_lm_rig}
+    ipd_pupils = math.nan
+    if pupils_3d is not None:
+        pq = np.asarray(pupils_3d, np.float64).reshape(2, 3)
+        if np.all(np.isfinite(pq)):
+            ipd_pupils = estimates["pupils"] = 1000.0 * float(np.linalg.norm(pq[0] - pq[1]))
     method = ipd_method or IPD_METHOD
-    if method not in estimates:
-        raise ValueError(f"ipd_method must be one of {', '.join(estimates)}, got {method!r}")
+    if method == "pupils" and "pupils" not in estimates:
+        method = IPD_FALLBACK
+    if method not in estimates and method != "pupils":
+        raise ValueError(f"ipd_method must be one of pupils, {', '.join(estimates)}, got {method!r}")
     t_end = time.perf_counter()
     return FaceFit(
         weights=w, rotation=R, translation=t,
         ipd_mm=estimates[method], ipd_mm_landmarks=ipd_lm, ipd_mm_eyeballs=ipd_eye, ipd_mm_landmarks_rig=ipd_lm_rig,
+        ipd_mm_pupils=ipd_pupils,
         rms_mm=float(np.sqrt(np.mean(res_mm ** 2))), iterations=int(iters), cost=float(cost), converged=converged,
         ipd_method=method, residuals_mm=res_mm,
         timings_ms={"fit_ms": round(1000 * (t_fit - t0), 3), "total_ms": round(1000 * (t_end - t0), 3)},
@@ -324,7 +343,7 @@ def face_shape_message(fit: FaceFit, rig):
 
 class FaceFitter(_node_base()):
     """FaceLandmarks -> FaceShape. Parameters: ``tolerance`` (1e-10), ``max_iterations`` (50),
-    ``ipd_method`` (eyeballs|landmarks|landmarks_rig), ``depth_weight`` (z weight of the inner
+    ``ipd_method`` (pupils|eyeballs|landmarks|landmarks_rig), ``depth_weight`` (z weight of the inner
     landmarks), ``max_rms_mm`` (fail the stage above it; default 25)."""
 
     name = "face_fitter"
@@ -343,9 +362,13 @@ class FaceFitter(_node_base()):
         q = np.asarray(lm.landmarks_3d, np.float64)
         if not np.all(np.isfinite(q)):
             raise StageFailure("the 3-D landmarks hold NaN/inf (triangulation failed) — check the calibration and capture again")
+        pupils = (lm.faces or {}).get("pupils") or {}
         fit = fit_face_shape(q, self.rig, tol=float(self.params.get("tolerance", 1e-10)),
                              max_iter=int(self.params.get("max_iterations", 50)),
-                             ipd_method=self.params.get("ipd_method"), depth_weight=self.params.get("depth_weight"))
+                             ipd_method=self.params.get("ipd_method"), depth_weight=self.params.get("depth_weight"),
+                             pupils_3d=pupils.get("points_3d"))
+        ctx.log(f"IPD {fit.ipd_mm:.1f} mm ({fit.ipd_method})", ipd_mm_pupils=fit.ipd_mm_pupils,
+                ipd_mm_eyeballs=fit.ipd_mm_eyeballs, ipd_mm_landmarks=fit.ipd_mm_landmarks)
         limit = float(self.params.get("max_rms_mm", 25.0))
         if fit.rms_mm > limit:
             raise StageFailure(f"the face shape does not fit the landmarks (RMS {fit.rms_mm:.1f} mm > {limit:.0f} mm) — "
@@ -369,7 +392,7 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
     lm = detect_stereo_landmarks(cap.c1_jpeg, cap.c2_jpeg, cap.calibration, backend, limits,
                                  names=(f"{cap.folder}/c1.jpg", f"{cap.folder}/c2.jpg"))
     t1 = time.perf_counter()
-    fit = fit_face_shape(lm.landmarks_3d, rig, **fit_opts)
+    fit = fit_face_shape(lm.landmarks_3d, rig, pupils_3d=lm.pupils_3d, **fit_opts)
     t2 = time.perf_counter()
     out = {
         "capture": str(cap.folder), "capture_id": cap.capture_id, "best_camera": lm.best_camera,
@@ -378,6 +401,8 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
         "ipd_mm": round(fit.ipd_mm, 3), "ipd_method": fit.ipd_method,
         "ipd_mm_landmarks": round(fit.ipd_mm_landmarks, 3), "ipd_mm_eyeballs": round(fit.ipd_mm_eyeballs, 3),
         "ipd_mm_landmarks_rig": round(fit.ipd_mm_landmarks_rig, 3),
+        "ipd_mm_pupils": None if math.isnan(fit.ipd_mm_pupils) else round(fit.ipd_mm_pupils, 3),
+        "pupils": lm.pupils_dict(),
         "rms_mm": round(fit.rms_mm, 4), "iterations": fit.iterations,
         "reprojection_px": np.round(lm.reprojection_px, 3).tolist(),
         "reprojection_px_median": round(float(np.median(lm.reprojection_px)), 3),
@@ -399,6 +424,8 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
             tr["ipd_error_mm"] = {"landmarks": round(fit.ipd_mm_landmarks - truth["ipd_mm"], 3),
                                   "eyeballs": round(fit.ipd_mm_eyeballs - truth["ipd_mm"], 3),
                                   "landmarks_rig": round(fit.ipd_mm_landmarks_rig - truth["ipd_mm"], 3)}
+            if not math.isnan(fit.ipd_mm_pupils):
+                tr["ipd_error_mm"]["pupils"] = round(fit.ipd_mm_pupils - truth["ipd_mm"], 3)
         tw = truth.get("face_weights") or {}
         if tw and all(k in tw for k in rig.face_names):
             tv = np.array([tw[k] for k in rig.face_names])
@@ -426,8 +453,10 @@ def summarise_truth(rows: list[dict]) -> dict:
     out: dict = {"n": len(rows)}
     ipd = [r["truth"]["ipd_error_mm"] for r in rows if "ipd_error_mm" in r["truth"]]
     if ipd:
-        out["ipd_mean_abs_error_mm"] = {k: round(float(np.mean([abs(e[k]) for e in ipd])), 3) for k in ipd[0]}
-        out["ipd_mean_error_mm"] = {k: round(float(np.mean([e[k] for e in ipd])), 3) for k in ipd[0]}
+        keys = sorted(set().union(*ipd))
+        out["ipd_mean_abs_error_mm"] = {k: round(float(np.mean([abs(e[k]) for e in ipd if k in e])), 3) for k in keys}
+        out["ipd_mean_error_mm"] = {k: round(float(np.mean([e[k] for e in ipd if k in e])), 3) for k in keys}
+        out["ipd_n"] = {k: sum(k in e for e in ipd) for k in keys}
         out["ipd_best_method"] = min(out["ipd_mean_abs_error_mm"], key=out["ipd_mean_abs_error_mm"].get)
     for key in ("weights_rmse", "landmarks_3d_error_mm"):
         vals = [r["truth"][key] for r in rows if key in r["truth"]]
@@ -471,8 +500,8 @@ def cmd_fit_face(args) -> int:
         if "error" in out:
             print(f"{out['capture']}: FAILED {out['error']}")
             continue
-        print(f"{out['capture']}: best camera {out['best_camera']}, IPD {out['ipd_mm']:.1f} mm "
-              f"(landmarks {out['ipd_mm_landmarks']:.1f}, eyeballs {out['ipd_mm_eyeballs']:.1f}, "
+        print(f"{out['capture']}: best camera {out['best_camera']}, IPD {out['ipd_mm']:.1f} mm ({out['ipd_method']}; "
+              f"pupils {out['ipd_mm_pupils']}, landmarks {out['ipd_mm_landmarks']:.1f}, eyeballs {out['ipd_mm_eyeballs']:.1f}, "
               f"landmarks_rig {out['ipd_mm_landmarks_rig']:.1f}), RMS {out['rms_mm']:.2f} mm, {out['iterations']} iterations")
         if len(folders) == 1:
             for k, v in out["weights"].items():
@@ -493,7 +522,7 @@ def register(subparsers) -> None:
     p.add_argument("--backend", choices=("dlib", "mediapipe"), default=None)
     p.add_argument("--depth-weight", type=float, default=None,
                    help=f"z weight of the inner landmarks (default {DEPTH_WEIGHT}; 1 = the paper's Eq. 2)")
-    p.add_argument("--ipd-method", choices=("eyeballs", "landmarks", "landmarks_rig"), default=None,
+    p.add_argument("--ipd-method", choices=("pupils", "eyeballs", "landmarks", "landmarks_rig"), default=None,
                    help=f"which IPD estimate is ipd_mm (default {IPD_METHOD})")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_fit_face)

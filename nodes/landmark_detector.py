@@ -27,12 +27,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from avatarbooth.nodes.landmarks.backends import (  # noqa: F401  (re-exported)
-    BACKENDS, Face, LandmarkError, decode_image, get_backend, read_image_file,
+    BACKENDS, Face, LandmarkError, decode_image, get_backend, get_iris_model, read_image_file,
 )
 from avatarbooth.nodes.landmarks import geometry
 
 #: the default backend, chosen by measured NME on ../shared/data/faces_68pt (landmarks-eval):
-#: dlib 0.029 vs mediapipe 0.063 mean over the 8 photos both found
+#: dlib 0.029 vs mediapipe 0.058 mean NME over the 8 photos both found
 DEFAULT_BACKEND = "dlib"
 LICENCE_CLEAN_BACKEND = "mediapipe"
 
@@ -53,7 +53,18 @@ class StereoLandmarks:
     view_angles_deg: dict = field(default_factory=dict)
     head_pose_deg: dict = field(default_factory=dict)
     backend: str = DEFAULT_BACKEND
+    pupils_2d: np.ndarray | None = None          # (2 cameras, 2 eyes [right, left], 2) pixels
+    pupils_3d: np.ndarray | None = None          # (2, 3) station metres [subject's right, left]
+    pupils_reprojection_px: np.ndarray | None = None
     timings_ms: dict = field(default_factory=dict)
+
+    def pupils_dict(self) -> dict:
+        """The pupils as plain lists (carried in FaceLandmarks.faces["pupils"])."""
+        if self.pupils_3d is None:
+            return {}
+        return {"c1": self.pupils_2d[0].tolist(), "c2": self.pupils_2d[1].tolist(),
+                "points_3d": self.pupils_3d.tolist(), "reprojection_px": self.pupils_reprojection_px.tolist(),
+                "ipd_mm": round(1000.0 * float(np.linalg.norm(self.pupils_3d[0] - self.pupils_3d[1])), 3)}
 
 
 def backend_for(params: dict | None) -> str:
@@ -64,8 +75,9 @@ def backend_for(params: dict | None) -> str:
     return str(params.get("backend") or DEFAULT_BACKEND)
 
 
-def _detect_photo(data: bytes, where: str, backend_name: str, expected_size: tuple[int, int] | None):
-    """Decode one photo and detect its faces: -> (bgr, faces, timings)."""
+def _detect_photo(data: bytes, where: str, backend_name: str, expected_size: tuple[int, int] | None,
+                  pupils: bool = True):
+    """Decode one photo, detect its faces and the largest face's pupils: -> (bgr, faces, pupils, timings)."""
     timings: dict = {}
     t0 = time.perf_counter()
     bgr = decode_image(data, where)
@@ -77,7 +89,13 @@ def _detect_photo(data: bytes, where: str, backend_name: str, expected_size: tup
                                 "— the camera's image size or orientation changed; recalibrate (`avatarbooth calibrate stereo`) "
                                 "or set the camera back to the calibrated size")
     faces = get_backend(backend_name).detect(bgr, timings)
-    return bgr, faces, timings
+    pup = None
+    iris = get_iris_model() if pupils and faces else None
+    if iris is not None:
+        t1 = time.perf_counter()
+        pup = iris.pupils(bgr, faces[0].points)
+        timings["pupils_ms"] = 1000 * (time.perf_counter() - t1)
+    return bgr, faces, pup, timings
 
 
 def check_faces(faces: list[Face], where: str, limits: dict) -> float:
@@ -101,7 +119,7 @@ def check_faces(faces: list[Face], where: str, limits: dict) -> float:
 
 def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detector: str | None = None,
                             limits: dict | None = None, names: tuple[str, str] = ("c1.jpg", "c2.jpg"),
-                            pool: ThreadPoolExecutor | None = None) -> StereoLandmarks:
+                            pool: ThreadPoolExecutor | None = None, pupils: bool = True) -> StereoLandmarks:
     """Stereo landmarks, 3-D landmarks, best camera, QA and face crop of one capture (paper §5.1).
 
     Args:
@@ -110,6 +128,8 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
         detector: backend name ("dlib" default, "mediapipe").
         limits: QA limits overriding :data:`geometry.DEFAULT_LIMITS`.
         names: how errors name the two photos.
+        pupils: also find both pupils in both photos (MediaPipe iris model, when installed) and
+            triangulate them: the direct IPD measurement.
     Raises:
         LandmarkError: unreadable photo, size not matching the calibration, no face, a second large
             face, a face too small — the message names the photo.
@@ -125,7 +145,7 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
     own_pool = pool is None
     pool = pool or ThreadPoolExecutor(2, thread_name_prefix="landmarks")
     try:
-        futs = [pool.submit(_detect_photo, datas[k], names[k], backend_name, cams[k].image_size) for k in (0, 1)]
+        futs = [pool.submit(_detect_photo, datas[k], names[k], backend_name, cams[k].image_size, pupils) for k in (0, 1)]
         results = [f.result() for f in futs]
     finally:
         if own_pool:
@@ -134,6 +154,10 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
     ratios = [check_faces(results[k][1], names[k], limits) for k in (0, 1)]
     p = np.stack([results[k][1][0].points for k in (0, 1)])
     q, err = triangulate(cal.c1, cal.c2, p[0], p[1])
+    pupils_2d = pupils_3d = pupils_err = None
+    if results[0][2] is not None and results[1][2] is not None:
+        pupils_2d = np.stack([results[0][2], results[1][2]])
+        pupils_3d, pupils_err = triangulate(cal.c1, cal.c2, pupils_2d[0], pupils_2d[1])
     centers = {"c1": cal.c1.center, "c2": cal.c2.center}
     L = {**geometry.DEFAULT_LIMITS, **(limits or {})}
     offset_deg = L.get("pitch_offset_deg", geometry.FACE_PLANE_PITCH_OFFSET_DEG)
@@ -150,9 +174,10 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
     yaw, pitch, roll = geometry.yaw_pitch_roll(geometry.face_frame(q, offset_deg))
     t_end = time.perf_counter()
     timings = {
-        "decode_ms": {n: round(results[k][2]["decode_ms"], 2) for k, n in enumerate(("c1", "c2"))},
-        "detect_ms": {n: round(results[k][2].get("detect_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
-        "predict_ms": {n: round(results[k][2].get("predict_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        "decode_ms": {n: round(results[k][3]["decode_ms"], 2) for k, n in enumerate(("c1", "c2"))},
+        "detect_ms": {n: round(results[k][3].get("detect_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        "predict_ms": {n: round(results[k][3].get("predict_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        "pupils_ms": {n: round(results[k][3].get("pupils_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
         "photos_ms": round(1000 * (t_detect - t_all), 2),
         "geometry_ms": round(1000 * (t_end - t_detect), 2),
         "total_ms": round(1000 * (t_end - t_all), 2),
@@ -163,7 +188,8 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
         faces={n: [f.to_json() for f in results[k][1]] for k, n in enumerate(("c1", "c2"))},
         view_angles_deg={k: round(v, 2) for k, v in angles.items()},
         head_pose_deg={"yaw": round(yaw, 2), "pitch": round(pitch, 2), "roll": round(roll, 2)},
-        backend=backend_name, timings_ms=timings,
+        backend=backend_name, pupils_2d=pupils_2d, pupils_3d=pupils_3d, pupils_reprojection_px=pupils_err,
+        timings_ms=timings,
     )
 
 
@@ -196,6 +222,7 @@ class LandmarkDetector(_node_base()):
         self.backend = backend_for(self.params)
         self.limits = dict(self.params.get("limits") or self.params.get("qa") or {})
         get_backend(self.backend)  # one model load per process
+        get_iris_model()
         self.pool = ThreadPoolExecutor(2, thread_name_prefix="landmarks")
 
     def teardown(self):
@@ -208,7 +235,7 @@ class LandmarkDetector(_node_base()):
         pair = inputs["StereoPair"]
         try:
             r = detect_stereo_landmarks(bytes(pair.c1_jpeg), bytes(pair.c2_jpeg), pair.calibration, self.backend,
-                                        self.limits, pool=self.pool)
+                                        self.limits, pool=self.pool, pupils=bool(self.params.get("pupils", True)))
         except LandmarkError as exc:
             raise StageFailure(str(exc)) from None
         for item in r.qa:
@@ -218,7 +245,7 @@ class LandmarkDetector(_node_base()):
             points_2d=r.points_2d.astype(np.float32), landmarks_3d=r.landmarks_3d.astype(np.float64),
             reprojection_px=r.reprojection_px.astype(np.float32), best_camera=r.best_camera, qa=r.qa,
             crop=r.crop, crop_offset=[int(v) for v in r.crop_offset], crop_points=r.crop_points.astype(np.float32),
-            calibration=pair.calibration, faces=r.faces,
+            calibration=pair.calibration, faces={**r.faces, "pupils": r.pupils_dict()},
             timings_ms={**r.timings_ms, "backend": r.backend, "view_angles_deg": r.view_angles_deg,
                         "head_pose_deg": r.head_pose_deg},
         )]

@@ -112,6 +112,11 @@ def test_ipd_estimates(fake_rig, cal):
         assert ff.fit_face_shape(q, fake_rig, ipd_method=m).ipd_mm == pytest.approx(v)
     with pytest.raises(ValueError, match="ipd_method"):
         ff.fit_face_shape(q, fake_rig, ipd_method="guess")
+    # triangulated pupils give the direct estimate, the default; without them the fallback
+    pupils = np.array([[-0.031, 1.7, 0.1], [0.031, 1.7, 0.1]])
+    withp = ff.fit_face_shape(q, fake_rig, pupils_3d=pupils)
+    assert withp.ipd_mm_pupils == pytest.approx(62.0) and withp.ipd_mm == pytest.approx(62.0) and withp.ipd_method == "pupils"
+    assert fit.ipd_method == ff.IPD_FALLBACK and fit.ipd_mm == pytest.approx(fit.ipd_mm_eyeballs)
 
 
 def test_depth_weight_option(fake_rig, cal):
@@ -171,11 +176,11 @@ def test_node_fits_face_landmarks(cal):
     rng = np.random.default_rng(13)
     q, truth = synthetic_landmarks(rig, rng, cal, noise_px=0.0)
 
-    def msg(q3):
+    def msg(q3, faces=None):
         return FaceLandmarks(points_2d=truth["points_2d"].astype(np.float32), landmarks_3d=q3,
                              reprojection_px=np.zeros(68, np.float32), best_camera="c1", qa=[],
                              crop=np.zeros((4, 4, 3), np.uint8), crop_offset=[0, 0],
-                             crop_points=np.zeros((68, 2), np.float32), calibration=cal.to_dict())
+                             crop_points=np.zeros((68, 2), np.float32), calibration=cal.to_dict(), faces=faces or {})
 
     runner = InlineNode(ff.FaceFitter, {})
     try:
@@ -190,5 +195,8 @@ def test_node_fits_face_landmarks(cal):
         with pytest.raises(StageFailure, match="does not fit"):
             runner.run({"FaceLandmarks": msg(q + rng.normal(scale=0.1, size=q.shape))})
         assert runner.run({"FaceLandmarks": msg(q)})[0].ipd_mm == pytest.approx(shape.ipd_mm)
+        # pupils forwarded by the landmark stage become the reported IPD
+        pup = {"pupils": {"points_3d": [[-0.03, 1.6, 0.1], [0.031, 1.6, 0.1]]}}
+        assert runner.run({"FaceLandmarks": msg(q, pup)})[0].ipd_mm == pytest.approx(61.0)
     finally:
         runner.close()

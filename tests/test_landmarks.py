@@ -136,6 +136,22 @@ def test_stereo_landmarks_triangulate_onto_the_picture_plane(name, pair, cal):
     assert abs(r.head_pose_deg["yaw"]) < 5 and abs(r.head_pose_deg["roll"]) < 6
 
 
+def test_pupils_are_found_and_triangulated(pair, cal):
+    if backends.get_iris_model() is None:
+        pytest.skip("MediaPipe iris model not installed")
+    r = ld.detect_stereo_landmarks(pair[0], pair[1], cal, "dlib")
+    assert r.pupils_2d.shape == (2, 2, 2) and r.pupils_3d.shape == (2, 3)
+    for k in (0, 1):
+        for eye, s in ((0, 36), (1, 42)):
+            e = r.points_2d[k, s:s + 6]
+            assert e[:, 0].min() < r.pupils_2d[k, eye, 0] < e[:, 0].max()  # between the eye corners
+            assert abs(r.pupils_2d[k, eye, 1] - e[:, 1].mean()) < 0.5 * np.ptp(e[:, 0])
+    assert np.all(np.abs(r.pupils_3d[:, 2] - 0.10) < 0.01)  # on the picture plane
+    assert r.pupils_3d[0, 0] < r.pupils_3d[1, 0]  # subject's right pupil at -x
+    d = r.pupils_dict()
+    assert d["ipd_mm"] == pytest.approx(1000 * np.linalg.norm(r.pupils_3d[0] - r.pupils_3d[1]), abs=1e-3)
+
+
 def test_best_camera_follows_the_head_pose():
     """Fig. 8: the camera whose viewpoint is closest to the face direction, not the face position."""
     from avatarbooth.nodes.landmarks.synthetic import rotation_from_euler_deg
