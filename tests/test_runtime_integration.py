@@ -279,7 +279,8 @@ def test_launch_with_recordings_exits_when_all_terminal(tmp_path):
     for i in range(3):
         make_recording(tmp_path / "recs" / f"c{i}", capture_id=f"c{i}")
     make_recording(tmp_path / "recs" / "bad", capture_id="bad", c1=b"NOFACE")
-    graph = fake_graph(tmp_path)
+    mcap = tmp_path / "all.mcap"
+    graph = fake_graph(tmp_path, extra_nodes=[{"name": "recorder", "impl": "mcap", "params": {"path": str(mcap)}}])
     p = cli("launch", graph, "--recordings", tmp_path / "recs", "--json", timeout=90)
     out = json.loads(p.stdout)
     assert out["captures"] == 4 and out["exported"] == 3 and out["failed"] == 1
@@ -292,6 +293,11 @@ def test_launch_with_recordings_exits_when_all_terminal(tmp_path):
     assert len(st["captures"]) == 4
     tr = json.loads(cli("trace", "c2", "--store", tmp_path / "store", "--json").stdout)
     assert tr["state"] == "exported" and len(tr["stages"]) >= 7
+    # the recorder node (a consumer on the work path) recorded every message, frames included
+    from avatarbooth.runtime.mcaprec import read_recording
+
+    recorded = [e["schema"] for _, e, _ in read_recording(mcap)]
+    assert recorded.count("StereoPair") == 4 and recorded.count("AvatarReady") == 3 and recorded.count("StageError") == 1
 
 
 @pytest.mark.slow
