@@ -337,6 +337,23 @@ class GenderClassifier:
         return self.classify(crop, pts)
 
 
+_DEFAULT: dict = {}
+_DEFAULT_LOCK = threading.Lock()
+
+
+def classify_gender(crop: np.ndarray, crop_points: np.ndarray, method: str = "onnx") -> GenderResult:
+    """The stage function (CONTRACTS.md): forwarded BGR face crop + its (68, 2) points -> GenderResult.
+
+    Uses one process-wide :class:`GenderClassifier` per method (its nets are per thread).
+    Raises GenderError when the crop holds no usable face.
+    """
+    with _DEFAULT_LOCK:
+        clf = _DEFAULT.get(method)
+        if clf is None:
+            clf = _DEFAULT[method] = GenderClassifier(method)
+    return clf.classify(crop, crop_points)
+
+
 # --------------------------------------------------------------------------------------------
 # detection for whole photos (commands, evaluation; the station gets crops from the detector)
 

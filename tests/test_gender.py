@@ -85,6 +85,12 @@ def test_classify_crop_astronaut_is_female(clf, astronaut):
     assert clf.classify(crop[:, ::-1][:, ::-1], pts).label == "female"
 
 
+def test_stage_function(astronaut):
+    _, crop, pts = astronaut
+    r = G.classify_gender(crop, pts)
+    assert isinstance(r, G.GenderResult) and r.label == "female"
+
+
 def test_bad_crops_are_clear_errors(clf):
     with pytest.raises(G.GenderError, match="68"):
         clf.classify(np.zeros((100, 100, 3), np.uint8), np.zeros((5, 2)))
