@@ -10,7 +10,10 @@ Stage function :func:`detect_stereo_landmarks` (what ``avatarbooth process`` and
    the camera whose viewpoint is closest to the face direction (§5.1, Fig. 8);
 4. capture QA {check, ok, value, limit, advice}; only no face or a second face of at least half the
    largest's area fails the capture (DESIGN QA);
-5. cut the best camera's full-resolution face crop, so no later stage decodes an 18 MP JPEG again.
+5. cut the best camera's full-resolution face crop, so no later stage decodes an 18 MP JPEG again;
+6. find both pupils in both photos (MediaPipe iris model on the 68-point eye corners) and
+   triangulate them — the direct IPD measurement the face fitter reports (FaceLandmarks carries
+   them in ``faces["pupils"]``).
 
 Commands: ``avatarbooth landmarks IMAGE... [--backend dlib|mediapipe] --json``,
 ``avatarbooth landmarks-eval DIR --json`` (NME per image and backend), ``avatarbooth licences``,
