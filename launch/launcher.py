@@ -300,7 +300,9 @@ class Launcher:
         logf = open(p.log_path, "ab")
         env = dict(os.environ, PYTHONUNBUFFERED="1", **p.env)
         p.popen = subprocess.Popen([sys.executable, "-m", module, json.dumps(spec)], stdin=subprocess.DEVNULL,
-                                   stdout=logf, stderr=subprocess.STDOUT, pass_fds=(w,), env=env, close_fds=True)
+                                   stdout=logf, stderr=subprocess.STDOUT, pass_fds=(w,), env=env, close_fds=True,
+                                   process_group=0)   # own group: a terminal's Ctrl-C reaches the launcher only,
+                                                      # which then stops each node once, in order
         logf.close()
         os.close(w)
         os.set_blocking(r, False)

@@ -255,7 +255,7 @@ def test_ctrl_c_stops_every_process_within_5_s(tmp_path):
     pids = st.pids()
     assert len(pids) == 9 and all(alive(p) for p in pids)
     t0 = time.time()
-    st.p.send_signal(signal.SIGINT)
+    os.killpg(st.p.pid, signal.SIGINT)     # what a terminal's Ctrl-C does: the launcher's whole group
     st.p.wait(timeout=10)
     left = wait_gone(pids + [st.p.pid], 5.0 - (time.time() - t0))
     assert not left, f"still running after Ctrl-C: {left}"
