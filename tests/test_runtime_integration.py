@@ -428,3 +428,24 @@ def test_setup_failure_stops_the_launch_naming_the_problem(tmp_path):
     (tmp_path / "bad.yaml").write_text(yaml.safe_dump(doc))
     p = cli("launch", tmp_path / "bad.yaml", check=False)
     assert p.returncode == 1 and b"player" in p.stderr and b"ptp" in p.stderr
+
+
+def test_bus_killed_is_restarted_and_nodes_register_again(station):
+    procs = {p["name"]: p for p in station.client.processes()}
+    n_workers = len(station.client.request("ctl", {"cmd": "workers"})["workers"])
+    os.kill(procs["bus"]["pid"], signal.SIGKILL)
+    t_end = time.time() + 30
+    workers = []
+    while time.time() < t_end:
+        try:
+            workers = station.client.request("ctl", {"cmd": "workers"}, timeout_s=1)["workers"]
+        except TimeoutError:
+            workers = []
+        if len(workers) == n_workers:
+            break
+        time.sleep(0.2)
+    assert len(workers) == n_workers, workers
+    new = {p["name"]: p for p in station.client.processes()}["bus"]
+    assert new["pid"] != procs["bus"]["pid"] and new["restarts"] == procs["bus"]["restarts"] + 1
+    rows = station.client.wait_terminal(submit(station.client, station.rec), 30)
+    assert rows[0]["state"] == "exported"
