@@ -500,7 +500,8 @@ def eye_opening_mask(p_ref: np.ndarray, size: int, grow: float = 1.25, feather_p
     return cv2.GaussianBlur(m, (0, 0), feather_px) if feather_px > 0 else m
 
 
-def face_region_mask(p_ref: np.ndarray, size: int, margin: float = 0.0, feather_px: float = 5.0) -> np.ndarray:
+def face_region_mask(p_ref: np.ndarray, size: int, margin: float = 0.0, feather_px: float = 5.0,
+                     upper_jaw_pull: tuple = (0.025, 0.02, 0.01)) -> np.ndarray:
     """Where the photo shows face (a guard beyond the paper): the convex hull of the jaw contour
     0–16 and the band straight above its ends (forehead and scalp), plus a band along each brow,
     grown (or, negative, shrunk) by ``margin`` of the texture width and feathered. Beyond the jaw contour the
@@ -510,8 +511,16 @@ def face_region_mask(p_ref: np.ndarray, size: int, margin: float = 0.0, feather_
 
     p = np.asarray(p_ref, np.float64)
     m = np.zeros((size, size), np.uint8)
-    cap = np.array([[p[16, 0], -size], [p[0, 0], -size]])  # straight up from the jaw's ends
-    hull = cv2.convexHull(np.round(np.concatenate([p[0:17], cap]) * 16).astype(np.int32))
+    # the jaw's upper points sit on the silhouette, where the photo turns to hair, ears or
+    # background: pull them in (in proportion to the jaw width) so that edge is not taken
+    jaw = p[0:17].copy()
+    width = float(np.linalg.norm(p[16] - p[0]))
+    centre_x = (p[0, 0] + p[16, 0]) / 2
+    for k, pull in enumerate(upper_jaw_pull):
+        for i in (k, 16 - k):
+            jaw[i, 0] += np.sign(centre_x - jaw[i, 0]) * pull * width
+    cap = np.array([[jaw[16, 0], -size], [jaw[0, 0], -size]])  # straight up from the jaw's ends
+    hull = cv2.convexHull(np.round(np.concatenate([jaw, cap]) * 16).astype(np.int32))
     cv2.fillPoly(m, [hull], 1, cv2.LINE_8, shift=4)
     # the brows may reach beyond the jaw's ends in the layout: keep them (a band along each brow)
     thick = max(3, int(round(0.35 * np.linalg.norm(p[19] - p[37]))))
