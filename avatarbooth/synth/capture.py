@@ -79,7 +79,8 @@ def _face_texture(photo: FacePhoto, rig) -> tuple[np.ndarray, np.ndarray]:
     key = ("face", photo.source, id(rig), rig.version)
     if key not in _TEXTURE_CACHE:
         ref, mask, _ = _rig_textures(rig)
-        _TEXTURE_CACHE[key] = face_texture_from_photo(photo, ref, synthesis_mask(rig, mask), rig.p_ref)
+        _TEXTURE_CACHE[key] = face_texture_from_photo(photo, skin_over_patches(rig, ref), synthesis_mask(rig, mask),
+                                                      rig.p_ref)
     return _TEXTURE_CACHE[key]
 
 
@@ -134,15 +135,19 @@ def face_holes_in_head(rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     of chin skin under the lower lip, and the eye sockets, in the body part with body-texture
     UVs): synthetic renders texture them from the face texture like the head skin around them.
 
+    Also the head-part triangles hidden from the layout camera (under the chin): they would show
+    the lips' texels again, so they get plain skin.
+
     Returns (indices into the body part's triangles, source vertex of each duplicated vertex,
-    face-texture pixels of the duplicated vertices).
+    face-texture pixels of the duplicated vertices), then the same three for the hidden head
+    triangles.
     """
     key = ("holes", id(rig), rig.version)
     if key in _TEXTURE_CACHE:
         return _TEXTURE_CACHE[key]
     from avatarbooth.render import rasterize_attributes
 
-    empty = (np.zeros(0, int), np.zeros(0, int), np.zeros((0, 2)))
+    empty = (np.zeros(0, int), np.zeros(0, int), np.zeros((0, 2))) * 2
     cam = layout_camera(rig)
     if cam is None:
         _TEXTURE_CACHE[key] = empty
@@ -160,9 +165,24 @@ def face_holes_in_head(rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     cv2.fillConvexPoly(hull, cv2.convexHull(np.round(rig.p_ref[:27]).astype(np.int32)), 1)
     seen = (rig.face_mask() > 0.3) & (hull > 0) & (tid >= 0) & (tid < len(body_t))
     picked = np.unique(tid[seen])
+    # only skin above the chin (landmark 8): the neck below a small neutral head is also in view
+    chin_y = float(rig.neutral[rig.landmark_vertices[8], 1])
+    picked = picked[(np.asarray(rig.neutral)[body_t[picked], 1] > chin_y + 0.002).all(axis=1)]
     src = np.unique(body_t[picked])
     px = cam.project(np.asarray(rig.neutral, np.float64)[src])
-    _TEXTURE_CACHE[key] = (picked, src, px)
+    # head skin the layout camera does not see (under the chin, behind the jaw) shares texels with
+    # the lips and chin in front of it: give it plain skin (the painted-over teeth patch)
+    visible = np.zeros(len(tris), bool)
+    visible[np.unique(tid[tid >= 0])] = True
+    hidden = np.nonzero(~visible[len(body_t):])[0]
+    patches = ((getattr(rig, "meta", None) or {}).get("face_layout") or {}).get("patches") or {}
+    if "teeth" in patches and len(hidden):
+        x, y, w, h = patches["teeth"]
+        hsrc = np.unique(head_t[hidden])
+        hpx = np.tile([x + w / 2.0, y + h / 2.0], (len(hsrc), 1))
+    else:
+        hidden, hsrc, hpx = np.zeros(0, int), np.zeros(0, int), np.zeros((0, 2))
+    _TEXTURE_CACHE[key] = (picked, src, px, hidden, hsrc, hpx)
     return _TEXTURE_CACHE[key]
 
 
@@ -172,22 +192,52 @@ def render_mesh(rig, subject: Subject, atlas_px: np.ndarray, shade: np.ndarray
     :func:`face_holes_in_head` re-textured from the face texture (their vertices duplicated).
 
     Returns verts (V', 3), triangles (T, 3), atlas pixels (V', 2), shading (V',)."""
-    picked, src, px = face_holes_in_head(rig)
-    tris = [t for n, t in subject.triangles.items() if n != "body"]
-    body_t = subject.triangles.get("body")
-    verts, uv, sh = subject.verts, atlas_px, shade
-    if body_t is not None and len(picked):
-        keep = np.ones(len(body_t), bool)
-        keep[picked] = False
-        remap = np.full(len(subject.verts), -1)
-        remap[src] = len(subject.verts) + np.arange(len(src))
-        tris += [body_t[keep], remap[body_t[picked]]]
-        verts = np.concatenate([subject.verts, subject.verts[src]])
-        uv = np.concatenate([atlas_px, px])
-        sh = np.concatenate([shade, shade[src]])
-    elif body_t is not None:
-        tris.append(body_t)
+    picked, src, px, hidden, hsrc, hpx = face_holes_in_head(rig)
+    V = len(subject.verts)
+    tris = [t for n, t in subject.triangles.items() if n not in ("body", "head")]
+    extra_src, extra_px = [], []
+
+    def remap_part(part_tris, sel, srcs, pxs):
+        if part_tris is None:
+            return
+        if not len(sel):
+            tris.append(part_tris)
+            return
+        keep = np.ones(len(part_tris), bool)
+        keep[sel] = False
+        offset = V + sum(len(e) for e in extra_src)
+        remap = np.full(V, -1)
+        remap[srcs] = offset + np.arange(len(srcs))
+        tris.extend([part_tris[keep], remap[part_tris[sel]]])
+        extra_src.append(srcs)
+        extra_px.append(pxs)
+
+    remap_part(subject.triangles.get("body"), picked, src, px)
+    remap_part(subject.triangles.get("head"), hidden, hsrc, hpx)
+    if extra_src:
+        es = np.concatenate(extra_src)
+        verts = np.concatenate([subject.verts, subject.verts[es]])
+        uv = np.concatenate([atlas_px, np.concatenate(extra_px)])
+        sh = np.concatenate([shade, shade[es]])
+    else:
+        verts, uv, sh = subject.verts, atlas_px, shade
     return verts, np.concatenate(tris).astype(np.int32), uv, sh
+
+
+def skin_over_patches(rig, reference: np.ndarray) -> np.ndarray:
+    """I_ref with its teeth and tongue patches painted over with the reference skin colour.
+
+    Rig 1.0.0's head UVs below the chin overlap those patches (the neck would show a pink
+    tongue stripe); a synthetic subject's mouth is closed, so the patches are not needed, and the
+    painted-over teeth patch serves as plain skin for head skin hidden from the layout."""
+    patches = ((getattr(rig, "meta", None) or {}).get("face_layout") or {}).get("patches") or {}
+    if not patches:
+        return reference
+    out = reference.copy()
+    skin = np.median(reference[: reference.shape[0] // 8].reshape(-1, 3), axis=0)  # the scalp's skin
+    for x, y, w, h in patches.values():
+        out[int(y):int(y + h), int(x):int(x + w)] = skin
+    return out
 
 
 def synthesis_mask(rig, mask: np.ndarray) -> np.ndarray:
