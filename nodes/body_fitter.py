@@ -501,8 +501,47 @@ def body_weights(widths_m: dict[str, float], height_m: float, ratios: "RigRatios
 # rendering the rig into the depth camera (for a_0 / a_m, and synthetic inputs)
 
 
-def render_depth(vertices: np.ndarray, triangles: np.ndarray, camera: Camera, max_bbox_px: int = 32) -> np.ndarray:
+def render_depth(vertices: np.ndarray, triangles: np.ndarray, camera: Camera) -> np.ndarray:
     """Z-buffer rasterization of a triangle mesh into a camera: (H, W) float32 camera z, metres.
+
+    0 where no triangle covers a pixel centre. OpenCV 5's ``cv2.triangleRasterizeDepth`` does
+    the work in C++: it images an OpenGL-style centred pinhole (x right, y up, looking down −z,
+    principal point at the buffer centre, vertical field of view), so our K maps onto it by
+    scaling x by f_x / f_y and shearing x' = x + a z, y' = y + b z for the principal point, which
+    leaves z and so the depth buffer exact. :func:`render_depth_numpy` is the slow pure-numpy
+    reference (used by the tests to check this mapping). Distortion is ignored.
+
+    Args:
+        vertices: (V, 3) station metres; triangles: (T, 3) int indices.
+    """
+    import cv2
+
+    if not hasattr(cv2, "triangleRasterizeDepth"):
+        return render_depth_numpy(vertices, triangles, camera)
+    w, h = camera.image_size
+    K = camera.K
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    Xc = camera.to_camera(vertices)
+    x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+    a = (cx - (w - 1) / 2.0) / fy
+    b = (cy - (h - 1) / 2.0) / fy
+    xs = (fx * x + K[0, 1] * y) / fy + a * z
+    ys = y + b * z
+    rv = np.ascontiguousarray(np.stack([xs, -ys, -z], axis=1), dtype=np.float32)
+    tris = np.ascontiguousarray(np.asarray(triangles), dtype=np.int32)
+    z_far = 100.0
+    depth = np.full((h, w), z_far, np.float32)
+    settings = cv2.TriangleRasterizeSettings()
+    settings.setCullingMode(cv2.RASTERIZE_CULLING_NONE)
+    fov = 2.0 * np.arctan((h / 2.0) / fy)
+    depth = cv2.triangleRasterizeDepth(rv, tris, depth, np.eye(4), float(fov), 0.05, z_far, settings)
+    depth = np.asarray(depth, np.float32)
+    depth[depth >= z_far * 0.999] = 0.0
+    return depth
+
+
+def render_depth_numpy(vertices: np.ndarray, triangles: np.ndarray, camera: Camera, max_bbox_px: int = 12) -> np.ndarray:
+    """Pure-numpy z-buffer rasterization (the reference for :func:`render_depth`), same output.
 
     0 where no triangle covers a pixel centre. Vectorised: triangles whose pixel bounding box
     fits ``max_bbox_px`` are rasterized together, one offset within the box at a time; larger
@@ -552,7 +591,7 @@ def render_depth(vertices: np.ndarray, triangles: np.ndarray, camera: Camera, ma
                 np.minimum.at(zbuf, idx, zz)
 
     emax = ext.max(axis=1)
-    for lo_e, hi_e in ((0, 2), (3, 4), (5, 8), (9, 16), (17, max_bbox_px)):   # buckets: few offsets for tiny triangles
+    for lo_e, hi_e in ((0, 2), (3, 4), (5, 8), (9, max_bbox_px)):   # buckets: few offsets for tiny triangles
         sel = small & (emax >= lo_e) & (emax <= hi_e)
         if sel.any():
             raster(P[sel], Z[sel], lo[sel], ext[sel].max(axis=0))
@@ -611,9 +650,9 @@ def simulate_depth_frame(body_z: np.ndarray, plate_z: np.ndarray, rng: np.random
     Noise σ = 1.5 mm · (z / 1 m)² (DESIGN.md), flying pixels at silhouette edges (a mix of the
     near and far depths) for ``flying_fraction`` of edge pixels, and missing readings.
     """
-    rng = rng or np.random.default_rng(0)
-    from scipy import ndimage
+    import cv2
 
+    rng = rng or np.random.default_rng(0)
     scene = np.where((body_z > 0) & ((plate_z == 0) | (body_z < plate_z)), body_z, plate_z).astype(np.float64)
     body = (body_z > 0) & (scene == body_z)
     bg = plate_z.astype(np.float64).copy()
@@ -621,18 +660,20 @@ def simulate_depth_frame(body_z: np.ndarray, plate_z: np.ndarray, rng: np.random
         for a in (scene, bg):
             valid = a > 0
             a[valid] += rng.normal(0, 1, valid.sum()) * 1.5e-3 * a[valid] ** 2
-        edge = body & ~ndimage.binary_erosion(body)
-        outer = ndimage.binary_dilation(body) & ~body
+        k = np.ones((3, 3), np.uint8)
+        b8 = body.astype(np.uint8)
+        edge = body & (cv2.erode(b8, k) == 0)
+        outer = (cv2.dilate(b8, k) > 0) & ~body
+        near_map = cv2.erode(np.where(body, scene, 99.0).astype(np.float32), k).ravel()
+        far_map = cv2.dilate(np.where(body, 0.0, scene).astype(np.float32), k).ravel()
         for m in (edge, outer):
             idx = np.flatnonzero(m.ravel() & (rng.random(m.size) < flying_fraction))
             if idx.size:
-                near = ndimage.grey_erosion(np.where(body, scene, 99.0), size=3).ravel()[idx]
-                far = ndimage.grey_dilation(np.where(body, 0.0, scene), size=3).ravel()[idx]
+                near, far = near_map[idx], far_map[idx]
                 far = np.where(far > 0, far, near + 1.0)
                 alpha = rng.random(idx.size)
                 scene.ravel()[idx] = alpha * near + (1 - alpha) * far
-        drop = rng.random(scene.shape) < missing_fraction
-        scene[drop] = 0
+        scene[rng.random(scene.shape) < missing_fraction] = 0
         bg[rng.random(bg.shape) < missing_fraction] = 0
     return to_depth_mm(scene), to_depth_mm(bg)
 

@@ -149,6 +149,18 @@ def test_generator_renders_body_in_front_of_plate():
     assert abs(rows[0] - top) < 6
 
 
+def test_fast_rasterizer_matches_the_numpy_reference():
+    rig = fake_rig()
+    cam = bf.default_depth_camera()
+    verts = rig.body_mesh(np.zeros(15), np.zeros(4), height_m=1.7).astype(np.float64)
+    verts[:, 0] += 0.05                                    # off-centre: exercises the principal point
+    tris = bf.body_triangles(rig)
+    a, b = bf.render_depth(verts, tris, cam), bf.render_depth_numpy(verts, tris, cam)
+    both = (a > 0) & (b > 0)
+    assert ((a > 0) ^ (b > 0)).sum() <= 0.002 * (b > 0).sum()
+    assert np.abs(a[both] - b[both]).max() < 2e-3
+
+
 def test_render_depth_matches_plane_depth():
     cam = bf.default_depth_camera()
     # a square 1 m x 1 m at z = 0 (depth 1.9 m) facing the camera
