@@ -1258,6 +1258,34 @@ def _preview(crop: np.ndarray, pts: np.ndarray, image: np.ndarray, found: np.nda
     return np.concatenate([left, plain, right], axis=1)
 
 
+def render_on_rig(rig, texture: np.ndarray, weights: np.ndarray | None = None, size: int = 512) -> np.ndarray | None:
+    """Front and side views of the rig's head, eyes and teeth textured with ``texture`` (the
+    rig's orthographic preview renderer), face weights ``weights`` (15,) or all 0.5. None when
+    the rig has no mesh (the stand-in) or its preview module is missing."""
+    try:
+        from avatarbooth.rig.preview import render
+    except ImportError:
+        return None
+    if not hasattr(rig, "face_mesh") or not hasattr(rig, "parts"):
+        return None
+    verts = rig.face_mesh(np.full(len(rig.face_names), 0.5) if weights is None else np.asarray(weights, float))
+    parts = [rig.parts[n] for n in ("head", "eye_left", "eye_right", "teeth") if n in rig.parts]
+    tris = np.concatenate([p.triangles for p in parts])
+    e1 = verts[tris[:, 1]] - verts[tris[:, 0]]
+    e2 = verts[tris[:, 2]] - verts[tris[:, 0]]
+    fn = np.cross(e1, e2)
+    normals = np.zeros_like(verts)
+    for k in range(3):
+        np.add.at(normals, tris[:, k], fn)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    lm = verts[np.asarray(rig.landmark_vertices)]
+    centre = (lm.min(0) + lm.max(0)) / 2
+    scale = 0.65 * size / float(np.ptp(lm[:, 1]))
+    views = [render(verts, tris, normals, center=centre, scale=scale, size=(size, size), view=v, uv=rig.uv,
+                    textures=[texture], tri_texture=np.zeros(len(tris), int)) for v in ("front", "side")]
+    return np.concatenate(views, axis=1)
+
+
 def _eyes_preview(res: FaceTextureResult, plan: TexturePlan, zoom: int = 3) -> np.ndarray:
     """Both eye ROIs, zoomed: before inpainting | highlight mask in red | after."""
     import cv2
@@ -1330,6 +1358,9 @@ def cmd_eval_texture(args) -> int:
             cv2.imwrite(str(preview / f"{stem}_texture.png"), res.image)
             if res.debug:
                 cv2.imwrite(str(preview / f"{stem}_eyes.png"), _eyes_preview(res, plan))
+            on_rig = render_on_rig(rig, res.image)
+            if on_rig is not None:
+                cv2.imwrite(str(preview / f"{stem}_on_rig.png"), on_rig)
         rows.append(row)
     ok = [r for r in rows if r.get("found")]
     summary = {"images": len(rows), "found": len(ok), "errors": sum("error" in r for r in rows),
@@ -1397,7 +1428,8 @@ def register(subparsers) -> None:
                    "capture folders or folders of captures (avatarbooth synth --faces ...)")
     p.add_argument("--no-astronaut", action="store_true", help="skip scikit-image's astronaut")
     p.add_argument("--exact", action="store_true", help="also measure grid vs exact per-pixel MLS (seconds per image)")
-    p.add_argument("--preview", metavar="DIR", help="write before/after pictures here")
+    p.add_argument("--preview", metavar="DIR", help="write before/after pictures here (photo | texture | "
+                   "landmarks; eyes before/after inpainting; the texture on the rig's head)")
     p.add_argument("--limit", type=int, default=0, help="at most this many images")
     common(p)
     p.set_defaults(func=cmd_eval_texture)
