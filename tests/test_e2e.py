@@ -130,3 +130,18 @@ def test_process_rejects_a_folder_that_is_not_a_capture(tmp_path, capsys):
     assert "capture.json is missing" in capsys.readouterr().err
     assert main(["evaluate", str(tmp_path)]) == 1
     assert "truth.json" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_bench_through_the_launched_station(capture_dir):
+    """Latency and a short throughput window through launch/replay.yaml (slow: starts the station)."""
+    if _stages_present():
+        pytest.skip("stages missing")
+    pytest.importorskip("avatarbooth.launch.launcher")
+    from avatarbooth.pipeline import measure_station
+
+    res = measure_station(capture_dir.parent, 1, seconds=8, latency_count=2, backlog=3, drain_s=120)
+    assert res["error"] == "" and res["exit_code"] == 0
+    assert res["latency_ms"]["n"] >= 1 and res["latency_ms"]["p50"] > 0
+    assert res["submitted"] >= 3 and res["lost"] == 0 and res["failed"] == 0
+    assert res["per_min"] is None or res["per_min"] > 0
