@@ -268,3 +268,13 @@ def test_synth_command_rejects_bad_input(tmp_path, capsys):
     assert "--count" in capsys.readouterr().err
     assert main(["synth", "--out", str(tmp_path), "--faces", str(tmp_path / "nowhere")]) == 1
     assert "no such folder" in capsys.readouterr().err
+
+
+def test_same_station_shares_one_calibration(tmp_path):
+    from avatarbooth.synth.commands import synthesize
+
+    synthesize(tmp_path, 2, seed=4, dslr_scale=0.1, same_station=True)
+    a, b = (tmp_path / f"syn-0004-00{i}" / "calibration.json" for i in (0, 1))
+    assert a.read_bytes() == b.read_bytes()
+    assert json.loads(a.read_text())["cameras"]["c1"]["t"] != json.loads(
+        (tmp_path / "syn-0004-000" / "calibration.json").read_text().replace("x", "x"))["cameras"]["c2"]["t"]

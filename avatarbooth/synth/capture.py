@@ -46,6 +46,8 @@ class SynthOptions:
         missing: fraction of missing depth readings.
         flying: fraction of silhouette-edge pixels that become flying pixels.
         jpeg_quality: JPEG quality of the DSLR images.
+        same_station: one jittered station for every capture of a seed (a real booth), instead
+            of a freshly jittered station per capture.
     """
 
     dslr_scale: float = 1.0
@@ -53,6 +55,7 @@ class SynthOptions:
     missing: float = 0.01
     flying: float = 0.5
     jpeg_quality: int = JPEG_QUALITY
+    same_station: bool = False
 
 
 # ---------------------------------------------------------------------------- textures
@@ -444,7 +447,8 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     rng = np.random.default_rng([int(seed), int(index)])
     order = np.random.default_rng(int(seed)).permutation(len(photos))
     photo = photos[int(order[index % len(photos)])]
-    calibration = station_calibration(rng, serial_tag=f"{seed % 10000:04d}")
+    station_rng = np.random.default_rng([int(seed), 1 << 20]) if options.same_station else rng
+    calibration = station_calibration(station_rng, serial_tag=f"{seed % 10000:04d}")
     if options.dslr_scale != 1.0:
         calibration = Calibration({k: scaled_camera(c, options.dslr_scale) for k, c in calibration.cameras.items()},
                                   calibration.depth)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = None, dslr_scale: float = 1.0,
-               start: int = 0, progress=None) -> list[dict]:
+               start: int = 0, progress=None, same_station: bool = False) -> list[dict]:
     """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
@@ -18,7 +18,7 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
 
     rig = load_rig()
     photos = load_face_photos(str(Path(faces).resolve()) if faces else None)
-    options = SynthOptions(dslr_scale=dslr_scale)
+    options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -54,7 +54,8 @@ def cmd_synth(args) -> int:
                   f"  face {row['face_photo']}  {row['timings_ms']['total_ms'] / 1000:.1f} s", flush=True)
 
     try:
-        rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress)
+        rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
+                          args.same_station)
     except FacePhotoError as exc:
         print(f"synth: {exc}", file=sys.stderr)
         return 1
@@ -86,5 +87,7 @@ def register(subparsers) -> None:
     p.add_argument("--scale", type=float, default=1.0,
                    help="DSLR resolution factor (1.0 = 3456x5184, the default; less for fast tests)")
     p.add_argument("--start", type=int, default=0, help="index of the first capture (default 0)")
+    p.add_argument("--same-station", action="store_true",
+                   help="one jittered station for all captures of the seed (default: a new jitter per capture)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_synth)
