@@ -219,10 +219,10 @@ class Bus:
                 self.release(item)
             elif item.attempts >= self.max_attempts:
                 g.failed += 1
-                self.release(item)
                 self.emit_error(item.parts[0], g.name, "exception",
                                 f"{g.name} stopped {item.attempts} times while processing this capture "
                                 f"(crash, kill or out of memory); see the {g.name} log, fix, then reprocess it")
+                self.release(item)
             else:
                 g.redelivered += 1
                 g.queue.appendleft(item)
@@ -507,7 +507,13 @@ class Bus:
                         f = self.work.recv_multipart(zmq.NOBLOCK, copy=False)
                     except zmq.Again:
                         break
-                    self.on_work(f)
+                    try:
+                        self.on_work(f)
+                    except Exception as exc:  # noqa: BLE001 — a bug here must not take the station down
+                        import traceback
+
+                        self.log("error", f"bus error handling a {f[1].bytes[:8]!r} message: {exc!r}",
+                                 traceback=traceback.format_exc())
             if self.ctl in events:
                 while True:
                     try:
@@ -516,10 +522,15 @@ class Bus:
                         break
                     self.on_ctl(f)
             now = time.time()
-            if now - last_check > 0.1:
-                last_check = now
-                self.check_liveness()
-            self.dispatch()
+            try:
+                if now - last_check > 0.1:
+                    last_check = now
+                    self.check_liveness()
+                self.dispatch()
+            except Exception as exc:  # noqa: BLE001
+                import traceback
+
+                self.log("error", f"bus error in liveness/dispatch: {exc!r}", traceback=traceback.format_exc())
 
     def on_hb(self, f):
         if len(f) < 3:
