@@ -91,6 +91,7 @@ class BodyLimits:
     max_second_body_ratio: float = 0.15  # area of the 2nd largest blob / the body's
     max_missing_fraction: float = 0.25   # silhouette pixels without a reading
     min_height_m: float = 1.30
+    min_head_above_arms_m: float = 0.17  # silhouette above the T-pose arm line (head + neck)
     max_height_m: float = 2.15
 
     @classmethod
@@ -828,6 +829,11 @@ def body_qa(seg: Segmentation, camera: Camera, ratios: RigRatios | None, height_
     qa.append(qa_item("body_head_in_view", not head_clipped, int(top), f"> {m} px from the top edge",
                       "the head is cut off at the top of the depth image: the subject may be too tall or too close "
                       "for the sensor; ask them to step back onto the mark, check the sensor stands level at 1 m"))
+    above = float(metric_from_pixels(arm_line_row(seg) - top, seg.d_sub, float(camera.K[1, 1])))
+    qa.append(qa_item("body_head_seen", above >= limits.min_head_above_arms_m, above, limits.min_head_above_arms_m,
+                      "the depth sensor sees too little head above the arms (dark hair, a hat or a hood absorbs "
+                      "its infrared light), so the height reads low: ask the subject to take off the hat, or tie "
+                      "back dark hair, and capture again"))
     qa.append(qa_item("body_feet_in_view", not feet_clipped, int(h - 1 - bottom), f"> {m} px from the bottom edge",
                       "the feet are cut off at the bottom of the depth image: ask the subject to step back onto "
                       "the mark; check the sensor height and that nothing stands in front of it"))
@@ -923,12 +929,13 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     t1 = time.perf_counter()
     heights = {"silhouette": height_from_silhouette(seg, camera)}
     head = None
+    extra_qa = []
     try:
         head = height_from_depth_camera(seg, camera, limits)
         heights["depth_camera"] = head.height_m
-    except BodyFitError:
-        if limits.height_method == "depth_camera":
-            raise
+    except BodyFitError as exc:
+        extra_qa.append(qa_item("body_head_depth", False, None, None,
+                                f"{exc} (the height falls back to the silhouette, Eq. 3)"))
     method = limits.height_method if limits.height_method in heights else "silhouette"
     height = float(heights[method])
     t2 = time.perf_counter()
@@ -938,7 +945,7 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     widths = torso_widths(seg, camera, limits)
     scale = height if limits.ratio_scale == "height" else body_scale_m(seg, camera)
     weights = body_weights(widths, scale, ratios, female_weight, limits.compensate_female)
-    qa = body_qa(seg, camera, ratios, height, limits)
+    qa = body_qa(seg, camera, ratios, height, limits) + extra_qa
     t4 = time.perf_counter()
     return BodyFit(
         height_m=height, height_method=method, heights_m={k: float(v) for k, v in heights.items()},

@@ -271,3 +271,17 @@ def test_presets_and_gender_override():
     assert out["height_m"] == 1.9 and out["weights"]["torso_middle"] == 0.5 and out["height_method"] == "preset:tall"
     with pytest.raises(bf.BodyFitError, match="unknown body preset 'short'.*tall"):
         bf.combine_body_shape(fit, g, {"body_preset": "short"}, presets)
+
+
+def test_head_without_readings_is_advice(rig, cam, ratios):
+    """Dark hair: no readings on the top of the head -> the silhouette stops short; QA says so."""
+    d, bg, _ = depth_capture(rig, 1.8, seed=21)
+    seg = bf.segment_subject(d, bg, cam)
+    top = seg.bbox[0]
+    d2 = d.copy()
+    d2[: top + 40] = 0                       # ~20 cm of head without readings (a dark hood)
+    fit = bf.fit_body_shape(d2, bg, cam, rig, ratios=ratios)
+    q = qa_by_check(fit.qa)
+    assert not q["body_head_seen"]["ok"] and "hair" in q["body_head_seen"]["advice"]
+    fit = bf.fit_body_shape(d, bg, cam, rig, ratios=ratios)
+    assert qa_by_check(fit.qa)["body_head_seen"]["ok"]
