@@ -22,10 +22,12 @@ IPD (§5.2 last paragraph), four estimates, each kept in the output:
 landmarks; ``ipd_mm_eyeballs`` the distance between the fitted rig's eyeball centres;
 ``ipd_mm_landmarks_rig`` the paper's corrected by the fitted rig's own gap between eye-landmark
 means and eyeball centres; ``ipd_mm_pupils`` the distance between the pupil centres found by the
-MediaPipe iris model in both photos and triangulated (landmark stage). :data:`IPD_METHOD` names
+MediaPipe iris model in both photos and triangulated (landmark stage), measured along the fitted
+head's left-right axis. :data:`IPD_METHOD` names
 the one reported as ``ipd_mm``, chosen by measurement against the pupil distance of synthetic
 truth: on 24 rendered captures (``avatarbooth synth --faces faces_london``, then ``fit-face``)
-the mean absolute errors were pupils 1.42 mm, eyeballs 2.00, landmarks_rig 2.25, landmarks 2.83
+the mean absolute errors were pupils 1.38 mm, eyeballs 2.00, landmarks_rig 2.25, landmarks 2.83
+(16 more: pupils 1.29, landmarks 1.60, eyeballs 2.01, landmarks_rig 2.04)
 (without rendering, from rig landmarks with 1 px noise, eyeballs: 0.09 mm).
 """
 from __future__ import annotations
@@ -264,7 +266,10 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
     if pupils_3d is not None:
         pq = np.asarray(pupils_3d, np.float64).reshape(2, 3)
         if np.all(np.isfinite(pq)):
-            ipd_pupils = estimates["pupils"] = 1000.0 * float(np.linalg.norm(pq[0] - pq[1]))
+            # along the fitted head's left-right axis (the rig's +x in the station frame): pupils
+            # looking ahead differ along it only, and triangulation noise in depth (≈8× the
+            # lateral noise with the vertical baseline) does not inflate the distance
+            ipd_pupils = estimates["pupils"] = 1000.0 * abs(float((pq[1] - pq[0]) @ R[:, 0]))
     method = ipd_method or IPD_METHOD
     if method == "pupils" and "pupils" not in estimates:
         method = IPD_FALLBACK
@@ -434,6 +439,7 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
             tq = np.asarray(truth["landmarks_3d"], float)
             if tq.shape == (68, 3):
                 tr["landmarks_3d_error_mm"] = round(1000 * float(np.mean(np.linalg.norm(lm.landmarks_3d - tq, axis=1))), 3)
+                tr["landmarks_3d_offset_mm"] = np.round(1000 * (lm.landmarks_3d - tq), 1).tolist()
                 # the detector's own accuracy, against the truth landmarks projected into each camera
                 cams = (cap.calibration.c1, cap.calibration.c2)
                 nmes = []
@@ -462,6 +468,17 @@ def summarise_truth(rows: list[dict]) -> dict:
         vals = [r["truth"][key] for r in rows if key in r["truth"]]
         if vals:
             out[f"mean_{key}"] = round(float(np.mean(vals)), 4)
+    offs = [r["truth"]["landmarks_3d_offset_mm"] for r in rows if "landmarks_3d_offset_mm" in r["truth"]]
+    if offs:
+        # per landmark: the mean offset of the triangulated detections from the truth landmarks
+        # (station frame, mm) — a consistent offset says the rig's landmark vertex and the
+        # detector's convention disagree there (a correspondence to revisit, §5.2)
+        m = np.mean(np.array(offs), axis=0)
+        out["landmark_bias_mm"] = np.round(m, 1).tolist()
+        groups = {"jaw": slice(0, 17), "brows": slice(17, 27), "nose": slice(27, 36), "eyes": slice(36, 48),
+                  "mouth": slice(48, 68)}
+        out["landmark_bias_mm_by_group"] = {g: np.round(m[sl].mean(0), 1).tolist() for g, sl in groups.items()}
+        out["landmark_bias_worst"] = [int(i) for i in np.argsort(-np.linalg.norm(m[:, :2], axis=1))[:8]]
     return out
 
 
