@@ -939,7 +939,16 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     eye_px = {s: layout.project(eye_mid[s][0][None])[0] for s in ("right", "left")}
     eye_r_px = {s: layout.focal * eye_mid[s][1] /
                 (layout.distance - (eye_mid[s][0][2] - layout.origin[2])) for s in eye_px}
-    i_ref = textures.reference_face(uv_px, tris_all, p_ref, eye_px, eye_r_px, patches, FACE_TEX)
+    jmid = np.einsum("jk,jkc->jc", reg_w, mid[reg_idx])
+    J = {n: i for i, n in enumerate(JOINT_NAMES)}
+    neck_y = float(jmid[J["Neck"], 1])
+    # the suit's collar (a turtleneck ring) reaches 3.5 cm above the Neck joint, on both maps
+    collar_top = neck_y + 0.035
+    head_y = mid[sl["head"], 1]
+    collar = textures.rasterize_attribute(uv_px[sl["head"]], (tris["head"] - starts[1]).astype(np.int64),
+                                          np.clip((collar_top - head_y) / 0.003 + 0.5, 0, 1), FACE_TEX)[0]
+    i_ref = textures.reference_face(uv_px, tris_all, p_ref, eye_px, eye_r_px, patches, FACE_TEX,
+                                    collar=collar)
     vmask = np.zeros(V)
     head_uv = base.uvs[_first_uv(base, head_src)]
     vmask[sl["head"]] = np.maximum.reduce([uv_img(head_uv, face_mask_img),
@@ -947,14 +956,24 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
                                            uv_img(head_uv, _read_gray(wheel, MPFB + "textures/mpfb_eyelids.jpg"))])
     i_mask = textures.face_mask(uv_px[sl["head"]], tris["head"] - starts[1], vmask[sl["head"]],
                                 p_ref, FACE_TEX)
+    import cv2
+    i_mask = i_mask * (1 - np.clip(cv2.GaussianBlur(collar, (0, 0), 6) * 1.5, 0, 1))
     helmet_patch = textures.free_patch(uv_px[sl["body"]], tris["body"] - starts[0], BODY_TEX)
     hv = mid[sl["helmet"]] - helm_centre
     ang = np.arctan2(hv[:, 0], hv[:, 2])
     uv_px[sl["helmet"]] = np.stack([
         helmet_patch[0] + (ang / (2 * np.pi) + 0.5) * helmet_patch[2],
         helmet_patch[1] + np.clip(1 - (hv[:, 1] + 0.15) / 0.3, 0, 1) * helmet_patch[3]], 1)
-    region = body_regions(skin_w[sl["body"]], neutral[sl["body"]], cavity_v[body_src])
-    i_body = textures.body_suit(uv_px[sl["body"]], tris["body"] - starts[0], region,
+    bw = skin_w[sl["body"]]
+    attrs = {
+        "y": mid[sl["body"], 1], "ax": np.abs(mid[sl["body"], 0]),
+        "hand": sum(bw[:, J[n]] for n in JOINT_NAMES if "Hand" in n or "Finger" in n or "Thumb" in n),
+        "foot": sum(bw[:, J[n]] for n in ("LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase")),
+        "head": bw[:, J["Head"]] + bw[:, J["Neck1"]],
+        "mouth": cavity_v[body_src].astype(float),
+        "neck_y": neck_y, "shoulder_x": float(jmid[J["LeftArm"], 0]), "collar_top": collar_top,
+    }
+    i_body = textures.body_suit(uv_px[sl["body"]], tris["body"] - starts[0], attrs,
                                 helmet_patch, BODY_TEX)
     uv = (uv_px + 0.5) / np.where(np.arange(V)[:, None] < sl["body"].stop, BODY_TEX, FACE_TEX)
     uv[sl["helmet"]] = (uv_px[sl["helmet"]] + 0.5) / BODY_TEX
@@ -1165,22 +1184,6 @@ def mouth_cavity_vertices(verts_dm: np.ndarray, landmarks: np.ndarray, mouth_mas
     sel = (mouth_mask > 0.5) | (inside & ~visible & (verts_dm[:, 2] > zc - 0.8))
     sel[BODY[1] + 1:] = False
     return sel
-
-
-def body_regions(weights: np.ndarray, verts: np.ndarray, mmask_vertex: np.ndarray) -> np.ndarray:
-    """Per body-part vertex region code for the suit texture: 0 suit, 1 glove, 2 boot,
-    3 skin (head/neck), 4 mouth cavity, 5 collar ring."""
-    J = {n: i for i, n in enumerate(JOINT_NAMES)}
-    hand = sum(weights[:, J[n]] for n in JOINT_NAMES if "Hand" in n or "Finger" in n or "Thumb" in n)
-    foot = sum(weights[:, J[n]] for n in ("LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase"))
-    head = weights[:, J["Head"]] + weights[:, J["Neck1"]]
-    reg = np.zeros(len(verts), np.int64)
-    reg[hand > 0.5] = 1
-    reg[foot > 0.5] = 2
-    reg[head > 0.5] = 3
-    reg[(weights[:, J["Neck"]] > 0.45) & (head <= 0.5)] = 5
-    reg[mmask_vertex > 0.5] = 4
-    return reg
 
 
 def _material(part: str) -> str:

@@ -18,6 +18,7 @@ PUPIL = (20, 20, 25)
 TEETH = (215, 232, 240)
 TONGUE = (88, 80, 168)
 MOUTH = (55, 45, 110)
+COLLAR = (40, 120, 230)
 
 
 def rasterize_attribute(px: np.ndarray, tris: np.ndarray, values: np.ndarray, size: int,
@@ -69,7 +70,8 @@ def _noise(size: int, scale: float, seed: int) -> np.ndarray:
 
 
 def reference_face(uv_px: np.ndarray, tris: dict, p_ref: np.ndarray, eye_px: dict,
-                   eye_r_px: dict, patches: dict, size: int = 1024) -> np.ndarray:
+                   eye_r_px: dict, patches: dict, size: int = 1024,
+                   collar: np.ndarray | None = None) -> np.ndarray:
     """I_ref (§4.1): a neutral, evenly lit skin-toned face in the face layout, with darker
     brows and lips, eye whites and irises, drawn from the landmark layout p_ref (68, 2).
     Teeth and tongue patches are painted in their reserved rectangles. Returns (size, size, 3)
@@ -134,7 +136,9 @@ def reference_face(uv_px: np.ndarray, tris: dict, p_ref: np.ndarray, eye_px: dic
     for name, colour in (("teeth", TEETH), ("tongue", TONGUE)):
         x, y, w, h = patches[name]
         img[y:y + h, x:x + w] = colour
-    # the remaining strip (mouth cavity colour for anything unmapped there)
+    if collar is not None:  # (size, size) coverage of the suit collar on the lower neck
+        c = collar[..., None]
+        img = img * (1 - c) + c * (np.array(COLLAR, np.float32) + n * 3.0)
     img = np.clip(img, 0, 255)
     return np.round(img).astype(np.uint8)
 
@@ -181,38 +185,51 @@ def free_patch(uv_px: np.ndarray, tris: np.ndarray, size: int, side: int = 160) 
     return [int(x - half), int(y - half), 2 * half, 2 * half]
 
 
-def body_suit(uv_px: np.ndarray, tris: np.ndarray, region: np.ndarray, helmet_patch: list,
+def body_suit(uv_px: np.ndarray, tris: np.ndarray, attrs: dict, helmet_patch: list,
               size: int = 2048) -> np.ndarray:
     """Generic 2048² body texture (§4.4): a white astronaut suit with grey gloves and boots, an
-    orange collar ring, skin-toned head and a dark mouth cavity, with fabric noise and panel
-    seams. Drawn in MakeHuman's body UV layout. Returns (size, size, 3) uint8 BGR."""
+    orange collar ring, blue arm bands, skin-toned head and a dark mouth cavity, with fabric
+    noise and panel seams, drawn in MakeHuman's body UV layout.
+
+    attrs: per body-part vertex scalars interpolated per pixel (so region borders are smooth,
+    not triangle-jagged): "y", "ax" (|x|) metres on the w = 0.5 B0, "hand", "foot", "head"
+    skin weights, "mouth" cavity flag, and the scalars "neck_y", "shoulder_x".
+    Returns (size, size, 3) uint8 BGR."""
     import cv2
-    colours = {0: (226, 228, 232), 1: (190, 192, 196), 2: (105, 105, 112), 3: SKIN,
-               4: MOUTH, 5: (40, 120, 230)}
-    img = np.zeros((size, size, 3), np.uint8)
-    img[:] = colours[0]
-    reg_t = np.array([np.bincount(r, minlength=6).argmax() for r in region[tris]])
-    sh = 2
-    P = np.round(uv_px[tris] * (1 << sh)).astype(np.int32)
-    for code in (0, 5, 1, 2, 3, 4):
-        sel = reg_t == code
-        if sel.any():
-            polys = list(P[sel])
-            cv2.fillPoly(img, polys, colours[code], cv2.LINE_8, sh)
-            cv2.polylines(img, polys, True, colours[code], 2, cv2.LINE_8, sh)
-    f = img.astype(np.float32)
+    from scipy.ndimage import distance_transform_edt
+    from .preview import rasterize
+    tid, bary = rasterize(uv_px, np.zeros(len(uv_px)), tris, (size, size))
+    cov = tid >= 0
+    keys = ["y", "ax", "hand", "foot", "head", "mouth"]
+    vals = np.stack([np.asarray(attrs[k], np.float32) for k in keys], 1)
+    field = np.zeros((size, size, len(keys)), np.float32)
+    field[cov] = np.einsum("pk,pkc->pc", bary[cov], vals[tris[tid[cov]]])
+    # bleed into the gutters between UV islands (mip-mapping and filtering read there)
+    _, (iy, ix) = distance_transform_edt(~cov, return_indices=True)
+    field = field[iy, ix]
+    y, ax, hand, foot, head, mouth = (field[..., i] for i in range(len(keys)))
+    neck_y, shoulder_x = attrs["neck_y"], attrs["shoulder_x"]
+    f = np.zeros((size, size, 3), np.float32)
+    f[:] = (226, 228, 232)
     fabric = _noise(size, 6, 2) * 4 + _noise(size, 40, 3) * 6
-    suit = (reg_t == 0)
     f += fabric[..., None]
-    # panel seams: faint darker lines on a grid in UV space (suit areas only)
     seams = np.zeros((size, size), np.float32)
     for k in range(0, size, 96):
         cv2.line(seams, (k, 0), (k, size - 1), 1.0, 2)
-    seam_mask = np.zeros((size, size), np.uint8)
-    if suit.any():
-        cv2.fillPoly(seam_mask, list(P[suit]), 1, cv2.LINE_8, sh)
-    f -= (seams * seam_mask)[..., None] * 18
-    x, y, w, h = helmet_patch
-    yy = np.linspace(0, 1, max(h, 1))[:, None]
-    f[y:y + h, x:x + w] = np.array([238, 240, 244], np.float32) - 16 * yy[..., None]
+    f -= seams[..., None] * 18
+
+    def paint(sel, colour, noise=1.0):
+        f[sel] = np.asarray(colour, np.float32) + noise * fabric[sel][:, None]
+
+    paint((ax > shoulder_x + 0.10) & (ax < shoulder_x + 0.14) & (hand <= 0.5), (150, 70, 30))
+    # the collar ring (also painted on the face map's lower neck: one clean line)
+    top = attrs["collar_top"]
+    paint((y > neck_y + 0.005) & (y <= top) & (ax < 0.13), COLLAR)
+    paint(hand > 0.5, (190, 192, 196))
+    paint(foot > 0.5, (105, 105, 112))
+    paint((y > top) & (head > 0.3), SKIN, 0.5)   # the neck above the collar, back of the head, ears
+    paint(mouth > 0.5, MOUTH, 0.3)
+    x, yy, w, h = helmet_patch
+    ramp = np.linspace(0, 1, max(h, 1))[:, None]
+    f[yy:yy + h, x:x + w] = np.array([238, 240, 244], np.float32) - 16 * ramp[..., None]
     return np.round(np.clip(f, 0, 255)).astype(np.uint8)
