@@ -113,9 +113,11 @@ def test_ipd_estimates(fake_rig, cal):
     with pytest.raises(ValueError, match="ipd_method"):
         ff.fit_face_shape(q, fake_rig, ipd_method="guess")
     # triangulated pupils give the direct estimate, the default; without them the fallback
-    pupils = np.array([[-0.031, 1.7, 0.1], [0.031, 1.7, 0.1]])
+    x_head = truth["R"][:, 0]  # pupils 62 mm apart along the head's left-right axis, plus depth noise
+    pupils = np.array([1.7 * np.eye(3)[1] - 0.031 * x_head, 1.7 * np.eye(3)[1] + 0.031 * x_head + [0, 0, 0.002]])
     withp = ff.fit_face_shape(q, fake_rig, pupils_3d=pupils)
-    assert withp.ipd_mm_pupils == pytest.approx(62.0) and withp.ipd_mm == pytest.approx(62.0) and withp.ipd_method == "pupils"
+    assert withp.ipd_mm_pupils == pytest.approx(62.0 + 2.0 * x_head[2], abs=1e-3)
+    assert withp.ipd_mm == withp.ipd_mm_pupils and withp.ipd_method == "pupils"
     assert fit.ipd_method == ff.IPD_FALLBACK and fit.ipd_mm == pytest.approx(fit.ipd_mm_eyeballs)
 
 
@@ -196,7 +198,8 @@ def test_node_fits_face_landmarks(cal):
             runner.run({"FaceLandmarks": msg(q + rng.normal(scale=0.1, size=q.shape))})
         assert runner.run({"FaceLandmarks": msg(q)})[0].ipd_mm == pytest.approx(shape.ipd_mm)
         # pupils forwarded by the landmark stage become the reported IPD
-        pup = {"pupils": {"points_3d": [[-0.03, 1.6, 0.1], [0.031, 1.6, 0.1]]}}
-        assert runner.run({"FaceLandmarks": msg(q, pup)})[0].ipd_mm == pytest.approx(61.0)
+        x_head = truth["R"][:, 0]
+        pup = {"pupils": {"points_3d": [(-0.03 * x_head).tolist(), (0.031 * x_head).tolist()]}}
+        assert runner.run({"FaceLandmarks": msg(q, pup)})[0].ipd_mm == pytest.approx(61.0, abs=1e-3)
     finally:
         runner.close()
