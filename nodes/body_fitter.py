@@ -1230,7 +1230,9 @@ def _cmd_fit_body(args) -> int:
     limits = {"height_method": args.height_method} if args.height_method else None
     try:
         out = fit_capture(args.capture_dir, limits, gender_override_label=args.gender, use_gender=not args.no_gender)
-    except (RecordingError, BodyFitError, StageFailure) as exc:
+    except RecordingError as exc:
+        return _err(str(exc))
+    except (BodyFitError, StageFailure) as exc:
         return _err(f"{args.capture_dir}: {exc}")
     if args.json:
         print(json.dumps(out, default=_json_default))
