@@ -10,12 +10,15 @@ The stage reads top-down like the paper:
 3. :func:`height_from_depth_camera` — h_sub as the top of the head over the floor plane y = 0
    of the station frame, from the calibrated depth camera, with the geometry of a level sensor
    at ≈1 m looking *up* at a head whose top lies behind the face plane corrected (see there).
-4. :func:`torso_widths` — the torso regions in proportion to the silhouette, scanned row by row,
-   the largest segment of each row taken as torso, one width per region as a percentile
-   (50th, 90th, 50th) of the row widths, metres by Eq. 3.
-5. :func:`body_weights` — Eq. 4, v_m = clamp((x_m / h_sub − a_0) / (a_m − a_0)), where a_0 and
+4. :func:`torso_widths` — the torso regions in proportion to the silhouette (below the T-pose
+   arm line), scanned row by row, the largest segment of each row taken as torso (flying pixels
+   rejected by depth), one width per region as a percentile (50th, 90th, 50th) of the row
+   widths, metres by Eq. 3.
+5. :func:`body_weights` — Eq. 4, v_m = clamp((x_m / h − a_0) / (a_m − a_0)), where a_0 and
    a_m are measured by the *same code* on depth maps of the rig's own B0 and B0 + B_m rendered
-   into the same depth camera (:func:`rig_body_ratios`, cached per camera).
+   into the same depth camera (:func:`rig_body_ratios`, cached per camera), and h is the body
+   below the arm line (:func:`body_scale_m`; ``ratio_scale="height"`` for the paper's h_sub).
+   With a female weight v_4 the base becomes B0 + v_4 B_4 (``compensate_female``).
 6. :func:`body_qa` — advice for the operator: fully in view, on the mark, T-pose, one person,
    depth coverage.
 
