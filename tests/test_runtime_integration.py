@@ -157,6 +157,15 @@ def test_garbage_truncated_and_wrong_version_get_error_replies_and_bus_keeps_ser
     sock.send_multipart([b"NONSENSE"])
     assert sock.poll(5000) and b"unknown command" in sock.recv_multipart()[-1]
     sock.close(0)
+    req = zmq.Context.instance().socket(zmq.REQ)          # the coordinator's control endpoint too
+    req.setsockopt(zmq.LINGER, 0)
+    req.connect(station.client.endpoints["coordinator"])
+    for bad, match in ((b"\xff not json", "codec"), (b"not json", "Expecting value"), (b'{"cmd": "explode"}', "unknown command"),
+                       (b'{"cmd": "capture", "subject": "x", "overrides": {"gender": "robot"}}', "gender")):
+        req.send(bad)
+        assert req.poll(5000)
+        assert match in json.loads(req.recv())["error"]
+    req.close(0)
     assert station.client.request("ctl", {"cmd": "stats"})["nacks"] >= 4
     # ... and the station still serves
     ids = submit(station.client, station.rec)

@@ -106,6 +106,8 @@ class Node:
     name: str = ""
     inputs: list[str] = []
     outputs: list[str] = []
+    #: several inputs are joined by capture (one call with all of them); False = one call per message
+    join: bool = True
     #: seconds a join waits for all of ``inputs`` of one capture before failing it (None = bus default)
     join_deadline_s: float | None = None
 
