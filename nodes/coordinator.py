@@ -43,7 +43,7 @@ def new_run_id(capture_id: str, run: int) -> str:
 
 class Coordinator(Node):
     name = "coordinator"
-    inputs = ["StereoPair", "DepthFrame", "FaceLandmarks", "BodyShape", "AvatarReady", "StageError"]
+    inputs = ["CaptureRequest", "StereoPair", "DepthFrame", "FaceLandmarks", "BodyShape", "AvatarReady", "StageError"]
     outputs = ["Trigger", "CaptureStatus", "StereoPair", "DepthFrame"]
     join = False   # every input on its own, not joined
 
@@ -154,6 +154,18 @@ class Coordinator(Node):
         raise ValueError(f"unknown command {cmd!r}; use capture, status, trace, reprocess, forget or ping")
 
     def request_capture(self, req: dict) -> dict:
+        """A CaptureRequest (the typed schema; from the control endpoint as JSON, or off the bus)."""
+        import msgspec
+
+        from avatarbooth.messages import CaptureRequest
+
+        fields = {k: req[k] for k in ("subject", "capture_id", "recording", "overrides", "notes") if req.get(k) is not None}
+        fields.setdefault("subject", "")
+        try:
+            creq = msgspec.convert(fields, CaptureRequest)
+        except msgspec.ValidationError as exc:
+            raise ValueError(f"bad CaptureRequest: {exc}") from None
+        req = msgspec.structs.asdict(creq)
         subject = str(req.get("subject") or "").strip()
         recording = str(req.get("recording") or "")
         if recording:
@@ -240,6 +252,15 @@ class Coordinator(Node):
         return True
 
     def process(self, inputs, ctx):
+        if "CaptureRequest" in inputs:   # a console may publish requests on the bus instead of the control endpoint
+            import msgspec
+
+            try:
+                self.request_capture(msgspec.structs.asdict(inputs["CaptureRequest"]))
+            except (ValueError, MessageError) as exc:
+                self.log(f"refused a CaptureRequest from {ctx.envelopes['CaptureRequest'].producer or 'the bus'}: {exc}",
+                         level="warning")
+            return []
         cid = ctx.capture_id
         c = self.live.get(cid)
         run = next(iter(ctx.envelopes.values())).run_id if ctx.envelopes else ctx.run_id

@@ -458,3 +458,18 @@ def test_bus_killed_is_restarted_and_nodes_register_again(station):
     assert new["pid"] != procs["bus"]["pid"] and new["restarts"] == procs["bus"]["restarts"] + 1
     rows = station.client.wait_terminal(submit(station.client, station.rec), 30)
     assert rows[0]["state"] == "exported"
+
+
+def test_capture_request_published_on_the_bus_is_taken_by_the_coordinator(station):
+    from avatarbooth.messages import CaptureRequest, encode, make_envelope
+    from avatarbooth.runtime.commands import inject
+
+    msg = CaptureRequest(subject="Console User", recording=str(station.rec), capture_id="from-console")
+    inject(station.client.endpoints, iter([(0.0, {}, encode(msg, make_envelope(msg, "", producer="console")))]))
+    t_end = time.time() + 10
+    rows = []
+    while time.time() < t_end and not rows:
+        rows = station.client.request("coordinator", {"cmd": "status", "subject": "Console User"})["captures"]
+        time.sleep(0.1)
+    assert rows and rows[0]["capture_id"] == "from-console"
+    assert station.client.wait_terminal(["from-console"], 30)[0]["state"] == "exported"
