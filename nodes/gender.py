@@ -256,19 +256,24 @@ class GenderClassifier:
     Args:
         method: "onnx" (default) or "fisherfaces".
         fisher_model: path of a model written by ``avatarbooth gender train``.
-        c_max: Eq. 5's c_max (70).
+        c_max: Eq. 5's c_max (70 for onnx, where c_g is our mapping of p; for fisherfaces the
+            value `gender train` measured on its training set, in the model's sidecar JSON,
+            since Fisherfaces distances have no fixed scale; 70 without one).
     """
 
-    def __init__(self, method: str = "onnx", fisher_model: str | os.PathLike | None = None, c_max: float = C_MAX):
+    def __init__(self, method: str = "onnx", fisher_model: str | os.PathLike | None = None,
+                 c_max: float | None = None):
         if method not in ("onnx", "fisherfaces"):
             raise GenderError(f"gender method must be 'onnx' or 'fisherfaces', got {method!r}")
         self.method = method
-        self.c_max = float(c_max)
         self.fisher_model = Path(fisher_model) if fisher_model else DEFAULT_FISHER_MODEL
         self._local = threading.local()
         if method == "fisherfaces" and not self.fisher_model.is_file():
             raise GenderError(f"{self.fisher_model}: no Fisherfaces model; train one with "
                               "`avatarbooth gender train --images DIR --labels CSV`")
+        if c_max is None and method == "fisherfaces":
+            c_max = fisher_sidecar(self.fisher_model).get("c_max")
+        self.c_max = float(c_max if c_max is not None else C_MAX)
 
     # one cv2 object per thread
     def _net(self):
@@ -472,6 +477,49 @@ def fisher_chips(items: list[tuple[Path, str]]) -> tuple[np.ndarray, np.ndarray,
     return np.array(chips), np.array(labels, np.int32), used, errors
 
 
+def fisher_sidecar(model_path: Path) -> dict:
+    """The JSON written beside a Fisherfaces model by `gender train` ({} when absent)."""
+    p = Path(model_path).with_suffix(".json")
+    try:
+        return json.loads(p.read_text()) if p.is_file() else {}
+    except (OSError, json.JSONDecodeError):
+        return {}
+
+
+def fisher_c_max(labels: np.ndarray, pred: np.ndarray, dist: np.ndarray) -> float:
+    """Eq. 5's c_max on a Fisherfaces model's distance scale, from cross-validated predictions.
+
+    The 90th percentile of the distances of correct predictions, lowered so that no male that
+    was classified female gets v_4 > 0.5 (c_max ≤ 2 d for each such false positive): the paper
+    prefers a neutral body for a woman to a feminine one for a man.
+    """
+    ok = pred == labels
+    c = float(np.percentile(dist[ok], 90)) if ok.any() else C_MAX
+    fp = (pred == 1) & (labels == 0)
+    if fp.any():
+        c = min(c, 2.0 * float(dist[fp].min()))
+    return max(1.0, c)
+
+
+def fisher_cross_validation(chips: np.ndarray, labels: np.ndarray, folds: int = 5, seed: int = 0
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """k-fold predictions on labelled chips -> (predicted labels, distances) per chip."""
+    order = np.random.default_rng(seed).permutation(len(chips))
+    fold_of = np.empty(len(chips), int)
+    fold_of[order] = np.arange(len(chips)) % folds
+    pred = np.zeros(len(chips), int)
+    dist = np.zeros(len(chips))
+    for k in range(folds):
+        train, test = fold_of != k, fold_of == k
+        if not test.any() or len(set(labels[train].tolist())) < 2:
+            continue
+        model = train_fisherfaces(chips[train], labels[train])
+        for i in np.flatnonzero(test):
+            lab, d = model.predict(chips[i])
+            pred[i], dist[i] = int(lab), float(d)
+    return pred, dist
+
+
 def train_fisherfaces(chips: np.ndarray, labels: np.ndarray):
     """Train cv2.face.FisherFaceRecognizer on eye-aligned chips (§5.3.2); labels 1 = female."""
     import cv2
@@ -522,19 +570,14 @@ def evaluate_gender(images_dir, labels_csv, method: str = "onnx", folds: int = 5
         timing = {"classify_ms_p50": float(np.median(times)) if times else None}
     else:
         chips, labels, used, errors = fisher_chips(items)
-        rng = np.random.default_rng(0)
-        order = rng.permutation(len(chips))
-        fold_of = np.empty(len(chips), int)
-        fold_of[order] = np.arange(len(chips)) % folds
-        for k in range(folds):
-            train, test = fold_of != k, fold_of == k
-            model = train_fisherfaces(chips[train], labels[train])
-            for i in np.flatnonzero(test):
-                lab, dist = model.predict(chips[i])
-                g = 1 if int(lab) == 1 else 0
-                rows.append({"image": str(used[i]), "truth": "female" if labels[i] == 1 else "male",
-                             "label": "female" if g else "male", "p_female": float(g), "c_g": float(dist),
-                             "female_weight": eq5_female_weight(g, float(dist))})
+        pred, dist = fisher_cross_validation(chips, labels, folds)
+        # c_max from the other folds' answers would be cleaner; one value over all keeps it simple
+        c_max = fisher_c_max(labels, pred, dist)
+        for i in range(len(chips)):
+            g = 1 if pred[i] == 1 else 0
+            rows.append({"image": str(used[i]), "truth": "female" if labels[i] == 1 else "male",
+                         "label": "female" if g else "male", "p_female": float(g), "c_g": float(dist[i]),
+                         "female_weight": eq5_female_weight(g, float(dist[i]), c_max)})
         rows += [{"image": e.split(":")[0], "error": e} for e in errors]
         timing = {}
     ok = [r for r in rows if "label" in r]
@@ -544,6 +587,7 @@ def evaluate_gender(images_dir, labels_csv, method: str = "onnx", folds: int = 5
                 "max_female_weight_for_male": max(males) if males else None, **timing})
     if method == "fisherfaces":
         res["folds"] = folds
+        res["c_max"] = c_max
     return res
 
 
@@ -625,8 +669,18 @@ def _cmd_train(args) -> int:
     tmp = out.with_name(f".{out.name}.tmp{os.getpid()}{out.suffix}")
     model.write(str(tmp))
     os.replace(tmp, out)
+    # Eq. 5's c_max on this model's distance scale, from cross-validated predictions
+    c_max, cv_acc = C_MAX, None
+    if len(chips) >= 6:
+        pred, dist = fisher_cross_validation(chips, labels, folds=min(5, len(chips) // 2))
+        cv_acc = float((pred == labels).mean())
+        c_max = fisher_c_max(labels, pred, dist)
+    side = {"c_max": c_max, "cv_accuracy": cv_acc, "trained_on": len(used), "chip": "eye-aligned 64x64, equalised"}
+    from avatarbooth.cameras import write_json_atomic
+
+    write_json_atomic(out.with_suffix(".json"), side)
     res = {"model": str(out), "trained_on": len(used), "female": int(labels.sum()), "male": int((labels == 0).sum()),
-           "skipped": len(errors)}
+           "skipped": len(errors), "c_max": c_max, "cv_accuracy": cv_acc}
     print(json.dumps(res) if args.json else f"wrote {out}: {len(used)} faces ({res['female']} female, "
           f"{res['male']} male), {len(errors)} skipped")
     return 0
