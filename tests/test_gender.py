@@ -168,13 +168,25 @@ def test_fisherfaces_train_and_classify(tmp_path, shared_data, capsys):
     assert main(["gender", "train", "--images", str(imgs), "--labels", str(labels), "--out", str(model), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["trained_on"] == 6 and model.is_file()
+    side = json.loads(model.with_suffix(".json").read_text())
+    assert side["c_max"] > 0 and res["c_max"] == side["c_max"]
     clf = G.GenderClassifier("fisherfaces", model)
+    assert clf.c_max == pytest.approx(side["c_max"])
     import cv2
 
     crop, pts = G.detect_face_crop_image(cv2.imread(str(imgs / f"{fem[0]['face_id']}_03.jpg")))
     r = clf.classify(crop, pts)
     assert r.label == "female" and r.source == "fisherfaces"    # a training face is recognised
     assert 0.0 <= r.female_weight <= 1.0
+
+
+def test_fisher_c_max_keeps_false_positives_at_or_below_half():
+    labels = np.array([1, 1, 0, 0, 0])
+    pred = np.array([1, 1, 0, 1, 0])
+    dist = np.array([50.0, 80.0, 30.0, 40.0, 20.0])
+    c = G.fisher_c_max(labels, pred, dist)
+    assert c == pytest.approx(80.0)          # 2 x the false positive's 40
+    assert G.eq5_female_weight(1, 40.0, c) <= 0.5
 
 
 def test_fisherfaces_without_model_is_a_clear_error(tmp_path):
