@@ -183,9 +183,9 @@ def test_fisherfaces_train_and_classify(tmp_path, shared_data, capsys):
 def test_fisher_c_max_keeps_false_positives_at_or_below_half():
     labels = np.array([1, 1, 0, 0, 0])
     pred = np.array([1, 1, 0, 1, 0])
-    dist = np.array([50.0, 80.0, 30.0, 40.0, 20.0])
+    dist = np.array([150.0, 180.0, 130.0, 40.0, 120.0])
     c = G.fisher_c_max(labels, pred, dist)
-    assert c == pytest.approx(80.0)          # 2 x the false positive's 40
+    assert c == pytest.approx(80.0)          # 2 x the false positive's 40 caps the 90th percentile
     assert G.eq5_female_weight(1, 40.0, c) <= 0.5
 
 
