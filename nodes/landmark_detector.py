@@ -83,6 +83,7 @@ def _detect_photo(data: bytes, where: str, backend_name: str, expected_size: tup
     """Decode one photo, detect its faces and the largest face's pupils: -> (bgr, faces, pupils, timings)."""
     timings: dict = {}
     t0 = time.perf_counter()
+    c0 = time.thread_time()
     bgr = decode_image(data, where)
     timings["decode_ms"] = 1000 * (time.perf_counter() - t0)
     if expected_size is not None:
@@ -98,6 +99,7 @@ def _detect_photo(data: bytes, where: str, backend_name: str, expected_size: tup
         t1 = time.perf_counter()
         pup = iris.pupils(bgr, faces[0].points)
         timings["pupils_ms"] = 1000 * (time.perf_counter() - t1)
+    timings["cpu_ms"] = 1000 * (time.thread_time() - c0)  # this thread's CPU time: what an idle core would take
     return bgr, faces, pup, timings
 
 
@@ -181,6 +183,7 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
         "detect_ms": {n: round(results[k][3].get("detect_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
         "predict_ms": {n: round(results[k][3].get("predict_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
         "pupils_ms": {n: round(results[k][3].get("pupils_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        "cpu_ms": {n: round(results[k][3].get("cpu_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
         "photos_ms": round(1000 * (t_detect - t_all), 2),
         "geometry_ms": round(1000 * (t_end - t_detect), 2),
         "total_ms": round(1000 * (t_end - t_all), 2),
@@ -354,9 +357,13 @@ def cmd_bench_face(args) -> int:
     if args.json:
         print(json.dumps(r))
     else:
-        for k, v in r["stages"].items():
-            print(f"{k:10s} p50 {v['p50_s']:.3f} s  max {v['max_s']:.3f} s   budget ≤ {v['budget_s']} s   paper {v['paper_s']} s"
-                  f"   {'OK' if v['within_budget'] else 'OVER BUDGET'}")
+        print(f"load average {r['load_average_1min']} on {r['cpu_count']} cores; {r['photos']['size']} JPEGs of "
+              f"{r['photos']['jpeg_bytes'][0] / 1e6:.1f} MB, backend {r['backend']}")
+        for title, stages in (("wall", r["stages"]), ("CPU estimate, 2 idle cores", r["cpu_estimate_idle_2_cores"])):
+            print(title)
+            for k, v in stages.items():
+                print(f"  {k:10s} p50 {v['p50_s']:.3f} s  min {v['min_s']:.3f} s  max {v['max_s']:.3f} s   budget ≤ {v['budget_s']} s"
+                      f"   paper {v['paper_s']} s   {'OK' if v['within_budget'] else 'OVER BUDGET'}")
     return 0
 
 

@@ -65,13 +65,18 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
     load_s = time.perf_counter() - t0
     pool = ThreadPoolExecutor(2)
     detect_stereo_landmarks(c1, c2, cal, backend, pool=pool)  # warm-up
-    lm_times, parts = [], []
+    lm_times, parts, idle = [], [], []
     r = None
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         r = detect_stereo_landmarks(c1, c2, cal, backend, pool=pool)
         lm_times.append(time.perf_counter() - t)
-        parts.append(r.timings_ms)
+        cpu_all = time.process_time() - c
+        parts.append({**r.timings_ms, "process_cpu_ms": round(1000 * cpu_all, 2)})
+        # CPU-time estimate of the wall time on two idle cores (immune to other processes sharing
+        # the machine): the slower photo's thread CPU time plus the serial geometry step, or half
+        # the process's CPU time (OpenCV's own worker threads included), whichever is larger
+        idle.append(max((max(r.timings_ms["cpu_ms"].values()) + r.timings_ms["geometry_ms"]) / 1000.0, cpu_all / 2))
     pool.shutdown()
 
     rig = load_rig_or_none()
@@ -83,17 +88,27 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
     from avatarbooth.nodes.landmarks.synthetic import synthetic_landmarks
 
     rng = np.random.default_rng(0)
-    fit_times, iters = [], []
+    fit_times, fit_cpu, iters = [], [], []
     for _ in range(max(repeats, 20)):
         q, _ = synthetic_landmarks(rig, rng, cal, noise_px=1.0)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.thread_time()
         fit = fit_face_shape(q, rig)
         fit_times.append(time.perf_counter() - t)
+        fit_cpu.append(time.thread_time() - c)
         iters.append(fit.iterations)
+    try:
+        import os
+
+        load = os.getloadavg()[0]
+    except OSError:
+        load = None
     return {
         "photos": {"size": list(PHOTO_SIZE), "jpeg_bytes": [len(c1), len(c2)], "source": "skimage.data.astronaut() rendered as a plane into both cameras"},
         "backend": backend, "model_load_s": round(load_s, 3), "rig": rig_kind,
         "stages": {"landmarks": _stats(lm_times, *BUDGETS["landmarks"]), "face_fit": _stats(fit_times, *BUDGETS["face_fit"])},
+        "cpu_estimate_idle_2_cores": {"landmarks": _stats(idle, *BUDGETS["landmarks"]),
+                                      "face_fit": _stats(fit_cpu, *BUDGETS["face_fit"])},
+        "load_average_1min": load, "cpu_count": os.cpu_count(),
         "landmark_parts_ms_last": parts[-1] if parts else {},
         "face_fit_iterations": {"mean": float(np.mean(iters)), "max": int(np.max(iters))},
         "best_camera": r.best_camera if r else None,
