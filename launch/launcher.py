@@ -15,6 +15,7 @@ Launch file::
         impl: player               # a word of IMPLS[name], or ``module: package.module:Class``
         replicas: 1
         restart: on-failure        # always | on-failure | never
+        timeout_s: 30              # optional health kill: a process() running longer exits the replica
         params: {...}              # strings may use ${out}, ${store}, ${run}
         ready_timeout_s: 120
 
@@ -73,6 +74,7 @@ class NodeSpec:
     ready_timeout_s: float = 120.0
     window: int = 1
     env: dict = field(default_factory=dict)
+    timeout_s: float | None = None      # health kill: a process() running longer exits the replica
 
 
 @dataclass
@@ -172,6 +174,7 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
         nodes.append(NodeSpec(name=nname, target=str(target), replicas=replicas, params=params, restart=restart,
                               max_restarts=int(nd.get("max_restarts", 10)),
                               ready_timeout_s=float(nd.get("ready_timeout_s", 120.0)),
+                              timeout_s=float(nd["timeout_s"]) if nd.get("timeout_s") else None,
                               window=int(nd.get("window", 1)), env={str(k): str(v) for k, v in (nd.get("env") or {}).items()}))
     bus = dict(doc.get("bus") or {})
     return Station(path=path, name=name, run_dir=run, out=out_dir, store=store_dir, endpoints=endpoints, bus=bus,
@@ -273,6 +276,7 @@ class Launcher:
             for r in range(nd.replicas):
                 spec = {"node": nd.target, "name": nd.name, "group": nd.name, "replica": r, "params": nd.params,
                         "endpoints": st.endpoints, "heartbeat_s": bus_spec["heartbeat_s"], "window": nd.window,
+                        "timeout_s": nd.timeout_s,
                         "curve": st.curve}
                 self.procs.append(Proc(nd.name, r, spec, nd.restart, nd.max_restarts, nd.ready_timeout_s, nd.env))
         for p in self.procs[1:]:

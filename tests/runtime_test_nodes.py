@@ -32,6 +32,8 @@ class FakeLandmarks(Node):
 
     def process(self, inputs, ctx):
         pair = inputs["StereoPair"]
+        if pair.c1_jpeg.startswith(b"HANG"):
+            time.sleep(3600)
         if pair.c1_jpeg.startswith(b"NOFACE"):
             raise StageFailure("no face found in c1.jpg — ask the subject to face the cameras and capture again")
         time.sleep(float(self.params.get("sleep_s", 0.0)))

@@ -473,3 +473,25 @@ def test_capture_request_published_on_the_bus_is_taken_by_the_coordinator(statio
         time.sleep(0.1)
     assert rows and rows[0]["capture_id"] == "from-console"
     assert station.client.wait_terminal(["from-console"], 30)[0]["state"] == "exported"
+
+
+@pytest.mark.slow
+def test_hung_process_is_health_killed_redelivered_then_failed_as_poison(tmp_path):
+    graph = fake_graph(tmp_path, bus={"max_attempts": 2})
+    doc = yaml.safe_load(graph.read_text())
+    lm = [n for n in doc["nodes"] if n["name"] == "landmark_detector"][0]
+    lm.update(restart="on-failure", timeout_s=1.0)
+    graph.write_text(yaml.safe_dump(doc))
+    hang = make_recording(tmp_path / "hang", capture_id="hang", c1=b"HANG")
+    good = make_recording(tmp_path / "good", capture_id="good")
+    st = StationProc(graph, short_run_dir(tmp_path))
+    try:
+        ids = submit(st.client, hang) + submit(st.client, good)
+        rows = {r["capture_id"]: r for r in st.client.wait_terminal(ids, 40)}
+        assert rows["hang"]["state"] == "failed" and rows["hang"]["stage"] == "landmark_detector"
+        assert "stopped 2 times" in rows["hang"]["reason"]
+        assert rows["good"]["state"] == "exported"
+        lm_proc = [p for p in st.client.processes() if p["name"] == "landmark_detector"][0]
+        assert lm_proc["restarts"] >= 2
+    finally:
+        st.stop()

@@ -85,6 +85,7 @@ class Runtime:
         self.stats = {"state": "starting", "processed": 0, "failed": 0, "busy_s": 0.0, "node": node.name,
                       "replica": self.replica, "pid": os.getpid()}
         self.hb_thread = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
+        self.busy_since = 0.0
         node.log = self.logger   # node.log(...) goes to the log file and the telemetry bus
 
     # ------------------------------------------------------------------ registration
@@ -114,8 +115,16 @@ class Runtime:
         P.set_common(sock, 0)
         P.curve_client(sock, self.spec.get("curve"))
         sock.connect(self.spec["endpoints"]["hb"])
+        timeout_s = self.spec.get("timeout_s")
         try:
             while not self.life.stop.is_set():
+                busy_for = time.time() - self.busy_since if self.stats["state"] == "busy" else 0.0
+                if timeout_s and busy_for > float(timeout_s):
+                    # health kill (dora-style): process() hung; exit so the bus redelivers the item
+                    # and the launcher restarts this replica by its policy
+                    self.logger(f"process() has run {busy_for:.1f} s, over timeout_s={timeout_s}; exiting so the "
+                                f"capture is redelivered", level="error")
+                    os._exit(70)
                 sock.send_multipart([P.HB, self.key, json.dumps(self.stats).encode()])
                 if sock.poll(int(self.heartbeat_s * 1000)):
                     rep = sock.recv_multipart()
@@ -226,6 +235,7 @@ class Runtime:
         capture_id, run_id, overrides = first_env.capture_id, first_env.run_id, first_env.overrides
         trace = merge_traces([e.trace for e in envelopes.values()])
         t0 = time.time()
+        self.busy_since = t0
         self.stats["state"] = "busy"
         outputs: list[Message]
         k_counter = itertools.count()
