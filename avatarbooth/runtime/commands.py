@@ -281,7 +281,8 @@ def cmd_status(args) -> int:
     try:
         rows = _catalogue_rows(args)
     except (RuntimeError, LookupError, TimeoutError) as exc:
-        return _err(f"status: {exc}")
+        return _err(f"status: {exc}" + (" — or pass --store DIR to read a stopped station's catalogue"
+                                          if isinstance(exc, RuntimeError) and not args.store else ""))
     if args.capture_id and not rows:
         return _err(f"status: no capture {args.capture_id!r} in the catalogue")
     lines = []
@@ -398,7 +399,8 @@ def cmd_trace(args) -> int:
     try:
         rows = _catalogue_rows(args)
     except (RuntimeError, LookupError, TimeoutError) as exc:
-        return _err(f"trace: {exc}")
+        return _err(f"trace: {exc}" + (" — or pass --store DIR to read a stopped station's catalogue"
+                                          if isinstance(exc, RuntimeError) and not args.store else ""))
     if not rows:
         return _err(f"trace: no capture {args.capture_id!r} in the catalogue")
     rep = trace_report(rows[0])
