@@ -946,7 +946,9 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     collar_top = neck_y + 0.035
     head_y = mid[sl["head"], 1]
     collar = textures.rasterize_attribute(uv_px[sl["head"]], (tris["head"] - starts[1]).astype(np.int64),
-                                          np.clip((collar_top - head_y) / 0.003 + 0.5, 0, 1), FACE_TEX)[0]
+                                          np.clip((collar_top - head_y) / 0.003 + 0.5, 0, 1)
+                                          * np.clip((0.75 - skin_w[sl["head"], jHead]) / 0.25, 0, 1),
+                                          FACE_TEX)[0]  # neck skin only, never the jaw
     i_ref = textures.reference_face(uv_px, tris_all, p_ref, eye_px, eye_r_px, patches, FACE_TEX,
                                     collar=collar)
     vmask = np.zeros(V)
@@ -969,7 +971,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
         "y": mid[sl["body"], 1], "ax": np.abs(mid[sl["body"], 0]),
         "hand": sum(bw[:, J[n]] for n in JOINT_NAMES if "Hand" in n or "Finger" in n or "Thumb" in n),
         "foot": sum(bw[:, J[n]] for n in ("LeftFoot", "LeftToeBase", "RightFoot", "RightToeBase")),
-        "head": bw[:, J["Head"]] + bw[:, J["Neck1"]],
+        "head": bw[:, J["Head"]] + bw[:, J["Neck1"]], "headbone": bw[:, J["Head"]],
         "mouth": cavity_v[body_src].astype(float),
         "neck_y": neck_y, "shoulder_x": float(jmid[J["LeftArm"], 0]), "collar_top": collar_top,
     }

@@ -200,14 +200,14 @@ def body_suit(uv_px: np.ndarray, tris: np.ndarray, attrs: dict, helmet_patch: li
     from .preview import rasterize
     tid, bary = rasterize(uv_px, np.zeros(len(uv_px)), tris, (size, size))
     cov = tid >= 0
-    keys = ["y", "ax", "hand", "foot", "head", "mouth"]
+    keys = ["y", "ax", "hand", "foot", "head", "mouth", "headbone"]
     vals = np.stack([np.asarray(attrs[k], np.float32) for k in keys], 1)
     field = np.zeros((size, size, len(keys)), np.float32)
     field[cov] = np.einsum("pk,pkc->pc", bary[cov], vals[tris[tid[cov]]])
     # bleed into the gutters between UV islands (mip-mapping and filtering read there)
     _, (iy, ix) = distance_transform_edt(~cov, return_indices=True)
     field = field[iy, ix]
-    y, ax, hand, foot, head, mouth = (field[..., i] for i in range(len(keys)))
+    y, ax, hand, foot, head, mouth, headbone = (field[..., i] for i in range(len(keys)))
     neck_y, shoulder_x = attrs["neck_y"], attrs["shoulder_x"]
     f = np.zeros((size, size, 3), np.float32)
     f[:] = (226, 228, 232)
@@ -224,10 +224,10 @@ def body_suit(uv_px: np.ndarray, tris: np.ndarray, attrs: dict, helmet_patch: li
     paint((ax > shoulder_x + 0.10) & (ax < shoulder_x + 0.14) & (hand <= 0.5), (150, 70, 30))
     # the collar ring (also painted on the face map's lower neck: one clean line)
     top = attrs["collar_top"]
-    paint((y > neck_y + 0.005) & (y <= top) & (ax < 0.13), COLLAR)
     paint(hand > 0.5, (190, 192, 196))
     paint(foot > 0.5, (105, 105, 112))
-    paint((y > top) & (head > 0.3), SKIN, 0.5)   # the neck above the collar, back of the head, ears
+    paint(((y > top) | (headbone >= 0.6)) & (head > 0.3), SKIN, 0.5)  # head, ears, jaw underside
+    paint((y > neck_y + 0.005) & (y <= top) & (ax < 0.13) & (headbone < 0.6), COLLAR)
     paint(mouth > 0.5, MOUTH, 0.3)
     x, yy, w, h = helmet_patch
     ramp = np.linspace(0, 1, max(h, 1))[:, None]
