@@ -203,7 +203,7 @@ def reduce_face(image_bgr: np.ndarray, points: np.ndarray, face_px: float = WORK
     side = float((hi - lo).mean())
     if not np.isfinite(side) or side < 8:
         raise GenderError("the face landmarks span less than 8 pixels: no usable face for the gender classifier")
-    margin = 0.9 * side
+    margin = 0.6 * side   # the HOG box (1.07 side) and the chip (padding 0.2) fit well inside
     h, w = image_bgr.shape[:2]
     x0, y0 = int(max(0, np.floor(lo[0] - margin))), int(max(0, np.floor(lo[1] - margin)))
     x1, y1 = int(min(w, np.ceil(hi[0] + margin))), int(min(h, np.ceil(hi[1] + margin)))
