@@ -13,7 +13,7 @@ from .schemas import (  # noqa: F401
     Heartbeat, Log, Message, MessageError, StageError, StereoPair, TraceEntry, Trigger, array,
     describe_schema, validate_overrides,
 )
-from .codec import decode, decode_envelope, encode, make_envelope, payload_bytes, roundtrip  # noqa: F401
+from .codec import MIGRATIONS, decode, decode_envelope, encode, make_envelope, migration, payload_bytes, roundtrip  # noqa: F401
 
 
 def schema_class(name: str) -> type[Message]:

@@ -26,6 +26,23 @@ _RAW_DECODER = msgspec.msgpack.Decoder()
 #: frames of a message are ``bytes``, ``memoryview`` or ``zmq.Frame``-like objects with ``.buffer``
 FRAME_REF = "$frame"
 
+#: (schema, version) -> function(body dict) -> body dict of version + 1; lets an old recording be read
+MIGRATIONS: dict[tuple[str, int], object] = {}
+
+
+def migration(schema: str, from_version: int):
+    """Register a body upgrade ``from_version`` -> ``from_version + 1`` of ``schema``::
+
+        @migration("FaceShape", 1)
+        def _(body): body.setdefault("new_field", 0.0); return body
+    """
+
+    def deco(fn):
+        MIGRATIONS[(schema, from_version)] = fn
+        return fn
+
+    return deco
+
 
 def _enc_hook(obj):
     if isinstance(obj, np.generic):
@@ -109,7 +126,12 @@ def decode(frames, materialize: bool = True):
     cls = REGISTRY.get(env.schema)
     if cls is None:
         raise MessageError(f"unknown schema {env.schema!r} from {env.producer or 'an unknown producer'}; known: {', '.join(sorted(REGISTRY))}")
-    if env.version != cls.version:
+    steps = []
+    v = env.version
+    while v < cls.version and (env.schema, v) in MIGRATIONS:
+        steps.append(MIGRATIONS[(env.schema, v)])
+        v += 1
+    if v != cls.version:
         raise MessageError(f"{env.schema} version mismatch: received v{env.version} from {env.producer or '?'}, this node speaks v{cls.version}; run the same avatarbooth version on every node")
     extra = frames[2:]
     if len(extra) != env.frames:
@@ -120,6 +142,8 @@ def decode(frames, materialize: bool = True):
         raise MessageError(f"{env.schema}: body is not msgpack ({exc})") from None
     if not isinstance(raw, dict):
         raise MessageError(f"{env.schema}: body must be a map of fields, got {type(raw).__name__}")
+    for step in steps:   # an older version with registered upgrades (e.g. from a recording)
+        raw = step(raw)
     used = set()
     for name, spec in cls.frame_fields.items():
         ref = raw.get(name)

@@ -124,3 +124,21 @@ def test_overrides_validation():
 def test_to_builtins_summarises_large_payloads():
     d = M.StereoPair(c1_jpeg=b"abc", c2_jpeg=b"", calibration={}).to_builtins()
     assert d["c1_jpeg"] == {"bytes": 3}
+
+
+def test_registered_migrations_upgrade_old_versions(monkeypatch):
+    import msgspec
+
+    from avatarbooth.messages import codec
+
+    msg = M.FaceShape(weights={"a": 1.0}, rotation=np.eye(3), translation=np.zeros(3), ipd_mm=63.0)
+    frames = frames_of(msg)
+    env = msgspec.msgpack.decode(frames[0])
+    env["version"] = 0
+    body = msgspec.msgpack.decode(frames[1])
+    body["ipd_cm"] = body.pop("ipd_mm") / 10      # what a v0 might have held
+    old = [msgspec.msgpack.encode(env), msgspec.msgpack.encode(body), *frames[2:]]
+    with pytest.raises(MessageError, match="version mismatch"):
+        decode(old)
+    monkeypatch.setitem(codec.MIGRATIONS, ("FaceShape", 0), lambda b: {**{k: v for k, v in b.items() if k != "ipd_cm"}, "ipd_mm": b["ipd_cm"] * 10})
+    assert decode(old)[1].ipd_mm == pytest.approx(63.0)
