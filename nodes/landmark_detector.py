@@ -259,10 +259,6 @@ class LandmarkDetector(_node_base()):
 
 # ----------------------------------------------------------------------------- commands
 
-def _print(obj: dict, as_json: bool, human: str) -> None:
-    print(json.dumps(obj) if as_json else human)
-
-
 def cmd_landmarks(args) -> int:
     """``avatarbooth landmarks IMAGE...``: faces with 68 points per image."""
     try:

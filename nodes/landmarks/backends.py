@@ -117,9 +117,20 @@ def _package_dir(name: str) -> Path | None:
 
 
 def dlib_model_path(kind: str = "68") -> Path:
-    """Path of dlib's shape predictor ``kind`` ("68" or "5") from face_recognition_models."""
-    d = _package_dir("face_recognition_models")
+    """Path of dlib's shape predictor ``kind`` ("68" or "5") from face_recognition_models:
+    ``pose_predictor_model_location()`` / ``pose_predictor_five_point_model_location()``, or,
+    where that package's import fails (it needs pkg_resources), the same file found without
+    importing it."""
     name = {"68": "shape_predictor_68_face_landmarks.dat", "5": "shape_predictor_5_face_landmarks.dat"}[kind]
+    try:
+        import face_recognition_models as frm
+
+        loc = Path(frm.pose_predictor_model_location() if kind == "68" else frm.pose_predictor_five_point_model_location())
+        if loc.is_file():
+            return loc
+    except ImportError:
+        pass
+    d = _package_dir("face_recognition_models")
     if d is None or not (d / "models" / name).is_file():
         raise LandmarkError(f"dlib's {kind}-point model ({name}) is missing: pip install face_recognition_models "
                             "(or choose --backend mediapipe / licence_clean: true)")
