@@ -260,10 +260,15 @@ def _stats(values) -> dict:
             "n": int(a.size)}
 
 
-def landmark_nme(points: np.ndarray, truth: np.ndarray) -> float:
-    """Mean point-to-point error over 68 points divided by the outer-eye-corner distance (36–45)."""
+def _signed_mean(values) -> float | None:
+    return round(float(np.mean(values)), 4) if values else None
+
+
+def landmark_nme(points: np.ndarray, truth: np.ndarray, subset=slice(None)) -> float:
+    """Mean point-to-point error over the 68 points (or ``subset``) of (68, 2) arrays, divided by
+    the outer-eye-corner distance (36–45) of the truth."""
     d = float(np.linalg.norm(truth[36] - truth[45]))
-    return float(np.mean(np.linalg.norm(points - truth, axis=1)) / d)
+    return float(np.mean(np.linalg.norm(points[subset] - truth[subset], axis=1)) / d)
 
 
 def face_weights_from_noisy_landmarks(rig, capture, sigma_px: float, rng: np.random.Generator):
@@ -290,12 +295,14 @@ def evaluate_capture(capture, rig, result: PipelineResult, rng: np.random.Genera
                  "reason": result.reason}
     lm, face, body, gender = (result.raw.get(k) for k in ("landmarks", "face_fit", "body_fit", "gender"))
     if body is not None:
-        row["height_cm"] = abs(float(body.height_m) - float(t["height_m"])) * 100.0
+        row["height_cm_signed"] = (float(body.height_m) - float(t["height_m"])) * 100.0
+        row["height_cm"] = abs(row["height_cm_signed"])
         torso = [n for n in rig.body_names if n != "female" and n in body.weights and n in t.get("body_weights", {})]
         if torso:
             row["torso_weights_mae"] = float(np.mean([abs(body.weights[n] - t["body_weights"][n]) for n in torso]))
     if face is not None:
-        row["ipd_mm"] = abs(float(face.ipd_mm) - float(t["ipd_mm"]))
+        row["ipd_mm_signed"] = float(face.ipd_mm) - float(t["ipd_mm"])
+        row["ipd_mm"] = abs(row["ipd_mm_signed"])
         tw = t.get("face_weights") or {}
         if tw:
             w_true = np.array([tw[n] for n in rig.face_names], float)
@@ -308,11 +315,14 @@ def evaluate_capture(capture, rig, result: PipelineResult, rng: np.random.Genera
         err3 = np.linalg.norm(np.asarray(lm.landmarks_3d, float) - q_true, axis=1) * 1000.0
         row["landmark_3d_mm"] = float(np.mean(err3))
         row["landmark_3d_inner_mm"] = float(np.mean(err3[17:]))
-        nmes = []
+        nmes, inner = [], []
         for k, name in enumerate(("c1", "c2")):
             truth_2d = capture.calibration.cameras[name].project(q_true)
-            nmes.append(landmark_nme(np.asarray(lm.points_2d[k], float), truth_2d))
+            p2 = np.asarray(lm.points_2d[k], float)
+            nmes.append(landmark_nme(p2, truth_2d))
+            inner.append(landmark_nme(p2, truth_2d, slice(17, 68)))
         row["landmark_nme"] = float(np.mean(nmes))
+        row["landmark_nme_inner"] = float(np.mean(inner))
     if t.get("face_weights"):
         w1 = face_weights_from_noisy_landmarks(rig, capture, 1.0, rng)
         if w1 is not None:
@@ -341,6 +351,8 @@ def summarize_evaluation(rows: list[dict]) -> dict:
         "gender_accuracy": round(float(np.mean(g)), 4) if g else None,
         "reprojection_px": _stats(col("reprojection_px"))["mean"],
         "landmark_nme": _stats(col("landmark_nme")),
+        "landmark_nme_inner": _stats(col("landmark_nme_inner")),
+        "bias": {"height_cm": _signed_mean(col("height_cm_signed")), "ipd_mm": _signed_mean(col("ipd_mm_signed"))},
         "landmark_3d_mm": _stats(col("landmark_3d_mm")),
         "landmark_3d_inner_mm": _stats(col("landmark_3d_inner_mm")),
         "torso_weights_mae": _stats(col("torso_weights_mae"))["mean"],

@@ -138,8 +138,8 @@ def face_holes_in_head(rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     of chin skin under the lower lip, and the eye sockets, in the body part with body-texture
     UVs): synthetic renders texture them from the face texture like the head skin around them.
 
-    Also the head-part triangles hidden from the layout camera (under the chin): they would show
-    the lips' texels again, so they get plain skin.
+    Also the head-part triangles folded over in the layout (under the chin): they would show the
+    lips' texels again, so they get plain skin.
 
     Returns (indices into the body part's triangles, source vertex of each duplicated vertex,
     face-texture pixels of the duplicated vertices), then the same three for the hidden head
@@ -157,27 +157,33 @@ def face_holes_in_head(rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return empty
     body_t = np.asarray(rig.parts["body"].triangles)
     head_t = np.asarray(rig.parts["head"].triangles)
-    tris = np.concatenate([body_t, head_t])
-    verts = np.asarray(rig.neutral, np.float64)[tris.reshape(-1)]
-    ids = np.repeat(np.arange(len(tris)) + 1, 3).astype(np.float64) / (len(tris) + 1)
-    attr, depth = rasterize_attributes(cam, verts, np.arange(len(verts)).reshape(-1, 3), ids[:, None])
-    tid = np.round(attr[..., 0] * (len(tris) + 1)).astype(int) - 1
+    neutral = np.asarray(rig.neutral, np.float64)
+    # where the head part covers the layout (its own z-buffer) ...
+    _, head_depth = rasterize_attributes(cam, neutral, head_t, None)
+    covered = head_depth < 0.999 * 100.0
+    # ... and which body triangle is in front at every layout pixel (body alone: the body part also
+    # holds a copy of the face skin that coincides with the head part at w = 0)
+    verts = neutral[body_t.reshape(-1)]
+    ids = np.repeat(np.arange(len(body_t)) + 1, 3).astype(np.float64) / (len(body_t) + 1)
+    attr, _ = rasterize_attributes(cam, verts, np.arange(len(verts)).reshape(-1, 3), ids[:, None])
+    tid = np.round(attr[..., 0] * (len(body_t) + 1)).astype(int) - 1
     import cv2
 
-    hull = np.zeros(depth.shape, np.uint8)  # the face proper: inside the jaw line and brows
+    hull = np.zeros(covered.shape, np.uint8)  # the face proper: inside the jaw line and brows
     cv2.fillConvexPoly(hull, cv2.convexHull(np.round(rig.p_ref[:27]).astype(np.int32)), 1)
-    seen = (rig.face_mask() > 0.3) & (hull > 0) & (tid >= 0) & (tid < len(body_t))
+    seen = (rig.face_mask() > 0.3) & (hull > 0) & ~covered & (tid >= 0)
     picked = np.unique(tid[seen])
     # only skin above the chin (landmark 8): the neck below a small neutral head is also in view
-    chin_y = float(rig.neutral[rig.landmark_vertices[8], 1])
-    picked = picked[(np.asarray(rig.neutral)[body_t[picked], 1] > chin_y + 0.002).all(axis=1)]
+    chin_y = float(neutral[rig.landmark_vertices[8], 1])
+    picked = picked[(neutral[body_t[picked], 1] > chin_y + 0.002).all(axis=1)]
     src = np.unique(body_t[picked])
-    px = cam.project(np.asarray(rig.neutral, np.float64)[src])
-    # head skin the layout camera does not see (under the chin, behind the jaw) shares texels with
-    # the lips and chin in front of it: give it plain skin (the painted-over teeth patch)
-    visible = np.zeros(len(tris), bool)
-    visible[np.unique(tid[tid >= 0])] = True
-    hidden = np.nonzero(~visible[len(body_t):])[0]
+    px = cam.project(neutral[src])
+    # head skin whose layout triangle is folded over (under the chin, behind the jaw) shares texels
+    # with the lips and chin in front of it: give it plain skin (the painted-over teeth patch)
+    uvp = np.asarray(rig.uv, np.float64)[head_t]
+    e1, e2 = uvp[:, 1] - uvp[:, 0], uvp[:, 2] - uvp[:, 0]
+    area = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    hidden = np.nonzero(np.sign(area) != np.sign(np.median(area)))[0]
     patches = ((getattr(rig, "meta", None) or {}).get("face_layout") or {}).get("patches") or {}
     if "teeth" in patches and len(hidden):
         x, y, w, h = patches["teeth"]
