@@ -139,10 +139,14 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
         LandmarkError: unreadable photo, size not matching the calibration, no face, a second large
             face, a face too small — the message names the photo.
     """
-    from avatarbooth.cameras import Calibration, triangulate
+    from avatarbooth.cameras import Calibration, CalibrationError, triangulate
 
     t_all = time.perf_counter()
-    cal = calibration if isinstance(calibration, Calibration) else Calibration.from_dict(calibration)
+    try:
+        cal = calibration if isinstance(calibration, Calibration) else Calibration.from_dict(calibration)
+    except CalibrationError as exc:
+        raise LandmarkError(f"{exc} — the station calibration sent with the photos is unusable; "
+                            "run `avatarbooth calibrate stereo` and capture again") from None
     backend_name = detector or DEFAULT_BACKEND
     get_backend(backend_name)  # load the model before the threads start (once per process)
     cams = [cal.c1, cal.c2]

@@ -255,6 +255,13 @@ def test_calibration_size_mismatch_fails(pair, cal):
         ld.detect_stereo_landmarks(pair[0], pair[1], bad, "dlib")
 
 
+def test_bad_calibration_fails_naming_the_field(pair, cal):
+    d = cal.to_dict()
+    del d["cameras"]["c2"]["K"]
+    with pytest.raises(backends.LandmarkError, match=r"calibration.cameras.c2.K is missing"):
+        ld.detect_stereo_landmarks(pair[0], pair[1], d, "dlib")
+
+
 def test_licence_clean_selects_mediapipe():
     assert ld.backend_for({"licence_clean": True}) == "mediapipe"
     assert ld.backend_for({}) == ld.DEFAULT_BACKEND == "dlib"
