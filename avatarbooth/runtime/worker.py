@@ -228,11 +228,10 @@ class Runtime:
                         first_env = decode_envelope(part[0])
                     except (MessageError, IndexError):
                         pass
-        if first_env is None:
+        if first_env is None:   # not even an envelope: answer with an error no capture owns
             self.logger(f"undecodable work item: {bad}", level="error")
-            self.work.send_multipart([P.DONE, work_id])
-            return
-        capture_id, run_id, overrides = first_env.capture_id, first_env.run_id, first_env.overrides
+        capture_id, run_id, overrides = ((first_env.capture_id, first_env.run_id, first_env.overrides)
+                                         if first_env is not None else ("", "", {}))
         trace = merge_traces([e.trace for e in envelopes.values()])
         t0 = time.time()
         self.busy_since = t0

@@ -1,0 +1,110 @@
+"""A node's own runtime against a fake bus: garbage, truncated and wrong-version work items sent to
+the node are each answered with a StageError naming the problem, and the node keeps serving."""
+from __future__ import annotations
+
+import json
+import tempfile
+import threading
+import time
+
+import msgspec
+import numpy as np
+import pytest
+import zmq
+
+from avatarbooth.messages import FaceShape, decode, encode, make_envelope
+from avatarbooth.runtime import Node
+from avatarbooth.runtime import protocol as P
+from avatarbooth.runtime.lifecycle import Lifecycle
+from avatarbooth.runtime.worker import Runtime
+
+pytestmark = pytest.mark.timeout(60)
+
+
+class Echo(Node):
+    name = "echo"
+    inputs = ["FaceShape"]
+    outputs = ["FaceShape"]
+
+    def process(self, inputs, ctx):
+        s = inputs["FaceShape"]
+        return FaceShape(weights=s.weights, rotation=s.rotation, translation=s.translation, ipd_mm=s.ipd_mm + 1)
+
+
+@pytest.fixture
+def node_and_fake_bus():
+    run = tempfile.mkdtemp(prefix="abwk-", dir="/tmp")
+    eps = P.ipc_endpoints(run)
+    ctx = zmq.Context.instance()
+    work, hb = ctx.socket(zmq.ROUTER), ctx.socket(zmq.ROUTER)
+    for s in (work, hb):
+        s.setsockopt(zmq.LINGER, 0)
+    work.bind(eps["work"])
+    hb.bind(eps["hb"])
+    life = Lifecycle()
+    stop_hb = threading.Event()
+
+    def answer_heartbeats():
+        while not stop_hb.is_set():
+            if hb.poll(50):
+                f = hb.recv_multipart()
+                hb.send_multipart([f[0], P.HB, b"ok"])
+
+    def run_node():
+        rt = Runtime(Echo({}), {"endpoints": eps, "heartbeat_s": 0.2}, life)
+        try:
+            rt.serve()
+        finally:
+            rt.close()
+
+    threading.Thread(target=answer_heartbeats, daemon=True).start()
+    th = threading.Thread(target=run_node, daemon=True)
+    th.start()
+    assert work.poll(5000)
+    ident, cmd, info = work.recv_multipart()
+    assert cmd == P.HELLO and json.loads(info)["inputs"] == ["FaceShape"]
+    work.send_multipart([ident, P.WELCOME, b"{}"])
+    yield work, ident
+    life.stop.set()
+    th.join(5)
+    stop_hb.set()
+    time.sleep(0.2)
+    work.close(0)
+    hb.close(0)
+
+
+def send_work(work, ident, wid, frames):
+    work.send_multipart([ident, P.WORK, wid, json.dumps({"parts": [len(frames)], "attempt": 0}).encode(), *frames])
+
+
+def expect_output_then_done(work, ident, wid):
+    assert work.poll(5000), "the node did not answer"
+    f = work.recv_multipart()
+    assert f[1] == P.PUT and f[3] == wid
+    env, msg = decode(f[4:])
+    work.send_multipart([ident, P.ACK, f[2]])
+    assert work.poll(5000)
+    done = work.recv_multipart()
+    assert done[1:] == [P.DONE, wid]
+    return env, msg
+
+
+def test_bad_work_items_get_errors_and_the_node_keeps_serving(node_and_fake_bus):
+    work, ident = node_and_fake_bus
+    good_msg = FaceShape(weights={"a": 0.5}, rotation=np.eye(3), translation=np.zeros(3), ipd_mm=60.0)
+    good = [bytes(f) for f in encode(good_msg, make_envelope(good_msg, "cap-1", run_id="cap-1.1"))]
+    env_v9 = msgspec.msgpack.decode(good[0])
+    env_v9["version"] = 9
+    cases = [
+        (b"w1", [b"\x00garbage", b"\xff\xfe"], "bad envelope"),
+        (b"w2", good[:-1], "truncated"),
+        (b"w3", [msgspec.msgpack.encode(env_v9), *good[1:]], "version mismatch"),
+    ]
+    for wid, frames, match in cases:
+        send_work(work, ident, wid, frames)
+        env, msg = expect_output_then_done(work, ident, wid)
+        assert env.schema == "StageError" and msg.kind == "bad_message" and match in msg.reason, msg.reason
+    send_work(work, ident, b"w4", good)
+    env, msg = expect_output_then_done(work, ident, b"w4")
+    assert env.schema == "FaceShape" and msg.ipd_mm == 61.0 and env.capture_id == "cap-1" and env.run_id == "cap-1.1"
+    assert [t.stage for t in env.trace] == ["echo"]
