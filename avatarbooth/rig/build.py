@@ -697,16 +697,19 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     nq = np.cross(pq[:, 2] - pq[:, 0], pq[:, 3] - pq[:, 1])
     ears = uv_img(corner_uv.reshape(-1, 2), _read_gray(wheel, MPFB + "textures/mpfb_ears.jpg")).reshape(-1, 4).mean(1)
     cand = np.all(head_w[fq] > 0.3, axis=1)
+    v_ears = np.zeros(n_all)
+    v_ears[base.faces.ravel()] = uv_img(base.uvs[base.face_uvs.ravel()], _read_gray(wheel, MPFB + "textures/mpfb_ears.jpg"))
+    lm_hm08 = jaw_silhouette_landmarks(fmid_a, np.array(LANDMARKS_HM08), W[:, jHead], v_ears, base.mirror)
     visible = front_visible_vertices(fmid_a, fq[cand], n_all)
-    visible[np.array(LANDMARKS_HM08)] = True   # lid-margin landmarks sit on the silhouette
+    visible[lm_hm08] = True   # lid-margin landmarks sit on the silhouette
     vmouth = np.zeros(n_all)
     vmouth[base.faces.ravel()] = uv_img(base.uvs[base.face_uvs.ravel()], mouth_mask_img)
-    cavity_v = mouth_cavity_vertices(fmid_a, np.array(LANDMARKS_HM08), vmouth, visible)
+    cavity_v = mouth_cavity_vertices(fmid_a, lm_hm08, vmouth, visible)
     in_head = ((ears < 0.3) & np.all(visible[fq], axis=1) & np.all(head_w[fq] > 0.5, axis=1)
                & (nq[:, 2] > 0.05 * np.linalg.norm(nq, axis=1)))
     in_head = _clean_region(fq, in_head, n_all)
     # every landmark vertex must carry face-texture UVs (p_ref): keep the quads around it
-    in_head |= np.any(np.isin(fq, np.array(LANDMARKS_HM08)), axis=1) & np.all(head_w[fq] > 0.3, axis=1)
+    in_head |= np.any(np.isin(fq, lm_hm08), axis=1) & np.all(head_w[fq] > 0.3, axis=1)
 
     # vertices: body part (split by obj UV), head part (one per hm08 vertex)
     body_q, body_quv = fq[~in_head], fu[~in_head]
@@ -908,7 +911,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     joint_pos = np.einsum("jk,jkc->jc", reg_w, neutral[reg_idx])
 
     # --- face texture layout (designed on the w = 0.5 face) -----------------------------
-    lm_rows = np.array([_row_for(source, v, sl, prefer="head") for v in LANDMARKS_HM08])
+    lm_rows = np.array([_row_for(source, v, sl, prefer="head") for v in lm_hm08])
     outside = [i for i, r_ in enumerate(lm_rows) if not sl["head"].start <= r_ < sl["head"].stop]
     if outside:
         raise ValueError(f"landmarks {outside} are not on the face-textured head part")
@@ -942,13 +945,13 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     jmid = np.einsum("jk,jkc->jc", reg_w, mid[reg_idx])
     J = {n: i for i, n in enumerate(JOINT_NAMES)}
     neck_y = float(jmid[J["Neck"], 1])
-    # the suit's collar (a turtleneck ring) reaches 3.5 cm above the Neck joint, on both maps
-    collar_top = neck_y + 0.035
+    # the suit's collar (a turtleneck ring) reaches 3.5 cm above the Neck joint but stays
+    # below the chin, on both maps (one horizontal line across the face/body seam)
+    collar_top = min(neck_y + 0.035, float(mid[lm_rows[8], 1]) - 0.006)
     head_y = mid[sl["head"], 1]
     collar = textures.rasterize_attribute(uv_px[sl["head"]], (tris["head"] - starts[1]).astype(np.int64),
-                                          np.clip((collar_top - head_y) / 0.003 + 0.5, 0, 1)
-                                          * np.clip((0.75 - skin_w[sl["head"], jHead]) / 0.25, 0, 1),
-                                          FACE_TEX)[0]  # neck skin only, never the jaw
+                                          np.clip((collar_top - head_y) / 0.003 + 0.5, 0, 1),
+                                          FACE_TEX)[0]
     i_ref = textures.reference_face(uv_px, tris_all, p_ref, eye_px, eye_r_px, patches, FACE_TEX,
                                     collar=collar)
     vmask = np.zeros(V)
@@ -1031,7 +1034,8 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
         "joint_names": JOINT_NAMES,
         "head_scale": {"mid": HEAD_SCALE_MID, "span": HEAD_SCALE_SPAN,
                        "formula": "s(w) = mid + span * (w - 0.5), about face_pivot, weighted by head_weight"},
-        "landmarks_hm08": LANDMARKS_HM08,
+        "landmarks_hm08": [int(v) for v in lm_hm08],
+        "landmarks_hm08_candidate": LANDMARKS_HM08,
         "landmark_inner": [i >= 17 for i in range(68)],
         "eyes": {s: {"centre": [round(float(x), 6) for x in eye_info[s]["centre"]],
                      "radius_m": round(eye_info[s]["radius"], 6)} for s in ("right", "left")},
@@ -1144,6 +1148,33 @@ def _patch_uv(p: np.ndarray, rect) -> np.ndarray:
     cx, cy = x0 + w / 2, y0 + h / 2
     mid = (lo + hi) / 2
     return np.stack([cx + s * (p[:, 0] - mid[0]), cy - s * (p[:, 1] - mid[1])], 1)
+
+
+def jaw_silhouette_landmarks(verts_dm: np.ndarray, landmarks: np.ndarray, head_bone_w: np.ndarray,
+                             ears: np.ndarray, mirror: np.ndarray, max_back_dm: float = 0.12) -> np.ndarray:
+    """Move the jaw landmarks 0–16 onto the frontal silhouette of the w = 0.5 face (§5.2: outer
+    points are contour points). For each right-side jaw point: among head-bound, non-ear skin
+    vertices within 4 mm of the ray from the nose centre through the candidate (in the frontal
+    plane) and at most `max_back_dm` behind it, take the one farthest along the ray; 8 stays on
+    the midline; 9–16 are the mirrors (hm08.mirror). Returns the (68,) hm08 indices."""
+    out = np.array(landmarks).copy()
+    lm = verts_dm[landmarks]
+    c = lm[27:36, :2].mean(0)
+    q = verts_dm[:BODY[1] + 1]
+    for i in range(9):
+        d = lm[i, :2] - c
+        d /= np.linalg.norm(d)
+        perp = np.array([-d[1], d[0]])
+        rel = q[:, :2] - c
+        ok = ((head_bone_w[:BODY[1] + 1] > 0.9) & (ears[:BODY[1] + 1] < 0.2)
+              & (np.abs(rel @ perp) < 0.04) & (q[:, 2] > lm[i, 2] - max_back_dm))
+        if i == 8:
+            ok &= np.abs(q[:, 0]) < 1e-4
+        idx = np.nonzero(ok)[0]
+        j = int(idx[np.argmax(rel[idx] @ d)])
+        out[i] = j
+        out[16 - i] = mirror[j] if i < 8 else j
+    return out
 
 
 def front_visible_vertices(verts_dm: np.ndarray, quads: np.ndarray, n_vertices: int,

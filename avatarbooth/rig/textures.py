@@ -226,8 +226,8 @@ def body_suit(uv_px: np.ndarray, tris: np.ndarray, attrs: dict, helmet_patch: li
     top = attrs["collar_top"]
     paint(hand > 0.5, (190, 192, 196))
     paint(foot > 0.5, (105, 105, 112))
-    paint(((y > top) | (headbone >= 0.6)) & (head > 0.3), SKIN, 0.5)  # head, ears, jaw underside
-    paint((y > neck_y + 0.005) & (y <= top) & (ax < 0.13) & (headbone < 0.6), COLLAR)
+    paint((y > top) & (head > 0.3), SKIN, 0.5)  # neck above the collar, back of the head, ears
+    paint((y > neck_y + 0.005) & (y <= top) & (ax < 0.13), COLLAR)
     paint(mouth > 0.5, MOUTH, 0.3)
     x, yy, w, h = helmet_patch
     ramp = np.linspace(0, 1, max(h, 1))[:, None]
