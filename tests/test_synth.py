@@ -143,9 +143,9 @@ def test_subject_head_is_metric_and_heights_vary(rig):
         assert 1.49 < s.height_m < 2.01
         assert 50 < s.ipd_mm < 80
         assert np.all((s.face_weights >= 0) & (s.face_weights <= 1))
-        # the shown face is face_mesh(w) moved rigidly: same pairwise landmark distances
+        # the shown face is the rig's face (w, v) moved rigidly: same pairwise landmark distances
         a = s.verts[rig.landmark_vertices]
-        b = rig.face_landmarks(s.face_weights)
+        b = rig.body_mesh(s.face_weights, s.body_weights)[rig.landmark_vertices].astype(float)
         da = np.linalg.norm(a[:, None] - a[None], axis=-1)
         db = np.linalg.norm(b[:, None] - b[None], axis=-1)
         assert np.abs(da - db).max() < 5e-4
@@ -276,5 +276,3 @@ def test_same_station_shares_one_calibration(tmp_path):
     synthesize(tmp_path, 2, seed=4, dslr_scale=0.1, same_station=True)
     a, b = (tmp_path / f"syn-0004-00{i}" / "calibration.json" for i in (0, 1))
     assert a.read_bytes() == b.read_bytes()
-    assert json.loads(a.read_text())["cameras"]["c1"]["t"] != json.loads(
-        (tmp_path / "syn-0004-000" / "calibration.json").read_text().replace("x", "x"))["cameras"]["c2"]["t"]

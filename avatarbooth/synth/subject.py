@@ -125,9 +125,10 @@ def girth_deformation(verts: np.ndarray, centres_xz: np.ndarray, trunk: np.ndarr
     return out
 
 
-def pose_rotations(rig, rng: np.random.Generator, arm_deg: float = 4.0, leg_deg: float = 2.0,
-                   head_deg: float = 2.5) -> tuple[np.ndarray, dict]:
-    """(31, 3, 3) joint rotations: the T-pose with small random deviations (degrees ~ uniform)."""
+def pose_rotations(rig, rng: np.random.Generator, arm_deg: float = 4.0, leg_deg: float = 2.0
+                   ) -> tuple[np.ndarray, dict]:
+    """(31, 3, 3) joint rotations: the T-pose with small random deviations of the arms and legs
+    (degrees ~ uniform); the head turns rigidly instead (:func:`head_rotation`)."""
     R = np.tile(np.eye(3), (len(rig.joint_names), 1, 1))
     idx = {n: i for i, n in enumerate(rig.joint_names)}
     drawn: dict[str, list[float]] = {}
@@ -149,8 +150,17 @@ def pose_rotations(rig, rng: np.random.Generator, arm_deg: float = 4.0, leg_deg:
         rot(f"{side}Arm", [(Z, arm_deg), (Y, arm_deg)])
         rot(f"{side}ForeArm", [(Z, arm_deg * 0.75), (Y, arm_deg * 0.75)])
         rot(f"{side}UpLeg", [(Z, leg_deg), (X, leg_deg * 0.5)])
-    rot("Head", [(Y, head_deg), (X, head_deg), (Z, head_deg * 0.5)])
     return R, drawn
+
+
+def head_rotation(rng: np.random.Generator, head_deg: float = 2.5) -> tuple[np.ndarray, list[float]]:
+    """(3, 3) small random head rotation (yaw, pitch up to ``head_deg``, roll half of it)."""
+    X, Y, Z = np.eye(3)
+    angles = [float(rng.uniform(-head_deg, head_deg)), float(rng.uniform(-head_deg, head_deg)),
+              float(rng.uniform(-head_deg / 2, head_deg / 2))]
+    M = rotation_about(Z, np.radians(angles[2])) @ rotation_about(X, np.radians(angles[1])) @ rotation_about(
+        Y, np.radians(angles[0]))
+    return M, [round(a, 3) for a in angles]
 
 
 def metric_head_weight(rig, verts: np.ndarray, ramp_m: float = 0.05) -> np.ndarray:
@@ -225,6 +235,12 @@ def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | N
     joints = np.asarray(rig.joint_positions(U), np.float64)
     rotations, pose = pose_rotations(rig, rng)
     U = np.asarray(rig.skin(U, joints, rotations), np.float64)
+    # the head turns rigidly about the top of the neck (skinning would blend it with the neck)
+    joints = np.asarray(rig.joint_positions(U), np.float64)
+    pivot = joints[idx["Neck1"]] if "Neck1" in idx else joints[idx["Head"]]
+    R_head, pose["Head"] = head_rotation(rng)
+    a = metric_head_weight(rig, U)[:, None]
+    U = U + a * ((U - pivot) @ R_head.T + pivot - U)
 
     shown = part_mask(rig, SUBJECT_PARTS)
     U[:, 1] -= U[shown, 1].min()  # feet on the floor
