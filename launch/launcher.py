@@ -70,7 +70,7 @@ class NodeSpec:
     replicas: int = 1
     params: dict = field(default_factory=dict)
     restart: str = "on-failure"
-    max_restarts: int = 10
+    max_restarts: int = 10            # consecutive quick crashes before giving up
     ready_timeout_s: float = 120.0
     window: int = 1
     env: dict = field(default_factory=dict)
@@ -208,6 +208,7 @@ class Proc:
         self.ready_r: int | None = None
         self.state = "stopped"
         self.restarts = 0
+        self.failures = 0          # consecutive quick exits: sets the backoff, reset after a long run
         self.restart_at = 0.0
         self.started_at = 0.0
         self.exit_code = None
@@ -373,8 +374,11 @@ class Launcher:
                     p.ready_r = None
                 crashed = p.exit_code != 0
                 policy_restart = p.restart == "always" or (p.restart == "on-failure" and crashed)
-                if policy_restart and p.restarts < p.max_restarts and not self.stopping:
-                    delay = min(0.25 * (2 ** p.restarts), 10.0)
+                if now - p.started_at > 60.0:
+                    p.failures = 0       # it ran a good while: a fresh crash, not a crash loop
+                if policy_restart and p.failures < p.max_restarts and not self.stopping:
+                    delay = min(0.25 * (2 ** p.failures), 10.0)
+                    p.failures += 1
                     p.state, p.restart_at = "restarting", now + delay
                     self.log(f"{p.name}[{p.replica}] exited ({p.exit_code}); restarting in {delay:.2f} s")
                 else:
