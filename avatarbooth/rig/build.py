@@ -699,8 +699,9 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     cand = np.all(head_w[fq] > 0.3, axis=1)
     v_ears = np.zeros(n_all)
     v_ears[base.faces.ravel()] = uv_img(base.uvs[base.face_uvs.ravel()], _read_gray(wheel, MPFB + "textures/mpfb_ears.jpg"))
-    lm_hm08 = jaw_silhouette_landmarks(fmid_a, np.array(LANDMARKS_HM08), W[:, jHead], v_ears, base.mirror)
     visible = front_visible_vertices(fmid_a, fq[cand], n_all)
+    lm_hm08 = jaw_silhouette_landmarks(fmid_a, np.array(LANDMARKS_HM08), W[:, jHead], v_ears, base.mirror,
+                                       visible)
     visible[lm_hm08] = True   # lid-margin landmarks sit on the silhouette
     vmouth = np.zeros(n_all)
     vmouth[base.faces.ravel()] = uv_img(base.uvs[base.face_uvs.ravel()], mouth_mask_img)
@@ -1151,10 +1152,11 @@ def _patch_uv(p: np.ndarray, rect) -> np.ndarray:
 
 
 def jaw_silhouette_landmarks(verts_dm: np.ndarray, landmarks: np.ndarray, head_bone_w: np.ndarray,
-                             ears: np.ndarray, mirror: np.ndarray, max_back_dm: float = 0.12) -> np.ndarray:
+                             ears: np.ndarray, mirror: np.ndarray, visible: np.ndarray,
+                             max_back_dm: float = 0.3) -> np.ndarray:
     """Move the jaw landmarks 0–16 onto the frontal silhouette of the w = 0.5 face (§5.2: outer
     points are contour points). For each right-side jaw point: among head-bound, non-ear skin
-    vertices within 4 mm of the ray from the nose centre through the candidate (in the frontal
+    vertices seen from the front (`visible`; the ears hide what is behind them) within 4 mm of the ray from the nose centre through the candidate (in the frontal
     plane) and at most `max_back_dm` behind it, take the one farthest along the ray; 8 stays on
     the midline; 9–16 are the mirrors (hm08.mirror). Returns the (68,) hm08 indices."""
     out = np.array(landmarks).copy()
@@ -1166,7 +1168,7 @@ def jaw_silhouette_landmarks(verts_dm: np.ndarray, landmarks: np.ndarray, head_b
         d /= np.linalg.norm(d)
         perp = np.array([-d[1], d[0]])
         rel = q[:, :2] - c
-        ok = ((head_bone_w[:BODY[1] + 1] > 0.9) & (ears[:BODY[1] + 1] < 0.2)
+        ok = ((head_bone_w[:BODY[1] + 1] > 0.9) & (ears[:BODY[1] + 1] < 0.2) & visible[:BODY[1] + 1]
               & (np.abs(rel @ perp) < 0.04) & (q[:, 2] > lm[i, 2] - max_back_dm))
         if i == 8:
             ok &= np.abs(q[:, 0]) < 1e-4
