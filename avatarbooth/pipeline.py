@@ -426,8 +426,13 @@ def bench_in_process(recordings: str | Path, repeats: int = 1, warmup: int = 1, 
         folders = folders[:limit]
     if not folders:
         raise FileNotFoundError(f"{recordings}: no capture folders; make some with `avatarbooth synth --out DIR --count 5`")
-    captures = [read_capture(f) for f in folders]
+    captures, io_ms = [], []
+    for f in folders:
+        t0 = time.perf_counter()
+        captures.append(read_capture(f))
+        io_ms.append((time.perf_counter() - t0) * 1e3)
     per_stage: dict[str, list[float]] = {s: [] for s in STAGES}
+    sub: dict[str, list[float]] = {"texture_warp": [], "texture_composite": [], "texture_inpaint": []}
     processing: list[float] = []
     statuses: dict[str, int] = {}
     unavailable: set = set()
@@ -444,6 +449,11 @@ def bench_in_process(recordings: str | Path, repeats: int = 1, warmup: int = 1, 
                 for s in STAGES:
                     if s in res.timings_ms and res.results.get(s, {}).get("status") == "ok":
                         per_stage[s].append(res.timings_ms[s])
+                tex = res.raw.get("texture")
+                if tex is not None:
+                    for k in ("warp", "composite", "inpaint"):
+                        if k in (tex.timings_ms or {}):
+                            sub[f"texture_{k}"].append(float(tex.timings_ms[k]))
                 if res.status == "exported":
                     processing.append(res.timings_ms["processing"])
                 if progress:
@@ -451,6 +461,10 @@ def bench_in_process(recordings: str | Path, repeats: int = 1, warmup: int = 1, 
     stages = {s: {"p50_ms": percentile(v, 50), "p95_ms": percentile(v, 95), "n": len(v)} for s, v in per_stage.items()}
     bg = [a + b for a, b in zip(per_stage["body_fit"], per_stage["gender"])]
     stages["body_fit+gender"] = {"p50_ms": percentile(bg, 50), "p95_ms": percentile(bg, 95), "n": len(bg)}
+    for k, v in sub.items():
+        stages[k] = {"p50_ms": percentile(v, 50), "p95_ms": percentile(v, 95), "n": len(v)}
+    stages["capture_io"] = {"p50_ms": percentile(io_ms, 50), "p95_ms": percentile(io_ms, 95), "n": len(io_ms),
+                            "what": "read_capture of the folder (JPEG bytes + 16-bit PNG decode)"}
     p50 = percentile(processing, 50)
     return {
         "runs": n, "statuses": statuses, "unavailable_stages": sorted(unavailable), "stages": stages,
@@ -465,7 +479,11 @@ def table1_rows(stages: dict, processing: dict) -> list[dict]:
         return (stages.get(key) or {}).get("p50_ms")
 
     rows = [
+        {"stage": "capture + I/O (ours: reading the capture folder)", "key": "capture_io", "paper_ms": 2100,
+         "budget_ms": None},
         {"stage": "landmarks (both photos, incl. JPEG decode)", "key": "landmarks", "paper_ms": 3540, "budget_ms": 250},
+        {"stage": "  texture warp", "key": "texture_warp", "paper_ms": 760, "budget_ms": None},
+        {"stage": "  texture composite (+ inpaint)", "key": "texture_composite", "paper_ms": 780, "budget_ms": None},
         {"stage": "texture warp + composite + inpaint", "key": "texture", "paper_ms": 1540, "budget_ms": 80},
         {"stage": "face shape fitting", "key": "face_fit", "paper_ms": 2380, "budget_ms": 20},
         {"stage": "body fitting", "key": "body_fit", "paper_ms": 140, "budget_ms": None},
@@ -482,6 +500,10 @@ def table1_rows(stages: dict, processing: dict) -> list[dict]:
     rows.append({"stage": "processing p95", "key": "processing_p95", "paper_ms": None, "budget_ms": 1000,
                  "ours_p50_ms": processing.get("p95"),
                  "met": None if processing.get("p95") is None else processing["p95"] <= 1000})
+    io = ours("capture_io")
+    rows.append({"stage": "total (capture I/O + processing p50)", "key": "total", "paper_ms": 9800, "budget_ms": None,
+                 "ours_p50_ms": None if io is None or processing.get("p50") is None else round(io + processing["p50"], 2),
+                 "met": None})
     return rows
 
 
