@@ -153,7 +153,7 @@ class Segmentation:
     def row_segments(self) -> np.ndarray:
         """(H,) longest run of silhouette per row, pixels (computed once)."""
         if self._row_segments is None:
-            self._row_segments = row_largest_segments(self.mask)
+            self._row_segments = row_largest_segments(self.mask[:, self.bbox[2]:self.bbox[3] + 1])
         return self._row_segments
 
 
@@ -449,8 +449,10 @@ def torso_widths(seg: Segmentation, camera: Camera, limits: BodyLimits | None = 
     the region's width is a percentile (50th, 90th, 50th) of its rows' widths, scaled by Eq. 3.
     """
     limits = limits or BodyLimits()
-    flying = (seg.depth_m > 0) & (np.abs(seg.depth_m - seg.d_sub) > limits.flying_reject_m)
-    seg_px = row_largest_segments(seg.mask & ~flying)
+    cols = slice(seg.bbox[2], seg.bbox[3] + 1)
+    dm = seg.depth_m[:, cols]
+    flying = (dm > 0) & (np.abs(dm - seg.d_sub) > limits.flying_reject_m)
+    seg_px = row_largest_segments(seg.mask[:, cols] & ~flying)
     f = float(camera.K[0, 0])
     out = {}
     for (name, (r0, r1)), pct in zip(torso_regions(seg, limits).items(), limits.percentiles):
