@@ -456,10 +456,11 @@ class TexturePlan:
     reference: np.ndarray          # (S, S, 3) uint8 I_ref
     mask: np.ndarray               # (S, S) float32 I_mask
     mask_grid: np.ndarray          # (n, n) float32: I_mask at the grid points
-    mask3: np.ndarray              # (S, S, 3) float32
-    base: np.ndarray               # (S, S, 3) float32 (1 − I_mask) · I_ref
-    tintable: np.ndarray           # (S, S, 3) float32 (1 − I_mask) · skin-likeness · I_ref
-    skin_index: np.ndarray         # flat pixel indices where the skin tone is sampled
+    box: tuple[int, int, int, int]  # (x0, y0, x1, y1): bounding box of I_mask > 0, the only part warped
+    mask_box: np.ndarray           # (h, w) float32 I_mask inside the box
+    not_skin: np.ndarray           # (S, S) uint8 1 where I_ref is not skin (skin-likeness < 0.5): not recoloured
+    skin_rows: np.ndarray          # box-relative rows / cols of the pixels where the skin tone is sampled
+    skin_cols: np.ndarray
     reference_tone: np.ndarray     # (3,) BGR skin tone of I_ref at those pixels
     eyes: list[EyeROI]
     build_ms: float = 0.0
@@ -572,17 +573,20 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
     skin = skin_sample_mask(p_ref, size) & (mask > 0.9)
     if skin.sum() < 100:
         skin = skin_sample_mask(p_ref, size)
-    skin_index = np.flatnonzero(skin.ravel())[::3]  # every third pixel is plenty for a median
-    reference_tone = robust_skin_tone(ref.reshape(-1, 3)[skin_index])
-    inv = (1.0 - mask)[..., None]
-    ref_f = ref.astype(np.float32)
-    likeness = skin_likeness(ref, reference_tone) * (1.0 - non_skin_parts_mask(rig, size))
-    likeness = likeness[..., None]
+    rows, cols = np.nonzero(skin)
+    rows, cols = rows[::3], cols[::3]  # every third pixel is plenty for a median
+    reference_tone = robust_skin_tone(ref[rows, cols])
+    likeness = (skin_likeness(ref, reference_tone) * (1.0 - non_skin_parts_mask(rig, size))).astype(np.float32)
+    ys, xs = np.nonzero(mask > 1e-3)
+    if len(ys) == 0:
+        raise TextureError("the rig's face mask is empty — rebuild the rig (avatarbooth rig build)")
+    box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+    x0, y0, x1, y1 = box
     plan = TexturePlan(
         size=size, kind=kind, grid_step=grid_step, alpha=alpha, p_ref=p_ref, control_ref=control_ref,
-        grid=grid, operator=operator, reference=ref, mask=mask, mask_grid=mask_grid,
-        mask3=np.repeat(mask[..., None], 3, axis=2), base=inv * ref_f, tintable=inv * likeness * ref_f,
-        skin_index=skin_index, reference_tone=reference_tone, eyes=eye_rois(p_ref, size))
+        grid=grid, operator=operator, reference=ref, mask=mask, mask_grid=mask_grid, box=box,
+        mask_box=np.ascontiguousarray(mask[y0:y1, x0:x1]), not_skin=(likeness < 0.5).astype(np.uint8),
+        skin_rows=rows - y0, skin_cols=cols - x0, reference_tone=reference_tone, eyes=eye_rois(p_ref, size))
     plan.build_ms = (time.perf_counter() - t0) * 1e3
     return plan
 
@@ -669,22 +673,29 @@ def check_texture_inputs(crop: np.ndarray, crop_points: np.ndarray, control_ref:
 # --------------------------------------------------------------------------------------------
 # The stage
 
-def composite_face_texture(warped: np.ndarray, plan: TexturePlan, gain: np.ndarray,
-                           mask3: np.ndarray | None = None) -> np.ndarray:
-    """Eq. 1, I_tex = I_mask · I_warped + (1 − I_mask) · I_ref, with I_ref's skin recoloured by
-    the per-channel ``gain`` (subject tone / reference tone) in proportion to its skin-likeness
-    (the Fig. 16 extension; gain = 1 is the paper's Eq. 1 exactly).
+def composite_face_texture(warped_box: np.ndarray, plan: TexturePlan, gain: np.ndarray,
+                           mask_box: np.ndarray | None = None) -> np.ndarray:
+    """Eq. 1, I_tex = I_mask · I_warped + (1 − I_mask) · I_ref, where I_ref's skin (the pixels
+    whose skin-likeness is ≥ 0.5) is first recoloured by the per-channel ``gain`` (subject tone /
+    reference tone), a lookup table (the Fig. 16 extension; gain = 1 gives the paper's Eq. 1
+    exactly). The warped
+    image is only needed inside the mask's bounding box ``plan.box``.
 
-    warped: (S, S, 3) uint8; gain: (3,). Returns (S, S, 3) uint8."""
+    warped_box: (h, w, 3) uint8, the warped crop inside plan.box; gain: (3,); mask_box: the mask
+    inside the box if not plan.mask_box. Returns (S, S, 3) uint8."""
     import cv2
 
-    m3 = plan.mask3 if mask3 is None else mask3
-    out = cv2.multiply(warped, m3, dtype=cv2.CV_32F)
-    cv2.add(out, plan.base, dst=out)
-    g = np.asarray(gain, np.float64) - 1.0
-    if np.any(np.abs(g) > 1e-6):
-        cv2.add(out, cv2.multiply(plan.tintable, (float(g[0]), float(g[1]), float(g[2]), 0.0)), dst=out)
-    return cv2.convertScaleAbs(out)
+    g = np.asarray(gain, np.float64)
+    if np.all(np.abs(g - 1.0) < 1e-3):
+        out = plan.reference.copy()
+    else:
+        lut = np.clip(np.round(np.arange(256.0)[:, None] * g[None, :]), 0, 255).astype(np.uint8).reshape(1, 256, 3)
+        out = cv2.LUT(plan.reference, lut)
+        cv2.copyTo(plan.reference, plan.not_skin, out)  # teeth, tongue, eye whites keep their colour
+    x0, y0, x1, y1 = plan.box
+    m = plan.mask_box if mask_box is None else mask_box
+    out[y0:y1, x0:x1] = cv2.blendLinear(warped_box, np.ascontiguousarray(out[y0:y1, x0:x1]), m, 1.0 - m)
+    return out
 
 
 def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: str = "affine",
@@ -721,23 +732,26 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
             levels += 1
     h, w = crop.shape[:2]
 
-    # --- warp: backward map texture → crop
+    # --- warp: backward map texture → crop, inside the mask's bounding box only
     grid_map = plan.operator.apply(q).reshape(plan.grid.shape).astype(np.float32)
     inside = ((grid_map[..., 0] >= -0.5) & (grid_map[..., 0] <= w - 0.5)
               & (grid_map[..., 1] >= -0.5) & (grid_map[..., 1] <= h - 0.5))
     check_fold_over(grid_map, plan.mask_grid)
+    x0, y0, x1, y1 = plan.box
     if exact:
-        fmap = mls_deform_points(texture_pixel_positions(S), plan.control_ref, q, plan.kind,
-                                 plan.alpha).reshape(S, S, 2).astype(np.float32)
+        gy, gx = np.mgrid[y0:y1, x0:x1]
+        v = np.stack([gx.ravel(), gy.ravel()], 1).astype(np.float64)
+        fmap = mls_deform_points(v, plan.control_ref, q, plan.kind, plan.alpha).reshape(y1 - y0, x1 - x0, 2)
+        fmap = fmap.astype(np.float32)
         warped = cv2.remap(crop, fmap, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     else:
-        fmap = upsample_grid_map(grid_map, S, step)
+        fmap = np.ascontiguousarray(upsample_grid_map(grid_map, S, step)[y0:y1, x0:x1])
         m1, m2 = cv2.convertMaps(fmap, None, cv2.CV_16SC2)
         warped = cv2.remap(crop, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     t1 = time.perf_counter()
 
     # --- composite (Eq. 1), restricted to where the crop has data, with the Fig. 16 skin tone
-    mask3 = None
+    mask_box = None
     coverage = 1.0
     if not inside.all():
         valid = cv2.GaussianBlur(inside.astype(np.float32), (3, 3), 0)
@@ -747,14 +761,14 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
         if coverage < 0.5:
             raise TextureError(f"the face crop covers only {coverage:.0%} of the texture's face region — the crop "
                                "is cut too tight or the landmarks are wrong; check the landmark detector's crop")
-        mask3 = plan.mask3 * upsample_grid_map(valid, S, step)[..., None]
-    samples = warped.reshape(-1, 3)[plan.skin_index]
-    if mask3 is not None:
-        samples = samples[mask3.reshape(-1, 3)[plan.skin_index, 0] > 0.5]
+        mask_box = plan.mask_box * upsample_grid_map(valid, S, step)[y0:y1, x0:x1]
+    samples = warped[plan.skin_rows, plan.skin_cols]
+    if mask_box is not None:
+        samples = samples[mask_box[plan.skin_rows, plan.skin_cols] > 0.5]
     skin_tone = robust_skin_tone(samples) if len(samples) >= 8 else plan.reference_tone.copy()
     gain = np.clip(skin_tone / np.maximum(plan.reference_tone, 1.0), 0.25, 4.0)
     gain = 1.0 + float(skin_blend) * (gain - 1.0)
-    image = composite_face_texture(warped, plan, gain, mask3)
+    image = composite_face_texture(warped, plan, gain, mask_box)
     t2 = time.perf_counter()
 
     # --- specular highlights in the eyes (Fig. 10)
@@ -772,8 +786,12 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
                                control_points=q * 2.0 ** levels, control_points_ref=plan.control_ref,
                                pyramid_levels=levels)
     if debug:
-        result.debug = {"warped": warped, "map": fmap, "grid_map": grid_map,
-                        "mask": (plan.mask if mask3 is None else mask3[..., 0]),
+        warped_full = np.zeros((S, S, 3), np.uint8)
+        warped_full[y0:y1, x0:x1] = warped
+        mask_full = plan.mask.copy()
+        if mask_box is not None:
+            mask_full[y0:y1, x0:x1] = mask_box
+        result.debug = {"warped": warped_full, "map_box": fmap, "grid_map": grid_map, "mask": mask_full,
                         "highlight_mask": hl_mask if hl_mask is not None else np.zeros((S, S), np.uint8),
                         "before_inpaint": before if remove_highlights else image.copy()}
     return result
