@@ -36,11 +36,13 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMAND_MODULES:
         try:
             module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            # a feature not built yet in this checkout: say so rather than hide it
-            if exc.name and (exc.name == name or name.startswith(exc.name + ".")):
-                continue
-            raise
+        except Exception as exc:  # noqa: BLE001 - one broken feature must not take the others down
+            # name the broken feature on stderr (a missing optional driver, a bad install) and
+            # keep every other command working: `avatarbooth launch` must not die because the
+            # exporter's module failed to import
+            print(f"avatarbooth: the commands of {name} are unavailable: {type(exc).__name__}: {exc}",
+                  file=sys.stderr)
+            continue
         register = getattr(module, "register", None)
         if register is not None:
             register(sub)

@@ -23,3 +23,18 @@ def test_table_lists_each_avatar(tmp_path, capsys):
 def test_missing_index_is_a_clear_error(tmp_path, capsys):
     assert main(["avatars", str(tmp_path)]) == 1
     assert "no avatar has been exported" in capsys.readouterr().err
+
+
+def test_a_broken_feature_module_leaves_the_other_commands_working(monkeypatch, capsys):
+    import sys
+    import types
+
+    from avatarbooth import cli
+
+    broken = types.ModuleType("avatarbooth._broken_for_test")
+    monkeypatch.setitem(sys.modules, "avatarbooth._broken_for_test", None)  # import raises ImportError
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ["avatarbooth._broken_for_test", "avatarbooth.avatars"])
+    parser = cli.build_parser()
+    assert "avatars" in parser.format_help()
+    assert "avatarbooth._broken_for_test are unavailable" in capsys.readouterr().err
+    del broken
