@@ -43,7 +43,13 @@ nodes:
   - name: body_fitter
     module: avatarbooth.nodes.body_fitter:BodyFitter
     params:
-      limits: {}
+      limits: {}                 # QA limits (advice only), see nodes/body_fitter.py
+      gender: {method: onnx}     # or fisherfaces (train it with `avatarbooth gender train`)
+      # named presets for the rare subject the depth fit cannot serve (paper §7); chosen per
+      # capture with `avatarbooth capture --body-preset NAME` (CaptureRequest.overrides)
+      body_presets:
+        suit_m: {height_m: 1.80, weights: {torso_upper: 0.4, torso_middle: 0.3, torso_lower: 0.2}}
+        suit_f: {height_m: 1.65, weights: {torso_lower: 0.4, female: 1.0}}
 
   - name: exporter
     module: avatarbooth.nodes.exporter:Exporter
