@@ -8,6 +8,18 @@ eyeballs and an astronaut helmet that follow the face identity, a 31-bone CMU sk
 and a 2048² body texture. See docs/CONTRACTS.md "The rig API".
 
 Arrays are float32 metres (+Y up, faces +Z, +X = subject's left, soles at y = 0).
+
+Notes for the other stages:
+- `neutral` is w = 0 (F0 = B0 + Σ decr targets, head_size w = 0 i.e. head scale 0.5): an
+  extreme face, as §4.2 says. MakeHuman's own head is w = 0.5 for every shape; B0 with it is
+  2.00 m tall in the T-pose (`height_m`).
+- head_size: s(w) = 1 + (w − 0.5), a uniform scale of head-weighted vertices (eyes, teeth,
+  tongue, helmet fully) about `face_pivot`; `head_scale(w)` / `head_size_weight(s)` map it.
+  Exact when the other face weights are 0; their deltas are not rescaled.
+- Eyeballs (material "eye") and teeth/tongue (material "face") sample the face texture; the
+  helmet's UVs point into a plain white patch of the body texture (or use a plain material).
+- eyeLook* units rotate the eyeballs about their own centres (Face Units' 10–16° at weight 1);
+  a delta is (R − I)(v − c), so it works on any identity.
 """
 from __future__ import annotations
 
@@ -84,7 +96,7 @@ class Rig:
         self.source_index: np.ndarray = npz["source_index"]
         self.parts: dict[str, Part] = {
             name: Part(name, slice(p["start"], p["stop"]), npz[f"tris_{name}"], p["material"])
-            for name, p in meta["parts"].items()}
+            for name, p in sorted(meta["parts"].items(), key=lambda kv: kv[1]["start"])}
         self.face_names: list[str] = list(meta["face_names"])
         self.body_names: list[str] = list(meta["body_names"])
         self.anim_names: list[str] = list(meta["anim_names"])

@@ -967,9 +967,10 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     helmet_patch = textures.free_patch(uv_px[sl["body"]], tris["body"] - starts[0], BODY_TEX)
     hv = mid[sl["helmet"]] - helm_centre
     ang = np.arctan2(hv[:, 0], hv[:, 2])
+    inset = 6  # keep filtering inside the plain patch
     uv_px[sl["helmet"]] = np.stack([
-        helmet_patch[0] + (ang / (2 * np.pi) + 0.5) * helmet_patch[2],
-        helmet_patch[1] + np.clip(1 - (hv[:, 1] + 0.15) / 0.3, 0, 1) * helmet_patch[3]], 1)
+        helmet_patch[0] + inset + (ang / (2 * np.pi) + 0.5) * (helmet_patch[2] - 2 * inset),
+        helmet_patch[1] + inset + np.clip(1 - (hv[:, 1] + 0.15) / 0.3, 0, 1) * (helmet_patch[3] - 2 * inset)], 1)
     bw = skin_w[sl["body"]]
     attrs = {
         "y": mid[sl["body"], 1], "ax": np.abs(mid[sl["body"], 0]),
