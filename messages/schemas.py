@@ -310,6 +310,11 @@ class FaceShape(Message, kw_only=True):
     rms_mm: float = math.nan
     iterations: int = 0
     timings_ms: dict = {}
+    #: which estimate ``ipd_mm`` is ("pupils" | "eyeballs" | "landmarks" | "landmarks_rig"), and the
+    #: triangulated-pupil estimate (NaN when the landmark stage found no pupils). Added with
+    #: defaults, so older FaceShape bodies still decode: a compatible change, version stays 1.
+    ipd_method: str = ""
+    ipd_mm_pupils: float = math.nan
 
 
 class FaceTexture(Message, kw_only=True):

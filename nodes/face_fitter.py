@@ -214,7 +214,8 @@ def ipd_from_eyeballs_mm(rig, w: np.ndarray) -> float:
 
 def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_iter: int = 50,
                    init_weights: float = 0.5, ipd_method: str | None = None,
-                   depth_weight: float | None = None, pupils_3d: np.ndarray | None = None) -> FaceFit:
+                   depth_weight: float | None = None, pupils_3d: np.ndarray | None = None,
+                   points_2d: np.ndarray | None = None, calibration=None) -> FaceFit:
     """Fit the face identity weights to the 3-D landmarks (paper §5.2, Eq. 2).
 
     Args:
@@ -228,6 +229,8 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
         depth_weight: z weight of the inner landmarks (default :data:`DEPTH_WEIGHT`; 1 = Eq. 2).
         pupils_3d: (2, 3) triangulated pupil centres when the landmark stage found them; gives
             the "pupils" IPD (the default when present, else "eyeballs").
+        points_2d, calibration: (2, 68, 2) detections in c1, c2 and the station calibration
+            (accepted for the image-space fit; not used yet).
     Returns:
         FaceFit.
     """
@@ -343,6 +346,7 @@ def face_shape_message(fit: FaceFit, rig):
         rotation=np.asarray(fit.rotation, np.float64), translation=np.asarray(fit.translation, np.float64),
         ipd_mm=float(fit.ipd_mm), ipd_mm_landmarks=float(fit.ipd_mm_landmarks), ipd_mm_eyeballs=float(fit.ipd_mm_eyeballs),
         rms_mm=float(fit.rms_mm), iterations=int(fit.iterations), timings_ms=dict(fit.timings_ms),
+        ipd_method=str(fit.ipd_method), ipd_mm_pupils=float(fit.ipd_mm_pupils),
     )
 
 
