@@ -7,7 +7,11 @@ consecutive landmarks along each facial contour (§5.1, Fig. 9). The warped face
 into ``I_ref`` through the artist mask ``I_mask`` (Eq. 1), and the specular highlights of the
 lighting rig are inpainted out of the eyes (Fig. 10). Beyond the paper (its Fig. 16): outside
 the mask, ``I_ref``'s skin is recoloured toward the subject's own skin tone sampled from the
-cheeks and forehead, so a head without a helmet shows no seam of a foreign skin.
+cheeks and forehead, so a head without a helmet shows no seam of a foreign skin. Two more
+deviations, both in :func:`build_texture_plan`: the eye openings of p_ref are added to I_mask
+(the eyes must come from the photo even where the head mesh has holes for them), and I_mask is
+limited to the face region bounded by the jaw contour (:func:`face_region_mask`), because beyond
+it the photo shows hair, ears or background.
 
 Direction of the warp: for every texture pixel we need the position in the crop it samples, so
 MLS is solved with control points ``p = p_ref`` (texture pixels) and ``q`` = the crop's
