@@ -753,7 +753,7 @@ def cmd_bench(args) -> int:
             print(f"  {res.capture_id}: {res.status} {res.timings_ms.get('processing', 0):.0f} ms", flush=True)
 
     try:
-        local = bench_in_process(args.recordings, args.repeats, 1, args.limit, progress)
+        local = bench_in_process(args.recordings, args.repeats, args.warmup, args.limit, progress)
     except FileNotFoundError as exc:
         return _fail(f"bench: {exc}")
     except ModuleNotFoundError as exc:
@@ -817,6 +817,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("bench", help="per-stage timings beside paper Table 1, latency and throughput")
     p.add_argument("recordings", help="a folder of capture folders")
     p.add_argument("--repeats", type=int, default=1, help="passes over the captures in process (default 1)")
+    p.add_argument("--warmup", type=int, default=1, help="untimed runs first, to load every model (default 1)")
     p.add_argument("--limit", type=int, default=None, help="at most this many captures")
     p.add_argument("--seconds", type=float, default=60.0, help="throughput window through the station (default 60)")
     p.add_argument("--no-station", action="store_true", help="only the in-process part")

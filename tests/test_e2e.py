@@ -75,6 +75,7 @@ def test_process_estimates_are_near_the_truth(processed):
     assert row["gender_correct"] in (True, False)
 
 
+@pytest.mark.slow
 def test_process_command_json(capture_dir, tmp_path, capsys):
     if _stages_present():
         pytest.skip("stages missing")
@@ -87,6 +88,7 @@ def test_process_command_json(capture_dir, tmp_path, capsys):
     assert (tmp_path / doc["capture_id"] / "avatar.glb").is_file()
 
 
+@pytest.mark.slow
 def test_evaluate_and_bench_report_the_contract_keys(capture_dir, capsys):
     if _stages_present():
         pytest.skip("stages missing")
@@ -99,7 +101,7 @@ def test_evaluate_and_bench_report_the_contract_keys(capture_dir, capsys):
         assert set(ev[key]) >= {"mean", "std", "max"} and ev[key]["mean"] >= 0
     for key in ("face_weights_rmse", "gender_accuracy", "reprojection_px", "landmark_nme"):
         assert key in ev
-    assert main(["bench", str(capture_dir.parent), "--no-station", "--json"]) == 0
+    assert main(["bench", str(capture_dir.parent), "--no-station", "--warmup", "0", "--json"]) == 0
     b = json.loads(capsys.readouterr().out)
     assert set(b["stages"]) >= {"landmarks", "face_fit", "texture", "body_fit", "gender", "export"}
     assert b["stages"]["landmarks"]["p50_ms"] > 0
