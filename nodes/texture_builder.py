@@ -258,6 +258,30 @@ def upsample_grid_map(grid_map: np.ndarray, size: int, step: int) -> np.ndarray:
     return big[step:step + size, step:step + size]
 
 
+def grid_range_for_box(box: tuple[int, int, int, int], size: int, step: int) -> tuple[int, int, int, int]:
+    """Index range (kx0, ky0, kx1, ky1), end exclusive, of the :func:`coarse_grid_positions`
+    points needed to interpolate every texture pixel of ``box`` = (x0, y0, x1, y1) bilinearly."""
+    n = size // step + 2
+    x0, y0, x1, y1 = box
+    return (max(0, x0 // step), max(0, y0 // step),
+            min(n, (x1 - 1) // step + 3), min(n, (y1 - 1) // step + 3))
+
+
+def upsample_grid_box(sub_map: np.ndarray, krange: tuple[int, int, int, int],
+                      box: tuple[int, int, int, int], step: int) -> np.ndarray:
+    """Bilinear upsampling of the grid points ``krange`` (a sub-grid of
+    :func:`coarse_grid_positions`) to the texture pixels of ``box``; equal to
+    ``upsample_grid_map(full)[y0:y1, x0:x1]``. sub_map: (ky1 − ky0, kx1 − kx0, C) float32."""
+    import cv2
+
+    kx0, ky0 = krange[0], krange[1]
+    x0, y0, x1, y1 = box
+    h, w = sub_map.shape[:2]
+    big = cv2.resize(sub_map, (w * step, h * step), interpolation=cv2.INTER_LINEAR)
+    ox, oy = x0 - step * (kx0 - 1), y0 - step * (ky0 - 1)   # texture x = index + step·(k0 − 1)
+    return np.ascontiguousarray(big[oy:oy + (y1 - y0), ox:ox + (x1 - x0)])
+
+
 def texture_pixel_positions(size: int) -> np.ndarray:
     """(size·size, 2) float64 (x, y) of every texture pixel, row-major."""
     x = np.arange(size, dtype=np.float64)
@@ -455,11 +479,12 @@ class TexturePlan:
     alpha: float
     p_ref: np.ndarray              # (68, 2)
     control_ref: np.ndarray        # (178, 2)
-    grid: np.ndarray               # (n, n, 2)
+    grid: np.ndarray               # (ny, nx, 2): the coarse grid points that cover ``box``
+    grid_range: tuple[int, int, int, int]  # their index range (kx0, ky0, kx1, ky1) in the full grid
     operator: MLSOperator
     reference: np.ndarray          # (S, S, 3) uint8 I_ref
     mask: np.ndarray               # (S, S) float32 I_mask
-    mask_grid: np.ndarray          # (n, n) float32: I_mask at the grid points
+    mask_grid: np.ndarray          # (ny, nx) float32: I_mask at the grid points
     box: tuple[int, int, int, int]  # (x0, y0, x1, y1): bounding box of I_mask > 0, the only part warped
     mask_box: np.ndarray           # (h, w) float32 I_mask inside the box
     not_skin: np.ndarray           # (S, S) uint8 1 where I_ref is not skin (skin-likeness < 0.5): not recoloured
@@ -570,7 +595,13 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
         mask = mask * face_region_mask(p_ref, size)
     control_ref = augmented_control_points(p_ref)
     check_control_points(control_ref, "the rig's p_ref")
-    grid = coarse_grid_positions(size, grid_step)
+    ys, xs = np.nonzero(mask > 1e-3)
+    if len(ys) == 0:
+        raise TextureError("the rig's face mask is empty — rebuild the rig (avatarbooth rig build)")
+    box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+    krange = grid_range_for_box(box, size, grid_step)
+    kx0, ky0, kx1, ky1 = krange
+    grid = coarse_grid_positions(size, grid_step)[ky0:ky1, kx0:kx1]  # only what the mask's box needs
     operator = MLSOperator.build(grid.reshape(-1, 2), control_ref, kind, alpha)
     mask_grid = cv2.remap(mask, grid[..., 0].astype(np.float32), grid[..., 1].astype(np.float32),
                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
@@ -581,14 +612,10 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
     rows, cols = rows[::3], cols[::3]  # every third pixel is plenty for a median
     reference_tone = robust_skin_tone(ref[rows, cols])
     likeness = (skin_likeness(ref, reference_tone) * (1.0 - non_skin_parts_mask(rig, size))).astype(np.float32)
-    ys, xs = np.nonzero(mask > 1e-3)
-    if len(ys) == 0:
-        raise TextureError("the rig's face mask is empty — rebuild the rig (avatarbooth rig build)")
-    box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
     x0, y0, x1, y1 = box
     plan = TexturePlan(
         size=size, kind=kind, grid_step=grid_step, alpha=alpha, p_ref=p_ref, control_ref=control_ref,
-        grid=grid, operator=operator, reference=ref, mask=mask, mask_grid=mask_grid, box=box,
+        grid=grid, grid_range=krange, operator=operator, reference=ref, mask=mask, mask_grid=mask_grid, box=box,
         mask_box=np.ascontiguousarray(mask[y0:y1, x0:x1]), not_skin=(likeness < 0.5).astype(np.uint8),
         skin_rows=rows - y0, skin_cols=cols - x0, reference_tone=reference_tone, eyes=eye_rois(p_ref, size))
     plan.build_ms = (time.perf_counter() - t0) * 1e3
@@ -737,7 +764,7 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     h, w = crop.shape[:2]
 
     # --- warp: backward map texture → crop, inside the mask's bounding box only
-    grid_map = plan.operator.apply(q).reshape(plan.grid.shape).astype(np.float32)
+    grid_map, fmap = warp_map(plan, q)
     inside = ((grid_map[..., 0] >= -0.5) & (grid_map[..., 0] <= w - 0.5)
               & (grid_map[..., 1] >= -0.5) & (grid_map[..., 1] <= h - 0.5))
     check_fold_over(grid_map, plan.mask_grid)
@@ -749,7 +776,6 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
         fmap = fmap.astype(np.float32)
         warped = cv2.remap(crop, fmap, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     else:
-        fmap = np.ascontiguousarray(upsample_grid_map(grid_map, S, step)[y0:y1, x0:x1])
         m1, m2 = cv2.convertMaps(fmap, None, cv2.CV_16SC2)
         warped = cv2.remap(crop, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     t1 = time.perf_counter()
@@ -765,7 +791,7 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
         if coverage < 0.5:
             raise TextureError(f"the face crop covers only {coverage:.0%} of the texture's face region — the crop "
                                "is cut too tight or the landmarks are wrong; check the landmark detector's crop")
-        mask_box = plan.mask_box * upsample_grid_map(valid, S, step)[y0:y1, x0:x1]
+        mask_box = plan.mask_box * upsample_grid_box(valid, plan.grid_range, plan.box, step)
     samples = warped[plan.skin_rows, plan.skin_cols]
     if mask_box is not None:
         samples = samples[mask_box[plan.skin_rows, plan.skin_cols] > 0.5]
@@ -799,6 +825,15 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
                         "highlight_mask": hl_mask if hl_mask is not None else np.zeros((S, S), np.uint8),
                         "before_inpaint": before if remove_highlights else image.copy()}
     return result
+
+
+def warp_map(plan: TexturePlan, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The backward map of the fast warp: MLS solved at the coarse grid points (one matrix
+    product with q, :class:`MLSOperator`), upsampled bilinearly to the pixels of ``plan.box``.
+    q: (178, 2) crop control points. Returns (grid_map (ny, nx, 2), map (h, w, 2)) float32,
+    crop pixels."""
+    grid_map = plan.operator.apply(q).reshape(plan.grid.shape).astype(np.float32)
+    return grid_map, upsample_grid_box(grid_map, plan.grid_range, plan.box, plan.grid_step)
 
 
 def crop_texture_scale(q: np.ndarray, control_ref: np.ndarray) -> float:
@@ -1047,25 +1082,25 @@ def _dlib_landmarks(image_bgr: np.ndarray) -> np.ndarray | None:
     return np.array([[p.x, p.y] for p in shape.parts()], np.float64)
 
 
-def map_error_px(plan: TexturePlan, q: np.ndarray, chunk_rows: int = 64) -> dict:
-    """Grid warp vs exact per-pixel MLS: |map_grid − map_exact| over every texture pixel, both
-    the float map and the 16SC2 fixed-point map cv2.remap uses. Returns mean/p99/max px, over
-    the whole texture and inside the mask (I_mask > 0.5). Takes seconds (exact MLS on S² pixels)."""
+def map_error_px(plan: TexturePlan, q: np.ndarray) -> dict:
+    """Grid warp vs exact per-pixel MLS: |map_grid − map_exact| in crop pixels at every texture
+    pixel of the warped box, both for the float map and the 16SC2 fixed-point map cv2.remap
+    uses. Returns mean/p99/max px over the box and the mean inside the mask (I_mask > 0.5).
+    Takes seconds (exact MLS on every pixel)."""
     import cv2
 
-    S = plan.size
-    grid_map = plan.operator.apply(q).reshape(plan.grid.shape).astype(np.float32)
-    fmap = upsample_grid_map(grid_map, S, plan.grid_step)
+    _, fmap = warp_map(plan, q)
     m1, m2 = cv2.convertMaps(fmap, None, cv2.CV_16SC2)
     fx, fy = cv2.convertMaps(m1, m2, cv2.CV_32FC1)
     fixed = np.stack([fx, fy], -1)
-    exact = mls_deform_points(texture_pixel_positions(S), plan.control_ref, q, plan.kind,
-                              plan.alpha).reshape(S, S, 2)
-    e_float = np.linalg.norm(fmap - exact, axis=-1)
-    e_fixed = np.linalg.norm(fixed - exact, axis=-1)
-    inside = plan.mask > 0.5
+    x0, y0, x1, y1 = plan.box
+    gy, gx = np.mgrid[y0:y1, x0:x1]
+    v = np.stack([gx.ravel(), gy.ravel()], 1).astype(np.float64)
+    exact = mls_deform_points(v, plan.control_ref, q, plan.kind, plan.alpha).reshape(y1 - y0, x1 - x0, 2)
+    inside = plan.mask_box > 0.5
     out = {}
-    for name, e in (("float", e_float), ("fixed", e_fixed)):
+    for name, m in (("float", fmap), ("fixed", fixed)):
+        e = np.linalg.norm(m - exact, axis=-1)
         out[name] = {"mean_px": float(e.mean()), "mean_px_mask": float(e[inside].mean()),
                      "p99_px": float(np.percentile(e, 99)), "max_px": float(e.max())}
     return out

@@ -97,6 +97,17 @@ def test_mls_reproduces_global_transforms():
     np.testing.assert_allclose(tb.mls_deform_points(v, p, p @ R.T - 9, "rigid"), v @ R.T - 9, atol=1e-6)
 
 
+def test_box_upsampling_equals_the_full_grid():
+    rng = np.random.default_rng(5)
+    full = rng.normal(size=(130, 130, 2)).astype(np.float32)
+    for box in [(259, 8, 766, 881), (0, 0, 1024, 1024), (3, 17, 40, 1021), (1000, 1000, 1024, 1024)]:
+        kr = tb.grid_range_for_box(box, 1024, 8)
+        sub = full[kr[1]:kr[3], kr[0]:kr[2]]
+        x0, y0, x1, y1 = box
+        np.testing.assert_allclose(tb.upsample_grid_box(sub, kr, box, 8),
+                                   tb.upsample_grid_map(full, 1024, 8)[y0:y1, x0:x1], atol=1e-5)
+
+
 def test_grid_layout_upsamples_exactly_bilinear():
     grid = tb.coarse_grid_positions(1024, 8)
     assert grid.shape == (130, 130, 2)
@@ -115,13 +126,14 @@ def test_grid_warp_matches_exact_mls(rig, astronaut, kind):
     crop, pts = astronaut
     pl = tb.texture_plan(rig, kind)
     q = tb.check_texture_inputs(crop, pts, pl.control_ref)
-    fmap = tb.upsample_grid_map(pl.operator.apply(q).reshape(pl.grid.shape).astype(np.float32), 1024, 8)
+    _, fmap = tb.warp_map(pl, q)
+    x0, y0, x1, y1 = pl.box
     rng = np.random.default_rng(3)
-    idx = rng.choice(1024 * 1024, 40000, replace=False)
-    yx = np.stack([idx // 1024, idx % 1024], 1)
-    exact = tb.mls_deform_points(yx[:, ::-1].astype(float), pl.control_ref, q, kind)
+    idx = rng.choice(fmap.shape[0] * fmap.shape[1], 40000, replace=False)
+    yx = np.stack([idx // fmap.shape[1], idx % fmap.shape[1]], 1)
+    exact = tb.mls_deform_points(yx[:, ::-1].astype(float) + [x0, y0], pl.control_ref, q, kind)
     err = np.linalg.norm(fmap[yx[:, 0], yx[:, 1]] - exact, axis=1)
-    in_mask = pl.mask[yx[:, 0], yx[:, 1]] > 0.5
+    in_mask = pl.mask_box[yx[:, 0], yx[:, 1]] > 0.5
     crop_px_per_texture_px = np.linalg.norm(q[36] - q[45]) / np.linalg.norm(pl.control_ref[36] - pl.control_ref[45])
     assert err.mean() <= 0.1 and err[in_mask].mean() <= 0.1
     assert err.mean() / crop_px_per_texture_px <= 0.1
