@@ -712,7 +712,8 @@ def cmd_process(args) -> int:
             r = res.results.get(s, {})
             ms = res.timings_ms.get(s)
             print(f"  {s:10s} {r.get('status', '-'):12s} {'' if ms is None else f'{ms:8.1f} ms'}")
-        print(f"  processing {res.timings_ms['processing']:.1f} ms")
+        print(f"  processing {res.timings_ms['processing']:.1f} ms (one capture in a fresh process: includes loading "
+              "every model; `avatarbooth bench` measures warm stages)")
         for k, v in res.files.items():
             print(f"  {k}: {v}")
     return 0 if res.status == "exported" else 1
