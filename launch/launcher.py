@@ -19,7 +19,9 @@ Launch file::
         params: {...}              # strings may use ${out}, ${store}, ${run}
         ready_timeout_s: 120
 
-The bus starts first; then every node process (``python -m avatarbooth.runtime.worker``), each
+Before any process starts, the device nodes' setup checks run in the launcher
+(``avatarbooth.devices.preflight``), so a station with devices missing fails at once naming each
+one. The bus starts first; then every node process (``python -m avatarbooth.runtime.worker``), each
 reporting ready over a pipe after ``setup()`` and registration. A node that exits is restarted by
 its policy with exponential backoff. SIGINT/SIGTERM stop everything: SIGTERM to all, SIGKILL to
 whatever is left after ``stop_grace_s`` (3 s), so the station is gone within 5 s. Node processes
@@ -237,24 +239,39 @@ class Launcher:
         self._log(m)
 
     # ------------------------------------------------------------------ start
-    def _groups(self):
+    def _classes(self) -> list:
+        """The Node class of every node of the station, in launch-file order."""
         from avatarbooth.runtime.worker import resolve_node_class
 
-        groups = []
+        classes = []
         for nd in self.station.nodes:
             try:
-                cls = resolve_node_class(nd.target)
+                classes.append(resolve_node_class(nd.target))
             except ImportError as exc:
                 raise LaunchError(f"{self.station.path}: node {nd.name}: {exc}") from None
-            groups.append({"name": nd.name, "inputs": list(cls.inputs), "join": getattr(cls, "join", True),
-                           "window": nd.window, "join_deadline_s": cls.join_deadline_s})
-        return groups
+        return classes
+
+    def _groups(self, classes):
+        return [{"name": nd.name, "inputs": list(cls.inputs), "join": getattr(cls, "join", True),
+                 "window": nd.window, "join_deadline_s": cls.join_deadline_s}
+                for nd, cls in zip(self.station.nodes, classes)]
+
+    def _preflight(self, classes) -> None:
+        """Fail before any process starts when a device node's device is missing, naming every one."""
+        from avatarbooth.devices.preflight import device_problems
+
+        problems = device_problems([(cls, nd.params) for nd, cls in zip(self.station.nodes, classes)])
+        if problems:
+            raise LaunchError(f"{self.station.path}: {len(problems)} device node(s) cannot start, nothing was started:\n  - "
+                              + "\n  - ".join(problems))
 
     def start(self) -> None:
         st = self.station
         st.run_dir.mkdir(parents=True, exist_ok=True)
         (st.run_dir / "logs").mkdir(exist_ok=True)
         self._check_not_running()
+        classes = self._classes()
+        self._preflight(classes)
         for ep in st.endpoints.values():
             if ep.startswith("ipc://"):
                 try:
@@ -263,7 +280,7 @@ class Launcher:
                     pass
         st.out.mkdir(parents=True, exist_ok=True)
         st.store.mkdir(parents=True, exist_ok=True)
-        groups = self._groups()
+        groups = self._groups(classes)
         b = st.bus
         bus_spec = {"endpoints": st.endpoints, "queue_bytes": int(b.get("queue_bytes", 256 << 20)),
                     "heartbeat_s": float(b.get("heartbeat_s", 1.0)), "liveness": int(b.get("liveness", 3)),
@@ -333,13 +350,18 @@ class Launcher:
                 if data.startswith(b"ready"):
                     p.state = "ready"
                 else:
-                    raise LaunchError(self._died(p))
+                    raise LaunchError(self._died_all(p, pending.values()))
             for fd, p in list(pending.items()):
                 if p.popen.poll() is not None:
-                    raise LaunchError(self._died(p))
+                    raise LaunchError(self._died_all(p, pending.values()))
                 if time.time() > deadline[fd]:
                     raise LaunchError(f"{p.name}[{p.replica}] did not report ready within {p.ready_timeout_s:.0f} s; "
                                       f"see {p.log_path}")
+
+    def _died_all(self, first: Proc, pending) -> str:
+        """``first`` died before it was ready: its reason, and that of any other process already gone."""
+        others = [q for q in pending if q is not first and q.popen.poll() is not None]
+        return "\n".join(self._died(q) for q in [first, *others])
 
     def _died(self, p: Proc) -> str:
         p.popen.wait(timeout=5)

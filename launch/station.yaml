@@ -5,9 +5,10 @@
 #   avatarbooth calibrate stereo ... --out station/calibration.json
 #   avatarbooth calibrate background --device kinect --calibration station/calibration.json
 #   avatarbooth launch launch/station.yaml         then   avatarbooth capture "Ada Lovelace"
-# With a device missing, its node's setup() fails at once naming it (e.g. "camera c2 (serial ...)
-# not found on USB: check that it is switched on, its USB cable ..."; "depth_grabber (kinect): the
-# Kinect v2 depth grabber needs the `pylibfreenect2` driver ... pip install avatarbooth[kinect]").
+# With a device missing, the launcher's preflight (the device nodes' own setup checks) fails before
+# any process starts, naming each missing device (e.g. "camera c2 (serial ...) not found on USB:
+# check that it is switched on, its USB cable ..."; "depth_grabber (kinect): the Kinect v2 depth
+# grabber needs the `pylibfreenect2` driver ... pip install avatarbooth[kinect]").
 station:
   name: station
   out: out

@@ -272,7 +272,7 @@ def test_devices_json_with_simulated_cameras(tmp_path):
 
 
 def test_check_names_every_missing_device(station, repo_root, monkeypatch):
-    launch = repo_root / "launch" / "devices.yaml"
+    launch = repo_root / "launch" / "station.yaml"
     (station / "station").mkdir()
     for f in ("calibration.json", "background.png"):
         (station / f).rename(station / "station" / f)

@@ -62,3 +62,32 @@ def test_launch_without_devices_fails_fast_naming_the_device(tmp_path):
     assert p.returncode != 0
     out = p.stdout + p.stderr
     assert "dslr_trigger" in out and "camera c1 (serial C1) not found on USB" in out and "camera c2 (serial C2)" in out, out[-2000:]
+
+
+def test_launcher_names_every_missing_device_before_starting_anything(tmp_path, monkeypatch):
+    """The launcher's preflight: both cameras and the depth driver named in one error, no process spawned."""
+    import sys
+
+    from avatarbooth.devices.sim_camera import SimulatedBus
+    from avatarbooth.launch.launcher import LaunchError, Launcher, load_launch
+
+    rec = make_recording(tmp_path / "rec")
+    graph = _device_graph(tmp_path, rec)
+    doc = yaml.safe_load(graph.read_text())
+    for nd in doc["nodes"]:
+        if nd["name"] == "depth_grabber":
+            nd["params"].pop("simulate")      # the real Kinect driver, which is absent (blocked below)
+    graph.write_text(yaml.safe_dump(doc))
+    monkeypatch.setitem(sys.modules, "pylibfreenect2", None)
+    station = load_launch(graph, run_dir=str(short_run_dir(tmp_path)))
+    for nd in station.nodes:
+        if nd.name == "dslr_trigger":
+            nd.params["usb_backend"] = SimulatedBus([])   # a USB bus with no EOS body on it
+    launcher = Launcher(station, quiet=True)
+    with pytest.raises(LaunchError) as err:
+        launcher.start()
+    text = str(err.value)
+    assert "2 device node(s) cannot start" in text
+    assert "camera c1 (serial C1) not found on USB" in text and "camera c2 (serial C2) not found on USB" in text
+    assert "pip install avatarbooth[kinect]" in text
+    assert launcher.procs == []                        # failed before the bus or any node was spawned

@@ -1,6 +1,6 @@
 """`avatarbooth devices` and `avatarbooth calibrate stereo|background|depth` (paper §3, §3.2).
 
-    avatarbooth devices [--check launch/devices.yaml] --json
+    avatarbooth devices [--check launch/station.yaml] --json
         {"cameras": [{model, serial, battery_percent, bus, address, ...}], "depth": [{kind, name, serial}]}
     avatarbooth calibrate stereo --c1 DIR --c2 DIR --pattern 9x6 --square MM --out calibration.json --json
         [--station-board C1.jpg C2.jpg --board-top-height M] [--no-distortion]
