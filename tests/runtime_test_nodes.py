@@ -143,3 +143,15 @@ class FailingSetup(Node):
 
     def setup(self):
         raise RuntimeError("camera c2 (serial 123) not found on USB: check that it is switched on")
+
+
+class SlowSetup(Node):
+    """A setup() that takes a minute (a model or a device that is slow to open); touches ``flag`` first."""
+
+    name = "slow_setup"
+    inputs = ["StereoPair"]
+    outputs = []
+
+    def setup(self):
+        _append(self.params.get("flag"), "in setup")
+        time.sleep(60)

@@ -108,3 +108,30 @@ def test_bad_work_items_get_errors_and_the_node_keeps_serving(node_and_fake_bus)
     env, msg = expect_output_then_done(work, ident, b"w4")
     assert env.schema == "FaceShape" and msg.ipd_mm == 61.0 and env.capture_id == "cap-1" and env.run_id == "cap-1.1"
     assert [t.stage for t in env.trace] == ["echo"]
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_node_still_in_setup_exits_at_once_on_a_signal(tmp_path, sig):
+    """Nothing to finish while setup() runs: a stop signal ends the process then, not after setup."""
+    import os
+    import signal
+    import subprocess
+
+    from tests.runtime_helpers import PY, env
+
+    flag = tmp_path / "flag"
+    spec = {"node": "tests.runtime_test_nodes:SlowSetup", "params": {"flag": str(flag)},
+            "endpoints": P.ipc_endpoints(tmp_path), "parent_pid": os.getpid()}
+    p = subprocess.Popen([PY, "-m", "avatarbooth.runtime.worker", json.dumps(spec)], env=env(),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t_end = time.time() + 30
+        while not flag.exists() and time.time() < t_end and p.poll() is None:
+            time.sleep(0.05)
+        assert flag.exists(), "the node never reached setup()"
+        p.send_signal(getattr(signal, sig))
+        assert p.wait(timeout=5) == 128 + getattr(signal, sig)   # setup sleeps 60 s: only an early exit passes
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait(timeout=5)

@@ -591,6 +591,7 @@ def main(argv=None) -> int:
     bus = Bus(spec["endpoints"], queue_bytes=spec.get("queue_bytes", 256 << 20), heartbeat_s=spec.get("heartbeat_s", 1.0),
               liveness=spec.get("liveness", 3), join_deadline_s=spec.get("join_deadline_s", 30.0),
               max_attempts=spec.get("max_attempts", 3), groups=spec.get("groups"), curve=spec.get("curve"))
+    life.serving()
     Lifecycle.signal_ready(spec.get("ready_fd"))
     try:
         bus.serve(life.stop)

@@ -1,7 +1,9 @@
 """Process lifecycle shared by the bus and every node process (DESIGN.md rule 6, launch rules).
 
 - SIGINT/SIGTERM set a stop flag; the main loop finishes the item at hand and exits cleanly.
-  A second signal exits at once.
+  A second signal exits at once, and so does the first while the process is still starting
+  (``setup()`` loading models or opening devices has no work to finish; call ``serving()`` once
+  the main loop is about to run).
 - A node notices a dead parent (the launcher was SIGKILLed): Linux ``PR_SET_PDEATHSIG`` delivers
   SIGTERM, and a watchdog thread polls ``os.getppid()`` as a fallback; if the process has not
   stopped 5 s after the parent died it exits hard. So no orphan keeps running.
@@ -25,6 +27,11 @@ class Lifecycle:
         self.parent_pid = parent_pid
         self.grace_s = grace_s
         self._signals = 0
+        self._starting = True
+
+    def serving(self) -> None:
+        """Setup is over: from now on a signal asks the main loop to stop cleanly."""
+        self._starting = False
 
     def install(self) -> "Lifecycle":
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -43,7 +50,7 @@ class Lifecycle:
     def _on_signal(self, signum, frame):
         self._signals += 1
         self.stop.set()
-        if self._signals >= 2:
+        if self._signals >= 2 or self._starting:
             os._exit(128 + signum)
 
     def parent_alive(self) -> bool:

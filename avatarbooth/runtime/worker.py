@@ -348,6 +348,7 @@ def main(argv=None) -> int:
         fail(f"{spec.get('name') or spec['node']}: setup failed: {type(exc).__name__}: {exc}", 3)
         return 3
     rt = Runtime(node, spec, life)
+    life.serving()
     try:
         rt.serve()
     except TimeoutError as exc:
