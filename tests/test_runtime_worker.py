@@ -135,3 +135,22 @@ def test_a_node_still_in_setup_exits_at_once_on_a_signal(tmp_path, sig):
         if p.poll() is None:
             p.kill()
             p.wait(timeout=5)
+
+
+def test_publish_while_stopping_gives_up_when_the_bus_does_not_answer(tmp_path):
+    """A node asked to stop whose bus is gone does not resend for ever (every wait is bounded)."""
+    eps = P.ipc_endpoints(tmp_path)
+    silent = zmq.Context.instance().socket(zmq.ROUTER)    # takes the PUT, never ACKs it
+    silent.setsockopt(zmq.LINGER, 0)
+    silent.bind(eps["work"])
+    life = Lifecycle()
+    rt = Runtime(Echo({}), {"endpoints": eps, "heartbeat_s": 0.2, "ack_timeout_s": 0.3}, life)
+    try:
+        life.stop.set()
+        msg = FaceShape(weights={}, rotation=np.eye(3), translation=np.zeros(3), ipd_mm=60.0)
+        with pytest.raises(InterruptedError, match="did not acknowledge FaceShape"):
+            rt.publish(msg, "cap-1")
+        assert silent.poll(1000) and silent.recv_multipart()[1] == P.PUT
+    finally:
+        rt.close()
+        silent.close(0)

@@ -158,6 +158,9 @@ class Runtime:
                     elif cmd == P.WORK:
                         self.backlog.append(fr)
                 elif time.time() - t_sent > self.ack_timeout_s:
+                    if self.life.stop.is_set():   # stopping and the bus is gone: do not wait for ever
+                        raise InterruptedError(f"stopping: the bus did not acknowledge {msg.schema} within "
+                                               f"{self.ack_timeout_s:.0f} s; the item will be redelivered")
                     break   # resend the same message (the bus deduplicates it)
                 if self.life.stop.is_set() and t_busy is not None:
                     raise InterruptedError("stopping while the bus was full; the item will be redelivered")
