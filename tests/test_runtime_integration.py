@@ -495,3 +495,22 @@ def test_hung_process_is_health_killed_redelivered_then_failed_as_poison(tmp_pat
         assert lm_proc["restarts"] >= 2
     finally:
         st.stop()
+
+
+def test_replaying_into_the_station_that_recorded_it_runs_the_stages_again(station):
+    """`avatarbooth replay` into a running station: each replay is a new run, not a duplicate the bus drops."""
+    from avatarbooth.messages import encode, make_envelope
+    from avatarbooth.nodes.depth_grabber import depth_frame_from_folder
+    from avatarbooth.nodes.dslr_trigger import stereo_pair_from_folder
+    from avatarbooth.runtime.commands import inject
+
+    recorded = []
+    for msg in (stereo_pair_from_folder(station.rec), depth_frame_from_folder(station.rec)):
+        env = make_envelope(msg, "replayed", producer=msg.schema, run_id="replayed.1.abc")
+        recorded.append((0.0, {}, [bytes(f) for f in encode(msg, env)]))
+    for n in (1, 2):   # the same recorded messages twice
+        assert inject(station.client.endpoints, iter(recorded)) == 2
+        t_end = time.time() + 20
+        while lines(station.ex_log).count("replayed") < n and time.time() < t_end:
+            time.sleep(0.1)
+        assert lines(station.ex_log).count("replayed") == n

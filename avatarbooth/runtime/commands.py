@@ -440,9 +440,30 @@ def cmd_record(args) -> int:
     return 0
 
 
+def as_new_run(frames, runs: dict, token: str) -> list:
+    """A recorded message as part of a new run of its capture: its envelope gets the run id
+    ``<recorded run>.replay-<token>`` (one per recorded run, so a join still meets its parts) and a
+    fresh msg_id. Without this the bus of the station that recorded it would drop the replay as a
+    duplicate of work it already did (idempotency per run and stage)."""
+    import uuid
+
+    import msgspec
+
+    from avatarbooth.messages import decode_envelope
+
+    env = decode_envelope(frames[0])
+    old = env.run_id or env.capture_id
+    if old:   # (a message of no capture, e.g. a CaptureRequest, keeps its empty run)
+        env.run_id = runs.setdefault(old, f"{old}.replay-{token}")
+    env.msg_id = uuid.uuid4().hex
+    return [msgspec.msgpack.encode(env), *frames[1:]]
+
+
 def inject(endpoints: dict, frames_iter, rate: float = 0.0, curve: dict | None = None) -> int:
-    """PUT recorded messages into a station's bus (as a producer without a work item); returns the count."""
+    """PUT recorded messages into a station's bus (as a producer without a work item), each as part
+    of a new run of its capture (``as_new_run``); returns the count."""
     import itertools
+    import uuid
 
     import zmq
 
@@ -457,8 +478,10 @@ def inject(endpoints: dict, frames_iter, rate: float = 0.0, curve: dict | None =
     sock.connect(endpoints["work"])
     n, seq = 0, itertools.count(1)
     t_first = t_wall = None
+    runs, token = {}, uuid.uuid4().hex[:8]
     try:
         for log_t, env, frames in frames_iter:
+            frames = as_new_run(frames, runs, token)
             if rate and t_first is not None:
                 wait = (log_t - t_first) / rate - (time.time() - t_wall)
                 if wait > 0:
@@ -508,7 +531,9 @@ def cmd_replay(args) -> int:
         except RuntimeError as exc:
             return _err(f"replay: {exc}")
         n = inject(client.endpoints, iter(chosen), args.rate, client.curve)
-        _out(args, {"injected": n, "captures": captures}, f"replayed {n} messages of {len(captures)} capture(s)")
+        _out(args, {"injected": n, "captures": captures},
+             f"replayed {n} messages of {len(captures)} capture(s) as new runs: the stages process them again and "
+             f"the exporter writes their avatars; the catalogue does not track replays (`avatarbooth reprocess ID` does)")
         return 0
 
     from avatarbooth.launch.launcher import LaunchError, load_launch, run_station
