@@ -155,6 +155,32 @@ def test_face_targets_reproduce_makehuman(rig):
         assert diff.max() < 0.05 * np.abs(d).max() + 1e-6, name
 
 
+def test_face_extremes_are_makehumans_decr_and_incr_heads(rig):
+    """w = 0 is B0 with every decr target, w = 1 B0 with every incr target (head_size at 0.5,
+    scale 1, since it is our own shape): on the vertices bound to the head alone (unposed by the
+    T-pose) the meshes equal MakeHuman's up to the rig's floor/centring translation."""
+    wheel = wheel_or_skip()
+    base = B.read_base_mesh(wheel)
+    b0 = B.macro_mesh(wheel, base, **rig.meta["b0_macro"])
+    rows = np.arange(rig.parts["body"].vertices.start, rig.parts["tongue"].vertices.stop)
+    rows = rows[rig.head_weight[rows] > 0.999]
+    src = rig.source_index[rows]
+    assert len(rows) > 1000
+    k = rig.face_names.index("head_size")
+
+    def off_by_translation(mesh, ref):
+        r = mesh - ref
+        return np.abs(r - r.mean(0)).max()
+
+    for wk, side in ((0.0, 1), (1.0, 2)):
+        target = sum(wheel.target(t) for pair in B.FACE_PAIRS for t in pair[side])
+        w = np.full(15, wk)
+        w[k] = 0.5
+        m = rig.face_mesh(w)[rows]
+        assert off_by_translation(m, (b0 + target)[src] * B.DM) < 1e-5, wk
+        assert off_by_translation(m, b0[src] * B.DM) > 1e-3  # the targets do move these vertices
+
+
 def test_head_size_is_a_uniform_head_scale(rig):
     k = rig.face_names.index("head_size")
     assert rig.head_scale(0.5) == pytest.approx(1.0)

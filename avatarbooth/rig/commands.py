@@ -48,12 +48,19 @@ def cmd_build(args) -> int:
     return 0
 
 
-def cmd_info(args) -> int:
+def _load(args, command: str):
+    """The rig of `--rig` (default assets/rig/), or None after printing why it does not load."""
     from . import RigError, load_rig
     try:
-        rig = load_rig(args.rig)
+        return load_rig(args.rig)
     except RigError as exc:
-        print(f"rig info: {exc}", file=sys.stderr)
+        print(f"rig {command}: {exc}", file=sys.stderr)
+        return None
+
+
+def cmd_info(args) -> int:
+    rig = _load(args, "info")
+    if rig is None:
         return 1
     info = rig.info()
     if args.json:
@@ -74,12 +81,9 @@ def cmd_info(args) -> int:
 
 
 def cmd_preview(args) -> int:
-    from . import RigError, load_rig
     from .preview import write_previews
-    try:
-        rig = load_rig(args.rig)
-    except RigError as exc:
-        print(f"rig preview: {exc}", file=sys.stderr)
+    rig = _load(args, "preview")
+    if rig is None:
         return 1
     files = write_previews(rig, Path(args.out), set(args.only.split(",")) if args.only else None)
     if args.json:
