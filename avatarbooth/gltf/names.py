@@ -1,6 +1,8 @@
 """Names consumers look up (../shared/notes/avatar-formats.md) and the CMU → VRM bone map."""
 from __future__ import annotations
 
+from avatarbooth.rig.build import ARKIT_NAMES, VISEME_NAMES
+
 #: the 31-joint CMU motion-capture skeleton, parent before child
 CMU_JOINTS = [
     "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",
@@ -38,24 +40,10 @@ VRM_REQUIRED_BONES = [
     "rightLowerArm", "rightHand",
 ]
 
-VISEMES = ["viseme_sil", "viseme_PP", "viseme_FF", "viseme_TH", "viseme_DD", "viseme_kk",
-           "viseme_CH", "viseme_SS", "viseme_nn", "viseme_RR", "viseme_aa", "viseme_E",
-           "viseme_I", "viseme_O", "viseme_U"]
-ARKIT = [
-    "eyeBlinkLeft", "eyeLookDownLeft", "eyeLookInLeft", "eyeLookOutLeft", "eyeLookUpLeft",
-    "eyeSquintLeft", "eyeWideLeft", "eyeBlinkRight", "eyeLookDownRight", "eyeLookInRight",
-    "eyeLookOutRight", "eyeLookUpRight", "eyeSquintRight", "eyeWideRight",
-    "jawForward", "jawLeft", "jawRight", "jawOpen",
-    "mouthClose", "mouthFunnel", "mouthPucker", "mouthLeft", "mouthRight",
-    "mouthSmileLeft", "mouthSmileRight", "mouthFrownLeft", "mouthFrownRight",
-    "mouthDimpleLeft", "mouthDimpleRight", "mouthStretchLeft", "mouthStretchRight",
-    "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper",
-    "mouthPressLeft", "mouthPressRight", "mouthLowerDownLeft", "mouthLowerDownRight",
-    "mouthUpperUpLeft", "mouthUpperUpRight",
-    "browDownLeft", "browDownRight", "browInnerUp", "browOuterUpLeft", "browOuterUpRight",
-    "cheekPuff", "cheekSquintLeft", "cheekSquintRight", "noseSneerLeft", "noseSneerRight",
-    "tongueOut",
-]
+#: the 15 visemes and 52 ARKit face units, named and ordered as the rig builds them
+#: (one list, in avatarbooth.rig.build, so the exporter and the rig cannot drift apart)
+VISEMES = [f"viseme_{v}" for v in VISEME_NAMES]
+ARKIT = list(ARKIT_NAMES)
 ANIM_NAMES = VISEMES + ARKIT
 assert len(ANIM_NAMES) == 67 and len(set(ANIM_NAMES)) == 67
 
