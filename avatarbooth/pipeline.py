@@ -204,7 +204,8 @@ def run_pipeline(capture, rig, out_dir: str | Path | None, helmet: bool = True, 
     face = tex = gender = body = None
     if lm is not None:
         face = run("face_fit", ((lm.landmarks_3d, rig), {"pupils_3d": getattr(lm, "pupils_3d", None),
-                                                           "points_2d": lm.points_2d, "calibration": cal}))
+                                                           "points_2d": lm.points_2d, "calibration": cal,
+                                                           "detector": getattr(lm, "backend", None)}))
         if face is not None:
             res.results["face_fit"] = {"status": "ok", "weights": dict(zip(rig.face_names, np.round(face.weights, 5).tolist())),
                                        "ipd_mm": float(face.ipd_mm), "rms_mm": float(face.rms_mm),
