@@ -37,16 +37,18 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 #: which IPD estimate becomes ``ipd_mm`` ("pupils", "eyeballs", "landmarks" or "landmarks_rig");
 #: see the module docstring. "pupils" needs the triangulated pupils (landmark stage, MediaPipe
 #: iris model); without them IPD_FALLBACK is used.
-IPD_METHOD = "pupils"
+IPD_METHOD = "pupils_calibrated"
 IPD_FALLBACK = "eyeballs"
 #: z weight of the inner landmarks; 1.0 is the paper's Eq. 2 (see landmark_scales)
 DEPTH_WEIGHT = 1.0
+IPD_METHODS = ("pupils_calibrated", "pupils", "eyeballs", "landmarks", "landmarks_rig")
 RIGHT_EYE, LEFT_EYE = slice(36, 42), slice(42, 48)
 OUTER_SCALE = (0.5, 0.5, 0.0)
 
@@ -70,10 +72,12 @@ class FaceFit:
     rms_mm: float
     iterations: int
     ipd_mm_pupils: float = math.nan
+    ipd_mm_pupils_calibrated: float = math.nan
     cost: float = 0.0
     converged: bool = True
     ipd_method: str = IPD_METHOD
     residuals_mm: np.ndarray | None = None
+    method: str = "eq2"
     timings_ms: dict = field(default_factory=dict)
 
 
@@ -212,11 +216,50 @@ def ipd_from_eyeballs_mm(rig, w: np.ndarray) -> float:
     return 1000.0 * float(np.linalg.norm(c[0] - c[1]))
 
 
+def eq2_whitened_residuals(x: np.ndarray, q: np.ndarray, F0: np.ndarray, B: np.ndarray, L: np.ndarray,
+                           prior: np.ndarray | None = None, jacobian: bool = True):
+    """Eq. 2 with a full 3×3 weight per landmark and a Gaussian prior (MAP):
+    f = [vec(L_i (q_i − (R M_i(w) + t))), prior_k (w_k − 0.5)], and the exact Jacobian.
+
+    Args:
+        x: (n + 6,) [w, r (axis-angle), t]; q (68, 3); F0 (68, 3); B (n, 68, 3);
+        L: (68, 3, 3) per-landmark weight matrices (station frame); S_i of Eq. 2 is the diagonal case.
+        prior: (n,) weights of the prior rows (0 = none), or None.
+    Returns:
+        f (204 [+ n],) and, when asked, J.
+    """
+    n = B.shape[0]
+    w, r, t = x[:n], x[n:n + 3], x[n + 3:]
+    M = F0 + np.tensordot(w, B, 1)
+    R, dR = rodrigues(r)
+    f = np.einsum("iab,ib->ia", L, q - (M @ R.T + t)).ravel()
+    if prior is not None:
+        f = np.concatenate([f, prior * (w - 0.5)])
+    if not jacobian:
+        return f
+    dX = np.concatenate([B @ R.T, np.einsum("jab,ib->jia", dR, M), np.broadcast_to(np.eye(3)[:, None, :], (3, 68, 3))])
+    J = -np.einsum("iab,jib->jia", L, dX).reshape(n + 6, -1).T
+    if prior is not None:
+        J = np.vstack([J, np.hstack([np.diag(prior), np.zeros((n, 6))])])
+    return f, J
+
+
 def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_iter: int = 50,
                    init_weights: float = 0.5, ipd_method: str | None = None,
                    depth_weight: float | None = None, pupils_3d: np.ndarray | None = None,
-                   points_2d: np.ndarray | None = None, calibration=None) -> FaceFit:
+                   points_2d: np.ndarray | None = None, calibration=None, detector: str | None = None,
+                   error_model=None, method: str | None = None) -> FaceFit:
     """Fit the face identity weights to the 3-D landmarks (paper §5.2, Eq. 2).
+
+    Two methods (``method``):
+
+    - ``"eq2"``: the paper's Eq. 2 on the rig's landmark vertices with S_i (exact for landmarks
+      that are the rig's vertices, e.g. synthetic truth);
+    - ``"calibrated"`` (the default when the detector's measured error model is available,
+      :mod:`avatarbooth.nodes.landmarks.error_model`): Eq. 2 with the correspondence
+      re-established against the detector (each landmark ``M_i(w) + offset_i``), the measured
+      per-landmark 3×3 covariance as weights instead of S_i, a Gaussian prior toward 0.5 of the
+      measured strength (MAP), and the weights the detector cannot recover held at 0.5.
 
     Args:
         landmarks_3d: (68, 3) q_i, station metres.
@@ -226,44 +269,69 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
         init_weights: starting value of every weight.
         ipd_method: which estimate is ``ipd_mm``: "pupils", "eyeballs", "landmarks" (the
             paper's) or "landmarks_rig" (default :data:`IPD_METHOD`).
-        depth_weight: z weight of the inner landmarks (default :data:`DEPTH_WEIGHT`; 1 = Eq. 2).
+        depth_weight: z weight of the inner landmarks in "eq2" (default :data:`DEPTH_WEIGHT`; 1 = Eq. 2).
         pupils_3d: (2, 3) triangulated pupil centres when the landmark stage found them; gives
             the "pupils" IPD (the default when present, else "eyeballs").
         points_2d, calibration: (2, 68, 2) detections in c1, c2 and the station calibration
-            (accepted for the image-space fit; not used yet).
+            (accepted from the landmark stage; the image-space fit was measured worse, see
+            the module docstring, and is not used).
+        detector: the backend that found the landmarks ("dlib", "mediapipe"): selects its
+            stored error model. None (synthetic truth, tests) = no model.
+        error_model: an :class:`ErrorModel` to use instead of the stored one.
+        method: "eq2" or "calibrated" (default: "calibrated" when a model is available).
     Returns:
         FaceFit.
     """
+    from avatarbooth.nodes.landmarks.error_model import SIGMA0_M, load_error_model
+
     t0 = time.perf_counter()
     q = np.asarray(landmarks_3d, np.float64)
     if q.shape != (68, 3) or not np.all(np.isfinite(q)):
         raise ValueError(f"landmarks_3d must be 68 finite 3-D points, got shape {q.shape}")
+    model = error_model if error_model is not None else load_error_model(detector, rig)
+    method = method or ("calibrated" if model is not None else "eq2")
+    if method not in ("eq2", "calibrated"):
+        raise ValueError(f"method must be eq2 or calibrated, got {method!r}")
+    if method == "calibrated" and model is None:
+        raise ValueError(f"no detector error model for {detector!r} and this rig: build one with "
+                         "`avatarbooth fit-face-model`, or use method='eq2'")
     B = np.asarray(rig.landmark_basis, np.float64)
     n = B.shape[0]
     F0 = np.asarray(rig.face_landmarks(np.zeros(n)), np.float64)
     inner = np.asarray(getattr(rig, "landmark_inner", np.arange(68) >= 17), bool)
     S = landmark_scales(inner, DEPTH_WEIGHT if depth_weight is None else depth_weight)
+    F0m = F0 + model.offset if method == "calibrated" else F0
     w0 = np.full(n, float(init_weights))
-    M0 = F0 + np.tensordot(w0, B, 1)
+    lower = np.concatenate([np.zeros(n), np.full(6, -np.inf)])
+    upper = np.concatenate([np.ones(n), np.full(6, np.inf)])
+    M0 = F0m + np.tensordot(w0, B, 1)
     R0, t_init = rigid_init(M0[inner], q[inner])
     import cv2
 
     r0 = cv2.Rodrigues(R0)[0].ravel()
     x0 = np.concatenate([w0, r0, t_init])
-    lower = np.concatenate([np.zeros(n), np.full(6, -np.inf)])
-    upper = np.concatenate([np.ones(n), np.full(6, np.inf)])
-    x, iters, cost, converged = levenberg_marquardt_bounded(
-        lambda x: eq2_residuals(x, q, F0, B, S), x0, lower, upper, tol=tol, max_iter=max_iter)
+    if method == "calibrated":
+        # the model's weights are in the rig frame: L_i R0ᵀ applies them to station-frame
+        # residuals (R0: the initial head pose; the fit moves it by a degree or less)
+        L = model.whitening @ R0.T
+        prior = np.zeros(n) if not math.isfinite(model.prior_sd) else np.full(n, SIGMA0_M / model.prior_sd)
+        held = [rig.face_names.index(h) for h in model.held if h in list(rig.face_names)]
+        lower[held] = upper[held] = 0.5
+        x0 = np.clip(x0, lower, upper)
+        fun = lambda x: eq2_whitened_residuals(x, q, F0m, B, L, prior)  # noqa: E731
+    else:
+        fun = lambda x: eq2_residuals(x, q, F0, B, S)  # noqa: E731
+    x, iters, cost, converged = levenberg_marquardt_bounded(fun, x0, lower, upper, tol=tol, max_iter=max_iter)
     t_fit = time.perf_counter()
     w = x[:n]
     R = rodrigues(x[n:n + 3])[0]
     t = x[n + 3:]
-    f = eq2_residuals(x, q, F0, B, S, jacobian=False).reshape(68, 3)
+    f = eq2_residuals(x, q, F0m, B, S, jacobian=False).reshape(68, 3)
     res_mm = 1000.0 * np.linalg.norm(f, axis=1)
     ipd_lm = ipd_from_landmarks_mm(q)
     ipd_eye = ipd_from_eyeballs_mm(rig, w)
     # the paper's estimate, corrected by the fitted rig's own gap between eye-landmark means and pupils
-    ipd_lm_rig = ipd_lm - (ipd_from_landmarks_mm(F0 + np.tensordot(w, B, 1)) - ipd_eye)
+    ipd_lm_rig = ipd_lm - (ipd_from_landmarks_mm(F0m + np.tensordot(w, B, 1)) - ipd_eye)
     estimates = {"eyeballs": ipd_eye, "landmarks": ipd_lm, "landmarks_rig": ipd_lm_rig}
     ipd_pupils = math.nan
     if pupils_3d is not None:
@@ -273,18 +341,23 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
             # looking ahead differ along it only, and triangulation noise in depth (≈8× the
             # lateral noise with the vertical baseline) does not inflate the distance
             ipd_pupils = estimates["pupils"] = 1000.0 * abs(float((pq[1] - pq[0]) @ R[:, 0]))
-    method = ipd_method or IPD_METHOD
-    if method == "pupils" and "pupils" not in estimates:
-        method = IPD_FALLBACK
-    if method not in estimates and method != "pupils":
-        raise ValueError(f"ipd_method must be one of pupils, {', '.join(estimates)}, got {method!r}")
+            if model is not None:
+                # less the pupil IPD's mean error measured with the model (error_model.py)
+                estimates["pupils_calibrated"] = ipd_pupils - float(model.ipd_pupils_bias_mm)
+    method_ipd = ipd_method or IPD_METHOD
+    if method_ipd not in IPD_METHODS:
+        raise ValueError(f"ipd_method must be one of {', '.join(IPD_METHODS)}, got {method_ipd!r}")
+    if method_ipd == "pupils_calibrated" and method_ipd not in estimates:
+        method_ipd = "pupils"
+    if method_ipd == "pupils" and "pupils" not in estimates:
+        method_ipd = IPD_FALLBACK
     t_end = time.perf_counter()
     return FaceFit(
         weights=w, rotation=R, translation=t,
-        ipd_mm=estimates[method], ipd_mm_landmarks=ipd_lm, ipd_mm_eyeballs=ipd_eye, ipd_mm_landmarks_rig=ipd_lm_rig,
-        ipd_mm_pupils=ipd_pupils,
+        ipd_mm=estimates[method_ipd], ipd_mm_landmarks=ipd_lm, ipd_mm_eyeballs=ipd_eye, ipd_mm_landmarks_rig=ipd_lm_rig,
+        ipd_mm_pupils=ipd_pupils, ipd_mm_pupils_calibrated=estimates.get("pupils_calibrated", math.nan),
         rms_mm=float(np.sqrt(np.mean(res_mm ** 2))), iterations=int(iters), cost=float(cost), converged=converged,
-        ipd_method=method, residuals_mm=res_mm,
+        ipd_method=method_ipd, residuals_mm=res_mm, method=method,
         timings_ms={"fit_ms": round(1000 * (t_fit - t0), 3), "total_ms": round(1000 * (t_end - t0), 3)},
     )
 
@@ -372,11 +445,13 @@ class FaceFitter(_node_base()):
         if not np.all(np.isfinite(q)):
             raise StageFailure("the 3-D landmarks hold NaN/inf (triangulation failed) — check the calibration and capture again")
         pupils = (lm.faces or {}).get("pupils") or {}
+        # the error model of the detector that found these landmarks (none named: the paper's Eq. 2)
+        detector = self.params.get("detector") or (getattr(lm, "timings_ms", None) or {}).get("backend")
         fit = fit_face_shape(q, self.rig, tol=float(self.params.get("tolerance", 1e-10)),
                              max_iter=int(self.params.get("max_iterations", 50)),
                              ipd_method=self.params.get("ipd_method"), depth_weight=self.params.get("depth_weight"),
-                             pupils_3d=pupils.get("points_3d"))
-        ctx.log(f"IPD {fit.ipd_mm:.1f} mm ({fit.ipd_method})", ipd_mm_pupils=fit.ipd_mm_pupils,
+                             pupils_3d=pupils.get("points_3d"), detector=detector, method=self.params.get("method"))
+        ctx.log(f"IPD {fit.ipd_mm:.1f} mm ({fit.ipd_method}), face fit {fit.method}", ipd_mm_pupils=fit.ipd_mm_pupils,
                 ipd_mm_eyeballs=fit.ipd_mm_eyeballs, ipd_mm_landmarks=fit.ipd_mm_landmarks)
         limit = float(self.params.get("max_rms_mm", 25.0))
         if fit.rms_mm > limit:
@@ -401,7 +476,7 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
     lm = detect_stereo_landmarks(cap.c1_jpeg, cap.c2_jpeg, cap.calibration, backend, limits,
                                  names=(f"{cap.folder}/c1.jpg", f"{cap.folder}/c2.jpg"))
     t1 = time.perf_counter()
-    fit = fit_face_shape(lm.landmarks_3d, rig, pupils_3d=lm.pupils_3d, **fit_opts)
+    fit = fit_face_shape(lm.landmarks_3d, rig, pupils_3d=lm.pupils_3d, detector=lm.backend, **fit_opts)
     t2 = time.perf_counter()
     out = {
         "capture": str(cap.folder), "capture_id": cap.capture_id, "best_camera": lm.best_camera,
@@ -411,6 +486,8 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
         "ipd_mm_landmarks": round(fit.ipd_mm_landmarks, 3), "ipd_mm_eyeballs": round(fit.ipd_mm_eyeballs, 3),
         "ipd_mm_landmarks_rig": round(fit.ipd_mm_landmarks_rig, 3),
         "ipd_mm_pupils": None if math.isnan(fit.ipd_mm_pupils) else round(fit.ipd_mm_pupils, 3),
+        "ipd_mm_pupils_calibrated": None if math.isnan(fit.ipd_mm_pupils_calibrated) else round(fit.ipd_mm_pupils_calibrated, 3),
+        "method": fit.method,
         "pupils": lm.pupils_dict(),
         "rms_mm": round(fit.rms_mm, 4), "iterations": fit.iterations,
         "reprojection_px": np.round(lm.reprojection_px, 3).tolist(),
@@ -435,6 +512,8 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
                                   "landmarks_rig": round(fit.ipd_mm_landmarks_rig - truth["ipd_mm"], 3)}
             if not math.isnan(fit.ipd_mm_pupils):
                 tr["ipd_error_mm"]["pupils"] = round(fit.ipd_mm_pupils - truth["ipd_mm"], 3)
+            if not math.isnan(fit.ipd_mm_pupils_calibrated):
+                tr["ipd_error_mm"]["pupils_calibrated"] = round(fit.ipd_mm_pupils_calibrated - truth["ipd_mm"], 3)
         tw = truth.get("face_weights") or {}
         if tw and all(k in tw for k in rig.face_names):
             tv = np.array([tw[k] for k in rig.face_names])
@@ -499,6 +578,8 @@ def cmd_fit_face(args) -> int:
         opts["depth_weight"] = args.depth_weight
     if args.ipd_method:
         opts["ipd_method"] = args.ipd_method
+    if args.method:
+        opts["method"] = args.method
     rows, failed = [], 0
     for folder in folders:
         try:
@@ -537,13 +618,69 @@ def cmd_fit_face(args) -> int:
     return 0
 
 
+def cmd_fit_face_model(args) -> int:
+    """``avatarbooth fit-face-model DIR... --out FILE``: measure the detector error model
+    (nodes/landmarks/error_model.py) on synthetic captures with truth.json."""
+    from avatarbooth.nodes.landmark_detector import detect_stereo_landmarks
+    from avatarbooth.nodes.landmarks.backends import LandmarkError
+    from avatarbooth.nodes.landmarks.error_model import build_error_model, model_path
+    from avatarbooth.recording import RecordingError, list_captures, read_capture
+
+    rig = load_rig_or_none()
+    if rig is None:
+        print("avatarbooth fit-face-model: the template rig is not installed; `avatarbooth rig build`", file=sys.stderr)
+        return 1
+    samples, skipped = [], []
+    for root in args.capture_dirs:
+        for folder in list_captures(root):
+            try:
+                cap = read_capture(folder)
+                t = cap.truth or {}
+                if not t.get("face_weights") or t.get("landmarks_3d") is None:
+                    skipped.append(f"{folder}: no truth.json face weights/landmarks")
+                    continue
+                if (t.get("extras") or {}).get("rig_version") not in (None, rig.version):
+                    print(f"fit-face-model: {folder} was made with rig {t['extras']['rig_version']}, this rig is "
+                          f"{rig.version} (used anyway: only the landmark vertices must match)", file=sys.stderr)
+                lm = detect_stereo_landmarks(cap.c1_jpeg, cap.c2_jpeg, cap.calibration, args.backend)
+            except (LandmarkError, RecordingError) as exc:
+                skipped.append(f"{folder}: {exc}")
+                continue
+            samples.append({"q": lm.landmarks_3d, "truth_landmarks": np.asarray(t["landmarks_3d"], float),
+                            "truth_weights": np.array([t["face_weights"][n] for n in rig.face_names], float),
+                            "pupils_3d": lm.pupils_3d, "ipd_mm": float(t["ipd_mm"])})
+    if len(samples) < 10:
+        print(f"avatarbooth fit-face-model: {len(samples)} usable captures (need ≥ 10; e.g. `avatarbooth synth "
+              f"--count 40 --faces ../shared/data/faces_london`); skipped: {skipped[:3]}", file=sys.stderr)
+        return 1
+    model, report = build_error_model(samples, rig, args.backend,
+                                      provenance={"captures": [str(c) for c in args.capture_dirs], "rig_version": rig.version,
+                                                  "made_by": "avatarbooth fit-face-model"})
+    out = Path(args.out) if args.out else model_path(args.backend)
+    out.write_text(json.dumps(model.to_json()) + "\n")
+    report.update({"out": str(out), "skipped": skipped, "held": model.held, "prior_sd": model.prior_sd,
+                   "ipd_pupils_bias_mm": model.ipd_pupils_bias_mm})
+    print(json.dumps(report) if args.json else "\n".join(f"{k}: {v}" for k, v in report.items()))
+    return 0
+
+
 def register(subparsers) -> None:
+    p = subparsers.add_parser("fit-face-model", help="measure the landmark detector's error model for the face fit "
+                              "on synthetic captures with truth (re-established correspondence, weights, prior)")
+    p.add_argument("capture_dirs", nargs="+", metavar="CAPTURE_DIR")
+    p.add_argument("--backend", choices=("dlib", "mediapipe"), default="dlib")
+    p.add_argument("--out", default=None, help="JSON file (default: nodes/landmarks/detector_model_<backend>.json)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_fit_face_model)
+
     p = subparsers.add_parser("fit-face", help="landmarks + face shape fit of a capture folder (or a folder of them; paper §5.2)")
     p.add_argument("capture_dir", metavar="CAPTURE_DIR")
     p.add_argument("--backend", choices=("dlib", "mediapipe"), default=None)
     p.add_argument("--depth-weight", type=float, default=None,
                    help=f"z weight of the inner landmarks (default {DEPTH_WEIGHT}; 1 = the paper's Eq. 2)")
-    p.add_argument("--ipd-method", choices=("pupils", "eyeballs", "landmarks", "landmarks_rig"), default=None,
+    p.add_argument("--method", choices=("eq2", "calibrated"), default=None,
+                   help="face fit: the paper's Eq. 2, or calibrated by the detector's measured error model (default when stored)")
+    p.add_argument("--ipd-method", choices=IPD_METHODS, default=None,
                    help=f"which IPD estimate is ipd_mm (default {IPD_METHOD})")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_fit_face)
