@@ -514,3 +514,22 @@ def test_replaying_into_the_station_that_recorded_it_runs_the_stages_again(stati
         while lines(station.ex_log).count("replayed") < n and time.time() < t_end:
             time.sleep(0.1)
         assert lines(station.ex_log).count("replayed") == n
+
+
+def test_heartbeats_of_every_replica_are_published_as_typed_messages(station):
+    from avatarbooth.messages import Heartbeat, decode
+
+    sock = station.client.subscribe(["Heartbeat"])
+    seen = {}
+    try:
+        t_end = time.time() + 15
+        names = {p["name"] for p in station.client.processes()} - {"bus"}
+        while set(seen) != names and time.time() < t_end:
+            if sock.poll(200):
+                env, msg = decode(sock.recv_multipart()[1:])
+                assert isinstance(msg, Heartbeat)
+                seen[msg.node] = msg
+    finally:
+        sock.close(0)
+    assert set(seen) == names
+    assert all(h.pid > 0 and h.state in ("ready", "busy") for h in seen.values())

@@ -20,7 +20,8 @@ Majordomo / Paranoid-Pirate style over ROUTER/DEALER (protocol in ``protocol.py`
   ``queue_bytes`` (or a derived PUT beyond twice that) gets BUSY and is resent by the producer
   later, so memory stays bounded however slow a consumer is.
 - Every stored message is also published on the PUB telemetry socket for taps (echo, topics,
-  record); the work path never depends on PUB. Its send HWM is 16 messages per subscriber (ZeroMQ
+  record), and so are the nodes' Log records and a Heartbeat per replica heartbeat; the work
+  path never depends on PUB. Its send HWM is 16 messages per subscriber (ZeroMQ
   counts messages, not bytes), so a stalled tap holds at most 16 large messages in the bus and
   then misses messages — taps are lossy by design; the ``recorder`` node is the lossless way.
 """
@@ -33,7 +34,7 @@ import sys
 import time
 import uuid
 
-from avatarbooth.messages import MessageError, StageError, decode, decode_envelope, encode, make_envelope
+from avatarbooth.messages import Heartbeat, MessageError, StageError, decode, decode_envelope, encode, make_envelope
 
 from . import protocol as P
 from .lifecycle import Lifecycle
@@ -543,7 +544,19 @@ class Bus:
                 w.stats = json.loads(f[3]) if len(f) > 3 else {}
             except ValueError:
                 pass
+            self.publish_heartbeat(w)
         self.hb.send_multipart([ident, P.HB, b"ok" if w is not None else b"unknown"])
+
+    def publish_heartbeat(self, w: Worker) -> None:
+        """A typed Heartbeat of one replica on the telemetry PUB (``avatarbooth echo Heartbeat``)."""
+        s = w.stats if isinstance(w.stats, dict) else {}
+        try:
+            msg = Heartbeat(node=w.node, replica=w.replica, pid=w.pid, state=str(s.get("state", "")),
+                            processed=int(s.get("processed", 0)), failed=int(s.get("failed", 0)),
+                            busy_s=float(s.get("busy_s", 0.0)))
+        except (TypeError, ValueError):
+            return   # a replica's stats this bus cannot read: its liveness still counts
+        self.telemetry(msg.schema, encode(msg, make_envelope(msg, "", producer=w.node)))
 
     def on_work(self, f):
         key = f[0].bytes
