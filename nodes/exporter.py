@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import time
 import uuid
 from dataclasses import dataclass
@@ -21,13 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-try:  # the runtime is another part; the stage function works without it
-    from avatarbooth.runtime import Node, StageFailure
-except ImportError:  # pragma: no cover
-    Node = object
-
-    class StageFailure(Exception):
-        pass
+from avatarbooth.runtime import Node, StageFailure
 
 EXPORT_BUDGET_S = 0.15
 MAX_FILE_BYTES = 8 * 1024 * 1024
@@ -163,11 +158,12 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
     from avatarbooth.gltf import vrm as vrm_ext
     from avatarbooth.gltf.identity import bake_identity, bare_head_texture, measure_avatar
 
-    t0 = time.perf_counter()
     capture_id = str(capture_id)
     if not capture_id or "/" in capture_id or capture_id in (".", ".."):
         raise ExportError(f"capture id {capture_id!r} cannot name a folder")
-    tpl = template or get_template(rig)
+    t_tpl = time.perf_counter()
+    tpl = template or get_template(rig)   # one-off per rig (the node builds it at setup)
+    t0 = time.perf_counter()
     w = _weights_vector(face_weights, list(rig.face_names), "face", capture_id)
     v = _weights_vector(body_weights, list(rig.body_names), "body", capture_id)
     tex = _check_texture(face_texture, int(rig.face_texture_size), capture_id)
@@ -180,7 +176,7 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
         raise ExportError(f"capture {capture_id}: height {height_m:.3f} m is outside 0.5–2.5 m; check the body fit")
     if not (40.0 <= ipd_mm <= 85.0):
         raise ExportError(f"capture {capture_id}: IPD {ipd_mm:.1f} mm is outside 40–85 mm; check the face fit")
-    timings = {}
+    timings = {"template_ms": (t0 - t_tpl) * 1e3}
 
     baked = bake_identity(rig, w, v, height_m, basis=tpl.basis, skin_mask=tpl.skin_mask,
                           sole_mask=tpl.sole_mask, mapping=tpl.mapping)
@@ -396,7 +392,8 @@ class Exporter(Node):
         face, tex, body = inputs["FaceShape"], inputs["FaceTexture"], inputs["BodyShape"]
         size = int(self.rig.face_texture_size)
         if tex.size and int(tex.size) != size:
-            raise StageFailure(f"capture {cid}: face texture size {tex.size}, expected {size}")
+            raise StageFailure(f"capture {cid}: face texture is {tex.size}² but the rig's layout is {size}²; "
+                               "rebuild it with the texture stage for this rig")
         try:
             img = _check_texture(bytes(tex.png), size, cid)
             helmet = self.helmet
@@ -463,15 +460,27 @@ def _as_bool(x) -> bool:
 # commands
 
 def _load_rig(args):
+    """The template rig (or the stand-in with --test-rig); ExportError when it does not load."""
     if getattr(args, "test_rig", False):
         from avatarbooth.gltf.testrig import load_test_rig
 
         return load_test_rig()
+    from avatarbooth.rig import RigError, load_rig
+
     try:
-        from avatarbooth.rig import load_rig
-    except ImportError as exc:
-        raise SystemExit(f"avatarbooth.rig is not available ({exc}); use --test-rig for the stand-in rig")
-    return load_rig()
+        return load_rig()
+    except RigError as exc:
+        raise ExportError(f"{exc}; or use --test-rig for the stand-in rig") from None
+
+
+def _json_arg(value: str, option: str):
+    """A JSON list/dict given inline or as the path of a file holding one."""
+    try:
+        text = Path(value).read_text() if os.path.exists(value) else value
+        return json.loads(text)
+    except (OSError, ValueError) as exc:
+        raise ExportError(f"{option} {value!r} is neither a JSON list/dict nor a readable JSON file ({exc}); "
+                          f"give e.g. {option} '[0.5, 0.5, ...]' or a file holding one") from None
 
 
 def _demo_inputs(rig, seed: int):
@@ -485,22 +494,22 @@ def _demo_inputs(rig, seed: int):
 def _cmd_export(args) -> int:
     import cv2
 
-    rig = _load_rig(args)
-    w, v, tex = _demo_inputs(rig, args.seed)
-    if args.face_weights:
-        w = json.loads(Path(args.face_weights).read_text()) if os.path.exists(args.face_weights) else json.loads(args.face_weights)
-    if args.body_weights:
-        v = json.loads(Path(args.body_weights).read_text()) if os.path.exists(args.body_weights) else json.loads(args.body_weights)
-    if args.face_texture:
-        tex = cv2.imread(args.face_texture, cv2.IMREAD_COLOR)
-        if tex is None:
-            print(f"export: cannot read face texture {args.face_texture}", file=os.sys.stderr)
-            return 1
     try:
+        rig = _load_rig(args)
+        w, v, tex = _demo_inputs(rig, args.seed)
+        if args.face_weights:
+            w = _json_arg(args.face_weights, "--face-weights")
+        if args.body_weights:
+            v = _json_arg(args.body_weights, "--body-weights")
+        if args.face_texture:
+            tex = cv2.imread(args.face_texture, cv2.IMREAD_COLOR)
+            if tex is None:
+                raise ExportError(f"cannot read face texture {args.face_texture}; give a 1024² PNG/JPEG "
+                                  "in the rig's face layout")
         res = export_avatar_full(rig, args.capture_id, w, v, args.height, args.ipd, tex, args.out,
                                  helmet=not args.no_helmet)
     except ExportError as exc:
-        print(f"export: {exc}", file=os.sys.stderr)
+        print(f"export: {exc}", file=sys.stderr)
         return 1
     out = {"files": res.files, "sizes_bytes": res.sizes, "timings_ms": res.timings_ms,
            "height_m": res.sidecar["height_m"], "ipd_mm": res.sidecar["ipd_mm"]}
@@ -509,7 +518,8 @@ def _cmd_export(args) -> int:
     else:
         for k, p in res.files.items():
             print(f"{k:5s} {p}  {res.sizes[k] / 1e6:.2f} MB")
-        print(f"export {res.timings_ms['export_ms']:.1f} ms (budget {EXPORT_BUDGET_S * 1e3:.0f} ms)")
+        print(f"export {res.timings_ms['export_ms']:.1f} ms (budget {EXPORT_BUDGET_S * 1e3:.0f} ms), plus "
+              f"{res.timings_ms['template_ms']:.0f} ms one-off preparation of the rig's static parts")
     return 0
 
 
@@ -519,7 +529,7 @@ def _cmd_validate(args) -> int:
     try:
         reports = validate_files(args.files, khronos=not args.no_khronos)
     except RuntimeError as exc:
-        print(f"validate: {exc}", file=os.sys.stderr)
+        print(f"validate: {exc}", file=sys.stderr)
         return 1
     ok = all(r["ok"] for r in reports)
     if args.json:
@@ -542,7 +552,11 @@ def _cmd_validate(args) -> int:
 def _cmd_bench(args) -> int:
     import tempfile
 
-    rig = _load_rig(args)
+    try:
+        rig = _load_rig(args)
+    except ExportError as exc:
+        print(f"bench-export: {exc}", file=sys.stderr)
+        return 1
     t0 = time.perf_counter()
     _TEMPLATES.clear()
     tpl = get_template(rig)

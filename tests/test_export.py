@@ -438,6 +438,20 @@ def test_bad_input_names_the_capture(case, tmp_path):
     assert not (tmp_path / "bad-7").exists() or not any((tmp_path / "bad-7").iterdir())
 
 
+@pytest.mark.parametrize("argv, says", [
+    (["--face-weights", "{not json"], "--face-weights"),
+    (["--body-weights", "[0.1, 0.2]"], "body weights have 2 values"),
+    (["--face-texture", "/no/such/texture.png"], "cannot read face texture"),
+])
+def test_export_command_bad_input_is_one_clear_line(argv, says, tmp_path, capsys):
+    from avatarbooth.cli import main
+
+    assert main(["export", "--test-rig", "--out", str(tmp_path)] + argv) == 1
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err
+    assert not (tmp_path / "demo").exists()
+
+
 def test_out_dir_may_be_the_capture_folder(tmp_path):
     rig = load_test_rig()
     w, v, tex = _inputs(rig)
