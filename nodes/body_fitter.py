@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import threading
 import time
@@ -39,6 +40,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 
 from avatarbooth.cameras import Camera
+from avatarbooth.runtime import Node, StageFailure
 
 TORSO_NAMES = ("torso_upper", "torso_middle", "torso_lower")
 BODY_WEIGHT_NAMES = TORSO_NAMES + ("female",)
@@ -1021,20 +1023,6 @@ def combine_body_shape(fit: BodyFit | None, gender: dict, overrides: dict, prese
 # --------------------------------------------------------------------------------------------
 # the node
 
-try:  # the runtime is another part; keep this module importable without it
-    from avatarbooth.runtime import Node as _NodeBase
-    from avatarbooth.runtime import StageFailure
-except ImportError:  # pragma: no cover - until the runtime lands
-    class _NodeBase:  # type: ignore[no-redef]
-        name = ""
-        inputs: list = []
-        outputs: list = []
-        params: dict = {}
-
-    class StageFailure(Exception):  # type: ignore[no-redef]
-        pass
-
-
 def _load_rig():
     """The template rig (a seam for tests)."""
     from avatarbooth.rig import load_rig
@@ -1042,7 +1030,7 @@ def _load_rig():
     return load_rig()
 
 
-class BodyFitter(_NodeBase):
+class BodyFitter(Node):
     """DepthFrame + FaceLandmarks (joined by capture_id) -> BodyShape (§5.3).
 
     Params (launch file): ``limits`` (BodyLimits fields), ``body_presets`` ({name: {height_m,
@@ -1174,14 +1162,6 @@ def _err(msg: str) -> int:
     return 1
 
 
-def _face_crop_from_capture(cap):
-    """(crop BGR, crop_points (68,2)) from the capture's c1/c2 via the landmark detector, else from
-    a HOG detection + the 68-point predictor on a reduced c1 (this stage's own fallback)."""
-    from avatarbooth.nodes.gender import detect_face_crop
-
-    return detect_face_crop(cap.c1_jpeg)
-
-
 def fit_capture(folder, limits=None, classifier=None, gender_override_label=None, use_gender=True) -> dict:
     """Run the stage on one capture folder -> BodyShape fields + timings_ms (for the commands).
 
@@ -1189,7 +1169,7 @@ def fit_capture(folder, limits=None, classifier=None, gender_override_label=None
     detector's forwarded crop). One-off costs (model loads, the rig ratios for this depth
     camera) are reported apart as ``setup_ms`` so ``timings_ms`` is the warm per-capture cost.
     """
-    from avatarbooth.nodes.gender import GenderClassifier, GenderError
+    from avatarbooth.nodes.gender import GenderClassifier, GenderError, detect_face_crop
     from avatarbooth.recording import read_capture
 
     t0 = time.perf_counter()
@@ -1202,7 +1182,7 @@ def fit_capture(folder, limits=None, classifier=None, gender_override_label=None
         overrides["gender"] = gender_override_label
     elif use_gender:
         try:
-            crop, pts = _face_crop_from_capture(cap)
+            crop, pts = detect_face_crop(cap.c1_jpeg)
         except GenderError:
             crop = pts = None
     if not use_gender and not gender_override_label:
@@ -1382,8 +1362,6 @@ def _cmd_bench_body(args) -> int:
         body_ms.append(1e3 * (t2 - t1))
         total_ms.append(1e3 * (t2 - t0))
     try:
-        import os
-
         load = os.getloadavg()[0]
     except (AttributeError, OSError):
         load = None

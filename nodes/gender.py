@@ -336,9 +336,6 @@ class GenderClassifier:
     def classify_image(self, bgr: np.ndarray) -> GenderResult:
         """A whole photo: HOG detection (largest face) then the same path as the node."""
         crop, pts = detect_face_crop_image(bgr)
-        if self.method == "onnx":
-            # the model's own pipeline: HOG box straight from the detector at the crop's scale
-            return self.classify(crop, pts)
         return self.classify(crop, pts)
 
 
@@ -373,7 +370,7 @@ def detect_face_crop_image(bgr: np.ndarray, max_side: int = 800) -> tuple[np.nda
     import dlib
 
     if bgr is None or bgr.ndim != 3:
-        raise GenderError("not a readable colour image")
+        raise GenderError("not a readable colour image: give a JPEG/PNG photo of a face")
     h, w = bgr.shape[:2]
     s = min(1.0, max_side / max(h, w))
     small = cv2.resize(bgr, (int(w * s), int(h * s)), interpolation=cv2.INTER_AREA) if s < 1 else bgr
@@ -382,7 +379,7 @@ def detect_face_crop_image(bgr: np.ndarray, max_side: int = 800) -> tuple[np.nda
     if len(dets) == 0:
         dets = hog_detector()(gray, 1)
     if len(dets) == 0:
-        raise GenderError("no face found")
+        raise GenderError("no face found: use a frontal photo with the whole face visible")
     d = max(dets, key=lambda r: r.area())
     shape = sixty_eight_point_predictor()(gray, d)
     pts = np.array([[shape.part(i).x, shape.part(i).y] for i in range(68)], float) / s
