@@ -45,6 +45,7 @@ from pathlib import Path
 import yaml
 
 from avatarbooth.runtime import protocol as P
+from avatarbooth.runtime.lifecycle import pid_alive
 
 #: impl words of the device nodes -> implementation (module, or module:Class)
 IMPLS = {
@@ -308,7 +309,7 @@ class Launcher:
             try:
                 prev = json.loads(self.state_path.read_text())
                 pid = int(prev.get("launcher_pid", 0))
-                if pid and pid != os.getpid() and _alive(pid):
+                if pid and pid != os.getpid() and pid_alive(pid):
                     raise LaunchError(f"a station is already running in {self.station.run_dir} (launcher pid {pid}); "
                                       f"stop it (Ctrl-C) or use another --run directory")
             except (ValueError, OSError):
@@ -463,20 +464,6 @@ class Launcher:
                     os.unlink(ep[6:])
                 except (FileNotFoundError, IsADirectoryError):
                     pass
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-        return True
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-
-
-class StopRequested(Exception):
-    pass
 
 
 def run_station(station: Station, *, until=None, quiet: bool = False, poll_s: float = 0.1) -> int:

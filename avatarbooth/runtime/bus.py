@@ -37,21 +37,7 @@ import uuid
 from avatarbooth.messages import Heartbeat, MessageError, StageError, decode, decode_envelope, encode, make_envelope
 
 from . import protocol as P
-from .lifecycle import Lifecycle
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[-1].split()[0] not in ("Z", "X")
-    except OSError:
-        return True
+from .lifecycle import Lifecycle, pid_alive
 
 
 class Stored:
@@ -212,7 +198,7 @@ class Bus:
             g.workers.remove(key)
         # a replica presumed dead whose process still runs (a starved heartbeat on a loaded host) is
         # not counted against the item's attempts; a vanished process is
-        counts = not (self.local and w.pid and _pid_alive(w.pid))
+        counts = not (self.local and w.pid and pid_alive(w.pid))
         for item in sorted(w.inflight.values(), key=lambda i: i.sent_at, reverse=True):
             item.worker = None
             item.attempts += 1 if counts else 0

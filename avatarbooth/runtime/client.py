@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from . import protocol as P
+from .lifecycle import pid_alive
 
 
 class StationNotRunning(RuntimeError):
@@ -50,7 +51,7 @@ class StationClient:
                 except ValueError:
                     continue
                 pid = int(state.get("launcher_pid", 0))
-                if pid and _alive(pid):
+                if pid and pid_alive(pid):
                     return cls(state["endpoints"], state, d)
         where = run_dir or P.default_run_dir()
         raise StationNotRunning(f"no running station found in {where}; start one with `avatarbooth launch FILE` "
@@ -91,7 +92,7 @@ class StationClient:
             state = self.state
         for p in state.get("processes", []):
             p = dict(p)
-            if p.get("pid") and not _alive(int(p["pid"])) and p.get("state") == "ready":
+            if p.get("pid") and not pid_alive(int(p["pid"])) and p.get("state") == "ready":
                 p["state"] = "dead"
             out.append(p)
         return out
@@ -106,13 +107,3 @@ class StationClient:
                 return rows
             time.sleep(poll_s)
         return rows
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-        return True
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True

@@ -77,6 +77,21 @@ class Lifecycle:
             pass
 
 
+def pid_alive(pid: int) -> bool:
+    """True while process ``pid`` runs (a zombie, exited but not yet reaped, counts as gone)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[-1].split()[0] not in ("Z", "X")
+    except OSError:
+        return True
+
+
 def fail(message: str, code: int = 1) -> None:
     """A one-line error on stderr and exit (setup failures of a node process)."""
     sys.stderr.write(message.rstrip() + "\n")

@@ -15,6 +15,8 @@ from pathlib import Path
 
 from avatarbooth.messages import DepthFrame
 
+from ..dslr_trigger import write_atomic
+
 
 class DepthRecordingError(ValueError):
     """A capture folder cannot give a DepthFrame; the text names the folder and the file."""
@@ -56,9 +58,7 @@ def write_depth_frame(store_dir: str | os.PathLike, frame: DepthFrame) -> Path:
     folder = Path(store_dir)
     folder.mkdir(parents=True, exist_ok=True)
     for name, arr in (("depth.png", frame.depth), ("background.png", frame.background)):
-        tmp = folder / f".{name}.tmp{os.getpid()}"
-        tmp.write_bytes(encode_depth_png(arr))
-        os.replace(tmp, folder / name)
+        write_atomic(folder / name, encode_depth_png(arr))
     return folder
 
 
@@ -67,7 +67,5 @@ def copy_recorded_files(recording: str | os.PathLike, store_dir: str | os.PathLi
     src, folder = Path(recording), Path(store_dir)
     folder.mkdir(parents=True, exist_ok=True)
     for name in names:
-        tmp = folder / f".{name}.tmp{os.getpid()}"
-        tmp.write_bytes((src / name).read_bytes())
-        os.replace(tmp, folder / name)
+        write_atomic(folder / name, (src / name).read_bytes())
     return folder
