@@ -115,14 +115,14 @@ def bake_identity(rig, face_weights, body_weights, height_m: float, *, basis=Non
     mesh0 = mesh0.reshape(nv, 3)
     d_hs = np.asarray(rig.face_deltas[k])
     y0, dy = mesh0[skin_mask, 1], d_hs[skin_mask, 1]
-    floor = float(mesh0[sole_mask, 1].min() + 0.0)  # head_size does not move the soles
+    floor = float(mesh0[sole_mask, 1].min())  # head_size does not move the soles
     if method == "landmarks":
         # the fitted head geometry (68 landmarks + 2 eyeball centres, centred): P_fit; the
         # scaled avatar's s·(P0 + w' D) should match it in least squares -> closed form in w'
         P0, D = _head_points(rig, mesh0), _head_points(rig, d_hs)
         Pf = P0 + w_fit * D
         P0c, Dc, Pfc = P0 - P0.mean(0), D - D.mean(0), Pf - Pf.mean(0)
-        q = HEAD_POINT_WEIGHTS(len(P0))
+        q = head_point_weights(len(P0))
 
         def weight_for(scale):
             return float((q * Dc * (Pfc / scale - P0c)).sum() / (q * Dc * Dc).sum())
@@ -164,7 +164,7 @@ def bake_identity(rig, face_weights, body_weights, height_m: float, *, basis=Non
                          bool(clamped), float(anim_scale), floor, head_rms)
 
 
-def HEAD_POINT_WEIGHTS(n: int) -> np.ndarray:
+def head_point_weights(n: int) -> np.ndarray:
     """(n, 1) least-squares weights of the head points: the two eyeball centres (the IPD a VR
     application relies on) count like 10 landmarks each."""
     q = np.ones((n, 1))
