@@ -219,7 +219,7 @@ class CaptureStore:
                 if d.is_dir():
                     shutil.rmtree(d, ignore_errors=True)
                     removed.append(str(d))
-            _refresh_index(out)
+            refresh_index(out)
         return {"subject": subject, "captures": rows["captures"], "removed": sorted(set(removed))}
 
     def close(self):
@@ -234,7 +234,7 @@ def _inside(path: Path, root: Path) -> bool:
         return False
 
 
-def _refresh_index(out: Path) -> None:
+def refresh_index(out: Path) -> None:
     """Rebuild OUT/index.json after a forget (the exporter's update_index, when available)."""
     if not out.is_dir():
         return

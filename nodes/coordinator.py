@@ -65,6 +65,8 @@ class Coordinator(Node):
         self.live: dict[str, dict] = {}          # capture_id -> state of a capture not yet terminal
         self.waiting: collections.deque[str] = collections.deque()
         self.finished: collections.OrderedDict[str, str] = collections.OrderedDict()
+        #: capture_id -> store folder of captures forgotten while still in flight
+        self.forgotten: collections.OrderedDict[str, str] = collections.OrderedDict()
         self.rt = None
         self.ctl = None
 
@@ -148,7 +150,9 @@ class Coordinator(Node):
         if cmd == "forget":
             subject = str(req.get("subject", ""))
             for cid in [c for c, v in self.live.items() if v["subject"] == subject]:
-                self.live.pop(cid, None)
+                self.forgotten[cid] = self.live.pop(cid)["store_dir"]
+                while len(self.forgotten) > 10_000:
+                    self.forgotten.popitem(last=False)
             self.waiting = collections.deque(c for c in self.waiting if c in self.live)
             return self.store.forget(subject, self.out)
         raise ValueError(f"unknown command {cmd!r}; use capture, status, trace, reprocess, forget or ping")
@@ -265,6 +269,8 @@ class Coordinator(Node):
         c = self.live.get(cid)
         run = next(iter(ctx.envelopes.values())).run_id if ctx.envelopes else ctx.run_id
         if c is None or (run and run != c["run_id"]):
+            if cid in self.forgotten:
+                self.erase_forgotten(cid)
             return []   # a late message of a finished (or forgotten, or older) run
         for schema, msg in inputs.items():
             if schema == "StageError":
@@ -296,6 +302,21 @@ class Coordinator(Node):
             self.store.catalogue.update(cid, state=c["state"], warnings=c["warnings"])
             self.status(cid)
         return []
+
+    def erase_forgotten(self, cid):
+        """A late message of a capture forgotten while in flight: remove what its stages wrote since
+        (the players' raw inputs, the exporter's avatar), so a forget leaves nothing of the person."""
+        import shutil
+
+        from avatarbooth.store import refresh_index
+
+        store_dir, out_dir = Path(self.forgotten[cid]), self.out / cid
+        if store_dir.is_dir():
+            shutil.rmtree(store_dir, ignore_errors=True)
+        if out_dir.is_dir():
+            shutil.rmtree(out_dir, ignore_errors=True)
+            refresh_index(self.out)
+            self.log(f"removed the avatar of forgotten capture {cid}, exported after the forget")
 
     def check_serials(self, c, device: dict, calibrated: dict):
         for name, serial in device.items():

@@ -533,3 +533,29 @@ def test_heartbeats_of_every_replica_are_published_as_typed_messages(station):
         sock.close(0)
     assert set(seen) == names
     assert all(h.pid > 0 and h.state in ("ready", "busy") for h in seen.values())
+
+
+def test_forget_during_processing_leaves_no_avatar_or_raw_capture(tmp_path):
+    """A visitor forgotten while their capture is still in the pipeline: what the stages write after
+    the forget (the exporter's avatar) is removed too."""
+    rec = make_recording(tmp_path / "recs" / "r", capture_id="r", subject="Visitor")
+    ex_log = tmp_path / "ex.log"
+    st = StationProc(fake_graph(tmp_path, landmark_sleep=1.5, export_log=ex_log), short_run_dir(tmp_path))
+    try:
+        [cid] = submit(st.client, rec)
+        t_end = time.time() + 20
+        while not (tmp_path / "store" / cid / "c1.jpg").exists() and time.time() < t_end:
+            time.sleep(0.05)
+        rep = st.client.request("coordinator", {"cmd": "forget", "subject": "Visitor"})
+        assert rep["captures"] == [cid]
+        t_end = time.time() + 20
+        while cid not in lines(ex_log) and time.time() < t_end:   # the exporter still ran after the forget
+            time.sleep(0.05)
+        assert cid in lines(ex_log)
+        t_end = time.time() + 10
+        while ((tmp_path / "out" / cid).exists() or (tmp_path / "store" / cid).exists()) and time.time() < t_end:
+            time.sleep(0.05)
+        assert not (tmp_path / "out" / cid).exists() and not (tmp_path / "store" / cid).exists()
+        assert st.client.request("coordinator", {"cmd": "status", "subject": "Visitor"})["captures"] == []
+    finally:
+        st.stop()
