@@ -35,23 +35,10 @@ class BakedIdentity:
 def head_scale_mapping(rig):
     """(scale_of_weight, weight_of_scale) for the rig's `head_size` shape (§5.3.1).
 
-    Uses the rig's own mapping when it provides one (`head_size_scale` / `head_size_weight`);
-    otherwise fits the uniform scale the `head_size` delta represents: delta = a·(F0 − c) over the
-    vertices it moves, so scale(w) = 1 + a·w relative to the base.
+    The rig's own mapping (CONTRACTS.md: `head_size_scale(w) -> s`, `head_size_weight(s) -> w`;
+    the real rig has s(w) = 1 + (w − 0.5), the stand-in rig its own).
     """
-    for fwd, inv in (("head_scale", "head_size_weight"), ("head_size_scale", "head_size_weight"),
-                     ("head_scale_of_weight", "head_weight_of_scale")):
-        if callable(getattr(rig, fwd, None)) and callable(getattr(rig, inv, None)):
-            return (lambda w, f=getattr(rig, fwd): float(f(w))), (lambda s, g=getattr(rig, inv): float(g(s)))
-    k = list(rig.face_names).index(HEAD_SIZE)
-    d = np.asarray(rig.face_deltas[k], np.float64)
-    moved = np.abs(d).sum(1) > 1e-9
-    x = np.asarray(rig.neutral, np.float64)[moved]
-    # least squares for a (shared) and b (per axis): d = a x + b
-    xm, dm = x - x.mean(0), d[moved] - d[moved].mean(0)
-    a = float((xm * dm).sum() / max((xm * xm).sum(), 1e-18))
-    base = float(rig.head_size_scale(0.0)) if callable(getattr(rig, "head_size_scale", None)) else 1.0
-    return (lambda w: base * (1.0 + a * float(w))), (lambda s: (float(s) / base - 1.0) / a)
+    return (lambda w: float(rig.head_size_scale(w))), (lambda s: float(rig.head_size_weight(s)))
 
 
 def skin_vertex_mask(rig) -> np.ndarray:
