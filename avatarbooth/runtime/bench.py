@@ -54,6 +54,13 @@ def _spawn(module, spec):
     return p
 
 
+def _recv(sock, what: str, timeout_ms: int = 10_000, copy: bool = True):
+    """``sock.recv_multipart`` bounded by a timeout (a benchmark must not hang on a dead process)."""
+    if not sock.poll(timeout_ms):
+        raise TimeoutError(f"bench-transport: no {what} within {timeout_ms / 1e3:.0f} s; the bus or relay process died")
+    return sock.recv_multipart(copy=copy)
+
+
 def _raw_ipc_ms(endpoint_dir: Path, payload: bytes, n: int) -> float:
     import zmq
 
@@ -68,7 +75,7 @@ def _raw_ipc_ms(endpoint_dir: Path, payload: bytes, n: int) -> float:
     for _ in range(n):
         t = time.perf_counter()
         a.send(payload, copy=False)
-        b.recv(copy=False)
+        _recv(b, "raw ipc message", copy=False)
         times.append((time.perf_counter() - t) * 1e3)
     a.close(0)
     b.close(0)
@@ -94,7 +101,8 @@ def bench_transport(size_mb: float = 8.0, count: int = 30, small: int = 3000) ->
         sink.connect(eps["work"])
         sink.send_multipart([P.HELLO, json.dumps({"node": "sink", "group": "sink", "inputs": ["FaceTexture", "Trigger"],
                                                   "join": False, "window": 64, "pid": os.getpid()}).encode()])
-        assert sink.poll(10_000) and sink.recv_multipart()[0] == P.WELCOME
+        if _recv(sink, "WELCOME from the bus")[0] != P.WELCOME:
+            raise RuntimeError("bench-transport: the bus did not register the sink")
         hb = ctx.socket(zmq.DEALER)
         hb.setsockopt(zmq.LINGER, 0)
         hb.connect(eps["hb"])
@@ -114,7 +122,7 @@ def bench_transport(size_mb: float = 8.0, count: int = 30, small: int = 3000) ->
         def put(msg, cid, seq):
             prod.send_multipart([P.PUT, seq, b"", *encode(msg, make_envelope(msg, cid))], copy=False)
             while True:
-                rep = prod.recv_multipart()
+                rep = _recv(prod, "ACK from the bus")
                 if rep[0] == P.ACK:
                     return
                 if rep[0] == P.NACK:
@@ -124,7 +132,7 @@ def bench_transport(size_mb: float = 8.0, count: int = 30, small: int = 3000) ->
 
         def take():
             while True:
-                fr = sink.recv_multipart(copy=False)
+                fr = _recv(sink, "relayed message", copy=False)
                 if fr[0].bytes == P.WORK:
                     sink.send_multipart([P.DONE, fr[1].bytes])
                     return fr
