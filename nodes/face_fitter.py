@@ -50,6 +50,8 @@ IPD_FALLBACK = "eyeballs"
 DEPTH_WEIGHT = 1.0
 IPD_METHODS = ("pupils_calibrated", "pupils", "eyeballs", "landmarks", "landmarks_rig")
 RIGHT_EYE, LEFT_EYE = slice(36, 42), slice(42, 48)
+#: scale (in σ of the measured per-landmark error) of the Cauchy weights of the calibrated fit
+ROBUST_C = 3.0
 OUTER_SCALE = (0.5, 0.5, 0.0)
 
 
@@ -248,7 +250,7 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
                    init_weights: float = 0.5, ipd_method: str | None = None,
                    depth_weight: float | None = None, pupils_3d: np.ndarray | None = None,
                    points_2d: np.ndarray | None = None, calibration=None, detector: str | None = None,
-                   error_model=None, method: str | None = None) -> FaceFit:
+                   error_model=None, method: str | None = None, robust_rounds: int = 2) -> FaceFit:
     """Fit the face identity weights to the 3-D landmarks (paper §5.2, Eq. 2).
 
     Two methods (``method``):
@@ -279,6 +281,8 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
             stored error model. None (synthetic truth, tests) = no model.
         error_model: an :class:`ErrorModel` to use instead of the stored one.
         method: "eq2" or "calibrated" (default: "calibrated" when a model is available).
+        robust_rounds: "calibrated" only: refits with Cauchy weights (scale :data:`ROBUST_C` σ)
+            on each landmark's Mahalanobis residual (0 = plain least squares).
     Returns:
         FaceFit.
     """
@@ -321,7 +325,19 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
         fun = lambda x: eq2_whitened_residuals(x, q, F0m, B, L, prior)  # noqa: E731
     else:
         fun = lambda x: eq2_residuals(x, q, F0, B, S)  # noqa: E731
-    x, iters, cost, converged = levenberg_marquardt_bounded(fun, x0, lower, upper, tol=tol, max_iter=max_iter)
+    if method == "calibrated" and robust_rounds:
+        # iteratively reweighted: Cauchy weights on each landmark's Mahalanobis residual, so a
+        # detection failure in one photo (the mouth 100 px off: ≈10 cm, 15σ in depth) does not
+        # pull the shape; the first weights come from the rigid start at w = 0.5
+        x, iters = x0, 0
+        for _ in range(int(robust_rounds) + 1):
+            z = np.linalg.norm(eq2_whitened_residuals(x, q, F0m, B, L, None, jacobian=False).reshape(68, 3), axis=1) / SIGMA0_M
+            Lw = L * np.sqrt(1.0 / (1.0 + (z / ROBUST_C) ** 2))[:, None, None]
+            x, it2, cost, converged = levenberg_marquardt_bounded(
+                lambda x: eq2_whitened_residuals(x, q, F0m, B, Lw, prior), x, lower, upper, tol=tol, max_iter=max_iter)
+            iters += it2
+    else:
+        x, iters, cost, converged = levenberg_marquardt_bounded(fun, x0, lower, upper, tol=tol, max_iter=max_iter)
     t_fit = time.perf_counter()
     w = x[:n]
     R = rodrigues(x[n:n + 3])[0]

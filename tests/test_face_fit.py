@@ -203,3 +203,152 @@ def test_node_fits_face_landmarks(cal):
         assert runner.run({"FaceLandmarks": msg(q, pup)})[0].ipd_mm == pytest.approx(61.0, abs=1e-3)
     finally:
         runner.close()
+
+
+# ------------------------------------------------------------------ calibrated method (detector error model)
+
+def _fake_model(rig, offset_scale=0.004, prior_sd=float("inf"), seed=20):
+    from avatarbooth.nodes.landmarks.error_model import ErrorModel
+
+    rng = np.random.default_rng(seed)
+    L = np.tile(0.001 / 0.0015 * np.eye(3), (68, 1, 1))   # σ = 1.5 mm on every axis
+    L[:17, 2, 2] = 0.001 / 0.015                          # the contour's depth: σ = 15 mm
+    return ErrorModel(backend="fake", landmark_vertices=np.asarray(rig.landmark_vertices, np.int64),
+                      offset=rng.normal(scale=offset_scale, size=(68, 3)), whitening=L, prior_sd=prior_sd,
+                      ipd_pupils_bias_mm=1.25)
+
+
+def _q_with_offset(q, truth, model):
+    """Landmarks where the detector fires: the rig's landmarks plus the model's rig-frame offset."""
+    return q + model.offset @ truth["R"].T
+
+
+def test_whitened_jacobian_is_exact(fake_rig):
+    rng = np.random.default_rng(21)
+    B = fake_rig.landmark_basis
+    F0 = fake_rig.face_landmarks(np.zeros(15)).astype(float)
+    L = rng.normal(size=(68, 3, 3))
+    q = F0 + rng.normal(scale=0.01, size=F0.shape)
+    prior = np.full(15, 0.3)
+    x = np.concatenate([rng.uniform(0, 1, 15), rng.normal(scale=0.3, size=3), rng.normal(scale=0.1, size=3)])
+    f, J = ff.eq2_whitened_residuals(x, q, F0, B, L, prior)
+    h = 1e-6
+    Jn = np.stack([(ff.eq2_whitened_residuals(x + h * e, q, F0, B, L, prior, False)
+                    - ff.eq2_whitened_residuals(x - h * e, q, F0, B, L, prior, False)) / (2 * h) for e in np.eye(len(x))], 1)
+    assert np.abs(J - Jn).max() < 1e-6 * max(1.0, np.abs(J).max())
+    # the diagonal case is Eq. 2's S_i
+    S = ff.landmark_scales(fake_rig.landmark_inner)
+    Ld = np.zeros((68, 3, 3))
+    Ld[:, [0, 1, 2], [0, 1, 2]] = S
+    assert np.allclose(ff.eq2_whitened_residuals(x, q, F0, B, Ld, None, False), ff.eq2_residuals(x, q, F0, B, S, False))
+
+
+def test_calibrated_fit_undoes_the_detector_offset(fake_rig, cal):
+    """Landmarks displaced by the detector's (modelled) offset: the calibrated fit recovers w exactly,
+    the paper's Eq. 2 on the rig vertices does not."""
+    model = _fake_model(fake_rig)
+    rng = np.random.default_rng(22)
+    worse = 0
+    for _ in range(5):
+        q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
+        qd = _q_with_offset(q, truth, model)
+        fit = ff.fit_face_shape(qd, fake_rig, error_model=model)
+        assert fit.method == "calibrated"
+        assert np.abs(fit.weights - truth["weights"]).max() < 1e-3
+        assert np.abs(fit.rotation - truth["R"]).max() < 1e-3
+        plain = ff.fit_face_shape(qd, fake_rig, method="eq2")
+        worse += np.abs(plain.weights - truth["weights"]).max() > 0.02
+    assert worse >= 4
+
+
+def test_calibrated_fit_is_robust_to_a_failed_detection(fake_rig, cal):
+    """The lower lip found far off in one photo = 10 cm in depth: Cauchy reweighting keeps the shape."""
+    model = _fake_model(fake_rig)
+    rng = np.random.default_rng(23)
+    q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.5)
+    qd = _q_with_offset(q, truth, model)
+    qd[[55, 56, 57, 58, 65, 66, 67], 2] += 0.10
+    robust = ff.fit_face_shape(qd, fake_rig, error_model=model)
+    plain = ff.fit_face_shape(qd, fake_rig, error_model=model, robust_rounds=0)
+    e_r = np.sqrt(np.mean((robust.weights - truth["weights"]) ** 2))
+    e_p = np.sqrt(np.mean((plain.weights - truth["weights"]) ** 2))
+    assert e_r < 0.05 and e_r < 0.5 * e_p, (e_r, e_p)
+
+
+def test_prior_and_held_weights(fake_rig, cal):
+    rng = np.random.default_rng(24)
+    q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
+    free = _fake_model(fake_rig)
+    strong = _fake_model(fake_rig, prior_sd=1e-4)
+    qd = _q_with_offset(q, truth, free)
+    w_free = ff.fit_face_shape(qd, fake_rig, error_model=free).weights
+    w_prior = ff.fit_face_shape(qd, fake_rig, error_model=strong).weights
+    assert np.abs(w_prior - 0.5).max() < 0.5 * np.abs(w_free - 0.5).max()   # MAP pulls toward 0.5
+    held = _fake_model(fake_rig)
+    held.held = [fake_rig.face_names[3]]
+    assert ff.fit_face_shape(qd, fake_rig, error_model=held).weights[3] == 0.5
+
+
+def test_calibrated_pupil_ipd_is_the_default(fake_rig, cal):
+    model = _fake_model(fake_rig)
+    rng = np.random.default_rng(25)
+    q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
+    x_head = truth["R"][:, 0]
+    pupils = np.array([-0.031 * x_head, 0.031 * x_head]) + [0, 1.7, 0]
+    fit = ff.fit_face_shape(_q_with_offset(q, truth, model), fake_rig, error_model=model, pupils_3d=pupils)
+    assert fit.ipd_method == "pupils_calibrated" == ff.IPD_METHOD
+    assert fit.ipd_mm_pupils == pytest.approx(62.0, abs=1e-6)
+    assert fit.ipd_mm == fit.ipd_mm_pupils_calibrated == pytest.approx(62.0 - 1.25, abs=1e-6)
+    # no model: the raw pupil distance; no pupils: the eyeballs
+    assert ff.fit_face_shape(q, fake_rig, pupils_3d=pupils).ipd_method == "pupils"
+    assert ff.fit_face_shape(q, fake_rig).ipd_method == ff.IPD_FALLBACK
+    with pytest.raises(ValueError, match="no detector error model"):
+        ff.fit_face_shape(q, fake_rig, method="calibrated")
+
+
+def test_build_error_model_recovers_offset_and_spread(fake_rig, cal):
+    """Calibration captures whose detections sit at a fixed offset plus noise: the measured model
+    has that offset, a whitening of that spread, and fits new captures."""
+    from avatarbooth.nodes.landmarks.error_model import ErrorModel, build_error_model
+
+    true_model = _fake_model(fake_rig, seed=26)
+    rng = np.random.default_rng(27)
+    samples = []
+    for _ in range(30):
+        q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
+        noise = rng.normal(scale=0.0015, size=(68, 3))
+        qd = q + (true_model.offset + noise) @ truth["R"].T
+        samples.append({"q": qd, "truth_landmarks": q, "truth_weights": truth["weights"], "pupils_3d": None, "ipd_mm": 62.0})
+    model, report = build_error_model(samples, fake_rig, "fake", prior_sds=(0.2,))
+    assert np.abs(model.offset - true_model.offset).max() < 0.0015
+    sd = 0.001 / np.array([np.diag(L).mean() for L in model.whitening])  # ≈ σ for an isotropic Σ
+    assert np.all((sd > 0.0008) & (sd < 0.0025))
+    assert report["n"] == 30 and model.matches(fake_rig)
+    assert ErrorModel.from_json(model.to_json()).offset == pytest.approx(model.offset, abs=1e-6)
+
+
+def test_stored_dlib_model_matches_the_rig():
+    """The shipped dlib model was measured against the rig's landmark vertices; the node uses it."""
+    from avatarbooth.nodes.landmarks.error_model import load_error_model, model_path
+
+    rig = _template_rig()
+    if not model_path("dlib").is_file():
+        pytest.skip("no stored dlib error model")
+    m = load_error_model("dlib", rig)
+    if m is None:
+        pytest.skip("the rig's landmark vertices changed since the model was measured: rebuild it with fit-face-model")
+    assert m.offset.shape == (68, 3) and m.whitening.shape == (68, 3, 3) and m.n_captures >= 20
+    rng = np.random.default_rng(28)
+    q, truth = synthetic_landmarks(rig, rng, station_calibration(), noise_px=0.0)
+    qd = q + m.offset @ truth["R"].T
+    fit = ff.fit_face_shape(qd, rig, detector="dlib")
+    assert fit.method == "calibrated" and fit.converged
+    # noise-free detections at the modelled positions: exact without the prior, and the MAP
+    # prior (toward 0.5) keeps the fit well under the trivial guess's error
+    import copy
+
+    flat = copy.deepcopy(m)
+    flat.prior_sd, flat.held = float("inf"), []
+    assert np.abs(ff.fit_face_shape(qd, rig, error_model=flat).weights - truth["weights"]).max() < 1e-3
+    rmse = np.sqrt(np.mean((fit.weights - truth["weights"]) ** 2))
+    assert rmse < 0.6 * np.sqrt(np.mean((0.5 - truth["weights"]) ** 2))

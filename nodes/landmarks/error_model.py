@@ -109,15 +109,41 @@ def head_frame_residuals(q: np.ndarray, truth_landmarks: np.ndarray, rig_landmar
     return (np.asarray(q, float) - np.asarray(truth_landmarks, float)) @ R
 
 
-def whitening_from_residuals(O: np.ndarray, floor_m: float = 2e-4) -> np.ndarray:
-    """(68, 3, 3) L_i = σ0 Σ_i^{-1/2} (upper Cholesky factor of σ0² Σ_i⁻¹) from residuals (N, 68, 3);
-    ``floor_m`` keeps a nearly noiseless axis from dominating."""
-    Oc = O - O.mean(0)
-    L = np.zeros((O.shape[1], 3, 3))
-    for i in range(O.shape[1]):
-        C = Oc[:, i].T @ Oc[:, i] / len(O) + floor_m ** 2 * np.eye(3)
-        L[i] = SIGMA0_M * np.linalg.cholesky(np.linalg.inv(C)).T
-    return L
+#: a sample of one landmark whose squared Mahalanobis distance exceeds this (χ²₃ at 99.9 %) is a
+#: detection failure (e.g. the mouth found 100 px off in one photo only: 10 cm in depth), left out
+#: of the mean and covariance
+OUTLIER_CHI2 = 16.27
+
+
+def robust_mean_cov(X: np.ndarray, floor_m: float = 2e-4, rounds: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean (3,), covariance (3, 3) and inlier mask (N,) of samples X (N, 3), leaving out samples
+    beyond :data:`OUTLIER_CHI2` (re-estimated ``rounds`` times; starts from median/MAD)."""
+    med = np.median(X, 0)
+    mad = 1.4826 * np.median(np.abs(X - med), 0) + floor_m
+    keep = np.all(np.abs(X - med) <= 4.0 * mad, axis=1)
+    for _ in range(rounds):
+        mu = X[keep].mean(0)
+        C = np.cov(X[keep].T, bias=True) + floor_m ** 2 * np.eye(3)
+        d2 = np.einsum("ni,ij,nj->n", X - mu, np.linalg.inv(C), X - mu)
+        new = d2 <= OUTLIER_CHI2
+        if np.array_equal(new, keep) or new.sum() < 5:
+            break
+        keep = new
+    return mu, C, keep
+
+
+def whitening_from_covariances(C: np.ndarray) -> np.ndarray:
+    """(68, 3, 3) L_i = σ0 Σ_i^{-1/2} (upper Cholesky factor of σ0² Σ_i⁻¹) from covariances (68, 3, 3)."""
+    return np.stack([SIGMA0_M * np.linalg.cholesky(np.linalg.inv(c)).T for c in C])
+
+
+def offset_and_whitening(O: np.ndarray, floor_m: float = 2e-4) -> tuple[np.ndarray, np.ndarray, float]:
+    """Robust per-landmark offset (68, 3), whitening (68, 3, 3) and the fraction of samples left
+    out, from head-frame residuals O (N, 68, 3); ``floor_m`` keeps a nearly noiseless axis from
+    dominating."""
+    stats = [robust_mean_cov(O[:, i], floor_m) for i in range(O.shape[1])]
+    out = 1.0 - float(np.mean([k.mean() for _, _, k in stats]))
+    return np.stack([m for m, _, _ in stats]), whitening_from_covariances(np.stack([c for _, c, _ in stats])), out
 
 
 def build_error_model(samples: list[dict], rig, backend: str, prior_sds=(0.5, 0.289, 0.2, 0.144, 0.1),
@@ -138,11 +164,12 @@ def build_error_model(samples: list[dict], rig, backend: str, prior_sds=(0.5, 0.
     inner = np.asarray(rig.landmark_inner, bool)
     O = np.array([head_frame_residuals(s["q"], s["truth_landmarks"], rig.face_landmarks(s["truth_weights"]), inner)
                   for s in samples])
+    offset, L, outliers = offset_and_whitening(O)
     model = ErrorModel(backend=backend, landmark_vertices=np.asarray(rig.landmark_vertices, np.int64),
-                       offset=O.mean(0), whitening=whitening_from_residuals(O), prior_sd=math.inf,
+                       offset=offset, whitening=L, prior_sd=math.inf,
                        n_captures=len(samples), provenance=dict(provenance or {}))
     T = np.array([s["truth_weights"] for s in samples])
-    report: dict = {"n": len(samples), "offset_mm_inner": round(1000 * float(np.linalg.norm(model.offset[17:], axis=1).mean()), 3),
+    report: dict = {"n": len(samples), "outlier_fraction": round(outliers, 4), "offset_mm_inner": round(1000 * float(np.linalg.norm(model.offset[17:], axis=1).mean()), 3),
                     "offset_mm_jaw": round(1000 * float(np.linalg.norm(model.offset[:17], axis=1).mean()), 3),
                     "sd_mm_inner_xyz": np.round(1000 * np.sqrt((O[:, 17:].std(0) ** 2).mean(0)), 3).tolist(),
                     "trivial_rmse": round(float(np.sqrt(((T - 0.5) ** 2).mean(1)).mean()), 4)}
