@@ -81,6 +81,26 @@ def test_bad_input_fails_the_capture_and_node_keeps_serving(node, case):
     assert Path(ready.files["glb"]).is_file()
 
 
+def test_missing_or_mismatched_part_names_the_capture(node):
+    """The runtime joins by capture id; should a part still be absent, or carry another capture's
+    envelope, process() fails that capture naming it (and the node serves the next)."""
+    from avatarbooth.messages import make_envelope
+    from avatarbooth.runtime.node import Context
+
+    n, out = node
+    msgs = _msgs(n.node.rig)
+    partial = {k: v for k, v in msgs.items() if k != "FaceTexture"}
+    with pytest.raises(StageFailure, match="capture cap-miss: exporter is missing FaceTexture"):
+        n.node.process(partial, Context("cap-miss"))
+    envs = {s: make_envelope(m, "cap-mix", producer="test") for s, m in msgs.items()}
+    envs["BodyShape"] = make_envelope(msgs["BodyShape"], "cap-other", producer="test")
+    with pytest.raises(StageFailure, match="capture cap-mix: BodyShape belongs to capture cap-other"):
+        n.node.process(msgs, Context("cap-mix", envelopes=envs))
+    assert not (out / "cap-miss").exists() and not (out / "cap-mix").exists()
+    [ready] = n.run(_msgs(n.node.rig), capture_id="cap-after-mix")
+    assert Path(ready.files["glb"]).is_file()
+
+
 def test_node_helmet_override_per_capture(node):
     n, out = node
     [ready] = n.run(_msgs(n.node.rig), capture_id="cap-ovr", overrides={"helmet": False})
