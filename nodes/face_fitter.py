@@ -17,18 +17,44 @@ held) and projection of the step; stop at a relative cost decrease or step below
 iterations (the paper's Ceres settings). The rigid transform compensates head pose and the
 rig/station offset; it is not an output (§5.2).
 
-IPD (§5.2 last paragraph), four estimates, each kept in the output:
+Two methods (``fit_face_shape(method=...)``):
+
+- ``"eq2"``: Eq. 2 exactly as above, on the rig's landmark vertices — exact for landmarks that
+  *are* those vertices (synthetic truth, tests; used when no detector is named).
+- ``"calibrated"`` (default for detected landmarks: the landmark stage names its backend and the
+  backend's measured error model is stored, :mod:`avatarbooth.nodes.landmarks.error_model`):
+  each landmark is ``M_i(w) + offset_i`` (the correspondence re-established against the
+  detector: where its triangulated detections sit relative to the rig's vertex, rig frame), the
+  weight of each landmark is its measured 3×3 inverse covariance (instead of S_i), a Gaussian
+  prior toward 0.5 of measured strength makes it MAP, and two rounds of Cauchy reweighting
+  (scale :data:`ROBUST_C` σ) discount a detection that failed in one photo. ∂M/∂w is still the
+  constant ``landmark_basis``; the fit takes 2–5 ms.
+
+Measured on rendered captures (``avatarbooth synth --faces faces_london``, 18 MP, dlib): model
+from seeds 21 + 31 (60 captures), held-out seed 11 (24 captures; trivial guess w = 0.5: RMSE
+0.287): weights RMSE — Eq. 2 on the rig vertices 0.320; the same with the image-space
+(reprojection, both views) fit 0.330; offsets only 0.246; + MAP 0.217 (the default); the
+image-space fit with the offsets 0.242; a full 204×204 covariance overfits (0.08 in-sample,
+0.24 held out); a per-weight "effective basis" regressed on the truth 0.211 (not adopted: the
+gain is within the noise of 60 calibration captures). What limits it: the detector's error is
+correlated across landmarks (the same residual magnitudes drawn independently per landmark give
+RMSE 0.095) and between the two photos (96 %), so it neither averages out over landmarks nor
+over views; jittering dlib's face box changes the points by 2–5 px against an error of 8–12 px.
+
+IPD (§5.2 last paragraph), the estimates, each kept in the output:
 ``ipd_mm_landmarks`` the paper's, the distance between the means of the two eyes' six 3-D
 landmarks; ``ipd_mm_eyeballs`` the distance between the fitted rig's eyeball centres;
 ``ipd_mm_landmarks_rig`` the paper's corrected by the fitted rig's own gap between eye-landmark
 means and eyeball centres; ``ipd_mm_pupils`` the distance between the pupil centres found by the
 MediaPipe iris model in both photos and triangulated (landmark stage), measured along the fitted
-head's left-right axis. :data:`IPD_METHOD` names
-the one reported as ``ipd_mm``, chosen by measurement against the pupil distance of synthetic
-truth: on 24 rendered captures (``avatarbooth synth --faces faces_london``, then ``fit-face``)
-the mean absolute errors were pupils 1.38 mm, eyeballs 2.00, landmarks_rig 2.25, landmarks 2.83
-(16 more: pupils 1.29, landmarks 1.60, eyeballs 2.01, landmarks_rig 2.04)
-(without rendering, from rig landmarks with 1 px noise, eyeballs: 0.09 mm).
+head's left-right axis; ``ipd_mm_pupils_calibrated`` the same less its mean error measured with
+the error model (+1.40 mm on the 60 calibration captures: the triangulated pupils sit 0.6–0.8 mm
+outward of the synthetic eyeball centres). :data:`IPD_METHOD` names the one reported as
+``ipd_mm`` ("pupils_calibrated", falling back to "pupils" without a model and to "eyeballs"
+without pupils). Held-out seed 11 (24 captures), mean |error| / max: pupils_calibrated 0.98 / 2.2
+mm, pupils 1.29 / 3.1, eyeballs (calibrated fit) 1.36 / 6.3, landmarks 2.05 / 4.9 (without
+rendering, from rig landmarks with 1 px noise, eyeballs: 0.09 mm). Averaging the iris model
+over 8 jittered eye crops did not help (sd 1.10 → 1.06 mm).
 """
 from __future__ import annotations
 

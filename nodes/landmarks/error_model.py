@@ -3,8 +3,8 @@
 Paper §5.2: "a correspondence is manually established between 68 detected landmarks and vertices
 on the face base mesh". Measured on rendered synthetic captures (``avatarbooth synth --faces
 faces_london``), the rig's landmark vertices are not where the detector fires: the triangulated
-dlib landmarks sit on average 3.4 mm (inner points) and 19 mm (jaw, mostly in depth) away from
-them, and the pattern is the same in both cameras and across subjects (e.g. the outer brow and
+dlib landmarks sit on average 3.1 mm (inner points) and 22 mm (jaw, mostly in depth) away from
+them (60 captures, seeds 21 + 31), and the pattern is the same in both cameras and across subjects (e.g. the outer brow and
 lip points 2–6 mm toward the midline, the chin 20 mm in front of its vertex). This module
 re-establishes the correspondence against the detector, as data:
 
@@ -23,6 +23,12 @@ re-establishes the correspondence against the detector, as data:
   chosen on the calibration captures; ``held`` names weights the detector cannot recover there
   (their fitted value is uncorrelated or anti-correlated with the truth): they stay at 0.5.
 - ``ipd_pupils_bias_mm``: the mean error of the triangulated-pupil IPD on the same captures.
+
+``rig_correspondence_proposal_dlib.json`` beside this module is the same correspondence as rig
+data for the rig's owner: for each landmark the point of the w = 0.5 head (or eyeball) surface
+nearest ``vertex + offset``, as a triangle's three vertices and barycentric weights (and the
+nearest single vertex). With the paper's Eq. 2 unchanged it lowers the held-out weight RMSE
+from 0.320 to 0.273 (nearest vertex: 0.280).
 
 Built by :func:`build_error_model` (``avatarbooth fit-face-model CAPTURE_DIR... --out FILE``)
 from captures with ``truth.json``; stored as JSON beside this module
