@@ -313,6 +313,7 @@ def _index_entry(cap: Path) -> dict | None:
 
 
 def update_index_file(out_root, capture_id: str | None = None) -> dict:
+    """The work of :func:`update_index` (an exclusive flock on OUT/.index.lock, then an atomic rewrite)."""
     import fcntl
 
     root = Path(out_root)

@@ -33,6 +33,7 @@ def js_tools_dir() -> Path:
 
 
 def khronos_available() -> tuple[bool, str]:
+    """(True, "") when Node.js and tools/js's gltf-validator are installed, else (False, what to do)."""
     tools = js_tools_dir()
     if shutil.which("node") is None:
         return False, "Node.js (node) is not on PATH; install Node.js 20"
@@ -143,6 +144,8 @@ def _content_checks(checks, doc, binary, expect_vrm):
 
 
 def vrm_checks(doc: dict, vrm: dict) -> list[dict]:
+    """Checks of the VRMC_vrm extension the Khronos validator skips: spec version, humanoid bone
+    map, expression presets bound to morphs, lookAt type, firstPerson, meta permissions."""
     checks: list[dict] = []
     nodes = doc.get("nodes", [])
     meshes = doc.get("meshes", [])

@@ -348,6 +348,12 @@ def _side(bone: str) -> int:
 
 
 def read_skeleton(wheel: Wheel, n_vertices: int, verts_dm: np.ndarray | None = None) -> Skeleton:
+    """MPFB2's 31-bone CMU rig and its skin weights (§4: the avatar's skeleton).
+
+    Returns the bone names (JOINT_NAMES order, parent before child), parents (31,), the rig
+    JSON, dense weights (n_vertices, 31) limited to 4 influences and renormalised, and the
+    local rotations that take MakeHuman's A-pose to the T-pose.
+    """
     rig = wheel.json(MPFB + "rigs/standard/rig.cmu_mb.json")
     if sorted(rig) != sorted(JOINT_NAMES):
         raise ValueError("rig.cmu_mb.json bones differ from the 31 CMU names expected")
