@@ -11,7 +11,8 @@ backlog.
 
 Launch parameters: ``store`` (capture store root), ``out`` (avatar folder), ``calibration``
 (station calibration.json, for the serial check; optional), ``capture_deadline_s`` (120),
-``max_in_flight`` (8).
+``max_in_flight`` (8), ``max_skew_ms`` (20: the DSLRs' trigger skew above which the capture's QA
+advises a retake).
 
 Control requests (JSON): ``{"cmd": "capture", "subject", "recording"?, "capture_id"?,
 "overrides"?, "notes"?}``, ``{"cmd": "status", "capture_id"? | "subject"? | "ids"?}``,
@@ -34,6 +35,20 @@ from avatarbooth.runtime import Node
 NEXT_STAGE = {"requested": "dslr_trigger/depth_grabber", "captured": "landmark_detector", "processing": "exporter"}
 
 
+def trigger_skew_check(skew_ms: dict, limit_ms: float) -> dict:
+    """The QA advice entry of one capture's trigger skew (paper §3: both DSLRs fire together).
+
+    ``skew_ms`` is ``StereoPair.trigger_skew_ms`` (``c1_c2``: c2's release after c1's, and each
+    device after the trigger); only the c1-c2 skew is judged, against ``limit_ms``.
+    """
+    value = float(skew_ms.get("c1_c2", 0.0))
+    ok = abs(value) <= limit_ms
+    return {"check": "trigger_skew_ms", "ok": ok, "value": dict(skew_ms), "limit": limit_ms,
+            "advice": "" if ok else (f"the cameras fired {abs(value):.0f} ms apart; a subject who moved will not "
+                                     "triangulate well — ask them to hold still and capture again; if it recurs, "
+                                     "put each camera on its own USB port")}
+
+
 def new_run_id(capture_id: str, run: int) -> str:
     """A run id unique for ever (a forgotten capture's id may be given again; its runs must not collide)."""
     import uuid
@@ -42,6 +57,8 @@ def new_run_id(capture_id: str, run: int) -> str:
 
 
 class Coordinator(Node):
+    """Takes capture requests, triggers the devices, keeps the catalogue, ends every capture once."""
+
     name = "coordinator"
     inputs = ["CaptureRequest", "StereoPair", "DepthFrame", "FaceLandmarks", "BodyShape", "AvatarReady", "StageError"]
     outputs = ["Trigger", "CaptureStatus", "StereoPair", "DepthFrame"]
@@ -55,6 +72,7 @@ class Coordinator(Node):
         self.out = Path(self.params.get("out") or station.get("out") or "out")
         self.deadline_s = float(self.params.get("capture_deadline_s", station.get("capture_deadline_s", 120.0)))
         self.max_in_flight = int(self.params.get("max_in_flight", 8))
+        self.max_skew_ms = float(self.params.get("max_skew_ms", 20.0))
         self.calibration_serials = {}
         cal = self.params.get("calibration")
         if cal:
@@ -279,6 +297,8 @@ class Coordinator(Node):
             if schema == "StereoPair":
                 c["got"].add(schema)
                 c["serials"].update(msg.serials)
+                if msg.trigger_skew_ms:   # the devices report it; a player has none
+                    c["qa"].append(trigger_skew_check(msg.trigger_skew_ms, self.max_skew_ms))
                 self.check_serials(c, msg.serials, {k: (v or {}).get("serial", "") for k, v in (msg.calibration.get("cameras") or {}).items()})
             elif schema == "DepthFrame":
                 c["got"].add(schema)

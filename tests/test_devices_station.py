@@ -45,6 +45,8 @@ def test_capture_through_the_device_nodes(tmp_path):
         assert (store / "depth.png").is_file() and (store / "background.png").is_file()
         timing = json.loads((store / "dslr_timing.json").read_text())
         assert timing["serials"] == {"c1": "C1", "c2": "C2"} and "c1_c2" in timing["trigger_skew_ms"]
+        skew = [q for q in row["qa"] if q["check"] == "trigger_skew_ms"]   # reported for every capture
+        assert len(skew) == 1 and skew[0]["value"] == timing["trigger_skew_ms"]
     finally:
         st.stop()
 
@@ -91,3 +93,12 @@ def test_launcher_names_every_missing_device_before_starting_anything(tmp_path, 
     assert "camera c1 (serial C1) not found on USB" in text and "camera c2 (serial C2) not found on USB" in text
     assert "pip install avatarbooth[kinect]" in text
     assert launcher.procs == []                        # failed before the bus or any node was spawned
+
+
+def test_trigger_skew_over_the_limit_is_advice_naming_the_skew():
+    from avatarbooth.nodes.coordinator import trigger_skew_check
+
+    ok = trigger_skew_check({"c1_c2": 4.0, "depth_c1": 30.0}, 20.0)
+    late = trigger_skew_check({"c1_c2": -45.0}, 20.0)
+    assert ok["ok"] and ok["advice"] == "" and ok["value"]["depth_c1"] == 30.0
+    assert not late["ok"] and "45 ms apart" in late["advice"]
