@@ -6,7 +6,7 @@
 | ``ptp`` | ``ptp.py`` (devices part) | the two Canon EOS bodies over PTP/USB |
 
 Shared helpers: read a StereoPair from a capture folder, write one into the capture store
-(before it is published: DESIGN.md Messages rule 5).
+(before it is published: DESIGN.md Messages rule 5), and the players' base ``RecordingPlayer``.
 """
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 
 from avatarbooth.messages import StereoPair
+from avatarbooth.runtime import Node, StageFailure
 
 
 class StereoRecordingError(ValueError):
@@ -63,6 +64,38 @@ def write_stereo_pair(store_dir: str | os.PathLike, pair: StereoPair) -> Path:
     write_atomic(folder / "c2.jpg", bytes(pair.c2_jpeg))
     write_atomic(folder / "calibration.json", json.dumps(pair.calibration, indent=2).encode())
     return folder
+
+
+class RecordingPlayer(Node):
+    """Base of the players: Trigger -> the message read from ``Trigger.recording``, whose raw files
+    are written to ``Trigger.store_dir`` before it is published (DESIGN.md Messages rule 5).
+
+    A subclass sets ``name``, ``outputs``, ``live_impls`` (the device impl words, for the error of a
+    capture without a recording) and the two hooks ``read(folder)`` and ``to_store(recording, message,
+    store_dir)``; ``read`` raises a ``ValueError`` naming the folder and the file."""
+
+    inputs = ["Trigger"]
+    live_impls = ""
+
+    def read(self, folder: str):
+        raise NotImplementedError
+
+    def to_store(self, recording: str, message, store_dir: str) -> None:
+        raise NotImplementedError
+
+    def process(self, inputs, ctx):
+        trigger = inputs["Trigger"]
+        if not trigger.recording:
+            raise StageFailure(f"the {self.name} player replays recordings only and this capture names none; "
+                               f"pass a recording folder (avatarbooth capture --recording DIR) or launch the station "
+                               f"with impl: {self.live_impls}")
+        try:
+            message = self.read(trigger.recording)
+        except ValueError as exc:
+            raise StageFailure(str(exc)) from None
+        if trigger.store_dir and not same_folder(trigger.store_dir, trigger.recording):
+            self.to_store(trigger.recording, message, trigger.store_dir)
+        return [message]
 
 
 def same_folder(a: str | os.PathLike, b: str | os.PathLike) -> bool:
