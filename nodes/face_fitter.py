@@ -265,7 +265,7 @@ def eq2_whitened_residuals(x: np.ndarray, q: np.ndarray, F0: np.ndarray, B: np.n
         f = np.concatenate([f, prior * (w - 0.5)])
     if not jacobian:
         return f
-    dX = np.concatenate([B @ R.T, np.einsum("jab,ib->jia", dR, M), np.broadcast_to(np.eye(3)[:, None, :], (3, 68, 3))])
+    dX = np.concatenate([B @ R.T, np.einsum("jab,ib->jia", dR, M), np.broadcast_to(np.eye(3)[:, None, :], (3, len(F0), 3))])
     J = -np.einsum("iab,jib->jia", L, dX).reshape(n + 6, -1).T
     if prior is not None:
         J = np.vstack([J, np.hstack([np.diag(prior), np.zeros((n, 6))])])
