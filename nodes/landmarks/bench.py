@@ -92,7 +92,8 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
     for _ in range(max(repeats, 20)):
         q, _ = synthetic_landmarks(rig, rng, cal, noise_px=1.0)
         t, c = time.perf_counter(), time.thread_time()
-        fit = fit_face_shape(q, rig)
+        # as `process` runs it: with the backend's measured error model when stored (calibrated method)
+        fit = fit_face_shape(q, rig, detector=backend)
         fit_times.append(time.perf_counter() - t)
         fit_cpu.append(time.thread_time() - c)
         iters.append(fit.iterations)
@@ -111,5 +112,6 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
         "load_average_1min": load, "cpu_count": os.cpu_count(),
         "landmark_parts_ms_last": parts[-1] if parts else {},
         "face_fit_iterations": {"mean": float(np.mean(iters)), "max": int(np.max(iters))},
+        "face_fit_method": fit.method,
         "best_camera": r.best_camera if r else None,
     }
