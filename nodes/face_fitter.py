@@ -564,6 +564,9 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
             tq = np.asarray(truth["landmarks_3d"], float)
             if tq.shape == (68, 3):
                 tr["landmarks_3d_error_mm"] = round(1000 * float(np.mean(np.linalg.norm(lm.landmarks_3d - tq, axis=1))), 3)
+                # the avatar's landmark vertices (fitted rig, posed by the fit) against the truth
+                fitted = np.asarray(rig.face_landmarks(fit.weights), float) @ fit.rotation.T + fit.translation
+                tr["fitted_landmarks_3d_error_mm"] = round(1000 * float(np.mean(np.linalg.norm(fitted - tq, axis=1))), 3)
                 tr["landmarks_3d_offset_mm"] = np.round(1000 * (lm.landmarks_3d - tq), 1).tolist()
                 # the detector's own accuracy, against the truth landmarks projected into each camera
                 cams = (cap.calibration.c1, cap.calibration.c2)
@@ -589,7 +592,7 @@ def summarise_truth(rows: list[dict]) -> dict:
         out["ipd_mean_error_mm"] = {k: round(float(np.mean([e[k] for e in ipd if k in e])), 3) for k in keys}
         out["ipd_n"] = {k: sum(k in e for e in ipd) for k in keys}
         out["ipd_best_method"] = min(out["ipd_mean_abs_error_mm"], key=out["ipd_mean_abs_error_mm"].get)
-    for key in ("weights_rmse", "landmarks_3d_error_mm"):
+    for key in ("weights_rmse", "landmarks_3d_error_mm", "fitted_landmarks_3d_error_mm"):
         vals = [r["truth"][key] for r in rows if key in r["truth"]]
         if vals:
             out[f"mean_{key}"] = round(float(np.mean(vals)), 4)
@@ -674,6 +677,9 @@ def cmd_fit_face_model(args) -> int:
         return 1
     samples, skipped = [], []
     for root in args.capture_dirs:
+        if not Path(root).is_dir():
+            print(f"avatarbooth fit-face-model: {root}: no such folder (pass folders of synthetic captures)", file=sys.stderr)
+            return 1
         for folder in list_captures(root):
             try:
                 cap = read_capture(folder)
