@@ -352,3 +352,16 @@ def test_stored_dlib_model_matches_the_rig():
     assert np.abs(ff.fit_face_shape(qd, rig, error_model=flat).weights - truth["weights"]).max() < 1e-3
     rmse = np.sqrt(np.mean((fit.weights - truth["weights"]) ** 2))
     assert rmse < 0.6 * np.sqrt(np.mean((0.5 - truth["weights"]) ** 2))
+
+
+def test_model_of_other_landmark_vertices_falls_back_to_eq2(fake_rig, cal, tmp_path, monkeypatch):
+    from avatarbooth.nodes.landmarks import error_model as em
+
+    model = _fake_model(fake_rig)
+    model.landmark_vertices = model.landmark_vertices[::-1].copy()   # another rig's correspondence
+    monkeypatch.setattr(em, "MODEL_DIR", tmp_path)
+    (tmp_path / "detector_model_fake.json").write_text(__import__("json").dumps(model.to_json()))
+    q, _ = synthetic_landmarks(fake_rig, np.random.default_rng(29), cal, noise_px=0.0)
+    with pytest.warns(UserWarning, match="fit-face-model"):
+        fit = ff.fit_face_shape(q, fake_rig, detector="fake")
+    assert fit.method == "eq2"

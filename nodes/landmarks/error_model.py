@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -87,6 +88,7 @@ class ErrorModel:
 
 
 _cache: dict = {}
+_warned: set = set()
 
 
 def load_error_model(backend: str | None, rig=None) -> ErrorModel | None:
@@ -99,7 +101,12 @@ def load_error_model(backend: str | None, rig=None) -> ErrorModel | None:
     if key not in _cache:
         _cache[key] = ErrorModel.from_json(json.loads(path.read_text())) if path.is_file() else None
     m = _cache[key]
-    if m is None or (rig is not None and not m.matches(rig)):
+    if m is not None and rig is not None and not m.matches(rig):
+        if key not in _warned:
+            _warned.add(key)
+            warnings.warn(f"{path.name} was measured against other rig landmark vertices than this rig's "
+                          f"({getattr(rig, 'version', '?')}): the face fit falls back to the paper's Eq. 2 (less accurate); "
+                          f"rebuild it with `avatarbooth fit-face-model CAPTURE_DIR... --backend {backend}`", stacklevel=2)
         return None
     return m
 
