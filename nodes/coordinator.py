@@ -5,7 +5,8 @@ the SQLite catalogue (``avatarbooth.store``), sends one Trigger to dslr_trigger 
 together, follows each capture through its stages (StereoPair + DepthFrame = captured,
 FaceLandmarks = processing, AvatarReady = exported, StageError = failed with the stage and the
 reason), collects the QA advice, warns when the devices' serials differ from the calibration's,
-and fails a capture that is not terminal by its deadline. Admission control (``max_in_flight``
+and fails a capture that is not terminal by its deadline. Restarted after a crash, it takes up
+the captures still in the running bus from the catalogue (``resume_or_fail_unfinished``). Admission control (``max_in_flight``
 captures between Trigger and a terminal state) keeps the station's memory bounded whatever the
 backlog.
 
@@ -100,12 +101,47 @@ class Coordinator(Node):
 
         curve_server(self.ctl, runtime.spec.get("curve"))
         self.ctl.bind(endpoint)
-        # captures left non-terminal by a previous run of the station cannot finish any more
+        self.resume_or_fail_unfinished(self.bus_started_at(runtime))
+
+    def bus_started_at(self, runtime) -> float | None:
+        """Epoch seconds when the running bus started (None when it does not answer within 2 s)."""
+        from avatarbooth.runtime.client import StationClient
+
+        try:
+            stats = StationClient(runtime.spec["endpoints"], curve=runtime.spec.get("curve")).request("ctl", {"cmd": "stats"}, 2.0)
+            return time.time() - float(stats["uptime_s"]) - 1.0
+        except (TimeoutError, KeyError, TypeError, ValueError):
+            return None
+
+    def resume_or_fail_unfinished(self, bus_started: float | None) -> None:
+        """Captures the catalogue has as not terminal when this coordinator starts.
+
+        Those last updated while the current bus ran are still in its queues (this coordinator
+        was restarted after a crash): they are followed again, each under a fresh deadline, and
+        one still ``requested`` is triggered again under its run id (the bus ignores a duplicate
+        Trigger of a run). The others belong to a station (or a bus) that stopped: they cannot
+        finish any more and fail now, asking for a reprocess.
+        """
+        now = time.time()
         for row in self.store.catalogue.captures(limit=10_000):
-            if row["state"] not in TERMINAL_STATES:
-                self.store.catalogue.update(row["capture_id"], state="failed", stage=NEXT_STAGE.get(row["state"], ""),
+            if row["state"] in TERMINAL_STATES:
+                continue
+            cid = row["capture_id"]
+            if bus_started is None or row["updated_at"] < bus_started or not row["run_id"]:
+                self.store.catalogue.update(cid, state="failed", stage=NEXT_STAGE.get(row["state"], ""),
                                             reason="the station stopped before this capture finished; reprocess it",
-                                            finished_at=time.time())
+                                            finished_at=now)
+                continue
+            requested = row["state"] == "requested"
+            self.live[cid] = {"subject": row["subject"], "recording": row["recording"], "store_dir": row["store_dir"],
+                              "overrides": row["overrides"] or {}, "notes": row["notes"], "run_id": row["run_id"],
+                              "state": row["state"], "qa": list(row["qa"] or []), "warnings": list(row["warnings"] or []),
+                              "got": set() if requested else {"StereoPair", "DepthFrame"}, "captured": not requested,
+                              "triggered": not requested, "deadline": now + self.deadline_s,
+                              "mode": "store" if int(row["runs"]) > 1 else "trigger", "serials": {}}
+            if requested:
+                self.waiting.append(cid)
+            self.log(f"following capture {cid} ({row['state']}) again after a coordinator restart")
 
     def sockets(self):
         return [(self.ctl, self.on_ctl)] if self.ctl is not None else []

@@ -559,3 +559,28 @@ def test_forget_during_processing_leaves_no_avatar_or_raw_capture(tmp_path):
         assert st.client.request("coordinator", {"cmd": "status", "subject": "Visitor"})["captures"] == []
     finally:
         st.stop()
+
+
+def test_a_restarted_coordinator_follows_the_captures_in_flight_to_their_end(tmp_path):
+    """SIGKILL of the coordinator mid-capture: the launcher restarts it, it takes the capture up again
+    from the catalogue, and the capture still ends exported (not failed as if the station had stopped)."""
+    rec = make_recording(tmp_path / "recs" / "r", capture_id="r")
+    st = StationProc(fake_graph(tmp_path, landmark_sleep=2.0), short_run_dir(tmp_path))
+    try:
+        [cid] = submit(st.client, rec)
+        t_end = time.time() + 20
+        while st.client.request("coordinator", {"cmd": "status", "capture_id": cid})["captures"][0]["state"] != "captured":
+            assert time.time() < t_end, "the capture was never captured"
+            time.sleep(0.05)
+        old = {p["name"]: p for p in st.client.processes()}["coordinator"]
+        os.kill(old["pid"], signal.SIGKILL)        # while the landmark stage still works on the capture
+        t_end = time.time() + 30
+        new = old
+        while time.time() < t_end and not (new["pid"] != old["pid"] and new["state"] == "ready"):
+            new = {p["name"]: p for p in st.client.processes()}["coordinator"]
+            time.sleep(0.1)
+        assert new["pid"] != old["pid"] and new["state"] == "ready"
+        row = st.client.wait_terminal([cid], 30)[0]
+        assert row["state"] == "exported", row
+    finally:
+        st.stop()

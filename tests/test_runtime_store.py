@@ -37,3 +37,29 @@ def test_catalogue_lifecycle_and_forget(tmp_path):
     with pytest.raises(StoreError, match="unknown capture column"):
         store.catalogue.update(other, colour="red")
     store.close()
+
+
+def test_coordinator_start_fails_captures_of_a_stopped_station_and_follows_those_of_its_bus(tmp_path):
+    import time
+
+    from avatarbooth.nodes.coordinator import Coordinator
+
+    co = Coordinator({"store": str(tmp_path / "store"), "out": str(tmp_path / "out")})
+    co.setup()
+    try:
+        cat = co.store.catalogue
+        for cid, state in (("old", "processing"), ("mid-run", "captured"), ("queued", "requested"), ("done", "exported")):
+            cat.add_capture(cid, "S", run_id=f"{cid}.1.x", state=state)
+        cat.update("old", updated_at=time.time() - 3600)      # last touched an hour before this bus started
+        co.resume_or_fail_unfinished(bus_started=time.time() - 60)
+        old = cat.get("old")
+        assert old["state"] == "failed" and "reprocess" in old["reason"] and old["stage"] == "exporter"
+        assert set(co.live) == {"mid-run", "queued"} and list(co.waiting) == ["queued"]
+        assert co.live["mid-run"]["triggered"] and co.live["mid-run"]["run_id"] == "mid-run.1.x"
+        assert not co.live["queued"]["triggered"] and cat.get("done")["state"] == "exported"
+        co.live.clear()
+        co.waiting.clear()
+        co.resume_or_fail_unfinished(bus_started=None)        # no bus answering: nothing can finish
+        assert {cat.get(c)["state"] for c in ("mid-run", "queued")} == {"failed"}
+    finally:
+        co.teardown()
