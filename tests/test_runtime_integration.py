@@ -326,6 +326,7 @@ def test_record_then_replay_replacing_a_node(station, tmp_path):
     recorder.send_signal(signal.SIGINT)
     out = json.loads(recorder.communicate(timeout=20)[0])
     assert out["messages"] >= 2 * 8
+    assert out["unrecorded"] == 0        # compared with what the bus stored meanwhile
     msgs = [m for m in read_recording(mcap) if m[1]["capture_id"] in ids]
     schemas = {e["schema"] for _, e, _ in msgs}
     assert {"Trigger", "StereoPair", "DepthFrame", "FaceLandmarks", "AvatarReady", "CaptureStatus"} <= schemas

@@ -412,7 +412,21 @@ def cmd_trace(args) -> int:
 
 
 # ---------------------------------------------------------------------------------------- record/replay
+def _stored_counts(client) -> dict | None:
+    """{schema: messages the bus has stored so far} (None when the bus does not answer)."""
+    try:
+        return {t: s["count"] for t, s in client.request("ctl", {"cmd": "stats"}, timeout_s=3)["topics"].items()}
+    except (TimeoutError, KeyError):
+        return None
+
+
 def cmd_record(args) -> int:
+    """Tap the telemetry PUB into MCAP. The tap is lossy by design (a PUB drops what a slow
+    subscriber cannot take), so the report compares what was written with what the bus stored in
+    the meantime: ``unrecorded`` > 0 means messages were missed (a few at the edges of the window
+    may be counted); the ``recorder`` node in a launch file records losslessly."""
+    import collections
+
     from .mcaprec import McapRecorder
 
     try:
@@ -423,20 +437,33 @@ def cmd_record(args) -> int:
     rec = McapRecorder(args.output)
     t_end = time.time() + args.duration if args.duration else None
     skip = {"Log", "Heartbeat"}
+    written = collections.Counter()
+    before = _stored_counts(client)
     try:
         while (not args.count or rec.count < args.count) and (t_end is None or time.time() < t_end):
             if sock.poll(100):
                 frames = sock.recv_multipart(copy=False)
-                if frames[0].bytes.decode() in skip and not args.topics:
+                topic = frames[0].bytes.decode(errors="replace")
+                if topic in skip and not args.topics:
                     continue
                 rec.write(frames[1:])
+                written[topic] += 1
     except KeyboardInterrupt:
         pass
     finally:
+        after = _stored_counts(client)
         sock.close(0)
         path = rec.close()
-    _out(args, {"path": str(path), "messages": rec.count, "bytes": rec.bytes},
-         f"wrote {rec.count} messages ({rec.bytes / 1e6:.1f} MB) to {path}")
+    report = {"path": str(path), "messages": rec.count, "bytes": rec.bytes}
+    text = f"wrote {rec.count} messages ({rec.bytes / 1e6:.1f} MB) to {path}"
+    if before is not None and after is not None:
+        wanted = [t for t in after if not args.topics or any(t.startswith(x) for x in args.topics)]
+        missed = sum(max(0, after[t] - before.get(t, 0) - written[t]) for t in wanted)
+        report["unrecorded"] = missed
+        if missed:
+            text += (f"; {missed} message(s) the bus stored meanwhile were not received (the tap is lossy; "
+                     f"add the recorder node to the launch file for a lossless recording)")
+    _out(args, report, text)
     return 0
 
 
