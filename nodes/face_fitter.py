@@ -47,13 +47,20 @@ landmarks; ``ipd_mm_eyeballs`` the distance between the fitted rig's eyeball cen
 ``ipd_mm_landmarks_rig`` the paper's corrected by the fitted rig's own gap between eye-landmark
 means and eyeball centres; ``ipd_mm_pupils`` the distance between the pupil centres found by the
 MediaPipe iris model in both photos and triangulated (landmark stage), measured along the fitted
-head's left-right axis; ``ipd_mm_pupils_calibrated`` the same less its mean error measured with
-the error model (+1.40 mm on the 60 calibration captures: the triangulated pupils sit 0.6–0.8 mm
-outward of the synthetic eyeball centres). :data:`IPD_METHOD` names the one reported as
-``ipd_mm`` ("pupils_calibrated", falling back to "pupils" without a model and to "eyeballs"
-without pupils). Held-out seed 11 (24 captures), mean |error| / max: pupils_calibrated 0.98 / 2.2
-mm, pupils 1.29 / 3.1, eyeballs (calibrated fit) 1.36 / 6.3, landmarks 2.05 / 4.9 (without
-rendering, from rig landmarks with 1 px noise, eyeballs: 0.09 mm). Averaging the iris model
+head's left-right axis; ``ipd_mm_pupils_calibrated`` the same less its mean error against the
+synthetic truth measured with the error model (+1.40 mm on the 60 calibration captures).
+:data:`IPD_METHOD` names the one reported as ``ipd_mm``: "pupils" (falling back to "eyeballs"
+without pupils). Held-out seed 11 (24 captures), mean |error| / max against truth.json:
+pupils_calibrated 0.98 / 2.2 mm, pupils 1.29 / 3.1, eyeballs (calibrated fit) 1.36 / 6.3,
+landmarks 2.05 / 4.9. "pupils" is the default although "pupils_calibrated" scores better there,
+because the difference is the synthesizer's, not a measurement error: truth.json's IPD is the
+distance between the rig's eyeball centres, but the synth renders each iris where the face
+photo had it (the photo's iris warped into the layout, ``synth.capture.eyeball_layout_px``),
+0.6–0.7 mm outward of the eyeball centre on average and −1 to +3.3 mm in IPD per photo (the
+photo explains 53 % of the error variance). Against the pupils the synth actually renders, the
+triangulated pupils' IPD errs by +0.01 ± 0.40 mm (mean |error| 0.31 mm, 40 held-out captures);
+the calibrated estimate would subtract a synthetic artefact from real subjects' IPD. (Without
+rendering, from rig landmarks with 1 px noise, eyeballs: 0.09 mm.) Averaging the iris model
 over 8 jittered eye crops did not help (sd 1.10 → 1.06 mm).
 """
 from __future__ import annotations
@@ -70,7 +77,7 @@ import numpy as np
 #: which IPD estimate becomes ``ipd_mm`` ("pupils", "eyeballs", "landmarks" or "landmarks_rig");
 #: see the module docstring. "pupils" needs the triangulated pupils (landmark stage, MediaPipe
 #: iris model); without them IPD_FALLBACK is used.
-IPD_METHOD = "pupils_calibrated"
+IPD_METHOD = "pupils"
 IPD_FALLBACK = "eyeballs"
 #: z weight of the inner landmarks; 1.0 is the paper's Eq. 2 (see landmark_scales)
 DEPTH_WEIGHT = 1.0

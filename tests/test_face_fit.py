@@ -289,18 +289,22 @@ def test_prior_and_held_weights(fake_rig, cal):
     assert ff.fit_face_shape(qd, fake_rig, error_model=held).weights[3] == 0.5
 
 
-def test_calibrated_pupil_ipd_is_the_default(fake_rig, cal):
+def test_pupil_ipd_estimates(fake_rig, cal):
     model = _fake_model(fake_rig)
     rng = np.random.default_rng(25)
     q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
     x_head = truth["R"][:, 0]
     pupils = np.array([-0.031 * x_head, 0.031 * x_head]) + [0, 1.7, 0]
-    fit = ff.fit_face_shape(_q_with_offset(q, truth, model), fake_rig, error_model=model, pupils_3d=pupils)
-    assert fit.ipd_method == "pupils_calibrated" == ff.IPD_METHOD
-    assert fit.ipd_mm_pupils == pytest.approx(62.0, abs=1e-6)
-    assert fit.ipd_mm == fit.ipd_mm_pupils_calibrated == pytest.approx(62.0 - 1.25, abs=1e-6)
-    # no model: the raw pupil distance; no pupils: the eyeballs
-    assert ff.fit_face_shape(q, fake_rig, pupils_3d=pupils).ipd_method == "pupils"
+    qd = _q_with_offset(q, truth, model)
+    fit = ff.fit_face_shape(qd, fake_rig, error_model=model, pupils_3d=pupils)
+    # the default is the measured pupil distance (the calibrated one removes a synthetic artefact)
+    assert fit.ipd_method == "pupils" == ff.IPD_METHOD
+    assert fit.ipd_mm == fit.ipd_mm_pupils == pytest.approx(62.0, abs=1e-6)
+    assert fit.ipd_mm_pupils_calibrated == pytest.approx(62.0 - 1.25, abs=1e-6)
+    cal_fit = ff.fit_face_shape(qd, fake_rig, error_model=model, pupils_3d=pupils, ipd_method="pupils_calibrated")
+    assert cal_fit.ipd_method == "pupils_calibrated" and cal_fit.ipd_mm == pytest.approx(62.0 - 1.25, abs=1e-6)
+    # asked for the calibrated estimate without a model: the raw pupil distance; no pupils: the eyeballs
+    assert ff.fit_face_shape(q, fake_rig, pupils_3d=pupils, ipd_method="pupils_calibrated").ipd_method == "pupils"
     assert ff.fit_face_shape(q, fake_rig).ipd_method == ff.IPD_FALLBACK
     with pytest.raises(ValueError, match="no detector error model"):
         ff.fit_face_shape(q, fake_rig, method="calibrated")

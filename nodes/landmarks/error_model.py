@@ -22,7 +22,10 @@ re-establishes the correspondence against the detector, as data:
 - ``prior_sd``: the standard deviation (in weight units) of the Gaussian prior toward 0.5 (MAP),
   chosen on the calibration captures; ``held`` names weights the detector cannot recover there
   (their fitted value is uncorrelated or anti-correlated with the truth): they stay at 0.5.
-- ``ipd_pupils_bias_mm``: the mean error of the triangulated-pupil IPD on the same captures.
+- ``ipd_pupils_bias_mm``: the mean error of the triangulated-pupil IPD against truth.json on the
+  same captures (+1.40 mm). Not a measurement error: the synth renders the photo's iris, not the
+  eyeball centre its truth names (face_fitter's docstring); used only by the opt-in
+  ``ipd_method="pupils_calibrated"``.
 
 ``rig_correspondence_proposal_dlib.json`` beside this module is the same correspondence as rig
 data for the rig's owner: for each landmark the point of the w = 0.5 head (or eyeball) surface
