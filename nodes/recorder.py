@@ -13,6 +13,8 @@ from avatarbooth.runtime import Node
 
 
 class Recorder(Node):
+    """Every stored message (a consumer of all topics) -> one MCAP file, acknowledged only once written."""
+
     name = "recorder"
     inputs = ["*"]
     outputs = []

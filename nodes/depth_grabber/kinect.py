@@ -12,6 +12,8 @@ from avatarbooth.devices.depth_node import DepthGrabberDevice
 
 
 class DepthGrabberKinect(DepthGrabberDevice):
+    """Trigger -> DepthFrame from a Kinect v2 (libfreenect2)."""
+
     kind = "kinect"
 
     def source_kwargs(self) -> dict:

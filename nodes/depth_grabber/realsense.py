@@ -10,6 +10,8 @@ from avatarbooth.devices.depth_node import DepthGrabberDevice
 
 
 class DepthGrabberRealSense(DepthGrabberDevice):
+    """Trigger -> DepthFrame from a RealSense, resampled into the calibration's depth intrinsics."""
+
     kind = "realsense"
 
     def source_kwargs(self) -> dict:

@@ -96,6 +96,8 @@ def make_backend(params: dict):
 
 
 class DSLRTriggerPTP(Node):
+    """Trigger -> StereoPair from the two EOS bodies (setup opens and checks them; see the module docstring)."""
+
     name = "dslr_trigger"
     inputs = ["Trigger"]
     outputs = ["StereoPair"]
