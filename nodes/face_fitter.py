@@ -279,6 +279,48 @@ def eq2_whitened_residuals(x: np.ndarray, q: np.ndarray, F0: np.ndarray, B: np.n
     return f, J
 
 
+def reprojection_residuals(x: np.ndarray, points: np.ndarray, cameras: list, F0: np.ndarray, B: np.ndarray,
+                           weights: np.ndarray, jacobian: bool = True):
+    """Image-space alternative to Eq. 2: f = vec(ω_i (π_k(R M_i(w) + t) − p_k,i)) over both cameras,
+    and the exact Jacobian through the pinhole projection.
+
+    Args:
+        x: (n + 6,) [w, r, t]; points: (K, N, 2) undistorted detections, pixels;
+        cameras: K tuples (K (3, 3), R (3, 3), t (3,)); F0 (N, 3); B (n, N, 3);
+        weights: (N,) ω_i (1/σ, px⁻¹ up to a common scale).
+    Returns:
+        f (K·N·2,) and, when asked, J (K·N·2, n + 6).
+    """
+    n = B.shape[0]
+    w, r, t = x[:n], x[n:n + 3], x[n + 3:]
+    M = F0 + np.tensordot(w, B, 1)
+    R, dR = rodrigues(r)
+    X = M @ R.T + t
+    if jacobian:
+        dX = np.concatenate([B @ R.T, np.einsum("jab,ib->jia", dR, M), np.broadcast_to(np.eye(3)[:, None, :], (3, len(F0), 3))])
+    fs, Js = [], []
+    for k, (K, Rc, tc) in enumerate(cameras):
+        h = (X @ Rc.T + tc) @ K.T
+        uv = h[:, :2] / h[:, 2:3]
+        fs.append((weights[:, None] * (uv - points[k])).ravel())
+        if jacobian:
+            D = (K[None, :2, :] - uv[:, :, None] * K[None, 2:3, :]) / h[:, 2, None, None] @ Rc  # (N, 2, 3): ∂uv/∂X
+            Js.append((np.einsum("iab,jib->jia", D, dX) * weights[None, :, None]).reshape(n + 6, -1).T)
+    f = np.concatenate(fs)
+    return (f, np.vstack(Js)) if jacobian else f
+
+
+def undistorted_points(camera, points: np.ndarray) -> np.ndarray:
+    """(N, 2) pixel points with the camera's lens distortion removed (same K)."""
+    dist = np.asarray(getattr(camera, "dist", np.zeros(5)), np.float64)
+    if not np.any(dist):
+        return np.asarray(points, np.float64)
+    import cv2
+
+    return cv2.undistortPoints(np.asarray(points, np.float64).reshape(-1, 1, 2), np.asarray(camera.K, np.float64),
+                               dist, P=np.asarray(camera.K, np.float64)).reshape(-1, 2)
+
+
 def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_iter: int = 50,
                    init_weights: float = 0.5, ipd_method: str | None = None,
                    depth_weight: float | None = None, pupils_3d: np.ndarray | None = None,
@@ -307,13 +349,15 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
         depth_weight: z weight of the inner landmarks in "eq2" (default :data:`DEPTH_WEIGHT`; 1 = Eq. 2).
         pupils_3d: (2, 3) triangulated pupil centres when the landmark stage found them; gives
             the "pupils" IPD (the default when present, else "eyeballs").
-        points_2d, calibration: (2, 68, 2) detections in c1, c2 and the station calibration
-            (accepted from the landmark stage; the image-space fit was measured worse, see
-            the module docstring, and is not used).
+        points_2d, calibration: (2, 68, 2) detections in c1, c2 and the station calibration:
+            needed by ``method="reprojection"`` only (measured worse, see the module docstring).
         detector: the backend that found the landmarks ("dlib", "mediapipe"): selects its
             stored error model. None (synthetic truth, tests) = no model.
         error_model: an :class:`ErrorModel` to use instead of the stored one.
-        method: "eq2" or "calibrated" (default: "calibrated" when a model is available).
+        method: "eq2", "calibrated" (default when a model is available), or "reprojection": the
+            rig fitted to the 2-D detections of both photos (reprojection error, exact Jacobian
+            through the projection; the model's offsets when available; jaw weight 0.5) —
+            measured for comparison, not a default.
         robust_rounds: "calibrated" only: refits with Cauchy weights (scale :data:`ROBUST_C` σ)
             on each landmark's Mahalanobis residual (0 = plain least squares).
     Returns:
@@ -327,8 +371,10 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
         raise ValueError(f"landmarks_3d must be 68 finite 3-D points, got shape {q.shape}")
     model = error_model if error_model is not None else load_error_model(detector, rig)
     method = method or ("calibrated" if model is not None else "eq2")
-    if method not in ("eq2", "calibrated"):
-        raise ValueError(f"method must be eq2 or calibrated, got {method!r}")
+    if method not in ("eq2", "calibrated", "reprojection"):
+        raise ValueError(f"method must be eq2, calibrated or reprojection, got {method!r}")
+    if method == "reprojection" and (points_2d is None or calibration is None):
+        raise ValueError("method='reprojection' needs points_2d (2, 68, 2) and the calibration")
     if method == "calibrated" and model is None:
         raise ValueError(f"no detector error model for {detector!r} and this rig: build one with "
                          "`avatarbooth fit-face-model`, or use method='eq2'")
@@ -337,7 +383,7 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
     F0 = np.asarray(rig.face_landmarks(np.zeros(n)), np.float64)
     inner = np.asarray(getattr(rig, "landmark_inner", np.arange(68) >= 17), bool)
     S = landmark_scales(inner, DEPTH_WEIGHT if depth_weight is None else depth_weight)
-    F0m = F0 + model.offset if method == "calibrated" else F0
+    F0m = F0 + model.offset if (method != "eq2" and model is not None) else F0
     w0 = np.full(n, float(init_weights))
     lower = np.concatenate([np.zeros(n), np.full(6, -np.inf)])
     upper = np.concatenate([np.ones(n), np.full(6, np.inf)])
@@ -356,6 +402,15 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
         lower[held] = upper[held] = 0.5
         x0 = np.clip(x0, lower, upper)
         fun = lambda x: eq2_whitened_residuals(x, q, F0m, B, L, prior)  # noqa: E731
+    elif method == "reprojection":
+        from avatarbooth.cameras import Calibration
+
+        calib = calibration if isinstance(calibration, Calibration) else Calibration.from_dict(calibration)
+        cams_o = (calib.c1, calib.c2)
+        P2 = np.stack([undistorted_points(c, np.asarray(points_2d, np.float64)[k]) for k, c in enumerate(cams_o)])
+        cams = [(np.asarray(c.K, np.float64), np.asarray(c.R, np.float64), np.asarray(c.t, np.float64).ravel()) for c in cams_o]
+        omega = np.where(inner, 1.0, 0.5)
+        fun = lambda x: reprojection_residuals(x, P2, cams, F0m, B, omega)  # noqa: E731
     else:
         fun = lambda x: eq2_residuals(x, q, F0, B, S)  # noqa: E731
     if method == "calibrated" and robust_rounds:
@@ -525,7 +580,8 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
     lm = detect_stereo_landmarks(cap.c1_jpeg, cap.c2_jpeg, cap.calibration, backend, limits,
                                  names=(f"{cap.folder}/c1.jpg", f"{cap.folder}/c2.jpg"))
     t1 = time.perf_counter()
-    fit = fit_face_shape(lm.landmarks_3d, rig, pupils_3d=lm.pupils_3d, detector=lm.backend, **fit_opts)
+    fit = fit_face_shape(lm.landmarks_3d, rig, pupils_3d=lm.pupils_3d, detector=lm.backend, points_2d=lm.points_2d,
+                         calibration=cap.calibration, **fit_opts)
     t2 = time.perf_counter()
     out = {
         "capture": str(cap.folder), "capture_id": cap.capture_id, "best_camera": lm.best_camera,
@@ -733,7 +789,7 @@ def register(subparsers) -> None:
     p.add_argument("--backend", choices=("dlib", "mediapipe"), default=None)
     p.add_argument("--depth-weight", type=float, default=None,
                    help=f"z weight of the inner landmarks (default {DEPTH_WEIGHT}; 1 = the paper's Eq. 2)")
-    p.add_argument("--method", choices=("eq2", "calibrated"), default=None,
+    p.add_argument("--method", choices=("eq2", "calibrated", "reprojection"), default=None,
                    help="face fit: the paper's Eq. 2, or calibrated by the detector's measured error model (default when stored)")
     p.add_argument("--ipd-method", choices=IPD_METHODS, default=None,
                    help=f"which IPD estimate is ipd_mm (default {IPD_METHOD})")

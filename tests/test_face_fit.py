@@ -369,3 +369,25 @@ def test_model_of_other_landmark_vertices_falls_back_to_eq2(fake_rig, cal, tmp_p
     with pytest.warns(UserWarning, match="fit-face-model"):
         fit = ff.fit_face_shape(q, fake_rig, detector="fake")
     assert fit.method == "eq2"
+
+
+def test_reprojection_method(fake_rig, cal):
+    """The image-space fit: exact Jacobian; noise-free 2-D points give the truth."""
+    rng = np.random.default_rng(30)
+    q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
+    P2 = np.stack([c.project(q) for c in (cal.c1, cal.c2)])
+    cams = [(np.asarray(c.K, float), np.asarray(c.R, float), np.asarray(c.t, float).ravel()) for c in (cal.c1, cal.c2)]
+    F0 = fake_rig.face_landmarks(np.zeros(15)).astype(float)
+    B = fake_rig.landmark_basis
+    om = np.where(fake_rig.landmark_inner, 1.0, 0.5)
+    x = np.concatenate([rng.uniform(0, 1, 15), rng.normal(scale=0.05, size=3),
+                        truth["t"] + rng.normal(scale=0.01, size=3)])
+    f, J = ff.reprojection_residuals(x, P2, cams, F0, B, om)
+    h = 1e-7
+    Jn = np.stack([(ff.reprojection_residuals(x + h * e, P2, cams, F0, B, om, False)
+                    - ff.reprojection_residuals(x - h * e, P2, cams, F0, B, om, False)) / (2 * h) for e in np.eye(len(x))], 1)
+    assert np.abs(J - Jn).max() < 1e-5 * max(1.0, np.abs(J).max())
+    fit = ff.fit_face_shape(q, fake_rig, method="reprojection", points_2d=P2, calibration=cal)
+    assert fit.method == "reprojection" and np.abs(fit.weights - truth["weights"]).max() < 1e-3
+    with pytest.raises(ValueError, match="points_2d"):
+        ff.fit_face_shape(q, fake_rig, method="reprojection")
