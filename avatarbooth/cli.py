@@ -24,6 +24,7 @@ COMMAND_MODULES = [
     "avatarbooth.pipeline",              # process, evaluate, bench
     "avatarbooth.devices.commands",      # devices, calibrate
     "avatarbooth.avatars",               # avatars (the enrolled avatars of an output folder)
+    "avatarbooth.console.commands",      # console (the operator console in the browser)
 ]
 
 

@@ -1,0 +1,110 @@
+// Drives the operator console in headless Chromium like an operator (the console's browser test).
+// Usage: node browser_drive.mjs BASE_URL OUT_DIR TOOLS_DIR RECORDING
+//   1. a capture of "Grace Hopper" from the devices (a replay station has none: it fails, the page
+//      shows the stage, the reason and a Retake button);
+//   2. a capture of "Ada Lovelace" replaying RECORDING: the QA advice appears, the queue reaches
+//      "exported"; the page's Preview button loads the .vrm into the 3-D preview;
+//   3. a full-page screenshot OUT_DIR/console.png.
+// Prints one JSON object (what the page showed, with times in ms); exits 1 on a failed step.
+// playwright-core is loaded from TOOLS_DIR/node_modules (tools/js), Chromium from $CHROMIUM.
+import { createRequire } from 'node:module';
+import { mkdtempSync, rmSync } from 'node:fs';
+import { tmpdir } from 'node:os';
+import { join } from 'node:path';
+
+const [base, outDir, toolsDir, recording] = process.argv.slice(2);
+const { chromium } = createRequire(join(toolsDir, 'package.json'))('playwright-core');
+const exe = process.env.CHROMIUM || '/usr/bin/chromium';
+const profile = mkdtempSync(join(tmpdir(), 'avb-console-'));
+const report = { steps: [], logs: [] };
+const step = (name, extra = {}) => report.steps.push({ name, ms: Date.now() - t0, ...extra });
+const t0 = Date.now();
+
+const browser = await chromium.launchPersistentContext(profile, {
+  executablePath: exe,
+  headless: true,
+  args: ['--headless', '--no-sandbox', '--disable-gpu', '--disable-background-networking',
+    '--disable-component-update', '--no-first-run',
+    '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist'],
+  viewport: { width: 1280, height: 860 },
+  timeout: 60000,
+});
+let code = 0;
+try {
+  const page = browser.pages()[0] || await browser.newPage();
+  page.setDefaultTimeout(30000);
+  page.on('console', (m) => { if (report.logs.length < 50) report.logs.push(`${m.type()}: ${m.text()}`); });
+  page.on('pageerror', (e) => report.logs.push(`pageerror: ${e.message}`));
+  await page.goto(base, { timeout: 30000 });
+  await page.waitForFunction(() => document.getElementById('station').classList.contains('up'), null, { timeout: 30000 });
+  step('station up', { station: await page.textContent('#station') });
+
+  // 1. a capture without a recording on a replay station: fails at the player, with a Retake button
+  await page.getByLabel('Subject name').fill('Grace Hopper');
+  await page.getByLabel('Recording to replay').selectOption('');
+  await page.getByRole('button', { name: 'Capture', exact: true }).click();
+  await page.waitForSelector('#current[data-state="failed"] #retake-current', { timeout: 60000 });
+  report.failed = {
+    capture_id: await page.getAttribute('#current', 'data-capture-id'),
+    failure: (await page.textContent('#failure')).trim(),
+    queueRetake: await page.locator('#queue-body tr[data-state="failed"] button[data-action="retake"]').count(),
+  };
+  step('failed capture shown', report.failed);
+
+  // 2. a capture replaying the recording, submitted with Enter in the name field
+  await page.getByLabel('Subject name').fill('Ada Lovelace');
+  await page.getByLabel('Recording to replay').selectOption(recording);
+  await page.getByLabel('Gender').selectOption('female');
+  await page.getByLabel('Subject name').press('Enter');
+  await page.waitForFunction((old) => window.__console.selected && window.__console.selected !== old,
+    report.failed.capture_id, { timeout: 15000 });
+  const cid = await page.evaluate(() => window.__console.selected);
+  const tSubmit = Date.now();
+  await page.waitForSelector(`#current[data-capture-id="${cid}"] .passed`, { timeout: 120000 });
+  report.adviceMs = Date.now() - tSubmit;
+  await page.waitForSelector(`#queue-body tr[data-capture-id="${cid}"][data-state="exported"]`, { timeout: 120000 });
+  report.exportedMs = Date.now() - tSubmit;
+  report.exported = {
+    capture_id: cid,
+    queueState: await page.textContent(`#queue-body tr[data-capture-id="${cid}"] .badge`),
+    advice: await page.locator('#advice-list li').allTextContents(),
+    passed: await page.textContent('#current .passed'),
+  };
+  step('exported', report.exported);
+
+  // 3. the 3-D preview of that avatar
+  await page.click('#preview-current');
+  await page.waitForSelector('#preview[data-state="ready"]', { timeout: 90000 });
+  await page.waitForFunction(() => window.__consolePreview.frames > 20, null, { timeout: 60000 });
+  report.preview = await page.evaluate(() => {
+    const p = window.__consolePreview;
+    return { url: p.url, isVrm: p.isVrm, height: p.height, bones: p.bones, expressions: p.expressions,
+      frames: p.frames, ...p.preview.foregroundPixels() };
+  });
+  const r0 = await page.evaluate(() => window.__consolePreview.preview.turntable.rotation.y);
+  await page.waitForTimeout(500);
+  report.preview.turned = (await page.evaluate(() => window.__consolePreview.preview.turntable.rotation.y)) - r0;
+  report.preview.status = await page.textContent('#preview-status');
+  // stop the turntable from the keyboard: the avatar faces the camera for the screenshot
+  await page.focus('#rotate-button');
+  await page.keyboard.press('Enter');
+  report.preview.frontView = await page.getAttribute('#rotate-button', 'aria-pressed');
+  await page.waitForFunction((n) => window.__consolePreview.frames > n + 3, report.preview.frames + 5, { timeout: 30000 });
+  step('preview ready', report.preview);
+  report.screenshot = join(outDir, 'console.png');
+  await page.screenshot({ path: report.screenshot, fullPage: true });
+  step('screenshot');
+} catch (e) {
+  report.error = String(e.stack || e);
+  code = 1;
+  try {
+    const page = browser.pages()[0];
+    report.screenshot = join(outDir, 'console-error.png');
+    await page.screenshot({ path: report.screenshot, fullPage: true });
+  } catch (e2) { /* nothing more to show */ }
+} finally {
+  await browser.close();
+  rmSync(profile, { recursive: true, force: true });
+}
+process.stdout.write(JSON.stringify(report) + '\n');
+process.exit(code);
