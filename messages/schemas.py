@@ -315,6 +315,10 @@ class FaceShape(Message, kw_only=True):
     #: defaults, so older FaceShape bodies still decode: a compatible change, version stays 1.
     ipd_method: str = ""
     ipd_mm_pupils: float = math.nan
+    #: advice of the fit (e.g. a residual too large for a trustworthy shape), as
+    #: ``{check, ok, value, limit, advice}``; advice only — a poor fit never fails the capture
+    #: (DESIGN, QA). Compatible addition with a default: version stays 1.
+    qa: list[dict] = []
 
 
 class FaceTexture(Message, kw_only=True):

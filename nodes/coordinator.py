@@ -61,7 +61,8 @@ class Coordinator(Node):
     """Takes capture requests, triggers the devices, keeps the catalogue, ends every capture once."""
 
     name = "coordinator"
-    inputs = ["CaptureRequest", "StereoPair", "DepthFrame", "FaceLandmarks", "BodyShape", "AvatarReady", "StageError"]
+    inputs = ["CaptureRequest", "StereoPair", "DepthFrame", "FaceLandmarks", "FaceShape", "BodyShape", "AvatarReady",
+              "StageError"]
     outputs = ["Trigger", "CaptureStatus", "StereoPair", "DepthFrame"]
     join = False   # every input on its own, not joined
 
@@ -340,7 +341,7 @@ class Coordinator(Node):
                 c["got"].add(schema)
                 c["serials"]["depth"] = msg.serial
                 self.check_serials(c, {"depth": msg.serial}, {"depth": msg.depth_camera.get("serial", "")})
-            elif schema in ("FaceLandmarks", "BodyShape"):
+            elif schema in ("FaceLandmarks", "FaceShape", "BodyShape"):
                 c["qa"].extend(q for q in msg.qa if isinstance(q, dict))
                 if c["state"] in ("requested", "captured"):
                     c["state"] = "processing"

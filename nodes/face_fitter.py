@@ -527,10 +527,25 @@ def face_shape_message(fit: FaceFit, rig):
     )
 
 
+def fit_quality_check(rms_mm: float, limit_mm: float) -> dict:
+    """QA advice on the residual of Eq. 2 (paper §5.2): ``{check, ok, value, limit, advice}``.
+
+    A large RMS (mm) means the detected landmarks and the rig disagree — a landmark detection
+    gone wrong in one photo, a non-neutral expression, or a calibration that is off. It is
+    advice, not a failure: only no face, a large second face and no subject fail a capture
+    (DESIGN, QA); the avatar is still made and the operator decides on a retake.
+    """
+    ok = bool(np.isfinite(rms_mm) and rms_mm <= limit_mm)
+    advice = "" if ok else (f"the face shape fits the landmarks poorly (RMS {rms_mm:.1f} mm > {limit_mm:.0f} mm): "
+                            "check the landmark preview; if points are off the face, capture again")
+    return {"check": "face_fit_rms_mm", "ok": ok, "value": round(float(rms_mm), 2), "limit": float(limit_mm),
+            "advice": advice}
+
+
 class FaceFitter(_node_base()):
     """FaceLandmarks -> FaceShape. Parameters: ``tolerance`` (1e-10), ``max_iterations`` (50),
     ``ipd_method`` (pupils|eyeballs|landmarks|landmarks_rig), ``depth_weight`` (z weight of the inner
-    landmarks), ``max_rms_mm`` (fail the stage above it; default 25)."""
+    landmarks), ``max_rms_mm`` (QA advice above it; default 25)."""
 
     name = "face_fitter"
     inputs = ["FaceLandmarks"]
@@ -557,11 +572,9 @@ class FaceFitter(_node_base()):
                              pupils_3d=pupils.get("points_3d"), detector=detector, method=self.params.get("method"))
         ctx.log(f"IPD {fit.ipd_mm:.1f} mm ({fit.ipd_method}), face fit {fit.method}", ipd_mm_pupils=fit.ipd_mm_pupils,
                 ipd_mm_eyeballs=fit.ipd_mm_eyeballs, ipd_mm_landmarks=fit.ipd_mm_landmarks)
-        limit = float(self.params.get("max_rms_mm", 25.0))
-        if fit.rms_mm > limit:
-            raise StageFailure(f"the face shape does not fit the landmarks (RMS {fit.rms_mm:.1f} mm > {limit:.0f} mm) — "
-                               "the landmarks are wrong (check the photos' QA) or the calibration is off; capture again")
-        return [face_shape_message(fit, self.rig)]
+        msg = face_shape_message(fit, self.rig)
+        msg.qa = [fit_quality_check(fit.rms_mm, float(self.params.get("max_rms_mm", 25.0)))]
+        return [msg]
 
 
 # ----------------------------------------------------------------------------- command

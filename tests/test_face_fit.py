@@ -193,9 +193,14 @@ def test_node_fits_face_landmarks(cal):
         assert np.allclose([shape.weights[k] for k in rig.face_names], truth["weights"], atol=1e-3)
         assert shape.ipd_mm == pytest.approx(truth["eyeball_distance_mm"], abs=1e-2)
         assert shape.rotation.shape == (3, 3) and shape.iterations >= 1
-        # garbage landmarks fail this capture; the node keeps serving
-        with pytest.raises(StageFailure, match="does not fit"):
-            runner.run({"FaceLandmarks": msg(q + rng.normal(scale=0.1, size=q.shape))})
+        assert shape.qa and shape.qa[0]["check"] == "face_fit_rms_mm" and shape.qa[0]["ok"]
+        # garbage landmarks: a poor fit is advice for the operator, not a failed capture (DESIGN, QA)
+        bad = runner.run({"FaceLandmarks": msg(q + rng.normal(scale=0.1, size=q.shape))})[0]
+        assert bad.qa[0]["check"] == "face_fit_rms_mm" and not bad.qa[0]["ok"]
+        assert bad.qa[0]["value"] > bad.qa[0]["limit"] and "capture again" in bad.qa[0]["advice"]
+        # landmarks that could not be triangulated fail this capture; the node keeps serving
+        with pytest.raises(StageFailure, match="NaN"):
+            runner.run({"FaceLandmarks": msg(np.full_like(q, np.nan))})
         assert runner.run({"FaceLandmarks": msg(q)})[0].ipd_mm == pytest.approx(shape.ipd_mm)
         # pupils forwarded by the landmark stage become the reported IPD
         x_head = truth["R"][:, 0]
