@@ -1,9 +1,10 @@
 // Drives the operator console in headless Chromium like an operator (the console's browser test).
 // Usage: node browser_drive.mjs BASE_URL OUT_DIR TOOLS_DIR RECORDING
-//   1. a capture of "Grace Hopper" from the devices (a replay station has none: it fails, the page
-//      shows the stage, the reason and a Retake button);
+//   1. a capture of "Grace Hopper" from the devices (a replay station has none: a player fails it, the page
+//      shows the stage, the reason and a Retake button), then its Retake (a new capture, failing alike);
 //   2. a capture of "Ada Lovelace" replaying RECORDING: the QA advice appears, the queue reaches
-//      "exported"; the page's Preview button loads the .vrm into the 3-D preview;
+//      "exported"; the page's Preview button loads the .vrm into the 3-D preview, which turns until
+//      its "Front view" toggle (pressed from the keyboard) stops it facing the camera;
 //   3. a full-page screenshot OUT_DIR/console.png.
 // Prints one JSON object (what the page showed, with times in ms); exits 1 on a failed step.
 // playwright-core is loaded from TOOLS_DIR/node_modules (tools/js), Chromium from $CHROMIUM.
@@ -50,6 +51,15 @@ try {
     queueRetake: await page.locator('#queue-body tr[data-state="failed"] button[data-action="retake"]').count(),
   };
   step('failed capture shown', report.failed);
+  // Retake from the advice panel: a new capture of the same subject (it fails the same way here)
+  await page.click('#retake-current');
+  await page.waitForFunction((old) => window.__console.selected && window.__console.selected !== old,
+    report.failed.capture_id, { timeout: 15000 });
+  report.retake = { capture_id: await page.evaluate(() => window.__console.selected) };
+  await page.waitForSelector(`#current[data-capture-id="${report.retake.capture_id}"][data-state="failed"]`, { timeout: 60000 });
+  report.retake.subject = (await page.textContent('#current .current-title strong')).trim();
+  report.retake.message = (await page.textContent('#form-message')).trim();
+  step('retake shown', report.retake);
 
   // 2. a capture replaying the recording, submitted with Enter in the name field
   await page.getByLabel('Subject name').fill('Ada Lovelace');
@@ -57,7 +67,7 @@ try {
   await page.getByLabel('Gender').selectOption('female');
   await page.getByLabel('Subject name').press('Enter');
   await page.waitForFunction((old) => window.__console.selected && window.__console.selected !== old,
-    report.failed.capture_id, { timeout: 15000 });
+    report.retake.capture_id, { timeout: 15000 });
   const cid = await page.evaluate(() => window.__console.selected);
   const tSubmit = Date.now();
   await page.waitForSelector(`#current[data-capture-id="${cid}"] .passed`, { timeout: 120000 });
@@ -89,7 +99,8 @@ try {
   await page.focus('#rotate-button');
   await page.keyboard.press('Enter');
   report.preview.frontView = await page.getAttribute('#rotate-button', 'aria-pressed');
-  await page.waitForFunction((n) => window.__consolePreview.frames > n + 3, report.preview.frames + 5, { timeout: 30000 });
+  const framesNow = await page.evaluate(() => window.__consolePreview.frames);
+  await page.waitForFunction((n) => window.__consolePreview.frames > n + 2, framesNow, { timeout: 30000 });
   step('preview ready', report.preview);
   report.screenshot = join(outDir, 'console.png');
   await page.screenshot({ path: report.screenshot, fullPage: true });
