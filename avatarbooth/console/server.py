@@ -35,6 +35,7 @@ import mimetypes
 import os
 import shutil
 import socket
+import sqlite3
 import threading
 import time
 import urllib.parse
@@ -219,6 +220,38 @@ def safe_file(root: Path, rel: str) -> Path | None:
     return path if path.is_file() else None
 
 
+def catalogue_rows(path: Path, limit: int = 50) -> list[dict]:
+    """The newest ``limit`` captures of a stopped station's catalogue, each with its ``avatar`` row,
+    shaped like the coordinator's status rows; read-only (the console never writes the catalogue)."""
+    from avatarbooth.store import JSON_COLUMNS
+
+    def decode(r) -> dict:
+        d = dict(r)
+        for k in JSON_COLUMNS:
+            if isinstance(d.get(k), str):
+                try:
+                    d[k] = json.loads(d[k])
+                except ValueError:
+                    pass
+        return d
+
+    db = sqlite3.connect(f"file:{Path(path).resolve()}?mode=ro", uri=True, timeout=2.0)
+    db.row_factory = sqlite3.Row
+    try:
+        rows = [decode(r) for r in db.execute("SELECT * FROM captures ORDER BY requested_at DESC LIMIT ?", (int(limit),))]
+        ids = [r["capture_id"] for r in rows]
+        avatars = {}
+        if ids:
+            marks = ",".join("?" * len(ids))
+            avatars = {a["capture_id"]: a for a in
+                       (decode(r) for r in db.execute(f"SELECT * FROM avatars WHERE capture_id IN ({marks})", ids))}
+    finally:
+        db.close()
+    for r in rows:
+        r["avatar"] = avatars.get(r["capture_id"])
+    return rows
+
+
 # ------------------------------------------------------------------------------------------ station
 class StationSource:
     """The console's view of a station: the running coordinator and bus when there is one, else the
@@ -230,6 +263,7 @@ class StationSource:
         self.out_override = Path(out) if out else None
         self.timeout_s = timeout_s
         self._avatars: dict = {}   # (capture_id, run_id) -> avatar row of an exported run
+        self._lock = threading.Lock()
 
     # -- finding the station
     def client(self):
@@ -305,36 +339,33 @@ class StationSource:
         path = store / "catalogue.sqlite" if store else None
         if path is None or not path.is_file():
             return [], "none"
-        from avatarbooth.store import Catalogue
-
-        cat = Catalogue(path)
         try:
-            rows = cat.captures(limit=int(limit))
-            for r in rows:
-                r["avatar"] = (cat.get(r["capture_id"]) or {}).get("avatar")
-            return rows, "catalogue"
-        finally:
-            cat.close()
+            return catalogue_rows(path, int(limit)), "catalogue"
+        except sqlite3.Error as exc:
+            raise ConsoleError(503, f"no station runs and its catalogue {path} cannot be read ({exc})") from None
 
     def with_avatars(self, rows: list[dict]) -> list[dict]:
         """The coordinator's list rows lack the avatar (files, height, IPD) that a single-capture
         status has: fetch it once per exported run with one ``ids`` request, then cache it."""
         cache = self._avatars
-        need = [r["capture_id"] for r in rows if r.get("state") == "exported" and not r.get("avatar")
-                and (r["capture_id"], r.get("run_id")) not in cache]
+        with self._lock:
+            need = [r["capture_id"] for r in rows if r.get("state") == "exported" and not r.get("avatar")
+                    and (r["capture_id"], r.get("run_id")) not in cache]
+        full = []
         if need:
             try:
                 full = self.coordinator({"cmd": "status", "ids": need})["captures"]
             except ConsoleError:
                 full = []
+        with self._lock:
             for f in full:
                 if f.get("avatar"):
                     cache[(f["capture_id"], f.get("run_id"))] = f["avatar"]
-        for r in rows:
-            if not r.get("avatar"):
-                r["avatar"] = cache.get((r["capture_id"], r.get("run_id")))
-        while len(cache) > 2000:
-            cache.pop(next(iter(cache)))
+            for r in rows:
+                if not r.get("avatar"):
+                    r["avatar"] = cache.get((r["capture_id"], r.get("run_id")))
+            while len(cache) > 2000:
+                cache.pop(next(iter(cache)))
         return rows
 
     def capture_row(self, capture_id: str) -> dict:
