@@ -305,6 +305,9 @@ def evaluate_capture(capture, rig, result: PipelineResult, rng: np.random.Genera
     if face is not None:
         row["ipd_mm_signed"] = float(face.ipd_mm) - float(t["ipd_mm"])
         row["ipd_mm"] = abs(row["ipd_mm_signed"])
+        if "ipd_mm_eyeball_centres" in t:  # synth truth: ipd_mm = rendered pupils; the old truth for reference
+            row["ipd_mm_eyeball_centres_signed"] = float(face.ipd_mm) - float(t["ipd_mm_eyeball_centres"])
+            row["ipd_mm_eyeball_centres"] = abs(row["ipd_mm_eyeball_centres_signed"])
         tw = t.get("face_weights") or {}
         if tw:
             w_true = np.array([tw[n] for n in rig.face_names], float)
@@ -348,13 +351,15 @@ def summarize_evaluation(rows: list[dict]) -> dict:
         "failed": [{k: r[k] for k in ("capture_id", "stage", "reason")} for r in rows if r["status"] == "failed"],
         "height_cm": _stats(col("height_cm")),
         "ipd_mm": _stats(col("ipd_mm")),
+        "ipd_mm_vs_eyeball_centres": _stats(col("ipd_mm_eyeball_centres")),
         "face_weights_rmse": round(math.sqrt(float(np.mean(se))), 4) if se else None,
         "face_weights_rmse_1px": round(math.sqrt(float(np.mean(se1))), 4) if se1 else None,
         "gender_accuracy": round(float(np.mean(g)), 4) if g else None,
         "reprojection_px": _stats(col("reprojection_px"))["mean"],
         "landmark_nme": _stats(col("landmark_nme")),
         "landmark_nme_inner": _stats(col("landmark_nme_inner")),
-        "bias": {"height_cm": _signed_mean(col("height_cm_signed")), "ipd_mm": _signed_mean(col("ipd_mm_signed"))},
+        "bias": {"height_cm": _signed_mean(col("height_cm_signed")), "ipd_mm": _signed_mean(col("ipd_mm_signed")),
+                 "ipd_mm_vs_eyeball_centres": _signed_mean(col("ipd_mm_eyeball_centres_signed"))},
         "landmark_3d_mm": _stats(col("landmark_3d_mm")),
         "landmark_3d_inner_mm": _stats(col("landmark_3d_inner_mm")),
         "torso_weights_mae": _stats(col("torso_weights_mae"))["mean"],
@@ -739,6 +744,8 @@ def cmd_evaluate(args) -> int:
         print(f"{s['count']} captures, {s['exported']} exported; unavailable stages: {s['unavailable_stages'] or 'none'}")
         print(f"  height error cm  {s['height_cm']}   (target mean <= 1.0)")
         print(f"  IPD error mm     {s['ipd_mm']}   (target mean <= 1.0)")
+        if s["ipd_mm_vs_eyeball_centres"]["n"]:
+            print(f"    vs eyeball centres {s['ipd_mm_vs_eyeball_centres']} (the old synth truth, for reference)")
         print(f"  face weights RMSE {s['face_weights_rmse']} end to end (target <= 0.15); "
               f"{s['face_weights_rmse_1px']} from 1 px landmarks (target <= 0.05)")
         print(f"  gender accuracy  {s['gender_accuracy']}")

@@ -226,6 +226,23 @@ def test_synth_writes_readable_capture_folders_with_sane_truth(synth_dir, rig):
         pupils = np.asarray(t["pupils_3d"])
         assert abs(np.linalg.norm(pupils[1] - pupils[0]) * 1000 - t["ipd_mm"]) < 1e-3
         assert np.linalg.norm(pupils[0] - q[36:42].mean(0)) < 0.02
+        # ... the pupils as rendered (the photo's irises on the eyeballs), beside the eyeball centres
+        centres = np.asarray(t["eyeball_centres_3d"])
+        assert t["ipd_source"] in ("rendered_pupils", "eyeball_centres")
+        assert abs(np.linalg.norm(centres[1] - centres[0]) * 1000 - t["ipd_mm_eyeball_centres"]) < 1e-3
+        if t["ipd_source"] == "eyeball_centres":
+            np.testing.assert_allclose(pupils, centres)
+        else:
+            # the head (eyeballs included) is the rig's face mesh moved rigidly: same eyeball radius
+            face = rig.face_mesh(np.array([t["face_weights"][n] for n in rig.face_names]))
+            for k, name in enumerate(("eye_right", "eye_left")):
+                ev = face[rig.parts[name].vertices].astype(float)
+                radius = np.linalg.norm(ev - rig.eye_centers(face)[k], axis=1).max()
+                off = pupils[k] - centres[k]
+                r = np.linalg.norm(off)
+                assert radius - 5e-4 < r < radius + 1e-5  # on the eyeball's (faceted) surface
+                assert off[2] / r > 0.8  # in front: the subject faces +Z
+            assert abs(t["ipd_mm"] - t["ipd_mm_eyeball_centres"]) < 4.0
         # depth: a subject in front of the plate, about 1 % missing readings
         d, bg = cap.depth.astype(float), cap.background.astype(float)
         assert d.shape == bg.shape == (424, 512)

@@ -10,8 +10,12 @@ mapped onto its head (:mod:`avatarbooth.synth.faces`), imaged by a jittered synt
 - ``depth.png``: the subject's depth in front of a wall and the floor, Kinect-v2-like: Gaussian
   noise σ = 1.5 mm · (z / 1 m)², flying pixels at silhouette edges, ≈1 % missing readings,
   nothing beyond 4.5 m; ``background.png``: the same plate alone with fresh noise;
-- ``truth.json``: height (top of head over the floor), IPD (distance between the eyeball centres =
-  the pupils looking straight ahead), gender, face and body weights, the 68 landmark vertices.
+- ``truth.json``: height (top of head over the floor), IPD (distance between the pupils as rendered:
+  the photo's pupils, found by the iris model, mapped through the photo→texture warp and the
+  eyeballs' texture coordinates onto the eyeball surfaces, :func:`rendered_pupils`; the eyeball
+  centres' distance is kept as ``ipd_mm_eyeball_centres``, and is the IPD, ``ipd_source:
+  "eyeball_centres"``, when a photo's pupils are not found), gender, face and body weights, the
+  68 landmark vertices.
 
 Every random draw comes from ``numpy.random.default_rng([seed, index])``: a capture depends only
 on the seed and its index.
@@ -27,7 +31,8 @@ import numpy as np
 from avatarbooth.cameras import Calibration, Camera
 from avatarbooth.recording import Capture
 from avatarbooth.render import Roi, lambert_shading, projected_roi, render_depth, render_textured, vertex_normals
-from avatarbooth.synth.faces import FacePhoto, face_texture_from_photo
+from avatarbooth.synth.faces import (FacePhoto, face_texture_from_photo, iris_model_pupils,
+                                    layout_points_of_photo_points, photo_warp_maps)
 from avatarbooth.synth.station import scaled_camera, station_calibration
 from avatarbooth.synth.subject import Subject, make_subject
 
@@ -85,6 +90,77 @@ def _face_texture(photo: FacePhoto, rig) -> tuple[np.ndarray, np.ndarray]:
         _TEXTURE_CACHE[key] = face_texture_from_photo(photo, skin_over_patches(rig, ref), synthesis_mask(rig, mask),
                                                       rig.p_ref)
     return _TEXTURE_CACHE[key]
+
+
+def photo_pupils_layout_px(photo: FacePhoto, rig) -> np.ndarray | None:
+    """(2, 2) face-texture pixels [subject's right, left] where the photo's pupils land in the
+    synthetic face texture (the iris model's pupils, :func:`~avatarbooth.synth.faces.
+    iris_model_pupils`, mapped through the exact warp maps of the texture,
+    :func:`~avatarbooth.synth.faces.photo_warp_maps`, inverted); None when the pupils cannot be
+    found (no iris model, or a pupil outside its eye's landmark box). Cached per photo."""
+    key = ("pupils", photo.source, id(rig), rig.version)
+    if key not in _TEXTURE_CACHE:
+        result = None
+        pp = iris_model_pupils(photo.image, photo.points)
+        if pp is not None and np.all(np.isfinite(pp)):
+            ok = True
+            for k, sl in enumerate((slice(36, 42), slice(42, 48))):
+                eye = np.asarray(photo.points[sl], np.float64)
+                lo, hi = eye.min(0), eye.max(0)
+                pad = 0.15 * (hi[0] - lo[0])
+                ok &= bool(np.all(pp[k] >= lo - pad) and np.all(pp[k] <= hi + pad))
+            if ok:
+                maps = photo_warp_maps(photo.points, rig.p_ref, rig.face_texture_size)
+                lay = layout_points_of_photo_points(pp, maps)
+                if np.all(np.isfinite(lay)):
+                    result = lay
+        _TEXTURE_CACHE[key] = result
+    return _TEXTURE_CACHE[key]
+
+
+def rendered_pupils(rig, face_verts: np.ndarray, shown_verts: np.ndarray, eye_px: dict[str, np.ndarray],
+                    pupils_px: np.ndarray) -> np.ndarray | None:
+    """(2, 3) the rendered pupils [subject's right, left] on the shown eyeballs, station frame.
+
+    Each eyeball vertex samples the face texture at ``eye_px`` (:func:`eyeball_layout_px`); the
+    renderer interpolates those pixels linearly over each triangle, so the point of the eyeball
+    that shows texture pixel ``pupils_px[k]`` is found by barycentric coordinates in the
+    forward-facing eyeball triangle (unposed normal and centroid toward +Z of the eye centre)
+    whose texture triangle contains it, applied to the shown (posed, scaled) vertices.
+
+    Args:
+        face_verts: (V, 3) unposed face mesh (``rig.face_mesh(w)``); shown_verts: (V, 3) the
+            subject's vertices as rendered; eye_px: {"eye_right", "eye_left"} -> (n, 2) texture
+            pixels of each part's vertices; pupils_px: (2, 2) texture pixels [right, left].
+    Returns: (2, 3) float64 metres, or None if a pupil pixel is on no forward-facing triangle.
+    """
+    F = np.asarray(face_verts, np.float64)
+    X = np.asarray(shown_verts, np.float64)
+    centres = rig.eye_centers(F)
+    out = np.zeros((2, 3))
+    for k, name in enumerate(("eye_right", "eye_left")):
+        part = rig.parts[name]
+        start = part.vertices.start
+        tris = np.asarray(part.triangles, np.int64)
+        a, b, c = (F[tris[:, i]] for i in range(3))
+        n = np.cross(b - a, c - a)
+        g = (a + b + c) / 3.0
+        front = (np.einsum("ij,ij->i", n, g - centres[k]) > 0) & (g[:, 2] > centres[k][2])
+        t = tris[front]
+        uv = np.asarray(eye_px[name], np.float64)[t - start]  # (T, 3, 2)
+        p = np.asarray(pupils_px[k], np.float64)
+        e1, e2, d = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0], p - uv[:, 0]
+        det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            l1 = (d[:, 0] * e2[:, 1] - d[:, 1] * e2[:, 0]) / det
+            l2 = (e1[:, 0] * d[:, 1] - e1[:, 1] * d[:, 0]) / det
+        bary = np.stack([1 - l1 - l2, l1, l2], 1)
+        hit = np.nonzero(np.all(bary >= -1e-9, axis=1) & np.isfinite(det) & (np.abs(det) > 0))[0]
+        if not len(hit):
+            return None
+        j = hit[np.argmax(F[t[hit]].mean(1)[:, 2])]  # the frontmost, should several overlap
+        out[k] = bary[j] @ X[t[j]]
+    return out
 
 
 def eyeball_layout_px(rig, face_verts: np.ndarray) -> dict[str, np.ndarray]:
@@ -462,7 +538,11 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     t_subject = time.perf_counter()
 
     face_tex, gain = _face_texture(photo, rig)
-    atlas, atlas_px = texture_atlas(rig, face_tex, gain, eyeball_layout_px(rig, rig.face_mesh(subject.face_weights)))
+    face_verts = rig.face_mesh(subject.face_weights)
+    eye_px = eyeball_layout_px(rig, face_verts)
+    atlas, atlas_px = texture_atlas(rig, face_tex, gain, eye_px)
+    pupils_px = photo_pupils_layout_px(photo, rig)
+    pupils = None if pupils_px is None else rendered_pupils(rig, face_verts, subject.verts, eye_px, pupils_px)
     tris = np.concatenate(list(subject.triangles.values()))
     normals = vertex_normals(subject.verts, tris)
     shade = soft_box_shading(subject, rig, normals, rng)
@@ -487,12 +567,15 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     }
     truth = {
         "height_m": round(subject.height_m, 6),
-        "ipd_mm": round(subject.ipd_mm, 4),
+        "ipd_mm": round(subject.ipd_mm if pupils is None else float(np.linalg.norm(pupils[1] - pupils[0]) * 1e3), 4),
+        "ipd_source": "eyeball_centres" if pupils is None else "rendered_pupils",
+        "ipd_mm_eyeball_centres": round(subject.ipd_mm, 4),
         "gender": subject.gender,
         "face_weights": {n: round(float(x), 6) for n, x in zip(rig.face_names, subject.face_weights)},
         "body_weights": {n: round(float(x), 6) for n, x in zip(rig.body_names, subject.body_weights)},
         "landmarks_3d": np.round(subject.verts[rig.landmark_vertices], 6).tolist(),
-        "pupils_3d": np.round(subject.pupils, 6).tolist(),
+        "pupils_3d": np.round(subject.pupils if pupils is None else pupils, 6).tolist(),
+        "eyeball_centres_3d": np.round(subject.pupils, 6).tolist(),
         "extras": {
             "rig_version": rig.version,
             "face_photo": photo.name,

@@ -171,17 +171,18 @@ def face_extension_points(p: np.ndarray) -> np.ndarray:
     return np.concatenate([brows + 0.45 * (brows - c), brows + 0.9 * (brows - c), jaw + 0.18 * (jaw - c)])
 
 
-def warp_photo_to_layout(photo: np.ndarray, points: np.ndarray, p_ref: np.ndarray, size: int,
-                         grid_step: int = 4) -> np.ndarray:
-    """Warp a face photo into the face-texture layout, piecewise-affinely (paper §5.1's warp,
-    with a Delaunay triangulation instead of MLS).
+def photo_warp_maps(points: np.ndarray, p_ref: np.ndarray, size: int, grid_step: int = 4
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """The layout→photo maps of :func:`warp_photo_to_layout` (paper §5.1's warp, with a Delaunay
+    triangulation instead of MLS): piecewise-affine between the 68 landmarks plus extension and
+    ring points, evaluated on a grid every ``grid_step`` pixels and resized to the full texture.
 
     Args:
-        photo: (H, W, 3) uint8 BGR; points: (68, 2) its landmarks, pixels.
-        p_ref: (68, 2) the landmark positions in the layout, texture pixels.
+        points: (68, 2) the photo's landmarks, pixels; p_ref: (68, 2) layout positions, texture px.
         size: texture side, pixels.
     Returns:
-        (size, size, 3) uint8 BGR warped photo (I_warped).
+        (mx, my): two (size, size) float32 maps; layout pixel (x, y) shows photo pixel
+        (mx[y, x], my[y, x]) (``cv2.remap`` convention).
     """
     import cv2
     from scipy.spatial import Delaunay
@@ -213,7 +214,79 @@ def warp_photo_to_layout(photo: np.ndarray, points: np.ndarray, p_ref: np.ndarra
     # the grid covers 0..size-1 with nodes every grid_step: resize to the full map
     mx = cv2.resize(mx, (size, size), interpolation=cv2.INTER_LINEAR)
     my = cv2.resize(my, (size, size), interpolation=cv2.INTER_LINEAR)
+    return mx, my
+
+
+def warp_photo_to_layout(photo: np.ndarray, points: np.ndarray, p_ref: np.ndarray, size: int,
+                         grid_step: int = 4) -> np.ndarray:
+    """Warp a face photo into the face-texture layout, piecewise-affinely (paper §5.1's warp,
+    with a Delaunay triangulation instead of MLS; the maps are :func:`photo_warp_maps`).
+
+    Args:
+        photo: (H, W, 3) uint8 BGR; points: (68, 2) its landmarks, pixels.
+        p_ref: (68, 2) the landmark positions in the layout, texture pixels.
+        size: texture side, pixels.
+    Returns:
+        (size, size, 3) uint8 BGR warped photo (I_warped).
+    """
+    import cv2
+
+    mx, my = photo_warp_maps(points, p_ref, size, grid_step)
     return cv2.remap(photo, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def _bilinear(m: np.ndarray, x: float, y: float) -> float:
+    """Bilinear sample of a (H, W) map at pixel (x, y) (pixel centres at integers, clamped)."""
+    h, w = m.shape
+    x = min(max(x, 0.0), w - 1.0)
+    y = min(max(y, 0.0), h - 1.0)
+    x0, y0 = min(int(x), w - 2), min(int(y), h - 2)
+    fx, fy = x - x0, y - y0
+    top = m[y0, x0] * (1 - fx) + m[y0, x0 + 1] * fx
+    bot = m[y0 + 1, x0] * (1 - fx) + m[y0 + 1, x0 + 1] * fx
+    return float(top * (1 - fy) + bot * fy)
+
+
+def layout_points_of_photo_points(photo_pts: np.ndarray, maps: tuple[np.ndarray, np.ndarray],
+                                  iterations: int = 20, tol_px: float = 1e-3) -> np.ndarray:
+    """Invert the warp maps: the layout pixels that show the given photo pixels.
+
+    The rendered texture at layout position q (bilinear texture sampling) is the photo at the
+    bilinear interpolation of ``maps`` at q; this solves maps(q) = p by Newton's method (numerical
+    Jacobian of the bilinear map), started at the nearest map pixel of a coarse search.
+
+    Args:
+        photo_pts: (N, 2) photo pixels; maps: (mx, my) from :func:`photo_warp_maps`.
+    Returns:
+        (N, 2) float64 layout pixels; NaN where no layout pixel maps within 0.01 photo px.
+    """
+    mx, my = (np.asarray(m, np.float64) for m in maps)
+    out = np.full((len(photo_pts), 2), np.nan)
+    step = 4
+    cx, cy = mx[::step, ::step], my[::step, ::step]
+    for i, p in enumerate(np.asarray(photo_pts, np.float64)):
+        if not np.all(np.isfinite(p)):
+            continue
+        k = int(np.argmin((cx - p[0]) ** 2 + (cy - p[1]) ** 2))
+        q = np.array([(k % cx.shape[1]) * step, (k // cx.shape[1]) * step], np.float64)
+        for _ in range(iterations):
+            f = np.array([_bilinear(mx, *q), _bilinear(my, *q)]) - p
+            if np.hypot(*f) < tol_px:
+                break
+            h = 0.5
+            J = np.array([[_bilinear(mx, q[0] + h, q[1]) - _bilinear(mx, q[0] - h, q[1]),
+                           _bilinear(mx, q[0], q[1] + h) - _bilinear(mx, q[0], q[1] - h)],
+                          [_bilinear(my, q[0] + h, q[1]) - _bilinear(my, q[0] - h, q[1]),
+                           _bilinear(my, q[0], q[1] + h) - _bilinear(my, q[0], q[1] - h)]]) / (2 * h)
+            try:
+                q = q - np.linalg.solve(J, f)
+            except np.linalg.LinAlgError:
+                break
+            q = np.clip(q, 0, mx.shape[0] - 1)
+        f = np.array([_bilinear(mx, *q), _bilinear(my, *q)]) - p
+        if np.hypot(*f) < 0.01:
+            out[i] = q
+    return out
 
 
 def tint_to_skin(reference: np.ndarray, warped: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -241,3 +314,21 @@ def face_texture_from_photo(photo: FacePhoto, reference: np.ndarray, mask: np.nd
     m = np.asarray(mask, np.float32)[..., None]
     tex = m * warped.astype(np.float32) + (1 - m) * ref
     return np.clip(tex + 0.5, 0, 255).astype(np.uint8), gain
+
+
+def iris_model_pupils(bgr: np.ndarray, points: np.ndarray) -> np.ndarray | None:
+    """(2, 2) pupil centres [subject's right (36–41), left (42–47)] of a face photo, pixels, from
+    the MediaPipe iris model of the landmark part (``avatarbooth.nodes.landmarks.backends.
+    get_iris_model``); None when it is unavailable.
+
+    Chosen over a darkest-disc search inside the eye landmarks: on the London photos that search
+    lands 4–13 px (5–15 % of the eye width) up and outward of the iris centre, pulled by the lashes
+    and pushed off the catchlight, while the iris model sits on the iris centre."""
+    try:
+        from avatarbooth.nodes.landmarks.backends import get_iris_model
+    except ImportError:
+        return None
+    model = get_iris_model()
+    if model is None:
+        return None
+    return np.asarray(model.pupils(bgr, points), np.float64)
