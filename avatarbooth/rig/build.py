@@ -959,8 +959,9 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     collar = textures.rasterize_attribute(uv_px[sl["head"]], (tris["head"] - starts[1]).astype(np.int64),
                                           np.clip((collar_top - head_y) / 0.003 + 0.5, 0, 1),
                                           FACE_TEX)[0]
-    i_ref = textures.reference_face(uv_px, tris_all, p_ref, eye_px, eye_r_px, patches, FACE_TEX,
-                                    collar=collar)
+    # I_ref's neck stays plain skin: the suit's collar belongs to the body texture (painting it
+    # here, on the neck triangles that fold under the chin, drew jagged spikes into every face)
+    i_ref = textures.reference_face(uv_px, tris_all, p_ref, eye_px, eye_r_px, patches, FACE_TEX)
     vmask = np.zeros(V)
     head_uv = base.uvs[_first_uv(base, head_src)]
     vmask[sl["head"]] = np.maximum.reduce([uv_img(head_uv, face_mask_img),
@@ -970,6 +971,12 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
                                 p_ref, FACE_TEX)
     import cv2
     i_mask = i_mask * (1 - np.clip(cv2.GaussianBlur(collar, (0, 0), 6) * 1.5, 0, 1))
+    # folded head triangles (under the chin, at the silhouette) get UVs of their own in plain
+    # skin outside the face; I_mask above is kept from the frontal projection
+    head_px, folded_before, folded_free = unfold_folded_uvs(uv_px[sl["head"]], tris["head"] - starts[1],
+                                                               keep=lm_rows - starts[1])
+    folded_after = folded_uv_triangles(head_px, tris["head"] - starts[1])
+    uv_px[sl["head"]] = head_px
     helmet_patch = textures.free_patch(uv_px[sl["body"]], tris["body"] - starts[0], BODY_TEX)
     hv = mid[sl["helmet"]] - helm_centre
     ang = np.arctan2(hv[:, 0], hv[:, 2])
@@ -1054,6 +1061,8 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
                         "focal": round(layout.focal, 4), "cx": layout.cx, "cy": layout.cy,
                         "patches": patches},
         "helmet_patch_px": [int(x) for x in helmet_patch],
+        "head_uv_folded_triangles": {"projection": int(folded_before.sum()), "after_unfold": int(folded_after.sum()),
+                                     "moved_vertices": int(len(folded_free))},
         "joint_regressor_rms_m": round(reg_err, 6),
         "joint_regressor_rms_per_joint_mm": {n: round(float(e) * 1000, 2) for n, e in zip(JOINT_NAMES, reg_per_joint)},
         "landmark_condition": cond,
@@ -1140,6 +1149,54 @@ def make_face_layout(face_pts: np.ndarray, landmarks: np.ndarray) -> FaceLayout:
     cx = FACE_TEX / 2 - f * (lo[0] + hi[0]) / 2
     cy = (top + bottom) / 2 - f * (lo[1] + hi[1]) / 2
     return FaceLayout(origin, D, float(f), float(cx), float(cy))
+
+
+def signed_uv_area(px: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Twice the signed area of each triangle in texture pixels: px (V, 2), tris (T, 3) -> (T,)."""
+    a, b, c = px[tris[:, 0]], px[tris[:, 1]], px[tris[:, 2]]
+    return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+
+
+def folded_uv_triangles(px: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """(T,) bool: triangles whose UV orientation is against the majority's (folded over in the
+    frontal face layout of §4.1, so they reuse another surface's texels)."""
+    s = signed_uv_area(px, tris)
+    major = 1.0 if (s > 0).sum() >= (s < 0).sum() else -1.0
+    return np.sign(s) != major
+
+
+def unfold_folded_uvs(px: np.ndarray, tris: np.ndarray, keep=(), depth_px: float = 16.0,
+                      lo: float = 2.0, hi: float = FACE_TEX - 3.0):
+    """Fold the folded parts of the frontal face layout (§4.1) back out over their fold line.
+
+    px (V, 2) head-part texture pixels, tris (T, 3) local indices. The vertices used only by
+    folded triangles (except those in `keep`, e.g. the landmark vertices, whose UVs are p_ref) are
+    reflected across the nearest fold edge (an edge shared by a folded and
+    an unfolded triangle) to depth_px · tanh(d / depth_px) on the other side, i.e. into the
+    plain skin just outside the face outline (under the chin: below the chin line), instead of
+    onto the lips' and chin's pixels. Vertices shared with unfolded triangles keep their UVs (no
+    vertex is split: that would renumber the parts after the head). Returns (new px (V, 2),
+    folded (T,) bool before, moved vertex indices)."""
+    px = np.asarray(px, np.float64).copy()
+    fold = folded_uv_triangles(px, tris)
+    free = np.setdiff1d(np.unique(tris[fold]), np.concatenate([np.unique(tris[~fold]), np.asarray(keep, int)]))
+    if len(free) == 0:
+        return px, fold, free
+
+    def edges(t):
+        return {tuple(e) for e in np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), 1)}
+    seg = np.array(sorted(edges(tris[fold]) & edges(tris[~fold])))
+    a, ab = px[seg[:, 0]], px[seg[:, 1]] - px[seg[:, 0]]
+    p = px[free]
+    t = np.clip(np.einsum("psc,sc->ps", p[:, None] - a[None], ab) / np.maximum((ab ** 2).sum(1), 1e-12), 0, 1)
+    q = a[None] + t[..., None] * ab[None]                       # nearest point on each fold edge
+    k = ((p[:, None] - q) ** 2).sum(-1).argmin(1)
+    q = q[np.arange(len(p)), k]
+    d = p - q
+    n = np.linalg.norm(d, axis=1)
+    u = d / np.maximum(n, 1e-9)[:, None]
+    px[free] = np.clip(q - u * (depth_px * np.tanh(n / depth_px))[:, None], lo, hi)
+    return px, fold, free
 
 
 def face_patches() -> dict:
