@@ -197,6 +197,21 @@ def test_capture_body_must_be_json_from_this_origin(site):
     assert len(site["source"].requests) == 1
 
 
+def test_a_refused_post_does_not_poison_the_connection(site):
+    import http.client
+
+    conn = http.client.HTTPConnection("127.0.0.1", site["port"], timeout=10)
+    try:
+        conn.request("POST", "/api/capture", body=b"subject=Ada" * 100, headers={"Content-Type": "text/plain"})
+        res = conn.getresponse()
+        assert res.status == 415 and res.getheader("Connection") == "close"
+        res.read()
+        conn.request("GET", "/api/status")     # http.client reconnects; the next request is answered cleanly
+        assert conn.getresponse().status == 200
+    finally:
+        conn.close()
+
+
 def test_host_header_must_name_the_loopback_console(site):
     r = call(site["base"], "/api/status", headers={"Host": "rebound.example:80"})
     assert r[0] == 421 and "loopback" in js(r)["error"]

@@ -8,6 +8,7 @@ queue, opens its 3-D preview (three-vrm) and takes a screenshot. Skips without C
 """
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import re
 import os
@@ -68,14 +69,18 @@ def test_console_drives_a_capture_to_its_preview(tmp_path):
     from avatarbooth.synth.commands import synthesize
 
     caps = tmp_path / "caps"
-    synthesize(caps, 1, seed=3, dslr_scale=0.25)
-    (recording,) = [p.name for p in caps.iterdir() if (p / "capture.json").is_file()]
+    # the recording is rendered while the station starts (it is needed only by the second capture)
+    synth = concurrent.futures.ThreadPoolExecutor(1).submit(synthesize, caps, 1, seed=3, dslr_scale=0.25)
     out, store, run = tmp_path / "out", tmp_path / "store", short_run_dir(tmp_path)
     shots = tmp_path / "shots"
     shots.mkdir()
 
-    station = StationProc(REPO / "launch" / "replay.yaml", run, "--out", str(out), "--store", str(store),
-                          "--run", str(run), "--quiet")
+    try:
+        station = StationProc(REPO / "launch" / "replay.yaml", run, "--out", str(out), "--store", str(store),
+                              "--run", str(run), "--quiet")
+    finally:
+        synth.result(timeout=120)
+    (recording,) = [p.name for p in caps.iterdir() if (p / "capture.json").is_file()]
     console = None
     pids = station.pids()
     try:

@@ -272,14 +272,26 @@ class StationSource:
         return StationClient.find(self.run_dir)
 
     def state_file(self) -> dict:
-        """The last station.json (alive or not) of ``--run DIR`` or the default run root."""
+        """station.json of the running station, else the newest one (alive or not) of ``--run DIR``
+        or the default run root."""
         from avatarbooth.runtime.protocol import default_run_dir
 
+        try:
+            return self.client().state
+        except RuntimeError:
+            pass
         if self.run_dir is not None:
             files = [self.run_dir / "station.json"]
         else:
             root = default_run_dir()
-            files = sorted(root.glob("*/station.json"), key=lambda f: f.stat().st_mtime, reverse=True) if root.is_dir() else []
+
+            def mtime(f):
+                try:
+                    return f.stat().st_mtime
+                except OSError:
+                    return 0.0
+
+            files = sorted(root.glob("*/station.json"), key=mtime, reverse=True) if root.is_dir() else []
         for f in files:
             try:
                 return json.loads(f.read_text())
@@ -300,12 +312,11 @@ class StationSource:
         return Path(st) if st else None
 
     def info(self) -> dict:
-        state = self.state_file()
         try:
-            client = self.client()
+            state = self.client().state
             running, error = True, ""
-            state = client.state or state
         except RuntimeError as exc:
+            state = self.state_file()
             running, error = False, str(exc)
         return {"running": running, "name": state.get("station", ""), "launch_file": state.get("launch_file", ""),
                 "error": error}
@@ -508,6 +519,10 @@ def make_handler(app: ConsoleApp, allowed_hosts: set[str] | None):
             self.send_header("Content-Type", "application/json")
             self.send_header("Content-Length", str(len(data)))
             self.send_header("Cache-Control", "no-store")
+            if status >= 400 and self.command == "POST":
+                # a refused POST's body may still be unread: end the keep-alive connection
+                self.send_header("Connection", "close")
+                self.close_connection = True
             self.end_headers()
             if self.command != "HEAD":
                 self.wfile.write(data)
