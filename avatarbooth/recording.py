@@ -92,7 +92,9 @@ def decode_depth_png(data: bytes, where: str = "depth.png") -> np.ndarray:
     return arr
 
 
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename (readers never see half a file)."""
+    path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     with open(tmp, "wb") as fh:
         fh.write(data)
@@ -103,10 +105,10 @@ def write_capture(folder: str | os.PathLike, capture: Capture) -> Path:
     """Write a capture folder (creating it); every file is written atomically. Returns the folder."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    _write_bytes_atomic(folder / "c1.jpg", bytes(capture.c1_jpeg))
-    _write_bytes_atomic(folder / "c2.jpg", bytes(capture.c2_jpeg))
-    _write_bytes_atomic(folder / "depth.png", encode_depth_png(capture.depth))
-    _write_bytes_atomic(folder / "background.png", encode_depth_png(capture.background))
+    write_bytes_atomic(folder / "c1.jpg", bytes(capture.c1_jpeg))
+    write_bytes_atomic(folder / "c2.jpg", bytes(capture.c2_jpeg))
+    write_bytes_atomic(folder / "depth.png", encode_depth_png(capture.depth))
+    write_bytes_atomic(folder / "background.png", encode_depth_png(capture.background))
     capture.calibration.save(folder / "calibration.json")
     if capture.truth is not None:
         write_json_atomic(folder / "truth.json", capture.truth)

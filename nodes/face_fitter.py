@@ -74,6 +74,8 @@ from pathlib import Path
 
 import numpy as np
 
+from avatarbooth.runtime import Node
+
 #: which IPD estimate becomes ``ipd_mm`` ("pupils", "eyeballs", "landmarks" or "landmarks_rig");
 #: see the module docstring. "pupils" needs the triangulated pupils (landmark stage, MediaPipe
 #: iris model); without them IPD_FALLBACK is used.
@@ -500,21 +502,6 @@ def load_rig_or_none():
 
 # ----------------------------------------------------------------------------- node
 
-def _node_base():
-    try:
-        from avatarbooth.runtime import Node
-        return Node
-    except ImportError:
-        class Node:  # type: ignore[no-redef]
-            name = ""
-            inputs: list = []
-            outputs: list = []
-
-            def __init__(self, params=None, **kw):
-                self.params = dict(params or {})
-        return Node
-
-
 def face_shape_message(fit: FaceFit, rig):
     from avatarbooth.messages import FaceShape
 
@@ -542,7 +529,7 @@ def fit_quality_check(rms_mm: float, limit_mm: float) -> dict:
             "advice": advice}
 
 
-class FaceFitter(_node_base()):
+class FaceFitter(Node):
     """FaceLandmarks -> FaceShape. Parameters: ``tolerance`` (1e-10), ``max_iterations`` (50),
     ``ipd_method`` (pupils|eyeballs|landmarks|landmarks_rig), ``depth_weight`` (z weight of the inner
     landmarks), ``max_rms_mm`` (QA advice above it; default 25)."""

@@ -29,6 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from avatarbooth.runtime import Node
+
 from avatarbooth.nodes.landmarks.backends import (  # noqa: F401  (re-exported)
     BACKENDS, Face, LandmarkError, decode_image, get_backend, get_iris_model, read_image_file,
 )
@@ -205,22 +207,7 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
 
 # ----------------------------------------------------------------------------- node
 
-def _node_base():
-    try:
-        from avatarbooth.runtime import Node
-        return Node
-    except ImportError:  # the runtime is not installed in this checkout: a stand-in keeps imports working
-        class Node:  # type: ignore[no-redef]
-            name = ""
-            inputs: list = []
-            outputs: list = []
-
-            def __init__(self, params=None, **kw):
-                self.params = dict(params or {})
-        return Node
-
-
-class LandmarkDetector(_node_base()):
+class LandmarkDetector(Node):
     """StereoPair -> FaceLandmarks (replicable). Parameters: ``backend`` (dlib|mediapipe),
     ``licence_clean`` (true selects mediapipe), ``limits`` (or ``qa``: QA limits, see geometry.DEFAULT_LIMITS)."""
 

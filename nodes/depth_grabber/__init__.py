@@ -15,7 +15,7 @@ from pathlib import Path
 
 from avatarbooth.messages import DepthFrame
 
-from ..dslr_trigger import write_atomic
+from avatarbooth.recording import write_bytes_atomic
 
 
 class DepthRecordingError(ValueError):
@@ -58,7 +58,7 @@ def write_depth_frame(store_dir: str | os.PathLike, frame: DepthFrame) -> Path:
     folder = Path(store_dir)
     folder.mkdir(parents=True, exist_ok=True)
     for name, arr in (("depth.png", frame.depth), ("background.png", frame.background)):
-        write_atomic(folder / name, encode_depth_png(arr))
+        write_bytes_atomic(folder / name, encode_depth_png(arr))
     return folder
 
 
@@ -67,5 +67,5 @@ def copy_recorded_files(recording: str | os.PathLike, store_dir: str | os.PathLi
     src, folder = Path(recording), Path(store_dir)
     folder.mkdir(parents=True, exist_ok=True)
     for name in names:
-        write_atomic(folder / name, (src / name).read_bytes())
+        write_bytes_atomic(folder / name, (src / name).read_bytes())
     return folder

@@ -15,6 +15,7 @@ import os
 from pathlib import Path
 
 from avatarbooth.messages import StereoPair
+from avatarbooth.recording import write_bytes_atomic
 from avatarbooth.runtime import Node, StageFailure
 
 
@@ -48,21 +49,13 @@ def stereo_pair_from_folder(folder: str | os.PathLike) -> StereoPair:
                       captured_at=str(meta.get("captured_at", "")), trigger_skew_ms={})
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename (readers never see half a file)."""
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
-
-
 def write_stereo_pair(store_dir: str | os.PathLike, pair: StereoPair) -> Path:
     """Write c1.jpg, c2.jpg and calibration.json of ``pair`` into a store folder, atomically."""
     folder = Path(store_dir)
     folder.mkdir(parents=True, exist_ok=True)
-    write_atomic(folder / "c1.jpg", bytes(pair.c1_jpeg))
-    write_atomic(folder / "c2.jpg", bytes(pair.c2_jpeg))
-    write_atomic(folder / "calibration.json", json.dumps(pair.calibration, indent=2).encode())
+    write_bytes_atomic(folder / "c1.jpg", bytes(pair.c1_jpeg))
+    write_bytes_atomic(folder / "c2.jpg", bytes(pair.c2_jpeg))
+    write_bytes_atomic(folder / "calibration.json", json.dumps(pair.calibration, indent=2).encode())
     return folder
 
 
