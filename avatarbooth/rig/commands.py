@@ -24,7 +24,7 @@ def register(subparsers) -> None:
     v.add_argument("--out", required=True, help="folder for the PNGs")
     v.add_argument("--rig", default=None)
     v.add_argument("--only", default=None,
-                   help="comma-separated groups: landmarks,texture,visemes,identity,body (default all)")
+                   help="comma-separated groups: landmarks,texture,below,visemes,identity,body (default all)")
     v.add_argument("--json", action="store_true")
     v.set_defaults(func=cmd_preview)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

@@ -149,7 +149,7 @@ class _Scene:
 
 def write_previews(rig, out: Path, only: set | None = None) -> list[Path]:
     """Write the preview PNGs into `out` (all, or the groups in `only`: landmarks, texture,
-    visemes, arkit, identity, body); returns their paths."""
+    below, visemes, arkit, identity, body); returns their paths."""
     want = lambda g: only is None or g in only
     import cv2
     out = Path(out)
@@ -204,6 +204,25 @@ def write_previews(rig, out: Path, only: set | None = None) -> list[Path]:
         m8 = np.round(mask * 255).astype(np.uint8)
         files.append(out / "face_mask.png")
         cv2.imwrite(str(files[-1]), np.concatenate([cv2.cvtColor(m8, cv2.COLOR_GRAY2BGR), rig.reference_texture()], 1))
+
+    # 2b. the head from below without helmet: the under-chin and jaw sides (the folded part of
+    # the frontal layout); top: I_ref, bottom: where the subject's photo goes (I_mask, green)
+    if want("below"):
+        mask = rig.face_mask()
+        V = face - lm[8]
+        tint = np.clip(rig.reference_texture() * (1 - 0.5 * mask[..., None])
+                       + 0.5 * mask[..., None] * np.array([60.0, 200.0, 60.0]), 0, 255).astype(np.uint8)
+        tiles = []
+        for tex_face, what in ((scene.textures[1], "I_ref"), (tint, "I_mask")):
+            for deg in (0, -45, -75):
+                a = np.radians(deg)
+                R = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+                im = render(V @ R.T, scene.tris, scene.normals(V @ R.T), uv=rig.uv,
+                            textures=[scene.textures[0], tex_face], tri_texture=scene.tri_texture,
+                            center=np.zeros(3), scale=2500.0, size=(360, 360))
+                tiles.append(_label(im, f"{what}, from below {-deg} deg", scale=0.5))
+        files.append(out / "head_below.png")
+        cv2.imwrite(str(files[-1]), _grid(tiles, 3))
 
     # 3. visemes and ARKit units (mouth/face crops)
     if want("visemes"):
