@@ -77,7 +77,9 @@ VISEME_RECIPES: dict[str, dict[str, float]] = {
     "sil": {},
     "PP": {"jawOpen": .10, "mouthClose": .10, "mouthPress*": .5, "mouthRollUpper": .15, "mouthRollLower": .15},
     "FF": {"jawOpen": .12, "mouthRollLower": .55, "mouthUpperUp*": .25},
-    "TH": {"jawOpen": .18, "tongueOut": .35, "mouthLowerDown*": .1},
+    # TH: the tongue tip between the teeth (tongueOut .35 left it behind the lower teeth, and TH
+    # looked like DD; .8 lays it over the lower lip)
+    "TH": {"jawOpen": .15, "tongueOut": .7, "mouthLowerDown*": .1},
     "DD": {"jawOpen": .22, "mouthStretch*": .15, "mouthUpperUp*": .1, "mouthLowerDown*": .1},
     "kk": {"jawOpen": .28, "mouthStretch*": .25, "mouthLowerDown*": .1},
     "CH": {"jawOpen": .15, "mouthFunnel": .45, "mouthPucker": .15, "mouthUpperUp*": .3, "mouthLowerDown*": .3},
