@@ -47,7 +47,8 @@ class Subject:
         face_weights: (15,) the face identity weights of the head as shown (metric).
         body_weights: (4,) rig body weights used before the extra deformations.
         height_m: top of the head over the floor of the shown mesh.
-        pupils: (2, 3) eyeball centres [right, left] (= pupils looking straight ahead).
+        pupils: (2, 3) eyeball centres [right, left] (the rendered pupils, which the photo's irises
+            place, are computed in capture.py: truth.json `pupils_3d`).
         params: the random parameters beyond the rig's weights (for truth.json "extras").
     """
 
