@@ -3,6 +3,8 @@ errors and 0 warnings, and `avatarbooth validate --json` reports it (issue 7).""
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 import subprocess
 import sys
 
@@ -63,6 +65,15 @@ def test_validate_command_json(files, tmp_path):
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["ok"] and [f["file"] for f in out["files"]] == files[:2]
+    # relative paths, as an operator types them, from another working directory
+    rel = [os.path.relpath(f, tmp_path) for f in files[:2]]
+    proc = subprocess.run([sys.executable, "-m", "avatarbooth.cli", "validate", *rel, "--json"],
+                          capture_output=True, text=True, timeout=180, cwd=tmp_path,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    out = json.loads(proc.stdout)
+    assert out["ok"] and [f["file"] for f in out["files"]] == rel
+    assert all(f["khronos"]["errors"] == 0 for f in out["files"])
     # a broken file: exit 1 and the validator's error in the report
     bad = tmp_path / "broken.glb"
     data = bytearray(open(files[0], "rb").read())

@@ -48,13 +48,16 @@ def run_khronos(files, timeout_s: float = 180.0) -> dict:
     if not ok:
         raise RuntimeError(why)
     tools = js_tools_dir()
-    proc = subprocess.run(["node", str(tools / "validate.mjs"), *[str(f) for f in files]], cwd=tools,
+    # the script runs in tools/js, so hand it absolute paths; report under the caller's names
+    given = {os.path.abspath(str(f)): str(f) for f in files}
+    proc = subprocess.run(["node", str(tools / "validate.mjs"), *given], cwd=tools,
                           capture_output=True, text=True, timeout=timeout_s)
     if proc.returncode != 0:
         raise RuntimeError(f"gltf-validator failed (exit {proc.returncode}): {proc.stderr.strip()[:500]}")
     data = json.loads(proc.stdout)
     out = {}
     for r in data["reports"]:
+        r["file"] = given.get(r["file"], r["file"])
         if "error" in r:
             out[r["file"]] = {"errors": 1, "warnings": 0, "infos": 0, "hints": 0, "version": data["validatorVersion"],
                               "messages": [{"code": "VALIDATOR_REJECTED", "severity": "error", "message": r["error"]}]}
