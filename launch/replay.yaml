@@ -33,6 +33,7 @@ nodes:
     replicas: 2
     params:
       limits: {}               # QA limits (advice only), see nodes/landmark_detector.py
+      store: ${store}          # writes STORE/<id>/landmarks_preview.jpg for the console
 
   - name: face_fitter
     module: avatarbooth.nodes.face_fitter:FaceFitter

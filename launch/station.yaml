@@ -66,6 +66,7 @@ nodes:
     replicas: 2
     params:
       limits: {}
+      store: ${store}            # writes STORE/<id>/landmarks_preview.jpg for the console
 
   - name: face_fitter
     module: avatarbooth.nodes.face_fitter:FaceFitter

@@ -361,3 +361,56 @@ def test_pts_reader_is_one_based(tmp_path):
     pts.write_text("version: 1\nn_points: 68\n{\n" + "\n".join(f"{i + 1} {i + 2}" for i in range(68)) + "\n}\n")
     p = read_pts(pts)
     assert p.shape == (68, 2) and p[0].tolist() == [0.0, 1.0]
+
+
+# ------------------------------------------------------------------ landmark preview (operator console)
+
+def test_landmark_preview_draws_the_points_and_names_failing_checks():
+    cv2 = pytest.importorskip("cv2")
+    crop = np.full((800, 600, 3), 60, np.uint8)
+    t = np.linspace(0, 2 * np.pi, 68, endpoint=False)
+    pts = np.c_[300 + 200 * np.cos(t), 400 + 250 * np.sin(t)]
+    plain = ld.draw_landmark_preview(crop, pts, [{"check": "yaw", "ok": True}])
+    img = cv2.imdecode(np.frombuffer(plain, np.uint8), cv2.IMREAD_COLOR)
+    assert plain[:2] == b"\xff\xd8" and img.shape == (480, 360, 3)
+    # every point is drawn green where it belongs (scaled by 480 / 800), the background stays grey
+    for x, y in np.round(pts * 0.6).astype(int):
+        b, g, r = img[y, x].astype(int)
+        assert g > 180 and g > r + 60 and g > b + 60, (x, y, img[y, x])
+    assert np.abs(img[240, 180].astype(int) - 60).max() < 10
+    # a failing check puts a reddish caption strip at the bottom; passing checks do not
+    bad = ld.draw_landmark_preview(crop, pts, [{"check": "face_size", "ok": False}, {"check": "yaw", "ok": True}])
+    img2 = cv2.imdecode(np.frombuffer(bad, np.uint8), cv2.IMREAD_COLOR)
+    assert img2[-6:, :40, 2].mean() > img2[-6:, :40, 1].mean() + 30
+    assert abs(int(img[-6:, :40, 2].mean()) - int(img[-6:, :40, 1].mean())) < 10
+    with pytest.raises(ValueError, match="crop"):
+        ld.draw_landmark_preview(np.zeros((10, 10), np.uint8), pts)
+
+
+def test_node_writes_the_landmark_preview_into_the_store(pair, cal, tmp_path):
+    pytest.importorskip("avatarbooth.runtime.testing")
+    import cv2
+    from avatarbooth.messages import StereoPair
+    from avatarbooth.runtime.testing import InlineNode
+
+    store = tmp_path / "store"
+    runner = InlineNode(ld.LandmarkDetector, {"backend": "dlib", "store": str(store)})
+    try:
+        out = runner.run({"StereoPair": StereoPair(c1_jpeg=pair[0], c2_jpeg=pair[1], calibration=cal.to_dict())},
+                         capture_id="cap-7")
+        path = store / "cap-7" / ld.PREVIEW_FILE
+        img = cv2.imread(str(path))
+        assert img is not None and img.shape[0] == ld.PREVIEW_HEIGHT_PX
+        assert out[0].timings_ms["preview_ms"] >= 0
+        assert not list((store / "cap-7").glob(".*tmp*"))   # written atomically: no temporary left
+    finally:
+        runner.close()
+    # no store configured: nothing written, nothing fails
+    runner = InlineNode(ld.LandmarkDetector, {"backend": "dlib"})
+    try:
+        out = runner.run({"StereoPair": StereoPair(c1_jpeg=pair[0], c2_jpeg=pair[1], calibration=cal.to_dict())},
+                         capture_id="cap-8")
+        assert "preview_ms" not in out[0].timings_ms and not (store / "cap-8").exists()
+    finally:
+        runner.close()
+    assert ld.preview_path(str(store), "../x") is None and ld.preview_path(None, "cap") is None
