@@ -16,8 +16,9 @@ pytestmark = pytest.mark.timeout(60)
 class FakeSource:
     """Stands in for StationSource: canned catalogue rows, records every coordinator request."""
 
-    def __init__(self, out: Path, rows=None, running=True):
+    def __init__(self, out: Path, rows=None, running=True, store: Path | None = None):
         self.out = out
+        self.store = store
         self.rows = list(rows or [])
         self.running = running
         self.requests: list[dict] = []
@@ -27,6 +28,9 @@ class FakeSource:
 
     def out_root(self):
         return self.out
+
+    def store_root(self):
+        return self.store
 
     def captures(self, limit=50):
         return self.rows[:limit], "station" if self.running else "catalogue"
@@ -82,11 +86,17 @@ def site(tmp_path):
                 avatar={"files": {"glb": str(out / "cap-1" / "avatar.glb"), "vrm": str(out / "cap-1" / "avatar.vrm"),
                                   "json": str(tmp_path / "elsewhere.json")}, "height_m": 1.7, "ipd_mm": 62.0}),
             row("cap-3", "processing", subject="Alan")]
-    source = FakeSource(out, rows)
+    store = tmp_path / "store"
+    (store / "cap-1").mkdir(parents=True)
+    (store / "cap-1" / "landmarks_preview.jpg").write_bytes(b"\xff\xd8 a landmark preview \xff\xd9")
+    (store / "cap-3").mkdir()                        # processing: no preview yet
+    (store / "landmarks_preview.jpg").write_bytes(b"\xff\xd8 not any capture's")
+    source = FakeSource(out, rows, store=store)
     app = S.ConsoleApp(source, recordings_dir=recs, vendor_dir=vendor)
     srv = S.ConsoleServer(app, port=0).start()
     try:
-        yield {"base": srv.url.rstrip("/"), "source": source, "out": out, "recs": recs, "tmp": tmp_path, "port": srv.port}
+        yield {"base": srv.url.rstrip("/"), "source": source, "out": out, "recs": recs, "tmp": tmp_path, "port": srv.port,
+               "store": store}
     finally:
         srv.stop()
 
@@ -362,3 +372,38 @@ def test_station_source_falls_back_to_the_catalogue(tmp_path):
 def test_body_presets_come_from_the_launch_file(tmp_path, repo_root):
     assert S.body_presets_of(repo_root / "launch" / "replay.yaml") == ["suit_f", "suit_m"]
     assert S.body_presets_of(tmp_path / "missing.yaml") == [] and S.body_presets_of(None) == []
+
+
+# ---------------------------------------------------------------------------------- landmark preview
+def test_landmark_preview_is_listed_once_it_exists_and_served_from_the_store(site):
+    base = site["base"]
+    by = {c["capture_id"]: c for c in js(call(base, "/api/status"))["captures"]}
+    url = by["cap-1"]["preview_url"]
+    assert url.startswith("/api/preview/cap-1?v=")
+    assert by["cap-3"]["preview_url"] is None and by["cap-2"]["preview_url"] is None
+    status, headers, body = call(base, url)
+    assert status == 200 and headers["Content-Type"] == "image/jpeg" and body.startswith(b"\xff\xd8 a landmark")
+    assert headers["Cache-Control"] == "no-cache"
+    # the moment the landmark detector writes it, the next status names it
+    (site["store"] / "cap-3" / "landmarks_preview.jpg").write_bytes(b"\xff\xd8 new")
+    by = {c["capture_id"]: c for c in js(call(base, "/api/status"))["captures"]}
+    assert by["cap-3"]["preview_url"].startswith("/api/preview/cap-3?v=")
+    assert call(base, by["cap-3"]["preview_url"])[2] == b"\xff\xd8 new"
+    # unknown captures and paths out of the capture's folder are 404 with a JSON reason
+    status, _, body = call(base, "/api/preview/cap-2")
+    assert status == 404 and "no landmark preview" in json.loads(body)["error"]
+    for bad in ("/api/preview/", "/api/preview/..", "/api/preview/%2e%2e", "/api/preview/../secret.txt",
+                "/api/preview/cap-1%2f..", "/api/preview/..%2fcap-1", "/api/preview/%00", "/api/preview/cap-1/x"):
+        assert call(base, bad)[0] == 404, bad
+
+
+def test_preview_file_refuses_ids_that_leave_the_store(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "landmarks_preview.jpg").write_bytes(b"x")
+    (tmp_path / "landmarks_preview.jpg").write_bytes(b"y")
+    assert S.preview_file(tmp_path, "a") == (tmp_path / "a" / "landmarks_preview.jpg").resolve()
+    for cid in ("", ".", "..", "a/..", "../a", "a\\..", "%2e%2e", "a\x00", None):
+        assert S.preview_file(tmp_path, cid) is None, cid
+    assert S.preview_file(None, "a") is None and S.preview_url(None, "a") is None
+    assert S.capture_view({"capture_id": "a"}, None)["preview_url"] is None
+    assert S.capture_view({"capture_id": "a"}, None, tmp_path)["preview_url"].startswith("/api/preview/a?v=")

@@ -4,7 +4,7 @@ launch/replay.yaml runs on one synthetic capture (seed 3, DSLR scale 0.25); `ava
 serves the page on a free port; headless Chromium (avatarbooth/console/browser_drive.mjs) submits a
 capture the replay station cannot take (a player fails it: stage, reason, Retake shown; the
 retake fails alike), then one replaying the recording, sees its QA advice and "exported" in the
-queue, opens its 3-D preview (three-vrm) and takes a screenshot. Skips without Chromium or tools/js.
+queue with its landmark preview image (face crop and 68 points) in the advice panel, opens its 3-D preview (three-vrm) and takes a screenshot. Skips without Chromium or tools/js.
 """
 from __future__ import annotations
 
@@ -101,6 +101,8 @@ def test_console_drives_a_capture_to_its_preview(tmp_path):
             shutil.copyfile(report["screenshot"], SHOT_COPY)
         assert proc.returncode == 0 and "error" not in report, (report.get("error"), report.get("logs"))
         print("driver steps (ms since the page opened):", [(s["name"], s["ms"]) for s in report["steps"]])
+        print(f"submit -> advice {report['adviceMs']} ms, -> landmark preview loaded {report['landmarksMs']} ms, "
+              f"-> exported {report['exportedMs']} ms")
 
         # 1. the capture without a recording failed at the player; stage, reason, Retake on the page
         failed, retake = report["failed"], report["retake"]
@@ -122,6 +124,14 @@ def test_console_drives_a_capture_to_its_preview(tmp_path):
         bad = [q for q in row["qa"] if not q["ok"]]
         assert len(ex["advice"]) == len(bad) and all(q["check"] in a for q, a in zip(bad, ex["advice"]))
         assert ex["passed"].split()[0] in (str(len(row["qa"]) - len(bad)), "All")
+        # the landmark preview (face crop + 68 points, written by the landmark detector into the store)
+        lm = report["landmarks"]
+        assert lm["withAdvice"], "the advice was shown before its landmark preview was listed"
+        assert lm["src"].startswith(f"/api/preview/{ex['capture_id']}?v=") and "Ada Lovelace" in lm["alt"]
+        assert lm["naturalHeight"] == 480 and 100 < lm["naturalWidth"] < 1000 and lm["shownWidth"] > 50
+        preview = store / ex["capture_id"] / "landmarks_preview.jpg"
+        assert preview.read_bytes()[:2] == b"\xff\xd8"
+        shutil.copyfile(preview, SHOT_COPY.with_name(SHOT_COPY.stem + "-landmarks.jpg"))
         retake_row = rows[retake["capture_id"]]
         assert retake_row["subject"] == "Grace Hopper" and retake_row["state"] == "failed"
         assert retake_row["notes"] == f"retake of {failed['capture_id']}"

@@ -3,7 +3,7 @@
 //   1. a capture of "Grace Hopper" from the devices (a replay station has none: a player fails it, the page
 //      shows the stage, the reason and a Retake button), then its Retake (a new capture, failing alike);
 //   2. a capture of "Ada Lovelace" replaying RECORDING: the QA advice appears, the queue reaches
-//      "exported"; the page's Preview button loads the .vrm into the 3-D preview, which turns until
+//      "exported" (the advice panel shows the landmark preview image); the page's Preview button loads the .vrm into the 3-D preview, which turns until
 //      its "Front view" toggle (pressed from the keyboard) stops it facing the camera;
 //   3. a full-page screenshot OUT_DIR/console.png.
 // Prints one JSON object (what the page showed, with times in ms); exits 1 on a failed step.
@@ -72,6 +72,19 @@ try {
   const tSubmit = Date.now();
   await page.waitForSelector(`#current[data-capture-id="${cid}"] .passed`, { timeout: 120000 });
   report.adviceMs = Date.now() - tSubmit;
+  // the landmark preview is written before the landmarks are published: it is named with the first advice
+  report.landmarks = { withAdvice: await page.evaluate((id) => {
+    const c = window.__console.captures.find((x) => x.capture_id === id);
+    return !!(c && c.preview_url);
+  }, cid) };
+  await page.waitForSelector(`#current[data-capture-id="${cid}"] #landmark-preview[data-loaded="true"]`, { timeout: 30000 });
+  report.landmarksMs = Date.now() - tSubmit;
+  Object.assign(report.landmarks, await page.evaluate(() => {
+    const img = document.getElementById('landmark-preview');
+    return { src: img.getAttribute('src'), naturalWidth: img.naturalWidth, naturalHeight: img.naturalHeight,
+      shownWidth: img.getBoundingClientRect().width, alt: img.alt };
+  }));
+  step('landmark preview shown', report.landmarks);
   await page.waitForSelector(`#queue-body tr[data-capture-id="${cid}"][data-state="exported"]`, { timeout: 120000 });
   report.exportedMs = Date.now() - tSubmit;
   report.exported = {

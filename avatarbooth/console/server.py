@@ -13,6 +13,9 @@ Routes (all on one ``ThreadingHTTPServer``, bound to 127.0.0.1 unless told other
 ``POST /api/retake``   ``{capture_id}`` -> a new capture of the same subject, overrides and
                        recording (a new snapshot; ``avatarbooth reprocess`` re-runs stored data)
 ``GET /api/avatars``   ``OUT/index.json`` (``{avatars: []}`` before the first export)
+``GET /api/preview/ID`` ``STORE/ID/landmarks_preview.jpg``: the best camera's face crop with its 68
+                       landmarks, written by the landmark detector before it publishes (a capture's
+                       ``preview_url`` in /api/status names it once it exists; 404 before)
 ``GET /out/<path>``    files of the avatar folder (the page's 3-D preview loads ``avatar.vrm``)
 ``GET /vendor/...``    three.js and @pixiv/three-vrm from ``tools/js/node_modules`` (no CDN)
 =====================  ===========================================================================
@@ -101,9 +104,37 @@ def out_url(path: str, out_root: Path | None) -> str | None:
     return "/out/" + urllib.parse.quote(rel.as_posix())
 
 
-def capture_view(row: dict, out_root: Path | None) -> dict:
+#: the landmark detector's preview image in a capture's store folder (nodes/landmark_detector.py)
+PREVIEW_FILE = "landmarks_preview.jpg"
+
+
+def preview_file(store_root: Path | None, capture_id: str) -> Path | None:
+    """``STORE/<capture_id>/landmarks_preview.jpg`` when it exists (inside the store), else None;
+    an id that cannot name a store folder (``/``, ``\\``, ``..``, NUL) is None too."""
+    if store_root is None or not isinstance(capture_id, str) or not capture_id or capture_id in (".", ".."):
+        return None
+    if any(ch in capture_id for ch in "/\\\x00"):
+        return None
+    return safe_file(Path(store_root), f"{urllib.parse.quote(capture_id)}/{PREVIEW_FILE}")
+
+
+def preview_url(store_root: Path | None, capture_id: str) -> str | None:
+    """``/api/preview/<id>?v=<mtime>`` of a capture's landmark preview once it exists (the version
+    changes when a reprocess rewrites it), else None."""
+    path = preview_file(store_root, capture_id)
+    if path is None:
+        return None
+    try:
+        version = path.stat().st_mtime_ns
+    except OSError:
+        return None
+    return f"/api/preview/{urllib.parse.quote(capture_id, safe='')}?v={version}"
+
+
+def capture_view(row: dict, out_root: Path | None, store_root: Path | None = None) -> dict:
     """One catalogue row (the coordinator's status) as the page shows it: state, stage, reason,
-    the QA advice list, the failing checks' advice, warnings, subject, files and their URLs."""
+    the QA advice list, the failing checks' advice, warnings, subject, files and their URLs, and
+    the landmark preview's URL (None until the landmark detector wrote it into ``store_root``)."""
     avatar = row.get("avatar") or {}
     files = dict(avatar.get("files") or row.get("files") or {})
     qa = qa_entries(row.get("qa"))
@@ -126,6 +157,7 @@ def capture_view(row: dict, out_root: Path | None) -> dict:
         "urls": {k: u for k, u in ((k, out_url(v, out_root)) for k, v in files.items()) if u},
         "height_m": avatar.get("height_m"),
         "ipd_mm": avatar.get("ipd_mm"),
+        "preview_url": preview_url(store_root, str(row.get("capture_id", ""))),
     }
 
 
@@ -443,9 +475,24 @@ class ConsoleApp:
         except ValueError:
             raise ConsoleError(400, "limit: a whole number of captures") from None
         rows, source = self.source.captures(limit)
-        out = self.source.out_root()
-        return {"station": self.source.info(), "source": source, "captures": [capture_view(r, out) for r in rows],
+        out, store = self.source.out_root(), self.store_root()
+        return {"station": self.source.info(), "source": source, "captures": [capture_view(r, out, store) for r in rows],
                 "time": time.time()}
+
+    def store_root(self) -> Path | None:
+        fn = getattr(self.source, "store_root", None)
+        return fn() if fn is not None else None
+
+    def preview(self, capture_id: str) -> Path:
+        """The landmark preview of ``capture_id`` (raises 404 naming why there is none)."""
+        store = self.store_root()
+        if store is None:
+            raise ConsoleError(404, "no capture store known: start the console with --store DIR or --run DIR")
+        path = preview_file(store, capture_id)
+        if path is None:
+            raise ConsoleError(404, f"no landmark preview for capture {capture_id!r} (yet): it appears once the "
+                                    f"landmark detector has checked its photos")
+        return path
 
     def nodes(self) -> dict:
         return {"nodes": self.source.nodes()}
@@ -565,8 +612,11 @@ def make_handler(app: ConsoleApp, allowed_hosts: set[str] | None):
             try:
                 if url.path in routes:
                     return self.send_json(routes[url.path]())
+                if url.path.startswith("/api/preview/"):
+                    return self.send_file(app.preview(urllib.parse.unquote(url.path[len("/api/preview/"):])))
                 if url.path.startswith("/api/"):
-                    raise ConsoleError(404, f"no API {url.path}; use /api/status, /api/nodes, /api/config, /api/avatars")
+                    raise ConsoleError(404, f"no API {url.path}; use /api/status, /api/nodes, /api/config, /api/avatars, "
+                                            f"/api/preview/<capture_id>")
                 path = app.static_path(url.path)
                 if path is None or not path.is_file():
                     raise ConsoleError(404, f"{url.path}: not found")

@@ -14,6 +14,7 @@ const ui = {
   preview: null,         // the Preview instance (preview.js)
   rows: new Map(),       // capture id -> {tr, sig}
   currentSig: '',
+  landmarkImg: null,     // {url, figure}: the landmark preview of the shown capture (kept across re-renders)
   lastAvatars: '',
 };
 window.__console = ui;   // for tests and for the curious operator
@@ -206,7 +207,7 @@ function renderQueue(captures) {
 function renderCurrent() {
   const c = ui.captures.find((x) => x.capture_id === ui.selected);
   const box = $('current');
-  const sig = JSON.stringify(c ? [c.capture_id, c.state, c.stage, c.reason, c.qa, c.warnings, c.urls] : null);
+  const sig = JSON.stringify(c ? [c.capture_id, c.state, c.stage, c.reason, c.qa, c.warnings, c.urls, c.preview_url] : null);
   if (sig === ui.currentSig) return;
   ui.currentSig = sig;
   const body = $('current-body');
@@ -226,6 +227,7 @@ function renderCurrent() {
       el('div', { class: 'actions' }, el('button', { type: 'button', class: 'primary', id: 'retake-current',
         onclick: () => retake(c.capture_id) }, `Retake ${c.subject}`))));
   }
+  if (c.preview_url) parts.push(landmarkFigure(c));
   const bad = c.qa.filter((q) => !q.ok);
   if (bad.length) {
     parts.push(el('ul', { class: 'advice', id: 'advice-list' }, bad.map((q) => el('li', { dataset: { check: q.check } },
@@ -252,6 +254,19 @@ function renderCurrent() {
         onclick: () => showPreview(c.capture_id, c.urls, c.subject) }, 'Preview') : null));
   }
   body.replaceChildren(...parts);
+}
+
+function landmarkFigure(c) {
+  // the landmark detector's JPEG (face crop + 68 points), one <img> per URL so a re-render does not reload it
+  const img = ui.landmarkImg;
+  if (img && img.url === c.preview_url) return img.figure;
+  const image = el('img', { id: 'landmark-preview', src: c.preview_url, width: 160, alt:
+    `Face crop of ${c.subject} with the 68 detected landmarks` });
+  image.addEventListener('load', () => { image.dataset.loaded = 'true'; });
+  image.addEventListener('error', () => { image.dataset.loaded = 'error'; });
+  const figure = el('figure', { class: 'landmarks' }, image, el('figcaption', { class: 'hint', text: 'landmarks' }));
+  ui.landmarkImg = { url: c.preview_url, figure };
+  return figure;
 }
 
 function render() {
