@@ -1,0 +1,80 @@
+"""The body stage function (paper §5.3.1): ``fit_body_shape(depth, background, depth_camera,
+rig, limits) -> BodyFit`` (docs/CONTRACTS.md): segmentation, height, torso widths, Eq. 4, QA."""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from avatarbooth.cameras import Camera
+
+from .limits import BodyFitError, BodyLimits
+from .segmentation import segment_subject
+from .height import height_from_depth_camera, height_from_silhouette
+from .torso import body_scale_m, body_weights, torso_widths
+from .ratios import RigRatios, rig_body_ratios
+from .qa import body_qa, qa_item
+
+@dataclass
+class BodyFit:
+    """Result of :func:`fit_body_shape` (the BodyShape message without the gender part)."""
+
+    height_m: float
+    height_method: str
+    heights_m: dict[str, float]
+    weights: dict[str, float]
+    widths_m: dict[str, float]
+    qa: list[dict]
+    d_sub_m: float = 0.0
+    bbox: tuple[int, int, int, int] = (0, 0, 0, 0)
+    head_top: dict = field(default_factory=dict)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
+                   limits: BodyLimits | dict | None = None, female_weight: float = 0.0,
+                   ratios: RigRatios | None = None) -> BodyFit:
+    """Depth-based body fitting (§5.3.1): height and the three torso weights, with QA.
+
+    Args:
+        depth, background: (424, 512) uint16 mm (0 = no reading); D and the plate D_bg.
+        depth_camera: Camera or its CAM dict (station frame calibration of the depth sensor).
+        rig: the template rig (for a_0/a_m; measured once per camera and cached).
+        limits: BodyLimits or launch-file dict.
+        female_weight: v_4 from the gender stylization (see :func:`body_weights`).
+        ratios: precomputed :func:`rig_body_ratios` (else computed/cached here).
+    Returns:
+        BodyFit. Raises BodyFitError for unusable input (zeros, plate size, nobody there).
+    """
+    t0 = time.perf_counter()
+    limits = BodyLimits.from_params(limits)
+    camera = depth_camera if isinstance(depth_camera, Camera) else Camera.from_dict(depth_camera, "depth_camera")
+    seg = segment_subject(depth, background, camera, limits)
+    t1 = time.perf_counter()
+    heights = {"silhouette": height_from_silhouette(seg, camera)}
+    head = None
+    extra_qa = []
+    try:
+        head = height_from_depth_camera(seg, camera, limits)
+        heights["depth_camera"] = head.height_m
+    except BodyFitError as exc:
+        extra_qa.append(qa_item("body_head_depth", False, None, None,
+                                f"{exc} (the height falls back to the silhouette, Eq. 3)"))
+    method = limits.height_method if limits.height_method in heights else "silhouette"
+    height = float(heights[method])
+    t2 = time.perf_counter()
+    if ratios is None:
+        ratios = rig_body_ratios(rig, camera, limits)
+    t3 = time.perf_counter()
+    widths = torso_widths(seg, camera, limits)
+    scale = height if limits.ratio_scale == "height" else body_scale_m(seg, camera)
+    weights = body_weights(widths, scale, ratios, female_weight, limits.compensate_female)
+    qa = body_qa(seg, camera, ratios, height, limits) + extra_qa
+    t4 = time.perf_counter()
+    return BodyFit(
+        height_m=height, height_method=method, heights_m={k: float(v) for k, v in heights.items()},
+        weights=weights, widths_m=widths, qa=qa, d_sub_m=seg.d_sub, bbox=seg.bbox,
+        head_top=asdict(head) if head is not None else {},
+        timings_ms={"segment": 1e3 * (t1 - t0), "height": 1e3 * (t2 - t1), "rig_ratios": 1e3 * (t3 - t2),
+                    "widths_qa": 1e3 * (t4 - t3)})
