@@ -8,31 +8,18 @@
 //   3. a full-page screenshot OUT_DIR/console.png.
 // Prints one JSON object (what the page showed, with times in ms); exits 1 on a failed step.
 // playwright-core is loaded from TOOLS_DIR/node_modules (tools/js), Chromium from $CHROMIUM.
-import { createRequire } from 'node:module';
-import { mkdtempSync, rmSync } from 'node:fs';
-import { tmpdir } from 'node:os';
 import { join } from 'node:path';
+import { pathToFileURL } from 'node:url';
 
 const [base, outDir, toolsDir, recording] = process.argv.slice(2);
-const { chromium } = createRequire(join(toolsDir, 'package.json'))('playwright-core');
-const exe = process.env.CHROMIUM || '/usr/bin/chromium';
-const profile = mkdtempSync(join(tmpdir(), 'avb-console-'));
+const { launchChromium } = await import(pathToFileURL(join(toolsDir, 'chromium.mjs')).href);
 const report = { steps: [], logs: [] };
 const step = (name, extra = {}) => report.steps.push({ name, ms: Date.now() - t0, ...extra });
 const t0 = Date.now();
 
-const browser = await chromium.launchPersistentContext(profile, {
-  executablePath: exe,
-  headless: true,
-  args: ['--headless', '--no-sandbox', '--disable-gpu', '--disable-background-networking',
-    '--disable-component-update', '--no-first-run',
-    '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist'],
-  viewport: { width: 1280, height: 860 },
-  timeout: 60000,
-});
+const { page, close } = await launchChromium({ viewport: { width: 1280, height: 860 }, profilePrefix: 'avb-console-' });
 let code = 0;
 try {
-  const page = browser.pages()[0] || await browser.newPage();
   page.setDefaultTimeout(30000);
   page.on('console', (m) => { if (report.logs.length < 50) report.logs.push(`${m.type()}: ${m.text()}`); });
   page.on('pageerror', (e) => report.logs.push(`pageerror: ${e.message}`));
@@ -122,13 +109,11 @@ try {
   report.error = String(e.stack || e);
   code = 1;
   try {
-    const page = browser.pages()[0];
     report.screenshot = join(outDir, 'console-error.png');
     await page.screenshot({ path: report.screenshot, fullPage: true });
   } catch (e2) { /* nothing more to show */ }
 } finally {
-  await browser.close();
-  rmSync(profile, { recursive: true, force: true });
+  await close();
 }
 process.stdout.write(JSON.stringify(report) + '\n');
 process.exit(code);

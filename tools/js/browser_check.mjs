@@ -1,27 +1,14 @@
 // Headless Chromium (Debian's /usr/bin/chromium via playwright-core) opens viewer.html on a local
 // server and prints the page's JSON result; screenshots are written to OUT_DIR as PNG.
 // Usage: node browser_check.mjs BASE_URL FILES(comma-separated, relative to BASE_URL) OUT_DIR
-import { chromium } from 'playwright-core';
-import { mkdtempSync, rmSync, writeFileSync } from 'node:fs';
-import { tmpdir } from 'node:os';
+import { launchChromium } from './chromium.mjs';
+import { writeFileSync } from 'node:fs';
 import { join } from 'node:path';
 
 const [base, files, outDir] = process.argv.slice(2);
-const exe = process.env.CHROMIUM || '/usr/bin/chromium';
-const profile = mkdtempSync(join(tmpdir(), 'avb-chromium-'));
-// the profile directory is passed as userDataDir (playwright's form of --user-data-dir=<tmp>)
-const browser = await chromium.launchPersistentContext(profile, {
-  executablePath: exe,
-  headless: true,
-  args: ['--headless', '--no-sandbox', '--disable-gpu', '--disable-background-networking',
-    '--disable-component-update', '--no-first-run',
-    '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist'],
-  viewport: { width: 480, height: 640 },
-  timeout: 60000,
-});
+const { page, close } = await launchChromium({ viewport: { width: 480, height: 640 } });
 let result;
 try {
-  const page = browser.pages()[0] || await browser.newPage();
   const logs = [];
   page.on('console', (m) => logs.push(`${m.type()}: ${m.text()}`));
   page.on('pageerror', (e) => logs.push(`pageerror: ${e.message}`));
@@ -39,7 +26,6 @@ try {
     }
   }
 } finally {
-  await browser.close();
-  rmSync(profile, { recursive: true, force: true });
+  await close();
 }
 process.stdout.write(JSON.stringify(result) + '\n');
