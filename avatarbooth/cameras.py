@@ -203,10 +203,9 @@ class Calibration:
 
 def write_json_atomic(path: str | os.PathLike, obj, indent: int = 2) -> None:
     """Write JSON to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=indent))
-    os.replace(tmp, path)
+    from avatarbooth.recording import write_bytes_atomic
+
+    write_bytes_atomic(path, json.dumps(obj, indent=indent).encode())
 
 
 def look_at(position: np.ndarray, target: np.ndarray, up: np.ndarray = (0.0, 1.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:

@@ -15,11 +15,11 @@ import sys
 COMMAND_MODULES = [
     "avatarbooth.runtime.commands",      # launch capture status nodes topics echo trace record replay messages reprocess forget
     "avatarbooth.rig.commands",          # rig build | info | preview
-    "avatarbooth.nodes.landmark_detector",  # landmarks, licences
-    "avatarbooth.nodes.face_fitter",     # fit-face
-    "avatarbooth.nodes.texture_builder",  # texture
-    "avatarbooth.nodes.body_fitter",     # fit-body, gender
-    "avatarbooth.nodes.exporter",        # export, validate
+    "avatarbooth.nodes.landmark_detector.commands",  # landmarks, licences
+    "avatarbooth.nodes.face_fitter.commands",     # fit-face
+    "avatarbooth.nodes.texture_builder.commands",  # texture
+    "avatarbooth.nodes.body_fitter.commands",     # fit-body, gender
+    "avatarbooth.nodes.exporter.commands",        # export, validate
     "avatarbooth.synth.commands",        # synth
     "avatarbooth.pipeline",              # process, evaluate, bench
     "avatarbooth.devices.commands",      # devices, calibrate

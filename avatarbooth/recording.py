@@ -17,6 +17,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -92,13 +93,31 @@ def decode_depth_png(data: bytes, where: str = "depth.png") -> np.ndarray:
     return arr
 
 
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename (readers never see half a file)."""
+def write_bytes_atomic(path: str | os.PathLike, data, *, fsync: bool = False) -> int:
+    """Write ``data`` (bytes, or an iterable of bytes chunks) to ``path`` atomically.
+
+    The bytes go to a uniquely named temporary file in the same folder, then a rename puts it in
+    place, so a reader sees the old file or the whole new one, never half of it; on any failure
+    (a full disk among them) the temporary file is removed and the error raised. With ``fsync``
+    the file's bytes reach the disk before the rename. Returns the number of bytes written.
+    """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}.{uuid.uuid4().hex[:8]}")
+    chunks = [data] if isinstance(data, (bytes, bytearray, memoryview)) else data
+    n = 0
+    try:
+        with open(tmp, "wb") as fh:
+            for chunk in chunks:
+                fh.write(chunk)
+                n += len(chunk)
+            if fsync:
+                fh.flush()
+                os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return n
 
 
 def write_capture(folder: str | os.PathLike, capture: Capture) -> Path:

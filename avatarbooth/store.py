@@ -239,7 +239,7 @@ def refresh_index(out: Path) -> None:
     if not out.is_dir():
         return
     try:
-        from avatarbooth.nodes.exporter import update_index  # type: ignore
+        from avatarbooth.nodes.exporter.index import update_index
     except Exception:  # noqa: BLE001 — the exporter is another part; a stale index is better than a crash
         return
     try:

@@ -54,8 +54,8 @@ IMPLS = {
     "depth_grabber": {"player": "avatarbooth.nodes.depth_grabber.player:DepthPlayer",
                       "realsense": "avatarbooth.nodes.depth_grabber.realsense",
                       "kinect": "avatarbooth.nodes.depth_grabber.kinect"},
-    "coordinator": {"default": "avatarbooth.nodes.coordinator:Coordinator"},
-    "recorder": {"mcap": "avatarbooth.nodes.recorder:Recorder"},
+    "coordinator": {"default": "avatarbooth.nodes.coordinator.node:Coordinator"},
+    "recorder": {"mcap": "avatarbooth.nodes.recorder.node:Recorder"},
 }
 
 RESTART_POLICIES = ("always", "on-failure", "never")

@@ -29,20 +29,20 @@ nodes:
     impl: player
 
   - name: landmark_detector
-    module: avatarbooth.nodes.landmark_detector:LandmarkDetector
+    module: avatarbooth.nodes.landmark_detector.node:LandmarkDetector
     replicas: 2
     params:
       limits: {}               # QA limits (advice only), see nodes/landmark_detector.py
       store: ${store}          # writes STORE/<id>/landmarks_preview.jpg for the console
 
   - name: face_fitter
-    module: avatarbooth.nodes.face_fitter:FaceFitter
+    module: avatarbooth.nodes.face_fitter.node:FaceFitter
 
   - name: texture_builder
-    module: avatarbooth.nodes.texture_builder:TextureBuilder
+    module: avatarbooth.nodes.texture_builder.node:TextureBuilder
 
   - name: body_fitter
-    module: avatarbooth.nodes.body_fitter:BodyFitter
+    module: avatarbooth.nodes.body_fitter.node:BodyFitter
     params:
       limits: {}                 # QA limits (advice only), see nodes/body_fitter.py
       gender: {method: onnx}     # or fisherfaces (train it with `avatarbooth gender train`)
@@ -53,7 +53,7 @@ nodes:
         suit_f: {height_m: 1.65, weights: {torso_lower: 0.4, female: 1.0}}
 
   - name: exporter
-    module: avatarbooth.nodes.exporter:Exporter
+    module: avatarbooth.nodes.exporter.node:Exporter
     params:
       out_dir: ${out}
       store: ${store}            # to name the subject in the sidecar

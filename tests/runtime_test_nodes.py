@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avatarbooth.messages import AvatarReady, BodyShape, FaceLandmarks, FaceShape, FaceTexture, Log, StereoPair
+from avatarbooth.messages import AvatarReady, BodyShape, FaceLandmarks, FaceShape, FaceTexture, StereoPair
 from avatarbooth.runtime import Node, StageFailure
 
 

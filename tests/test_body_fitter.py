@@ -7,7 +7,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from avatarbooth.nodes import body_fitter as bf
+from avatarbooth.cameras import Camera
+from avatarbooth.nodes.body_fitter.height import height_from_depth_camera, metric_from_pixels
+from avatarbooth.nodes.body_fitter.limits import BodyFitError, BodyLimits, TORSO_NAMES
+from avatarbooth.nodes.body_fitter.presets import combine_body_shape, gender_override
+from avatarbooth.nodes.body_fitter.ratios import rig_body_ratios
+from avatarbooth.nodes.body_fitter.render import default_depth_camera, render_depth, simulate_depth_frame, station_plate
+from avatarbooth.nodes.body_fitter.segmentation import fill_holes, row_largest_segments, segment_subject
+from avatarbooth.nodes.body_fitter.stage import BodyFit, fit_body_shape
+from avatarbooth.nodes.body_fitter.torso import eq4_weight
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_body_synth import depth_capture, fake_rig, true_top
@@ -20,24 +28,24 @@ def rig():
 
 @pytest.fixture(scope="module")
 def cam():
-    return bf.default_depth_camera()
+    return default_depth_camera()
 
 
 @pytest.fixture(scope="module")
 def ratios(rig, cam):
-    return bf.rig_body_ratios(rig, cam)
+    return rig_body_ratios(rig, cam)
 
 
 def box_scene(cam, boxes, wall_z=-1.2):
     """Depth/plate of axis-aligned boxes (x0, x1, y0, y1, z) — flat cut-outs facing the camera."""
-    plate = bf.station_plate(cam, wall_z=wall_z)
+    plate = station_plate(cam, wall_z=wall_z)
     w, h = cam.image_size
     z = np.zeros((h, w), np.float32)
     for x0, x1, y0, y1, zz in boxes:
         verts = np.array([[x0, y0, zz], [x1, y0, zz], [x1, y1, zz], [x0, y1, zz]], float)
-        part = bf.render_depth(verts, np.array([[0, 1, 2], [0, 2, 3]]), cam)
+        part = render_depth(verts, np.array([[0, 1, 2], [0, 2, 3]]), cam)
         z = np.where((part > 0) & ((z == 0) | (part < z)), part, z)
-    return bf.simulate_depth_frame(z, plate, noise=False)
+    return simulate_depth_frame(z, plate, noise=False)
 
 
 def t_pose_boxes(height=1.7, arms=True):
@@ -64,14 +72,14 @@ def test_row_largest_segments():
                   [0, 0, 0, 0, 0, 0, 0, 0],
                   [1, 1, 1, 1, 1, 1, 1, 1],
                   [1, 0, 1, 0, 1, 0, 1, 1]], bool)
-    assert bf.row_largest_segments(m).tolist() == [3, 0, 8, 2]
+    assert row_largest_segments(m).tolist() == [3, 0, 8, 2]
 
 
 def test_eq3_and_eq4():
-    assert bf.metric_from_pixels(365, 1.9, 365.0) == pytest.approx(1.9)
-    assert bf.eq4_weight(0.20, 0.18, 0.22) == pytest.approx(0.5)
-    assert bf.eq4_weight(0.30, 0.18, 0.22) == 1.0      # clamped
-    assert bf.eq4_weight(0.10, 0.18, 0.22) == 0.0
+    assert metric_from_pixels(365, 1.9, 365.0) == pytest.approx(1.9)
+    assert eq4_weight(0.20, 0.18, 0.22) == pytest.approx(0.5)
+    assert eq4_weight(0.30, 0.18, 0.22) == 1.0      # clamped
+    assert eq4_weight(0.10, 0.18, 0.22) == 0.0
 
 
 def test_fill_holes():
@@ -79,7 +87,7 @@ def test_fill_holes():
     m[2:7, 2:7] = True
     m[4, 4] = False
     m[0, 0] = False
-    out = bf.fill_holes(m)
+    out = fill_holes(m)
     assert out[4, 4] and not out[0, 0] and out.sum() == 25
 
 
@@ -88,7 +96,7 @@ def test_fill_holes():
 
 def test_segmentation_of_a_box_body(cam):
     d, bg = box_scene(cam, t_pose_boxes(1.7))
-    seg = bf.segment_subject(d, bg, cam)
+    seg = segment_subject(d, bg, cam)
     # everything at 1.85–1.9 m depth
     assert 1.84 < seg.d_sub < 1.91
     top = cam.project(np.array([[0.0, 1.7, 0.0]]))[0, 1]
@@ -98,7 +106,7 @@ def test_segmentation_of_a_box_body(cam):
 
 def test_unknown_pixels_are_handled(cam):
     d, bg = box_scene(cam, t_pose_boxes(1.7))
-    seg0 = bf.segment_subject(d, bg, cam)
+    seg0 = segment_subject(d, bg, cam)
     d2, bg2 = d.copy(), bg.copy()
     # the plate has no reading behind the torso: the subject's reading there is plausible -> foreground
     r, c = np.nonzero(seg0.mask)
@@ -107,7 +115,7 @@ def test_unknown_pixels_are_handled(cam):
     rng = np.random.default_rng(3)
     d2[rng.random(d2.shape) < 0.03] = 0
     d2[200:204, 250:254] = 0
-    seg = bf.segment_subject(d2, bg2, cam)
+    seg = segment_subject(d2, bg2, cam)
     assert abs(int(seg.mask.sum()) - int(seg0.mask.sum())) < 0.02 * seg0.mask.sum()
     assert seg.mask[202, 252] == seg0.mask[202, 252]
 
@@ -116,7 +124,7 @@ def test_far_readings_where_plate_is_empty_are_not_subject(cam):
     d, bg = box_scene(cam, t_pose_boxes(1.7))
     bg2 = bg.copy()
     bg2[:, :40] = 0       # plate lost a strip of wall; the depth map still sees the wall there (3 m)
-    seg = bf.segment_subject(d, bg2, cam)
+    seg = segment_subject(d, bg2, cam)
     assert seg.bbox[2] > 40
 
 
@@ -125,35 +133,35 @@ def test_far_readings_where_plate_is_empty_are_not_subject(cam):
 
 def test_zero_depth_map_is_a_clear_error(cam):
     d, bg = box_scene(cam, t_pose_boxes())
-    with pytest.raises(bf.BodyFitError, match="no readings"):
-        bf.segment_subject(np.zeros_like(d), bg, cam)
+    with pytest.raises(BodyFitError, match="no readings"):
+        segment_subject(np.zeros_like(d), bg, cam)
 
 
 def test_no_subject_fails(cam, rig, ratios):
     _, bg = box_scene(cam, [])
     rng = np.random.default_rng(0)
     noisy = (bg.astype(float) + rng.normal(0, 8, bg.shape)).clip(0, 65535).astype(np.uint16)
-    with pytest.raises(bf.BodyFitError, match="no subject in front of the background plate"):
-        bf.fit_body_shape(noisy, bg, cam, rig, ratios=ratios)
+    with pytest.raises(BodyFitError, match="no subject in front of the background plate"):
+        fit_body_shape(noisy, bg, cam, rig, ratios=ratios)
 
 
 def test_plate_of_another_size(cam):
     d, bg = box_scene(cam, t_pose_boxes())
-    with pytest.raises(bf.BodyFitError, match="background plate is 640x480"):
-        bf.segment_subject(d, np.zeros((480, 640), np.uint16) + 3000, cam)
+    with pytest.raises(BodyFitError, match="background plate is 640x480"):
+        segment_subject(d, np.zeros((480, 640), np.uint16) + 3000, cam)
 
 
 def test_calibration_of_another_size(cam):
     d, bg = box_scene(cam, t_pose_boxes())
-    small = bf.Camera((320, 240), cam.K, cam.dist, cam.R, cam.t)
-    with pytest.raises(bf.BodyFitError, match="calibration is for 320x240"):
-        bf.segment_subject(d, bg, small)
+    small = Camera((320, 240), cam.K, cam.dist, cam.R, cam.t)
+    with pytest.raises(BodyFitError, match="calibration is for 320x240"):
+        segment_subject(d, bg, small)
 
 
 def test_clipped_subject_gives_qa_advice(rig, cam, ratios):
     # 60 cm to the side: an arm leaves the frame
     d, bg, _ = depth_capture(rig, 1.8, shift=(0.75, 0.0), seed=2)
-    fit = bf.fit_body_shape(d, bg, cam, rig, ratios=ratios)
+    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
     q = qa_by_check(fit.qa)
     assert not q["body_arms_in_view"]["ok"] and "cut off" in q["body_arms_in_view"]["advice"]
     assert not q["body_centred"]["ok"]
@@ -161,17 +169,17 @@ def test_clipped_subject_gives_qa_advice(rig, cam, ratios):
     from avatarbooth.cameras import intrinsics, look_at
 
     R, t = look_at(np.array([0.0, 0.75, 1.9]), np.array([0.0, 0.35, 0.0]))
-    low = bf.Camera((512, 424), intrinsics(365.0, (512, 424)), np.zeros(5), R, t)
+    low = Camera((512, 424), intrinsics(365.0, (512, 424)), np.zeros(5), R, t)
     d, bg, _ = depth_capture(rig, 1.95, camera=low, seed=3)
-    fit = bf.fit_body_shape(d, bg, low, rig)
+    fit = fit_body_shape(d, bg, low, rig)
     q = qa_by_check(fit.qa)
     assert not q["body_head_in_view"]["ok"] and "head is cut off" in q["body_head_in_view"]["advice"]
 
 
 def test_unknown_limit_is_rejected():
-    with pytest.raises(bf.BodyFitError, match="unknown body_fitter limit"):
-        bf.BodyLimits.from_params({"tolerance": 0.05})
-    assert bf.BodyLimits.from_params({"tolerance_m": 0.04}).tolerance_m == 0.04
+    with pytest.raises(BodyFitError, match="unknown body_fitter limit"):
+        BodyLimits.from_params({"tolerance": 0.05})
+    assert BodyLimits.from_params({"tolerance_m": 0.04}).tolerance_m == 0.04
 
 
 # -- QA ---------------------------------------------------------------------------------------
@@ -179,25 +187,25 @@ def test_unknown_limit_is_rejected():
 
 def test_qa_t_pose_and_second_person(cam, rig, ratios):
     d, bg = box_scene(cam, t_pose_boxes(1.7, arms=True))
-    fit = bf.fit_body_shape(d, bg, cam, rig, ratios=ratios)
+    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
     q = qa_by_check(fit.qa)
     assert q["body_t_pose"]["ok"] and q["body_one_person"]["ok"] and q["body_on_mark"]["ok"]
     d, bg = box_scene(cam, t_pose_boxes(1.7, arms=False))
-    q = qa_by_check(bf.fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
+    q = qa_by_check(fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
     assert not q["body_t_pose"]["ok"] and "T-pose" in q["body_t_pose"]["advice"]
     # a second person 0.9 m to the side, same size as the torso
     boxes = t_pose_boxes(1.7, arms=False) + [(0.75, 1.05, 0.0, 1.6, 0.0)]
     d, bg = box_scene(cam, boxes)
-    q = qa_by_check(bf.fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
+    q = qa_by_check(fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
     assert not q["body_one_person"]["ok"]
 
 
 def test_qa_off_the_mark(rig, cam, ratios):
     d, bg, _ = depth_capture(rig, 1.75, shift=(0.0, -0.35), seed=4)
-    q = qa_by_check(bf.fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
+    q = qa_by_check(fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
     assert not q["body_on_mark"]["ok"] and "step forward" in q["body_on_mark"]["advice"]
     d, bg, _ = depth_capture(rig, 1.75, shift=(0.0, 0.0), seed=4)
-    q = qa_by_check(bf.fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
+    q = qa_by_check(fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
     assert all(x["ok"] for x in q.values()), [x for x in q.values() if not x["ok"]]
 
 
@@ -207,7 +215,7 @@ def test_qa_off_the_mark(rig, cam, ratios):
 @pytest.mark.parametrize("height", [1.52, 1.68, 1.83, 1.97])
 def test_height_from_depth_camera_is_within_a_centimetre(rig, cam, ratios, height):
     d, bg, _ = depth_capture(rig, height, seed=int(height * 100))
-    fit = bf.fit_body_shape(d, bg, cam, rig, ratios=ratios)
+    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
     truth = true_top(rig, height)
     assert fit.height_method == "depth_camera"
     assert abs(fit.heights_m["depth_camera"] - truth) < 0.012
@@ -217,10 +225,10 @@ def test_height_from_depth_camera_is_within_a_centimetre(rig, cam, ratios, heigh
 def test_silhouette_top_underestimates_without_the_correction(rig, cam, ratios):
     """The geometry the depth-camera height corrects: a ray grazing the head from below."""
     d, bg, _ = depth_capture(rig, 1.9, seed=7, noise=False)
-    seg = bf.segment_subject(d, bg, cam)
-    naive = bf.BodyLimits(head_vertex_behind_front_m=0.0, head_top_radius_m=0.0)
-    h_naive = bf.height_from_depth_camera(seg, cam, naive).height_m
-    h = bf.height_from_depth_camera(seg, cam).height_m
+    seg = segment_subject(d, bg, cam)
+    naive = BodyLimits(head_vertex_behind_front_m=0.0, head_top_radius_m=0.0)
+    h_naive = height_from_depth_camera(seg, cam, naive).height_m
+    h = height_from_depth_camera(seg, cam).height_m
     truth = true_top(rig, 1.9)
     assert h_naive < truth - 0.02          # the head top behind the face plane reads low
     assert abs(h - truth) < 0.01
@@ -232,27 +240,27 @@ def test_torso_weights_follow_the_blendshapes(rig, cam, ratios):
         v = np.zeros(4)
         v[names.index(name)] = value
         d, bg, _ = depth_capture(rig, 1.75, v=v, seed=11)
-        fit = bf.fit_body_shape(d, bg, cam, rig, ratios=ratios)
+        fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
         assert fit.weights[name] == pytest.approx(value, abs=0.2), (name, fit.weights)
     d, bg, _ = depth_capture(rig, 1.75, seed=12)
-    fit = bf.fit_body_shape(d, bg, cam, rig, ratios=ratios)
+    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
     assert max(fit.weights.values()) < 0.2
 
 
 def test_female_compensation_keeps_torso_weights_low(rig, cam, ratios):
     v = np.array([0, 0, 0, 1.0])
     d, bg, _ = depth_capture(rig, 1.65, v=v, seed=13)
-    plain = bf.fit_body_shape(d, bg, cam, rig, ratios=ratios, female_weight=0.0)
-    comp = bf.fit_body_shape(d, bg, cam, rig, ratios=ratios, female_weight=1.0)
+    plain = fit_body_shape(d, bg, cam, rig, ratios=ratios, female_weight=0.0)
+    comp = fit_body_shape(d, bg, cam, rig, ratios=ratios, female_weight=1.0)
     assert comp.weights["torso_lower"] <= plain.weights["torso_lower"]
     assert comp.weights["torso_lower"] < 0.2
 
 
 def test_ratios_measured_from_the_rig(rig, cam, ratios):
-    for n in bf.TORSO_NAMES:
+    for n in TORSO_NAMES:
         assert ratios.am[n] > ratios.a0[n] > 0.1
     assert 0.8 < ratios.span_ratio < 1.2
-    again = bf.rig_body_ratios(rig, cam)
+    again = rig_body_ratios(rig, cam)
     assert again is ratios    # cached
 
 
@@ -261,27 +269,27 @@ def test_ratios_measured_from_the_rig(rig, cam, ratios):
 
 def test_presets_and_gender_override():
     presets = {"tall": {"height_m": 1.9, "weights": {"torso_middle": 0.5}}}
-    fit = bf.BodyFit(1.7, "depth_camera", {"depth_camera": 1.7}, {n: 0.1 for n in bf.TORSO_NAMES}, {}, [])
+    fit = BodyFit(1.7, "depth_camera", {"depth_camera": 1.7}, {n: 0.1 for n in TORSO_NAMES}, {}, [])
     g = {"label": "female", "p_female": 0.9, "c_g": 14.0, "female_weight": 0.8, "source": "gender-v1.onnx"}
-    out = bf.combine_body_shape(fit, g, {}, presets)
+    out = combine_body_shape(fit, g, {}, presets)
     assert out["weights"]["female"] == 0.8 and out["height_m"] == 1.7
-    out = bf.combine_body_shape(fit, bf.gender_override("male"), {"gender": "male"}, presets)
+    out = combine_body_shape(fit, gender_override("male"), {"gender": "male"}, presets)
     assert out["weights"]["female"] == 0.0 and out["gender"]["source"] == "override"
-    out = bf.combine_body_shape(fit, g, {"body_preset": "tall"}, presets)
+    out = combine_body_shape(fit, g, {"body_preset": "tall"}, presets)
     assert out["height_m"] == 1.9 and out["weights"]["torso_middle"] == 0.5 and out["height_method"] == "preset:tall"
-    with pytest.raises(bf.BodyFitError, match="unknown body preset 'short'.*tall"):
-        bf.combine_body_shape(fit, g, {"body_preset": "short"}, presets)
+    with pytest.raises(BodyFitError, match="unknown body preset 'short'.*tall"):
+        combine_body_shape(fit, g, {"body_preset": "short"}, presets)
 
 
 def test_head_without_readings_is_advice(rig, cam, ratios):
     """Dark hair: no readings on the top of the head -> the silhouette stops short; QA says so."""
     d, bg, _ = depth_capture(rig, 1.8, seed=21)
-    seg = bf.segment_subject(d, bg, cam)
+    seg = segment_subject(d, bg, cam)
     top = seg.bbox[0]
     d2 = d.copy()
     d2[: top + 40] = 0                       # ~20 cm of head without readings (a dark hood)
-    fit = bf.fit_body_shape(d2, bg, cam, rig, ratios=ratios)
+    fit = fit_body_shape(d2, bg, cam, rig, ratios=ratios)
     q = qa_by_check(fit.qa)
     assert not q["body_head_seen"]["ok"] and "hair" in q["body_head_seen"]["advice"]
-    fit = bf.fit_body_shape(d, bg, cam, rig, ratios=ratios)
+    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
     assert qa_by_check(fit.qa)["body_head_seen"]["ok"]

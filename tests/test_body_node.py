@@ -7,7 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from avatarbooth.nodes import body_fitter as bf
+from avatarbooth.nodes.body_fitter.limits import BODY_WEIGHT_NAMES, BodyFitError
+from avatarbooth.nodes.body_fitter import node as body_node
+from avatarbooth.nodes.body_fitter.node import BodyFitter
+from avatarbooth.runtime import StageFailure
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_body_synth import depth_capture, fake_rig  # noqa: E402
@@ -22,7 +25,7 @@ PRESETS = {"suit_m": {"height_m": 1.80, "weights": {"torso_upper": 0.5, "torso_m
 @pytest.fixture(scope="module")
 def face():
     skdata = pytest.importorskip("skimage.data")
-    from avatarbooth.nodes.gender import detect_face_crop_image
+    from avatarbooth.nodes.body_fitter.gender import detect_face_crop_image
 
     bgr = np.ascontiguousarray(skdata.astronaut()[..., ::-1])
     return detect_face_crop_image(bgr)
@@ -31,8 +34,8 @@ def face():
 @pytest.fixture(scope="module")
 def node():
     mp = pytest.MonkeyPatch()
-    mp.setattr(bf, "_load_rig", fake_rig)
-    n = testing.InlineNode(bf.BodyFitter, params={"body_presets": PRESETS, "limits": {"max_lateral_m": 0.2}})
+    mp.setattr(body_node, "_load_rig", fake_rig)
+    n = testing.InlineNode(BodyFitter, params={"body_presets": PRESETS, "limits": {"max_lateral_m": 0.2}})
     yield n
     n.close()
     mp.undo()
@@ -57,7 +60,7 @@ def test_node_joins_depth_and_face(node, face):
     shape = out[0]
     assert shape.schema == "BodyShape"
     assert abs(shape.height_m - 1.75) < 0.015 and shape.height_method == "depth_camera"
-    assert set(shape.weights) == set(bf.BODY_WEIGHT_NAMES)
+    assert set(shape.weights) == set(BODY_WEIGHT_NAMES)
     assert shape.gender["label"] == "female" and shape.gender["source"] == "gender-v1.onnx"
     assert shape.weights["female"] == pytest.approx(shape.gender["female_weight"])
     assert {"gender", "body_fit"} <= set(shape.timings_ms)
@@ -80,18 +83,18 @@ def test_bad_inputs_fail_the_capture_and_the_node_keeps_serving(node, face):
     lm = landmarks_msg(face)
     zeros = messages.DepthFrame(depth=np.zeros((424, 512), np.uint16), background=good.background,
                                 depth_camera=good.depth_camera)
-    with pytest.raises(bf.StageFailure, match="no readings"):
+    with pytest.raises(StageFailure, match="no readings"):
         node.run({"DepthFrame": zeros, "FaceLandmarks": lm})
     empty = messages.DepthFrame(depth=good.background, background=good.background, depth_camera=good.depth_camera)
-    with pytest.raises(bf.StageFailure, match="no subject in front of the background plate"):
+    with pytest.raises(StageFailure, match="no subject in front of the background plate"):
         node.run({"DepthFrame": empty, "FaceLandmarks": lm})
     # (a plate of another size than the depth map is refused by the DepthFrame schema itself;
-    # bf.segment_subject names it too, see test_body_fitter) — frames of another sensor mode:
+    # segment_subject names it too, see test_body_fitter) — frames of another sensor mode:
     other = messages.DepthFrame(depth=np.full((480, 640), 2000, np.uint16),
                                 background=np.full((480, 640), 3000, np.uint16), depth_camera=good.depth_camera)
-    with pytest.raises(bf.StageFailure, match="calibration is for 512x424"):
+    with pytest.raises(StageFailure, match="calibration is for 512x424"):
         node.run({"DepthFrame": other, "FaceLandmarks": lm})
-    with pytest.raises(bf.StageFailure, match="unknown body preset 'nope'"):
+    with pytest.raises(StageFailure, match="unknown body preset 'nope'"):
         node.run({"DepthFrame": good, "FaceLandmarks": lm}, overrides={"body_preset": "nope"})
     # a preset rescues a capture the depth fit cannot serve
     shape = node.run({"DepthFrame": empty, "FaceLandmarks": lm}, overrides={"body_preset": "suit_m"})[0]
@@ -116,6 +119,6 @@ def test_no_face_in_crop_gives_advice(node, face):
 
 
 def test_bad_preset_in_launch_file_is_reported_at_setup(monkeypatch):
-    monkeypatch.setattr(bf, "_load_rig", fake_rig)
-    with pytest.raises(bf.BodyFitError, match="height_m"):
-        testing.InlineNode(bf.BodyFitter, params={"body_presets": {"x": {"weights": {}}}})
+    monkeypatch.setattr(body_node, "_load_rig", fake_rig)
+    with pytest.raises(BodyFitError, match="height_m"):
+        testing.InlineNode(BodyFitter, params={"body_presets": {"x": {"weights": {}}}})

@@ -4,7 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from avatarbooth.nodes import body_fitter as bf
+from avatarbooth.nodes.body_fitter.limits import TORSO_NAMES
+from avatarbooth.nodes.body_fitter.ratios import render_rig_frame, rig_body_ratios
+from avatarbooth.nodes.body_fitter.render import body_triangles, default_depth_camera, render_depth, simulate_depth_frame, station_plate, to_depth_mm
+from avatarbooth.nodes.body_fitter.segmentation import segment_subject
+from avatarbooth.nodes.body_fitter.stage import fit_body_shape
+from avatarbooth.nodes.body_fitter.torso import torso_widths
 
 
 @pytest.fixture(scope="module")
@@ -18,20 +23,20 @@ def rig():
 
 @pytest.fixture(scope="module")
 def cam():
-    return bf.default_depth_camera()
+    return default_depth_camera()
 
 
 @pytest.fixture(scope="module")
 def ratios(rig, cam):
-    return bf.rig_body_ratios(rig, cam)
+    return rig_body_ratios(rig, cam)
 
 
 def measured(rig, cam, v, limits=None):
-    plate = bf.station_plate(cam)
-    z = bf.render_rig_frame(rig, cam, 1.75, v=v)
-    d, _ = bf.simulate_depth_frame(z, plate, noise=False)
-    seg = bf.segment_subject(d, bf.to_depth_mm(plate), cam, limits)
-    return bf.torso_widths(seg, cam, limits)
+    plate = station_plate(cam)
+    z = render_rig_frame(rig, cam, 1.75, v=v)
+    d, _ = simulate_depth_frame(z, plate, noise=False)
+    seg = segment_subject(d, to_depth_mm(plate), cam, limits)
+    return torso_widths(seg, cam, limits)
 
 
 def test_each_region_responds_most_to_its_own_shape(rig, cam):
@@ -39,27 +44,27 @@ def test_each_region_responds_most_to_its_own_shape(rig, cam):
     names = list(rig.body_names)
     base = measured(rig, cam, np.zeros(len(names)))
     gain = {}
-    for m in bf.TORSO_NAMES:
+    for m in TORSO_NAMES:
         v = np.zeros(len(names))
         v[names.index(m)] = 1.0
         w = measured(rig, cam, v)
-        gain[m] = {r: w[r] - base[r] for r in bf.TORSO_NAMES}
-    for r in bf.TORSO_NAMES:
+        gain[m] = {r: w[r] - base[r] for r in TORSO_NAMES}
+    for r in TORSO_NAMES:
         assert gain[r][r] > 0.008, (r, gain[r])                     # ≥ 8 mm: visible to the sensor
-        assert gain[r][r] >= max(gain[m][r] for m in bf.TORSO_NAMES), (r, gain)
+        assert gain[r][r] >= max(gain[m][r] for m in TORSO_NAMES), (r, gain)
 
 
 def test_ratios_are_measured_from_the_rig(rig, ratios):
-    for m in bf.TORSO_NAMES:
+    for m in TORSO_NAMES:
         assert ratios.am[m] > ratios.a0[m] > 0.05
     assert 0.85 < ratios.span_ratio < 1.2          # a T-pose: arm span ≈ height
 
 
 @pytest.mark.parametrize("height", [1.55, 1.95])
 def test_height_and_zero_weights_on_rendered_b0(rig, cam, ratios, height):
-    z = bf.render_rig_frame(rig, cam, height)
-    d, bg = bf.simulate_depth_frame(z, bf.station_plate(cam, wall_z=-1.4), np.random.default_rng(int(height * 100)))
-    fit = bf.fit_body_shape(d, bg, cam, rig, ratios=ratios)
+    z = render_rig_frame(rig, cam, height)
+    d, bg = simulate_depth_frame(z, station_plate(cam, wall_z=-1.4), np.random.default_rng(int(height * 100)))
+    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
     top = float(bf_top(rig, height))
     # B0 at w = 0 has the rig's smallest head (head_size 0, its vertex only ~6 cm behind the
     # forehead against ~10 cm for an adult head), so the head-top offset over-corrects here by
@@ -71,20 +76,20 @@ def test_height_and_zero_weights_on_rendered_b0(rig, cam, ratios, height):
 
 def bf_top(rig, height):
     verts = rig.body_mesh(np.zeros(len(rig.face_names)), np.zeros(len(rig.body_names)), height_m=height)
-    return verts[bf.body_triangles(rig).ravel(), 1].max()
+    return verts[body_triangles(rig).ravel(), 1].max()
 
 
 def test_heights_of_rig_made_subjects(rig, cam, ratios):
     """Subjects of the synthesizer (metric heads, random faces, girths, pose jitter): within 1.5 cm."""
     subject_mod = pytest.importorskip("avatarbooth.synth.subject")
-    plate = bf.station_plate(cam, wall_z=-1.3)
+    plate = station_plate(cam, wall_z=-1.3)
     errs = []
     for i in range(6):
         rng = np.random.default_rng([4242, i])
         s = subject_mod.make_subject(rig, rng, "female" if i % 2 else "male")
-        z = bf.render_depth(s.verts, np.concatenate(list(s.triangles.values())), cam)
-        d, bg = bf.simulate_depth_frame(z, plate, rng)
-        fit = bf.fit_body_shape(d, bg, cam, rig, ratios=ratios)
+        z = render_depth(s.verts, np.concatenate(list(s.triangles.values())), cam)
+        d, bg = simulate_depth_frame(z, plate, rng)
+        fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
         errs.append(fit.heights_m["depth_camera"] - s.height_m)
     errs = np.abs(errs)
     assert errs.max() < 0.015 and errs.mean() < 0.01, errs

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from avatarbooth.nodes import body_fitter as bf
+from avatarbooth.nodes.body_fitter.render import body_triangles, default_depth_camera, render_depth, render_depth_numpy, simulate_depth_frame, station_plate
 
 
 @dataclass
@@ -118,15 +118,15 @@ def depth_capture(rig, height_m: float, v=None, camera=None, seed: int = 0, nois
 
     ``shift`` moves the subject (x, z) metres off the mark.
     """
-    camera = camera or bf.default_depth_camera()
+    camera = camera or default_depth_camera()
     w = np.zeros(len(rig.face_names))
     v = np.zeros(len(rig.body_names)) if v is None else np.asarray(v, float)
     verts = rig.body_mesh(w, v, height_m=height_m).astype(np.float64)
     verts[:, 0] += shift[0]
     verts[:, 2] += shift[1]
-    z = bf.render_depth(verts, bf.body_triangles(rig), camera)
-    plate = bf.station_plate(camera, wall_z=wall_z)
-    d, bg = bf.simulate_depth_frame(z, plate, np.random.default_rng(seed), noise=noise)
+    z = render_depth(verts, body_triangles(rig), camera)
+    plate = station_plate(camera, wall_z=wall_z)
+    d, bg = simulate_depth_frame(z, plate, np.random.default_rng(seed), noise=noise)
     return d, bg, camera
 
 
@@ -150,11 +150,11 @@ def test_generator_renders_body_in_front_of_plate():
 
 def test_fast_rasterizer_matches_the_numpy_reference():
     rig = fake_rig()
-    cam = bf.default_depth_camera()
+    cam = default_depth_camera()
     verts = rig.body_mesh(np.zeros(15), np.zeros(4), height_m=1.7).astype(np.float64)
     verts[:, 0] += 0.05                                    # off-centre: exercises the principal point
-    tris = bf.body_triangles(rig)
-    a, b = bf.render_depth(verts, tris, cam), bf.render_depth_numpy(verts, tris, cam)
+    tris = body_triangles(rig)
+    a, b = render_depth(verts, tris, cam), render_depth_numpy(verts, tris, cam)
     both = (a > 0) & (b > 0)
     assert ((a > 0) ^ (b > 0)).sum() <= 0.002 * (b > 0).sum()
     diff = np.abs(a[both] - b[both])   # screen-linear (numpy) vs perspective-correct (OpenCV) z
@@ -162,11 +162,11 @@ def test_fast_rasterizer_matches_the_numpy_reference():
 
 
 def test_render_depth_matches_plane_depth():
-    cam = bf.default_depth_camera()
+    cam = default_depth_camera()
     # a square 1 m x 1 m at z = 0 (depth 1.9 m) facing the camera
     verts = np.array([[-0.5, 0.5, 0], [0.5, 0.5, 0], [0.5, 1.5, 0], [-0.5, 1.5, 0]], float)
     tris = np.array([[0, 1, 2], [0, 2, 3]])
-    z = bf.render_depth(verts, tris, cam)
+    z = render_depth(verts, tris, cam)
     inside = z > 0
     assert np.allclose(z[inside], 1.9, atol=1e-4)
     # 1 m at 1.9 m with f = 365 px spans 192 px

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from avatarbooth.cameras import Calibration, Camera, intrinsics, look_at
+from avatarbooth.cameras import Calibration, Camera, look_at
 from avatarbooth.devices.calibrate import (CalibrationInputError, KINECT2_FACTORY, backproject_depth, calibrate_background,
                                            depth_camera_from_factory, depth_pose_from_floor, fit_floor_plane, median_plate)
 from avatarbooth.recording import encode_depth_png

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import subprocess
 
-import numpy as np
 import pytest
 import yaml
 
@@ -96,7 +95,7 @@ def test_launcher_names_every_missing_device_before_starting_anything(tmp_path, 
 
 
 def test_trigger_skew_over_the_limit_is_advice_naming_the_skew():
-    from avatarbooth.nodes.coordinator import trigger_skew_check
+    from avatarbooth.nodes.coordinator.node import trigger_skew_check
 
     ok = trigger_skew_check({"c1_c2": 4.0, "depth_c1": 30.0}, 20.0)
     late = trigger_skew_check({"c1_c2": -45.0}, 20.0)

@@ -14,7 +14,8 @@ import pytest
 
 from avatarbooth.gltf.names import ANIM_NAMES, VISEMES
 from avatarbooth.gltf.testrig import StandInRig, load_test_rig
-from avatarbooth.nodes import exporter as ex
+from avatarbooth.nodes.exporter.export import ExportError, MAX_FILE_BYTES, export_avatar, export_avatar_full, get_template
+from avatarbooth.nodes.exporter.index import update_index
 
 pygltflib = pytest.importorskip("pygltflib")
 
@@ -23,7 +24,7 @@ EXPORTED: list[str] = []
 
 
 def _export(*args, **kw):
-    res = ex.export_avatar_full(*args, **kw)
+    res = export_avatar_full(*args, **kw)
     EXPORTED.extend([res.files["glb"], res.files["vrm"]])
     return res
 
@@ -157,7 +158,7 @@ def test_files_written_atomically_with_index(exported):
     cap = out / "cap-001"
     assert sorted(p.name for p in cap.iterdir()) == ["avatar.glb", "avatar.json", "avatar.vrm"]
     for k in ("glb", "vrm", "json"):
-        assert Path(res.files[k]).stat().st_size == res.sizes[k] <= ex.MAX_FILE_BYTES
+        assert Path(res.files[k]).stat().st_size == res.sizes[k] <= MAX_FILE_BYTES
     idx = json.loads((out / "index.json").read_text())
     assert [a["capture_id"] for a in idx["avatars"]] == ["cap-001"]
     assert idx["avatars"][0]["glb"] == "cap-001/avatar.glb" and idx["avatars"][0]["subject"] == "Ada"
@@ -220,7 +221,7 @@ def test_bind_pose_skinning_reproduces_baked_mesh(exported):
     baked = bake_identity(rig, w, v, 1.68)
     g, blob = _load(res.files["glb"])
     world = _world(g)
-    tpl = ex.get_template(rig)
+    tpl = get_template(rig)
     for group in tpl.groups:
         mesh = _mesh(g, group.name)
         for p, prim in zip(group.primitives, mesh.primitives):
@@ -246,7 +247,7 @@ def test_posed_skinning_matches_rig_lbs(exported):
     rot[names.index("Spine")] = [[np.cos(0.3), 0, np.sin(0.3)], [0, 1, 0], [-np.sin(0.3), 0, np.cos(0.3)]]
     expect = rig.skin(baked.vertices, baked.joints, rot)
     local = {j: rot[k] for k, j in enumerate(g.skins[0].joints)}
-    tpl = ex.get_template(rig)
+    tpl = get_template(rig)
     moved = 0.0
     for group in tpl.groups:
         mesh = _mesh(g, group.name)
@@ -279,7 +280,7 @@ def test_each_viseme_moves_the_mouth(exported):
     baked = bake_identity(rig, w, v, 1.68)
     mouth = baked.vertices[rig.landmark_vertices[48:68]].mean(0)
     g, blob = _load(res.files["glb"])
-    tpl = ex.get_template(rig)
+    tpl = get_template(rig)
     names = _mesh(g, "Head").extras["targetNames"]
     for vis in VISEMES:
         t = names.index(vis)
@@ -327,7 +328,7 @@ def test_head_keeps_metric_size(rig, tmp_path):
         naive = _head_points(rig, rig.body_mesh(w, v) * (h / b.vertices[:, 1].max() * b.scale))
         nrms = np.sqrt((((naive - naive.mean(0)) * b.scale - (P_fit - P_fit.mean(0))) ** 2).sum(1).mean())
         assert rms < 0.5 * nrms or h > 1.9
-        top = b.vertices[ex.get_template(rig).skin_mask, 1].max()
+        top = b.vertices[get_template(rig).skin_mask, 1].max()
         assert abs(top - h) < 1e-4
         # the rig's weight<->scale mapping variant: scale(w') * s == scale(w_fit)
         m = bake_identity(rig, w, v, h, method="mapping")
@@ -344,7 +345,7 @@ def test_helmet_off_carries_skin_tone(rig, tmp_path):
     img = next(i for i in g.images if i.name == "face")
     bv = g.bufferViews[img.bufferView]
     im = cv2.imdecode(np.frombuffer(blob[bv.byteOffset:bv.byteOffset + bv.byteLength], np.uint8), 1)
-    keep = ex.get_template(rig).bare_head_keep
+    keep = get_template(rig).bare_head_keep
     outside = keep < 0.01
     assert outside.mean() > 0.05
     assert np.abs(np.median(im[outside], axis=0) - (60, 110, 180)).max() < 6
@@ -433,8 +434,8 @@ def test_bad_input_names_the_capture(case, tmp_path):
         kw["body_weights"] = np.array([0.1, np.nan, 0.2, 0.3])
     else:
         kw["height_m"] = 4.0
-    with pytest.raises(ex.ExportError, match="capture bad-7"):
-        ex.export_avatar(rig, "bad-7", ipd_mm=63.0, out_dir=tmp_path, **kw)
+    with pytest.raises(ExportError, match="capture bad-7"):
+        export_avatar(rig, "bad-7", ipd_mm=63.0, out_dir=tmp_path, **kw)
     assert not (tmp_path / "bad-7").exists() or not any((tmp_path / "bad-7").iterdir())
 
 
@@ -468,7 +469,7 @@ def _index_worker(args):
     (cap / "avatar.vrm").write_bytes(b"x")
     (cap / "avatar.json").write_text(json.dumps({"capture_id": cap.name, "exported_at": f"t{i:02d}"}))
     for _ in range(5):   # half the workers refresh their own entry, half rebuild the whole index
-        ex.update_index(root, cap.name if i % 2 else None)
+        update_index(root, cap.name if i % 2 else None)
     return i
 
 
@@ -482,7 +483,7 @@ def test_index_safe_under_concurrent_exporters(tmp_path):
     import shutil
 
     shutil.rmtree(tmp_path / "cap03")
-    idx = ex.update_index(tmp_path, "cap05")
+    idx = update_index(tmp_path, "cap05")
     assert [a["capture_id"] for a in idx["avatars"]] == [f"cap{i:02d}" for i in range(12) if i != 3]
 
 

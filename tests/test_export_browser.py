@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from avatarbooth.gltf.browser import browser_available, browser_check
-from avatarbooth.nodes import exporter as ex
+from avatarbooth.nodes.exporter.export import export_avatar
 
 ok, why = browser_available()
 pytestmark = [pytest.mark.browser, pytest.mark.skipif(not ok, reason=why), pytest.mark.timeout(400)]
@@ -27,7 +27,7 @@ def _rig():
 def test_three_vrm_loads_poses_and_animates(tmp_path):
     rig = _rig()
     rng = np.random.default_rng(11)
-    files = ex.export_avatar(rig, "browser-1", rng.uniform(0.3, 0.7, len(rig.face_names)),
+    files = export_avatar(rig, "browser-1", rng.uniform(0.3, 0.7, len(rig.face_names)),
                              rng.uniform(0, 0.5, len(rig.body_names)), 1.72, 63.0,
                              rig.reference_texture(), tmp_path / "out")
     report = browser_check([files["glb"], files["vrm"]], tmp_path / "shots")

@@ -15,7 +15,7 @@ from avatarbooth.runtime import StageFailure  # noqa: E402
 from avatarbooth.runtime.testing import InlineNode  # noqa: E402
 
 from avatarbooth.gltf.testrig import load_test_rig  # noqa: E402
-from avatarbooth.nodes.exporter import Exporter  # noqa: E402
+from avatarbooth.nodes.exporter.node import Exporter
 
 
 def _msgs(rig, size=1024, face_names=None):
@@ -109,7 +109,7 @@ def test_node_helmet_override_per_capture(node):
 
 def test_subject_from_the_store_catalogue(tmp_path):
     store_mod = pytest.importorskip("avatarbooth.store")
-    from avatarbooth.nodes.exporter import _exporter_subject
+    from avatarbooth.nodes.exporter.node import _exporter_subject
 
     cat = store_mod.Catalogue(tmp_path / "catalogue.sqlite")
     cat.add_capture("cap-cat", "Grace Hopper")

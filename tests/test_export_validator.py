@@ -13,7 +13,7 @@ import pytest
 
 from avatarbooth.gltf.testrig import load_test_rig
 from avatarbooth.gltf.validate import khronos_available, validate_files
-from avatarbooth.nodes import exporter as ex
+from avatarbooth.nodes.exporter.export import export_avatar
 
 ok, why = khronos_available()
 pytestmark = pytest.mark.skipif(not ok, reason=why)
@@ -40,7 +40,7 @@ def files(tmp_path_factory):
         for helmet in (True, False):
             w = rng.uniform(0, 1, len(rig.face_names))
             v = rng.uniform(0, 1, len(rig.body_names))
-            files = ex.export_avatar(rig, f"r{r}-h{int(helmet)}", w, v, 1.62 + 0.2 * helmet, 61.0,
+            files = export_avatar(rig, f"r{r}-h{int(helmet)}", w, v, 1.62 + 0.2 * helmet, 61.0,
                                      rig.reference_texture(), out, helmet=helmet, skin_tone=(70, 120, 190))
             paths += [files["glb"], files["vrm"]]
     return paths

@@ -6,9 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from avatarbooth.nodes import face_fitter as ff
-from avatarbooth.nodes.landmarks.bench import station_calibration
-from avatarbooth.nodes.landmarks.synthetic import random_rig, synthetic_landmarks
+from avatarbooth.nodes.face_fitter.eq2 import IPD_FALLBACK, IPD_METHOD, eq2_residuals, eq2_whitened_residuals, landmark_scales, reprojection_residuals, rodrigues
+from avatarbooth.nodes.face_fitter.fit import fit_face_shape, fit_with_scipy
+from avatarbooth.nodes.face_fitter.node import FaceFitter
+from avatarbooth.nodes.landmark_detector.bench import station_calibration
+from avatarbooth.nodes.landmark_detector.synthetic import random_rig, synthetic_landmarks
 
 
 def _template_rig():
@@ -41,30 +43,30 @@ def test_jacobian_is_exact(fake_rig):
     rng = np.random.default_rng(0)
     B = fake_rig.landmark_basis
     F0 = fake_rig.face_landmarks(np.zeros(15)).astype(float)
-    S = ff.landmark_scales(fake_rig.landmark_inner)
+    S = landmark_scales(fake_rig.landmark_inner)
     q = F0 + rng.normal(scale=0.01, size=F0.shape)
     x = np.concatenate([rng.uniform(0, 1, 15), rng.normal(scale=0.3, size=3), rng.normal(scale=0.1, size=3)])
-    f, J = ff.eq2_residuals(x, q, F0, B, S)
+    f, J = eq2_residuals(x, q, F0, B, S)
     h = 1e-6
-    Jn = np.stack([(ff.eq2_residuals(x + h * e, q, F0, B, S, False) - ff.eq2_residuals(x - h * e, q, F0, B, S, False)) / (2 * h)
+    Jn = np.stack([(eq2_residuals(x + h * e, q, F0, B, S, False) - eq2_residuals(x - h * e, q, F0, B, S, False)) / (2 * h)
                    for e in np.eye(len(x))], 1)
     assert np.abs(J - Jn).max() < 1e-6 * max(1.0, np.abs(J).max())
     # the weight columns are the constant landmark basis, rotated and scaled by S
-    assert np.allclose(J[:, 0].reshape(68, 3), -S * (B[0] @ ff.rodrigues(x[15:18])[0].T))
+    assert np.allclose(J[:, 0].reshape(68, 3), -S * (B[0] @ rodrigues(x[15:18])[0].T))
 
 
 def test_outer_contour_scaling():
-    S = ff.landmark_scales(np.arange(68) >= 17)
+    S = landmark_scales(np.arange(68) >= 17)
     assert np.all(S[:17] == [0.5, 0.5, 0.0]) and np.all(S[17:] == 1.0)
 
 
 def test_contour_depth_drift_does_not_change_the_fit(fake_rig, cal):
     rng = np.random.default_rng(1)
     q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
-    a = ff.fit_face_shape(q, fake_rig)
+    a = fit_face_shape(q, fake_rig)
     q2 = q.copy()
     q2[:17, 2] += rng.normal(scale=0.02, size=17)  # the contour slides: its depth drifts by cm
-    b = ff.fit_face_shape(q2, fake_rig)
+    b = fit_face_shape(q2, fake_rig)
     assert np.abs(a.weights - b.weights).max() < 1e-6
 
 
@@ -72,7 +74,7 @@ def test_noise_free_recovers_truth_fake_rig(fake_rig, cal):
     rng = np.random.default_rng(2)
     for _ in range(10):
         q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
-        fit = ff.fit_face_shape(q, fake_rig)
+        fit = fit_face_shape(q, fake_rig)
         assert np.abs(fit.weights - truth["weights"]).max() < 1e-3
         assert np.abs(fit.rotation - truth["R"]).max() < 1e-3
         assert np.abs(fit.translation - truth["t"]).max() < 1e-4
@@ -85,7 +87,7 @@ def test_bounds_hold(fake_rig, cal):
     w = rng.uniform(0, 1, 15)
     w[[0, 5]] = [1.3, -0.3]
     q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0, w=w)
-    fit = ff.fit_face_shape(q, fake_rig)
+    fit = fit_face_shape(q, fake_rig)
     assert np.all(fit.weights >= 0) and np.all(fit.weights <= 1)
     assert fit.weights[0] == pytest.approx(1.0, abs=1e-9) and fit.weights[5] == pytest.approx(0.0, abs=1e-9)
 
@@ -93,8 +95,8 @@ def test_bounds_hold(fake_rig, cal):
 def test_matches_scipy_trf(fake_rig, cal):
     rng = np.random.default_rng(5)
     q, _ = synthetic_landmarks(fake_rig, rng, cal, noise_px=1.0)
-    fit = ff.fit_face_shape(q, fake_rig)
-    w, R, t, cost, _ = ff.fit_with_scipy(q, fake_rig)
+    fit = fit_face_shape(q, fake_rig)
+    w, R, t, cost, _ = fit_with_scipy(q, fake_rig)
     assert fit.cost <= cost * (1 + 1e-6) + 1e-18
     assert np.abs(fit.weights - w).max() < 1e-4
 
@@ -104,35 +106,35 @@ def test_ipd_estimates(fake_rig, cal):
     rig's own landmark/pupil gap, so on rig-made landmarks it equals the eyeball distance."""
     rng = np.random.default_rng(6)
     q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
-    fit = ff.fit_face_shape(q, fake_rig)
+    fit = fit_face_shape(q, fake_rig)
     assert fit.ipd_mm_landmarks == pytest.approx(1000 * np.linalg.norm(q[36:42].mean(0) - q[42:48].mean(0)))
     assert fit.ipd_mm_eyeballs == pytest.approx(truth["eyeball_distance_mm"], abs=1e-3)
     assert fit.ipd_mm_landmarks_rig == pytest.approx(truth["eyeball_distance_mm"], abs=1e-3)
     for m, v in (("landmarks", fit.ipd_mm_landmarks), ("eyeballs", fit.ipd_mm_eyeballs)):
-        assert ff.fit_face_shape(q, fake_rig, ipd_method=m).ipd_mm == pytest.approx(v)
+        assert fit_face_shape(q, fake_rig, ipd_method=m).ipd_mm == pytest.approx(v)
     with pytest.raises(ValueError, match="ipd_method"):
-        ff.fit_face_shape(q, fake_rig, ipd_method="guess")
+        fit_face_shape(q, fake_rig, ipd_method="guess")
     # triangulated pupils give the direct estimate, the default; without them the fallback
     x_head = truth["R"][:, 0]  # pupils 62 mm apart along the head's left-right axis, plus depth noise
     pupils = np.array([1.7 * np.eye(3)[1] - 0.031 * x_head, 1.7 * np.eye(3)[1] + 0.031 * x_head + [0, 0, 0.002]])
-    withp = ff.fit_face_shape(q, fake_rig, pupils_3d=pupils)
+    withp = fit_face_shape(q, fake_rig, pupils_3d=pupils)
     assert withp.ipd_mm_pupils == pytest.approx(62.0 + 2.0 * x_head[2], abs=1e-3)
     assert withp.ipd_mm == withp.ipd_mm_pupils and withp.ipd_method == "pupils"
-    assert fit.ipd_method == ff.IPD_FALLBACK and fit.ipd_mm == pytest.approx(fit.ipd_mm_eyeballs)
+    assert fit.ipd_method == IPD_FALLBACK and fit.ipd_mm == pytest.approx(fit.ipd_mm_eyeballs)
 
 
 def test_depth_weight_option(fake_rig, cal):
-    S = ff.landmark_scales(np.arange(68) >= 17, depth_weight=0.125)
+    S = landmark_scales(np.arange(68) >= 17, depth_weight=0.125)
     assert np.all(S[17:, 2] == 0.125) and np.all(S[17:, :2] == 1) and np.all(S[:17] == [0.5, 0.5, 0])
     rng = np.random.default_rng(7)
     q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
-    fit = ff.fit_face_shape(q, fake_rig, depth_weight=0.125)
+    fit = fit_face_shape(q, fake_rig, depth_weight=0.125)
     assert np.abs(fit.weights - truth["weights"]).max() < 1e-3
 
 
 def test_bad_landmarks_are_rejected(fake_rig):
     with pytest.raises(ValueError, match="68 finite"):
-        ff.fit_face_shape(np.full((68, 3), np.nan), fake_rig)
+        fit_face_shape(np.full((68, 3), np.nan), fake_rig)
 
 
 # ------------------------------------------------------------------ the template rig (issue 4 "Show")
@@ -142,7 +144,7 @@ def _draws(rig, cal, n, noise_px, seed):
     errs, eye_err, rep_err, iters = [], [], [], []
     for _ in range(n):
         q, truth = synthetic_landmarks(rig, rng, cal, noise_px=noise_px)
-        fit = ff.fit_face_shape(q, rig)
+        fit = fit_face_shape(q, rig)
         errs.append(fit.weights - truth["weights"])
         eye_err.append(fit.ipd_mm_eyeballs - truth["eyeball_distance_mm"])
         rep_err.append(fit.ipd_mm - truth["eyeball_distance_mm"])
@@ -184,7 +186,7 @@ def test_node_fits_face_landmarks(cal):
                              crop=np.zeros((4, 4, 3), np.uint8), crop_offset=[0, 0],
                              crop_points=np.zeros((68, 2), np.float32), calibration=cal.to_dict(), faces=faces or {})
 
-    runner = InlineNode(ff.FaceFitter, {})
+    runner = InlineNode(FaceFitter, {})
     try:
         out = runner.run({"FaceLandmarks": msg(q)})
         assert len(out) == 1 and out[0].schema == "FaceShape"
@@ -213,7 +215,7 @@ def test_node_fits_face_landmarks(cal):
 # ------------------------------------------------------------------ calibrated method (detector error model)
 
 def _fake_model(rig, offset_scale=0.004, prior_sd=float("inf"), seed=20):
-    from avatarbooth.nodes.landmarks.error_model import ErrorModel
+    from avatarbooth.nodes.landmark_detector.error_model import ErrorModel
 
     rng = np.random.default_rng(seed)
     L = np.tile(0.001 / 0.0015 * np.eye(3), (68, 1, 1))   # σ = 1.5 mm on every axis
@@ -236,16 +238,16 @@ def test_whitened_jacobian_is_exact(fake_rig):
     q = F0 + rng.normal(scale=0.01, size=F0.shape)
     prior = np.full(15, 0.3)
     x = np.concatenate([rng.uniform(0, 1, 15), rng.normal(scale=0.3, size=3), rng.normal(scale=0.1, size=3)])
-    f, J = ff.eq2_whitened_residuals(x, q, F0, B, L, prior)
+    f, J = eq2_whitened_residuals(x, q, F0, B, L, prior)
     h = 1e-6
-    Jn = np.stack([(ff.eq2_whitened_residuals(x + h * e, q, F0, B, L, prior, False)
-                    - ff.eq2_whitened_residuals(x - h * e, q, F0, B, L, prior, False)) / (2 * h) for e in np.eye(len(x))], 1)
+    Jn = np.stack([(eq2_whitened_residuals(x + h * e, q, F0, B, L, prior, False)
+                    - eq2_whitened_residuals(x - h * e, q, F0, B, L, prior, False)) / (2 * h) for e in np.eye(len(x))], 1)
     assert np.abs(J - Jn).max() < 1e-6 * max(1.0, np.abs(J).max())
     # the diagonal case is Eq. 2's S_i
-    S = ff.landmark_scales(fake_rig.landmark_inner)
+    S = landmark_scales(fake_rig.landmark_inner)
     Ld = np.zeros((68, 3, 3))
     Ld[:, [0, 1, 2], [0, 1, 2]] = S
-    assert np.allclose(ff.eq2_whitened_residuals(x, q, F0, B, Ld, None, False), ff.eq2_residuals(x, q, F0, B, S, False))
+    assert np.allclose(eq2_whitened_residuals(x, q, F0, B, Ld, None, False), eq2_residuals(x, q, F0, B, S, False))
 
 
 def test_calibrated_fit_undoes_the_detector_offset(fake_rig, cal):
@@ -257,11 +259,11 @@ def test_calibrated_fit_undoes_the_detector_offset(fake_rig, cal):
     for _ in range(5):
         q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.0)
         qd = _q_with_offset(q, truth, model)
-        fit = ff.fit_face_shape(qd, fake_rig, error_model=model)
+        fit = fit_face_shape(qd, fake_rig, error_model=model)
         assert fit.method == "calibrated"
         assert np.abs(fit.weights - truth["weights"]).max() < 1e-3
         assert np.abs(fit.rotation - truth["R"]).max() < 1e-3
-        plain = ff.fit_face_shape(qd, fake_rig, method="eq2")
+        plain = fit_face_shape(qd, fake_rig, method="eq2")
         worse += np.abs(plain.weights - truth["weights"]).max() > 0.02
     assert worse >= 4
 
@@ -273,8 +275,8 @@ def test_calibrated_fit_is_robust_to_a_failed_detection(fake_rig, cal):
     q, truth = synthetic_landmarks(fake_rig, rng, cal, noise_px=0.5)
     qd = _q_with_offset(q, truth, model)
     qd[[55, 56, 57, 58, 65, 66, 67], 2] += 0.10
-    robust = ff.fit_face_shape(qd, fake_rig, error_model=model)
-    plain = ff.fit_face_shape(qd, fake_rig, error_model=model, robust_rounds=0)
+    robust = fit_face_shape(qd, fake_rig, error_model=model)
+    plain = fit_face_shape(qd, fake_rig, error_model=model, robust_rounds=0)
     e_r = np.sqrt(np.mean((robust.weights - truth["weights"]) ** 2))
     e_p = np.sqrt(np.mean((plain.weights - truth["weights"]) ** 2))
     assert e_r < 0.05 and e_r < 0.5 * e_p, (e_r, e_p)
@@ -286,12 +288,12 @@ def test_prior_and_held_weights(fake_rig, cal):
     free = _fake_model(fake_rig)
     strong = _fake_model(fake_rig, prior_sd=1e-4)
     qd = _q_with_offset(q, truth, free)
-    w_free = ff.fit_face_shape(qd, fake_rig, error_model=free).weights
-    w_prior = ff.fit_face_shape(qd, fake_rig, error_model=strong).weights
+    w_free = fit_face_shape(qd, fake_rig, error_model=free).weights
+    w_prior = fit_face_shape(qd, fake_rig, error_model=strong).weights
     assert np.abs(w_prior - 0.5).max() < 0.5 * np.abs(w_free - 0.5).max()   # MAP pulls toward 0.5
     held = _fake_model(fake_rig)
     held.held = [fake_rig.face_names[3]]
-    assert ff.fit_face_shape(qd, fake_rig, error_model=held).weights[3] == 0.5
+    assert fit_face_shape(qd, fake_rig, error_model=held).weights[3] == 0.5
 
 
 def test_pupil_ipd_estimates(fake_rig, cal):
@@ -301,24 +303,24 @@ def test_pupil_ipd_estimates(fake_rig, cal):
     x_head = truth["R"][:, 0]
     pupils = np.array([-0.031 * x_head, 0.031 * x_head]) + [0, 1.7, 0]
     qd = _q_with_offset(q, truth, model)
-    fit = ff.fit_face_shape(qd, fake_rig, error_model=model, pupils_3d=pupils)
+    fit = fit_face_shape(qd, fake_rig, error_model=model, pupils_3d=pupils)
     # the default is the measured pupil distance (the calibrated one removes a synthetic artefact)
-    assert fit.ipd_method == "pupils" == ff.IPD_METHOD
+    assert fit.ipd_method == "pupils" == IPD_METHOD
     assert fit.ipd_mm == fit.ipd_mm_pupils == pytest.approx(62.0, abs=1e-6)
     assert fit.ipd_mm_pupils_calibrated == pytest.approx(62.0 - 1.25, abs=1e-6)
-    cal_fit = ff.fit_face_shape(qd, fake_rig, error_model=model, pupils_3d=pupils, ipd_method="pupils_calibrated")
+    cal_fit = fit_face_shape(qd, fake_rig, error_model=model, pupils_3d=pupils, ipd_method="pupils_calibrated")
     assert cal_fit.ipd_method == "pupils_calibrated" and cal_fit.ipd_mm == pytest.approx(62.0 - 1.25, abs=1e-6)
     # asked for the calibrated estimate without a model: the raw pupil distance; no pupils: the eyeballs
-    assert ff.fit_face_shape(q, fake_rig, pupils_3d=pupils, ipd_method="pupils_calibrated").ipd_method == "pupils"
-    assert ff.fit_face_shape(q, fake_rig).ipd_method == ff.IPD_FALLBACK
+    assert fit_face_shape(q, fake_rig, pupils_3d=pupils, ipd_method="pupils_calibrated").ipd_method == "pupils"
+    assert fit_face_shape(q, fake_rig).ipd_method == IPD_FALLBACK
     with pytest.raises(ValueError, match="no detector error model"):
-        ff.fit_face_shape(q, fake_rig, method="calibrated")
+        fit_face_shape(q, fake_rig, method="calibrated")
 
 
 def test_build_error_model_recovers_offset_and_spread(fake_rig, cal):
     """Calibration captures whose detections sit at a fixed offset plus noise: the measured model
     has that offset, a whitening of that spread, and fits new captures."""
-    from avatarbooth.nodes.landmarks.error_model import ErrorModel, build_error_model
+    from avatarbooth.nodes.landmark_detector.error_model import ErrorModel, build_error_model
 
     true_model = _fake_model(fake_rig, seed=26)
     rng = np.random.default_rng(27)
@@ -338,7 +340,7 @@ def test_build_error_model_recovers_offset_and_spread(fake_rig, cal):
 
 def test_stored_dlib_model_matches_the_rig():
     """The shipped dlib model was measured against the rig's landmark vertices; the node uses it."""
-    from avatarbooth.nodes.landmarks.error_model import load_error_model, model_path
+    from avatarbooth.nodes.landmark_detector.error_model import load_error_model, model_path
 
     rig = _template_rig()
     if not model_path("dlib").is_file():
@@ -350,7 +352,7 @@ def test_stored_dlib_model_matches_the_rig():
     rng = np.random.default_rng(28)
     q, truth = synthetic_landmarks(rig, rng, station_calibration(), noise_px=0.0)
     qd = q + m.offset @ truth["R"].T
-    fit = ff.fit_face_shape(qd, rig, detector="dlib")
+    fit = fit_face_shape(qd, rig, detector="dlib")
     assert fit.method == "calibrated" and fit.converged
     # noise-free detections at the modelled positions: exact without the prior, and the MAP
     # prior (toward 0.5) keeps the fit well under the trivial guess's error
@@ -358,13 +360,13 @@ def test_stored_dlib_model_matches_the_rig():
 
     flat = copy.deepcopy(m)
     flat.prior_sd, flat.held = float("inf"), []
-    assert np.abs(ff.fit_face_shape(qd, rig, error_model=flat).weights - truth["weights"]).max() < 1e-3
+    assert np.abs(fit_face_shape(qd, rig, error_model=flat).weights - truth["weights"]).max() < 1e-3
     rmse = np.sqrt(np.mean((fit.weights - truth["weights"]) ** 2))
     assert rmse < 0.6 * np.sqrt(np.mean((0.5 - truth["weights"]) ** 2))
 
 
 def test_model_of_other_landmark_vertices_falls_back_to_eq2(fake_rig, cal, tmp_path, monkeypatch):
-    from avatarbooth.nodes.landmarks import error_model as em
+    from avatarbooth.nodes.landmark_detector import error_model as em
 
     model = _fake_model(fake_rig)
     model.landmark_vertices = model.landmark_vertices[::-1].copy()   # another rig's correspondence
@@ -372,7 +374,7 @@ def test_model_of_other_landmark_vertices_falls_back_to_eq2(fake_rig, cal, tmp_p
     (tmp_path / "detector_model_fake.json").write_text(__import__("json").dumps(model.to_json()))
     q, _ = synthetic_landmarks(fake_rig, np.random.default_rng(29), cal, noise_px=0.0)
     with pytest.warns(UserWarning, match="fit-face-model"):
-        fit = ff.fit_face_shape(q, fake_rig, detector="fake")
+        fit = fit_face_shape(q, fake_rig, detector="fake")
     assert fit.method == "eq2"
 
 
@@ -387,12 +389,12 @@ def test_reprojection_method(fake_rig, cal):
     om = np.where(fake_rig.landmark_inner, 1.0, 0.5)
     x = np.concatenate([rng.uniform(0, 1, 15), rng.normal(scale=0.05, size=3),
                         truth["t"] + rng.normal(scale=0.01, size=3)])
-    f, J = ff.reprojection_residuals(x, P2, cams, F0, B, om)
+    f, J = reprojection_residuals(x, P2, cams, F0, B, om)
     h = 1e-7
-    Jn = np.stack([(ff.reprojection_residuals(x + h * e, P2, cams, F0, B, om, False)
-                    - ff.reprojection_residuals(x - h * e, P2, cams, F0, B, om, False)) / (2 * h) for e in np.eye(len(x))], 1)
+    Jn = np.stack([(reprojection_residuals(x + h * e, P2, cams, F0, B, om, False)
+                    - reprojection_residuals(x - h * e, P2, cams, F0, B, om, False)) / (2 * h) for e in np.eye(len(x))], 1)
     assert np.abs(J - Jn).max() < 1e-5 * max(1.0, np.abs(J).max())
-    fit = ff.fit_face_shape(q, fake_rig, method="reprojection", points_2d=P2, calibration=cal)
+    fit = fit_face_shape(q, fake_rig, method="reprojection", points_2d=P2, calibration=cal)
     assert fit.method == "reprojection" and np.abs(fit.weights - truth["weights"]).max() < 1e-3
     with pytest.raises(ValueError, match="points_2d"):
-        ff.fit_face_shape(q, fake_rig, method="reprojection")
+        fit_face_shape(q, fake_rig, method="reprojection")

@@ -39,8 +39,8 @@ def _recording(folder, capture_id, c1, c2, cal):
 def test_station_runs_real_landmark_and_face_nodes(tmp_path):
     import cv2
 
-    from avatarbooth.nodes.landmarks.bench import station_calibration
-    from avatarbooth.nodes.landmarks.synthetic import planar_face_photos, scaled_calibration
+    from avatarbooth.nodes.landmark_detector.bench import station_calibration
+    from avatarbooth.nodes.landmark_detector.synthetic import planar_face_photos, scaled_calibration
 
     cal = scaled_calibration(station_calibration(), 4)
     c1, c2 = planar_face_photos(cal)
@@ -55,9 +55,9 @@ def test_station_runs_real_landmark_and_face_nodes(tmp_path):
         {"name": "coordinator", "impl": "default", "params": {"max_in_flight": 8}},
         {"name": "dslr_trigger", "impl": "player"},
         {"name": "depth_grabber", "impl": "player"},
-        {"name": "landmark_detector", "module": "avatarbooth.nodes.landmark_detector:LandmarkDetector", "replicas": 2,
+        {"name": "landmark_detector", "module": "avatarbooth.nodes.landmark_detector.node:LandmarkDetector", "replicas": 2,
          "params": {"backend": "dlib", "limits": {"max_yaw_deg": 20}}},
-        {"name": "face_fitter", "module": "avatarbooth.nodes.face_fitter:FaceFitter", "params": {"max_rms_mm": 200}},
+        {"name": "face_fitter", "module": "avatarbooth.nodes.face_fitter.node:FaceFitter", "params": {"max_rms_mm": 200}},
         {"name": "texture_builder", "module": "tests.runtime_test_nodes:FakeTexture"},
         {"name": "body_fitter", "module": "tests.runtime_test_nodes:FakeBody"},
         {"name": "exporter", "module": "tests.runtime_test_nodes:FakeExporter"},

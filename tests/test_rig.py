@@ -1,11 +1,9 @@
 """Tests of the template rig (paper §4; CONTRACTS.md "The rig API")."""
 from __future__ import annotations
 
-import gzip
 import io
 import json
 import time
-import zipfile
 from contextlib import redirect_stdout
 from pathlib import Path
 

@@ -18,7 +18,7 @@ def test_shipped_launch_files_resolve_every_node():
     replay = load_launch("replay")
     targets = {n.name: n.target for n in replay.nodes}
     assert targets["dslr_trigger"].endswith("player:DslrPlayer") and targets["depth_grabber"].endswith("player:DepthPlayer")
-    assert targets["landmark_detector"] == "avatarbooth.nodes.landmark_detector:LandmarkDetector"
+    assert targets["landmark_detector"] == "avatarbooth.nodes.landmark_detector.node:LandmarkDetector"
     station = load_launch("station.yaml")
     assert {n.name for n in station.nodes} == set(targets)
     assert station.nodes[1].target == "avatarbooth.nodes.dslr_trigger.ptp"

@@ -1,7 +1,6 @@
 """Capture store + SQLite catalogue: ids, updates, avatars, forget."""
 from __future__ import annotations
 
-import json
 
 import pytest
 
@@ -42,7 +41,7 @@ def test_catalogue_lifecycle_and_forget(tmp_path):
 def test_coordinator_start_fails_captures_of_a_stopped_station_and_follows_those_of_its_bus(tmp_path):
     import time
 
-    from avatarbooth.nodes.coordinator import Coordinator
+    from avatarbooth.nodes.coordinator.node import Coordinator
 
     co = Coordinator({"store": str(tmp_path / "store"), "out": str(tmp_path / "out")})
     co.setup()

@@ -10,7 +10,21 @@ import pytest
 
 cv2 = pytest.importorskip("cv2")
 
-from avatarbooth.nodes import texture_builder as tb  # noqa: E402
+from avatarbooth.nodes.texture_builder.checks import check_texture_inputs
+from avatarbooth.nodes.texture_builder.commands import _crop_like_detector
+from avatarbooth.nodes.texture_builder.control_points import N_CONTROL_POINTS, SEGMENTS, augmented_control_points
+from avatarbooth.nodes.texture_builder.errors import TextureError
+from avatarbooth.nodes.texture_builder.evaluation import detect_texture_landmarks, evaluate_texture_alignment
+from avatarbooth.nodes.texture_builder.grid import coarse_grid_positions, grid_range_for_box, upsample_grid_box, upsample_grid_map
+from avatarbooth.nodes.texture_builder.highlights import remove_eye_highlights
+from avatarbooth.nodes.texture_builder.layout import MEAN_SHAPE_1024, StandInRig
+from avatarbooth.nodes.texture_builder.mls import MLSOperator, MLS_KINDS, mls_deform_points
+from avatarbooth.nodes.texture_builder.node import TextureBuilder, _drawn_face
+from avatarbooth.nodes.texture_builder.plan import build_texture_plan, texture_plan
+from avatarbooth.nodes.texture_builder.png import encode_png
+from avatarbooth.nodes.texture_builder.skin import skin_likeness
+from avatarbooth.nodes.texture_builder.stage import build_face_texture
+from avatarbooth.nodes.texture_builder.warp import warp_map
 
 #: dlib's 68 points on scikit-image's astronaut (512², public domain), rounded to pixels
 ASTRONAUT_POINTS = np.array([
@@ -26,12 +40,12 @@ ASTRONAUT_POINTS = np.array([
 
 @pytest.fixture(scope="module")
 def rig():
-    return tb.StandInRig()
+    return StandInRig()
 
 
 @pytest.fixture(scope="module")
 def plan(rig):
-    return tb.texture_plan(rig)
+    return texture_plan(rig)
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +58,7 @@ def astronaut():
 
 def synthetic_face(size=400, colour=(120, 150, 200)):
     """A crop with a flat skin colour and dark features drawn at a similarity of the mean shape."""
-    img, pts = tb._drawn_face(size)
+    img, pts = _drawn_face(size)
     img[(img == (120, 150, 200)).all(-1)] = colour
     return img, pts
 
@@ -52,66 +66,66 @@ def synthetic_face(size=400, colour=(120, 150, 200)):
 # ------------------------------------------------------------------ control points
 
 def test_control_points_are_the_papers_178():
-    assert tb.N_CONTROL_POINTS == 178 == 68 + 110
-    lm = tb.MEAN_SHAPE_1024
-    cp = tb.augmented_control_points(lm)
+    assert N_CONTROL_POINTS == 178 == 68 + 110
+    lm = MEAN_SHAPE_1024
+    cp = augmented_control_points(lm)
     assert cp.shape == (178, 2)
     np.testing.assert_array_equal(cp[:68], lm)
     # no inserted point belongs to the inner lip 60–67
-    assert tb.SEGMENTS.max() < 60
+    assert SEGMENTS.max() < 60
     # closed contours: eyes and outer lip close back on their first point
-    segs = {tuple(s) for s in tb.SEGMENTS}
+    segs = {tuple(s) for s in SEGMENTS}
     assert (41, 36) in segs and (47, 42) in segs and (59, 48) in segs
     assert (16, 0) not in segs and (21, 17) not in segs and (30, 27) not in segs
     # the two inserted points of a segment sit at 1/3 and 2/3
-    k = list(map(tuple, tb.SEGMENTS)).index((17, 18))
+    k = list(map(tuple, SEGMENTS)).index((17, 18))
     np.testing.assert_allclose(cp[68 + 2 * k], lm[17] + (lm[18] - lm[17]) / 3)
     np.testing.assert_allclose(cp[69 + 2 * k], lm[17] + 2 * (lm[18] - lm[17]) / 3)
 
 
 # ------------------------------------------------------------------ MLS
 
-@pytest.mark.parametrize("kind", tb.MLS_KINDS)
+@pytest.mark.parametrize("kind", MLS_KINDS)
 def test_mls_operator_matches_closed_form_and_interpolates(kind):
     rng = np.random.default_rng(1)
-    p = tb.augmented_control_points(tb.MEAN_SHAPE_1024)
+    p = augmented_control_points(MEAN_SHAPE_1024)
     q = 0.4 * p + rng.normal(0, 4, p.shape) + [30, 20]
     v = rng.uniform(0, 1024, (300, 2))
-    direct = tb.mls_deform_points(v, p, q, kind)
-    op = tb.MLSOperator.build(v, p, kind).apply(q)
+    direct = mls_deform_points(v, p, q, kind)
+    op = MLSOperator.build(v, p, kind).apply(q)
     np.testing.assert_allclose(op, direct, atol=1e-8 if kind == "affine" else 2e-3)
     # identity and interpolation of the control points (f(p_i) = q_i)
-    np.testing.assert_allclose(tb.mls_deform_points(v, p, p, kind), v, atol=1e-6)
-    np.testing.assert_allclose(tb.mls_deform_points(p[::7], p, q, kind), q[::7], atol=1e-3)
+    np.testing.assert_allclose(mls_deform_points(v, p, p, kind), v, atol=1e-6)
+    np.testing.assert_allclose(mls_deform_points(p[::7], p, q, kind), q[::7], atol=1e-3)
 
 
 def test_mls_reproduces_global_transforms():
     rng = np.random.default_rng(2)
-    p = tb.augmented_control_points(tb.MEAN_SHAPE_1024)
+    p = augmented_control_points(MEAN_SHAPE_1024)
     v = rng.uniform(0, 1024, (200, 2))
     A = np.array([[0.5, 0.1], [-0.05, 0.6]])
-    np.testing.assert_allclose(tb.mls_deform_points(v, p, p @ A.T + [5, 7], "affine"), v @ A.T + [5, 7], atol=1e-6)
+    np.testing.assert_allclose(mls_deform_points(v, p, p @ A.T + [5, 7], "affine"), v @ A.T + [5, 7], atol=1e-6)
     c, s = np.cos(0.3), np.sin(0.3)
     R = np.array([[c, -s], [s, c]])
-    np.testing.assert_allclose(tb.mls_deform_points(v, p, 0.7 * p @ R.T + 3, "similarity"), 0.7 * v @ R.T + 3, atol=1e-6)
-    np.testing.assert_allclose(tb.mls_deform_points(v, p, p @ R.T - 9, "rigid"), v @ R.T - 9, atol=1e-6)
+    np.testing.assert_allclose(mls_deform_points(v, p, 0.7 * p @ R.T + 3, "similarity"), 0.7 * v @ R.T + 3, atol=1e-6)
+    np.testing.assert_allclose(mls_deform_points(v, p, p @ R.T - 9, "rigid"), v @ R.T - 9, atol=1e-6)
 
 
 def test_box_upsampling_equals_the_full_grid():
     rng = np.random.default_rng(5)
     full = rng.normal(size=(130, 130, 2)).astype(np.float32)
     for box in [(259, 8, 766, 881), (0, 0, 1024, 1024), (3, 17, 40, 1021), (1000, 1000, 1024, 1024)]:
-        kr = tb.grid_range_for_box(box, 1024, 8)
+        kr = grid_range_for_box(box, 1024, 8)
         sub = full[kr[1]:kr[3], kr[0]:kr[2]]
         x0, y0, x1, y1 = box
-        np.testing.assert_allclose(tb.upsample_grid_box(sub, kr, box, 8),
-                                   tb.upsample_grid_map(full, 1024, 8)[y0:y1, x0:x1], atol=1e-5)
+        np.testing.assert_allclose(upsample_grid_box(sub, kr, box, 8),
+                                   upsample_grid_map(full, 1024, 8)[y0:y1, x0:x1], atol=1e-5)
 
 
 def test_grid_layout_upsamples_exactly_bilinear():
-    grid = tb.coarse_grid_positions(1024, 8)
+    grid = coarse_grid_positions(1024, 8)
     assert grid.shape == (130, 130, 2)
-    up = tb.upsample_grid_map(grid.astype(np.float32), 1024, 8)
+    up = upsample_grid_map(grid.astype(np.float32), 1024, 8)
     # a linear function is reproduced at every texture pixel: the grid is placed for cv2.resize
     x = np.arange(1024, dtype=np.float32)
     np.testing.assert_allclose(up[..., 0], np.broadcast_to(x, (1024, 1024)), atol=1e-3)
@@ -124,14 +138,14 @@ def test_grid_warp_matches_exact_mls(rig, astronaut, kind):
     crop pixels and also in texture pixels (the astronaut's crop is 0.15 crop px per texture px).
     (Rigid MLS is not smooth enough for an 8 px grid — 0.28 crop px; use grid_step 2–4 for it.)"""
     crop, pts = astronaut
-    pl = tb.texture_plan(rig, kind)
-    q = tb.check_texture_inputs(crop, pts, pl.control_ref)
-    _, fmap = tb.warp_map(pl, q)
+    pl = texture_plan(rig, kind)
+    q = check_texture_inputs(crop, pts, pl.control_ref)
+    _, fmap = warp_map(pl, q)
     x0, y0, x1, y1 = pl.box
     rng = np.random.default_rng(3)
     idx = rng.choice(fmap.shape[0] * fmap.shape[1], 40000, replace=False)
     yx = np.stack([idx // fmap.shape[1], idx % fmap.shape[1]], 1)
-    exact = tb.mls_deform_points(yx[:, ::-1].astype(float) + [x0, y0], pl.control_ref, q, kind)
+    exact = mls_deform_points(yx[:, ::-1].astype(float) + [x0, y0], pl.control_ref, q, kind)
     err = np.linalg.norm(fmap[yx[:, 0], yx[:, 1]] - exact, axis=1)
     in_mask = pl.mask_box[yx[:, 0], yx[:, 1]] > 0.5
     crop_px_per_texture_px = np.linalg.norm(q[36] - q[45]) / np.linalg.norm(pl.control_ref[36] - pl.control_ref[45])
@@ -142,13 +156,13 @@ def test_grid_warp_matches_exact_mls(rig, astronaut, kind):
 
 def test_exact_option_builds_same_texture(rig, astronaut, plan):
     crop, pts = astronaut
-    small = tb.StandInRig()
+    small = StandInRig()
     small.face_texture_size = 256
-    small.p_ref = tb.MEAN_SHAPE_1024 / 4
+    small.p_ref = MEAN_SHAPE_1024 / 4
     small._ref = cv2.resize(rig.reference_texture(), (256, 256))
     small._mask = cv2.resize(rig.face_mask(), (256, 256))
-    fast = tb.build_face_texture(crop, pts, small, remove_highlights=False).image
-    exact = tb.build_face_texture(crop, pts, small, remove_highlights=False, exact=True).image
+    fast = build_face_texture(crop, pts, small, remove_highlights=False).image
+    exact = build_face_texture(crop, pts, small, remove_highlights=False, exact=True).image
     assert np.abs(fast.astype(int) - exact.astype(int)).mean() < 1.0
 
 
@@ -156,7 +170,7 @@ def test_exact_option_builds_same_texture(rig, astronaut, plan):
 
 def test_composite_is_eq1_without_skin_blend(rig, plan, astronaut):
     crop, pts = astronaut
-    res = tb.build_face_texture(crop, pts, rig, skin_blend=0.0, remove_highlights=False, debug=True)
+    res = build_face_texture(crop, pts, rig, skin_blend=0.0, remove_highlights=False, debug=True)
     warped = res.debug["warped"].astype(np.float64)
     m = res.debug["mask"][..., None].astype(np.float64)
     expect = m * warped + (1 - m) * rig.reference_texture()
@@ -168,7 +182,7 @@ def test_composite_is_eq1_without_skin_blend(rig, plan, astronaut):
 def test_skin_tone_is_sampled_and_outside_blends_to_it(rig, plan):
     colour = np.array([90, 120, 170])
     crop, pts = synthetic_face(colour=tuple(int(c) for c in colour))
-    res = tb.build_face_texture(crop, pts, rig)
+    res = build_face_texture(crop, pts, rig)
     np.testing.assert_allclose(res.skin_tone, colour, atol=2)
     assert res.image.shape == (1024, 1024, 3) and res.image.dtype == np.uint8
     outside = plan.mask < 0.01
@@ -177,7 +191,7 @@ def test_skin_tone_is_sampled_and_outside_blends_to_it(rig, plan):
     ring = (plan.mask > 0.2) & (plan.mask < 0.8)
     assert np.abs(np.median(res.image[ring], axis=0) - colour).max() < 6
     # the paper's Eq. 1 alone leaves the foreign skin
-    res0 = tb.build_face_texture(crop, pts, rig, skin_blend=0.0)
+    res0 = build_face_texture(crop, pts, rig, skin_blend=0.0)
     assert np.abs(res0.image[outside].mean(0) - rig.reference_texture()[0, 0]).max() < 1
 
 
@@ -187,7 +201,7 @@ def test_skin_likeness_spares_teeth_and_eye_whites():
     img[0, 0] = tone
     img[0, 1] = (235, 240, 240)  # teeth / sclera
     img[0, 2] = (60, 60, 150)    # lip / mouth
-    s = tb.skin_likeness(img, tone)[0]
+    s = skin_likeness(img, tone)[0]
     assert s[0] > 0.95 and s[1] < 0.3 and s[2] < 0.3
 
 
@@ -199,14 +213,14 @@ def _iris_centres(p_ref):
 
 def test_highlights_put_on_the_eyes_are_removed_and_the_rest_is_unchanged(rig, plan, astronaut):
     crop, pts = astronaut
-    clean = tb.build_face_texture(crop, pts, rig, remove_highlights=False).image
-    clean, _ = tb.remove_eye_highlights(clean.copy(), plan.eyes)  # the photo's own glints out first
+    clean = build_face_texture(crop, pts, rig, remove_highlights=False).image
+    clean, _ = remove_eye_highlights(clean.copy(), plan.eyes)  # the photo's own glints out first
     spotted = clean.copy()
     discs = np.zeros(clean.shape[:2], np.uint8)
     for c in _iris_centres(rig.p_ref):
         cv2.circle(discs, tuple(np.round(c + [4, -3]).astype(int)), 6, 1, -1)
     spotted[discs > 0] = 255
-    out, mask = tb.remove_eye_highlights(spotted.copy(), plan.eyes)
+    out, mask = remove_eye_highlights(spotted.copy(), plan.eyes)
     sel = discs > 0
     assert (mask[sel] > 0).all(), "every highlight pixel is in the mask"
     assert out[sel].max(axis=1).max() < 215, "no white left where the highlights were"
@@ -219,8 +233,8 @@ def test_highlights_put_on_the_eyes_are_removed_and_the_rest_is_unchanged(rig, p
 
 def test_no_highlight_no_change(rig, plan):
     crop, pts = synthetic_face()
-    base = tb.build_face_texture(crop, pts, rig, remove_highlights=False).image
-    out, mask = tb.remove_eye_highlights(base.copy(), plan.eyes)
+    base = build_face_texture(crop, pts, rig, remove_highlights=False).image
+    out, mask = remove_eye_highlights(base.copy(), plan.eyes)
     assert not mask.any()
     np.testing.assert_array_equal(out, base)
 
@@ -260,23 +274,23 @@ def test_bad_input_is_a_clear_error(rig, astronaut, case, words):
     elif case == "folded":
         pts[17:27] = pts[17:27] + [0, 25]               # brows pulled below the eyes
         pts[48:68] = pts[48:68] - [0, 30]               # mouth above the nose tip
-    with pytest.raises(tb.TextureError, match=words if case != "shape" else r"\(68, 2\)"):
-        tb.build_face_texture(crop, pts, rig)
+    with pytest.raises(TextureError, match=words if case != "shape" else r"\(68, 2\)"):
+        build_face_texture(crop, pts, rig)
 
 
 def test_bad_rig_layout_is_a_clear_error():
-    bad = tb.StandInRig()
+    bad = StandInRig()
     bad.p_ref = bad.p_ref.copy()
     bad.p_ref[:, 1] = 500.0
-    with pytest.raises(tb.TextureError, match="p_ref"):
-        tb.build_texture_plan(bad)
+    with pytest.raises(TextureError, match="p_ref"):
+        build_texture_plan(bad)
 
 
 # ------------------------------------------------------------------ alignment on real faces
 
 def _alignment(rig, crop, pts):
     pytest.importorskip("dlib")
-    ev = tb.evaluate_texture_alignment(crop, pts, rig)
+    ev = evaluate_texture_alignment(crop, pts, rig)
     assert ev["found"], "the landmark detector finds the face on the texture"
     return ev["mean_pct_width"]
 
@@ -292,9 +306,9 @@ def test_landmarks_on_the_texture_fall_on_p_ref_london(rig, shared_data):
         pytest.skip("no London faces")
     for f in files:
         img = cv2.imread(str(f))
-        pts = tb.detect_texture_landmarks(img)
+        pts = detect_texture_landmarks(img)
         assert pts is not None, f
-        crop, cpts = tb._crop_like_detector(img, pts)
+        crop, cpts = _crop_like_detector(img, pts)
         assert _alignment(rig, crop, cpts) <= 1.5, f.name
 
 
@@ -302,8 +316,8 @@ def test_landmarks_on_the_texture_fall_on_p_ref_london(rig, shared_data):
 
 def test_png_is_srgb_tagged_and_lossless(astronaut, rig):
     crop, pts = astronaut
-    img = tb.build_face_texture(crop, pts, rig).image
-    data = tb.encode_png(img)
+    img = build_face_texture(crop, pts, rig).image
+    data = encode_png(img)
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[37:41] == b"sRGB"
     back = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     np.testing.assert_array_equal(back, img)
@@ -322,7 +336,7 @@ def test_node_builds_a_face_texture_and_keeps_serving(astronaut):
     from avatarbooth.runtime import StageFailure
 
     crop, pts = astronaut
-    node = testing.InlineNode(tb.TextureBuilder, params={"rig": "stand-in"})
+    node = testing.InlineNode(TextureBuilder, params={"rig": "stand-in"})
     try:
         bad = pts.copy()
         bad[8, 1] = crop.shape[0] + 50
@@ -335,7 +349,7 @@ def test_node_builds_a_face_texture_and_keeps_serving(astronaut):
         assert len(out.skin_tone) == 3 and "texture" in out.timings_ms
         (generic,) = node.run({"FaceLandmarks": _landmarks_message(crop, pts)}, overrides={"generic_face": True})
         img = cv2.imdecode(np.frombuffer(bytes(generic.png), np.uint8), cv2.IMREAD_COLOR)
-        np.testing.assert_array_equal(img, tb.StandInRig().reference_texture())
+        np.testing.assert_array_equal(img, StandInRig().reference_texture())
     finally:
         node.close()
 
@@ -366,7 +380,7 @@ def test_the_rig_layout_builds_when_present():
     except Exception as exc:  # the rig assets are another part's
         pytest.skip(f"rig not available: {exc}")
     crop, pts = synthetic_face()
-    res = tb.build_face_texture(crop, pts, rig)
+    res = build_face_texture(crop, pts, rig)
     assert res.image.shape == (rig.face_texture_size,) * 2 + (3,)
     assert res.coverage > 0.5
 
@@ -388,6 +402,6 @@ def test_texture_command_on_a_synthetic_capture(tmp_path, capsys):
     for name in ("warped.png", "mask.png", "highlight_mask.png", "points_source.png", "points_result.png"):
         assert (tmp_path / "dbg" / name).is_file()
     img = cv2.imread(str(out))
-    found = tb.detect_texture_landmarks(img)
+    found = detect_texture_landmarks(img)
     assert found is not None
-    assert np.linalg.norm(found - tb.StandInRig().p_ref, axis=1).mean() / 1024 <= 0.015
+    assert np.linalg.norm(found - StandInRig().p_ref, axis=1).mean() / 1024 <= 0.015

@@ -318,14 +318,14 @@ def face_texture_from_photo(photo: FacePhoto, reference: np.ndarray, mask: np.nd
 
 def iris_model_pupils(bgr: np.ndarray, points: np.ndarray) -> np.ndarray | None:
     """(2, 2) pupil centres [subject's right (36–41), left (42–47)] of a face photo, pixels, from
-    the MediaPipe iris model of the landmark part (``avatarbooth.nodes.landmarks.backends.
+    the MediaPipe iris model of the landmark part (``avatarbooth.nodes.landmark_detector.backends.
     get_iris_model``); None when it is unavailable.
 
     Chosen over a darkest-disc search inside the eye landmarks: on the London photos that search
     lands 4–13 px (5–15 % of the eye width) up and outward of the iris centre, pulled by the lashes
     and pushed off the catchlight, while the iris model sits on the iris centre."""
     try:
-        from avatarbooth.nodes.landmarks.backends import get_iris_model
+        from avatarbooth.nodes.landmark_detector.backends import get_iris_model
     except ImportError:
         return None
     model = get_iris_model()

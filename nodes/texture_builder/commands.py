@@ -17,20 +17,13 @@ from .stage import build_face_texture
 from .png import encode_png
 from .layout import load_texture_rig
 from .debug import _eyes_preview, _preview, render_on_rig, write_debug_images
+from avatarbooth.recording import write_bytes_atomic
+
 from .evaluation import detect_texture_landmarks, evaluate_texture_alignment, map_error_px
 
 def _fail(msg: str) -> int:
     print(f"avatarbooth: {msg}", file=sys.stderr)
     return 1
-
-
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    import os
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def _texture_opts(args) -> dict:
@@ -47,7 +40,8 @@ def cmd_texture(args) -> int:
     except (RecordingError, OSError) as exc:
         return _fail(f"{args.capture_dir}: {exc}")
     try:
-        from avatarbooth.nodes.landmark_detector import LandmarkError, detect_stereo_landmarks
+        from avatarbooth.nodes.landmark_detector.backends import LandmarkError
+        from avatarbooth.nodes.landmark_detector.stereo import detect_stereo_landmarks
     except ImportError as exc:
         return _fail(f"the landmark detector is not available ({exc})")
     try:
@@ -63,7 +57,8 @@ def cmd_texture(args) -> int:
     png = encode_png(res.image)
     png_ms = (time.perf_counter() - t0) * 1e3
     out = Path(args.out)
-    _write_bytes_atomic(out, png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(out, png)
     debug_paths = write_debug_images(args.debug, sl.crop, res) if args.debug else []
     report = {
         "capture": str(args.capture_dir), "out": str(out), "camera": sl.best_camera, "size": int(res.image.shape[0]),
@@ -110,7 +105,7 @@ def _test_face(image_path: str | None) -> tuple[np.ndarray, np.ndarray, str]:
 
 def _crop_like_detector(img: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     try:
-        from avatarbooth.nodes.landmarks.geometry import face_crop_box
+        from avatarbooth.nodes.landmark_detector.geometry import face_crop_box
 
         x0, y0, x1, y1 = face_crop_box(pts, (img.shape[1], img.shape[0]))
     except ImportError:
@@ -120,7 +115,8 @@ def _crop_like_detector(img: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, n
 
 def _capture_face(folder: str) -> tuple[np.ndarray, np.ndarray, str]:
     """(crop, crop_points, name) of a capture folder, through the landmark detector."""
-    from avatarbooth.nodes.landmark_detector import LandmarkError, detect_stereo_landmarks
+    from avatarbooth.nodes.landmark_detector.backends import LandmarkError
+    from avatarbooth.nodes.landmark_detector.stereo import detect_stereo_landmarks
     from avatarbooth.recording import RecordingError, read_capture
 
     try:

@@ -37,9 +37,9 @@ def register(subparsers) -> None:
     e.add_argument("--json", action="store_true")
     e.add_argument("--gender", action="store_true", help="also classify gender from c1.jpg and score it")
     e.set_defaults(func=_cmd_eval_body)
-    from avatarbooth.nodes import gender as _gender
+    from .gender_commands import register as register_gender
 
-    _gender.register(subparsers)
+    register_gender(subparsers)
 
 
 def _err(msg: str) -> int:
@@ -54,7 +54,7 @@ def fit_capture(folder, limits=None, classifier=None, gender_override_label=None
     detector's forwarded crop). One-off costs (model loads, the rig ratios for this depth
     camera) are reported apart as ``setup_ms`` so ``timings_ms`` is the warm per-capture cost.
     """
-    from avatarbooth.nodes.gender import GenderClassifier, GenderError, detect_face_crop
+    from avatarbooth.nodes.body_fitter.gender import GenderClassifier, GenderError, detect_face_crop
     from avatarbooth.recording import read_capture
 
     t0 = time.perf_counter()
@@ -149,7 +149,7 @@ def _cmd_eval_body(args) -> int:
     summary = evaluate_heights(rows)
     summary["weights"] = evaluate_weights(rows)
     if args.gender:
-        from avatarbooth.nodes.gender import confusion
+        from avatarbooth.nodes.body_fitter.fisher import confusion
 
         scored = [r for r in rows if r.get("truth_gender") in ("female", "male") and "gender" in r]
         summary["gender"] = confusion([r["truth_gender"] for r in scored], [r["gender"]["label"] for r in scored])
@@ -201,7 +201,7 @@ def evaluate_weights(rows: list[dict]) -> dict:
 
 
 def _cmd_bench_body(args) -> int:
-    from avatarbooth.nodes.gender import GenderClassifier, GenderError, detect_face_crop
+    from avatarbooth.nodes.body_fitter.gender import GenderClassifier, GenderError, detect_face_crop
 
     rig = _load_rig()
     limits = BodyLimits()
@@ -273,7 +273,7 @@ def _cmd_bench_body(args) -> int:
 
 def _bench_face():
     """A face crop + 68 points for the benchmark: scikit-image's astronaut (public domain)."""
-    from avatarbooth.nodes.gender import GenderError, detect_face_crop_image
+    from avatarbooth.nodes.body_fitter.gender import GenderError, detect_face_crop_image
 
     try:
         from skimage import data

@@ -19,7 +19,7 @@ def body_shape_from_inputs(depth, background, depth_camera, crop, crop_points, r
     Raises StageFailure with an actionable reason when the capture cannot be fitted (no
     subject, unusable depth map) and no body preset was chosen.
     """
-    from avatarbooth.nodes.gender import GenderError
+    from avatarbooth.nodes.body_fitter.gender import GenderError
 
     overrides = overrides or {}
     presets = presets or {}

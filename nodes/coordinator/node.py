@@ -24,11 +24,10 @@ from __future__ import annotations
 
 import collections
 import json
-import os
 import time
 from pathlib import Path
 
-from avatarbooth.messages import (CaptureStatus, MessageError, StageError, TraceEntry, Trigger, TERMINAL_STATES,
+from avatarbooth.messages import (CaptureStatus, MessageError, TraceEntry, Trigger, TERMINAL_STATES,
                                   validate_overrides)
 from avatarbooth.runtime import Node
 

@@ -38,7 +38,7 @@ def station_calibration(aim_height: float = AIM_HEIGHT) -> Calibration:
 def astronaut_photos(quality: int = 92, grain: float = 6.0) -> tuple[bytes, bytes]:
     """Two 18 MP JPEGs (c1, c2) of the astronaut photo standing as a flat picture at the
     subject's head height, rendered into both station cameras (a consistent stereo pair)."""
-    from avatarbooth.nodes.landmarks.synthetic import planar_face_photos
+    from avatarbooth.nodes.landmark_detector.synthetic import planar_face_photos
 
     return planar_face_photos(station_calibration(), quality=quality, grain=grain)
 
@@ -54,9 +54,10 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
     """Time decode + landmarks of both photos (2 threads) and the face fit, warm, ``repeats`` times."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from avatarbooth.nodes.face_fitter import fit_face_shape, load_rig_or_none
-    from avatarbooth.nodes.landmark_detector import detect_stereo_landmarks
-    from avatarbooth.nodes.landmarks.backends import get_backend
+    from avatarbooth.nodes.face_fitter.fit import fit_face_shape
+    from avatarbooth.rig import load_rig
+    from avatarbooth.nodes.landmark_detector.stereo import detect_stereo_landmarks
+    from avatarbooth.nodes.landmark_detector.backends import get_backend
 
     cal = station_calibration()
     c1, c2 = astronaut_photos()
@@ -79,13 +80,13 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
         idle.append(max((max(r.timings_ms["cpu_ms"].values()) + r.timings_ms["geometry_ms"]) / 1000.0, cpu_all / 2))
     pool.shutdown()
 
-    rig = load_rig_or_none()
+    rig = load_rig()
     rig_kind = "template rig"
     if rig is None:
-        from avatarbooth.nodes.landmarks.synthetic import random_rig
+        from avatarbooth.nodes.landmark_detector.synthetic import random_rig
 
         rig, rig_kind = random_rig(), "stand-in rig (avatarbooth.rig not installed)"
-    from avatarbooth.nodes.landmarks.synthetic import synthetic_landmarks
+    from avatarbooth.nodes.landmark_detector.synthetic import synthetic_landmarks
 
     rng = np.random.default_rng(0)
     fit_times, fit_cpu, iters = [], [], []

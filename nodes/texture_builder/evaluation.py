@@ -16,7 +16,7 @@ def detect_texture_landmarks(image_bgr: np.ndarray) -> np.ndarray | None:
     """The landmark detector's 68 points on an image (the project's dlib backend; dlib directly
     when that module is unavailable). Returns (68, 2) float or None when no face is found."""
     try:
-        from avatarbooth.nodes.landmarks.backends import get_backend
+        from avatarbooth.nodes.landmark_detector.backends import get_backend
 
         faces = get_backend("dlib").detect(image_bgr, {})
         return np.asarray(faces[0].points, np.float64)[:, :2] if faces else None

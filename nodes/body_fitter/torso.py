@@ -2,6 +2,8 @@
 below the T-pose arm line, and the torso weights by Eq. 4."""
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from avatarbooth.cameras import Camera
@@ -9,6 +11,9 @@ from avatarbooth.cameras import Camera
 from .limits import BodyLimits, TORSO_NAMES
 from .segmentation import Segmentation, row_largest_segments
 from .height import metric_from_pixels
+
+if TYPE_CHECKING:   # ratios.py measures with this module's functions
+    from .ratios import RigRatios
 
 def arm_line_row(seg: Segmentation) -> int:
     """Row of the T-pose arm line: the median row of the rows whose largest segment is at least

@@ -119,7 +119,7 @@ def head_frame_residuals(q: np.ndarray, truth_landmarks: np.ndarray, rig_landmar
     """(68, 3) detected-minus-true landmark offsets in the rig frame: the true head pose (R, t) from
     the rig's landmarks at the true weights onto the truth landmarks (Kabsch, inner points), then
     ``Rᵀ (q − truth)``."""
-    from avatarbooth.nodes.face_fitter import rigid_init
+    from avatarbooth.nodes.face_fitter.eq2 import rigid_init
 
     R, _ = rigid_init(rig_landmarks_true[inner], truth_landmarks[inner])
     return (np.asarray(q, float) - np.asarray(truth_landmarks, float)) @ R
@@ -175,7 +175,7 @@ def build_error_model(samples: list[dict], rig, backend: str, prior_sds=(0.5, 0.
     Returns:
         (model, report) — the report gives the per-candidate RMSE and per-weight correlations.
     """
-    from avatarbooth.nodes.face_fitter import fit_face_shape
+    from avatarbooth.nodes.face_fitter.fit import fit_face_shape
 
     inner = np.asarray(rig.landmark_inner, bool)
     O = np.array([head_frame_residuals(s["q"], s["truth_landmarks"], rig.face_landmarks(s["truth_weights"]), inner)

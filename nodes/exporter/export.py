@@ -1,0 +1,246 @@
+"""The customised avatar as game-engine-ready .glb (glTF 2.0) and .vrm (VRM 1.0) (paper §4,
+§5.3.1 height scaling and head-size compensation). DESIGN.md "Outputs": per capture
+OUT/<capture_id>/avatar.glb, avatar.vrm, avatar.json (sidecar), each written atomically.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+import numpy as np
+
+from avatarbooth.recording import now_iso, write_bytes_atomic
+
+
+EXPORT_BUDGET_S = 0.15
+MAX_FILE_BYTES = 8 * 1024 * 1024
+
+
+class ExportError(ValueError):
+    """Bad input for one capture's export; the message names the capture and the problem."""
+
+
+# ---------------------------------------------------------------------------------------------
+# templates (static parts, once per rig)
+
+_TEMPLATES: dict = {}
+
+
+def get_template(rig):
+    """The rig's ExportTemplate, built on first use and cached for the process."""
+    from avatarbooth.gltf.template import ExportTemplate
+
+    key = (id(rig), getattr(rig, "version", ""))
+    t = _TEMPLATES.get(key)
+    if t is None:
+        t = _TEMPLATES[key] = ExportTemplate(rig)
+    return t
+
+
+# ---------------------------------------------------------------------------------------------
+# input checks
+
+def _weights_vector(values, names, what: str, capture_id: str) -> np.ndarray:
+    if isinstance(values, dict):
+        unknown = sorted(set(values) - set(names))
+        missing = [n for n in names if n not in values]
+        if unknown or missing:
+            raise ExportError(f"capture {capture_id}: {what} weights do not match the rig "
+                              f"(missing {missing}, unknown {unknown}); re-run that stage with this rig")
+        values = [values[n] for n in names]
+    arr = np.asarray(values, np.float64).reshape(-1)
+    if arr.shape != (len(names),):
+        raise ExportError(f"capture {capture_id}: {what} weights have {arr.size} values, the rig has "
+                          f"{len(names)} ({', '.join(names)})")
+    if not np.all(np.isfinite(arr)):
+        raise ExportError(f"capture {capture_id}: {what} weights contain NaN or inf")
+    return arr
+
+
+def _check_texture(face_texture, size: int, capture_id: str) -> np.ndarray:
+    if isinstance(face_texture, (bytes, bytearray, memoryview)):
+        import cv2
+
+        img = cv2.imdecode(np.frombuffer(bytes(face_texture), np.uint8), cv2.IMREAD_COLOR)
+        if img is None:
+            raise ExportError(f"capture {capture_id}: the face texture is not a readable PNG/JPEG")
+        face_texture = img
+    tex = np.asarray(face_texture)
+    if tex.dtype != np.uint8 or tex.shape != (size, size, 3):
+        raise ExportError(f"capture {capture_id}: face texture is {tex.dtype} {tuple(tex.shape)}, expected "
+                          f"uint8 ({size}, {size}, 3) BGR in the rig's layout; rebuild it with the texture stage")
+    return tex
+
+
+def _capture_dir(out_dir, capture_id: str) -> tuple[Path, Path]:
+    """(capture folder, OUT root): `out_dir` may be OUT or OUT/<capture_id> already."""
+    out = Path(out_dir)
+    if out.name == capture_id:
+        return out, out.parent
+    return out / capture_id, out
+
+
+def _glb_chunks(doc: dict, binary: bytes) -> list:
+    from avatarbooth.gltf.glb import glb_chunks
+
+    return glb_chunks(doc, binary)
+
+
+# ---------------------------------------------------------------------------------------------
+# the stage function
+
+@dataclass
+class ExportResult:
+    files: dict            # {"glb", "vrm", "json"} paths (str)
+    sidecar: dict
+    sizes: dict            # bytes per file
+    timings_ms: dict
+
+
+def export_avatar(rig, capture_id, face_weights, body_weights, height_m, ipd_mm, face_texture, out_dir,
+                  helmet=True, extras=None, **opts) -> dict:
+    """Write OUT/<capture_id>/avatar.glb, avatar.vrm, avatar.json; returns {"glb", "vrm", "json"} paths.
+
+    face_weights (15,) or {name: w}: the face fit's identity weights (its `head_size` is re-set
+    so the head keeps its metric size after scaling, §5.3.1); body_weights (4,) or {name: v};
+    height_m: top of head over the floor (metres); ipd_mm; face_texture (1024, 1024, 3) uint8 BGR;
+    out_dir: OUT (or OUT/<capture_id>); helmet: the paper's astronaut helmet (off: the face's skin
+    tone is carried onto the bare head, option `skin_tone` (3,) BGR); extras: dict stored in the
+    sidecar (subject, uncertainties, qa...). Other options: `vrm_meta` (relax the VRM permissions
+    explicitly), `update_index` (default True), `jpeg_quality` (face texture, default 90).
+    """
+    return export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ipd_mm, face_texture,
+                              out_dir, helmet=helmet, extras=extras, **opts).files
+
+
+def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ipd_mm, face_texture, out_dir,
+                       helmet=True, extras=None, *, skin_tone=None, vrm_meta=None, update_index=True,
+                       jpeg_quality=90, template=None) -> ExportResult:
+    """`export_avatar` returning the sidecar, file sizes and timings as well."""
+    import cv2
+
+    from avatarbooth.gltf import vrm as vrm_ext
+    from avatarbooth.gltf.identity import bake_identity, bare_head_texture, measure_avatar
+
+    capture_id = str(capture_id)
+    if not capture_id or "/" in capture_id or capture_id in (".", ".."):
+        raise ExportError(f"capture id {capture_id!r} cannot name a folder")
+    t_tpl = time.perf_counter()
+    tpl = template or get_template(rig)   # one-off per rig (the node builds it at setup)
+    t0 = time.perf_counter()
+    w = _weights_vector(face_weights, list(rig.face_names), "face", capture_id)
+    v = _weights_vector(body_weights, list(rig.body_names), "body", capture_id)
+    tex = _check_texture(face_texture, int(rig.face_texture_size), capture_id)
+    try:
+        height_m = float(height_m)
+        ipd_mm = float(ipd_mm)
+    except (TypeError, ValueError):
+        raise ExportError(f"capture {capture_id}: height {height_m!r} / IPD {ipd_mm!r} are not numbers") from None
+    if not (0.5 <= height_m <= 2.5):
+        raise ExportError(f"capture {capture_id}: height {height_m:.3f} m is outside 0.5–2.5 m; check the body fit")
+    if not (40.0 <= ipd_mm <= 85.0):
+        raise ExportError(f"capture {capture_id}: IPD {ipd_mm:.1f} mm is outside 40–85 mm; check the face fit")
+    timings = {"template_ms": (t0 - t_tpl) * 1e3}
+
+    baked = bake_identity(rig, w, v, height_m, basis=tpl.basis, skin_mask=tpl.skin_mask,
+                          sole_mask=tpl.sole_mask, mapping=tpl.mapping)
+    meas = measure_avatar(rig, baked.vertices, baked.joints, tpl.skin_mask, tpl.sole_mask)
+    t1 = time.perf_counter()
+    timings["bake_ms"] = (t1 - t0) * 1e3
+
+    if not helmet:
+        tex = bare_head_texture(tex, tpl.bare_head_keep, skin_tone)
+    ok, jpg = cv2.imencode(".jpg", tex, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    if not ok:
+        raise ExportError(f"capture {capture_id}: could not encode the face texture")
+    face_image = jpg.tobytes()
+    t2 = time.perf_counter()
+    timings["texture_ms"] = (t2 - t1) * 1e3
+
+    face_names, body_names = list(rig.face_names), list(rig.body_names)
+    face_w = {n: float(x) for n, x in zip(face_names, baked.face_weights)}
+    body_w = {n: float(x) for n, x in zip(body_names, baked.body_weights)}
+    asset_extras = {
+        "capture_id": capture_id,
+        "rig_version": str(rig.version),
+        "height_m": round(meas["height_m"], 6),
+        "ipd_mm": ipd_mm,
+        "face_weights": face_w,
+        "body_weights": body_w,
+        "eye_height_m": round(meas["eye_height_m"], 6),
+        "shoulder_width_m": round(meas["shoulder_width_m"], 6),
+        "helmet": bool(helmet),
+        "scale": baked.scale,
+        "head_size_fit": baked.head_size_fit,
+    }
+    eyes = np.asarray(meas["eye_centers_m"])
+    head_j = baked.joints[list(rig.joint_names).index("Head")]
+    look_offset = np.float32(eyes.mean(0) - head_j)
+
+    def vrm_builder(morph_nodes, first_person):
+        return vrm_ext.vrmc_vrm(rig.joint_names, morph_nodes, first_person, look_offset, capture_id,
+                                str(rig.version), vrm_meta)
+
+    glb_doc, vrm_doc, binary = tpl.build(baked, face_image, "image/jpeg", helmet=helmet,
+                                         asset_extras=asset_extras, vrm_builder=vrm_builder)
+    t3 = time.perf_counter()
+    timings["build_ms"] = (t3 - t2) * 1e3
+
+    cap_dir, root = _capture_dir(out_dir, capture_id)
+    cap_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"glb": cap_dir / "avatar.glb", "vrm": cap_dir / "avatar.vrm", "json": cap_dir / "avatar.json"}
+    chunks = {"glb": _glb_chunks(glb_doc, binary), "vrm": _glb_chunks(vrm_doc, binary)}
+    for k, c in chunks.items():
+        n = sum(len(x) for x in c)
+        if n > MAX_FILE_BYTES:
+            raise ExportError(f"capture {capture_id}: avatar.{k} would be {n / 1e6:.1f} MB, over the 8 MB limit")
+    sizes = {k: write_bytes_atomic(paths[k], c) for k, c in chunks.items()}
+    extras = dict(extras or {})
+    sidecar = {
+        **asset_extras,
+        "measurements": {
+            "height_m": meas["height_m"], "height_uncertainty_m": extras.get("height_uncertainty_m"),
+            "ipd_mm": ipd_mm, "ipd_uncertainty_mm": extras.get("ipd_uncertainty_mm"),
+            "eye_height_m": meas["eye_height_m"],
+            "shoulder_width_m": meas["shoulder_width_m"],
+            "definitions": {
+                "height_m": "top of the head (skin, not helmet) over the soles, bind pose",
+                "eye_height_m": "mean height of the two eyeball centres over the soles",
+                "shoulder_width_m": "distance between the upper-arm joints (CMU LeftArm-RightArm)",
+                "ipd_mm": "interpupillary distance from the face fit (paper §6.2)",
+            },
+        },
+        "head": {"head_size_fit": baked.head_size_fit, "head_size": baked.head_size,
+                 "head_scale_metric": baked.head_scale_metric, "clamped": baked.head_size_clamped,
+                 "method": "landmarks",
+                 "rms_to_fit_mm": round(baked.head_rms_m * 1e3, 3),
+                 "note": "head_size re-set so the scaled head matches the fitted 68 landmarks + eyeball "
+                         "centres in least squares (paper §5.3.1); rms_to_fit_mm is the residual"},
+        "subject": extras.get("subject", ""),
+        "files": {"glb": "avatar.glb", "vrm": "avatar.vrm"},
+        "sizes_bytes": dict(sizes),
+        "exported_at": now_iso(),
+        "extras": extras,
+    }
+    js = json.dumps(sidecar, indent=1, default=_json_default, allow_nan=False).encode()
+    sizes["json"] = write_bytes_atomic(paths["json"], [js])
+    t4 = time.perf_counter()
+    timings["write_ms"] = (t4 - t3) * 1e3
+    if update_index:
+        from .index import update_index_file   # index.py reads the sidecars this module writes
+
+        update_index_file(root, cap_dir.name)
+    timings["index_ms"] = (time.perf_counter() - t4) * 1e3
+    timings["export_ms"] = (time.perf_counter() - t0) * 1e3
+    return ExportResult({k: str(p) for k, p in paths.items()}, sidecar, sizes, timings)
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"{type(o).__name__} is not JSON serialisable")
+
+

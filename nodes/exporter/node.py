@@ -1,0 +1,116 @@
+"""The exporter node: FaceShape + FaceTexture + BodyShape -> AvatarReady.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+import numpy as np
+from avatarbooth.runtime import Node, StageFailure
+from .export import ExportError, _check_texture, export_avatar_full, get_template
+
+
+# ---------------------------------------------------------------------------------------------
+# the node
+
+class Exporter(Node):
+    """FaceShape + FaceTexture + BodyShape (joined by capture id) → avatar files → AvatarReady.
+
+    Params: `out_dir` (or `out`: the OUT folder, default "out"), `helmet` (default true; a
+    capture's overrides may carry `helmet`), `jpeg_quality`, `store` (optional capture store:
+    the subject's name is read from STORE/<capture_id>/capture.json), `rig` (tests only).
+    """
+
+    name = "exporter"
+    inputs = ["FaceShape", "FaceTexture", "BodyShape"]
+    outputs = ["AvatarReady"]
+
+    def setup(self):
+        from avatarbooth.rig import load_rig
+
+        self.rig = self.params.get("rig") or load_rig()
+        self.template = get_template(self.rig)   # static parts once, at node start
+        self.out = Path(self.params.get("out_dir") or self.params.get("out") or "out")
+        self.store = self.params.get("store")   # optional: the capture store, to name the subject
+        self.helmet = _as_bool(self.params.get("helmet", True))
+
+    def _subject(self, capture_id: str) -> str:
+        return _exporter_subject(self.store, capture_id)
+
+    def process(self, inputs, ctx):
+        from avatarbooth.messages import AvatarReady
+
+        cid = ctx.capture_id
+        missing = [s for s in self.inputs if inputs.get(s) is None]
+        if missing:
+            raise StageFailure(f"capture {cid}: exporter is missing {', '.join(missing)}; re-run those stages")
+        for schema, env in (getattr(ctx, "envelopes", None) or {}).items():
+            other = getattr(env, "capture_id", cid)
+            if other and other != cid:
+                raise StageFailure(f"capture {cid}: {schema} belongs to capture {other}; the parts do not match")
+        face, tex, body = inputs["FaceShape"], inputs["FaceTexture"], inputs["BodyShape"]
+        size = int(self.rig.face_texture_size)
+        if tex.size and int(tex.size) != size:
+            raise StageFailure(f"capture {cid}: face texture is {tex.size}² but the rig's layout is {size}²; "
+                               "rebuild it with the texture stage for this rig")
+        try:
+            img = _check_texture(bytes(tex.png), size, cid)
+            helmet = self.helmet
+            if "helmet" in (ctx.overrides or {}):   # a per-capture choice from the CaptureRequest
+                helmet = _as_bool(ctx.overrides["helmet"])
+            tone = list(tex.skin_tone) if len(tex.skin_tone or []) == 3 else None
+            extras = {"subject": self._subject(cid), "run_id": getattr(ctx, "run_id", ""),
+                      "height_method": body.height_method, "gender": dict(body.gender or {}),
+                      "face_rms_mm": float(face.rms_mm) if np.isfinite(face.rms_mm) else None,
+                      "ipd_mm_landmarks": _finite(face.ipd_mm_landmarks),
+                      "ipd_mm_eyeballs": _finite(face.ipd_mm_eyeballs), "texture_camera": tex.camera}
+            res = export_avatar_full(self.rig, cid, dict(face.weights), dict(body.weights), body.height_m,
+                                     face.ipd_mm, img, self.out, helmet=helmet, extras=extras, skin_tone=tone,
+                                     jpeg_quality=int(self.params.get("jpeg_quality", 90)),
+                                     template=self.template)
+        except ExportError as exc:
+            raise StageFailure(str(exc)) from None
+        ctx.log("avatar exported", files=res.files, export_ms=round(res.timings_ms["export_ms"], 1))
+        return [AvatarReady(files=res.files, ipd_mm=float(face.ipd_mm), height_m=float(res.sidecar["height_m"]),
+                            subject=extras["subject"], timings_ms={"export": res.timings_ms["export_ms"]})]
+
+
+def _exporter_subject(store, capture_id: str) -> str:
+    """The subject's name for a capture: STORE/<id>/capture.json, else the store's catalogue."""
+    if not store:
+        return ""
+    try:
+        subject = json.loads((Path(store) / capture_id / "capture.json").read_text()).get("subject", "")
+        if subject:
+            return str(subject)
+    except (OSError, ValueError, AttributeError):
+        pass
+    db = Path(store) / "catalogue.sqlite"
+    if db.is_file():
+        import sqlite3
+
+        try:
+            con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=2.0)
+            try:
+                row = con.execute("SELECT subject FROM captures WHERE capture_id = ?", (capture_id,)).fetchone()
+            finally:
+                con.close()
+            return str(row[0]) if row and row[0] else ""
+        except sqlite3.Error:
+            return ""
+    return ""
+
+
+def _finite(x):
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if np.isfinite(x) else None
+
+
+def _as_bool(x) -> bool:
+    if isinstance(x, str):
+        return x.strip().lower() not in ("0", "false", "no", "off", "")
+    return bool(x)
+
+

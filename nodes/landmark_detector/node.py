@@ -1,0 +1,70 @@
+"""The landmark_detector node: StereoPair -> FaceLandmarks (replicable).
+"""
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+import numpy as np
+from avatarbooth.runtime import Node
+from avatarbooth.nodes.landmark_detector.backends import (  # noqa: F401  (re-exported)
+    BACKENDS, Face, LandmarkError, decode_image, get_backend, get_iris_model, read_image_file,
+)
+from .preview import draw_landmark_preview, preview_path
+from .stereo import backend_for, detect_stereo_landmarks
+
+
+class LandmarkDetector(Node):
+    """StereoPair -> FaceLandmarks (replicable). Parameters: ``backend`` (dlib|mediapipe),
+    ``licence_clean`` (true selects mediapipe), ``limits`` (or ``qa``: QA limits, see geometry.DEFAULT_LIMITS),
+    ``store`` (optional capture store: the landmark preview for the operator console is written to
+    STORE/<capture_id>/landmarks_preview.jpg before FaceLandmarks is published; none without a store)."""
+
+    name = "landmark_detector"
+    inputs = ["StereoPair"]
+    outputs = ["FaceLandmarks"]
+
+    def setup(self):
+        self.backend = backend_for(self.params)
+        self.limits = dict(self.params.get("limits") or self.params.get("qa") or {})
+        get_backend(self.backend)  # one model load per process
+        get_iris_model()
+        self.pool = ThreadPoolExecutor(2, thread_name_prefix="landmarks")
+        self.store = self.params.get("store") or None
+
+    def teardown(self):
+        self.pool.shutdown(wait=False)
+
+    def process(self, inputs, ctx):
+        from avatarbooth.messages import FaceLandmarks
+        from avatarbooth.runtime import StageFailure
+
+        pair = inputs["StereoPair"]
+        try:
+            r = detect_stereo_landmarks(bytes(pair.c1_jpeg), bytes(pair.c2_jpeg), pair.calibration, self.backend,
+                                        self.limits, pool=self.pool, pupils=bool(self.params.get("pupils", True)))
+        except LandmarkError as exc:
+            raise StageFailure(str(exc)) from None
+        for item in r.qa:
+            if not item["ok"]:
+                ctx.log(f"QA: {item['advice']}", level="warning", check=item["check"])
+        timings = dict(r.timings_ms)
+        path = preview_path(self.store, ctx.capture_id)
+        if path is not None:
+            t0 = time.perf_counter()
+            try:
+                from avatarbooth.recording import write_bytes_atomic
+
+                path.parent.mkdir(parents=True, exist_ok=True)
+                write_bytes_atomic(path, draw_landmark_preview(r.crop, r.crop_points, r.qa))
+            except (OSError, ValueError) as exc:   # the preview is for the operator only: never fail the capture
+                ctx.log(f"landmark preview not written to {path}: {exc}", level="warning")
+            timings["preview_ms"] = round(1000 * (time.perf_counter() - t0), 2)
+        return [FaceLandmarks(
+            points_2d=r.points_2d.astype(np.float32), landmarks_3d=r.landmarks_3d.astype(np.float64),
+            reprojection_px=r.reprojection_px.astype(np.float32), best_camera=r.best_camera, qa=r.qa,
+            crop=r.crop, crop_offset=[int(v) for v in r.crop_offset], crop_points=r.crop_points.astype(np.float32),
+            calibration=pair.calibration, faces={**r.faces, "pupils": r.pupils_dict()},
+            timings_ms={**timings, "backend": r.backend, "view_angles_deg": r.view_angles_deg,
+                        "head_pose_deg": r.head_pose_deg},
+        )]
+

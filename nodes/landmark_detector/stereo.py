@@ -1,0 +1,189 @@
+"""Landmarks in both photos, triangulated, with the best camera and capture QA (paper §5.1).
+
+:func:`detect_stereo_landmarks` decodes both JPEGs and detects the 68 iBUG points in each (two
+threads: dlib and OpenCV release the GIL), triangulates q_i from p_1,i and p_2,i with P_1, P_2 of
+the calibration, chooses the best camera C_b from the head pose (§5.1, Fig. 8), runs the capture
+QA (only no face or a second face of at least half the largest's area fails the capture), cuts
+the best camera's full-resolution face crop (no later stage decodes an 18 MP JPEG again) and
+triangulates both pupils (MediaPipe iris model) for the IPD.
+"""
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+import numpy as np
+from avatarbooth.nodes.landmark_detector.backends import (  # noqa: F401  (re-exported)
+    BACKENDS, Face, LandmarkError, decode_image, get_backend, get_iris_model, read_image_file,
+)
+from avatarbooth.nodes.landmark_detector import geometry
+
+
+#: the default backend, chosen by measured NME on ../shared/data/faces_68pt (landmarks-eval):
+#: dlib 0.029 vs mediapipe 0.058 mean NME over the 8 photos both found
+DEFAULT_BACKEND = "dlib"
+LICENCE_CLEAN_BACKEND = "mediapipe"
+
+
+@dataclass
+class StereoLandmarks:
+    """Output of :func:`detect_stereo_landmarks` (fields as FaceLandmarks, CONTRACTS.md)."""
+
+    points_2d: np.ndarray            # (2, 68, 2) float pixels, [c1, c2]
+    landmarks_3d: np.ndarray         # (68, 3) station metres
+    reprojection_px: np.ndarray      # (68,)
+    best_camera: str                 # "c1" | "c2"
+    qa: list[dict]
+    crop: np.ndarray                 # (h, w, 3) uint8 BGR, full resolution, from the best camera
+    crop_offset: tuple[int, int]     # (x0, y0) of the crop in the best photo
+    crop_points: np.ndarray          # (68, 2) in crop pixels
+    faces: dict = field(default_factory=dict)       # per camera: [{box, score, points}]
+    view_angles_deg: dict = field(default_factory=dict)
+    head_pose_deg: dict = field(default_factory=dict)
+    backend: str = DEFAULT_BACKEND
+    pupils_2d: np.ndarray | None = None          # (2 cameras, 2 eyes [right, left], 2) pixels
+    pupils_3d: np.ndarray | None = None          # (2, 3) station metres [subject's right, left]
+    pupils_reprojection_px: np.ndarray | None = None
+    timings_ms: dict = field(default_factory=dict)
+
+    def pupils_dict(self) -> dict:
+        """The pupils as plain lists (carried in FaceLandmarks.faces["pupils"])."""
+        if self.pupils_3d is None:
+            return {}
+        return {"c1": self.pupils_2d[0].tolist(), "c2": self.pupils_2d[1].tolist(),
+                "points_3d": self.pupils_3d.tolist(), "reprojection_px": self.pupils_reprojection_px.tolist(),
+                "ipd_mm": round(1000.0 * float(np.linalg.norm(self.pupils_3d[0] - self.pupils_3d[1])), 3)}
+
+
+def backend_for(params: dict | None) -> str:
+    """Backend from launch parameters: ``backend``, or ``licence_clean: true`` -> mediapipe."""
+    params = params or {}
+    if params.get("licence_clean"):
+        return LICENCE_CLEAN_BACKEND
+    return str(params.get("backend") or DEFAULT_BACKEND)
+
+
+def _detect_photo(data: bytes, where: str, backend_name: str, expected_size: tuple[int, int] | None,
+                  pupils: bool = True):
+    """Decode one photo, detect its faces and the largest face's pupils: -> (bgr, faces, pupils, timings)."""
+    timings: dict = {}
+    t0 = time.perf_counter()
+    c0 = time.thread_time()
+    bgr = decode_image(data, where)
+    timings["decode_ms"] = 1000 * (time.perf_counter() - t0)
+    if expected_size is not None:
+        h, w = bgr.shape[:2]
+        if (w, h) != tuple(expected_size):
+            raise LandmarkError(f"{where}: the photo is {w}×{h} but the calibration expects {expected_size[0]}×{expected_size[1]} "
+                                "— the camera's image size or orientation changed; recalibrate (`avatarbooth calibrate stereo`) "
+                                "or set the camera back to the calibrated size")
+    faces = get_backend(backend_name).detect(bgr, timings)
+    pup = None
+    iris = get_iris_model() if pupils and faces else None
+    if iris is not None:
+        t1 = time.perf_counter()
+        pup = iris.pupils(bgr, faces[0].points)
+        timings["pupils_ms"] = 1000 * (time.perf_counter() - t1)
+    timings["cpu_ms"] = 1000 * (time.thread_time() - c0)  # this thread's CPU time: what an idle core would take
+    return bgr, faces, pup, timings
+
+
+def check_faces(faces: list[Face], where: str, limits: dict) -> float:
+    """Fail on no face or a second face of ≥ ``second_face_area`` of the largest (DESIGN QA), and on a
+    face too small to measure; returns the second face's area ratio (0 when alone)."""
+    L = {**geometry.DEFAULT_LIMITS, **(limits or {})}
+    if not faces:
+        raise LandmarkError(f"no face found in {where} — ask the subject to stand on the mark facing the cameras "
+                            "(nothing covering the face, lights on) and capture again")
+    ratio = faces[1].area / faces[0].area if len(faces) > 1 else 0.0
+    if ratio >= L["second_face_area"]:
+        raise LandmarkError(f"two faces in {where} (the second is {ratio:.0%} the size of the first) — only the subject "
+                            "may be in front of the cameras; ask others to step aside and capture again")
+    p = faces[0].points
+    eye_px = float(np.linalg.norm(p[36] - p[45]))
+    if eye_px < L["hard_min_face_px"]:
+        raise LandmarkError(f"face too small in {where} ({eye_px:.0f} px between the outer eye corners, need ≥ "
+                            f"{L['hard_min_face_px']:.0f}) — ask the subject to step onto the mark, check the zoom")
+    return ratio
+
+
+def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detector: str | None = None,
+                            limits: dict | None = None, names: tuple[str, str] = ("c1.jpg", "c2.jpg"),
+                            pool: ThreadPoolExecutor | None = None, pupils: bool = True) -> StereoLandmarks:
+    """Stereo landmarks, 3-D landmarks, best camera, QA and face crop of one capture (paper §5.1).
+
+    Args:
+        c1_jpeg, c2_jpeg: the JPEG bytes of the top and bottom camera.
+        calibration: :class:`avatarbooth.cameras.Calibration` or its dict.
+        detector: backend name ("dlib" default, "mediapipe").
+        limits: QA limits overriding :data:`geometry.DEFAULT_LIMITS`.
+        names: how errors name the two photos.
+        pupils: also find both pupils in both photos (MediaPipe iris model, when installed) and
+            triangulate them: the direct IPD measurement.
+    Raises:
+        LandmarkError: unreadable photo, size not matching the calibration, no face, a second large
+            face, a face too small — the message names the photo.
+    """
+    from avatarbooth.cameras import Calibration, CalibrationError, triangulate
+
+    t_all = time.perf_counter()
+    try:
+        cal = calibration if isinstance(calibration, Calibration) else Calibration.from_dict(calibration)
+    except CalibrationError as exc:
+        raise LandmarkError(f"{exc} — the station calibration sent with the photos is unusable; "
+                            "run `avatarbooth calibrate stereo` and capture again") from None
+    backend_name = detector or DEFAULT_BACKEND
+    get_backend(backend_name)  # load the model before the threads start (once per process)
+    cams = [cal.c1, cal.c2]
+    datas = [c1_jpeg, c2_jpeg]
+    own_pool = pool is None
+    pool = pool or ThreadPoolExecutor(2, thread_name_prefix="landmarks")
+    try:
+        futs = [pool.submit(_detect_photo, datas[k], names[k], backend_name, cams[k].image_size, pupils) for k in (0, 1)]
+        results = [f.result() for f in futs]
+    finally:
+        if own_pool:
+            pool.shutdown(wait=False)
+    t_detect = time.perf_counter()
+    ratios = [check_faces(results[k][1], names[k], limits) for k in (0, 1)]
+    p = np.stack([results[k][1][0].points for k in (0, 1)])
+    q, err = triangulate(cal.c1, cal.c2, p[0], p[1])
+    pupils_2d = pupils_3d = pupils_err = None
+    if results[0][2] is not None and results[1][2] is not None:
+        pupils_2d = np.stack([results[0][2], results[1][2]])
+        pupils_3d, pupils_err = triangulate(cal.c1, cal.c2, pupils_2d[0], pupils_2d[1])
+    centers = {"c1": cal.c1.center, "c2": cal.c2.center}
+    L = {**geometry.DEFAULT_LIMITS, **(limits or {})}
+    offset_deg = L.get("pitch_offset_deg", geometry.FACE_PLANE_PITCH_OFFSET_DEG)
+    best, angles = geometry.best_camera(q, centers, offset_deg)
+    b = 0 if best == "c1" else 1
+    bgr = results[b][0]
+    x0, y0, x1, y1 = geometry.face_crop_box(p[b], (bgr.shape[1], bgr.shape[0]))
+    crop = np.ascontiguousarray(bgr[y0:y1, x0:x1])
+    crop_points = p[b] - [x0, y0]
+    lo, hi = np.floor(p[b].min(0)).astype(int), np.ceil(p[b].max(0)).astype(int)
+    sharp = geometry.face_sharpness(bgr[max(0, lo[1]):hi[1] + 1, max(0, lo[0]):hi[0] + 1], float(hi[0] - lo[0]))
+    n_faces = {"c1": len(results[0][1]), "c2": len(results[1][1])}
+    qa = geometry.qa_checks(p[b], q, n_faces, max(ratios), sharp, err, L)
+    yaw, pitch, roll = geometry.yaw_pitch_roll(geometry.face_frame(q, offset_deg))
+    t_end = time.perf_counter()
+    timings = {
+        "decode_ms": {n: round(results[k][3]["decode_ms"], 2) for k, n in enumerate(("c1", "c2"))},
+        "detect_ms": {n: round(results[k][3].get("detect_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        "predict_ms": {n: round(results[k][3].get("predict_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        "pupils_ms": {n: round(results[k][3].get("pupils_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        "cpu_ms": {n: round(results[k][3].get("cpu_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        "photos_ms": round(1000 * (t_detect - t_all), 2),
+        "geometry_ms": round(1000 * (t_end - t_detect), 2),
+        "total_ms": round(1000 * (t_end - t_all), 2),
+    }
+    return StereoLandmarks(
+        points_2d=p, landmarks_3d=q, reprojection_px=err, best_camera=best, qa=qa, crop=crop,
+        crop_offset=(int(x0), int(y0)), crop_points=crop_points,
+        faces={n: [f.to_json() for f in results[k][1]] for k, n in enumerate(("c1", "c2"))},
+        view_angles_deg={k: round(v, 2) for k, v in angles.items()},
+        head_pose_deg={"yaw": round(yaw, 2), "pitch": round(pitch, 2), "roll": round(roll, 2)},
+        backend=backend_name, pupils_2d=pupils_2d, pupils_3d=pupils_3d, pupils_reprojection_px=pupils_err,
+        timings_ms=timings,
+    )
+

@@ -1,0 +1,2 @@
+"""The recorder process: every topic of a station run into a recording (MCAP, msgpack).
+"""

@@ -1,0 +1,67 @@
+"""The texture_builder node: FaceLandmarks -> FaceTexture (paper §5.1)."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from avatarbooth.runtime import Node, StageFailure
+from .control_points import SEGMENTS
+from .errors import TextureError
+from .layout import MEAN_SHAPE_1024, load_texture_rig
+from .plan import texture_plan
+from .png import encode_png
+from .stage import build_face_texture
+
+
+#: launch parameters passed on to build_face_texture
+OPTION_KEYS = ("kind", "grid_step", "alpha", "remove_highlights", "skin_blend",
+               "highlight_min_value", "highlight_min_contrast")
+
+
+class TextureBuilder(Node):
+    """FaceLandmarks → FaceTexture: :func:`build_face_texture` on the best camera's face crop."""
+
+    name = "texture_builder"
+    inputs = ["FaceLandmarks"]
+    outputs = ["FaceTexture"]
+
+    def setup(self):
+        self.rig = load_texture_rig(self.params.get("rig"))
+        self.opts = {k: self.params[k] for k in OPTION_KEYS if k in self.params}
+        self.plan = texture_plan(self.rig, self.opts.get("kind", "affine"), self.opts.get("grid_step", 8),
+                                 self.opts.get("alpha", 1.0))
+        # warm-up on a drawn face so the first capture does not pay for first-touch allocations
+        crop, pts = _drawn_face()
+        build_face_texture(crop, pts, self.rig, plan=self.plan)
+
+    def process(self, inputs, ctx):
+        from avatarbooth.messages import FaceTexture
+
+        lm = inputs["FaceLandmarks"]
+        if (ctx.overrides or {}).get("generic_face"):  # paper §7: the generic face for this subject
+            image, tone, timings = self.plan.reference.copy(), self.plan.reference_tone, {"texture": 0.0}
+        else:
+            try:
+                res = build_face_texture(np.asarray(lm.crop), np.asarray(lm.crop_points), self.rig, plan=self.plan,
+                                         **{k: v for k, v in self.opts.items() if k not in ("kind", "grid_step", "alpha")})
+            except TextureError as exc:
+                raise StageFailure(f"face texture ({lm.best_camera}): {exc}") from exc
+            image, tone, timings = res.image, res.skin_tone, dict(res.timings_ms)
+        t0 = time.perf_counter()
+        png = encode_png(image)
+        timings["png"] = (time.perf_counter() - t0) * 1e3
+        return [FaceTexture(png=png, camera=str(lm.best_camera), size=int(image.shape[0]),
+                            skin_tone=[float(x) for x in tone],
+                            timings_ms={k: round(float(v), 3) for k, v in timings.items()})]
+
+
+def _drawn_face(size: int = 400) -> tuple[np.ndarray, np.ndarray]:
+    """A flat skin-coloured crop with the contours of :data:`MEAN_SHAPE_1024` drawn in (warm-up)."""
+    import cv2
+
+    img = np.full((size, size, 3), (120, 150, 200), np.uint8)
+    pts = (MEAN_SHAPE_1024 - 512) * (size / 1024 * 0.8) + size / 2
+    for a, b in SEGMENTS:
+        cv2.line(img, tuple(np.round(pts[a]).astype(int)), tuple(np.round(pts[b]).astype(int)), (40, 50, 70), 2)
+    return img, pts
