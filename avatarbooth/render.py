@@ -142,15 +142,17 @@ def render_depth(camera: Camera, verts: np.ndarray, triangles: np.ndarray, roi: 
 
 
 def vertex_normals(verts: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """(V, 3) unit area-weighted vertex normals of a mesh (zero for unused vertices)."""
+    """(V, 3) unit area-weighted vertex normals of a mesh (zero for unused vertices).
+
+    The face normals are the unnormalised cross products (their length is twice the area), so
+    trimesh's mean of the adjacent faces' normals is the area-weighted normal.
+    """
+    import trimesh
+
     v = np.asarray(verts, np.float64)
     t = np.asarray(triangles)
     fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, t[:, k], fn)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.maximum(length, 1e-12)
+    return trimesh.geometry.mean_vertex_normals(len(v), t, fn)
 
 
 def lambert_shading(normals: np.ndarray, light_dirs: np.ndarray, intensities: np.ndarray, ambient: float) -> np.ndarray:

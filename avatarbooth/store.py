@@ -235,14 +235,13 @@ def _inside(path: Path, root: Path) -> bool:
 
 
 def refresh_index(out: Path) -> None:
-    """Rebuild OUT/index.json after a forget (the exporter's update_index, when available)."""
+    """Rebuild OUT/index.json after a forget, so no forgotten visitor stays listed in it.
+
+    An index that cannot be written raises (OSError naming the file): a forget that leaves the
+    person in the index must not look as if it succeeded.
+    """
     if not out.is_dir():
         return
-    try:
-        from avatarbooth.nodes.exporter.index import update_index
-    except Exception:  # noqa: BLE001 — the exporter is another part; a stale index is better than a crash
-        return
-    try:
-        update_index(out)
-    except Exception:  # noqa: BLE001
-        pass
+    from avatarbooth.nodes.exporter.index import update_index
+
+    update_index(out)

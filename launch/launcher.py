@@ -27,7 +27,7 @@ its policy with exponential backoff. SIGINT/SIGTERM stop everything: SIGTERM to 
 whatever is left after ``stop_grace_s`` (3 s), so the station is gone within 5 s. Node processes
 also exit on their own when the launcher dies (PR_SET_PDEATHSIG + a getppid watchdog).
 ``RUN/station.json`` lists every process (name, replica, pid, state, restarts) for
-``avatarbooth nodes``.
+``avatarbooth bus nodes``.
 """
 from __future__ import annotations
 
@@ -132,11 +132,11 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
     curve = st.get("curve") or None
     if curve is not None:
         if not isinstance(curve, dict) or not curve.get("keys"):
-            raise LaunchError(f"{path}: station.curve must be {{keys: DIR}} (a folder made by `avatarbooth keys DIR`)")
+            raise LaunchError(f"{path}: station.curve must be {{keys: DIR}} (a folder made by `avatarbooth bus keys DIR`)")
         keys = Path(str(curve["keys"])).resolve()      # relative to the working directory, like out and store
         for f in ("server.key", "server.key_secret", "client.key", "client.key_secret", "allowed"):
             if not (keys / f).exists():
-                raise LaunchError(f"{path}: station.curve.keys: {keys / f} is missing; create the folder with `avatarbooth keys {keys}`")
+                raise LaunchError(f"{path}: station.curve.keys: {keys / f} is missing; create the folder with `avatarbooth bus keys {keys}`")
         curve = {"keys": str(keys.resolve())}
     subst = {"${out}": str(out_dir), "${store}": str(store_dir), "${run}": str(run)}
     deadline = float(st.get("capture_deadline_s", 120.0))

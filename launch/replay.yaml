@@ -45,7 +45,7 @@ nodes:
     module: avatarbooth.nodes.body_fitter.node:BodyFitter
     params:
       limits: {}                 # QA limits (advice only), see nodes/body_fitter.py
-      gender: {method: onnx}     # or fisherfaces (train it with `avatarbooth gender train`)
+      gender: {method: onnx}     # or fisherfaces (train it with `avatarbooth stage gender-train`)
       # named presets for the rare subject the depth fit cannot serve (paper §7); chosen per
       # capture with `avatarbooth capture --body-preset NAME` (CaptureRequest.overrides)
       body_presets:

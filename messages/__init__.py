@@ -10,10 +10,11 @@ decoding that raises :class:`MessageError` naming the problem.
 from .schemas import (  # noqa: F401
     REGISTRY, SCHEMAS, TERMINAL_STATES, ArraySpec, AvatarReady, Blob, BlobSpec, BodyShape,
     CaptureRequest, CaptureStatus, DepthFrame, Envelope, FaceLandmarks, FaceShape, FaceTexture,
-    Heartbeat, Log, Message, MessageError, StageError, StereoPair, TraceEntry, Trigger, array,
+    Heartbeat, Log, Message, MessageError, Pupils, StageError, StereoPair, TraceEntry, Trigger, array,
     describe_schema, validate_overrides,
 )
 from .codec import MIGRATIONS, decode, decode_envelope, encode, make_envelope, migration, payload_bytes, roundtrip  # noqa: F401
+from . import migrations  # noqa: F401  (registers the upgrades of older bodies)
 
 
 def schema_class(name: str) -> type[Message]:

@@ -280,14 +280,41 @@ class DepthFrame(Message, kw_only=True):
             raise MessageError(f"DepthFrame: depth {self.depth.shape} and background {self.background.shape} differ in shape")
 
 
-class FaceLandmarks(Message, kw_only=True):
-    """Stereo landmarks of the face, QA, and the best camera's face crop (paper §5.1)."""
+class Pupils(msgspec.Struct, kw_only=True):
+    """Both pupils found by the iris model in both photos and triangulated (paper §5.2, IPD).
 
-    version: ClassVar[int] = 1
+    points_2d: per camera (c1, c2), the subject's right then left pupil, pixels of the oriented
+    photo; points_3d: (2, 3) station frame, metres; reprojection_px: per pupil, the
+    triangulation's reprojection error; ipd_mm: the distance between points_3d.
+    """
+
+    points_2d: dict[str, list[list[float]]]
+    points_3d: list[list[float]]
+    reprojection_px: list[float] = []
+    ipd_mm: float
+
+
+class FaceLandmarks(Message, kw_only=True):
+    """Stereo landmarks of the face, QA, and the best camera's face crop (paper §5.1).
+
+    backend: the detector that found the points ("dlib" | "mediapipe"), which the face fit uses
+    to choose its error model; pupils: the triangulated pupils, None when the iris model found
+    none; view_angles_deg: per camera, the angle between its view and the face direction (Fig. 8);
+    head_pose_deg: {yaw, pitch, roll}; faces: per camera the detected faces [{box, score}].
+
+    Version 2 made backend, pupils, view angles and head pose typed fields; version 1 carried them
+    inside ``faces`` and ``timings_ms`` (upgraded on decode, so v1 recordings replay).
+    """
+
+    version: ClassVar[int] = 2
     points_2d: array("float32", 2, 68, 2)
     landmarks_3d: array("float64", 68, 3)
     reprojection_px: array("float32", 68)
     best_camera: Literal["c1", "c2"]
+    backend: str
+    pupils: Pupils | None = None
+    view_angles_deg: dict[str, float] = {}
+    head_pose_deg: dict[str, float] = {}
     qa: list[dict] = []
     crop: array("uint8", None, None, 3)
     crop_offset: list[int]

@@ -41,7 +41,7 @@ class FakeLandmarks(Node):
         return FaceLandmarks(points_2d=np.zeros((2, 68, 2)), landmarks_3d=np.zeros((68, 3)), reprojection_px=np.zeros(68),
                              best_camera="c1", qa=[{"check": "sharpness", "ok": True, "value": 1.0, "limit": 0.5, "advice": ""}],
                              crop=np.zeros((8, 8, 3), np.uint8), crop_offset=[0, 0], crop_points=np.zeros((68, 2)),
-                             calibration=pair.calibration)
+                             calibration=pair.calibration, backend="dlib")
 
 
 class FakeFace(Node):

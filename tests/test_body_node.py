@@ -1,6 +1,7 @@
 """The body_fitter node on the runtime's inline harness: DepthFrame + FaceLandmarks -> BodyShape."""
 from __future__ import annotations
 
+import importlib
 import sys
 from pathlib import Path
 
@@ -15,8 +16,8 @@ from avatarbooth.runtime import StageFailure
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_body_synth import depth_capture, fake_rig  # noqa: E402
 
-testing = pytest.importorskip("avatarbooth.runtime.testing")
-messages = pytest.importorskip("avatarbooth.messages")
+testing = importlib.import_module("avatarbooth.runtime.testing")
+messages = importlib.import_module("avatarbooth.messages")
 
 PRESETS = {"suit_m": {"height_m": 1.80, "weights": {"torso_upper": 0.5, "torso_middle": 0.3, "torso_lower": 0.2}},
            "suit_f": {"height_m": 1.65, "weights": {"torso_lower": 0.4, "female": 1.0}}}
@@ -24,7 +25,7 @@ PRESETS = {"suit_m": {"height_m": 1.80, "weights": {"torso_upper": 0.5, "torso_m
 
 @pytest.fixture(scope="module")
 def face():
-    skdata = pytest.importorskip("skimage.data")
+    skdata = importlib.import_module("skimage.data")
     from avatarbooth.nodes.body_fitter.gender import detect_face_crop_image
 
     bgr = np.ascontiguousarray(skdata.astronaut()[..., ::-1])
@@ -51,7 +52,7 @@ def landmarks_msg(face):
     return messages.FaceLandmarks(
         points_2d=np.zeros((2, 68, 2), np.float32), landmarks_3d=np.zeros((68, 3)),
         reprojection_px=np.zeros(68, np.float32), best_camera="c1", qa=[], crop=crop, crop_offset=[0, 0],
-        crop_points=pts.astype(np.float32), calibration={})
+        crop_points=pts.astype(np.float32), calibration={}, backend="dlib")
 
 
 def test_node_joins_depth_and_face(node, face):

@@ -1,6 +1,7 @@
 """The body fit against the real template rig (assets/rig) and rig-made subjects (avatarbooth.synth)."""
 from __future__ import annotations
 
+import importlib
 import numpy as np
 import pytest
 
@@ -14,11 +15,9 @@ from avatarbooth.nodes.body_fitter.torso import torso_widths
 
 @pytest.fixture(scope="module")
 def rig():
-    rigmod = pytest.importorskip("avatarbooth.rig")
-    try:
-        return rigmod.load_rig()
-    except Exception as exc:  # the rig assets are another part's; say why we skip
-        pytest.skip(f"the template rig does not load here: {exc}")
+    from avatarbooth.rig import load_rig
+
+    return load_rig()
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +80,7 @@ def bf_top(rig, height):
 
 def test_heights_of_rig_made_subjects(rig, cam, ratios):
     """Subjects of the synthesizer (metric heads, random faces, girths, pose jitter): within 1.5 cm."""
-    subject_mod = pytest.importorskip("avatarbooth.synth.subject")
+    subject_mod = importlib.import_module("avatarbooth.synth.subject")
     plate = station_plate(cam, wall_z=-1.3)
     errs = []
     for i in range(6):

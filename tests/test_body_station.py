@@ -2,6 +2,7 @@
 capture id over the real bus, on a synthetic capture with truth (slow: starts every node)."""
 from __future__ import annotations
 
+import importlib
 import json
 import subprocess
 import sys
@@ -11,7 +12,7 @@ import pytest
 
 @pytest.mark.slow
 def test_replay_station_fits_the_body_of_a_synthetic_capture(tmp_path):
-    synth = pytest.importorskip("avatarbooth.synth")
+    synth = importlib.import_module("avatarbooth.synth")
     from avatarbooth.recording import write_capture
     from avatarbooth.rig import load_rig
     from avatarbooth.synth.faces import load_face_photos

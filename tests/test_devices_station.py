@@ -2,13 +2,14 @@
 the kinect depth_grabber on a stand-in sensor, with the runtime's test stages; and the fail-fast launch."""
 from __future__ import annotations
 
+import importlib
 import json
 import subprocess
 
 import pytest
 import yaml
 
-pytest.importorskip("tests.runtime_helpers")
+importlib.import_module("tests.runtime_helpers")
 from tests.runtime_helpers import PY, StationProc, env, fake_graph, make_recording, short_run_dir  # noqa: E402
 
 pytestmark = pytest.mark.timeout(120)

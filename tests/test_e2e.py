@@ -1,7 +1,8 @@
-"""End to end in one process (issue 8): `avatarbooth process`, `evaluate`, `bench` on a synthetic
+"""End to end in one process: `avatarbooth process`, `evaluate`, `bench` on a synthetic
 capture, and clear reports of stages that are not available."""
 from __future__ import annotations
 
+import importlib
 import json
 
 import numpy as np
@@ -72,7 +73,7 @@ def test_process_estimates_are_near_the_truth(processed):
     assert row["height_cm"] < 5.0
     assert row["ipd_mm"] < 6.0
     assert row["landmark_3d_inner_mm"] < 10.0
-    assert row["gender_correct"] in (True, False)
+    assert row["gender_correct"] is (res.results["gender"]["label"] == cap.truth["gender"])
 
 
 @pytest.mark.slow
@@ -94,14 +95,14 @@ def test_evaluate_and_bench_report_the_contract_keys(capture_dir, capsys):
         pytest.skip("stages missing")
     from avatarbooth.cli import main
 
-    assert main(["evaluate", str(capture_dir.parent), "--json"]) == 0
+    assert main(["eval", "captures", str(capture_dir.parent), "--json"]) == 0
     ev = json.loads(capsys.readouterr().out)
     assert ev["count"] == 1
     for key in ("height_cm", "ipd_mm"):
         assert set(ev[key]) >= {"mean", "std", "max"} and ev[key]["mean"] >= 0
     for key in ("face_weights_rmse", "gender_accuracy", "reprojection_px", "landmark_nme"):
         assert key in ev
-    assert main(["bench", str(capture_dir.parent), "--no-station", "--warmup", "0", "--json"]) == 0
+    assert main(["bench", "station", str(capture_dir.parent), "--no-station", "--warmup", "0", "--json"]) == 0
     b = json.loads(capsys.readouterr().out)
     assert set(b["stages"]) >= {"landmarks", "face_fit", "texture", "body_fit", "gender", "export"}
     assert b["stages"]["landmarks"]["p50_ms"] > 0
@@ -130,7 +131,7 @@ def test_process_rejects_a_folder_that_is_not_a_capture(tmp_path, capsys):
 
     assert main(["process", str(tmp_path), "--out", str(tmp_path / "out")]) == 1
     assert "capture.json is missing" in capsys.readouterr().err
-    assert main(["evaluate", str(tmp_path)]) == 1
+    assert main(["eval", "captures", str(tmp_path)]) == 1
     assert "truth.json" in capsys.readouterr().err
 
 
@@ -139,7 +140,7 @@ def test_bench_through_the_launched_station(capture_dir):
     """Latency and a short throughput window through launch/replay.yaml (slow: starts the station)."""
     if _stages_present():
         pytest.skip("stages missing")
-    pytest.importorskip("avatarbooth.launch.launcher")
+    importlib.import_module("avatarbooth.launch.launcher")
     from avatarbooth.pipeline import measure_station
 
     res = measure_station(capture_dir.parent, 1, seconds=8, latency_count=2, backlog=3, drain_s=120)

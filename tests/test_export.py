@@ -1,9 +1,10 @@
-"""Exporter (issue 7): .glb/.vrm files read back with an independent reader (pygltflib + numpy).
+"""Exporter: .glb/.vrm files read back with an independent reader (pygltflib + numpy).
 
 Runs on the stand-in rig (always) and on the real template rig when `avatarbooth.rig` loads.
 """
 from __future__ import annotations
 
+import importlib
 import json
 import multiprocessing as mp
 import struct
@@ -17,7 +18,7 @@ from avatarbooth.gltf.testrig import StandInRig, load_test_rig
 from avatarbooth.nodes.exporter.export import ExportError, MAX_FILE_BYTES, export_avatar, export_avatar_full, get_template
 from avatarbooth.nodes.exporter.index import update_index
 
-pygltflib = pytest.importorskip("pygltflib")
+pygltflib = importlib.import_module("pygltflib")
 
 #: every file exported by this module; the last test runs the Khronos validator over all of them
 EXPORTED: list[str] = []
@@ -447,7 +448,7 @@ def test_bad_input_names_the_capture(case, tmp_path):
 def test_export_command_bad_input_is_one_clear_line(argv, says, tmp_path, capsys):
     from avatarbooth.cli import main
 
-    assert main(["export", "--test-rig", "--out", str(tmp_path)] + argv) == 1
+    assert main(["stage", "export", "--test-rig", "--out", str(tmp_path)] + argv) == 1
     err = capsys.readouterr().err
     assert says in err and "Traceback" not in err
     assert not (tmp_path / "demo").exists()
@@ -502,8 +503,7 @@ def test_every_file_exported_here_passes_khronos():
     from avatarbooth.gltf.validate import khronos_available, validate_files
 
     ok, why = khronos_available()
-    if not ok:
-        pytest.skip(why)
+    assert ok, why
     assert len(EXPORTED) >= 6
     for r in validate_files(EXPORTED):
         assert r["khronos"]["errors"] == 0 and r["khronos"]["warnings"] == 0, r["khronos"]["messages"][:5]

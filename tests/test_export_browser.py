@@ -1,6 +1,6 @@
 """A real consumer: three.js + @pixiv/three-vrm in headless Chromium load the exported .glb and
 .vrm from a local server, find the humanoid bones and expressions, and the rendered pixels change
-when an arm is posed and a viseme is set (issue 7). Skips without Chromium or tools/js packages."""
+when an arm is posed and a viseme is set. Skips without Chromium or tools/js packages."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,8 +9,14 @@ import pytest
 from avatarbooth.gltf.browser import browser_available, browser_check
 from avatarbooth.nodes.exporter.export import export_avatar
 
-ok, why = browser_available()
-pytestmark = [pytest.mark.browser, pytest.mark.skipif(not ok, reason=why), pytest.mark.timeout(400)]
+pytestmark = [pytest.mark.browser, pytest.mark.timeout(400)]
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _browser_installed():
+    """Chromium and tools/js are test requirements (tools/setup.sh installs them): absence fails."""
+    ok, why = browser_available()
+    assert ok, why
 
 
 def _rig():

@@ -1,7 +1,8 @@
-"""The exporter node (issue 7): FaceShape + FaceTexture + BodyShape → files + AvatarReady, and bad
+"""The exporter node: FaceShape + FaceTexture + BodyShape → files + AvatarReady, and bad
 input fails the capture with a reason naming it while the node keeps serving."""
 from __future__ import annotations
 
+import importlib
 import json
 from pathlib import Path
 
@@ -9,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-runtime = pytest.importorskip("avatarbooth.runtime")
+runtime = importlib.import_module("avatarbooth.runtime")
 from avatarbooth.messages import BodyShape, FaceShape, FaceTexture  # noqa: E402
 from avatarbooth.runtime import StageFailure  # noqa: E402
 from avatarbooth.runtime.testing import InlineNode  # noqa: E402
@@ -108,7 +109,7 @@ def test_node_helmet_override_per_capture(node):
 
 
 def test_subject_from_the_store_catalogue(tmp_path):
-    store_mod = pytest.importorskip("avatarbooth.store")
+    store_mod = importlib.import_module("avatarbooth.store")
     from avatarbooth.nodes.exporter.node import _exporter_subject
 
     cat = store_mod.Catalogue(tmp_path / "catalogue.sqlite")

@@ -1,5 +1,5 @@
 """Every exported .glb and .vrm passes the Khronos glTF Validator (npm gltf-validator) with 0
-errors and 0 warnings, and `avatarbooth validate --json` reports it (issue 7)."""
+errors and 0 warnings, and `avatarbooth validate --json` reports it."""
 from __future__ import annotations
 
 import json
@@ -15,8 +15,11 @@ from avatarbooth.gltf.testrig import load_test_rig
 from avatarbooth.gltf.validate import khronos_available, validate_files
 from avatarbooth.nodes.exporter.export import export_avatar
 
-ok, why = khronos_available()
-pytestmark = pytest.mark.skipif(not ok, reason=why)
+@pytest.fixture(autouse=True, scope="module")
+def _khronos_validator_installed():
+    """The validator is a test requirement (tools/setup.sh installs it): its absence fails."""
+    ok, why = khronos_available()
+    assert ok, why
 
 
 def _rigs():

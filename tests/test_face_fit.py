@@ -1,8 +1,9 @@
-"""Face fitter (issue 4, paper §5.2 Eq. 2): exact Jacobian, bounds, recovery of synthetic truth
+"""Face fitter (paper §5.2 Eq. 2): exact Jacobian, bounds, recovery of synthetic truth
 (no rendering: rig landmarks projected into the calibrated station cameras, 1 px noise,
 triangulated), IPD estimates, the node."""
 from __future__ import annotations
 
+import importlib
 import numpy as np
 import pytest
 
@@ -14,14 +15,9 @@ from avatarbooth.nodes.landmark_detector.synthetic import random_rig, synthetic_
 
 
 def _template_rig():
-    try:
-        from avatarbooth.rig import load_rig
-    except ImportError:
-        pytest.skip("avatarbooth.rig is not in this checkout")
-    try:
-        return load_rig()
-    except Exception as exc:  # the rig assets not built
-        pytest.skip(f"template rig not loadable: {exc}")
+    from avatarbooth.rig import load_rig
+
+    return load_rig()
 
 
 @pytest.fixture(scope="module")
@@ -137,7 +133,7 @@ def test_bad_landmarks_are_rejected(fake_rig):
         fit_face_shape(np.full((68, 3), np.nan), fake_rig)
 
 
-# ------------------------------------------------------------------ the template rig (issue 4 "Show")
+# ------------------------------------------------------------------ the template rig
 
 def _draws(rig, cal, n, noise_px, seed):
     rng = np.random.default_rng(seed)
@@ -161,7 +157,7 @@ def test_rig_noise_free_recovers_truth(cal):
 
 
 def test_rig_one_pixel_noise(cal):
-    """Over many draws: weights RMSE ≤ 0.05, eyeball-distance error mean ≤ 0.5 mm (issue 4)."""
+    """Over many draws: weights RMSE ≤ 0.05, eyeball-distance error mean ≤ 0.5 mm."""
     rig = _template_rig()
     errs, eye_err, rep_err, _ = _draws(rig, cal, 60, 1.0, seed=11)
     rmse = float(np.sqrt(np.mean(errs ** 2)))
@@ -172,19 +168,19 @@ def test_rig_one_pixel_noise(cal):
 
 def test_node_fits_face_landmarks(cal):
     rig = _template_rig()
-    pytest.importorskip("avatarbooth.runtime.testing")
-    from avatarbooth.messages import FaceLandmarks
+    importlib.import_module("avatarbooth.runtime.testing")
+    from avatarbooth.messages import FaceLandmarks, Pupils
     from avatarbooth.runtime import StageFailure
     from avatarbooth.runtime.testing import InlineNode
 
     rng = np.random.default_rng(13)
     q, truth = synthetic_landmarks(rig, rng, cal, noise_px=0.0)
 
-    def msg(q3, faces=None):
+    def msg(q3, pupils=None):
         return FaceLandmarks(points_2d=truth["points_2d"].astype(np.float32), landmarks_3d=q3,
                              reprojection_px=np.zeros(68, np.float32), best_camera="c1", qa=[],
                              crop=np.zeros((4, 4, 3), np.uint8), crop_offset=[0, 0],
-                             crop_points=np.zeros((68, 2), np.float32), calibration=cal.to_dict(), faces=faces or {})
+                             crop_points=np.zeros((68, 2), np.float32), calibration=cal.to_dict(), backend="", pupils=pupils)
 
     runner = InlineNode(FaceFitter, {})
     try:
@@ -206,7 +202,7 @@ def test_node_fits_face_landmarks(cal):
         assert runner.run({"FaceLandmarks": msg(q)})[0].ipd_mm == pytest.approx(shape.ipd_mm)
         # pupils forwarded by the landmark stage become the reported IPD
         x_head = truth["R"][:, 0]
-        pup = {"pupils": {"points_3d": [(-0.03 * x_head).tolist(), (0.031 * x_head).tolist()]}}
+        pup = Pupils(points_2d={}, points_3d=[(-0.03 * x_head).tolist(), (0.031 * x_head).tolist()], ipd_mm=61.0)
         assert runner.run({"FaceLandmarks": msg(q, pup)})[0].ipd_mm == pytest.approx(61.0, abs=1e-3)
     finally:
         runner.close()
@@ -343,11 +339,9 @@ def test_stored_dlib_model_matches_the_rig():
     from avatarbooth.nodes.landmark_detector.error_model import load_error_model, model_path
 
     rig = _template_rig()
-    if not model_path("dlib").is_file():
-        pytest.skip("no stored dlib error model")
+    assert model_path("dlib").is_file(), "the dlib error model ships with the package"
     m = load_error_model("dlib", rig)
-    if m is None:
-        pytest.skip("the rig's landmark vertices changed since the model was measured: rebuild it with fit-face-model")
+    assert m is not None, "the rig's landmark vertices changed since the model was measured: rebuild it with fit-face-model"
     assert m.offset.shape == (68, 3) and m.whitening.shape == (68, 3, 3) and m.n_captures >= 20
     rng = np.random.default_rng(28)
     q, truth = synthetic_landmarks(rig, rng, station_calibration(), noise_px=0.0)

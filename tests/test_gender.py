@@ -1,6 +1,7 @@
 """Tests of the gender stylization (paper §5.3.2)."""
 from __future__ import annotations
 
+import importlib
 import json
 
 import numpy as np
@@ -13,7 +14,7 @@ from avatarbooth.nodes.body_fitter.gender import GenderClassifier, GenderError, 
 @pytest.fixture(scope="module")
 def astronaut():
     """scikit-image's public-domain astronaut (Eileen Collins): (BGR photo, crop, crop points)."""
-    skdata = pytest.importorskip("skimage.data")
+    skdata = importlib.import_module("skimage.data")
     bgr = np.ascontiguousarray(skdata.astronaut()[..., ::-1])
     crop, pts = detect_face_crop_image(bgr)
     return bgr, crop, pts
@@ -126,7 +127,7 @@ def test_gender_command_json(tmp_path, astronaut, capsys):
     cv2.imwrite(str(img), bgr)
     blank = tmp_path / "blank.png"
     cv2.imwrite(str(blank), np.full((200, 200, 3), 90, np.uint8))
-    code = main(["gender", str(img), str(blank), str(tmp_path / "missing.jpg"), "--json"])
+    code = main(["stage", "gender", str(img), str(blank), str(tmp_path / "missing.jpg"), "--json"])
     out = json.loads(capsys.readouterr().out)
     assert code == 1
     first, second, third = out["images"]
@@ -166,7 +167,7 @@ def test_fisherfaces_train_and_classify(tmp_path, shared_data, capsys):
     labels = tmp_path / "labels.csv"
     labels.write_text("face_id,face_gender\n" + "".join(f"{r['face_id']},{r['face_gender']}\n" for r in fem + mal))
     model = tmp_path / "ff.yml"
-    assert main(["gender", "train", "--images", str(imgs), "--labels", str(labels), "--out", str(model), "--json"]) == 0
+    assert main(["stage", "gender-train", "--images", str(imgs), "--labels", str(labels), "--out", str(model), "--json"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["trained_on"] == 6 and model.is_file()
     side = json.loads(model.with_suffix(".json").read_text())
@@ -191,7 +192,7 @@ def test_fisher_c_max_keeps_false_positives_at_or_below_half():
 
 
 def test_fisherfaces_without_model_is_a_clear_error(tmp_path):
-    with pytest.raises(GenderError, match="gender train"):
+    with pytest.raises(GenderError, match="gender-train"):
         GenderClassifier("fisherfaces", tmp_path / "none.yml")
 
 

@@ -5,6 +5,7 @@ photo and a photo without a face fail their capture at landmark_detector, naming
 the replicas keep serving the rest."""
 from __future__ import annotations
 
+import importlib
 import json
 import subprocess
 
@@ -12,15 +13,9 @@ import numpy as np
 import pytest
 import yaml
 
-pytest.importorskip("dlib")
-pytest.importorskip("skimage.data")
-pytest.importorskip("avatarbooth.runtime.worker")
-try:
-    from avatarbooth.rig import load_rig
-
-    load_rig()
-except Exception as exc:  # noqa: BLE001
-    pytest.skip(f"template rig not available: {exc}", allow_module_level=True)
+importlib.import_module("dlib")
+importlib.import_module("skimage.data")
+importlib.import_module("avatarbooth.runtime.worker")
 
 from tests.runtime_helpers import PY, env, short_run_dir  # noqa: E402
 
@@ -80,7 +75,7 @@ def test_station_runs_real_landmark_and_face_nodes(tmp_path):
     assert by_id["noface"]["state"] == "failed" and by_id["noface"]["stage"] == "landmark_detector"
     assert "no face found in c2.jpg" in by_id["noface"]["reason"]
     # the capture's trace went through both real stages
-    t = subprocess.run([PY, "-m", "avatarbooth.cli", "trace", "ok0", "--store", str(tmp_path / "store"), "--json"],
+    t = subprocess.run([PY, "-m", "avatarbooth.cli", "bus", "trace", "ok0", "--store", str(tmp_path / "store"), "--json"],
                        env=env(), capture_output=True, timeout=60)
     trace = json.dumps(json.loads(t.stdout))
     assert "landmark_detector" in trace and "face_fitter" in trace

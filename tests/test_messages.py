@@ -10,7 +10,7 @@ from avatarbooth.messages import MessageError, decode, encode, make_envelope
 
 def landmarks_msg(**kw):
     args = dict(points_2d=np.random.rand(2, 68, 2), landmarks_3d=np.random.rand(68, 3), reprojection_px=np.zeros(68),
-                best_camera="c1", crop=np.zeros((40, 30, 3), np.uint8), crop_offset=[10, 20],
+                best_camera="c1", backend="dlib", crop=np.zeros((40, 30, 3), np.uint8), crop_offset=[10, 20],
                 crop_points=np.zeros((68, 2)), calibration={"version": 1}, qa=[{"check": "blur", "ok": True, "value": np.float32(3.5), "limit": 2, "advice": ""}])
     args.update(kw)
     return M.FaceLandmarks(**args)
@@ -142,3 +142,36 @@ def test_registered_migrations_upgrade_old_versions(monkeypatch):
         decode(old)
     monkeypatch.setitem(codec.MIGRATIONS, ("FaceShape", 0), lambda b: {**{k: v for k, v in b.items() if k != "ipd_cm"}, "ipd_mm": b["ipd_cm"] * 10})
     assert decode(old)[1].ipd_mm == pytest.approx(63.0)
+
+
+def test_a_v1_face_landmarks_recording_replays_as_v2():
+    """FaceLandmarks v1 (backend and view angles in timings_ms, pupils in faces) from a committed
+    recording is upgraded on decode to v2's typed fields."""
+    from pathlib import Path
+
+    from avatarbooth.runtime.mcaprec import read_recording
+
+    path = Path(__file__).parent / "fixtures" / "face_landmarks_v1.mcap"
+    (_, env_dict, frames), = list(read_recording(path))
+    assert env_dict["version"] == 1
+    env, msg = decode(frames)
+    assert env.version == 1 and msg.version == 2
+    assert msg.backend == "dlib"
+    assert msg.pupils is not None and len(msg.pupils.points_3d) == 2
+    ipd = 1000 * np.linalg.norm(np.subtract(*msg.pupils.points_3d))
+    assert msg.pupils.ipd_mm == pytest.approx(ipd, abs=1e-2) and 50 < ipd < 75
+    assert set(msg.pupils.points_2d) == {"c1", "c2"}
+    assert set(msg.view_angles_deg) == {"c1", "c2"} and set(msg.head_pose_deg) == {"yaw", "pitch", "roll"}
+    assert "pupils" not in msg.faces and "backend" not in msg.timings_ms
+    assert msg.timings_ms == {"decode": 1.0}
+    # and it is a valid v2 message: it round-trips through today's codec
+    again = M.roundtrip(msg)
+    assert again.backend == "dlib" and again.pupils.points_3d == msg.pupils.points_3d
+
+
+def test_a_v1_body_that_is_malformed_is_named_not_crashed():
+    body = {"timings_ms": "not a map", "faces": ["x"]}
+    from avatarbooth.messages.migrations import face_landmarks_v1_to_v2
+
+    out = face_landmarks_v1_to_v2(dict(body))
+    assert out["backend"] == "" and out["faces"] == ["x"]

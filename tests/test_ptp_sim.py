@@ -1,6 +1,7 @@
 """The ptp dslr_trigger against simulated EOS bodies (a pyusb backend): end to end and every recovery path."""
 from __future__ import annotations
 
+import importlib
 import json
 import time
 
@@ -226,7 +227,7 @@ def calibration_file(tmp_path):
 
 
 def test_node_writes_store_then_publishes(tmp_path, calibration_file):
-    pytest.importorskip("avatarbooth.runtime.testing")
+    importlib.import_module("avatarbooth.runtime.testing")
     from avatarbooth.messages import Trigger
     from avatarbooth.nodes.dslr_trigger.ptp import DSLRTriggerPTP
     from avatarbooth.runtime.testing import InlineNode

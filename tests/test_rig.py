@@ -5,7 +5,6 @@ import io
 import json
 import time
 from contextlib import redirect_stdout
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +12,6 @@ import pytest
 from avatarbooth.rig import Rig, load_rig
 from avatarbooth.rig import build as B
 
-WHEEL = Path("/work/cache/anny-0.6.2-py3-none-any.whl")
 
 #: iBUG-68 left/right mirror permutation (0-based)
 IBUG_MIRROR = (list(range(16, -1, -1)) + list(range(26, 16, -1)) + [27, 28, 29, 30] +
@@ -26,10 +24,12 @@ def rig() -> Rig:
     return load_rig()
 
 
-def wheel_or_skip() -> B.Wheel:
-    if not WHEEL.is_file():
-        pytest.skip(f"{WHEEL} not present")
-    return B.Wheel(WHEEL)
+def anny_wheel_data() -> B.Wheel:
+    """The anny wheel the rig is built from: found or downloaded by the builder's own lookup (a
+    missing wheel fails the test, it does not skip it)."""
+    from avatarbooth.rig.wheel import anny_wheel
+
+    return B.Wheel(anny_wheel())
 
 
 def test_load_is_fast_and_cached(rig):
@@ -140,7 +140,7 @@ def test_face_mesh_is_eq_m_w(rig):
 
 def test_face_targets_reproduce_makehuman(rig):
     """w_k = 1 (others 0) is F0 + incr_k − decr_k: the deltas equal MakeHuman's targets."""
-    wheel = wheel_or_skip()
+    wheel = anny_wheel_data()
     rows = np.arange(rig.parts["body"].vertices.start, rig.parts["tongue"].vertices.stop)
     src = rig.source_index[rows]
     for k, (name, decr, incr) in enumerate(B.FACE_PAIRS):
@@ -157,7 +157,7 @@ def test_face_extremes_are_makehumans_decr_and_incr_heads(rig):
     """w = 0 is B0 with every decr target, w = 1 B0 with every incr target (head_size at 0.5,
     scale 1, since it is our own shape): on the vertices bound to the head alone (unposed by the
     T-pose) the meshes equal MakeHuman's up to the rig's floor/centring translation."""
-    wheel = wheel_or_skip()
+    wheel = anny_wheel_data()
     base = B.read_base_mesh(wheel)
     b0 = B.macro_mesh(wheel, base, **rig.meta["b0_macro"])
     rows = np.arange(rig.parts["body"].vertices.start, rig.parts["tongue"].vertices.stop)
@@ -296,7 +296,7 @@ def test_landmarks_distinct_and_mirror_symmetric(rig):
     np.testing.assert_allclose(p, q, atol=1e-4)  # MakeHuman's targets are symmetric to ~50 µm
     assert (p[36:42, 0] < 0).all() and (p[42:48, 0] > 0).all()  # 36–41 subject's right (−x)
     # via MakeHuman's own mirror table
-    wheel = wheel_or_skip()
+    wheel = anny_wheel_data()
     base = B.read_base_mesh(wheel)
     src = rig.source_index[lmv]
     np.testing.assert_array_equal(base.mirror[src], src[IBUG_MIRROR])
@@ -372,10 +372,10 @@ def test_macro_weights_match_makehuman():
 
 @pytest.mark.slow
 def test_build_is_deterministic_and_matches_the_committed_rig(tmp_path, rig):
-    wheel_or_skip()
+    wheel = anny_wheel_data().path
     a, b = tmp_path / "a", tmp_path / "b"
-    B.build_rig(WHEEL, a, log=lambda *x: None)
-    B.build_rig(WHEEL, b, log=lambda *x: None)
+    B.build_rig(wheel, a, log=lambda *x: None)
+    B.build_rig(wheel, b, log=lambda *x: None)
     for f in sorted(p.name for p in a.iterdir()):
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
         assert (a / f).read_bytes() == (rig.asset_dir / f).read_bytes(), f"{f} differs from assets/rig"

@@ -241,7 +241,7 @@ def test_cli_capture_status_nodes_topics_trace_reprocess_forget(station):
 def test_messages_command_lists_schemas():
     out = json.loads(cli("messages", "--json").stdout)
     names = {s["schema"]: s["version"] for s in out["schemas"]}
-    assert names["FaceLandmarks"] == 1 and "StageError" in names
+    assert names["FaceLandmarks"] == 2 and "StageError" in names
 
 
 def test_join_deadline_fails_capture_naming_the_missing_input(tmp_path):
@@ -499,7 +499,7 @@ def test_hung_process_is_health_killed_redelivered_then_failed_as_poison(tmp_pat
 
 
 def test_replaying_into_the_station_that_recorded_it_runs_the_stages_again(station):
-    """`avatarbooth replay` into a running station: each replay is a new run, not a duplicate the bus drops."""
+    """`avatarbooth bus replay` into a running station: each replay is a new run, not a duplicate the bus drops."""
     from avatarbooth.messages import encode, make_envelope
     from avatarbooth.nodes.depth_grabber import depth_frame_from_folder
     from avatarbooth.nodes.dslr_trigger import stereo_pair_from_folder

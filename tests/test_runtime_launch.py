@@ -60,7 +60,7 @@ def test_endpoint_rules(tmp_path):
         load_launch(write(tmp_path, {"endpoints": {"work": "tcp://192.168.1.5:5555"}, "nodes": []}))
     with pytest.raises(LaunchError, match="is not one of"):
         load_launch(write(tmp_path, {"endpoints": {"wrok": "ipc:///tmp/x"}, "nodes": []}))
-    with pytest.raises(LaunchError, match="avatarbooth keys"):
+    with pytest.raises(LaunchError, match="avatarbooth bus keys"):
         load_launch(write(tmp_path, {"station": {"curve": {"keys": str(tmp_path / "none")}}, "nodes": []}))
     assert P.check_endpoint("tcp://127.0.0.1:5000") and P.check_endpoint("tcp://10.0.0.2:5000", curve=True)
     with pytest.raises(ValueError, match="shorter"):

@@ -8,6 +8,7 @@ its work is redelivered and every capture still ends exported (DESIGN, transport
 """
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import signal
@@ -28,14 +29,10 @@ REPLAY = REPO / "launch" / "replay.yaml"
 def captures(tmp_path_factory) -> Path:
     from avatarbooth.cli import main
 
-    pytest.importorskip("avatarbooth.synth")
+    importlib.import_module("avatarbooth.synth")
     out = tmp_path_factory.mktemp("station_caps")
     assert main(["synth", "--out", str(out), "--count", "3", "--seed", "5", "--scale", "0.5", "--same-station"]) == 0
     return out
-
-
-def khronos_available() -> bool:
-    return (REPO / "tools" / "js" / "node_modules" / "gltf-validator").is_dir()
 
 
 def test_launched_station_exports_every_capture_with_valid_files(captures, tmp_path):
@@ -53,9 +50,10 @@ def test_launched_station_exports_every_capture_with_valid_files(captures, tmp_p
     for a in index["avatars"]:
         truth = json.loads((captures / a["capture_id"] / "truth.json").read_text())
         assert abs(a["height_m"] - truth["height_m"]) < 0.025, a
-    if not khronos_available():
-        pytest.skip("tools/js/node_modules is missing (run tools/setup.sh): Khronos validation not run")
-    from avatarbooth.gltf.validate import validate_files
+    from avatarbooth.gltf.validate import khronos_available, validate_files
+
+    ok, why = khronos_available()
+    assert ok, why
 
     reports = validate_files(files)
     bad = [(r["file"], r["khronos"], [c for c in r["checks"] if not c["ok"]]) for r in reports if not r["ok"]]

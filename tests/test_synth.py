@@ -1,4 +1,4 @@
-"""Synthetic captures (issue 8): renderer, station, subjects, face photos, capture folders."""
+"""Synthetic captures: renderer, station, subjects, face photos, capture folders."""
 from __future__ import annotations
 
 import json

@@ -3,12 +3,13 @@ bad input, node, commands. Uses the built-in stand-in layout (mean human face sh
 elliptical mask) so the tests do not depend on the rig assets; one test also runs on the rig."""
 from __future__ import annotations
 
+import importlib
 import json
 
 import numpy as np
 import pytest
 
-cv2 = pytest.importorskip("cv2")
+cv2 = importlib.import_module("cv2")
 
 from avatarbooth.nodes.texture_builder.checks import check_texture_inputs
 from avatarbooth.nodes.texture_builder.commands import _crop_like_detector
@@ -50,7 +51,7 @@ def plan(rig):
 
 @pytest.fixture(scope="module")
 def astronaut():
-    skdata = pytest.importorskip("skimage.data")
+    skdata = importlib.import_module("skimage.data")
     img = cv2.cvtColor(skdata.astronaut(), cv2.COLOR_RGB2BGR)
     x0, y0, x1, y1 = 120, 20, 340, 260  # a crop like the landmark detector's
     return np.ascontiguousarray(img[y0:y1, x0:x1]), ASTRONAUT_POINTS - [x0, y0]
@@ -289,7 +290,7 @@ def test_bad_rig_layout_is_a_clear_error():
 # ------------------------------------------------------------------ alignment on real faces
 
 def _alignment(rig, crop, pts):
-    pytest.importorskip("dlib")
+    importlib.import_module("dlib")
     ev = evaluate_texture_alignment(crop, pts, rig)
     assert ev["found"], "the landmark detector finds the face on the texture"
     return ev["mean_pct_width"]
@@ -324,15 +325,15 @@ def test_png_is_srgb_tagged_and_lossless(astronaut, rig):
 
 
 def _landmarks_message(crop, pts):
-    messages = pytest.importorskip("avatarbooth.messages")
+    messages = importlib.import_module("avatarbooth.messages")
     return messages.FaceLandmarks(
         points_2d=np.zeros((2, 68, 2), np.float32), landmarks_3d=np.zeros((68, 3)),
         reprojection_px=np.zeros(68, np.float32), best_camera="c2", qa=[], crop=crop,
-        crop_offset=[0, 0], crop_points=pts.astype(np.float32), calibration={})
+        crop_offset=[0, 0], crop_points=pts.astype(np.float32), calibration={}, backend="dlib")
 
 
 def test_node_builds_a_face_texture_and_keeps_serving(astronaut):
-    testing = pytest.importorskip("avatarbooth.runtime.testing")
+    testing = importlib.import_module("avatarbooth.runtime.testing")
     from avatarbooth.runtime import StageFailure
 
     crop, pts = astronaut
@@ -355,11 +356,11 @@ def test_node_builds_a_face_texture_and_keeps_serving(astronaut):
 
 
 def test_bench_command_reports_budget_and_paper(capsys):
-    pytest.importorskip("skimage.data")
-    pytest.importorskip("dlib")
+    importlib.import_module("skimage.data")
+    importlib.import_module("dlib")
     from avatarbooth.cli import main
 
-    assert main(["bench-texture", "--stand-in-rig", "--repeat", "2", "--warmup", "1", "--json"]) == 0
+    assert main(["bench", "texture", "--stand-in-rig", "--repeat", "2", "--warmup", "1", "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["budget_ms"] == 80.0 and rep["paper_ms"]["texture"] == 1540.0
     assert set(rep["stats_ms"]) >= {"warp", "composite", "inpaint", "texture", "png"}
@@ -368,17 +369,15 @@ def test_bench_command_reports_budget_and_paper(capsys):
 def test_texture_command_rejects_a_missing_capture(tmp_path, capsys):
     from avatarbooth.cli import main
 
-    assert main(["texture", str(tmp_path / "nope"), "--out", str(tmp_path / "f.png"), "--json"]) == 1
+    assert main(["stage", "texture", str(tmp_path / "nope"), "--out", str(tmp_path / "f.png"), "--json"]) == 1
     err = capsys.readouterr().err
     assert "nope" in err and "\n" == err[-1] and err.count("\n") == 1
 
 
 def test_the_rig_layout_builds_when_present():
-    try:
-        from avatarbooth.rig import load_rig
-        rig = load_rig()
-    except Exception as exc:  # the rig assets are another part's
-        pytest.skip(f"rig not available: {exc}")
+    from avatarbooth.rig import load_rig
+
+    rig = load_rig()
     crop, pts = synthetic_face()
     res = build_face_texture(crop, pts, rig)
     assert res.image.shape == (rig.face_texture_size,) * 2 + (3,)
@@ -387,15 +386,15 @@ def test_the_rig_layout_builds_when_present():
 
 @pytest.mark.slow
 def test_texture_command_on_a_synthetic_capture(tmp_path, capsys):
-    """`avatarbooth synth` (astronaut face, small photos) → `avatarbooth texture --debug --json`."""
-    pytest.importorskip("avatarbooth.synth")
-    pytest.importorskip("avatarbooth.nodes.landmark_detector")
+    """`avatarbooth synth` (astronaut face, small photos) → `avatarbooth stage texture --debug --json`."""
+    importlib.import_module("avatarbooth.synth")
+    importlib.import_module("avatarbooth.nodes.landmark_detector")
     from avatarbooth.cli import main
 
     assert main(["synth", "--out", str(tmp_path / "caps"), "--count", "1", "--scale", "0.3", "--json"]) == 0
     folder = json.loads(capsys.readouterr().out)["captures"][0]["folder"]
     out = tmp_path / "face.png"
-    assert main(["texture", folder, "--out", str(out), "--debug", str(tmp_path / "dbg"), "--json", "--stand-in-rig"]) == 0
+    assert main(["stage", "texture", folder, "--out", str(out), "--debug", str(tmp_path / "dbg"), "--json", "--stand-in-rig"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["camera"] in ("c1", "c2") and rep["size"] == 1024 and out.is_file()
     assert {"warp", "composite", "inpaint", "texture", "png"} <= set(rep["timings_ms"])

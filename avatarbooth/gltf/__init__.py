@@ -1,4 +1,4 @@
-"""glTF 2.0 / VRM 1.0 output of the exporter (issue 7; paper §4, §5.3.1, §6.2).
+"""glTF 2.0 / VRM 1.0 output of the exporter (paper §4, §5.3.1, §6.2).
 
 - `glb`: GLB container, buffer layout, accessors; a small reader for checks and tests.
 - `identity`: bake face/body weights into the bind pose, scale to height with the head kept

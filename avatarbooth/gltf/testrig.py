@@ -14,6 +14,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from avatarbooth.render import vertex_normals
+
 from .names import ANIM_NAMES, BODY_NAMES, CMU_JOINTS, CMU_PARENTS, FACE_NAMES
 
 
@@ -193,7 +195,7 @@ class StandInRig:
         for j, idx in regress.items():
             R[j, idx] = 1.0 / len(idx)
         self._regressor = R
-        self.normals = _vertex_normals(V, np.concatenate([p.triangles for p in self.parts.values()]))
+        self.normals = vertex_normals(V, np.concatenate([p.triangles for p in self.parts.values()])).astype(np.float32)
 
         head_like = np.zeros(nv, bool)
         for n in ("head", "teeth", "tongue", "eye_left", "eye_right", "helmet"):
@@ -325,6 +327,16 @@ class StandInRig:
 
     def body_texture_png(self):
         return _body_texture_png()
+
+
+@lru_cache(maxsize=1)
+def _body_texture_png() -> bytes:
+    import cv2
+
+    yy, xx = np.mgrid[0:2048, 0:2048]
+    img = np.stack([90 + 40 * ((xx // 128 + yy // 128) % 2), 100 + 0 * xx, 110 + 30 * np.sin(yy / 90.0)], -1)
+    ok, buf = cv2.imencode(".png", img.astype(np.uint8))
+    return buf.tobytes()
 
 
 @lru_cache(maxsize=1)

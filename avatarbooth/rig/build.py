@@ -146,7 +146,7 @@ class Wheel:
         if not self.path.is_file():
             raise FileNotFoundError(
                 f"{self.path}: anny wheel not found — download it with "
-                "`pip download --no-deps anny==0.6.2 -d /work/cache` and pass --wheel")
+                "`pip download --no-deps anny==0.6.2 -d DIR` and pass --wheel DIR/anny-0.6.2-py3-none-any.whl")
         self.zip = zipfile.ZipFile(self.path)
         self._cache: dict[str, object] = {}
 

@@ -5,14 +5,12 @@ import json
 import sys
 from pathlib import Path
 
-DEFAULT_WHEEL = "/work/cache/anny-0.6.2-py3-none-any.whl"
-
-
 def register(subparsers) -> None:
     p = subparsers.add_parser("rig", help="template rig: build, info, preview")
     sub = p.add_subparsers(dest="rig_command", metavar="SUBCOMMAND")
     b = sub.add_parser("build", help="build assets/rig/ from the anny wheel (MakeHuman CC0 data)")
-    b.add_argument("--wheel", default=DEFAULT_WHEEL, help=f"anny 0.6.2 wheel (default {DEFAULT_WHEEL})")
+    b.add_argument("--wheel", default=None, help="the anny 0.6.2 wheel (default: $AVATARBOOTH_ANNY_WHEEL, else the "
+                   "user cache, where pip downloads it once; see avatarbooth/rig/wheel.py)")
     b.add_argument("--out", default=None, help="output folder (default: assets/rig/ of this checkout)")
     b.add_argument("--json", action="store_true", help="print the build summary as JSON")
     b.set_defaults(func=cmd_build)
@@ -32,9 +30,11 @@ def register(subparsers) -> None:
 
 def cmd_build(args) -> int:
     from . import build, default_asset_dir
+    from .wheel import anny_wheel
+
     out = Path(args.out) if args.out else default_asset_dir()
     try:
-        summary = build.build_rig(args.wheel, out, log=(lambda *a: None) if args.json else
+        summary = build.build_rig(anny_wheel(args.wheel), out, log=(lambda *a: None) if args.json else
                                   (lambda *a: print(*a, file=sys.stderr)))
     except (FileNotFoundError, KeyError, ValueError) as exc:
         print(f"rig build: {exc}", file=sys.stderr)

@@ -415,7 +415,7 @@ class Bus:
                     g.failed += 1
                     self.emit_error(parts[0], g.name, "deadline",
                                     f"{g.name} waited {deadline:.0f} s for {', '.join(missing)} of this capture; "
-                                    f"the stage producing it is down or too slow — check `avatarbooth nodes`, then reprocess")
+                                    f"the stage producing it is down or too slow — check `avatarbooth bus nodes`, then reprocess")
                     for s in parts:
                         self.unhold(s)
 
@@ -534,7 +534,7 @@ class Bus:
         self.hb.send_multipart([ident, P.HB, b"ok" if w is not None else b"unknown"])
 
     def publish_heartbeat(self, w: Worker) -> None:
-        """A typed Heartbeat of one replica on the telemetry PUB (``avatarbooth echo Heartbeat``)."""
+        """A typed Heartbeat of one replica on the telemetry PUB (``avatarbooth bus echo Heartbeat``)."""
         s = w.stats if isinstance(w.stats, dict) else {}
         try:
             msg = Heartbeat(node=w.node, replica=w.replica, pid=w.pid, state=str(s.get("state", "")),

@@ -102,7 +102,7 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_record)
 
     p = subparsers.add_parser("replay", help="feed a messages.mcap recording to a station, optionally replacing nodes")
-    p.add_argument("recording", help="an MCAP file written by `avatarbooth record` (or the recorder node)")
+    p.add_argument("recording", help="an MCAP file written by `avatarbooth bus record` (or the recorder node)")
     p.add_argument("--launch", metavar="FILE", help="start this launch file without the replaced nodes, replay, wait, stop")
     p.add_argument("--replace", nargs="*", default=[], metavar="NODE",
                    help="nodes whose recorded outputs are replayed instead of running them (default: replay CaptureRequest-level inputs)")

@@ -79,16 +79,13 @@ class Lifecycle:
 
 def pid_alive(pid: int) -> bool:
     """True while process ``pid`` runs (a zombie, exited but not yet reaped, counts as gone)."""
+    import psutil
+
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+        return psutil.Process(pid).status() not in (psutil.STATUS_ZOMBIE, psutil.STATUS_DEAD)
+    except psutil.NoSuchProcess:
         return False
-    except PermissionError:
-        return True
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[-1].split()[0] not in ("Z", "X")
-    except OSError:
+    except psutil.AccessDenied:
         return True
 
 

@@ -84,7 +84,7 @@ def set_common(sock, linger_ms: int = 200) -> None:
 
 # ---------------------------------------------------------------------------- CURVE (rule 7)
 # A station spanning hosts sets ``station.curve: {keys: DIR}`` in its launch file; DIR is made by
-# ``avatarbooth keys DIR``: server.key / server.key_secret (the bus and the coordinator),
+# ``avatarbooth bus keys DIR``: server.key / server.key_secret (the bus and the coordinator),
 # client.key / client.key_secret (nodes and the CLI) and allowed/ (the public keys admitted).
 # Every socket then uses CURVE, and each server runs a ZAP authenticator that admits only the
 # keys in allowed/ (CURVE alone admits anyone who knows the server key).
@@ -110,7 +110,7 @@ def _load(path: Path, secret: bool):
     import zmq.auth
 
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing CURVE key; create the key folder with `avatarbooth keys DIR`")
+        raise FileNotFoundError(f"{path}: missing CURVE key; create the key folder with `avatarbooth bus keys DIR`")
     pub, sec = zmq.auth.load_certificate(str(path))
     if secret and sec is None:
         raise ValueError(f"{path}: not a secret key file")

@@ -1,4 +1,4 @@
-"""Synthetic captures with ground truth (issue 8): the station of paper §3 rendered around
+"""Synthetic captures with ground truth: the station of paper §3 rendered around
 subjects made from the template rig, in the recording format of DESIGN.md.
 
 ``avatarbooth synth --out DIR --count N --seed S [--faces DIR]`` (see :mod:`.commands`).

@@ -1,4 +1,4 @@
-"""``avatarbooth synth``: write synthetic capture folders with ground truth (issue 8)."""
+"""``avatarbooth synth``: write synthetic capture folders with ground truth."""
 from __future__ import annotations
 
 import json

@@ -319,16 +319,11 @@ def face_texture_from_photo(photo: FacePhoto, reference: np.ndarray, mask: np.nd
 def iris_model_pupils(bgr: np.ndarray, points: np.ndarray) -> np.ndarray | None:
     """(2, 2) pupil centres [subject's right (36–41), left (42–47)] of a face photo, pixels, from
     the MediaPipe iris model of the landmark part (``avatarbooth.nodes.landmark_detector.backends.
-    get_iris_model``); None when it is unavailable.
+    get_iris_model``, which names the missing file when the model is not installed).
 
     Chosen over a darkest-disc search inside the eye landmarks: on the London photos that search
     lands 4–13 px (5–15 % of the eye width) up and outward of the iris centre, pulled by the lashes
     and pushed off the catchlight, while the iris model sits on the iris centre."""
-    try:
-        from avatarbooth.nodes.landmark_detector.backends import get_iris_model
-    except ImportError:
-        return None
-    model = get_iris_model()
-    if model is None:
-        return None
-    return np.asarray(model.pupils(bgr, points), np.float64)
+    from avatarbooth.nodes.landmark_detector.backends import get_iris_model
+
+    return np.asarray(get_iris_model().pupils(bgr, points), np.float64)

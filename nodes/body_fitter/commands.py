@@ -1,10 +1,9 @@
-"""Commands of the body stage: ``avatarbooth fit-body``, ``bench-body``, ``eval-body`` (and,
-from :mod:`avatarbooth.nodes.gender`, ``avatarbooth gender``)."""
+"""Commands of the body stage: ``avatarbooth stage fit-body``, ``bench-body``, ``eval-body`` (and,
+from :mod:`avatarbooth.nodes.gender`, ``avatarbooth stage gender``)."""
 from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 
 import numpy as np
@@ -17,9 +16,10 @@ from .render import default_depth_camera, simulate_depth_frame, station_plate
 from .ratios import _load_rig, render_rig_frame, rig_body_ratios
 from .stage import fit_body_shape
 from .body_shape import body_shape_from_inputs
+from avatarbooth.cli import command_error
 
 def register(subparsers) -> None:
-    """`avatarbooth fit-body`, `avatarbooth bench-body` and (from gender.py) `avatarbooth gender`."""
+    """`avatarbooth stage fit-body`, `avatarbooth bench body` and (from gender.py) `avatarbooth stage gender`."""
     p = subparsers.add_parser("fit-body", help="fit height and torso shape (and gender) to one capture (paper §5.3)")
     p.add_argument("capture_dir", metavar="CAPTURE_DIR")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -40,11 +40,6 @@ def register(subparsers) -> None:
     from .gender_commands import register as register_gender
 
     register_gender(subparsers)
-
-
-def _err(msg: str) -> int:
-    print(f"avatarbooth: {msg}", file=sys.stderr)
-    return 1
 
 
 def fit_capture(folder, limits=None, classifier=None, gender_override_label=None, use_gender=True) -> dict:
@@ -101,9 +96,9 @@ def _cmd_fit_body(args) -> int:
     try:
         out = fit_capture(args.capture_dir, limits, gender_override_label=args.gender, use_gender=not args.no_gender)
     except RecordingError as exc:
-        return _err(str(exc))
+        return command_error(str(exc))
     except (BodyFitError, StageFailure) as exc:
-        return _err(f"{args.capture_dir}: {exc}")
+        return command_error(f"{args.capture_dir}: {exc}")
     if args.json:
         print(json.dumps(out, default=_json_default))
     else:
@@ -132,7 +127,7 @@ def _cmd_eval_body(args) -> int:
 
     folders = list_captures(args.captures)
     if not folders:
-        return _err(f"{args.captures}: no capture folders (with capture.json) found")
+        return command_error(f"{args.captures}: no capture folders (with capture.json) found")
     rows = []
     for f in folders:
         try:

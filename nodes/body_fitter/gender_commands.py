@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from .fisher import evaluate_gender, fisher_c_max, fisher_chips, fisher_cross_validation, labelled_images, read_labels, train_fisherfaces
 from .gender import C_MAX, DEFAULT_FISHER_MODEL, GenderClassifier, GenderError
+from avatarbooth.cli import command_error
 
 
 # --------------------------------------------------------------------------------------------
@@ -15,42 +16,47 @@ from .gender import C_MAX, DEFAULT_FISHER_MODEL, GenderClassifier, GenderError
 
 
 def register(subparsers) -> None:
-    """`avatarbooth gender IMAGE... | train | eval` (called from body_fitter.register)."""
-    p = subparsers.add_parser(
-        "gender", help="classify gender from face photos (paper §5.3.2); also `gender train`, `gender eval`",
-        description="avatarbooth gender IMAGE... [--json] | gender train --images DIR --labels CSV [--out PATH] | "
-                    "gender eval --images DIR --labels CSV [--method onnx|fisherfaces] [--json]")
-    p.add_argument("images", nargs="+", metavar="IMAGE", help="photos, or `train`/`eval` followed by its options")
+    """``gender IMAGE...`` (classify), ``gender-train`` (Fisherfaces), ``gender-eval`` (accuracy)."""
+    p = subparsers.add_parser("gender", help="classify gender from face photos (paper §5.3.2)")
+    p.add_argument("images", nargs="+", metavar="IMAGE")
     p.add_argument("--json", action="store_true")
     p.add_argument("--method", choices=("onnx", "fisherfaces"), default="onnx")
     p.add_argument("--model", default=None, help="Fisherfaces model (default ~/.cache/avatarbooth/fisherfaces.yml)")
-    p.add_argument("--images", dest="images_dir", default=None, help="(train/eval) folder of labelled photos")
-    p.add_argument("--labels", default=None, help="(train/eval) labels CSV")
-    p.add_argument("--out", default=None, help="(train) where to write the model")
-    p.add_argument("--folds", type=int, default=5, help="(eval, fisherfaces) cross-validation folds")
     p.set_defaults(func=_cmd_gender)
 
+    t = subparsers.add_parser("gender-train", help="train the paper's Fisherfaces gender classifier on labelled photos")
+    t.add_argument("--images", dest="images_dir", required=True, help="folder of labelled photos")
+    t.add_argument("--labels", required=True, help="labels CSV (file name, gender)")
+    t.add_argument("--out", default=None, help="where to write the model (default ~/.cache/avatarbooth/fisherfaces.yml)")
+    t.add_argument("--json", action="store_true")
+    t.set_defaults(func=_guarded(_cmd_train))
 
-def _err(msg: str, code: int = 1) -> int:
-    print(f"avatarbooth gender: {msg}", file=sys.stderr)
-    return code
+    v = subparsers.add_parser("gender-eval", help="gender accuracy and confusion matrix on labelled photos")
+    v.add_argument("--images", dest="images_dir", required=True, help="folder of labelled photos")
+    v.add_argument("--labels", required=True, help="labels CSV (file name, gender)")
+    v.add_argument("--method", choices=("onnx", "fisherfaces"), default="onnx")
+    v.add_argument("--folds", type=int, default=5, help="(fisherfaces) cross-validation folds")
+    v.add_argument("--json", action="store_true")
+    v.set_defaults(func=_guarded(_cmd_eval))
+
+
+def _guarded(command):
+    """``command`` with a GenderError (bad labels, no faces) reported as a one-line error."""
+    def run(args) -> int:
+        try:
+            return command(args)
+        except GenderError as exc:
+            return command_error(str(exc))
+    return run
 
 
 def _cmd_gender(args) -> int:
-    first = args.images[0]
-    if first in ("train", "eval") and len(args.images) == 1:
-        if not args.images_dir or not args.labels:
-            return _err(f"`gender {first}` needs --images DIR and --labels CSV", 2)
-        try:
-            return _cmd_train(args) if first == "train" else _cmd_eval(args)
-        except GenderError as exc:
-            return _err(str(exc))
     import cv2
 
     try:
         clf = GenderClassifier(args.method, args.model)
     except GenderError as exc:
-        return _err(str(exc))
+        return command_error(str(exc))
     out = []
     for path in args.images:
         entry = {"image": path}

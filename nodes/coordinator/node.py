@@ -160,7 +160,7 @@ class Coordinator(Node):
             if c["triggered"] and now > c["deadline"]:
                 self.finish(cid, "failed", stage=NEXT_STAGE.get(c["state"], c["state"]),
                             reason=f"not finished within {self.deadline_s:.0f} s (last state: {c['state']}); "
-                                   f"check `avatarbooth nodes` for a stopped stage, then reprocess")
+                                   f"check `avatarbooth bus nodes` for a stopped stage, then reprocess")
 
     # ------------------------------------------------------------------ control requests
     def on_ctl(self, sock):
@@ -371,7 +371,12 @@ class Coordinator(Node):
             shutil.rmtree(store_dir, ignore_errors=True)
         if out_dir.is_dir():
             shutil.rmtree(out_dir, ignore_errors=True)
-            refresh_index(self.out)
+            try:
+                refresh_index(self.out)
+            except OSError as exc:
+                self.log(f"forgotten capture {cid}: its avatar is removed but {self.out}/index.json could not be "
+                         f"rewritten ({exc}); run `avatarbooth forget` again once the folder is writable", level="error")
+                return
             self.log(f"removed the avatar of forgotten capture {cid}, exported after the forget")
 
     def check_serials(self, c, device: dict, calibrated: dict):

@@ -128,7 +128,7 @@ def cmd_fit_face(args) -> int:
 
     folders = list_captures(args.capture_dir)
     if not folders:
-        print(f"avatarbooth fit-face: {args.capture_dir}: no capture folder (capture.json) here", file=sys.stderr)
+        print(f"avatarbooth stage fit-face: {args.capture_dir}: no capture folder (capture.json) here", file=sys.stderr)
         return 1
     opts = {}
     if args.depth_weight is not None:
@@ -144,7 +144,7 @@ def cmd_fit_face(args) -> int:
         except (LandmarkError, RecordingError, RuntimeError, ValueError) as exc:
             failed += 1
             if len(folders) == 1:
-                print(f"avatarbooth fit-face: {exc}", file=sys.stderr)
+                print(f"avatarbooth stage fit-face: {exc}", file=sys.stderr)
                 return 1
             rows.append({"capture": str(folder), "error": str(exc)})
     ok = [r for r in rows if "error" not in r]
@@ -176,7 +176,7 @@ def cmd_fit_face(args) -> int:
 
 
 def cmd_fit_face_model(args) -> int:
-    """``avatarbooth fit-face-model DIR... --out FILE``: measure the detector error model
+    """``avatarbooth stage fit-face-model DIR... --out FILE``: measure the detector error model
     (nodes/landmark_detector/error_model.py) on synthetic captures with truth.json."""
     from avatarbooth.nodes.landmark_detector.stereo import detect_stereo_landmarks
     from avatarbooth.nodes.landmark_detector.backends import LandmarkError
@@ -185,12 +185,12 @@ def cmd_fit_face_model(args) -> int:
 
     rig = load_rig()
     if rig is None:
-        print("avatarbooth fit-face-model: the template rig is not installed; `avatarbooth rig build`", file=sys.stderr)
+        print("avatarbooth stage fit-face-model: the template rig is not installed; `avatarbooth rig build`", file=sys.stderr)
         return 1
     samples, skipped = [], []
     for root in args.capture_dirs:
         if not Path(root).is_dir():
-            print(f"avatarbooth fit-face-model: {root}: no such folder (pass folders of synthetic captures)", file=sys.stderr)
+            print(f"avatarbooth stage fit-face-model: {root}: no such folder (pass folders of synthetic captures)", file=sys.stderr)
             return 1
         for folder in list_captures(root):
             try:
@@ -210,12 +210,12 @@ def cmd_fit_face_model(args) -> int:
                             "truth_weights": np.array([t["face_weights"][n] for n in rig.face_names], float),
                             "pupils_3d": lm.pupils_3d, "ipd_mm": float(t["ipd_mm"])})
     if len(samples) < 10:
-        print(f"avatarbooth fit-face-model: {len(samples)} usable captures (need ≥ 10; e.g. `avatarbooth synth "
+        print(f"avatarbooth stage fit-face-model: {len(samples)} usable captures (need ≥ 10; e.g. `avatarbooth synth "
               f"--count 40 --faces ../shared/data/faces_london`); skipped: {skipped[:3]}", file=sys.stderr)
         return 1
     model, report = build_error_model(samples, rig, args.backend,
                                       provenance={"captures": [str(c) for c in args.capture_dirs], "rig_version": rig.version,
-                                                  "made_by": "avatarbooth fit-face-model"})
+                                                  "made_by": "avatarbooth stage fit-face-model"})
     out = Path(args.out) if args.out else model_path(args.backend)
     out.write_text(json.dumps(model.to_json()) + "\n")
     report.update({"out": str(out), "skipped": skipped, "held": model.held, "prior_sd": model.prior_sd,

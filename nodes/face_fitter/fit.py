@@ -66,7 +66,7 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
         raise ValueError("method='reprojection' needs points_2d (2, 68, 2) and the calibration")
     if method == "calibrated" and model is None:
         raise ValueError(f"no detector error model for {detector!r} and this rig: build one with "
-                         "`avatarbooth fit-face-model`, or use method='eq2'")
+                         "`avatarbooth stage fit-face-model`, or use method='eq2'")
     B = np.asarray(rig.landmark_basis, np.float64)
     n = B.shape[0]
     F0 = np.asarray(rig.face_landmarks(np.zeros(n)), np.float64)

@@ -28,13 +28,12 @@ class FaceFitter(Node):
         q = np.asarray(lm.landmarks_3d, np.float64)
         if not np.all(np.isfinite(q)):
             raise StageFailure("the 3-D landmarks hold NaN/inf (triangulation failed) — check the calibration and capture again")
-        pupils = (lm.faces or {}).get("pupils") or {}
         # the error model of the detector that found these landmarks (none named: the paper's Eq. 2)
-        detector = self.params.get("detector") or (getattr(lm, "timings_ms", None) or {}).get("backend")
+        detector = self.params.get("detector") or lm.backend or None
         fit = fit_face_shape(q, self.rig, tol=float(self.params.get("tolerance", 1e-10)),
                              max_iter=int(self.params.get("max_iterations", 50)),
                              ipd_method=self.params.get("ipd_method"), depth_weight=self.params.get("depth_weight"),
-                             pupils_3d=pupils.get("points_3d"), detector=detector, method=self.params.get("method"))
+                             pupils_3d=lm.pupils.points_3d if lm.pupils is not None else None, detector=detector, method=self.params.get("method"))
         ctx.log(f"IPD {fit.ipd_mm:.1f} mm ({fit.ipd_method}), face fit {fit.method}", ipd_mm_pupils=fit.ipd_mm_pupils,
                 ipd_mm_eyeballs=fit.ipd_mm_eyeballs, ipd_mm_landmarks=fit.ipd_mm_landmarks)
         msg = face_shape_message(fit, self.rig)

@@ -5,18 +5,18 @@ from __future__ import annotations
 import json
 import sys
 import time
-from avatarbooth.nodes.landmark_detector.backends import (  # noqa: F401  (re-exported)
-    BACKENDS, Face, LandmarkError, decode_image, get_backend, get_iris_model, read_image_file,
+from avatarbooth.nodes.landmark_detector.backends import (
+    BACKENDS, LandmarkError, get_backend, read_image_file,
 )
 from .stereo import DEFAULT_BACKEND
 
 
 def cmd_landmarks(args) -> int:
-    """``avatarbooth landmarks IMAGE...``: faces with 68 points per image."""
+    """``avatarbooth stage landmarks IMAGE...``: faces with 68 points per image."""
     try:
         backend = get_backend(args.backend)
     except LandmarkError as exc:
-        print(f"avatarbooth landmarks: {exc}", file=sys.stderr)
+        print(f"avatarbooth stage landmarks: {exc}", file=sys.stderr)
         return 1
     out = []
     failed = False
@@ -51,18 +51,18 @@ def cmd_landmarks(args) -> int:
                           f"({row['timings_ms']['total_ms']:.0f} ms)")
     for row in out:
         if "error" in row and not args.json:
-            print(f"avatarbooth landmarks: {row['error']}", file=sys.stderr)
+            print(f"avatarbooth stage landmarks: {row['error']}", file=sys.stderr)
     return 1 if failed else 0
 
 
 def cmd_landmarks_eval(args) -> int:
-    """``avatarbooth landmarks-eval DIR``: NME per image and backend."""
+    """``avatarbooth eval landmarks DIR``: NME per image and backend."""
     from avatarbooth.nodes.landmark_detector.evaluate import evaluate_backends
 
     try:
         r = evaluate_backends(args.dir, tuple(args.backend or BACKENDS))
     except LandmarkError as exc:
-        print(f"avatarbooth landmarks-eval: {exc}", file=sys.stderr)
+        print(f"avatarbooth eval landmarks: {exc}", file=sys.stderr)
         return 1
     if args.json:
         print(json.dumps(r))
@@ -100,7 +100,7 @@ def cmd_bench_face(args) -> int:
     try:
         r = run_bench(repeats=args.repeats, backend=args.backend)
     except LandmarkError as exc:
-        print(f"avatarbooth bench-face: {exc}", file=sys.stderr)
+        print(f"avatarbooth bench face: {exc}", file=sys.stderr)
         return 1
     if args.json:
         print(json.dumps(r))

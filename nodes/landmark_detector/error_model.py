@@ -33,7 +33,7 @@ nearest ``vertex + offset``, as a triangle's three vertices and barycentric weig
 nearest single vertex). With the paper's Eq. 2 unchanged it lowers the held-out weight RMSE
 from 0.320 to 0.273 (nearest vertex: 0.280).
 
-Built by :func:`build_error_model` (``avatarbooth fit-face-model CAPTURE_DIR... --out FILE``)
+Built by :func:`build_error_model` (``avatarbooth stage fit-face-model CAPTURE_DIR... --out FILE``)
 from captures with ``truth.json``; stored as JSON beside this module
 (``detector_model_<backend>.json``), tied to the rig's landmark vertices it was measured against.
 """
@@ -109,7 +109,7 @@ def load_error_model(backend: str | None, rig=None) -> ErrorModel | None:
             _warned.add(key)
             warnings.warn(f"{path.name} was measured against other rig landmark vertices than this rig's "
                           f"({getattr(rig, 'version', '?')}): the face fit falls back to the paper's Eq. 2 (less accurate); "
-                          f"rebuild it with `avatarbooth fit-face-model CAPTURE_DIR... --backend {backend}`", stacklevel=2)
+                          f"rebuild it with `avatarbooth stage fit-face-model CAPTURE_DIR... --backend {backend}`", stacklevel=2)
         return None
     return m
 

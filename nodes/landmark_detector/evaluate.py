@@ -1,4 +1,4 @@
-"""Landmark accuracy on annotated photos: NME (DESIGN budgets; issue 4 "Show").
+"""Landmark accuracy on annotated photos: NME (DESIGN budgets).
 
 NME = mean over the 68 points of the point error, divided by the distance between the outer
 eye corners of the annotation (0-based points 36 and 45, the 1-based 37 and 46 of 300-W).

@@ -6,8 +6,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from avatarbooth.runtime import Node
-from avatarbooth.nodes.landmark_detector.backends import (  # noqa: F401  (re-exported)
-    BACKENDS, Face, LandmarkError, decode_image, get_backend, get_iris_model, read_image_file,
+from avatarbooth.nodes.landmark_detector.backends import (
+    LandmarkError, get_backend, get_iris_model,
 )
 from .preview import draw_landmark_preview, preview_path
 from .stereo import backend_for, detect_stereo_landmarks
@@ -61,10 +61,9 @@ class LandmarkDetector(Node):
             timings["preview_ms"] = round(1000 * (time.perf_counter() - t0), 2)
         return [FaceLandmarks(
             points_2d=r.points_2d.astype(np.float32), landmarks_3d=r.landmarks_3d.astype(np.float64),
-            reprojection_px=r.reprojection_px.astype(np.float32), best_camera=r.best_camera, qa=r.qa,
+            reprojection_px=r.reprojection_px.astype(np.float32), best_camera=r.best_camera, backend=r.backend,
+            pupils=r.pupils_message(), view_angles_deg=r.view_angles_deg, head_pose_deg=r.head_pose_deg, qa=r.qa,
             crop=r.crop, crop_offset=[int(v) for v in r.crop_offset], crop_points=r.crop_points.astype(np.float32),
-            calibration=pair.calibration, faces={**r.faces, "pupils": r.pupils_dict()},
-            timings_ms={**timings, "backend": r.backend, "view_angles_deg": r.view_angles_deg,
-                        "head_pose_deg": r.head_pose_deg},
+            calibration=pair.calibration, faces=r.faces, timings_ms=timings,
         )]
 

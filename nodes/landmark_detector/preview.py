@@ -4,9 +4,6 @@ the failing QA checks named, written to STORE/<capture_id>/landmarks_preview.jpg
 from __future__ import annotations
 
 import numpy as np
-from avatarbooth.nodes.landmark_detector.backends import (  # noqa: F401  (re-exported)
-    BACKENDS, Face, LandmarkError, decode_image, get_backend, get_iris_model, read_image_file,
-)
 
 
 #: height in pixels of the operator console's landmark preview (DESIGN "Next": the QA advice and

@@ -13,8 +13,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 import numpy as np
-from avatarbooth.nodes.landmark_detector.backends import (  # noqa: F401  (re-exported)
-    BACKENDS, Face, LandmarkError, decode_image, get_backend, get_iris_model, read_image_file,
+from avatarbooth.nodes.landmark_detector.backends import (
+    Face, LandmarkError, decode_image, get_backend, get_iris_model,
 )
 from avatarbooth.nodes.landmark_detector import geometry
 
@@ -47,12 +47,19 @@ class StereoLandmarks:
     timings_ms: dict = field(default_factory=dict)
 
     def pupils_dict(self) -> dict:
-        """The pupils as plain lists (carried in FaceLandmarks.faces["pupils"])."""
+        """The pupils as plain lists (the fields of :class:`avatarbooth.messages.Pupils`); {} without pupils."""
         if self.pupils_3d is None:
             return {}
-        return {"c1": self.pupils_2d[0].tolist(), "c2": self.pupils_2d[1].tolist(),
+        return {"points_2d": {"c1": self.pupils_2d[0].tolist(), "c2": self.pupils_2d[1].tolist()},
                 "points_3d": self.pupils_3d.tolist(), "reprojection_px": self.pupils_reprojection_px.tolist(),
                 "ipd_mm": round(1000.0 * float(np.linalg.norm(self.pupils_3d[0] - self.pupils_3d[1])), 3)}
+
+    def pupils_message(self):
+        """The pupils as FaceLandmarks carries them (None when the iris model found none)."""
+        from avatarbooth.messages import Pupils
+
+        d = self.pupils_dict()
+        return Pupils(**d) if d else None
 
 
 def backend_for(params: dict | None) -> str:

@@ -1,6 +1,6 @@
 """recorder: every message of the station, frames included, into one MCAP file (lossless).
 
-Unlike ``avatarbooth record`` (a tap on the telemetry PUB, which may drop under load), this node
+Unlike ``avatarbooth bus record`` (a tap on the telemetry PUB, which may drop under load), this node
 is a consumer group on the work path: the bus delivers it every stored message and waits for its
 acknowledgement, so nothing is missed. Parameter ``path`` (default ``${run}/messages.mcap``).
 """

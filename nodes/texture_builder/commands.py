@@ -1,9 +1,8 @@
-"""Commands of the texture stage: ``avatarbooth texture``, ``avatarbooth bench-texture``,
-``avatarbooth eval-texture``."""
+"""Commands of the texture stage: ``avatarbooth stage texture``, ``avatarbooth bench texture``,
+``avatarbooth eval texture``."""
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -20,11 +19,7 @@ from .debug import _eyes_preview, _preview, render_on_rig, write_debug_images
 from avatarbooth.recording import write_bytes_atomic
 
 from .evaluation import detect_texture_landmarks, evaluate_texture_alignment, map_error_px
-
-def _fail(msg: str) -> int:
-    print(f"avatarbooth: {msg}", file=sys.stderr)
-    return 1
-
+from avatarbooth.cli import command_error
 
 def _texture_opts(args) -> dict:
     return {"kind": args.kind, "grid_step": args.grid_step, "remove_highlights": not args.no_highlights,
@@ -32,27 +27,27 @@ def _texture_opts(args) -> dict:
 
 
 def cmd_texture(args) -> int:
-    """``avatarbooth texture CAPTURE_DIR --out face.png``: landmarks, then the face texture."""
+    """``avatarbooth stage texture CAPTURE_DIR --out face.png``: landmarks, then the face texture."""
     from avatarbooth.recording import RecordingError, read_capture
 
     try:
         capture = read_capture(args.capture_dir)
     except (RecordingError, OSError) as exc:
-        return _fail(f"{args.capture_dir}: {exc}")
+        return command_error(f"{args.capture_dir}: {exc}")
     try:
         from avatarbooth.nodes.landmark_detector.backends import LandmarkError
         from avatarbooth.nodes.landmark_detector.stereo import detect_stereo_landmarks
     except ImportError as exc:
-        return _fail(f"the landmark detector is not available ({exc})")
+        return command_error(f"the landmark detector is not available ({exc})")
     try:
         sl = detect_stereo_landmarks(capture.c1_jpeg, capture.c2_jpeg, capture.calibration, args.detector)
     except LandmarkError as exc:
-        return _fail(f"{args.capture_dir}: {exc}")
+        return command_error(f"{args.capture_dir}: {exc}")
     try:
         rig = load_texture_rig("stand-in" if args.stand_in_rig else None)
         res = build_face_texture(sl.crop, sl.crop_points, rig, debug=bool(args.debug), **_texture_opts(args))
     except TextureError as exc:
-        return _fail(f"{args.capture_dir}: {exc}")
+        return command_error(f"{args.capture_dir}: {exc}")
     t0 = time.perf_counter()
     png = encode_png(res.image)
     png_ms = (time.perf_counter() - t0) * 1e3
@@ -128,12 +123,12 @@ def _capture_face(folder: str) -> tuple[np.ndarray, np.ndarray, str]:
 
 
 def cmd_bench_texture(args) -> int:
-    """``avatarbooth bench-texture``: warp + composite + inpaint timings vs budget and paper."""
+    """``avatarbooth bench texture``: warp + composite + inpaint timings vs budget and paper."""
     try:
         crop, pts, name = _capture_face(args.capture) if args.capture else _test_face(args.image)
         rig = load_texture_rig("stand-in" if args.stand_in_rig else None)
     except TextureError as exc:
-        return _fail(str(exc))
+        return command_error(str(exc))
     t0 = time.perf_counter()
     plan = build_texture_plan(rig, args.kind, args.grid_step)
     setup_ms = (time.perf_counter() - t0) * 1e3
@@ -184,7 +179,7 @@ def cmd_bench_texture(args) -> int:
 
 
 def cmd_eval_texture(args) -> int:
-    """``avatarbooth eval-texture [DIR]``: landmarks on the produced textures vs p_ref on real
+    """``avatarbooth eval texture [DIR]``: landmarks on the produced textures vs p_ref on real
     photos (and the astronaut), grid-vs-exact map error, before/after previews."""
     import cv2
     import glob
@@ -192,7 +187,7 @@ def cmd_eval_texture(args) -> int:
     try:
         rig = load_texture_rig("stand-in" if args.stand_in_rig else None)
     except TextureError as exc:
-        return _fail(str(exc))
+        return command_error(str(exc))
     plan = texture_plan(rig, args.kind, args.grid_step)
     files = []
     for d in args.faces or []:

@@ -2,7 +2,6 @@
 (alignment to p_ref) and the grid warp's error against exact per-pixel MLS."""
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 
@@ -25,17 +24,12 @@ def detect_texture_landmarks(image_bgr: np.ndarray) -> np.ndarray | None:
 
 
 def _dlib_model_path() -> str:
+    from avatarbooth.models import ModelMissing, dlib_shape_predictor
+
     try:
-        import face_recognition_models
-
-        return face_recognition_models.pose_predictor_model_location()
-    except Exception:  # face_recognition_models needs pkg_resources, gone from new setuptools
-        import importlib.util
-
-        spec = importlib.util.find_spec("face_recognition_models")
-        if spec is None or not spec.submodule_search_locations:
-            raise TextureError("face_recognition_models is not installed — pip install face_recognition_models")
-        return str(Path(list(spec.submodule_search_locations)[0]) / "models" / "shape_predictor_68_face_landmarks.dat")
+        return str(dlib_shape_predictor(68))
+    except ModelMissing as exc:
+        raise TextureError(str(exc)) from None
 
 
 _DLIB: dict = {}
