@@ -1,4 +1,5 @@
-"""The operator console's HTTP API and file serving against a fake station (fast, no processes)."""
+"""The operator console's HTTP API and file serving against a fake station, on the real uvicorn server
+(a random loopback port; fast, no station processes), and each attack on it refused."""
 from __future__ import annotations
 
 import json
@@ -8,7 +9,10 @@ from pathlib import Path
 
 import pytest
 
+from avatarbooth import web
 from avatarbooth.console import server as S
+
+from .web_helpers import raw, ws_handshake
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -93,10 +97,10 @@ def site(tmp_path):
     (store / "landmarks_preview.jpg").write_bytes(b"\xff\xd8 not any capture's")
     source = FakeSource(out, rows, store=store)
     app = S.ConsoleApp(source, recordings_dir=recs, vendor_dir=vendor)
-    srv = S.ConsoleServer(app, port=0).start()
+    srv = S.console_server(app, port=0).start()
     try:
         yield {"base": srv.url.rstrip("/"), "source": source, "out": out, "recs": recs, "tmp": tmp_path, "port": srv.port,
-               "store": store}
+               "store": store, "server": srv, "app": app}
     finally:
         srv.stop()
 
@@ -136,6 +140,9 @@ def test_status_lists_captures_with_state_advice_and_file_urls(site):
     assert ok["urls"] == {"glb": "/out/cap-1/avatar.glb", "vrm": "/out/cap-1/avatar.vrm"}
     assert set(ok["files"]) == {"glb", "vrm", "json"}
     assert by["cap-3"]["urls"] == {} and by["cap-3"]["advice"] == []
+    # the exported capture shows the code a visitor types in the VR room; the others have none yet
+    assert ok["room_code"] == web.room_code("cap-1") and len(ok["room_code"]) == 6
+    assert failed["room_code"] is None and by["cap-3"]["room_code"] is None
 
 
 def test_status_limit_must_be_a_number(site):
@@ -223,8 +230,11 @@ def test_a_refused_post_does_not_poison_the_connection(site):
 
 
 def test_host_header_must_name_the_loopback_console(site):
-    r = call(site["base"], "/api/status", headers={"Host": "rebound.example:80"})
-    assert r[0] == 421 and "loopback" in js(r)["error"]
+    for host in ("rebound.example:80", f"rebound.example:{site['port']}", "rebound.example", f"10.0.0.2:{site['port']}"):
+        r = call(site["base"], "/api/status", headers={"Host": host})
+        assert r[0] == 421 and "DNS rebinding" in js(r)["error"], host
+    r = call(site["base"], "/api/capture", {"subject": "Ada"}, headers={"Host": "rebound.example"})
+    assert r[0] == 421 and site["source"].requests == []
     assert call(site["base"], "/api/status", headers={"Host": f"localhost:{site['port']}"})[0] == 200
 
 
@@ -260,6 +270,7 @@ def test_avatars_reads_the_index(site):
         {"capture_id": "cap-1", "subject": "Ada", "glb": "cap-1/avatar.glb", "vrm": "cap-1/avatar.vrm", "json": "cap-1/avatar.json"}]}))
     (a,) = js(call(site["base"], "/api/avatars"))["avatars"]
     assert a["urls"] == {"glb": "/out/cap-1/avatar.glb", "vrm": "/out/cap-1/avatar.vrm", "json": "/out/cap-1/avatar.json"}
+    assert a["room_code"] == web.room_code("cap-1")
     (site["out"] / "index.json").write_text("{broken")
     r = call(site["base"], "/api/avatars")
     assert r[0] == 500 and "index.json" in js(r)["error"]
@@ -280,34 +291,163 @@ def test_page_static_vendor_and_out_files(site):
     status, headers, body = call(base, "/out/cap-1/avatar.vrm")
     assert status == 200 and body == b"glTF-vrm" and headers["Content-Type"] == "model/gltf-binary"
     assert call(base, "/out/cap-1/avatar.vrm", method="HEAD")[0] == 200
-    for bad in ("/out/../secret.txt", "/out/%2e%2e/secret.txt", "/out/cap-1", "/static/../server.py", "/nothing",
-                "/vendor/three/../../secret.txt"):
-        assert call(base, bad)[0] == 404, bad
+    assert call(base, "/out/cap-1/avatar.vrm")[1]["Cache-Control"] == "no-cache"
+    assert call(base, "/vendor/three/build/three.module.js")[1]["Cache-Control"] == "max-age=3600"
 
 
-def test_safe_file_stays_inside_its_root(tmp_path):
-    (tmp_path / "a").mkdir()
-    (tmp_path / "a" / "f.txt").write_text("x")
-    (tmp_path / "b.txt").write_text("y")
-    assert S.safe_file(tmp_path / "a", "f.txt") == (tmp_path / "a" / "f.txt").resolve()
-    for rel in ("../b.txt", "%2e%2e/b.txt", "/../b.txt", "", "f.txt\x00", str(tmp_path / "b.txt")):
-        assert S.safe_file(tmp_path / "a", rel) is None, rel
+#: requests trying to leave each file route's folder (the server decodes %xx once; nothing decodes twice)
+TRAVERSALS = {
+    "/out/": ["../secret.txt", "%2e%2e/secret.txt", "%2E%2E%2Fsecret.txt", "cap-1/../../secret.txt", ".%2e/secret.txt",
+              "/secret.txt", "{tmp}/secret.txt", "..%5csecret.txt", "cap-1", "%252e%252e/secret.txt", "cap-1/avatar.vrm%00",
+              "C:/secret.txt", "", ".hidden"],
+    "/static/": ["../server.py", "%2e%2e/server.py", "..%2fserver.py", "/etc/passwd", "{repo}/avatarbooth/console/server.py"],
+    "/vendor/": ["three/../../secret.txt", "three/%2e%2e/%2e%2e/secret.txt", "three/../left-pad/index.js", "../secret.txt",
+                 "left-pad/index.js"],
+    "/api/preview/": ["..", "%2e%2e", "../secret.txt", "..%2f..%2fsecret.txt", "cap-1%2f..", "..%2fcap-1", "%00", "cap-1/x",
+                      ".", "", "{tmp}", "%2fetc%2fpasswd", "cap-1%5c..", "-", "x" * 200],
+}
 
 
-# ---------------------------------------------------------------------------------- binding
+def test_path_traversal_is_refused_on_every_file_route(site, repo_root):
+    (site["tmp"] / "node_modules" / "secret.txt").write_text("not for the page")
+    for route, rels in TRAVERSALS.items():
+        for rel in rels:
+            path = route + rel.format(tmp=site["tmp"], repo=repo_root)
+            status, headers, body = raw(site, "GET", path)
+            assert status == 404 and headers["Content-Type"] == "application/json", path
+            assert b"not for the page" not in body and b"\xff\xd8" not in body and "error" in json.loads(body), path
+
+
+def test_bad_capture_ids_are_refused_naming_the_rule(site):
+    for cid in ("..", ".x", "a%20b", "%3Cscript%3E", "x" * 129):
+        r = call(site["base"], f"/api/preview/{cid}")
+        assert r[0] == 404 and "cannot name anything" in js(r)["error"], cid
+    r = call(site["base"], "/api/retake", {"capture_id": "../../etc"})
+    assert r[0] == 404 and site["source"].requests == []
+
+
+def test_oversized_bodies_are_refused_before_reaching_the_station(site):
+    h = {"Content-Type": "application/json"}
+    r = raw(site, "POST", "/api/capture", b"{" + b" " * S.MAX_BODY_BYTES + b"}", h)
+    assert r[0] == 413 and r[1]["Connection"] == "close"
+    r = raw(site, "POST", "/api/capture", iter([b'{"subject": "' + b"a" * 40000, b"a" * 40000 + b'"}']), h)   # chunked
+    assert r[0] == 413
+    assert raw(site, "POST", "/api/capture", b"{}", {**h, "Content-Length": "99999999"})[0] == 413
+    assert site["source"].requests == []
+
+
+def test_cross_origin_requests_are_refused(site):
+    port = site["port"]
+    for origin in ("http://evil.example", f"http://evil.example:{port}", "null", f"http://127.0.0.1:{port + 1}",
+                   f"https://localhost.evil.example:{port}"):
+        for path, body in (("/api/capture", {"subject": "Ada"}), ("/api/retake", {"capture_id": "cap-2"})):
+            r = call(site["base"], path, body, headers={"Origin": origin})
+            assert r[0] == 403 and "may not change anything" in js(r)["error"], (path, origin)
+    r = call(site["base"], "/api/capture", {"subject": "Ada"}, headers={"Sec-Fetch-Site": "cross-site"})
+    assert r[0] == 403
+    # the console has no WebSocket: a cross-origin handshake is refused by the guard before any route
+    status, body = ws_handshake(site, "/api/status", headers={"Origin": "http://evil.example"})
+    assert " 403 " in status and "evil.example" in json.loads(body)["error"]
+    assert site["source"].requests == []
+
+
+def test_non_json_bodies_are_refused(site):
+    for ctype in ("application/x-www-form-urlencoded", "multipart/form-data; boundary=x", "text/plain", ""):
+        r = raw(site, "POST", "/api/capture", b'{"subject": "Ada"}', {"Content-Type": ctype} if ctype else {})
+        assert r[0] == 415 and "application/json" in json.loads(r[2])["error"], ctype
+    assert site["source"].requests == []
+
+
+# ---------------------------------------------------------------------------------- binding, token
 def test_non_loopback_host_is_refused_unless_allowed(tmp_path, capsys):
     assert S.is_loopback("127.0.0.1") and S.is_loopback("localhost") and S.is_loopback("::1") and S.is_loopback("127.3.2.1")
     assert not S.is_loopback("0.0.0.0") and not S.is_loopback("192.168.1.5") and not S.is_loopback("booth.local")
     app = S.ConsoleApp(FakeSource(tmp_path), vendor_dir=tmp_path)
-    with pytest.raises(S.ConsoleError, match="--allow-remote"):
-        S.ConsoleServer(app, host="0.0.0.0", port=0)
+    with pytest.raises(web.WebError, match="--allow-remote"):
+        S.console_server(app, host="0.0.0.0", port=0)
     from avatarbooth.cli import main
 
     assert main(["console", "--host", "0.0.0.0", "--port", "0", "--run", str(tmp_path)]) == 1
     err = capsys.readouterr().err
-    assert "not a loopback address" in err and "no login" in err and "--allow-remote" in err
-    srv = S.ConsoleServer(app, host="0.0.0.0", port=0, allow_remote=True)   # allowed when asked for
-    srv.httpd.server_close()
+    assert "not a loopback address" in err and "token" in err and "--allow-remote" in err
+    srv = S.console_server(app, host="0.0.0.0", port=0, allow_remote=True)   # allowed when asked for, with a token
+    try:
+        assert srv.token and srv.login_url.endswith(f"?token={srv.token}")
+    finally:
+        srv.sock.close()
+
+
+@pytest.fixture
+def remote_site(site):
+    srv = S.console_server(site["app"], host="127.0.0.1", port=0, allow_remote=True).start()
+    try:
+        yield {**site, "server": srv, "port": srv.port, "base": srv.url.rstrip("/")}
+    finally:
+        srv.stop()
+
+
+def test_allow_remote_needs_the_station_token(remote_site):
+    site, srv = remote_site, remote_site["server"]
+    own = {"Content-Type": "application/json", "Origin": f"http://127.0.0.1:{srv.port}"}
+    for path in ("/", "/api/status", "/out/cap-1/avatar.vrm", "/api/preview/cap-1", "/static/console.js"):
+        r = raw(site, "GET", path)
+        assert r[0] == 401 and "token" in json.loads(r[2])["error"], path
+    for bad in ({"X-Station-Token": "guess"}, {"Authorization": "Bearer " + "x" * len(srv.token)},
+                {"Cookie": f"{web.token_cookie_name(srv.port)}={srv.token[:-1]}"}):
+        r = raw(site, "GET", "/api/status", headers=bad)
+        assert r[0] == 401 and srv.token not in r[2].decode(), bad
+    assert raw(site, "GET", "/?token=guess")[0] == 401
+    assert raw(site, "POST", "/api/capture", b'{"subject": "Ada"}', own)[0] == 401
+    assert raw(site, "POST", f"/api/capture?token={srv.token}", b'{"subject": "Ada"}', own)[0] == 401
+    assert site["source"].requests == []
+    # the printed address: 303 to the page without the token, which is now a cookie
+    status, headers, _ = raw(site, "GET", f"/?token={srv.token}")
+    assert status == 303 and headers["Location"] == "/" and srv.token not in headers["Location"]
+    jar = {"Cookie": headers["Set-Cookie"].split(";")[0]}
+    status, headers, body = raw(site, "GET", "/", headers=jar)
+    assert status == 200 and b'type="importmap"' in body
+    assert json.loads(raw(site, "GET", "/api/status", headers=jar)[2])["captures"][0]["capture_id"] == "cap-2"
+    assert raw(site, "POST", "/api/capture", b'{"subject": "Ada"}', {**own, **jar})[0] == 200
+    # the token does not let another origin in
+    r = raw(site, "POST", "/api/capture", b'{"subject": "Ada"}', {**own, **jar, "Origin": "http://evil.example"})
+    assert r[0] == 403
+    assert raw(site, "GET", "/api/nodes", headers={"X-Station-Token": srv.token})[0] == 200
+    assert len(site["source"].requests) == 1
+
+
+def test_cli_prints_the_token_once_and_never_logs_it(tmp_path):
+    """`avatarbooth console --allow-remote` as a process: the token is in its one start line only,
+    requests carrying it leave no trace on its output, SIGTERM stops it with status 0."""
+    import selectors
+    import signal
+    import subprocess
+    import sys
+
+    from .runtime_helpers import env
+
+    proc = subprocess.Popen([sys.executable, "-m", "avatarbooth.cli", "console", "--allow-remote", "--host", "127.0.0.1",
+                             "--port", "0", "--run", str(tmp_path), "--json"], env=env(), text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        sel = selectors.DefaultSelector()
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        assert sel.select(30), "the console printed nothing within 30 s"
+        started = json.loads(proc.stdout.readline())
+        token = started["login_url"].rsplit("?token=", 1)[1]
+        assert started["token_required"] and token not in started["url"] and len(token) >= 32
+        srv = started["port"]
+        assert raw(srv, "GET", "/api/status")[0] == 401
+        assert raw(srv, "GET", "/api/status?token=" + token)[0] == 303
+        assert raw(srv, "GET", "/api/config", headers={"X-Station-Token": token})[0] == 200
+        assert raw(srv, "GET", "/api/status?token=wrong")[0] == 401
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=5)
+    assert proc.returncode == 0, err
+    assert token not in out and token not in err and "wrong" not in err
 
 
 def test_cli_refuses_a_missing_recordings_folder(tmp_path, capsys):

@@ -4,7 +4,7 @@ launch/replay.yaml runs on one synthetic capture (seed 3, DSLR scale 0.25); `ava
 serves the page on a free port; headless Chromium (avatarbooth/console/browser_drive.mjs) submits a
 capture the replay station cannot take (a player fails it: stage, reason, Retake shown; the
 retake fails alike), then one replaying the recording, sees its QA advice and "exported" in the
-queue with its landmark preview image (face crop and 68 points) in the advice panel, opens its 3-D preview (three-vrm) and takes a screenshot. Skips without Chromium or tools/js.
+queue with its landmark preview image (face crop and 68 points) and its room code in the advice panel, opens its 3-D preview (three-vrm) and takes a screenshot. Skips without Chromium or tools/js.
 """
 from __future__ import annotations
 
@@ -115,6 +115,9 @@ def test_console_drives_a_capture_to_its_preview(tmp_path):
         # 2. the replayed capture: exported in the queue, its QA advice shown as the station has it
         ex = report["exported"]
         assert ex["queueState"] == "exported"
+        from avatarbooth.web import room_code
+
+        assert ex["roomCode"] == room_code(ex["capture_id"])      # the code the VR room accepts for it
         from avatarbooth.runtime.client import StationClient
 
         client = StationClient.find(run)

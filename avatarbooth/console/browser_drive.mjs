@@ -79,6 +79,7 @@ try {
     queueState: await page.textContent(`#queue-body tr[data-capture-id="${cid}"] .badge`),
     advice: await page.locator('#advice-list li').allTextContents(),
     passed: await page.textContent('#current .passed'),
+    roomCode: await page.textContent('#current #room-code', { timeout: 10000 }),
   };
   step('exported', report.exported);
 

@@ -9,7 +9,8 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "console", help="the operator console: a web page to capture, watch the queue and QA advice, retake and preview avatars",
         description="Serve the operator console (one page and a JSON API) for a running station. It binds "
-                    "127.0.0.1 by default; open the printed address in a browser on this machine.")
+                    "127.0.0.1 by default; open the printed address in a browser on this machine. With "
+                    "--allow-remote it needs the station token, printed once in that address.")
     p.add_argument("--run", metavar="DIR", help="run directory of the station (default: the running one)")
     p.add_argument("--out", metavar="DIR", help="avatar output folder (default: the station's)")
     p.add_argument("--store", metavar="DIR", help="capture store whose catalogue is shown when no station runs (default: the station's)")
@@ -17,15 +18,18 @@ def register(subparsers) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one)")
     p.add_argument("--allow-remote", action="store_true",
-                   help="allow a non-loopback --host (no login: anyone who reaches it sees visitors and starts captures)")
-    p.add_argument("--json", action="store_true", help="print one JSON object {url, ...} once listening")
+                   help="allow a non-loopback --host; every request then needs the station token printed at start "
+                        "(open the printed address once: the page keeps it in a cookie)")
+    p.add_argument("--json", action="store_true", help="print one JSON object {url, login_url, ...} once listening")
     p.set_defaults(func=cmd_console)
 
 
 def cmd_console(args) -> int:
     from pathlib import Path
 
-    from .server import ConsoleApp, ConsoleError, ConsoleServer, StationSource
+    from avatarbooth.web import WebError
+
+    from .server import ConsoleApp, StationSource, console_server
 
     if args.recordings and not Path(args.recordings).is_dir():
         sys.stderr.write(f"console: --recordings {args.recordings}: no such folder\n")
@@ -35,8 +39,8 @@ def cmd_console(args) -> int:
         return 1
     app = ConsoleApp(StationSource(run_dir=args.run, store=args.store, out=args.out), recordings_dir=args.recordings)
     try:
-        server = ConsoleServer(app, host=args.host, port=args.port, allow_remote=args.allow_remote)
-    except ConsoleError as exc:
+        server = console_server(app, host=args.host, port=args.port, allow_remote=args.allow_remote)
+    except WebError as exc:
         sys.stderr.write(f"console: {exc}\n")
         return 1
     except OSError as exc:
@@ -44,23 +48,16 @@ def cmd_console(args) -> int:
                          f"choose another --port (0 picks a free one)\n")
         return 1
     info = app.source.info()
-    rep = {"url": server.url, "host": server.host, "port": server.port, "station": info,
-           "out": str(app.source.out_root() or ""), "recordings": len(app.recordings())}
+    # the only place the token is shown: once, to the operator who started the console
+    rep = {"url": server.url, "login_url": server.login_url, "host": server.host, "port": server.port,
+           "token_required": server.token is not None, "station": info, "out": str(app.source.out_root() or ""),
+           "recordings": len(app.recordings())}
     if args.json:
         print(json.dumps(rep), flush=True)
     else:
         where = f"station {info['name'] or '?'}" if info["running"] else "no station running yet (the page waits for one)"
-        print(f"console at {server.url} ({where}); Ctrl-C stops it", flush=True)
-    import signal
-
-    def on_term(signum, frame):   # SIGTERM stops the console like Ctrl-C
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, on_term)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.httpd.server_close()
+        print(f"console at {server.login_url} ({where}); Ctrl-C stops it", flush=True)
+        if server.token:
+            print("open that address once in each browser (it holds the station token; keep it private)", flush=True)
+    server.serve_forever()   # until Ctrl-C or SIGTERM
     return 0

@@ -250,6 +250,8 @@ function renderCurrent() {
       .filter(Boolean).join(', ');
     parts.push(el('div', { class: 'actions' },
       el('span', { text: `Avatar ready${facts ? ` (${facts})` : ''}.` }),
+      // the code the visitor types in the VR room (avatarbooth.web.room_code of the capture id)
+      c.room_code ? el('span', { class: 'room-code' }, 'Room code ', el('code', { id: 'room-code', text: c.room_code })) : null,
       c.urls && (c.urls.vrm || c.urls.glb) ? el('button', { type: 'button', id: 'preview-current',
         onclick: () => showPreview(c.capture_id, c.urls, c.subject) }, 'Preview') : null));
   }
@@ -333,7 +335,7 @@ const avatarsPoll = poller(async () => {
   const newest = [...list].sort((a, b) => String(b.exported_at).localeCompare(String(a.exported_at)));
   $('avatars').replaceChildren(...(newest.length ? newest.map((a) => el('li', {},
     el('span', {}, el('strong', { text: a.subject || '?' }), ` ${a.height_m ? a.height_m.toFixed(2) + ' m' : ''} `,
-      el('span', { class: 'cid', text: a.capture_id })),
+      el('span', { class: 'cid', text: a.capture_id }), a.room_code ? el('code', { class: 'room-code', text: ` ${a.room_code}` }) : null),
     el('button', { type: 'button', 'aria-label': `Preview the avatar of ${a.subject || a.capture_id}`,
       onclick: () => showPreview(a.capture_id, a.urls, a.subject) }, 'Preview')))
     : [el('li', { class: 'hint', text: 'None yet.' })]));
