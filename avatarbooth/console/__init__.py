@@ -1,4 +1,5 @@
-"""The operator console (DESIGN.md, "Next"): a small loopback HTTP server with one page and a JSON API.
+"""The operator console (DESIGN.md, "Next"): a small loopback web server (Starlette + uvicorn behind
+``avatarbooth.web``'s guard) with one page and a JSON API.
 
 ``avatarbooth console`` serves ``static/`` (the page), ``/api/*`` (the running station's captures,
 nodes, capture and retake requests; the avatar index) and the avatar folder, reading the
