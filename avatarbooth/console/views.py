@@ -43,7 +43,7 @@ def out_url(path: str, out_root: Path | None) -> str | None:
     return "/out/" + urllib.parse.quote(rel.as_posix())
 
 
-#: the landmark detector's preview image in a capture's store folder (nodes/landmark_detector.py)
+#: the landmark detector node's preview image in a capture's store folder
 PREVIEW_FILE = "landmarks_preview.jpg"
 
 

@@ -43,7 +43,6 @@ class WebServer:
         except OSError:
             self.sock.close()
             raise
-        self.sock.set_inheritable(True)
         self.host, self.port = host, self.sock.getsockname()[1]
         self.token = token if token is not None else (new_token() if allow_remote else None)
         if allow_remote:
@@ -106,6 +105,7 @@ def serve(app, host: str = "127.0.0.1", port: int = 0, **kw) -> WebServer:
     """``WebServer(app, host, port, **kw)``: bound, guarded, not yet serving. Keywords:
     ``allow_remote`` (False: a non-loopback host raises WebError(400)), ``token`` (default: a new
     one when ``allow_remote``, else none), ``max_body_bytes`` (64 KiB), ``json_only`` (True),
-    ``names`` (more accepted Host names), ``extra_origins`` (more accepted Origins, exact
+    ``names`` (more accepted Host names; with ``allow_remote`` the machine's host name and
+    ``<host name>.local`` are added, and a wildcard bind accepts any IP literal), ``extra_origins`` (more accepted Origins, exact
     ``scheme://host:port``), ``what`` (how refusals name the server)."""
     return WebServer(app, host, port, **kw)
