@@ -1,7 +1,7 @@
 """A real consumer of the exported files: three.js + @pixiv/three-vrm in headless Chromium.
 
-`browser_check(files, shots_dir)` serves tools/js (viewer.html, the npm packages) and the files'
-folders from a local HTTP server on 127.0.0.1 (random port), runs tools/js/browser_check.mjs
+`browser_check(files, shots_dir)` serves tools/js (viewer.html, the npm packages) and the files
+from a local web server on 127.0.0.1 (random port; Starlette + uvicorn via ``avatarbooth.web``), runs tools/js/browser_check.mjs
 (playwright-core driving Debian's /usr/bin/chromium) and returns the page's report: humanoid
 bones and expressions found, pixels changed by posing an arm and by setting a viseme, and
 screenshot paths.
@@ -9,15 +9,17 @@ screenshot paths.
 from __future__ import annotations
 
 import contextlib
-import functools
-import http.server
 import json
 import os
 import shutil
 import subprocess
-import tempfile
-import threading
 from pathlib import Path
+
+from starlette.applications import Starlette
+from starlette.routing import Route
+
+from avatarbooth.web import EXCEPTION_HANDLERS, WebError, file_response, serve_from
+from avatarbooth.web import serve as web_serve
 
 from .validate import js_tools_dir
 
@@ -36,28 +38,25 @@ def browser_available() -> tuple[bool, str]:
     return True, ""
 
 
-class _Handler(http.server.SimpleHTTPRequestHandler):
-    extensions_map = {**http.server.SimpleHTTPRequestHandler.extensions_map,
-                      ".js": "text/javascript", ".mjs": "text/javascript", ".glb": "model/gltf-binary",
-                      ".vrm": "model/gltf-binary", ".json": "application/json"}
-
-    def log_message(self, *args):  # quiet
-        pass
-
-
 @contextlib.contextmanager
-def serve(root: Path):
-    """An HTTP server for `root` on 127.0.0.1 with a random free port; yields the base URL."""
-    handler = functools.partial(_Handler, directory=str(root))
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
-    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.1}, daemon=True)
-    thread.start()
+def serve(tools: Path, files: dict[tuple[str, str], Path]):
+    """A web server on 127.0.0.1 (random free port) for ``/js/...`` (``tools``: the viewer and its
+    ``node_modules``) and ``/<folder>/<name>`` for each ``files[(folder, name)]``; yields the base URL."""
+    def named(request):
+        path = files.get((request.path_params["folder"], request.path_params["name"]))
+        if path is None:
+            raise WebError(404, f"{request.url.path}: not one of the files under test")
+        return file_response(path)
+
+    app = Starlette(routes=[
+        Route("/js/node_modules/{rel:path}", lambda r: serve_from(tools / "node_modules", r.path_params["rel"])),
+        Route("/js/{rel:path}", lambda r: serve_from(tools, r.path_params["rel"])),
+        Route("/{folder}/{name}", named)], exception_handlers=EXCEPTION_HANDLERS)
+    server = web_serve(app, "127.0.0.1", 0).start()
     try:
-        yield f"http://127.0.0.1:{server.server_address[1]}"
+        yield server.url.rstrip("/")
     finally:
-        server.shutdown()
-        server.server_close()
-        thread.join(timeout=5)
+        server.stop()
 
 
 def browser_check(files, shots_dir, timeout_s: float = 240.0) -> dict:
@@ -68,18 +67,13 @@ def browser_check(files, shots_dir, timeout_s: float = 240.0) -> dict:
     tools = js_tools_dir()
     shots = Path(shots_dir)
     shots.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix="avb-serve-") as tmp:
-        root = Path(tmp)
-        (root / "js").symlink_to(tools.resolve())
-        rel = []
-        for i, f in enumerate(files):
-            d = root / f"a{i}"
-            d.mkdir()
-            (d / Path(f).name).symlink_to(Path(f).resolve())
-            rel.append(f"../a{i}/{Path(f).name}")
-        with serve(root) as base:
-            proc = subprocess.run(["node", str(tools / "browser_check.mjs"), base, ",".join(rel), str(shots)],
-                                  cwd=tools, capture_output=True, text=True, timeout=timeout_s)
+    served, rel = {}, []
+    for i, f in enumerate(files):
+        served[(f"a{i}", Path(f).name)] = Path(f).resolve()
+        rel.append(f"../a{i}/{Path(f).name}")
+    with serve(tools, served) as base:
+        proc = subprocess.run(["node", str(tools / "browser_check.mjs"), base, ",".join(rel), str(shots)],
+                              cwd=tools, capture_output=True, text=True, timeout=timeout_s)
     if proc.returncode != 0:
         raise RuntimeError(f"browser check failed (exit {proc.returncode}): {proc.stderr.strip()[-1500:]}")
     return json.loads(proc.stdout)
