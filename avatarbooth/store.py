@@ -66,12 +66,23 @@ class StoreError(ValueError):
 
 
 class Catalogue:
-    """SQLite catalogue of subjects, captures and avatars."""
+    """SQLite catalogue of subjects, captures and avatars.
 
-    def __init__(self, path: str | os.PathLike):
+    The coordinator owns it (``Catalogue(path)``: created if missing, written); readers of a
+    station's catalogue — the console, the exporter naming a subject — open it with
+    ``read_only=True``, which never creates or changes the file and raises sqlite3.Error when
+    there is none.
+    """
+
+    def __init__(self, path: str | os.PathLike, *, read_only: bool = False):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
+        if read_only:
+            self.db = sqlite3.connect(f"file:{self.path.resolve()}?mode=ro", uri=True, timeout=2.0,
+                                      check_same_thread=False)
+            self.db.row_factory = sqlite3.Row
+            return
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.db = sqlite3.connect(str(self.path), timeout=10.0, check_same_thread=False)
         self.db.row_factory = sqlite3.Row
         try:
@@ -131,6 +142,20 @@ class Catalogue:
         d = self._row(row)
         d["avatar"] = self._row(av) if av is not None else None
         return d
+
+    def captures_with_avatars(self, limit: int = 100) -> list[dict]:
+        """The newest captures, each with its ``avatar`` row (None before export)."""
+        rows = self.captures(limit=limit)
+        ids = [r["capture_id"] for r in rows]
+        avatars = {}
+        if ids:
+            marks = ",".join("?" * len(ids))
+            with self._lock:
+                avatars = {r["capture_id"]: self._row(r) for r in
+                           self.db.execute(f"SELECT * FROM avatars WHERE capture_id IN ({marks})", ids).fetchall()}
+        for r in rows:
+            r["avatar"] = avatars.get(r["capture_id"])
+        return rows
 
     def captures(self, subject: str | None = None, state: str | None = None, limit: int = 100) -> list[dict]:
         q, args = "SELECT * FROM captures", []

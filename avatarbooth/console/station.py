@@ -16,33 +16,13 @@ from .views import ConsoleError
 def catalogue_rows(path: Path, limit: int = 50) -> list[dict]:
     """The newest ``limit`` captures of a stopped station's catalogue, each with its ``avatar`` row,
     shaped like the coordinator's status rows; read-only (the console never writes the catalogue)."""
-    from avatarbooth.store import JSON_COLUMNS
+    from avatarbooth.store import Catalogue
 
-    def decode(r) -> dict:
-        d = dict(r)
-        for k in JSON_COLUMNS:
-            if isinstance(d.get(k), str):
-                try:
-                    d[k] = json.loads(d[k])
-                except ValueError:
-                    pass
-        return d
-
-    db = sqlite3.connect(f"file:{Path(path).resolve()}?mode=ro", uri=True, timeout=2.0)
-    db.row_factory = sqlite3.Row
+    catalogue = Catalogue(path, read_only=True)
     try:
-        rows = [decode(r) for r in db.execute("SELECT * FROM captures ORDER BY requested_at DESC LIMIT ?", (int(limit),))]
-        ids = [r["capture_id"] for r in rows]
-        avatars = {}
-        if ids:
-            marks = ",".join("?" * len(ids))
-            avatars = {a["capture_id"]: a for a in
-                       (decode(r) for r in db.execute(f"SELECT * FROM avatars WHERE capture_id IN ({marks})", ids))}
+        return catalogue.captures_with_avatars(limit=int(limit))
     finally:
-        db.close()
-    for r in rows:
-        r["avatar"] = avatars.get(r["capture_id"])
-    return rows
+        catalogue.close()
 
 
 class StationSource:

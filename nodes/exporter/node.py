@@ -88,13 +88,15 @@ def _exporter_subject(store, capture_id: str) -> str:
     if db.is_file():
         import sqlite3
 
+        from avatarbooth.store import Catalogue
+
         try:
-            con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=2.0)
+            catalogue = Catalogue(db, read_only=True)
             try:
-                row = con.execute("SELECT subject FROM captures WHERE capture_id = ?", (capture_id,)).fetchone()
+                row = catalogue.get(capture_id)
             finally:
-                con.close()
-            return str(row[0]) if row and row[0] else ""
+                catalogue.close()
+            return str(row.get("subject") or "") if row else ""
         except sqlite3.Error:
             return ""
     return ""
