@@ -340,24 +340,5 @@ def _body_texture_png() -> bytes:
 
 
 @lru_cache(maxsize=1)
-def _body_texture_png() -> bytes:
-    import cv2
-
-    yy, xx = np.mgrid[0:2048, 0:2048]
-    img = np.stack([90 + 40 * ((xx // 128 + yy // 128) % 2), 100 + 0 * xx, 110 + 30 * np.sin(yy / 90.0)], -1)
-    ok, buf = cv2.imencode(".png", img.astype(np.uint8))
-    return buf.tobytes()
-
-
-def _vertex_normals(verts, tris):
-    fn = np.cross(verts[tris[:, 1]] - verts[tris[:, 0]], verts[tris[:, 2]] - verts[tris[:, 0]])
-    n = np.zeros_like(verts)
-    for k in range(3):
-        np.add.at(n, tris[:, k], fn)
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    return n.astype(np.float32)
-
-
-@lru_cache(maxsize=1)
 def load_test_rig() -> "StandInRig":
     return StandInRig()
