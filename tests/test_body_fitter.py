@@ -219,6 +219,7 @@ def test_height_from_depth_camera_is_within_a_centimetre(rig, cam, ratios, heigh
     truth = true_top(rig, height)
     assert fit.height_method == "depth_camera"
     assert abs(fit.heights_m["depth_camera"] - truth) < 0.012
+    assert abs(fit.height_m - truth) < 0.012   # the height the stage reports is that one
     assert set(fit.heights_m) == {"silhouette", "depth_camera"}
 
 
