@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from avatarbooth.rig import Rig, load_rig
-from avatarbooth.rig import build as B
+from avatarbooth.rig import build, layout, makehuman, spec
 
 
 #: iBUG-68 left/right mirror permutation (0-based)
@@ -24,12 +24,12 @@ def rig() -> Rig:
     return load_rig()
 
 
-def anny_wheel_data() -> B.Wheel:
+def anny_wheel_data() -> makehuman.Wheel:
     """The anny wheel the rig is built from: found or downloaded by the builder's own lookup (a
     missing wheel fails the test, it does not skip it)."""
     from avatarbooth.rig.wheel import anny_wheel
 
-    return B.Wheel(anny_wheel())
+    return makehuman.Wheel(anny_wheel())
 
 
 def test_load_is_fast_and_cached(rig):
@@ -86,7 +86,7 @@ def test_names_are_the_consumer_names(rig):
             "mouthLeft", "mouthRight", "mouthRollLower", "mouthRollUpper", "mouthShrugLower",
             "mouthShrugUpper", "browInnerUp", "cheekPuff", "tongueOut"} <= arkit
     assert len(arkit) == 52
-    assert rig.joint_names == B.JOINT_NAMES
+    assert rig.joint_names == spec.JOINT_NAMES
 
 
 def test_b0_is_2m_in_t_pose(rig):
@@ -143,9 +143,9 @@ def test_face_targets_reproduce_makehuman(rig):
     wheel = anny_wheel_data()
     rows = np.arange(rig.parts["body"].vertices.start, rig.parts["tongue"].vertices.stop)
     src = rig.source_index[rows]
-    for k, (name, decr, incr) in enumerate(B.FACE_PAIRS):
+    for k, (name, decr, incr) in enumerate(spec.FACE_PAIRS):
         assert rig.face_names[k] == name
-        d = (sum(wheel.target(t) for t in incr) - sum(wheel.target(t) for t in decr)) * B.DM
+        d = (sum(wheel.target(t) for t in incr) - sum(wheel.target(t) for t in decr)) * spec.DM
         # vertices bound only to unposed bones (head, neck, spine) keep the target exactly; a
         # few at the base of the neck also follow the T-pose's shoulder rotation
         diff = np.abs(rig.face_deltas[k, rows] - d[src]).max(1)
@@ -158,8 +158,8 @@ def test_face_extremes_are_makehumans_decr_and_incr_heads(rig):
     scale 1, since it is our own shape): on the vertices bound to the head alone (unposed by the
     T-pose) the meshes equal MakeHuman's up to the rig's floor/centring translation."""
     wheel = anny_wheel_data()
-    base = B.read_base_mesh(wheel)
-    b0 = B.macro_mesh(wheel, base, **rig.meta["b0_macro"])
+    base = makehuman.read_base_mesh(wheel)
+    b0 = makehuman.macro_mesh(wheel, base, **rig.meta["b0_macro"])
     rows = np.arange(rig.parts["body"].vertices.start, rig.parts["tongue"].vertices.stop)
     rows = rows[rig.head_weight[rows] > 0.999]
     src = rig.source_index[rows]
@@ -171,12 +171,12 @@ def test_face_extremes_are_makehumans_decr_and_incr_heads(rig):
         return np.abs(r - r.mean(0)).max()
 
     for wk, side in ((0.0, 1), (1.0, 2)):
-        target = sum(wheel.target(t) for pair in B.FACE_PAIRS for t in pair[side])
+        target = sum(wheel.target(t) for pair in spec.FACE_PAIRS for t in pair[side])
         w = np.full(15, wk)
         w[k] = 0.5
         m = rig.face_mesh(w)[rows]
-        assert off_by_translation(m, (b0 + target)[src] * B.DM) < 1e-5, wk
-        assert off_by_translation(m, b0[src] * B.DM) > 1e-3  # the targets do move these vertices
+        assert off_by_translation(m, (b0 + target)[src] * spec.DM) < 1e-5, wk
+        assert off_by_translation(m, b0[src] * spec.DM) > 1e-3  # the targets do move these vertices
 
 
 def test_head_size_is_a_uniform_head_scale(rig):
@@ -297,7 +297,7 @@ def test_landmarks_distinct_and_mirror_symmetric(rig):
     assert (p[36:42, 0] < 0).all() and (p[42:48, 0] > 0).all()  # 36–41 subject's right (−x)
     # via MakeHuman's own mirror table
     wheel = anny_wheel_data()
-    base = B.read_base_mesh(wheel)
+    base = makehuman.read_base_mesh(wheel)
     src = rig.source_index[lmv]
     np.testing.assert_array_equal(base.mirror[src], src[IBUG_MIRROR])
 
@@ -360,11 +360,11 @@ def test_missing_assets_give_a_clear_error(tmp_path):
 
 
 def test_macro_weights_match_makehuman():
-    w = B.macro_target_weights(gender=1.0, age=0.5, muscle=0.5, weight=0.0, height=0.6864)
+    w = makehuman.macro_target_weights(gender=1.0, age=0.5, muscle=0.5, weight=0.0, height=0.6864)
     assert w["macrodetails/universal-male-young-averagemuscle-minweight"] == pytest.approx(1.0)
     assert w["macrodetails/height/male-young-averagemuscle-minweight-maxheight"] == pytest.approx(0.3728)
     assert sum(v for k, v in w.items() if k.count("-") == 2) == pytest.approx(1.0)  # race/gender/age
-    w = B.macro_target_weights(gender=0.3, age=0.25, muscle=0.7, weight=0.8, height=0.2)
+    w = makehuman.macro_target_weights(gender=0.3, age=0.25, muscle=0.7, weight=0.8, height=0.2)
     assert sum(v for k, v in w.items() if k.startswith("macrodetails/universal")) == pytest.approx(1.0)
     assert w["macrodetails/height/female-young-maxmuscle-maxweight-minheight"] == pytest.approx(
         0.7 * 0.2 * 0.4 * 0.6 * 0.6)
@@ -374,8 +374,8 @@ def test_macro_weights_match_makehuman():
 def test_build_is_deterministic_and_matches_the_committed_rig(tmp_path, rig):
     wheel = anny_wheel_data().path
     a, b = tmp_path / "a", tmp_path / "b"
-    B.build_rig(wheel, a, log=lambda *x: None)
-    B.build_rig(wheel, b, log=lambda *x: None)
+    build.build_rig(wheel, a, log=lambda *x: None)
+    build.build_rig(wheel, b, log=lambda *x: None)
     for f in sorted(p.name for p in a.iterdir()):
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
         assert (a / f).read_bytes() == (rig.asset_dir / f).read_bytes(), f"{f} differs from assets/rig"
@@ -420,17 +420,17 @@ def test_folded_head_uvs_are_unfolded(rig):
     head = rig.parts["head"]
     T = head.triangles - head.vertices.start
     px = (rig.uv * rig.face_texture_size - 0.5)[head.vertices]
-    folded = B.folded_uv_triangles(px, T)
+    folded = layout.folded_uv_triangles(px, T)
     assert 0 < folded.sum() <= 120
     assert rig.meta["head_uv_folded_triangles"]["after_unfold"] == int(folded.sum())
     assert rig.meta["head_uv_folded_triangles"]["projection"] == 225
     # the fold-out on a small synthetic fold: a strip folded back over itself becomes one-sided
     grid = np.array([[0, 0], [1, 0], [2, 0], [0, 1], [1, 1], [2, 1], [1.5, 0], [1.5, 1]], float)
     tris = np.array([[0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4], [2, 6, 7], [2, 7, 5]])
-    f0 = B.folded_uv_triangles(grid * 100, tris)
+    f0 = layout.folded_uv_triangles(grid * 100, tris)
     assert f0.sum() == 2
-    new, before, moved = B.unfold_folded_uvs(grid * 100, tris, depth_px=16.0, lo=-1e9, hi=1e9)
-    assert moved.tolist() == [6, 7] and not B.folded_uv_triangles(new, tris).any()
+    new, before, moved = layout.unfold_folded_uvs(grid * 100, tris, depth_px=16.0, lo=-1e9, hi=1e9)
+    assert moved.tolist() == [6, 7] and not layout.folded_uv_triangles(new, tris).any()
     np.testing.assert_allclose(new[6:, 0], 200 + 16 * np.tanh(50 / 16))  # just past the fold line
     np.testing.assert_array_equal(new[:6], grid[:6] * 100)
 

@@ -1,7 +1,7 @@
 """Names consumers look up (../shared/notes/avatar-formats.md) and the CMU → VRM bone map."""
 from __future__ import annotations
 
-from avatarbooth.rig.build import ARKIT_NAMES, VISEME_NAMES
+from avatarbooth.rig.spec import ARKIT_NAMES, VISEME_NAMES
 
 #: the 31-joint CMU motion-capture skeleton, parent before child
 CMU_JOINTS = [

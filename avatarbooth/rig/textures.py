@@ -7,6 +7,7 @@ Deterministic: the noise uses a fixed seed.
 from __future__ import annotations
 
 import numpy as np
+from .raster import rasterize_attribute
 
 SKIN = (148, 172, 214)      # BGR, a light neutral skin tone
 LIP = (118, 118, 190)
@@ -19,44 +20,6 @@ TEETH = (215, 232, 240)
 TONGUE = (88, 80, 168)
 MOUTH = (55, 45, 110)
 COLLAR = (40, 120, 230)
-
-
-def rasterize_attribute(px: np.ndarray, tris: np.ndarray, values: np.ndarray, size: int,
-                        fill: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Barycentric interpolation of per-vertex scalars over 2-D triangles.
-
-    px (V, 2) pixel positions, tris (T, 3), values (V,) -> image (size, size) float32 and a
-    coverage mask (size, size) bool. Later triangles overwrite earlier ones.
-    """
-    img = np.full((size, size), fill, np.float32)
-    cov = np.zeros((size, size), bool)
-    P = px[tris]  # (T, 3, 2)
-    lo = np.clip(np.floor(P.min(1)).astype(int), 0, size - 1)
-    hi = np.clip(np.ceil(P.max(1)).astype(int), 0, size - 1)
-    for t in range(len(tris)):
-        x0, y0 = lo[t]
-        x1, y1 = hi[t]
-        if x1 < x0 or y1 < y0:
-            continue
-        xs, ys = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1))
-        a, b, c = P[t]
-        m = np.array([[b[0] - a[0], c[0] - a[0]], [b[1] - a[1], c[1] - a[1]]])
-        det = np.linalg.det(m)
-        if abs(det) < 1e-12:
-            continue
-        inv = np.linalg.inv(m)
-        dx, dy = xs - a[0], ys - a[1]
-        l1 = inv[0, 0] * dx + inv[0, 1] * dy
-        l2 = inv[1, 0] * dx + inv[1, 1] * dy
-        l0 = 1 - l1 - l2
-        inside = (l0 >= -1e-3) & (l1 >= -1e-3) & (l2 >= -1e-3)
-        if not inside.any():
-            continue
-        v = values[tris[t]]
-        val = l0 * v[0] + l1 * v[1] + l2 * v[2]
-        img[ys[inside], xs[inside]] = val[inside]
-        cov[ys[inside], xs[inside]] = True
-    return img, cov
 
 
 def _noise(size: int, scale: float, seed: int) -> np.ndarray:
@@ -197,7 +160,7 @@ def body_suit(uv_px: np.ndarray, tris: np.ndarray, attrs: dict, helmet_patch: li
     Returns (size, size, 3) uint8 BGR."""
     import cv2
     from scipy.ndimage import distance_transform_edt
-    from .preview import rasterize
+    from .raster import rasterize
     tid, bary = rasterize(uv_px, np.zeros(len(uv_px)), tris, (size, size))
     cov = tid >= 0
     keys = ["y", "ax", "hand", "foot", "head", "mouth", "headbone"]
