@@ -44,6 +44,52 @@ def solve_b0_height(wheel: Wheel, base: BaseMesh, skel, target_m: float = 2.0) -
     return {**B0_MACRO, "height": round(float(x2), 5)}
 
 
+def face_identity_targets(wheel: Wheel, b0_a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The 14 face identity shapes of paper §4.2 from MakeHuman's target pairs (w = 0: the decr
+    targets, w = 1: the incr ones), as deltas in A-pose decimetres.
+
+    Returns (face_d (14, N, 3) incr − decr per shape, F0 = B0 + Σ decr (N, 3), the w = 0.5 face
+    (N, 3), where the texture layout is designed)."""
+    decr_sum = np.zeros_like(b0_a)
+    face_d = []
+    for name, decr, incr in FACE_PAIRS:
+        dsum = sum(wheel.target(n) for n in decr)
+        isum = sum(wheel.target(n) for n in incr)
+        decr_sum += dsum
+        face_d.append(isum - dsum)
+    face_d = np.array(face_d)
+    f0_a = b0_a + decr_sum
+    return face_d, f0_a, f0_a + 0.5 * face_d.sum(0)
+
+
+def four_joint_skin(weights_src: np.ndarray, n_vertices: int, sl: dict, head_joint: int
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Skin weights of the vertex table (paper §4.3): MakeHuman's weights on the mesh rows, the
+    head joint alone on eyes and helmet, cut to the 4 largest per vertex (glTF's JOINTS_0).
+
+    Returns (dense (V, J), joints (V, 4) sorted, weights (V, 4) summing to 1)."""
+    skin_w = np.zeros((n_vertices, len(JOINT_NAMES)))
+    skin_w[:sl["tongue"].stop] = weights_src
+    skin_w[sl["eye_right"].start:, head_joint] = 1.0
+    order = np.argsort(-skin_w, axis=1, kind="stable")[:, :4]
+    skin_joints = np.sort(order, axis=1)
+    skin_weights = np.take_along_axis(skin_w, skin_joints, 1)
+    skin_weights /= skin_weights.sum(1, keepdims=True)
+    return skin_w, skin_joints, skin_weights
+
+
+def write_rig_files(out: Path, arrays: dict, i_ref: np.ndarray, i_mask: np.ndarray, i_body: np.ndarray) -> None:
+    """rig.npz, the three textures (I_ref, I_mask, the body suit) and LICENSES.md into ``out``."""
+    import cv2
+
+    out.mkdir(parents=True, exist_ok=True)
+    write_npz_deterministic(out / "rig.npz", arrays)
+    _write_bytes(out / "face_reference.png", cv2.imencode(".png", i_ref)[1].tobytes())
+    _write_bytes(out / "face_mask.png", cv2.imencode(".png", np.round(i_mask * 255).astype(np.uint8))[1].tobytes())
+    _write_bytes(out / "body.png", cv2.imencode(".png", i_body, [cv2.IMWRITE_PNG_COMPRESSION, 4])[1].tobytes())
+    _write_bytes(out / "LICENSES.md", LICENSES_MD.encode())
+
+
 def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     """Build the template rig from the anny wheel into `out_dir`. Returns a summary dict."""
     t0 = time.time()
@@ -67,17 +113,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
         Rm, tm, jm = tpose_transforms(skel, base, mesh_a)
         return apply_lbs(W, Rm, tm, mesh_a), jm
 
-    # --- face identity targets (deltas in A-pose dm, linear part of the pose applied) ----
-    decr_sum = np.zeros_like(b0_a)
-    face_d = []
-    for name, decr, incr in FACE_PAIRS:
-        dsum = sum(wheel.target(n) for n in decr)
-        isum = sum(wheel.target(n) for n in incr)
-        decr_sum += dsum
-        face_d.append(isum - dsum)
-    face_d = np.array(face_d)
-    f0_a = b0_a + decr_sum
-    fmid_a = f0_a + 0.5 * face_d.sum(0)   # the w = 0.5 face: where the layout is designed
+    face_d, f0_a, fmid_a = face_identity_targets(wheel, b0_a)
 
     # --- assemble the kept vertices (split at UV seams) --------------------------------
     body_idx = np.arange(BODY[0], BODY[1] + 1)
@@ -89,7 +125,6 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     fq = base.faces[keep_faces_body]
     fu = base.face_uvs[keep_faces_body]
     corner_uv = base.uvs[fu]  # (Q, 4, 2)
-    fmask = uv_img(corner_uv.reshape(-1, 2), face_mask_img).reshape(-1, 4).mean(1)
     # head part: quads inside the artist face mask (in body-UV space), outside the mouth
     # cavity, mostly bound to the head, facing the front on the w = 0.5 face
     head_w = W[:, jHead] + W[:, skel.names.index("Neck1")]
@@ -283,14 +318,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     for j, n in enumerate(ARKIT_NAMES):
         anim[len(VISEME_NAMES) + j] = unit_deltas[n]
 
-    # --- skinning ---------------------------------------------------------------------
-    skin_w = np.zeros((V, len(JOINT_NAMES)))
-    skin_w[:sl["tongue"].stop] = W[src_all]
-    skin_w[sl["eye_right"].start:, jHead] = 1.0
-    order = np.argsort(-skin_w, axis=1, kind="stable")[:, :4]
-    skin_joints = np.sort(order, axis=1)
-    skin_weights = np.take_along_axis(skin_w, skin_joints, 1)
-    skin_weights /= skin_weights.sum(1, keepdims=True)
+    skin_w, skin_joints, skin_weights = four_joint_skin(W[src_all], V, sl, jHead)
 
     # --- joint regressor --------------------------------------------------------------
     train = [(b0_t, joints_t)]
@@ -308,8 +336,6 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     reg_idx, reg_w, reg_err, reg_per_joint = fit_joint_regressor(
         [to_m(m)[src_all] for m, _ in train], [to_m(j) for _, j in train],
         body_rows=np.arange(sl["body"].start, sl["head"].stop))
-    # the regressor over our vertex table: the rig's joints are its prediction on neutral
-    joint_pos = np.einsum("jk,jkc->jc", reg_w, neutral[reg_idx])
 
     # --- face texture layout (designed on the w = 0.5 face) -----------------------------
     lm_rows = np.array([_row_for(source, v, sl, prefer="head") for v in lm_hm08])
@@ -419,13 +445,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
             arrays[f"{prefix}_{k:02d}_val"] = d[rows]
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    write_npz_deterministic(out / "rig.npz", arrays)
-    import cv2
-    _write_bytes(out / "face_reference.png", cv2.imencode(".png", i_ref)[1].tobytes())
-    _write_bytes(out / "face_mask.png", cv2.imencode(".png", np.round(i_mask * 255).astype(np.uint8))[1].tobytes())
-    _write_bytes(out / "body.png", cv2.imencode(".png", i_body, [cv2.IMWRITE_PNG_COMPRESSION, 4])[1].tobytes())
-    _write_bytes(out / "LICENSES.md", LICENSES_MD.encode())
+    write_rig_files(out, arrays, i_ref, i_mask, i_body)
 
     # landmark Jacobian condition number at w = 0.5 (68·3 × (15 + 6))
     cond = landmark_condition(neutral[lm_rows] + 0.5 * face_deltas[:, lm_rows].sum(0),
