@@ -21,7 +21,7 @@ COMMAND_MODULES = [
     "avatarbooth.nodes.body_fitter",     # fit-body, gender
     "avatarbooth.nodes.exporter",        # export, validate
     "avatarbooth.synth.commands",        # synth
-    "avatarbooth.pipeline",              # process, evaluate, bench
+    "avatarbooth.pipeline.commands",     # process, evaluate, bench
     "avatarbooth.devices.commands",      # devices, calibrate
     "avatarbooth.avatars",               # avatars (the enrolled avatars of an output folder)
     "avatarbooth.console.commands",      # console (the operator console in the browser)

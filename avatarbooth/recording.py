@@ -118,25 +118,37 @@ def write_capture(folder: str | os.PathLike, capture: Capture) -> Path:
     return folder
 
 
-def read_capture(folder: str | os.PathLike) -> Capture:
-    """Read a capture folder, raising RecordingError that names the folder and the bad file."""
+def _need(folder: Path, name: str) -> Path:
+    p = folder / name
+    if not p.is_file():
+        raise RecordingError(f"{folder}: {name} is missing; this folder is not a complete capture")
+    return p
+
+
+def read_capture_meta(folder: str | os.PathLike) -> dict:
+    """capture.json of a capture folder (capture_id defaults to the folder's name), raising
+    RecordingError that names the folder and what is wrong."""
     folder = Path(folder)
     if not folder.is_dir():
         raise RecordingError(f"{folder}: no such capture folder")
-
-    def need(name: str) -> Path:
-        p = folder / name
-        if not p.is_file():
-            raise RecordingError(f"{folder}: {name} is missing; this folder is not a complete capture")
-        return p
-
     try:
-        meta = json.loads(need("capture.json").read_text())
+        meta = json.loads(_need(folder, "capture.json").read_text())
     except json.JSONDecodeError as exc:
         raise RecordingError(f"{folder}/capture.json: not valid JSON ({exc})") from None
     if not isinstance(meta, dict):
         raise RecordingError(f"{folder}/capture.json: expected a JSON object")
     meta.setdefault("capture_id", folder.name)
+    return meta
+
+
+def read_capture(folder: str | os.PathLike) -> Capture:
+    """Read a capture folder, raising RecordingError that names the folder and the bad file."""
+    folder = Path(folder)
+    meta = read_capture_meta(folder)
+
+    def need(name: str) -> Path:
+        return _need(folder, name)
+
     try:
         calibration = Calibration.load(need("calibration.json"))
     except CalibrationError as exc:

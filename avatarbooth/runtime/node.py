@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+import traceback
 from typing import Any, Callable
 
 from avatarbooth.messages import Message, MessageError, StageError
@@ -159,3 +160,23 @@ def check_outputs(node: Node, result) -> list[Message]:
             raise MessageError(f"{node.name}.process returned {msg.schema}, which is not in its outputs {node.outputs}")
         out.append(msg)
     return out
+
+
+def call_process(node: Node, inputs: dict[str, Message], ctx: Context) -> tuple[list[Message], bool]:
+    """One work item through ``node.process`` the way every transport runs it.
+
+    Returns (outputs, ok): the checked output messages, or — when ``process`` raised — one
+    :class:`StageError` that fails the capture at this stage (``kind`` "failure" for a
+    :class:`StageFailure`, "exception" for anything else, its traceback kept); the node lives on.
+    The failure is logged through ``ctx.log``.
+    """
+    try:
+        return check_outputs(node, node.process(inputs, ctx)), True
+    except StageFailure as exc:
+        ctx.log(f"capture failed: {exc.reason}", level="warning")
+        return [StageError(stage=exc.stage or node.name, reason=exc.reason, kind="failure", node=node.name)], False
+    except Exception as exc:  # noqa: BLE001 - any bug fails the capture, the node lives on
+        tb = traceback.format_exc()
+        ctx.log(f"process raised {type(exc).__name__}: {exc}", level="error", traceback=tb)
+        return [StageError(stage=node.name, reason=f"{type(exc).__name__}: {exc}", kind="exception", node=node.name,
+                           traceback=tb[-4000:])], False

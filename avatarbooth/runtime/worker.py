@@ -27,7 +27,7 @@ from avatarbooth.messages import (Log, Message, MessageError, StageError, TraceE
 
 from . import protocol as P
 from .lifecycle import Lifecycle, fail
-from .node import Context, Node, StageFailure, check_outputs
+from .node import Context, Node, call_process
 
 
 def resolve_node_class(target: str) -> type[Node]:
@@ -250,19 +250,8 @@ class Runtime:
                           replica=self.replica, envelopes=envelopes, logger=self.logger,
                           publisher=lambda m, capture_id, run_id, overrides: self.publish(
                               m, capture_id, run_id=run_id, overrides=overrides, trace=trace, work_id=work_id, k=next(k_counter)))
-            try:
-                outputs = check_outputs(self.node, self.node.process(inputs, ctx))
-                self.stats["processed"] += 1
-            except StageFailure as exc:
-                outputs = [StageError(stage=exc.stage or self.node.name, reason=exc.reason, kind="failure", node=self.node.name)]
-                self.stats["failed"] += 1
-                self.logger(f"capture failed: {exc.reason}", level="warning", capture_id=capture_id)
-            except Exception as exc:  # noqa: BLE001 — any bug fails the capture, the node lives on
-                tb = traceback.format_exc()
-                outputs = [StageError(stage=self.node.name, reason=f"{type(exc).__name__}: {exc}", kind="exception",
-                                      node=self.node.name, traceback=tb[-4000:])]
-                self.stats["failed"] += 1
-                self.logger(f"process raised {type(exc).__name__}: {exc}", level="error", capture_id=capture_id, traceback=tb)
+            outputs, ok = call_process(self.node, inputs, ctx)
+            self.stats["processed" if ok else "failed"] += 1
         ms = (time.time() - t0) * 1e3
         trace = trace + [TraceEntry(stage=self.node.name, replica=self.replica, started_at=t0, ms=ms)]
         for out in outputs:

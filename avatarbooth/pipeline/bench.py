@@ -1,0 +1,123 @@
+"""``avatarbooth bench``, in process: per-stage timings of the station's graph beside paper Table 1.
+
+The captures run through :class:`avatarbooth.pipeline.inprocess.Pipeline` (the nodes of
+``launch/replay.yaml`` on the in-process transport) one at a time, on warm models. Each stage's
+time is its node's ``process`` call as the envelope trace records it; gender and body fit are
+the body fitter's own ``timings_ms``; the texture's warp / composite / inpaint the texture
+node's; "capture_io" is the players reading the capture folder. The station part (latency and
+throughput through the launched station) is :mod:`avatarbooth.pipeline.station`.
+"""
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .inprocess import STAGES
+
+#: paper Table 1 (seconds, unoptimised single-threaded C++ on an i7 3.7 GHz)
+PAPER_TABLE1_S = {"capture_io": 2.1, "landmarks": 3.54, "texture_warp": 0.76, "texture_composite": 0.78,
+                  "texture": 1.54, "face_fit": 2.38, "body_fit": 0.14, "gender": 0.10, "total": 9.8,
+                  "processing": 7.7}
+#: DESIGN.md budgets (ms; throughput per minute)
+BUDGETS_MS = {"landmarks": 250.0, "texture": 80.0, "face_fit": 20.0, "body_fit+gender": 30.0, "export": 150.0,
+              "processing_p50": 600.0, "processing_p95": 1000.0}
+BUDGET_THROUGHPUT_PER_MIN = 100.0
+
+
+def percentile(values, q) -> float | None:
+    v = [x for x in values if x is not None]
+    return round(float(np.percentile(v, q)), 2) if v else None
+
+
+def _summary(values: list[float], **extra) -> dict:
+    return {"p50_ms": percentile(values, 50), "p95_ms": percentile(values, 95), "n": len(values), **extra}
+
+
+def bench_in_process(recordings: str | Path, repeats: int = 1, warmup: int = 1, limit: int | None = None,
+                     progress=None) -> dict:
+    """Per-stage times of the graph on warm models (the first ``warmup`` runs are discarded),
+    one capture at a time, exporting into a temporary folder; each run gets its own capture id."""
+    from avatarbooth.recording import list_captures
+
+    from .inprocess import Pipeline
+
+    folders = list_captures(recordings)
+    if limit:
+        folders = folders[:limit]
+    if not folders:
+        raise FileNotFoundError(f"{recordings}: no capture folders; make some with `avatarbooth synth --out DIR --count 5`")
+    per_stage: dict[str, list[float]] = {s: [] for s in (*STAGES, "body_fit+gender", "capture_io")}
+    sub: dict[str, list[float]] = {"texture_warp": [], "texture_composite": [], "texture_inpaint": []}
+    processing: list[float] = []
+    statuses: dict[str, int] = {}
+    n = 0
+    with tempfile.TemporaryDirectory(prefix="avatarbooth-bench-") as tmp, Pipeline(Path(tmp) / "out") as pipeline:
+        for i in range(warmup):
+            folder = folders[i % len(folders)]
+            pipeline.run(folder, capture_id=f"{folder.name}-warmup{i}")   # first-touch allocations, caches
+        for r in range(repeats):
+            for folder in folders:
+                res = pipeline.run(folder, capture_id=f"{folder.name}-{r}")
+                n += 1
+                statuses[res.status] = statuses.get(res.status, 0) + 1
+                for s in STAGES:
+                    if s in res.timings_ms and res.results.get(s, {}).get("status") == "ok":
+                        per_stage[s].append(res.timings_ms[s])
+                if res.results.get("body_fit", {}).get("status") == "ok":
+                    per_stage["body_fit+gender"].append(res.timings_ms["body_fit"] + res.timings_ms["gender"])
+                if "capture_io" in res.timings_ms:
+                    per_stage["capture_io"].append(res.timings_ms["capture_io"])
+                tex = res.messages.get("texture")
+                if tex is not None:
+                    for k in ("warp", "composite", "inpaint"):
+                        if k in (tex.timings_ms or {}):
+                            sub[f"texture_{k}"].append(float(tex.timings_ms[k]))
+                if res.status == "exported":
+                    processing.append(res.timings_ms["processing"])
+                if progress:
+                    progress(res)
+    stages = {s: _summary(v) for s, v in per_stage.items() if s != "capture_io"}
+    stages.update({k: _summary(v) for k, v in sub.items()})
+    stages["capture_io"] = _summary(per_stage["capture_io"],
+                                    what="the players reading the capture folder (JPEG bytes + 16-bit PNG decode)")
+    return {
+        "runs": n, "statuses": statuses, "stages": stages,
+        "processing_ms": {"p50": percentile(processing, 50), "p95": percentile(processing, 95), "n": len(processing)},
+        "sequential_throughput_per_min": round(60000.0 / float(np.mean(processing)), 1) if processing else None,
+    }
+
+
+def table1_rows(stages: dict, processing: dict) -> list[dict]:
+    """Rows of the benchmark table: ours (p50) beside paper Table 1 and DESIGN.md's budget."""
+    def ours(key):
+        return (stages.get(key) or {}).get("p50_ms")
+
+    rows = [
+        {"stage": "capture + I/O (ours: reading the capture folder)", "key": "capture_io", "paper_ms": 2100,
+         "budget_ms": None},
+        {"stage": "landmarks (both photos, incl. JPEG decode)", "key": "landmarks", "paper_ms": 3540, "budget_ms": 250},
+        {"stage": "  texture warp", "key": "texture_warp", "paper_ms": 760, "budget_ms": None},
+        {"stage": "  texture composite (+ inpaint)", "key": "texture_composite", "paper_ms": 780, "budget_ms": None},
+        {"stage": "texture warp + composite + inpaint", "key": "texture", "paper_ms": 1540, "budget_ms": 80},
+        {"stage": "face shape fitting", "key": "face_fit", "paper_ms": 2380, "budget_ms": 20},
+        {"stage": "body fitting", "key": "body_fit", "paper_ms": 140, "budget_ms": None},
+        {"stage": "gender", "key": "gender", "paper_ms": 100, "budget_ms": None},
+        {"stage": "body fitting + gender", "key": "body_fit+gender", "paper_ms": 240, "budget_ms": 30},
+        {"stage": "export (.glb, .vrm)", "key": "export", "paper_ms": None, "budget_ms": 150},
+    ]
+    for r in rows:
+        r["ours_p50_ms"] = ours(r["key"])
+        r["met"] = None if r["ours_p50_ms"] is None or r["budget_ms"] is None else r["ours_p50_ms"] <= r["budget_ms"]
+    rows.append({"stage": "processing p50 (snapshot in -> avatar on disk)", "key": "processing_p50", "paper_ms": 7700,
+                 "budget_ms": 600, "ours_p50_ms": processing.get("p50"),
+                 "met": None if processing.get("p50") is None else processing["p50"] <= 600})
+    rows.append({"stage": "processing p95", "key": "processing_p95", "paper_ms": None, "budget_ms": 1000,
+                 "ours_p50_ms": processing.get("p95"),
+                 "met": None if processing.get("p95") is None else processing["p95"] <= 1000})
+    io = ours("capture_io")
+    rows.append({"stage": "total (capture I/O + processing p50)", "key": "total", "paper_ms": 9800, "budget_ms": None,
+                 "ours_p50_ms": None if io is None or processing.get("p50") is None else round(io + processing["p50"], 2),
+                 "met": None})
+    return rows

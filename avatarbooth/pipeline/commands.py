@@ -1,0 +1,160 @@
+"""The commands ``process``, ``evaluate`` and ``bench`` (see :mod:`avatarbooth.pipeline`)."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from .inprocess import STAGES, jsonable
+
+
+def _fail(msg: str, code: int = 1) -> int:
+    print(msg, file=sys.stderr)
+    return code
+
+
+def cmd_process(args) -> int:
+    from avatarbooth.launch.launcher import LaunchError
+    from avatarbooth.messages import MessageError
+    from avatarbooth.recording import RecordingError, read_capture_meta
+
+    from .inprocess import Pipeline
+
+    try:
+        read_capture_meta(args.capture)   # a folder that is not a capture: say so before loading any model
+    except RecordingError as exc:
+        return _fail(f"process: {exc}")
+    overrides = {}
+    if args.generic_face:
+        overrides["generic_face"] = True
+    if args.no_helmet:
+        overrides["helmet"] = False
+    try:
+        with Pipeline(Path(args.out), launch=args.launch) as pipeline:
+            res = pipeline.run(args.capture, overrides=overrides)
+    except (RecordingError, MessageError, LaunchError) as exc:
+        return _fail(f"process: {exc}")
+    if args.json:
+        print(json.dumps(jsonable(res.to_json())))
+    else:
+        print(f"{res.capture_id} ({res.subject}): {res.status}" + (f" at {res.stage}: {res.reason}" if res.stage else ""))
+        for s in STAGES:
+            r = res.results.get(s, {})
+            ms = res.timings_ms.get(s)
+            print(f"  {s:10s} {r.get('status', '-'):12s} {'' if ms is None else f'{ms:8.1f} ms'}")
+        print(f"  processing {res.timings_ms['processing']:.1f} ms (players done -> avatar on disk; the first "
+              "capture of a process pays first-touch costs, `avatarbooth bench` measures warm stages)")
+        for k, v in res.files.items():
+            print(f"  {k}: {v}")
+    return 0 if res.status == "exported" else 1
+
+
+def cmd_evaluate(args) -> int:
+    from .evaluate import evaluate_recordings
+
+    def progress(row):
+        if not args.json:
+            bits = [f"{k} {row[k]:.3f}" for k in ("height_cm", "ipd_mm", "landmark_nme") if k in row]
+            print(f"{row['capture_id']}: {row['status']} {' '.join(bits)}", flush=True)
+
+    try:
+        summary = evaluate_recordings(args.recordings, args.out, args.limit, progress)
+    except FileNotFoundError as exc:
+        return _fail(f"evaluate: {exc}")
+    if args.json:
+        print(json.dumps(jsonable(summary)))
+    else:
+        s = summary
+        print(f"{s['count']} captures, {s['exported']} exported")
+        print(f"  height error cm  {s['height_cm']}   (target mean <= 1.0)")
+        print(f"  IPD error mm     {s['ipd_mm']}   (target mean <= 1.0)")
+        if s["ipd_mm_vs_eyeball_centres"]["n"]:
+            print(f"    vs eyeball centres {s['ipd_mm_vs_eyeball_centres']} (the old synth truth, for reference)")
+        print(f"  face weights RMSE {s['face_weights_rmse']} end to end (target <= 0.15); "
+              f"{s['face_weights_rmse_1px']} from 1 px landmarks (target <= 0.05)")
+        print(f"  gender accuracy  {s['gender_accuracy']}")
+        print(f"  reprojection px  {s['reprojection_px']}")
+        print(f"  landmark NME     {s['landmark_nme']}   (target mean <= 0.05)")
+        for f in s["failed"]:
+            print(f"  failed {f['capture_id']} at {f['stage']}: {f['reason']}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import BUDGET_THROUGHPUT_PER_MIN, BUDGETS_MS, PAPER_TABLE1_S, bench_in_process, table1_rows
+    from .station import bench_station
+
+    def progress(res):
+        if not args.json:
+            print(f"  {res.capture_id}: {res.status} {res.timings_ms.get('processing', 0):.0f} ms", flush=True)
+
+    try:
+        local = bench_in_process(args.recordings, args.repeats, args.warmup, args.limit, progress)
+    except FileNotFoundError as exc:
+        return _fail(f"bench: {exc}")
+    if args.no_station:
+        station = {"latency_ms": None, "throughput_per_min": {"1": None, "2": None},
+                   "not_measured": ["station latency and throughput: skipped (--no-station)"]}
+    else:
+        station = bench_station(args.recordings, args.seconds)
+    not_measured = list(station.get("not_measured", []))
+    processing = dict(local["processing_ms"], source="in_process")
+    if station.get("latency_ms") and station["latency_ms"].get("p50") is not None:
+        processing = dict(station["latency_ms"], source="station")
+    doc = {
+        "stages": local["stages"],
+        "processing_ms": processing,
+        "processing_ms_in_process": local["processing_ms"],
+        "in_process": {"runs": local["runs"], "statuses": local["statuses"],
+                       "sequential_throughput_per_min": local["sequential_throughput_per_min"]},
+        "station": {k: v for k, v in station.items() if k != "not_measured"},
+        "throughput_per_min": station.get("throughput_per_min", {"1": None, "2": None}),
+        "table": table1_rows(local["stages"], processing),
+        "paper_table1_s": PAPER_TABLE1_S,
+        "budgets_ms": BUDGETS_MS,
+        "budget_throughput_per_min": BUDGET_THROUGHPUT_PER_MIN,
+        "not_measured": not_measured,
+    }
+    if args.json:
+        print(json.dumps(jsonable(doc)))
+        return 0
+    print(f"{'stage':48s} {'paper ms':>9s} {'budget ms':>10s} {'ours p50':>9s}  met")
+    for r in doc["table"]:
+        def f(x):
+            return "-" if x is None else f"{x:.0f}" if x >= 10 else f"{x:.1f}"
+        print(f"{r['stage']:48s} {f(r['paper_ms']):>9s} {f(r['budget_ms']):>10s} {f(r['ours_p50_ms']):>9s}  "
+              f"{'-' if r['met'] is None else 'yes' if r['met'] else 'NO'}")
+    print(f"sequential in-process throughput: {doc['in_process']['sequential_throughput_per_min']} /min")
+    print(f"station throughput per min (landmark replicas): {doc['throughput_per_min']} (budget >= 100)")
+    for m in not_measured:
+        print(f"not measured: {m}")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("process", help="run the station's nodes on one capture folder in this process (no sockets)")
+    p.add_argument("capture", help="a capture folder (capture.json, calibration.json, c1.jpg, c2.jpg, depth.png, background.png)")
+    p.add_argument("--out", required=True, help="output root; the avatar goes to OUT/<capture_id>/")
+    p.add_argument("--no-helmet", action="store_true", help="export without the helmet")
+    p.add_argument("--generic-face", action="store_true", help="use the reference texture instead of the photo (paper §7)")
+    p.add_argument("--launch", default="replay",
+                   help="the launch file whose nodes and parameters to run (default: the shipped replay.yaml)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_process)
+
+    p = subparsers.add_parser("evaluate", help="process synthetic captures and report errors against truth.json")
+    p.add_argument("recordings", help="a folder of capture folders with truth.json (or one capture folder)")
+    p.add_argument("--out", default=None, help="keep the avatars here (default: a temporary folder)")
+    p.add_argument("--limit", type=int, default=None, help="at most this many captures")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = subparsers.add_parser("bench", help="per-stage timings beside paper Table 1, latency and throughput")
+    p.add_argument("recordings", help="a folder of capture folders")
+    p.add_argument("--repeats", type=int, default=1, help="passes over the captures in process (default 1)")
+    p.add_argument("--warmup", type=int, default=1, help="untimed runs first, to load every model (default 1)")
+    p.add_argument("--limit", type=int, default=None, help="at most this many captures")
+    p.add_argument("--seconds", type=float, default=60.0, help="throughput window through the station (default 60)")
+    p.add_argument("--no-station", action="store_true", help="only the in-process part")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=cmd_bench)

@@ -1,0 +1,184 @@
+"""``avatarbooth evaluate``: synthetic captures through the station's graph, errors against truth.json.
+
+Each capture folder holding a ``truth.json`` (``avatarbooth synth``) runs through
+:class:`avatarbooth.pipeline.inprocess.Pipeline`; the absolute errors (height, IPD, face weights,
+gender, reprojection, landmarks) are reported beside DESIGN.md's accuracy targets.
+"""
+from __future__ import annotations
+
+import math
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+#: DESIGN.md accuracy targets
+TARGETS = {"height_cm_mean": 1.0, "ipd_mm_mean": 1.0, "face_weights_rmse": 0.15, "landmark_nme": 0.05,
+           "face_weights_rmse_1px": 0.05}
+
+
+def _stats(values) -> dict:
+    a = np.abs(np.asarray([v for v in values if v is not None and np.isfinite(v)], float))
+    if a.size == 0:
+        return {"mean": None, "std": None, "max": None, "n": 0}
+    return {"mean": round(float(a.mean()), 4), "std": round(float(a.std()), 4), "max": round(float(a.max()), 4),
+            "n": int(a.size)}
+
+
+def _signed_mean(values) -> float | None:
+    return round(float(np.mean(values)), 4) if values else None
+
+
+def landmark_nme(points: np.ndarray, truth: np.ndarray, subset=slice(None)) -> float:
+    """Mean point-to-point error over the 68 points (or ``subset``) of (68, 2) arrays, divided by
+    the outer-eye-corner distance (36–45) of the truth."""
+    d = float(np.linalg.norm(truth[36] - truth[45]))
+    return float(np.mean(np.linalg.norm(points[subset] - truth[subset], axis=1)) / d)
+
+
+def face_weights_from_noisy_landmarks(pipeline, landmarks, capture, sigma_px: float, rng: np.random.Generator,
+                                      face_names) -> np.ndarray | None:
+    """(n_face,) weights the graph's face-fit node finds on the truth landmarks projected into c1
+    and c2 with ``sigma_px`` Gaussian noise and triangulated (DESIGN accuracy: RMSE ≤ 0.05 at
+    1 px). ``landmarks``: the capture's FaceLandmarks, whose 3-D points are replaced (no pupils,
+    no detector: the plain Eq. 2). None when the fit fails."""
+    import msgspec
+
+    from avatarbooth.cameras import triangulate
+
+    q = np.asarray(capture.truth["landmarks_3d"], float)
+    cal = capture.calibration
+    p1 = cal.c1.project(q) + rng.normal(0, sigma_px, (68, 2))
+    p2 = cal.c2.project(q) + rng.normal(0, sigma_px, (68, 2))
+    X, _ = triangulate(cal.c1, cal.c2, p1, p2)
+    noisy = msgspec.structs.replace(landmarks, landmarks_3d=np.asarray(X, np.float64), faces={}, timings_ms={})
+    graph = pipeline.graph
+    shapes = [m for m in graph.call(graph.producer("FaceShape"), {"FaceLandmarks": noisy}, capture.capture_id)
+              if m.schema == "FaceShape"]
+    if not shapes:
+        return None
+    return np.array([shapes[0].weights[n] for n in face_names], float)
+
+
+def evaluate_capture(capture, rig, result, rng: np.random.Generator, pipeline=None) -> dict:
+    """Absolute errors of one processed capture (a PipelineResult) against its truth.json.
+
+    ``pipeline`` (the one that processed it) also gives the face weights from 1 px landmarks."""
+    t = capture.truth
+    row: dict = {"capture_id": capture.capture_id, "status": result.status, "stage": result.stage,
+                 "reason": result.reason}
+    lm, face, body = (result.messages.get(k) for k in ("landmarks", "face_fit", "body_fit"))
+    if body is not None:
+        row["height_cm_signed"] = (float(body.height_m) - float(t["height_m"])) * 100.0
+        row["height_cm"] = abs(row["height_cm_signed"])
+        torso = [n for n in rig.body_names if n != "female" and n in body.weights and n in t.get("body_weights", {})]
+        if torso:
+            row["torso_weights_mae"] = float(np.mean([abs(body.weights[n] - t["body_weights"][n]) for n in torso]))
+        if t.get("gender") in ("female", "male"):
+            row["gender_correct"] = bool((body.gender or {}).get("label") == t["gender"])
+    if face is not None:
+        row["ipd_mm_signed"] = float(face.ipd_mm) - float(t["ipd_mm"])
+        row["ipd_mm"] = abs(row["ipd_mm_signed"])
+        if "ipd_mm_eyeball_centres" in t:  # synth truth: ipd_mm = rendered pupils; the old truth for reference
+            row["ipd_mm_eyeball_centres_signed"] = float(face.ipd_mm) - float(t["ipd_mm_eyeball_centres"])
+            row["ipd_mm_eyeball_centres"] = abs(row["ipd_mm_eyeball_centres_signed"])
+        tw = t.get("face_weights") or {}
+        if tw:
+            w = np.array([face.weights[n] for n in rig.face_names], float)
+            w_true = np.array([tw[n] for n in rig.face_names], float)
+            row["face_weights_se"] = float(np.mean((w - w_true) ** 2))
+    if lm is not None:
+        row["reprojection_px"] = float(np.mean(lm.reprojection_px))
+        q_true = np.asarray(t["landmarks_3d"], float)
+        err3 = np.linalg.norm(np.asarray(lm.landmarks_3d, float) - q_true, axis=1) * 1000.0
+        row["landmark_3d_mm"] = float(np.mean(err3))
+        row["landmark_3d_inner_mm"] = float(np.mean(err3[17:]))
+        nmes, inner = [], []
+        for k, name in enumerate(("c1", "c2")):
+            truth_2d = capture.calibration.cameras[name].project(q_true)
+            p2 = np.asarray(lm.points_2d[k], float)
+            nmes.append(landmark_nme(p2, truth_2d))
+            inner.append(landmark_nme(p2, truth_2d, slice(17, 68)))
+        row["landmark_nme"] = float(np.mean(nmes))
+        row["landmark_nme_inner"] = float(np.mean(inner))
+        if t.get("face_weights") and pipeline is not None:
+            w1 = face_weights_from_noisy_landmarks(pipeline, lm, capture, 1.0, rng, rig.face_names)
+            if w1 is not None:
+                w_true = np.array([t["face_weights"][n] for n in rig.face_names], float)
+                row["face_weights_se_1px"] = float(np.mean((w1 - w_true) ** 2))
+    row["processing_ms"] = result.timings_ms.get("processing")
+    return row
+
+
+def summarize_evaluation(rows: list[dict]) -> dict:
+    """The evaluate JSON: errors over all captures (absolute), beside DESIGN.md's targets."""
+    def col(key):
+        return [r[key] for r in rows if key in r]
+
+    se = col("face_weights_se")
+    se1 = col("face_weights_se_1px")
+    g = col("gender_correct")
+    out = {
+        "count": len(rows),
+        "exported": sum(r["status"] == "exported" for r in rows),
+        "failed": [{k: r[k] for k in ("capture_id", "stage", "reason")} for r in rows if r["status"] == "failed"],
+        "height_cm": _stats(col("height_cm")),
+        "ipd_mm": _stats(col("ipd_mm")),
+        "ipd_mm_vs_eyeball_centres": _stats(col("ipd_mm_eyeball_centres")),
+        "face_weights_rmse": round(math.sqrt(float(np.mean(se))), 4) if se else None,
+        "face_weights_rmse_1px": round(math.sqrt(float(np.mean(se1))), 4) if se1 else None,
+        "gender_accuracy": round(float(np.mean(g)), 4) if g else None,
+        "reprojection_px": _stats(col("reprojection_px"))["mean"],
+        "landmark_nme": _stats(col("landmark_nme")),
+        "landmark_nme_inner": _stats(col("landmark_nme_inner")),
+        "bias": {"height_cm": _signed_mean(col("height_cm_signed")), "ipd_mm": _signed_mean(col("ipd_mm_signed")),
+                 "ipd_mm_vs_eyeball_centres": _signed_mean(col("ipd_mm_eyeball_centres_signed"))},
+        "landmark_3d_mm": _stats(col("landmark_3d_mm")),
+        "landmark_3d_inner_mm": _stats(col("landmark_3d_inner_mm")),
+        "torso_weights_mae": _stats(col("torso_weights_mae"))["mean"],
+        "targets": TARGETS,
+    }
+    checks = {}
+    if out["height_cm"]["mean"] is not None:
+        checks["height_cm_mean"] = out["height_cm"]["mean"] <= TARGETS["height_cm_mean"]
+    if out["ipd_mm"]["mean"] is not None:
+        checks["ipd_mm_mean"] = out["ipd_mm"]["mean"] <= TARGETS["ipd_mm_mean"]
+    if out["face_weights_rmse"] is not None:
+        checks["face_weights_rmse"] = out["face_weights_rmse"] <= TARGETS["face_weights_rmse"]
+    if out["face_weights_rmse_1px"] is not None:
+        checks["face_weights_rmse_1px"] = out["face_weights_rmse_1px"] <= TARGETS["face_weights_rmse_1px"]
+    if out["landmark_nme"]["mean"] is not None:
+        checks["landmark_nme"] = out["landmark_nme"]["mean"] <= TARGETS["landmark_nme"]
+    out["met"] = checks
+    return out
+
+
+def evaluate_recordings(recordings: str | Path, out_dir: str | Path | None = None, limit: int | None = None,
+                        progress=None) -> dict:
+    """Process every capture folder with a truth.json under ``recordings`` and compare."""
+    from avatarbooth.recording import list_captures, read_capture
+    from avatarbooth.rig import load_rig
+
+    folders = [f for f in list_captures(recordings) if (f / "truth.json").is_file()]
+    if limit:
+        folders = folders[:limit]
+    if not folders:
+        raise FileNotFoundError(f"{recordings}: no capture folder with a truth.json; make some with "
+                                "`avatarbooth synth --out DIR --count 20`")
+    from .inprocess import Pipeline
+
+    rig = load_rig()
+    rng = np.random.default_rng(0)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="avatarbooth-eval-") as tmp, \
+            Pipeline(Path(out_dir) if out_dir else Path(tmp)) as pipeline:
+        for folder in folders:
+            cap = read_capture(folder)
+            result = pipeline.run(folder)
+            row = evaluate_capture(cap, rig, result, rng, pipeline)
+            rows.append(row)
+            if progress:
+                progress(row)
+    summary = summarize_evaluation(rows)
+    summary["captures"] = [{k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()} for r in rows]
+    return summary

@@ -1,0 +1,173 @@
+"""``avatarbooth bench``, through the station: latency and throughput of ``launch/replay.yaml``.
+
+The launched station (one process per node, the bus between them) replays capture folders:
+first one capture at a time (latency: requested -> exported, DESIGN.md Budgets), then a backlog
+kept ``backlog`` deep for ``seconds`` (sustained throughput), once per landmark replica count.
+"""
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+from .bench import percentile
+from .inprocess import LAUNCH
+
+
+def _launch_station(recordings_dir: Path, landmark_replicas: int, work: Path):
+    """A replay station (launch/replay.yaml) with ``landmark_replicas`` landmark detectors, its
+    store and output under ``work``; returns the launcher's Station (not started)."""
+    from avatarbooth.launch.launcher import load_launch
+
+    station = load_launch(LAUNCH, out=str(work / "out"), store=str(work / "store"), run_dir=str(work / "run"))
+    for node in station.nodes:
+        if node.name == "landmark_detector":
+            node.replicas = int(landmark_replicas)
+    return station
+
+
+class _Driver:
+    """The ``until`` callback of ``run_station``: latency one capture at a time, then a backlog
+    replayed under new capture ids for ``seconds`` (kept ``backlog`` deep), then the drain."""
+
+    def __init__(self, station, folders, latency_count: int, seconds: float, backlog: int, drain_s: float):
+        self.station, self.folders = station, folders
+        self.latency_count, self.seconds, self.backlog, self.drain_s = latency_count, seconds, backlog, drain_s
+        self.client = None
+        self.phase = "latency"
+        self.n = 0
+        self.current = None
+        self.latency: list[dict] = []
+        self.submitted: list[str] = []
+        self.t0 = self.t_stop = self.t_drain = 0.0
+        self.error = ""
+
+    def submit(self, tag: str) -> str:
+        folder = self.folders[self.n % len(self.folders)]
+        self.n += 1
+        rep = self.client.request("coordinator", {"cmd": "capture", "recording": str(folder),
+                                                  "capture_id": f"{folder.name}-{tag}{self.n}"}, timeout_s=30)
+        if "error" in rep:
+            raise RuntimeError(f"{folder}: {rep['error']}")
+        return rep["capture_id"]
+
+    def rows(self, ids) -> list[dict]:
+        return self.client.request("coordinator", {"cmd": "status", "ids": list(ids)}, timeout_s=30).get("captures", [])
+
+    def __call__(self, launcher):
+        from avatarbooth.runtime.client import StationClient
+
+        try:
+            if self.client is None:
+                self.client = StationClient(self.station.endpoints, curve=self.station.curve)
+            now = time.time()
+            if self.phase == "latency":
+                if self.current is None:
+                    if len(self.latency) >= self.latency_count:
+                        self.phase, self.t0 = "throughput", now
+                        return None
+                    self.current = (self.submit("lat"), now)
+                    return None
+                row = self.rows([self.current[0]])
+                if row and row[0]["state"] in ("exported", "failed"):
+                    self.latency.append(row[0])
+                    self.current = None
+                elif now - self.current[1] > self.station.capture_deadline_s + 30:
+                    self.error = f"capture {self.current[0]} not terminal after {now - self.current[1]:.0f} s"
+                    return 1
+                return None
+            open_ids = [r["capture_id"] for r in self.rows(self.submitted) if r["state"] not in ("exported", "failed")]
+            if self.phase == "throughput":
+                for _ in range(max(0, self.backlog - len(open_ids))):
+                    self.submitted.append(self.submit("tp"))
+                if now - self.t0 >= self.seconds:
+                    self.phase, self.t_stop = "drain", now
+                return None
+            if not open_ids:
+                return 0
+            if now - self.t_stop > self.drain_s:
+                self.error = f"{len(open_ids)} capture(s) still not terminal {self.drain_s:.0f} s after the backlog stopped"
+                return 1
+            return None
+        except Exception as exc:  # noqa: BLE001 - end the run with the reason
+            self.error = f"{type(exc).__name__}: {exc}"
+            return 1
+
+
+def _latency_summary(rows: list[dict], skip_first: bool = True) -> dict:
+    ms = [1000.0 * (r["finished_at"] - r["requested_at"]) for r in rows
+          if r.get("finished_at") and r["state"] == "exported"]
+    if skip_first and len(ms) > 1:
+        ms = ms[1:]  # the first capture warms caches in every node
+    return {"p50": percentile(ms, 50), "p95": percentile(ms, 95), "n": len(ms),
+            "failed": sum(r["state"] == "failed" for r in rows)}
+
+
+def measure_station(recordings: str | Path, landmark_replicas: int, seconds: float = 60.0, latency_count: int = 6,
+                    backlog: int = 16, drain_s: float = 180.0) -> dict:
+    """Latency (one capture at a time) and sustained throughput (a backlog for ``seconds``)
+    through ``launch/replay.yaml`` with ``landmark_replicas`` landmark detectors (DESIGN Budgets).
+
+    Throughput counts captures exported in the window [first export of the backlog,
+    +``seconds``]; "lost" are submitted captures that never reached a terminal state.
+    """
+    from avatarbooth.launch.launcher import run_station
+    from avatarbooth.recording import list_captures
+
+    folders = list_captures(recordings)
+    if not folders:
+        raise FileNotFoundError(f"{recordings}: no capture folders")
+    with tempfile.TemporaryDirectory(prefix="avatarbooth-station-") as tmp:
+        station = _launch_station(Path(recordings), landmark_replicas, Path(tmp))
+        driver = _Driver(station, folders, latency_count, seconds, backlog, drain_s)
+        code = run_station(station, until=driver, quiet=True)
+        # the station is stopped now; the catalogue outlives it: read the backlog's rows from the store
+        from avatarbooth.store import CaptureStore
+
+        store = CaptureStore(station.store)
+        try:
+            tp_rows = [store.catalogue.get(cid) for cid in driver.submitted]
+        finally:
+            store.close()
+    tp_rows = [r for r in tp_rows if r is not None]
+    done = sorted(r["finished_at"] for r in tp_rows if r["state"] == "exported" and r.get("finished_at"))
+    per_min = None
+    window = None
+    if done:
+        t_a = done[0]
+        t_b = min(t_a + seconds, done[-1])
+        in_window = [t for t in done if t_a < t <= t_b]
+        if t_b > t_a and in_window:
+            window = t_b - t_a
+            per_min = round(60.0 * len(in_window) / window, 1)
+    return {
+        "landmark_replicas": landmark_replicas,
+        "exit_code": code, "error": driver.error,
+        "latency_ms": _latency_summary(driver.latency),
+        "per_min": per_min, "window_s": round(window, 1) if window else None,
+        "submitted": len(driver.submitted), "exported": len(done),
+        "failed": sum(r["state"] == "failed" for r in tp_rows),
+        "lost": len(driver.submitted) - sum(r["state"] in ("exported", "failed") for r in tp_rows),
+        "failures": sorted({f"{r['stage']}: {r['reason']}" for r in tp_rows if r["state"] == "failed"})[:5],
+    }
+
+
+def bench_station(recordings: str | Path, seconds: float, replicas=(1, 2), latency_count: int = 6) -> dict:
+    """Latency and throughput through the launched station (``launch/replay.yaml``), one launch
+    per landmark replica count. Returns what was measured and, under "not_measured", what could
+    not be and why."""
+    out: dict = {"not_measured": [], "runs": {}}
+    for r in replicas:
+        try:
+            res = measure_station(recordings, r, seconds, latency_count)
+        except Exception as exc:  # noqa: BLE001 - report, do not hide
+            out["runs"][str(r)] = None
+            out["not_measured"].append(f"station with {r} landmark replica(s): {type(exc).__name__}: {exc}")
+            continue
+        out["runs"][str(r)] = res
+        if res["error"]:
+            out["not_measured"].append(f"station with {r} landmark replica(s) ended early: {res['error']}")
+    out["throughput_per_min"] = {str(r): (out["runs"].get(str(r)) or {}).get("per_min") for r in replicas}
+    lat = [(k, v["latency_ms"]) for k, v in out["runs"].items() if v and v["latency_ms"]["p50"] is not None]
+    out["latency_ms"] = min(lat, key=lambda kv: kv[1]["p50"])[1] | {"landmark_replicas": int(min(lat, key=lambda kv: kv[1]["p50"])[0])} if lat else None
+    return out
