@@ -1,5 +1,5 @@
-"""End to end in one process (issue 8): `avatarbooth process`, `evaluate`, `bench` on a synthetic
-capture, and clear reports of stages that are not available."""
+"""End to end in one process: `avatarbooth process`, `evaluate`, `bench` on a synthetic capture,
+through the nodes of launch/replay.yaml on the in-process transport."""
 from __future__ import annotations
 
 import json
@@ -19,30 +19,32 @@ def capture_dir(tmp_path_factory):
     return out / "syn-0021-000"
 
 
-def _stages_present() -> list[str]:
-    from avatarbooth.pipeline import STAGES, StageUnavailable, stage_function
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    from avatarbooth.pipeline.inprocess import Pipeline
 
-    missing = []
-    for s in STAGES:
-        try:
-            stage_function(s)
-        except StageUnavailable:
-            missing.append(s)
-    return missing
+    with Pipeline(tmp_path_factory.mktemp("avatars")) as p:
+        yield p
 
 
 @pytest.fixture(scope="module")
-def processed(capture_dir, tmp_path_factory):
-    missing = _stages_present()
-    if missing:
-        pytest.skip(f"stages not in this checkout yet: {missing}")
-    from avatarbooth.pipeline import run_pipeline
+def processed(capture_dir, pipeline):
     from avatarbooth.recording import read_capture
-    from avatarbooth.rig import load_rig
 
-    out = tmp_path_factory.mktemp("avatars")
-    cap = read_capture(capture_dir)
-    return cap, run_pipeline(cap, load_rig(), out), out
+    return read_capture(capture_dir), pipeline.run(capture_dir), pipeline.out
+
+
+def test_the_pipeline_runs_the_nodes_of_the_replay_launch_file(pipeline):
+    """process/evaluate/bench run the classes and parameters launch/replay.yaml names (not a copy)."""
+    from avatarbooth.launch.launcher import load_launch
+    from avatarbooth.runtime.worker import resolve_node_class
+
+    station = load_launch("replay", out=str(pipeline.out), store=str(pipeline.store))
+    specs = {s.name: s for s in station.nodes if s.name != "coordinator"}
+    assert set(pipeline.graph.nodes) == set(specs)
+    for name, node in pipeline.graph.nodes.items():
+        assert type(node) is resolve_node_class(specs[name].target), name
+        assert node.params == specs[name].params, name
 
 
 def test_process_makes_avatar_files(processed):
@@ -63,22 +65,22 @@ def test_process_makes_avatar_files(processed):
     assert res.timings_ms["processing"] >= sum(res.timings_ms[s] for s in ("landmarks", "face_fit", "export"))
 
 
-def test_process_estimates_are_near_the_truth(processed):
-    from avatarbooth.pipeline import evaluate_capture
+def test_process_estimates_are_near_the_truth(processed, pipeline):
+    from avatarbooth.pipeline.evaluate import evaluate_capture
     from avatarbooth.rig import load_rig
 
     cap, res, _ = processed
-    row = evaluate_capture(cap, load_rig(), res, np.random.default_rng(0))
+    row = evaluate_capture(cap, load_rig(), res, np.random.default_rng(0), pipeline)
     assert row["height_cm"] < 5.0
     assert row["ipd_mm"] < 6.0
     assert row["landmark_3d_inner_mm"] < 10.0
-    assert row["gender_correct"] in (True, False)
+    assert row["gender_correct"] == (res.results["gender"]["label"] == cap.truth["gender"])
+    # the face-fit node on 1 px noisy truth landmarks recovers the rendered weights (DESIGN accuracy)
+    assert row["face_weights_se_1px"] ** 0.5 < 0.1
 
 
 @pytest.mark.slow
 def test_process_command_json(capture_dir, tmp_path, capsys):
-    if _stages_present():
-        pytest.skip("stages missing")
     from avatarbooth.cli import main
 
     code = main(["process", str(capture_dir), "--out", str(tmp_path), "--json"])
@@ -90,8 +92,6 @@ def test_process_command_json(capture_dir, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_evaluate_and_bench_report_the_contract_keys(capture_dir, capsys):
-    if _stages_present():
-        pytest.skip("stages missing")
     from avatarbooth.cli import main
 
     assert main(["evaluate", str(capture_dir.parent), "--json"]) == 0
@@ -109,22 +109,6 @@ def test_evaluate_and_bench_report_the_contract_keys(capture_dir, capsys):
     assert any("station" in m for m in b["not_measured"])
 
 
-def test_a_missing_stage_is_named(capture_dir, monkeypatch):
-    import avatarbooth.pipeline as pipeline
-    from avatarbooth.recording import read_capture
-    from avatarbooth.rig import load_rig
-
-    monkeypatch.setitem(pipeline.STAGE_FUNCTIONS, "face_fit", ("avatarbooth.nodes.no_such_fitter", "fit_face_shape"))
-    monkeypatch.setitem(pipeline.STAGE_FUNCTIONS, "landmarks", ("avatarbooth.nodes.no_such_detector", "detect"))
-    res = pipeline.run_pipeline(read_capture(capture_dir), load_rig(), None)
-    assert res.status == "incomplete" and res.stage == "landmarks"
-    assert "avatarbooth.nodes.no_such_detector" in res.reason and "not available" in res.reason
-    assert res.results["face_fit"]["status"] == "skipped"
-    assert res.results["export"]["status"] == "skipped"
-    with pytest.raises(pipeline.StageUnavailable, match="face_fit"):
-        pipeline.stage_function("face_fit")
-
-
 def test_process_rejects_a_folder_that_is_not_a_capture(tmp_path, capsys):
     from avatarbooth.cli import main
 
@@ -137,10 +121,7 @@ def test_process_rejects_a_folder_that_is_not_a_capture(tmp_path, capsys):
 @pytest.mark.slow
 def test_bench_through_the_launched_station(capture_dir):
     """Latency and a short throughput window through launch/replay.yaml (slow: starts the station)."""
-    if _stages_present():
-        pytest.skip("stages missing")
-    pytest.importorskip("avatarbooth.launch.launcher")
-    from avatarbooth.pipeline import measure_station
+    from avatarbooth.pipeline.station import measure_station
 
     res = measure_station(capture_dir.parent, 1, seconds=8, latency_count=2, backlog=3, drain_s=120)
     assert res["error"] == "" and res["exit_code"] == 0

@@ -2,9 +2,11 @@
 
 The captures run through :class:`avatarbooth.pipeline.inprocess.Pipeline` (the nodes of
 ``launch/replay.yaml`` on the in-process transport) one at a time, on warm models. Each stage's
-time is its node's ``process`` call as the envelope trace records it; gender and body fit are
-the body fitter's own ``timings_ms``; the texture's warp / composite / inpaint the texture
-node's; "capture_io" is the players reading the capture folder. The station part (latency and
+time is the node's own timing of its computation (the message's ``timings_ms``:
+:data:`avatarbooth.pipeline.inprocess.STAGE_TIMING`), as Table 1 times the paper's stages;
+"nodes" gives each node's whole ``process`` call from the envelope trace (message building
+included: the texture node's PNG encoding, the exporter's PNG decoding); "capture_io" is the
+players reading the capture folder; "processing" runs from the players' end to the last node's. The station part (latency and
 throughput through the launched station) is :mod:`avatarbooth.pipeline.station`.
 """
 from __future__ import annotations
@@ -50,6 +52,7 @@ def bench_in_process(recordings: str | Path, repeats: int = 1, warmup: int = 1, 
         raise FileNotFoundError(f"{recordings}: no capture folders; make some with `avatarbooth synth --out DIR --count 5`")
     per_stage: dict[str, list[float]] = {s: [] for s in (*STAGES, "body_fit+gender", "capture_io")}
     sub: dict[str, list[float]] = {"texture_warp": [], "texture_composite": [], "texture_inpaint": []}
+    node_ms: dict[str, list[float]] = {}
     processing: list[float] = []
     statuses: dict[str, int] = {}
     n = 0
@@ -67,6 +70,8 @@ def bench_in_process(recordings: str | Path, repeats: int = 1, warmup: int = 1, 
                         per_stage[s].append(res.timings_ms[s])
                 if res.results.get("body_fit", {}).get("status") == "ok":
                     per_stage["body_fit+gender"].append(res.timings_ms["body_fit"] + res.timings_ms["gender"])
+                for name, ms in res.node_ms.items():
+                    node_ms.setdefault(name, []).append(ms)
                 if "capture_io" in res.timings_ms:
                     per_stage["capture_io"].append(res.timings_ms["capture_io"])
                 tex = res.messages.get("texture")
@@ -84,6 +89,7 @@ def bench_in_process(recordings: str | Path, repeats: int = 1, warmup: int = 1, 
                                     what="the players reading the capture folder (JPEG bytes + 16-bit PNG decode)")
     return {
         "runs": n, "statuses": statuses, "stages": stages,
+        "nodes": {name: _summary(v) for name, v in node_ms.items()},
         "processing_ms": {"p50": percentile(processing, 50), "p95": percentile(processing, 95), "n": len(processing)},
         "sequential_throughput_per_min": round(60000.0 / float(np.mean(processing)), 1) if processing else None,
     }

@@ -103,6 +103,7 @@ def cmd_bench(args) -> int:
         processing = dict(station["latency_ms"], source="station")
     doc = {
         "stages": local["stages"],
+        "nodes": local["nodes"],
         "processing_ms": processing,
         "processing_ms_in_process": local["processing_ms"],
         "in_process": {"runs": local["runs"], "statuses": local["statuses"],

@@ -28,6 +28,13 @@ STAGES = ("landmarks", "face_fit", "texture", "gender", "body_fit", "export")
 STAGE_OF_SCHEMA = {"FaceLandmarks": "landmarks", "FaceShape": "face_fit", "FaceTexture": "texture",
                    "BodyShape": "body_fit", "AvatarReady": "export"}
 
+#: where each stage's time is read: (the stage whose message carries it, key of its timings_ms) —
+#: the node's own timing of the stage's computation; the node's whole ``process`` call (message
+#: building and encoding included, e.g. the texture's PNG) is in ``PipelineResult.node_ms``
+STAGE_TIMING = {"landmarks": ("landmarks", "total_ms"), "face_fit": ("face_fit", "total_ms"),
+                "texture": ("texture", "texture"), "gender": ("body_fit", "gender"),
+                "body_fit": ("body_fit", "body_fit"), "export": ("export", "export")}
+
 #: the launch file whose graph the one-process commands run
 LAUNCH = "replay"
 
@@ -54,9 +61,10 @@ class PipelineResult:
         status: "exported" | "failed".
         stage: the stage that failed ("" when exported); reason: why, for a person.
         results: per-stage JSON-able results ({"status": "ok" | "failed" | "skipped", ...}).
-        timings_ms: per-stage time of the node's work (ms), "capture_io" (the players reading the
-            folder) and "processing" (the players are done -> the last node is done: the stages and the
-            transport between them).
+        timings_ms: per-stage time (ms) as the node measured the stage (:data:`STAGE_TIMING`),
+            "capture_io" (the players reading the folder) and "processing" (the players are done
+            -> the last node is done: the nodes and the transport between them).
+        node_ms: each node's ``process`` call (ms), from the envelope trace.
         files: the avatar files written by the exporter.
         messages: {stage: the message that stage published} (FaceLandmarks, FaceShape, ...), for evaluate.
         trace: every node call [(node, started_at s, ms)].
@@ -71,6 +79,7 @@ class PipelineResult:
     results: dict = field(default_factory=dict)
     timings_ms: dict = field(default_factory=dict)
     files: dict = field(default_factory=dict)
+    node_ms: dict = field(default_factory=dict)
     messages: dict = field(default_factory=dict)
     trace: list = field(default_factory=list)
     logs: list = field(default_factory=list)
@@ -78,7 +87,8 @@ class PipelineResult:
     def to_json(self) -> dict:
         return {"capture_id": self.capture_id, "subject": self.subject, "status": self.status, "stage": self.stage,
                 "reason": self.reason, "files": self.files,
-                "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()}, "stages": self.results,
+                "timings_ms": {k: round(v, 2) for k, v in self.timings_ms.items()},
+                "node_ms": {k: round(v, 2) for k, v in self.node_ms.items()}, "stages": self.results,
                 "trace": [{"node": n, "started_at": round(t, 4), "ms": round(ms, 2)} for n, t, ms in self.trace]}
 
 
@@ -158,13 +168,15 @@ class Pipeline:
                 res.messages[STAGE_OF_SCHEMA[s.schema]] = s.message()
         errors = run.errors()
         for name, _, ms in res.trace:
+            res.node_ms[name] = res.node_ms.get(name, 0.0) + ms
+        for stage, (source, key) in STAGE_TIMING.items():
+            msg = res.messages.get(source)
+            if msg is not None and isinstance((msg.timings_ms or {}).get(key), (int, float)):
+                res.timings_ms[stage] = float(msg.timings_ms[key])
+        for name, ms in res.node_ms.items():   # a stage whose node reports no time of its own
             stage = self.stage_of_node.get(name)
-            if stage and stage != "body_fit":      # the body fitter times its two parts itself
-                res.timings_ms[stage] = res.timings_ms.get(stage, 0.0) + ms
-        body = res.messages.get("body_fit")
-        if body is not None:
-            for k in ("gender", "body_fit"):
-                res.timings_ms[k] = float(body.timings_ms.get(k, 0.0))
+            if stage and stage in res.messages and stage not in res.timings_ms:
+                res.timings_ms[stage] = ms
         devices = [(t, ms) for n, t, ms in res.trace if n in self.device_nodes]
         rest = [(t, ms) for n, t, ms in res.trace if n not in self.device_nodes]
         if devices:

@@ -13,8 +13,9 @@ and the workers do, in the same order of ideas:
 - a node with several inputs is a join: it runs once per run (``run_id``, else ``capture_id``)
   when all of them have arrived;
 - ``process`` is called through :func:`avatarbooth.runtime.node.call_process`, so a
-  ``StageFailure`` or an exception becomes the same ``StageError`` as in the station, and a
-  failed run gets no more joins;
+  ``StageFailure`` or an exception becomes the same ``StageError`` as in the station (and a
+  message that does not decode, the worker's "bad_message" one), and a failed run gets no more
+  joins;
 - each node's call is appended to the envelope's trace (``TraceEntry``: stage, started_at, ms),
   merged over a join's inputs, so the last message's envelope times every stage of its capture.
 
@@ -28,7 +29,7 @@ import collections
 import time
 from dataclasses import dataclass, field
 
-from avatarbooth.messages import Message, StageError, TraceEntry, decode, encode, make_envelope
+from avatarbooth.messages import Message, MessageError, StageError, TraceEntry, decode, encode, make_envelope
 
 from .node import Context, Node, call_process, default_logger
 from .worker import merge_traces, resolve_node_class
@@ -157,12 +158,21 @@ class InProcessGraph:
                 self._queue.append((node, [sent]))
 
     def _work(self, node: Node, parts: list[Sent], route: bool = True) -> None:
-        inputs, envelopes = {}, {}
+        inputs, envelopes, bad = {}, {}, None
         for part in parts:
-            env, msg = decode(part.frames)
+            try:
+                env, msg = decode(part.frames)
+            except MessageError as exc:        # what the station's worker answers to a malformed message
+                bad = str(exc)
+                continue
             inputs[env.schema], envelopes[env.schema] = msg, env
         first = parts[0].envelope
-        trace = merge_traces([e.trace for e in envelopes.values()])
+        trace = merge_traces([p.envelope.trace for p in parts])
+        if bad is not None:
+            err = StageError(stage=node.name, reason=f"received a malformed message: {bad}", kind="bad_message",
+                             node=node.name)
+            self._publish(err, node.name, first.capture_id, first.run_id, first.overrides, trace, route)
+            return
 
         def publish(m, capture_id, run_id, overrides):
             self._publish(m, node.name, capture_id, run_id, overrides, trace, route)
@@ -174,7 +184,13 @@ class InProcessGraph:
         outputs, _ = call_process(node, inputs, ctx)
         trace = trace + [TraceEntry(stage=node.name, replica=node.replica, started_at=t0, ms=(time.time() - t0) * 1e3)]
         for out in outputs:
-            self._publish(out, node.name, first.capture_id, first.run_id, first.overrides, trace, route)
+            try:
+                self._publish(out, node.name, first.capture_id, first.run_id, first.overrides, trace, route)
+            except MessageError as exc:       # the codec refuses it: the station could not send it either
+                err = StageError(stage=node.name, reason=f"returned a message that cannot be sent: {exc}",
+                                 kind="exception", node=node.name)
+                self._publish(err, node.name, first.capture_id, first.run_id, first.overrides, trace, route)
+                return
 
     # ------------------------------------------------------------------ one node alone
     def producer(self, schema: str) -> str:
