@@ -54,9 +54,12 @@ def test_the_launch_files_nodes_run_joined_by_capture_in_dataflow_order(tmp_path
     assert stages[0] == "coordinator" and stages[-1] == "exporter"
     assert set(stages) == {"coordinator", "dslr_trigger", "depth_grabber", "landmark_detector", "face_fitter",
                            "texture_builder", "body_fitter", "exporter"}
-    # the players' JPEG bytes went through the codec without a copy on encode
-    pair = run.last("StereoPair")
-    assert isinstance(pair.frames[2], (bytes, memoryview)) and pair.message().c1_jpeg == b"\xff\xd8fake-jpeg-c1"
+    # through the codec: blobs and arrays are framed without a copy (views of the producer's
+    # buffers), decoded strictly for each consumer
+    pair, depth = run.last("StereoPair"), run.last("DepthFrame")
+    assert pair.message().c1_jpeg == b"\xff\xd8fake-jpeg-c1"
+    assert isinstance(depth.frames[2], memoryview) and not isinstance(depth.frames[2].obj, bytes)
+    assert depth.message().depth.shape == (424, 512)
     assert (tmp_path / "out" / "c0" / "avatar.json").is_file()
 
 

@@ -23,7 +23,8 @@ Unit tests without sockets (through the real codec, so wire errors show up here)
     out = run_inline(FaceFitter, {"FaceLandmarks": msg}, params={}, overrides={})
     node = InlineNode(FaceFitter, params={}); node.run({"FaceLandmarks": msg})
 
-Modules: ``node`` (the API), ``testing`` (inline runs), ``protocol`` (bus protocol, endpoints,
+Modules: ``node`` (the API), ``testing`` (inline runs), ``inprocess`` (a launch file's nodes in
+one process: the transport of ``avatarbooth process``, ``evaluate`` and ``bench``), ``protocol`` (bus protocol, endpoints,
 CURVE), ``bus`` (the broker: acked, redelivered, byte-bounded work queues, joins),
 ``worker`` (one node process), ``lifecycle`` (signals, parent death, readiness), ``client``
 (talking to a running station), ``mcaprec`` (MCAP record/read), ``commands`` (the CLI),
