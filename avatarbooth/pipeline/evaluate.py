@@ -51,7 +51,11 @@ def face_weights_from_noisy_landmarks(pipeline, landmarks, capture, sigma_px: fl
     p1 = cal.c1.project(q) + rng.normal(0, sigma_px, (68, 2))
     p2 = cal.c2.project(q) + rng.normal(0, sigma_px, (68, 2))
     X, _ = triangulate(cal.c1, cal.c2, p1, p2)
-    noisy = msgspec.structs.replace(landmarks, landmarks_3d=np.asarray(X, np.float64), faces={}, timings_ms={})
+    # no pupils and no detector name (wherever the schema version keeps them): the plain Eq. 2 fit
+    present = {f.name for f in msgspec.structs.fields(landmarks)}
+    cleared = {k: v for k, v in (("faces", {}), ("timings_ms", {}), ("pupils", None), ("backend", ""))
+               if k in present}
+    noisy = msgspec.structs.replace(landmarks, landmarks_3d=np.asarray(X, np.float64), **cleared)
     graph = pipeline.graph
     shapes = [m for m in graph.call(graph.producer("FaceShape"), {"FaceLandmarks": noisy}, capture.capture_id)
               if m.schema == "FaceShape"]

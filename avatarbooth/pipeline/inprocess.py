@@ -209,7 +209,8 @@ class Pipeline:
                 "status": "ok", "best_camera": lm.best_camera, "landmarks_3d": np.round(lm.landmarks_3d, 5).tolist(),
                 "reprojection_px_mean": float(np.mean(lm.reprojection_px)), "qa": jsonable(lm.qa),
                 "crop_offset": list(map(int, lm.crop_offset)), "crop_shape": list(lm.crop.shape),
-                "head_pose_deg": jsonable(extra.get("head_pose_deg", {})), "backend": extra.get("backend"),
+                "head_pose_deg": jsonable(getattr(lm, "head_pose_deg", None) or extra.get("head_pose_deg", {})),
+                "backend": getattr(lm, "backend", None) or extra.get("backend"),
                 "timings_ms": jsonable({k: v for k, v in extra.items() if isinstance(v, (int, float))})}
         face = m.get("face_fit")
         if face is not None:
