@@ -16,6 +16,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
+
+from avatarbooth.runtime import Node
 
 from tests.runtime_helpers import PY, env, fake_graph, make_recording, short_run_dir
 
@@ -74,6 +77,34 @@ def test_a_stage_failure_fails_the_capture_at_that_stage_and_stops_its_joins(tmp
     assert res.results["face_fit"]["status"] == "skipped" and res.results["export"]["status"] == "skipped"
     assert not (tmp_path / "out" / "bad").exists()
     assert [n for n, _, _ in res.trace] == ["dslr_trigger", "depth_grabber", "landmark_detector"]
+
+
+class SilentTexture(Node):
+    """A texture stage that publishes nothing (a bug): the exporter's join never completes."""
+
+    name = "texture_builder"
+    inputs = ["FaceLandmarks"]
+    outputs = ["FaceTexture"]
+
+    def process(self, inputs, ctx):
+        return []
+
+
+def test_a_join_left_incomplete_names_what_the_node_never_got(tmp_path):
+    from avatarbooth.pipeline.inprocess import Pipeline
+
+    launch = fake_graph(tmp_path)
+    doc = yaml.safe_load(launch.read_text())
+    for node in doc["nodes"]:
+        if node["name"] == "texture_builder":
+            node["module"] = "tests.test_one_graph:SilentTexture"
+    launch.write_text(yaml.safe_dump(doc))
+    rec = make_recording(tmp_path / "recs" / "c2", capture_id="c2")
+    with Pipeline(tmp_path / "out", launch=launch) as pipeline:
+        res = pipeline.run(rec)
+    assert res.status == "failed" and res.stage == "export"
+    assert "exporter never got FaceTexture" in res.reason
+    assert res.results["body_fit"]["status"] == "ok" and res.results["export"]["status"] == "failed"
 
 
 def test_a_missing_recording_file_fails_at_the_player_naming_the_file(tmp_path):

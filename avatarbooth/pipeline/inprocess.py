@@ -191,7 +191,8 @@ class Pipeline:
             err = errors[0]
             res.status, res.stage, res.reason = "failed", self.stage_of_node.get(err.stage, err.stage), err.reason
         elif "export" not in res.messages:
-            res.status, res.stage, res.reason = "failed", "export", "no avatar files were written"
+            waiting = "; ".join(f"{n} never got {', '.join(m)}" for n, m in run.unjoined.items())
+            res.status, res.stage, res.reason = "failed", "export", f"no avatar was exported ({waiting or 'no AvatarReady'})"
         if res.status == "failed":
             if res.stage in STAGES:
                 res.results[res.stage] = {"status": "failed", "reason": res.reason}

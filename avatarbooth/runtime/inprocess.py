@@ -57,6 +57,8 @@ class GraphRun:
 
     sent: list[Sent] = field(default_factory=list)
     logs: list[dict] = field(default_factory=list)
+    #: joins left incomplete when no work was left: {node: [the inputs it never got]}
+    unjoined: dict = field(default_factory=dict)
     started_at: float = 0.0
     finished_at: float = 0.0
 
@@ -128,6 +130,8 @@ class InProcessGraph:
             while self._queue:
                 node, parts = self._queue.popleft()
                 self._work(node, parts)
+            for (name, _), parts in self._pending.items():
+                run.unjoined[name] = [s for s in self.nodes[name].inputs if s not in parts]
         finally:
             self._run = None
         run.finished_at = time.time()
