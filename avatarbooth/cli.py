@@ -20,7 +20,7 @@ COMMAND_MODULES = [
     "avatarbooth.console.commands",
     "avatarbooth.avatars",
     "avatarbooth.nodes.exporter.commands",
-    "avatarbooth.pipeline",
+    "avatarbooth.pipeline.commands",
     "avatarbooth.devices.commands",
     "avatarbooth.nodes.landmark_detector.commands",
     "avatarbooth.nodes.face_fitter.commands",
