@@ -1,12 +1,12 @@
 """`avatarbooth devices` and `avatarbooth calibrate stereo|background|depth` (paper §3, §3.2).
 
-    avatarbooth devices [--check launch/station.yaml] --json
+    avatarbooth devices [--check launch/station.yaml] [--virtual-camera JPEG_DIR] [--recorded-depth F.npz ...] --json
         {"cameras": [{model, serial, battery_percent, bus, address, ...}], "depth": [{kind, name, serial}]}
     avatarbooth calibrate stereo --c1 DIR --c2 DIR --pattern 9x6 --square MM --out calibration.json --json
         [--station-board C1.jpg C2.jpg --board-top-height M] [--no-distortion]
         [--depth-intrinsics auto|kinect2|realsense|kinect|FILE.json] [--serial-c1 S --serial-c2 S]
-    avatarbooth calibrate background --calibration calibration.json --device realsense|kinect
-        [--frames 30] [--from-png D1.png ...] [--plate-out background.png] [--distance 1.9] --json
+    avatarbooth calibrate background --calibration calibration.json --device realsense|kinect|orbbec|azure-kinect
+        [--recorded FRAME.npz] [--frames 30] [--from-png D1.png ...] [--plate-out background.png] [--distance 1.9] --json
     avatarbooth calibrate depth --calibration calibration.json --device realsense|kinect|kinect2 --json
 
 Station-frame procedure (``calibrate stereo --station-board``): after the chessboard views, stand
@@ -80,11 +80,20 @@ def cmd_devices(args) -> int:
 
         backend = make_backend({"usb_backend": "sim", "sim_recording": args.sim})
     try:
-        cameras = list_cameras(backend)
+        cameras = [dict(c, backend="ptp") for c in list_cameras(backend)]
     except Exception as exc:  # noqa: BLE001 - e.g. libusb missing: still answer with what we know
         print(f"warning: could not scan USB for cameras: {exc}", file=sys.stderr)
         cameras = []
-    depth = list_depth_devices()
+    from avatarbooth.devices.gphoto import GPhotoMissing, list_gphoto_cameras, use_virtual_camera
+    from avatarbooth.devices.listing import camera_stanza, depth_stanza, devices_text, list_recorded_depth
+
+    try:
+        if args.virtual_camera:
+            use_virtual_camera(args.virtual_camera)
+        cameras += list_gphoto_cameras()
+    except GPhotoMissing as exc:
+        print(f"warning: {exc}", file=sys.stderr)
+    depth = list_depth_devices() + list_recorded_depth(args.recorded_depth)
     if args.check:
         from avatarbooth.devices.preflight import missing_devices_in_file
 
@@ -92,15 +101,17 @@ def cmd_devices(args) -> int:
         _emit(args, {"cameras": cameras, "depth": depth, "missing": problems},
               "\n".join(problems) if problems else f"all devices of {args.check} are present")
         return 1 if problems else 0
-    lines = [f"cameras: {len(cameras)}"] + [f"  {c.get('model', '?')}  serial {c.get('serial', '?')}  "
-                                            f"battery {c.get('battery_percent', '?')}%  {c.get('error', '')}" for c in cameras]
-    lines += [f"depth sensors: {len(depth)}"] + [f"  {d.get('name', d.get('kind'))}  serial {d.get('serial', '?')}  {d.get('error', '')}"
-                                                 for d in depth]
-    _emit(args, {"cameras": cameras, "depth": depth}, "\n".join(lines))
+    usable = [c for c in cameras if "error" not in c]
+    report = {"cameras": cameras, "depth": [dict(d, stanza=depth_stanza(d)) if "error" not in d else d for d in depth],
+              "camera_stanza": camera_stanza(usable) if usable else ""}
+    _emit(args, report, devices_text(cameras, depth))
     return 0
 
 
 # --- calibrate stereo ----------------------------------------------------------------------------
+#: depth sensors whose frames are resampled into the station's 512x424 depth camera
+RESAMPLED = ("realsense", "orbbec", "azure-kinect")
+
 def _depth_camera(choice: str, out: Path):
     """Depth CAM: intrinsics from the sensor's factory values; pose kept from an existing file."""
     from avatarbooth.cameras import Calibration
@@ -109,30 +120,30 @@ def _depth_camera(choice: str, out: Path):
     old = Calibration.load(out).depth if out.is_file() else None
     pose = (old.R, old.t) if old is not None else None
     note = ""
-    if choice in ("realsense", "kinect") or (choice == "auto"):
+    if choice in RESAMPLED + ("kinect", "auto"):
         from avatarbooth.devices.depth import list_depth_devices, open_depth_source
 
         devs = [d for d in list_depth_devices() if "error" not in d]
         if choice == "auto":
-            choice = {"realsense": "realsense", "kinect2": "kinect"}.get(devs[0]["kind"], "kinect2") if devs else "kinect2"
+            choice = {"kinect2": "kinect"}.get(devs[0]["kind"], devs[0]["kind"]) if devs else "kinect2"
             if not devs:
                 note = "no depth sensor attached: Kinect v2 nominal factory intrinsics written; run `calibrate depth` with the sensor"
-        if choice in ("realsense", "kinect"):
+        if choice in RESAMPLED + ("kinect",):
             src = open_depth_source(choice)
             try:
                 params = src.factory_intrinsics()
                 serial = src.serial
             finally:
                 src.close()
-            if choice == "realsense":  # the frames are resampled to the station's 512x424 Kinect-like camera
-                note = f"RealSense {serial}: frames are resampled into the 512x424 depth camera; its own intrinsics were {params}"
+            if choice in RESAMPLED:  # the frames are resampled to the station's 512x424 Kinect-like camera
+                note = f"{choice} {serial}: frames are resampled into the 512x424 depth camera; its own intrinsics were {params}"
                 params = KINECT2_FACTORY
             return depth_camera_from_factory(params, pose, serial), note
     if choice == "kinect2":
         return depth_camera_from_factory(KINECT2_FACTORY, pose, old.serial if old else ""), note
     path = Path(choice)
     if not path.is_file():
-        raise ValueError(f"--depth-intrinsics {choice}: use auto, kinect2, realsense, kinect or a JSON file "
+        raise ValueError(f"--depth-intrinsics {choice}: use auto, kinect2, realsense, kinect, orbbec, azure-kinect or a JSON file "
                          "{image_size, fx, fy, cx, cy, dist}")
     return depth_camera_from_factory(json.loads(path.read_text()), pose, old.serial if old else ""), f"intrinsics from {path}"
 
@@ -194,8 +205,8 @@ def cmd_calibrate_background(args) -> int:
             frames = _read_pngs(args.from_png)
         else:
             if not args.device:
-                raise CalibrationInputError("give --device realsense|kinect (or --from-png depth frames)")
-            src = open_depth_source(args.device, serial=args.serial or "", K_dst=calib.depth.K)
+                raise CalibrationInputError("give --device realsense|kinect|orbbec|azure-kinect (or --from-png depth frames)")
+            src = open_depth_source(args.device, serial=args.serial or "", K_dst=calib.depth.K, recorded=args.recorded or "")
             try:
                 frames = [src.grab()[0] for _ in range(args.frames)]
             finally:
@@ -232,6 +243,10 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--sim", metavar="CAPTURE_DIR", help="list simulated EOS bodies serving this capture's JPEGs")
     p.add_argument("--check", metavar="LAUNCH_FILE", help="check the launch file's device nodes; name every missing device")
+    p.add_argument("--virtual-camera", metavar="JPEG_DIR",
+                   help="list libgphoto2's virtual camera serving this folder's JPEG (instead of the USB cameras)")
+    p.add_argument("--recorded-depth", nargs="+", metavar="FRAME_NPZ",
+                   help="list recorded Orbbec / Azure Kinect SDK frames (tools/make_depth_fixtures.py) as sensors")
     p.set_defaults(func=cmd_devices)
 
     cal = subparsers.add_parser("calibrate", help="calibrate the station: stereo DSLRs, background plate, depth intrinsics")
@@ -256,7 +271,8 @@ def register(subparsers) -> None:
 
     b = sub.add_parser("background", help="capture D_bg (median of frames) and the depth sensor's pose from the floor")
     b.add_argument("--calibration", default="calibration.json")
-    b.add_argument("--device", choices=["realsense", "kinect"])
+    b.add_argument("--device", choices=["realsense", "kinect", "orbbec", "azure-kinect"])
+    b.add_argument("--recorded", metavar="FRAME_NPZ", help="orbbec / azure-kinect: a recorded SDK frame instead of the sensor")
     b.add_argument("--serial", default="")
     b.add_argument("--frames", type=int, default=30)
     b.add_argument("--from-png", nargs="+", metavar="DEPTH_PNG", help="use recorded 16-bit depth PNGs instead of a sensor")
@@ -268,6 +284,6 @@ def register(subparsers) -> None:
 
     d = sub.add_parser("depth", help="write the depth sensor's factory intrinsics into calibration.json")
     d.add_argument("--calibration", default="calibration.json")
-    d.add_argument("--device", default="auto", help="auto | realsense | kinect | kinect2 (nominal) | FILE.json")
+    d.add_argument("--device", default="auto", help="auto | realsense | kinect | orbbec | azure-kinect | kinect2 (nominal) | FILE.json")
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_calibrate_depth)

@@ -286,15 +286,36 @@ class SimulatedDepthSource:
         pass
 
 
-SOURCES = {"realsense": RealSenseSource, "kinect": Kinect2Source, "kinect2": Kinect2Source, "sim": SimulatedDepthSource}
+def _sdk_source(name: str):
+    """A source class of ``depth_sdk`` (Orbbec, Azure Kinect), imported when first opened."""
+    def make(**kw):
+        from avatarbooth.devices import depth_sdk
+
+        return getattr(depth_sdk, name)(**kw)
+    return make
 
 
-def open_depth_source(kind: str, serial: str = "", K_dst: np.ndarray | None = None, **kw):
-    """A depth source by kind ("realsense" | "kinect"); raises DepthDriverMissing / DepthDeviceError."""
+SOURCES = {"realsense": RealSenseSource, "kinect": Kinect2Source, "kinect2": Kinect2Source, "sim": SimulatedDepthSource,
+           "orbbec": _sdk_source("OrbbecSource"), "azure-kinect": _sdk_source("AzureKinectSource")}
+
+
+def open_depth_source(kind: str, serial: str = "", K_dst: np.ndarray | None = None, recorded: str = "", **kw):
+    """A depth source by kind ("realsense" | "kinect" | "orbbec" | "azure-kinect"); ``recorded`` = a
+    recorded SDK frame (orbbec, azure-kinect) replayed through the same decode path.
+    Raises DepthDriverMissing / DepthDeviceError."""
     if kind not in SOURCES:
         raise ValueError(f"unknown depth device {kind!r}; use one of {sorted(set(SOURCES) - {'kinect2'})}")
+    if recorded:
+        from avatarbooth.devices.recorded_sdk import open_recorded_source
+
+        try:
+            return open_recorded_source(kind, recorded, serial=serial, K_dst=K_dst, **kw)
+        except ValueError as exc:
+            raise DepthDeviceError(str(exc)) from None
     return SOURCES[kind](serial=serial, K_dst=K_dst, **kw)
 
 
 def list_depth_devices() -> list[dict]:
-    return list_realsense() + list_kinect()
+    from avatarbooth.devices.depth_sdk import list_k4a, list_orbbec
+
+    return list_realsense() + list_kinect() + list_orbbec() + list_k4a()

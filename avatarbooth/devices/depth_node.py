@@ -1,4 +1,4 @@
-"""The shared body of the depth_grabber device nodes (``nodes/depth_grabber/{realsense,kinect}.py``).
+"""The shared body of the depth_grabber device nodes (``nodes/depth_grabber/{realsense,kinect,orbbec,azure_kinect}.py``).
 
 Trigger -> DepthFrame (paper §3): grab one depth map in the calibration's depth intrinsics, write
 ``depth.png`` / ``background.png`` (and ``depth_timing.json`` with the frame's wall time, which the
@@ -13,6 +13,7 @@ Launch parameters::
     timeout_ms: 2000
     simulate: ""                             # a capture folder: serve its depth.png (no sensor; demos, tests)
     unmirror: true                           # kinect: flip libfreenect2's mirrored frames to a true view
+    recorded: ""                             # orbbec / azure-kinect: a recorded SDK frame (.npz + .json)
 """
 from __future__ import annotations
 
@@ -24,6 +25,7 @@ from avatarbooth.messages import DepthFrame
 from avatarbooth.runtime import Node, StageFailure
 
 DEPTH_TIMING_FILE = "depth_timing.json"
+DEPTH_COLOUR_FILE = "depth_colour.png"   # registered colour of orbbec (align) / azure-kinect (colour)
 
 
 def write_depth_to_store(store_dir, frame: DepthFrame, calibration: dict | None, timing: dict) -> Path:
@@ -41,7 +43,7 @@ def write_depth_to_store(store_dir, frame: DepthFrame, calibration: dict | None,
 
 
 class DepthGrabberDevice(Node):
-    """Base of the device implementations; subclasses set ``kind`` ("realsense" | "kinect")."""
+    """Base of the device implementations; subclasses set ``kind`` ("realsense" | "kinect" | "orbbec" | "azure-kinect")."""
 
     name = "depth_grabber"
     inputs = ["Trigger"]
@@ -49,7 +51,10 @@ class DepthGrabberDevice(Node):
     kind = ""
 
     def source_kwargs(self) -> dict:
-        return {"timeout_ms": int(self.params.get("timeout_ms", 2000))}
+        kw = {"timeout_ms": int(self.params.get("timeout_ms", 2000))}
+        if self.params.get("recorded"):   # orbbec / azure-kinect: a recorded SDK frame through the real decode
+            kw["recorded"] = str(self.params["recorded"])
+        return kw
 
     def setup(self) -> None:
         from avatarbooth.cameras import Calibration, CalibrationError
@@ -116,6 +121,13 @@ class DepthGrabberDevice(Node):
         frame = DepthFrame(depth=depth, background=self.background, depth_camera=cam, serial=self.source.serial)
         if trig.store_dir:
             write_depth_to_store(trig.store_dir, frame, self.calibration.to_dict(), timing)
+            colour = getattr(self.source, "registered_colour", lambda: None)()
+            if colour is not None:   # the sensor's colour registered to its depth pixels (sensor geometry)
+                from avatarbooth.recording import write_bytes_atomic
+
+                import cv2
+
+                write_bytes_atomic(Path(trig.store_dir) / DEPTH_COLOUR_FILE, cv2.imencode(".png", colour[:, :, ::-1])[1].tobytes())
         ctx.log("depth frame captured", **timing)
         return [frame]
 

@@ -11,8 +11,11 @@ from __future__ import annotations
 from pathlib import Path
 
 DEVICE_IMPLS = {("dslr_trigger", "ptp"): "avatarbooth.nodes.dslr_trigger.ptp:DSLRTriggerPTP",
+                ("dslr_trigger", "gphoto2"): "avatarbooth.nodes.dslr_trigger.gphoto2:DSLRTriggerGPhoto",
                 ("depth_grabber", "realsense"): "avatarbooth.nodes.depth_grabber.realsense:DepthGrabberRealSense",
-                ("depth_grabber", "kinect"): "avatarbooth.nodes.depth_grabber.kinect:DepthGrabberKinect"}
+                ("depth_grabber", "kinect"): "avatarbooth.nodes.depth_grabber.kinect:DepthGrabberKinect",
+                ("depth_grabber", "orbbec"): "avatarbooth.nodes.depth_grabber.orbbec:DepthGrabberOrbbec",
+                ("depth_grabber", "azure-kinect"): "avatarbooth.nodes.depth_grabber.azure_kinect:DepthGrabberAzureKinect"}
 
 
 def _substitute(value, station: dict):
@@ -58,7 +61,7 @@ def device_problems(nodes, usb_backend=None) -> list[str]:
     problems = []
     for node_cls, params in nodes:
         if node_cls in devices:
-            problem = _setup_problem(node_cls, params, usb_backend if node_cls.__module__.endswith(".ptp") else None)
+            problem = _setup_problem(node_cls, params, usb_backend if node_cls.__module__.endswith((".ptp", ".gphoto2")) else None)
             if problem:
                 problems.append(problem)
     return problems

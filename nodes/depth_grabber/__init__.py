@@ -4,6 +4,7 @@
 |---|---|---|
 | ``player`` | ``player.py`` | replays ``Trigger.recording`` (depth.png + background.png) |
 | ``realsense`` / ``kinect`` | ``realsense.py`` / ``kinect.py`` (devices part) | the depth sensor |
+| ``orbbec`` / ``azure-kinect`` | ``orbbec.py`` / ``azure_kinect.py`` (devices part) | Orbbec Femto, Azure Kinect |
 
 Shared helpers: read a DepthFrame from a capture folder, write one into the capture store.
 """

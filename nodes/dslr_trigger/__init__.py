@@ -4,6 +4,7 @@
 |---|---|---|
 | ``player`` | ``player.py`` | replays ``Trigger.recording`` (a capture folder in the recording format) |
 | ``ptp`` | ``ptp.py`` (devices part) | the two Canon EOS bodies over PTP/USB |
+| ``gphoto2`` | ``gphoto2.py`` (devices part) | any libgphoto2 camera pair, backend chosen per camera |
 
 Shared helpers: read a StereoPair from a capture folder, write one into the capture store
 (before it is published: DESIGN.md Messages rule 5), and the players' base ``RecordingPlayer``.
