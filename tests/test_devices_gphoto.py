@@ -1,0 +1,140 @@
+"""The gphoto2 camera backend against libgphoto2's own virtual camera.
+
+What is real here: python-gphoto2's PyPI wheel bundles libgphoto2 2.5 with its ``vusb`` port
+driver, a virtual USB camera that speaks PTP (it presents itself as model "VC", serial "0.1",
+battery 50 %) and serves the JPEG of the folder in ``VCAMERADIR``. So these tests run the whole
+backend - the libgphoto2 call layer (autodetect, port and abilities lookup, init, config widgets,
+trigger_capture, wait_for_event, file_get) inside libgphoto2's ptp2 camera driver, the pair release
+through a barrier, the skew, the store writes - with no camera attached. What is not: real USB
+transfers and a real body's timing (the virtual camera answers in microseconds), and a distinct
+second body (every virtual body in a process serves the same folder and reports the same serial,
+so c1 and c2 are two sessions of the virtual camera on the same port).
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+
+import pytest
+import yaml
+
+from tests.runtime_helpers import PY, StationProc, env, fake_graph, make_recording, short_run_dir
+
+pytestmark = pytest.mark.timeout(120)
+
+
+def _jpeg_with_exif(path, focal_mm=55.0):
+    """A real JPEG with EXIF FocalLength (the paper's 55 mm lens)."""
+    from PIL import Image
+
+    im = Image.new("RGB", (96, 64), (180, 120, 90))
+    exif = Image.Exif()
+    exif[0x8769] = {0x920A: focal_mm}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    im.save(path, exif=exif, quality=90)
+    return path.read_bytes()
+
+
+@pytest.fixture
+def virtual_camera(tmp_path, monkeypatch):
+    """libgphoto2 sees only its virtual camera (serving one JPEG) for this test; env restored after."""
+    import gphoto2  # noqa: F401 - a missing python-gphoto2 must fail this test, not skip it
+
+    from avatarbooth.devices.gphoto import use_virtual_camera
+
+    monkeypatch.setenv("VCAMERADIR", os.environ.get("VCAMERADIR", ""))
+    monkeypatch.setenv("IOLIBS", os.environ.get("IOLIBS", ""))
+    folder = tmp_path / "vcam"
+    jpeg = _jpeg_with_exif(folder / "shot.jpg")
+    use_virtual_camera(folder)
+    return folder, jpeg
+
+
+def test_pair_release_downloads_both_jpegs_and_measures_the_skew(virtual_camera):
+    from avatarbooth.devices.eos import trigger_skew_ms
+    from avatarbooth.devices.gphoto import list_gphoto_cameras
+    from avatarbooth.devices.pair import PairRig, camera_specs, open_bodies
+
+    folder, jpeg = virtual_camera
+    found = list_gphoto_cameras()
+    assert [(c["model"], c["serial"], c["port"], c["battery"]) for c in found] == [("VC", "0.1", "usb:001,001", "50%")]
+    specs = camera_specs({"cameras": {"c1": {"port": "usb:001,001"}, "c2": {"serial": "0.1", "port": "usb:001,001"}}})
+    bodies, warnings = open_bodies(specs)
+    rig = PairRig(bodies, object_timeout_s=2.0)
+    try:
+        for _ in range(2):   # a second capture must not pick up the first one's files
+            shots = rig.capture(5.0)
+            assert shots["c1"].jpeg == jpeg and shots["c2"].jpeg == jpeg
+            skew = trigger_skew_ms(shots)
+            assert abs(skew["c1_c2"]) < 1000.0   # measured from the two release times, sign = c2 after c1
+            for s in shots.values():
+                assert {"release", "wait_object", "download", "total", "attempts"} <= set(s.timings_ms)
+        meta = rig.metadata()
+    finally:
+        rig.close()
+    assert warnings == []
+    assert meta["c1"] == {"backend": "gphoto2", "model": "VC", "serial": "0.1", "port": "usb:001,001",
+                          "focal_length_mm": 55.0, "lens": ""}   # focal length from the JPEG's EXIF
+
+
+def test_a_camera_not_found_is_named_with_what_libgphoto2_found(virtual_camera):
+    from avatarbooth.devices.eos import CaptureError
+    from avatarbooth.devices.pair import camera_specs, open_bodies
+
+    with pytest.raises(CaptureError) as err:
+        open_bodies(camera_specs({"cameras": {"c1": {"serial": "0.1"}, "c2": {"serial": "2741000123"}}}))
+    text = str(err.value)
+    assert "camera c2 (serial 2741000123) not found by libgphoto2 (found: Nikon DSC D750 at usb:001,001)" in text
+    assert "camera c1" not in text
+    with pytest.raises(ValueError, match="cameras.c1.backend is 'usb'"):
+        camera_specs({"cameras": {"c1": {"backend": "usb"}}})
+
+
+def test_devices_lists_the_virtual_camera_with_its_launch_stanza(virtual_camera):
+    folder, _ = virtual_camera
+    p = subprocess.run([PY, "-m", "avatarbooth.cli", "devices", "--virtual-camera", str(folder), "--json"],
+                       env=env(), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    rep = json.loads(p.stdout)
+    cams = [c for c in rep["cameras"] if c["backend"] == "gphoto2"]
+    assert len(cams) == 1 and cams[0]["serial"] == "0.1" and cams[0]["port"] == "usb:001,001"
+    stanza = yaml.safe_load(rep["camera_stanza"])[0]
+    assert stanza["impl"] == "gphoto2"
+    assert stanza["params"]["cameras"]["c1"] == {"backend": "gphoto2", "serial": "0.1", "port": "usb:001,001"}
+
+
+def test_capture_through_the_gphoto2_node_in_the_station(tmp_path, virtual_camera):
+    """Real processes and bus: the gphoto2 dslr_trigger on the virtual camera, the stand-in depth sensor."""
+    folder, jpeg = virtual_camera
+    rec = make_recording(tmp_path / "rec")
+    graph = fake_graph(tmp_path)
+    doc = yaml.safe_load(graph.read_text())
+    for nd in doc["nodes"]:
+        if nd["name"] == "dslr_trigger":
+            nd.update(impl="gphoto2", restart="never",
+                      params={"cameras": {"c1": {"backend": "gphoto2", "port": "usb:001,001"},
+                                          "c2": {"backend": "gphoto2", "port": "usb:001,001"}},
+                              "calibration": str(rec / "calibration.json"), "virtual_camera_dir": str(folder),
+                              "deadline_s": 5})
+        if nd["name"] == "depth_grabber":
+            nd.update(impl="kinect", restart="never", params={"calibration": str(rec / "calibration.json"),
+                                                            "background": str(rec / "background.png"), "simulate": str(rec)})
+    graph.write_text(yaml.safe_dump(doc))
+    st = StationProc(graph, short_run_dir(tmp_path))
+    try:
+        rep = st.client.request("coordinator", {"cmd": "capture", "subject": "Live Subject"}, timeout_s=20)
+        assert "error" not in rep, rep
+        row = st.client.wait_terminal([rep["capture_id"]], 60)[0]
+        assert row["state"] == "exported", row
+        store = next((tmp_path / "store").glob(f"*{rep['capture_id']}*"))
+        assert (store / "c1.jpg").read_bytes() == jpeg and (store / "c2.jpg").read_bytes() == jpeg
+        timing = json.loads((store / "dslr_timing.json").read_text())
+        assert timing["serials"] == {"c1": "0.1", "c2": "0.1"}
+        assert timing["cameras"]["c2"]["focal_length_mm"] == 55.0 and timing["cameras"]["c2"]["backend"] == "gphoto2"
+        assert {"c1_c2", "c1", "c2", "depth", "depth_c1"} <= set(timing["trigger_skew_ms"])
+        skew = [q for q in row["qa"] if q["check"] == "trigger_skew_ms"]
+        assert len(skew) == 1 and skew[0]["value"] == timing["trigger_skew_ms"]
+        print("measured trigger skew (ms):", timing["trigger_skew_ms"])
+    finally:
+        st.stop()
