@@ -57,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return 2
+    from avatarbooth.progress import configure
+
+    configure(json_mode=bool(getattr(args, "json", False)))   # progress: plain lines on stderr with --json
     try:
         code = func(args)
     except KeyboardInterrupt:

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from avatarbooth.progress import track
+
 STAGES = ("landmarks", "face_fit", "texture", "gender", "body_fit", "export")
 
 #: where each stage function lives (module, attribute) — CONTRACTS.md
@@ -398,7 +400,7 @@ def evaluate_recordings(recordings: str | Path, out_dir: str | Path | None = Non
     unavailable: set = set()
     with tempfile.TemporaryDirectory(prefix="avatarbooth-eval-") as tmp:
         base = Path(out_dir) if out_dir else Path(tmp)
-        for folder in folders:
+        for folder in track(folders, "evaluate"):
             cap = read_capture(folder)
             result = run_pipeline(cap, rig, base)
             unavailable.update(result.unavailable)
@@ -448,7 +450,7 @@ def bench_in_process(recordings: str | Path, repeats: int = 1, warmup: int = 1, 
             run_pipeline(captures[i % len(captures)], rig, Path(tmp) / f"warmup-{i}")  # loads every model
         n = 0
         for r in range(repeats):
-            for cap in captures:
+            for cap in track(captures, f"bench pass {r + 1}/{repeats}"):
                 res = run_pipeline(cap, rig, Path(tmp) / f"{cap.capture_id}-{r}")
                 n += 1
                 statuses[res.status] = statuses.get(res.status, 0) + 1
@@ -669,7 +671,7 @@ def bench_station(recordings: str | Path, seconds: float, replicas=(1, 2), laten
         return {"latency_ms": None, "throughput_per_min": {str(r): None for r in replicas},
                 "not_measured": [f"station latency and throughput: {why}"]}
     out: dict = {"not_measured": [], "runs": {}}
-    for r in replicas:
+    for r in track(replicas, "bench station (replicas)"):
         try:
             res = measure_station(recordings, r, seconds, latency_count)
         except Exception as exc:  # noqa: BLE001 - report, do not hide

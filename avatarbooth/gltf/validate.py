@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from avatarbooth.progress import track
+
 from . import glb as G
 from .names import ANIM_NAMES, VRM_REQUIRED_BONES
 
@@ -238,7 +240,7 @@ def validate_files(files, *, khronos: bool = True) -> list[dict]:
             raise RuntimeError(f"{f}: no such file")
     kh = run_khronos(files) if khronos else {}
     out = []
-    for f in files:
+    for f in track(files, "validate"):
         data = Path(f).read_bytes()
         checks = avatar_checks(data, expect_vrm=f.lower().endswith(".vrm"))
         k = kh.get(f)

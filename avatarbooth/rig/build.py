@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from avatarbooth.progress import track
+
 MPFB = "anny/data/mpfb2/"
 FACEUNITS = "anny/data/faceunits01/targets/faceunits/"
 DM = 0.1  # metres per MakeHuman unit (decimetre)
@@ -868,7 +870,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     anim = np.zeros((len(anim_names), V, 3))
     unit_deltas = {}
     gaze_deg = {}
-    for n in ARKIT_NAMES:
+    for n in track(ARKIT_NAMES, "rig build: animation units"):
         d = np.zeros((V, 3))
         u = units[n]
         d[:sl["tongue"].stop] = lbs_linear(W[src_all], R, u[src_all]) * DM
@@ -905,7 +907,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     variants = [dict(gender=0.0), dict(weight=0.5), dict(weight=1.0), dict(muscle=0.0),
                 dict(muscle=1.0), dict(height=0.3), dict(height=1.0), dict(age=0.9),
                 dict(gender=0.5, weight=0.7)]
-    for var in variants:
+    for var in track(variants, "rig build: regressor poses"):
         ma = macro_mesh(wheel, base, **{**b0_macro, **var})
         train.append(pose_full(ma))
     for name in BODY_NAMES[:3]:

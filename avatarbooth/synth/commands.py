@@ -22,7 +22,9 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for i in range(start, start + count):
+    from avatarbooth.progress import track
+
+    for i in track(range(start, start + count), "synth"):
         t0 = time.perf_counter()
         capture, timings = synthesize_capture(i, seed, photos, rig, options)
         folder = write_capture(out / capture.capture_id, capture)

@@ -10,6 +10,7 @@ import time
 import numpy as np
 
 from avatarbooth.cameras import Camera
+from avatarbooth.progress import track
 from avatarbooth.runtime import StageFailure
 
 from .limits import BodyFitError, BodyLimits, HEIGHT_METHODS, TORSO_NAMES
@@ -134,7 +135,7 @@ def _cmd_eval_body(args) -> int:
     if not folders:
         return _err(f"{args.captures}: no capture folders (with capture.json) found")
     rows = []
-    for f in folders:
+    for f in track(folders, "eval-body"):
         try:
             out = fit_capture(f, use_gender=args.gender)
         except (RecordingError, BodyFitError, StageFailure) as exc:

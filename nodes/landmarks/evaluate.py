@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from avatarbooth.progress import track
+
 from .backends import OUTER_EYE_CORNERS, Face, LandmarkError, get_backend, read_image_file
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm", ".bmp")
@@ -77,7 +79,7 @@ def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe")) -
     if not pairs:
         raise LandmarkError(f"{root}: no annotated images (IMAGE + IMAGE.pts or .ljson) found")
     rows = []
-    for img_path, ann_path in pairs:
+    for img_path, ann_path in track(pairs, "landmarks-eval"):
         truth = read_pts(ann_path) if ann_path.suffix == ".pts" else read_ljson(ann_path)
         img = read_image_file(img_path)
         row = {"image": str(img_path), "nme": {}, "faces": {}, "error": {}}

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from avatarbooth.progress import track
 from .errors import TextureError
 from .mls import MLS_KINDS
 from .checks import check_texture_inputs
@@ -215,7 +216,7 @@ def cmd_eval_texture(args) -> int:
     if preview:
         preview.mkdir(parents=True, exist_ok=True)
     rows = []
-    for name in names:
+    for name in track(names, "eval-texture"):
         try:
             if (Path(name) / "capture.json").is_file():
                 crop, pts, label = _capture_face(name)
