@@ -260,7 +260,9 @@ def test_devices_json_lists_nothing_without_devices():
     p = _cli("devices", "--json")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
-    assert set(out) == {"cameras", "depth"} and isinstance(out["cameras"], list) and isinstance(out["depth"], list)
+    assert set(out) == {"cameras", "depth", "camera_stanza"} and isinstance(out["cameras"], list) and isinstance(out["depth"], list)
+    if not out["cameras"]:
+        assert out["camera_stanza"] == ""   # a launch-file stanza only for cameras found
 
 
 def test_devices_json_with_simulated_cameras(tmp_path):
