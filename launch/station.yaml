@@ -32,7 +32,7 @@ nodes:
       max_in_flight: 8
 
   - name: dslr_trigger
-    impl: ptp
+    impl: ptp                  # any libgphoto2 camera: impl gphoto2 with cameras: {c1: {backend: gphoto2, serial: ..}, c2: ..}
     restart: never             # a missing camera is a setup problem: fail fast, do not loop
     ready_timeout_s: 30
     params:
@@ -50,7 +50,7 @@ nodes:
         min_battery_percent: 30
 
   - name: depth_grabber
-    impl: kinect                         # kinect | realsense | player
+    impl: kinect                         # kinect | realsense | orbbec | azure-kinect | player
     restart: never
     ready_timeout_s: 30
     params:

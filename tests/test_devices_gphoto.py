@@ -138,3 +138,28 @@ def test_capture_through_the_gphoto2_node_in_the_station(tmp_path, virtual_camer
         print("measured trigger skew (ms):", timing["trigger_skew_ms"])
     finally:
         st.stop()
+
+
+def test_a_pair_with_a_backend_per_camera_releases_both_again_when_one_took_no_picture(virtual_camera):
+    """c1 on libgphoto2's virtual camera, c2 a simulated EOS body on the PTP client whose first release
+    reports no new picture: the pair is released again (both bodies) and the capture succeeds."""
+    from avatarbooth.devices.pair import PairRig, camera_specs, open_bodies
+    from avatarbooth.devices.sim_camera import Faults, SimulatedBus, SimulatedEOS
+
+    folder, jpeg = virtual_camera
+    eos_jpeg = _jpeg_with_exif(folder.parent / "eos.jpg", focal_mm=50.0)
+    body = SimulatedEOS("EOS-C2", eos_jpeg, faults=Faults(missing_object=1))
+    specs = camera_specs({"cameras": {"c1": {"backend": "gphoto2", "port": "usb:001,001"},
+                                      "c2": {"backend": "ptp", "serial": "EOS-C2"}}})
+    bodies, warnings = open_bodies(specs, usb_backend=SimulatedBus([body]), timeout_ms=500)
+    rig = PairRig(bodies, object_timeout_s=0.5)
+    try:
+        shots = rig.capture(8.0)
+        meta = rig.metadata()
+    finally:
+        rig.close()
+    assert shots["c1"].jpeg == jpeg and shots["c2"].jpeg == eos_jpeg
+    assert shots["c1"].timings_ms["attempts"] == shots["c2"].timings_ms["attempts"] == 2
+    assert [op for op, _ in body.log].count("EOS_RemoteReleaseOn") == 2      # the EOS body was released twice
+    assert meta["c1"]["backend"] == "gphoto2" and meta["c2"]["backend"] == "ptp"
+    assert meta["c2"]["model"] == "Canon EOS 60D" and meta["c2"]["serial"] == "EOS-C2" and meta["c2"]["focal_length_mm"] == 50.0

@@ -17,13 +17,11 @@ passes the capture fails with :class:`CaptureError` naming the camera and what t
 from __future__ import annotations
 
 import struct
-import threading
 import time
 from dataclasses import dataclass, field
 
 from avatarbooth.devices import ptp_codec as pc
-from avatarbooth.devices.ptp_usb import (PTPDisconnected, PTPError, PTPResponseError, PTPTimeout,
-                                         PTPUSBTransport)
+from avatarbooth.devices.ptp_usb import PTPError, PTPResponseError, PTPTimeout, PTPUSBTransport
 
 #: AutoExposureMode (0xD105) values (libgphoto2 table): 3 = Manual
 AE_MANUAL = 3
@@ -443,99 +441,14 @@ class StereoRig:
 
     # -- capture -----------------------------------------------------------------------------
     def capture(self, deadline_s: float = 10.0) -> dict[str, CameraShot]:
-        """Release both cameras together and download both JPEGs, retrying within ``deadline_s``."""
+        """Release both cameras together and download both JPEGs, retrying within ``deadline_s``
+        (the pair release of ``pair.PairRig``: one thread per body through a barrier; no new
+        picture -> both released again; DeviceBusy retried; a body off the bus found again)."""
+        from avatarbooth.devices.pair import PairRig, PTPBody
+
         if not self.cameras:
             raise CaptureError(self.missing_message(self.ROLES))
-        deadline = time.monotonic() + deadline_s
-        attempts, last_error = 0, None
-        while time.monotonic() < deadline:
-            attempts += 1
-            results: dict[str, CameraShot | BaseException] = {}
-            barrier = threading.Barrier(len(self.cameras))
-            threads = [threading.Thread(target=self._shoot_one, args=(role, barrier, deadline, results), daemon=True)
-                       for role in self.cameras]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join(max(0.1, deadline - time.monotonic()) + 2.0)
-            errors = {r: e for r, e in results.items() if isinstance(e, BaseException)}
-            hung = [r for r in self.cameras if r not in results]
-            if not errors and not hung:
-                for shot in results.values():
-                    shot.timings_ms["attempts"] = attempts
-                return results  # type: ignore[return-value]
-            for role in hung:
-                errors[role] = CaptureError(f"camera {role} not responding: check its USB cable")
-            last_error = errors
-            for role, exc in errors.items():
-                if isinstance(exc, CaptureError) and "refused" in str(exc):
-                    raise exc
-                if isinstance(exc, PTPDisconnected) and time.monotonic() < deadline:
-                    try:
-                        self._reconnect(role, deadline)
-                    except CaptureError as cexc:
-                        raise cexc from None
-        raise CaptureError(self._failure_reason(last_error, deadline_s))
-
-    def _failure_reason(self, errors: dict | None, deadline_s: float) -> str:
-        if not errors:
-            return f"capture did not finish within its {deadline_s:.0f} s deadline"
-        parts = []
-        real = {r: e for r, e in errors.items() if not isinstance(e, _PartnerFailed)}
-        for role, exc in sorted((real or errors).items()):
-            cam = self.cameras.get(role)
-            who = f"camera {role}" + (f" (serial {cam.serial})" if cam and cam.serial else "")
-            if isinstance(exc, _NoObject):
-                parts.append(f"{who} did not take a picture: check the lens cap, that the lens is in MF, "
-                             "the card/buffer is not full and the camera is not asleep")
-            elif isinstance(exc, PTPDisconnected):
-                parts.append(f"{who} not responding: it dropped off USB; check its USB cable")
-            elif isinstance(exc, PTPResponseError) and exc.code in BUSY_CODES:
-                parts.append(f"{who} stayed busy: wait for it to finish writing, then capture again")
-            elif isinstance(exc, PTPTimeout):
-                parts.append(f"{who} not responding (transfer stalled: {exc}); check its USB cable")
-            else:
-                parts.append(f"{who}: {exc}")
-        return f"capture failed within {deadline_s:.0f} s: " + "; ".join(parts)
-
-    def _shoot_one(self, role: str, barrier: threading.Barrier, deadline: float, results: dict) -> None:
-        cam = self.cameras[role]
-        tm: dict[str, float] = {}
-        cam.timings_ms = tm
-        try:
-            cam.drain_events(5)
-            for stale in cam.pending_objects:  # a picture from an earlier attempt: free the camera's buffer
-                try:
-                    cam._tx(pc.OC.EOS_TransferComplete, (stale.object_handle,), busy_deadline=deadline)
-                except PTPError:
-                    pass
-            cam.pending_objects.clear()
-            try:
-                barrier.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except threading.BrokenBarrierError:
-                raise _PartnerFailed(f"camera {role} held back: the other camera failed before the release") from None
-            wall = time.time()
-            t_release = cam.release(deadline)
-            t1 = time.perf_counter()
-            tm["release"] = (t1 - t_release) * 1e3
-            obj = cam.wait_object(min(self.object_timeout_s, max(0.05, deadline - time.monotonic())))
-            t2 = time.perf_counter()
-            tm["wait_object"] = (t2 - t1) * 1e3
-            if obj is None:
-                raise _NoObject(f"camera {role}: no new-object event within {self.object_timeout_s:.1f} s")
-            jpeg = cam.download(obj, deadline)
-            t3 = time.perf_counter()
-            tm["download"] = (t3 - t2) * 1e3
-            tm["bytes"] = len(jpeg)
-            tm["MB_per_s"] = round(len(jpeg) / 1e6 / max(t3 - t2, 1e-6), 2)
-            tm["total"] = (t3 - t_release) * 1e3
-            if not jpeg.startswith(b"\xff\xd8"):
-                raise CaptureError(f"camera {role} sent a file that is not a JPEG ({obj.object_name}); "
-                                   "set the image quality to large fine JPEG only")
-            results[role] = CameraShot(role, cam.serial, jpeg, t_release, wall, tm, obj.object_name or "")
-        except BaseException as exc:  # noqa: BLE001 - reported to the capture loop
-            barrier.abort()
-            results[role] = exc
+        return PairRig({role: PTPBody(self, role) for role in self.cameras}, self.object_timeout_s).capture(deadline_s)
 
     def keep_alive(self) -> list[str]:
         """KeepDeviceOn (0x911D) to each body and drain its events, so an idle station's cameras stay
@@ -555,14 +468,6 @@ class StereoRig:
         for cam in self.cameras.values():
             cam.close()
         self.cameras = {}
-
-
-class _NoObject(PTPError):
-    """A released camera reported no new object in time."""
-
-
-class _PartnerFailed(PTPError):
-    """This camera was not released because the other one failed first (keeps the pair together)."""
 
 
 def trigger_skew_ms(shots: dict[str, CameraShot], requested_wall: float | None = None,

@@ -212,6 +212,8 @@ class GPhotoBody:
     def label(self) -> str:
         return f"camera {self.role or '?'} ({self.model}, serial {self.serial or '?'}, {self.port})"
 
+    who = label   # how capture errors name this body (its own errors already do)
+
     def battery(self) -> str:
         return self.lib.config_value(self.cam, "batterylevel") or ""
 

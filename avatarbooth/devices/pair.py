@@ -55,6 +55,24 @@ class PTPBody:
         return self.cam.label
 
     @property
+    def who(self) -> str:
+        """How capture errors name this body: "camera c2 (serial 0311C0FFEE02)"."""
+        return f"camera {self.role}" + (f" (serial {self.serial})" if self.serial else "")
+
+    def explain(self, exc: BaseException) -> str | None:
+        """What a PTP failure means for the operator (after ``who``); None = say the error itself."""
+        from avatarbooth.devices.eos import BUSY_CODES
+        from avatarbooth.devices.ptp_usb import PTPDisconnected, PTPResponseError, PTPTimeout
+
+        if isinstance(exc, PTPDisconnected):
+            return "not responding: it dropped off USB; check its USB cable"
+        if isinstance(exc, PTPResponseError) and exc.code in BUSY_CODES:
+            return "stayed busy: wait for it to finish writing, then capture again"
+        if isinstance(exc, PTPTimeout):
+            return f"not responding (transfer stalled: {exc}); check its USB cable"
+        return None
+
+    @property
     def timings_ms(self) -> dict:
         return self.cam.timings_ms
 
@@ -130,7 +148,7 @@ class PairRig:
             for t in threads:
                 t.join(max(0.1, deadline - time.monotonic()) + 2.0)
             errors = {r: e for r, e in results.items() if isinstance(e, BaseException)}
-            errors.update({r: CaptureError(f"{self.bodies[r].label} not responding: check its USB cable")
+            errors.update({r: CaptureError(f"{self.bodies[r].who} not responding: check its USB cable")
                            for r in self.bodies if r not in results})
             if not errors:
                 for shot in results.values():
@@ -149,14 +167,17 @@ class PairRig:
         real = {r: e for r, e in errors.items() if not isinstance(e, PartnerFailed)} or errors
         parts = []
         for role, exc in sorted(real.items()):
-            who = self.bodies[role].label
+            body = self.bodies[role]
+            meaning = body.explain(exc) if hasattr(body, "explain") else None
             if isinstance(exc, NoPicture):
-                parts.append(f"{who} did not take a picture: check the lens cap, that the lens is in MF, "
+                parts.append(f"{body.who} did not take a picture: check the lens cap, that the lens is in MF, "
                              "the card/buffer is not full and the camera is not asleep")
-            elif who in str(exc):
+            elif meaning:
+                parts.append(f"{body.who} {meaning}")
+            elif body.who in str(exc):
                 parts.append(str(exc))
             else:
-                parts.append(f"{who}: {exc}")
+                parts.append(f"{body.who}: {exc}")
         return f"capture failed within {deadline_s:.0f} s: " + "; ".join(parts)
 
     def _shoot_one(self, role: str, barrier: threading.Barrier, deadline: float, results: dict) -> None:
@@ -182,10 +203,12 @@ class PairRig:
             t3 = time.perf_counter()
             tm.update(download=(t3 - t2) * 1e3, bytes=len(jpeg), MB_per_s=round(len(jpeg) / 1e6 / max(t3 - t2, 1e-6), 2),
                       total=(t3 - t_release) * 1e3)
+            name = getattr(obj, "object_name", None) or getattr(obj, "name", "") or ""   # PTP record / gphoto2 file
             if not jpeg.startswith(b"\xff\xd8"):
-                raise CaptureError(f"{body.label} sent a file that is not a JPEG; set the image quality to large fine JPEG only")
+                raise CaptureError(f"{body.who} sent a file that is not a JPEG ({name}); "
+                                   "set the image quality to large fine JPEG only")
             body.last_jpeg = jpeg
-            results[role] = CameraShot(role, body.serial, jpeg, t_release, wall, tm, getattr(obj, "name", "") or "")
+            results[role] = CameraShot(role, body.serial, jpeg, t_release, wall, tm, name)
         except BaseException as exc:  # noqa: BLE001 - reported to the capture loop
             barrier.abort()
             results[role] = exc
