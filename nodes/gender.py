@@ -32,8 +32,6 @@ from pathlib import Path
 
 import numpy as np
 
-from avatarbooth.progress import track
-
 C_MAX = 70.0
 MEAN_RGB = np.array([122.782, 117.001, 104.298], np.float32)
 CHIP_SIZE = 32
@@ -555,6 +553,7 @@ def evaluate_gender(images_dir, labels_csv, method: str = "onnx", folds: int = 5
     if method == "onnx":
         clf = GenderClassifier("onnx")
         times = []
+        from avatarbooth.progress import track
         for path, label in track(items, "gender eval"):
             img = cv2.imread(str(path), cv2.IMREAD_COLOR)
             try:
