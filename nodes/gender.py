@@ -553,8 +553,7 @@ def evaluate_gender(images_dir, labels_csv, method: str = "onnx", folds: int = 5
     if method == "onnx":
         clf = GenderClassifier("onnx")
         times = []
-        from avatarbooth.progress import track
-        for path, label in track(items, "gender eval"):
+        for path, label in items:
             img = cv2.imread(str(path), cv2.IMREAD_COLOR)
             try:
                 crop, pts = detect_face_crop_image(img)
