@@ -50,13 +50,13 @@ from avatarbooth.runtime.lifecycle import pid_alive
 #: impl words of the device nodes -> implementation (module, or module:Class)
 IMPLS = {
     "dslr_trigger": {"player": "avatarbooth.nodes.dslr_trigger.player:DslrPlayer",
-                     "ptp": "avatarbooth.nodes.dslr_trigger.ptp",
-                     "gphoto2": "avatarbooth.nodes.dslr_trigger.gphoto2"},
+                     "gphoto2": "avatarbooth.nodes.dslr_trigger.gphoto2",
+                     "ptp": "avatarbooth.nodes.dslr_trigger.ptp"},
     "depth_grabber": {"player": "avatarbooth.nodes.depth_grabber.player:DepthPlayer",
-                      "realsense": "avatarbooth.nodes.depth_grabber.realsense",
-                      "kinect": "avatarbooth.nodes.depth_grabber.kinect",
                       "orbbec": "avatarbooth.nodes.depth_grabber.orbbec",
-                      "azure-kinect": "avatarbooth.nodes.depth_grabber.azure_kinect"},
+                      "azure-kinect": "avatarbooth.nodes.depth_grabber.azure_kinect",
+                      "realsense": "avatarbooth.nodes.depth_grabber.realsense",
+                      "kinect": "avatarbooth.nodes.depth_grabber.kinect"},
     "coordinator": {"default": "avatarbooth.nodes.coordinator:Coordinator"},
     "recorder": {"mcap": "avatarbooth.nodes.recorder:Recorder"},
 }
