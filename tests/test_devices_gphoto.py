@@ -8,7 +8,9 @@ trigger_capture, wait_for_event, file_get) inside libgphoto2's ptp2 camera drive
 through a barrier, the skew, the store writes - with no camera attached. What is not: real USB
 transfers and a real body's timing (the virtual camera answers in microseconds), and a distinct
 second body (every virtual body in a process serves the same folder and reports the same serial,
-so c1 and c2 are two sessions of the virtual camera on the same port).
+so c1 and c2 are two sessions of the virtual camera on the same port). The virtual camera also
+stops answering after about 25 pictures in one process (its release then fails with libgphoto2
+error -1), so each test takes only a few.
 """
 from __future__ import annotations
 
@@ -58,7 +60,8 @@ def test_pair_release_downloads_both_jpegs_and_measures_the_skew(virtual_camera)
 
     folder, jpeg = virtual_camera
     found = list_gphoto_cameras()
-    assert [(c["model"], c["serial"], c["port"], c["battery"]) for c in found] == [("VC", "0.1", "usb:001,001", "50%")]
+    assert [(c["model"], c["serial"], c["port"], c["battery"], c["firmware"]) for c in found] == [
+        ("VC", "0.1", "usb:001,001", "50%", "2.5.11")]
     specs = camera_specs({"cameras": {"c1": {"port": "usb:001,001"}, "c2": {"serial": "0.1", "port": "usb:001,001"}}})
     bodies, warnings = open_bodies(specs)
     rig = PairRig(bodies, object_timeout_s=2.0)

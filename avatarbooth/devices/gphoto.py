@@ -207,6 +207,7 @@ class GPhotoBody:
         self.model = lib.config_value(self.cam, "cameramodel") or model
         self.focal_length_mm = parse_focal_length_mm(lib.config_value(self.cam, "focallength"))
         self.lens = lib.config_value(self.cam, "lensname") or ""
+        self.firmware = lib.config_value(self.cam, "deviceversion") or ""
 
     @property
     def label(self) -> str:
@@ -306,7 +307,7 @@ def list_gphoto_cameras(lib: LibGPhoto2 | None = None) -> list[dict]:
         except GPhotoCameraError as exc:
             entry["error"] = str(exc)
         else:
-            entry.update(body.metadata(), battery=body.battery())
+            entry.update(body.metadata(), battery=body.battery(), firmware=body.firmware)
             body.close()
         out.append(entry)
     return out

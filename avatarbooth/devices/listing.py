@@ -66,8 +66,9 @@ def devices_text(cameras: list[dict], depth: list[dict]) -> str:
         where = c.get("port") or f"bus {c.get('bus', '?')} address {c.get('address', '?')}"
         focal = f"  focal {c['focal_length_mm']:g} mm" if c.get("focal_length_mm") else ""
         batt = c.get("battery") or (f"{c['battery_percent']}%" if c.get("battery_percent") is not None else "?")
-        lines.append(f"  [{c.get('backend', 'ptp')}] {c.get('model', '?')}  serial {c.get('serial', '?')}  {where}  "
-                     f"battery {batt}{focal}  {c.get('error', '')}".rstrip())
+        firmware = c.get("firmware") or c.get("device_version") or "?"
+        lines.append(f"  [{c.get('backend', 'ptp')}] {c.get('model', '?')}  serial {c.get('serial', '?')}  firmware {firmware}  "
+                     f"{where}  battery {batt}{focal}  {c.get('error', '')}".rstrip())
     if cameras and not all("error" in c for c in cameras):
         lines += ["  launch-file stanza:"] + ["    " + s for s in camera_stanza([c for c in cameras if "error" not in c]).splitlines()]
     lines.append(f"depth sensors: {len(depth)}")
