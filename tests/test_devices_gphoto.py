@@ -166,3 +166,14 @@ def test_a_pair_with_a_backend_per_camera_releases_both_again_when_one_took_no_p
     assert [op for op, _ in body.log].count("EOS_RemoteReleaseOn") == 2      # the EOS body was released twice
     assert meta["c1"]["backend"] == "gphoto2" and meta["c2"]["backend"] == "ptp"
     assert meta["c2"]["model"] == "Canon EOS 60D" and meta["c2"]["serial"] == "EOS-C2" and meta["c2"]["focal_length_mm"] == 50.0
+
+
+def test_the_error_codes_and_focal_length_parsing_match_libgphoto2():
+    import gphoto2 as gp
+
+    from avatarbooth.devices import gphoto as g
+
+    assert (g.GP_ERROR_CAMERA_BUSY, g.GP_ERROR_NO_SPACE) == (gp.GP_ERROR_CAMERA_BUSY, gp.GP_ERROR_NO_SPACE)
+    assert g.GP_ERROR_IO_CODES == {gp.GP_ERROR_IO, gp.GP_ERROR_TIMEOUT, gp.GP_ERROR_IO_READ, gp.GP_ERROR_IO_WRITE,
+                                   gp.GP_ERROR_IO_USB_CLEAR_HALT, gp.GP_ERROR_IO_USB_FIND, gp.GP_ERROR_IO_USB_CLAIM}
+    assert [g.parse_focal_length_mm(t) for t in ("55", "55 mm", "5500", "", None)] == [55.0, 55.0, 55.0, None, None]

@@ -27,7 +27,10 @@ from dataclasses import dataclass
 
 #: libgphoto2 result codes the backend reacts to (gphoto2/gphoto2-result.h, gphoto2-port-result.h)
 GP_ERROR_CAMERA_BUSY = -110
-GP_ERROR_IO_CODES = {-7, -10, -35, -52, -53, -54}   # IO, timeout, IO read, USB find, claim, clear halt
+GP_ERROR_NO_SPACE = -115
+#: IO (-7), TIMEOUT (-10), IO_READ (-34), IO_WRITE (-35), IO_USB_CLEAR_HALT (-51), IO_USB_FIND (-52),
+#: IO_USB_CLAIM (-53): the body is gone from the bus, asleep, or held by another program
+GP_ERROR_IO_CODES = {-7, -10, -34, -35, -51, -52, -53}
 EXIF_FOCAL_LENGTH = 0x920A
 EXIF_BODY_SERIAL = 0xA431
 EXIF_IFD = 0x8769
@@ -194,6 +197,7 @@ class GPhotoBody:
     """One camera on libgphoto2, as the synchronised pair release (``pair.py``) drives it."""
 
     backend = "gphoto2"
+    keep_on_camera = False   # True: leave each picture on the card (else deleted once downloaded)
 
     def __init__(self, lib: LibGPhoto2, model: str, port: str, role: str = ""):
         self.lib, self.model, self.port, self.role = lib, model, port, role
@@ -231,6 +235,9 @@ class GPhotoBody:
                     time.sleep(delay)
                     delay = min(2 * delay, 0.2)
                     continue
+                if code == GP_ERROR_NO_SPACE:
+                    raise GPhotoCameraError(f"{self.label}: its card or buffer is full ({exc}); free it, or set the "
+                                            "capture target to the camera's RAM") from None
                 if code in GP_ERROR_IO_CODES:
                     raise GPhotoCameraError(f"{self.label} not responding during {what} ({exc}): check its USB cable, "
                                             "power and that it has not gone to sleep") from None
@@ -254,7 +261,8 @@ class GPhotoBody:
 
     def download(self, obj: GPhotoFile, deadline: float) -> bytes:
         data = self._call("download", lambda: self.lib.read_file(self.cam, obj.folder, obj.name), deadline)
-        self.lib.delete_file(self.cam, obj.folder, obj.name)   # keep the card / RAM buffer from filling
+        if not self.keep_on_camera:
+            self.lib.delete_file(self.cam, obj.folder, obj.name)   # keep the card / RAM buffer from filling
         if self.focal_length_mm is None:
             self.focal_length_mm = exif_focal_length_mm(data)
         if not self.serial:

@@ -247,12 +247,12 @@ def camera_specs(params: dict) -> dict[str, dict]:
 
 
 def open_gphoto_body(lib, role: str, serial: str, port: str, taken: set):
-    """The libgphoto2 body for ``role``: by port when given, else the first found with ``serial``
-    (else the first not yet taken). Raises CaptureError naming the camera and what was found."""
+    """The libgphoto2 body for ``role``: on ``port`` when given, else the first body not yet taken
+    (with ``serial`` when given). Raises CaptureError naming the camera and what was found."""
     from avatarbooth.devices.gphoto import GPhotoBody, GPhotoCameraError
 
     found = lib.autodetect()
-    candidates = [(m, p) for m, p in found if (p == port if port else (serial or p not in taken))]
+    candidates = [(m, p) for m, p in found if (p == port if port else p not in taken)]
     problems = []
     for model, p in candidates:
         try:
@@ -273,8 +273,9 @@ def open_gphoto_body(lib, role: str, serial: str, port: str, taken: set):
 
 
 def open_bodies(specs: dict, *, settings=None, usb_backend=None, timeout_ms: int = 3000,
-                object_timeout_s: float = 3.0) -> tuple[dict, list[str]]:
-    """Open c1/c2 as ``specs`` says; returns ({role: body}, warnings). Every missing body is named."""
+                object_timeout_s: float = 3.0, keep_on_camera: bool = False) -> tuple[dict, list[str]]:
+    """Open c1/c2 as ``specs`` says; returns ({role: body}, warnings). Every missing body is named.
+    ``keep_on_camera``: gphoto2 bodies leave each picture on the card after the download."""
     from avatarbooth.devices.eos import StereoRig
 
     bodies, warnings, problems, taken = {}, [], [], set()
@@ -293,6 +294,7 @@ def open_bodies(specs: dict, *, settings=None, usb_backend=None, timeout_ms: int
 
                     lib = LibGPhoto2()
                 bodies[role] = open_gphoto_body(lib, role, spec["serial"], spec["port"], taken)
+                bodies[role].keep_on_camera = keep_on_camera
                 if not spec["serial"] and not spec["port"]:
                     warnings.append(f"no serial or port for {role} in the launch file: took {bodies[role].label}; "
                                     "put its serial into the launch file")

@@ -19,6 +19,7 @@ Launch parameters::
     keepalive_s: 30
     settings: {...}                   # ptp bodies only: the §3.2 EOS settings (see ptp.py)
     usb_backend: null                 # ptp bodies only: "sim" = simulated EOS bodies serving sim_recording
+    keep_on_camera: false             # gphoto2 only: leave each picture on the card after the download
     virtual_camera_dir: ""            # gphoto2 only: libgphoto2's virtual camera serving this folder's JPEG
 """
 from __future__ import annotations
@@ -58,7 +59,8 @@ class DSLRTriggerGPhoto(Node):
             bodies, warnings = open_bodies(specs, settings=_settings(p) if need_usb else None,
                                            usb_backend=make_backend(p) if need_usb else None,
                                            timeout_ms=int(p.get("usb_timeout_ms", 3000)),
-                                           object_timeout_s=float(p.get("object_timeout_s", 3.0)))
+                                           object_timeout_s=float(p.get("object_timeout_s", 3.0)),
+                                           keep_on_camera=bool(p.get("keep_on_camera", False)))
         except (CaptureError, CalibrationError, GPhotoMissing, ValueError) as exc:
             raise RuntimeError(f"{where}: {exc}") from None
         self.rig = PairRig(bodies, object_timeout_s=float(p.get("object_timeout_s", 3.0)))
