@@ -50,8 +50,8 @@ from avatarbooth.runtime.lifecycle import pid_alive
 #: impl words of the device nodes -> implementation (module, or module:Class)
 IMPLS = {
     "dslr_trigger": {"player": "avatarbooth.nodes.dslr_trigger.player:DslrPlayer",
-                     "gphoto2": "avatarbooth.nodes.dslr_trigger.gphoto2",
-                     "ptp": "avatarbooth.nodes.dslr_trigger.ptp"},
+                     "ptp": "avatarbooth.nodes.dslr_trigger.ptp",
+                     "gphoto2": "avatarbooth.nodes.dslr_trigger.gphoto2"},
     "depth_grabber": {"player": "avatarbooth.nodes.depth_grabber.player:DepthPlayer",
                       "orbbec": "avatarbooth.nodes.depth_grabber.orbbec",
                       "azure-kinect": "avatarbooth.nodes.depth_grabber.azure_kinect",
