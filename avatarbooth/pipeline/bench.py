@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .inprocess import STAGES
+from avatarbooth.progress import track
 
 #: paper Table 1 (seconds, unoptimised single-threaded C++ on an i7 3.7 GHz)
 PAPER_TABLE1_S = {"capture_io": 2.1, "landmarks": 3.54, "texture_warp": 0.76, "texture_composite": 0.78,
@@ -61,7 +62,7 @@ def bench_in_process(recordings: str | Path, repeats: int = 1, warmup: int = 1, 
             folder = folders[i % len(folders)]
             pipeline.run(folder, capture_id=f"{folder.name}-warmup{i}")   # first-touch allocations, caches
         for r in range(repeats):
-            for folder in folders:
+            for folder in track(folders, f"bench pass {r + 1}/{repeats}"):
                 res = pipeline.run(folder, capture_id=f"{folder.name}-{r}")
                 n += 1
                 statuses[res.status] = statuses.get(res.status, 0) + 1

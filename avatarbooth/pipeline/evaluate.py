@@ -11,6 +11,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from avatarbooth.progress import track
 
 #: DESIGN.md accuracy targets
 TARGETS = {"height_cm_mean": 1.0, "ipd_mm_mean": 1.0, "face_weights_rmse": 0.15, "landmark_nme": 0.05,
@@ -176,7 +177,7 @@ def evaluate_recordings(recordings: str | Path, out_dir: str | Path | None = Non
     rows = []
     with tempfile.TemporaryDirectory(prefix="avatarbooth-eval-") as tmp, \
             Pipeline(Path(out_dir) if out_dir else Path(tmp)) as pipeline:
-        for folder in folders:
+        for folder in track(folders, "eval captures"):
             cap = read_capture(folder)
             result = pipeline.run(folder)
             row = evaluate_capture(cap, rig, result, rng, pipeline)

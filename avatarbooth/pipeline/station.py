@@ -12,6 +12,7 @@ from pathlib import Path
 
 from .bench import percentile
 from .inprocess import LAUNCH
+from avatarbooth.progress import track
 
 
 def _launch_station(recordings_dir: Path, landmark_replicas: int, work: Path):
@@ -157,7 +158,7 @@ def bench_station(recordings: str | Path, seconds: float, replicas=(1, 2), laten
     per landmark replica count. Returns what was measured and, under "not_measured", what could
     not be and why."""
     out: dict = {"not_measured": [], "runs": {}}
-    for r in replicas:
+    for r in track(replicas, "bench station (replicas)"):
         try:
             res = measure_station(recordings, r, seconds, latency_count)
         except Exception as exc:  # noqa: BLE001 - report, do not hide
