@@ -8,7 +8,8 @@ Launch file::
       out: out                     # avatars (OUT/<capture_id>/avatar.glb ...), relative to the cwd
       store: captures              # capture store + catalogue.sqlite
       capture_deadline_s: 120
-    bus: {queue_bytes: 268435456, heartbeat_s: 1.0, liveness: 3, join_deadline_s: 60, max_attempts: 3}
+    bus: {queue_bytes: 268435456, heartbeat_s: 1.0, liveness: 3, join_deadline_s: 60, max_attempts: 3,
+          journal: {dir: null, segment_mb: 64}}   # journal: OUT/.bus-journal by default; false = none
     endpoints: {}                  # optional: work/hb/ctl/pub/coordinator -> ipc:// or tcp://127.0.0.1:PORT
     nodes:
       - name: dslr_trigger
@@ -184,6 +185,21 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
                    nodes=nodes, capture_deadline_s=deadline, curve=curve)
 
 
+def journal_spec(st: Station) -> dict | None:
+    """The bus journal of a station: ``bus.journal: {dir, segment_mb, max_sealed, fsync}`` (default
+    ``OUT/.bus-journal``, 64 MB segments), or ``bus.journal: false`` for a bus that forgets on a crash."""
+    cfg = st.bus.get("journal", {})
+    if cfg is False:
+        return None
+    if not isinstance(cfg, dict):
+        raise LaunchError(f"{st.path}: bus.journal must be a mapping {{dir, segment_mb, max_sealed, fsync}} or false")
+    folder = Path(str(cfg.get("dir") or st.out / ".bus-journal"))
+    if not folder.is_absolute():
+        folder = (Path.cwd() / folder).resolve()
+    return {"dir": str(folder), "segment_bytes": int(float(cfg.get("segment_mb", 64)) * (1 << 20)),
+            "max_sealed": int(cfg.get("max_sealed", 4)), "fsync": bool(cfg.get("fsync", True))}
+
+
 def _substitute(obj, subst):
     if isinstance(obj, str):
         for k, v in subst.items():
@@ -286,7 +302,7 @@ class Launcher:
         bus_spec = {"endpoints": st.endpoints, "queue_bytes": int(b.get("queue_bytes", 256 << 20)),
                     "heartbeat_s": float(b.get("heartbeat_s", 1.0)), "liveness": int(b.get("liveness", 3)),
                     "join_deadline_s": float(b.get("join_deadline_s", 60.0)), "max_attempts": int(b.get("max_attempts", 3)),
-                    "groups": groups, "node": "bus", "curve": st.curve}
+                    "groups": groups, "node": "bus", "curve": st.curve, "journal": journal_spec(st)}
         bus = Proc("bus", 0, bus_spec, restart="always", max_restarts=5, ready_timeout_s=20.0)
         self.procs.append(bus)
         self._spawn(bus)

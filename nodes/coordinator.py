@@ -6,7 +6,7 @@ together, follows each capture through its stages (StereoPair + DepthFrame = cap
 FaceLandmarks = processing, AvatarReady = exported, StageError = failed with the stage and the
 reason), collects the QA advice, warns when the devices' serials differ from the calibration's,
 and fails a capture that is not terminal by its deadline. Restarted after a crash, it takes up
-the captures still in the running bus from the catalogue (``resume_or_fail_unfinished``). Admission control (``max_in_flight``
+the captures still in the bus (running, or replayed from its journal) from the catalogue (``resume_or_fail_unfinished``). Admission control (``max_in_flight``
 captures between Trigger and a terminal state) keeps the station's memory bounded whatever the
 backlog.
 
@@ -102,7 +102,7 @@ class Coordinator(Node):
 
         curve_server(self.ctl, runtime.spec.get("curve"))
         self.ctl.bind(endpoint)
-        self.resume_or_fail_unfinished(self.bus_started_at(runtime))
+        self.resume_or_fail_unfinished(self.bus_started_at(runtime), self.bus_runs(runtime))
 
     def bus_started_at(self, runtime) -> float | None:
         """Epoch seconds when the running bus started (None when it does not answer within 2 s)."""
@@ -114,24 +114,46 @@ class Coordinator(Node):
         except (TimeoutError, KeyError, TypeError, ValueError):
             return None
 
-    def resume_or_fail_unfinished(self, bus_started: float | None) -> None:
+    def bus_runs(self, runtime) -> dict | None:
+        """{run id: capture id} of the runs a durable bus holds (from its journal), or None when the
+        bus keeps no journal (or does not answer)."""
+        from avatarbooth.runtime.client import StationClient
+
+        try:
+            rep = StationClient(runtime.spec["endpoints"], curve=runtime.spec.get("curve")).request("ctl", {"cmd": "runs"}, 2.0)
+        except (TimeoutError, ValueError):
+            return None
+        return dict(rep.get("runs") or {}) if rep.get("durable") else None
+
+    def resume_or_fail_unfinished(self, bus_started: float | None, bus_runs: dict | None = None) -> None:
         """Captures the catalogue has as not terminal when this coordinator starts.
 
-        Those last updated while the current bus ran are still in its queues (this coordinator
-        was restarted after a crash): they are followed again, each under a fresh deadline, and
-        one still ``requested`` is triggered again under its run id (the bus ignores a duplicate
-        Trigger of a run). The others belong to a station (or a bus) that stopped: they cannot
-        finish any more and fail now, asking for a reprocess.
+        With a durable bus (``bus_runs``: the runs its journal holds) every such capture whose
+        run the bus holds is followed again under a fresh deadline — after a crash of this
+        coordinator, of the bus or of the whole station — and one still ``requested`` is
+        triggered again under its run id (the bus ignores a duplicate Trigger of a run). Without
+        a journal, those last updated while the current bus ran are followed again. The others
+        cannot finish any more and fail now, naming why and asking for a reprocess. A run the
+        bus holds whose capture the catalogue has as terminal (this coordinator stopped between
+        the two) is announced terminal again, so the bus can drop it.
         """
         now = time.time()
         for row in self.store.catalogue.captures(limit=10_000):
-            if row["state"] in TERMINAL_STATES:
-                continue
             cid = row["capture_id"]
-            if bus_started is None or row["updated_at"] < bus_started or not row["run_id"]:
+            if row["state"] in TERMINAL_STATES:
+                if bus_runs and row["run_id"] in bus_runs and self.rt is not None:
+                    self.rt.publish(CaptureStatus(state=row["state"], subject=row["subject"], stage=row["stage"],
+                                                  reason=row["reason"]), cid, run_id=row["run_id"], overrides=row["overrides"] or {})
+                continue
+            if bus_runs is not None:
+                lost = row["state"] != "requested" and row["run_id"] not in bus_runs
+                why = "the station stopped and its bus journal holds none of this capture's messages; reprocess it"
+            else:
+                lost = bus_started is None or row["updated_at"] < bus_started
+                why = "the station stopped before this capture finished; reprocess it"
+            if lost or not row["run_id"]:
                 self.store.catalogue.update(cid, state="failed", stage=NEXT_STAGE.get(row["state"], ""),
-                                            reason="the station stopped before this capture finished; reprocess it",
-                                            finished_at=now)
+                                            reason=why, finished_at=now)
                 continue
             requested = row["state"] == "requested"
             self.live[cid] = {"subject": row["subject"], "recording": row["recording"], "store_dir": row["store_dir"],
@@ -142,7 +164,7 @@ class Coordinator(Node):
                               "mode": "store" if int(row["runs"]) > 1 else "trigger", "serials": {}}
             if requested:
                 self.waiting.append(cid)
-            self.log(f"following capture {cid} ({row['state']}) again after a coordinator restart")
+            self.log(f"following capture {cid} ({row['state']}) again after a restart")
 
     def sockets(self):
         return [(self.ctl, self.on_ctl)] if self.ctl is not None else []

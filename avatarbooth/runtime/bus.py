@@ -19,6 +19,14 @@ Majordomo / Paranoid-Pirate style over ROUTER/DEALER (protocol in ``protocol.py`
 - Backpressure: everything the bus holds is counted in bytes. A source PUT beyond
   ``queue_bytes`` (or a derived PUT beyond twice that) gets BUSY and is resent by the producer
   later, so memory stays bounded however slow a consumer is.
+- Durability: with a journal (``journal.py``; the launcher keeps one in ``OUT/.bus-journal``)
+  every stored message, DONE and terminal capture is written to disk and a PUT is ACKed only
+  after its record is fsync'd (one fsync per batch read). A bus restarted after ``kill -9`` (or a
+  station restarted after a power cut) replays it and holds what it held: queued and in-flight
+  items (redelivered), half-complete joins, and the output keys it deduplicates on — so every
+  capture in flight finishes once. A full or read-only journal folder makes PUTs BUSY (nothing
+  is acknowledged that is not on disk) and is named in ``stats`` and the log. Records of a run
+  are dead once its terminal CaptureStatus is stored; compaction drops them.
 - Every stored message is also published on the PUB telemetry socket for taps (echo, topics,
   record), and so are the nodes' Log records and a Heartbeat per replica heartbeat; the work
   path never depends on PUB. Its send HWM is 16 messages per subscriber (ZeroMQ
@@ -28,14 +36,16 @@ Majordomo / Paranoid-Pirate style over ROUTER/DEALER (protocol in ``protocol.py`
 from __future__ import annotations
 
 import collections
+import hashlib
 import json
 import os
 import sys
 import time
-import uuid
 
-from avatarbooth.messages import Heartbeat, MessageError, StageError, decode, decode_envelope, encode, make_envelope
+from avatarbooth.messages import (TERMINAL_STATES, Heartbeat, MessageError, StageError, decode, decode_envelope, encode,
+                                  make_envelope)
 
+from . import journal as J
 from . import protocol as P
 from .lifecycle import Lifecycle, pid_alive
 
@@ -43,22 +53,25 @@ from .lifecycle import Lifecycle, pid_alive
 class Stored:
     """One message held by the bus; ``refs`` counts the queue entries that hold it."""
 
-    __slots__ = ("env", "frames", "nbytes", "refs", "run_key", "t")
+    __slots__ = ("env", "frames", "nbytes", "refs", "run_key", "t", "rid")
 
-    def __init__(self, env, frames, nbytes):
+    def __init__(self, env, frames, nbytes, rid=0):
         self.env = env
         self.frames = frames
         self.nbytes = nbytes
         self.refs = 0
         self.run_key = env.run_id or env.capture_id
         self.t = time.time()
+        self.rid = rid          # its journal record id (0 without a journal)
 
 
 class Item:
     __slots__ = ("id", "group", "parts", "attempts", "worker", "sent_at", "run_key", "capture_id")
 
-    def __init__(self, group, parts):
-        self.id = uuid.uuid4().hex[:16].encode()
+    def __init__(self, group, parts, key):
+        # named by its idempotency key, so the item rebuilt from the journal after a crash has the
+        # id its outputs were deduplicated under, and a DONE sent to the old bus still finds it
+        self.id = hashlib.blake2b(repr(key).encode(), digest_size=8).hexdigest().encode()
         self.group = group
         self.parts = parts
         self.attempts = 0
@@ -118,7 +131,7 @@ class LRUSet:
 class Bus:
     def __init__(self, endpoints: dict, *, queue_bytes: int = 256 << 20, heartbeat_s: float = 1.0,
                  liveness: int = 3, join_deadline_s: float = 30.0, max_attempts: int = 3,
-                 groups: list | None = None, hwm: int = 16, curve: dict | None = None):
+                 groups: list | None = None, hwm: int = 16, curve: dict | None = None, journal: dict | None = None):
         import zmq
 
         self.zmq = zmq
@@ -147,6 +160,23 @@ class Bus:
         self.local = endpoints["work"].startswith("ipc://") or "127.0.0.1" in endpoints["work"] or "localhost" in endpoints["work"]
         for g in groups or []:
             self.declare(g["name"], g.get("inputs", []), g.get("join", True), g.get("window", 1), g.get("join_deadline_s"))
+        #: run key -> capture id of every capture run with messages held and not terminal yet
+        self.runs: collections.OrderedDict[str, str] = collections.OrderedDict()
+        self.ended = LRUSet(20_000)       # runs whose terminal CaptureStatus was stored
+        self.anon_live: set[int] = set()  # journal record ids of capture-less messages still held
+        self.acks: list = []              # ACKs waiting for the next fsync (group commit)
+        self.replaying = False
+        self.next_rid = 0
+        self.compact_due = False
+        self.journal_error = ""
+        self.journal_error_at = 0.0
+        self.journal = None
+        if journal:
+            self.journal = J.Journal(journal["dir"], segment_bytes=int(journal.get("segment_bytes", 64 << 20)),
+                                     max_sealed=int(journal.get("max_sealed", 4)), fsync=bool(journal.get("fsync", True)),
+                                     log=lambda level, message: self.log(level, message))
+            self.restore()
+            self.compact()
 
         self.work = self.ctx.socket(zmq.ROUTER)
         self.work.setsockopt(zmq.ROUTER_MANDATORY, 1)
@@ -209,7 +239,8 @@ class Bus:
                 self.emit_error(item.parts[0], g.name, "exception",
                                 f"{g.name} stopped {item.attempts} times while processing this capture "
                                 f"(crash, kill or out of memory); see the {g.name} log, fix, then reprocess it")
-                self.release(item)
+                self.done_items.add(item.id)
+                self.finished(item)
             else:
                 g.redelivered += 1
                 g.queue.appendleft(item)
@@ -222,6 +253,8 @@ class Bus:
         if stored.refs == 0:
             self.bytes += stored.nbytes
             self.peak_bytes = max(self.peak_bytes, self.bytes)
+            if not stored.run_key and stored.rid:
+                self.anon_live.add(stored.rid)
         stored.refs += 1
 
     def unhold(self, stored: Stored):
@@ -229,6 +262,9 @@ class Bus:
         if stored.refs == 0:
             self.bytes -= stored.nbytes
             stored.frames = None
+            if not stored.run_key and stored.rid:
+                self.anon_live.discard(stored.rid)
+                self.compact_due = True
 
     def release(self, item: Item):
         for s in item.parts:
@@ -237,10 +273,11 @@ class Bus:
 
     def route(self, stored: Stored):
         env = stored.env
-        self.telemetry(env.schema, stored.frames)
-        self.topic_count[env.schema] += 1
-        self.topic_bytes[env.schema] += stored.nbytes
-        self.topic_times[env.schema].append(time.time())
+        if not self.replaying:
+            self.telemetry(env.schema, stored.frames)
+            self.topic_count[env.schema] += 1
+            self.topic_bytes[env.schema] += stored.nbytes
+            self.topic_times[env.schema].append(time.time())
         if env.schema == "StageError":
             self.failed_runs.add(stored.run_key)
             for g in self.groups.values():
@@ -248,6 +285,13 @@ class Bus:
                 if p:
                     for s in p["parts"].values():
                         self.unhold(s)
+        elif env.schema == "CaptureStatus" and stored.run_key and self.journal is not None:
+            try:
+                state = decode(stored.frames)[1].state
+            except MessageError:
+                state = ""
+            if state in TERMINAL_STATES:
+                self.end_run(stored.run_key, env.capture_id)
         for g in self.consumers(env.schema):
             if g.join and len(g.inputs) > 1:
                 if stored.run_key in self.failed_runs and env.schema != "StageError":
@@ -264,17 +308,157 @@ class Bus:
                 if all(s in p["parts"] for s in g.inputs):
                     del g.pending[stored.run_key]
                     parts = [p["parts"][s] for s in g.inputs]
-                    if self.seen_items.add((g.name, stored.run_key)):
-                        g.queue.append(Item(g.name, parts))
+                    key = (g.name, stored.run_key)
+                    if self.seen_items.add(key):
+                        g.queue.append(Item(g.name, parts, key))
                     else:
                         for s in parts:
                             self.unhold(s)
             else:
-                key = (g.name, stored.run_key, env.schema) if g.join else (g.name, env.msg_id or id(stored))
+                key = (g.name, stored.run_key, env.schema) if g.join else (g.name, env.msg_id or f"record {stored.rid}")
                 if not self.seen_items.add(key):
                     continue
                 self.hold(stored)
-                g.queue.append(Item(g.name, [stored]))
+                g.queue.append(Item(g.name, [stored], key))
+
+    # ------------------------------------------------------------------ the journal
+    def store(self, stored: Stored, out_key: str = "") -> None:
+        """Journal one message (not yet fsync'd: :meth:`commit` does that before any ACK), then route it.
+        Raises :class:`~avatarbooth.runtime.journal.JournalError` when the journal cannot take it."""
+        if self.journal is not None:
+            self.next_rid += 1
+            stored.rid = self.next_rid
+            meta = {"i": stored.rid, "r": stored.run_key, "k": out_key}
+            self.journal.append(J.MESSAGE, meta, [f.buffer if hasattr(f, "buffer") else f for f in stored.frames])
+            self.note_run(stored)
+        if out_key:
+            self.seen_outputs.add(out_key)
+        self.route(stored)
+
+    def note_run(self, stored: Stored) -> None:
+        if stored.run_key and stored.run_key not in self.ended:
+            self.runs[stored.run_key] = stored.env.capture_id
+            self.runs.move_to_end(stored.run_key)
+            while len(self.runs) > 100_000:
+                self.runs.popitem(last=False)
+
+    def end_run(self, run_key: str, capture_id: str = "") -> None:
+        """A capture run reached a terminal state (its catalogue row says so): forget its queued
+        work and mark its journal records dead (compaction removes them)."""
+        if run_key in self.ended:
+            return
+        self.ended.add(run_key)
+        self.runs.pop(run_key, None)
+        if not self.replaying:
+            self.journal_write(J.TERMINAL, {"r": run_key, "c": capture_id})
+        self.compact_due = True
+        for g in self.groups.values():
+            p = g.pending.pop(run_key, None)
+            if p:
+                for s in p["parts"].values():
+                    self.unhold(s)
+            if any(i.run_key == run_key for i in g.queue):
+                keep = collections.deque()
+                for i in g.queue:
+                    if i.run_key == run_key:
+                        self.release(i)
+                    else:
+                        keep.append(i)
+                g.queue = keep
+
+    def journal_write(self, kind: int, meta: dict) -> None:
+        """A DONE or TERMINAL record; losing one costs repeated work after a crash, never a result."""
+        if self.journal is None or self.replaying:
+            return
+        try:
+            self.journal.append(kind, meta)
+        except J.JournalError as exc:
+            self.journal_failed(exc)
+
+    def journal_failed(self, exc: Exception) -> None:
+        msg = str(exc)
+        if msg != self.journal_error:
+            self.log("error", msg)
+        self.journal_error = msg
+        self.journal_error_at = time.time()
+
+    def commit(self) -> None:
+        """fsync what was journaled since the last commit, then send the ACKs that waited for it."""
+        if self.journal is not None and self.journal.dirty:
+            try:
+                self.journal.sync()
+            except J.JournalError as exc:
+                self.journal_failed(exc)
+                for key, seq in self.acks:      # not durable: the producers send again later
+                    self._send(key, [P.BUSY, seq])
+                self.acks = []
+                return
+        for key, seq in self.acks:
+            self._send(key, [P.ACK, seq])
+        self.acks = []
+
+    def restore(self) -> None:
+        """Replay the journal: rebuild the queues, joins and dedupe keys the crashed bus held."""
+        done = set()
+        self.replaying = True
+        try:
+            for rec in self.journal.replay():
+                m = rec.meta
+                if rec.kind == J.MESSAGE:
+                    try:
+                        env = decode_envelope(rec.frames[0])
+                    except MessageError as exc:
+                        self.log("error", f"journal record {m.get('i')}: {exc}; skipped")
+                        continue
+                    stored = Stored(env, rec.frames, sum(f.nbytes for f in rec.frames), int(m.get("i", 0)))
+                    self.next_rid = max(self.next_rid, stored.rid)
+                    if m.get("k"):
+                        self.seen_outputs.add(m["k"])
+                    self.note_run(stored)
+                    self.route(stored)
+                elif rec.kind == J.DONE:
+                    done.add(str(m.get("w", "")).encode())
+                elif rec.kind == J.TERMINAL:
+                    self.end_run(str(m.get("r", "")), str(m.get("c", "")))
+        finally:
+            self.replaying = False
+        for w in done:
+            self.done_items.add(w)
+        queued = 0
+        for g in self.groups.values():
+            keep = collections.deque()
+            for i in g.queue:
+                if i.id in done or i.run_key in self.ended:
+                    self.release(i)
+                else:
+                    keep.append(i)
+            g.queue = keep
+            queued += len(keep)
+            for run_key in [r for r in g.pending if r in self.ended]:
+                for s in g.pending.pop(run_key)["parts"].values():
+                    self.unhold(s)
+        st = self.journal.stats
+        self.log("info", f"journal {self.journal.folder}: replayed {st['replayed']} record(s) in {st['replay_s'] * 1e3:.0f} ms: "
+                         f"{queued} item(s) queued again, {len(self.runs)} capture run(s) in flight",
+                 replay_s=st["replay_s"], runs=len(self.runs))
+
+    def compact(self) -> None:
+        if self.journal is None:
+            return
+        self.compact_due = False
+
+        def record_live(kind, meta):
+            run = meta.get("r", "")
+            if run:
+                return run in self.ended if kind == J.TERMINAL else run in self.runs
+            if kind == J.MESSAGE:
+                return int(meta.get("i", 0)) in self.anon_live
+            return any(int(r) in self.anon_live for r in meta.get("p", []))
+
+        try:
+            self.journal.compact(lambda r: r in self.runs, lambda i: i in self.anon_live, record_live)
+        except J.JournalError as exc:
+            self.journal_failed(exc)
 
     def telemetry(self, topic: str, frames):
         try:
@@ -292,7 +476,11 @@ class Bus:
         env = make_envelope(msg, capture_id, producer="bus", run_id=run_id, overrides=overrides)
         frames = encode(msg, env)
         stored = Stored(env, frames, sum(len(f) for f in frames))
-        self.route(stored)
+        try:
+            self.store(stored)
+        except J.JournalError as exc:       # held in memory only: the capture still fails now
+            self.journal_failed(exc)
+            self.route(stored)
 
     def log(self, level, message, **fields):
         rec = {"time": round(time.time(), 3), "node": "bus", "level": level, "message": message, **fields}
@@ -324,11 +512,11 @@ class Bus:
             return
         nbytes = sum(len(f.buffer) if hasattr(f, "buffer") else len(f) for f in body)
         if wid:
-            out_key = (wid, seq_b.split(b":")[0])
+            out_key = f"{wid.hex()}:{seq_b.split(b':')[0].decode(errors='replace')}"
         else:
-            out_key = env.msg_id or seq_b
+            out_key = f"m:{env.msg_id}" if env.msg_id else f"s:{seq_b.hex()}"
         if out_key in self.seen_outputs:
-            self._send(key, [P.ACK, seq_b])        # a resend or a redelivered item's duplicate
+            self.ack(key, seq_b)        # a resend or a redelivered item's duplicate
             return
         # sources get the budget, outputs of work in progress (and small control messages) twice
         # that, so a pipeline full of work can always finish it (no backpressure deadlock)
@@ -337,9 +525,23 @@ class Bus:
             self.busy_replies += 1
             self._send(key, [P.BUSY, seq_b])
             return
-        self.seen_outputs.add(out_key)
-        self.route(Stored(env, body, nbytes))
-        self._send(key, [P.ACK, seq_b])
+        try:
+            self.store(Stored(env, body, nbytes), out_key)
+        except J.JournalError as exc:      # not durable, so not acknowledged: the producer sends it again
+            self.journal_failed(exc)
+            self.busy_replies += 1
+            self._send(key, [P.BUSY, seq_b])
+            return
+        if self.journal_error and time.time() - self.journal_error_at > 1.0:
+            self.log("info", f"the bus journal folder {self.journal.folder} takes records again")
+            self.journal_error = ""
+        self.ack(key, seq_b)
+
+    def ack(self, key, seq_b):
+        if self.journal is None:
+            self._send(key, [P.ACK, seq_b])
+        else:
+            self.acks.append((key, seq_b))      # sent by commit() once the record is fsync'd
 
     def on_done(self, key, work_id):
         w = self.workers.get(key)
@@ -360,7 +562,15 @@ class Bus:
                         break
         if item is not None and self.done_items.add(work_id):
             self.groups[item.group].done += 1
-            self.release(item)
+            self.finished(item)
+
+    def finished(self, item: Item) -> None:
+        """An item done (or given up as poison): journal it, so a replay does not deliver it again."""
+        meta = {"r": item.run_key, "w": item.id.decode()}
+        if not item.run_key:
+            meta["p"] = [s.rid for s in item.parts]
+        self.journal_write(J.DONE, meta)
+        self.release(item)
 
     def dispatch(self):
         for g in self.groups.values():
@@ -435,7 +645,17 @@ class Bus:
                               "redelivered": g.redelivered, "failed": g.failed}
         return {"bytes": self.bytes, "peak_bytes": self.peak_bytes, "queue_bytes": self.queue_bytes,
                 "busy_replies": self.busy_replies, "nacks": self.nacks, "uptime_s": round(now - self.started, 1),
-                "topics": topics, "groups": groups, "pid": os.getpid()}
+                "topics": topics, "groups": groups, "pid": os.getpid(), "journal": self.journal_info()}
+
+    def journal_info(self) -> dict | None:
+        if self.journal is None:
+            return None
+        st = self.journal.stats
+        return {"dir": str(self.journal.folder), "segments": len(self.journal.contents), "disk_bytes": self.journal.disk_bytes(),
+                "records": st["records"], "fsyncs": st["fsyncs"],
+                "fsync_ms_mean": round(1e3 * st["fsync_s"] / st["fsyncs"], 3) if st["fsyncs"] else None,
+                "replayed": st["replayed"], "replay_s": round(st["replay_s"], 4), "truncated_bytes": st["truncated_bytes"],
+                "runs_in_flight": len(self.runs), "error": self.journal_error}
 
     def workers_info(self) -> list:
         now = time.time()
@@ -456,8 +676,10 @@ class Bus:
                 rep = {"workers": self.workers_info()}
             elif cmd == "ping":
                 rep = {"ok": True}
+            elif cmd == "runs":
+                rep = {"durable": self.journal is not None, "runs": dict(self.runs), "journal_error": self.journal_error}
             else:
-                rep = {"error": f"unknown bus command {cmd!r}; use stats, workers or ping"}
+                rep = {"error": f"unknown bus command {cmd!r}; use stats, workers, runs or ping"}
         except (ValueError, AttributeError, IndexError) as exc:
             rep = {"error": f"bad control request: {exc}"}
         self.ctl.send_multipart([ident, *delim, json.dumps(rep, default=str).encode()])
@@ -501,6 +723,7 @@ class Bus:
 
                         self.log("error", f"bus error handling a {f[1].bytes[:8]!r} message: {exc!r}",
                                  traceback=traceback.format_exc())
+                self.commit()     # one fsync for the whole batch, then its ACKs
             if self.ctl in events:
                 while True:
                     try:
@@ -513,6 +736,9 @@ class Bus:
                 if now - last_check > 0.1:
                     last_check = now
                     self.check_liveness()
+                    if self.compact_due:
+                        self.compact()
+                self.commit()
                 self.dispatch()
             except Exception as exc:  # noqa: BLE001
                 import traceback
@@ -577,8 +803,14 @@ class Bus:
             self._send(key, [P.NACK, b"", f"unknown command {cmd[:20]!r}; see avatarbooth.runtime.protocol".encode()])
 
     def close(self):
+        try:
+            self.commit()
+        except Exception:  # noqa: BLE001 — closing: the peers resend what was not acknowledged
+            pass
         for s in (self.work, self.hb, self.ctl, self.pub):
             s.close(0)
+        if self.journal is not None:
+            self.journal.close()
         P.stop_authenticators()
 
 
@@ -589,7 +821,8 @@ def main(argv=None) -> int:
     life = Lifecycle(spec.get("parent_pid")).install()
     bus = Bus(spec["endpoints"], queue_bytes=spec.get("queue_bytes", 256 << 20), heartbeat_s=spec.get("heartbeat_s", 1.0),
               liveness=spec.get("liveness", 3), join_deadline_s=spec.get("join_deadline_s", 30.0),
-              max_attempts=spec.get("max_attempts", 3), groups=spec.get("groups"), curve=spec.get("curve"))
+              max_attempts=spec.get("max_attempts", 3), groups=spec.get("groups"), curve=spec.get("curve"),
+              journal=spec.get("journal"))
     life.serving()
     Lifecycle.signal_ready(spec.get("ready_fd"))
     try:

@@ -148,6 +148,7 @@ class Runtime:
         while True:
             self.work.send_multipart([P.PUT, seq, work_id, *frames], copy=False)
             t_sent = time.time()
+            bus_was_known = not self.rehello.is_set()
             reply = None
             while reply is None:
                 if self.work.poll(100):
@@ -157,6 +158,8 @@ class Runtime:
                         reply = cmd, fr
                     elif cmd == P.WORK:
                         self.backlog.append(fr)
+                elif bus_was_known and self.rehello.is_set():
+                    break   # a restarted bus does not know us: the PUT may have died with the old one, resend now
                 elif time.time() - t_sent > self.ack_timeout_s:
                     if self.life.stop.is_set():   # stopping and the bus is gone: do not wait for ever
                         raise InterruptedError(f"stopping: the bus did not acknowledge {msg.schema} within "

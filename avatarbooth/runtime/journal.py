@@ -1,0 +1,331 @@
+"""The bus's journal: an append-only, checksummed log of what it stored (DESIGN.md Messages rule 4).
+
+Every message the bus stores, every finished work item (DONE) and every capture that reached a
+terminal state goes to a record in ``DIR/<n>.jnl`` (``DIR`` = ``OUT/.bus-journal`` by default);
+a producer's ACK is sent only after its message's record is written and ``fsync``'d (group
+commit: one ``fsync`` per batch of PUTs the bus read in one go). After a crash the bus replays
+the records and holds exactly what it held before: every queued or in-flight item, every
+half-complete join, every output key it deduplicates on.
+
+Record (little-endian; the format is in docs/CONTRACTS.md "Bus journal")::
+
+    magic "AJ" | version u8 | kind u8 | nparts u16 | body bytes u64 | nparts x u32 part length
+    | part 0 (JSON meta) | part 1.. (the message frames, verbatim) | crc32 u32 of all before it
+
+A record that is cut short, has a bad magic, version or length, or fails its CRC ends the
+segment: on the newest segment (a torn tail after a crash) the file is truncated there; on an
+older one the rest of that segment is skipped and reported. A record is never mis-read.
+
+Frames are written with ``os.writev`` straight from the buffers ZeroMQ received (no copy), and
+read back through ``mmap`` (replayed frames are views of the mapping).
+
+Segments rotate at ``segment_bytes``; a sealed segment whose records are all dead (their capture
+is terminal, or their work is done) is deleted, and when more than ``max_sealed`` segments are
+sealed the oldest one's live records are copied forward into the active segment before it is
+deleted — so the journal stays bounded by what is in flight.
+"""
+from __future__ import annotations
+
+import errno
+import json
+import mmap
+import os
+import struct
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+MAGIC = b"AJ"
+VERSION = 1
+MESSAGE, DONE, TERMINAL = ord("M"), ord("D"), ord("T")
+KINDS = (MESSAGE, DONE, TERMINAL)
+HEADER = struct.Struct("<2sBBHQ")     # magic, version, kind, nparts, body bytes (parts only)
+CRC = struct.Struct("<I")
+MAX_PARTS = 4096
+MAX_BODY = 1 << 34                   # 16 GiB: anything larger is a corrupt length, not a message
+#: errors meaning "the folder cannot take this record now" (full, read-only, over quota, failing)
+DISK_ERRNOS = (errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EIO, errno.EACCES, errno.EPERM)
+
+
+class JournalError(OSError):
+    """The journal folder cannot take a record (full, read-only); the text names the folder."""
+
+
+@dataclass
+class Record:
+    """One replayed record: ``meta`` (dict) and ``frames`` (memoryviews into the segment's mapping)."""
+
+    kind: int
+    meta: dict
+    frames: list
+    segment: int
+    offset: int
+    nbytes: int
+
+
+def encode_header(kind: int, parts) -> bytes:
+    """Header + length table of a record whose parts are ``parts`` (buffers)."""
+    lengths = [memoryview(p).nbytes for p in parts]
+    return HEADER.pack(MAGIC, VERSION, kind, len(lengths), sum(lengths)) + struct.pack(f"<{len(lengths)}I", *lengths)
+
+
+def record_crc(header: bytes, parts) -> int:
+    crc = zlib.crc32(header)
+    for p in parts:
+        crc = zlib.crc32(p, crc)
+    return crc
+
+
+def parse_records(buf, start: int = 0):
+    """Yield (offset, kind, meta, frames, nbytes) of every valid record of ``buf`` from ``start``;
+    the generator's return value (``StopIteration.value``) is the offset where valid records end."""
+    view = memoryview(buf)
+    end = len(view)
+    pos = start
+    while pos < end:
+        if end - pos < HEADER.size:
+            break
+        magic, version, kind, nparts, body = HEADER.unpack_from(view, pos)
+        if magic != MAGIC or version != VERSION or kind not in KINDS or nparts < 1 or nparts > MAX_PARTS or body > MAX_BODY:
+            break
+        table = pos + HEADER.size
+        data = table + 4 * nparts
+        stop = data + body + CRC.size
+        if stop > end:
+            break
+        lengths = struct.unpack_from(f"<{nparts}I", view, table)
+        if sum(lengths) != body:
+            break
+        (crc,) = CRC.unpack_from(view, data + body)
+        if zlib.crc32(view[pos:data + body]) != crc:
+            break
+        frames, p = [], data
+        for n in lengths:
+            frames.append(view[p:p + n])
+            p += n
+        try:
+            meta = json.loads(bytes(frames[0]))
+        except ValueError:
+            break
+        yield pos, kind, meta, frames[1:], stop - pos
+        pos = stop
+    return pos
+
+
+class Journal:
+    """Append-only segments under ``folder``; see the module docstring."""
+
+    def __init__(self, folder: str | os.PathLike, *, segment_bytes: int = 64 << 20, max_sealed: int = 4,
+                 fsync: bool = True, log=None):
+        self.folder = Path(folder)
+        self.segment_bytes = int(segment_bytes)
+        self.max_sealed = max(1, int(max_sealed))
+        self.do_fsync = bool(fsync)
+        self.log = log or (lambda level, message: None)
+        self.fd: int | None = None
+        self.active = 0
+        self.active_bytes = 0
+        self.dirty = False
+        #: segment number -> (run keys with records in it, record ids of capture-less messages in it)
+        self.contents: dict[int, tuple[set, set]] = {}
+        self.maps: list = []
+        self.stats = {"records": 0, "bytes": 0, "fsyncs": 0, "fsync_s": 0.0, "write_s": 0.0,
+                      "replayed": 0, "replay_s": 0.0, "truncated_bytes": 0, "compacted_segments": 0}
+
+    # ------------------------------------------------------------------ files
+    def path(self, n: int) -> Path:
+        return self.folder / f"{n:08d}.jnl"
+
+    def segments(self) -> list[int]:
+        if not self.folder.is_dir():
+            return []
+        out = []
+        for p in self.folder.glob("*.jnl"):
+            try:
+                out.append(int(p.stem))
+            except ValueError:
+                continue
+        return sorted(out)
+
+    def disk_bytes(self) -> int:
+        return sum(self.path(n).stat().st_size for n in self.segments() if self.path(n).exists())
+
+    def _error(self, exc: OSError, what: str) -> JournalError:
+        return JournalError(exc.errno, f"the bus journal folder {self.folder} cannot take {what}: "
+                                       f"{os.strerror(exc.errno or 0)}; free space there (or make it writable)")
+
+    # ------------------------------------------------------------------ replay
+    def replay(self):
+        """Yield every valid record, oldest first; truncates a torn tail of the newest segment.
+        Then opens a fresh segment for appending."""
+        t0 = time.perf_counter()
+        self.folder.mkdir(parents=True, exist_ok=True)
+        segs = self.segments()
+        for i, n in enumerate(segs):
+            path = self.path(n)
+            size = path.stat().st_size
+            runs, anon = self.contents.setdefault(n, (set(), set()))
+            if size == 0:
+                continue
+            with open(path, "rb") as fh:
+                mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+            self.maps.append(mm)
+            gen = parse_records(mm)
+            good = 0
+            while True:
+                try:
+                    offset, kind, meta, frames, nbytes = next(gen)
+                except StopIteration as stop:
+                    good = stop.value
+                    break
+                self._note(n, kind, meta)
+                self.stats["replayed"] += 1
+                yield Record(kind, meta, frames, n, offset, nbytes)
+            if good < size:
+                if i == len(segs) - 1:
+                    self.log("warning", f"journal {path}: torn record at byte {good} of {size} (a crash mid-write); "
+                                        f"truncated there, the {size - good} byte(s) after it were never acknowledged")
+                    with open(path, "r+b") as fh:
+                        fh.truncate(good)
+                        os.fsync(fh.fileno())
+                    self.stats["truncated_bytes"] += size - good
+                else:
+                    self.log("error", f"journal {path}: corrupt record at byte {good} of {size}; the rest of this "
+                                      f"segment is skipped")
+        self.stats["replay_s"] = time.perf_counter() - t0
+        self.open_segment((segs[-1] + 1) if segs else 1)
+
+    def _note(self, seg: int, kind: int, meta: dict) -> None:
+        runs, anon = self.contents.setdefault(seg, (set(), set()))
+        run = meta.get("r", "")
+        if run:
+            runs.add(run)
+        elif kind == MESSAGE:
+            anon.add(int(meta.get("i", 0)))
+        elif kind == DONE:
+            anon.update(int(r) for r in meta.get("p", []))
+
+    # ------------------------------------------------------------------ append
+    def open_segment(self, n: int) -> None:
+        if self.fd is not None:
+            self.sync()
+            os.close(self.fd)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.fd = os.open(self.path(n), os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        self.active = n
+        self.active_bytes = os.fstat(self.fd).st_size
+        self.contents.setdefault(n, (set(), set()))
+        try:
+            dfd = os.open(self.folder, os.O_RDONLY)
+            try:
+                os.fsync(dfd)          # the new file's name is durable too
+            finally:
+                os.close(dfd)
+        except OSError:
+            pass
+
+    def append(self, kind: int, meta: dict, frames=()) -> int:
+        """Write one record (not yet fsync'd: call :meth:`sync` before acknowledging it).
+
+        ``frames`` are buffers (``zmq.Frame.buffer``, bytes, memoryview); they are handed to
+        ``os.writev`` as they are. On a disk error nothing of the record stays in the file and
+        :class:`JournalError` names the folder."""
+        if self.fd is None:
+            self.open_segment(1)
+        if self.active_bytes >= self.segment_bytes:
+            self.open_segment(self.active + 1)
+        t0 = time.perf_counter()
+        parts = [json.dumps(meta, separators=(",", ":")).encode(), *frames]
+        header = encode_header(kind, parts)
+        crc = CRC.pack(record_crc(header, parts))
+        bufs = [header, *parts, crc]
+        total = sum(memoryview(b).nbytes for b in bufs)
+        start = self.active_bytes
+        try:
+            written = 0
+            iov_max = os.sysconf("SC_IOV_MAX") if hasattr(os, "sysconf") else 1024
+            views = [memoryview(b).cast("B") for b in bufs]
+            while views:
+                n = os.writev(self.fd, views[:iov_max])
+                written += n
+                while views and n >= views[0].nbytes:   # drop what was written (a partial writev is rare)
+                    n -= views[0].nbytes
+                    views.pop(0)
+                if views and n:
+                    views[0] = views[0][n:]
+        except OSError as exc:
+            try:
+                os.ftruncate(self.fd, start)      # leave no half record behind
+            except OSError:
+                pass
+            raise self._error(exc, f"a {total}-byte record") from None
+        self.active_bytes = start + total
+        self.dirty = True
+        self._note(self.active, kind, meta)
+        self.stats["records"] += 1
+        self.stats["bytes"] += total
+        self.stats["write_s"] += time.perf_counter() - t0
+        return total
+
+    def sync(self) -> None:
+        """``fsync`` the active segment if anything was written since the last one."""
+        if not self.dirty or self.fd is None:
+            return
+        if self.do_fsync:
+            t0 = time.perf_counter()
+            try:
+                os.fsync(self.fd)
+            except OSError as exc:
+                raise self._error(exc, "an fsync") from None
+            self.stats["fsync_s"] += time.perf_counter() - t0
+            self.stats["fsyncs"] += 1
+        self.dirty = False
+
+    # ------------------------------------------------------------------ compaction
+    def compact(self, run_live, anon_live, record_live) -> int:
+        """Delete sealed segments holding nothing live; copy the live records of the oldest sealed
+        segments forward while more than ``max_sealed`` are sealed. Returns segments removed.
+
+        ``run_live(run_key)``: the capture run is not terminal; ``anon_live(record_id)``: a
+        capture-less message is still needed; ``record_live(kind, meta)``: one record is."""
+        removed = 0
+        sealed = [n for n in sorted(self.contents) if n != self.active]
+        for n in sealed:
+            runs, anon = self.contents[n]
+            if not any(run_live(r) for r in runs) and not any(anon_live(i) for i in anon):
+                self._unlink(n)
+                removed += 1
+        sealed = [n for n in sorted(self.contents) if n != self.active]
+        while len(sealed) > self.max_sealed:
+            n = sealed.pop(0)
+            path = self.path(n)
+            try:
+                data = path.read_bytes()
+            except FileNotFoundError:
+                data = b""
+            gen = parse_records(data)
+            for offset, kind, meta, frames, nbytes in gen:
+                if record_live(kind, meta):
+                    self.append(kind, meta, frames)
+            self.sync()
+            self._unlink(n)
+            removed += 1
+        self.stats["compacted_segments"] += removed
+        return removed
+
+    def _unlink(self, n: int) -> None:
+        try:
+            self.path(n).unlink()
+        except FileNotFoundError:
+            pass
+        self.contents.pop(n, None)
+
+    def close(self) -> None:
+        if self.fd is not None:
+            try:
+                self.sync()
+            except JournalError:
+                pass
+            os.close(self.fd)
+            self.fd = None
