@@ -1,5 +1,5 @@
 """Station subcommands: launch capture status nodes topics echo trace record replay messages
-reprocess forget bench-transport. Every reporting command takes ``--json`` (one JSON object on
+reprocess forget bench-transport bench-journal. Every reporting command takes ``--json`` (one JSON object on
 stdout); errors are one line on stderr and exit code 1.
 """
 from __future__ import annotations
@@ -141,6 +141,15 @@ def register(subparsers) -> None:
     p.add_argument("--small", type=int, default=3000, help="small messages for the rate figure")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
+
+    p = subparsers.add_parser("bench-journal", help="the bus journal: fsync cost per PUT and replay time of captures in flight")
+    p.add_argument("--dir", metavar="DIR", help="where to journal (put it on the station's output disk; default: the temp dir)")
+    p.add_argument("--captures", type=int, default=50, help="captures in flight at the crash (default 50)")
+    p.add_argument("--photo-mb", type=float, default=2.0, help="size of each DSLR JPEG (default 2 MB)")
+    p.add_argument("--small", type=int, default=300, help="small PUTs timed")
+    p.add_argument("--large", type=int, default=20, help="photo-sized PUTs timed")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench_journal)
 
 
 # ---------------------------------------------------------------------------------------- launch
@@ -685,3 +694,16 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+def cmd_bench_journal(args) -> int:
+    from .bench_journal import bench_journal, print_report
+
+    if args.dir and not Path(args.dir).is_dir():
+        return _err(f"bench-journal: --dir {args.dir}: no such folder")
+    rep = bench_journal(args.dir, captures=args.captures, photo_mb=args.photo_mb, small=args.small, large=args.large)
+    if args.json:
+        print(json.dumps(rep))
+    else:
+        print_report(rep)
+    return 0
