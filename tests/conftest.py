@@ -22,3 +22,14 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip("../shared/data is not present")
     return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def station_captures(tmp_path_factory) -> Path:
+    """Three synthetic captures at half the DSLR resolution (one station), for whole-station tests."""
+    from avatarbooth.cli import main
+
+    pytest.importorskip("avatarbooth.synth")
+    out = tmp_path_factory.mktemp("station_caps")
+    assert main(["synth", "--out", str(out), "--count", "3", "--seed", "5", "--scale", "0.5", "--same-station"]) == 0
+    return out

@@ -25,13 +25,8 @@ REPLAY = REPO / "launch" / "replay.yaml"
 
 
 @pytest.fixture(scope="module")
-def captures(tmp_path_factory) -> Path:
-    from avatarbooth.cli import main
-
-    pytest.importorskip("avatarbooth.synth")
-    out = tmp_path_factory.mktemp("station_caps")
-    assert main(["synth", "--out", str(out), "--count", "3", "--seed", "5", "--scale", "0.5", "--same-station"]) == 0
-    return out
+def captures(station_captures) -> Path:
+    return station_captures
 
 
 def khronos_available() -> bool:

@@ -676,6 +676,19 @@ def cmd_bench(args) -> int:
     return 0
 
 
+def cmd_bench_journal(args) -> int:
+    from .bench_journal import bench_journal, print_report
+
+    if args.dir and not Path(args.dir).is_dir():
+        return _err(f"bench-journal: --dir {args.dir}: no such folder")
+    rep = bench_journal(args.dir, captures=args.captures, photo_mb=args.photo_mb, small=args.small, large=args.large)
+    if args.json:
+        print(json.dumps(rep))
+    else:
+        print_report(rep)
+    return 0
+
+
 def main(argv=None) -> int:
     """``python -m avatarbooth.runtime.commands ...``: the station commands alone (no other part imported)."""
     import argparse
@@ -695,15 +708,3 @@ def main(argv=None) -> int:
 if __name__ == "__main__":
     sys.exit(main())
 
-
-def cmd_bench_journal(args) -> int:
-    from .bench_journal import bench_journal, print_report
-
-    if args.dir and not Path(args.dir).is_dir():
-        return _err(f"bench-journal: --dir {args.dir}: no such folder")
-    rep = bench_journal(args.dir, captures=args.captures, photo_mb=args.photo_mb, small=args.small, large=args.large)
-    if args.json:
-        print(json.dumps(rep))
-    else:
-        print_report(rep)
-    return 0
