@@ -96,9 +96,13 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` through a temporary file and a rename (readers never see half a file)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:       # a full disk: no half-written temporary file is left behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write_capture(folder: str | os.PathLike, capture: Capture) -> Path:

@@ -226,6 +226,24 @@ class CaptureStore:
         self.catalogue.close()
 
 
+def folder_problem(name: str, folder: str | os.PathLike, min_free_mb: float) -> str:
+    """Why ``folder`` cannot take a capture's files now — read-only, or under ``min_free_mb`` free — or ""."""
+    folder = Path(folder)
+    probe = folder if folder.exists() else folder.parent
+    if not os.access(probe, os.W_OK):
+        return (f"the {name} folder {folder} is read-only (or not writable); make it writable — "
+                f"captures are taken again once it is")
+    try:
+        st = os.statvfs(probe)
+    except OSError as exc:
+        return f"the {name} folder {folder} cannot be read ({exc.strerror})"
+    free_mb = st.f_bavail * st.f_frsize / (1 << 20)
+    if free_mb < min_free_mb:
+        return (f"the {name} folder {folder} is full ({free_mb:.1f} MB free, the station keeps {min_free_mb:.0f} MB "
+                f"for the captures in flight); free space there — captures are taken again once it has room")
+    return ""
+
+
 def _inside(path: Path, root: Path) -> bool:
     try:
         path.resolve().relative_to(root)

@@ -8,6 +8,7 @@ Launch file::
       out: out                     # avatars (OUT/<capture_id>/avatar.glb ...), relative to the cwd
       store: captures              # capture store + catalogue.sqlite
       capture_deadline_s: 120
+      logs: {max_mb: 10, keep: 3}  # each node's log RUN/logs/NAME.R.log rotates by size (LOG.1 .. LOG.keep)
     bus: {queue_bytes: 268435456, heartbeat_s: 1.0, liveness: 3, join_deadline_s: 60, max_attempts: 3,
           journal: {dir: null, segment_mb: 64}}   # journal: OUT/.bus-journal by default; false = none
     endpoints: {}                  # optional: work/hb/ctl/pub/coordinator -> ipc:// or tcp://127.0.0.1:PORT
@@ -93,6 +94,8 @@ class Station:
     nodes: list[NodeSpec]
     capture_deadline_s: float = 120.0
     curve: dict | None = None
+    log_max_bytes: int = 10 << 20
+    log_keep: int = 3
 
 
 def resolve_launch_path(path: str | os.PathLike) -> Path:
@@ -181,8 +184,12 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
                               timeout_s=float(nd["timeout_s"]) if nd.get("timeout_s") else None,
                               window=int(nd.get("window", 1)), env={str(k): str(v) for k, v in (nd.get("env") or {}).items()}))
     bus = dict(doc.get("bus") or {})
+    logs = st.get("logs") or {}
+    if not isinstance(logs, dict):
+        raise LaunchError(f"{path}: station.logs must be {{max_mb, keep}}")
     return Station(path=path, name=name, run_dir=run, out=out_dir, store=store_dir, endpoints=endpoints, bus=bus,
-                   nodes=nodes, capture_deadline_s=deadline, curve=curve)
+                   nodes=nodes, capture_deadline_s=deadline, curve=curve,
+                   log_max_bytes=int(float(logs.get("max_mb", 10)) * (1 << 20)), log_keep=max(1, int(logs.get("keep", 3))))
 
 
 def journal_spec(st: Station) -> dict | None:
@@ -251,6 +258,7 @@ class Launcher:
         self.quiet = quiet
         self._log = log or (lambda m: None if quiet else sys.stderr.write(f"[launch] {m}\n"))
         self.state_path = station.run_dir / "station.json"
+        self.logs_checked_at = 0.0
 
     def log(self, m):
         self._log(m)
@@ -430,6 +438,11 @@ class Launcher:
                 changed = True
         if changed:
             self.write_state()
+        if now - self.logs_checked_at > 1.0:
+            self.logs_checked_at = now
+            for p in self.procs:
+                if p.log_path is not None:
+                    rotate_log(p.log_path, self.station.log_max_bytes, self.station.log_keep)
 
     def write_state(self) -> None:
         st = self.station
@@ -480,6 +493,28 @@ class Launcher:
                     os.unlink(ep[6:])
                 except (FileNotFoundError, IsADirectoryError):
                     pass
+
+
+def rotate_log(path: Path, max_bytes: int, keep: int) -> bool:
+    """Rotate a node's log by size (``logging.handlers.RotatingFileHandler``'s naming: LOG.1 newest).
+
+    The node holds LOG open for appending (O_APPEND), so the current content is copied to LOG.1 and
+    LOG is truncated in place; lines written between the copy and the truncation (microseconds)
+    are lost — the price of a node that never reopens its log."""
+    import shutil
+
+    try:
+        if path.stat().st_size <= max_bytes:
+            return False
+        for i in range(keep - 1, 0, -1):
+            older = path.with_name(f"{path.name}.{i}")
+            if older.exists():
+                os.replace(older, path.with_name(f"{path.name}.{i + 1}"))
+        shutil.copyfile(path, path.with_name(f"{path.name}.1"))
+        os.truncate(path, 0)
+        return True
+    except OSError:       # a full disk: keep the log as it is, try again later
+        return False
 
 
 def run_station(station: Station, *, until=None, quiet: bool = False, poll_s: float = 0.1) -> int:

@@ -12,7 +12,9 @@ backlog.
 
 Launch parameters: ``store`` (capture store root), ``out`` (avatar folder), ``calibration``
 (station calibration.json, for the serial check; optional), ``capture_deadline_s`` (120),
-``max_in_flight`` (8), ``max_skew_ms`` (20: the DSLRs' trigger skew above which the capture's QA
+``max_in_flight`` (8), ``min_free_mb`` (200: below this much free space in the output or
+store folder, or when one is read-only, CaptureRequests are refused naming the folder and queued
+captures wait), ``max_skew_ms`` (20: the DSLRs' trigger skew above which the capture's QA
 advises a retake).
 
 Control requests (JSON): ``{"cmd": "capture", "subject", "recording"?, "capture_id"?,
@@ -75,6 +77,9 @@ class Coordinator(Node):
         self.deadline_s = float(self.params.get("capture_deadline_s", station.get("capture_deadline_s", 120.0)))
         self.max_in_flight = int(self.params.get("max_in_flight", 8))
         self.max_skew_ms = float(self.params.get("max_skew_ms", 20.0))
+        self.min_free_mb = float(self.params.get("min_free_mb", 200.0))
+        self.disk = ("", 0.0)                    # (problem, checked at)
+        self.unsent: collections.deque = collections.deque()   # terminal statuses the bus was too full to take
         self.calibration_serials = {}
         cal = self.params.get("calibration")
         if cal:
@@ -142,8 +147,8 @@ class Coordinator(Node):
             cid = row["capture_id"]
             if row["state"] in TERMINAL_STATES:
                 if bus_runs and row["run_id"] in bus_runs and self.rt is not None:
-                    self.rt.publish(CaptureStatus(state=row["state"], subject=row["subject"], stage=row["stage"],
-                                                  reason=row["reason"]), cid, run_id=row["run_id"], overrides=row["overrides"] or {})
+                    self.unsent.append((CaptureStatus(state=row["state"], subject=row["subject"], stage=row["stage"],
+                                                      reason=row["reason"]), cid, row["run_id"], row["overrides"] or {}))
                 continue
             if bus_runs is not None:
                 lost = row["state"] != "requested" and row["run_id"] not in bus_runs
@@ -174,9 +179,29 @@ class Coordinator(Node):
             self.ctl.close(0)
         self.store.close()
 
+    def disk_problem(self) -> str:
+        """Why the station cannot take a capture now (a full or read-only folder), or ""; checked once a second."""
+        from avatarbooth.store import folder_problem
+
+        problem, t = self.disk
+        if time.time() - t > 1.0:
+            problem = (folder_problem("output", self.out, self.min_free_mb)
+                       or folder_problem("capture store", self.store.root, self.min_free_mb))
+            if problem != self.disk[0]:
+                self.log(problem or "the station's folders have room again; taking captures", level="error" if problem else "info")
+            self.disk = (problem, time.time())
+        return problem
+
     def tick(self):
         now = time.time()
-        while self.waiting and sum(1 for c in self.live.values() if c["triggered"]) < self.max_in_flight:
+        while self.unsent:
+            try:
+                self.rt.publish(*self.unsent[0][:2], run_id=self.unsent[0][2], overrides=self.unsent[0][3], wait_busy=False)
+            except Exception:  # noqa: BLE001 — still full: try again next tick
+                break
+            self.unsent.popleft()
+        while (self.waiting and sum(1 for c in self.live.values() if c["triggered"]) < self.max_in_flight
+               and not self.disk_problem()):
             if self.trigger(self.waiting.popleft()) is False:
                 break
         for cid, c in list(self.live.items()):
@@ -209,7 +234,7 @@ class Coordinator(Node):
     def handle(self, req: dict) -> dict:
         cmd = req.get("cmd")
         if cmd == "ping":
-            return {"ok": True, "live": len(self.live), "waiting": len(self.waiting)}
+            return {"ok": True, "live": len(self.live), "waiting": len(self.waiting), "disk": self.disk_problem()}
         if cmd == "capture":
             return self.request_capture(req)
         if cmd == "status":
@@ -265,6 +290,9 @@ class Coordinator(Node):
             hint = str(req.get("capture_id") or "")
         if not subject:
             raise ValueError("a capture needs a subject name (avatarbooth capture NAME)")
+        problem = self.disk_problem()
+        if problem:
+            raise ValueError(f"capture refused: {problem}")
         overrides = validate_overrides(req.get("overrides") or {})
         cid = self.store.new_capture_id(hint)
         run_id = new_run_id(cid, 1)
@@ -441,6 +469,12 @@ class Coordinator(Node):
         c = c or self.live.get(cid)
         if c is None or self.rt is None:
             return
+        from avatarbooth.runtime.worker import BusBusy
+
         msg = CaptureStatus(state=c["state"], subject=c["subject"], stage=stage, reason=reason, qa=c["qa"],
                             warnings=c["warnings"], files=files or {})
-        self.rt.publish(msg, cid, run_id=c["run_id"], overrides=c["overrides"])
+        try:   # never block: a full bus (or a full journal folder) must not stop the control endpoint
+            self.rt.publish(msg, cid, run_id=c["run_id"], overrides=c["overrides"], wait_busy=False)
+        except BusBusy:
+            if msg.state in TERMINAL_STATES:    # the bus drops the run on this one: send it later
+                self.unsent.append((msg, cid, c["run_id"], c["overrides"]))

@@ -230,7 +230,17 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
         n = sum(len(x) for x in c)
         if n > MAX_FILE_BYTES:
             raise ExportError(f"capture {capture_id}: avatar.{k} would be {n / 1e6:.1f} MB, over the 8 MB limit")
-    sizes = {k: write_atomic(paths[k], c) for k, c in chunks.items()}
+    written = []
+    try:
+        sizes = {}
+        for k, c in chunks.items():
+            sizes[k] = write_atomic(paths[k], c)
+            written.append(paths[k])
+    except OSError as exc:      # a full or read-only output folder: no half avatar (glb without vrm) stays
+        for p in written:
+            p.unlink(missing_ok=True)
+        raise ExportError(f"capture {capture_id}: the output folder {cap_dir} cannot take the avatar "
+                          f"({os.strerror(exc.errno or 0)}); nothing of it was kept — free space there and reprocess") from None
     extras = dict(extras or {})
     sidecar = {
         **asset_extras,
@@ -259,7 +269,13 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
         "extras": extras,
     }
     js = json.dumps(sidecar, indent=1, default=_json_default, allow_nan=False).encode()
-    sizes["json"] = write_atomic(paths["json"], [js])
+    try:
+        sizes["json"] = write_atomic(paths["json"], [js])    # last: its presence marks a whole avatar
+    except OSError as exc:
+        for p in written:
+            p.unlink(missing_ok=True)
+        raise ExportError(f"capture {capture_id}: the output folder {cap_dir} cannot take avatar.json "
+                          f"({os.strerror(exc.errno or 0)}); nothing of the avatar was kept — free space there and reprocess") from None
     t4 = time.perf_counter()
     timings["write_ms"] = (t4 - t3) * 1e3
     if update_index:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from avatarbooth.recording import write_bytes_atomic
 from avatarbooth.messages import AvatarReady, BodyShape, FaceLandmarks, FaceShape, FaceTexture, Log, StereoPair
 from avatarbooth.runtime import Node, StageFailure
 
@@ -81,7 +82,7 @@ class FakeExporter(Node):
     def process(self, inputs, ctx):
         out = Path(self.params.get("out_dir") or self.params["station"]["out"]) / ctx.capture_id
         out.mkdir(parents=True, exist_ok=True)
-        (out / "avatar.json").write_text(json.dumps({"capture_id": ctx.capture_id}))
+        write_bytes_atomic(out / "avatar.json", json.dumps({"capture_id": ctx.capture_id}).encode())
         _append(self.params.get("log"), ctx.capture_id)
         return AvatarReady(files={"json": str(out / "avatar.json")}, ipd_mm=inputs["FaceShape"].ipd_mm,
                            height_m=inputs["BodyShape"].height_m, subject="")
