@@ -143,7 +143,12 @@ class Coordinator(Node):
         the two) is announced terminal again, so the bus can drop it.
         """
         now = time.time()
-        for row in self.store.catalogue.captures(limit=10_000):
+        rows = self.store.catalogue.captures(limit=10_000)
+        known = {r["run_id"] for r in rows}
+        for run_id, cid in (bus_runs or {}).items():    # a run of a capture forgotten since: drop it
+            if run_id not in known and self.rt is not None:
+                self.unsent.append((CaptureStatus(state="failed", reason="forgotten"), cid, run_id, {}))
+        for row in rows:
             cid = row["capture_id"]
             if row["state"] in TERMINAL_STATES:
                 if bus_runs and row["run_id"] in bus_runs and self.rt is not None:
@@ -194,10 +199,12 @@ class Coordinator(Node):
 
     def tick(self):
         now = time.time()
+        from avatarbooth.runtime.worker import BusBusy
+
         while self.unsent:
             try:
                 self.rt.publish(*self.unsent[0][:2], run_id=self.unsent[0][2], overrides=self.unsent[0][3], wait_busy=False)
-            except Exception:  # noqa: BLE001 — still full: try again next tick
+            except BusBusy:     # still full: try again next tick
                 break
             self.unsent.popleft()
         while (self.waiting and sum(1 for c in self.live.values() if c["triggered"]) < self.max_in_flight
@@ -252,7 +259,10 @@ class Coordinator(Node):
         if cmd == "forget":
             subject = str(req.get("subject", ""))
             for cid in [c for c, v in self.live.items() if v["subject"] == subject]:
-                self.forgotten[cid] = self.live.pop(cid)["store_dir"]
+                c = self.live.pop(cid)
+                self.forgotten[cid] = c["store_dir"]
+                # the bus drops the run's queued work and its journal records (the photos) with it
+                self.unsent.append((CaptureStatus(state="failed", reason="forgotten"), cid, c["run_id"], c["overrides"]))
                 while len(self.forgotten) > 10_000:
                     self.forgotten.popitem(last=False)
             self.waiting = collections.deque(c for c in self.waiting if c in self.live)

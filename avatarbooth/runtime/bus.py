@@ -315,7 +315,7 @@ class Bus:
                         for s in parts:
                             self.unhold(s)
             else:
-                key = (g.name, stored.run_key, env.schema) if g.join else (g.name, env.msg_id or f"record {stored.rid}")
+                key = (g.name, stored.run_key, env.schema) if g.join else (g.name, env.msg_id or f"record {stored.rid or id(stored)}")
                 if not self.seen_items.add(key):
                     continue
                 self.hold(stored)

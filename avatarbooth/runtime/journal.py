@@ -129,7 +129,6 @@ class Journal:
         self.dirty = False
         #: segment number -> (run keys with records in it, record ids of capture-less messages in it)
         self.contents: dict[int, tuple[set, set]] = {}
-        self.maps: list = []
         self.stats = {"records": 0, "bytes": 0, "fsyncs": 0, "fsync_s": 0.0, "write_s": 0.0,
                       "replayed": 0, "replay_s": 0.0, "truncated_bytes": 0, "compacted_segments": 0}
 
@@ -169,8 +168,8 @@ class Journal:
             if size == 0:
                 continue
             with open(path, "rb") as fh:
+                # unmapped once the last frame viewing it is released (a deleted segment frees its space)
                 mm = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
-            self.maps.append(mm)
             gen = parse_records(mm)
             good = 0
             while True:
