@@ -6,7 +6,8 @@ registered consumer group that DONEs each item). A large message thus crosses fo
 producer -> bus -> relay -> bus -> sink, plus one strict decode and one encode in the relay.
 Reported: end-to-end and per-hop latency of ``size_mb`` payloads sent one at a time, the raw
 libzmq ipc one-way time for the same payload (the floor), and how many small acknowledged
-messages per second one hop (producer -> bus -> sink) sustains. Figures, never assertions.
+messages per second one hop (producer -> bus -> sink) sustains; with ``journal`` the bus journals
+every PUT (fsync before the ACK). Figures, never assertions.
 """
 from __future__ import annotations
 
@@ -82,15 +83,18 @@ def _raw_ipc_ms(endpoint_dir: Path, payload: bytes, n: int) -> float:
     return float(np.median(times))
 
 
-def bench_transport(size_mb: float = 8.0, count: int = 30, small: int = 3000) -> dict:
+def bench_transport(size_mb: float = 8.0, count: int = 30, small: int = 3000, journal: str | None = None) -> dict:
+    """``journal``: a folder for the bus's journal (every PUT then waits for its record's fsync)."""
     import zmq
 
     run = Path(tempfile.mkdtemp(prefix="abbench-", dir="/tmp"))
     eps = P.ipc_endpoints(run)
     procs = []
     ctx = zmq.Context.instance()
+    jspec = {"dir": tempfile.mkdtemp(prefix="abbench-journal-", dir=journal)} if journal else None
     try:
         procs.append(_spawn("avatarbooth.runtime.bus", {"endpoints": eps, "queue_bytes": 1 << 30, "heartbeat_s": 1.0,
+                                                        "journal": jspec,
                                                         "groups": [{"name": "relay", "inputs": ["StereoPair"]},
                                                                    {"name": "sink", "inputs": ["FaceTexture", "Trigger"], "join": False}]}))
         procs.append(_spawn("avatarbooth.runtime.worker", {"node": "avatarbooth.runtime.bench:Relay", "name": "relay",
@@ -179,7 +183,8 @@ def bench_transport(size_mb: float = 8.0, count: int = 30, small: int = 3000) ->
                 "e2e_ms_p50": float(np.median(e2e)), "e2e_ms_p95": float(np.percentile(e2e, 95)),
                 "hop_ms_p50": float(np.median(hop)), "hop_ms_p95": float(np.percentile(hop, 95)),
                 "raw_zmq_ms_p50": raw, "small_msgs_per_s": rate, "small_messages": len(got),
-                "transport": "ipc://", "note": "e2e includes the relay node's strict decode + encode of the payload"}
+                "transport": "ipc://", "journal": bool(journal),
+                "note": "e2e includes the relay node's strict decode + encode of the payload"}
     finally:
         for p in procs:
             p.terminate()
@@ -191,3 +196,7 @@ def bench_transport(size_mb: float = 8.0, count: int = 30, small: int = 3000) ->
         for f in run.iterdir():
             f.unlink()
         run.rmdir()
+        if jspec:
+            import shutil
+
+            shutil.rmtree(jspec["dir"], ignore_errors=True)

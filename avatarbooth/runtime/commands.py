@@ -139,6 +139,7 @@ def register(subparsers) -> None:
     p.add_argument("--size-mb", type=float, default=8.0)
     p.add_argument("--count", type=int, default=30, help="large messages timed")
     p.add_argument("--small", type=int, default=3000, help="small messages for the rate figure")
+    p.add_argument("--journal", metavar="DIR", help="give the bus a journal in DIR (each PUT waits for its fsync)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 
@@ -666,7 +667,7 @@ def cmd_keys(args) -> int:
 def cmd_bench(args) -> int:
     from .bench import bench_transport
 
-    rep = bench_transport(size_mb=args.size_mb, count=args.count, small=args.small)
+    rep = bench_transport(size_mb=args.size_mb, count=args.count, small=args.small, journal=args.journal)
     lines = [f"{rep['size_mb']:.1f} MB payload, {rep['hops']} hops (producer -> bus -> node -> bus -> sink), ipc://:",
              f"  per hop p50 {rep['hop_ms_p50']:.2f} ms, p95 {rep['hop_ms_p95']:.2f} ms "
              f"(end to end p50 {rep['e2e_ms_p50']:.2f} ms)",

@@ -21,8 +21,8 @@ read back through ``mmap`` (replayed frames are views of the mapping).
 
 Segments rotate at ``segment_bytes``; a sealed segment whose records are all dead (their capture
 is terminal, or their work is done) is deleted, and when more than ``max_sealed`` segments are
-sealed the oldest one's live records are copied forward into the active segment before it is
-deleted — so the journal stays bounded by what is in flight.
+sealed the live records of the oldest one that is mostly dead are copied forward into the
+active segment before it is deleted — so the journal stays bounded by what is in flight.
 """
 from __future__ import annotations
 
@@ -127,8 +127,8 @@ class Journal:
         self.active = 0
         self.active_bytes = 0
         self.dirty = False
-        #: segment number -> (run keys with records in it, record ids of capture-less messages in it)
-        self.contents: dict[int, tuple[set, set]] = {}
+        #: segment number -> ({run key: bytes of its records}, {record id of a capture-less message: bytes})
+        self.contents: dict[int, tuple[dict, dict]] = {}
         self.stats = {"records": 0, "bytes": 0, "fsyncs": 0, "fsync_s": 0.0, "write_s": 0.0,
                       "replayed": 0, "replay_s": 0.0, "truncated_bytes": 0, "compacted_segments": 0}
 
@@ -164,7 +164,7 @@ class Journal:
         for i, n in enumerate(segs):
             path = self.path(n)
             size = path.stat().st_size
-            runs, anon = self.contents.setdefault(n, (set(), set()))
+            self.contents.setdefault(n, ({}, {}))
             if size == 0:
                 continue
             with open(path, "rb") as fh:
@@ -178,7 +178,7 @@ class Journal:
                 except StopIteration as stop:
                     good = stop.value
                     break
-                self._note(n, kind, meta)
+                self._note(n, kind, meta, nbytes)
                 self.stats["replayed"] += 1
                 yield Record(kind, meta, frames, n, offset, nbytes)
             if good < size:
@@ -195,15 +195,17 @@ class Journal:
         self.stats["replay_s"] = time.perf_counter() - t0
         self.open_segment((segs[-1] + 1) if segs else 1)
 
-    def _note(self, seg: int, kind: int, meta: dict) -> None:
-        runs, anon = self.contents.setdefault(seg, (set(), set()))
+    def _note(self, seg: int, kind: int, meta: dict, nbytes: int) -> None:
+        runs, anon = self.contents.setdefault(seg, ({}, {}))
         run = meta.get("r", "")
         if run:
-            runs.add(run)
+            runs[run] = runs.get(run, 0) + nbytes
         elif kind == MESSAGE:
-            anon.add(int(meta.get("i", 0)))
+            rid = int(meta.get("i", 0))
+            anon[rid] = anon.get(rid, 0) + nbytes
         elif kind == DONE:
-            anon.update(int(r) for r in meta.get("p", []))
+            for r in meta.get("p", []):
+                anon[int(r)] = anon.get(int(r), 0) + nbytes
 
     # ------------------------------------------------------------------ append
     def open_segment(self, n: int) -> None:
@@ -214,7 +216,7 @@ class Journal:
         self.fd = os.open(self.path(n), os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
         self.active = n
         self.active_bytes = os.fstat(self.fd).st_size
-        self.contents.setdefault(n, (set(), set()))
+        self.contents.setdefault(n, ({}, {}))
         try:
             dfd = os.open(self.folder, os.O_RDONLY)
             try:
@@ -261,7 +263,7 @@ class Journal:
             raise self._error(exc, f"a {total}-byte record") from None
         self.active_bytes = start + total
         self.dirty = True
-        self._note(self.active, kind, meta)
+        self._note(self.active, kind, meta, total)
         self.stats["records"] += 1
         self.stats["bytes"] += total
         self.stats["write_s"] += time.perf_counter() - t0
@@ -283,8 +285,10 @@ class Journal:
 
     # ------------------------------------------------------------------ compaction
     def compact(self, run_live, anon_live, record_live) -> int:
-        """Delete sealed segments holding nothing live; copy the live records of the oldest sealed
-        segments forward while more than ``max_sealed`` are sealed. Returns segments removed.
+        """Delete sealed segments holding nothing live; while more than ``max_sealed`` are sealed,
+        copy the live records of the oldest mostly dead one (under half its bytes live) forward
+        and delete it. Returns the segments removed. On disk the journal thus stays under
+        ``max_sealed`` segments plus twice what is live.
 
         ``run_live(run_key)``: the capture run is not terminal; ``anon_live(record_id)``: a
         capture-less message is still needed; ``record_live(kind, meta)``: one record is."""
@@ -296,8 +300,16 @@ class Journal:
                 self._unlink(n)
                 removed += 1
         sealed = [n for n in sorted(self.contents) if n != self.active]
-        while len(sealed) > self.max_sealed:
-            n = sealed.pop(0)
+
+        def live_fraction(n):
+            runs, anon = self.contents[n]
+            live = sum(b for r, b in runs.items() if run_live(r)) + sum(b for i, b in anon.items() if anon_live(i))
+            return live / max(1, sum(runs.values()) + sum(anon.values()))
+
+        sparse = [n for n in sealed if live_fraction(n) < 0.5]
+        while len(sealed) > self.max_sealed and sparse:
+            n = sparse.pop(0)
+            sealed.remove(n)
             path = self.path(n)
             try:
                 data = path.read_bytes()
