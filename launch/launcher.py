@@ -47,7 +47,7 @@ from pathlib import Path
 import yaml
 
 from avatarbooth.runtime import protocol as P
-from avatarbooth.runtime.lifecycle import pid_alive
+from avatarbooth.runtime.lifecycle import pid_alive, rotate_log
 
 #: impl words of the device nodes -> implementation (module, or module:Class)
 IMPLS = {
@@ -493,28 +493,6 @@ class Launcher:
                     os.unlink(ep[6:])
                 except (FileNotFoundError, IsADirectoryError):
                     pass
-
-
-def rotate_log(path: Path, max_bytes: int, keep: int) -> bool:
-    """Rotate a node's log by size (``logging.handlers.RotatingFileHandler``'s naming: LOG.1 newest).
-
-    The node holds LOG open for appending (O_APPEND), so the current content is copied to LOG.1 and
-    LOG is truncated in place; lines written between the copy and the truncation (microseconds)
-    are lost — the price of a node that never reopens its log."""
-    import shutil
-
-    try:
-        if path.stat().st_size <= max_bytes:
-            return False
-        for i in range(keep - 1, 0, -1):
-            older = path.with_name(f"{path.name}.{i}")
-            if older.exists():
-                os.replace(older, path.with_name(f"{path.name}.{i + 1}"))
-        shutil.copyfile(path, path.with_name(f"{path.name}.1"))
-        os.truncate(path, 0)
-        return True
-    except OSError:       # a full disk: keep the log as it is, try again later
-        return False
 
 
 def run_station(station: Station, *, until=None, quiet: bool = False, poll_s: float = 0.1) -> int:

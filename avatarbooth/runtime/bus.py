@@ -36,7 +36,6 @@ Majordomo / Paranoid-Pirate style over ROUTER/DEALER (protocol in ``protocol.py`
 from __future__ import annotations
 
 import collections
-import hashlib
 import json
 import os
 import sys
@@ -47,38 +46,8 @@ from avatarbooth.messages import (TERMINAL_STATES, Heartbeat, MessageError, Stag
 
 from . import journal as J
 from . import protocol as P
+from .durable import Durable, Item, LRUSet, Stored  # noqa: F401 — Stored, LRUSet: part of the bus API
 from .lifecycle import Lifecycle, pid_alive
-
-
-class Stored:
-    """One message held by the bus; ``refs`` counts the queue entries that hold it."""
-
-    __slots__ = ("env", "frames", "nbytes", "refs", "run_key", "t", "rid")
-
-    def __init__(self, env, frames, nbytes, rid=0):
-        self.env = env
-        self.frames = frames
-        self.nbytes = nbytes
-        self.refs = 0
-        self.run_key = env.run_id or env.capture_id
-        self.t = time.time()
-        self.rid = rid          # its journal record id (0 without a journal)
-
-
-class Item:
-    __slots__ = ("id", "group", "parts", "attempts", "worker", "sent_at", "run_key", "capture_id")
-
-    def __init__(self, group, parts, key):
-        # named by its idempotency key, so the item rebuilt from the journal after a crash has the
-        # id its outputs were deduplicated under, and a DONE sent to the old bus still finds it
-        self.id = hashlib.blake2b(repr(key).encode(), digest_size=8).hexdigest().encode()
-        self.group = group
-        self.parts = parts
-        self.attempts = 0
-        self.worker = None
-        self.sent_at = 0.0
-        self.run_key = parts[0].run_key
-        self.capture_id = parts[0].env.capture_id
 
 
 class Group:
@@ -110,25 +79,7 @@ class Worker:
         self.stats: dict = {}
 
 
-class LRUSet:
-    def __init__(self, cap=200_000):
-        self.d = collections.OrderedDict()
-        self.cap = cap
-
-    def add(self, k) -> bool:
-        """True when new."""
-        if k in self.d:
-            return False
-        self.d[k] = None
-        if len(self.d) > self.cap:
-            self.d.popitem(last=False)
-        return True
-
-    def __contains__(self, k):
-        return k in self.d
-
-
-class Bus:
+class Bus(Durable):
     def __init__(self, endpoints: dict, *, queue_bytes: int = 256 << 20, heartbeat_s: float = 1.0,
                  liveness: int = 3, join_deadline_s: float = 30.0, max_attempts: int = 3,
                  groups: list | None = None, hwm: int = 16, curve: dict | None = None, journal: dict | None = None):
@@ -160,23 +111,7 @@ class Bus:
         self.local = endpoints["work"].startswith("ipc://") or "127.0.0.1" in endpoints["work"] or "localhost" in endpoints["work"]
         for g in groups or []:
             self.declare(g["name"], g.get("inputs", []), g.get("join", True), g.get("window", 1), g.get("join_deadline_s"))
-        #: run key -> capture id of every capture run with messages held and not terminal yet
-        self.runs: collections.OrderedDict[str, str] = collections.OrderedDict()
-        self.ended = LRUSet(20_000)       # runs whose terminal CaptureStatus was stored
-        self.anon_live: set[int] = set()  # journal record ids of capture-less messages still held
-        self.acks: list = []              # ACKs waiting for the next fsync (group commit)
-        self.replaying = False
-        self.next_rid = 0
-        self.compact_due = False
-        self.journal_error = ""
-        self.journal_error_at = 0.0
-        self.journal = None
-        if journal:
-            self.journal = J.Journal(journal["dir"], segment_bytes=int(journal.get("segment_bytes", 64 << 20)),
-                                     max_sealed=int(journal.get("max_sealed", 4)), fsync=bool(journal.get("fsync", True)),
-                                     log=lambda level, message: self.log(level, message))
-            self.restore()
-            self.compact()
+        self.init_journal(journal)
 
         self.work = self.ctx.socket(zmq.ROUTER)
         self.work.setsockopt(zmq.ROUTER_MANDATORY, 1)
@@ -321,145 +256,6 @@ class Bus:
                 self.hold(stored)
                 g.queue.append(Item(g.name, [stored], key))
 
-    # ------------------------------------------------------------------ the journal
-    def store(self, stored: Stored, out_key: str = "") -> None:
-        """Journal one message (not yet fsync'd: :meth:`commit` does that before any ACK), then route it.
-        Raises :class:`~avatarbooth.runtime.journal.JournalError` when the journal cannot take it."""
-        if self.journal is not None:
-            self.next_rid += 1
-            stored.rid = self.next_rid
-            meta = {"i": stored.rid, "r": stored.run_key, "k": out_key}
-            self.journal.append(J.MESSAGE, meta, [f.buffer if hasattr(f, "buffer") else f for f in stored.frames])
-            self.note_run(stored)
-        if out_key:
-            self.seen_outputs.add(out_key)
-        self.route(stored)
-
-    def note_run(self, stored: Stored) -> None:
-        if stored.run_key and stored.run_key not in self.ended:
-            self.runs[stored.run_key] = stored.env.capture_id
-            self.runs.move_to_end(stored.run_key)
-            while len(self.runs) > 100_000:
-                self.runs.popitem(last=False)
-
-    def end_run(self, run_key: str, capture_id: str = "") -> None:
-        """A capture run reached a terminal state (its catalogue row says so): forget its queued
-        work and mark its journal records dead (compaction removes them)."""
-        if run_key in self.ended:
-            return
-        self.ended.add(run_key)
-        self.runs.pop(run_key, None)
-        if not self.replaying:
-            self.journal_write(J.TERMINAL, {"r": run_key, "c": capture_id})
-        self.compact_due = True
-        for g in self.groups.values():
-            p = g.pending.pop(run_key, None)
-            if p:
-                for s in p["parts"].values():
-                    self.unhold(s)
-            if any(i.run_key == run_key for i in g.queue):
-                keep = collections.deque()
-                for i in g.queue:
-                    if i.run_key == run_key:
-                        self.release(i)
-                    else:
-                        keep.append(i)
-                g.queue = keep
-
-    def journal_write(self, kind: int, meta: dict) -> None:
-        """A DONE or TERMINAL record; losing one costs repeated work after a crash, never a result."""
-        if self.journal is None or self.replaying:
-            return
-        try:
-            self.journal.append(kind, meta)
-        except J.JournalError as exc:
-            self.journal_failed(exc)
-
-    def journal_failed(self, exc: Exception) -> None:
-        msg = str(exc)
-        if msg != self.journal_error:
-            self.log("error", msg)
-        self.journal_error = msg
-        self.journal_error_at = time.time()
-
-    def commit(self) -> None:
-        """fsync what was journaled since the last commit, then send the ACKs that waited for it."""
-        if self.journal is not None and self.journal.dirty:
-            try:
-                self.journal.sync()
-            except J.JournalError as exc:
-                self.journal_failed(exc)
-                for key, seq in self.acks:      # not durable: the producers send again later
-                    self._send(key, [P.BUSY, seq])
-                self.acks = []
-                return
-        for key, seq in self.acks:
-            self._send(key, [P.ACK, seq])
-        self.acks = []
-
-    def restore(self) -> None:
-        """Replay the journal: rebuild the queues, joins and dedupe keys the crashed bus held."""
-        done = set()
-        self.replaying = True
-        try:
-            for rec in self.journal.replay():
-                m = rec.meta
-                if rec.kind == J.MESSAGE:
-                    try:
-                        env = decode_envelope(rec.frames[0])
-                    except MessageError as exc:
-                        self.log("error", f"journal record {m.get('i')}: {exc}; skipped")
-                        continue
-                    stored = Stored(env, rec.frames, sum(f.nbytes for f in rec.frames), int(m.get("i", 0)))
-                    self.next_rid = max(self.next_rid, stored.rid)
-                    if m.get("k"):
-                        self.seen_outputs.add(m["k"])
-                    self.note_run(stored)
-                    self.route(stored)
-                elif rec.kind == J.DONE:
-                    done.add(str(m.get("w", "")).encode())
-                elif rec.kind == J.TERMINAL:
-                    self.end_run(str(m.get("r", "")), str(m.get("c", "")))
-        finally:
-            self.replaying = False
-        for w in done:
-            self.done_items.add(w)
-        queued = 0
-        for g in self.groups.values():
-            keep = collections.deque()
-            for i in g.queue:
-                if i.id in done or i.run_key in self.ended:
-                    self.release(i)
-                else:
-                    keep.append(i)
-            g.queue = keep
-            queued += len(keep)
-            for run_key in [r for r in g.pending if r in self.ended]:
-                for s in g.pending.pop(run_key)["parts"].values():
-                    self.unhold(s)
-        st = self.journal.stats
-        self.log("info", f"journal {self.journal.folder}: replayed {st['replayed']} record(s) in {st['replay_s'] * 1e3:.0f} ms: "
-                         f"{queued} item(s) queued again, {len(self.runs)} capture run(s) in flight",
-                 replay_s=st["replay_s"], runs=len(self.runs))
-
-    def compact(self) -> None:
-        if self.journal is None:
-            return
-        self.compact_due = False
-
-        def record_live(kind, meta):
-            run = meta.get("r", "")
-            if run:
-                return run in self.ended if kind == J.TERMINAL else run in self.runs
-            if kind == J.MESSAGE:
-                return int(meta.get("i", 0)) in self.anon_live
-            return any(int(r) in self.anon_live for r in meta.get("p", []))
-
-        try:
-            self.journal.compact(lambda r: r in self.runs, lambda i: i in self.anon_live, record_live)
-        except J.JournalError as exc:
-            self.journal_failed(exc)
-
     def telemetry(self, topic: str, frames):
         try:
             self.pub.send_multipart([topic.encode(), *frames], copy=False, flags=self.zmq.NOBLOCK)
@@ -537,12 +333,6 @@ class Bus:
             self.journal_error = ""
         self.ack(key, seq_b)
 
-    def ack(self, key, seq_b):
-        if self.journal is None:
-            self._send(key, [P.ACK, seq_b])
-        else:
-            self.acks.append((key, seq_b))      # sent by commit() once the record is fsync'd
-
     def on_done(self, key, work_id):
         w = self.workers.get(key)
         item = w.inflight.pop(work_id, None) if w else None
@@ -563,14 +353,6 @@ class Bus:
         if item is not None and self.done_items.add(work_id):
             self.groups[item.group].done += 1
             self.finished(item)
-
-    def finished(self, item: Item) -> None:
-        """An item done (or given up as poison): journal it, so a replay does not deliver it again."""
-        meta = {"r": item.run_key, "w": item.id.decode()}
-        if not item.run_key:
-            meta["p"] = [s.rid for s in item.parts]
-        self.journal_write(J.DONE, meta)
-        self.release(item)
 
     def dispatch(self):
         for g in self.groups.values():
@@ -646,16 +428,6 @@ class Bus:
         return {"bytes": self.bytes, "peak_bytes": self.peak_bytes, "queue_bytes": self.queue_bytes,
                 "busy_replies": self.busy_replies, "nacks": self.nacks, "uptime_s": round(now - self.started, 1),
                 "topics": topics, "groups": groups, "pid": os.getpid(), "journal": self.journal_info()}
-
-    def journal_info(self) -> dict | None:
-        if self.journal is None:
-            return None
-        st = self.journal.stats
-        return {"dir": str(self.journal.folder), "segments": len(self.journal.contents), "disk_bytes": self.journal.disk_bytes(),
-                "records": st["records"], "fsyncs": st["fsyncs"],
-                "fsync_ms_mean": round(1e3 * st["fsync_s"] / st["fsyncs"], 3) if st["fsyncs"] else None,
-                "replayed": st["replayed"], "replay_s": round(st["replay_s"], 4), "truncated_bytes": st["truncated_bytes"],
-                "runs_in_flight": len(self.runs), "error": self.journal_error}
 
     def workers_info(self) -> list:
         now = time.time()

@@ -97,3 +97,27 @@ def fail(message: str, code: int = 1) -> None:
     sys.stderr.write(message.rstrip() + "\n")
     sys.stderr.flush()
     os._exit(code)
+
+
+def rotate_log(path, max_bytes: int, keep: int) -> bool:
+    """Rotate a node's log by size (``logging.handlers.RotatingFileHandler``'s naming: LOG.1 newest).
+
+    The node holds LOG open for appending (O_APPEND), so the current content is copied to LOG.1 and
+    LOG is truncated in place; lines written between the copy and the truncation (microseconds)
+    are lost — the price of a node that never reopens its log."""
+    import shutil
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        if path.stat().st_size <= max_bytes:
+            return False
+        for i in range(keep - 1, 0, -1):
+            older = path.with_name(f"{path.name}.{i}")
+            if older.exists():
+                os.replace(older, path.with_name(f"{path.name}.{i + 1}"))
+        shutil.copyfile(path, path.with_name(f"{path.name}.1"))
+        os.truncate(path, 0)
+        return True
+    except OSError:       # a full disk: keep the log as it is, try again later
+        return False
