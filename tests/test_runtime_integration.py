@@ -91,7 +91,8 @@ def test_slow_consumer_loses_nothing_and_memory_stays_bounded(tmp_path):
     import psutil
 
     count, nbytes, limit = 40, 4 << 20, 24 << 20            # 160 MB through a 24 MB bus
-    st = StationProc(source_sink_graph(tmp_path, count, nbytes, limit, 0.04), short_run_dir(tmp_path))
+    # the sink takes 0.1 s a message: slower than a producer whose every PUT waits for the journal's fsync
+    st = StationProc(source_sink_graph(tmp_path, count, nbytes, limit, 0.1), short_run_dir(tmp_path))
     try:
         pids = st.pids()
         peak_rss = 0

@@ -188,8 +188,8 @@ class Bus(Durable):
         if stored.refs == 0:
             self.bytes += stored.nbytes
             self.peak_bytes = max(self.peak_bytes, self.bytes)
-            if not stored.run_key and stored.rid:
-                self.anon_live.add(stored.rid)
+            if stored.rid:
+                self.held.add(stored.rid)
         stored.refs += 1
 
     def unhold(self, stored: Stored):
@@ -197,8 +197,8 @@ class Bus(Durable):
         if stored.refs == 0:
             self.bytes -= stored.nbytes
             stored.frames = None
-            if not stored.run_key and stored.rid:
-                self.anon_live.discard(stored.rid)
+            if stored.rid:
+                self.held.discard(stored.rid)
                 self.compact_due = True
 
     def release(self, item: Item):

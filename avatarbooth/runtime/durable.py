@@ -74,7 +74,7 @@ class Durable:
         #: run key -> capture id of every capture run with messages held and not terminal yet
         self.runs: collections.OrderedDict[str, str] = collections.OrderedDict()
         self.ended = LRUSet(20_000)       # runs whose terminal CaptureStatus was stored
-        self.anon_live: set[int] = set()  # journal record ids of capture-less messages still held
+        self.held: set[int] = set()       # journal record ids of messages a queue still holds
         self.acks: list = []              # ACKs waiting for the next fsync (group commit)
         self.replaying = False
         self.next_rid = 0
@@ -112,8 +112,8 @@ class Durable:
                 self.runs.popitem(last=False)
 
     def end_run(self, run_key: str, capture_id: str = "") -> None:
-        """A capture run reached a terminal state (its catalogue row says so): forget its queued
-        work and mark its journal records dead (compaction removes them)."""
+        """A capture run reached a terminal state (its catalogue row says so): its journal records
+        die once no queue holds them (compaction removes them); its half-complete joins go now."""
         if run_key in self.ended:
             return
         self.ended.add(run_key)
@@ -126,14 +126,6 @@ class Durable:
             if p:
                 for s in p["parts"].values():
                     self.unhold(s)
-            if any(i.run_key == run_key for i in g.queue):
-                keep = collections.deque()
-                for i in g.queue:
-                    if i.run_key == run_key:
-                        self.release(i)
-                    else:
-                        keep.append(i)
-                g.queue = keep
 
     def journal_write(self, kind: int, meta: dict) -> None:
         """A DONE or TERMINAL record; losing one costs repeated work after a crash, never a result."""
@@ -197,7 +189,7 @@ class Durable:
         for g in self.groups.values():
             keep = collections.deque()
             for i in g.queue:
-                if i.id in done or i.run_key in self.ended:
+                if i.id in done:
                     self.release(i)
                 else:
                     keep.append(i)
@@ -218,14 +210,16 @@ class Durable:
 
         def record_live(kind, meta):
             run = meta.get("r", "")
-            if run:
-                return run in self.ended if kind == J.TERMINAL else run in self.runs
-            if kind == J.MESSAGE:
-                return int(meta.get("i", 0)) in self.anon_live
-            return any(int(r) in self.anon_live for r in meta.get("p", []))
+            if kind == J.TERMINAL:
+                return run in self.ended
+            if run and run in self.runs:
+                return True
+            if kind == J.MESSAGE:          # a message of an ended run a consumer (the recorder) still has to take
+                return int(meta.get("i", 0)) in self.held
+            return any(int(r) in self.held for r in meta.get("p", []))
 
         try:
-            self.journal.compact(lambda r: r in self.runs, lambda i: i in self.anon_live, record_live)
+            self.journal.compact(lambda r: r in self.runs, lambda i: i in self.held, record_live)
         except J.JournalError as exc:
             self.journal_failed(exc)
 
@@ -237,9 +231,7 @@ class Durable:
 
     def finished(self, item: Item) -> None:
         """An item done (or given up as poison): journal it, so a replay does not deliver it again."""
-        meta = {"r": item.run_key, "w": item.id.decode()}
-        if not item.run_key:
-            meta["p"] = [s.rid for s in item.parts]
+        meta = {"r": item.run_key, "w": item.id.decode(), "p": [s.rid for s in item.parts]}
         self.journal_write(J.DONE, meta)
         self.release(item)
 

@@ -127,7 +127,7 @@ class Journal:
         self.active = 0
         self.active_bytes = 0
         self.dirty = False
-        #: segment number -> ({run key: bytes of its records}, {record id of a capture-less message: bytes})
+        #: segment number -> ({run key: bytes of its records}, {message record id: bytes of its records})
         self.contents: dict[int, tuple[dict, dict]] = {}
         self.stats = {"records": 0, "bytes": 0, "fsyncs": 0, "fsync_s": 0.0, "write_s": 0.0,
                       "replayed": 0, "replay_s": 0.0, "truncated_bytes": 0, "compacted_segments": 0}
@@ -196,16 +196,16 @@ class Journal:
         self.open_segment((segs[-1] + 1) if segs else 1)
 
     def _note(self, seg: int, kind: int, meta: dict, nbytes: int) -> None:
-        runs, anon = self.contents.setdefault(seg, ({}, {}))
+        runs, rids = self.contents.setdefault(seg, ({}, {}))
         run = meta.get("r", "")
         if run:
             runs[run] = runs.get(run, 0) + nbytes
-        elif kind == MESSAGE:
+        if kind == MESSAGE:
             rid = int(meta.get("i", 0))
-            anon[rid] = anon.get(rid, 0) + nbytes
+            rids[rid] = rids.get(rid, 0) + nbytes
         elif kind == DONE:
             for r in meta.get("p", []):
-                anon[int(r)] = anon.get(int(r), 0) + nbytes
+                rids[int(r)] = rids.get(int(r), 0) + nbytes
 
     # ------------------------------------------------------------------ append
     def open_segment(self, n: int) -> None:
@@ -284,27 +284,28 @@ class Journal:
         self.dirty = False
 
     # ------------------------------------------------------------------ compaction
-    def compact(self, run_live, anon_live, record_live) -> int:
+    def compact(self, run_live, held, record_live) -> int:
         """Delete sealed segments holding nothing live; while more than ``max_sealed`` are sealed,
         copy the live records of the oldest mostly dead one (under half its bytes live) forward
         and delete it. Returns the segments removed. On disk the journal thus stays under
         ``max_sealed`` segments plus twice what is live.
 
-        ``run_live(run_key)``: the capture run is not terminal; ``anon_live(record_id)``: a
-        capture-less message is still needed; ``record_live(kind, meta)``: one record is."""
+        ``run_live(run_key)``: the capture run is not terminal; ``held(record_id)``: a message
+        is still held by a queue (a consumer has yet to take it); ``record_live(kind, meta)``:
+        one record is needed."""
         removed = 0
         sealed = [n for n in sorted(self.contents) if n != self.active]
         for n in sealed:
-            runs, anon = self.contents[n]
-            if not any(run_live(r) for r in runs) and not any(anon_live(i) for i in anon):
+            runs, rids = self.contents[n]
+            if not any(run_live(r) for r in runs) and not any(held(i) for i in rids):
                 self._unlink(n)
                 removed += 1
         sealed = [n for n in sorted(self.contents) if n != self.active]
 
         def live_fraction(n):
-            runs, anon = self.contents[n]
-            live = sum(b for r, b in runs.items() if run_live(r)) + sum(b for i, b in anon.items() if anon_live(i))
-            return live / max(1, sum(runs.values()) + sum(anon.values()))
+            runs, rids = self.contents[n]
+            live = sum(b for r, b in runs.items() if run_live(r)) + sum(b for i, b in rids.items() if held(i))
+            return live / max(1, sum(runs.values()) + sum(rids.values()))
 
         sparse = [n for n in sealed if live_fraction(n) < 0.5]
         while len(sealed) > self.max_sealed and sparse:
