@@ -144,8 +144,13 @@ class Durable:
         self.journal_error_at = time.time()
 
     def commit(self) -> None:
-        """fsync what was journaled since the last commit, then send the ACKs that waited for it."""
-        if self.journal is not None and self.journal.dirty:
+        """fsync what was journaled since the last commit, then send the ACKs that waited for it.
+
+        DONE and TERMINAL records alone wait for the next PUT's fsync (or half a second): losing
+        one in a crash repeats a work item whose outputs are deduplicated, never loses a result,
+        and the dispatch of the next item does not wait for the disk."""
+        if (self.journal is not None and self.journal.dirty
+                and (self.acks or time.time() - self.journal.synced_at > 0.5)):
             try:
                 self.journal.sync()
             except J.JournalError as exc:

@@ -127,6 +127,7 @@ class Journal:
         self.active = 0
         self.active_bytes = 0
         self.dirty = False
+        self.synced_at = 0.0
         #: segment number -> ({run key: bytes of its records}, {message record id: bytes of its records})
         self.contents: dict[int, tuple[dict, dict]] = {}
         self.stats = {"records": 0, "bytes": 0, "fsyncs": 0, "fsync_s": 0.0, "write_s": 0.0,
@@ -282,6 +283,7 @@ class Journal:
             self.stats["fsync_s"] += time.perf_counter() - t0
             self.stats["fsyncs"] += 1
         self.dirty = False
+        self.synced_at = time.time()
 
     # ------------------------------------------------------------------ compaction
     def compact(self, run_live, held, record_live) -> int:
