@@ -128,6 +128,7 @@ def replay_time(folder: Path, captures: int = 50, photo_mb: float = 2.0, groups:
         disk = bus.journal.disk_bytes()
         for s in (bus.work, bus.hb, bus.ctl, bus.pub):
             s.close(0)
+        bus.journal.wait_sync()
         os.close(bus.journal.fd)            # a crash: no close(), no compaction
         bus.journal.fd = None
         del bus

@@ -474,7 +474,7 @@ class Bus(Durable):
         poller.register(self.ctl, zmq.POLLIN)
         last_check = 0.0
         while not stop.is_set():
-            events = dict(poller.poll(100))
+            events = dict(poller.poll(1 if self.syncing is not None else 100))   # an fsync in flight: ACK soon
             if self.hb in events:
                 for _ in range(1000):
                     try:

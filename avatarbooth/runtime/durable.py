@@ -76,6 +76,7 @@ class Durable:
         self.ended = LRUSet(20_000)       # runs whose terminal CaptureStatus was stored
         self.held: set[int] = set()       # journal record ids of messages a queue still holds
         self.acks: list = []              # ACKs waiting for the next fsync (group commit)
+        self.syncing: list | None = None  # ACKs waiting for the fsync in flight
         self.replaying = False
         self.next_rid = 0
         self.compact_due = False
@@ -144,24 +145,31 @@ class Durable:
         self.journal_error_at = time.time()
 
     def commit(self) -> None:
-        """fsync what was journaled since the last commit, then send the ACKs that waited for it.
+        """Group commit: fsync (in a thread, the bus keeps routing and dispatching meanwhile) what
+        was journaled, then send the ACKs that waited for it; PUTs arriving during an fsync wait
+        for the next one.
 
         DONE and TERMINAL records alone wait for the next PUT's fsync (or half a second): losing
-        one in a crash repeats a work item whose outputs are deduplicated, never loses a result,
-        and the dispatch of the next item does not wait for the disk."""
-        if (self.journal is not None and self.journal.dirty
-                and (self.acks or time.time() - self.journal.synced_at > 0.5)):
-            try:
-                self.journal.sync()
-            except J.JournalError as exc:
-                self.journal_failed(exc)
-                for key, seq in self.acks:      # not durable: the producers send again later
-                    self._send(key, [P.BUSY, seq])
-                self.acks = []
+        one in a crash repeats a work item whose outputs are deduplicated, never loses a result."""
+        j = self.journal
+        if j is None:
+            return
+        if self.syncing is not None:
+            if j.syncing():
                 return
-        for key, seq in self.acks:
-            self._send(key, [P.ACK, seq])
-        self.acks = []
+            batch, self.syncing = self.syncing, None
+            err = j.take_sync_error()
+            if err is not None:
+                self.journal_failed(err)
+            for key, seq in batch:      # not durable on an error: the producers send again later
+                self._send(key, [P.BUSY if err is not None else P.ACK, seq])
+        if j.dirty and (self.acks or time.time() - j.synced_at > 0.5):
+            self.syncing, self.acks = self.acks, []
+            j.start_sync()
+        elif not j.dirty:
+            for key, seq in self.acks:  # duplicates of records already on disk
+                self._send(key, [P.ACK, seq])
+            self.acks = []
 
     def restore(self) -> None:
         """Replay the journal: rebuild the queues, joins and dedupe keys the crashed bus held."""

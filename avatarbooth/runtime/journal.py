@@ -31,6 +31,7 @@ import json
 import mmap
 import os
 import struct
+import threading
 import time
 import zlib
 from dataclasses import dataclass
@@ -126,8 +127,11 @@ class Journal:
         self.fd: int | None = None
         self.active = 0
         self.active_bytes = 0
-        self.dirty = False
+        self.appended = 0                # records appended ...
+        self.synced = 0                  # ... and how many of them are known to be on disk
         self.synced_at = 0.0
+        self.sync_thread: threading.Thread | None = None
+        self.sync_error: JournalError | None = None
         #: segment number -> ({run key: bytes of its records}, {message record id: bytes of its records})
         self.contents: dict[int, tuple[dict, dict]] = {}
         self.stats = {"records": 0, "bytes": 0, "fsyncs": 0, "fsync_s": 0.0, "write_s": 0.0,
@@ -263,27 +267,59 @@ class Journal:
                 pass
             raise self._error(exc, f"a {total}-byte record") from None
         self.active_bytes = start + total
-        self.dirty = True
+        self.appended += 1
         self._note(self.active, kind, meta, total)
         self.stats["records"] += 1
         self.stats["bytes"] += total
         self.stats["write_s"] += time.perf_counter() - t0
         return total
 
-    def sync(self) -> None:
-        """``fsync`` the active segment if anything was written since the last one."""
-        if not self.dirty or self.fd is None:
-            return
-        if self.do_fsync:
+    @property
+    def dirty(self) -> bool:
+        """Records were appended since the last completed fsync."""
+        return self.appended > self.synced
+
+    def _fsync(self, upto: int) -> None:
+        if self.do_fsync and self.fd is not None:
             t0 = time.perf_counter()
             try:
                 os.fsync(self.fd)
             except OSError as exc:
-                raise self._error(exc, "an fsync") from None
+                self.sync_error = self._error(exc, "an fsync")
+                return
             self.stats["fsync_s"] += time.perf_counter() - t0
             self.stats["fsyncs"] += 1
-        self.dirty = False
+        self.synced = max(self.synced, upto)
         self.synced_at = time.time()
+
+    def start_sync(self) -> None:
+        """``fsync`` in a thread what was appended so far (the caller keeps serving meanwhile);
+        :meth:`syncing` says when it is done, :meth:`take_sync_error` whether it failed."""
+        self.wait_sync()
+        if self.dirty:
+            self.sync_thread = threading.Thread(target=self._fsync, args=(self.appended,), name="journal-fsync", daemon=True)
+            self.sync_thread.start()
+
+    def syncing(self) -> bool:
+        return self.sync_thread is not None and self.sync_thread.is_alive()
+
+    def wait_sync(self) -> None:
+        if self.sync_thread is not None:
+            self.sync_thread.join()
+            self.sync_thread = None
+
+    def take_sync_error(self) -> JournalError | None:
+        err, self.sync_error = self.sync_error, None
+        return err
+
+    def sync(self) -> None:
+        """``fsync`` the active segment now if anything was appended since the last one."""
+        self.wait_sync()
+        if self.dirty and self.fd is not None:
+            self._fsync(self.appended)
+            err = self.take_sync_error()
+            if err is not None:
+                raise err
 
     # ------------------------------------------------------------------ compaction
     def compact(self, run_live, held, record_live) -> int:
