@@ -21,7 +21,7 @@ Heartbeat socket (a second DEALER, driven by a thread, so liveness never waits b
 frames): ``HB`` worker_key json(stats) -> ``HB`` ``ok``|``unknown`` (unknown = register again).
 
 Control socket (ROUTER, REQ clients): one JSON request -> one JSON reply: ``{"cmd": "stats"}``,
-``{"cmd": "workers"}``.
+``{"cmd": "workers"}``, ``{"cmd": "runs"}`` (the capture runs a journalled bus holds).
 
 Telemetry socket (PUB): ``topic`` + the message frames, for every message the bus stores
 (topic = schema name) and for ``Log``/``Heartbeat`` records. Lossy by design: taps only.
