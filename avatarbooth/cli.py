@@ -59,6 +59,7 @@ PLACEMENT = {
     "bench-body": ("bench", "body"),
     "bench-export": ("bench", "export"),
     "bench-transport": ("bench", "transport"),
+    "bench-journal": ("bench", "journal"),
     "nodes": ("bus", "nodes"),
     "topics": ("bus", "topics"),
     "echo": ("bus", "echo"),

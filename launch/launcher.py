@@ -8,7 +8,9 @@ Launch file::
       out: out                     # avatars (OUT/<capture_id>/avatar.glb ...), relative to the cwd
       store: captures              # capture store + catalogue.sqlite
       capture_deadline_s: 120
-    bus: {queue_bytes: 268435456, heartbeat_s: 1.0, liveness: 3, join_deadline_s: 60, max_attempts: 3}
+      logs: {max_mb: 10, keep: 3}  # each node's log RUN/logs/NAME.R.log rotates by size (LOG.1 .. LOG.keep)
+    bus: {queue_bytes: 268435456, heartbeat_s: 1.0, liveness: 3, join_deadline_s: 60, max_attempts: 3,
+          journal: {dir: null, segment_mb: 64}}   # journal: OUT/.bus-journal by default; false = none
     endpoints: {}                  # optional: work/hb/ctl/pub/coordinator -> ipc:// or tcp://127.0.0.1:PORT
     nodes:
       - name: dslr_trigger
@@ -45,7 +47,7 @@ from pathlib import Path
 import yaml
 
 from avatarbooth.runtime import protocol as P
-from avatarbooth.runtime.lifecycle import pid_alive
+from avatarbooth.runtime.lifecycle import pid_alive, rotate_log
 
 #: impl words of the device nodes -> implementation (module, or module:Class)
 IMPLS = {
@@ -95,6 +97,8 @@ class Station:
     nodes: list[NodeSpec]
     capture_deadline_s: float = 120.0
     curve: dict | None = None
+    log_max_bytes: int = 10 << 20
+    log_keep: int = 3
 
 
 def resolve_launch_path(path: str | os.PathLike) -> Path:
@@ -183,8 +187,27 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
                               timeout_s=float(nd["timeout_s"]) if nd.get("timeout_s") else None,
                               window=int(nd.get("window", 1)), env={str(k): str(v) for k, v in (nd.get("env") or {}).items()}))
     bus = dict(doc.get("bus") or {})
+    logs = st.get("logs") or {}
+    if not isinstance(logs, dict):
+        raise LaunchError(f"{path}: station.logs must be {{max_mb, keep}}")
     return Station(path=path, name=name, run_dir=run, out=out_dir, store=store_dir, endpoints=endpoints, bus=bus,
-                   nodes=nodes, capture_deadline_s=deadline, curve=curve)
+                   nodes=nodes, capture_deadline_s=deadline, curve=curve,
+                   log_max_bytes=int(float(logs.get("max_mb", 10)) * (1 << 20)), log_keep=max(1, int(logs.get("keep", 3))))
+
+
+def journal_spec(st: Station) -> dict | None:
+    """The bus journal of a station: ``bus.journal: {dir, segment_mb, max_sealed, fsync}`` (default
+    ``OUT/.bus-journal``, 64 MB segments), or ``bus.journal: false`` for a bus that forgets on a crash."""
+    cfg = st.bus.get("journal", {})
+    if cfg is False:
+        return None
+    if not isinstance(cfg, dict):
+        raise LaunchError(f"{st.path}: bus.journal must be a mapping {{dir, segment_mb, max_sealed, fsync}} or false")
+    folder = Path(str(cfg.get("dir") or st.out / ".bus-journal"))
+    if not folder.is_absolute():
+        folder = (Path.cwd() / folder).resolve()
+    return {"dir": str(folder), "segment_bytes": int(float(cfg.get("segment_mb", 64)) * (1 << 20)),
+            "max_sealed": int(cfg.get("max_sealed", 4)), "fsync": bool(cfg.get("fsync", True))}
 
 
 def _substitute(obj, subst):
@@ -238,6 +261,7 @@ class Launcher:
         self.quiet = quiet
         self._log = log or (lambda m: None if quiet else sys.stderr.write(f"[launch] {m}\n"))
         self.state_path = station.run_dir / "station.json"
+        self.logs_checked_at = 0.0
 
     def log(self, m):
         self._log(m)
@@ -289,7 +313,7 @@ class Launcher:
         bus_spec = {"endpoints": st.endpoints, "queue_bytes": int(b.get("queue_bytes", 256 << 20)),
                     "heartbeat_s": float(b.get("heartbeat_s", 1.0)), "liveness": int(b.get("liveness", 3)),
                     "join_deadline_s": float(b.get("join_deadline_s", 60.0)), "max_attempts": int(b.get("max_attempts", 3)),
-                    "groups": groups, "node": "bus", "curve": st.curve}
+                    "groups": groups, "node": "bus", "curve": st.curve, "journal": journal_spec(st)}
         bus = Proc("bus", 0, bus_spec, restart="always", max_restarts=5, ready_timeout_s=20.0)
         self.procs.append(bus)
         self._spawn(bus)
@@ -417,6 +441,11 @@ class Launcher:
                 changed = True
         if changed:
             self.write_state()
+        if now - self.logs_checked_at > 1.0:
+            self.logs_checked_at = now
+            for p in self.procs:
+                if p.log_path is not None:
+                    rotate_log(p.log_path, self.station.log_max_bytes, self.station.log_keep)
 
     def write_state(self) -> None:
         st = self.station

@@ -26,13 +26,8 @@ REPLAY = REPO / "launch" / "replay.yaml"
 
 
 @pytest.fixture(scope="module")
-def captures(tmp_path_factory) -> Path:
-    from avatarbooth.cli import main
-
-    importlib.import_module("avatarbooth.synth")
-    out = tmp_path_factory.mktemp("station_caps")
-    assert main(["synth", "--out", str(out), "--count", "3", "--seed", "5", "--scale", "0.5", "--same-station"]) == 0
-    return out
+def captures(station_captures) -> Path:
+    return station_captures
 
 
 def test_launched_station_exports_every_capture_with_valid_files(captures, tmp_path):

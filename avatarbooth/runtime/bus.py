@@ -19,6 +19,14 @@ Majordomo / Paranoid-Pirate style over ROUTER/DEALER (protocol in ``protocol.py`
 - Backpressure: everything the bus holds is counted in bytes. A source PUT beyond
   ``queue_bytes`` (or a derived PUT beyond twice that) gets BUSY and is resent by the producer
   later, so memory stays bounded however slow a consumer is.
+- Durability: with a journal (``journal.py``; the launcher keeps one in ``OUT/.bus-journal``)
+  every stored message, DONE and terminal capture is written to disk and a PUT is ACKed only
+  after its record is fsync'd (one fsync per batch read). A bus restarted after ``kill -9`` (or a
+  station restarted after a power cut) replays it and holds what it held: queued and in-flight
+  items (redelivered), half-complete joins, and the output keys it deduplicates on — so every
+  capture in flight finishes once. A full or read-only journal folder makes PUTs BUSY (nothing
+  is acknowledged that is not on disk) and is named in ``stats`` and the log. Records of a run
+  are dead once its terminal CaptureStatus is stored; compaction drops them.
 - Every stored message is also published on the PUB telemetry socket for taps (echo, topics,
   record), and so are the nodes' Log records and a Heartbeat per replica heartbeat; the work
   path never depends on PUB. Its send HWM is 16 messages per subscriber (ZeroMQ
@@ -32,40 +40,14 @@ import json
 import os
 import sys
 import time
-import uuid
 
-from avatarbooth.messages import Heartbeat, MessageError, StageError, decode, decode_envelope, encode, make_envelope
+from avatarbooth.messages import (TERMINAL_STATES, Heartbeat, MessageError, StageError, decode, decode_envelope, encode,
+                                  make_envelope)
 
+from . import journal as J
 from . import protocol as P
+from .durable import Durable, Item, LRUSet, Stored  # noqa: F401 — Stored, LRUSet: part of the bus API
 from .lifecycle import Lifecycle, pid_alive
-
-
-class Stored:
-    """One message held by the bus; ``refs`` counts the queue entries that hold it."""
-
-    __slots__ = ("env", "frames", "nbytes", "refs", "run_key", "t")
-
-    def __init__(self, env, frames, nbytes):
-        self.env = env
-        self.frames = frames
-        self.nbytes = nbytes
-        self.refs = 0
-        self.run_key = env.run_id or env.capture_id
-        self.t = time.time()
-
-
-class Item:
-    __slots__ = ("id", "group", "parts", "attempts", "worker", "sent_at", "run_key", "capture_id")
-
-    def __init__(self, group, parts):
-        self.id = uuid.uuid4().hex[:16].encode()
-        self.group = group
-        self.parts = parts
-        self.attempts = 0
-        self.worker = None
-        self.sent_at = 0.0
-        self.run_key = parts[0].run_key
-        self.capture_id = parts[0].env.capture_id
 
 
 class Group:
@@ -97,28 +79,10 @@ class Worker:
         self.stats: dict = {}
 
 
-class LRUSet:
-    def __init__(self, cap=200_000):
-        self.d = collections.OrderedDict()
-        self.cap = cap
-
-    def add(self, k) -> bool:
-        """True when new."""
-        if k in self.d:
-            return False
-        self.d[k] = None
-        if len(self.d) > self.cap:
-            self.d.popitem(last=False)
-        return True
-
-    def __contains__(self, k):
-        return k in self.d
-
-
-class Bus:
+class Bus(Durable):
     def __init__(self, endpoints: dict, *, queue_bytes: int = 256 << 20, heartbeat_s: float = 1.0,
                  liveness: int = 3, join_deadline_s: float = 30.0, max_attempts: int = 3,
-                 groups: list | None = None, hwm: int = 16, curve: dict | None = None):
+                 groups: list | None = None, hwm: int = 16, curve: dict | None = None, journal: dict | None = None):
         import zmq
 
         self.zmq = zmq
@@ -147,6 +111,7 @@ class Bus:
         self.local = endpoints["work"].startswith("ipc://") or "127.0.0.1" in endpoints["work"] or "localhost" in endpoints["work"]
         for g in groups or []:
             self.declare(g["name"], g.get("inputs", []), g.get("join", True), g.get("window", 1), g.get("join_deadline_s"))
+        self.init_journal(journal)
 
         self.work = self.ctx.socket(zmq.ROUTER)
         self.work.setsockopt(zmq.ROUTER_MANDATORY, 1)
@@ -209,7 +174,8 @@ class Bus:
                 self.emit_error(item.parts[0], g.name, "exception",
                                 f"{g.name} stopped {item.attempts} times while processing this capture "
                                 f"(crash, kill or out of memory); see the {g.name} log, fix, then reprocess it")
-                self.release(item)
+                self.done_items.add(item.id)
+                self.finished(item)
             else:
                 g.redelivered += 1
                 g.queue.appendleft(item)
@@ -222,6 +188,8 @@ class Bus:
         if stored.refs == 0:
             self.bytes += stored.nbytes
             self.peak_bytes = max(self.peak_bytes, self.bytes)
+            if stored.rid:
+                self.held.add(stored.rid)
         stored.refs += 1
 
     def unhold(self, stored: Stored):
@@ -229,6 +197,9 @@ class Bus:
         if stored.refs == 0:
             self.bytes -= stored.nbytes
             stored.frames = None
+            if stored.rid:
+                self.held.discard(stored.rid)
+                self.compact_due = True
 
     def release(self, item: Item):
         for s in item.parts:
@@ -237,10 +208,11 @@ class Bus:
 
     def route(self, stored: Stored):
         env = stored.env
-        self.telemetry(env.schema, stored.frames)
-        self.topic_count[env.schema] += 1
-        self.topic_bytes[env.schema] += stored.nbytes
-        self.topic_times[env.schema].append(time.time())
+        if not self.replaying:
+            self.telemetry(env.schema, stored.frames)
+            self.topic_count[env.schema] += 1
+            self.topic_bytes[env.schema] += stored.nbytes
+            self.topic_times[env.schema].append(time.time())
         if env.schema == "StageError":
             self.failed_runs.add(stored.run_key)
             for g in self.groups.values():
@@ -248,6 +220,13 @@ class Bus:
                 if p:
                     for s in p["parts"].values():
                         self.unhold(s)
+        elif env.schema == "CaptureStatus" and stored.run_key and self.journal is not None:
+            try:
+                state = decode(stored.frames)[1].state
+            except MessageError:
+                state = ""
+            if state in TERMINAL_STATES:
+                self.end_run(stored.run_key, env.capture_id)
         for g in self.consumers(env.schema):
             if g.join and len(g.inputs) > 1:
                 if stored.run_key in self.failed_runs and env.schema != "StageError":
@@ -264,17 +243,18 @@ class Bus:
                 if all(s in p["parts"] for s in g.inputs):
                     del g.pending[stored.run_key]
                     parts = [p["parts"][s] for s in g.inputs]
-                    if self.seen_items.add((g.name, stored.run_key)):
-                        g.queue.append(Item(g.name, parts))
+                    key = (g.name, stored.run_key)
+                    if self.seen_items.add(key):
+                        g.queue.append(Item(g.name, parts, key))
                     else:
                         for s in parts:
                             self.unhold(s)
             else:
-                key = (g.name, stored.run_key, env.schema) if g.join else (g.name, env.msg_id or id(stored))
+                key = (g.name, stored.run_key, env.schema) if g.join else (g.name, env.msg_id or f"record {stored.rid or id(stored)}")
                 if not self.seen_items.add(key):
                     continue
                 self.hold(stored)
-                g.queue.append(Item(g.name, [stored]))
+                g.queue.append(Item(g.name, [stored], key))
 
     def telemetry(self, topic: str, frames):
         try:
@@ -292,7 +272,11 @@ class Bus:
         env = make_envelope(msg, capture_id, producer="bus", run_id=run_id, overrides=overrides)
         frames = encode(msg, env)
         stored = Stored(env, frames, sum(len(f) for f in frames))
-        self.route(stored)
+        try:
+            self.store(stored)
+        except J.JournalError as exc:       # held in memory only: the capture still fails now
+            self.journal_failed(exc)
+            self.route(stored)
 
     def log(self, level, message, **fields):
         rec = {"time": round(time.time(), 3), "node": "bus", "level": level, "message": message, **fields}
@@ -324,11 +308,11 @@ class Bus:
             return
         nbytes = sum(len(f.buffer) if hasattr(f, "buffer") else len(f) for f in body)
         if wid:
-            out_key = (wid, seq_b.split(b":")[0])
+            out_key = f"{wid.hex()}:{seq_b.split(b':')[0].decode(errors='replace')}"
         else:
-            out_key = env.msg_id or seq_b
+            out_key = f"m:{env.msg_id}" if env.msg_id else f"s:{seq_b.hex()}"
         if out_key in self.seen_outputs:
-            self._send(key, [P.ACK, seq_b])        # a resend or a redelivered item's duplicate
+            self.ack(key, seq_b)        # a resend or a redelivered item's duplicate
             return
         # sources get the budget, outputs of work in progress (and small control messages) twice
         # that, so a pipeline full of work can always finish it (no backpressure deadlock)
@@ -337,9 +321,17 @@ class Bus:
             self.busy_replies += 1
             self._send(key, [P.BUSY, seq_b])
             return
-        self.seen_outputs.add(out_key)
-        self.route(Stored(env, body, nbytes))
-        self._send(key, [P.ACK, seq_b])
+        try:
+            self.store(Stored(env, body, nbytes), out_key)
+        except J.JournalError as exc:      # not durable, so not acknowledged: the producer sends it again
+            self.journal_failed(exc)
+            self.busy_replies += 1
+            self._send(key, [P.BUSY, seq_b])
+            return
+        if self.journal_error and time.time() - self.journal_error_at > 1.0:
+            self.log("info", f"the bus journal folder {self.journal.folder} takes records again")
+            self.journal_error = ""
+        self.ack(key, seq_b)
 
     def on_done(self, key, work_id):
         w = self.workers.get(key)
@@ -360,7 +352,7 @@ class Bus:
                         break
         if item is not None and self.done_items.add(work_id):
             self.groups[item.group].done += 1
-            self.release(item)
+            self.finished(item)
 
     def dispatch(self):
         for g in self.groups.values():
@@ -435,7 +427,7 @@ class Bus:
                               "redelivered": g.redelivered, "failed": g.failed}
         return {"bytes": self.bytes, "peak_bytes": self.peak_bytes, "queue_bytes": self.queue_bytes,
                 "busy_replies": self.busy_replies, "nacks": self.nacks, "uptime_s": round(now - self.started, 1),
-                "topics": topics, "groups": groups, "pid": os.getpid()}
+                "topics": topics, "groups": groups, "pid": os.getpid(), "journal": self.journal_info()}
 
     def workers_info(self) -> list:
         now = time.time()
@@ -456,8 +448,10 @@ class Bus:
                 rep = {"workers": self.workers_info()}
             elif cmd == "ping":
                 rep = {"ok": True}
+            elif cmd == "runs":
+                rep = {"durable": self.journal is not None, "runs": dict(self.runs), "journal_error": self.journal_error}
             else:
-                rep = {"error": f"unknown bus command {cmd!r}; use stats, workers or ping"}
+                rep = {"error": f"unknown bus command {cmd!r}; use stats, workers, runs or ping"}
         except (ValueError, AttributeError, IndexError) as exc:
             rep = {"error": f"bad control request: {exc}"}
         self.ctl.send_multipart([ident, *delim, json.dumps(rep, default=str).encode()])
@@ -480,7 +474,7 @@ class Bus:
         poller.register(self.ctl, zmq.POLLIN)
         last_check = 0.0
         while not stop.is_set():
-            events = dict(poller.poll(100))
+            events = dict(poller.poll(1 if self.syncing is not None else 100))   # an fsync in flight: ACK soon
             if self.hb in events:
                 for _ in range(1000):
                     try:
@@ -501,6 +495,7 @@ class Bus:
 
                         self.log("error", f"bus error handling a {f[1].bytes[:8]!r} message: {exc!r}",
                                  traceback=traceback.format_exc())
+                self.commit()     # one fsync for the whole batch, then its ACKs
             if self.ctl in events:
                 while True:
                     try:
@@ -513,6 +508,9 @@ class Bus:
                 if now - last_check > 0.1:
                     last_check = now
                     self.check_liveness()
+                    if self.compact_due:
+                        self.compact()
+                self.commit()
                 self.dispatch()
             except Exception as exc:  # noqa: BLE001
                 import traceback
@@ -577,8 +575,14 @@ class Bus:
             self._send(key, [P.NACK, b"", f"unknown command {cmd[:20]!r}; see avatarbooth.runtime.protocol".encode()])
 
     def close(self):
+        try:
+            self.commit()
+        except Exception:  # noqa: BLE001 — closing: the peers resend what was not acknowledged
+            pass
         for s in (self.work, self.hb, self.ctl, self.pub):
             s.close(0)
+        if self.journal is not None:
+            self.journal.close()
         P.stop_authenticators()
 
 
@@ -589,7 +593,8 @@ def main(argv=None) -> int:
     life = Lifecycle(spec.get("parent_pid")).install()
     bus = Bus(spec["endpoints"], queue_bytes=spec.get("queue_bytes", 256 << 20), heartbeat_s=spec.get("heartbeat_s", 1.0),
               liveness=spec.get("liveness", 3), join_deadline_s=spec.get("join_deadline_s", 30.0),
-              max_attempts=spec.get("max_attempts", 3), groups=spec.get("groups"), curve=spec.get("curve"))
+              max_attempts=spec.get("max_attempts", 3), groups=spec.get("groups"), curve=spec.get("curve"),
+              journal=spec.get("journal"))
     life.serving()
     Lifecycle.signal_ready(spec.get("ready_fd"))
     try:

@@ -1,5 +1,5 @@
 """Station subcommands: launch capture status nodes topics echo trace record replay messages
-reprocess forget bench-transport. Every reporting command takes ``--json`` (one JSON object on
+reprocess forget bench-transport bench-journal. Every reporting command takes ``--json`` (one JSON object on
 stdout); errors are one line on stderr and exit code 1.
 """
 from __future__ import annotations
@@ -139,8 +139,18 @@ def register(subparsers) -> None:
     p.add_argument("--size-mb", type=float, default=8.0)
     p.add_argument("--count", type=int, default=30, help="large messages timed")
     p.add_argument("--small", type=int, default=3000, help="small messages for the rate figure")
+    p.add_argument("--journal", metavar="DIR", help="give the bus a journal in DIR (each PUT waits for its fsync)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
+
+    p = subparsers.add_parser("bench-journal", help="the bus journal: fsync cost per PUT and replay time of captures in flight")
+    p.add_argument("--dir", metavar="DIR", help="where to journal (put it on the station's output disk; default: the temp dir)")
+    p.add_argument("--captures", type=int, default=50, help="captures in flight at the crash (default 50)")
+    p.add_argument("--photo-mb", type=float, default=2.0, help="size of each DSLR JPEG (default 2 MB)")
+    p.add_argument("--small", type=int, default=300, help="small PUTs timed")
+    p.add_argument("--large", type=int, default=20, help="photo-sized PUTs timed")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench_journal)
 
 
 # ---------------------------------------------------------------------------------------- launch
@@ -657,13 +667,26 @@ def cmd_keys(args) -> int:
 def cmd_bench(args) -> int:
     from .bench import bench_transport
 
-    rep = bench_transport(size_mb=args.size_mb, count=args.count, small=args.small)
+    rep = bench_transport(size_mb=args.size_mb, count=args.count, small=args.small, journal=args.journal)
     lines = [f"{rep['size_mb']:.1f} MB payload, {rep['hops']} hops (producer -> bus -> node -> bus -> sink), ipc://:",
              f"  per hop p50 {rep['hop_ms_p50']:.2f} ms, p95 {rep['hop_ms_p95']:.2f} ms "
              f"(end to end p50 {rep['e2e_ms_p50']:.2f} ms)",
              f"  raw zmq ipc one way: {rep['raw_zmq_ms_p50']:.2f} ms",
              f"  small messages through one acked hop: {rep['small_msgs_per_s']:.0f} msgs/s"]
     _out(args, rep, "\n".join(lines))
+    return 0
+
+
+def cmd_bench_journal(args) -> int:
+    from .bench_journal import bench_journal, print_report
+
+    if args.dir and not Path(args.dir).is_dir():
+        return _err(f"bench journal: --dir {args.dir}: no such folder")
+    rep = bench_journal(args.dir, captures=args.captures, photo_mb=args.photo_mb, small=args.small, large=args.large)
+    if args.json:
+        print(json.dumps(rep))
+    else:
+        print_report(rep)
     return 0
 
 
@@ -685,3 +708,4 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+

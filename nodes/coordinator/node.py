@@ -6,13 +6,15 @@ together, follows each capture through its stages (StereoPair + DepthFrame = cap
 FaceLandmarks = processing, AvatarReady = exported, StageError = failed with the stage and the
 reason), collects the QA advice, warns when the devices' serials differ from the calibration's,
 and fails a capture that is not terminal by its deadline. Restarted after a crash, it takes up
-the captures still in the running bus from the catalogue (``resume_or_fail_unfinished``). Admission control (``max_in_flight``
+the captures still in the bus (running, or replayed from its journal) from the catalogue (``resume_or_fail_unfinished``). Admission control (``max_in_flight``
 captures between Trigger and a terminal state) keeps the station's memory bounded whatever the
 backlog.
 
 Launch parameters: ``store`` (capture store root), ``out`` (avatar folder), ``calibration``
 (station calibration.json, for the serial check; optional), ``capture_deadline_s`` (120),
-``max_in_flight`` (8), ``max_skew_ms`` (20: the DSLRs' trigger skew above which the capture's QA
+``max_in_flight`` (8), ``min_free_mb`` (200: below this much free space in the output or
+store folder, or when one is read-only, CaptureRequests are refused naming the folder and queued
+captures wait), ``max_skew_ms`` (20: the DSLRs' trigger skew above which the capture's QA
 advises a retake).
 
 Control requests (JSON): ``{"cmd": "capture", "subject", "recording"?, "capture_id"?,
@@ -74,6 +76,9 @@ class Coordinator(Node):
         self.deadline_s = float(self.params.get("capture_deadline_s", station.get("capture_deadline_s", 120.0)))
         self.max_in_flight = int(self.params.get("max_in_flight", 8))
         self.max_skew_ms = float(self.params.get("max_skew_ms", 20.0))
+        self.min_free_mb = float(self.params.get("min_free_mb", 200.0))
+        self.disk = ("", 0.0)                    # (problem, checked at)
+        self.unsent: collections.deque = collections.deque()   # terminal statuses the bus was too full to take
         self.calibration_serials = {}
         cal = self.params.get("calibration")
         if cal:
@@ -101,7 +106,7 @@ class Coordinator(Node):
 
         curve_server(self.ctl, runtime.spec.get("curve"))
         self.ctl.bind(endpoint)
-        self.resume_or_fail_unfinished(self.bus_started_at(runtime))
+        self.resume_or_fail_unfinished(self.bus_started_at(runtime), self.bus_runs(runtime))
 
     def bus_started_at(self, runtime) -> float | None:
         """Epoch seconds when the running bus started (None when it does not answer within 2 s)."""
@@ -113,24 +118,51 @@ class Coordinator(Node):
         except (TimeoutError, KeyError, TypeError, ValueError):
             return None
 
-    def resume_or_fail_unfinished(self, bus_started: float | None) -> None:
+    def bus_runs(self, runtime) -> dict | None:
+        """{run id: capture id} of the runs a durable bus holds (from its journal), or None when the
+        bus keeps no journal (or does not answer)."""
+        from avatarbooth.runtime.client import StationClient
+
+        try:
+            rep = StationClient(runtime.spec["endpoints"], curve=runtime.spec.get("curve")).request("ctl", {"cmd": "runs"}, 2.0)
+        except (TimeoutError, ValueError):
+            return None
+        return dict(rep.get("runs") or {}) if rep.get("durable") else None
+
+    def resume_or_fail_unfinished(self, bus_started: float | None, bus_runs: dict | None = None) -> None:
         """Captures the catalogue has as not terminal when this coordinator starts.
 
-        Those last updated while the current bus ran are still in its queues (this coordinator
-        was restarted after a crash): they are followed again, each under a fresh deadline, and
-        one still ``requested`` is triggered again under its run id (the bus ignores a duplicate
-        Trigger of a run). The others belong to a station (or a bus) that stopped: they cannot
-        finish any more and fail now, asking for a reprocess.
+        With a durable bus (``bus_runs``: the runs its journal holds) every such capture whose
+        run the bus holds is followed again under a fresh deadline — after a crash of this
+        coordinator, of the bus or of the whole station — and one still ``requested`` is
+        triggered again under its run id (the bus ignores a duplicate Trigger of a run). Without
+        a journal, those last updated while the current bus ran are followed again. The others
+        cannot finish any more and fail now, naming why and asking for a reprocess. A run the
+        bus holds whose capture the catalogue has as terminal (this coordinator stopped between
+        the two) is announced terminal again, so the bus can drop it.
         """
         now = time.time()
-        for row in self.store.catalogue.captures(limit=10_000):
-            if row["state"] in TERMINAL_STATES:
-                continue
+        rows = self.store.catalogue.captures(limit=10_000)
+        known = {r["run_id"] for r in rows}
+        for run_id, cid in (bus_runs or {}).items():    # a run of a capture forgotten since: drop it
+            if run_id not in known and self.rt is not None:
+                self.unsent.append((CaptureStatus(state="failed", reason="forgotten"), cid, run_id, {}))
+        for row in rows:
             cid = row["capture_id"]
-            if bus_started is None or row["updated_at"] < bus_started or not row["run_id"]:
+            if row["state"] in TERMINAL_STATES:
+                if bus_runs and row["run_id"] in bus_runs and self.rt is not None:
+                    self.unsent.append((CaptureStatus(state=row["state"], subject=row["subject"], stage=row["stage"],
+                                                      reason=row["reason"]), cid, row["run_id"], row["overrides"] or {}))
+                continue
+            if bus_runs is not None:
+                lost = row["state"] != "requested" and row["run_id"] not in bus_runs
+                why = "the station stopped and its bus journal holds none of this capture's messages; reprocess it"
+            else:
+                lost = bus_started is None or row["updated_at"] < bus_started
+                why = "the station stopped before this capture finished; reprocess it"
+            if lost or not row["run_id"]:
                 self.store.catalogue.update(cid, state="failed", stage=NEXT_STAGE.get(row["state"], ""),
-                                            reason="the station stopped before this capture finished; reprocess it",
-                                            finished_at=now)
+                                            reason=why, finished_at=now)
                 continue
             requested = row["state"] == "requested"
             self.live[cid] = {"subject": row["subject"], "recording": row["recording"], "store_dir": row["store_dir"],
@@ -141,7 +173,7 @@ class Coordinator(Node):
                               "mode": "store" if int(row["runs"]) > 1 else "trigger", "serials": {}}
             if requested:
                 self.waiting.append(cid)
-            self.log(f"following capture {cid} ({row['state']}) again after a coordinator restart")
+            self.log(f"following capture {cid} ({row['state']}) again after a restart")
 
     def sockets(self):
         return [(self.ctl, self.on_ctl)] if self.ctl is not None else []
@@ -151,9 +183,31 @@ class Coordinator(Node):
             self.ctl.close(0)
         self.store.close()
 
+    def disk_problem(self) -> str:
+        """Why the station cannot take a capture now (a full or read-only folder), or ""; checked once a second."""
+        from avatarbooth.store import folder_problem
+
+        problem, t = self.disk
+        if time.time() - t > 1.0:
+            problem = (folder_problem("output", self.out, self.min_free_mb)
+                       or folder_problem("capture store", self.store.root, self.min_free_mb))
+            if problem != self.disk[0]:
+                self.log(problem or "the station's folders have room again; taking captures", level="error" if problem else "info")
+            self.disk = (problem, time.time())
+        return problem
+
     def tick(self):
         now = time.time()
-        while self.waiting and sum(1 for c in self.live.values() if c["triggered"]) < self.max_in_flight:
+        from avatarbooth.runtime.worker import BusBusy
+
+        while self.unsent:
+            try:
+                self.rt.publish(*self.unsent[0][:2], run_id=self.unsent[0][2], overrides=self.unsent[0][3], wait_busy=False)
+            except BusBusy:     # still full: try again next tick
+                break
+            self.unsent.popleft()
+        while (self.waiting and sum(1 for c in self.live.values() if c["triggered"]) < self.max_in_flight
+               and not self.disk_problem()):
             if self.trigger(self.waiting.popleft()) is False:
                 break
         for cid, c in list(self.live.items()):
@@ -186,7 +240,7 @@ class Coordinator(Node):
     def handle(self, req: dict) -> dict:
         cmd = req.get("cmd")
         if cmd == "ping":
-            return {"ok": True, "live": len(self.live), "waiting": len(self.waiting)}
+            return {"ok": True, "live": len(self.live), "waiting": len(self.waiting), "disk": self.disk_problem()}
         if cmd == "capture":
             return self.request_capture(req)
         if cmd == "status":
@@ -204,7 +258,10 @@ class Coordinator(Node):
         if cmd == "forget":
             subject = str(req.get("subject", ""))
             for cid in [c for c, v in self.live.items() if v["subject"] == subject]:
-                self.forgotten[cid] = self.live.pop(cid)["store_dir"]
+                c = self.live.pop(cid)
+                self.forgotten[cid] = c["store_dir"]
+                # the bus drops the run's queued work and its journal records (the photos) with it
+                self.unsent.append((CaptureStatus(state="failed", reason="forgotten"), cid, c["run_id"], c["overrides"]))
                 while len(self.forgotten) > 10_000:
                     self.forgotten.popitem(last=False)
             self.waiting = collections.deque(c for c in self.waiting if c in self.live)
@@ -242,6 +299,9 @@ class Coordinator(Node):
             hint = str(req.get("capture_id") or "")
         if not subject:
             raise ValueError("a capture needs a subject name (avatarbooth capture NAME)")
+        problem = self.disk_problem()
+        if problem:
+            raise ValueError(f"capture refused: {problem}")
         overrides = validate_overrides(req.get("overrides") or {})
         cid = self.store.new_capture_id(hint)
         run_id = new_run_id(cid, 1)
@@ -423,6 +483,12 @@ class Coordinator(Node):
         c = c or self.live.get(cid)
         if c is None or self.rt is None:
             return
+        from avatarbooth.runtime.worker import BusBusy
+
         msg = CaptureStatus(state=c["state"], subject=c["subject"], stage=stage, reason=reason, qa=c["qa"],
                             warnings=c["warnings"], files=files or {})
-        self.rt.publish(msg, cid, run_id=c["run_id"], overrides=c["overrides"])
+        try:   # never block: a full bus (or a full journal folder) must not stop the control endpoint
+            self.rt.publish(msg, cid, run_id=c["run_id"], overrides=c["overrides"], wait_busy=False)
+        except BusBusy:
+            if msg.state in TERMINAL_STATES:    # the bus drops the run on this one: send it later
+                self.unsent.append((msg, cid, c["run_id"], c["overrides"]))
