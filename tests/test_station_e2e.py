@@ -8,7 +8,6 @@ its work is redelivered and every capture still ends exported (DESIGN, transport
 """
 from __future__ import annotations
 
-import importlib
 import json
 import os
 import signal

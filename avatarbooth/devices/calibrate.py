@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avatarbooth.cameras import Calibration, Camera, intrinsics, look_at
+from avatarbooth.cameras import Calibration, Camera, look_at
 
 IMAGE_EXTS = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp"}
 

@@ -16,7 +16,6 @@ passes the capture fails with :class:`CaptureError` naming the camera and what t
 """
 from __future__ import annotations
 
-import struct
 import time
 from dataclasses import dataclass, field
 

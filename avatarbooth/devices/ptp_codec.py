@@ -18,7 +18,7 @@ Everything here is pure: bytes in, Python values out, and back.
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 # --- container types -------------------------------------------------------------------------
 COMMAND, DATA, RESPONSE, EVENT = 1, 2, 3, 4

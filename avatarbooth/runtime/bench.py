@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avatarbooth.messages import FaceTexture, StereoPair, Trigger, decode_envelope, encode, make_envelope
+from avatarbooth.messages import FaceTexture, StereoPair, Trigger, encode, make_envelope
 from avatarbooth.runtime import Node
 
 from . import protocol as P

@@ -5,7 +5,6 @@ stdout); errors are one line on stderr and exit code 1.
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from pathlib import Path

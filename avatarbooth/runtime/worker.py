@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import collections
 import importlib
-import inspect
 import itertools
 import json
 import os
