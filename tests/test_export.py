@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from avatarbooth.gltf.names import ANIM_NAMES, VISEMES
+from avatarbooth.gltf import glb as G
+from avatarbooth.gltf.names import ANIM_NAMES, VISEMES, cmu_name
 from avatarbooth.gltf.testrig import StandInRig, load_test_rig
 from avatarbooth.nodes.exporter.export import ExportError, MAX_FILE_BYTES, export_avatar, export_avatar_full, get_template
 from avatarbooth.nodes.exporter.index import update_index
@@ -156,7 +157,7 @@ def _mesh(g, name):
 def test_files_written_atomically_with_index(exported):
     rig, out, res, *_ = exported
     cap = out / "cap-001"
-    assert sorted(p.name for p in cap.iterdir()) == ["avatar.glb", "avatar.json", "avatar.vrm"]
+    assert sorted(p.name for p in cap.iterdir()) == ["avatar.glb", "avatar.json", "avatar.vrm", "face.jpg"]
     for k in ("glb", "vrm", "json"):
         assert Path(res.files[k]).stat().st_size == res.sizes[k] <= MAX_FILE_BYTES
     idx = json.loads((out / "index.json").read_text())
@@ -190,8 +191,8 @@ def test_skin_morph_names_and_textures(exported):
     for path in (res.files["glb"], res.files["vrm"]):
         g, blob = _load(path)
         assert len(g.skins) == 1 and len(g.skins[0].joints) == 31
-        assert [g.nodes[j].name for j in g.skins[0].joints] == list(rig.joint_names)
-        head = _mesh(g, "Head")
+        assert [g.nodes[j].name for j in g.skins[0].joints] == [cmu_name(n) for n in rig.joint_names]
+        head = _mesh(g, "HeadMesh")
         assert head.extras["targetNames"] == list(rig.anim_names)
         assert set(ANIM_NAMES) <= set(head.extras["targetNames"])
         for mesh in g.meshes:
@@ -211,7 +212,10 @@ def test_skin_morph_names_and_textures(exported):
             sizes[img.name] = im.shape[:2]
             if img.name == "face":
                 assert np.abs(im[500:524, 500:524].astype(int) - (0, 0, 255)).max() < 40
-        assert sizes == {"face": (1024, 1024), "body": (2048, 2048)}
+        expected = {"face": (1024, 1024), "body": (2048, 2048)}
+        if path.endswith(".vrm"):
+            expected["thumbnail"] = (256, 256)
+        assert sizes == expected
 
 
 def test_bind_pose_skinning_reproduces_baked_mesh(exported):
@@ -262,7 +266,7 @@ def test_height_read_back_within_5mm(exported):
     rig, out, res, *_ = exported
     g, blob = _load(res.files["glb"])
     ys = []
-    for name in ("Body", "Head"):
+    for name in ("Body", "HeadMesh"):
         for prim in _mesh(g, name).primitives:
             ys.append(_acc(g, blob, prim.attributes.POSITION)[:, 1])
     ys = np.concatenate(ys)
@@ -281,7 +285,7 @@ def test_each_viseme_moves_the_mouth(exported):
     mouth = baked.vertices[rig.landmark_vertices[48:68]].mean(0)
     g, blob = _load(res.files["glb"])
     tpl = get_template(rig)
-    names = _mesh(g, "Head").extras["targetNames"]
+    names = _mesh(g, "HeadMesh").extras["targetNames"]
     for vis in VISEMES:
         t = names.index(vis)
         disp, where = [], []
@@ -360,7 +364,7 @@ def test_helmet_off_carries_skin_tone(rig, tmp_path):
     # the VRM first-person annotations no longer mention a helmet node
     vg, _ = _load(res.files["vrm"])
     ann = vg.extensions["VRMC_vrm"]["firstPerson"]["meshAnnotations"]
-    assert sorted(vg.nodes[a["node"]].name for a in ann) == ["Body", "Head"]
+    assert sorted(vg.nodes[a["node"]].name for a in ann) == ["Body", "HeadMesh"]
 
 
 def test_vrm_extension(exported):
@@ -374,7 +378,7 @@ def test_vrm_extension(exported):
     assert bones["spine"] == "LowerBack" and bones["chest"] == "Spine" and bones["upperChest"] == "Spine1"
     assert bones["leftUpperArm"] == "LeftArm" and bones["rightLowerLeg"] == "RightLeg"
     assert "Neck1" not in bones.values()
-    head_node = next(i for i, n in enumerate(g.nodes) if n.name == "Head" and n.mesh is not None)
+    head_node = next(i for i, n in enumerate(g.nodes) if n.name == "HeadMesh" and n.mesh is not None)
     names = g.meshes[g.nodes[head_node].mesh].extras["targetNames"]
     pre = vrm["expressions"]["preset"]
 
@@ -391,7 +395,32 @@ def test_vrm_extension(exported):
     off = vrm["lookAt"]["offsetFromHeadBone"]
     assert 0.02 < off[1] < 0.2 and off[2] > 0.02  # eyes above and in front of the head joint
     fp = {g.nodes[a["node"]].name: a["type"] for a in vrm["firstPerson"]["meshAnnotations"]}
-    assert fp == {"Body": "both", "Head": "thirdPersonOnly", "Helmet": "thirdPersonOnly"}
+    assert fp == {"Body": "auto", "HeadMesh": "thirdPersonOnly", "Helmet": "thirdPersonOnly"}
+    # the head mesh holds the face skin, both eyes, teeth and tongue: hidden from the wearer
+    head_mats = {g.materials[p.material].name for p in g.meshes[g.nodes[head_node].mesh].primitives}
+    assert head_mats == {"face", "eye"}
+    # no node name is both a mesh's and a bone's; CMU finger names
+    mesh_names = {n.name for n in g.nodes if n.mesh is not None}
+    bone_names = {n.name for n in g.nodes if n.mesh is None}
+    assert not mesh_names & bone_names
+    assert {"LeftHandIndex1", "RightHandIndex1"} <= bone_names
+    assert not any("HandFinger" in n for n in bone_names)
+    assert bones["leftIndexProximal"] == "LeftHandIndex1" and bones["rightIndexProximal"] == "RightHandIndex1"
+    # MToon in the .vrm, PBR only in the .glb
+    assert "VRMC_materials_mtoon" in g.extensionsUsed
+    for m in g.materials:
+        mt = m.extensions["VRMC_materials_mtoon"]
+        assert mt["specVersion"] == "1.0" and len(mt["shadeColorFactor"]) == 3
+    gg, _ = _load(res.files["glb"])
+    assert not any(m.extensions for m in gg.materials) and "VRMC_materials_mtoon" not in (gg.extensionsUsed or [])
+    # the thumbnail: a face image only the .vrm carries, the same bytes as face.jpg
+    vg_doc, vbin = G.read_glb(Path(res.files["vrm"]).read_bytes())
+    ti = vrm["meta"]["thumbnailImage"]
+    im = vg_doc["images"][ti]
+    bv = vg_doc["bufferViews"][im["bufferView"]]
+    thumb = vbin[bv["byteOffset"]:bv["byteOffset"] + bv["byteLength"]]
+    assert im["mimeType"] == "image/jpeg" and thumb == Path(res.files["face"]).read_bytes()
+    assert len(gg.images) == len(g.images) - 1
     meta = vrm["meta"]
     assert meta["licenseUrl"] == "https://vrm.dev/licenses/1.0/"
     assert meta["avatarPermission"] == "onlyAuthor" and meta["allowRedistribution"] is False
@@ -513,7 +542,7 @@ def test_every_file_exported_here_passes_khronos():
 def test_morph_normals_are_unit_after_the_morph(exported):
     rig, out, res, *_ = exported
     g, blob = _load(res.files["glb"])
-    head = _mesh(g, "Head")
+    head = _mesh(g, "HeadMesh")
     t = head.extras["targetNames"].index("viseme_aa")
     prim = head.primitives[0]
     n = _acc(g, blob, prim.attributes.NORMAL)

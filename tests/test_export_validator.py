@@ -11,6 +11,8 @@ import sys
 import numpy as np
 import pytest
 
+from avatarbooth.gltf import glb as G
+
 from avatarbooth.gltf.testrig import load_test_rig
 from avatarbooth.gltf.validate import khronos_available, validate_files
 from avatarbooth.nodes.exporter.export import export_avatar
@@ -52,9 +54,17 @@ def test_khronos_zero_errors_zero_warnings(files):
         k = r["khronos"]
         msgs = [(m["severity"], m["code"], m["pointer"]) for m in k["messages"] if m["severity"] in ("error", "warning")]
         assert k["errors"] == 0 and k["warnings"] == 0, (r["file"], msgs)
-        # the only info is VRMC_vrm being an extension the validator does not know
-        infos = {m["code"] for m in k["messages"] if m["severity"] == "info"}
-        assert infos <= {"UNSUPPORTED_EXTENSION"}, infos
+        # the only infos: VRMC_vrm / VRMC_materials_mtoon being extensions the validator does not
+        # know, and (in the .vrm) the thumbnail image, which only VRMC_vrm.meta references
+        infos = {(m["code"], m.get("pointer", "")) for m in k["messages"] if m["severity"] == "info"}
+        doc, _ = G.read_glb(Path(r["file"]).read_bytes())
+        thumb = ((doc.get("extensions") or {}).get("VRMC_vrm") or {}).get("meta", {}).get("thumbnailImage")
+        allowed = {"UNSUPPORTED_EXTENSION"}
+        unused = {p for c, p in infos if c == "UNUSED_OBJECT"}
+        if thumb is not None:
+            assert unused <= {f"/images/{thumb}"}, unused
+            allowed.add("UNUSED_OBJECT")
+        assert {c for c, _ in infos} <= allowed, infos
         assert all(c["ok"] for c in r["checks"] if c["severity"] == "error"), [c for c in r["checks"] if not c["ok"]]
         assert r["ok"]
 

@@ -14,12 +14,23 @@ CMU_JOINTS = [
 CMU_PARENTS = [-1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 9, 0, 11, 12, 13, 14, 15,
                13, 17, 18, 19, 20, 21, 20, 13, 24, 25, 26, 27, 28, 27]
 
+#: the rig's joint names (MakeHuman's cmu_mb rig) that differ from the CMU motion-capture
+#: skeleton's: MakeHuman calls the index finger's first joint `*HandFinger1`, CMU's BVH files
+#: (and retargeting tools reading them) call it `*HandIndex1`. The exporter writes CMU names.
+RIG_TO_CMU = {"LeftHandFinger1": "LeftHandIndex1", "RightHandFinger1": "RightHandIndex1"}
+
+
+def cmu_name(rig_joint: str) -> str:
+    """The CMU skeleton's name of one of the rig's joints."""
+    return RIG_TO_CMU.get(rig_joint, rig_joint)
+
+
 #: CMU joint → VRM 1.0 humanoid bone (VRMC_vrm humanoid.md). `Neck1` is left unmapped: VRM
 #: has one neck bone (parent upperChest) and a head (parent neck); non-humanoid nodes may sit
 #: between humanoid bones, so Neck→neck, Neck1 (unmapped), Head→head. LHipJoint/RHipJoint are
 #: likewise unmapped nodes between hips and upperLeg. Hands: CMU's FingerBase sits in the palm
 #: (a metacarpal, ~4 cm from the wrist on the rig) and is left unmapped; HandIndex1 (the rig
-#: calls it HandFinger1, at the knuckles) → *IndexProximal; the thumb → *ThumbMetacarpal (its
+#: calls it HandFinger1, see RIG_TO_CMU; at the knuckles) → *IndexProximal; the thumb → *ThumbMetacarpal (its
 #: VRM parent is the hand, as in CMU).
 CMU_TO_VRM = {
     "Hips": "hips", "LowerBack": "spine", "Spine": "chest", "Spine1": "upperChest",
@@ -30,9 +41,8 @@ CMU_TO_VRM = {
     "LeftUpLeg": "leftUpperLeg", "LeftLeg": "leftLowerLeg", "LeftFoot": "leftFoot", "LeftToeBase": "leftToes",
     "RightUpLeg": "rightUpperLeg", "RightLeg": "rightLowerLeg", "RightFoot": "rightFoot",
     "RightToeBase": "rightToes",
-    "LThumb": "leftThumbMetacarpal", "LeftHandIndex1": "leftIndexProximal", "LeftHandFinger1": "leftIndexProximal",
+    "LThumb": "leftThumbMetacarpal", "LeftHandIndex1": "leftIndexProximal",
     "RThumb": "rightThumbMetacarpal", "RightHandIndex1": "rightIndexProximal",
-    "RightHandFinger1": "rightIndexProximal",
 }
 VRM_REQUIRED_BONES = [
     "hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot", "rightUpperLeg",

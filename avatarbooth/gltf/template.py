@@ -9,10 +9,13 @@ values, joints and inverse bind matrices and writes JSON (DESIGN.md budget: expo
 Layout of a document (glTF 2.0, metres, +Y up, facing +Z, T-pose bind):
   nodes 0..30   the CMU joints (translations only: bind rotations are identity)
   node 31       "Armature", root of the skeleton
-  nodes 32..    "Body", "Head" (head skin, teeth, tongue, eyes) and "Helmet" skinned mesh nodes
+  nodes 32..    "Body", "HeadMesh" (head skin, teeth, tongue, eyes) and "Helmet" skinned mesh nodes
+                (mesh names never repeat a bone's name: `Head` is the bone)
   skin 0        the 31 joints, inverse bind matrices = translate(−J)
   morph targets the 15 visemes + 52 ARKit units on every mesh they move, names in
                 meshes[i].extras.targetNames, POSITION deltas as sparse accessors
+materials     PBR metallic-roughness in the .glb; the .vrm adds VRMC_materials_mtoon to each
+              (toon shading as VRM consumers expect), and a face thumbnail (meta.thumbnailImage)
 """
 from __future__ import annotations
 
@@ -22,14 +25,38 @@ import numpy as np
 
 from . import glb as G
 from .identity import head_scale_mapping, skin_vertex_mask, sole_vertex_mask
-from .names import ANIM_NAMES
+from .names import ANIM_NAMES, cmu_name
 
-#: mesh groups: node name, materials it takes, VRM firstPerson annotation
+#: mesh groups: node name, materials it takes, VRM firstPerson annotation. The body mesh holds
+#: the scalp, ears and neck as well: "auto" lets the consumer cut the triangles skinned to the head
+#: bone out of the wearer's view; the face, eyes, mouth and helmet are third-person only.
 GROUPS = [
-    ("Body", ("body",), "both"),
-    ("Head", ("face", "eye"), "thirdPersonOnly"),
+    ("Body", ("body",), "auto"),
+    ("HeadMesh", ("face", "eye"), "thirdPersonOnly"),
     ("Helmet", ("helmet",), "thirdPersonOnly"),
 ]
+#: VRMC_materials_mtoon (VRM 1.0 MToon) per material: a soft toon ramp (shadingToonyFactor
+#: 0.5, no shift) with a warm shade for skin, so the face is lit like the rest of a VRM scene
+MTOON = {
+    "face": {"shadeColorFactor": [0.86, 0.74, 0.70], "shade_texture": True},
+    "eye": {"shadeColorFactor": [0.9, 0.9, 0.9], "shade_texture": True},
+    "body": {"shadeColorFactor": [0.78, 0.78, 0.80], "shade_texture": True},
+    "helmet": {"shadeColorFactor": [0.70, 0.71, 0.74], "shade_texture": False},
+}
+
+
+def mtoon_material(material: dict, name: str) -> dict:
+    """A copy of one glTF material with its VRMC_materials_mtoon extension (VRM 1.0 MToon:
+    base colour = the lit colour, shadeColorFactor × shadeMultiplyTexture = the shaded colour)."""
+    spec = MTOON[name]
+    ext = {"specVersion": "1.0", "shadeColorFactor": list(spec["shadeColorFactor"]),
+           "shadingShiftFactor": 0.0, "shadingToonyFactor": 0.5, "giEqualizationFactor": 0.9}
+    tex = (material.get("pbrMetallicRoughness") or {}).get("baseColorTexture")
+    if spec["shade_texture"] and tex is not None:
+        ext["shadeMultiplyTexture"] = {"index": tex["index"]}
+    return {**material, "extensions": {"VRMC_materials_mtoon": ext}}
+
+
 MATERIALS = {
     "face": {"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}, "metallicFactor": 0.0,
                                       "roughnessFactor": 0.65}},
@@ -141,7 +168,7 @@ class ExportTemplate:
         import cv2
 
         self.rig = rig
-        self.joint_names = list(rig.joint_names)
+        self.joint_names = [cmu_name(n) for n in rig.joint_names]
         self.joint_parents = [int(p) for p in rig.joint_parents]
         if len(self.joint_names) != 31:
             raise ValueError(f"rig has {len(self.joint_names)} joints, expected the 31 CMU joints")
@@ -264,10 +291,12 @@ class ExportTemplate:
         return n.astype(np.float32)
 
     def build(self, baked, face_image: bytes, face_mime: str, *, helmet: bool, asset_extras: dict,
-              vrm_ext: dict | None = None, vrm_builder=None) -> tuple[dict, dict, bytes]:
-        """(glb document, vrm document, BIN chunk) for one baked identity.
+              vrm_ext: dict | None = None, vrm_builder=None,
+              thumbnail: bytes | None = None) -> tuple[dict, dict, bytes, bytes]:
+        """(glb document, vrm document, glb BIN chunk, vrm BIN chunk) for one baked identity.
 
-        `vrm_builder(morph_nodes, first_person, node_of_joint)` returns the VRMC_vrm object.
+        `vrm_builder(morph_nodes, first_person)` returns the VRMC_vrm object; `thumbnail` (JPEG
+        bytes) becomes the .vrm's meta.thumbnailImage (an image only the .vrm carries).
         """
         verts = baked.vertices
         normals = self.vertex_normals(verts)
@@ -357,13 +386,26 @@ class ExportTemplate:
             "bufferViews": buf.views,
             "buffers": [{"byteLength": len(binary)}],
         }
-        vrm_doc = None
+        vrm_doc, vrm_binary = None, binary
         if vrm_builder is not None:
             vrm_doc = dict(doc)
             vrm_doc["asset"] = {**doc["asset"], "generator": "avatarbooth exporter (VRM 1.0)"}
-            vrm_doc["extensionsUsed"] = ["VRMC_vrm"]
-            vrm_doc["extensions"] = {"VRMC_vrm": vrm_builder(morph_nodes, first_person)}
-        return doc, vrm_doc, binary
+            vrm_doc["extensionsUsed"] = ["VRMC_vrm", "VRMC_materials_mtoon"]
+            vrm_doc["materials"] = [mtoon_material(m, m["name"]) for m in materials]
+            ext = dict(vrm_builder(morph_nodes, first_person))
+            if thumbnail:
+                # the thumbnail lives in the .vrm's buffer only: appended after the shared bytes
+                views = [dict(v) for v in buf.views]
+                offset = len(binary)
+                views.append({"buffer": 0, "byteOffset": offset, "byteLength": len(thumbnail)})
+                vrm_binary = binary + bytes(thumbnail) + b"\0" * ((-len(thumbnail)) % 4)
+                vrm_doc["bufferViews"] = views
+                vrm_doc["buffers"] = [{"byteLength": len(vrm_binary)}]
+                vrm_doc["images"] = images + [{"name": "thumbnail", "mimeType": "image/jpeg",
+                                               "bufferView": len(views) - 1}]
+                ext["meta"] = {**ext["meta"], "thumbnailImage": len(vrm_doc["images"]) - 1}
+            vrm_doc["extensions"] = {"VRMC_vrm": ext}
+        return doc, vrm_doc, binary, vrm_binary
 
     def _targets(self, p: Primitive, anim_scale, buf, accessors) -> list:
         """Sparse POSITION morph targets of one primitive (deltas × avatar/head scale)."""

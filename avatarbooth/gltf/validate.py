@@ -5,7 +5,10 @@ checks glTF 2.0 conformance; it does not check the VRMC_vrm extension or what av
 rely on, so `avatar_checks` adds: morph target names present (the 15 visemes and 52 ARKit units),
 the skin's joint count, at most 4 influences per vertex with weights summing to 1,
 asset.extras.avatarbooth present, and for .vrm files the VRM 1.0 structure (required humanoid
-bones, expression binds pointing at real morph targets, lookAt, firstPerson, meta).
+bones, expression binds pointing at real morph targets, lookAt, firstPerson, meta, distinct
+mesh and bone names, MToon materials, a thumbnail), and, given the rig, the geometry check
+(`geometry.exported_geometry_check`: no triangle turned > 60° from the template's, no edge
+> 3× its template length).
 """
 from __future__ import annotations
 
@@ -181,9 +184,21 @@ def vrm_checks(doc: dict, vrm: dict) -> list[dict]:
     _check(checks, "vrm_look_at", la.get("type") == "expression", f"type {la.get('type')}")
     fp = (vrm.get("firstPerson") or {}).get("meshAnnotations", [])
     third = [a["node"] for a in fp if a.get("type") == "thirdPersonOnly"]
-    head_named = [i for i, nd in enumerate(nodes) if nd.get("name") == "Head" and "mesh" in nd]
-    _check(checks, "vrm_first_person", bool(third) and all(h in third for h in head_named),
+    head_named = [i for i, nd in enumerate(nodes) if nd.get("name") in ("Head", "HeadMesh") and "mesh" in nd]
+    _check(checks, "vrm_first_person", bool(third) and bool(head_named) and all(h in third for h in head_named),
            f"thirdPersonOnly nodes {third}")
+    mesh_names = {nd.get("name") for nd in nodes if "mesh" in nd}
+    bone_names = {nd.get("name") for nd in nodes if "mesh" not in nd}
+    clash = sorted(n for n in mesh_names & bone_names if n)
+    _check(checks, "distinct_mesh_bone_names", not clash, f"names used by a mesh and a bone: {clash}" if clash else "")
+    mats = doc.get("materials", [])
+    no_mtoon = [m.get("name") for m in mats if "VRMC_materials_mtoon" not in (m.get("extensions") or {})]
+    _check(checks, "vrm_mtoon", bool(mats) and not no_mtoon
+           and "VRMC_materials_mtoon" in doc.get("extensionsUsed", []),
+           f"materials without VRMC_materials_mtoon: {no_mtoon}" if no_mtoon else "")
+    thumb = (vrm.get("meta") or {}).get("thumbnailImage")
+    _check(checks, "vrm_thumbnail", isinstance(thumb, int) and 0 <= thumb < len(doc.get("images", [])),
+           f"meta.thumbnailImage {thumb}")
     meta = vrm.get("meta") or {}
     _check(checks, "vrm_meta", bool(meta.get("name")) and bool(meta.get("authors"))
            and meta.get("licenseUrl") == "https://vrm.dev/licenses/1.0/", f"avatarPermission {meta.get('avatarPermission')}")
@@ -230,17 +245,41 @@ def gaze_checks(doc: dict, binary: bytes, vrm: dict) -> list[dict]:
     return checks
 
 
-def validate_files(files, *, khronos: bool = True) -> list[dict]:
-    """[{file, ok, khronos: summary | None, checks: [...]}] for each file."""
+def geometry_checks(data: bytes, rig, template=None) -> list[dict]:
+    """The geometry check of one exported file against `rig` (one check; see `geometry`)."""
+    from .geometry import exported_geometry_check
+
+    checks: list[dict] = []
+    try:
+        doc, binary = G.read_glb(data)
+        res = exported_geometry_check(doc, binary, rig, template=template)
+    except (G.GlbError, KeyError, IndexError, TypeError, ValueError) as exc:
+        _check(checks, "geometry", False, f"{type(exc).__name__}: {exc}", severity="warning")
+        return checks
+    # a warning until the rig's identity shapes are fold-free over their whole weight box
+    # (today some combinations of extremes and the female body shape still fail it)
+    _check(checks, "geometry", res["ok"], res["detail"], severity="warning")
+    return checks
+
+
+def validate_files(files, *, khronos: bool = True, rig=None) -> list[dict]:
+    """[{file, ok, khronos: summary | None, checks: [...]}] for each file; with `rig` (the rig
+    the files were exported with) the geometry check as well."""
     files = [str(f) for f in files]
     for f in files:
         if not os.path.isfile(f):
             raise RuntimeError(f"{f}: no such file")
     kh = run_khronos(files) if khronos else {}
-    out = []
+    out, tpl = [], None
     for f in files:
         data = Path(f).read_bytes()
         checks = avatar_checks(data, expect_vrm=f.lower().endswith(".vrm"))
+        if rig is not None:
+            if tpl is None:
+                from .template import ExportTemplate
+
+                tpl = ExportTemplate(rig, with_normal_targets=False)
+            checks += geometry_checks(data, rig, tpl)
         k = kh.get(f)
         ok = all(c["ok"] for c in checks if c["severity"] == "error") and (k is None or k["errors"] == 0)
         out.append({"file": f, "ok": ok, "bytes": len(data), "khronos": k, "checks": checks})

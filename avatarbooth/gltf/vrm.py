@@ -2,14 +2,14 @@
 
 VRM 1.0 chapters (vrm-c/vrm-specification, specification/VRMC_vrm-1.0): humanoid (bone → node),
 expressions (presets bound to morph targets), lookAt (type expression, bound to the ARKit eyeLook
-units), firstPerson (head meshes thirdPersonOnly, so the wearer does not see the inside of their
-own head and helmet), meta (a captured person's likeness: the most restrictive permissions).
+units), firstPerson (the head mesh — face, eyes, mouth — and the helmet thirdPersonOnly, the body
+"auto" so a consumer cuts its head-skinned scalp, ears and neck from the wearer's view), meta (a captured person's likeness: the most restrictive permissions).
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .names import (CMU_TO_VRM, VRM_OVERRIDE_BLINK, VRM_OVERRIDE_MOUTH, VRM_PRESETS,
+from .names import (CMU_TO_VRM, cmu_name, VRM_OVERRIDE_BLINK, VRM_OVERRIDE_MOUTH, VRM_PRESETS,
                     VRM_REQUIRED_BONES)
 
 VRM_LICENSE_URL = "https://vrm.dev/licenses/1.0/"
@@ -36,7 +36,8 @@ _META_ENUMS = {
 
 def humanoid_bones(joint_names) -> dict:
     """{vrm bone: {"node": joint index}} for the CMU joints present (joint i is node i)."""
-    bones = {CMU_TO_VRM[n]: {"node": i} for i, n in enumerate(joint_names) if n in CMU_TO_VRM}
+    names = [cmu_name(n) for n in joint_names]
+    bones = {CMU_TO_VRM[n]: {"node": i} for i, n in enumerate(names) if n in CMU_TO_VRM}
     missing = [b for b in VRM_REQUIRED_BONES if b not in bones]
     if missing:
         raise ValueError(f"the rig's skeleton lacks VRM required bones {missing}")
@@ -93,13 +94,17 @@ def look_at(offset_from_head: np.ndarray, horizontal_deg: float = 30.0, vertical
     }
 
 
-def meta(capture_id: str, rig_version: str, overrides: dict | None = None) -> dict:
-    """VRM meta with the most restrictive permissions unless `overrides` relaxes them explicitly."""
+def meta(capture_id: str, rig_version: str, overrides: dict | None = None, subject: str = "") -> dict:
+    """VRM meta naming the subject, with the most restrictive permissions unless `overrides`
+    relaxes them explicitly. The licence is the VRM Public License 1.0 (licenseUrl) under those
+    permissions; the template rig's CC0 origin is credited in thirdPartyLicenses."""
+    subject = str(subject or "").strip()
+    who = subject or "the captured person"
     m = {
-        "name": f"avatarbooth avatar {capture_id}",
+        "name": f"{subject} (avatarbooth capture {capture_id})" if subject else f"avatarbooth avatar {capture_id}",
         "version": rig_version,
         "authors": ["avatarbooth capture station"],
-        "copyrightInformation": "Likeness of the captured person; all rights reserved by that person.",
+        "copyrightInformation": f"Likeness of {who}; all rights reserved by that person.",
         "licenseUrl": VRM_LICENSE_URL,
         "thirdPartyLicenses": "Template rig derived from MakeHuman assets (CC0 1.0).",
         **RESTRICTIVE_META,
@@ -126,13 +131,14 @@ def _static_parts(joint_names, morph_nodes):
 
 
 def vrmc_vrm(joint_names, morph_nodes: dict[int, list[str]], first_person: dict[int, str],
-             look_offset: np.ndarray, capture_id: str, rig_version: str, meta_overrides=None) -> dict:
+             look_offset: np.ndarray, capture_id: str, rig_version: str, meta_overrides=None,
+             subject: str = "") -> dict:
     """The complete `extensions.VRMC_vrm` object (specVersion 1.0). Treat the result as read-only
     (its humanoid and expressions objects are shared between exports)."""
     humanoid, exprs = _static_parts(joint_names, morph_nodes)
     return {
         "specVersion": "1.0",
-        "meta": meta(capture_id, rig_version, meta_overrides),
+        "meta": meta(capture_id, rig_version, meta_overrides, subject),
         "humanoid": humanoid,
         "firstPerson": {"meshAnnotations": [{"node": int(n), "type": t} for n, t in first_person.items()]},
         "lookAt": look_at(look_offset),

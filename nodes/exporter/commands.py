@@ -78,11 +78,36 @@ def _cmd_export(args) -> int:
     return 0
 
 
+def _rig_of_files(files):
+    """The installed rig when every file was exported with it (for the geometry check), else None
+    (printed: the geometry check then does not run)."""
+    from avatarbooth.gltf import glb as G
+    from avatarbooth.rig import RigError, load_rig
+
+    try:
+        rig = load_rig()
+    except RigError as exc:
+        print(f"validate: geometry check skipped ({exc})", file=sys.stderr)
+        return None
+    for f in files:
+        try:
+            doc, _ = G.read_glb(Path(f).read_bytes())
+        except (OSError, G.GlbError, ValueError):
+            return None   # reported by validate_files
+        version = (((doc.get("asset") or {}).get("extras") or {}).get("avatarbooth") or {}).get("rig_version")
+        if version != rig.version:
+            print(f"validate: geometry check skipped: {f} was exported with rig {version}, "
+                  f"the installed rig is {rig.version}", file=sys.stderr)
+            return None
+    return rig
+
+
 def _cmd_validate(args) -> int:
     from avatarbooth.gltf.validate import validate_files
 
+    rig = _rig_of_files(args.files)
     try:
-        reports = validate_files(args.files, khronos=not args.no_khronos)
+        reports = validate_files(args.files, khronos=not args.no_khronos, rig=rig)
     except RuntimeError as exc:
         print(f"validate: {exc}", file=sys.stderr)
         return 1

@@ -1,6 +1,8 @@
 """The customised avatar as game-engine-ready .glb (glTF 2.0) and .vrm (VRM 1.0) (paper §4,
 §5.3.1 height scaling and head-size compensation). DESIGN.md "Outputs": per capture
-OUT/<capture_id>/avatar.glb, avatar.vrm, avatar.json (sidecar), each written atomically.
+OUT/<capture_id>/avatar.glb, avatar.vrm, avatar.json (sidecar), each written atomically, and
+face.jpg (the face thumbnail the .vrm carries, for the console and `avatars` to show beside the
+photo).
 """
 from __future__ import annotations
 
@@ -155,6 +157,9 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
     if not ok:
         raise ExportError(f"capture {capture_id}: could not encode the face texture")
     face_image = jpg.tobytes()
+    from avatarbooth.gltf.thumbnail import face_thumbnail
+
+    thumb = face_thumbnail(tex, rig.p_ref)
     t2 = time.perf_counter()
     timings["texture_ms"] = (t2 - t1) * 1e3
 
@@ -178,23 +183,27 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
     head_j = baked.joints[list(rig.joint_names).index("Head")]
     look_offset = np.float32(eyes.mean(0) - head_j)
 
+    subject = str((extras or {}).get("subject", "") or "")
+
     def vrm_builder(morph_nodes, first_person):
         return vrm_ext.vrmc_vrm(rig.joint_names, morph_nodes, first_person, look_offset, capture_id,
-                                str(rig.version), vrm_meta)
+                                str(rig.version), vrm_meta, subject=subject)
 
-    glb_doc, vrm_doc, binary = tpl.build(baked, face_image, "image/jpeg", helmet=helmet,
-                                         asset_extras=asset_extras, vrm_builder=vrm_builder)
+    glb_doc, vrm_doc, binary, vrm_binary = tpl.build(baked, face_image, "image/jpeg", helmet=helmet,
+                                                     asset_extras=asset_extras, vrm_builder=vrm_builder,
+                                                     thumbnail=thumb)
     t3 = time.perf_counter()
     timings["build_ms"] = (t3 - t2) * 1e3
 
     cap_dir, root = _capture_dir(out_dir, capture_id)
     cap_dir.mkdir(parents=True, exist_ok=True)
-    paths = {"glb": cap_dir / "avatar.glb", "vrm": cap_dir / "avatar.vrm", "json": cap_dir / "avatar.json"}
-    chunks = {"glb": _glb_chunks(glb_doc, binary), "vrm": _glb_chunks(vrm_doc, binary)}
+    paths = {"glb": cap_dir / "avatar.glb", "vrm": cap_dir / "avatar.vrm", "json": cap_dir / "avatar.json",
+             "face": cap_dir / "face.jpg"}
+    chunks = {"glb": _glb_chunks(glb_doc, binary), "vrm": _glb_chunks(vrm_doc, vrm_binary), "face": [thumb]}
     for k, c in chunks.items():
         n = sum(len(x) for x in c)
         if n > MAX_FILE_BYTES:
-            raise ExportError(f"capture {capture_id}: avatar.{k} would be {n / 1e6:.1f} MB, over the 8 MB limit")
+            raise ExportError(f"capture {capture_id}: {paths[k].name} would be {n / 1e6:.1f} MB, over the 8 MB limit")
     sizes = {k: write_bytes_atomic(paths[k], c) for k, c in chunks.items()}
     extras = dict(extras or {})
     sidecar = {
@@ -218,7 +227,7 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
                  "note": "head_size re-set so the scaled head matches the fitted 68 landmarks + eyeball "
                          "centres in least squares (paper §5.3.1); rms_to_fit_mm is the residual"},
         "subject": extras.get("subject", ""),
-        "files": {"glb": "avatar.glb", "vrm": "avatar.vrm"},
+        "files": {"glb": "avatar.glb", "vrm": "avatar.vrm", "face": "face.jpg"},
         "sizes_bytes": dict(sizes),
         "exported_at": now_iso(),
         "extras": extras,

@@ -1,0 +1,138 @@
+"""Mesh sanity of an exported avatar against the template rig: no spike, saw-tooth or flip.
+
+A customised avatar is the template deformed by identity shapes (paper §4.2, §4.4) and scaled
+uniformly to the subject's height. Such a deformation keeps every triangle roughly where and how
+the template has it; a triangle whose normal turns far from the template's (a fold or flip), or
+an edge that stretches far beyond its template length (a spike), is a visible flaw.
+
+  flip:    angle(n_t(avatar), n_t(template)) > `max_normal_deg` (60°)
+  stretch: |e(avatar)| / (s · |e(template)|) > `max_edge_ratio` (3), s the avatar's scale
+
+Triangles degenerate in the template (area ≈ 0) have no meaningful normal and are skipped.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+MAX_NORMAL_DEG = 60.0
+MAX_EDGE_RATIO = 3.0
+
+
+@dataclass
+class GeometryReport:
+    triangles: int             # triangles checked
+    flipped: np.ndarray        # (k,) indices of triangles whose normal turned > max_normal_deg
+    stretched: np.ndarray      # (m,) indices of triangles with an edge > max_edge_ratio × template
+    worst_normal_deg: float
+    worst_edge_ratio: float
+
+    @property
+    def ok(self) -> bool:
+        return len(self.flipped) == 0 and len(self.stretched) == 0
+
+    def summary(self) -> str:
+        return (f"{len(self.flipped)} of {self.triangles} triangles turned > {MAX_NORMAL_DEG:.0f}° "
+                f"(worst {self.worst_normal_deg:.1f}°), {len(self.stretched)} with an edge > "
+                f"{MAX_EDGE_RATIO:.0f}× its template length (worst {self.worst_edge_ratio:.2f}×)")
+
+
+def triangle_normals(verts: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(T, 3) unit normals and (T,) areas (m²) of triangles `tris` (T, 3) over `verts` (V, 3)."""
+    v = np.asarray(verts, np.float64)
+    t = np.asarray(tris, np.int64)
+    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    ln = np.linalg.norm(n, axis=1)
+    return n / np.where(ln > 0, ln, 1.0)[:, None], 0.5 * ln
+
+
+def edge_lengths(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """(T, 3) lengths of the edges (0→1, 1→2, 2→0) of each triangle, in the units of `verts`."""
+    v = np.asarray(verts, np.float64)
+    t = np.asarray(tris, np.int64)
+    return np.stack([np.linalg.norm(v[t[:, a]] - v[t[:, b]], axis=1) for a, b in ((0, 1), (1, 2), (2, 0))], 1)
+
+
+def mesh_flaws(verts: np.ndarray, template: np.ndarray, tris: np.ndarray, scale: float = 1.0, *,
+               max_normal_deg: float = MAX_NORMAL_DEG, max_edge_ratio: float = MAX_EDGE_RATIO,
+               min_area_m2: float = 1e-10) -> GeometryReport:
+    """Triangles of `verts` (V, 3) that flipped or stretched relative to `template` (V, 3).
+
+    tris (T, 3) indices into both; scale: the avatar's uniform scale relative to the template
+    (edges are compared after dividing it out).
+    """
+    tris = np.asarray(tris, np.int64)
+    n_a, _ = triangle_normals(verts, tris)
+    n_t, area_t = triangle_normals(template, tris)
+    ok_t = area_t > min_area_m2
+    cos = np.clip((n_a * n_t).sum(1), -1.0, 1.0)
+    ang = np.degrees(np.arccos(cos))
+    ang[~ok_t] = 0.0
+    e_a = edge_lengths(verts, tris) / float(scale)
+    e_t = edge_lengths(template, tris)
+    ratio = (e_a / np.maximum(e_t, 1e-9)).max(1)
+    ratio[~ok_t] = 1.0
+    flipped = np.flatnonzero(ang > max_normal_deg)
+    stretched = np.flatnonzero(ratio > max_edge_ratio)
+    return GeometryReport(len(tris), flipped, stretched, float(ang.max(initial=0.0)), float(ratio.max(initial=0.0)))
+
+
+def template_mesh(rig) -> np.ndarray:
+    """(V, 3) float64: the template the avatars are compared with — the mid identity (all face
+    weights 0.5, where the rig's layout is designed), no body shape, at the rig's scale."""
+    w = np.full(len(rig.face_names), 0.5)
+    return np.asarray(rig.neutral, np.float64) + np.tensordot(w, np.asarray(rig.face_deltas, np.float64), 1)
+
+
+def part_flaws(rig, verts: np.ndarray, scale: float, parts=None) -> dict[str, GeometryReport]:
+    """{part name: GeometryReport} of a baked avatar `verts` (V, 3) in the rig's vertex order."""
+    ref = template_mesh(rig)
+    out = {}
+    for name, part in rig.parts.items():
+        if parts is not None and name not in parts:
+            continue
+        out[name] = mesh_flaws(verts, ref, part.triangles, scale)
+    return out
+
+
+def exported_geometry_check(doc: dict, binary: bytes, rig, *, template=None) -> dict:
+    """{"ok", "detail", "per_mesh"}: `mesh_flaws` of every mesh primitive of an exported avatar.
+
+    The primitives of an avatarbooth file hold the rig's parts in the exporter's order
+    (`ExportTemplate.groups`), so the template's position of each exported vertex is known;
+    the avatar's scale is asset.extras.avatarbooth.scale. A file whose primitives do not match
+    the rig (another rig version) is reported as not checkable.
+    """
+    from . import glb as G
+    from .template import ExportTemplate
+
+    tpl = template or ExportTemplate(rig, with_normal_targets=False)
+    ref = template_mesh(rig)
+    extras = ((doc.get("asset") or {}).get("extras") or {}).get("avatarbooth") or {}
+    scale = float(extras.get("scale") or 1.0)
+    by_name = {g.name: g for g in tpl.groups}
+    mats = [m.get("name") for m in doc.get("materials", [])]
+    per_mesh, problems, checked = {}, [], 0
+    for mesh in doc.get("meshes", []):
+        group = by_name.get(mesh.get("name"))
+        if group is None:
+            problems.append(f"mesh {mesh.get('name')!r} is not one of the rig's")
+            continue
+        prims = {p.material: p for p in group.primitives}
+        for prim in mesh.get("primitives", []):
+            mat = mats[prim["material"]] if prim.get("material") is not None else None
+            tp = prims.get(mat)
+            pos = G.read_accessor(doc, binary, prim["attributes"]["POSITION"]).astype(np.float64)
+            if tp is None or len(pos) != len(tp.vidx):
+                problems.append(f"mesh {mesh.get('name')} material {mat}: {len(pos)} vertices do not match the rig")
+                continue
+            idx = G.read_accessor(doc, binary, prim["indices"]).astype(np.int64).reshape(-1, 3)
+            rep = mesh_flaws(pos, ref[tp.vidx], idx, scale)
+            checked += rep.triangles
+            per_mesh[f"{mesh.get('name')}/{mat}"] = rep
+    bad = {k: r for k, r in per_mesh.items() if not r.ok}
+    detail = "; ".join(f"{k}: {r.summary()}" for k, r in bad.items()) or f"{checked} triangles within limits"
+    if problems:
+        detail = "; ".join(problems) + ("; " + detail if detail else "")
+    return {"ok": not bad and not problems, "detail": detail, "per_mesh": per_mesh}
