@@ -1,7 +1,9 @@
 """`avatarbooth avatars OUT`: the enrolled avatars of an output folder, read from OUT/index.json.
 
 The index is what a VR application watches (DESIGN.md, Outputs); this command shows an operator
-the same list: subject, height, IPD and the files.
+the same list: subject, height, IPD, the avatar file and the avatar's face picture (face.jpg,
+the .vrm's thumbnail) to compare with the subject's photo; with `--store` also the photo the
+capture's face came from (the landmark detector's face crop).
 """
 from __future__ import annotations
 
@@ -24,19 +26,38 @@ def read_index(out_root: str | Path) -> dict:
     return index
 
 
-def format_table(avatars: list[dict], out_root: str | Path) -> str:
-    """A plain-text table: subject, capture, height (m), IPD (mm), the .glb path."""
-    rows = [("subject", "capture", "height_m", "ipd_mm", "file")]
+#: the landmark detector's face crop of the best camera, in STORE/<capture_id>/
+PHOTO_FILE = "landmarks_preview.jpg"
+
+
+def photo_path(store_root: str | Path | None, capture_id: str) -> Path | None:
+    """STORE/<capture_id>/landmarks_preview.jpg when it exists, else None."""
+    if not store_root or not capture_id or "/" in capture_id or capture_id in (".", ".."):
+        return None
+    path = Path(store_root) / capture_id / PHOTO_FILE
+    return path if path.is_file() else None
+
+
+def format_table(avatars: list[dict], out_root: str | Path, store_root: str | Path | None = None) -> str:
+    """A plain-text table: subject, capture, height (m), IPD (mm), the .glb path, the avatar's face
+    picture and (given the store) the subject's photo."""
+    head = ("subject", "capture", "height_m", "ipd_mm", "file", "face")
+    rows = [head + (("photo",) if store_root else ())]
     for a in avatars:
         h = a.get("height_m")
         ipd = a.get("ipd_mm")
-        rows.append((
+        row = (
             str(a.get("subject") or "?"),
             str(a.get("capture_id", "")),
             f"{h:.3f}" if isinstance(h, (int, float)) else "-",
             f"{ipd:.1f}" if isinstance(ipd, (int, float)) else "-",
             str(Path(out_root) / a.get("glb", "")),
-        ))
+            str(Path(out_root) / a["face"]) if a.get("face") else "-",
+        )
+        if store_root:
+            photo = photo_path(store_root, str(a.get("capture_id", "")))
+            row += (str(photo) if photo else "-",)
+        rows.append(row)
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
@@ -52,7 +73,7 @@ def _cmd_avatars(args) -> int:
     if args.json:
         print(json.dumps(index))
     else:
-        print(format_table(index["avatars"], args.out))
+        print(format_table(index["avatars"], args.out, args.store))
         print(f"{len(index['avatars'])} avatar(s) in {args.out}")
     return 0
 
@@ -61,4 +82,6 @@ def register(sub) -> None:
     p = sub.add_parser("avatars", help="list the avatars enrolled in an output folder (OUT/index.json)")
     p.add_argument("out", help="the output folder the exporter writes to")
     p.add_argument("--json", action="store_true", help="print OUT/index.json as it is")
+    p.add_argument("--store", default=None,
+                   help="the capture store (STORE): also list each subject's photo (face crop) path")
     p.set_defaults(func=_cmd_avatars)

@@ -38,3 +38,31 @@ def test_a_broken_feature_module_leaves_the_other_commands_working(monkeypatch, 
     assert "avatars" in parser.format_help()
     assert "avatarbooth._broken_for_test are unavailable" in capsys.readouterr().err
     del broken
+
+
+def test_face_picture_and_photo_listed_beside_each_avatar(tmp_path, capsys):
+    """A real export writes face.jpg (the .vrm's thumbnail); the index names it, `avatars` prints
+    its path and, given the store, the photo's (the landmark detector's face crop)."""
+    import cv2
+    import numpy as np
+
+    from avatarbooth.gltf.testrig import load_test_rig
+    from avatarbooth.nodes.exporter.export import export_avatar
+
+    rig = load_test_rig()
+    out, store = tmp_path / "out", tmp_path / "store"
+    files = export_avatar(rig, "cap-7", np.full(len(rig.face_names), 0.5), np.zeros(len(rig.body_names)),
+                          1.7, 63.0, rig.reference_texture(), out, extras={"subject": "Ada"})
+    face = out / "cap-7" / "face.jpg"
+    assert files["face"] == str(face)
+    img = cv2.imread(str(face))
+    assert img is not None and img.shape == (256, 256, 3)
+    (store / "cap-7").mkdir(parents=True)
+    cv2.imwrite(str(store / "cap-7" / "landmarks_preview.jpg"), np.zeros((8, 8, 3), np.uint8))
+    index = json.loads((out / "index.json").read_text())
+    assert index["avatars"][0]["face"] == "cap-7/face.jpg"
+    assert main(["avatars", str(out), "--store", str(store)]) == 0
+    text = capsys.readouterr().out
+    assert str(face) in text and str(store / "cap-7" / "landmarks_preview.jpg") in text
+    assert main(["avatars", str(out)]) == 0
+    assert str(face) in capsys.readouterr().out

@@ -114,6 +114,11 @@ def test_console_drives_a_capture_to_its_preview(tmp_path):
 
         # 2. the replayed capture: exported in the queue, its QA advice shown as the station has it
         ex = report["exported"]
+        # its photo (face crop) and the avatar's face (face.jpg, the .vrm thumbnail) side by side
+        faces = report["faces"]
+        assert faces["photo"]["src"].startswith("/api/preview/") and faces["photo"]["naturalWidth"] > 0
+        assert faces["face"]["src"].endswith("/face.jpg") and faces["face"]["naturalWidth"] == 256
+        assert faces["photo"]["x"] < faces["face"]["x"]
         assert ex["queueState"] == "exported"
         from avatarbooth.runtime.client import StationClient
 

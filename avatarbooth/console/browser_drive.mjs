@@ -81,6 +81,17 @@ try {
     passed: await page.textContent('#current .passed'),
   };
   step('exported', report.exported);
+  // the enrolled avatar: the subject's photo beside the avatar's face, both loaded
+  const li = `#avatars li[data-capture-id="${cid}"]`;
+  await page.waitForSelector(`${li} img.photo[data-loaded="true"]`, { timeout: 60000 });
+  await page.waitForSelector(`${li} img.avatar-face[data-loaded="true"]`, { timeout: 60000 });
+  report.faces = await page.evaluate((sel) => {
+    const row = document.querySelector(sel);
+    const pick = (cls) => { const i = row.querySelector(`img.${cls}`);
+      return { src: i.getAttribute('src'), naturalWidth: i.naturalWidth, alt: i.alt, x: i.getBoundingClientRect().x }; };
+    return { photo: pick('photo'), face: pick('avatar-face') };
+  }, li);
+  step('photo beside the avatar face', report.faces);
 
   // 3. the 3-D preview of that avatar
   await page.click('#preview-current');

@@ -33,7 +33,7 @@ def _index_entry(cap: Path) -> dict | None:
         return None
     if not all((cap / f).is_file() for f in ("avatar.glb", "avatar.vrm")):
         return None
-    return {
+    entry = {
         "capture_id": meta.get("capture_id", cap.name),
         "subject": meta.get("subject", ""),
         "exported_at": meta.get("exported_at", ""),
@@ -44,6 +44,9 @@ def _index_entry(cap: Path) -> dict | None:
         "vrm": f"{cap.name}/avatar.vrm",
         "json": f"{cap.name}/avatar.json",
     }
+    if (cap / "face.jpg").is_file():   # the avatar's face (its .vrm thumbnail), beside the photo
+        entry["face"] = f"{cap.name}/face.jpg"
+    return entry
 
 
 def update_index_file(out_root, capture_id: str | None = None) -> dict:

@@ -331,13 +331,31 @@ const avatarsPoll = poller(async () => {
   if (sig === ui.lastAvatars) return;
   ui.lastAvatars = sig;
   const newest = [...list].sort((a, b) => String(b.exported_at).localeCompare(String(a.exported_at)));
-  $('avatars').replaceChildren(...(newest.length ? newest.map((a) => el('li', {},
+  $('avatars').replaceChildren(...(newest.length ? newest.map((a) => el('li', { 'data-capture-id': a.capture_id },
+    faceComparison(a),
     el('span', {}, el('strong', { text: a.subject || '?' }), ` ${a.height_m ? a.height_m.toFixed(2) + ' m' : ''} `,
       el('span', { class: 'cid', text: a.capture_id })),
     el('button', { type: 'button', 'aria-label': `Preview the avatar of ${a.subject || a.capture_id}`,
       onclick: () => showPreview(a.capture_id, a.urls, a.subject) }, 'Preview')))
     : [el('li', { class: 'hint', text: 'None yet.' })]));
 }, SLOW_POLL_MS * 2);
+
+function faceComparison(a) {
+  // the subject's photo (the landmark detector's face crop, /api/preview/<id>) beside the avatar's
+  // face (face.jpg, the .vrm's thumbnail, from the avatar folder); a missing picture is hidden
+  const who = a.subject || a.capture_id;
+  const pic = (src, cls, alt, caption) => {
+    const image = el('img', { class: cls, src, width: 64, height: 64, alt, loading: 'lazy' });
+    const figure = el('figure', { class: `face-pic ${cls}` }, image, el('figcaption', { class: 'hint', text: caption }));
+    image.addEventListener('load', () => { image.dataset.loaded = 'true'; });
+    image.addEventListener('error', () => { image.dataset.loaded = 'error'; figure.hidden = true; });
+    return figure;
+  };
+  const parts = [pic(`/api/preview/${encodeURIComponent(a.capture_id)}`, 'photo', `Photo of ${who}`, 'photo')];
+  if (a.face) parts.push(pic(`/out/${a.face.split('/').map(encodeURIComponent).join('/')}`, 'avatar-face',
+    `Face of the avatar of ${who}`, 'avatar'));
+  return el('span', { class: 'faces' }, ...parts);
+}
 
 // ------------------------------------------------------------------ preview
 async function showPreview(captureId, urls, subject) {
