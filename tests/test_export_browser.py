@@ -47,7 +47,16 @@ def test_three_vrm_loads_poses_and_animates(tmp_path):
     for e in ("aa", "ih", "ou", "ee", "oh", "blink", "lookLeft", "happy", "viseme_PP", "jawOpen"):
         assert e in vrm["expressions"]
     assert vrm["lookAtType"] == "VRMLookAtExpressionApplier"
-    assert sorted(vrm["firstPerson"]) == ["both", "thirdPersonOnly", "thirdPersonOnly"]
+    assert sorted(vrm["firstPerson"]) == ["auto", "thirdPersonOnly", "thirdPersonOnly"]
+    # the wearer sees no face, eye, mouth or helmet mesh, and a body cut below the head
+    print("first person:", vrm["firstPersonSeen"], "hidden:", vrm["firstPersonHidden"],
+          vrm["firstPersonTriangles"], "of", vrm["thirdPersonTriangles"], "triangles")
+    assert vrm["firstPersonSeen"] and not any(n.startswith(("HeadMesh", "Helmet")) for n in vrm["firstPersonSeen"])
+    assert any(n.startswith("HeadMesh") for n in vrm["firstPersonHidden"])
+    assert 0 < vrm["firstPersonTriangles"] < vrm["thirdPersonTriangles"]
+    # MToon materials (three-vrm's MToonMaterial) only in the .vrm; meta names the avatar; thumbnail
+    assert vrm["mtoonMaterials"] == vrm["materials"] >= 3 and glb.get("mtoonMaterials", 0) == 0
+    assert vrm["thumbnail"] == [256, 256] and "browser-1" in vrm["metaName"]
     assert vrm["metaAvatarPermission"] == "onlyAuthor"
     for key in ("shotBody", "shotPosed", "shotFace", "shotViseme"):
         assert (tmp_path / "shots").joinpath(vrm[key].split("/")[-1]).stat().st_size > 1000

@@ -750,7 +750,6 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     src_all = np.concatenate([body_src, head_src, teeth_src, tongue_src])
     neutral_mesh = to_m(f0_t[src_all])
     face_d_t = lbs_linear(W[src_all], R, face_d[:, src_all]) * DM   # (14, Vm, 3) metres
-    head_w_src = W[src_all, jHead]
 
     # --- eyes: spheres fitted to the helper eyes of F0, follow the targets -------------
     eye_info = {}
@@ -782,8 +781,14 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
         return c1 + (r1 / r0) * (ev - c0) - ev
 
     # --- head_size: uniform scale of the head about the top of the neck ----------------
-    pivot_dm = bone_ends(skel, base, f0_a, "Head")[0]
+    # the pivot sits in the middle of the neck (the head of the Neck1 bone), inside the band where
+    # the scale weight ramps from 0 to 1: a larger head grows away from the throat instead of
+    # pushing the chin into it (the Head bone's own head lies above the chin)
+    pivot_dm = bone_ends(skel, base, f0_a, "Neck1")[0]
     pivot = to_m(pivot_dm)  # the head and neck are not moved by the T-pose
+    # the weight of the head scale: the head bone's skin weight made harmonic over the neck
+    from .foldfree import harmonic_head_weight
+    a_hm08 = harmonic_head_weight(W[:, jHead], _quads_to_tris(base.faces[keep_faces_body]))
     # --- helmet -----------------------------------------------------------------------
     head_body = body_idx[W[body_idx, jHead] > 0.6]
     hp = f0_m_all[head_body]
@@ -831,7 +836,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
         transport_helmet(face_deltas[k])
     # head_size: s(w) = MID + SPAN (w − 0.5); delta per unit w = SPAN · a_v (p − pivot)
     a_v = np.zeros(V)
-    a_v[:sl["tongue"].stop] = head_w_src
+    a_v[:sl["tongue"].stop] = a_hm08[src_all]
     a_v[sl["teeth"].start:sl["tongue"].stop] = 1.0
     a_v[sl["eye_right"].start:] = 1.0
     a_v = np.clip(a_v, 0, 1)
@@ -852,7 +857,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
     floor = np.array([-offset[0], fb[:, 1].min(), -offset[2]])
     fem_t = floor + (fem_t - floor) * (height_t / body_height(fem_t))
     fem_t[:, 1] += b0_t[body_idx, 1].min() - fem_t[body_idx, 1].min()
-    keep = 1.0 - W[src_all, jHead]
+    keep = 1.0 - a_hm08[src_all]   # the head keeps its fitted shape; the ramp is smooth
     body_deltas[3, :sl["tongue"].stop] = (fem_t - b0_t)[src_all] * DM * keep[:, None]
     for m in range(4):
         transport_helmet(body_deltas[m])
@@ -861,6 +866,18 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
             side = "right" if pn == "eye_right" else "left"
             ring_rows = _rows_of(source, eye_info[side]["ring"], sl)
             body_deltas[m, sl[pn]] = body_deltas[m, ring_rows].mean(0)
+
+    # --- fold-free body shapes: damp them where their extremes fold small triangles ------
+    from .foldfree import body_probes, fold_free_factors
+    skin_tris = np.concatenate([tris["body"], tris["head"]])
+    shapes = np.concatenate([face_deltas, body_deltas])
+    damped = np.r_[np.zeros(len(face_deltas), bool), np.ones(len(body_deltas), bool)]
+    f_body, fold_stats = fold_free_factors(neutral, shapes, skin_tris, neutral + 0.5 * face_deltas.sum(0),
+                                           body_probes(len(body_deltas), len(face_deltas), k_hs),
+                                           welded=np.where(source >= 0, source, n_all + np.arange(V)),
+                                           damped=damped, log=log)
+    body_deltas *= f_body[None, :, None]
+    log(f"fold-free body shapes: {fold_stats}")
 
     # --- animation (67, V, 3) ---------------------------------------------------------
     units = {n: wheel.faceunit(n) for n in ARKIT_NAMES}
@@ -1063,6 +1080,7 @@ def build_rig(wheel_path: str | Path, out_dir: str | Path, log=print) -> dict:
                         "focal": round(layout.focal, 4), "cx": layout.cx, "cy": layout.cy,
                         "patches": patches},
         "helmet_patch_px": [int(x) for x in helmet_patch],
+        "fold_free_body_shapes": fold_stats,
         "head_uv_folded_triangles": {"projection": int(folded_before.sum()), "after_unfold": int(folded_after.sum()),
                                      "moved_vertices": int(len(folded_free))},
         "joint_regressor_rms_m": round(reg_err, 6),

@@ -3,7 +3,7 @@
 // changed. Results go to window.__result (read by browser_check.mjs); window.__done = true at the end.
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
-import { VRMLoaderPlugin } from '@pixiv/three-vrm';
+import { VRMLoaderPlugin, VRMMetaLoaderPlugin } from '@pixiv/three-vrm';
 
 const W = 480, H = 640;
 const renderer = new THREE.WebGLRenderer({ antialias: false, preserveDrawingBuffer: true });
@@ -44,7 +44,9 @@ function shot() { return renderer.domElement.toDataURL('image/png'); }
 async function check(url) {
   const out = { url, ok: false };
   const loader = new GLTFLoader();
-  loader.register((parser) => new VRMLoaderPlugin(parser));
+  // the thumbnail (meta.thumbnailImage) is loaded only when asked for
+  loader.register((parser) => new VRMLoaderPlugin(parser, {
+    metaPlugin: new VRMMetaLoaderPlugin(parser, { needThumbnailImage: true }) }));
   const gltf = await loader.loadAsync(url);
   const vrm = gltf.userData.vrm || null;
   out.isVrm = !!vrm;
@@ -80,6 +82,13 @@ async function check(url) {
     out.lookAtType = vrm.lookAt ? vrm.lookAt.applier.constructor.name : null;
     out.firstPerson = vrm.firstPerson ? vrm.firstPerson.meshAnnotations.map((a) => a.type) : [];
     out.metaAvatarPermission = vrm.meta ? vrm.meta.avatarPermission : null;
+    out.metaName = vrm.meta ? vrm.meta.name : null;
+    const thumb = vrm.meta && vrm.meta.thumbnailImage;
+    out.thumbnail = thumb ? [thumb.naturalWidth || thumb.width, thumb.naturalHeight || thumb.height] : null;
+    const mats = new Set();
+    root.traverse((o) => { if (o.material) [].concat(o.material).forEach((m) => mats.add(m)); });
+    out.mtoonMaterials = [...mats].filter((m) => m.isMToonMaterial).length;
+    out.materials = mats.size;
     vrm.update(0);
     armBone = vrm.humanoid.getNormalizedBoneNode('leftUpperArm');
     vrm.humanoid.getRawBoneNode('head').getWorldPosition(headPos);
@@ -122,6 +131,26 @@ async function check(url) {
   const f1 = frame(scene, face);
   out.visemeChangedPixels = diff(f0, f1);
   out.shotViseme = shot();
+  if (vrm && vrm.firstPerson) {
+    // the wearer's view (last: setup() moves meshes onto the first/third-person layers): which
+    // meshes a first-person camera sees, and the head-skinned triangles it no longer sees
+    vrm.firstPerson.setup();
+    const eye = new THREE.Layers();
+    eye.set(0);
+    eye.enable(vrm.firstPerson.firstPersonOnlyLayer);
+    const seen = [], hidden = [];
+    let seenTris = 0, allTris = 0;
+    root.traverse((o) => {
+      if (!o.isMesh) return;
+      const tris = o.geometry.index ? o.geometry.index.count / 3 : 0;
+      if (o.layers.test(eye)) { seen.push(o.name); seenTris += tris; } else { hidden.push(o.name); }
+      if (!o.layers.isEnabled(vrm.firstPerson.firstPersonOnlyLayer)) allTris += tris;
+    });
+    out.firstPersonSeen = seen;
+    out.firstPersonHidden = hidden;
+    out.firstPersonTriangles = seenTris;
+    out.thirdPersonTriangles = allTris;
+  }
   out.ok = out.foregroundPixels > 1000 && out.armChangedPixels > 200 && out.visemeChangedPixels > 50 &&
     (!vrm || (out.missingBones.length === 0 && out.missingPresets.length === 0));
   return out;

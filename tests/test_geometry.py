@@ -1,0 +1,96 @@
+"""No spike, saw-tooth or flipped triangle on an exported avatar (avatarbooth.gltf.geometry).
+
+Every triangle's normal stays within 60° of the template's and every edge within 3× its template
+length. The real rig's cases: a short subject, whose head_size is re-set toward 1 to keep the
+head metric after the scale-down (§5.3.1) — the head scale used to fold the throat into a spike
+under the chin — and the body shapes at every corner of their box (the female macro with the
+bust, waist and hips targets used to flip and stretch the small triangles of the crotch,
+nipples, toes and neck).
+"""
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from avatarbooth.gltf import glb as G
+from avatarbooth.gltf.geometry import exported_geometry_check, mesh_flaws, part_flaws
+from avatarbooth.gltf.identity import bake_identity
+from avatarbooth.nodes.exporter.export import export_avatar_full
+from avatarbooth.rig import load_rig
+
+
+@pytest.fixture(scope="module")
+def real_rig():
+    return load_rig()
+
+
+def _grid_mesh(n: int = 6):
+    """A flat n × n grid in the XY plane facing +Z, 2 triangles per cell."""
+    ys, xs = np.mgrid[0:n, 0:n]
+    verts = np.stack([xs.ravel() * 0.01, ys.ravel() * 0.01, np.zeros(n * n)], 1)
+    tris = []
+    for y, x in itertools.product(range(n - 1), range(n - 1)):
+        a = y * n + x
+        tris += [(a, a + 1, a + n + 1), (a, a + n + 1, a + n)]
+    return verts, np.array(tris)
+
+
+def test_mesh_flaws_finds_a_flip_and_a_spike():
+    verts, tris = _grid_mesh()
+    assert mesh_flaws(verts, verts, tris).ok
+    # a uniform scale is not a flaw (edges are compared after dividing it out)
+    assert mesh_flaws(verts * 0.8, verts, tris, 0.8).ok
+    spike = verts.copy()
+    spike[14, 2] += 0.05                     # one vertex pulled 5 cm out of a 1 cm grid
+    rep = mesh_flaws(spike, verts, tris)
+    assert len(rep.stretched) > 0 and len(rep.flipped) > 0 and rep.worst_edge_ratio > 3
+    touching = np.flatnonzero((tris == 14).any(1))
+    assert set(rep.stretched) <= set(touching)
+    fold = verts.copy()
+    fold[14, :2] = verts[21, :2] + 0.004     # pushed across its neighbours: its fan flips
+    rep = mesh_flaws(fold, verts, tris)
+    assert len(rep.flipped) > 0 and rep.worst_normal_deg > 90 and set(rep.flipped) <= set(touching)
+    assert "turned" in rep.summary()
+
+
+def _cases(rig):
+    nf, nb = len(rig.face_names), len(rig.body_names)
+    mid = np.full(nf, 0.5)
+    cases = [(f"short-{h}", mid, np.zeros(nb), h) for h in (1.50, 1.55)]
+    for v in itertools.product((0.0, 1.0), repeat=nb):
+        for h in (1.55, 1.90):
+            cases.append((f"body{''.join(str(int(x)) for x in v)}-{h}", mid, np.array(v), h))
+    return cases
+
+
+def test_baked_avatars_keep_every_triangle(real_rig):
+    """The head scale of a short subject and every corner of the body-shape box: no flaw."""
+    bad = {}
+    for name, w, v, h in _cases(real_rig):
+        b = bake_identity(real_rig, w, v, h)
+        reps = part_flaws(real_rig, b.vertices, b.scale)
+        failing = {p: r.summary() for p, r in reps.items() if not r.ok}
+        if failing:
+            bad[name] = failing
+    assert not bad, bad
+
+
+@pytest.mark.slow
+def test_exported_files_pass_the_geometry_check(real_rig, tmp_path):
+    """The same check on the .glb and .vrm as written (what `avatarbooth validate` runs)."""
+    from avatarbooth.gltf.template import ExportTemplate
+
+    tpl = ExportTemplate(real_rig, with_normal_targets=False)
+    tex = real_rig.reference_texture()
+    nb = len(real_rig.body_names)
+    for i, (w, v, h) in enumerate([(np.full(15, 0.5), np.zeros(nb), 1.50),
+                                   (np.full(15, 0.5), np.ones(nb), 1.55),
+                                   (np.full(15, 0.5), np.r_[np.zeros(nb - 1), 1.0], 1.90)]):
+        res = export_avatar_full(real_rig, f"geo{i}", w, v, h, 63.0, tex, tmp_path, helmet=bool(i % 2))
+        for k in ("glb", "vrm"):
+            doc, binary = G.read_glb(open(res.files[k], "rb").read())
+            out = exported_geometry_check(doc, binary, real_rig, template=tpl)
+            assert out["ok"], (res.files[k], out["detail"])
+            assert sum(r.triangles for r in out["per_mesh"].values()) > 30000
