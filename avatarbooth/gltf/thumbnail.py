@@ -14,8 +14,8 @@ import numpy as np
 THUMBNAIL_PX = 256
 
 
-def face_crop_box(p_ref: np.ndarray, size: int, *, margin: float = 1.45,
-                  lift: float = 0.12) -> tuple[int, int, int]:
+def face_crop_box(p_ref: np.ndarray, size: int, *, margin: float = 1.5,
+                  lift: float = 0.07) -> tuple[int, int, int]:
     """(x0, y0, side) of a square around the landmarks p_ref (68, 2) px, inside a size² texture.
 
     side = margin × the landmarks' larger extent; the centre is lifted by `lift` × side so the
