@@ -10,6 +10,7 @@ nipples, toes and neck).
 from __future__ import annotations
 
 import itertools
+import re
 
 import numpy as np
 import pytest
@@ -94,3 +95,35 @@ def test_exported_files_pass_the_geometry_check(real_rig, tmp_path):
             out = exported_geometry_check(doc, binary, real_rig, template=tpl)
             assert out["ok"], (res.files[k], out["detail"])
             assert sum(r.triangles for r in out["per_mesh"].values()) > 28000   # every triangle checked
+
+
+def test_validate_reports_a_spike_in_a_file(real_rig, tmp_path):
+    """`validate_files(..., rig=...)` runs the geometry check: one vertex of the body pulled 10 cm
+    out (a spike) is found and named; the untouched file passes."""
+    from avatarbooth.gltf.validate import validate_files
+
+    nb = len(real_rig.body_names)
+    res = export_avatar_full(real_rig, "spike", np.full(15, 0.5), np.zeros(nb), 1.75, 63.0,
+                             real_rig.reference_texture(), tmp_path, update_index=False)
+    data = open(res.files["glb"], "rb").read()
+    doc, binary = G.read_glb(data)
+    body = next(m for m in doc["meshes"] if m["name"] == "Body")
+    acc = doc["accessors"][body["primitives"][0]["attributes"]["POSITION"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    pos = np.frombuffer(binary, np.float32, acc["count"] * 3, view.get("byteOffset", 0) + acc.get("byteOffset", 0))
+    pos = pos.reshape(-1, 3).copy()
+    i = int(np.argmax(pos[:, 2]))            # the most forward body vertex
+    pos[i, 2] += 0.10
+    acc["max"] = [float(x) for x in pos.max(0)]
+    start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+    spiked = bytearray(binary)
+    spiked[start:start + pos.nbytes] = pos.tobytes()
+    bad = tmp_path / "spiked.glb"
+    bad.write_bytes(b"".join(bytes(c) for c in G.glb_chunks(doc, bytes(spiked))))
+    good_r, bad_r = validate_files([res.files["glb"], str(bad)], khronos=False, rig=real_rig)
+    geo = {r["file"]: next(c for c in r["checks"] if c["check"] == "geometry") for r in (good_r, bad_r)}
+    assert geo[res.files["glb"]]["ok"]
+    detail = geo[str(bad)]["detail"]
+    assert not geo[str(bad)]["ok"] and detail.startswith("Body/body"), detail
+    stretched = int(re.search(r"(\d+) with an edge", detail).group(1))
+    assert 1 <= stretched <= 12, detail         # the spike's fan of triangles, nothing else
