@@ -117,7 +117,9 @@ class SlowSink(Node):
     outputs = []
 
     def process(self, inputs, ctx):
-        time.sleep(float(self.params.get("sleep_s", 0.05)))
+        first = not getattr(self, "_started", False)
+        self._started = True
+        time.sleep(float(self.params.get("first_sleep_s" if first else "sleep_s", 0.05) or self.params.get("sleep_s", 0.05)))
         blob = inputs["StereoPair"].c1_jpeg
         ok = len(blob) == int(self.params.get("nbytes", 1 << 20)) and blob[:1] * len(blob) == blob
         _append(self.params.get("log"), f"{ctx.capture_id} {'ok' if ok else 'corrupt'}")

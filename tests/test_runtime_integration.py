@@ -74,14 +74,15 @@ def test_two_replicas_one_sigkilled_all_50_exported_none_twice(tmp_path):
         st.stop()
 
 
-def source_sink_graph(tmp_path, count, nbytes, queue_bytes, sleep_s):
+def source_sink_graph(tmp_path, count, nbytes, queue_bytes, sleep_s, first_sleep_s=0.0):
     doc = {"station": {"name": "bp", "run_dir": str(short_run_dir(tmp_path)), "out": str(tmp_path / "out"),
                        "store": str(tmp_path / "store")},
            "bus": {"heartbeat_s": 0.2, "queue_bytes": queue_bytes},
            "nodes": [{"name": "source", "module": "tests.runtime_test_nodes:Source",
                       "params": {"count": count, "nbytes": nbytes, "log": str(tmp_path / "src.log")}},
                      {"name": "sink", "module": "tests.runtime_test_nodes:SlowSink",
-                      "params": {"sleep_s": sleep_s, "nbytes": nbytes, "log": str(tmp_path / "sink.log")}}]}
+                      "params": {"sleep_s": sleep_s, "first_sleep_s": first_sleep_s, "nbytes": nbytes,
+                                 "log": str(tmp_path / "sink.log")}}]}
     path = tmp_path / "bp.yaml"
     path.write_text(yaml.safe_dump(doc))
     return path
@@ -91,8 +92,9 @@ def test_slow_consumer_loses_nothing_and_memory_stays_bounded(tmp_path):
     import psutil
 
     count, nbytes, limit = 40, 4 << 20, 24 << 20            # 160 MB through a 24 MB bus
-    # the sink takes 0.1 s a message: slower than a producer whose every PUT waits for the journal's fsync
-    st = StationProc(source_sink_graph(tmp_path, count, nbytes, limit, 0.1), short_run_dir(tmp_path))
+    # the sink holds its first message 5 s (the producer fills the 24 MB queue meanwhile, however
+    # slow the machine or the journal's fsync), then takes 0.1 s a message
+    st = StationProc(source_sink_graph(tmp_path, count, nbytes, limit, 0.1, first_sleep_s=5.0), short_run_dir(tmp_path))
     try:
         pids = st.pids()
         peak_rss = 0
