@@ -24,20 +24,15 @@ Launch parameters::
 """
 from __future__ import annotations
 
-import time
-
-from avatarbooth.messages import StereoPair
-from avatarbooth.runtime import Node, StageFailure
-
-from .ptp import _read_depth_time, _settings, make_backend, write_stereo_to_store
 
 
-class DSLRTriggerGPhoto(Node):
+from .ptp import CameraPairNode, _settings, make_backend
+
+
+class DSLRTriggerGPhoto(CameraPairNode):
     """Trigger -> StereoPair from c1/c2 on libgphoto2 (or, per camera, the EOS PTP client)."""
 
-    name = "dslr_trigger"
-    inputs = ["Trigger"]
-    outputs = ["StereoPair"]
+    implementation = "gphoto2"
 
     def setup(self) -> None:
         from avatarbooth.cameras import Calibration, CalibrationError
@@ -68,54 +63,8 @@ class DSLRTriggerGPhoto(Node):
             self.log(w, level="warning")
         self.session_warnings = warnings
 
-    def process(self, inputs, ctx):
-        from avatarbooth.devices.eos import CaptureError, trigger_skew_ms
-        from avatarbooth.recording import now_iso
-
-        trig = inputs["Trigger"]
-        if trig.recording:
-            raise StageFailure("the gphoto2 dslr_trigger drives real cameras and cannot replay a recording; "
-                               "launch the replay station for recordings")
-        deadline = float(ctx.params.get("deadline_s", 10.0))
-        if ctx.deadline:
-            deadline = max(1.0, min(deadline, ctx.deadline - time.time() - 1.0))
-        try:
-            shots = self.rig.capture(deadline)
-        except CaptureError as exc:
-            raise StageFailure(str(exc)) from None
-        captured_at = now_iso()
-        skew = trigger_skew_ms(shots, trig.requested_at or None, _read_depth_time(trig.store_dir, wait_s=0.1))
-        limit = float(ctx.params.get("max_skew_ms", 20.0))
-        if abs(skew.get("c1_c2", 0.0)) > limit:
-            ctx.log(f"trigger skew c1-c2 {skew['c1_c2']:.1f} ms exceeds {limit:.0f} ms; a moving subject may not "
-                    "triangulate well", level="warning")
-        serials = {r: s.serial for r, s in shots.items()}
-        timings = {r: s.timings_ms for r, s in shots.items()}
-        cameras = self.rig.metadata()
-        pair = StereoPair(c1_jpeg=shots["c1"].jpeg, c2_jpeg=shots["c2"].jpeg, calibration=self.calibration,
-                          serials=serials, captured_at=captured_at, trigger_skew_ms=skew)
-        if trig.store_dir:
-            write_stereo_to_store(trig.store_dir, pair, {"serials": serials, "cameras": cameras, "timings_ms": timings,
-                                                         "trigger_skew_ms": skew, "captured_at": captured_at,
-                                                         "warnings": self.session_warnings})
-        ctx.log("stereo pair captured", serials=serials, cameras=cameras, timings_ms=timings, trigger_skew_ms=skew)
-        return [pair]
-
-    def tick(self) -> None:
-        """Every ``keepalive_s`` while idle: drain each body's events (and KeepDeviceOn on ptp bodies)."""
-        now = time.monotonic()
-        last = getattr(self, "_last_keepalive", None)
-        if last is None or now - last < float(self.params.get("keepalive_s", 30.0)):
-            self._last_keepalive = last if last is not None else now
-            return
-        self._last_keepalive = now
-        for problem in self.rig.keep_alive():
-            self.log(problem, level="warning")
-
-    def teardown(self) -> None:
-        rig = getattr(self, "rig", None)
-        if rig is not None:
-            rig.close()
+    def camera_metadata(self) -> dict:
+        return self.rig.metadata()
 
 
 NODE = DSLRTriggerGPhoto

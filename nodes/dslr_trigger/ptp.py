@@ -95,12 +95,83 @@ def make_backend(params: dict):
     return backend  # an object implementing usb.backend.IBackend
 
 
-class DSLRTriggerPTP(Node):
-    """Trigger -> StereoPair from the two EOS bodies (setup opens and checks them; see the module docstring)."""
+class CameraPairNode(Node):
+    """What every DSLR-pair implementation of dslr_trigger shares (paper §3): release both bodies
+    together within the capture's deadline, measure the trigger skew, write both JPEGs to the
+    capture store before publishing the StereoPair, keep the bodies awake while idle.
+
+    A subclass opens ``self.rig`` (``capture(deadline_s)``, ``keep_alive()``, ``close()``) and sets
+    ``self.calibration`` and ``self.session_warnings`` in ``setup``; :meth:`camera_metadata`
+    adds what it knows of each body to the stored timing record.
+    """
 
     name = "dslr_trigger"
     inputs = ["Trigger"]
     outputs = ["StereoPair"]
+    #: named in errors: "dslr_trigger (ptp)", "dslr_trigger (gphoto2)"
+    implementation = ""
+
+    def camera_metadata(self) -> dict | None:
+        """Per camera what the backend reports (model, serial, port, focal length), or None."""
+        return None
+
+    def process(self, inputs, ctx):
+        from avatarbooth.devices.eos import CaptureError, trigger_skew_ms
+        from avatarbooth.recording import now_iso
+
+        trig = inputs["Trigger"]
+        if trig.recording:
+            raise StageFailure(f"the {self.implementation} dslr_trigger drives real cameras and cannot replay a "
+                               "recording; launch the replay station for recordings")
+        deadline = float(ctx.params.get("deadline_s", 10.0))
+        if ctx.deadline:
+            deadline = max(1.0, min(deadline, ctx.deadline - time.time() - 1.0))
+        try:
+            shots = self.rig.capture(deadline)
+        except CaptureError as exc:
+            raise StageFailure(str(exc)) from None
+        captured_at = now_iso()
+        skew = trigger_skew_ms(shots, trig.requested_at or None, _read_depth_time(trig.store_dir, wait_s=0.1))
+        limit = float(ctx.params.get("max_skew_ms", 20.0))
+        if abs(skew.get("c1_c2", 0.0)) > limit:
+            ctx.log(f"trigger skew c1-c2 {skew['c1_c2']:.1f} ms exceeds {limit:.0f} ms; a moving subject may not "
+                    "triangulate well", level="warning")
+        serials = {r: s.serial for r, s in shots.items()}
+        timings = {r: s.timings_ms for r, s in shots.items()}
+        cameras = self.camera_metadata()
+        pair = StereoPair(c1_jpeg=shots["c1"].jpeg, c2_jpeg=shots["c2"].jpeg, calibration=self.calibration,
+                          serials=serials, captured_at=captured_at, trigger_skew_ms=skew)
+        record = {"serials": serials, "timings_ms": timings, "trigger_skew_ms": skew, "captured_at": captured_at,
+                  "warnings": self.session_warnings}
+        if cameras is not None:
+            record["cameras"] = cameras
+        if trig.store_dir:
+            write_stereo_to_store(trig.store_dir, pair, record)
+        ctx.log("stereo pair captured", serials=serials, timings_ms=timings, trigger_skew_ms=skew,
+                **({"cameras": cameras} if cameras is not None else {}))
+        return [pair]
+
+    def tick(self) -> None:
+        """Every ``keepalive_s`` (30 s) while idle: keep both bodies awake and drain their events."""
+        now = time.monotonic()
+        last = getattr(self, "_last_keepalive", None)
+        if last is None or now - last < float(self.params.get("keepalive_s", 30.0)):
+            self._last_keepalive = last if last is not None else now
+            return
+        self._last_keepalive = now
+        for problem in self.rig.keep_alive():
+            self.log(problem, level="warning")
+
+    def teardown(self) -> None:
+        rig = getattr(self, "rig", None)
+        if rig is not None:
+            rig.close()
+
+
+class DSLRTriggerPTP(CameraPairNode):
+    """Trigger -> StereoPair from the two EOS bodies (setup opens and checks them; see the module docstring)."""
+
+    implementation = "ptp"
 
     def setup(self) -> None:
         from avatarbooth.cameras import Calibration, CalibrationError
@@ -135,53 +206,6 @@ class DSLRTriggerPTP(Node):
                     self.log(f"calibration.json has serial {want} for {role} but the camera there is {cam.serial}; "
                              "recalibrate or fix the serials", level="warning")
         self.session_warnings = warnings
-
-    def process(self, inputs, ctx):
-        from avatarbooth.devices.eos import CaptureError, trigger_skew_ms
-        from avatarbooth.recording import now_iso
-
-        trig = inputs["Trigger"]
-        if trig.recording:
-            raise StageFailure("the ptp dslr_trigger drives real cameras and cannot replay a recording; "
-                               "launch the replay station for recordings")
-        deadline = float(ctx.params.get("deadline_s", 10.0))
-        if ctx.deadline:
-            deadline = max(1.0, min(deadline, ctx.deadline - time.time() - 1.0))
-        try:
-            shots = self.rig.capture(deadline)
-        except CaptureError as exc:
-            raise StageFailure(str(exc)) from None
-        captured_at = now_iso()
-        depth_time = _read_depth_time(trig.store_dir, wait_s=0.1)
-        skew = trigger_skew_ms(shots, trig.requested_at or None, depth_time)
-        limit = float(ctx.params.get("max_skew_ms", 20.0))
-        if abs(skew.get("c1_c2", 0.0)) > limit:
-            ctx.log(f"trigger skew c1-c2 {skew['c1_c2']:.1f} ms exceeds {limit:.0f} ms; a moving subject may not "
-                    "triangulate well", level="warning")
-        serials = {r: s.serial for r, s in shots.items()}
-        timings = {r: s.timings_ms for r, s in shots.items()}
-        pair = StereoPair(c1_jpeg=shots["c1"].jpeg, c2_jpeg=shots["c2"].jpeg, calibration=self.calibration,
-                          serials=serials, captured_at=captured_at, trigger_skew_ms=skew)
-        if trig.store_dir:
-            write_stereo_to_store(trig.store_dir, pair, {"serials": serials, "timings_ms": timings, "trigger_skew_ms": skew,
-                                                         "captured_at": captured_at, "warnings": self.session_warnings})
-        ctx.log("stereo pair captured", serials=serials, timings_ms=timings, trigger_skew_ms=skew)
-        return [pair]
-
-    def tick(self) -> None:
-        """Every ``keepalive_s`` (30 s) while idle: keep both bodies awake (KeepDeviceOn) and drain events."""
-        now = time.monotonic()
-        if now - getattr(self, "_last_keepalive", now) < float(self.params.get("keepalive_s", 30.0)):
-            self._last_keepalive = getattr(self, "_last_keepalive", now)
-            return
-        self._last_keepalive = now
-        for problem in self.rig.keep_alive():
-            self.log(problem, level="warning")
-
-    def teardown(self) -> None:
-        rig = getattr(self, "rig", None)
-        if rig is not None:
-            rig.close()
 
 
 NODE = DSLRTriggerPTP
