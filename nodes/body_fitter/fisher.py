@@ -7,6 +7,7 @@ import os
 import time
 from pathlib import Path
 import numpy as np
+from avatarbooth.progress import track
 from .gender import C_MAX, GenderClassifier, GenderError, detect_face_crop_image, eq5_female_weight, eye_aligned_chip, reduce_face
 
 
@@ -153,7 +154,7 @@ def evaluate_gender(images_dir, labels_csv, method: str = "onnx", folds: int = 5
     if method == "onnx":
         clf = GenderClassifier("onnx")
         times = []
-        for path, label in items:
+        for path, label in track(items, "eval gender"):
             img = cv2.imread(str(path), cv2.IMREAD_COLOR)
             try:
                 crop, pts = detect_face_crop_image(img)
