@@ -25,6 +25,7 @@ COMMAND_MODULES = [
     "avatarbooth.devices.commands",      # devices, calibrate
     "avatarbooth.avatars",               # avatars (the enrolled avatars of an output folder)
     "avatarbooth.console.commands",      # console (the operator console in the browser)
+    "avatarbooth.nodes.room.commands",   # room (the VR room: every avatar in a WebXR page)
 ]
 
 

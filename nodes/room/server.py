@@ -1,0 +1,411 @@
+"""The room's web server (Starlette + uvicorn): the page, ``GET /api/room``, the avatar files, and
+a WebSocket that relays each participant's pose + viseme frames to every other page (paper §6.2).
+
+=====================  ===========================================================================
+``GET /``              the page (``static/room.html``); ``/static/*`` its scripts and the idle clip
+``GET /api/room``      ``{avatars: [{capture_id, subject, ipd_mm, code}], participants: [{id,
+                       capture_id, frames_per_s}]}`` — the lobby's and the console's view
+``GET /out/<path>``    files of the avatar folder (the page loads each ``avatar.vrm``)
+``GET /vendor/...``    three.js, three-vrm, three-vrm-animation, headaudio, iwer from tools/js
+``WS /ws``             text: JSON control (hello, avatars, claim, participants); binary: frames
+=====================  ===========================================================================
+
+The avatar list comes from OUT/index.json (polled, so ``avatarbooth room --out DIR`` sees exports
+by any process) and from :meth:`Room.announce` (the Room node calls it on every AvatarReady, so a
+new avatar is pushed without waiting for the poll). Each page has its own bounded send queue: a
+page that stops reading loses frames, never slows the others; a page that sends malformed,
+oversized or too many messages is disconnected with a close reason naming the rule.
+"""
+from __future__ import annotations
+
+import asyncio
+import collections
+import contextlib
+import itertools
+import json
+import time
+import urllib.parse
+from pathlib import Path
+
+from starlette.applications import Starlette
+from starlette.responses import FileResponse, JSONResponse, Response
+from starlette.routing import Route, WebSocketRoute
+from starlette.websockets import WebSocket, WebSocketDisconnect
+
+from avatarbooth.gltf.names import VISEMES
+
+from . import protocol as P
+from .security import RoomGuard
+
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+#: npm packages the page may load under /vendor/
+VENDOR_PACKAGES = ("three", "@pixiv/three-vrm", "@pixiv/three-vrm-animation", "@met4citizen/headaudio", "iwer")
+SEND_QUEUE = 64
+INDEX_POLL_S = 0.25
+
+
+def avatar_entry(row: dict, announced_ms: float | None = None) -> dict | None:
+    """The page's view of one index row (OUT/index.json): id, subject, IPD, height, short code,
+    the .vrm's URL under /out/; None for a row without a capture id or a .vrm."""
+    cid = row.get("capture_id")
+    vrm = row.get("vrm")
+    if not isinstance(cid, str) or not cid or not isinstance(vrm, str) or not vrm:
+        return None
+    num = lambda x: float(x) if isinstance(x, (int, float)) else None  # noqa: E731
+    return {"capture_id": cid, "subject": str(row.get("subject") or ""), "ipd_mm": num(row.get("ipd_mm")),
+            "height_m": num(row.get("height_m")), "code": P.short_code(cid),
+            "exported_at": str(row.get("exported_at") or ""),
+            "url": "/out/" + urllib.parse.quote(vrm) + "?v=" + urllib.parse.quote(str(row.get("exported_at") or "")),
+            "announced_ms": announced_ms if announced_ms is not None else time.time() * 1e3}
+
+
+def read_entries(out: Path) -> list[dict]:
+    """Every avatar of OUT/index.json as :func:`avatar_entry` rows ([] before the first export;
+    an unreadable index is [] too — the exporter rewrites it atomically, so that is rare)."""
+    from avatarbooth.avatars import read_index
+
+    try:
+        index = read_index(out)
+    except (FileNotFoundError, ValueError):
+        return []
+    return [e for e in (avatar_entry(r) for r in index["avatars"] if isinstance(r, dict)) if e]
+
+
+def safe_file(root: Path, rel: str) -> Path | None:
+    from avatarbooth.console.server import safe_file as _safe
+
+    return _safe(root, rel)
+
+
+class Peer:
+    """One open page: its socket, claim, rate limits, received-frame times and send queue."""
+
+    def __init__(self, pid: str, ws: WebSocket):
+        self.id = pid
+        self.ws = ws
+        self.capture_id: str | None = None
+        self.frames = P.TokenBucket(P.FRAME_RATE_HZ, P.FRAME_BURST)
+        self.texts = P.TokenBucket(P.TEXT_RATE_HZ, P.TEXT_BURST)
+        self.recent: collections.deque = collections.deque(maxlen=256)
+        self.queue: asyncio.Queue = asyncio.Queue(SEND_QUEUE)
+        self.dropped = 0
+
+    def frames_per_s(self, now: float) -> float:
+        while self.recent and now - self.recent[0] > 1.0:
+            self.recent.popleft()
+        return float(len(self.recent))
+
+    def offer(self, item) -> None:
+        """Queue ``item`` for this page; when the queue is full the oldest item goes (frames are
+        states: the newest is the one that matters)."""
+        if self.queue.full():
+            try:
+                self.queue.get_nowait()
+                self.dropped += 1
+            except asyncio.QueueEmpty:
+                pass
+        self.queue.put_nowait(item)
+
+
+class Room:
+    """The room's state in the server's event loop: avatars, peers, claims."""
+
+    def __init__(self, out: Path, *, poll_s: float = INDEX_POLL_S):
+        self.out = Path(out)
+        self.poll_s = poll_s
+        self.avatars: dict[str, dict] = {}
+        self.peers: dict[str, Peer] = {}
+        self.ids = itertools.count(1)
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self._index_mtime = None
+        self.refresh_index()
+
+    # -- avatars
+    def refresh_index(self) -> bool:
+        """Re-read OUT/index.json when it changed; True when the avatar set changed."""
+        try:
+            mtime = (self.out / "index.json").stat().st_mtime_ns
+        except OSError:
+            mtime = None
+        if mtime == self._index_mtime:
+            return False
+        self._index_mtime = mtime
+        changed = False
+        for e in read_entries(self.out):
+            old = self.avatars.get(e["capture_id"])
+            if old is None or old["exported_at"] != e["exported_at"]:
+                self.avatars[e["capture_id"]] = e
+                changed = True
+        return changed
+
+    def add_avatar(self, entry: dict) -> None:
+        old = self.avatars.get(entry["capture_id"])
+        if old is not None and old["exported_at"] == entry["exported_at"]:
+            return
+        self.avatars[entry["capture_id"]] = entry
+        self.broadcast_text(self.avatars_message())
+
+    def announce(self, entry: dict) -> None:
+        """Add or refresh an avatar from any thread (the Room node's ``process``)."""
+        if self.loop is None:
+            self.avatars[entry["capture_id"]] = entry
+            return
+        self.loop.call_soon_threadsafe(self.add_avatar, entry)
+
+    def avatars_message(self) -> dict:
+        return {"type": "avatars", "avatars": list(self.avatars.values())}
+
+    def participants(self) -> list[dict]:
+        now = time.monotonic()
+        return [{"id": p.id, "capture_id": p.capture_id, "frames_per_s": p.frames_per_s(now)}
+                for p in self.peers.values() if p.capture_id]
+
+    def view(self) -> dict:
+        """``GET /api/room``."""
+        return {"avatars": [{"capture_id": a["capture_id"], "subject": a["subject"], "ipd_mm": a["ipd_mm"],
+                             "code": a["code"]} for a in self.avatars.values()],
+                "participants": self.participants()}
+
+    # -- fan-out
+    def broadcast_text(self, msg: dict, except_id: str | None = None) -> None:
+        text = json.dumps(msg)
+        for p in list(self.peers.values()):
+            if p.id != except_id:
+                p.offer(text)
+
+    def relay(self, sender: Peer, frame: bytes) -> None:
+        data = P.relay_frame(sender.capture_id, frame)
+        for p in list(self.peers.values()):
+            if p is not sender:
+                p.offer(data)
+
+    # -- claims
+    def claim(self, peer: Peer, msg: dict) -> dict:
+        """A page picks its avatar by ``capture_id`` or ``code``; one page per avatar."""
+        cid = msg.get("capture_id")
+        if not cid and msg.get("code"):
+            code = P.normalise_code(msg["code"])
+            cid = next((a["capture_id"] for a in self.avatars.values() if a["code"] == code), None)
+            if cid is None:
+                return {"type": "error", "error": f"no avatar has the code {code}; check the code the console shows"}
+        if not isinstance(cid, str) or cid not in self.avatars:
+            return {"type": "error", "error": f"no avatar {cid!r} in this room"}
+        holder = next((p for p in self.peers.values() if p.capture_id == cid and p is not peer), None)
+        if holder is not None:
+            return {"type": "error", "error": f"avatar {cid} is already taken by participant {holder.id}"}
+        peer.capture_id = cid
+        return {"type": "claimed", "capture_id": cid, "id": peer.id}
+
+    def release(self, peer: Peer) -> None:
+        if self.peers.pop(peer.id, None) is not None and peer.capture_id:
+            self.broadcast_text({"type": "participants", "participants": self.participants()})
+
+    async def poll_index(self) -> None:
+        while True:
+            await asyncio.sleep(self.poll_s)
+            try:
+                if self.refresh_index():
+                    self.broadcast_text(self.avatars_message())
+            except Exception as exc:  # noqa: BLE001 — a bad index must not stop the room
+                print(f"room: cannot read {self.out / 'index.json'}: {exc}", flush=True)
+
+
+class Refusal(Exception):
+    """A page broke a rule: close its socket with ``code`` and ``reason``."""
+
+    def __init__(self, code: int, reason: str):
+        super().__init__(reason)
+        self.code = code
+
+
+async def _sender(peer: Peer) -> None:
+    while True:
+        item = await peer.queue.get()
+        if isinstance(item, str):
+            await peer.ws.send_text(item)
+        else:
+            await peer.ws.send_bytes(item)
+
+
+def _handle(room: Room, peer: Peer, message: dict) -> None:
+    """One received WebSocket message: a binary frame (relayed) or a JSON control message."""
+    if message.get("bytes") is not None:
+        data = message["bytes"]
+        if len(data) > P.FRAME_BYTES:
+            raise Refusal(1009, f"frame of {len(data)} bytes; frames are {P.FRAME_BYTES} bytes")
+        if not peer.frames.take():
+            raise Refusal(1008, f"more than {P.FRAME_RATE_HZ:.0f} frames/s")
+        try:
+            P.check_frame(data)
+        except P.FrameError as exc:
+            raise Refusal(1003, str(exc)) from None
+        if peer.capture_id is None:
+            raise Refusal(1008, "claim an avatar before sending frames")
+        peer.recent.append(time.monotonic())
+        room.relay(peer, data)
+        return
+    text = message.get("text") or ""
+    if len(text.encode("utf-8")) > P.MAX_TEXT_BYTES:
+        raise Refusal(1009, f"control message over {P.MAX_TEXT_BYTES} bytes")
+    if not peer.texts.take():
+        raise Refusal(1008, f"more than {P.TEXT_RATE_HZ:.0f} control messages/s")
+    try:
+        msg = json.loads(text)
+    except ValueError:
+        raise Refusal(1003, "control messages are JSON objects") from None
+    if not isinstance(msg, dict):
+        raise Refusal(1003, "control messages are JSON objects")
+    kind = msg.get("type")
+    if kind == "claim":
+        reply = room.claim(peer, msg)
+        peer.offer(json.dumps(reply))
+        if reply["type"] == "claimed":
+            room.broadcast_text({"type": "participants", "participants": room.participants()})
+    elif kind == "release":
+        peer.capture_id = None
+        room.broadcast_text({"type": "participants", "participants": room.participants()})
+    elif kind == "ping":
+        peer.offer(json.dumps({"type": "pong", "t": msg.get("t"), "server_ms": time.time() * 1e3}))
+    else:
+        raise Refusal(1003, f"unknown control message type {kind!r}; use claim, release or ping")
+
+
+async def room_socket(ws: WebSocket) -> None:
+    room: Room = ws.app.state.room
+    await ws.accept()
+    peer = Peer(f"p{next(room.ids)}", ws)
+    room.peers[peer.id] = peer
+    peer.offer(json.dumps({**room.avatars_message(), "type": "hello", "id": peer.id, "visemes": VISEMES,
+                           "participants": room.participants()}))
+    sender = asyncio.create_task(_sender(peer))
+    try:
+        while True:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+            _handle(room, peer, message)
+    except Refusal as exc:
+        sender.cancel()
+        try:
+            await ws.close(code=exc.code, reason=str(exc)[:120])
+        except Exception:  # noqa: BLE001 — the page may be gone already
+            pass
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        sender.cancel()
+        room.release(peer)
+
+
+def make_app(out: Path, *, host: str = "127.0.0.1", port: int = 8770, token: str | None = None,
+             vendor_dir: Path | None = None, poll_s: float = INDEX_POLL_S):
+    """The room's ASGI app (Starlette behind :class:`RoomGuard`); ``app.state.room`` is the Room.
+
+    ``port`` must be the port it is served on (the Host check); ``token`` None = loopback only."""
+    if vendor_dir is None:
+        from avatarbooth.gltf.validate import js_tools_dir
+
+        vendor_dir = js_tools_dir() / "node_modules"
+    vendor_dir = Path(vendor_dir)
+    room = Room(out, poll_s=poll_s)
+
+    async def page(request):
+        return FileResponse(STATIC_DIR / "room.html", headers={"Cache-Control": "no-cache"})
+
+    async def api_room(request):
+        return JSONResponse(room.view(), headers={"Cache-Control": "no-store"})
+
+    def file_or_404(path: Path | None, what: str, cache: str) -> Response:
+        if path is None:
+            return JSONResponse({"error": f"{what}: not found"}, status_code=404)
+        return FileResponse(path, headers={"Cache-Control": cache, "X-Content-Type-Options": "nosniff"},
+                            media_type="model/gltf-binary" if path.suffix in (".vrm", ".glb", ".vrma") else None)
+
+    async def static(request):
+        rel = request.path_params["path"]
+        return file_or_404(safe_file(STATIC_DIR, rel), rel, "no-cache")
+
+    async def vendor(request):
+        rel = request.path_params["path"]
+        if not any(rel.startswith(pkg + "/") for pkg in VENDOR_PACKAGES):
+            return JSONResponse({"error": f"{rel}: not a package the room serves"}, status_code=404)
+        return file_or_404(safe_file(vendor_dir, rel), rel, "max-age=3600")
+
+    async def out_file(request):
+        rel = request.path_params["path"]
+        return file_or_404(safe_file(room.out, rel), rel, "no-cache")
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app):
+        room.loop = asyncio.get_running_loop()
+        poller = asyncio.create_task(room.poll_index())
+        try:
+            yield
+        finally:
+            poller.cancel()
+
+    app = Starlette(routes=[
+        Route("/", page), Route("/api/room", api_room),
+        Route("/static/{path:path}", static), Route("/vendor/{path:path}", vendor), Route("/out/{path:path}", out_file),
+        WebSocketRoute("/ws", room_socket),
+    ], lifespan=lifespan)
+    app.state.room = room
+    guarded = RoomGuard(app, host=host, port=port, token=token)
+    guarded.state = app.state
+    return guarded
+
+
+class RoomServer:
+    """uvicorn serving :func:`make_app` on (host, port) — in this thread (``serve``) or in a
+    daemon thread (``start``, what the Room node does). Port 0 picks a free port."""
+
+    def __init__(self, out, *, host: str = "127.0.0.1", port: int = 8770, allow_remote: bool = False):
+        import socket
+
+        from .security import check_bind
+
+        check_bind(host, allow_remote)
+        self.host = host
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.sock = socket.socket(family, socket.SOCK_STREAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind((host, port))
+        self.port = self.sock.getsockname()[1]
+        self.token = P.room_token() if allow_remote else None
+        self.app = make_app(Path(out), host=host, port=self.port, token=self.token)
+        self.room: Room = self.app.state.room
+        self.thread = None
+        self.server = None
+
+    @property
+    def url(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host
+        return f"http://{host}:{self.port}/" + (f"?token={self.token}" if self.token else "")
+
+    def _server(self):
+        import uvicorn
+
+        config = uvicorn.Config(self.app, log_level="warning", ws="websockets", ws_max_size=64 * 1024,
+                                lifespan="on", access_log=False)
+        self.server = uvicorn.Server(config)
+        return self.server
+
+    def serve(self) -> None:
+        self._server().run(sockets=[self.sock])
+
+    def start(self) -> "RoomServer":
+        import threading
+
+        srv = self._server()
+        self.thread = threading.Thread(target=srv.run, kwargs={"sockets": [self.sock]}, name="room", daemon=True)
+        self.thread.start()
+        t_end = time.monotonic() + 10
+        while not srv.started and time.monotonic() < t_end and self.thread.is_alive():
+            time.sleep(0.02)
+        return self
+
+    def stop(self) -> None:
+        if self.server is not None:
+            self.server.should_exit = True
+        if self.thread is not None:
+            self.thread.join(timeout=5)
