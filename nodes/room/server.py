@@ -385,7 +385,7 @@ class RoomServer:
     def _server(self):
         import uvicorn
 
-        config = uvicorn.Config(self.app, log_level="warning", ws="websockets", ws_max_size=64 * 1024,
+        config = uvicorn.Config(self.app, log_level="warning", ws="websockets-sansio", ws_max_size=64 * 1024,
                                 lifespan="on", access_log=False)
         self.server = uvicorn.Server(config)
         return self.server

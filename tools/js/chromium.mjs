@@ -14,12 +14,13 @@ export const CHROMIUM_ARGS = ['--headless', '--no-sandbox', '--disable-gpu', '--
   '--use-angle=swiftshader', '--enable-unsafe-swiftshader', '--ignore-gpu-blocklist'];
 
 // Returns { browser, page, close }: close() shuts the browser and removes the profile.
-export async function launchChromium({ viewport, profilePrefix = 'avb-chromium-', timeout = 60000 }) {
+// extraArgs: more Chromium flags (e.g. a fake microphone playing a file).
+export async function launchChromium({ viewport, profilePrefix = 'avb-chromium-', timeout = 60000, extraArgs = [] }) {
   const profile = mkdtempSync(join(tmpdir(), profilePrefix));
   const browser = await chromium.launchPersistentContext(profile, {
     executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
     headless: true,
-    args: CHROMIUM_ARGS,
+    args: [...CHROMIUM_ARGS, ...extraArgs],
     viewport,
     timeout,
   });

@@ -31,6 +31,7 @@ export class RoomAvatar {
     this.blinkT = -1;
     this.energyAt = -1e9;        // performance.now() of the last clearly open mouth
     this.loadedAt = null;
+    this.listedAt = Date.now();   // when this page learnt of it (the push)
   }
 
   async load(loader, idleAnimation) {

@@ -25,8 +25,10 @@ if (params.get('xr') === 'emulate') {
 }
 
 // ---- scene
-const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
-renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
+// ?quality=low: no multisampling, fewer pixels (software WebGL, weak laptops, tests)
+const LOW = params.get('quality') === 'low';
+const renderer = new THREE.WebGLRenderer({ antialias: !LOW, preserveDrawingBuffer: true });
+renderer.setPixelRatio(LOW ? 0.75 : Math.min(window.devicePixelRatio || 1, 2));
 renderer.outputColorSpace = THREE.SRGBColorSpace;
 renderer.xr.enabled = true;
 renderer.xr.setReferenceSpaceType('local-floor');
@@ -173,6 +175,11 @@ function desktopControls(dt) {
 // ---- network
 let ws = null, wsOpen = false;
 const latencies = [];
+// timelines for tests and monitoring (Date.now() ms): own [t, mic level, mouth]; seen[cid] [received,
+// sent, mouth in the frame, mouth the avatar shows]
+const timeline = { own: [], seen: {} };
+const mouthOf = (v) => Math.max(0, ...Object.entries(v || {}).filter(([k]) => k !== 'viseme_sil').map(([, x]) => x));
+function record(list, item) { list.push(item); if (list.length > 3000) list.splice(0, 1000); }
 function connect() {
   const proto = location.protocol === 'https:' ? 'wss' : 'ws';
   ws = new WebSocket(withToken(`${proto}://${location.host}/ws`));
@@ -222,6 +229,7 @@ function onFrame(buf) {
   if (latencies.length > 2000) latencies.splice(0, 1000);
   a.remote = { ...f, t: performance.now() };
   a.setVisemes(f.visemes);
+  record(timeline.seen[cid] || (timeline.seen[cid] = []), [Date.now(), f.sent_ms, mouthOf(f.visemes), a.energy()]);
 }
 function readFrame(dv) {
   const pose = (at) => Array.from({ length: 7 }, (_, i) => dv.getFloat32(at + 4 * i, true));
@@ -272,6 +280,7 @@ setInterval(() => {
   const now = performance.now();
   if (voice) voice.update(now - lastTick);
   lastTick = now;
+  if (voice?.running) record(timeline.own, [Date.now(), voice.level, mouthOf(voice.values)]);
   const a = me.capture_id && avatars.get(me.capture_id);
   if (!a || !a.loaded || !wsOpen) return;
   const { buf, frame } = ownFrame(a);
@@ -334,7 +343,8 @@ if (navigator.xr) navigator.xr.isSessionSupported('immersive-vr').then((ok) => {
 // ---- the frame loop
 const clock = new THREE.Clock();
 const frameTimes = [];
-let frames = 0, fps = 0, fpsT = performance.now();
+const split = { update: 0, render: 0 };   // ms of the last frame's avatar update and draw call
+let frames = 0, fps = 0, fpsT = performance.now(), lastFrameAt = null;
 const gaze = new THREE.Vector3(), tmp = new THREE.Vector3();
 function speaker(now, exceptId) {   // the avatar whose mouth moved most recently (within 0.8 s)
   let best = null;
@@ -354,9 +364,12 @@ renderer.setAnimationLoop(() => {
     else gaze.copy(tmp.set(0, 1.5, 0));
     a.update(dt, t0, gaze);
   }
+  const t1 = performance.now();
   renderer.render(scene, camera);
+  split.update = t1 - t0; split.render = performance.now() - t1;
   frames += 1;
-  frameTimes.push(performance.now() - t0);
+  if (lastFrameAt !== null) frameTimes.push(t0 - lastFrameAt);   // frame time: start to start
+  lastFrameAt = t0;
   if (frameTimes.length > 600) frameTimes.splice(0, 300);
   if (t0 - fpsT >= 1000) { fps = (frames * 1000) / (t0 - fpsT); frames = 0; fpsT = t0; }
 });
@@ -366,8 +379,8 @@ window.avatarRoom = {
   state() {
     return {
       avatars: [...avatars.values()].map((a) => ({ capture_id: a.entry.capture_id, loaded: a.loaded,
-        visemes: { ...a.visemes }, head: a.headDirection(), loaded_at_ms: a.loadedAt, announced_ms: a.entry.announced_ms })),
-      fps,
+        visemes: { ...a.visemes }, head: a.headDirection(), loaded_at_ms: a.loadedAt, listed_at_ms: a.listedAt, announced_ms: a.entry.announced_ms })),
+      fps, split: { ...split },
       me: { ...me }, participants, errors: [...errors],
       mic: voice ? { running: voice.running, level: voice.level, error: voice.error, values: { ...voice.values } } : null,
       xr: renderer.xr.isPresenting, connected: wsOpen,
@@ -375,6 +388,7 @@ window.avatarRoom = {
   },
   frameTimes: () => [...frameTimes],
   latencies: () => [...latencies],
+  timeline: () => timeline,
   claim, startMic, enterXR, xrDevice,
 };
 connect();
