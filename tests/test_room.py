@@ -8,11 +8,19 @@ import time
 import urllib.request
 
 import pytest
-from starlette.testclient import TestClient
+from starlette.testclient import TestClient, WebSocketDenialResponse
 from starlette.websockets import WebSocketDisconnect
 
 from avatarbooth.nodes.room import protocol as P
 from avatarbooth.nodes.room.server import make_app
+from avatarbooth.web import Guard, room_code
+
+
+def guarded(out, *, host="127.0.0.1", port=8770, token=None, poll_s=0.25):
+    """The room's app behind avatarbooth.web's Guard, as RoomServer serves it."""
+    app = make_app(out, poll_s=poll_s)
+    g = Guard(app, host=host, port=port, token=token)
+    return g, app.state.room
 
 BASE = "http://127.0.0.1:8770"
 WS = "ws://127.0.0.1:8770/ws"
@@ -34,9 +42,9 @@ def room(tmp_path):
     write_index(out, [row("cap-a", "Ada", 61.5), row("cap-b", "Bo", 66.0)])
     (out / "cap-a").mkdir()
     (out / "cap-a" / "avatar.vrm").write_bytes(b"glTF-not-really")
-    app = make_app(out, port=8770, poll_s=0.05)
+    app, rm = guarded(out, poll_s=0.05)
     with TestClient(app, base_url=BASE) as client:
-        yield client, app.state.room, out
+        yield client, rm, out
 
 
 def hello(ws):
@@ -59,8 +67,8 @@ def test_api_room_lists_avatars_with_ipd_and_code(room):
     body = client.get("/api/room").json()
     assert set(body) == {"avatars", "participants"}
     assert body["avatars"] == [
-        {"capture_id": "cap-a", "subject": "Ada", "ipd_mm": 61.5, "code": P.short_code("cap-a")},
-        {"capture_id": "cap-b", "subject": "Bo", "ipd_mm": 66.0, "code": P.short_code("cap-b")}]
+        {"capture_id": "cap-a", "subject": "Ada", "ipd_mm": 61.5, "code": room_code("cap-a")},
+        {"capture_id": "cap-b", "subject": "Bo", "ipd_mm": 66.0, "code": room_code("cap-b")}]
     assert body["participants"] == []
 
 
@@ -70,7 +78,7 @@ def test_page_files_and_avatar_files_are_served(room):
     assert client.get("/static/room.js").status_code == 200
     assert client.get("/static/idle.vrma").content[:4] == b"glTF"
     assert client.get("/out/cap-a/avatar.vrm").content == b"glTF-not-really"
-    assert client.get("/out/../../etc/passwd").status_code == 404
+    assert client.get("/out/cap-a/../../index.json").status_code == 404
     assert client.get("/vendor/three/package.json").status_code == 200
     assert client.get("/vendor/gltf-validator/package.json").status_code == 404   # not a page library
 
@@ -87,7 +95,7 @@ def test_claim_relay_and_only_own_avatar(room):
             assert ws.receive_json()["type"] == "participants"
         # the same avatar cannot be claimed twice; a code names the other one
         assert "already taken" in claim(b, capture_id="cap-a")["error"]
-        got = claim(b, code=P.short_code("cap-b").lower())
+        got = claim(b, code=room_code("cap-b").lower())
         assert got == {"type": "claimed", "capture_id": "cap-b", "id": got["id"]}
         assert a.receive_json()["type"] == "participants"
         assert c.receive_json()["type"] == "participants"
@@ -111,6 +119,15 @@ def test_frames_before_a_claim_are_refused(room):
         with pytest.raises(WebSocketDisconnect) as exc:
             a.receive_json()
         assert exc.value.code == 1008 and "claim" in exc.value.reason
+
+
+def test_claim_by_code_errors_name_the_problem(room):
+    client, _, _ = room
+    with client.websocket_connect(WS) as a:
+        hello(a)
+        assert "not a room code" in claim(a, code="x!")["error"]
+        assert "no avatar has the code" in claim(a, code="ZZZZZZ" if room_code("cap-a") != "ZZZZZZ" else "YYYYYY")["error"]
+        assert "no avatar 'cap-q'" in claim(a, capture_id="cap-q")["error"]
 
 
 @pytest.mark.parametrize("payload, code, words", [
@@ -148,10 +165,9 @@ def test_a_flooding_page_is_disconnected_the_others_keep_receiving(room):
             elif msg.get("text") and json.loads(msg["text"])["type"] == "participants":
                 break                               # flood was cut off and released its avatar
         assert P.FRAME_BURST <= got < 200        # the burst went through, then the sender was cut off
-        with pytest.raises(WebSocketDisconnect) as exc:
-            while True:
-                flood.receive()
-        assert exc.value.code == 1008 and "frames/s" in exc.value.reason
+        while (msg := flood.receive())["type"] != "websocket.close":
+            pass
+        assert msg["code"] == 1008 and "frames/s" in msg["reason"]
         assert claim(calm, capture_id="cap-b")["type"] == "claimed"
 
 
@@ -178,7 +194,7 @@ def test_new_export_is_pushed_to_open_pages(room):
         write_index(out, [row("cap-a", "Ada", 61.5), row("cap-b", "Bo", 66.0), row("cap-c", "Cy", 58.0)])
         msg = a.receive_json()                      # the index poll (0.05 s here)
         assert msg["type"] == "avatars" and "cap-c" in {x["capture_id"] for x in msg["avatars"]}
-        entry = {**msg["avatars"][0], "capture_id": "cap-d", "code": P.short_code("cap-d"), "exported_at": "now"}
+        entry = {**msg["avatars"][0], "capture_id": "cap-d", "code": room_code("cap-d"), "exported_at": "now"}
         rm.announce(entry)                          # what the Room node does on AvatarReady
         msg = a.receive_json()
         assert "cap-d" in {x["capture_id"] for x in msg["avatars"]}
@@ -188,11 +204,11 @@ def test_new_export_is_pushed_to_open_pages(room):
 def test_loopback_host_check_and_foreign_origin(room):
     client, _, _ = room
     r = client.get("/api/room", headers={"host": "attacker.example:8770"})
-    assert r.status_code == 421 and "loopback" in r.json()["error"]
-    with pytest.raises(WebSocketDisconnect) as exc:
+    assert r.status_code == 421
+    with pytest.raises(WebSocketDenialResponse) as exc:
         with client.websocket_connect(WS, headers={"origin": "http://attacker.example"}) as ws:
             ws.receive_json()
-    assert exc.value.code == 1008 and "attacker.example" in exc.value.reason
+    assert exc.value.status_code == 403
     with client.websocket_connect(WS, headers={"origin": BASE}) as ws:
         assert hello(ws)["id"]
 
@@ -200,37 +216,37 @@ def test_loopback_host_check_and_foreign_origin(room):
 def test_remote_room_needs_its_token(tmp_path):
     out = tmp_path / "out"
     write_index(out, [row("cap-a")])
-    app = make_app(out, host="0.0.0.0", port=8770, token="s3cret")
-    with TestClient(app, base_url="http://10.1.2.3:8770") as client:
-        assert client.get("/api/room").status_code == 403
-        assert client.get("/?token=wrong").status_code == 403
-        assert client.get("/api/room?token=s3cret").json()["avatars"][0]["capture_id"] == "cap-a"
-        assert client.get("/static/room.js").status_code == 200         # code is public, faces are not
-        assert client.get("/out/cap-a/avatar.vrm").status_code == 403
-        with pytest.raises(WebSocketDisconnect):
+    (out / "cap-a").mkdir()
+    (out / "cap-a" / "avatar.vrm").write_bytes(b"glTF")
+    app, _ = guarded(out, host="10.1.2.3", port=8770, token="s3cret-token")
+    remote = "http://10.1.2.3:8770"
+    with TestClient(app, base_url=remote, follow_redirects=False) as client:
+        assert client.get("/api/room").status_code == 401
+        assert client.get("/out/cap-a/avatar.vrm").status_code == 401
+        assert client.get("/?token=wrong").status_code == 401
+        with pytest.raises(WebSocketDenialResponse) as exc:
             with client.websocket_connect("ws://10.1.2.3:8770/ws") as ws:
                 ws.receive_json()
-        with pytest.raises(WebSocketDisconnect):
-            with client.websocket_connect("ws://10.1.2.3:8770/ws?token=s3cret", headers={"origin": "http://evil.example"}) as ws:
+        assert exc.value.status_code == 401
+        with pytest.raises(WebSocketDenialResponse):
+            with client.websocket_connect("ws://10.1.2.3:8770/ws?token=s3cret-token",
+                                          headers={"origin": "http://evil.example"}) as ws:
                 ws.receive_json()
-        with client.websocket_connect("ws://10.1.2.3:8770/ws?token=s3cret", headers={"origin": "http://10.1.2.3:8770"}) as ws:
+        login = client.get("/?token=s3cret-token")          # the page's address: answered with a cookie
+        assert login.status_code == 303 and "s3cret-token" not in login.headers["location"]
+        client.cookies.update(login.cookies)
+        assert client.get("/api/room").json()["avatars"][0]["capture_id"] == "cap-a"
+        assert client.get("/out/cap-a/avatar.vrm").content == b"glTF"
+        with client.websocket_connect("ws://10.1.2.3:8770/ws", headers={"origin": remote}) as ws:
             assert hello(ws)["type"] == "hello"
 
 
 def test_non_loopback_bind_needs_allow_remote(tmp_path):
-    from avatarbooth.nodes.room.security import GuardError
     from avatarbooth.nodes.room.server import RoomServer
+    from avatarbooth.web import WebError
 
-    with pytest.raises(GuardError, match="allow-remote"):
+    with pytest.raises(WebError, match="allow-remote"):
         RoomServer(tmp_path, host="0.0.0.0", port=0)
-
-
-def test_short_codes_are_stable_and_readable():
-    code = P.short_code("2026-01-01T10-00-00_ada")
-    assert code == P.short_code("2026-01-01T10-00-00_ada") and len(code) == 4
-    assert not set(code) & set("ILOU")
-    assert P.normalise_code(f" {code.lower()} ") == code
-    assert len({P.short_code(f"cap-{i}") for i in range(200)}) >= 195
 
 
 def test_frame_round_trip_and_rate_bucket():
@@ -242,7 +258,7 @@ def test_frame_round_trip_and_rate_bucket():
     assert d["sent_ms"] == 1234.5 and d["head"][:3] == (1, 2, 3) and d["visemes"]["viseme_O"] == 1.0
     bucket = P.TokenBucket(30, 5, now=0.0)
     assert sum(bucket.take(now=0.0) for _ in range(10)) == 5
-    assert bucket.take(now=0.1) and not bucket.take(now=0.1)     # 3 tokens back after 0.1 s at 30/s… minus use
+    assert sum(bucket.take(now=0.1) for _ in range(5)) == 3      # 0.1 s at 30/s gives 3 back
 
 
 def test_idle_clip_is_what_the_generator_makes():
@@ -281,7 +297,7 @@ def test_room_node_serves_and_pushes_avatar_ready(tmp_path):
             if body["avatars"] or time.time() > t_end:
                 break
             time.sleep(0.02)
-        assert body["avatars"] == [{"capture_id": "cap-z", "subject": "Zed", "ipd_mm": 62.0, "code": P.short_code("cap-z")}]
+        assert body["avatars"] == [{"capture_id": "cap-z", "subject": "Zed", "ipd_mm": 62.0, "code": room_code("cap-z")}]
         from avatarbooth.runtime.node import StageFailure
 
         with pytest.raises(StageFailure, match="outside the room's folder"):

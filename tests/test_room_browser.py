@@ -81,7 +81,7 @@ def angle_deg(a, b) -> float:
 def test_two_visitors_meet_speak_and_turn(tmp_path):
     from avatarbooth.messages import AvatarReady
     from avatarbooth.nodes.room.node import Room
-    from avatarbooth.nodes.room.protocol import short_code
+    from avatarbooth.web import room_code
     from avatarbooth.runtime.testing import InlineNode
 
     out = tmp_path / "out"
@@ -95,7 +95,7 @@ def test_two_visitors_meet_speak_and_turn(tmp_path):
     try:
         url = node.node.server.url
         proc = subprocess.Popen(["node", str(DRIVER), "e2e", url, str(SHOTS), str(wav_a), str(wav_b),
-                                 short_code("visitor-a"), short_code("visitor-b")],
+                                 room_code("visitor-a"), room_code("visitor-b")],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 cwd=REPO, env={**os.environ})
         loaded = read_json_line(proc, 180)

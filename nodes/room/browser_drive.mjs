@@ -1,7 +1,9 @@
 // Drives the room in headless Chromium for the end-to-end test and the benchmark (playwright-core,
 // tools/js/chromium.mjs). Prints one JSON object per line on stdout; reads commands on stdin.
 //   node browser_drive.mjs e2e URL SHOTS A.wav B.wav CODE_A CODE_B     (tests/test_room_browser.py)
-//   node browser_drive.mjs frames URL SECONDS                          (avatarbooth room --bench)
+//   node browser_drive.mjs frames URL SECONDS [SHOT]                   (avatarbooth room --bench)
+// frames: one page; frame times over SECONDS once every avatar stands, then {step:"ready"}, a line
+// "exported <capture_id> <epoch ms>", and when that avatar was listed and stood.
 // e2e: two pages, each its own browser with a fake microphone playing its WAV, WebXR emulated by
 // iwer (?xr=emulate). Steps: every avatar loads on both → prints {step:"ready"} and waits for a line
 // "exported <capture_id>" → times the new avatar's appearance and loading on both pages → samples A's
@@ -121,7 +123,17 @@ async function frames() {
   if (shot) await P.page.screenshot({ path: shot });
   const s = await state(P.page);
   out({ step: 'frames', load_ms: loaded.ms, avatars: s.avatars.length, loaded: s.avatars.filter((a) => a.loaded).length,
-    frame_ms: times.slice(-Math.max(1, times.length - start)), fps: s.fps });
+    frame_ms: times.slice(-Math.max(1, times.length - start)), fps: s.fps, split: s.split });
+  out({ step: 'ready' });
+  const [, newId, exportedMs] = (await nextLine()).split(' ');
+  const t0 = Number(exportedMs);
+  let a = null;
+  while (Date.now() - t0 < 120000) {
+    a = (await state(P.page)).avatars.find((x) => x.capture_id === newId);
+    if (a && a.loaded) break;
+    await sleep(200);
+  }
+  out({ step: 'new_avatar', listed_ms: a ? a.listed_at_ms - t0 : null, standing_ms: a && a.loaded ? a.loaded_at_ms - t0 : null });
   await P.close();
 }
 

@@ -25,7 +25,8 @@ def register(subparsers) -> None:
 def cmd_room(args) -> int:
     from pathlib import Path
 
-    from .security import GuardError
+    from avatarbooth.web import WebError
+
     from .server import RoomServer
 
     if args.bench:
@@ -40,7 +41,7 @@ def cmd_room(args) -> int:
         return 1
     try:
         server = RoomServer(Path(args.out), host=args.host, port=args.port, allow_remote=args.allow_remote)
-    except GuardError as exc:
+    except WebError as exc:
         sys.stderr.write(f"room: {exc}\n")
         return 1
     except OSError as exc:
@@ -49,8 +50,7 @@ def cmd_room(args) -> int:
         return 1
     n = len(server.room.avatars)
     if args.json:
-        print(json.dumps({"url": server.url, "host": server.host, "port": server.port, "avatars": n,
-                          "token": server.token}), flush=True)
+        print(json.dumps({"url": server.url, "host": server.host, "port": server.port, "avatars": n}), flush=True)
     else:
         print(f"room at {server.url} ({n} avatar(s) in {args.out}); Ctrl-C stops it", flush=True)
     try:

@@ -1,4 +1,5 @@
-"""The room's wire rules as pure functions: short codes, the pose + viseme frame, rate limits.
+"""The room's wire rules as pure functions: the pose + viseme frame and the rate limits (the
+room codes visitors type are avatarbooth.web.room_code, the ones the console shows).
 
 A participant's page sends one binary *frame* per tick (≥ 30 Hz), little-endian, FRAME_BYTES long:
 
@@ -21,8 +22,6 @@ the capture the *sender* claimed, so a page can drive only its own avatar.
 """
 from __future__ import annotations
 
-import base64
-import hashlib
 import struct
 import time
 
@@ -39,31 +38,10 @@ FLAG_HEAD, FLAG_LEFT, FLAG_RIGHT, FLAG_XR = 1, 2, 4, 8
 FRAME_RATE_HZ, FRAME_BURST = 75.0, 60
 TEXT_RATE_HZ, TEXT_BURST = 10.0, 20
 MAX_TEXT_BYTES = 2048
-#: length of the short code a visitor types to pick their avatar
-CODE_CHARS = 4
-#: Crockford's base32 without the look-alikes (no I, L, O, U): easy to read off a screen
-CODE_ALPHABET = "0123456789ABCDEFGHJKMNPQRSTVWXYZ"
 
 
 class FrameError(ValueError):
     """A frame the relay refuses; the message names what was wrong."""
-
-
-def short_code(capture_id: str, chars: int = CODE_CHARS) -> str:
-    """A short, stable code for ``capture_id`` (the first ``chars`` base32 digits of its SHA-1),
-    shown by the console after capture and typed by the visitor in the room's lobby."""
-    digest = hashlib.sha1(capture_id.encode("utf-8")).digest()
-    bits = int.from_bytes(digest[:5], "big")   # 40 bits: 8 digits at most
-    out = []
-    for _ in range(chars):
-        out.append(CODE_ALPHABET[bits & 31])
-        bits >>= 5
-    return "".join(out)
-
-
-def normalise_code(code: str) -> str:
-    """What a visitor typed, as a code: upper case, spaces and dashes dropped, O→0, I/L→1."""
-    return str(code).strip().upper().replace(" ", "").replace("-", "").replace("O", "0").replace("I", "1").replace("L", "1")
 
 
 def check_frame(data: bytes) -> None:
@@ -129,10 +107,3 @@ class TokenBucket:
             return False
         self.tokens -= 1.0
         return True
-
-
-def room_token() -> str:
-    """A fresh per-room token for ``--allow-remote`` (128 random bits, URL-safe)."""
-    import secrets
-
-    return base64.urlsafe_b64encode(secrets.token_bytes(16)).rstrip(b"=").decode()

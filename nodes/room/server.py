@@ -28,14 +28,13 @@ import urllib.parse
 from pathlib import Path
 
 from starlette.applications import Starlette
-from starlette.responses import FileResponse, JSONResponse, Response
 from starlette.routing import Route, WebSocketRoute
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from avatarbooth.gltf.names import VISEMES
+from avatarbooth.web import EXCEPTION_HANDLERS, JSON, WebError, file_response, parse_room_code, room_code, serve, serve_from
 
 from . import protocol as P
-from .security import RoomGuard
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 #: npm packages the page may load under /vendor/
@@ -53,7 +52,7 @@ def avatar_entry(row: dict, announced_ms: float | None = None) -> dict | None:
         return None
     num = lambda x: float(x) if isinstance(x, (int, float)) else None  # noqa: E731
     return {"capture_id": cid, "subject": str(row.get("subject") or ""), "ipd_mm": num(row.get("ipd_mm")),
-            "height_m": num(row.get("height_m")), "code": P.short_code(cid),
+            "height_m": num(row.get("height_m")), "code": room_code(cid),
             "exported_at": str(row.get("exported_at") or ""),
             "url": "/out/" + urllib.parse.quote(vrm) + "?v=" + urllib.parse.quote(str(row.get("exported_at") or "")),
             "announced_ms": announced_ms if announced_ms is not None else time.time() * 1e3}
@@ -69,12 +68,6 @@ def read_entries(out: Path) -> list[dict]:
     except (FileNotFoundError, ValueError):
         return []
     return [e for e in (avatar_entry(r) for r in index["avatars"] if isinstance(r, dict)) if e]
-
-
-def safe_file(root: Path, rel: str) -> Path | None:
-    from avatarbooth.console.server import safe_file as _safe
-
-    return _safe(root, rel)
 
 
 class Peer:
@@ -184,10 +177,16 @@ class Room:
         """A page picks its avatar by ``capture_id`` or ``code``; one page per avatar."""
         cid = msg.get("capture_id")
         if not cid and msg.get("code"):
-            code = P.normalise_code(msg["code"])
-            cid = next((a["capture_id"] for a in self.avatars.values() if a["code"] == code), None)
-            if cid is None:
+            code = parse_room_code(msg["code"])
+            if code is None:
+                return {"type": "error", "error": f"{str(msg['code'])[:20]!r} is not a room code: six letters and "
+                                                  f"digits, as the console shows them"}
+            held = [a["capture_id"] for a in self.avatars.values() if a["code"] == code]
+            if not held:
                 return {"type": "error", "error": f"no avatar has the code {code}; check the code the console shows"}
+            if len(held) > 1:   # two captures may share a code: let the visitor pick from the list
+                return {"type": "error", "error": f"the code {code} belongs to {', '.join(held)}; pick yours in the list"}
+            cid = held[0]
         if not isinstance(cid, str) or cid not in self.avatars:
             return {"type": "error", "error": f"no avatar {cid!r} in this room"}
         holder = next((p for p in self.peers.values() if p.capture_id == cid and p is not peer), None)
@@ -297,11 +296,9 @@ async def room_socket(ws: WebSocket) -> None:
         room.release(peer)
 
 
-def make_app(out: Path, *, host: str = "127.0.0.1", port: int = 8770, token: str | None = None,
-             vendor_dir: Path | None = None, poll_s: float = INDEX_POLL_S):
-    """The room's ASGI app (Starlette behind :class:`RoomGuard`); ``app.state.room`` is the Room.
-
-    ``port`` must be the port it is served on (the Host check); ``token`` None = loopback only."""
+def make_app(out: Path, *, vendor_dir: Path | None = None, poll_s: float = INDEX_POLL_S) -> Starlette:
+    """The room's Starlette app (unguarded: :class:`RoomServer` serves it behind avatarbooth.web's
+    Guard); ``app.state.room`` is the :class:`Room`."""
     if vendor_dir is None:
         from avatarbooth.gltf.validate import js_tools_dir
 
@@ -310,30 +307,27 @@ def make_app(out: Path, *, host: str = "127.0.0.1", port: int = 8770, token: str
     room = Room(out, poll_s=poll_s)
 
     async def page(request):
-        return FileResponse(STATIC_DIR / "room.html", headers={"Cache-Control": "no-cache"})
+        return file_response(STATIC_DIR / "room.html")
 
     async def api_room(request):
-        return JSONResponse(room.view(), headers={"Cache-Control": "no-store"})
-
-    def file_or_404(path: Path | None, what: str, cache: str) -> Response:
-        if path is None:
-            return JSONResponse({"error": f"{what}: not found"}, status_code=404)
-        return FileResponse(path, headers={"Cache-Control": cache, "X-Content-Type-Options": "nosniff"},
-                            media_type="model/gltf-binary" if path.suffix in (".vrm", ".glb", ".vrma") else None)
+        return JSON(room.view())
 
     async def static(request):
         rel = request.path_params["path"]
-        return file_or_404(safe_file(STATIC_DIR, rel), rel, "no-cache")
+        res = serve_from(STATIC_DIR, rel, what="page file")
+        if rel.endswith(".vrma"):
+            res.media_type = "model/gltf-binary"
+            res.headers["content-type"] = "model/gltf-binary"
+        return res
 
     async def vendor(request):
         rel = request.path_params["path"]
         if not any(rel.startswith(pkg + "/") for pkg in VENDOR_PACKAGES):
-            return JSONResponse({"error": f"{rel}: not a package the room serves"}, status_code=404)
-        return file_or_404(safe_file(vendor_dir, rel), rel, "max-age=3600")
+            raise WebError(404, f"{rel}: not a library the room serves ({', '.join(VENDOR_PACKAGES)})")
+        return serve_from(vendor_dir, rel, cache_control="max-age=3600", what="library file")
 
     async def out_file(request):
-        rel = request.path_params["path"]
-        return file_or_404(safe_file(room.out, rel), rel, "no-cache")
+        return serve_from(room.out, request.path_params["path"], what="avatar file")
 
     @contextlib.asynccontextmanager
     async def lifespan(app):
@@ -348,64 +342,33 @@ def make_app(out: Path, *, host: str = "127.0.0.1", port: int = 8770, token: str
         Route("/", page), Route("/api/room", api_room),
         Route("/static/{path:path}", static), Route("/vendor/{path:path}", vendor), Route("/out/{path:path}", out_file),
         WebSocketRoute("/ws", room_socket),
-    ], lifespan=lifespan)
+    ], lifespan=lifespan, exception_handlers=EXCEPTION_HANDLERS)
     app.state.room = room
-    guarded = RoomGuard(app, host=host, port=port, token=token)
-    guarded.state = app.state
-    return guarded
+    return app
 
 
 class RoomServer:
-    """uvicorn serving :func:`make_app` on (host, port) — in this thread (``serve``) or in a
-    daemon thread (``start``, what the Room node does). Port 0 picks a free port."""
+    """The room on uvicorn behind avatarbooth.web's Guard (Host, Origin, the token when remote), in
+    this thread (``serve``) or a daemon thread (``start``, what the Room node does). Port 0 picks a
+    free port; a non-loopback ``host`` needs ``allow_remote`` (WebError 400 otherwise)."""
 
     def __init__(self, out, *, host: str = "127.0.0.1", port: int = 8770, allow_remote: bool = False):
-        import socket
-
-        from .security import check_bind
-
-        check_bind(host, allow_remote)
-        self.host = host
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        self.sock = socket.socket(family, socket.SOCK_STREAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind((host, port))
-        self.port = self.sock.getsockname()[1]
-        self.token = P.room_token() if allow_remote else None
-        self.app = make_app(Path(out), host=host, port=self.port, token=self.token)
+        self.app = make_app(Path(out))
         self.room: Room = self.app.state.room
-        self.thread = None
-        self.server = None
+        self.web = serve(self.app, host, port, allow_remote=allow_remote, what="the room")
+        self.host, self.port, self.token = self.web.host, self.web.port, self.web.token
 
     @property
     def url(self) -> str:
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"http://{host}:{self.port}/" + (f"?token={self.token}" if self.token else "")
-
-    def _server(self):
-        import uvicorn
-
-        config = uvicorn.Config(self.app, log_level="warning", ws="websockets-sansio", ws_max_size=64 * 1024,
-                                lifespan="on", access_log=False)
-        self.server = uvicorn.Server(config)
-        return self.server
+        """The address to open (with ``?token=`` when remote: print it once, never log it)."""
+        return self.web.login_url
 
     def serve(self) -> None:
-        self._server().run(sockets=[self.sock])
+        self.web.serve_forever()
 
     def start(self) -> "RoomServer":
-        import threading
-
-        srv = self._server()
-        self.thread = threading.Thread(target=srv.run, kwargs={"sockets": [self.sock]}, name="room", daemon=True)
-        self.thread.start()
-        t_end = time.monotonic() + 10
-        while not srv.started and time.monotonic() < t_end and self.thread.is_alive():
-            time.sleep(0.02)
+        self.web.start()
         return self
 
     def stop(self) -> None:
-        if self.server is not None:
-            self.server.should_exit = True
-        if self.thread is not None:
-            self.thread.join(timeout=5)
+        self.web.stop()

@@ -10,8 +10,8 @@ import { VRMAnimationLoaderPlugin } from '@pixiv/three-vrm-animation';
 import { RoomAvatar } from './avatar.js';
 
 const params = new URLSearchParams(location.search);
-const TOKEN = params.get('token') || '';
-const withToken = (url) => (TOKEN ? `${url}${url.includes('?') ? '&' : '?'}token=${encodeURIComponent(TOKEN)}` : url);
+// (a remote room's token came in the address once; the server answered with a cookie, which the
+// page's requests and its WebSocket carry)
 const SEND_HZ = 30;
 const FRAME_BYTES = 112;
 const $ = (id) => document.getElementById(id);
@@ -117,7 +117,7 @@ function syncAvatars(list) {
     const old = avatars.get(e.capture_id);
     if (old && old.entry.exported_at === e.exported_at) { old.entry = { ...old.entry, ...e }; continue; }
     if (old) { scene.remove(old.root); avatars.delete(e.capture_id); }
-    const a = new RoomAvatar({ ...e, url: withToken(e.url) }, visemeNames);
+    const a = new RoomAvatar(e, visemeNames);
     avatars.set(e.capture_id, a);
     scene.add(a.root);
     added = true;
@@ -182,7 +182,7 @@ const mouthOf = (v) => Math.max(0, ...Object.entries(v || {}).filter(([k]) => k 
 function record(list, item) { list.push(item); if (list.length > 3000) list.splice(0, 1000); }
 function connect() {
   const proto = location.protocol === 'https:' ? 'wss' : 'ws';
-  ws = new WebSocket(withToken(`${proto}://${location.host}/ws`));
+  ws = new WebSocket(`${proto}://${location.host}/ws`);
   ws.binaryType = 'arraybuffer';
   ws.onopen = () => { wsOpen = true; status('connected'); };
   ws.onclose = (e) => {
@@ -351,8 +351,10 @@ function speaker(now, exceptId) {   // the avatar whose mouth moved most recentl
   for (const a of avatars.values()) if (a.entry.capture_id !== exceptId && now - a.energyAt < 800 && (!best || a.energyAt > best.energyAt)) best = a;
   return best;
 }
+const LOW_FRAME_MS = 1000 / 15;   // ?quality=low outside XR: at most 15 frames/s, the thread stays free
 renderer.setAnimationLoop(() => {
   const t0 = performance.now();
+  if (LOW && !renderer.xr.isPresenting && lastFrameAt !== null && t0 - lastFrameAt < LOW_FRAME_MS) return;
   const dt = Math.min(clock.getDelta(), 0.1);
   desktopControls(dt);
   const eye = (renderer.xr.isPresenting ? renderer.xr.getCamera() : camera).getWorldPosition(new THREE.Vector3());
