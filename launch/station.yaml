@@ -91,3 +91,10 @@ nodes:
       out_dir: ${out}
       store: ${store}            # to name the subject in the sidecar
       helmet: true
+
+  - name: room
+    module: avatarbooth.nodes.room.node:Room
+    params:
+      out: ${out}                # the exporter's folder: every AvatarReady is pushed to the open pages
+      port: 8770                 # open http://127.0.0.1:8770/ (a headset on the LAN: allow_remote: true + the printed token)
+      allow_remote: false

@@ -48,10 +48,18 @@ class Room(Node):
         from .server import RoomServer
 
         self.out = Path(self.params.get("out") or self.params.get("out_dir") or "out")
-        self.server = RoomServer(self.out, host=str(self.params.get("host", "127.0.0.1")),
-                                 port=int(self.params.get("port", 8770)),
-                                 allow_remote=bool(self.params.get("allow_remote", False))).start()
-        self.log(f"room at {self.server.url}", url=self.server.url)
+        host, port = str(self.params.get("host", "127.0.0.1")), int(self.params.get("port", 8770))
+        remote = bool(self.params.get("allow_remote", False))
+        try:
+            server = RoomServer(self.out, host=host, port=port, allow_remote=remote)
+        except OSError as exc:
+            # another room (or program) holds the port: the station keeps running, on a free port
+            server = RoomServer(self.out, host=host, port=0, allow_remote=remote)
+            self.log(f"room: port {port} is busy ({exc.strerror or exc}); serving on {server.port} instead "
+                     f"(set the room node's port param)", level="warning")
+        self.server = server.start()
+        # the address (with the token when remote) goes to this node's log once, for the operator
+        self.log(f"room at {self.server.url}", url=self.server.web.url)
 
     def process(self, inputs, ctx):
         entry = entry_from_ready(inputs["AvatarReady"], self.out, ctx.capture_id)
