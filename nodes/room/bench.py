@@ -83,18 +83,17 @@ async def relay_latency(url: str, capture_ids: list[str], seconds: float = 5.0, 
     return lat
 
 
-def run_bench(out: Path | None = None, *, as_json: bool = False, seconds: float = 10.0) -> int:
+def run_bench(*, as_json: bool = False, seconds: float = 10.0) -> int:
+    """Run the three measurements on 8 demo avatars in a temporary folder; print them."""
     from avatarbooth.messages import AvatarReady
     from avatarbooth.runtime.testing import InlineNode
 
     from .node import Room
     from .server import read_entries
 
-    tmp = Path(tempfile.mkdtemp(prefix="avb-room-bench-"))
-    folder = Path(out) if out is not None and len(read_entries(Path(out))) >= 8 else tmp / "out"
-    if folder != Path(out or ""):
-        print(f"bench: exporting 8 demo avatars into {folder}", file=sys.stderr, flush=True)
-        export_demo(folder, [f"bench-{i + 1}" for i in range(8)])
+    folder = Path(tempfile.mkdtemp(prefix="avb-room-bench-")) / "out"
+    print(f"bench: exporting 8 demo avatars into {folder}", file=sys.stderr, flush=True)
+    export_demo(folder, [f"bench-{i + 1}" for i in range(8)])
     node = InlineNode(Room, params={"out": str(folder), "port": 0})
     report: dict = {"avatars": len(read_entries(folder))}
     try:

@@ -48,8 +48,8 @@ const mouth = (v) => Math.max(0, ...Object.entries(v || {}).filter(([k]) => k !=
 async function e2e() {
   const [shots, wavA, wavB, codeA, codeB] = rest;
   const vp = { width: 560, height: 350 };
-  const A = await open(`${url}${url.includes('?') ? '&' : '?'}quality=low&xr=emulate&claim=${codeA}`, wavA, vp);
-  const B = await open(`${url}${url.includes('?') ? '&' : '?'}quality=low&xr=emulate&claim=${codeB}`, wavB, vp);
+  const A = await open(`${url}${url.includes('?') ? '&' : '?'}quality=low&fps=1&xr=emulate&claim=${codeA}`, wavA, vp);
+  const B = await open(`${url}${url.includes('?') ? '&' : '?'}quality=low&fps=1&xr=emulate&claim=${codeB}`, wavB, vp);
   const loaded = await untilLoaded([A.page, B.page], 120000);
   const [sa, sb] = loaded.states;
   out({ step: 'loaded', ms: loaded.ms, a: sa.avatars.map((x) => [x.capture_id, x.loaded]), b: sb.avatars.map((x) => [x.capture_id, x.loaded]),
@@ -74,7 +74,7 @@ async function e2e() {
   while (Date.now() - t0 < 14000) {
     const onB = (await state(B.page)).avatars.find((x) => x.capture_id === cidA);
     shown.push(onB ? mouth(onB.visemes) : null);
-    await sleep(150);
+    await sleep(400);
   }
   const own = (await A.page.evaluate(() => window.avatarRoom.timeline().own)).filter((x) => x[0] >= t0 - 2000);
   const seenB = (await B.page.evaluate((c) => window.avatarRoom.timeline().seen[c] || [], cidA)).filter((x) => x[0] >= t0);
@@ -92,7 +92,7 @@ async function e2e() {
     d.controllers.right.position.set(0.25, 1.2, -0.35);
     return r.state().xr;
   });
-  await sleep(1500);
+  await sleep(3000);
   const before = await headOnB();
   await A.page.evaluate(() => {
     const d = window.avatarRoom.xrDevice, a = Math.PI / 4;
@@ -100,7 +100,7 @@ async function e2e() {
     d.controllers.left.position.set(-0.35, 1.55, -0.45);          // both hands raised in front
     d.controllers.right.position.set(0.35, 1.55, -0.45);
   });
-  await sleep(2000);
+  await sleep(4000);
   const after = await headOnB();
   out({ step: 'xr', presenting: xr, before, after, xr_a: (await state(A.page)).xr });
   await B.page.screenshot({ path: join(shots, 'room_b_sees_a_turn.png') });

@@ -10,14 +10,14 @@ def register(subparsers) -> None:
         "room", help="the VR room: every avatar of OUT in a WebXR page; visitors pick theirs, speak and move",
         description="Serve the VR room (paper §6.2) for the avatars of OUT/index.json; new exports appear in "
                     "the open pages. Loopback only unless --allow-remote (then open the printed URL with its token).")
-    p.add_argument("--out", required=True, metavar="DIR", help="the avatar folder (the exporter's OUT)")
+    p.add_argument("--out", metavar="DIR", help="the avatar folder (the exporter's OUT); required unless --bench")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8770, help="port (default 8770; 0 picks a free one)")
     p.add_argument("--allow-remote", action="store_true",
                    help="allow a non-loopback --host (a headset on the LAN); every page then needs the token")
     p.add_argument("--bench", action="store_true",
                    help="print frame time with 8 avatars (headless Chromium), relay latency with 4 participants "
-                        "at 30 Hz and AvatarReady→standing time, then exit")
+                        "at 30 Hz and AvatarReady→standing time, on 8 demo avatars exported to a temporary folder")
     p.add_argument("--json", action="store_true", help="print one JSON object {url, ...} once listening")
     p.set_defaults(func=cmd_room)
 
@@ -32,7 +32,10 @@ def cmd_room(args) -> int:
     if args.bench:
         from .bench import run_bench
 
-        return run_bench(Path(args.out), as_json=args.json)
+        return run_bench(as_json=args.json)
+    if not args.out:
+        sys.stderr.write("room: give --out DIR, the exporter's avatar folder (e.g. demo/avatars)\n")
+        return 1
     if not 0 <= args.port <= 65535:
         sys.stderr.write(f"room: --port {args.port}: use 0-65535 (0 picks a free port)\n")
         return 1

@@ -7,6 +7,7 @@ Params: ``out`` (the avatar folder the exporter writes; default "out"), ``host``
 from __future__ import annotations
 
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -58,8 +59,9 @@ class Room(Node):
             self.log(f"room: port {port} is busy ({exc.strerror or exc}); serving on {server.port} instead "
                      f"(set the room node's port param)", level="warning")
         self.server = server.start()
-        # the address (with the token when remote) goes to this node's log once, for the operator
-        self.log(f"room at {self.server.url}", url=self.server.web.url)
+        self.log(f"room at {self.server.web.url}", url=self.server.web.url)
+        if self.server.token:   # remote: the address with the token, printed once for the operator
+            print(f"room: open {self.server.url} on the headset", file=sys.stderr, flush=True)
 
     def process(self, inputs, ctx):
         entry = entry_from_ready(inputs["AvatarReady"], self.out, ctx.capture_id)

@@ -123,14 +123,17 @@ export class RoomAvatar {
     if (!this.loaded) return;
     this.mixer.update(dt);
     const em = this.vrm.expressionManager;
-    // blinks: closing 70 ms, opening 110 ms
+    // blinks: closing 70 ms, opening 110 ms; one in seven is a double blink (a second after 0.25 s)
     this.blinkIn -= dt;
-    if (this.blinkIn <= 0 && this.blinkT < 0) { this.blinkT = 0; this.blinkIn = nextBlinkS() + (Math.random() < 0.15 ? -1e9 : 0); }
+    if (this.blinkIn <= 0 && this.blinkT < 0) { this.blinkT = 0; this.blinkIn = nextBlinkS(); this.double = Math.random() < 0.15; }
     let blink = 0;
     if (this.blinkT >= 0) {
       this.blinkT += dt;
       blink = this.blinkT < 0.07 ? this.blinkT / 0.07 : Math.max(0, 1 - (this.blinkT - 0.07) / 0.11);
-      if (this.blinkT > 0.18) { this.blinkT = -1; if (this.blinkIn < -1e8) this.blinkIn = 0.25; }   // a double blink
+      if (this.blinkT > 0.18) {
+        this.blinkT = -1;
+        if (this.double) { this.blinkIn = 0.25; this.double = false; }
+      }
     }
     if (em) em.setValue('blink', blink);
     // visemes: follow the driven weights (frames come at ~30 Hz; 25/s keeps the mouth crisp)

@@ -27,8 +27,8 @@ if (params.get('xr') === 'emulate') {
 // ---- scene
 // ?quality=low: no multisampling, fewer pixels (software WebGL, weak laptops, tests)
 const LOW = params.get('quality') === 'low';
-const renderer = new THREE.WebGLRenderer({ antialias: !LOW, preserveDrawingBuffer: true });
-renderer.setPixelRatio(LOW ? 0.75 : Math.min(window.devicePixelRatio || 1, 2));
+const renderer = new THREE.WebGLRenderer({ antialias: !LOW, desynchronized: LOW });
+renderer.setPixelRatio(LOW ? 0.6 : Math.min(window.devicePixelRatio || 1, 2));
 renderer.outputColorSpace = THREE.SRGBColorSpace;
 renderer.xr.enabled = true;
 renderer.xr.setReferenceSpaceType('local-floor');
@@ -276,7 +276,9 @@ function ownFrame(a) {
   visemeNames.forEach((n, i) => dv.setUint8(96 + i, Math.round(Math.min(1, Math.max(0, visemes?.[n] || 0)) * 255)));
   return { buf, frame: { flags: dv.getUint8(1), head, left, right, visemes: visemes ? { ...visemes } : {} } };
 }
+let ticks = 0;
 setInterval(() => {
+  ticks += 1;
   const now = performance.now();
   if (voice) voice.update(now - lastTick);
   lastTick = now;
@@ -351,10 +353,22 @@ function speaker(now, exceptId) {   // the avatar whose mouth moved most recentl
   for (const a of avatars.values()) if (a.entry.capture_id !== exceptId && now - a.energyAt < 800 && (!best || a.energyAt > best.energyAt)) best = a;
   return best;
 }
-const LOW_FRAME_MS = 1000 / 15;   // ?quality=low outside XR: at most 15 frames/s, the thread stays free
+// ?quality=low outside XR: at most ?fps= frames/s (default 15), and a new frame only once the GPU
+// has finished the last one (a fence, polled without blocking): with software WebGL a frame's
+// drawing holds the page's thread, and the network and the microphone must keep their pace
+const LOW_FRAME_MS = 1000 / Math.max(0.2, Number(params.get('fps')) || 15);
+const gl = renderer.getContext();
+let fence = null;
+function gpuBusy() {
+  if (!fence) return false;
+  if (gl.getSyncParameter(fence, gl.SYNC_STATUS) !== gl.SIGNALED) return true;
+  gl.deleteSync(fence);
+  fence = null;
+  return false;
+}
 renderer.setAnimationLoop(() => {
   const t0 = performance.now();
-  if (LOW && !renderer.xr.isPresenting && lastFrameAt !== null && t0 - lastFrameAt < LOW_FRAME_MS) return;
+  if (LOW && !renderer.xr.isPresenting && lastFrameAt !== null && (t0 - lastFrameAt < LOW_FRAME_MS || gpuBusy())) return;
   const dt = Math.min(clock.getDelta(), 0.1);
   desktopControls(dt);
   const eye = (renderer.xr.isPresenting ? renderer.xr.getCamera() : camera).getWorldPosition(new THREE.Vector3());
@@ -369,6 +383,7 @@ renderer.setAnimationLoop(() => {
   const t1 = performance.now();
   renderer.render(scene, camera);
   split.update = t1 - t0; split.render = performance.now() - t1;
+  if (LOW && !renderer.xr.isPresenting && gl.fenceSync) { fence = gl.fenceSync(gl.SYNC_GPU_COMMANDS_COMPLETE, 0); gl.flush(); }
   frames += 1;
   if (lastFrameAt !== null) frameTimes.push(t0 - lastFrameAt);   // frame time: start to start
   lastFrameAt = t0;
@@ -385,12 +400,12 @@ window.avatarRoom = {
       fps, split: { ...split },
       me: { ...me }, participants, errors: [...errors],
       mic: voice ? { running: voice.running, level: voice.level, error: voice.error, values: { ...voice.values } } : null,
-      xr: renderer.xr.isPresenting, connected: wsOpen,
+      xr: renderer.xr.isPresenting, connected: wsOpen, sent: seq, ticks,
     };
   },
   frameTimes: () => [...frameTimes],
   latencies: () => [...latencies],
   timeline: () => timeline,
-  claim, startMic, enterXR, xrDevice,
+  claim, startMic, enterXR, xrDevice, scene, renderer,
 };
 connect();
