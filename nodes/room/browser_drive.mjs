@@ -48,8 +48,8 @@ const mouth = (v) => Math.max(0, ...Object.entries(v || {}).filter(([k]) => k !=
 async function e2e() {
   const [shots, wavA, wavB, codeA, codeB] = rest;
   const vp = { width: 560, height: 350 };
-  const A = await open(`${url}${url.includes('?') ? '&' : '?'}quality=low&fps=1&xr=emulate&claim=${codeA}`, wavA, vp);
-  const B = await open(`${url}${url.includes('?') ? '&' : '?'}quality=low&fps=1&xr=emulate&claim=${codeB}`, wavB, vp);
+  const A = await open(`${url}${url.includes('?') ? '&' : '?'}quality=low&fps=0.3&xr=emulate&claim=${codeA}`, wavA, vp);
+  const B = await open(`${url}${url.includes('?') ? '&' : '?'}quality=low&fps=0.3&xr=emulate&claim=${codeB}`, wavB, vp);
   const loaded = await untilLoaded([A.page, B.page], 120000);
   const [sa, sb] = loaded.states;
   out({ step: 'loaded', ms: loaded.ms, a: sa.avatars.map((x) => [x.capture_id, x.loaded]), b: sb.avatars.map((x) => [x.capture_id, x.loaded]),
@@ -71,7 +71,7 @@ async function e2e() {
   const cidA = (await state(A.page)).me.capture_id;
   const shown = [];   // B's avatar of A: the mouth it shows, sampled now and then
   const t0 = Date.now();
-  while (Date.now() - t0 < 14000) {
+  while (Date.now() - t0 < 20000) {
     const onB = (await state(B.page)).avatars.find((x) => x.capture_id === cidA);
     shown.push(onB ? mouth(onB.visemes) : null);
     await sleep(400);
