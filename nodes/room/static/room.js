@@ -97,10 +97,10 @@ function labelSprite(text) {
   return s;
 }
 
-// spots on a circle, each avatar facing the centre; at least 8 places
+// spots evenly round a circle, each avatar facing the centre (~0.85 m apart when many)
 function layout() {
   const list = [...avatars.values()];
-  const slots = Math.max(8, list.length);
+  const slots = Math.max(4, list.length);
   const radius = Math.max(2.6, (slots * 0.85) / (2 * Math.PI));
   list.forEach((a, i) => {
     const t = (i / slots) * Math.PI * 2;
@@ -212,6 +212,7 @@ function onControl(msg) {
     const a = avatars.get(msg.capture_id);
     if (a) { standAt(a); a.remote = null; }
     $('mic').disabled = false;
+    if (!$('lobby').classList.contains('folded')) $('fold').click();   // the room, not the list, from now on
     status(`you are ${a?.entry.subject || msg.capture_id}; set the headset's lenses to ${a?.entry.ipd_mm?.toFixed(1) ?? '?'} mm`);
     renderLobby();
   } else if (msg.type === 'error') {
