@@ -107,6 +107,8 @@ def test_two_visitors_meet_speak_and_turn(tmp_path):
         assert sorted(c for c, _ in loaded["a"]) == ["visitor-a", "visitor-b"] == sorted(c for c, _ in loaded["b"])
         assert loaded["me_a"]["capture_id"] == "visitor-a" and loaded["me_b"]["capture_id"] == "visitor-b"
         assert loaded["me_a"]["firstPerson"] == "annotations"     # the VRM's own head meshes are hidden
+        # the emulated headset draws its two eyes with each visitor's measured IPD (avatar.json)
+        assert (loaded["ipd_a"], loaded["ipd_b"]) == (pytest.approx(0.059), pytest.approx(0.0615))
         assert read_json_line(proc, 60)["step"] == "ready"
         # a third visitor is exported while the pages are open: the exporter's files, then AvatarReady;
         # a third (Python) client of the room's WebSocket times the push itself
@@ -138,6 +140,7 @@ def test_two_visitors_meet_speak_and_turn(tmp_path):
         assert all(ms is not None for ms in new["standing_ms"]), f"the new avatar never stood on a page: {new}"
 
         vis = read_json_line(proc, 90)
+        (SHOTS / "visemes.json").write_text(json.dumps(vis))     # A's microphone and B's view, for people to look at
         print("mic A:", {k: v for k, v in (vis["mic_a"] or {}).items() if k != "values"})
         assert vis["mic_a"] and vis["mic_a"]["running"], f"A's microphone did not start: {vis['mic_a']}"
         speaking, quiet = split_by_speech(vis["own"], vis["seen"])

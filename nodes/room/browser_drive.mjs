@@ -53,7 +53,7 @@ async function e2e() {
   const loaded = await untilLoaded([A.page, B.page], 120000);
   const [sa, sb] = loaded.states;
   out({ step: 'loaded', ms: loaded.ms, a: sa.avatars.map((x) => [x.capture_id, x.loaded]), b: sb.avatars.map((x) => [x.capture_id, x.loaded]),
-    me_a: sa.me, me_b: sb.me });
+    me_a: sa.me, me_b: sb.me, ipd_a: sa.ipd_m, ipd_b: sb.ipd_m });
   await Promise.all([A.page, B.page].map((p) => p.evaluate(() => window.avatarRoom.startMic())));
   out({ step: 'ready' });
   const [, newId, exportedMs] = (await nextLine()).split(' ');
@@ -100,9 +100,17 @@ async function e2e() {
     d.controllers.left.position.set(-0.35, 1.55, -0.45);          // both hands raised in front
     d.controllers.right.position.set(0.35, 1.55, -0.45);
   });
-  await sleep(4000);
-  const after = await headOnB();
-  out({ step: 'xr', presenting: xr, before, after, xr_a: (await state(A.page)).xr });
+  // B redraws (and so re-poses A's avatar) a few times a minute at ?fps=0.3: wait up to 20 s
+  let after = await headOnB();
+  const tTurn = Date.now();
+  while (Date.now() - tTurn < 20000) {
+    await sleep(500);
+    after = await headOnB();
+    const dot = before[0] * after[0] + before[1] * after[1] + before[2] * after[2];
+    if (dot < Math.cos(Math.PI / 9)) break;   // turned by more than 20°
+  }
+  const turnMs = Date.now() - tTurn;
+  out({ step: 'xr', presenting: xr, before, after, turn_seen_after_ms: turnMs, xr_a: (await state(A.page)).xr });
   await B.page.screenshot({ path: join(shots, 'room_b_sees_a_turn.png') });
   await A.page.screenshot({ path: join(shots, 'room_a_in_xr.png') });
   out({ step: 'fps', a: (await state(A.page)).fps, b: (await state(B.page)).fps,

@@ -81,17 +81,18 @@ export class RoomAvatar {
   }
 
   /** Hide the own head for a first-person view: the VRM firstPerson annotations when the file has
-   *  them (head meshes thirdPersonOnly), else the head bone collapsed. Returns which was used. */
+   *  them (head meshes thirdPersonOnly); and, as the eyes and lids may sit in a mesh shared with the
+   *  body, the raw head bone collapsed for this one avatar. Returns 'annotations' or 'head-bone'. */
   setFirstPerson(camera) {
     const fp = this.vrm?.firstPerson;
+    const head = this.vrm?.humanoid.getRawBoneNode('head');
+    if (head) head.scale.setScalar(0.001);
     if (fp && fp.meshAnnotations && fp.meshAnnotations.length) {
       fp.setup();
       camera.layers.enable(fp.firstPersonOnlyLayer);
       camera.layers.disable(fp.thirdPersonOnlyLayer);
       return 'annotations';
     }
-    const head = this.vrm?.humanoid.getRawBoneNode('head');
-    if (head) head.scale.setScalar(0.001);
     return 'head-bone';
   }
 

@@ -211,6 +211,8 @@ function onControl(msg) {
     me.capture_id = msg.capture_id;
     const a = avatars.get(msg.capture_id);
     if (a) { standAt(a); a.remote = null; }
+    // where the page itself draws the two eyes (the emulated headset), it uses the visitor's IPD
+    if (xrDevice && typeof a?.entry.ipd_mm === 'number') xrDevice.ipd = a.entry.ipd_mm / 1000;
     $('mic').disabled = false;
     if (!$('lobby').classList.contains('folded')) $('fold').click();   // the room, not the list, from now on
     status(`you are ${a?.entry.subject || msg.capture_id}; set the headset's lenses to ${a?.entry.ipd_mm?.toFixed(1) ?? '?'} mm`);
@@ -401,7 +403,7 @@ window.avatarRoom = {
       fps, split: { ...split },
       me: { ...me }, participants, errors: [...errors],
       mic: voice ? { running: voice.running, level: voice.level, error: voice.error, values: { ...voice.values } } : null,
-      xr: renderer.xr.isPresenting, connected: wsOpen, sent: seq, ticks,
+      xr: renderer.xr.isPresenting, ipd_m: xrDevice ? xrDevice.ipd : null, connected: wsOpen, sent: seq, ticks,
     };
   },
   frameTimes: () => [...frameTimes],
