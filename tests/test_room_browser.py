@@ -62,17 +62,21 @@ def split_by_speech(own: list, seen: list, *, speak_level: float = 0.02, quiet_l
     """The mouth openness in the frames B received from A, split by what A's microphone heard when
     A sent them: ``own`` [[t, level, mouth]] is A's record (made in the tick that sends the frame),
     ``seen`` [[received, sent, mouth, shown]] is B's. Speaking = A's level above ``speak_level`` at
-    sending; quiet = no level above ``quiet_level`` in A's records of the ``quiet_ms`` before (at
-    least two of them; the gaps between words are shorter than that, headaudio's easing settles
-    within ~0.1 s)."""
+    sending; quiet = no level above ``quiet_level`` in A's records of the ``quiet_ms`` before, and
+    those records cover that time without a gap over 0.4 s (a page whose thread was held by a frame
+    has no record of what it heard meanwhile; the gaps between words are shorter than ``quiet_ms``,
+    headaudio's easing settles within ~0.1 s of updates)."""
     speaking, quiet = [], []
     for _, sent, mouth, _shown in seen:
-        before = [lvl for t, lvl, _ in own if sent - quiet_ms <= t <= sent + 5]
+        before = [(t, lvl) for t, lvl, _ in own if sent - quiet_ms <= t <= sent + 5]
         if not before:
             continue
-        if before[-1] > speak_level:
+        if before[-1][1] > speak_level:
             speaking.append(mouth)
-        elif len(before) >= 2 and max(before) < quiet_level:
+            continue
+        times = [t for t, _ in before]
+        covered = times[0] <= sent - 0.8 * quiet_ms and all(b - a < 400 for a, b in zip(times, times[1:]))
+        if covered and max(lvl for _, lvl in before) < quiet_level:
             quiet.append(mouth)
     return speaking, quiet
 

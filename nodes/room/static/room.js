@@ -394,12 +394,13 @@ renderer.setAnimationLoop(() => {
   if (t0 - fpsT >= 1000) { fps = (frames * 1000) / (t0 - fpsT); frames = 0; fpsT = t0; }
 });
 
-// ---- for tests and monitoring
+// ---- for tests and monitoring (visemes: the weights each avatar is driven with now, from its
+// participant's latest frame; the face eases to them on the next frame drawn)
 window.avatarRoom = {
   state() {
     return {
       avatars: [...avatars.values()].map((a) => ({ capture_id: a.entry.capture_id, loaded: a.loaded,
-        visemes: { ...a.visemes }, head: a.headDirection(), loaded_at_ms: a.loadedAt, listed_at_ms: a.listedAt, announced_ms: a.entry.announced_ms })),
+        visemes: { ...a.targetVisemes }, head: a.headDirection(), loaded_at_ms: a.loadedAt, listed_at_ms: a.listedAt, announced_ms: a.entry.announced_ms })),
       fps, split: { ...split },
       me: { ...me }, participants, errors: [...errors],
       mic: voice ? { running: voice.running, level: voice.level, error: voice.error, values: { ...voice.values } } : null,
