@@ -356,9 +356,9 @@ function speaker(now, exceptId) {   // the avatar whose mouth moved most recentl
   for (const a of avatars.values()) if (a.entry.capture_id !== exceptId && now - a.energyAt < 800 && (!best || a.energyAt > best.energyAt)) best = a;
   return best;
 }
-// ?quality=low outside XR: at most ?fps= frames/s (default 15), and a new frame only once the GPU
-// has finished the last one (a fence, polled without blocking): with software WebGL a frame's
-// drawing holds the page's thread, and the network and the microphone must keep their pace
+// ?quality=low (software WebGL, emulated XR): at most ?fps= frames/s (default 15), and a new frame
+// only once the GPU has finished the last one (a fence, polled without blocking): a frame's drawing
+// holds the page's thread, and the network and the microphone must keep their pace
 const LOW_FRAME_MS = 1000 / Math.max(0.2, Number(params.get('fps')) || 15);
 const gl = renderer.getContext();
 let fence = null;
@@ -371,7 +371,11 @@ function gpuBusy() {
 }
 renderer.setAnimationLoop(() => {
   const t0 = performance.now();
-  if (LOW && !renderer.xr.isPresenting && lastFrameAt !== null && (t0 - lastFrameAt < LOW_FRAME_MS || gpuBusy())) return;
+  if (LOW && lastFrameAt !== null && (t0 - lastFrameAt < LOW_FRAME_MS || gpuBusy())) {
+    // not drawing this frame: in XR still take the headset's pose (the frames sent carry it)
+    if (renderer.xr.isPresenting) renderer.xr.updateCamera(camera);
+    return;
+  }
   const dt = Math.min(clock.getDelta(), 0.1);
   desktopControls(dt);
   const eye = (renderer.xr.isPresenting ? renderer.xr.getCamera() : camera).getWorldPosition(new THREE.Vector3());
@@ -386,7 +390,7 @@ renderer.setAnimationLoop(() => {
   const t1 = performance.now();
   renderer.render(scene, camera);
   split.update = t1 - t0; split.render = performance.now() - t1;
-  if (LOW && !renderer.xr.isPresenting && gl.fenceSync) { fence = gl.fenceSync(gl.SYNC_GPU_COMMANDS_COMPLETE, 0); gl.flush(); }
+  if (LOW && gl.fenceSync) { fence = gl.fenceSync(gl.SYNC_GPU_COMMANDS_COMPLETE, 0); gl.flush(); }
   frames += 1;
   if (lastFrameAt !== null) frameTimes.push(t0 - lastFrameAt);   // frame time: start to start
   lastFrameAt = t0;
