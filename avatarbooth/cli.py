@@ -28,6 +28,7 @@ COMMAND_MODULES = [
     "avatarbooth.nodes.body_fitter.commands",
     "avatarbooth.synth.commands",
     "avatarbooth.rig.commands",
+    "avatarbooth.nodes.room.commands",
 ]
 
 #: the groups below the operator's commands, with their one-line help
