@@ -9,7 +9,8 @@ from pathlib import Path
 
 def export_avatars(out: Path, ids: list[str], *, seed: int = 0) -> list[dict]:
     """Export real avatars (the real rig, demo weights) into ``out``; returns their sidecars."""
-    from avatarbooth.nodes.exporter import _demo_inputs, export_avatar_full, get_template
+    from avatarbooth.nodes.exporter.commands import _demo_inputs
+    from avatarbooth.nodes.exporter.export import export_avatar_full, get_template
     from avatarbooth.rig import load_rig
 
     rig = load_rig()

@@ -34,7 +34,8 @@ def percentiles(xs) -> dict:
 
 def export_demo(out: Path, ids: list[str], seed: int = 0) -> list:
     """Real avatars (the rig, demo weights) into ``out``; returns the export results."""
-    from avatarbooth.nodes.exporter import _demo_inputs, export_avatar_full, get_template
+    from avatarbooth.nodes.exporter.commands import _demo_inputs
+    from avatarbooth.nodes.exporter.export import export_avatar_full, get_template
     from avatarbooth.rig import load_rig
 
     rig = load_rig()
