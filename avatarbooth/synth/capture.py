@@ -10,11 +10,12 @@ mapped onto its head (:mod:`avatarbooth.synth.faces`), imaged by a jittered synt
 - ``depth.png``: the subject's depth in front of a wall and the floor, Kinect-v2-like: Gaussian
   noise σ = 1.5 mm · (z / 1 m)², flying pixels at silhouette edges, ≈1 % missing readings,
   nothing beyond 4.5 m; ``background.png``: the same plate alone with fresh noise;
-- ``truth.json``: height (top of head over the floor), IPD (distance between the pupils as rendered:
-  the photo's pupils, found by the iris model, mapped through the photo→texture warp and the
-  eyeballs' texture coordinates onto the eyeball surfaces, :func:`rendered_pupils`; the eyeball
-  centres' distance is kept as ``ipd_mm_eyeball_centres``, and is the IPD, ``ipd_source:
-  "eyeball_centres"``, when a photo's pupils are not found), gender, face and body weights, the
+- ``truth.json``: height (top of head over the floor), IPD (the far PD: the distance between the
+  eyeballs' centres, which are their centres of rotation; the eyeballs are turned so that the
+  pupils fixate a point between the DSLRs or look straight ahead, :mod:`avatarbooth.synth.gaze`;
+  the turned pupils' distance is ``ipd_mm_pupils_rendered``, the pupils where the photo had them,
+  found by the iris model and mapped through the photo→texture warp and the eyeballs' texture
+  coordinates onto the eyeball surfaces, :func:`rendered_pupils`, ``ipd_mm_pupils_photo``), gender, face and body weights, the
   68 landmark vertices.
 
 Every random draw comes from ``numpy.random.default_rng([seed, index])``: a capture depends only
@@ -31,6 +32,7 @@ import numpy as np
 from avatarbooth.cameras import Calibration, Camera
 from avatarbooth.recording import Capture
 from avatarbooth.render import Roi, lambert_shading, projected_roi, render_depth, render_textured, vertex_normals
+from avatarbooth.synth.gaze import EyeModel, look, magnify_iris_px
 from avatarbooth.synth.faces import (FacePhoto, face_texture_from_photo, iris_model_pupils,
                                     layout_points_of_photo_points, photo_warp_maps)
 from avatarbooth.synth.station import scaled_camera, station_calibration
@@ -53,6 +55,9 @@ class SynthOptions:
         jpeg_quality: JPEG quality of the DSLR images.
         same_station: one jittered station for every capture of a seed (a real booth), instead
             of a freshly jittered station per capture.
+        gaze: "camera" (the eyes fixate a point between the DSLRs) or "parallel" (straight
+            ahead, the gaze at infinity); :mod:`avatarbooth.synth.gaze`.
+        eye_model: eyeball radius, iris size and corneal bulge (:class:`~avatarbooth.synth.gaze.EyeModel`).
     """
 
     dslr_scale: float = 1.0
@@ -61,6 +66,8 @@ class SynthOptions:
     flying: float = 0.5
     jpeg_quality: int = JPEG_QUALITY
     same_station: bool = False
+    gaze: str = "camera"
+    eye_model: EyeModel = EyeModel()
 
 
 # ---------------------------------------------------------------------------- textures
@@ -540,9 +547,15 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     face_tex, gain = _face_texture(photo, rig)
     face_verts = rig.face_mesh(subject.face_weights)
     eye_px = eyeball_layout_px(rig, face_verts)
-    atlas, atlas_px = texture_atlas(rig, face_tex, gain, eye_px)
     pupils_px = photo_pupils_layout_px(photo, rig)
-    pupils = None if pupils_px is None else rendered_pupils(rig, face_verts, subject.verts, eye_px, pupils_px)
+    if pupils_px is not None:
+        eye_px = magnify_iris_px(eye_px, pupils_px, options.eye_model.iris_scale)
+    atlas, atlas_px = texture_atlas(rig, face_tex, gain, eye_px)
+    pupils = photo_pupils = None if pupils_px is None else rendered_pupils(rig, face_verts, subject.verts, eye_px, pupils_px)
+    target = None
+    if pupils is not None:
+        subject, pupils, target = look(rig, subject, face_verts, pupils, calibration, options.gaze,
+                                        options.eye_model, np.random.default_rng([int(seed), int(index), 2]))
     tris = np.concatenate(list(subject.triangles.values()))
     normals = vertex_normals(subject.verts, tris)
     shade = soft_box_shading(subject, rig, normals, rng)
@@ -567,9 +580,15 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     }
     truth = {
         "height_m": round(subject.height_m, 6),
-        "ipd_mm": round(subject.ipd_mm if pupils is None else float(np.linalg.norm(pupils[1] - pupils[0]) * 1e3), 4),
-        "ipd_source": "eyeball_centres" if pupils is None else "rendered_pupils",
+        # the far PD: the eyes' centres of rotation (the eyeball centres), what a headset needs
+        "ipd_mm": round(subject.ipd_mm, 4),
+        "ipd_source": "rotation_centres",
         "ipd_mm_eyeball_centres": round(subject.ipd_mm, 4),
+        "ipd_mm_pupils_rendered": None if pupils is None else round(float(np.linalg.norm(pupils[1] - pupils[0]) * 1e3), 4),
+        "ipd_mm_pupils_photo": None if photo_pupils is None else round(float(np.linalg.norm(photo_pupils[1] - photo_pupils[0]) * 1e3), 4),
+        "gaze": options.gaze if pupils is not None else "photo",
+        "fixation_point_3d": None if target is None else np.round(target, 6).tolist(),
+        "eye_model": options.eye_model.to_json(),
         "gender": subject.gender,
         "face_weights": {n: round(float(x), 6) for n, x in zip(rig.face_names, subject.face_weights)},
         "body_weights": {n: round(float(x), 6) for n, x in zip(rig.body_names, subject.body_weights)},

@@ -8,17 +8,20 @@ from pathlib import Path
 
 
 def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = None, dslr_scale: float = 1.0,
-               start: int = 0, progress=None, same_station: bool = False) -> list[dict]:
+               start: int = 0, progress=None, same_station: bool = False, gaze: str = "camera",
+               eye_model=None) -> list[dict]:
     """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
     from avatarbooth.rig import load_rig
     from avatarbooth.synth.capture import SynthOptions, synthesize_capture
     from avatarbooth.synth.faces import load_face_photos
+    from avatarbooth.synth.gaze import EyeModel
 
     rig = load_rig()
     photos = load_face_photos(str(Path(faces).resolve()) if faces else None)
-    options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station)
+    options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station, gaze=gaze,
+                           eye_model=eye_model or EyeModel())
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -48,6 +51,16 @@ def cmd_synth(args) -> int:
         print(f"synth: --scale must be in 0.05..1.0 (1.0 = the real 18 MP), got {args.scale}", file=sys.stderr)
         return 2
 
+    from avatarbooth.synth.gaze import EyeModel
+
+    if not (0.8 <= args.eyeball_scale <= 1.2 and 0.7 <= args.iris_scale <= 1.3 and 0.0 <= args.cornea_bulge_mm <= 3.0):
+        print("synth: the eye model is out of range: --eyeball-scale 0.8..1.2, --iris-scale 0.7..1.3, "
+              f"--cornea-bulge-mm 0..3 (got {args.eyeball_scale}, {args.iris_scale}, {args.cornea_bulge_mm})",
+              file=sys.stderr)
+        return 2
+    eye_model = EyeModel(eyeball_scale=args.eyeball_scale, iris_scale=args.iris_scale,
+                         cornea_bulge_mm=args.cornea_bulge_mm)
+
     def progress(row):
         if not args.json:
             print(f"{row['capture_id']}  {row['gender']:6s} height {row['height_m']:.3f} m  IPD {row['ipd_mm']:.1f} mm"
@@ -55,7 +68,7 @@ def cmd_synth(args) -> int:
 
     try:
         rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
-                          args.same_station)
+                          args.same_station, args.gaze, eye_model)
     except FacePhotoError as exc:
         print(f"synth: {exc}", file=sys.stderr)
         return 1
@@ -89,5 +102,13 @@ def register(subparsers) -> None:
     p.add_argument("--start", type=int, default=0, help="index of the first capture (default 0)")
     p.add_argument("--same-station", action="store_true",
                    help="one jittered station for all captures of the seed (default: a new jitter per capture)")
+    p.add_argument("--gaze", choices=("camera", "parallel"), default="camera",
+                   help="the eyes fixate a point between the DSLRs (camera, the default: as in the booth) or look "
+                        "straight ahead (parallel: the gaze at infinity); truth.json ipd_mm is the eyes' "
+                        "rotation-centre distance either way")
+    p.add_argument("--eyeball-scale", type=float, default=1.0, help="eye model: eyeball radius factor (0.8..1.2)")
+    p.add_argument("--iris-scale", type=float, default=1.0, help="eye model: iris diameter factor (0.7..1.3)")
+    p.add_argument("--cornea-bulge-mm", type=float, default=0.0,
+                   help="eye model: corneal bulge in front of the pupil, mm (0..3)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_synth)

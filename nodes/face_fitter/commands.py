@@ -41,6 +41,7 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
         "ipd_mm_landmarks_rig": round(fit.ipd_mm_landmarks_rig, 3),
         "ipd_mm_pupils": None if math.isnan(fit.ipd_mm_pupils) else round(fit.ipd_mm_pupils, 3),
         "ipd_mm_pupils_calibrated": None if math.isnan(fit.ipd_mm_pupils_calibrated) else round(fit.ipd_mm_pupils_calibrated, 3),
+        "ipd_mm_far_pd": None if math.isnan(fit.ipd_mm_far_pd) else round(fit.ipd_mm_far_pd, 3),
         "method": fit.method,
         "pupils": lm.pupils_dict(),
         "rms_mm": round(fit.rms_mm, 4), "iterations": fit.iterations,
@@ -68,6 +69,8 @@ def fit_capture(folder, backend: str | None = None, limits: dict | None = None, 
                 tr["ipd_error_mm"]["pupils"] = round(fit.ipd_mm_pupils - truth["ipd_mm"], 3)
             if not math.isnan(fit.ipd_mm_pupils_calibrated):
                 tr["ipd_error_mm"]["pupils_calibrated"] = round(fit.ipd_mm_pupils_calibrated - truth["ipd_mm"], 3)
+            if not math.isnan(fit.ipd_mm_far_pd):
+                tr["ipd_error_mm"]["far_pd"] = round(fit.ipd_mm_far_pd - truth["ipd_mm"], 3)
         tw = truth.get("face_weights") or {}
         if tw and all(k in tw for k in rig.face_names):
             tv = np.array([tw[k] for k in rig.face_names])
@@ -102,6 +105,8 @@ def summarise_truth(rows: list[dict]) -> dict:
         keys = sorted(set().union(*ipd))
         out["ipd_mean_abs_error_mm"] = {k: round(float(np.mean([abs(e[k]) for e in ipd if k in e])), 3) for k in keys}
         out["ipd_mean_error_mm"] = {k: round(float(np.mean([e[k] for e in ipd if k in e])), 3) for k in keys}
+        out["ipd_max_abs_error_mm"] = {k: round(float(np.max([abs(e[k]) for e in ipd if k in e])), 3) for k in keys}
+        out["ipd_sd_error_mm"] = {k: round(float(np.std([e[k] for e in ipd if k in e])), 3) for k in keys}
         out["ipd_n"] = {k: sum(k in e for e in ipd) for k in keys}
         out["ipd_best_method"] = min(out["ipd_mean_abs_error_mm"], key=out["ipd_mean_abs_error_mm"].get)
     for key in ("weights_rmse", "landmarks_3d_error_mm", "fitted_landmarks_3d_error_mm"):

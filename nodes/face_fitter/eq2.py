@@ -18,14 +18,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
-#: which IPD estimate becomes ``ipd_mm`` ("pupils", "eyeballs", "landmarks" or "landmarks_rig");
-#: see the module docstring. "pupils" needs the triangulated pupils (landmark stage, MediaPipe
-#: iris model); without them IPD_FALLBACK is used.
-IPD_METHOD = "pupils"
+#: which IPD estimate becomes ``ipd_mm`` ("far_pd", "pupils", "eyeballs", "landmarks" or
+#: "landmarks_rig"); docs/FACE_FIT.md. "far_pd" (the headset's IPD: the triangulated pupils with
+#: the eyes' vergence toward the cameras undone, ipd.far_pd_mm) needs the triangulated pupils
+#: (landmark stage, MediaPipe iris model) and the fixation point (from the calibration); without
+#: the point it is "pupils", without pupils IPD_FALLBACK.
+IPD_METHOD = "far_pd"
 IPD_FALLBACK = "eyeballs"
 #: z weight of the inner landmarks; 1.0 is the paper's Eq. 2 (see landmark_scales)
 DEPTH_WEIGHT = 1.0
-IPD_METHODS = ("pupils_calibrated", "pupils", "eyeballs", "landmarks", "landmarks_rig")
+IPD_METHODS = ("far_pd", "pupils_calibrated", "pupils", "eyeballs", "landmarks", "landmarks_rig")
 RIGHT_EYE, LEFT_EYE = slice(36, 42), slice(42, 48)
 #: scale (in σ of the measured per-landmark error) of the Cauchy weights of the calibrated fit
 ROBUST_C = 3.0
@@ -52,6 +54,7 @@ class FaceFit:
     iterations: int
     ipd_mm_pupils: float = math.nan
     ipd_mm_pupils_calibrated: float = math.nan
+    ipd_mm_far_pd: float = math.nan
     cost: float = 0.0
     converged: bool = True
     ipd_method: str = IPD_METHOD

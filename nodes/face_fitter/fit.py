@@ -7,14 +7,15 @@ import math
 import time
 import numpy as np
 from .eq2 import DEPTH_WEIGHT, FaceFit, IPD_FALLBACK, IPD_METHOD, IPD_METHODS, ROBUST_C, eq2_residuals, eq2_whitened_residuals, landmark_scales, levenberg_marquardt_bounded, reprojection_residuals, rigid_init, rodrigues, undistorted_points
-from .ipd import ipd_from_eyeballs_mm, ipd_from_landmarks_mm
+from .ipd import far_pd_mm, fixation_point, ipd_from_eyeballs_mm, ipd_from_landmarks_mm
 
 
 def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_iter: int = 50,
                    init_weights: float = 0.5, ipd_method: str | None = None,
                    depth_weight: float | None = None, pupils_3d: np.ndarray | None = None,
                    points_2d: np.ndarray | None = None, calibration=None, detector: str | None = None,
-                   error_model=None, method: str | None = None, robust_rounds: int = 2) -> FaceFit:
+                   error_model=None, method: str | None = None, robust_rounds: int = 2,
+                   fixation: np.ndarray | None = None) -> FaceFit:
     """Fit the face identity weights to the 3-D landmarks (paper §5.2, Eq. 2).
 
     Two methods (``method``):
@@ -37,7 +38,11 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
             paper's) or "landmarks_rig" (default :data:`IPD_METHOD`).
         depth_weight: z weight of the inner landmarks in "eq2" (default :data:`DEPTH_WEIGHT`; 1 = Eq. 2).
         pupils_3d: (2, 3) triangulated pupil centres when the landmark stage found them; gives
-            the "pupils" IPD (the default when present, else "eyeballs").
+            the "pupils" IPD and, with the fixation point, the "far_pd" (the default when
+            present, else "eyeballs").
+        fixation: (3,) the point the subject fixated, station metres (default: between the
+            DSLRs of ``calibration``, :func:`.ipd.fixation_point`); the far PD undoes the
+            eyes' vergence toward it (:func:`.ipd.far_pd_mm`).
         points_2d, calibration: (2, 68, 2) detections in c1, c2 and the station calibration:
             needed by ``method="reprojection"`` only (measured worse, see the module docstring).
         detector: the backend that found the landmarks ("dlib", "mediapipe"): selects its
@@ -137,10 +142,16 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
             if model is not None:
                 # less the pupil IPD's mean error measured with the model (error_model.py)
                 estimates["pupils_calibrated"] = ipd_pupils - float(model.ipd_pupils_bias_mm)
+            if fixation is None and calibration is not None:
+                fixation = fixation_point(calibration)
+            if fixation is not None:
+                estimates["far_pd"] = far_pd_mm(pq, fixation, R[:, 0])
     method_ipd = ipd_method or IPD_METHOD
     if method_ipd not in IPD_METHODS:
         raise ValueError(f"ipd_method must be one of {', '.join(IPD_METHODS)}, got {method_ipd!r}")
     if method_ipd == "pupils_calibrated" and method_ipd not in estimates:
+        method_ipd = "pupils"
+    if method_ipd == "far_pd" and "far_pd" not in estimates:
         method_ipd = "pupils"
     if method_ipd == "pupils" and "pupils" not in estimates:
         method_ipd = IPD_FALLBACK
@@ -149,6 +160,7 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
         weights=w, rotation=R, translation=t,
         ipd_mm=estimates[method_ipd], ipd_mm_landmarks=ipd_lm, ipd_mm_eyeballs=ipd_eye, ipd_mm_landmarks_rig=ipd_lm_rig,
         ipd_mm_pupils=ipd_pupils, ipd_mm_pupils_calibrated=estimates.get("pupils_calibrated", math.nan),
+        ipd_mm_far_pd=estimates.get("far_pd", math.nan),
         rms_mm=float(np.sqrt(np.mean(res_mm ** 2))), iterations=int(iters), cost=float(cost), converged=converged,
         ipd_method=method_ipd, residuals_mm=res_mm, method=method,
         timings_ms={"fit_ms": round(1000 * (t_fit - t0), 3), "total_ms": round(1000 * (t_end - t0), 3)},
