@@ -203,7 +203,13 @@ def test_node_fits_face_landmarks(cal):
         # pupils forwarded by the landmark stage become the reported IPD
         x_head = truth["R"][:, 0]
         pup = Pupils(points_2d={}, points_3d=[(-0.03 * x_head).tolist(), (0.031 * x_head).tolist()], ipd_mm=61.0)
-        assert runner.run({"FaceLandmarks": msg(q, pup)})[0].ipd_mm == pytest.approx(61.0, abs=1e-3)
+        # ... as the far PD: the eyes' vergence toward the DSLRs undone (ipd.far_pd_mm)
+        from avatarbooth.nodes.face_fitter.ipd import far_pd_mm, fixation_point
+
+        with_pupils = runner.run({"FaceLandmarks": msg(q, pup)})[0]
+        assert with_pupils.ipd_method == "far_pd" and with_pupils.ipd_mm_pupils == pytest.approx(61.0, abs=1e-3)
+        expected = far_pd_mm(np.array(pup.points_3d), fixation_point(cal), with_pupils.rotation[:, 0])
+        assert with_pupils.ipd_mm == pytest.approx(expected, abs=1e-6) and with_pupils.ipd_mm > 61.0
     finally:
         runner.close()
 
@@ -300,9 +306,13 @@ def test_pupil_ipd_estimates(fake_rig, cal):
     pupils = np.array([-0.031 * x_head, 0.031 * x_head]) + [0, 1.7, 0]
     qd = _q_with_offset(q, truth, model)
     fit = fit_face_shape(qd, fake_rig, error_model=model, pupils_3d=pupils)
-    # the default is the measured pupil distance (the calibrated one removes a synthetic artefact)
-    assert fit.ipd_method == "pupils" == IPD_METHOD
+    # without a fixation point (no calibration) the far PD is the measured pupil distance
+    assert fit.ipd_method == "pupils" and IPD_METHOD == "far_pd"
     assert fit.ipd_mm == fit.ipd_mm_pupils == pytest.approx(62.0, abs=1e-6)
+    # with it, the pupils' vergence toward the fixation point 2 m away is undone (≈ +0.33 mm)
+    far = fit_face_shape(qd, fake_rig, error_model=model, pupils_3d=pupils, fixation=[0, 1.7, 2.0])
+    assert far.ipd_method == "far_pd" and far.ipd_mm == far.ipd_mm_far_pd
+    assert far.ipd_mm - 62.0 == pytest.approx(2 * 10.5 * np.sin(np.arctan(0.031 / 2.0)), abs=0.03)
     assert fit.ipd_mm_pupils_calibrated == pytest.approx(62.0 - 1.25, abs=1e-6)
     cal_fit = fit_face_shape(qd, fake_rig, error_model=model, pupils_3d=pupils, ipd_method="pupils_calibrated")
     assert cal_fit.ipd_method == "pupils_calibrated" and cal_fit.ipd_mm == pytest.approx(62.0 - 1.25, abs=1e-6)
