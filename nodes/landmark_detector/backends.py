@@ -179,6 +179,13 @@ class DlibBackend:
     min_score = 0.25
     #: when no detection reaches the SVM threshold at any scale, the strongest response above this
     weak_threshold = -0.35
+    #: when HOG finds nothing, or nothing above confident_score, boxes from MediaPipe's detector
+    #: and mesh are added for the faces HOG missed
+    fallback_detector = True
+    confident_score = 0.5
+    #: mean point distance between dlib's shape and MediaPipe's mesh (fraction of the outer eye
+    #: corners' distance) above which the mesh's points replace dlib's on a fallback face
+    shape_disagreement = 0.15
 
     def __init__(self) -> None:
         import dlib
@@ -221,16 +228,30 @@ class DlibBackend:
             if len(rects):
                 k = int(np.argmax(scores))
                 rects, scores = [rects[k]], [scores[k]]
+        rects = [_Rect(((r.left()) * factor, r.top() * factor, (r.right() + 1) * factor - 1,
+                        (r.bottom() + 1) * factor - 1)) for r in rects]
+        scores = list(scores)
+        sources = ["dlib"] * len(rects)
+        if self.fallback_detector and (not len(rects) or max(scores) < self.confident_score):
+            # no or only weak HOG responses (dark or side-lit faces, glasses, beards): MediaPipe's
+            # detector and mesh give boxes for the faces no HOG box covers, dlib's shape model the
+            # points (chosen by NME on annotated photos, docs/FACE_FIT.md "Landmarks")
+            for r, sc in zip(*mediapipe_boxes_for_dlib(bgr)):
+                if not any(_box_iou(r, q) > 0.3 for q in rects):
+                    rects.append(r)
+                    scores.append(sc)
+                    sources.append("mediapipe")
         timings["detect_ms"] = timings.get("detect_ms", 0.0) + 1000 * (time.perf_counter() - t0)
         timings["detect_factor"] = factor
+        factor = 1  # the boxes are in full-resolution pixels now
         t1 = time.perf_counter()
         faces = []
         if len(rects):
             # weak HOG responses (margin < min_score) are clutter, unless nothing stronger was found
             top = max(scores)
-            kept = [(r, s) for r, s in zip(rects, scores) if s >= self.min_score or s == top]
-            rects, scores = [r for r, _ in kept], [s for _, s in kept]
-        for r, s in zip(rects, scores):
+            kept = [(r, s, b) for r, s, b in zip(rects, scores, sources) if s >= self.min_score or s == top or b != "dlib"]
+            rects, scores, sources = [r for r, _, _ in kept], [s for _, s, _ in kept], [b for _, _, b in kept]
+        for r, s, boxes_from in zip(rects, scores, sources):
             # dlib boxes are inclusive pixel ranges at the reduced scale; map their edges
             x0, y0 = r.left() * factor, r.top() * factor
             x1, y1 = (r.right() + 1) * factor - 1, (r.bottom() + 1) * factor - 1
@@ -242,10 +263,74 @@ class DlibBackend:
             gray = cv2.cvtColor(bgr[ry0:ry1, rx0:rx1], cv2.COLOR_BGR2GRAY)
             shape = self.predictor(gray, dlib.rectangle(int(x0 - rx0), int(y0 - ry0), int(x1 - rx0), int(y1 - ry0)))
             pts = np.array([[p.x + rx0, p.y + ry0] for p in shape.parts()], dtype=np.float64)
-            faces.append(Face((float(x0), float(y0), float(x1), float(y1)), float(s), pts))
+            extra = {} if boxes_from == "dlib" else {"box_from": boxes_from}
+            mp = getattr(r, "points", None)
+            if mp is not None:
+                # dlib's shape model against MediaPipe's mesh on the same face: where they disagree
+                # by more than shape_disagreement (of the outer-eye-corner distance), dlib's shape
+                # model has failed (it did at 0.39 NME on a side-lit face with glasses, where the
+                # mesh's points were at 0.11): the mesh's points are kept
+                iod = float(np.linalg.norm(mp[OUTER_EYE_CORNERS[0]] - mp[OUTER_EYE_CORNERS[1]]))
+                extra["shape_disagreement"] = round(float(np.mean(np.linalg.norm(pts - mp, axis=1))) / max(iod, 1e-9), 4)
+                if extra["shape_disagreement"] > self.shape_disagreement:
+                    pts, extra["points_from"] = np.asarray(mp, np.float64), "mediapipe"
+            faces.append(Face((float(x0), float(y0), float(x1), float(y1)), float(s), pts, extra))
         timings["predict_ms"] = timings.get("predict_ms", 0.0) + 1000 * (time.perf_counter() - t1)
         faces.sort(key=lambda f: -f.area)
         return faces
+
+
+#: the dlib detector's box against the bounding box of MediaPipe's 68 points: centre offset and
+#: size as fractions of that box's (width, height), the mean over the 8 photos of
+#: ../shared/data/faces_68pt both detect (sd 0.07, 0.04, 0.04, 0.09)
+MEDIAPIPE_BOX_TO_DLIB = (0.009, -0.077, 1.002, 1.091)
+
+
+def dlib_box_of_points(points: np.ndarray) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) inclusive pixels: the box dlib's detector would give a face whose 68
+    points (as MediaPipe finds them, (68, 2) px) are ``points`` (:data:`MEDIAPIPE_BOX_TO_DLIB`)."""
+    lo, hi = np.min(points, 0), np.max(points, 0)
+    size = hi - lo
+    dx, dy, sx, sy = MEDIAPIPE_BOX_TO_DLIB
+    c = 0.5 * (lo + hi) + np.array([dx, dy]) * size
+    half = 0.5 * np.array([sx, sy]) * size
+    return int(round(c[0] - half[0])), int(round(c[1] - half[1])), int(round(c[0] + half[0])), int(round(c[1] + half[1]))
+
+
+def _box_iou(a, b) -> float:
+    """Intersection over union of two boxes with left/top/right/bottom()."""
+    ix = max(0, min(a.right(), b.right()) - max(a.left(), b.left()))
+    iy = max(0, min(a.bottom(), b.bottom()) - max(a.top(), b.top()))
+    area = lambda r: max(0, r.right() - r.left()) * max(0, r.bottom() - r.top())  # noqa: E731
+    inter = ix * iy
+    return inter / max(1e-9, area(a) + area(b) - inter)
+
+
+class _Rect:
+    """The part of ``dlib.rectangle``'s interface DlibBackend.detect reads."""
+
+    def __init__(self, box, points: np.ndarray | None = None) -> None:
+        self._b = box
+        self.points = points  # (68, 2) MediaPipe's points when the box came from its mesh
+
+    def left(self):
+        return self._b[0]
+
+    def top(self):
+        return self._b[1]
+
+    def right(self):
+        return self._b[2]
+
+    def bottom(self):
+        return self._b[3]
+
+
+def mediapipe_boxes_for_dlib(bgr: np.ndarray) -> tuple[list, list]:
+    """(rects, scores): dlib-style boxes of the faces MediaPipe finds (its mesh's 68 points,
+    :func:`dlib_box_of_points`), for dlib's shape model where its HOG detector finds nothing."""
+    faces = get_backend("mediapipe").detect(bgr)
+    return [_Rect(dlib_box_of_points(f.points), f.points) for f in faces], [float(f.score) for f in faces]
 
 
 # ----------------------------------------------------------------------------- MediaPipe
