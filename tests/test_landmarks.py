@@ -348,6 +348,29 @@ def test_nme_on_annotated_photos(shared_data):
     assert r["n_images"] >= 5
     assert r["mean_nme"]["dlib"] <= 0.05
     assert r["best"] == DEFAULT_BACKEND  # the default is the measured most accurate backend
+    # no miss on the frontal photos: where dlib's HOG finds nothing or its shape model fails,
+    # MediaPipe's boxes and mesh take over (breakingbad.jpg: side light, glasses)
+    assert r["misses"]["dlib"] == []
+    bb = [row for row in r["images"] if row["image"].endswith("breakingbad.jpg")]
+    assert not bb or bb[0]["nme"]["dlib"] < 0.2
+
+
+def test_misses_are_listed_with_a_picture(tmp_path):
+    import cv2
+
+    from avatarbooth.nodes.landmark_detector.evaluate import evaluate_backends
+
+    data = tmp_path / "photos"
+    data.mkdir()
+    cv2.imwrite(str(data / "blank.png"), np.full((300, 300, 3), 128, np.uint8))
+    pts = np.stack([np.linspace(100, 200, 68), np.linspace(120, 220, 68)], 1) + 1.0
+    (data / "blank.pts").write_text("version: 1\nn_points: 68\n{\n" + "\n".join(f"{x} {y}" for x, y in pts) + "\n}\n")
+    r = evaluate_backends(data, ("dlib",), tmp_path / "misses")
+    (miss,) = r["misses"]["dlib"]
+    assert miss["nme"] is None and miss["image"].endswith("blank.png")
+    pic = cv2.imread(miss["picture"])
+    assert pic.shape == (300, 300, 3)
+    assert (np.abs(pic.astype(int) - [0, 200, 0]).sum(2) < 120).sum() > 68  # the annotation is drawn in green
 
 
 def test_pts_reader_is_one_based(tmp_path):

@@ -60,7 +60,7 @@ def cmd_landmarks_eval(args) -> int:
     from avatarbooth.nodes.landmark_detector.evaluate import evaluate_backends
 
     try:
-        r = evaluate_backends(args.dir, tuple(args.backend or BACKENDS))
+        r = evaluate_backends(args.dir, tuple(args.backend or BACKENDS), args.out)
     except LandmarkError as exc:
         print(f"avatarbooth eval landmarks: {exc}", file=sys.stderr)
         return 1
@@ -75,6 +75,11 @@ def cmd_landmarks_eval(args) -> int:
         print("mean (images all found)".ljust(40) + "".join(
             (f"{r['mean_nme'][n]:.4f}" if r["mean_nme"][n] is not None else "—").rjust(12) for n in names))
         print(f"most accurate: {r['best']}")
+        for n in names:
+            ms = r["misses"][n]
+            print(f"misses ({n}, NME > 0.5 or no face): {len(ms)} of {r['n_images']}"
+                  + "".join(f"\n  {m['image']}: " + ("no face" if m["nme"] is None else f"NME {m['nme']:.3f}")
+                            + (f" -> {m['picture']}" if m["picture"] else "") for m in ms))
     return 0
 
 
@@ -126,6 +131,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("landmarks-eval", help="landmark NME per image and backend on annotated photos (.pts/.ljson)")
     p.add_argument("dir", metavar="DIR")
     p.add_argument("--backend", choices=BACKENDS, action="append", help="only this backend (repeatable)")
+    p.add_argument("--out", default=None, help="write a picture of each miss (annotation green, points red) here")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_landmarks_eval)
 

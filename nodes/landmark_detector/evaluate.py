@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .backends import OUTER_EYE_CORNERS, Face, LandmarkError, get_backend, read_image_file
+from .misses import is_miss, write_miss_picture
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm", ".bmp")
 
@@ -66,17 +67,20 @@ def match_face(faces: list[Face], truth: np.ndarray) -> Face | None:
     return min(inside, key=lambda f: float(np.mean(np.linalg.norm(f.points - truth, axis=1))))
 
 
-def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe")) -> dict:
-    """NME per image and backend over the annotated photos under ``root``.
+def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe"), out: str | os.PathLike | None = None) -> dict:
+    """NME per image and backend over the annotated photos under ``root``; the misses
+    (:mod:`.misses`) per backend, and with ``out`` a picture of each written there.
 
     Returns ``{"images": [{"image", "nme": {backend: value|None}, "faces": {backend: n},
     "error": {backend: str}}], "mean_nme": {backend: value}, "detected": {backend: n},
-    "best": backend}``; the mean is over the images every backend detected.
+    "best": backend, "misses": {backend: [{"image", "nme", "picture"}]}}``; the mean is over the
+    images every backend detected.
     """
     pairs = find_annotated_images(root)
     if not pairs:
         raise LandmarkError(f"{root}: no annotated images (IMAGE + IMAGE.pts or .ljson) found")
     rows = []
+    misses: dict[str, list] = {name: [] for name in backends}
     for img_path, ann_path in pairs:
         truth = read_pts(ann_path) if ann_path.suffix == ".pts" else read_ljson(ann_path)
         img = read_image_file(img_path)
@@ -88,6 +92,12 @@ def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe")) -
             row["nme"][name] = None if f is None else round(nme(f.points, truth), 5)
             if f is None:
                 row["error"][name] = "annotated face not found" if faces else "no face found"
+            if is_miss(row["nme"][name]):
+                miss = {"image": str(img_path), "nme": row["nme"][name], "picture": None}
+                if out is not None:
+                    miss["picture"] = write_miss_picture(out, img_path, name, img, truth,
+                                                         None if f is None else f.points, row["nme"][name])
+                misses[name].append(miss)
         rows.append(row)
     common = [r for r in rows if all(r["nme"][b] is not None for b in backends)]
     mean = {b: (round(float(np.mean([r["nme"][b] for r in common])), 5) if common else None) for b in backends}
@@ -95,4 +105,4 @@ def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe")) -
     # the default is chosen by accuracy on the photos every backend found the annotated face in
     best = min(backends, key=lambda b: mean[b] if mean[b] is not None else 9.0)
     return {"root": str(root), "images": rows, "mean_nme": mean, "detected": detected,
-            "n_images": len(rows), "n_common": len(common), "best": best}
+            "n_images": len(rows), "n_common": len(common), "best": best, "misses": misses}
