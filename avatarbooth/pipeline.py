@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from avatarbooth.uncertainty import signed_stats, uncertainty_extras
+
 STAGES = ("landmarks", "face_fit", "texture", "gender", "body_fit", "export")
 
 #: where each stage function lives (module, attribute) — CONTRACTS.md
@@ -239,7 +241,8 @@ def run_pipeline(capture, rig, out_dir: str | Path | None, helmet: bool = True, 
         texture_image = tex.image if tex is not None else rig.reference_texture()
         bw = body_weight_vector(rig, body.weights, female_weight)
         extras = {"subject": capture.subject, "gender": res.results.get("gender", {}),
-                  "qa": _jsonable((lm.qa if lm else []) + list(body.qa)), "source": "avatarbooth process"}
+                  "qa": _jsonable((lm.qa if lm else []) + list(body.qa)), "source": "avatarbooth process",
+                  **uncertainty_extras(face, body)}
         files = run("export", ((rig, capture.capture_id, np.asarray(face.weights), bw, float(body.height_m),
                                 float(face.ipd_mm), texture_image, str(out_dir)), {"helmet": helmet, "extras": extras}))
         if files is not None:
@@ -351,6 +354,7 @@ def summarize_evaluation(rows: list[dict]) -> dict:
         "failed": [{k: r[k] for k in ("capture_id", "stage", "reason")} for r in rows if r["status"] == "failed"],
         "height_cm": _stats(col("height_cm")),
         "ipd_mm": _stats(col("ipd_mm")),
+        "ipd_mm_signed": signed_stats(col("ipd_mm_signed")),
         "ipd_mm_vs_eyeball_centres": _stats(col("ipd_mm_eyeball_centres")),
         "face_weights_rmse": round(math.sqrt(float(np.mean(se))), 4) if se else None,
         "face_weights_rmse_1px": round(math.sqrt(float(np.mean(se1))), 4) if se1 else None,
@@ -744,6 +748,9 @@ def cmd_evaluate(args) -> int:
         print(f"{s['count']} captures, {s['exported']} exported; unavailable stages: {s['unavailable_stages'] or 'none'}")
         print(f"  height error cm  {s['height_cm']}   (target mean <= 1.0)")
         print(f"  IPD error mm     {s['ipd_mm']}   (target mean <= 1.0)")
+        if s["ipd_mm_signed"]["n"]:
+            print(f"    IPD bias {s['ipd_mm_signed']['mean']:+.3f} mm, spread (sd) {s['ipd_mm_signed']['std']:.3f} mm "
+                  f"(estimate − truth.json ipd_mm)")
         if s["ipd_mm_vs_eyeball_centres"]["n"]:
             print(f"    vs eyeball centres {s['ipd_mm_vs_eyeball_centres']} (the old synth truth, for reference)")
         print(f"  face weights RMSE {s['face_weights_rmse']} end to end (target <= 0.15); "

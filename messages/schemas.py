@@ -342,6 +342,9 @@ class FaceShape(Message, kw_only=True):
     #: defaults, so older FaceShape bodies still decode: a compatible change, version stays 1.
     ipd_method: str = ""
     ipd_mm_pupils: float = math.nan
+    #: one standard deviation of ipd_mm (mm) from the stereo geometry: the pupils' pixel noise
+    #: through the triangulation; NaN when unknown. Compatible addition with a default.
+    ipd_uncertainty_mm: float = math.nan
     #: advice of the fit (e.g. a residual too large for a trustworthy shape), as
     #: ``{check, ok, value, limit, advice}``; advice only — a poor fit never fails the capture
     #: (DESIGN, QA). Compatible addition with a default: version stays 1.
@@ -364,6 +367,9 @@ class BodyShape(Message, kw_only=True):
 
     version: ClassVar[int] = 1
     height_m: float
+    #: one standard deviation of height_m (m) from the depth geometry (nodes/body_fitter/
+    #: uncertainty.py); NaN when unknown (a preset). Compatible addition with a default.
+    height_uncertainty_m: float = math.nan
     height_method: str = ""
     heights_m: dict = {}
     weights: dict[str, float]

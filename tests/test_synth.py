@@ -222,27 +222,31 @@ def test_synth_writes_readable_capture_folders_with_sane_truth(synth_dir, rig):
         for cam in (cap.calibration.c1, cap.calibration.c2):
             p = cam.project(q)
             assert (p >= 0).all() and (p[:, 0] < w).all() and (p[:, 1] < h).all()
-        # IPD truth = distance of the pupils (eyeball centres), near the eye landmarks
-        pupils = np.asarray(t["pupils_3d"])
-        assert abs(np.linalg.norm(pupils[1] - pupils[0]) * 1000 - t["ipd_mm"]) < 1e-3
-        assert np.linalg.norm(pupils[0] - q[36:42].mean(0)) < 0.02
-        # ... the pupils as rendered (the photo's irises on the eyeballs), beside the eyeball centres
+        # IPD truth = the far PD: the distance of the eyeballs' centres (their centres of rotation)
         centres = np.asarray(t["eyeball_centres_3d"])
-        assert t["ipd_source"] in ("rendered_pupils", "eyeball_centres")
-        assert abs(np.linalg.norm(centres[1] - centres[0]) * 1000 - t["ipd_mm_eyeball_centres"]) < 1e-3
-        if t["ipd_source"] == "eyeball_centres":
-            np.testing.assert_allclose(pupils, centres)
-        else:
-            # the head (eyeballs included) is the rig's face mesh moved rigidly: same eyeball radius
+        assert t["ipd_source"] == "rotation_centres"
+        assert abs(np.linalg.norm(centres[1] - centres[0]) * 1000 - t["ipd_mm"]) < 1e-3
+        assert t["ipd_mm"] == t["ipd_mm_eyeball_centres"]
+        pupils = np.asarray(t["pupils_3d"])
+        assert np.linalg.norm(pupils[0] - q[36:42].mean(0)) < 0.02
+        if t["gaze"] == "camera":
+            # the pupils fixate a point between the DSLRs: each on the line from its centre to it,
+            # on the eyeball's (faceted) surface, and they converge (closer than the centres)
+            target = np.asarray(t["fixation_point_3d"])
+            c1, c2 = cap.calibration.c1.center, cap.calibration.c2.center
+            assert np.linalg.norm(np.cross(target - c1, c2 - c1)) / np.linalg.norm(c2 - c1) < 1e-6
             face = rig.face_mesh(np.array([t["face_weights"][n] for n in rig.face_names]))
             for k, name in enumerate(("eye_right", "eye_left")):
                 ev = face[rig.parts[name].vertices].astype(float)
                 radius = np.linalg.norm(ev - rig.eye_centers(face)[k], axis=1).max()
                 off = pupils[k] - centres[k]
-                r = np.linalg.norm(off)
-                assert radius - 5e-4 < r < radius + 1e-5  # on the eyeball's (faceted) surface
-                assert off[2] / r > 0.8  # in front: the subject faces +Z
-            assert abs(t["ipd_mm"] - t["ipd_mm_eyeball_centres"]) < 4.0
+                assert radius - 5e-4 < np.linalg.norm(off) < radius + 1e-5
+                d = (target - centres[k]) / np.linalg.norm(target - centres[k])
+                assert np.linalg.norm(np.cross(off / np.linalg.norm(off), d)) < 3e-4  # truth.json rounds to 1 µm
+            assert 0.1 < t["ipd_mm"] - t["ipd_mm_pupils_rendered"] < 0.6
+            assert abs(t["ipd_mm_pupils_photo"] - t["ipd_mm"]) < 4.0
+        else:
+            assert t["gaze"] == "photo" and t["ipd_mm_pupils_rendered"] is None
         # depth: a subject in front of the plate, about 1 % missing readings
         d, bg = cap.depth.astype(float), cap.background.astype(float)
         assert d.shape == bg.shape == (424, 512)

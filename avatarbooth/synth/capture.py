@@ -32,7 +32,7 @@ import numpy as np
 from avatarbooth.cameras import Calibration, Camera
 from avatarbooth.recording import Capture
 from avatarbooth.render import Roi, lambert_shading, projected_roi, render_depth, render_textured, vertex_normals
-from avatarbooth.synth.gaze import EyeModel, look, magnify_iris_px
+from avatarbooth.synth.gaze import EyeModel, iris_follows_gaze, look, magnify_iris_px, turned_eyeballs
 from avatarbooth.synth.faces import (FacePhoto, face_texture_from_photo, iris_model_pupils,
                                     layout_points_of_photo_points, photo_warp_maps)
 from avatarbooth.synth.station import scaled_camera, station_calibration
@@ -170,7 +170,8 @@ def rendered_pupils(rig, face_verts: np.ndarray, shown_verts: np.ndarray, eye_px
     return out
 
 
-def eyeball_layout_px(rig, face_verts: np.ndarray) -> dict[str, np.ndarray]:
+def eyeball_layout_px(rig, face_verts: np.ndarray, eye_verts: dict[str, np.ndarray] | None = None
+                      ) -> dict[str, np.ndarray]:
     """Face-texture pixels for the eyeball vertices of one identity, so that the photo's iris
     shows through the eyelids where the photo had it.
 
@@ -181,6 +182,8 @@ def eyeball_layout_px(rig, face_verts: np.ndarray) -> dict[str, np.ndarray]:
 
     Args:
         face_verts: (V, 3) the subject's face mesh (unposed, ``rig.face_mesh(w)``).
+        eye_verts: {"eye_right", "eye_left"} -> (n, 3) other positions of the eyeball vertices
+            (unposed frame) to look the skin up at (default: the face mesh's own).
     Returns: {"eye_left": (n, 2), "eye_right": (n, 2)} texture pixels.
     """
     from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
@@ -194,7 +197,7 @@ def eyeball_layout_px(rig, face_verts: np.ndarray) -> dict[str, np.ndarray]:
     for name, c in (("eye_right", centres[0]), ("eye_left", centres[1])):
         near = (np.linalg.norm(hv[:, :2] - c[:2], axis=1) < 0.03) & (hv[:, 2] > c[2])
         xy, uv = hv[near, :2], huv[near]
-        ev = np.asarray(face_verts[rig.parts[name].vertices], np.float64)
+        ev = np.asarray(face_verts[rig.parts[name].vertices] if eye_verts is None else eye_verts[name], np.float64)
         lin = LinearNDInterpolator(xy, uv)(ev[:, :2])
         bad = ~np.all(np.isfinite(lin), axis=1)
         if bad.any():
@@ -550,12 +553,15 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     pupils_px = photo_pupils_layout_px(photo, rig)
     if pupils_px is not None:
         eye_px = magnify_iris_px(eye_px, pupils_px, options.eye_model.iris_scale)
-    atlas, atlas_px = texture_atlas(rig, face_tex, gain, eye_px)
     pupils = photo_pupils = None if pupils_px is None else rendered_pupils(rig, face_verts, subject.verts, eye_px, pupils_px)
     target = None
     if pupils is not None:
-        subject, pupils, target = look(rig, subject, face_verts, pupils, calibration, options.gaze,
-                                        options.eye_model, np.random.default_rng([int(seed), int(index), 2]))
+        subject, pupils, target, turns = look(rig, subject, face_verts, pupils, calibration, options.gaze,
+                                              options.eye_model, np.random.default_rng([int(seed), int(index), 2]))
+        # the iris turns with the eyeball; the photo's lids and sclera painted around it stay put
+        eye_px = iris_follows_gaze(rig, face_verts, eye_px, turns,
+                                   eyeball_layout_px(rig, face_verts, turned_eyeballs(rig, face_verts, turns)))
+    atlas, atlas_px = texture_atlas(rig, face_tex, gain, eye_px)
     tris = np.concatenate(list(subject.triangles.values()))
     normals = vertex_normals(subject.verts, tris)
     shade = soft_box_shading(subject, rig, normals, rng)

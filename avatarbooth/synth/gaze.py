@@ -89,10 +89,11 @@ def pose_eyes(rig, shown_verts: np.ndarray, centres: np.ndarray, pupils: np.ndar
         shown_verts: (V, 3) the subject's vertices, station metres; centres: (2, 3) eyeball
             centres [right, left]; pupils: (2, 3) the pupils as rendered on the unturned eyeballs;
             directions: (2, 3) unit gaze directions.
-    Returns: (new vertices (V, 3), the turned pupils (2, 3)), metres.
+    Returns: (new vertices (V, 3), the turned pupils (2, 3) metres, the two (3, 3) turns).
     """
     X = np.array(shown_verts, np.float64, copy=True)
     out = np.zeros((2, 3))
+    turns = []
     cos_cap = np.cos(np.radians(eye_model.cornea_half_angle_deg))
     for k, name in enumerate(("right", "left")):
         sel = np.asarray(rig.eye_vertices[name])
@@ -100,6 +101,7 @@ def pose_eyes(rig, shown_verts: np.ndarray, centres: np.ndarray, pupils: np.ndar
         p0 = np.asarray(pupils[k], np.float64) - c
         d = np.asarray(directions[k], np.float64)
         Q = rotation_between(p0, d)
+        turns.append(Q)
         V = (X[sel] - c) @ Q.T * eye_model.eyeball_scale
         if eye_model.cornea_bulge_mm:
             r = np.linalg.norm(V, axis=1, keepdims=True)
@@ -108,7 +110,7 @@ def pose_eyes(rig, shown_verts: np.ndarray, centres: np.ndarray, pupils: np.ndar
             V = V * (1.0 + eye_model.cornea_bulge_mm * 1e-3 * bump / np.maximum(r, 1e-12))
         X[sel] = c + V
         out[k] = c + d * (np.linalg.norm(p0) * eye_model.eyeball_scale + eye_model.cornea_bulge_mm * 1e-3)
-    return X, out
+    return X, out, turns
 
 
 def magnify_iris_px(eye_px: dict[str, np.ndarray], pupils_px: np.ndarray, iris_scale: float) -> dict[str, np.ndarray]:
@@ -127,7 +129,8 @@ def look(rig, subject, face_verts: np.ndarray, pupils: np.ndarray, calibration, 
          rng: np.random.Generator):
     """The subject (:class:`~avatarbooth.synth.subject.Subject`) with its eyeballs turned to
     ``gaze`` and shaped by ``eye_model``; returns (subject, the pupils as now rendered (2, 3),
-    the fixation point (3,) or None for "parallel"). The fixation point is a random point between
+    the fixation point (3,) or None for "parallel", {"turns": each eye's (3, 3) turn,
+    "gaze_unposed": its gaze direction} in the rig frame). The fixation point is a random point between
     the two DSLRs' centres (the subject is asked to look at the cameras).
 
     Args:
@@ -140,5 +143,41 @@ def look(rig, subject, face_verts: np.ndarray, pupils: np.ndarray, calibration, 
     target = c1 + float(rng.uniform(0.0, 1.0)) * (c2 - c1)
     R_head = head_rotation_of(rig, face_verts, subject.verts)
     dirs = gaze_directions(subject.pupils, gaze, target, R_head)
-    verts, turned = pose_eyes(rig, subject.verts, subject.pupils, pupils, dirs, eye_model)
-    return dataclasses.replace(subject, verts=verts), turned, (target if gaze == "camera" else None)
+    verts, turned, turns = pose_eyes(rig, subject.verts, subject.pupils, pupils, dirs, eye_model)
+    # the turns and gaze in the unposed (rig) frame: R_head^T Q R_head, R_head^T d
+    rig_frame = {"turns": [R_head.T @ Q @ R_head for Q in turns], "gaze_unposed": [R_head.T @ d for d in dirs]}
+    return dataclasses.replace(subject, verts=verts), turned, (target if gaze == "camera" else None), rig_frame
+
+
+#: angular radius about the gaze axis within which the eyeball's texture turns with it (the iris,
+#: ≈ 30° on a 12 mm eyeball, and a rim of sclera), and beyond which it stays (lids, corners)
+IRIS_FOLLOWS_DEG = (32.0, 42.0)
+
+
+def turned_eyeballs(rig, face_verts: np.ndarray, turns: dict) -> dict[str, np.ndarray]:
+    """{"eye_right", "eye_left"} -> (n, 3) the unposed eyeball vertices turned by each eye's turn
+    about its centre (where each vertex ends up, in the rig frame)."""
+    F = np.asarray(face_verts, np.float64)
+    centres = rig.eye_centers(F)
+    return {name: centres[k] + (F[rig.parts[name].vertices] - centres[k]) @ np.asarray(turns["turns"][k]).T
+            for k, name in enumerate(("eye_right", "eye_left"))}
+
+
+def iris_follows_gaze(rig, face_verts: np.ndarray, eye_px: dict[str, np.ndarray], turns: dict,
+                      static_px: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The eyeballs' texture pixels once turned. Near the gaze axis (the iris) a vertex keeps its
+    own pixel, so the iris turns with the eyeball; far from it the vertex, now at Q·v, shows the
+    skin in front of Q·v (``static_px``: the layout lookup at :func:`turned_eyeballs`), so the
+    photo's lids and eye corners painted on the eyeball stay where the lids are. A linear blend
+    between the radii of :data:`IRIS_FOLLOWS_DEG`."""
+    F = np.asarray(face_verts, np.float64)
+    centres = rig.eye_centers(F)
+    c0, c1 = np.cos(np.radians(IRIS_FOLLOWS_DEG))
+    out = dict(eye_px)
+    for k, name in enumerate(("eye_right", "eye_left")):
+        V = (F[rig.parts[name].vertices] - centres[k]) @ np.asarray(turns["turns"][k]).T
+        d = np.asarray(turns["gaze_unposed"][k], np.float64)
+        cosb = (V @ d) / np.maximum(np.linalg.norm(V, axis=1), 1e-12)
+        w = np.clip((cosb - c1) / (c0 - c1), 0.0, 1.0)[:, None]
+        out[name] = w * np.asarray(eye_px[name], np.float64) + (1 - w) * np.asarray(static_px[name], np.float64)
+    return out

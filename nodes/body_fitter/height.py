@@ -62,6 +62,7 @@ class HeadTop:
     ray_height_at_vertex: float
     top_row: float
     centre_col: float
+    n_front: int = 0
 
 
 def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimits | None = None) -> HeadTop:
@@ -138,4 +139,4 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
     phi = math.atan2(ray[1], horiz)
     rho = limits.head_top_radius_m
     height = y_ray - rho * (1.0 / math.cos(phi) - 1.0) if phi > 0 else y_ray
-    return HeadTop(float(height), math.degrees(phi), front_z, vertex_z, y_ray, float(t_row), u_c)
+    return HeadTop(float(height), math.degrees(phi), front_z, vertex_z, y_ray, float(t_row), u_c, int(len(pts)))

@@ -52,6 +52,7 @@ def combine_body_shape(fit: BodyFit | None, gender: dict, overrides: dict, prese
         weights["female"] = float(gender["female_weight"])
     return {
         "height_m": float(height), "height_method": method,
+        "height_uncertainty_m": float(fit.height_uncertainty_m) if fit is not None and not method.startswith("preset") else float("nan"),
         "heights_m": dict(fit.heights_m) if fit is not None else {},
         "weights": {n: float(weights.get(n, 0.0)) for n in BODY_WEIGHT_NAMES},
         "widths_m": dict(fit.widths_m) if fit is not None else {},

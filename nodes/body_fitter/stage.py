@@ -15,6 +15,7 @@ from .height import height_from_depth_camera, height_from_silhouette
 from .torso import body_scale_m, body_weights, torso_widths
 from .ratios import RigRatios, rig_body_ratios
 from .qa import body_qa, qa_item
+from .uncertainty import height_uncertainty_m, silhouette_height_uncertainty_m
 
 @dataclass
 class BodyFit:
@@ -29,6 +30,8 @@ class BodyFit:
     d_sub_m: float = 0.0
     bbox: tuple[int, int, int, int] = (0, 0, 0, 0)
     head_top: dict = field(default_factory=dict)
+    #: one standard deviation of height_m, metres (uncertainty.py)
+    height_uncertainty_m: float = float("nan")
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -63,6 +66,10 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
                                 f"{exc} (the height falls back to the silhouette, Eq. 3)"))
     method = limits.height_method if limits.height_method in heights else "silhouette"
     height = float(heights[method])
+    if method == "depth_camera":
+        height_sigma = height_uncertainty_m(asdict(head), camera)
+    else:
+        height_sigma = silhouette_height_uncertainty_m(seg.d_sub, camera)
     t2 = time.perf_counter()
     if ratios is None:
         ratios = rig_body_ratios(rig, camera, limits)
@@ -73,7 +80,7 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     qa = body_qa(seg, camera, ratios, height, limits) + extra_qa
     t4 = time.perf_counter()
     return BodyFit(
-        height_m=height, height_method=method, heights_m={k: float(v) for k, v in heights.items()},
+        height_m=height, height_method=method, height_uncertainty_m=float(height_sigma), heights_m={k: float(v) for k, v in heights.items()},
         weights=weights, widths_m=widths, qa=qa, d_sub_m=seg.d_sub, bbox=seg.bbox,
         head_top=asdict(head) if head is not None else {},
         timings_ms={"segment": 1e3 * (t1 - t0), "height": 1e3 * (t2 - t1), "rig_ratios": 1e3 * (t3 - t2),

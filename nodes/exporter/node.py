@@ -62,7 +62,9 @@ class Exporter(Node):
                       "height_method": body.height_method, "gender": dict(body.gender or {}),
                       "face_rms_mm": float(face.rms_mm) if np.isfinite(face.rms_mm) else None,
                       "ipd_mm_landmarks": _finite(face.ipd_mm_landmarks),
-                      "ipd_mm_eyeballs": _finite(face.ipd_mm_eyeballs), "texture_camera": tex.camera}
+                      "ipd_mm_eyeballs": _finite(face.ipd_mm_eyeballs), "texture_camera": tex.camera,
+                      "ipd_uncertainty_mm": _finite(face.ipd_uncertainty_mm),
+                      "height_uncertainty_m": _finite(body.height_uncertainty_m)}
             res = export_avatar_full(self.rig, cid, dict(face.weights), dict(body.weights), body.height_m,
                                      face.ipd_mm, img, self.out, helmet=helmet, extras=extras, skin_tone=tone,
                                      jpeg_quality=int(self.params.get("jpeg_quality", 90)),

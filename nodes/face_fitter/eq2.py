@@ -55,6 +55,9 @@ class FaceFit:
     ipd_mm_pupils: float = math.nan
     ipd_mm_pupils_calibrated: float = math.nan
     ipd_mm_far_pd: float = math.nan
+    #: one standard deviation of ipd_mm from the stereo geometry (ipd.far_pd_uncertainty_mm);
+    #: NaN for the estimates without pupils
+    ipd_uncertainty_mm: float = math.nan
     cost: float = 0.0
     converged: bool = True
     ipd_method: str = IPD_METHOD

@@ -7,7 +7,7 @@ import math
 import time
 import numpy as np
 from .eq2 import DEPTH_WEIGHT, FaceFit, IPD_FALLBACK, IPD_METHOD, IPD_METHODS, ROBUST_C, eq2_residuals, eq2_whitened_residuals, landmark_scales, levenberg_marquardt_bounded, reprojection_residuals, rigid_init, rodrigues, undistorted_points
-from .ipd import far_pd_mm, fixation_point, ipd_from_eyeballs_mm, ipd_from_landmarks_mm
+from .ipd import far_pd_mm, far_pd_uncertainty_mm, fixation_point, ipd_from_eyeballs_mm, ipd_from_landmarks_mm
 
 
 def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_iter: int = 50,
@@ -131,7 +131,7 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
     # the paper's estimate, corrected by the fitted rig's own gap between eye-landmark means and pupils
     ipd_lm_rig = ipd_lm - (ipd_from_landmarks_mm(F0m + np.tensordot(w, B, 1)) - ipd_eye)
     estimates = {"eyeballs": ipd_eye, "landmarks": ipd_lm, "landmarks_rig": ipd_lm_rig}
-    ipd_pupils = math.nan
+    ipd_pupils = ipd_sigma = math.nan
     if pupils_3d is not None:
         pq = np.asarray(pupils_3d, np.float64).reshape(2, 3)
         if np.all(np.isfinite(pq)):
@@ -146,6 +146,11 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
                 fixation = fixation_point(calibration)
             if fixation is not None:
                 estimates["far_pd"] = far_pd_mm(pq, fixation, R[:, 0])
+            if calibration is not None:
+                from avatarbooth.cameras import Calibration
+
+                cal = calibration if isinstance(calibration, Calibration) else Calibration.from_dict(calibration)
+                ipd_sigma = far_pd_uncertainty_mm(pq, (cal.c1, cal.c2), fixation)
     method_ipd = ipd_method or IPD_METHOD
     if method_ipd not in IPD_METHODS:
         raise ValueError(f"ipd_method must be one of {', '.join(IPD_METHODS)}, got {method_ipd!r}")
@@ -161,6 +166,7 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
         ipd_mm=estimates[method_ipd], ipd_mm_landmarks=ipd_lm, ipd_mm_eyeballs=ipd_eye, ipd_mm_landmarks_rig=ipd_lm_rig,
         ipd_mm_pupils=ipd_pupils, ipd_mm_pupils_calibrated=estimates.get("pupils_calibrated", math.nan),
         ipd_mm_far_pd=estimates.get("far_pd", math.nan),
+        ipd_uncertainty_mm=ipd_sigma if method_ipd in ("far_pd", "pupils", "pupils_calibrated") else math.nan,
         rms_mm=float(np.sqrt(np.mean(res_mm ** 2))), iterations=int(iters), cost=float(cost), converged=converged,
         ipd_method=method_ipd, residuals_mm=res_mm, method=method,
         timings_ms={"fit_ms": round(1000 * (t_fit - t0), 3), "total_ms": round(1000 * (t_end - t0), 3)},
@@ -201,6 +207,7 @@ def face_shape_message(fit: FaceFit, rig):
         ipd_mm=float(fit.ipd_mm), ipd_mm_landmarks=float(fit.ipd_mm_landmarks), ipd_mm_eyeballs=float(fit.ipd_mm_eyeballs),
         rms_mm=float(fit.rms_mm), iterations=int(fit.iterations), timings_ms=dict(fit.timings_ms),
         ipd_method=str(fit.ipd_method), ipd_mm_pupils=float(fit.ipd_mm_pupils),
+        ipd_uncertainty_mm=float(fit.ipd_uncertainty_mm),
     )
 
 

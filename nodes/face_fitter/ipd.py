@@ -106,3 +106,43 @@ def far_pd_mm(pupils: np.ndarray, target: np.ndarray, left_right_axis: np.ndarra
     C = rotation_centres_of_fixating_pupils(pupils, target, pupil_radius_m)
     axis = np.asarray(left_right_axis, np.float64).reshape(3)
     return 1000.0 * abs(float((C[1] - C[0]) @ (axis / np.linalg.norm(axis))))
+
+
+#: the iris model's pupil-centre noise, px of the 18 MP DSLR photos: the triangulated pupils' IPD
+#: erred by ±0.40 mm (sd) against the rendered pupils on 40 held-out synthetic captures
+#: (docs/FACE_FIT.md), which :func:`far_pd_uncertainty_mm` reproduces at 2.5 px (Z ≈ 1.9 m,
+#: f ≈ 12,786 px, two views)
+PUPIL_PIXEL_SIGMA = 2.5
+#: spread of the distance from the centre of rotation to the entrance pupil between people, m
+PUPIL_RADIUS_SIGMA_M = 0.001
+
+
+def far_pd_uncertainty_mm(pupils: np.ndarray, cameras, target: np.ndarray | None = None,
+                          pixel_sigma: float = PUPIL_PIXEL_SIGMA,
+                          radius_sigma_m: float = PUPIL_RADIUS_SIGMA_M) -> float:
+    """One standard deviation of :func:`far_pd_mm`, mm, from the stereo geometry.
+
+    A pupil found with ``pixel_sigma`` px of noise in a camera at depth Z_k (the pupil's depth in
+    that camera) with focal length f_k is off laterally by σ_k = pixel_sigma · Z_k / f_k; the
+    triangulation from both views averages them, σ_X = (Σ_k σ_k⁻²)^(−1/2) (lateral noise; the
+    depth noise does not enter the IPD measured along the head axis). The IPD is a difference of
+    two pupils: σ² = σ_X,right² + σ_X,left²; the vergence correction 2 r sin θ adds
+    (2 sin θ · σ_r)² for the spread σ_r of the pupil-to-rotation-centre distance r.
+
+    Args:
+        pupils: (2, 3) station metres; cameras: the DSLR :class:`~avatarbooth.cameras.Camera`\\ s;
+        target: (3,) the fixation point (None: no vergence term).
+    """
+    P = np.asarray(pupils, np.float64).reshape(2, 3)
+    var = 0.0
+    for X in P:
+        inv = 0.0
+        for cam in cameras:
+            z = float(cam.to_camera(X[None])[0, 2])
+            inv += (cam.focal_px / (pixel_sigma * max(z, 1e-6))) ** 2
+        var += 1.0 / inv
+    if target is not None:
+        d = float(np.linalg.norm(np.asarray(target, np.float64) - P.mean(0)))
+        half = 0.5 * float(np.linalg.norm(P[1] - P[0]))
+        var += (2.0 * np.sin(np.arctan2(half, d)) * radius_sigma_m) ** 2
+    return 1000.0 * float(np.sqrt(var))

@@ -33,7 +33,8 @@ class FaceFitter(Node):
         fit = fit_face_shape(q, self.rig, tol=float(self.params.get("tolerance", 1e-10)),
                              max_iter=int(self.params.get("max_iterations", 50)),
                              ipd_method=self.params.get("ipd_method"), depth_weight=self.params.get("depth_weight"),
-                             pupils_3d=lm.pupils.points_3d if lm.pupils is not None else None, detector=detector, method=self.params.get("method"))
+                             pupils_3d=lm.pupils.points_3d if lm.pupils is not None else None, detector=detector, method=self.params.get("method"),
+                             calibration=lm.calibration or None)
         ctx.log(f"IPD {fit.ipd_mm:.1f} mm ({fit.ipd_method}), face fit {fit.method}", ipd_mm_pupils=fit.ipd_mm_pupils,
                 ipd_mm_eyeballs=fit.ipd_mm_eyeballs, ipd_mm_landmarks=fit.ipd_mm_landmarks)
         msg = face_shape_message(fit, self.rig)
