@@ -35,3 +35,21 @@ def signed_stats(values) -> dict:
         return {"mean": None, "std": None, "max_abs": None, "n": 0}
     return {"mean": round(float(a.mean()), 4), "std": round(float(a.std()), 4),
             "max_abs": round(float(np.abs(a).max()), 4), "n": int(a.size)}
+
+
+def sidecar_uncertainties(sidecar_path, out_root) -> dict:
+    """{"ipd_uncertainty_mm", "height_uncertainty_m"} from an exported avatar.json's
+    ``measurements`` (None each when absent, unreadable, or the file is outside ``out_root``)."""
+    import json
+    from pathlib import Path
+
+    none = {"ipd_uncertainty_mm": None, "height_uncertainty_m": None}
+    if not sidecar_path or out_root is None:
+        return none
+    try:
+        path = Path(sidecar_path).resolve()
+        path.relative_to(Path(out_root).resolve())
+        m = json.loads(path.read_text()).get("measurements") or {}
+    except (ValueError, OSError, AttributeError):
+        return none
+    return {k: _finite_or_none(m.get(k)) for k in none}

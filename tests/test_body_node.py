@@ -61,6 +61,8 @@ def test_node_joins_depth_and_face(node, face):
     shape = out[0]
     assert shape.schema == "BodyShape"
     assert abs(shape.height_m - 1.75) < 0.015 and shape.height_method == "depth_camera"
+    # one standard deviation from the depth geometry (nodes/body_fitter/uncertainty.py)
+    assert 0.004 < shape.height_uncertainty_m < 0.01
     assert set(shape.weights) == set(BODY_WEIGHT_NAMES)
     assert shape.gender["label"] == "female" and shape.gender["source"] == "gender-v1.onnx"
     assert shape.weights["female"] == pytest.approx(shape.gender["female_weight"])
@@ -74,6 +76,7 @@ def test_overrides_win(node, face):
     assert shape.weights["female"] == 0.0 and shape.gender["source"] == "override"
     shape = node.run(inputs, overrides={"body_preset": "suit_m"})[0]
     assert shape.height_m == 1.80 and shape.weights["torso_upper"] == 0.5 and shape.height_method == "preset:suit_m"
+    assert shape.height_uncertainty_m != shape.height_uncertainty_m  # a preset's height: unknown (NaN)
     assert shape.weights["female"] == pytest.approx(shape.gender["female_weight"])   # preset has no female
     shape = node.run(inputs, overrides={"body_preset": "suit_f", "gender": "male"})[0]
     assert shape.weights["female"] == 0.0 and shape.height_m == 1.65

@@ -10,6 +10,7 @@ import os
 import urllib.parse
 from pathlib import Path
 
+from avatarbooth.uncertainty import sidecar_uncertainties
 from avatarbooth.web import WebError, room_code, safe_path, valid_id
 
 MAX_SUBJECT_CHARS = 120
@@ -96,6 +97,8 @@ def capture_view(row: dict, out_root: Path | None, store_root: Path | None = Non
         "urls": {k: u for k, u in ((k, out_url(v, out_root)) for k, v in files.items()) if u},
         "height_m": avatar.get("height_m"),
         "ipd_mm": avatar.get("ipd_mm"),
+        # one standard deviation each, from the avatar's sidecar (avatarbooth.uncertainty)
+        **sidecar_uncertainties(files.get("json"), out_root),
         "preview_url": preview_url(store_root, str(row.get("capture_id", ""))),
         "room_code": room_code(str(row["capture_id"])) if row.get("state") == "exported" and row.get("capture_id") else None,
     }

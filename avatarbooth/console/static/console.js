@@ -246,7 +246,10 @@ function renderCurrent() {
   }
   if (c.warnings.length) parts.push(el('ul', { class: 'warnings' }, c.warnings.map((w) => el('li', { text: w }))));
   if (c.state === 'exported') {
-    const facts = [c.height_m ? `height ${c.height_m.toFixed(2)} m` : '', c.ipd_mm ? `IPD ${c.ipd_mm.toFixed(1)} mm` : '']
+    // ± one standard deviation where the sidecar carries it (stereo and depth geometry)
+    const pm = (v, k, d) => (v != null ? ` ± ${(v * k).toFixed(d)}` : '');
+    const facts = [c.height_m ? `height ${c.height_m.toFixed(2)} m${pm(c.height_uncertainty_m, 100, 1)}${c.height_uncertainty_m != null ? ' cm' : ''}` : '',
+      c.ipd_mm ? `IPD ${c.ipd_mm.toFixed(1)}${pm(c.ipd_uncertainty_mm, 1, 1)} mm` : '']
       .filter(Boolean).join(', ');
     parts.push(el('div', { class: 'actions' },
       el('span', { text: `Avatar ready${facts ? ` (${facts})` : ''}.` }),
