@@ -58,6 +58,8 @@ class SynthOptions:
         gaze: "camera" (the eyes fixate a point between the DSLRs) or "parallel" (straight
             ahead, the gaze at infinity); :mod:`avatarbooth.synth.gaze`.
         eye_model: eyeball radius, iris size and corneal bulge (:class:`~avatarbooth.synth.gaze.EyeModel`).
+        depth_noise: "basic" (Gaussian noise, random dropouts, flying pixels) or "kinect_v2"
+            (:mod:`avatarbooth.synth.depth_noise`: holes, wider flying pixels, multipath, floor tilt).
     """
 
     dslr_scale: float = 1.0
@@ -67,6 +69,7 @@ class SynthOptions:
     jpeg_quality: int = JPEG_QUALITY
     same_station: bool = False
     gaze: str = "camera"
+    depth_noise: str = "basic"
     eye_model: EyeModel = EyeModel()
 
 
@@ -514,6 +517,10 @@ def render_depth_pair(camera: Camera, subject: Subject, rng: np.random.Generator
                       ) -> tuple[np.ndarray, np.ndarray, dict]:
     """(depth, background) uint16 mm maps of the subject before the plate, and the plate alone."""
     wall_z = -(options.wall_m + float(rng.uniform(-0.2, 0.2)) - camera.center[2])
+    if options.depth_noise == "kinect_v2":  # holes, flying pixels, multipath, floor tilt
+        from avatarbooth.synth.depth_noise import sensor_depth_pair
+
+        return sensor_depth_pair(camera, subject, rng, options.missing, wall_z)
     plate = plate_depth(camera, wall_z)
     tris = np.concatenate(list(subject.triangles.values()))
     body = render_depth(camera, subject.verts, tris).astype(np.float64)

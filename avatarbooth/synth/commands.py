@@ -9,7 +9,7 @@ from pathlib import Path
 
 def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = None, dslr_scale: float = 1.0,
                start: int = 0, progress=None, same_station: bool = False, gaze: str = "camera",
-               eye_model=None) -> list[dict]:
+               eye_model=None, depth_noise: str = "basic") -> list[dict]:
     """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
@@ -21,7 +21,7 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
     rig = load_rig()
     photos = load_face_photos(str(Path(faces).resolve()) if faces else None)
     options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station, gaze=gaze,
-                           eye_model=eye_model or EyeModel())
+                           eye_model=eye_model or EyeModel(), depth_noise=depth_noise)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -68,7 +68,7 @@ def cmd_synth(args) -> int:
 
     try:
         rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
-                          args.same_station, args.gaze, eye_model)
+                          args.same_station, args.gaze, eye_model, args.depth_noise)
     except FacePhotoError as exc:
         print(f"synth: {exc}", file=sys.stderr)
         return 1
@@ -110,5 +110,8 @@ def register(subparsers) -> None:
     p.add_argument("--iris-scale", type=float, default=1.0, help="eye model: iris diameter factor (0.7..1.3)")
     p.add_argument("--cornea-bulge-mm", type=float, default=0.0,
                    help="eye model: corneal bulge in front of the pupil, mm (0..3)")
+    p.add_argument("--depth-noise", choices=("basic", "kinect_v2"), default="basic",
+                   help="depth sensor model: basic (Gaussian noise, dropouts) or kinect_v2 (also holes, wide "
+                        "flying pixels, multipath near the wall, a floor off level; avatarbooth.synth.depth_noise)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_synth)
