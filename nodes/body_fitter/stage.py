@@ -16,6 +16,7 @@ from .torso import body_scale_m, body_weights, torso_widths
 from .ratios import RigRatios, rig_body_ratios
 from .qa import body_qa, qa_item
 from .uncertainty import height_uncertainty_m, silhouette_height_uncertainty_m
+from .depth_quality import torso_depth_advice, torso_hole_fraction
 
 @dataclass
 class BodyFit:
@@ -54,6 +55,9 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     limits = BodyLimits.from_params(limits)
     camera = depth_camera if isinstance(depth_camera, Camera) else Camera.from_dict(depth_camera, "depth_camera")
     seg = segment_subject(depth, background, camera, limits)
+    holes = torso_hole_fraction(seg)
+    if torso_depth_advice(holes, limits.max_torso_missing_fraction):
+        raise BodyFitError(torso_depth_advice(holes, limits.max_torso_missing_fraction))
     t1 = time.perf_counter()
     heights = {"silhouette": height_from_silhouette(seg, camera)}
     head = None
