@@ -68,6 +68,9 @@ def cmd_evaluate(args) -> int:
         print(f"{s['count']} captures, {s['exported']} exported")
         print(f"  height error cm  {s['height_cm']}   (target mean <= 1.0)")
         print(f"  IPD error mm     {s['ipd_mm']}   (target mean <= 1.0)")
+        if s["ipd_mm_signed"]["n"]:
+            print(f"    IPD bias {s['ipd_mm_signed']['mean']:+.3f} mm, spread (sd) {s['ipd_mm_signed']['std']:.3f} mm "
+                  f"(estimate − truth.json ipd_mm)")
         if s["ipd_mm_vs_eyeball_centres"]["n"]:
             print(f"    vs eyeball centres {s['ipd_mm_vs_eyeball_centres']} (the old synth truth, for reference)")
         print(f"  face weights RMSE {s['face_weights_rmse']} end to end (target <= 0.15); "

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 from avatarbooth.progress import track
+from avatarbooth.uncertainty import signed_stats
 
 #: DESIGN.md accuracy targets
 TARGETS = {"height_cm_mean": 1.0, "ipd_mm_mean": 1.0, "face_weights_rmse": 0.15, "landmark_nme": 0.05,
@@ -129,6 +130,7 @@ def summarize_evaluation(rows: list[dict]) -> dict:
         "failed": [{k: r[k] for k in ("capture_id", "stage", "reason")} for r in rows if r["status"] == "failed"],
         "height_cm": _stats(col("height_cm")),
         "ipd_mm": _stats(col("ipd_mm")),
+        "ipd_mm_signed": signed_stats(col("ipd_mm_signed")),
         "ipd_mm_vs_eyeball_centres": _stats(col("ipd_mm_eyeball_centres")),
         "face_weights_rmse": round(math.sqrt(float(np.mean(se))), 4) if se else None,
         "face_weights_rmse_1px": round(math.sqrt(float(np.mean(se1))), 4) if se1 else None,
