@@ -193,9 +193,22 @@ class DlibBackend:
 
     def detect(self, bgr: np.ndarray, timings: dict | None = None) -> list[Face]:
         """(H, W, 3) uint8 BGR -> faces with 68 points, largest first."""
+        import cv2
+
+        def reduced(factor):
+            small = bgr if factor == 1 else cv2.resize(bgr, (bgr.shape[1] // factor, bgr.shape[0] // factor),
+                                                       interpolation=cv2.INTER_AREA)
+            return cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
+
+        return self.detect_views(bgr.shape[:2], reduced, lambda x0, y0, x1, y1: cv2.cvtColor(
+            bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY), timings)
+
+    def detect_views(self, shape: tuple[int, int], reduced, region, timings: dict | None = None) -> list[Face]:
+        """Faces with 68 points, largest first, from two views of one photo of ``shape`` (H, W):
+        ``reduced(factor)`` -> the grey photo at 1/factor (detection), ``region(x0, y0, x1, y1)`` ->
+        the full-resolution grey pixels of that box (the shape predictor)."""
         import time
 
-        import cv2
         import dlib
 
         timings = {} if timings is None else timings
@@ -204,10 +217,8 @@ class DlibBackend:
         scores: list = []
         factor = 1
         first = None
-        for factor in detection_factors(bgr.shape):
-            small = bgr if factor == 1 else cv2.resize(bgr, (bgr.shape[1] // factor, bgr.shape[0] // factor),
-                                                       interpolation=cv2.INTER_AREA)
-            small = cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
+        for factor in detection_factors(shape):
+            small = reduced(factor)
             upsample = 1 if factor == 1 and max(small.shape) < 1000 else 0  # small photos: find small faces
             first = first or (factor, small, upsample)
             rects, scores, _ = self._run_detector(small, upsample)
@@ -238,8 +249,8 @@ class DlibBackend:
             # the predictor's pixel features lie within that region
             mx, my = (x1 - x0) // 2, (y1 - y0) // 2
             rx0, ry0 = max(0, x0 - mx), max(0, y0 - my)
-            rx1, ry1 = min(bgr.shape[1], x1 + mx + 1), min(bgr.shape[0], y1 + my + 1)
-            gray = cv2.cvtColor(bgr[ry0:ry1, rx0:rx1], cv2.COLOR_BGR2GRAY)
+            rx1, ry1 = min(shape[1], x1 + mx + 1), min(shape[0], y1 + my + 1)
+            gray = region(rx0, ry0, rx1, ry1)
             shape = self.predictor(gray, dlib.rectangle(int(x0 - rx0), int(y0 - ry0), int(x1 - rx0), int(y1 - ry0)))
             pts = np.array([[p.x + rx0, p.y + ry0] for p in shape.parts()], dtype=np.float64)
             faces.append(Face((float(x0), float(y0), float(x1), float(y1)), float(s), pts))

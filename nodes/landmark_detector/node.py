@@ -10,13 +10,13 @@ from avatarbooth.nodes.landmark_detector.backends import (
     LandmarkError, get_backend, get_iris_model,
 )
 from .preview import draw_landmark_preview, preview_path
-from .stereo import backend_for, detect_stereo_landmarks
+from .stereo import DECODES, backend_for, detect_stereo_landmarks
 
 
 class LandmarkDetector(Node):
     """StereoPair -> FaceLandmarks (replicable). Parameters: ``backend`` (dlib|mediapipe),
     ``licence_clean`` (true selects mediapipe), ``limits`` (or ``qa``: QA limits, see geometry.DEFAULT_LIMITS),
-    ``store`` (optional capture store: the landmark preview for the operator console is written to
+    ``decode`` (purpose|full: how the JPEGs become pixels, stereo.DECODES), ``store`` (optional capture store: the landmark preview for the operator console is written to
     STORE/<capture_id>/landmarks_preview.jpg before FaceLandmarks is published; none without a store)."""
 
     name = "landmark_detector"
@@ -30,6 +30,9 @@ class LandmarkDetector(Node):
         get_iris_model()
         self.pool = ThreadPoolExecutor(2, thread_name_prefix="landmarks")
         self.store = self.params.get("store") or None
+        self.decode = str(self.params.get("decode", "purpose"))
+        if self.decode not in DECODES:
+            raise ValueError(f"landmark_detector: decode must be one of {', '.join(DECODES)}, not {self.decode!r}")
 
     def teardown(self):
         self.pool.shutdown(wait=False)
@@ -40,8 +43,10 @@ class LandmarkDetector(Node):
 
         pair = inputs["StereoPair"]
         try:
-            r = detect_stereo_landmarks(bytes(pair.c1_jpeg), bytes(pair.c2_jpeg), pair.calibration, self.backend,
-                                        self.limits, pool=self.pool, pupils=bool(self.params.get("pupils", True)))
+            # the JPEGs as the bus delivered them (buffers of the received frames): not copied
+            r = detect_stereo_landmarks(pair.c1_jpeg, pair.c2_jpeg, pair.calibration, self.backend, self.limits,
+                                        pool=self.pool, pupils=bool(self.params.get("pupils", True)),
+                                        decode=self.decode)
         except LandmarkError as exc:
             raise StageFailure(str(exc)) from None
         for item in r.qa:

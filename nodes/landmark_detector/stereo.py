@@ -70,21 +70,78 @@ def backend_for(params: dict | None) -> str:
     return str(params.get("backend") or DEFAULT_BACKEND)
 
 
-def _detect_photo(data: bytes, where: str, backend_name: str, expected_size: tuple[int, int] | None,
-                  pupils: bool = True):
-    """Decode one photo, detect its faces and the largest face's pupils: -> (bgr, faces, pupils, timings)."""
+#: how the landmark detector turns JPEG bytes into pixels: "purpose" (a DCT-scaled grey decode for
+#: face detection, one full colour decode once a face is found: :mod:`.decode`) or "full" (the
+#: naive path: ``cv2.imdecode`` of the whole photo first, kept for the bench's comparison)
+DECODES = ("purpose", "full")
+
+
+def _check_size(size: tuple[int, int], where: str, expected_size) -> None:
+    if expected_size is not None and tuple(size) != tuple(expected_size):
+        w, h = size
+        raise LandmarkError(f"{where}: the photo is {w}×{h} but the calibration expects {expected_size[0]}×{expected_size[1]} "
+                            "— the camera's image size or orientation changed; recalibrate (`avatarbooth calibrate stereo`) "
+                            "or set the camera back to the calibrated size")
+
+
+def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict):
+    """dlib faces of a JPEG decoded for each purpose: -> (full-resolution BGR or None, faces).
+
+    Detection reads DCT-scaled grey decodes (1/8 first); the full colour decode is made once,
+    when the shape predictor asks for the first face's region, and serves the 68 points, the
+    pupils and the texture's crop."""
+    import cv2
+
+    from .decode import check_jpeg, decode_full, decode_reduced_gray, exif_orientation, turbojpeg
+
+    mv = check_jpeg(data, where)
+    try:
+        w, h, _, _ = turbojpeg().decode_header(mv)
+    except OSError as exc:
+        raise LandmarkError(f"{where}: not a readable JPEG ({exc}); the file is corrupt — capture again") from None
+    size = (h, w) if exif_orientation(mv) in (5, 6, 7, 8) else (w, h)
+    _check_size(size, where, expected_size)
+    full: list = []
+    spent = {"reduced": 0.0, "full": 0.0}   # seconds decoding, inside the detector's and the predictor's times
+
+    def reduced(factor):
+        t = time.perf_counter()
+        img = decode_reduced_gray(mv, factor, where)
+        spent["reduced"] += time.perf_counter() - t
+        return img
+
+    def region(x0, y0, x1, y1):
+        if not full:
+            t = time.perf_counter()
+            full.append(decode_full(mv, where))
+            spent["full"] += time.perf_counter() - t
+        return cv2.cvtColor(full[0][y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
+
+    faces = get_backend("dlib").detect_views((size[1], size[0]), reduced, region, timings)
+    timings["decode_reduced_ms"] = 1000 * spent["reduced"]
+    timings["decode_full_ms"] = 1000 * spent["full"]
+    timings["decode_ms"] = timings["decode_reduced_ms"] + timings["decode_full_ms"]
+    timings["detect_ms"] = timings.get("detect_ms", 0.0) - timings["decode_reduced_ms"]
+    timings["predict_ms"] = timings.get("predict_ms", 0.0) - timings["decode_full_ms"]
+    return (full[0] if full else None), faces
+
+
+def _detect_photo(data, where: str, backend_name: str, expected_size: tuple[int, int] | None,
+                  pupils: bool = True, decode: str = "purpose"):
+    """Decode one photo, detect its faces and the largest face's pupils: -> (bgr, faces, pupils, timings).
+
+    ``decode`` (:data:`DECODES`): "purpose" decodes what each step needs (dlib backend; the
+    MediaPipe backend reads the whole photo either way), "full" decodes the whole photo first."""
     timings: dict = {}
     t0 = time.perf_counter()
     c0 = time.thread_time()
-    bgr = decode_image(data, where)
-    timings["decode_ms"] = 1000 * (time.perf_counter() - t0)
-    if expected_size is not None:
-        h, w = bgr.shape[:2]
-        if (w, h) != tuple(expected_size):
-            raise LandmarkError(f"{where}: the photo is {w}×{h} but the calibration expects {expected_size[0]}×{expected_size[1]} "
-                                "— the camera's image size or orientation changed; recalibrate (`avatarbooth calibrate stereo`) "
-                                "or set the camera back to the calibrated size")
-    faces = get_backend(backend_name).detect(bgr, timings)
+    if decode == "purpose" and backend_name == "dlib":
+        bgr, faces = _faces_decoded_for_purpose(data, where, expected_size, timings)
+    else:
+        bgr = decode_image(data, where)
+        timings["decode_ms"] = 1000 * (time.perf_counter() - t0)
+        _check_size((bgr.shape[1], bgr.shape[0]), where, expected_size)
+        faces = get_backend(backend_name).detect(bgr, timings)
     pup = None
     iris = get_iris_model() if pupils and faces else None
     if iris is not None:
@@ -116,7 +173,8 @@ def check_faces(faces: list[Face], where: str, limits: dict) -> float:
 
 def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detector: str | None = None,
                             limits: dict | None = None, names: tuple[str, str] = ("c1.jpg", "c2.jpg"),
-                            pool: ThreadPoolExecutor | None = None, pupils: bool = True) -> StereoLandmarks:
+                            pool: ThreadPoolExecutor | None = None, pupils: bool = True,
+                            decode: str = "purpose") -> StereoLandmarks:
     """Stereo landmarks, 3-D landmarks, best camera, QA and face crop of one capture (paper §5.1).
 
     Args:
@@ -127,6 +185,7 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
         names: how errors name the two photos.
         pupils: also find both pupils in both photos (MediaPipe iris model, when installed) and
             triangulate them: the direct IPD measurement.
+        decode: how the JPEGs become pixels (:data:`DECODES`); the result is the same.
     Raises:
         LandmarkError: unreadable photo, size not matching the calibration, no face, a second large
             face, a face too small — the message names the photo.
@@ -146,7 +205,8 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
     own_pool = pool is None
     pool = pool or ThreadPoolExecutor(2, thread_name_prefix="landmarks")
     try:
-        futs = [pool.submit(_detect_photo, datas[k], names[k], backend_name, cams[k].image_size, pupils) for k in (0, 1)]
+        futs = [pool.submit(_detect_photo, datas[k], names[k], backend_name, cams[k].image_size, pupils,
+                             decode) for k in (0, 1)]
         results = [f.result() for f in futs]
     finally:
         if own_pool:
