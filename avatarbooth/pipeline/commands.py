@@ -81,6 +81,32 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    import contextlib
+
+    from .compare import CpuHog
+
+    with CpuHog() if args.load else contextlib.nullcontext():
+        if args.compare or args.profile:
+            return _bench_compare(args)
+        return _bench(args)
+
+
+def _bench_compare(args) -> int:
+    from .compare import compare_paths, print_compare
+
+    try:
+        doc = compare_paths(args.recordings, max(1, args.repeats), args.warmup, args.limit, args.profile)
+    except FileNotFoundError as exc:
+        return _fail(f"bench: {exc}")
+    doc["load"] = "a CPU hog on one core" if args.load else None
+    if args.json:
+        print(json.dumps(jsonable(doc)))
+    else:
+        print_compare(doc)
+    return 0
+
+
+def _bench(args) -> int:
     from .bench import BUDGET_THROUGHPUT_PER_MIN, BUDGETS_MS, PAPER_TABLE1_S, bench_in_process, table1_rows
     from .station import bench_station
 
@@ -157,5 +183,11 @@ def register(subparsers) -> None:
     p.add_argument("--limit", type=int, default=None, help="at most this many captures")
     p.add_argument("--seconds", type=float, default=60.0, help="throughput window through the station (default 60)")
     p.add_argument("--no-station", action="store_true", help="only the in-process part")
+    p.add_argument("--compare", action="store_true",
+                   help="the landmark detector's naive full decode and its decode for the purpose, interleaved on "
+                        "the same captures: per stage p50/p95, peak RSS and the ratio")
+    p.add_argument("--profile", metavar="DIR", default=None,
+                   help="with --compare: one pyinstrument profile per stage and path into DIR")
+    p.add_argument("--load", action="store_true", help="keep one core busy with a CPU hog during the bench")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_bench)

@@ -129,7 +129,10 @@ def decode_full(data, where: str = "photo") -> np.ndarray:
     mv = check_jpeg(data, where)
     tj = turbojpeg()
     try:
-        img = tj.decode(mv)
+        w, h, _, _ = tj.decode_header(mv)
+        img = tj.decode(mv) if w > 0 and h > 0 else None   # no image in it: decode would only warn
     except OSError as exc:
         raise LandmarkError(f"{where}: not a readable JPEG ({exc}); the file is corrupt — capture again") from None
+    if img is None or img.shape[:2] != (h, w):
+        raise LandmarkError(f"{where}: not a readable JPEG (no image in it); the file is corrupt — capture again")
     return orient(img, exif_orientation(mv))

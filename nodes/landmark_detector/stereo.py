@@ -99,6 +99,8 @@ def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict):
         w, h, _, _ = turbojpeg().decode_header(mv)
     except OSError as exc:
         raise LandmarkError(f"{where}: not a readable JPEG ({exc}); the file is corrupt — capture again") from None
+    if w <= 0 or h <= 0:
+        raise LandmarkError(f"{where}: not a readable JPEG (no image in it); the file is corrupt — capture again")
     size = (h, w) if exif_orientation(mv) in (5, 6, 7, 8) else (w, h)
     _check_size(size, where, expected_size)
     full: list = []
@@ -130,12 +132,13 @@ def _detect_photo(data, where: str, backend_name: str, expected_size: tuple[int,
                   pupils: bool = True, decode: str = "purpose"):
     """Decode one photo, detect its faces and the largest face's pupils: -> (bgr, faces, pupils, timings).
 
-    ``decode`` (:data:`DECODES`): "purpose" decodes what each step needs (dlib backend; the
-    MediaPipe backend reads the whole photo either way), "full" decodes the whole photo first."""
+    ``decode`` (:data:`DECODES`): "purpose" decodes what each step needs (dlib backend, JPEG
+    photos; the MediaPipe backend and other image files are read whole either way), "full"
+    decodes the whole photo first."""
     timings: dict = {}
     t0 = time.perf_counter()
     c0 = time.thread_time()
-    if decode == "purpose" and backend_name == "dlib":
+    if decode == "purpose" and backend_name == "dlib" and bytes(memoryview(data)[:2]) == b"\xff\xd8":
         bgr, faces = _faces_decoded_for_purpose(data, where, expected_size, timings)
     else:
         bgr = decode_image(data, where)

@@ -1,0 +1,70 @@
+"""Decoding for the purpose: DCT-scaled grey for detection, one full decode for the points — the
+landmarks, pupils and crop are the naive full decode's."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cv2
+
+from avatarbooth.nodes.landmark_detector import decode
+from avatarbooth.nodes.landmark_detector.backends import LandmarkError, decode_image
+from avatarbooth.nodes.landmark_detector.bench import station_calibration
+from avatarbooth.nodes.landmark_detector.stereo import detect_stereo_landmarks
+from avatarbooth.nodes.landmark_detector.synthetic import planar_face_photos, scaled_calibration
+
+
+@pytest.fixture(scope="module")
+def cal():
+    return scaled_calibration(station_calibration(), 4)
+
+
+@pytest.fixture(scope="module")
+def pair(cal):
+    return planar_face_photos(cal)
+
+
+def test_purpose_gives_the_naive_result(pair, cal):
+    naive = detect_stereo_landmarks(pair[0], pair[1], cal, decode="full")
+    purpose = detect_stereo_landmarks(memoryview(pair[0]), memoryview(pair[1]), cal, decode="purpose")
+    assert purpose.best_camera == naive.best_camera
+    np.testing.assert_allclose(purpose.points_2d, naive.points_2d, atol=1.0)
+    assert purpose.crop_offset == naive.crop_offset and purpose.crop.shape == naive.crop.shape
+    assert np.abs(purpose.crop.astype(int) - naive.crop.astype(int)).mean() < 1.0   # same pixels up to IDCT rounding
+    if naive.pupils_3d is not None:
+        np.testing.assert_allclose(purpose.pupils_3d, naive.pupils_3d, atol=5e-4)
+    assert "decode_reduced_ms" in str(purpose.timings_ms) or purpose.timings_ms["decode_ms"]["c1"] > 0
+
+
+def test_reduced_decode_is_the_scaled_photo(pair):
+    full = decode_image(pair[0], "c1.jpg")
+    small = decode.decode_reduced_gray(pair[0], 8, "c1.jpg")
+    h, w = full.shape[:2]
+    assert small.shape == (-(-h // 8), -(-w // 8))
+    ref = cv2.resize(cv2.cvtColor(full, cv2.COLOR_BGR2GRAY), (small.shape[1], small.shape[0]), interpolation=cv2.INTER_AREA)
+    assert np.abs(small.astype(int) - ref.astype(int)).mean() < 4.0
+
+
+def test_full_decode_matches_opencv_and_applies_exif_orientation(pair):
+    ref = decode_image(pair[0], "c1.jpg")
+    img = decode.decode_full(pair[0], "c1.jpg")
+    assert img.shape == ref.shape and np.abs(img.astype(int) - ref.astype(int)).mean() < 1.0
+    for k in range(1, 9):
+        shown = decode.orient(np.arange(6).reshape(2, 3), k)
+        assert shown.shape == ((2, 3) if k < 5 else (3, 2))
+    # orientation 6 (rotate 90° clockwise to show): a JPEG carrying it decodes as OpenCV shows it
+    exif = (b"Exif\x00\x00" + b"MM\x00\x2a\x00\x00\x00\x08" + b"\x00\x01" + b"\x01\x12\x00\x03\x00\x00\x00\x01"
+            + b"\x00\x06\x00\x00" + b"\x00\x00\x00\x00")
+    rotated = pair[0][:2] + b"\xff\xe1" + (len(exif) + 2).to_bytes(2, "big") + exif + pair[0][2:]
+    assert decode.exif_orientation(memoryview(rotated)) == 6
+    np.testing.assert_array_equal(decode.decode_full(rotated, "c1.jpg"),
+                                  cv2.imdecode(np.frombuffer(rotated, np.uint8), cv2.IMREAD_COLOR))
+
+
+def test_bad_files_are_named(pair):
+    with pytest.raises(LandmarkError, match="c1.jpg: the file is empty"):
+        decode.decode_full(b"", "c1.jpg")
+    with pytest.raises(LandmarkError, match="c2.jpg: the JPEG is truncated"):
+        decode.decode_reduced_gray(pair[1][: len(pair[1]) // 2], 8, "c2.jpg")
+    with pytest.raises(LandmarkError, match="c1.jpg: not a readable"):
+        decode.decode_full(b"\xff\xd8" + b"garbage" * 100 + b"\xff\xd9", "c1.jpg")
