@@ -8,10 +8,10 @@ report p50/p95 of the node's ``process`` call and the peak resident memory (RSS,
 sampled every 5 ms) while that stage ran, and the ratio naive / purpose.
 
 ``--profile DIR`` records one pyinstrument profile per stage and path (DIR/<stage>-<path>.txt
-and .html); pyinstrument samples the thread that calls the node, so the landmark detector's two
-photo threads show as the wait on their futures — its per-photo costs are in its
-``timings_ms`` (decode, detect, predict, pupils). ``--load`` starts a CPU hog pinned to one core
-for the whole bench.
+and .html); pyinstrument samples the thread that calls the node, so while profiling the
+landmark detector runs its two photos one after the other in that thread
+(:class:`InlineExecutor`) instead of its two threads. ``--load`` starts a CPU hog pinned to one
+core for the whole bench.
 """
 from __future__ import annotations
 
@@ -91,6 +91,24 @@ class RssSampler:
         return round(max(near) / 2**20, 1) if near else None
 
 
+class InlineExecutor:
+    """``submit`` runs the call at once in the calling thread (for profiling the landmark
+    detector's photo work, which its thread pool hides from a one-thread profiler)."""
+
+    def submit(self, fn, *args, **kwargs):
+        from concurrent.futures import Future
+
+        fut: Future = Future()
+        try:
+            fut.set_result(fn(*args, **kwargs))
+        except BaseException as exc:   # delivered by result(), as a pool does
+            fut.set_exception(exc)
+        return fut
+
+    def shutdown(self, wait: bool = True) -> None:
+        pass
+
+
 class StageProfiles:
     """One pyinstrument profiler per (node, path), started around each ``process`` call."""
 
@@ -139,8 +157,10 @@ def top_costs(session, n: int = 3) -> list[dict]:
     while stack:
         f = stack.pop()
         stack.extend(f.children)
+        if f.function.startswith("["):   # pyinstrument's synthetic [self]/[await] frames: the parent's own time
+            continue
         key = f"{f.function} ({Path(f.file_path or '?').name}:{f.line_no})"
-        own[key] = own.get(key, 0.0) + f.total_self_time
+        own[key] = own.get(key, 0.0) + f.time - sum(c.time for c in f.children if not c.function.startswith("["))
     total = max(root.time, 1e-9)
     best = sorted(own.items(), key=lambda kv: -kv[1])[:n]
     return [{"function": k, "self_ms": round(1000 * v, 1), "share": round(v / total, 3)} for k, v in best]
@@ -171,6 +191,8 @@ def compare_paths(recordings, repeats: int = 3, warmup: int = 1, limit: int | No
         if profiles:
             for node in pipeline.graph.nodes.values():
                 profiles.wrap(node)
+            landmarks.pool, pool = InlineExecutor(), landmarks.pool
+            pool.shutdown(wait=False)
         k = 0
         for r in range(repeats):
             for folder in folders:
