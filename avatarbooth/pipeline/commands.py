@@ -122,7 +122,7 @@ def _bench(args) -> int:
         station = {"latency_ms": None, "throughput_per_min": {"1": None, "2": None},
                    "not_measured": ["station latency and throughput: skipped (--no-station)"]}
     else:
-        station = bench_station(args.recordings, args.seconds)
+        station = bench_station(args.recordings, args.seconds, backlog=args.backlog)
     not_measured = list(station.get("not_measured", []))
     processing = dict(local["processing_ms"], source="in_process")
     if station.get("latency_ms") and station["latency_ms"].get("p50") is not None:
@@ -153,6 +153,10 @@ def _bench(args) -> int:
               f"{'-' if r['met'] is None else 'yes' if r['met'] else 'NO'}")
     print(f"sequential in-process throughput: {doc['in_process']['sequential_throughput_per_min']} /min")
     print(f"station throughput per min (landmark replicas): {doc['throughput_per_min']} (budget >= 100)")
+    for r, run in (doc["station"].get("runs") or {}).items():
+        if run and run.get("preview_ms"):
+            print(f"landmarks preview ms (photos in -> preview written), {r} landmark replica(s): "
+                  + "; ".join(f"{k} p50 {v['p50']} p95 {v['p95']} (n {v['n']})" for k, v in run["preview_ms"].items()))
     for m in not_measured:
         print(f"not measured: {m}")
     return 0
@@ -183,6 +187,8 @@ def register(subparsers) -> None:
     p.add_argument("--limit", type=int, default=None, help="at most this many captures")
     p.add_argument("--seconds", type=float, default=60.0, help="throughput window through the station (default 60)")
     p.add_argument("--no-station", action="store_true", help="only the in-process part")
+    p.add_argument("--backlog", type=int, default=16,
+                   help="captures kept in flight through the station for the throughput (default 16)")
     p.add_argument("--compare", action="store_true",
                    help="the landmark detector's naive full decode and its decode for the purpose, interleaved on "
                         "the same captures: per stage p50/p95, peak RSS and the ratio")

@@ -104,6 +104,23 @@ def _latency_summary(rows: list[dict], skip_first: bool = True) -> dict:
             "failed": sum(r["state"] == "failed" for r in rows)}
 
 
+def _preview_summary(rows: list[dict], skip_first: bool = False) -> dict:
+    """Landmarks preview latency (ms): both photos published (the dslr_trigger node done) -> the
+    landmark detector done (it writes the preview before publishing FaceLandmarks), from each
+    exported capture's trace."""
+    ms = []
+    for r in rows:
+        ends = {}
+        for stage, _replica, started, dur in r.get("trace") or []:
+            if stage in ("dslr_trigger", "landmark_detector"):
+                ends[stage] = max(ends.get(stage, 0.0), started + dur / 1000.0)
+        if len(ends) == 2:
+            ms.append(1000.0 * (ends["landmark_detector"] - ends["dslr_trigger"]))
+    if skip_first and len(ms) > 1:
+        ms = ms[1:]
+    return {"p50": percentile(ms, 50), "p95": percentile(ms, 95), "n": len(ms)}
+
+
 def measure_station(recordings: str | Path, landmark_replicas: int, seconds: float = 60.0, latency_count: int = 6,
                     backlog: int = 16, drain_s: float = 180.0) -> dict:
     """Latency (one capture at a time) and sustained throughput (a backlog for ``seconds``)
@@ -145,6 +162,8 @@ def measure_station(recordings: str | Path, landmark_replicas: int, seconds: flo
         "landmark_replicas": landmark_replicas,
         "exit_code": code, "error": driver.error,
         "latency_ms": _latency_summary(driver.latency),
+        "preview_ms": {"one_in_flight": _preview_summary(driver.latency, skip_first=True),
+                       f"backlog_{backlog}": _preview_summary(tp_rows)},
         "per_min": per_min, "window_s": round(window, 1) if window else None,
         "submitted": len(driver.submitted), "exported": len(done),
         "failed": sum(r["state"] == "failed" for r in tp_rows),
@@ -153,14 +172,15 @@ def measure_station(recordings: str | Path, landmark_replicas: int, seconds: flo
     }
 
 
-def bench_station(recordings: str | Path, seconds: float, replicas=(1, 2), latency_count: int = 6) -> dict:
+def bench_station(recordings: str | Path, seconds: float, replicas=(1, 2), latency_count: int = 6,
+                  backlog: int = 16) -> dict:
     """Latency and throughput through the launched station (``launch/replay.yaml``), one launch
     per landmark replica count. Returns what was measured and, under "not_measured", what could
     not be and why."""
     out: dict = {"not_measured": [], "runs": {}}
     for r in track(replicas, "bench station (replicas)"):
         try:
-            res = measure_station(recordings, r, seconds, latency_count)
+            res = measure_station(recordings, r, seconds, latency_count, backlog=backlog)
         except Exception as exc:  # noqa: BLE001 - report, do not hide
             out["runs"][str(r)] = None
             out["not_measured"].append(f"station with {r} landmark replica(s): {type(exc).__name__}: {exc}")
