@@ -1,0 +1,61 @@
+"""`bench station --compare --profile`, `bench scaling` and the CPU hog on one small synthetic capture."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+SCALE = 0.35
+
+
+@pytest.fixture(scope="module")
+def capture_dir(tmp_path_factory):
+    from avatarbooth.synth.commands import synthesize
+
+    out = tmp_path_factory.mktemp("compare")
+    synthesize(out, 1, seed=22, dslr_scale=SCALE)
+    return out
+
+
+@pytest.mark.slow
+def test_compare_reports_both_paths_ratio_rss_and_profiles(capture_dir, tmp_path, capsys):
+    from avatarbooth.cli import main
+
+    prof = tmp_path / "prof"
+    assert main(["bench", "station", str(capture_dir), "--compare", "--repeats", "1", "--warmup", "0",
+                 "--profile", str(prof), "--load", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    lm = doc["stages"]["landmarks"]
+    for path in ("full", "purpose"):
+        assert lm[path]["n"] == 1 and lm[path]["p50_ms"] > 0 and lm[path]["peak_rss_mb"] > 50
+        assert doc["processing_ms"][path]["n"] == 1
+    assert lm["ratio_p50"] > 0 and doc["load"]
+    assert doc["landmarks_parts_ms_both_photos"]["purpose"]["decode_ms"] > 0
+    assert (prof / "landmark_detector-purpose.txt").is_file() and (prof / "face_fitter-full.html").is_file()
+    tops = doc["profiles"]["top_costs"]["landmark_detector-purpose"]
+    assert 1 <= len(tops) <= 3 and all(t["self_ms"] >= 0 for t in tops)
+
+
+@pytest.mark.slow
+def test_scaling_table_and_plot(capture_dir, tmp_path, capsys):
+    import cv2
+
+    from avatarbooth.cli import main
+
+    png = tmp_path / "scaling.png"
+    assert main(["bench", "scaling", "--sizes", f"1={capture_dir}", f"2={capture_dir}@1.4", "--subjects", "1", "2",
+                 "--repeats", "1", "--plot", str(png), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    rows = doc["rows"]
+    assert {(r["subjects"], r["decode"]) for r in rows} == {(n, p) for n in (1, 2) for p in ("full", "purpose")}
+    assert len({r["megapixels"] for r in rows}) == 2
+    assert all(r["wall_ms"] > 0 and r["peak_rss_mb"] > 0 for r in rows)
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[1] > 500
+
+
+def test_scaling_rejects_a_bad_size_argument(capsys):
+    from avatarbooth.cli import main
+
+    assert main(["bench", "scaling", "--sizes", "18"]) == 2
+    assert "LABEL=FOLDER" in capsys.readouterr().err
