@@ -112,7 +112,7 @@ def plot_scaling(rows: list[dict], png: str | Path) -> Path:
     line per photo size and decode path (solid: purpose, thin: naive)."""
     import cv2
 
-    W, H, pad = 1100, 460, 60
+    W, H, pad = 1100, 490, 60
     img = np.full((H, W, 3), 255, np.uint8)
     ns = sorted({r["subjects"] for r in rows})
     sizes = sorted({r["megapixels"] for r in rows})
@@ -149,7 +149,7 @@ def plot_scaling(rows: list[dict], png: str | Path) -> Path:
     for si, mp in enumerate(sizes):
         cv2.putText(img, f"{mp:g} MP", (W - 170, pad + 20 + 20 * si), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                     colours[si % len(colours)], 2, cv2.LINE_AA)
-    cv2.putText(img, "thick: decode for the purpose, thin: naive full decode", (pad, H - 8),
+    cv2.putText(img, "thick: decode for the purpose, thin: naive full decode", (pad, 18),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     png = Path(png)
     png.parent.mkdir(parents=True, exist_ok=True)
