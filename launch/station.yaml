@@ -70,18 +70,13 @@ nodes:
 
   - name: face_fitter
     module: avatarbooth.nodes.face_fitter.node:FaceFitter
-    params:
-      nice: 5                    # CPU priority below the landmark detector's: its preview first
 
   - name: texture_builder
     module: avatarbooth.nodes.texture_builder.node:TextureBuilder
-    params:
-      nice: 5                    # CPU priority below the landmark detector's: its preview first
 
   - name: body_fitter
     module: avatarbooth.nodes.body_fitter.node:BodyFitter
     params:
-      nice: 5                    # CPU priority below the landmark detector's: its preview first
       limits: {}                 # QA limits (advice only), see nodes/body_fitter.py
       gender: {method: onnx}     # or fisherfaces (train it with `avatarbooth stage gender-train`)
       # named presets for the rare subject the depth fit cannot serve (paper §7); chosen per
@@ -93,7 +88,6 @@ nodes:
   - name: exporter
     module: avatarbooth.nodes.exporter.node:Exporter
     params:
-      nice: 5                    # CPU priority below the landmark detector's: its preview first
       out_dir: ${out}
       store: ${store}            # to name the subject in the sidecar
       helmet: true

@@ -335,8 +335,8 @@ def main(argv=None) -> int:
         cls = resolve_node_class(spec["node"])
         node = cls(spec.get("params") or {}, name=spec.get("name"), replica=int(spec.get("replica", 0)))
         node.setup()
-        # ``nice: N`` (launch params) lowers this node's CPU priority: the stages after the
-        # landmarks yield the cores to the landmark detector, whose preview the operator waits for
+        # ``nice: N`` (launch params) lowers this node's CPU priority, e.g. for the stages after
+        # the landmarks to yield the cores to the landmark detector, whose preview the operator waits for
         if int(node.params.get("nice", 0) or 0) > 0:
             os.nice(int(node.params["nice"]))
     except Exception as exc:  # noqa: BLE001
