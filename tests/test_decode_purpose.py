@@ -15,13 +15,20 @@ from avatarbooth.nodes.landmark_detector.synthetic import planar_face_photos, sc
 
 
 @pytest.fixture(scope="module")
-def cal():
-    return scaled_calibration(station_calibration(), 4)
+def station():
+    """(calibration at 1/4 of the real size, the two JPEGs of a planar face photographed in it)."""
+    cal = scaled_calibration(station_calibration(), 4)
+    return cal, planar_face_photos(cal)
 
 
 @pytest.fixture(scope="module")
-def pair(cal):
-    return planar_face_photos(cal)
+def cal(station):
+    return station[0]
+
+
+@pytest.fixture(scope="module")
+def pair(station):
+    return station[1]
 
 
 def test_purpose_gives_the_naive_result(pair, cal):

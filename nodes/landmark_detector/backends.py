@@ -203,8 +203,8 @@ class DlibBackend:
         return self.detect_views(bgr.shape[:2], reduced, lambda x0, y0, x1, y1: cv2.cvtColor(
             bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY), timings)
 
-    def detect_views(self, shape: tuple[int, int], reduced, region, timings: dict | None = None) -> list[Face]:
-        """Faces with 68 points, largest first, from two views of one photo of ``shape`` (H, W):
+    def detect_views(self, size_hw: tuple[int, int], reduced, region, timings: dict | None = None) -> list[Face]:
+        """Faces with 68 points, largest first, from two views of one photo of ``size_hw`` (H, W):
         ``reduced(factor)`` -> the grey photo at 1/factor (detection), ``region(x0, y0, x1, y1)`` ->
         the full-resolution grey pixels of that box (the shape predictor)."""
         import time
@@ -217,7 +217,7 @@ class DlibBackend:
         scores: list = []
         factor = 1
         first = None
-        for factor in detection_factors(shape):
+        for factor in detection_factors(size_hw):
             small = reduced(factor)
             upsample = 1 if factor == 1 and max(small.shape) < 1000 else 0  # small photos: find small faces
             first = first or (factor, small, upsample)
@@ -249,7 +249,7 @@ class DlibBackend:
             # the predictor's pixel features lie within that region
             mx, my = (x1 - x0) // 2, (y1 - y0) // 2
             rx0, ry0 = max(0, x0 - mx), max(0, y0 - my)
-            rx1, ry1 = min(shape[1], x1 + mx + 1), min(shape[0], y1 + my + 1)
+            rx1, ry1 = min(size_hw[1], x1 + mx + 1), min(size_hw[0], y1 + my + 1)
             gray = region(rx0, ry0, rx1, ry1)
             shape = self.predictor(gray, dlib.rectangle(int(x0 - rx0), int(y0 - ry0), int(x1 - rx0), int(y1 - ry0)))
             pts = np.array([[p.x + rx0, p.y + ry0] for p in shape.parts()], dtype=np.float64)
