@@ -2,7 +2,7 @@
 # Sets up everything avatarbooth needs on a fresh machine, idempotently:
 # a virtual environment in .venv with the package and its test extras, the npm tools under
 # tools/js (Khronos glTF Validator, three.js, three-vrm, playwright-core) and, when running as
-# root on Debian, libturbojpeg0 (the landmark detector's JPEG decoder) and Chromium for the browser test. Quick when already done.
+# root on Debian, Chromium for the browser test. Quick when already done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -23,11 +23,6 @@ if [ -f tools/js/package.json ] && command -v npm >/dev/null; then
       npm install --prefix tools/js --no-audit --no-fund --loglevel=error
     fi
   fi
-fi
-if ! ldconfig -p 2>/dev/null | grep -q libturbojpeg && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
-  echo "setup: installing libturbojpeg0 (Debian package) for the landmark detector's JPEG decode" >&2
-  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libturbojpeg0 >/dev/null) ||
-    echo "setup: could not install libturbojpeg0; the landmark detector will say so" >&2
 fi
 if ! command -v chromium >/dev/null && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
   echo "setup: installing Chromium (Debian package) for the browser test" >&2

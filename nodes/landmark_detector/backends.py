@@ -208,12 +208,15 @@ class DlibBackend:
             return cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
 
         return self.detect_views(bgr.shape[:2], reduced, lambda x0, y0, x1, y1: cv2.cvtColor(
-            bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY), timings)
+            bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY), timings, full=lambda: bgr)
 
-    def detect_views(self, size_hw: tuple[int, int], reduced, region, timings: dict | None = None) -> list[Face]:
+    def detect_views(self, size_hw: tuple[int, int], reduced, region, timings: dict | None = None,
+                     full=None) -> list[Face]:
         """Faces with 68 points, largest first, from two views of one photo of ``size_hw`` (H, W):
         ``reduced(factor)`` -> the grey photo at 1/factor (detection), ``region(x0, y0, x1, y1)`` ->
-        the full-resolution grey pixels of that box (the shape predictor)."""
+        the full-resolution grey pixels of that box (the shape predictor), ``full()`` -> the whole
+        full-resolution BGR photo (only asked for when the HOG detector is unsure and MediaPipe's
+        detector is consulted; None disables that fallback)."""
         import time
 
         import dlib
@@ -243,11 +246,11 @@ class DlibBackend:
                         (r.bottom() + 1) * factor - 1)) for r in rects]
         scores = list(scores)
         sources = ["dlib"] * len(rects)
-        if self.fallback_detector and (not len(rects) or max(scores) < self.confident_score):
+        if self.fallback_detector and full is not None and (not len(rects) or max(scores) < self.confident_score):
             # no or only weak HOG responses (dark or side-lit faces, glasses, beards): MediaPipe's
             # detector and mesh give boxes for the faces no HOG box covers, dlib's shape model the
             # points (chosen by NME on annotated photos, docs/FACE_FIT.md "Landmarks")
-            for r, sc in zip(*mediapipe_boxes_for_dlib(bgr)):
+            for r, sc in zip(*mediapipe_boxes_for_dlib(full())):
                 if not any(_box_iou(r, q) > 0.3 for q in rects):
                     rects.append(r)
                     scores.append(sc)

@@ -4,8 +4,8 @@ Face detection needs only a coarse picture: :func:`decode_reduced_gray` asks lib
 a DCT-domain scaled decode (1/8, 1/4 or 1/2: the inverse DCT computes the smaller image from the
 low frequencies, so the full image is never made) in grey, the detector's input. The 68 points,
 the pupils and the texture's face crop need full resolution: :func:`decode_full` is one colour
-decode by libjpeg-turbo's TurboJPEG API (PyTurboJPEG over ``libturbojpeg``), about twice as
-fast as ``cv2.imdecode`` of the same file on our machine, and it runs only once a face was found.
+decode by simplejpeg (libjpeg-turbo, shipped inside its wheel), about 2.8× as fast as
+``cv2.imdecode`` of the same file on our machine, and it runs only once a face was found.
 A cropped decode of the face region was measured and rejected: libjpeg-turbo 2.1's only crop is
 the lossless transform (entropy-decode and re-encode the region), which took longer than the
 whole decode.
@@ -17,7 +17,6 @@ as :func:`avatarbooth.nodes.landmark_detector.backends.decode_image`.
 from __future__ import annotations
 
 import struct
-import threading
 
 import numpy as np
 
@@ -26,27 +25,6 @@ from .backends import LandmarkError
 #: reduction factor -> OpenCV flag of the DCT-domain scaled grey decode
 _REDUCED_GRAY = {1: "IMREAD_GRAYSCALE", 2: "IMREAD_REDUCED_GRAYSCALE_2", 4: "IMREAD_REDUCED_GRAYSCALE_4",
                  8: "IMREAD_REDUCED_GRAYSCALE_8"}
-
-_tj_lock = threading.Lock()
-_tj: list = []
-
-
-def turbojpeg():
-    """The TurboJPEG decoder (loaded once); LandmarkError saying what to install when absent."""
-    with _tj_lock:
-        if not _tj:
-            try:
-                from turbojpeg import TurboJPEG
-            except ImportError:
-                raise LandmarkError("the Python package PyTurboJPEG is not installed; run `bash tools/setup.sh` "
-                                    "(or `pip install 'PyTurboJPEG<2'`)") from None
-            try:
-                _tj.append(TurboJPEG())
-            except (OSError, RuntimeError) as exc:
-                raise LandmarkError(f"libturbojpeg cannot be loaded ({exc}); install it: Debian `apt-get install "
-                                    "libturbojpeg0`, macOS `brew install jpeg-turbo`") from None
-        return _tj[0]
-
 
 def check_jpeg(data, where: str) -> memoryview:
     """The bytes of a whole JPEG as a memoryview (no copy); LandmarkError for empty or truncated files."""
@@ -113,7 +91,7 @@ def decode_reduced_gray(data, factor: int, where: str = "photo") -> np.ndarray:
 
     OpenCV's ``IMREAD_REDUCED_GRAYSCALE_*`` (libjpeg-turbo's ``scale_denom``) applies the EXIF
     orientation itself. Measured against PyTurboJPEG's ``scaling_factor`` on an 18 MP photo: the same
-    time (≈ 1/8 of a full colour ``cv2.imdecode``), so the one without a copy of the bytes is used.
+    time (≈ 1/8 of a full colour ``cv2.imdecode``).
     """
     import cv2
 
@@ -124,14 +102,34 @@ def decode_reduced_gray(data, factor: int, where: str = "photo") -> np.ndarray:
     return img
 
 
-def decode_full(data, where: str = "photo") -> np.ndarray:
-    """(H, W, 3) uint8 BGR of a JPEG at full resolution, EXIF orientation applied (TurboJPEG)."""
+def jpeg_size(data, where: str = "photo") -> tuple[int, int]:
+    """(width, height) of a JPEG as stored (before the EXIF orientation), from its header alone."""
+    import simplejpeg
+
     mv = check_jpeg(data, where)
-    tj = turbojpeg()
     try:
-        w, h, _, _ = tj.decode_header(mv)
-        img = tj.decode(mv) if w > 0 and h > 0 else None   # no image in it: decode would only warn
-    except OSError as exc:
+        h, w, _, _ = simplejpeg.decode_jpeg_header(mv)
+    except ValueError as exc:
+        raise LandmarkError(f"{where}: not a readable JPEG ({exc}); the file is corrupt — capture again") from None
+    if w <= 0 or h <= 0:
+        raise LandmarkError(f"{where}: not a readable JPEG (no image in it); the file is corrupt — capture again")
+    return int(w), int(h)
+
+
+def decode_full(data, where: str = "photo") -> np.ndarray:
+    """(H, W, 3) uint8 BGR of a JPEG at full resolution, EXIF orientation applied.
+
+    simplejpeg (libjpeg-turbo, bundled in its wheel) decodes straight into BGR: on an 18 MP photo
+    40 ms against 113 ms for ``cv2.imdecode``, with the same pixels (both are libjpeg-turbo with
+    the same IDCT and upsampling).
+    """
+    import simplejpeg
+
+    mv = check_jpeg(data, where)
+    try:
+        h, w, _, _ = simplejpeg.decode_jpeg_header(mv)
+        img = simplejpeg.decode_jpeg(mv, colorspace="BGR") if w > 0 and h > 0 else None
+    except ValueError as exc:
         raise LandmarkError(f"{where}: not a readable JPEG ({exc}); the file is corrupt — capture again") from None
     if img is None or img.shape[:2] != (h, w):
         raise LandmarkError(f"{where}: not a readable JPEG (no image in it); the file is corrupt — capture again")

@@ -92,15 +92,10 @@ def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict):
     pupils and the texture's crop."""
     import cv2
 
-    from .decode import check_jpeg, decode_full, decode_reduced_gray, exif_orientation, turbojpeg
+    from .decode import check_jpeg, decode_full, decode_reduced_gray, exif_orientation, jpeg_size
 
     mv = check_jpeg(data, where)
-    try:
-        w, h, _, _ = turbojpeg().decode_header(mv)
-    except OSError as exc:
-        raise LandmarkError(f"{where}: not a readable JPEG ({exc}); the file is corrupt — capture again") from None
-    if w <= 0 or h <= 0:
-        raise LandmarkError(f"{where}: not a readable JPEG (no image in it); the file is corrupt — capture again")
+    w, h = jpeg_size(mv, where)
     size = (h, w) if exif_orientation(mv) in (5, 6, 7, 8) else (w, h)
     _check_size(size, where, expected_size)
     full: list = []
@@ -112,14 +107,17 @@ def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict):
         spent["reduced"] += time.perf_counter() - t
         return img
 
-    def region(x0, y0, x1, y1):
+    def full_bgr():
         if not full:
             t = time.perf_counter()
             full.append(decode_full(mv, where))
             spent["full"] += time.perf_counter() - t
-        return cv2.cvtColor(full[0][y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
+        return full[0]
 
-    faces = get_backend("dlib").detect_views((size[1], size[0]), reduced, region, timings)
+    def region(x0, y0, x1, y1):
+        return cv2.cvtColor(full_bgr()[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
+
+    faces = get_backend("dlib").detect_views((size[1], size[0]), reduced, region, timings, full=full_bgr)
     timings["decode_reduced_ms"] = 1000 * spent["reduced"]
     timings["decode_full_ms"] = 1000 * spent["full"]
     timings["decode_ms"] = timings["decode_reduced_ms"] + timings["decode_full_ms"]
