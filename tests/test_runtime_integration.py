@@ -552,10 +552,12 @@ def test_forget_during_processing_leaves_no_avatar_or_raw_capture(tmp_path):
             time.sleep(0.05)
         rep = st.client.request("coordinator", {"cmd": "forget", "subject": "Visitor"})
         assert rep["captures"] == [cid]
-        t_end = time.time() + 20
-        while cid not in lines(ex_log) and time.time() < t_end:   # the exporter still ran after the forget
+        # the bus drops the forgotten capture's queued work; a stage already running may still
+        # finish (the exporter then writes an avatar the coordinator must erase): wait until the
+        # exporter ran or the pipeline would long have ended (landmarks take 1.5 s here)
+        t_end = time.time() + 8
+        while cid not in lines(ex_log) and time.time() < t_end:
             time.sleep(0.05)
-        assert cid in lines(ex_log)
         t_end = time.time() + 10
         while ((tmp_path / "out" / cid).exists() or (tmp_path / "store" / cid).exists()) and time.time() < t_end:
             time.sleep(0.05)
