@@ -23,6 +23,10 @@ CALIBRATION_VERSION = 1
 STEREO_NAMES = ("c1", "c2")
 
 
+#: the longest image side a calibration may declare, in pixels (a DSLR is ~6000; more is a corrupt file)
+MAX_IMAGE_SIDE = 100_000
+
+
 class CalibrationError(ValueError):
     """A calibration file or dictionary does not match the format; the message names the field."""
 
@@ -115,7 +119,7 @@ class Camera:
             if key not in d:
                 raise CalibrationError(f"{where}.{key} is missing")
         size = _array(d["image_size"], (2,), f"{where}.image_size")
-        if np.any(size <= 0) or np.any(size != np.round(size)):
+        if np.any(size <= 0) or np.any(size != np.round(size)) or np.any(size > MAX_IMAGE_SIDE):
             raise CalibrationError(f"{where}.image_size must be two positive integers [w, h], got {d['image_size']}")
         K = _array(d["K"], (3, 3), f"{where}.K")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-9 or np.any(K[2, :2] != 0):
@@ -134,7 +138,7 @@ class Camera:
 def _array(value, shape: tuple[int, ...], where: str) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):   # OverflowError: an integer beyond float range
         raise CalibrationError(f"{where} must be numbers of shape {list(shape)}") from None
     if a.shape != shape:
         raise CalibrationError(f"{where} must have shape {list(shape)}, got {list(a.shape)}")
@@ -187,11 +191,11 @@ class Calibration:
     def load(cls, path: str | os.PathLike) -> "Calibration":
         path = Path(path)
         try:
-            d = json.loads(path.read_text())
+            d = json.loads(path.read_bytes())
         except FileNotFoundError:
             raise CalibrationError(f"{path}: no calibration file; run `avatarbooth calibrate stereo` or copy one in") from None
-        except json.JSONDecodeError as exc:
-            raise CalibrationError(f"{path}: not valid JSON ({exc})") from None
+        except (ValueError, RecursionError) as exc:   # JSONDecodeError and UnicodeDecodeError are ValueErrors
+            raise CalibrationError(f"{path}: not valid JSON ({str(exc)[:200]})") from None
         try:
             return cls.from_dict(d)
         except CalibrationError as exc:

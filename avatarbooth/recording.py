@@ -23,8 +23,11 @@ from pathlib import Path
 import numpy as np
 
 from avatarbooth.cameras import Calibration, CalibrationError, write_json_atomic
+from avatarbooth.imagesize import check_declared_size
 
 DEPTH_SHAPE = (424, 512)  # (height, width) of a Kinect-v2-style depth map
+#: the largest depth map a reader accepts (a depth sensor gives well under 1 MP; 16 MP is a corrupt header)
+MAX_DEPTH_PIXELS = 4096 * 4096
 
 
 class RecordingError(ValueError):
@@ -84,7 +87,11 @@ def decode_depth_png(data: bytes, where: str = "depth.png") -> np.ndarray:
     """16-bit single-channel PNG bytes -> (H, W) uint16 millimetres."""
     import cv2
 
-    arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    check_declared_size(data, MAX_DEPTH_PIXELS, where, RecordingError)
+    try:
+        arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    except cv2.error:
+        arr = None
     if arr is None:
         raise RecordingError(f"{where}: not a readable PNG (empty or corrupt file); record the capture again")
     if arr.dtype != np.uint16 or arr.ndim != 2:
@@ -130,10 +137,7 @@ def read_capture(folder: str | os.PathLike) -> Capture:
             raise RecordingError(f"{folder}: {name} is missing; this folder is not a complete capture")
         return p
 
-    try:
-        meta = json.loads(need("capture.json").read_text())
-    except json.JSONDecodeError as exc:
-        raise RecordingError(f"{folder}/capture.json: not valid JSON ({exc})") from None
+    meta = read_json(need("capture.json"))
     if not isinstance(meta, dict):
         raise RecordingError(f"{folder}/capture.json: expected a JSON object")
     meta.setdefault("capture_id", folder.name)
@@ -147,8 +151,18 @@ def read_capture(folder: str | os.PathLike) -> Capture:
     background = decode_depth_png(need("background.png").read_bytes(), f"{folder}/background.png")
     truth = None
     if (folder / "truth.json").is_file():
-        truth = json.loads((folder / "truth.json").read_text())
+        truth = read_json(folder / "truth.json")
+        if not isinstance(truth, dict):
+            raise RecordingError(f"{folder}/truth.json: expected a JSON object")
     return Capture(meta, calibration, c1, c2, depth, background, truth, folder)
+
+
+def read_json(path: str | os.PathLike):
+    """A JSON file of a capture folder, RecordingError naming it when it is not UTF-8 JSON."""
+    try:
+        return json.loads(Path(path).read_bytes())
+    except (ValueError, RecursionError) as exc:   # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise RecordingError(f"{path}: not valid JSON ({str(exc)[:200]}); restore the file or record the capture again") from None
 
 
 def list_captures(root: str | os.PathLike) -> list[Path]:

@@ -11,6 +11,7 @@ shape, wrong field types each raise :class:`MessageError` naming the problem.
 """
 from __future__ import annotations
 
+import math
 import time
 import uuid
 
@@ -157,16 +158,15 @@ def decode(frames, materialize: bool = True):
         used.add(idx)
         buf = _buf(extra[idx])
         if isinstance(spec, ArraySpec):
-            try:
-                dtype = np.dtype(ref.get("dtype"))
-                shape = tuple(int(s) for s in ref.get("shape"))
-            except (TypeError, ValueError):
-                raise MessageError(f"{env.schema}.{name}: bad dtype/shape {ref.get('dtype')!r} {ref.get('shape')!r}") from None
+            dtype, shape = _array_header(ref)
+            if dtype is None or shape is None:
+                raise MessageError(f"{env.schema}.{name}: bad dtype/shape {ref.get('dtype')!r:.40} {ref.get('shape')!r:.80}; "
+                                   f"expected a dtype string and a list of non-negative integers")
             if dtype.newbyteorder("=") != spec.dtype.newbyteorder("=") or dtype.byteorder not in ("=", "|", "<" if np.little_endian else ">"):
                 raise MessageError(f"{env.schema}.{name}: expected {spec.describe()}, got dtype {dtype.str}")
             if not spec.check_shape(shape):
                 raise MessageError(f"{env.schema}.{name}: expected {spec.describe()}, got shape {shape}")
-            n = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            n = math.prod(shape) * dtype.itemsize   # exact: no int64 wrap-around
             if buf.nbytes != n:
                 raise MessageError(f"truncated {env.schema}.{name}: {spec.describe()} {shape} needs {n} bytes, frame has {buf.nbytes}")
             raw[name] = np.frombuffer(buf, dtype=spec.dtype).reshape(shape).copy() if materialize else np.empty((0,) * len(shape), spec.dtype)
@@ -184,6 +184,23 @@ def decode(frames, materialize: bool = True):
     except MessageError:
         raise
     return env, msg
+
+
+#: largest array dimension accepted off the wire (a 2^31 dimension is a corrupt header, not an image)
+MAX_DIM = 1 << 31
+
+
+def _array_header(ref: dict):
+    """(np.dtype | None, shape tuple | None) of a frame reference; None where it is not well formed."""
+    text, shape = ref.get("dtype"), ref.get("shape")
+    try:
+        dtype = np.dtype(text) if isinstance(text, str) and 0 < len(text) <= 8 else None
+    except (TypeError, ValueError, SyntaxError):
+        dtype = None
+    if not isinstance(shape, list) or len(shape) > 8 or not all(
+            isinstance(d, int) and not isinstance(d, bool) and 0 <= d < MAX_DIM for d in shape):
+        shape = None
+    return dtype, (tuple(shape) if shape is not None else None)
 
 
 def _check_fields(cls, raw, env):

@@ -155,8 +155,13 @@ CLASS_GET_DEVICE_STATUS = 0x67
 CANCEL_CODE = 0x4001
 
 
-class PTPFormatError(ValueError):
-    """Bytes that do not form the PTP structure they were read as."""
+class PTPError(RuntimeError):
+    """Any failure of a PTP exchange (``ptp_usb`` raises the transport's kinds of it)."""
+
+
+class PTPFormatError(PTPError, ValueError):
+    """Bytes that do not form the PTP structure they were read as (a PTPError, so a camera sending
+    a malformed dataset is handled like any other failed exchange)."""
 
 
 # --- containers ------------------------------------------------------------------------------
@@ -251,8 +256,12 @@ class _Reader:
         raw = self.buf[self.pos:self.pos + 2 * n]
         if len(raw) < 2 * n:
             raise PTPFormatError(f"{self.where}: truncated PTP string at byte {self.pos}")
+        try:
+            text = raw.decode("utf-16-le")
+        except UnicodeDecodeError:
+            raise PTPFormatError(f"{self.where}: the PTP string at byte {self.pos} is not UTF-16") from None
         self.pos += 2 * n
-        return raw.decode("utf-16-le").rstrip("\x00")
+        return text.rstrip("\x00")
 
     def array16(self) -> list[int]:
         n = self.take("I")

@@ -21,8 +21,7 @@ from dataclasses import dataclass
 from avatarbooth.devices import ptp_codec as pc
 
 
-class PTPError(RuntimeError):
-    """Any failure of a PTP exchange."""
+PTPError = pc.PTPError   # any failure of a PTP exchange (defined beside the codec's PTPFormatError)
 
 
 class PTPResponseError(PTPError):

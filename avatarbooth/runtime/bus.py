@@ -527,8 +527,8 @@ class Bus:
         if w is not None:
             w.last_seen = time.time()
             try:
-                w.stats = json.loads(f[3]) if len(f) > 3 else {}
-            except ValueError:
+                w.stats = P.parse_stats(f[3]) if len(f) > 3 else {}
+            except P.ProtocolError:
                 pass
             self.publish_heartbeat(w)
         self.hb.send_multipart([ident, P.HB, b"ok" if w is not None else b"unknown"])
@@ -558,10 +558,8 @@ class Bus:
             self.on_done(key, f[2].bytes)
         elif cmd == P.HELLO and len(f) > 2:
             try:
-                info = json.loads(f[2].bytes)
-                if not isinstance(info, dict) or "node" not in info:
-                    raise ValueError("HELLO needs a JSON object with at least 'node'")
-            except ValueError as exc:
+                info = P.parse_hello(f[2].bytes)
+            except P.ProtocolError as exc:
                 self._send(key, [P.NACK, b"", f"bad HELLO: {exc}".encode()])
                 return
             self.on_hello(key, info)

@@ -534,6 +534,8 @@ def inject(endpoints: dict, frames_iter, rate: float = 0.0, curve: dict | None =
 
 
 def cmd_replay(args) -> int:
+    from avatarbooth.recording import RecordingError
+
     from .mcaprec import read_recording
 
     path = Path(args.recording)
@@ -541,8 +543,8 @@ def cmd_replay(args) -> int:
         return _err(f"replay: {path}: no such recording")
     try:
         records = list(read_recording(path))
-    except Exception as exc:  # noqa: BLE001 — mcap raises several types for a bad file
-        return _err(f"replay: {path}: not a readable MCAP recording ({exc})")
+    except RecordingError as exc:
+        return _err(f"replay: {exc}")
     replaced = set(args.replace or [])
     if replaced:
         chosen = [r for r in records if r[1].get("producer") in replaced]

@@ -76,14 +76,51 @@ class McapRecorder:
 
 
 def read_recording(path: str | os.PathLike, topics=None):
-    """Yield (log_time_s, envelope dict, frames list) of every recorded message in time order."""
+    """Yield (log_time_s, envelope dict, frames list) of every recorded message in time order.
+
+    A file that is not an MCAP recording of this format raises RecordingError naming the file and
+    the message number (the envelope and body inside are checked by the codec when replayed).
+    """
     from mcap.reader import make_reader
 
+    from avatarbooth.recording import RecordingError
+
     with open(path, "rb") as fh:
-        reader = make_reader(fh)
-        for schema, channel, message in reader.iter_messages(topics=list(topics) if topics else None, log_time_order=True):
-            rec = _dec.decode(message.data)
-            yield message.log_time / 1e9, rec["envelope"], to_frames(rec)
+        try:
+            reader = make_reader(fh)
+            messages = reader.iter_messages(topics=list(topics) if topics else None, log_time_order=True)
+        except Exception as exc:  # noqa: BLE001 - the mcap library's errors (McapError, struct.error, ...) for a bad file
+            raise RecordingError(f"{path}: not a readable MCAP recording ({type(exc).__name__}: {str(exc)[:200]})") from None
+        i = 0
+        while True:
+            try:
+                item = next(messages, None)
+            except Exception as exc:  # noqa: BLE001 - as above: a corrupt record, chunk or index
+                raise RecordingError(f"{path}: message {i} cannot be read ({type(exc).__name__}: {str(exc)[:200]}); "
+                                     f"the recording is corrupt — record it again") from None
+            if item is None:
+                return
+            message = item[2]
+            yield message.log_time / 1e9, *_record(message.data, f"{path}: message {i}")
+            i += 1
+
+
+def _record(data: bytes, where: str) -> tuple[dict, list[bytes]]:
+    """One MCAP message's data -> (envelope dict, wire frames); RecordingError naming the field."""
+    from avatarbooth.recording import RecordingError
+
+    try:
+        rec = _dec.decode(data)
+    except msgspec.DecodeError as exc:
+        raise RecordingError(f"{where}: not msgpack ({exc})") from None
+    if not isinstance(rec, dict):
+        raise RecordingError(f"{where}: expected a map of envelope, body and frames")
+    for key, kind in (("envelope", dict), ("body", dict), ("frames", list)):
+        if not isinstance(rec.get(key, [] if key == "frames" else None), kind):
+            raise RecordingError(f"{where}: {key} must be a {'map' if kind is dict else 'list'}")
+    if not all(isinstance(f, bytes) for f in rec.get("frames", [])):
+        raise RecordingError(f"{where}: frames must be binary")
+    return rec["envelope"], to_frames(rec)
 
 
 def to_frames(rec: dict) -> list[bytes]:

@@ -41,6 +41,72 @@ ENDPOINT_NAMES = ("work", "hb", "ctl", "pub", "coordinator")
 IPC_PATH_MAX = 107
 
 
+class ProtocolError(ValueError):
+    """A bus control frame (HELLO, WORK header, heartbeat stats) that does not match the protocol;
+    the text names the frame and the field."""
+
+
+#: a HELLO's fields: name -> (accepted types, required); inputs/outputs are lists of schema names
+_HELLO_FIELDS = {"node": (str, True), "group": (str, False), "replica": (int, False), "pid": (int, False),
+                 "inputs": (list, False), "outputs": (list, False), "join": (bool, False), "window": (int, False),
+                 "join_deadline_s": ((int, float, type(None)), False)}
+#: the most work items one replica may hold at once (credit window)
+MAX_WINDOW = 1024
+
+
+def _json_frame(frame: bytes, what: str):
+    import json
+
+    try:
+        return json.loads(bytes(frame))
+    except (ValueError, RecursionError) as exc:   # UnicodeDecodeError is a ValueError
+        raise ProtocolError(f"{what}: not JSON ({exc})") from None
+
+
+def parse_hello(frame: bytes) -> dict:
+    """A HELLO frame -> its checked JSON object (see the table above); ProtocolError naming the field."""
+    info = _json_frame(frame, "HELLO")
+    if not isinstance(info, dict):
+        raise ProtocolError(f"HELLO must be a JSON object, got {type(info).__name__}")
+    for name, (types, required) in _HELLO_FIELDS.items():
+        if name not in info:
+            if required:
+                raise ProtocolError(f"HELLO.{name} is missing")
+            continue
+        v = info[name]
+        if not isinstance(v, types) or (types is int and isinstance(v, bool)):
+            raise ProtocolError(f"HELLO.{name} has the wrong type ({type(v).__name__})")
+        if isinstance(v, list) and not all(isinstance(x, str) for x in v):
+            raise ProtocolError(f"HELLO.{name} must be a list of schema names")
+    if not info["node"]:
+        raise ProtocolError("HELLO.node is empty")
+    if not 1 <= info.get("window", 1) <= MAX_WINDOW:
+        raise ProtocolError(f"HELLO.window must be 1..{MAX_WINDOW}, got {info['window']}")
+    if not 0 <= info.get("replica", 0) < 1 << 31 or not 0 <= info.get("pid", 0) < 1 << 31:
+        raise ProtocolError("HELLO.replica and HELLO.pid must be non-negative 32-bit integers")
+    return info
+
+
+def parse_work_header(frame: bytes, n_frames: int) -> list[int]:
+    """A WORK item's JSON header -> the frame count of each part; they must add up to ``n_frames``."""
+    header = _json_frame(frame, "WORK header")
+    parts = header.get("parts") if isinstance(header, dict) else None
+    if not isinstance(parts, list) or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 2 for c in parts):
+        raise ProtocolError("WORK header.parts must be a list of frame counts (at least 2 each)")
+    if sum(parts) != n_frames:
+        raise ProtocolError(f"WORK header.parts adds up to {sum(parts)} frames, the item has {n_frames}")
+    return parts
+
+
+def parse_stats(frame: bytes) -> dict:
+    """A heartbeat's JSON stats -> a flat dict of numbers and short strings (anything else dropped)."""
+    stats = _json_frame(frame, "HB stats")
+    if not isinstance(stats, dict):
+        raise ProtocolError(f"HB stats must be a JSON object, got {type(stats).__name__}")
+    return {str(k)[:64]: v for k, v in stats.items()
+            if isinstance(v, (int, float, bool)) or (isinstance(v, str) and len(v) <= 256)}
+
+
 def default_run_dir() -> Path:
     """Where a station keeps its sockets and state file: $AVATARBOOTH_RUN or /tmp/avatarbooth-$UID."""
     env = os.environ.get("AVATARBOOTH_RUN")

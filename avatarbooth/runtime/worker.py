@@ -207,10 +207,9 @@ class Runtime:
     def handle_work(self, frames) -> None:
         work_id = frames[1].bytes
         try:
-            header = json.loads(frames[2].bytes)
-            counts = [int(c) for c in header["parts"]]
-        except (ValueError, KeyError, TypeError, IndexError):
-            self.logger("malformed WORK frame from the bus; ignored", level="error")
+            counts = P.parse_work_header(frames[2].bytes, len(frames) - 3)
+        except P.ProtocolError as exc:
+            self.logger(f"malformed WORK frame from the bus ({exc}); ignored", level="error")
             return
         rest = frames[3:]
         inputs, envelopes, bad = {}, {}, None

@@ -9,7 +9,6 @@ Shared helpers: read a DepthFrame from a capture folder, write one into the capt
 """
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -25,7 +24,7 @@ class DepthRecordingError(ValueError):
 def depth_frame_from_folder(folder: str | os.PathLike) -> DepthFrame:
     """depth.png, background.png, calibration.json["depth"] of a capture folder -> DepthFrame."""
     from avatarbooth.cameras import Calibration, CalibrationError
-    from avatarbooth.recording import RecordingError, decode_depth_png
+    from avatarbooth.recording import RecordingError, decode_depth_png, read_json
 
     folder = Path(folder)
     if not folder.is_dir():
@@ -44,9 +43,9 @@ def depth_frame_from_folder(folder: str | os.PathLike) -> DepthFrame:
     serial = calibration.depth.serial
     if (folder / "capture.json").is_file():
         try:
-            meta = json.loads((folder / "capture.json").read_text())
+            meta = read_json(folder / "capture.json")
             serial = str((meta.get("serials") or {}).get("depth", serial))
-        except (ValueError, AttributeError):
+        except (RecordingError, AttributeError):
             pass
     return DepthFrame(depth=depth, background=background, depth_camera=calibration.depth.to_dict(), serial=serial)
 

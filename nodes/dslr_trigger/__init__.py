@@ -15,7 +15,7 @@ import os
 from pathlib import Path
 
 from avatarbooth.messages import StereoPair
-from avatarbooth.recording import write_bytes_atomic
+from avatarbooth.recording import RecordingError, read_json, write_bytes_atomic
 from avatarbooth.runtime import Node, StageFailure
 
 
@@ -40,9 +40,11 @@ def stereo_pair_from_folder(folder: str | os.PathLike) -> StereoPair:
     meta = {}
     if (folder / "capture.json").is_file():
         try:
-            meta = json.loads((folder / "capture.json").read_text())
-        except ValueError as exc:
-            raise StereoRecordingError(f"{folder}/capture.json: not valid JSON ({exc})") from None
+            meta = read_json(folder / "capture.json")
+        except RecordingError as exc:
+            raise StereoRecordingError(str(exc)) from None
+        if not isinstance(meta, dict):
+            raise StereoRecordingError(f"{folder}/capture.json: expected a JSON object")
     serials = meta.get("serials") if isinstance(meta.get("serials"), dict) else {}
     return StereoPair(c1_jpeg=(folder / "c1.jpg").read_bytes(), c2_jpeg=(folder / "c2.jpg").read_bytes(),
                       calibration=calibration, serials={k: str(v) for k, v in serials.items() if k in ("c1", "c2")},

@@ -30,6 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
+from avatarbooth.imagesize import check_declared_size
+
 BACKENDS = ("dlib", "mediapipe")
 N_POINTS = 68
 #: outer eye corners (0-based), the NME normaliser and the head-pose points with the nose base
@@ -72,6 +74,10 @@ class Face:
 
 # ----------------------------------------------------------------------------- decoding
 
+#: the largest photo decoded (the station's DSLRs give 18 MP; a bigger header is a corrupt file)
+MAX_PHOTO_PIXELS = 100_000_000
+
+
 def decode_image(data: bytes, where: str = "photo") -> np.ndarray:
     """JPEG (or PNG/PPM) bytes -> (H, W, 3) uint8 BGR, EXIF orientation applied.
 
@@ -88,7 +94,11 @@ def decode_image(data: bytes, where: str = "photo") -> np.ndarray:
     if is_jpeg and not data.rstrip(b"\x00")[-2:] == b"\xff\xd9":
         raise LandmarkError(f"{where}: the JPEG is truncated (no end-of-image marker, {len(data)} bytes); "
                             "the transfer from the camera was cut off — capture again")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    check_declared_size(data, MAX_PHOTO_PIXELS, where, LandmarkError)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:
+        img = None
     if img is None:
         kind = "JPEG" if is_jpeg else "image (not a JPEG)"
         raise LandmarkError(f"{where}: not a readable {kind}; the file is corrupt — capture again")
