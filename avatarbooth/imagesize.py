@@ -1,13 +1,16 @@
-"""The pixel size a PNG or JPEG declares in its header, read without decoding it.
+"""Checks of a PNG or JPEG's header and structure, made before the bytes reach the decoder.
 
 A decoder allocates the whole image the header declares before it reads a single row, and fills
 what a truncated or corrupt file lacks; so a 100-byte file declaring 30000 × 30000 pixels costs
-gigabytes. Readers of bytes from outside (photos, depth frames) check the declared size against
-what the station can produce first, with :func:`check_declared_size`.
+gigabytes. And OpenCV's PNG reader loops, allocating without bound, on a chunk whose length runs
+past the end of the data. Readers of bytes from outside (photos, depth frames, face textures)
+call :func:`check_image_header` first: the declared size against what the station can produce,
+and a PNG's chunk list (lengths within the data, CRCs, IHDR first, IEND last).
 """
 from __future__ import annotations
 
 import struct
+import zlib
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: JPEG start-of-frame markers (SOF0..SOF15 without DHT 0xC4, JPG 0xC8, DAC 0xCC)
@@ -48,8 +51,33 @@ def declared_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def check_declared_size(data: bytes, max_pixels: int, where: str, error: type[Exception]) -> None:
-    """Raise ``error`` naming ``where`` when the header declares more than ``max_pixels`` pixels."""
+def png_chunk_problem(data: bytes) -> str | None:
+    """What is wrong with a PNG's chunk list (None if it is well formed up to IEND)."""
+    data = memoryview(data)
+    pos, first = 8, True
+    while True:
+        if pos + 12 > len(data):
+            return f"the data ends inside a chunk header at byte {pos} (no IEND chunk)"
+        length, kind = struct.unpack_from(">I4s", data, pos)
+        if pos + 12 + length > len(data):
+            return f"chunk {kind!r} at byte {pos} declares {length} bytes, beyond the end of the data"
+        (crc,) = struct.unpack_from(">I", data, pos + 8 + length)
+        if zlib.crc32(data[pos + 4:pos + 8 + length]) != crc:
+            return f"chunk {kind!r} at byte {pos} fails its CRC"
+        if first and kind != b"IHDR":
+            return "the first chunk is not IHDR"
+        if kind == b"IEND":
+            return None
+        pos, first = pos + 12 + length, False
+
+
+def check_image_header(data: bytes, max_pixels: int, where: str, error: type[Exception]) -> None:
+    """Raise ``error`` naming ``where`` when the header declares more than ``max_pixels`` pixels,
+    or a PNG's chunks are not well formed."""
+    if bytes(data[:8]) == PNG_SIGNATURE:
+        problem = png_chunk_problem(data)
+        if problem:
+            raise error(f"{where}: not a readable PNG ({problem}); the file is corrupt")
     size = declared_size(data)
     if size is not None and size[0] * size[1] > max_pixels:
         raise error(f"{where}: the image declares {size[0]} × {size[1]} pixels, more than the "

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from avatarbooth.cameras import Calibration, CalibrationError, write_json_atomic
-from avatarbooth.imagesize import check_declared_size
+from avatarbooth.imagesize import check_image_header
 
 DEPTH_SHAPE = (424, 512)  # (height, width) of a Kinect-v2-style depth map
 #: the largest depth map a reader accepts (a depth sensor gives well under 1 MP; 16 MP is a corrupt header)
@@ -87,7 +87,7 @@ def decode_depth_png(data: bytes, where: str = "depth.png") -> np.ndarray:
     """16-bit single-channel PNG bytes -> (H, W) uint16 millimetres."""
     import cv2
 
-    check_declared_size(data, MAX_DEPTH_PIXELS, where, RecordingError)
+    check_image_header(data, MAX_DEPTH_PIXELS, where, RecordingError)
     try:
         arr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     except cv2.error:

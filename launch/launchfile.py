@@ -91,6 +91,8 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
         run = Path(run_dir or st.get("run_dir") or (P.default_run_dir() / name))
         out_dir = Path(out or st.get("out") or "out").resolve()
         store_dir = Path(store or st.get("store") or "captures").resolve()
+        if any("\0" in str(p) for p in (run, out_dir, store_dir)):
+            raise ValueError("a folder name holds a NUL byte")
         endpoints = P.ipc_endpoints(run)
     except (TypeError, ValueError) as exc:   # a folder that is not a path (a list, a NUL byte, too long for ipc)
         raise LaunchError(f"{path}: station.run_dir/out/store: {exc}") from None

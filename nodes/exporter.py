@@ -74,6 +74,9 @@ def _check_texture(face_texture, size: int, capture_id: str) -> np.ndarray:
     if isinstance(face_texture, (bytes, bytearray, memoryview)):
         import cv2
 
+        from avatarbooth.imagesize import check_image_header
+
+        check_image_header(bytes(face_texture), 4 * size * size, f"capture {capture_id}: the face texture", ExportError)
         img = cv2.imdecode(np.frombuffer(bytes(face_texture), np.uint8), cv2.IMREAD_COLOR)
         if img is None:
             raise ExportError(f"capture {capture_id}: the face texture is not a readable PNG/JPEG")

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avatarbooth.imagesize import check_declared_size
+from avatarbooth.imagesize import check_image_header
 
 BACKENDS = ("dlib", "mediapipe")
 N_POINTS = 68
@@ -94,7 +94,7 @@ def decode_image(data: bytes, where: str = "photo") -> np.ndarray:
     if is_jpeg and not data.rstrip(b"\x00")[-2:] == b"\xff\xd9":
         raise LandmarkError(f"{where}: the JPEG is truncated (no end-of-image marker, {len(data)} bytes); "
                             "the transfer from the camera was cut off — capture again")
-    check_declared_size(data, MAX_PHOTO_PIXELS, where, LandmarkError)
+    check_image_header(data, MAX_PHOTO_PIXELS, where, LandmarkError)
     try:
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     except cv2.error:
