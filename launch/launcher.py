@@ -112,7 +112,7 @@ class Launcher:
         """Fail before any process starts when a device node's device is missing, naming every one."""
         from avatarbooth.devices.preflight import device_problems
 
-        problems = device_problems([(cls, nd.params) for nd, cls in zip(self.station.nodes, classes)])
+        problems = device_problems([(cls, nd.params) for nd, cls in zip(self.station.nodes, classes) if not nd.remote])
         if problems:
             raise LaunchError(f"{self.station.path}: {len(problems)} device node(s) cannot start, nothing was started:\n  - "
                               + "\n  - ".join(problems))
@@ -138,20 +138,25 @@ class Launcher:
                     "heartbeat_s": float(b.get("heartbeat_s", 1.0)), "liveness": int(b.get("liveness", 3)),
                     "join_deadline_s": float(b.get("join_deadline_s", 60.0)), "max_attempts": int(b.get("max_attempts", 3)),
                     "groups": groups, "node": "bus", "curve": st.curve}
-        bus = Proc("bus", 0, bus_spec, restart="always", max_restarts=5, ready_timeout_s=20.0)
-        self.procs.append(bus)
-        self._spawn(bus)
-        self._wait_ready([bus])
+        if not st.attach:   # attached: the bus (and the nodes marked remote in its file) run on the bus host
+            bus = Proc("bus", 0, bus_spec, restart="always", max_restarts=5, ready_timeout_s=20.0)
+            self.procs.append(bus)
+            self._spawn(bus)
+            self._wait_ready([bus])
+        nodes = []
         for nd in st.nodes:
+            if nd.remote:       # started by the launcher of its own host; the bus queues its inputs meanwhile
+                continue
             for r in range(nd.replicas):
                 spec = {"node": nd.target, "name": nd.name, "group": nd.name, "replica": r, "params": nd.params,
                         "endpoints": st.endpoints, "heartbeat_s": bus_spec["heartbeat_s"], "window": nd.window,
                         "timeout_s": nd.timeout_s,
                         "curve": st.curve}
-                self.procs.append(Proc(nd.name, r, spec, nd.restart, nd.max_restarts, nd.ready_timeout_s, nd.env))
-        for p in self.procs[1:]:
+                nodes.append(Proc(nd.name, r, spec, nd.restart, nd.max_restarts, nd.ready_timeout_s, nd.env))
+        self.procs.extend(nodes)
+        for p in nodes:
             self._spawn(p)
-        self._wait_ready(self.procs[1:])
+        self._wait_ready(nodes)
         self.write_state()
         self.log(f"station {st.name} up: {len(self.procs)} processes, run dir {st.run_dir}, logs in {st.run_dir / 'logs'}")
 

@@ -47,6 +47,7 @@ class NodeSpec:
     window: int = 1
     env: dict = field(default_factory=dict)
     timeout_s: float | None = None      # health kill: a process() running longer exits the replica
+    remote: bool = False                # runs on another host (its launch file has station.attach): declared to the bus only
 
 
 @dataclass
@@ -61,6 +62,7 @@ class Station:
     nodes: list[NodeSpec]
     capture_deadline_s: float = 120.0
     curve: dict | None = None
+    attach: bool = False                # no bus here: the nodes join the bus of another host at ``endpoints``
 
 
 def resolve_launch_path(path: str | os.PathLike) -> Path:
@@ -103,6 +105,12 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
             endpoints[k] = P.check_endpoint(str(v), curve=bool(st.get("curve")))
         except ValueError as exc:
             raise LaunchError(f"{path}: endpoints.{k}: {exc}") from None
+    attach = st.get("attach", False)
+    if not isinstance(attach, bool):
+        raise LaunchError(f"{path}: station.attach must be true or false, got {attach!r:.80}")
+    if attach and not (doc.get("endpoints") and st.get("curve")):
+        raise LaunchError(f"{path}: station.attach joins the bus of another host: give its endpoints (work, hb) "
+                          f"and station.curve (keys made by `avatarbooth keys DIR --client-of SERVER_KEY`)")
     curve = st.get("curve") or None
     if curve is not None:
         if not isinstance(curve, dict) or not curve.get("keys"):
@@ -111,7 +119,9 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
             keys = Path(str(curve["keys"])).resolve()      # relative to the working directory, like out and store
         except (OSError, ValueError) as exc:
             raise LaunchError(f"{path}: station.curve.keys: {exc}") from None
-        for f in ("server.key", "server.key_secret", "client.key", "client.key_secret", "allowed"):
+        needed = ("server.key", "client.key", "client.key_secret") if attach else (
+            "server.key", "server.key_secret", "client.key", "client.key_secret", "allowed")
+        for f in needed:
             if not (keys / f).exists():
                 raise LaunchError(f"{path}: station.curve.keys: {keys / f} is missing; create the folder with `avatarbooth keys {keys}`")
         curve = {"keys": str(keys.resolve())}
@@ -146,6 +156,9 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
         restart = str(nd.get("restart", "on-failure"))
         if restart not in RESTART_POLICIES:
             raise LaunchError(f"{where}: restart must be one of {', '.join(RESTART_POLICIES)}, got {restart!r:.80}")
+        remote = nd.get("remote", False)
+        if not isinstance(remote, bool) or (remote and attach):
+            raise LaunchError(f"{where}: remote must be true or false (and only in the bus host's file), got {remote!r:.80}")
         replicas = nd.get("replicas", 1)
         if not isinstance(replicas, int) or isinstance(replicas, bool) or not 1 <= replicas <= MAX_REPLICAS:
             raise LaunchError(f"{where}: replicas must be a positive integer (at most {MAX_REPLICAS}), got {replicas!r:.80}")
@@ -158,13 +171,14 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
                               ready_timeout_s=_number(nd.get("ready_timeout_s", 120.0), f"{where}: ready_timeout_s"),
                               timeout_s=_number(nd["timeout_s"], f"{where}: timeout_s") if nd.get("timeout_s") else None,
                               window=int(_number(nd.get("window", 1), f"{where}: window", integer=True)),
-                              env={str(k): str(v) for k, v in _mapping(nd.get("env"), f"{where}: env").items()}))
+                              env={str(k): str(v) for k, v in _mapping(nd.get("env"), f"{where}: env").items()},
+                              remote=remote))
     bus = _mapping(doc.get("bus"), f"{path}: bus")
     for key in BUS_NUMBERS:
         if key in bus:
             bus[key] = _number(bus[key], f"{path}: bus.{key}", integer=key in ("queue_bytes", "liveness", "max_attempts"))
     return Station(path=path, name=name, run_dir=run, out=out_dir, store=store_dir, endpoints=endpoints, bus=bus,
-                   nodes=nodes, capture_deadline_s=deadline, curve=curve)
+                   nodes=nodes, capture_deadline_s=deadline, curve=curve, attach=attach)
 
 
 #: the bus stanza's numbers (all positive)

@@ -92,6 +92,7 @@ class Worker:
         self.replica = int(info.get("replica", 0))
         self.pid = int(info.get("pid", 0))
         self.window = max(1, int(info.get("window", 1)))
+        self.address = str(info.get("address", ""))
         self.inflight: dict[bytes, Item] = {}
         self.last_seen = time.time()
         self.stats: dict = {}
@@ -439,7 +440,7 @@ class Bus:
 
     def workers_info(self) -> list:
         now = time.time()
-        return [{"node": w.node, "group": w.group, "replica": w.replica, "pid": w.pid, "in_flight": len(w.inflight),
+        return [{"node": w.node, "group": w.group, "replica": w.replica, "pid": w.pid, "address": w.address, "in_flight": len(w.inflight),
                  "last_seen_s": round(now - w.last_seen, 2), **w.stats} for w in self.workers.values()]
 
     def on_ctl(self, frames):
@@ -562,6 +563,10 @@ class Bus:
             except P.ProtocolError as exc:
                 self._send(key, [P.NACK, b"", f"bad HELLO: {exc}".encode()])
                 return
+            try:   # where the replica connects from (tcp: its host's address), for `avatarbooth nodes`
+                info["address"] = f[2].get("Peer-Address") or ""
+            except (self.zmq.ZMQError, AttributeError):
+                info["address"] = ""
             self.on_hello(key, info)
         elif cmd == P.BYE:
             self.drop_worker(key, "said goodbye")

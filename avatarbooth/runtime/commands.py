@@ -132,6 +132,8 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("keys", help="create CURVE keys for a station spanning hosts (station.curve.keys)")
     p.add_argument("folder")
+    p.add_argument("--client-of", metavar="SERVER_KEY", help="make a processing host's folder: its own client key "
+                   "pair and a copy of the bus host's public server.key (docs/MULTIHOST.md)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_keys)
 
@@ -645,9 +647,19 @@ def cmd_forget(args) -> int:
 
 
 def cmd_keys(args) -> int:
-    from .protocol import make_keys
+    from .protocol import make_client_keys, make_keys
 
     folder = Path(args.folder)
+    if args.client_of:
+        if (folder / "client.key_secret").exists():
+            return _err(f"keys: {folder} already holds a client key; remove it or choose another folder")
+        try:
+            rep = make_client_keys(folder, args.client_of)
+        except (OSError, ValueError) as exc:
+            return _err(f"keys: {exc}")
+        _out(args, rep, f"client keys in {folder}: copy {rep['client']} into the bus host's allowed/ folder "
+                        f"(under a name of its own, e.g. {folder.name}.key), then launch this host with station.attach")
+        return 0
     if (folder / "server.key_secret").exists():
         return _err(f"keys: {folder} already holds keys; remove it or choose another folder")
     rep = make_keys(folder)

@@ -172,6 +172,24 @@ def make_keys(folder: str | os.PathLike) -> dict:
     return {"server": server_pub, "client": client_pub, "allowed": str(folder / "allowed")}
 
 
+def make_client_keys(folder: str | os.PathLike, server_key: str | os.PathLike) -> dict:
+    """A processing host's key folder: its own client key pair and a copy of the bus host's public
+    ``server.key``. Its ``client.key`` must then be copied into the bus host's ``allowed/``."""
+    import shutil
+
+    import zmq.auth
+
+    folder, server_key = Path(folder), Path(server_key)
+    pub, sec = _load(server_key, False)
+    if sec is not None:
+        raise ValueError(f"{server_key}: holds the server's secret key; give the public server.key (the secret stays on the bus host)")
+    folder.mkdir(parents=True, exist_ok=True)
+    client_pub, client_sec = zmq.auth.create_certificates(folder, "client")
+    os.chmod(client_sec, 0o600)
+    shutil.copy(server_key, folder / "server.key")
+    return {"client": client_pub, "server": str(folder / "server.key")}
+
+
 def _load(path: Path, secret: bool):
     import zmq.auth
 
