@@ -166,8 +166,8 @@ def fuzz_bus(data: bytes) -> None:
                 continue
             kind, frames = BUS_COMMANDS[cmd[0] % len(BUS_COMMANDS)], split(cmd[1:])
             key, rest = frames[0], frames[1:]
-            if kind == b"HB":
-                b.on_hb([key, b"", *rest])
+            if kind == b"HB":            # heartbeat socket: [identity, HB, worker key, stats]
+                b.on_hb([key, kind, *rest])
             elif kind == b"CTL":
                 b.on_ctl([key, *rest])
             else:
@@ -189,7 +189,7 @@ def bus_seeds() -> list[bytes]:
     cmd = lambda k, body: bytes([BUS_COMMANDS.index(k)]) + body  # noqa: E731
     return [
         CMD_SEP.join([cmd(b"HELLO", join([b"w1", hello])), cmd(b"PUT", put), cmd(b"DONE", join([b"w1", b"abc"]))]),
-        CMD_SEP.join([cmd(b"HELLO", join([b"w2", hello])), cmd(b"HB", join([b"w2", b'{"state": "busy", "processed": 1}'])),
+        CMD_SEP.join([cmd(b"HELLO", join([b"w2", hello])), cmd(b"HB", join([b"h", b"w2", b'{"state": "busy", "processed": 1}'])),
                       cmd(b"CTL", join([b"c", b"", b'{"cmd": "workers"}'])), cmd(b"PUT", err), cmd(b"BYE", b"w2")]),
         cmd(b"TEL", join([b"w3", b"", *message_frames(lm)])),
         cmd(b"CTL", join([b"c", b'{"cmd": "stats"}'])),

@@ -176,7 +176,7 @@ def test_hello_frames_with_any_field_value_are_refused_not_crashing_the_bus():
     @given(tree_mutation(hello, keep_bytes=False))
     def check(doc):
         frame = json.dumps(doc).encode()
-        stats = F.join([b"w1", json.dumps(doc.get("node") if isinstance(doc, dict) else doc).encode()])
+        stats = F.join([b"h", b"w1", json.dumps(doc.get("node") if isinstance(doc, dict) else doc).encode()])
         run("bus_frames", F.CMD_SEP.join([bytes([index(b"HELLO")]) + F.join([b"w1", frame]),
                                           bytes([index(b"HB")]) + stats,
                                           bytes([index(b"CTL")]) + F.join([b"c", b'{"cmd": "workers"}'])]))

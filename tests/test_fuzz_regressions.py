@@ -83,7 +83,7 @@ def test_hello_with_a_wrong_field_is_nacked_not_a_bus_error(hello):
 
 def test_heartbeat_stats_that_are_not_an_object_do_not_break_the_workers_request():
     hello = json.dumps({"node": "n"}).encode()
-    F.fuzz_bus(bus_input((b"HELLO", b"w1", hello), (b"HB", b"w1", b"[1, 2]"), (b"HB", b"w1", b'{"a": [1]}'),
+    F.fuzz_bus(bus_input((b"HELLO", b"w1", hello), (b"HB", b"h", b"w1", b"[1, 2]"), (b"HB", b"h", b"w1", b'{"a": [1]}'),
                          (b"CTL", b"c", b"", b'{"cmd": "workers"}')))   # was: TypeError from **[1, 2] in workers_info
 
 

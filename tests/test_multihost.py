@@ -9,6 +9,7 @@ the work, and the capture it processes is exported.
 """
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import time
@@ -115,6 +116,10 @@ def test_a_processing_host_with_an_allowed_key_is_served_and_an_unknown_key_refu
         assert export_log.read_text().split() == [cid]                  # exported on host B, once
         assert lm_log.read_text().split()[0] == cid
         assert (tmp_path / "host-b" / "out" / cid / "avatar.json").is_file()
+        listed = subprocess.run([PY, "-m", "avatarbooth.runtime.commands", "nodes", "--run", str(a.run_dir), "--json"],
+                                env=env(), capture_output=True, text=True, timeout=30)
+        rows = {n["name"]: n for n in json.loads(listed.stdout)["nodes"]}
+        assert rows["exporter"]["state"] == "remote 127.0.0.2" and rows["landmark_detector"]["processed"] == 1
     finally:
         if b is not None:
             b.stop()

@@ -309,7 +309,11 @@ def cmd_nodes(args) -> int:
         workers = client.request("ctl", {"cmd": "workers"}, timeout_s=3).get("workers", [])
     except TimeoutError:
         workers = []
-    by_pid = {w["pid"]: w for w in workers}
+    local = [w for w in workers if w.get("address", "") in ("", "127.0.0.1", "::1")]
+    by_pid = {w["pid"]: w for w in local}
+    remote = [{"name": w["node"], "replica": w["replica"], "pid": w["pid"], "state": f"remote {w['address']}",
+               "restarts": 0, **{k: w[k] for k in ("in_flight", "last_seen_s", "processed", "failed") if k in w}}
+              for w in workers if w not in local]   # replicas another host's launcher runs (station.attach)
     nodes = []
     for p in procs:
         w = by_pid.get(p.get("pid"), {})
@@ -321,6 +325,7 @@ def cmd_nodes(args) -> int:
             state = "unregistered"
         nodes.append({"name": p["name"], "replica": p["replica"], "pid": p["pid"], "state": state,
                       "restarts": p.get("restarts", 0), "impl": p.get("node", ""), **health})
+    nodes += remote
     text = "\n".join(f"{n['name']:<20} [{n['replica']}] pid {n['pid']!s:<8} {n['state']:<12} restarts {n['restarts']}"
                      + (f"  processed {n['processed']} failed {n['failed']}" if "processed" in n else "") for n in nodes)
     _out(args, {"nodes": nodes, "station": client.state.get("station"), "run_dir": str(client.run_dir)}, text)
