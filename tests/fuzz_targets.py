@@ -467,5 +467,10 @@ def run_one(target: Target, data: bytes) -> None:
 
 
 def cleanup() -> None:
+    """Close the bus, remove the scratch folder; the next target use starts afresh."""
+    if bus.cache_info().currsize:
+        bus().close()
     shutil.rmtree(workdir(), ignore_errors=True)
+    for cached in (bus, capture_folder, workdir):
+        cached.cache_clear()
 

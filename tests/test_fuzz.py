@@ -36,11 +36,13 @@ def _report(request):
     yield
     F.cleanup()
     tr = request.config.pluginmanager.get_plugin("terminalreporter")
-    if tr is not None:
-        tr.write_line("")
-        tr.write_line(f"hypothesis inputs tried per target ({sum(TRIED.values())} in all):")
-        for name, n in sorted(TRIED.items()):
-            tr.write_line(f"  {name:28s} {n:6d}")
+    capture = request.config.pluginmanager.get_plugin("capturemanager")
+    if tr is not None and capture is not None:
+        with capture.global_and_fixture_disabled():   # printed on the terminal, not into the captured output
+            tr.write_line("")
+            tr.write_line(f"hypothesis inputs tried per target ({sum(TRIED.values())} in all):")
+            for name, n in sorted(TRIED.items()):
+                tr.write_line(f"  {name:28s} {n:6d}")
 
 
 @st.composite

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -124,3 +125,62 @@ def test_a_processing_host_with_an_allowed_key_is_served_and_an_unknown_key_refu
         if b is not None:
             b.stop()
         a.stop()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_the_real_station_with_its_landmark_detector_on_the_second_host_exports_a_synthetic_capture(tmp_path):
+    """launch/replay.yaml split over two hosts: the real landmark detector runs on 127.0.0.2."""
+    import sys
+
+    from avatarbooth.cli import main
+
+    caps = tmp_path / "caps"
+    assert main(["synth", "--out", str(caps), "--count", "1", "--seed", "7", "--scale", "0.5", "--same-station"]) == 0
+    keys = host_keys(tmp_path)
+    ports = {k: free_port() for k in P.ENDPOINT_NAMES}
+    repo = Path(__file__).resolve().parents[1]
+    doc = yaml.safe_load((repo / "launch" / "replay.yaml").read_text())
+    doc["station"]["curve"] = {"keys": str(keys["a"])}
+    doc["endpoints"] = {k: f"tcp://127.0.0.1:{p}" for k, p in ports.items()}
+    lm = next(nd for nd in doc["nodes"] if nd["name"] == "landmark_detector")
+    doc["nodes"] = [{"name": nd["name"], "module": nd["module"], "remote": True} if nd is lm else nd for nd in doc["nodes"]]
+    graph_a = tmp_path / "booth-a.yaml"
+    graph_a.write_text(yaml.safe_dump(doc))
+    host_b = tmp_path / "host-b"
+    host_b.mkdir()
+    graph_b = host_b / "booth-b.yaml"
+    graph_b.write_text(yaml.safe_dump({
+        "station": {"name": "booth-b", "attach": True, "run_dir": str(short_run_dir(host_b)), "out": str(host_b / "out"),
+                    "store": str(host_b / "store"), "curve": {"keys": str(keys["b"])}},
+        "endpoints": {k: f"tcp://127.0.0.2:0;127.0.0.1:{ports[k]}" for k in ("work", "hb")},
+        "nodes": [dict(lm, params={**lm.get("params", {}), "store": str(host_b / "store")})]}))
+    out, run_a = tmp_path / "out", short_run_dir(tmp_path)
+    (run_a / "station.json").unlink(missing_ok=True)
+    # the bus host first: it replays the recording and waits for its capture to be exported; the
+    # StereoPair waits on its bus until the processing host's landmark detector registers
+    a = subprocess.Popen([sys.executable, "-m", "avatarbooth.cli", "launch", str(graph_a), "--recordings", str(caps),
+                          "--out", str(out), "--store", str(tmp_path / "store"), "--run", str(run_a)],
+                         env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    b = None
+    try:
+        t_end = time.time() + 240
+        while not (run_a / "station.json").exists() and a.poll() is None and time.time() < t_end:
+            time.sleep(0.2)
+        assert a.poll() is None, a.communicate()[1][-3000:]
+        b = StationProc(graph_b, short_run_dir(host_b), timeout=180)
+        stdout, stderr = a.communicate(timeout=420)
+        assert a.returncode == 0, stderr[-3000:] + stdout[-2000:]
+        assert "1 exported, 0 failed of 1" in stdout
+        index = json.loads((out / "index.json").read_text())
+        assert len(index["avatars"]) == 1 and (out / index["avatars"][0]["glb"]).is_file()
+        # the landmark stage ran on host B: its preview went to host B's store, not the bus host's
+        cid = index["avatars"][0]["capture_id"]
+        assert (host_b / "store" / cid / "landmarks_preview.jpg").is_file()
+        assert not (tmp_path / "store" / cid / "landmarks_preview.jpg").exists()
+    finally:
+        if a.poll() is None:
+            a.send_signal(signal.SIGINT)
+            a.wait(timeout=30)
+        if b is not None:
+            b.stop()

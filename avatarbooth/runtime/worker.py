@@ -106,8 +106,8 @@ class Runtime:
                         return
                     self.backlog.append(frames)
             if time.time() >= deadline:
-                hint = (" and is this host's client.key in the bus host's allowed/ folder? (CURVE refuses unknown keys "
-                        "without an answer)" if self.spec.get("curve") else "")
+                hint = (" and is this host's client.key in the bus host's allowed/ folder (CURVE gives an unknown key "
+                        "no answer)" if self.spec.get("curve") else "")
                 raise TimeoutError(f"{self.node.name}: no answer from the bus at {self.spec['endpoints']['work']} "
                                    f"within {timeout_s:.0f} s; is the station running{hint}?")
 
