@@ -85,6 +85,11 @@ def test_heartbeat_stats_that_are_not_an_object_do_not_break_the_workers_request
     hello = json.dumps({"node": "n"}).encode()
     F.fuzz_bus(bus_input((b"HELLO", b"w1", hello), (b"HB", b"h", b"w1", b"[1, 2]"), (b"HB", b"h", b"w1", b'{"a": [1]}'),
                          (b"CTL", b"c", b"", b'{"cmd": "workers"}')))   # was: TypeError from **[1, 2] in workers_info
+    for stats in (b'{"processed": Infinity}', b'{"failed": 1e400}', b'{"processed": 99999999999999999999999}', b'{"busy_s": NaN}'):
+        F.fuzz_bus(bus_input((b"HELLO", b"w1", hello), (b"HB", b"h", b"w1", stats)))   # was: OverflowError in publish_heartbeat
+    from avatarbooth.runtime.protocol import parse_stats
+
+    assert parse_stats(b'{"processed": Infinity, "failed": 2, "state": "busy", "x": [1]}') == {"failed": 2, "state": "busy"}
 
 
 @pytest.mark.parametrize("header", [b'{"parts": [-1, 5]}', b'{"parts": [2, "3"]}', b'{"parts": 4}', b"[]", b"\xff"])
@@ -233,3 +238,7 @@ def test_a_png_whose_last_chunk_runs_past_the_data_is_refused_before_opencv_loop
     for cut in (len(good) - 1, 30, 12):
         with pytest.raises(RecordingError, match="not a readable PNG"):
             decode_depth_png(good[:cut])
+
+
+def test_a_control_request_nested_deeper_than_the_json_parser_allows_gets_an_error_reply():
+    F.fuzz_bus(bus_input((b"CTL", b"c", b"", b"[" * 100_000)))   # was: RecursionError out of Bus.on_ctl (the bus died)

@@ -459,8 +459,8 @@ class Bus:
                 rep = {"ok": True}
             else:
                 rep = {"error": f"unknown bus command {cmd!r}; use stats, workers or ping"}
-        except (ValueError, AttributeError, IndexError) as exc:
-            rep = {"error": f"bad control request: {exc}"}
+        except (ValueError, AttributeError, IndexError, RecursionError) as exc:
+            rep = {"error": f"bad control request: {str(exc)[:200]}"}
         self.ctl.send_multipart([ident, *delim, json.dumps(rep, default=str).encode()])
 
     def _send(self, key, frames) -> bool:
@@ -541,7 +541,7 @@ class Bus:
             msg = Heartbeat(node=w.node, replica=w.replica, pid=w.pid, state=str(s.get("state", "")),
                             processed=int(s.get("processed", 0)), failed=int(s.get("failed", 0)),
                             busy_s=float(s.get("busy_s", 0.0)))
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             return   # a replica's stats this bus cannot read: its liveness still counts
         self.telemetry(msg.schema, encode(msg, make_envelope(msg, "", producer=w.node)))
 

@@ -28,6 +28,7 @@ Telemetry socket (PUB): ``topic`` + the message frames, for every message the bu
 """
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -99,12 +100,13 @@ def parse_work_header(frame: bytes, n_frames: int) -> list[int]:
 
 
 def parse_stats(frame: bytes) -> dict:
-    """A heartbeat's JSON stats -> a flat dict of numbers and short strings (anything else dropped)."""
+    """A heartbeat's JSON stats -> a flat dict of finite numbers and short strings (anything else dropped)."""
     stats = _json_frame(frame, "HB stats")
     if not isinstance(stats, dict):
         raise ProtocolError(f"HB stats must be a JSON object, got {type(stats).__name__}")
     return {str(k)[:64]: v for k, v in stats.items()
-            if isinstance(v, (int, float, bool)) or (isinstance(v, str) and len(v) <= 256)}
+            if isinstance(v, (bool, int)) and abs(v) < 1 << 63 or isinstance(v, float) and math.isfinite(v)
+            or isinstance(v, str) and len(v) <= 256}
 
 
 def default_run_dir() -> Path:
