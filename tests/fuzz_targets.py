@@ -254,9 +254,14 @@ def eos_camera():
     from avatarbooth.devices.sim_camera import SimulatedBus, SimulatedEOS
 
     class FuzzedEventsEOS(SimulatedEOS):
-        event_data: bytes | None = None
+        event_data: bytes | None = None      # the GetEvent data phase's payload
+        raw_transfers: list | None = None    # or: the raw USB transfers answering GetEvent (containers and all)
 
         def _command(self, c, payload):
+            if c.code == pc.OC.EOS_GetEvent and self.session_open and self.raw_transfers is not None:
+                self._in.extend(self.raw_transfers)
+                self.raw_transfers = None
+                return None
             if c.code == pc.OC.EOS_GetEvent and self.session_open and self.event_data is not None:
                 data, self.event_data = self.event_data, None
                 self._send_data(c.code, c.transaction_id, data)
@@ -264,7 +269,8 @@ def eos_camera():
             return super()._command(c, payload)
 
     sim = FuzzedEventsEOS("0311C0FFEE01")
-    cam = EOSCamera(find_eos_devices(SimulatedBus([sim]))[0], role="c1", timeout_ms=200)
+    # a 5 ms USB timeout: the simulated bus waits it out like a real one, and a fuzzer meets many timeouts
+    cam = EOSCamera(find_eos_devices(SimulatedBus([sim]))[0], role="c1", timeout_ms=5)
     cam.open_session()
     return cam, sim
 
@@ -282,6 +288,31 @@ def fuzz_eos_events(data: bytes) -> None:
         cam.props.clear()
         cam.avail.clear()
         cam.pending_objects.clear()
+
+
+def fuzz_ptp_transport(data: bytes) -> None:
+    """Raw USB transfers (split at SEP) as the camera's answer to GetEvent: the transport reassembles
+    containers (length fields, zero-length packets, data then response) before any dataset decoder."""
+    cam, sim = eos_camera()
+    sim.raw_transfers = split(data)[:16]
+    try:
+        cam.poll_events()
+    finally:
+        sim._in.clear()
+        cam.transport._surplus = b""
+        cam.props.clear()
+        cam.avail.clear()
+        cam.pending_objects.clear()
+
+
+def ptp_transport_seeds() -> list[bytes]:
+    from avatarbooth.devices import ptp_codec as pc
+
+    events = pc.encode_eos_events([pc.prop_changed(pc.DPC.ISOSpeed, 0x48)])
+    tid = 100
+    return [join([pc.data(pc.OC.EOS_GetEvent, tid, events), pc.response(pc.RC.OK, tid)]),
+            join([pc.data(pc.OC.EOS_GetEvent, tid, events) + pc.response(pc.RC.OK, tid)]),
+            join([pc.data(pc.OC.EOS_GetEvent, tid, b"\0" * (500 - 12) + events[:8]), b"", pc.response(pc.RC.OK, tid)])]
 
 
 def eos_event_seeds() -> list[bytes]:
@@ -442,6 +473,7 @@ def _targets() -> dict[str, Target]:
         Target("ptp_container", fuzz_ptp_container, (PTPFormatError,), ptp_container_seeds),
         Target("ptp_datasets", fuzz_ptp_dataset, (PTPFormatError,), ptp_dataset_seeds),
         Target("eos_events", fuzz_eos_events, (PTPError,), eos_event_seeds),
+        Target("ptp_transport", fuzz_ptp_transport, (PTPError,), ptp_transport_seeds),
         Target("mcap_recording", fuzz_mcap, (RecordingError,), mcap_seeds),
         Target("depth_png", fuzz_depth_png, (RecordingError,), depth_png_seeds),
         Target("photo", fuzz_photo, (LandmarkError,), photo_seeds),

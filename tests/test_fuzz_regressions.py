@@ -242,3 +242,21 @@ def test_a_png_whose_last_chunk_runs_past_the_data_is_refused_before_opencv_loop
 
 def test_a_control_request_nested_deeper_than_the_json_parser_allows_gets_an_error_reply():
     F.fuzz_bus(bus_input((b"CTL", b"c", b"", b"[" * 100_000)))   # was: RecursionError out of Bus.on_ctl (the bus died)
+
+
+def test_a_ptp_container_declaring_gigabytes_is_refused_without_allocating_them():
+    """Found by the transport target: a data container whose length field said 4 GB made pyusb
+    allocate a 4 GB read buffer (7.7 GB peak RSS, 31 s) before the transfer timed out."""
+    import resource
+
+    from avatarbooth.devices import ptp_codec as pc
+    from avatarbooth.devices.ptp_usb import MAX_CONTAINER_BYTES
+
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    header = struct.pack("<IHHI", 0xF000_0000, pc.DATA, pc.OC.EOS_GetEvent, 1)
+    with pytest.raises(pc.PTPFormatError, match="container length field 4026531840 is beyond any EOS dataset"):
+        F.fuzz_ptp_transport(header + b"x" * 100)
+    header = struct.pack("<IHHI", MAX_CONTAINER_BYTES - 1, pc.DATA, pc.OC.EOS_GetEvent, 1)
+    with pytest.raises(pc.PTPError, match="of 268435455 bytes received"):   # within the limit: read in bounded chunks, then a timeout
+        F.fuzz_ptp_transport(header + b"x" * 100)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 200 * 1024   # kB: well under the 4 GB

@@ -48,6 +48,11 @@ class Result:
     data: bytes
 
 
+#: the largest container accepted (an 18 MP JPEG is ~10 MB, a RAW ~30 MB; more is a corrupt length field)
+MAX_CONTAINER_BYTES = 256 << 20
+#: the most asked of one bulk read (pyusb allocates the whole buffer before the transfer)
+READ_CHUNK_BYTES = 4 << 20
+
 _GONE_ERRNOS = {errno.ENODEV, errno.EIO, errno.EPIPE, errno.ENOENT, errno.ESHUTDOWN}
 
 
@@ -140,12 +145,17 @@ class PTPUSBTransport:
             first += self._read(self.max_packet * 64, what)  # (a stray zero-length packet adds nothing)
         length = pc.decode_header(first)[0]
         if length < pc.HEADER_SIZE:
-            raise PTPError(f"{what}: container length field {length} is shorter than its header")
+            raise pc.PTPFormatError(f"{what}: container length field {length} is shorter than its header")
+        if length > MAX_CONTAINER_BYTES:
+            self._surplus = b""
+            raise pc.PTPFormatError(f"{what}: container length field {length} is beyond any EOS dataset "
+                                    f"({MAX_CONTAINER_BYTES >> 20} MB); the transfer is corrupt — reconnect the camera")
         if len(first) > length:
             first, self._surplus = first[:length], first[length:]
         chunks, got = [first], len(first)
         while got < length:
-            chunk = self._read(max(self.max_packet, ((length - got + self.max_packet - 1) // self.max_packet) * self.max_packet),
+            want = min(READ_CHUNK_BYTES, length - got)   # bounded: the read buffer is allocated at this size
+            chunk = self._read(max(self.max_packet, ((want + self.max_packet - 1) // self.max_packet) * self.max_packet),
                                f"{what} ({got} of {length} bytes received)")
             if not chunk:
                 break
