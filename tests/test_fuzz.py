@@ -28,7 +28,7 @@ FUZZ = settings.get_profile("avatarbooth-fuzz")
 TRIED: collections.Counter = collections.Counter()
 #: fewer examples for the targets that write files or drive the simulated camera per input
 EXAMPLES = collections.defaultdict(lambda: 60, {"capture_folder": 25, "mcap_recording": 40, "launch_file": 40,
-                                                "bus_frames": 60, "eos_events": 40})
+                                                "bus_frames": 60, "eos_events": 40, "ptp_transport": 25})
 
 
 @pytest.fixture(scope="module", autouse=True)

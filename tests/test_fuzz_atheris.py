@@ -7,6 +7,7 @@ inputs tried per target is printed (``-s``) and is what ``tools/fuzz.sh`` prints
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +17,7 @@ import pytest
 from tests.fuzz_targets import targets
 
 REPO = Path(__file__).resolve().parents[1]
-SECONDS = 60
+SECONDS = int(os.environ.get("AVATARBOOTH_FUZZ_SECONDS", "60"))   # per target
 
 
 @pytest.mark.fuzz
