@@ -285,6 +285,7 @@ def fuzz_eos_events(data: bytes) -> None:
         cam.poll_events()
         cam.check(CameraSettings())
     finally:
+        sim.log.clear()   # the simulator's record of the commands it received (for tests) would grow
         cam.props.clear()
         cam.avail.clear()
         cam.pending_objects.clear()
@@ -298,6 +299,7 @@ def fuzz_ptp_transport(data: bytes) -> None:
     try:
         cam.poll_events()
     finally:
+        sim.log.clear()
         sim._in.clear()
         cam.transport._surplus = b""
         cam.props.clear()
