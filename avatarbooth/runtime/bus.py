@@ -563,10 +563,12 @@ class Bus:
             except P.ProtocolError as exc:
                 self._send(key, [P.NACK, b"", f"bad HELLO: {exc}".encode()])
                 return
-            try:   # where the replica connects from (tcp: its host's address), for `avatarbooth nodes`
-                info["address"] = f[2].get("Peer-Address") or ""
-            except (self.zmq.ZMQError, AttributeError):
-                info["address"] = ""
+            info["address"] = ""
+            if self.endpoints["work"].startswith("tcp://"):
+                try:   # where the replica connects from (its host's address), for `avatarbooth nodes`
+                    info["address"] = f[2].get("Peer-Address") or ""
+                except (self.zmq.ZMQError, AttributeError):
+                    pass
             self.on_hello(key, info)
         elif cmd == P.BYE:
             self.drop_worker(key, "said goodbye")

@@ -309,7 +309,8 @@ def cmd_nodes(args) -> int:
         workers = client.request("ctl", {"cmd": "workers"}, timeout_s=3).get("workers", [])
     except TimeoutError:
         workers = []
-    local = [w for w in workers if w.get("address", "") in ("", "127.0.0.1", "::1")]
+    local_pids = {p.get("pid") for p in procs}
+    local = [w for w in workers if w["pid"] in local_pids]
     by_pid = {w["pid"]: w for w in local}
     remote = [{"name": w["node"], "replica": w["replica"], "pid": w["pid"], "state": f"remote {w['address']}",
                "restarts": 0, **{k: w[k] for k in ("in_flight", "last_seen_s", "processed", "failed") if k in w}}
