@@ -36,7 +36,7 @@ def processed(capture_dir, pipeline):
 
 def test_the_pipeline_runs_the_nodes_of_the_replay_launch_file(pipeline):
     """process/evaluate/bench run the classes and parameters launch/replay.yaml names (not a copy)."""
-    from avatarbooth.launch.launcher import load_launch
+    from avatarbooth.launch.launchfile import load_launch
     from avatarbooth.runtime.worker import resolve_node_class
 
     station = load_launch("replay", out=str(pipeline.out), store=str(pipeline.store))

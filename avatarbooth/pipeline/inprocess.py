@@ -101,7 +101,7 @@ class Pipeline:
     """
 
     def __init__(self, out: str | Path, *, store: str | Path | None = None, launch: str | Path = LAUNCH):
-        from avatarbooth.launch.launcher import load_launch
+        from avatarbooth.launch.launchfile import load_launch
         from avatarbooth.runtime.inprocess import InProcessGraph
 
         self._tmp = tempfile.TemporaryDirectory(prefix="avatarbooth-store-") if store is None else None

@@ -18,7 +18,7 @@ from avatarbooth.progress import track
 def _launch_station(recordings_dir: Path, landmark_replicas: int, work: Path):
     """A replay station (launch/replay.yaml) with ``landmark_replicas`` landmark detectors, its
     store and output under ``work``; returns the launcher's Station (not started)."""
-    from avatarbooth.launch.launcher import load_launch
+    from avatarbooth.launch.launchfile import load_launch
 
     station = load_launch(LAUNCH, out=str(work / "out"), store=str(work / "store"), run_dir=str(work / "run"))
     for node in station.nodes:

@@ -74,6 +74,7 @@ class Worker:
         self.replica = int(info.get("replica", 0))
         self.pid = int(info.get("pid", 0))
         self.window = max(1, int(info.get("window", 1)))
+        self.address = str(info.get("address", ""))
         self.inflight: dict[bytes, Item] = {}
         self.last_seen = time.time()
         self.stats: dict = {}
@@ -431,7 +432,7 @@ class Bus(Durable):
 
     def workers_info(self) -> list:
         now = time.time()
-        return [{"node": w.node, "group": w.group, "replica": w.replica, "pid": w.pid, "in_flight": len(w.inflight),
+        return [{"node": w.node, "group": w.group, "replica": w.replica, "pid": w.pid, "address": w.address, "in_flight": len(w.inflight),
                  "last_seen_s": round(now - w.last_seen, 2), **w.stats} for w in self.workers.values()]
 
     def on_ctl(self, frames):
@@ -452,8 +453,8 @@ class Bus(Durable):
                 rep = {"durable": self.journal is not None, "runs": dict(self.runs), "journal_error": self.journal_error}
             else:
                 rep = {"error": f"unknown bus command {cmd!r}; use stats, workers, runs or ping"}
-        except (ValueError, AttributeError, IndexError) as exc:
-            rep = {"error": f"bad control request: {exc}"}
+        except (ValueError, AttributeError, IndexError, RecursionError) as exc:
+            rep = {"error": f"bad control request: {str(exc)[:200]}"}
         self.ctl.send_multipart([ident, *delim, json.dumps(rep, default=str).encode()])
 
     def _send(self, key, frames) -> bool:
@@ -525,8 +526,8 @@ class Bus(Durable):
         if w is not None:
             w.last_seen = time.time()
             try:
-                w.stats = json.loads(f[3]) if len(f) > 3 else {}
-            except ValueError:
+                w.stats = P.parse_stats(f[3]) if len(f) > 3 else {}
+            except P.ProtocolError:
                 pass
             self.publish_heartbeat(w)
         self.hb.send_multipart([ident, P.HB, b"ok" if w is not None else b"unknown"])
@@ -538,7 +539,7 @@ class Bus(Durable):
             msg = Heartbeat(node=w.node, replica=w.replica, pid=w.pid, state=str(s.get("state", "")),
                             processed=int(s.get("processed", 0)), failed=int(s.get("failed", 0)),
                             busy_s=float(s.get("busy_s", 0.0)))
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             return   # a replica's stats this bus cannot read: its liveness still counts
         self.telemetry(msg.schema, encode(msg, make_envelope(msg, "", producer=w.node)))
 
@@ -556,12 +557,16 @@ class Bus(Durable):
             self.on_done(key, f[2].bytes)
         elif cmd == P.HELLO and len(f) > 2:
             try:
-                info = json.loads(f[2].bytes)
-                if not isinstance(info, dict) or "node" not in info:
-                    raise ValueError("HELLO needs a JSON object with at least 'node'")
-            except ValueError as exc:
+                info = P.parse_hello(f[2].bytes)
+            except P.ProtocolError as exc:
                 self._send(key, [P.NACK, b"", f"bad HELLO: {exc}".encode()])
                 return
+            info["address"] = ""
+            if self.endpoints["work"].startswith("tcp://"):
+                try:   # where the replica connects from (its host's address), for `avatarbooth nodes`
+                    info["address"] = f[2].get("Peer-Address") or ""
+                except (self.zmq.ZMQError, AttributeError):
+                    pass
             self.on_hello(key, info)
         elif cmd == P.BYE:
             self.drop_worker(key, "said goodbye")

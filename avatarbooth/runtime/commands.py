@@ -131,6 +131,8 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("keys", help="create CURVE keys for a station spanning hosts (station.curve.keys)")
     p.add_argument("folder")
+    p.add_argument("--client-of", metavar="SERVER_KEY", help="make a processing host's folder: its own client key "
+                   "pair and a copy of the bus host's public server.key (docs/MULTIHOST.md)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_keys)
 
@@ -164,7 +166,8 @@ def _replace_map(items) -> dict:
 
 
 def cmd_launch(args) -> int:
-    from avatarbooth.launch.launcher import LaunchError, load_launch, run_station
+    from avatarbooth.launch.launchfile import LaunchError, load_launch
+    from avatarbooth.launch.launcher import run_station
     from avatarbooth.recording import list_captures
 
     try:
@@ -316,7 +319,12 @@ def cmd_nodes(args) -> int:
         workers = client.request("ctl", {"cmd": "workers"}, timeout_s=3).get("workers", [])
     except TimeoutError:
         workers = []
-    by_pid = {w["pid"]: w for w in workers}
+    local_pids = {p.get("pid") for p in procs}
+    local = [w for w in workers if w["pid"] in local_pids]
+    by_pid = {w["pid"]: w for w in local}
+    remote = [{"name": w["node"], "replica": w["replica"], "pid": w["pid"], "state": f"remote {w['address']}",
+               "restarts": 0, **{k: w[k] for k in ("in_flight", "last_seen_s", "processed", "failed") if k in w}}
+              for w in workers if w not in local]   # replicas another host's launcher runs (station.attach)
     nodes = []
     for p in procs:
         w = by_pid.get(p.get("pid"), {})
@@ -328,6 +336,7 @@ def cmd_nodes(args) -> int:
             state = "unregistered"
         nodes.append({"name": p["name"], "replica": p["replica"], "pid": p["pid"], "state": state,
                       "restarts": p.get("restarts", 0), "impl": p.get("node", ""), **health})
+    nodes += remote
     text = "\n".join(f"{n['name']:<20} [{n['replica']}] pid {n['pid']!s:<8} {n['state']:<12} restarts {n['restarts']}"
                      + (f"  processed {n['processed']} failed {n['failed']}" if "processed" in n else "") for n in nodes)
     _out(args, {"nodes": nodes, "station": client.state.get("station"), "run_dir": str(client.run_dir)}, text)
@@ -543,6 +552,8 @@ def inject(endpoints: dict, frames_iter, rate: float = 0.0, curve: dict | None =
 
 
 def cmd_replay(args) -> int:
+    from avatarbooth.recording import RecordingError
+
     from .mcaprec import read_recording
 
     path = Path(args.recording)
@@ -550,8 +561,8 @@ def cmd_replay(args) -> int:
         return _err(f"replay: {path}: no such recording")
     try:
         records = list(read_recording(path))
-    except Exception as exc:  # noqa: BLE001 — mcap raises several types for a bad file
-        return _err(f"replay: {path}: not a readable MCAP recording ({exc})")
+    except RecordingError as exc:
+        return _err(f"replay: {exc}")
     replaced = set(args.replace or [])
     if replaced:
         chosen = [r for r in records if r[1].get("producer") in replaced]
@@ -572,7 +583,8 @@ def cmd_replay(args) -> int:
              f"the exporter writes their avatars; the catalogue does not track replays (`avatarbooth reprocess ID` does)")
         return 0
 
-    from avatarbooth.launch.launcher import LaunchError, load_launch, run_station
+    from avatarbooth.launch.launchfile import LaunchError, load_launch
+    from avatarbooth.launch.launcher import run_station
 
     try:
         station = load_launch(args.launch, out=args.out, store=args.store, run_dir=args.run, drop=list(replaced))
@@ -652,9 +664,19 @@ def cmd_forget(args) -> int:
 
 
 def cmd_keys(args) -> int:
-    from .protocol import make_keys
+    from .protocol import make_client_keys, make_keys
 
     folder = Path(args.folder)
+    if args.client_of:
+        if (folder / "client.key_secret").exists():
+            return _err(f"keys: {folder} already holds a client key; remove it or choose another folder")
+        try:
+            rep = make_client_keys(folder, args.client_of)
+        except (OSError, ValueError) as exc:
+            return _err(f"keys: {exc}")
+        _out(args, rep, f"client keys in {folder}: copy {rep['client']} into the bus host's allowed/ folder "
+                        f"(under a name of its own, e.g. {folder.name}.key), then launch this host with station.attach")
+        return 0
     if (folder / "server.key_secret").exists():
         return _err(f"keys: {folder} already holds keys; remove it or choose another folder")
     rep = make_keys(folder)

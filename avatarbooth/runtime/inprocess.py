@@ -78,7 +78,7 @@ class GraphRun:
 
 
 class InProcessGraph:
-    """The nodes of a launch file (``avatarbooth.launch.launcher.Station``), set up in this process.
+    """The nodes of a launch file (``avatarbooth.launch.launchfile.Station``), set up in this process.
 
     ``leave_out`` names nodes not to run (default: the coordinator and the recorder, which
     need the station's sockets). Each node is made as the worker makes it

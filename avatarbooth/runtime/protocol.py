@@ -28,6 +28,7 @@ Telemetry socket (PUB): ``topic`` + the message frames, for every message the bu
 """
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -39,6 +40,73 @@ ENDPOINT_NAMES = ("work", "hb", "ctl", "pub", "coordinator")
 
 #: longest path libzmq accepts for ipc:// (sockaddr_un.sun_path minus the NUL)
 IPC_PATH_MAX = 107
+
+
+class ProtocolError(ValueError):
+    """A bus control frame (HELLO, WORK header, heartbeat stats) that does not match the protocol;
+    the text names the frame and the field."""
+
+
+#: a HELLO's fields: name -> (accepted types, required); inputs/outputs are lists of schema names
+_HELLO_FIELDS = {"node": (str, True), "group": (str, False), "replica": (int, False), "pid": (int, False),
+                 "inputs": (list, False), "outputs": (list, False), "join": (bool, False), "window": (int, False),
+                 "join_deadline_s": ((int, float, type(None)), False)}
+#: the most work items one replica may hold at once (credit window)
+MAX_WINDOW = 1024
+
+
+def _json_frame(frame: bytes, what: str):
+    import json
+
+    try:
+        return json.loads(bytes(frame))
+    except (ValueError, RecursionError) as exc:   # UnicodeDecodeError is a ValueError
+        raise ProtocolError(f"{what}: not JSON ({exc})") from None
+
+
+def parse_hello(frame: bytes) -> dict:
+    """A HELLO frame -> its checked JSON object (see the table above); ProtocolError naming the field."""
+    info = _json_frame(frame, "HELLO")
+    if not isinstance(info, dict):
+        raise ProtocolError(f"HELLO must be a JSON object, got {type(info).__name__}")
+    for name, (types, required) in _HELLO_FIELDS.items():
+        if name not in info:
+            if required:
+                raise ProtocolError(f"HELLO.{name} is missing")
+            continue
+        v = info[name]
+        if not isinstance(v, types) or (types is int and isinstance(v, bool)):
+            raise ProtocolError(f"HELLO.{name} has the wrong type ({type(v).__name__})")
+        if isinstance(v, list) and not all(isinstance(x, str) for x in v):
+            raise ProtocolError(f"HELLO.{name} must be a list of schema names")
+    if not info["node"]:
+        raise ProtocolError("HELLO.node is empty")
+    if not 1 <= info.get("window", 1) <= MAX_WINDOW:
+        raise ProtocolError(f"HELLO.window must be 1..{MAX_WINDOW}, got {info['window']}")
+    if not 0 <= info.get("replica", 0) < 1 << 31 or not 0 <= info.get("pid", 0) < 1 << 31:
+        raise ProtocolError("HELLO.replica and HELLO.pid must be non-negative 32-bit integers")
+    return info
+
+
+def parse_work_header(frame: bytes, n_frames: int) -> list[int]:
+    """A WORK item's JSON header -> the frame count of each part; they must add up to ``n_frames``."""
+    header = _json_frame(frame, "WORK header")
+    parts = header.get("parts") if isinstance(header, dict) else None
+    if not isinstance(parts, list) or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 2 for c in parts):
+        raise ProtocolError("WORK header.parts must be a list of frame counts (at least 2 each)")
+    if sum(parts) != n_frames:
+        raise ProtocolError(f"WORK header.parts adds up to {sum(parts)} frames, the item has {n_frames}")
+    return parts
+
+
+def parse_stats(frame: bytes) -> dict:
+    """A heartbeat's JSON stats -> a flat dict of finite numbers and short strings (anything else dropped)."""
+    stats = _json_frame(frame, "HB stats")
+    if not isinstance(stats, dict):
+        raise ProtocolError(f"HB stats must be a JSON object, got {type(stats).__name__}")
+    return {str(k)[:64]: v for k, v in stats.items()
+            if isinstance(v, (bool, int)) and abs(v) < 1 << 63 or isinstance(v, float) and math.isfinite(v)
+            or isinstance(v, str) and len(v) <= 256}
 
 
 def default_run_dir() -> Path:
@@ -104,6 +172,24 @@ def make_keys(folder: str | os.PathLike) -> dict:
     os.chmod(server_sec, 0o600)
     os.chmod(client_sec, 0o600)
     return {"server": server_pub, "client": client_pub, "allowed": str(folder / "allowed")}
+
+
+def make_client_keys(folder: str | os.PathLike, server_key: str | os.PathLike) -> dict:
+    """A processing host's key folder: its own client key pair and a copy of the bus host's public
+    ``server.key``. Its ``client.key`` must then be copied into the bus host's ``allowed/``."""
+    import shutil
+
+    import zmq.auth
+
+    folder, server_key = Path(folder), Path(server_key)
+    pub, sec = _load(server_key, False)
+    if sec is not None:
+        raise ValueError(f"{server_key}: holds the server's secret key; give the public server.key (the secret stays on the bus host)")
+    folder.mkdir(parents=True, exist_ok=True)
+    client_pub, client_sec = zmq.auth.create_certificates(folder, "client")
+    os.chmod(client_sec, 0o600)
+    shutil.copy(server_key, folder / "server.key")
+    return {"client": client_pub, "server": str(folder / "server.key")}
 
 
 def _load(path: Path, secret: bool):

@@ -105,8 +105,10 @@ class Runtime:
                         return
                     self.backlog.append(frames)
             if time.time() >= deadline:
+                hint = (" and is this host's client.key in the bus host's allowed/ folder (CURVE gives an unknown key "
+                        "no answer)" if self.spec.get("curve") else "")
                 raise TimeoutError(f"{self.node.name}: no answer from the bus at {self.spec['endpoints']['work']} "
-                                   f"within {timeout_s:.0f} s; is the station running?")
+                                   f"within {timeout_s:.0f} s; is the station running{hint}?")
 
     def _heartbeat(self):
         zmq = self.zmq
@@ -209,10 +211,9 @@ class Runtime:
     def handle_work(self, frames) -> None:
         work_id = frames[1].bytes
         try:
-            header = json.loads(frames[2].bytes)
-            counts = [int(c) for c in header["parts"]]
-        except (ValueError, KeyError, TypeError, IndexError):
-            self.logger("malformed WORK frame from the bus; ignored", level="error")
+            counts = P.parse_work_header(frames[2].bytes, len(frames) - 3)
+        except P.ProtocolError as exc:
+            self.logger(f"malformed WORK frame from the bus ({exc}); ignored", level="error")
             return
         rest = frames[3:]
         inputs, envelopes, bad = {}, {}, None
