@@ -22,6 +22,7 @@ COMMAND_MODULES = [
     "avatarbooth.nodes.exporter.commands",        # export, validate
     "avatarbooth.synth.commands",        # synth
     "avatarbooth.pipeline",              # process, evaluate, bench
+    "avatarbooth.likeness.commands",     # eval-likeness
     "avatarbooth.devices.commands",      # devices, calibrate
     "avatarbooth.avatars",               # avatars (the enrolled avatars of an output folder)
     "avatarbooth.console.commands",      # console (the operator console in the browser)

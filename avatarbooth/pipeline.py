@@ -33,12 +33,12 @@ STAGES = ("landmarks", "face_fit", "texture", "gender", "body_fit", "export")
 
 #: where each stage function lives (module, attribute) — CONTRACTS.md
 STAGE_FUNCTIONS = {
-    "landmarks": ("avatarbooth.nodes.landmark_detector", "detect_stereo_landmarks"),
-    "face_fit": ("avatarbooth.nodes.face_fitter", "fit_face_shape"),
-    "texture": ("avatarbooth.nodes.texture_builder", "build_face_texture"),
-    "gender": ("avatarbooth.nodes.gender", "classify_gender"),
-    "body_fit": ("avatarbooth.nodes.body_fitter", "fit_body_shape"),
-    "export": ("avatarbooth.nodes.exporter", "export_avatar"),
+    "landmarks": ("avatarbooth.nodes.landmark_detector.stereo", "detect_stereo_landmarks"),
+    "face_fit": ("avatarbooth.nodes.face_fitter.fit", "fit_face_shape"),
+    "texture": ("avatarbooth.nodes.texture_builder.stage", "build_face_texture"),
+    "gender": ("avatarbooth.nodes.body_fitter.gender", "classify_gender"),
+    "body_fit": ("avatarbooth.nodes.body_fitter.stage", "fit_body_shape"),
+    "export": ("avatarbooth.nodes.exporter.export", "export_avatar"),
 }
 
 #: paper Table 1 (seconds, unoptimised single-threaded C++ on an i7 3.7 GHz)

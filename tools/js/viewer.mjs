@@ -4,12 +4,13 @@
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 import { VRMLoaderPlugin } from '@pixiv/three-vrm';
+import { addViewerLights, CLEAR_COLOUR } from './lighting.mjs';
 
 const W = 480, H = 640;
 const renderer = new THREE.WebGLRenderer({ antialias: false, preserveDrawingBuffer: true });
 renderer.setPixelRatio(1);
 renderer.setSize(W, H);
-renderer.setClearColor(0x202428, 1);
+renderer.setClearColor(CLEAR_COLOUR, 1);
 document.body.appendChild(renderer.domElement);
 
 const REQUIRED = ['hips', 'spine', 'head', 'leftUpperLeg', 'leftLowerLeg', 'leftFoot', 'rightUpperLeg',
@@ -49,10 +50,7 @@ async function check(url) {
   const vrm = gltf.userData.vrm || null;
   out.isVrm = !!vrm;
   const scene = new THREE.Scene();
-  scene.add(new THREE.HemisphereLight(0xffffff, 0x444444, 2.0));
-  const sun = new THREE.DirectionalLight(0xffffff, 2.0);
-  sun.position.set(1, 2, 3);
-  scene.add(sun);
+  addViewerLights(scene);
   const root = vrm ? vrm.scene : gltf.scene;
   scene.add(root);
   root.updateMatrixWorld(true);
