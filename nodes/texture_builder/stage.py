@@ -16,6 +16,7 @@ from .highlights import remove_eye_highlights
 from .plan import TexturePlan, texture_plan
 from .warp import check_fold_over, crop_texture_scale, warp_map
 from .composite import composite_face_texture
+from .tone import fill_inner_mouth, mouth_needs_fill
 
 @dataclass
 class FaceTextureResult:
@@ -37,6 +38,7 @@ class FaceTextureResult:
     control_points: np.ndarray | None = None       # (178, 2) in crop pixels
     control_points_ref: np.ndarray | None = None   # (178, 2) in texture pixels
     pyramid_levels: int = 0                        # times the crop was halved before the warp
+    mouth_filled: bool = False                     # the inner mouth was painted with lip colour
     debug: dict = field(default_factory=dict)
 
 
@@ -44,7 +46,7 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
                        grid_step: int = 8, alpha: float = 1.0, exact: bool = False,
                        remove_highlights: bool = True, skin_blend: float = 1.0,
                        highlight_min_value: float = 175.0, highlight_min_contrast: float = 40.0,
-                       prefilter: bool = True,
+                       prefilter: bool = True, mouth_fill: bool = True,
                        debug: bool = False, plan: TexturePlan | None = None) -> FaceTextureResult:
     """The face texture of one capture (§5.1): MLS-warp the crop onto the rig's layout, composite
     by Eq. 1 over I_ref, inpaint the eye highlights.
@@ -110,6 +112,9 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     gain = np.clip(skin_tone / np.maximum(plan.reference_tone, 1.0), 0.25, 4.0)
     gain = 1.0 + float(skin_blend) * (gain - 1.0)
     image = composite_face_texture(warped, plan, gain, mask_box)
+    mouth_filled = bool(mouth_fill and plan.inner_mouth is not None and mouth_needs_fill(crop_points))
+    if mouth_filled:  # the avatar's neutral mouth is closed: no painted teeth or smile gap
+        image = fill_inner_mouth(image, plan.inner_mouth, plan.lips)
     t2 = time.perf_counter()
 
     # --- specular highlights in the eyes (Fig. 10)
@@ -125,7 +130,7 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     result = FaceTextureResult(image=image, skin_tone=skin_tone, timings_ms=timings, coverage=coverage,
                                highlight_pixels=int((hl_mask > 0).sum()) if hl_mask is not None else 0,
                                control_points=q * 2.0 ** levels, control_points_ref=plan.control_ref,
-                               pyramid_levels=levels)
+                               pyramid_levels=levels, mouth_filled=mouth_filled)
     if debug:
         warped_full = np.zeros((S, S, 3), np.uint8)
         warped_full[y0:y1, x0:x1] = warped

@@ -1,0 +1,75 @@
+"""Making the photo's face sit on the avatar (the Fig. 16 extension, §7): the face fades into the
+subject's skin tone over a feathered band inside the mask, and the inner mouth of a smiling or
+open-mouthed photo is painted with lip colour (the avatar's neutral mouth is closed)."""
+from __future__ import annotations
+
+import numpy as np
+
+#: width of the band inside the face mask over which the face fades into the skin tone, as a
+#: fraction of the texture side
+FEATHER_FRACTION = 0.03
+#: inner-lip gap over mouth width above which the photo's mouth counts as open (closed ≈ 0–0.05)
+MOUTH_OPEN_RATIO = 0.06
+#: the mouth corners this far (fraction of the mouth width) above the lips' centre line: a smile
+SMILE_RATIO = 0.08
+
+
+def feathered_face_weight(mask: np.ndarray, band_px: float) -> np.ndarray:
+    """The compositing weight of Eq. 1 with a feathered edge: ``mask`` (S, S) in [0, 1] times a
+    smoothstep of the distance (px) inside ``mask > 0.5`` over ``band_px``, so the face fades into
+    the (skin-toned) I_ref before the mask ends. Returns (S, S) float32."""
+    import cv2
+
+    inside = (mask > 0.5).astype(np.uint8)
+    d = cv2.distanceTransform(inside, cv2.DIST_L2, 5)
+    t = np.clip(d / max(band_px, 1e-6), 0.0, 1.0)
+    return (mask * (t * t * (3.0 - 2.0 * t))).astype(np.float32)
+
+
+def mouth_needs_fill(points: np.ndarray) -> bool:
+    """True when the photo's mouth (68 landmarks, (68, 2) px, image y down) is open or smiling:
+    the inner-lip gap over the mouth width above MOUTH_OPEN_RATIO, or both corners (48, 54) raised
+    above the lips' centre (51, 57) by SMILE_RATIO of the width."""
+    p = np.asarray(points, np.float64)
+    width = float(np.linalg.norm(p[48] - p[54]))
+    gap = float(np.mean([np.linalg.norm(p[a] - p[b]) for a, b in ((61, 67), (62, 66), (63, 65))]))
+    centre_y = 0.5 * (p[51, 1] + p[57, 1])
+    raised = min(centre_y - p[48, 1], centre_y - p[54, 1]) / width
+    return gap / width > MOUTH_OPEN_RATIO or raised > SMILE_RATIO
+
+
+def inner_mouth_mask(p_ref: np.ndarray, size: int, grow: float = 1.6, feather_px: float = 1.5) -> np.ndarray:
+    """The inner mouth of the layout: the inner-lip polygon (landmarks 60–67 of p_ref) grown
+    ``grow`` times vertically about its centre line, feathered. Returns (size, size) float32."""
+    import cv2
+
+    poly = np.asarray(p_ref, np.float64)[60:68].copy()
+    c = poly.mean(0)
+    poly[:, 1] = c[1] + grow * (poly[:, 1] - c[1]) + np.sign(poly[:, 1] - c[1]) * 1.5
+    m = np.zeros((size, size), np.float32)
+    cv2.fillPoly(m, [np.round(poly * 16).astype(np.int32)], 1.0, cv2.LINE_AA, shift=4)
+    return cv2.GaussianBlur(m, (0, 0), feather_px) if feather_px > 0 else m
+
+
+def lip_mask(p_ref: np.ndarray, size: int) -> np.ndarray:
+    """(size, size) bool: the lips of the layout (outer lip 48–59 minus the grown inner mouth)."""
+    import cv2
+
+    m = np.zeros((size, size), np.uint8)
+    cv2.fillPoly(m, [np.round(np.asarray(p_ref, np.float64)[48:60] * 16).astype(np.int32)], 1, cv2.LINE_8, shift=4)
+    return (m > 0) & (inner_mouth_mask(p_ref, size, feather_px=0) < 0.5)
+
+
+def fill_inner_mouth(image: np.ndarray, inner: np.ndarray, lips: np.ndarray) -> np.ndarray:
+    """Paint the inner mouth ``inner`` (S, S) weight of ``image`` (S, S, 3) uint8 BGR with the lips'
+    colour (median of the darker 70 % of the ``lips`` pixels, which drops teeth and highlights).
+    Returns a new image."""
+    px = image[lips].astype(np.float64)
+    if len(px) < 8:
+        return image
+    lum = px @ np.array([0.114, 0.587, 0.299])
+    colour = np.median(px[lum <= np.percentile(lum, 70)], axis=0)
+    out = image.astype(np.float32)
+    w = inner[..., None]
+    out = out * (1.0 - w) + colour[None, None, :] * w
+    return np.clip(np.round(out), 0, 255).astype(np.uint8)
