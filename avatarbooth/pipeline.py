@@ -241,7 +241,9 @@ def run_pipeline(capture, rig, out_dir: str | Path | None, helmet: bool = True, 
         extras = {"subject": capture.subject, "gender": res.results.get("gender", {}),
                   "qa": _jsonable((lm.qa if lm else []) + list(body.qa)), "source": "avatarbooth process"}
         files = run("export", ((rig, capture.capture_id, np.asarray(face.weights), bw, float(body.height_m),
-                                float(face.ipd_mm), texture_image, str(out_dir)), {"helmet": helmet, "extras": extras}))
+                                float(face.ipd_mm), texture_image, str(out_dir)),
+                               {"helmet": helmet, "extras": extras,
+                                "skin_tone": None if tex is None else [float(x) for x in tex.skin_tone]}))
         if files is not None:
             res.files = {k: str(v) for k, v in dict(files).items()}
             res.results["export"] = {"status": "ok", "files": res.files}

@@ -170,7 +170,7 @@ def test_exact_option_builds_same_texture(rig, astronaut, plan):
 
 def test_composite_is_eq1_without_skin_blend(rig, plan, astronaut):
     crop, pts = astronaut
-    res = build_face_texture(crop, pts, rig, skin_blend=0.0, remove_highlights=False, debug=True)
+    res = build_face_texture(crop, pts, rig, skin_blend=0.0, remove_highlights=False, mouth_fill=False, debug=True)
     warped = res.debug["warped"].astype(np.float64)
     m = res.debug["mask"][..., None].astype(np.float64)
     expect = m * warped + (1 - m) * rig.reference_texture()

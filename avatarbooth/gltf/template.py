@@ -264,8 +264,10 @@ class ExportTemplate:
         return n.astype(np.float32)
 
     def build(self, baked, face_image: bytes, face_mime: str, *, helmet: bool, asset_extras: dict,
-              vrm_ext: dict | None = None, vrm_builder=None) -> tuple[dict, dict, bytes]:
-        """(glb document, vrm document, BIN chunk) for one baked identity.
+              vrm_ext: dict | None = None, vrm_builder=None, body_image: tuple[bytes, str] | None = None
+              ) -> tuple[dict, dict, bytes]:
+        """(glb document, vrm document, BIN chunk) for one baked identity; `body_image` (bytes, mime)
+        replaces the template's body texture (e.g. toned to the subject's skin).
 
         `vrm_builder(morph_nodes, first_person, node_of_joint)` returns the VRMC_vrm object.
         """
@@ -337,7 +339,8 @@ class ExportTemplate:
                 morph_nodes[node_i] = list(group.morph_names)
 
         images = [{"name": "face", "mimeType": face_mime, "bufferView": buf.add(face_image)},
-                  {"name": "body", "mimeType": self.body_mime, "bufferView": buf.add(self.body_image)}]
+                  {"name": "body", "mimeType": body_image[1] if body_image else self.body_mime,
+                   "bufferView": buf.add(body_image[0] if body_image else self.body_image)}]
         binary = buf.tobytes()
         doc = {
             "asset": {"version": "2.0", "generator": "avatarbooth exporter",

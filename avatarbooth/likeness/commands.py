@@ -94,7 +94,8 @@ def print_report(rep: dict) -> None:
         p = s[key]
         print(f"{key:7s} mean distance {_fmt(p['distance_mean'])} (max {_fmt(p['distance_max'])}), verified "
               f"{p['verified']}/{p['n']}, rank-1 {p['rank1']}/{p['n']}, shape NME {_fmt(p['shape_nme_mean'], '.4f')}, "
-              f"face detected {p['detected']}/{p['n']}")
+              f"face detected {p['detected']}/{p['n']}"
+              + (f"; shape NME vs the c1 photo {_fmt(p['shape_nme_vs_c1_mean'], '.4f')}" if p.get('shape_nme_vs_c1_mean') else ""))
     print(f"seam CIEDE2000 mean {_fmt(s['seam_de_mean'], '.2f')} (target <= {t['seam_de_mean']}); face colour "
           f"CIEDE2000 mean {_fmt(s['face_colour_de_mean'], '.2f')} (target <= {t['face_colour_de_mean']})")
     print(f"targets: distance mean <= {t['distance_mean']}, all verified, all rank 1, shape NME <= "

@@ -154,6 +154,8 @@ def evaluate_subjects(subjects: list[Subject], renders: list[dict]) -> dict:
             row[key] = {"distance": round(float(d[i, i]), 4), "verified": bool(d[i, i] < metrics.VERIFY_THRESHOLD),
                         "rank": int(rk[i]), "detected": rd.detected,
                         "shape_nme": round(metrics.shape_nme(rd.landmarks, src[i].landmarks), 4)}
+        if av[i] is not None and c1[i] is not None:  # the pipeline's own shape error: the render against its photo
+            row["avatar"]["shape_nme_vs_c1"] = round(metrics.shape_nme(av[i].landmarks, c1[i].landmarks), 4)
         r = renders[i]
         if "error" in r:
             row["render_error"] = r["error"]
@@ -171,10 +173,12 @@ def summarize(rows: list[dict]) -> dict:
         vals = [r[key] for r in rows]
         d = [v["distance"] for v in vals if v["distance"] is not None]
         nme = [v["shape_nme"] for v in vals if v["shape_nme"] is not None]
+        nme_c1 = [v["shape_nme_vs_c1"] for v in vals if v.get("shape_nme_vs_c1") is not None]
         return {"distance_mean": round(float(np.mean(d)), 4) if d else None,
                 "distance_max": round(float(np.max(d)), 4) if d else None,
                 "verified": sum(v["verified"] for v in vals), "rank1": sum(v["rank"] == 1 for v in vals),
                 "shape_nme_mean": round(float(np.mean(nme)), 4) if nme else None,
+                "shape_nme_vs_c1_mean": round(float(np.mean(nme_c1)), 4) if nme_c1 else None,
                 "detected": sum(bool(v["detected"]) for v in vals), "n": len(vals)}
 
     out = {"avatar": part("avatar"), "c1": part("c1")}

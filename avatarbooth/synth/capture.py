@@ -53,6 +53,9 @@ class SynthOptions:
         jpeg_quality: JPEG quality of the DSLR images.
         same_station: one jittered station for every capture of a seed (a real booth), instead
             of a freshly jittered station per capture.
+        photo_shape: the subject's face shape follows the face photo's landmarks
+            (:func:`avatarbooth.synth.photo_shape.photo_face_weights`, jittered a little) instead
+            of uniformly random face weights, so the rendered subject looks like the person.
     """
 
     dslr_scale: float = 1.0
@@ -61,6 +64,7 @@ class SynthOptions:
     flying: float = 0.5
     jpeg_quality: int = JPEG_QUALITY
     same_station: bool = False
+    photo_shape: bool = False
 
 
 # ---------------------------------------------------------------------------- textures
@@ -534,7 +538,12 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     if options.dslr_scale != 1.0:
         calibration = Calibration({k: scaled_camera(c, options.dslr_scale) for k, c in calibration.cameras.items()},
                                   calibration.depth)
-    subject = make_subject(rig, rng, photo.gender)
+    face_weights = None
+    if options.photo_shape:
+        from avatarbooth.synth.photo_shape import photo_face_weights
+
+        face_weights = photo_face_weights(rig, photo.points)
+    subject = make_subject(rig, rng, photo.gender, face_weights=face_weights)
     t_subject = time.perf_counter()
 
     face_tex, gain = _face_texture(photo, rig)
@@ -582,6 +591,7 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
             "seed": int(seed),
             "index": int(index),
             "dslr_scale": options.dslr_scale,
+            "photo_shape": bool(options.photo_shape),
             "subject": subject.params,
             "render": {**{k: v for k, v in infos.items()}, "depth": dinfo},
         },

@@ -8,7 +8,7 @@ from pathlib import Path
 
 
 def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = None, dslr_scale: float = 1.0,
-               start: int = 0, progress=None, same_station: bool = False) -> list[dict]:
+               start: int = 0, progress=None, same_station: bool = False, photo_shape: bool = False) -> list[dict]:
     """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
@@ -18,7 +18,7 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
 
     rig = load_rig()
     photos = load_face_photos(str(Path(faces).resolve()) if faces else None)
-    options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station)
+    options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station, photo_shape=photo_shape)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -55,7 +55,7 @@ def cmd_synth(args) -> int:
 
     try:
         rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
-                          args.same_station)
+                          args.same_station, args.photo_shape)
     except FacePhotoError as exc:
         print(f"synth: {exc}", file=sys.stderr)
         return 1
@@ -89,5 +89,8 @@ def register(subparsers) -> None:
     p.add_argument("--start", type=int, default=0, help="index of the first capture (default 0)")
     p.add_argument("--same-station", action="store_true",
                    help="one jittered station for all captures of the seed (default: a new jitter per capture)")
+    p.add_argument("--photo-shape", action="store_true",
+                   help="give each subject the face photo's proportions (face weights fitted to its landmarks) "
+                        "instead of random face weights: the subject looks like the person (for eval-likeness)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_synth)

@@ -175,13 +175,16 @@ def metric_head_weight(rig, verts: np.ndarray, ramp_m: float = 0.05) -> np.ndarr
     return alpha
 
 
-def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | None = None) -> Subject:
+def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | None = None,
+                 face_weights: np.ndarray | None = None, face_jitter: float = 0.05) -> Subject:
     """Draw one synthetic subject (see the module docstring).
 
     Args:
         rig: the template rig (``avatarbooth.rig.load_rig()``).
         gender: "female" or "male" (the face photo's); drives the female weight and head size.
         height_m: top of head over the floor; drawn from 1.50–2.00 m when None.
+        face_weights: (15,) the face's shape (e.g. the photo's, :mod:`.photo_shape`), jittered by
+            ``face_jitter``; None draws every weight uniformly.
     """
     if gender not in ("female", "male"):
         gender = "female" if rng.random() < 0.5 else "male"
@@ -190,7 +193,10 @@ def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | N
     n_face = len(rig.face_names)
     mu, sd = HEAD_HEIGHT_CM[gender]
     for _ in range(100):  # rejection: adult faces (IPD 54–74 mm, the 1st–99th percentiles)
-        w = rng.uniform(0.0, 1.0, n_face)
+        if face_weights is None:
+            w = rng.uniform(0.0, 1.0, n_face)
+        else:
+            w = np.clip(np.asarray(face_weights, np.float64) + rng.normal(0.0, face_jitter, n_face), 0.0, 1.0)
         target_head = float(np.clip(rng.normal(mu, sd), mu - 2.5 * sd, mu + 2.5 * sd)) / 100.0
         w[rig.face_names.index("head_size")] = choose_head_size(rig, w, target_head)
         eyes = rig.eye_centers(rig.face_mesh(w))

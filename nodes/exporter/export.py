@@ -38,6 +38,32 @@ def get_template(rig):
     return t
 
 
+_BODY_SKIN: dict = {}
+
+
+def toned_body_image(tpl, skin_tone, jpeg_quality: int = 90) -> tuple[bytes, str] | None:
+    """The template's body texture with its skin (neck, ears, back of the head) toned to the
+    subject's ``skin_tone`` (3,) BGR, as JPEG (bytes, mime); None without a tone or skin."""
+    import cv2
+
+    from avatarbooth.nodes.texture_builder.tone import body_skin_mask, tone_body_texture
+    from avatarbooth.rig.textures import SKIN
+
+    if skin_tone is None or not np.all(np.isfinite(np.asarray(skin_tone, float))):
+        return None
+    key = id(tpl)
+    if key not in _BODY_SKIN:  # once per template: the decoded texture and where it shows skin
+        body = cv2.imdecode(np.frombuffer(tpl.body_image, np.uint8), cv2.IMREAD_COLOR)
+        skin = body_skin_mask(body, SKIN).astype(np.uint8) if body is not None else None
+        _BODY_SKIN[key] = (body, skin) if skin is not None and skin.any() else None
+    entry = _BODY_SKIN[key]
+    if entry is None:
+        return None
+    ok, jpg = cv2.imencode(".jpg", tone_body_texture(entry[0], entry[1], SKIN, skin_tone),
+                           [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+    return (jpg.tobytes(), "image/jpeg") if ok else None
+
+
 # ---------------------------------------------------------------------------------------------
 # input checks
 
@@ -155,6 +181,7 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
     if not ok:
         raise ExportError(f"capture {capture_id}: could not encode the face texture")
     face_image = jpg.tobytes()
+    body_image = toned_body_image(tpl, skin_tone, jpeg_quality)
     t2 = time.perf_counter()
     timings["texture_ms"] = (t2 - t1) * 1e3
 
@@ -183,7 +210,8 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
                                 str(rig.version), vrm_meta)
 
     glb_doc, vrm_doc, binary = tpl.build(baked, face_image, "image/jpeg", helmet=helmet,
-                                         asset_extras=asset_extras, vrm_builder=vrm_builder)
+                                         asset_extras=asset_extras, vrm_builder=vrm_builder,
+                                         body_image=body_image)
     t3 = time.perf_counter()
     timings["build_ms"] = (t3 - t2) * 1e3
 

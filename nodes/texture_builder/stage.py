@@ -134,9 +134,8 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     if debug:
         warped_full = np.zeros((S, S, 3), np.uint8)
         warped_full[y0:y1, x0:x1] = warped
-        mask_full = plan.mask.copy()
-        if mask_box is not None:
-            mask_full[y0:y1, x0:x1] = mask_box
+        mask_full = plan.mask.copy()   # the compositing weight: the feathered mask (where the crop has data)
+        mask_full[y0:y1, x0:x1] = plan.mask_box if mask_box is None else mask_box
         result.debug = {"warped": warped_full, "map_box": fmap, "grid_map": grid_map, "mask": mask_full,
                         "highlight_mask": hl_mask if hl_mask is not None else np.zeros((S, S), np.uint8),
                         "before_inpaint": before if remove_highlights else image.copy()}

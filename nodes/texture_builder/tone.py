@@ -73,3 +73,23 @@ def fill_inner_mouth(image: np.ndarray, inner: np.ndarray, lips: np.ndarray) -> 
     w = inner[..., None]
     out = out * (1.0 - w) + colour[None, None, :] * w
     return np.clip(np.round(out), 0, 255).astype(np.uint8)
+
+
+def body_skin_mask(body_bgr: np.ndarray, skin_bgr, tolerance: float = 40.0) -> np.ndarray:
+    """(H, W) bool: where the template body texture (H, W, 3) BGR shows skin (neck, ears, back of
+    the head; every channel within ``tolerance`` DN of the texture's skin colour ``skin_bgr``)."""
+    return np.abs(body_bgr.astype(np.float32) - np.asarray(skin_bgr, np.float32)).max(-1) <= tolerance
+
+
+def tone_body_texture(body_bgr: np.ndarray, skin: np.ndarray, skin_colour, tone_bgr) -> np.ndarray:
+    """The body texture with its skin (``skin`` (H, W) uint8, 1 = skin, see :func:`body_skin_mask`)
+    brought to the subject's skin tone: each skin pixel scaled per channel by tone / the skin's
+    colour ``skin_colour`` (3,) BGR, so the texture's own shading stays (Fig. 16: every visible
+    skin area gets the face's tone). Returns a new (H, W, 3) uint8 image."""
+    import cv2
+
+    gain = np.clip(np.asarray(tone_bgr, np.float64) / np.maximum(np.asarray(skin_colour, np.float64), 1.0), 0.25, 4.0)
+    lut = np.clip(np.round(np.arange(256.0)[:, None] * gain[None, :]), 0, 255).astype(np.uint8).reshape(1, 256, 3)
+    out = body_bgr.copy()
+    cv2.copyTo(cv2.LUT(body_bgr, lut), skin, out)
+    return out
