@@ -122,8 +122,8 @@ def colour_seam(render_bgr: np.ndarray, id_bgr: np.ndarray, band_px: int = BAND_
                 ) -> dict:
     """Colour seam across the face mask's boundary in a render: for each of ``sectors`` angular
     sectors round the mask's centroid, CIEDE2000 between the mean CIELAB colour of the face band
-    (mask > 0.95, within ``band_px`` of outside skin) and of the skin band just outside (outside
-    skin within ``band_px`` of the mask); returns {"mean", "max", "sectors"} (None when no sector
+    (mask > 0.95, the ``band_px`` nearest the outside skin) and of the skin band just outside (the
+    outside skin's ``band_px`` nearest the mask); returns {"mean", "max", "sectors"} (None when no sector
     has both bands)."""
     import cv2
     from skimage.color import deltaE_ciede2000
@@ -134,8 +134,9 @@ def colour_seam(render_bgr: np.ndarray, id_bgr: np.ndarray, band_px: int = BAND_
         return {"mean": None, "max": None, "sectors": 0}
     d_out = cv2.distanceTransform((~outside).astype(np.uint8), cv2.DIST_L2, 3)
     d_in = cv2.distanceTransform((~inner).astype(np.uint8), cv2.DIST_L2, 3)
-    band_in = inner & (d_out <= band_px)
-    band_out = outside & (d_in <= band_px)
+    # the bands start where each side begins (the mask's own feather lies between them)
+    band_in = inner & (d_out <= d_out[inner].min() + band_px)
+    band_out = outside & (d_in <= d_in[outside].min() + band_px)
     ys, xs = np.nonzero(inner)
     cy, cx = ys.mean(), xs.mean()
     yy, xx = np.mgrid[0:mask.shape[0], 0:mask.shape[1]]

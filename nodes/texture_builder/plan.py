@@ -136,8 +136,10 @@ def non_skin_parts_mask(rig, size: int, parts=("teeth", "tongue"), grow_px: int 
 
 
 def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: float = 1.0,
-                       contour_guard: bool = True) -> TexturePlan:
-    """Precompute the rig-dependent part of the texture stage (see :class:`TexturePlan`)."""
+                       contour_guard: bool = True, feather: float = FEATHER_FRACTION) -> TexturePlan:
+    """Precompute the rig-dependent part of the texture stage (see :class:`TexturePlan`);
+    ``feather``: the band (fraction of the texture side) inside the mask over which the face
+    fades into the skin-toned I_ref (0: the mask as it is)."""
     import cv2
 
     t0 = time.perf_counter()
@@ -166,7 +168,7 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
     likeness = (skin_likeness(ref, reference_tone) * (1.0 - non_skin_parts_mask(rig, size))).astype(np.float32)
     x0, y0, x1, y1 = box
     # the face fades into the skin-toned I_ref over a band inside the mask (Fig. 16)
-    blend = feathered_face_weight(mask, FEATHER_FRACTION * size)
+    blend = feathered_face_weight(mask, feather * size) if feather > 0 else mask
     plan = TexturePlan(
         size=size, kind=kind, grid_step=grid_step, alpha=alpha, p_ref=p_ref, control_ref=control_ref,
         grid=grid, grid_range=krange, operator=operator, reference=ref, mask=mask, mask_grid=mask_grid, box=box,

@@ -7,7 +7,7 @@ import numpy as np
 
 #: width of the band inside the face mask over which the face fades into the skin tone, as a
 #: fraction of the texture side
-FEATHER_FRACTION = 0.03
+FEATHER_FRACTION = 0.05
 #: inner-lip gap over mouth width above which the photo's mouth counts as open (closed ≈ 0–0.05)
 MOUTH_OPEN_RATIO = 0.06
 #: the mouth corners this far (fraction of the mouth width) above the lips' centre line: a smile

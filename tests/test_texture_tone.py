@@ -1,0 +1,117 @@
+"""The face sits on the avatar (Fig. 16 extension): the face fades into the skin tone over a
+feathered band (no colour seam at the mask's edge), an open or smiling mouth's inside is painted
+with lip colour, the body texture's skin takes the subject's tone, and QA still advises a retake
+on an open mouth."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+from avatarbooth.likeness.metrics import colour_seam
+from avatarbooth.nodes.texture_builder.layout import StandInRig
+from avatarbooth.nodes.texture_builder.node import _drawn_face
+from avatarbooth.nodes.texture_builder.plan import build_texture_plan
+from avatarbooth.nodes.texture_builder.stage import build_face_texture
+from avatarbooth.nodes.texture_builder.tone import (FEATHER_FRACTION, body_skin_mask, feathered_face_weight, mouth_needs_fill,
+                                                    tone_body_texture)
+from tests.test_texture_builder import ASTRONAUT_POINTS
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return StandInRig()
+
+
+def texture_id(plan) -> np.ndarray:
+    """The texture-space form of eval-likeness's id render: R = I_mask, G = skin, B = face."""
+    idm = np.zeros((plan.size, plan.size, 3), np.uint8)
+    idm[..., 2] = np.round(plan.mask * 255)
+    idm[..., 1] = np.where(plan.not_skin > 0, 0, 255)
+    idm[..., 0] = 128
+    return idm
+
+
+def shaded_face(size: int = 400, tone=(120, 150, 200), edge_gain: float = 0.75):
+    """A drawn face whose skin darkens toward the face's outline (a photo's shading)."""
+    img, pts = _drawn_face(size)
+    img[(img == (120, 150, 200)).all(-1)] = tone
+    c = pts[27:36].mean(0)
+    r = np.linalg.norm(pts[0:17] - c, axis=1).mean()
+    yy, xx = np.mgrid[0:size, 0:size]
+    d = np.hypot(xx - c[0], yy - c[1]) / r
+    g = np.clip(1.0 - (1.0 - edge_gain) * np.clip((d - 0.6) / 0.4, 0, 1), edge_gain, 1.0)
+    return np.clip(img * g[..., None], 0, 255).astype(np.uint8), pts
+
+
+def test_feathered_weight_is_zero_at_the_edge_and_one_inside():
+    m = np.zeros((200, 200), np.float32)
+    cv2.circle(m, (100, 100), 60, 1.0, -1)
+    w = feathered_face_weight(m, 20)
+    assert w[100, 100] == pytest.approx(1.0)
+    assert w[100, 41] < 0.05 and 0.2 < w[100, 50] < 0.8     # 1 px and 10 px inside the edge
+    assert np.all(w <= m + 1e-6)
+
+
+def test_feathered_band_removes_the_colour_seam(rig):
+    crop, pts = shaded_face()
+    seams = {}
+    for feather in (0.0, FEATHER_FRACTION):
+        plan = build_texture_plan(rig, feather=feather)
+        tex = build_face_texture(crop, pts, rig, plan=plan).image
+        seams[feather] = colour_seam(tex, texture_id(plan))["mean"]
+    assert seams[0.0] > 3.0          # the photo's darker face edge against the skin tone
+    assert seams[FEATHER_FRACTION] <= 3.0        # faded into the tone over the band
+
+
+def test_smiling_mouth_is_painted_with_lip_colour():
+    skdata = pytest.importorskip("skimage.data")
+    rig = StandInRig()
+    img = cv2.cvtColor(skdata.astronaut(), cv2.COLOR_RGB2BGR)
+    x0, y0 = 120, 20
+    crop, pts = np.ascontiguousarray(img[y0:260, x0:340]), ASTRONAUT_POINTS - [x0, y0]
+    assert mouth_needs_fill(pts)                       # she smiles, teeth showing
+    plan = build_texture_plan(rig)
+    inner = plan.inner_mouth > 0.5
+    lips = plan.lips
+
+    def teeth_fraction(tex):
+        lab = cv2.cvtColor(tex, cv2.COLOR_BGR2LAB).astype(np.float32)
+        lip_l = np.median(lab[lips][:, 0])
+        return float(np.mean(lab[inner][:, 0] > lip_l + 25))
+
+    painted = build_face_texture(crop, pts, rig, plan=plan, mouth_fill=False).image
+    filled = build_face_texture(crop, pts, rig, plan=plan)
+    assert teeth_fraction(painted) > 0.2
+    assert filled.mouth_filled and teeth_fraction(filled.image) < 0.02   # only the feathered rim
+
+
+def test_closed_mouth_is_left_alone(rig):
+    crop, pts = _drawn_face()
+    assert not mouth_needs_fill(pts)
+    assert not build_face_texture(crop, pts, rig).mouth_filled
+
+
+def test_open_mouth_still_gets_retake_advice():
+    from avatarbooth.nodes.landmark_detector.geometry import DEFAULT_LIMITS, qa_checks
+
+    pts = ASTRONAUT_POINTS.copy()
+    pts[[65, 66, 67], 1] += 8.0                        # drop the lower inner lip: mouth open
+    q = np.column_stack([pts[:, 0], -pts[:, 1], np.zeros(68)]) * 1e-3
+    checks = {c["check"]: c for c in qa_checks(pts, q, {"c1": 1, "c2": 1}, 0.0, 100.0, np.zeros(68), {})}
+    assert not checks["mouth_closed"]["ok"]
+    assert "neutral expression" in checks["mouth_closed"]["advice"]
+    assert checks["mouth_closed"]["value"] > DEFAULT_LIMITS["max_mouth_opening"]
+
+
+def test_body_texture_skin_takes_the_subject_tone():
+    from avatarbooth.rig.textures import SKIN
+
+    body = np.full((64, 64, 3), (226, 228, 232), np.uint8)   # suit
+    body[10:30, 10:30] = SKIN
+    skin = body_skin_mask(body, SKIN).astype(np.uint8)
+    tone = (80, 110, 160)
+    out = tone_body_texture(body, skin, SKIN, tone)
+    np.testing.assert_allclose(out[20, 20], tone, atol=1)
+    np.testing.assert_array_equal(out[50, 50], body[50, 50])  # the suit keeps its colour
