@@ -1,0 +1,83 @@
+"""eval-likeness: the descriptor distance, ranks, shape NME and colour seam on known inputs, and
+(slow) the whole command on two synthetic captures rendered by three-vrm in headless Chromium."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2")
+
+from avatarbooth.likeness import metrics
+
+
+def test_ranks_count_the_subjects_nearer_than_the_true_one():
+    d = np.array([[0.3, 0.5, 0.6], [0.2, 0.4, 0.7], [0.9, 0.8, 0.1]])
+    assert metrics.ranks(d).tolist() == [1, 2, 1]
+
+
+def test_shape_nme_is_zero_under_a_similarity_and_grows_with_a_stretch():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0, 100, (68, 2))
+    a = np.radians(20)
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    q = 1.7 * p @ R.T + [30, -5]
+    assert metrics.shape_nme(q, p) < 1e-9
+    wide = p * [1.2, 1.0]
+    assert metrics.shape_nme(wide, p) > 0.02
+
+
+def _id_image(size=200, r=60):
+    """An id render: a face disc (B = 128, R = mask) inside a skin disc (face material, mask 0)."""
+    idm = np.zeros((size, size, 3), np.uint8)
+    cv2.circle(idm, (size // 2, size // 2), r + 30, (128, 255, 0), -1)
+    mask = np.zeros((size, size), np.uint8)
+    cv2.circle(mask, (size // 2, size // 2), r, 255, -1)
+    idm[..., 2] = mask
+    return idm
+
+
+def test_colour_seam_sees_a_step_and_not_a_continuous_skin():
+    idm = _id_image()
+    inside = idm[..., 2] > 0
+    flat = np.full(idm.shape, (120, 150, 200), np.uint8)
+    step = flat.copy()
+    step[inside] = (80, 100, 140)
+    assert metrics.colour_seam(flat, idm)["mean"] < 0.5
+    seam = metrics.colour_seam(step, idm)
+    assert seam["mean"] > 10 and seam["sectors"] >= 20
+    assert metrics.face_colour_difference(step, flat, idm) > 10
+
+
+def test_descriptor_is_dlibs_and_tells_people_apart():
+    skdata = pytest.importorskip("skimage.data")
+    astronaut = cv2.cvtColor(skdata.astronaut(), cv2.COLOR_RGB2BGR)
+    a = metrics.read_face(astronaut)
+    b = metrics.read_face(cv2.resize(astronaut, None, fx=0.8, fy=0.8))
+    assert a.detected and a.descriptor.shape == (128,) and a.landmarks.shape == (68, 2)
+    assert np.linalg.norm(a.descriptor - b.descriptor) < 0.2       # the same person, rescaled
+    assert metrics.read_face(np.full((200, 200, 3), 128, np.uint8)) is None
+
+
+@pytest.mark.slow
+def test_eval_likeness_command_on_synthetic_captures(tmp_path, capsys):
+    from avatarbooth.cli import main
+    from avatarbooth.gltf.browser import browser_available
+
+    ok, why = browser_available()
+    assert ok, why
+    caps = tmp_path / "caps"
+    assert main(["synth", "--out", str(caps), "--count", "2", "--seed", "3", "--scale", "0.5"]) == 0
+    capsys.readouterr()
+    out = tmp_path / "lk"
+    assert main(["eval-likeness", str(caps), "--out", str(out), "--no-helmet", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["count"] == 2 and (out / "contact_sheet.png").is_file()
+    sheet = cv2.imread(str(out / "contact_sheet.png"))
+    assert sheet.shape[0] == 2 * 256 and sheet.shape[1] == 4 * 256
+    for row in rep["subjects"]:
+        assert "render_error" not in row
+        assert 0.0 < row["avatar"]["distance"] < 1.2 and row["avatar"]["rank"] in (1, 2)
+        assert row["c1"]["detected"] and row["seam_de"] is not None and row["face_colour_de"] is not None
+    assert set(rep["summary"]["met"]) >= {"distance_mean", "verified_all", "rank1_all", "shape_nme_mean"}
