@@ -75,9 +75,10 @@ def test_smiling_mouth_is_painted_with_lip_colour():
     plan = build_texture_plan(rig)
     inner = plan.inner_mouth > 0.5
     lips = plan.lips
+    x0, y0, x1, y1 = plan.mouth_box
 
     def teeth_fraction(tex):
-        lab = cv2.cvtColor(tex, cv2.COLOR_BGR2LAB).astype(np.float32)
+        lab = cv2.cvtColor(np.ascontiguousarray(tex[y0:y1, x0:x1]), cv2.COLOR_BGR2LAB).astype(np.float32)
         lip_l = np.median(lab[lips][:, 0])
         return float(np.mean(lab[inner][:, 0] > lip_l + 25))
 

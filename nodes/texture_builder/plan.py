@@ -15,7 +15,7 @@ from .grid import coarse_grid_positions, grid_range_for_box
 from .checks import check_control_points
 from .skin import robust_skin_tone, skin_likeness, skin_sample_mask
 from .highlights import EyeROI, eye_rois
-from .tone import FEATHER_FRACTION, feathered_face_weight, inner_mouth_mask, lip_mask
+from .tone import FEATHER_FRACTION, feathered_face_weight, mouth_region
 
 @dataclass
 class TexturePlan:
@@ -42,8 +42,9 @@ class TexturePlan:
     skin_cols: np.ndarray
     reference_tone: np.ndarray     # (3,) BGR skin tone of I_ref at those pixels
     eyes: list[EyeROI]
-    inner_mouth: np.ndarray | None = None   # (S, S) float32 weight of the inner mouth (60–67)
-    lips: np.ndarray | None = None          # (S, S) bool the lips
+    mouth_box: tuple[int, int, int, int] | None = None  # (x0, y0, x1, y1) round the layout's lips
+    inner_mouth: np.ndarray | None = None   # (h, w) float32 weight of the inner mouth (60–67) in mouth_box
+    lips: np.ndarray | None = None          # (h, w) bool the lips in mouth_box
     build_ms: float = 0.0
 
 
@@ -169,12 +170,13 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
     x0, y0, x1, y1 = box
     # the face fades into the skin-toned I_ref over a band inside the mask (Fig. 16)
     blend = feathered_face_weight(mask, feather * size) if feather > 0 else mask
+    mouth = mouth_region(p_ref, size)
     plan = TexturePlan(
         size=size, kind=kind, grid_step=grid_step, alpha=alpha, p_ref=p_ref, control_ref=control_ref,
         grid=grid, grid_range=krange, operator=operator, reference=ref, mask=mask, mask_grid=mask_grid, box=box,
         mask_box=np.ascontiguousarray(blend[y0:y1, x0:x1]), not_skin=(likeness < 0.5).astype(np.uint8),
         skin_rows=rows - y0, skin_cols=cols - x0, reference_tone=reference_tone, eyes=eye_rois(p_ref, size),
-        inner_mouth=inner_mouth_mask(p_ref, size), lips=lip_mask(p_ref, size))
+        mouth_box=mouth[0], inner_mouth=mouth[1], lips=mouth[2])
     plan.build_ms = (time.perf_counter() - t0) * 1e3
     return plan
 

@@ -114,7 +114,7 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     image = composite_face_texture(warped, plan, gain, mask_box)
     mouth_filled = bool(mouth_fill and plan.inner_mouth is not None and mouth_needs_fill(crop_points))
     if mouth_filled:  # the avatar's neutral mouth is closed: no painted teeth or smile gap
-        image = fill_inner_mouth(image, plan.inner_mouth, plan.lips)
+        image = fill_inner_mouth(image, plan.mouth_box, plan.inner_mouth, plan.lips)
     t2 = time.perf_counter()
 
     # --- specular highlights in the eyes (Fig. 10)

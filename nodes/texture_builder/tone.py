@@ -60,19 +60,31 @@ def lip_mask(p_ref: np.ndarray, size: int) -> np.ndarray:
     return (m > 0) & (inner_mouth_mask(p_ref, size, feather_px=0) < 0.5)
 
 
-def fill_inner_mouth(image: np.ndarray, inner: np.ndarray, lips: np.ndarray) -> np.ndarray:
-    """Paint the inner mouth ``inner`` (S, S) weight of ``image`` (S, S, 3) uint8 BGR with the lips'
-    colour (median of the darker 70 % of the ``lips`` pixels, which drops teeth and highlights).
-    Returns a new image."""
-    px = image[lips].astype(np.float64)
+def mouth_region(p_ref: np.ndarray, size: int) -> tuple[tuple[int, int, int, int], np.ndarray, np.ndarray]:
+    """The layout's mouth, once per rig: its box (x0, y0, x1, y1) round the lips, and inside it
+    the inner-mouth weight (h, w) float32 (:func:`inner_mouth_mask`) and the lips (h, w) bool
+    (:func:`lip_mask`)."""
+    inner = inner_mouth_mask(p_ref, size)
+    lips = lip_mask(p_ref, size)
+    ys, xs = np.nonzero((inner > 1e-3) | lips)
+    x0, y0, x1, y1 = int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1
+    return (x0, y0, x1, y1), np.ascontiguousarray(inner[y0:y1, x0:x1]), np.ascontiguousarray(lips[y0:y1, x0:x1])
+
+
+def fill_inner_mouth(image: np.ndarray, box, inner: np.ndarray, lips: np.ndarray) -> np.ndarray:
+    """Paint the inner mouth of ``image`` (S, S, 3) uint8 BGR — the weight ``inner`` (h, w) inside
+    ``box`` (see :func:`mouth_region`) — with the lips' colour (median of the darker 70 % of the
+    ``lips`` pixels, which drops teeth and highlights). In place; returns ``image``."""
+    x0, y0, x1, y1 = box
+    part = image[y0:y1, x0:x1]
+    px = part[lips].astype(np.float64)
     if len(px) < 8:
         return image
     lum = px @ np.array([0.114, 0.587, 0.299])
     colour = np.median(px[lum <= np.percentile(lum, 70)], axis=0)
-    out = image.astype(np.float32)
     w = inner[..., None]
-    out = out * (1.0 - w) + colour[None, None, :] * w
-    return np.clip(np.round(out), 0, 255).astype(np.uint8)
+    part[:] = np.clip(np.round(part.astype(np.float32) * (1.0 - w) + colour[None, None, :] * w), 0, 255).astype(np.uint8)
+    return image
 
 
 def body_skin_mask(body_bgr: np.ndarray, skin_bgr, tolerance: float = 40.0) -> np.ndarray:
