@@ -116,3 +116,25 @@ def test_body_texture_skin_takes_the_subject_tone():
     out = tone_body_texture(body, skin, SKIN, tone)
     np.testing.assert_allclose(out[20, 20], tone, atol=1)
     np.testing.assert_array_equal(out[50, 50], body[50, 50])  # the suit keeps its colour
+
+
+class _RigWithDrawnBrow(StandInRig):
+    """The stand-in layout whose I_ref has a dark brow drawn where the subject's face never goes."""
+
+    def reference_texture(self):
+        ref = np.array(super().reference_texture())
+        cv2.line(ref, (60, 80), (200, 70), (40, 50, 70), 12)
+        return ref
+
+
+def test_template_features_do_not_show_beside_the_face():
+    rig = _RigWithDrawnBrow()
+    plan = build_texture_plan(rig)
+    assert plan.mask[75, 130] < 0.01                       # the drawn brow lies outside the face
+    colour = (90, 120, 170)
+    img, pts = _drawn_face()
+    img[(img == (120, 150, 200)).all(-1)] = colour
+    tex = build_face_texture(img, pts, rig, plan=plan).image
+    np.testing.assert_allclose(tex[75, 130], tex[150, 130], atol=3)   # skin of the subject's tone
+    paper = build_face_texture(img, pts, rig, plan=plan, skin_blend=0.0).image
+    assert np.abs(paper[75, 130].astype(int) - tex[150, 130]).max() > 30   # Eq. 1 alone keeps it

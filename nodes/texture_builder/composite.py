@@ -8,10 +8,10 @@ from .plan import TexturePlan
 
 def composite_face_texture(warped_box: np.ndarray, plan: TexturePlan, gain: np.ndarray,
                            mask_box: np.ndarray | None = None) -> np.ndarray:
-    """Eq. 1, I_tex = I_mask · I_warped + (1 − I_mask) · I_ref, where I_ref's skin (the pixels
-    whose skin-likeness is ≥ 0.5) is first recoloured by the per-channel ``gain`` (subject tone /
-    reference tone), a lookup table (the Fig. 16 extension; gain = 1 gives the paper's Eq. 1
-    exactly). The warped
+    """Eq. 1, I_tex = I_mask · I_warped + (1 − I_mask) · I_ref, where I_ref (its drawn face
+    features made skin, the rig's teeth and tongue kept) is first recoloured by the per-channel
+    ``gain`` (subject tone / reference tone), a lookup table (the Fig. 16 extension; gain = 1
+    gives the paper's Eq. 1 exactly). I_mask is the plan's feathered mask. The warped
     image is only needed inside the mask's bounding box ``plan.box``.
 
     warped_box: (h, w, 3) uint8, the warped crop inside plan.box; gain: (3,); mask_box: the mask
@@ -23,8 +23,12 @@ def composite_face_texture(warped_box: np.ndarray, plan: TexturePlan, gain: np.n
         out = plan.reference.copy()
     else:
         lut = np.clip(np.round(np.arange(256.0)[:, None] * g[None, :]), 0, 255).astype(np.uint8).reshape(1, 256, 3)
-        out = cv2.LUT(plan.reference, lut)
-        cv2.copyTo(plan.reference, plan.not_skin, out)  # teeth, tongue, eye whites keep their colour
+        if plan.reference_skin is not None:  # I_ref's drawn features made skin, then toned
+            out = cv2.LUT(plan.reference_skin, lut)
+            cv2.copyTo(plan.reference, plan.keep, out)      # the teeth and tongue keep their colour
+        else:
+            out = cv2.LUT(plan.reference, lut)
+            cv2.copyTo(plan.reference, plan.not_skin, out)  # teeth, tongue, eye whites keep their colour
     x0, y0, x1, y1 = plan.box
     m = plan.mask_box if mask_box is None else mask_box
     out[y0:y1, x0:x1] = cv2.blendLinear(warped_box, np.ascontiguousarray(out[y0:y1, x0:x1]), m, 1.0 - m)

@@ -42,6 +42,8 @@ class TexturePlan:
     skin_cols: np.ndarray
     reference_tone: np.ndarray     # (3,) BGR skin tone of I_ref at those pixels
     eyes: list[EyeROI]
+    reference_skin: np.ndarray | None = None  # (S, S, 3) I_ref with its drawn face features (brows, lips) made skin
+    keep: np.ndarray | None = None            # (S, S) uint8 1 on the rig's teeth and tongue: never recoloured
     mouth_box: tuple[int, int, int, int] | None = None  # (x0, y0, x1, y1) round the layout's lips
     inner_mouth: np.ndarray | None = None   # (h, w) float32 weight of the inner mouth (60–67) in mouth_box
     lips: np.ndarray | None = None          # (h, w) bool the lips in mouth_box
@@ -166,7 +168,13 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
     rows, cols = np.nonzero(skin)
     rows, cols = rows[::3], cols[::3]  # every third pixel is plenty for a median
     reference_tone = robust_skin_tone(ref[rows, cols])
-    likeness = (skin_likeness(ref, reference_tone) * (1.0 - non_skin_parts_mask(rig, size))).astype(np.float32)
+    parts = non_skin_parts_mask(rig, size)
+    likeness = (skin_likeness(ref, reference_tone) * (1.0 - parts)).astype(np.float32)
+    # I_ref's own drawn features (the template's brows, lips) must not show where the subject's
+    # face fades into it: they become skin of the reference tone (the rig's teeth and tongue stay)
+    features = (likeness < 0.5) & (parts < 0.5)
+    reference_skin = ref.copy()
+    reference_skin[features] = np.clip(np.round(reference_tone), 0, 255).astype(np.uint8)
     x0, y0, x1, y1 = box
     # the face fades into the skin-toned I_ref over a band inside the mask (Fig. 16)
     blend = feathered_face_weight(mask, feather * size) if feather > 0 else mask
@@ -176,7 +184,8 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
         grid=grid, grid_range=krange, operator=operator, reference=ref, mask=mask, mask_grid=mask_grid, box=box,
         mask_box=np.ascontiguousarray(blend[y0:y1, x0:x1]), not_skin=(likeness < 0.5).astype(np.uint8),
         skin_rows=rows - y0, skin_cols=cols - x0, reference_tone=reference_tone, eyes=eye_rois(p_ref, size),
-        mouth_box=mouth[0], inner_mouth=mouth[1], lips=mouth[2])
+        mouth_box=mouth[0], inner_mouth=mouth[1], lips=mouth[2], reference_skin=reference_skin,
+        keep=(parts > 0.5).astype(np.uint8))
     plan.build_ms = (time.perf_counter() - t0) * 1e3
     return plan
 
