@@ -3,8 +3,9 @@
 All avatars of a run are drawn in one browser session by tools/js/likeness.mjs: the viewer's
 default lighting (tools/js/lighting.mjs), the camera's K, R, t, and a window of its image so the
 render lines up with the photo. An id pass replaces the materials by unlit textures: the face
-material by (R = the texture stage's I_mask, G = 255 on skin: where I_ref is skin, and outside
-the mask everywhere but the teeth and tongue; B = 128), the body
+material by (R = the weight of the photo's face in Eq. 1, the texture stage's feathered I_mask;
+G = 255 on skin: where I_ref is skin, and beyond the face everything but the teeth and tongue;
+B = 128), the body
 material by (0, G = 255 where the body texture is skin, 255); everything else (eyes, helmet)
 by (0, 0, 64), the background by black.
 """
@@ -43,12 +44,16 @@ def face_id_texture(rig) -> np.ndarray:
     from avatarbooth.nodes.texture_builder.plan import texture_plan
 
     plan = texture_plan(rig)
+    weight = np.zeros((plan.size, plan.size), np.float32)   # Eq. 1's weight of the photo's face
+    x0, y0, x1, y1 = plan.box
+    weight[y0:y1, x0:x1] = plan.mask_box
     rgb = np.zeros((plan.size, plan.size, 3), np.uint8)
-    rgb[..., 0] = np.round(np.clip(plan.mask, 0, 1) * 255)
-    # skin: inside the mask where I_ref is skin; outside it everywhere but the teeth and tongue
-    # (there I_ref is toned, or bare of the helmet the flat skin tone)
-    skin = (plan.not_skin == 0) | ((plan.mask < 0.05) & (plan.keep == 0)) if plan.keep is not None \
-        else plan.not_skin == 0
+    rgb[..., 0] = np.round(np.clip(weight, 0, 1) * 255)
+    # skin: where I_ref is skin, and beyond the face everything but the teeth and tongue (there
+    # the texture is the toned I_ref, or bare of the helmet the flat skin tone)
+    skin = plan.not_skin == 0
+    if plan.keep is not None:
+        skin |= (weight < 0.05) & (plan.keep == 0)
     rgb[..., 1] = np.where(skin, 255, 0)
     rgb[..., 2] = FACE_ID_BLUE
     return rgb
