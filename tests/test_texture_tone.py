@@ -14,7 +14,7 @@ from avatarbooth.nodes.texture_builder.layout import StandInRig
 from avatarbooth.nodes.texture_builder.node import _drawn_face
 from avatarbooth.nodes.texture_builder.plan import build_texture_plan
 from avatarbooth.nodes.texture_builder.stage import build_face_texture
-from avatarbooth.nodes.texture_builder.tone import (FEATHER_FRACTION, body_skin_mask, feathered_face_weight, mouth_needs_fill,
+from avatarbooth.nodes.texture_builder.tone import (FADE_FRACTION, body_skin_mask, edge_ramp, mouth_needs_fill,
                                                     tone_body_texture)
 from tests.test_texture_builder import ASTRONAUT_POINTS
 
@@ -24,13 +24,11 @@ def rig():
     return StandInRig()
 
 
-def texture_id(plan) -> np.ndarray:
-    """The texture-space form of eval-likeness's id render: R = I_mask, G = skin, B = face."""
-    idm = np.zeros((plan.size, plan.size, 3), np.uint8)
-    idm[..., 2] = np.round(plan.mask * 255)
-    idm[..., 1] = np.where(plan.not_skin > 0, 0, 255)
-    idm[..., 0] = 128
-    return idm
+def texture_id(rig) -> np.ndarray:
+    """The texture-space form of eval-likeness's id render (BGR)."""
+    from avatarbooth.likeness.render import face_id_texture
+
+    return np.ascontiguousarray(face_id_texture(rig)[..., ::-1])
 
 
 def shaded_face(size: int = 400, tone=(120, 150, 200), edge_gain: float = 0.75):
@@ -45,24 +43,24 @@ def shaded_face(size: int = 400, tone=(120, 150, 200), edge_gain: float = 0.75):
     return np.clip(img * g[..., None], 0, 255).astype(np.uint8), pts
 
 
-def test_feathered_weight_is_zero_at_the_edge_and_one_inside():
+def test_fade_ramp_is_one_at_the_edge_and_zero_inside():
     m = np.zeros((200, 200), np.float32)
     cv2.circle(m, (100, 100), 60, 1.0, -1)
-    w = feathered_face_weight(m, 20)
-    assert w[100, 100] == pytest.approx(1.0)
-    assert w[100, 41] < 0.05 and 0.2 < w[100, 50] < 0.8     # 1 px and 10 px inside the edge
-    assert np.all(w <= m + 1e-6)
+    r = edge_ramp(m, 20)
+    assert r[100, 100] == pytest.approx(0.0) and r[100, 10] == pytest.approx(1.0)
+    assert r[100, 41] > 0.95 and 0.2 < r[100, 50] < 0.8     # 1 px and 10 px inside the edge
 
 
 def test_feathered_band_removes_the_colour_seam(rig):
     crop, pts = shaded_face()
     seams = {}
-    for feather in (0.0, FEATHER_FRACTION):
-        plan = build_texture_plan(rig, feather=feather)
+    idm = texture_id(rig)     # the same bands either side of the face for both textures
+    for feather in (0.0, FADE_FRACTION):
+        plan = build_texture_plan(rig, fade=feather)
         tex = build_face_texture(crop, pts, rig, plan=plan).image
-        seams[feather] = colour_seam(tex, texture_id(plan))["mean"]
+        seams[feather] = colour_seam(tex, idm)["mean"]
     assert seams[0.0] > 3.0          # the photo's darker face edge against the skin tone
-    assert seams[FEATHER_FRACTION] <= 3.0        # faded into the tone over the band
+    assert seams[FADE_FRACTION] <= 3.0        # faded into the tone over the band
 
 
 def test_smiling_mouth_is_painted_with_lip_colour():

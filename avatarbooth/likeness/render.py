@@ -3,7 +3,7 @@
 All avatars of a run are drawn in one browser session by tools/js/likeness.mjs: the viewer's
 default lighting (tools/js/lighting.mjs), the camera's K, R, t, and a window of its image so the
 render lines up with the photo. An id pass replaces the materials by unlit textures: the face
-material by (R = the weight of the photo's face in Eq. 1, the texture stage's feathered I_mask;
+material by (R = the weight of the photo's face in Eq. 1, the texture stage's I_mask;
 G = 255 on skin: where I_ref is skin, and beyond the face everything but the teeth and tongue;
 B = 128), the body
 material by (0, G = 255 where the body texture is skin, 255); everything else (eyes, helmet)

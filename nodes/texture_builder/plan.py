@@ -15,7 +15,7 @@ from .grid import coarse_grid_positions, grid_range_for_box
 from .checks import check_control_points
 from .skin import robust_skin_tone, skin_likeness, skin_sample_mask
 from .highlights import EyeROI, eye_rois
-from .tone import FEATHER_FRACTION, feathered_face_weight, mouth_region
+from .tone import FADE_FRACTION, edge_ramp, low_frequencies, mouth_region
 
 @dataclass
 class TexturePlan:
@@ -44,6 +44,8 @@ class TexturePlan:
     eyes: list[EyeROI]
     reference_skin: np.ndarray | None = None  # (S, S, 3) I_ref with its drawn face features (brows, lips) made skin
     keep: np.ndarray | None = None            # (S, S) uint8 1 on the rig's teeth and tongue: never recoloured
+    fade_box: np.ndarray | None = None        # (h, w) float32 in the box: how far the face's colour moves to the tone
+    reference_low_box: np.ndarray | None = None  # (h, w, 3) float32 low frequencies of reference_skin in the box
     mouth_box: tuple[int, int, int, int] | None = None  # (x0, y0, x1, y1) round the layout's lips
     inner_mouth: np.ndarray | None = None   # (h, w) float32 weight of the inner mouth (60–67) in mouth_box
     lips: np.ndarray | None = None          # (h, w) bool the lips in mouth_box
@@ -139,10 +141,10 @@ def non_skin_parts_mask(rig, size: int, parts=("teeth", "tongue"), grow_px: int 
 
 
 def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: float = 1.0,
-                       contour_guard: bool = True, feather: float = FEATHER_FRACTION) -> TexturePlan:
+                       contour_guard: bool = True, fade: float = FADE_FRACTION) -> TexturePlan:
     """Precompute the rig-dependent part of the texture stage (see :class:`TexturePlan`);
-    ``feather``: the band (fraction of the texture side) inside the mask over which the face
-    fades into the skin-toned I_ref (0: the mask as it is)."""
+    ``fade``: the band (fraction of the texture side) inside the mask over which the face's
+    colour fades into the skin tone (0: none)."""
     import cv2
 
     t0 = time.perf_counter()
@@ -176,16 +178,18 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
     reference_skin = ref.copy()
     reference_skin[features] = np.clip(np.round(reference_tone), 0, 255).astype(np.uint8)
     x0, y0, x1, y1 = box
-    # the face fades into the skin-toned I_ref over a band inside the mask (Fig. 16)
-    blend = feathered_face_weight(mask, feather * size) if feather > 0 else mask
+    # the face's colour fades into the skin tone over a band inside the mask (Fig. 16)
+    ramp = edge_ramp(mask, fade * size) if fade > 0 else None
     mouth = mouth_region(p_ref, size)
     plan = TexturePlan(
         size=size, kind=kind, grid_step=grid_step, alpha=alpha, p_ref=p_ref, control_ref=control_ref,
         grid=grid, grid_range=krange, operator=operator, reference=ref, mask=mask, mask_grid=mask_grid, box=box,
-        mask_box=np.ascontiguousarray(blend[y0:y1, x0:x1]), not_skin=(likeness < 0.5).astype(np.uint8),
+        mask_box=np.ascontiguousarray(mask[y0:y1, x0:x1]), not_skin=(likeness < 0.5).astype(np.uint8),
         skin_rows=rows - y0, skin_cols=cols - x0, reference_tone=reference_tone, eyes=eye_rois(p_ref, size),
         mouth_box=mouth[0], inner_mouth=mouth[1], lips=mouth[2], reference_skin=reference_skin,
-        keep=(parts > 0.5).astype(np.uint8))
+        keep=(parts > 0.5).astype(np.uint8),
+        fade_box=None if ramp is None else np.ascontiguousarray(ramp[y0:y1, x0:x1]),
+        reference_low_box=low_frequencies(np.ascontiguousarray(reference_skin[y0:y1, x0:x1])))
     plan.build_ms = (time.perf_counter() - t0) * 1e3
     return plan
 

@@ -16,7 +16,7 @@ from .highlights import remove_eye_highlights
 from .plan import TexturePlan, texture_plan
 from .warp import check_fold_over, crop_texture_scale, warp_map
 from .composite import composite_face_texture
-from .tone import fill_inner_mouth, mouth_needs_fill
+from .tone import fade_to_tone, fill_inner_mouth, mouth_needs_fill
 
 @dataclass
 class FaceTextureResult:
@@ -111,6 +111,9 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     skin_tone = robust_skin_tone(samples) if len(samples) >= 8 else plan.reference_tone.copy()
     gain = np.clip(skin_tone / np.maximum(plan.reference_tone, 1.0), 0.25, 4.0)
     gain = 1.0 + float(skin_blend) * (gain - 1.0)
+    if plan.fade_box is not None and skin_blend > 0:  # the face fades into the tone at its edge (Fig. 16)
+        warped = fade_to_tone(warped, plan.fade_box * float(skin_blend),
+                              plan.reference_low_box * gain.astype(np.float32))
     image = composite_face_texture(warped, plan, gain, mask_box)
     mouth_filled = bool(mouth_fill and plan.inner_mouth is not None and mouth_needs_fill(crop_points))
     if mouth_filled:  # the avatar's neutral mouth is closed: no painted teeth or smile gap
@@ -134,8 +137,9 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     if debug:
         warped_full = np.zeros((S, S, 3), np.uint8)
         warped_full[y0:y1, x0:x1] = warped
-        mask_full = plan.mask.copy()   # the compositing weight: the feathered mask (where the crop has data)
-        mask_full[y0:y1, x0:x1] = plan.mask_box if mask_box is None else mask_box
+        mask_full = plan.mask.copy()
+        if mask_box is not None:
+            mask_full[y0:y1, x0:x1] = mask_box
         result.debug = {"warped": warped_full, "map_box": fmap, "grid_map": grid_map, "mask": mask_full,
                         "highlight_mask": hl_mask if hl_mask is not None else np.zeros((S, S), np.uint8),
                         "before_inpaint": before if remove_highlights else image.copy()}

@@ -1,13 +1,14 @@
 """Making the photo's face sit on the avatar (the Fig. 16 extension, §7): the face fades into the
-subject's skin tone over a feathered band inside the mask, and the inner mouth of a smiling or
+subject's skin tone over a band inside the mask (its low frequencies move to the tone, its
+detail stays), I_ref's skin takes the tone, and the inner mouth of a smiling or
 open-mouthed photo is painted with lip colour (the avatar's neutral mouth is closed)."""
 from __future__ import annotations
 
 import numpy as np
 
-#: width of the band inside the face mask over which the face fades into the skin tone, as a
-#: fraction of the texture side
-FEATHER_FRACTION = 0.05
+#: width of the band inside the face mask over which the face's colour fades into the skin tone,
+#: as a fraction of the texture side
+FADE_FRACTION = 0.05
 #: inner-lip gap over mouth width above which the photo's mouth counts as open (closed ≈ 0–0.05)
 MOUTH_OPEN_RATIO = 0.06
 #: the mouth corners this far (fraction of the mouth width) above the lips' centre line: a smile
@@ -24,6 +25,35 @@ def feathered_face_weight(mask: np.ndarray, band_px: float) -> np.ndarray:
     d = cv2.distanceTransform(inside, cv2.DIST_L2, 5)
     t = np.clip(d / max(band_px, 1e-6), 0.0, 1.0)
     return (mask * (t * t * (3.0 - 2.0 * t))).astype(np.float32)
+
+
+def edge_ramp(mask: np.ndarray, band_px: float) -> np.ndarray:
+    """(S, S) float32 in [0, 1]: 1 − smoothstep(distance inside ``mask > 0.5`` / ``band_px``) —
+    1 at the mask's edge and beyond, 0 deeper than the band."""
+    import cv2
+
+    d = cv2.distanceTransform((mask > 0.5).astype(np.uint8), cv2.DIST_L2, 5)
+    t = np.clip(d / max(band_px, 1e-6), 0.0, 1.0)
+    return (1.0 - t * t * (3.0 - 2.0 * t)).astype(np.float32)
+
+
+def low_frequencies(image: np.ndarray, scale: int = 8, sigma: float = 2.0) -> np.ndarray:
+    """(h, w, 3) float32: ``image`` (h, w, 3) blurred by a Gaussian of σ = ``sigma`` px at
+    1/``scale`` resolution (σ ≈ 16 px at full resolution for the defaults), cheaply."""
+    import cv2
+
+    h, w = image.shape[:2]
+    small = cv2.resize(image, (max(1, w // scale), max(1, h // scale)), interpolation=cv2.INTER_AREA)
+    return cv2.resize(cv2.GaussianBlur(small.astype(np.float32), (0, 0), sigma), (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def fade_to_tone(warped_box: np.ndarray, ramp_box: np.ndarray, target_low: np.ndarray) -> np.ndarray:
+    """The face fades into the skin beside it near the mask's edge, its detail kept: the low
+    frequencies L of the warped face move toward ``target_low`` (h, w, 3) (or (3,)), the low
+    frequencies of the toned I_ref, by ``ramp_box`` (h, w) in [0, 1]: I' = I + ramp · (T − L).
+    warped_box (h, w, 3) uint8 BGR. Returns (h, w, 3) uint8."""
+    shift = (np.asarray(target_low, np.float32) - low_frequencies(warped_box)) * ramp_box[..., None]
+    return np.clip(warped_box.astype(np.float32) + shift, 0, 255).astype(np.uint8)
 
 
 def mouth_needs_fill(points: np.ndarray) -> bool:
