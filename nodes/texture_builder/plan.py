@@ -15,7 +15,7 @@ from .grid import coarse_grid_positions, grid_range_for_box
 from .checks import check_control_points
 from .skin import robust_skin_tone, skin_likeness, skin_sample_mask
 from .highlights import EyeROI, eye_rois
-from .tone import FADE_FRACTION, edge_ramp, low_frequencies, mouth_region
+from .tone import FADE_FRACTION, edge_ramp, low_frequencies, low_resolution, mouth_region
 
 @dataclass
 class TexturePlan:
@@ -44,8 +44,8 @@ class TexturePlan:
     eyes: list[EyeROI]
     reference_skin: np.ndarray | None = None  # (S, S, 3) I_ref with its drawn face features (brows, lips) made skin
     keep: np.ndarray | None = None            # (S, S) uint8 1 on the rig's teeth and tongue: never recoloured
-    fade_box: np.ndarray | None = None        # (h, w) float32 in the box: how far the face's colour moves to the tone
-    reference_low_box: np.ndarray | None = None  # (h, w, 3) float32 low frequencies of reference_skin in the box
+    fade_box: np.ndarray | None = None        # (h/8, w/8) float32 in the box: how far the face's colour moves to the tone
+    reference_low_box: np.ndarray | None = None  # (h/8, w/8, 3) float32 low frequencies of reference_skin in the box
     mouth_box: tuple[int, int, int, int] | None = None  # (x0, y0, x1, y1) round the layout's lips
     inner_mouth: np.ndarray | None = None   # (h, w) float32 weight of the inner mouth (60–67) in mouth_box
     lips: np.ndarray | None = None          # (h, w) bool the lips in mouth_box
@@ -188,7 +188,7 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
         skin_rows=rows - y0, skin_cols=cols - x0, reference_tone=reference_tone, eyes=eye_rois(p_ref, size),
         mouth_box=mouth[0], inner_mouth=mouth[1], lips=mouth[2], reference_skin=reference_skin,
         keep=(parts > 0.5).astype(np.uint8),
-        fade_box=None if ramp is None else np.ascontiguousarray(ramp[y0:y1, x0:x1]),
+        fade_box=None if ramp is None else low_resolution(ramp[y0:y1, x0:x1]),
         reference_low_box=low_frequencies(np.ascontiguousarray(reference_skin[y0:y1, x0:x1])))
     plan.build_ms = (time.perf_counter() - t0) * 1e3
     return plan

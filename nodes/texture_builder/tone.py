@@ -37,23 +37,38 @@ def edge_ramp(mask: np.ndarray, band_px: float) -> np.ndarray:
     return (1.0 - t * t * (3.0 - 2.0 * t)).astype(np.float32)
 
 
+def low_resolution(image: np.ndarray, scale: int = 8) -> np.ndarray:
+    """``image`` (h, w[, c]) reduced to (h // scale, w // scale) by area averaging, float32 — the
+    resolution :func:`low_frequencies` works at."""
+    import cv2
+
+    h, w = image.shape[:2]
+    return cv2.resize(np.asarray(image, np.float32), (max(1, w // scale), max(1, h // scale)),
+                      interpolation=cv2.INTER_AREA)
+
+
 def low_frequencies(image: np.ndarray, scale: int = 8, sigma: float = 2.0) -> np.ndarray:
-    """(h, w, 3) float32: ``image`` (h, w, 3) blurred by a Gaussian of σ = ``sigma`` px at
-    1/``scale`` resolution (σ ≈ 16 px at full resolution for the defaults), cheaply."""
+    """(h // scale, w // scale, 3) float32: ``image`` (h, w, 3) at 1/``scale`` resolution blurred
+    by a Gaussian of σ = ``sigma`` px there (σ ≈ 16 px at full resolution for the defaults)."""
     import cv2
 
     h, w = image.shape[:2]
     small = cv2.resize(image, (max(1, w // scale), max(1, h // scale)), interpolation=cv2.INTER_AREA)
-    return cv2.resize(cv2.GaussianBlur(small.astype(np.float32), (0, 0), sigma), (w, h), interpolation=cv2.INTER_LINEAR)
+    return cv2.GaussianBlur(small.astype(np.float32), (0, 0), sigma)
 
 
-def fade_to_tone(warped_box: np.ndarray, ramp_box: np.ndarray, target_low: np.ndarray) -> np.ndarray:
+def fade_to_tone(warped_box: np.ndarray, ramp_small: np.ndarray, target_low: np.ndarray) -> np.ndarray:
     """The face fades into the skin beside it near the mask's edge, its detail kept: the low
-    frequencies L of the warped face move toward ``target_low`` (h, w, 3) (or (3,)), the low
-    frequencies of the toned I_ref, by ``ramp_box`` (h, w) in [0, 1]: I' = I + ramp · (T − L).
-    warped_box (h, w, 3) uint8 BGR. Returns (h, w, 3) uint8."""
-    shift = (np.asarray(target_low, np.float32) - low_frequencies(warped_box)) * ramp_box[..., None]
-    return np.clip(warped_box.astype(np.float32) + shift, 0, 255).astype(np.uint8)
+    frequencies L of the warped face (:func:`low_frequencies`) move toward ``target_low`` (the low
+    frequencies of the toned I_ref, same shape) by ``ramp_small`` (h', w') in [0, 1] (the band
+    at low resolution): I' = I + up(ramp · (T − L)). warped_box (h, w, 3) uint8 BGR. Returns
+    (h, w, 3) uint8."""
+    import cv2
+
+    h, w = warped_box.shape[:2]
+    shift = (np.asarray(target_low, np.float32) - low_frequencies(warped_box)) * ramp_small[..., None]
+    up = cv2.resize(shift, (w, h), interpolation=cv2.INTER_LINEAR)
+    return np.clip(cv2.add(warped_box.astype(np.float32), up), 0, 255).astype(np.uint8)
 
 
 def mouth_needs_fill(points: np.ndarray) -> bool:
