@@ -79,17 +79,22 @@ def ranks(distances: np.ndarray) -> np.ndarray:
     return 1 + (d < diag[:, None]).sum(1)
 
 
-def similarity_align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """``src`` (N, 2) moved by the least-squares similarity (scale, rotation, translation) onto
-    ``dst`` (N, 2) (Umeyama 1991). Returns (N, 2)."""
+def similarity_transform(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """The least-squares similarity (scale s, rotation R (2, 2), translation t (2,)) with
+    s R src + t ≈ dst for (N, 2) point sets (Umeyama 1991)."""
     mu_s, mu_d = src.mean(0), dst.mean(0)
     a, b = src - mu_s, dst - mu_d
-    u, s, vt = np.linalg.svd(b.T @ a / len(src))
-    d = np.sign(np.linalg.det(u @ vt))
-    D = np.diag([1.0, d])
+    u, sv, vt = np.linalg.svd(b.T @ a / len(src))
+    D = np.diag([1.0, np.sign(np.linalg.det(u @ vt))])
     R = u @ D @ vt
-    scale = float(np.trace(np.diag(s) @ D) / (a ** 2).sum(1).mean())
-    return (scale * (R @ a.T)).T + mu_d
+    scale = float(np.trace(np.diag(sv) @ D) / (a ** 2).sum(1).mean())
+    return scale, R, mu_d - scale * R @ mu_s
+
+
+def similarity_align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """``src`` (N, 2) moved by :func:`similarity_transform` onto ``dst`` (N, 2). Returns (N, 2)."""
+    s, R, t = similarity_transform(src, dst)
+    return s * src @ R.T + t
 
 
 def shape_nme(points: np.ndarray, photo_points: np.ndarray) -> float:

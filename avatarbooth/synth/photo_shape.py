@@ -9,17 +9,6 @@ import numpy as np
 FREE_OF_FIT = ("head_size",)
 
 
-def _similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity (s, R (2, 2), t (2,)) with s R src + t ≈ dst (Umeyama)."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    u, sv, vt = np.linalg.svd(b.T @ a / len(src))
-    D = np.diag([1.0, np.sign(np.linalg.det(u @ vt))])
-    R = u @ D @ vt
-    s = float(np.trace(np.diag(sv) @ D) / (a ** 2).sum(1).mean())
-    return s, R, mu_d - s * R @ mu_s
-
-
 def detector_landmark_model(rig) -> tuple[np.ndarray, np.ndarray]:
     """Where dlib's 68 points sit on the rig, frontal x, y: (68, 2) at w = 0 and the (15, 68, 2)
     change per weight — the rig's landmark vertices plus the detector's measured offsets (the
@@ -42,6 +31,8 @@ def photo_face_weights(rig, photo_points: np.ndarray, iterations: int = 6, prior
     weak pull ``prior`` toward 0.5; ``head_size`` stays 0.5 (it is set from the metric head height)."""
     from scipy.optimize import lsq_linear
 
+    from avatarbooth.likeness.metrics import similarity_transform
+
     names = list(rig.face_names)
     fit = [i for i, n in enumerate(names) if n not in FREE_OF_FIT]
     p = np.asarray(photo_points, np.float64) * np.array([1.0, -1.0])      # y up like the rig
@@ -49,7 +40,7 @@ def photo_face_weights(rig, photo_points: np.ndarray, iterations: int = 6, prior
     w = np.full(len(names), 0.5)
     for _ in range(iterations):
         m = base + np.tensordot(w, B, 1)
-        s, R, t = _similarity(p, m)                                        # photo → rig frame
+        s, R, t = similarity_transform(p, m)                               # photo → rig frame
         target = (s * (R @ p.T)).T + t
         fixed = base + np.tensordot(np.where(np.isin(np.arange(len(names)), fit), 0.0, w), B, 1)
         A = B[fit].reshape(len(fit), -1).T                                 # (136, k)
