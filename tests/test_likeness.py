@@ -81,3 +81,12 @@ def test_eval_likeness_command_on_synthetic_captures(tmp_path, capsys):
         assert 0.0 < row["avatar"]["distance"] < 1.2 and row["avatar"]["rank"] in (1, 2)
         assert row["c1"]["detected"] and row["seam_de"] is not None and row["face_colour_de"] is not None
     assert set(rep["summary"]["met"]) >= {"distance_mean", "verified_all", "rank1_all", "shape_nme_mean"}
+
+
+def test_bad_folder_is_a_clear_message(tmp_path, capsys):
+    from avatarbooth.cli import main
+
+    assert main(["eval-likeness", str(tmp_path / "missing"), "--out", str(tmp_path / "o")]) == 1
+    assert "no such folder of captures" in capsys.readouterr().err
+    assert main(["eval-likeness", str(tmp_path), "--out", str(tmp_path / "o")]) == 1
+    assert "make them with `avatarbooth synth" in capsys.readouterr().err

@@ -35,6 +35,8 @@ def run_likeness(captures: str | Path, out: str | Path, avatars: str | Path | No
     from .evaluate import LikenessError, RENDER_PX, contact_sheet, evaluate_subjects, load_subject
     from .render import RenderJob, render_avatars
 
+    if not Path(captures).is_dir():
+        raise LikenessError(f"{captures}: no such folder of captures")
     folders = [f for f in list_captures(captures) if (f / "truth.json").is_file()]
     if limit:
         folders = folders[:limit]
@@ -56,6 +58,9 @@ def run_likeness(captures: str | Path, out: str | Path, avatars: str | Path | No
     if missing and progress:
         progress(f"no avatar.{fmt} in {avatars} for {', '.join(missing)}")
     have = [s for s in subjects if s.avatar is not None]
+    if not have:
+        raise LikenessError(f"{avatars}: no avatar.{fmt} for any of the {len(subjects)} captures; process them first "
+                            "(`avatarbooth process CAPTURE --out DIR`) or leave out --avatars")
     t1 = time.perf_counter()
     rig = load_rig()
     jobs = [RenderJob(s.avatar, s.camera, s.window, (RENDER_PX, RENDER_PX)) for s in have]
