@@ -105,15 +105,16 @@ def shape_nme(points: np.ndarray, photo_points: np.ndarray) -> float:
     return float(np.mean(np.linalg.norm(aligned - photo_points, axis=1)) / d)
 
 
-def id_masks(id_bgr: np.ndarray, face_blue: int = 128, body_blue: int = 255, tol: int = 24
-             ) -> tuple[np.ndarray, np.ndarray]:
+def id_masks(id_bgr: np.ndarray, face_blue: int = 128, body_blue: int = 255, tol: int = 24,
+             outside_below: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """From an id render (H, W, 3) BGR: the face-mask value (H, W) float in [0, 1] (0 off the face
-    material) and (H, W) bool where the render shows skin outside the face mask."""
+    material) and (H, W) bool where the render shows skin outside the face mask (mask below
+    ``outside_below``)."""
     b, g, r = (id_bgr[..., k].astype(np.int32) for k in range(3))
     face = np.abs(b - face_blue) <= tol
     body = np.abs(b - body_blue) <= tol
     mask = np.where(face, r / 255.0, 0.0)
-    outside_skin = (g >= 128) & ((face & (mask < 0.05)) | body)
+    outside_skin = (g >= 128) & ((face & (mask < outside_below)) | body)
     return mask, outside_skin
 
 
@@ -127,13 +128,13 @@ def colour_seam(render_bgr: np.ndarray, id_bgr: np.ndarray, band_px: int = BAND_
                 ) -> dict:
     """Colour seam across the face mask's boundary in a render: for each of ``sectors`` angular
     sectors round the mask's centroid, CIEDE2000 between the mean CIELAB colour of the face band
-    (mask > 0.95, the ``band_px`` nearest the outside skin) and of the skin band just outside (the
-    outside skin's ``band_px`` nearest the mask); returns {"mean", "max", "sectors"} (None when no sector
+    (mask > 0.95, the ``band_px`` nearest the outside skin) and of the skin band just outside the
+    mask's half level (mask < 0.5, the ``band_px`` nearest the face); returns {"mean", "max", "sectors"} (None when no sector
     has both bands)."""
     import cv2
     from skimage.color import deltaE_ciede2000
 
-    mask, outside = id_masks(id_bgr)
+    mask, outside = id_masks(id_bgr, outside_below=0.5)
     inner = mask > 0.95
     if not inner.any() or not outside.any():
         return {"mean": None, "max": None, "sectors": 0}

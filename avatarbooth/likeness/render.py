@@ -4,8 +4,7 @@ All avatars of a run are drawn in one browser session by tools/js/likeness.mjs: 
 default lighting (tools/js/lighting.mjs), the camera's K, R, t, and a window of its image so the
 render lines up with the photo. An id pass replaces the materials by unlit textures: the face
 material by (R = the weight of the photo's face in Eq. 1, the texture stage's I_mask;
-G = 255 on skin: where I_ref is skin, and beyond the face everything but the teeth and tongue;
-B = 128), the body
+G = 255 where the toned I_ref is skin; B = 128), the body
 material by (0, G = 255 where the body texture is skin, 255); everything else (eyes, helmet)
 by (0, 0, 64), the background by black.
 """
@@ -49,11 +48,9 @@ def face_id_texture(rig) -> np.ndarray:
     weight[y0:y1, x0:x1] = plan.mask_box
     rgb = np.zeros((plan.size, plan.size, 3), np.uint8)
     rgb[..., 0] = np.round(np.clip(weight, 0, 1) * 255)
-    # skin: where I_ref is skin, and beyond the face everything but the teeth and tongue (there
-    # the texture is the toned I_ref, or bare of the helmet the flat skin tone)
-    skin = plan.not_skin == 0
-    if plan.keep is not None:
-        skin |= (weight < 0.05) & (plan.keep == 0)
+    # skin: where the toned I_ref is skin (its drawn features made skin; teeth, tongue, mouth
+    # cavity not)
+    skin = (plan.not_skin == 0) if plan.not_skin_kept is None else (plan.not_skin_kept == 0)
     rgb[..., 1] = np.where(skin, 255, 0)
     rgb[..., 2] = FACE_ID_BLUE
     return rgb

@@ -25,7 +25,7 @@ def composite_face_texture(warped_box: np.ndarray, plan: TexturePlan, gain: np.n
         lut = np.clip(np.round(np.arange(256.0)[:, None] * g[None, :]), 0, 255).astype(np.uint8).reshape(1, 256, 3)
         if plan.reference_skin is not None:  # I_ref's drawn features made skin, then toned
             out = cv2.LUT(plan.reference_skin, lut)
-            cv2.copyTo(plan.reference, plan.keep, out)      # the teeth and tongue keep their colour
+            cv2.copyTo(plan.reference, plan.not_skin_kept, out)  # teeth, tongue, mouth cavity keep their colour
         else:
             out = cv2.LUT(plan.reference, lut)
             cv2.copyTo(plan.reference, plan.not_skin, out)  # teeth, tongue, eye whites keep their colour

@@ -44,6 +44,8 @@ class TexturePlan:
     eyes: list[EyeROI]
     reference_skin: np.ndarray | None = None  # (S, S, 3) I_ref with its drawn face features (brows, lips) made skin
     keep: np.ndarray | None = None            # (S, S) uint8 1 on the rig's teeth and tongue: never recoloured
+    made_skin: np.ndarray | None = None       # (S, S) bool I_ref's drawn features that reference_skin makes skin
+    not_skin_kept: np.ndarray | None = None   # (S, S) uint8 1 where I_ref stays not skin (teeth, tongue, cavity)
     fade_box: np.ndarray | None = None        # (h/8, w/8) float32 in the box: how far the face's colour moves to the tone
     reference_low_box: np.ndarray | None = None  # (h/8, w/8, 3) float32 low frequencies of reference_skin in the box
     mouth_box: tuple[int, int, int, int] | None = None  # (x0, y0, x1, y1) round the layout's lips
@@ -174,7 +176,8 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
     likeness = (skin_likeness(ref, reference_tone) * (1.0 - parts)).astype(np.float32)
     # I_ref's own drawn features (the template's brows, lips) must not show where the subject's
     # face fades into it: they become skin of the reference tone (the rig's teeth and tongue stay)
-    features = (likeness < 0.5) & (parts < 0.5)
+    # (in the face's own part of the layout only: the mouth cavity's islands below keep theirs)
+    features = (likeness < 0.5) & (parts < 0.5) & (face_region_mask(p_ref, size, margin=0.02) > 0.5)
     reference_skin = ref.copy()
     reference_skin[features] = np.clip(np.round(reference_tone), 0, 255).astype(np.uint8)
     x0, y0, x1, y1 = box
@@ -187,7 +190,8 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
         mask_box=np.ascontiguousarray(mask[y0:y1, x0:x1]), not_skin=(likeness < 0.5).astype(np.uint8),
         skin_rows=rows - y0, skin_cols=cols - x0, reference_tone=reference_tone, eyes=eye_rois(p_ref, size),
         mouth_box=mouth[0], inner_mouth=mouth[1], lips=mouth[2], reference_skin=reference_skin,
-        keep=(parts > 0.5).astype(np.uint8),
+        keep=(parts > 0.5).astype(np.uint8), made_skin=features,
+        not_skin_kept=((likeness < 0.5) & ~features).astype(np.uint8),
         fade_box=None if ramp is None else low_resolution(ramp[y0:y1, x0:x1]),
         reference_low_box=low_frequencies(np.ascontiguousarray(reference_skin[y0:y1, x0:x1])))
     plan.build_ms = (time.perf_counter() - t0) * 1e3
