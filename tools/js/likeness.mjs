@@ -1,4 +1,4 @@
-// Renders every avatar of a likeness run in ONE headless Chromium session (likeness.html): reads the
+// Renders every avatar of a likeness run in ONE headless Chromium session (viewer.html?page=likeness): reads the
 // jobs (JSON array, see likeness_page.mjs) from JOBS_FILE, writes OUT_DIR/<i>_{front,three_quarter,id}.png
 // and prints one JSON object {renderer, results: [{front, threeQuarter, id, head} | {error}]}.
 // Usage: node likeness.mjs BASE_URL JOBS_FILE OUT_DIR
@@ -13,7 +13,7 @@ const results = [];
 const logs = [];
 try {
   page.on('pageerror', (e) => logs.push(`pageerror: ${e.message}`));
-  await page.goto(`${base}/js/likeness.html`, { timeout: 60000 });
+  await page.goto(`${base}/js/viewer.html?page=likeness`, { timeout: 60000 });
   await page.waitForFunction(() => window.__ready === true, null, { timeout: 60000 });
   for (const [i, job] of jobs.entries()) {
     try {
