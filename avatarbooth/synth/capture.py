@@ -60,6 +60,9 @@ class SynthOptions:
         eye_model: eyeball radius, iris size and corneal bulge (:class:`~avatarbooth.synth.gaze.EyeModel`).
         depth_noise: "basic" (Gaussian noise, random dropouts, flying pixels) or "kinect_v2"
             (:mod:`avatarbooth.synth.depth_noise`: holes, wider flying pixels, multipath, floor tilt).
+        photo_shape: the subject's face shape follows the face photo's landmarks
+            (:func:`avatarbooth.synth.photo_shape.photo_face_weights`, jittered a little) instead
+            of uniformly random face weights, so the rendered subject looks like the person.
     """
 
     dslr_scale: float = 1.0
@@ -71,6 +74,7 @@ class SynthOptions:
     gaze: str = "camera"
     depth_noise: str = "basic"
     eye_model: EyeModel = EyeModel()
+    photo_shape: bool = False
 
 
 # ---------------------------------------------------------------------------- textures
@@ -551,7 +555,12 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     if options.dslr_scale != 1.0:
         calibration = Calibration({k: scaled_camera(c, options.dslr_scale) for k, c in calibration.cameras.items()},
                                   calibration.depth)
-    subject = make_subject(rig, rng, photo.gender)
+    face_weights = None
+    if options.photo_shape:
+        from avatarbooth.synth.photo_shape import photo_face_weights
+
+        face_weights = photo_face_weights(rig, photo.points)
+    subject = make_subject(rig, rng, photo.gender, face_weights=face_weights)
     t_subject = time.perf_counter()
 
     face_tex, gain = _face_texture(photo, rig)
@@ -614,6 +623,7 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
             "seed": int(seed),
             "index": int(index),
             "dslr_scale": options.dslr_scale,
+            "photo_shape": bool(options.photo_shape),
             "subject": subject.params,
             "render": {**{k: v for k, v in infos.items()}, "depth": dinfo},
         },

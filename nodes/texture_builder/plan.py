@@ -15,6 +15,7 @@ from .grid import coarse_grid_positions, grid_range_for_box
 from .checks import check_control_points
 from .skin import robust_skin_tone, skin_likeness, skin_sample_mask
 from .highlights import EyeROI, eye_rois
+from .tone import FADE_FRACTION, edge_ramp, low_frequencies, low_resolution, mouth_region
 
 @dataclass
 class TexturePlan:
@@ -41,6 +42,15 @@ class TexturePlan:
     skin_cols: np.ndarray
     reference_tone: np.ndarray     # (3,) BGR skin tone of I_ref at those pixels
     eyes: list[EyeROI]
+    reference_skin: np.ndarray | None = None  # (S, S, 3) I_ref with its drawn face features (brows, lips) made skin
+    keep: np.ndarray | None = None            # (S, S) uint8 1 on the rig's teeth and tongue: never recoloured
+    made_skin: np.ndarray | None = None       # (S, S) bool I_ref's drawn features that reference_skin makes skin
+    not_skin_kept: np.ndarray | None = None   # (S, S) uint8 1 where I_ref stays not skin (teeth, tongue, cavity)
+    fade_box: np.ndarray | None = None        # (h/8, w/8) float32 in the box: how far the face's colour moves to the tone
+    reference_low_box: np.ndarray | None = None  # (h/8, w/8, 3) float32 low frequencies of reference_skin in the box
+    mouth_box: tuple[int, int, int, int] | None = None  # (x0, y0, x1, y1) round the layout's lips
+    inner_mouth: np.ndarray | None = None   # (h, w) float32 weight of the inner mouth (60–67) in mouth_box
+    lips: np.ndarray | None = None          # (h, w) bool the lips in mouth_box
     build_ms: float = 0.0
 
 
@@ -133,8 +143,10 @@ def non_skin_parts_mask(rig, size: int, parts=("teeth", "tongue"), grow_px: int 
 
 
 def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: float = 1.0,
-                       contour_guard: bool = True) -> TexturePlan:
-    """Precompute the rig-dependent part of the texture stage (see :class:`TexturePlan`)."""
+                       contour_guard: bool = True, fade: float = FADE_FRACTION) -> TexturePlan:
+    """Precompute the rig-dependent part of the texture stage (see :class:`TexturePlan`);
+    ``fade``: the band (fraction of the texture side) inside the mask over which the face's
+    colour fades into the skin tone (0: none)."""
     import cv2
 
     t0 = time.perf_counter()
@@ -160,13 +172,28 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
     rows, cols = np.nonzero(skin)
     rows, cols = rows[::3], cols[::3]  # every third pixel is plenty for a median
     reference_tone = robust_skin_tone(ref[rows, cols])
-    likeness = (skin_likeness(ref, reference_tone) * (1.0 - non_skin_parts_mask(rig, size))).astype(np.float32)
+    parts = non_skin_parts_mask(rig, size)
+    likeness = (skin_likeness(ref, reference_tone) * (1.0 - parts)).astype(np.float32)
+    # I_ref's own drawn features (the template's brows, lips) must not show where the subject's
+    # face fades into it: they become skin of the reference tone (the rig's teeth and tongue stay)
+    # (in the face's own part of the layout only: the mouth cavity's islands below keep theirs)
+    features = (likeness < 0.5) & (parts < 0.5) & (face_region_mask(p_ref, size, margin=0.02) > 0.5)
+    reference_skin = ref.copy()
+    reference_skin[features] = np.clip(np.round(reference_tone), 0, 255).astype(np.uint8)
     x0, y0, x1, y1 = box
+    # the face's colour fades into the skin tone over a band inside the mask (Fig. 16)
+    ramp = edge_ramp(mask, fade * size) if fade > 0 else None
+    mouth = mouth_region(p_ref, size)
     plan = TexturePlan(
         size=size, kind=kind, grid_step=grid_step, alpha=alpha, p_ref=p_ref, control_ref=control_ref,
         grid=grid, grid_range=krange, operator=operator, reference=ref, mask=mask, mask_grid=mask_grid, box=box,
         mask_box=np.ascontiguousarray(mask[y0:y1, x0:x1]), not_skin=(likeness < 0.5).astype(np.uint8),
-        skin_rows=rows - y0, skin_cols=cols - x0, reference_tone=reference_tone, eyes=eye_rois(p_ref, size))
+        skin_rows=rows - y0, skin_cols=cols - x0, reference_tone=reference_tone, eyes=eye_rois(p_ref, size),
+        mouth_box=mouth[0], inner_mouth=mouth[1], lips=mouth[2], reference_skin=reference_skin,
+        keep=(parts > 0.5).astype(np.uint8), made_skin=features,
+        not_skin_kept=((likeness < 0.5) & ~features).astype(np.uint8),
+        fade_box=None if ramp is None else low_resolution(ramp[y0:y1, x0:x1]),
+        reference_low_box=low_frequencies(np.ascontiguousarray(reference_skin[y0:y1, x0:x1])))
     plan.build_ms = (time.perf_counter() - t0) * 1e3
     return plan
 
