@@ -30,6 +30,7 @@ COMMAND_MODULES = [
     "avatarbooth.synth.commands",
     "avatarbooth.rig.commands",
     "avatarbooth.nodes.room.commands",
+    "avatarbooth.likeness.commands",
 ]
 
 #: the groups below the operator's commands, with their one-line help
@@ -55,6 +56,7 @@ PLACEMENT = {
     "eval-texture": ("eval", "texture"),
     "eval-body": ("eval", "body"),
     "gender-eval": ("eval", "gender"),
+    "eval-likeness": ("eval", "likeness"),
     "bench": ("bench", "station"),
     "bench-face": ("bench", "face"),
     "bench-texture": ("bench", "texture"),

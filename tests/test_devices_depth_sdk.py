@@ -89,7 +89,7 @@ def test_azure_kinect_decode_gives_depth_and_registered_colour():
 def test_depth_grabber_node_delivers_the_station_depth_frame(tmp_path, kind, fixture):
     from avatarbooth.cameras import Calibration, Camera, intrinsics
     from avatarbooth.devices.calibrate import depth_camera_from_factory
-    from avatarbooth.launch.launcher import IMPLS
+    from avatarbooth.launch.launchfile import IMPLS
     from avatarbooth.messages import Trigger
     from avatarbooth.recording import encode_depth_png
     from avatarbooth.runtime.testing import run_inline

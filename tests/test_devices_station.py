@@ -71,7 +71,8 @@ def test_launcher_names_every_missing_device_before_starting_anything(tmp_path, 
     import sys
 
     from avatarbooth.devices.sim_camera import SimulatedBus
-    from avatarbooth.launch.launcher import LaunchError, Launcher, load_launch
+    from avatarbooth.launch.launchfile import LaunchError, load_launch
+    from avatarbooth.launch.launcher import Launcher
 
     rec = make_recording(tmp_path / "rec")
     graph = _device_graph(tmp_path, rec)

@@ -27,7 +27,7 @@ REPLAY = REPO / "launch" / "replay.yaml"
 
 
 def _graph(tmp_path):
-    from avatarbooth.launch.launcher import load_launch
+    from avatarbooth.launch.launchfile import load_launch
     from avatarbooth.runtime.inprocess import InProcessGraph
 
     return InProcessGraph(load_launch(fake_graph(tmp_path)))

@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 import yaml
 
-from avatarbooth.launch.launcher import LaunchError, load_launch
+from avatarbooth.launch.launchfile import LaunchError, load_launch
 from avatarbooth.runtime import protocol as P
 
 

@@ -14,7 +14,7 @@ def _fail(msg: str, code: int = 1) -> int:
 
 
 def cmd_process(args) -> int:
-    from avatarbooth.launch.launcher import LaunchError
+    from avatarbooth.launch.launchfile import LaunchError
     from avatarbooth.messages import MessageError
     from avatarbooth.recording import RecordingError, read_capture_meta
 

@@ -30,7 +30,8 @@ from . import protocol as P
 
 def station_groups(launch: str = "replay") -> list[dict]:
     """The bus groups of a shipped launch file (what the launcher declares)."""
-    from avatarbooth.launch.launcher import Launcher, load_launch
+    from avatarbooth.launch.launchfile import load_launch
+    from avatarbooth.launch.launcher import Launcher
 
     launcher = Launcher(load_launch(launch), quiet=True)
     return launcher._groups(launcher._classes())
