@@ -17,6 +17,7 @@ import sys
 #: modules that contribute subcommands
 COMMAND_MODULES = [
     "avatarbooth.runtime.commands",
+    "avatarbooth.runtime.bus_commands",
     "avatarbooth.console.commands",
     "avatarbooth.avatars",
     "avatarbooth.nodes.exporter.commands",

@@ -466,7 +466,7 @@ def test_bus_killed_is_restarted_and_nodes_register_again(station):
 
 def test_capture_request_published_on_the_bus_is_taken_by_the_coordinator(station):
     from avatarbooth.messages import CaptureRequest, encode, make_envelope
-    from avatarbooth.runtime.commands import inject
+    from avatarbooth.runtime.bus_commands import inject
 
     msg = CaptureRequest(subject="Console User", recording=str(station.rec), capture_id="from-console")
     inject(station.client.endpoints, iter([(0.0, {}, encode(msg, make_envelope(msg, "", producer="console")))]))
@@ -506,7 +506,7 @@ def test_replaying_into_the_station_that_recorded_it_runs_the_stages_again(stati
     from avatarbooth.messages import encode, make_envelope
     from avatarbooth.nodes.depth_grabber import depth_frame_from_folder
     from avatarbooth.nodes.dslr_trigger import stereo_pair_from_folder
-    from avatarbooth.runtime.commands import inject
+    from avatarbooth.runtime.bus_commands import inject
 
     recorded = []
     for msg in (stereo_pair_from_folder(station.rec), depth_frame_from_folder(station.rec)):
