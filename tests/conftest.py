@@ -28,7 +28,6 @@ def station_captures(tmp_path_factory) -> Path:
     """Three synthetic captures at half the DSLR resolution (one station), for whole-station tests."""
     from avatarbooth.cli import main
 
-    pytest.importorskip("avatarbooth.synth")
     out = tmp_path_factory.mktemp("station_caps")
     assert main(["synth", "--out", str(out), "--count", "3", "--seed", "5", "--scale", "0.5", "--same-station"]) == 0
     return out

@@ -2,7 +2,6 @@
 capture id over the real bus, on a synthetic capture with truth (slow: starts every node)."""
 from __future__ import annotations
 
-import importlib
 import json
 import subprocess
 import sys
@@ -12,13 +11,14 @@ import pytest
 
 @pytest.mark.slow
 def test_replay_station_fits_the_body_of_a_synthetic_capture(tmp_path):
-    synth = importlib.import_module("avatarbooth.synth")
+    from avatarbooth.synth.capture import synthesize_capture
+    from avatarbooth.synth.options import SynthOptions
     from avatarbooth.recording import write_capture
     from avatarbooth.rig import load_rig
     from avatarbooth.synth.faces import load_face_photos
 
     rig = load_rig()
-    capture, _ = synth.synthesize_capture(0, 7, load_face_photos(None), rig, synth.SynthOptions(dslr_scale=0.25))
+    capture, _ = synthesize_capture(0, 7, load_face_photos(None), rig, SynthOptions(dslr_scale=0.25))
     recs = tmp_path / "recs"
     write_capture(recs / capture.capture_id, capture)
     run = tmp_path / "r"

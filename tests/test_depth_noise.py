@@ -25,7 +25,7 @@ def test_flying_pixels_mix_fore_and_background_at_the_edge():
 
 
 def test_multipath_near_the_corner_and_the_tilted_floor():
-    from avatarbooth.synth.capture import plate_depth
+    from avatarbooth.synth.depth import plate_depth
 
     cam = station_calibration(None).depth
     wall_z = -1.5

@@ -97,7 +97,7 @@ def test_station_geometry_is_the_design_station_jittered():
 
 
 def test_plate_depth_sees_the_wall_and_the_floor():
-    from avatarbooth.synth.capture import plate_depth
+    from avatarbooth.synth.depth import plate_depth
     from avatarbooth.synth.station import station_calibration
 
     cam = station_calibration(None).depth
@@ -111,7 +111,7 @@ def test_plate_depth_sees_the_wall_and_the_floor():
 
 
 def test_kinect_noise_grows_with_distance_and_drops_readings():
-    from avatarbooth.synth.capture import kinect_noise
+    from avatarbooth.synth.depth import kinect_noise
 
     rng = np.random.default_rng(0)
     z = np.full((200, 200), 2.0)

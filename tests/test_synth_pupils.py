@@ -14,7 +14,7 @@ def rig():
 
 @pytest.fixture(scope="module")
 def subject_eyes(rig):
-    from avatarbooth.synth.capture import eyeball_layout_px
+    from avatarbooth.synth.textures import eyeball_layout_px
     from avatarbooth.synth.subject import make_subject
 
     s = make_subject(rig, np.random.default_rng([3, 1]), "female")
@@ -29,7 +29,7 @@ def _front_vertex(rig, face, name, k):
 
 
 def test_rendered_pupil_of_a_vertex_texel_is_that_vertex(rig, subject_eyes):
-    from avatarbooth.synth.capture import rendered_pupils
+    from avatarbooth.synth.textures import rendered_pupils
 
     s, face, eye_px = subject_eyes
     px, want = [], []
@@ -47,7 +47,7 @@ def test_the_renderer_shows_the_pupil_texel_at_the_rendered_pupil(rig, subject_e
     """Rasterize the render mesh's texture coordinates in a full-resolution DSLR and read them at
     the projected rendered pupil: they are the pupil's texture pixel."""
     from avatarbooth.render import Roi, rasterize_attributes
-    from avatarbooth.synth.capture import render_mesh, rendered_pupils, texture_atlas
+    from avatarbooth.synth.textures import render_mesh, rendered_pupils, texture_atlas
     from avatarbooth.synth.station import station_calibration
 
     s, face, eye_px = subject_eyes
@@ -99,7 +99,7 @@ def test_turned_eyes_show_the_pupil_texel_at_the_turned_pupil(rig, subject_eyes)
     renderer shows the pupil's texture pixel at the turned pupil of truth.json, and the photo's
     lids painted far from the iris stay where they were."""
     from avatarbooth.render import Roi, rasterize_attributes
-    from avatarbooth.synth.capture import eyeball_layout_px, render_mesh, rendered_pupils, texture_atlas
+    from avatarbooth.synth.textures import eyeball_layout_px, render_mesh, rendered_pupils, texture_atlas
     from avatarbooth.synth.gaze import EyeModel, iris_follows_gaze, look, turned_eyeballs
     from avatarbooth.synth.station import station_calibration
 

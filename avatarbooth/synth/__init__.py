@@ -1,22 +1,9 @@
-"""Synthetic captures with ground truth: the station of paper §3 rendered around
-subjects made from the template rig, in the recording format of DESIGN.md.
+"""Synthetic captures with ground truth: the station of paper §3 rendered around subjects made
+from the template rig, in the recording format of DESIGN.md.
 
-``avatarbooth synth --out DIR --count N --seed S [--faces DIR]`` (see :mod:`.commands`).
+Modules: :mod:`.station` (the jittered station), :mod:`.subject` (rig-made subjects), :mod:`.faces`
+(real face photos on the head), :mod:`.gaze` (the eyes' turn and eye model), :mod:`.textures`,
+:mod:`.dslr` and :mod:`.depth` (the renders), :mod:`.depth_noise` (a Kinect-class sensor),
+:mod:`.options`, :mod:`.capture` (one capture folder with truth.json), :mod:`.commands`
+(``avatarbooth synth --out DIR --count N --seed S [--faces DIR]``).
 """
-from __future__ import annotations
-
-from avatarbooth.synth.station import station_calibration  # noqa: F401
-
-__all__ = ["station_calibration", "synthesize", "synthesize_capture"]
-
-
-def __getattr__(name):
-    if name in ("synthesize_capture", "SynthOptions"):
-        from avatarbooth.synth import capture
-
-        return getattr(capture, name)
-    if name == "synthesize":
-        from avatarbooth.synth.commands import synthesize
-
-        return synthesize
-    raise AttributeError(name)

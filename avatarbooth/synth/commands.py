@@ -14,7 +14,8 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
     from avatarbooth.rig import load_rig
-    from avatarbooth.synth.capture import SynthOptions, synthesize_capture
+    from avatarbooth.synth.options import SynthOptions
+    from avatarbooth.synth.capture import synthesize_capture
     from avatarbooth.synth.faces import load_face_photos
     from avatarbooth.synth.gaze import EyeModel
 

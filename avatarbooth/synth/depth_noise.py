@@ -102,7 +102,7 @@ def sensor_depth_pair(camera, subject, rng: np.random.Generator, missing: float,
     through the sensor model (module docstring), and what was drawn. ``camera`` is the calibrated
     depth camera (the floor tilt is applied to a copy)."""
     from avatarbooth.render import render_depth
-    from avatarbooth.synth.capture import kinect_noise, plate_depth
+    from avatarbooth.synth.depth import kinect_noise, plate_depth
 
     seen, tilt = tilted_camera(camera, rng, model.tilt_deg)
     plate = plate_depth(seen, wall_z)

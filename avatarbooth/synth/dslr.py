@@ -1,0 +1,91 @@
+"""The DSLR photos of a synthetic capture (paper §3): the subject rendered into each calibrated
+camera under soft-box shading, with sensor noise, written as JPEG.
+"""
+from __future__ import annotations
+
+import numpy as np
+from avatarbooth.cameras import Camera
+from avatarbooth.render import Roi, lambert_shading, projected_roi, render_textured
+from avatarbooth.synth.subject import Subject
+from .textures import render_mesh
+
+#: the DSLRs' JPEG quality (a Canon's "fine" setting)
+JPEG_QUALITY = 92
+
+# ---------------------------------------------------------------------------- DSLR images
+
+
+def soft_box_shading(subject: Subject, rig, normals: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(V,) Lambert shading by the four soft boxes of paper §3.1 (two each side at ±45°, 50 cm
+    from the subject, approximated as two area lights at face height) plus an ambient term."""
+    head = subject.verts[rig.parts["head"].vertices]
+    c = head.mean(axis=0)
+    lights = np.array([[np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)], [-np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)]])
+    inten = 0.45 * (1 + rng.uniform(-0.08, 0.08, 2))
+    ambient = 0.36 + rng.uniform(-0.03, 0.03)
+    del c
+    return lambert_shading(normals, lights, inten, ambient)
+
+
+def behind_face_bias(camera: Camera, verts: np.ndarray, rig, bias_m: float = 0.015) -> np.ndarray:
+    """A depth bias for the rig's body-part triangles inside the head (the back of the skull and
+    the mouth cavity, which for some identities pokes through the chin skin): their vertices are
+    moved ``bias_m`` farther along their camera rays, so the image positions are unchanged and the
+    face-textured head skin wins every depth test it should."""
+    hw = np.asarray(getattr(rig, "head_weight", np.zeros(len(rig.neutral))))
+    sel = np.zeros(len(verts), bool)
+    sel[rig.parts["body"].vertices] = True
+    sel[: len(hw)] &= hw > 0.5
+    sel[len(hw):] = False  # duplicated face-hole vertices are face skin
+    out = np.array(verts, np.float64, copy=True)
+    ray = out[sel] - camera.center
+    out[sel] += bias_m * ray / np.linalg.norm(ray, axis=1, keepdims=True)
+    return out
+
+
+def dslr_roi(camera: Camera, subject: Subject, rig) -> Roi:
+    """The head region of a DSLR image: the head's projection grown by 35 % and extended down
+    to include the neck and upper shoulders."""
+    head = subject.verts[rig.parts["head"].vertices]
+    roi = projected_roi(camera, head, margin=0.35)
+    extra = int(0.45 * roi.h)
+    return Roi(roi.x0, roi.y0, roi.w, roi.h + extra).clip(camera)
+
+
+def add_sensor_noise(img: np.ndarray, rng: np.random.Generator, read_dn: float = 1.5, shot_gain: float = 0.08
+                     ) -> np.ndarray:
+    """Sensor noise on a float32 BGR image in 0..255: Gaussian with σ² = read² + gain · I (read
+    and shot noise), then rounded and saturated to uint8. The noise comes from OpenCV's RNG
+    seeded from ``rng`` (fast on 18 MP; deterministic for a seed)."""
+    import cv2
+
+    cv2.setRNGSeed(int(rng.integers(0, 2**31 - 1)))
+    noise = np.empty(img.shape, np.float32)
+    cv2.randn(noise, 0.0, 1.0)
+    var = cv2.max(img, 0.0)
+    var = cv2.add(cv2.multiply(var, shot_gain), read_dn**2)
+    noisy = cv2.add(img, cv2.multiply(noise, cv2.sqrt(var)))
+    return cv2.convertScaleAbs(cv2.max(noisy, 0.0))  # saturating, rounding conversion to uint8
+
+
+def render_dslr_jpeg(camera: Camera, subject: Subject, rig, atlas: np.ndarray, atlas_px: np.ndarray,
+                     shade: np.ndarray, backdrop: np.ndarray, rng: np.random.Generator,
+                     quality: int = JPEG_QUALITY) -> tuple[bytes, dict]:
+    """Render one DSLR photo: textured head region over a flat backdrop, lens blur, sensor
+    noise (read σ ≈ 1.5 DN plus shot noise), JPEG. Returns (JPEG bytes, info)."""
+    import cv2
+
+    roi = dslr_roi(camera, subject, rig)
+    verts, tris, px, sh = render_mesh(rig, subject, atlas_px, shade)
+    verts = behind_face_bias(camera, verts, rig)
+    img, mask = render_textured(camera, verts, tris, px, atlas, sh, roi, background=backdrop)
+    img = cv2.GaussianBlur(img, (0, 0), 0.6 * camera.image_size[0] / 3456 + 0.2)
+    img = add_sensor_noise(img, rng)
+    w, h = camera.image_size
+    full = np.empty((h, w, 3), np.uint8)
+    full[:] = np.clip(backdrop + 0.5, 0, 255).astype(np.uint8)
+    full[roi.slices] = img
+    ok, buf = cv2.imencode(".jpg", full, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes(), {"roi": [roi.x0, roi.y0, roi.w, roi.h], "coverage": float(mask.mean())}
