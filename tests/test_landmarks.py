@@ -19,14 +19,14 @@ skimage_data = importlib.import_module("skimage.data")
 from avatarbooth.nodes.landmark_detector.node import LandmarkDetector
 from avatarbooth.nodes.landmark_detector.preview import PREVIEW_FILE, PREVIEW_HEIGHT_PX, draw_landmark_preview, preview_path
 from avatarbooth.nodes.landmark_detector.stereo import DEFAULT_BACKEND, backend_for, detect_stereo_landmarks
-from avatarbooth.nodes.landmark_detector import backends, geometry
+from avatarbooth.nodes.landmark_detector import backends, geometry, mediapipe_backend
 from avatarbooth.nodes.landmark_detector.bench import station_calibration  # noqa: E402
 from avatarbooth.nodes.landmark_detector.synthetic import planar_face_photos, scaled_calibration  # noqa: E402
 
 
 def _have_mediapipe() -> bool:
     try:
-        backends.mediapipe_model_dir()
+        mediapipe_backend.mediapipe_model_dir()
         return True
     except backends.LandmarkError:
         return False
@@ -86,14 +86,14 @@ def test_dlib_reduced_detection_full_resolution_prediction(astronaut):
 
 
 def test_mapping_table_is_68_points_within_the_mesh():
-    idx = [i for m in backends.MEDIAPIPE_TO_IBUG68 for i in m]
-    assert len(backends.MEDIAPIPE_TO_IBUG68) == 68 and max(idx) < 468 and min(idx) >= 0
+    idx = [i for m in mediapipe_backend.MEDIAPIPE_TO_IBUG68 for i in m]
+    assert len(mediapipe_backend.MEDIAPIPE_TO_IBUG68) == 68 and max(idx) < 468 and min(idx) >= 0
     mesh = np.arange(468 * 2, dtype=float).reshape(468, 2)
-    assert backends.mediapipe_to_ibug68(mesh).shape == (68, 2)
+    assert mediapipe_backend.mediapipe_to_ibug68(mesh).shape == (68, 2)
 
 
 def test_ssd_anchors_count():
-    a = backends.ssd_anchors()
+    a = mediapipe_backend.ssd_anchors()
     assert a.shape == (896, 2) and a.min() > 0 and a.max() < 1
 
 

@@ -324,6 +324,6 @@ def iris_model_pupils(bgr: np.ndarray, points: np.ndarray) -> np.ndarray | None:
     Chosen over a darkest-disc search inside the eye landmarks: on the London photos that search
     lands 4–13 px (5–15 % of the eye width) up and outward of the iris centre, pulled by the lashes
     and pushed off the catchlight, while the iris model sits on the iris centre."""
-    from avatarbooth.nodes.landmark_detector.backends import get_iris_model
+    from avatarbooth.nodes.landmark_detector.iris import get_iris_model
 
     return np.asarray(get_iris_model().pupils(bgr, points), np.float64)

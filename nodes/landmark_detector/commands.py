@@ -5,9 +5,7 @@ from __future__ import annotations
 import json
 import sys
 import time
-from avatarbooth.nodes.landmark_detector.backends import (
-    BACKENDS, LandmarkError, get_backend, read_image_file,
-)
+from avatarbooth.nodes.landmark_detector.backends import BACKENDS, LandmarkError, get_backend, read_image_file
 from .stereo import DEFAULT_BACKEND
 
 

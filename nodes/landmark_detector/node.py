@@ -6,9 +6,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 from avatarbooth.runtime import Node
-from avatarbooth.nodes.landmark_detector.backends import (
-    LandmarkError, get_backend, get_iris_model,
-)
+from avatarbooth.nodes.landmark_detector.backends import LandmarkError, get_backend
+from avatarbooth.nodes.landmark_detector.iris import get_iris_model
 from .preview import draw_landmark_preview, preview_path
 from .stereo import DECODES, backend_for, detect_stereo_landmarks
 

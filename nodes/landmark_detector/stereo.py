@@ -13,9 +13,8 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 import numpy as np
-from avatarbooth.nodes.landmark_detector.backends import (
-    Face, LandmarkError, decode_image, get_backend, get_iris_model,
-)
+from avatarbooth.nodes.landmark_detector.backends import Face, LandmarkError, decode_image, get_backend
+from avatarbooth.nodes.landmark_detector.iris import get_iris_model
 from avatarbooth.nodes.landmark_detector import geometry
 
 

@@ -1,0 +1,63 @@
+"""MediaPipe's iris landmarks on the eye crops: the pupil centres of both photos, which the face
+fitter triangulates for the IPD (paper §5.2).
+"""
+from __future__ import annotations
+
+import math
+import numpy as np
+from .backends import LandmarkError, ObjectPool, _lock
+from .mediapipe_backend import mediapipe_model_dir, roi_affine
+
+# ----------------------------------------------------------------------------- pupils (MediaPipe iris)
+
+class IrisModel:
+    """MediaPipe iris landmarks (``iris_landmark.tflite``, Apache-2.0) on 64² eye crops: the pupil
+    centre of each eye, found from the 68-point eye corners (any backend)."""
+
+    size = 64
+    roi_scale = 2.3  # MediaPipe iris_landmark_landmarks_to_roi: 2.3 × the corner distance, square
+
+    def __init__(self) -> None:
+        import cv2
+
+        path = mediapipe_model_dir() / "iris_landmark.tflite"
+        if not path.is_file():
+            raise LandmarkError(f"{path} is missing; reinstall avatarbooth (the model ships in its assets)")
+        self._nets = ObjectPool(lambda: cv2.dnn.readNetFromTFLite(str(path)))
+
+    def pupil(self, bgr: np.ndarray, outer: np.ndarray, inner: np.ndarray, flip: bool) -> np.ndarray:
+        """(2,) pupil centre in image pixels of the eye between two corner points. ``flip``
+        mirrors the crop for the eye on the image's right (the model sees image-left eyes)."""
+        import cv2
+
+        a, b = (outer, inner) if not flip else (inner, outer)  # a: the corner on the image's left
+        d = np.asarray(b, float) - np.asarray(a, float)
+        angle = math.atan2(d[1], d[0])
+        centre = 0.5 * (np.asarray(a, float) + np.asarray(b, float))
+        A = roi_affine(centre, self.roi_scale * float(np.hypot(*d)), angle, self.size)
+        if flip:
+            A = np.array([[-1.0, 0, self.size], [0, 1, 0]]) @ np.vstack([A, [0, 0, 1]])
+        patch = cv2.warpAffine(bgr, A, (self.size, self.size), flags=cv2.INTER_LINEAR)
+        blob = (patch[..., ::-1].astype(np.float32) / 255.0).transpose(2, 0, 1)[None]
+        with self._nets.take() as net:
+            net.setInput(np.ascontiguousarray(blob))
+            _, iris = net.forward(["output_eyes_contours_and_brows", "output_iris"])
+        c = iris.reshape(5, 3)[0, :2].astype(np.float64)
+        Ainv = cv2.invertAffineTransform(A)
+        return Ainv[:, :2] @ c + Ainv[:, 2]
+
+    def pupils(self, bgr: np.ndarray, points68: np.ndarray) -> np.ndarray:
+        """(2, 2) pupil centres [subject's right (36–41), left (42–47)] in image pixels."""
+        p = np.asarray(points68, float)
+        return np.stack([self.pupil(bgr, p[36], p[39], flip=False), self.pupil(bgr, p[45], p[42], flip=True)])
+
+
+_iris: list = []
+
+
+def get_iris_model() -> "IrisModel":
+    """The iris model (loaded once); LandmarkError naming the file when it is not installed."""
+    with _lock:
+        if not _iris:
+            _iris.append(IrisModel())
+        return _iris[0]
