@@ -37,16 +37,16 @@ from __future__ import annotations
 
 import collections
 import json
-import os
 import sys
 import time
 
-from avatarbooth.messages import (TERMINAL_STATES, Heartbeat, MessageError, StageError, decode, decode_envelope, encode,
+from avatarbooth.messages import (TERMINAL_STATES, MessageError, StageError, decode, decode_envelope, encode,
                                   make_envelope)
 
 from . import journal as J
 from . import protocol as P
 from .durable import Durable, Item, LRUSet, Stored  # noqa: F401 — Stored, LRUSet: part of the bus API
+from .introspection import Introspection
 from .lifecycle import Lifecycle, pid_alive
 
 
@@ -80,7 +80,7 @@ class Worker:
         self.stats: dict = {}
 
 
-class Bus(Durable):
+class Bus(Durable, Introspection):
     def __init__(self, endpoints: dict, *, queue_bytes: int = 256 << 20, heartbeat_s: float = 1.0,
                  liveness: int = 3, join_deadline_s: float = 30.0, max_attempts: int = 3,
                  groups: list | None = None, hwm: int = 16, curve: dict | None = None, journal: dict | None = None):
@@ -257,12 +257,6 @@ class Bus(Durable):
                 self.hold(stored)
                 g.queue.append(Item(g.name, [stored], key))
 
-    def telemetry(self, topic: str, frames):
-        try:
-            self.pub.send_multipart([topic.encode(), *frames], copy=False, flags=self.zmq.NOBLOCK)
-        except self.zmq.ZMQError:
-            pass
-
     def emit_error(self, like: Stored | None, stage: str, kind: str, reason: str, capture_id="", run_id=""):
         """Fail a capture from inside the bus (deadline, poison item, malformed message)."""
         msg = StageError(stage=stage, reason=reason, kind=kind, node="bus")
@@ -279,10 +273,6 @@ class Bus(Durable):
             self.journal_failed(exc)
             self.route(stored)
 
-    def log(self, level, message, **fields):
-        rec = {"time": round(time.time(), 3), "node": "bus", "level": level, "message": message, **fields}
-        sys.stderr.write(json.dumps(rec, default=str) + "\n")
-        sys.stderr.flush()
 
     # ------------------------------------------------------------------ commands
     def on_put(self, key, frames):
@@ -412,51 +402,6 @@ class Bus(Durable):
                     for s in parts:
                         self.unhold(s)
 
-    def stats(self) -> dict:
-        now = time.time()
-        topics = {}
-        for t, c in self.topic_count.items():
-            times = self.topic_times[t]
-            recent = [x for x in times if now - x <= 10.0]
-            topics[t] = {"count": c, "bytes": self.topic_bytes[t], "rate_hz": round(len(recent) / 10.0, 3),
-                         "consumers": [g.name for g in self.consumers(t)]}
-        groups = {}
-        for g in self.groups.values():
-            groups[g.name] = {"inputs": g.inputs, "join": g.join, "queued": len(g.queue),
-                              "in_flight": sum(len(self.workers[k].inflight) for k in g.workers if k in self.workers),
-                              "pending_joins": len(g.pending), "replicas": len(g.workers), "done": g.done,
-                              "redelivered": g.redelivered, "failed": g.failed}
-        return {"bytes": self.bytes, "peak_bytes": self.peak_bytes, "queue_bytes": self.queue_bytes,
-                "busy_replies": self.busy_replies, "nacks": self.nacks, "uptime_s": round(now - self.started, 1),
-                "topics": topics, "groups": groups, "pid": os.getpid(), "journal": self.journal_info()}
-
-    def workers_info(self) -> list:
-        now = time.time()
-        return [{"node": w.node, "group": w.group, "replica": w.replica, "pid": w.pid, "address": w.address, "in_flight": len(w.inflight),
-                 "last_seen_s": round(now - w.last_seen, 2), **w.stats} for w in self.workers.values()]
-
-    def on_ctl(self, frames):
-        ident, rest = frames[0], frames[1:]
-        delim = []
-        if rest and len(rest[0]) == 0:
-            delim, rest = [b""], rest[1:]
-        try:
-            req = json.loads(bytes(rest[0])) if rest else {}
-            cmd = req.get("cmd")
-            if cmd == "stats":
-                rep = self.stats()
-            elif cmd == "workers":
-                rep = {"workers": self.workers_info()}
-            elif cmd == "ping":
-                rep = {"ok": True}
-            elif cmd == "runs":
-                rep = {"durable": self.journal is not None, "runs": dict(self.runs), "journal_error": self.journal_error}
-            else:
-                rep = {"error": f"unknown bus command {cmd!r}; use stats, workers, runs or ping"}
-        except (ValueError, AttributeError, IndexError, RecursionError) as exc:
-            rep = {"error": f"bad control request: {str(exc)[:200]}"}
-        self.ctl.send_multipart([ident, *delim, json.dumps(rep, default=str).encode()])
-
     def _send(self, key, frames) -> bool:
         try:
             self.work.send_multipart([key, *frames], copy=False)
@@ -531,17 +476,6 @@ class Bus(Durable):
                 pass
             self.publish_heartbeat(w)
         self.hb.send_multipart([ident, P.HB, b"ok" if w is not None else b"unknown"])
-
-    def publish_heartbeat(self, w: Worker) -> None:
-        """A typed Heartbeat of one replica on the telemetry PUB (``avatarbooth bus echo Heartbeat``)."""
-        s = w.stats if isinstance(w.stats, dict) else {}
-        try:
-            msg = Heartbeat(node=w.node, replica=w.replica, pid=w.pid, state=str(s.get("state", "")),
-                            processed=int(s.get("processed", 0)), failed=int(s.get("failed", 0)),
-                            busy_s=float(s.get("busy_s", 0.0)))
-        except (TypeError, ValueError, OverflowError):
-            return   # a replica's stats this bus cannot read: its liveness still counts
-        self.telemetry(msg.schema, encode(msg, make_envelope(msg, "", producer=w.node)))
 
     def on_work(self, f):
         key = f[0].bytes
