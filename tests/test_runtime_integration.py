@@ -227,8 +227,10 @@ def test_cli_capture_status_nodes_topics_trace_reprocess_forget(station):
     assert status["subject"] == "Grace" and status["avatar"]["files"]["json"].endswith("avatar.json")
 
     before = len(lines(station.ex_log))
-    rep = json.loads(cli("reprocess", cid, "--wait", 30, "--json", "--run", run).stdout)
+    proc = cli("reprocess", cid, "--wait", 30, "--json", "--run", run)
+    rep = json.loads(proc.stdout)
     assert rep["state"] == "exported" and rep["runs"] == 2
+    assert f"reprocess {cid} 1/1" in proc.stderr.decode()   # its progress, plain lines off a terminal
     assert lines(station.ex_log)[before:] == [cid]         # a new run of the same capture, exported once more
 
     avatar = Path(status["avatar"]["files"]["json"])

@@ -97,13 +97,33 @@ class StationClient:
             out.append(p)
         return out
 
-    def wait_terminal(self, capture_ids, timeout_s: float, poll_s: float = 0.25) -> list[dict]:
-        """Poll the coordinator until every capture is exported or failed (or the timeout passes)."""
+    def wait_terminal(self, capture_ids, timeout_s: float, poll_s: float = 0.25, progress: str | None = None
+                      ) -> list[dict]:
+        """Poll the coordinator until every capture is exported or failed (or the timeout passes);
+        with ``progress`` (a label) the count of finished captures is shown on stderr."""
         deadline = time.time() + timeout_s
-        rows = []
-        while time.time() < deadline:
-            rows = self.request("coordinator", {"cmd": "status", "ids": list(capture_ids)}).get("captures", [])
-            if len(rows) == len(capture_ids) and all(r["state"] in ("exported", "failed") for r in rows):
-                return rows
-            time.sleep(poll_s)
+        ids = list(capture_ids)
+        rows: list = []
+
+        def finished():   # yields once for each capture that reaches its terminal state
+            nonlocal rows
+            done = 0
+            while time.time() < deadline:
+                rows = self.request("coordinator", {"cmd": "status", "ids": ids}).get("captures", [])
+                n = sum(r["state"] in ("exported", "failed") for r in rows)
+                while done < n:
+                    done += 1
+                    yield done
+                if len(rows) == len(ids) and n == len(ids):
+                    return
+                time.sleep(poll_s)
+
+        if progress:
+            from avatarbooth.progress import track
+
+            for _ in track(finished(), progress, total=len(ids)):
+                pass
+        else:
+            for _ in finished():
+                pass
         return rows

@@ -248,7 +248,7 @@ def cmd_reprocess(args) -> int:
     if "error" in rep:
         return _err(f"reprocess: {rep['error']}")
     if args.wait:
-        rows = client.wait_terminal([args.capture_id], args.wait)
+        rows = client.wait_terminal([args.capture_id], args.wait, progress=f"reprocess {args.capture_id}")
         rep = rows[0] if rows else rep
     _out(args, rep, f"{args.capture_id}: {rep['state']}")
     return 0
