@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from avatarbooth.cli import command_error
 
 
 def _emit(args, obj: dict, text: str) -> None:
@@ -36,11 +37,6 @@ def _jsonable(o):
     if isinstance(o, (np.floating, np.integer)):
         return o.item()
     return str(o)
-
-
-def _fail(msg: str) -> int:
-    print(f"error: {msg}", file=sys.stderr)
-    return 1
 
 
 # --- devices -----------------------------------------------------------------------------------
@@ -167,7 +163,7 @@ def cmd_calibrate_stereo(args) -> int:
         res.cam1.serial, res.cam2.serial = args.serial_c1 or "", args.serial_c2 or ""
         write_calibration(out, res.cam1, res.cam2, depth)
     except (CalibrationInputError, ValueError, OSError, RuntimeError) as exc:
-        return _fail(str(exc))
+        return command_error(str(exc))
     report = {
         "rms_px": round(res.rms_px, 4), "rms_c1_px": round(res.rms_c1_px, 4), "rms_c2_px": round(res.rms_c2_px, 4),
         "baseline_m": round(res.baseline, 6), "baseline_squares": round(res.baseline / square_m, 4),
@@ -216,7 +212,7 @@ def cmd_calibrate_background(args) -> int:
         plate_out = Path(args.plate_out or Path(args.calibration).with_name("background.png"))
         plate_out.write_bytes(encode_depth_png(plate))
     except (CalibrationError, CalibrationInputError, DepthDeviceError, DepthDriverMissing, RecordingError, OSError) as exc:
-        return _fail(str(exc))
+        return command_error(str(exc))
     report.update({"plate": str(plate_out), "calibration": str(args.calibration), "center_m": cam.center})
     _emit(args, report, f"depth sensor {report['height_m']:.3f} m above the floor, tilt {report['tilt_deg']:+.2f} deg; "
                         f"floor residual {report['floor_residual_mm']:.1f} mm; plate {plate_out}; updated {args.calibration}")
@@ -232,7 +228,7 @@ def cmd_calibrate_depth(args) -> int:
         cam, note = _depth_camera(args.device, Path(args.calibration))
         write_calibration(args.calibration, depth=cam)
     except (CalibrationError, CalibrationInputError, DepthDeviceError, DepthDriverMissing, ValueError, OSError) as exc:
-        return _fail(str(exc))
+        return command_error(str(exc))
     _emit(args, {"depth": cam.to_dict(), "note": note, "calibration": str(args.calibration)},
           f"depth intrinsics fx={cam.K[0, 0]:.2f} fy={cam.K[1, 1]:.2f} cx={cam.K[0, 2]:.2f} cy={cam.K[1, 2]:.2f} -> {args.calibration}")
     return 0

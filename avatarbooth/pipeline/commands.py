@@ -2,15 +2,10 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 from .inprocess import STAGES, jsonable
-
-
-def _fail(msg: str, code: int = 1) -> int:
-    print(msg, file=sys.stderr)
-    return code
+from avatarbooth.cli import command_error
 
 
 def cmd_process(args) -> int:
@@ -23,7 +18,7 @@ def cmd_process(args) -> int:
     try:
         read_capture_meta(args.capture)   # a folder that is not a capture: say so before loading any model
     except RecordingError as exc:
-        return _fail(f"process: {exc}")
+        return command_error(f"avatarbooth process: {exc}")
     overrides = {}
     if args.generic_face:
         overrides["generic_face"] = True
@@ -33,7 +28,7 @@ def cmd_process(args) -> int:
         with Pipeline(Path(args.out), launch=args.launch) as pipeline:
             res = pipeline.run(args.capture, overrides=overrides)
     except (RecordingError, MessageError, LaunchError) as exc:
-        return _fail(f"process: {exc}")
+        return command_error(f"avatarbooth process: {exc}")
     if args.json:
         print(json.dumps(jsonable(res.to_json())))
     else:
@@ -60,7 +55,7 @@ def cmd_evaluate(args) -> int:
     try:
         summary = evaluate_recordings(args.recordings, args.out, args.limit, progress)
     except FileNotFoundError as exc:
-        return _fail(f"evaluate: {exc}")
+        return command_error(f"avatarbooth eval captures: {exc}")
     if args.json:
         print(json.dumps(jsonable(summary)))
     else:
@@ -100,7 +95,7 @@ def _bench_compare(args) -> int:
     try:
         doc = compare_paths(args.recordings, max(1, args.repeats), args.warmup, args.limit, args.profile)
     except FileNotFoundError as exc:
-        return _fail(f"bench: {exc}")
+        return command_error(f"avatarbooth bench station: {exc}")
     doc["load"] = "a CPU hog on one core" if args.load else None
     if args.json:
         print(json.dumps(jsonable(doc)))
@@ -120,7 +115,7 @@ def _bench(args) -> int:
     try:
         local = bench_in_process(args.recordings, args.repeats, args.warmup, args.limit, progress)
     except FileNotFoundError as exc:
-        return _fail(f"bench: {exc}")
+        return command_error(f"avatarbooth bench station: {exc}")
     if args.no_station:
         station = {"latency_ms": None, "throughput_per_min": {"1": None, "2": None},
                    "not_measured": ["station latency and throughput: skipped (--no-station)"]}
