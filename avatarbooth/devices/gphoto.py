@@ -22,6 +22,7 @@ from __future__ import annotations
 import importlib
 import io
 import os
+import threading
 import time
 from dataclasses import dataclass
 
@@ -67,41 +68,53 @@ def _gphoto2():
                             "install it with `pip install avatarbooth[gphoto2]`") from None
 
 
+#: libgphoto2 is not thread-safe (its documentation says so, and two bodies waiting for events in
+#: two threads crashed its virtual camera driver in a test run): every call into it, from any
+#: camera's thread, holds this lock. The pair's two releases are therefore one trigger call apart
+#: (the skew the pair measures and reports includes it); the waits are sliced so that neither
+#: body's events wait long for the other's.
+_LIB_LOCK = threading.RLock()
+
+
 class LibGPhoto2:
-    """The libgphoto2 call layer: every call into python-gphoto2 goes through here."""
+    """The libgphoto2 call layer: every call into python-gphoto2 goes through here, under one lock."""
 
     def __init__(self):
         self.gp = _gphoto2()
 
     def autodetect(self) -> list[tuple[str, str]]:
         """[(model, port)] of the cameras libgphoto2 finds (e.g. ("Canon EOS 60D", "usb:001,007"))."""
-        found = self.gp.Camera.autodetect()
+        with _LIB_LOCK:
+            found = self.gp.Camera.autodetect()
         return [(found.get_name(i), found.get_value(i)) for i in range(found.count())]
 
     def open(self, model: str, port: str):
         """An initialised ``gphoto2.Camera`` on ``port`` using the driver for ``model``."""
         gp = self.gp
-        cam = gp.Camera()
-        ports = gp.PortInfoList()
-        ports.load()
-        cam.set_port_info(ports[ports.lookup_path(port)])
-        abilities = gp.CameraAbilitiesList()
-        abilities.load()
-        cam.set_abilities(abilities[abilities.lookup_model(model)])
-        cam.init()
+        with _LIB_LOCK:
+            cam = gp.Camera()
+            ports = gp.PortInfoList()
+            ports.load()
+            cam.set_port_info(ports[ports.lookup_path(port)])
+            abilities = gp.CameraAbilitiesList()
+            abilities.load()
+            cam.set_abilities(abilities[abilities.lookup_model(model)])
+            cam.init()
         return cam
 
     def config_value(self, cam, name: str) -> str | None:
         """A configuration widget's value as text (``serialnumber``, ``cameramodel``, ``batterylevel``,
         ``focallength``, ``lensname``...); None when the body has no such widget."""
         try:
-            return str(cam.get_single_config(name).get_value())
+            with _LIB_LOCK:
+                return str(cam.get_single_config(name).get_value())
         except self.gp.GPhoto2Error:
             return None
 
     def trigger(self, cam) -> None:
         """Press the shutter (gp_camera_trigger_capture) without waiting for the picture."""
-        cam.trigger_capture()
+        with _LIB_LOCK:
+            cam.trigger_capture()
 
     def wait_file(self, cam, timeout_ms: int) -> tuple[str, str] | None:
         """(folder, name) of the next new file on the body, or None after ``timeout_ms`` without one."""
@@ -109,7 +122,8 @@ class LibGPhoto2:
         end = time.monotonic() + timeout_ms / 1e3
         while True:
             left = int(max(0.0, end - time.monotonic()) * 1e3)
-            kind, data = cam.wait_for_event(max(1, min(left, 200)))
+            with _LIB_LOCK:
+                kind, data = cam.wait_for_event(max(1, min(left, 50)))
             if kind == gp.GP_EVENT_FILE_ADDED:
                 return data.folder, data.name
             if kind == gp.GP_EVENT_TIMEOUT and time.monotonic() >= end:
@@ -120,7 +134,8 @@ class LibGPhoto2:
         gp = self.gp
         files = []
         for _ in range(max_events):
-            kind, data = cam.wait_for_event(1)
+            with _LIB_LOCK:
+                kind, data = cam.wait_for_event(1)
             if kind == gp.GP_EVENT_TIMEOUT:
                 break
             if kind == gp.GP_EVENT_FILE_ADDED:
@@ -128,18 +143,21 @@ class LibGPhoto2:
         return files
 
     def read_file(self, cam, folder: str, name: str) -> bytes:
-        f = cam.file_get(folder, name, self.gp.GP_FILE_TYPE_NORMAL)
-        return bytes(memoryview(f.get_data_and_size()))
+        with _LIB_LOCK:
+            f = cam.file_get(folder, name, self.gp.GP_FILE_TYPE_NORMAL)
+            return bytes(memoryview(f.get_data_and_size()))
 
     def delete_file(self, cam, folder: str, name: str) -> None:
         try:
-            cam.file_delete(folder, name)
+            with _LIB_LOCK:
+                cam.file_delete(folder, name)
         except self.gp.GPhoto2Error:
             pass  # read-only stores (a card locked, the virtual camera's folder) keep the file
 
     def close(self, cam) -> None:
         try:
-            cam.exit()
+            with _LIB_LOCK:
+                cam.exit()
         except self.gp.GPhoto2Error:
             pass
 
