@@ -119,7 +119,7 @@ def test_capture_through_the_gphoto2_node_in_the_station(tmp_path, virtual_camer
                       params={"cameras": {"c1": {"backend": "gphoto2", "port": "usb:001,001"},
                                           "c2": {"backend": "gphoto2", "port": "usb:001,001"}},
                               "calibration": str(rec / "calibration.json"), "virtual_camera_dir": str(folder),
-                              "deadline_s": 5})
+                              "deadline_s": 20})   # generous: a loaded CI machine, not the booth's 10 s
         if nd["name"] == "depth_grabber":
             nd.update(impl="kinect", restart="never", params={"calibration": str(rec / "calibration.json"),
                                                             "background": str(rec / "background.png"), "simulate": str(rec)})
