@@ -11,9 +11,9 @@ than once, or that OUT/index.json lists twice. Recovery = from the kill until th
 serves again (the bus answers with a new pid and every replica registered; a replica is ready
 again; a relaunched station is up). Drain = from the kill until the trial's captures are terminal.
 
-The default run has 2 trials (the bus, then the whole station): the real stages take ~25 s to
-load their models on a shared 2-core machine and a trial ~20 s, so 5 trials do not fit in a
-minute. ``-m slow`` runs 22 (every target twice).
+The default run has 5 trials: the bus, the coordinator, a device node, the exporter (each restarted
+by the launcher) and the whole station (launched again); on a quiet 2-core machine they take
+about 40 s. ``-m slow`` runs 22 (every target twice, the model-loading stages included).
 """
 from __future__ import annotations
 
@@ -187,10 +187,11 @@ def check(results, capsys):
 
 
 @pytest.mark.timeout(600)
-def test_chaos_bus_and_whole_station_killed_no_capture_lost_or_doubled(station_captures, tmp_path, capsys):
-    results = Chaos(station_captures, tmp_path, seed=16).run_trials(["bus", "station"])
+def test_chaos_five_kills_no_capture_lost_or_doubled(station_captures, tmp_path, capsys):
+    results = Chaos(station_captures, tmp_path, seed=16).run_trials(
+        ["bus", "coordinator.0", "dslr_trigger.0", "exporter.0", "station"])
     check(results, capsys)
-    # the journal made both crashes free: every capture of both trials exported
+    # the journal made every crash free: every capture of every trial exported
     assert all(s[0] == "exported" for r in results for s in r["rows"].values()), table(results)
 
 
