@@ -27,26 +27,19 @@ def register(subparsers) -> None:
 def cmd_console(args) -> int:
     from pathlib import Path
 
-    from avatarbooth.web import WebError
+    from avatarbooth.web.serve import open_for_command
 
     from .server import ConsoleApp, StationSource, console_server
 
     if args.recordings and not Path(args.recordings).is_dir():
         sys.stderr.write(f"console: --recordings {args.recordings}: no such folder\n")
         return 1
-    if not 0 <= args.port <= 65535:
-        sys.stderr.write(f"console: --port {args.port}: use 0-65535 (0 picks a free port)\n")
-        return 1
     app = ConsoleApp(StationSource(run_dir=args.run, store=args.store, out=args.out), recordings_dir=args.recordings)
-    try:
-        server = console_server(app, host=args.host, port=args.port, allow_remote=args.allow_remote)
-    except WebError as exc:
-        sys.stderr.write(f"console: {exc}\n")
-        return 1
-    except OSError as exc:
-        sys.stderr.write(f"console: cannot listen on {args.host}:{args.port} ({exc.strerror or exc}); "
-                         f"choose another --port (0 picks a free one)\n")
-        return 1
+    server, code = open_for_command("console", lambda: console_server(app, host=args.host, port=args.port,
+                                                                       allow_remote=args.allow_remote),
+                                    args.host, args.port)
+    if server is None:
+        return code
     info = app.source.info()
     # the only place the token is shown: once, to the operator who started the console
     rep = {"url": server.url, "login_url": server.login_url, "host": server.host, "port": server.port,

@@ -45,7 +45,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 from starlette.routing import Route
 
-from avatarbooth.web import EXCEPTION_HANDLERS, JSON, WebServer, check_id, file_response, room_code, serve, serve_from
+from avatarbooth.web import EXCEPTION_HANDLERS, JSON, WebServer, check_id, file_response, room_code, serve, serve_from, serve_vendor
 from avatarbooth.web.guard import is_loopback
 
 from .station import StationSource, catalogue_rows
@@ -152,9 +152,7 @@ class ConsoleApp:
 
     # -- files
     def vendor_file(self, rel: str):
-        if not any(rel.startswith(pkg + "/") for pkg in VENDOR_PACKAGES):
-            raise ConsoleError(404, f"/vendor/{rel[:200]}: only {', '.join(VENDOR_PACKAGES)} are served")
-        return serve_from(self.vendor_dir, rel, cache_control="max-age=3600")   # vendor files never change
+        return serve_vendor(self.vendor_dir, rel, VENDOR_PACKAGES, "the console")
 
     def out_file(self, rel: str):
         out = self.source.out_root()

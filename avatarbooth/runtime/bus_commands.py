@@ -8,7 +8,9 @@ import json
 import time
 from pathlib import Path
 
-from .commands import _catalogue_rows, _client, _err, _out, _station_args
+from avatarbooth.cli import command_error
+
+from .commands import _catalogue_rows, _client, _out, _station_args
 
 
 def register(subparsers) -> None:
@@ -79,7 +81,7 @@ def cmd_nodes(args) -> int:
     try:
         client = _client(args)
     except RuntimeError as exc:
-        return _err(f"nodes: {exc}")
+        return command_error(f"nodes: {exc}")
     procs = client.processes()
     try:
         workers = client.request("ctl", {"cmd": "workers"}, timeout_s=3).get("workers", [])
@@ -113,7 +115,7 @@ def cmd_topics(args) -> int:
     try:
         stats = _client(args).request("ctl", {"cmd": "stats"}, timeout_s=3)
     except (RuntimeError, TimeoutError) as exc:
-        return _err(f"topics: {exc}")
+        return command_error(f"topics: {exc}")
     lines = [f"{t:<16} {s['count']:>7} msgs {s['bytes'] / 1e6:>9.1f} MB {s['rate_hz']:>7.2f} Hz  -> {', '.join(s['consumers']) or '(telemetry only)'}"
              for t, s in sorted(stats["topics"].items())]
     lines.append(f"bus holds {stats['bytes'] / 1e6:.1f} MB of {stats['queue_bytes'] / 1e6:.0f} MB (peak {stats['peak_bytes'] / 1e6:.1f}); "
@@ -131,7 +133,7 @@ def cmd_echo(args) -> int:
     try:
         client = _client(args)
     except RuntimeError as exc:
-        return _err(f"echo: {exc}")
+        return command_error(f"echo: {exc}")
     sock = client.subscribe([args.topic] if args.topic else [])
     t_end = time.time() + args.timeout if args.timeout else None
     n = 0
@@ -183,10 +185,10 @@ def cmd_trace(args) -> int:
     try:
         rows = _catalogue_rows(args)
     except (RuntimeError, LookupError, TimeoutError) as exc:
-        return _err(f"trace: {exc}" + (" — or pass --store DIR to read a stopped station's catalogue"
+        return command_error(f"trace: {exc}" + (" — or pass --store DIR to read a stopped station's catalogue"
                                           if isinstance(exc, RuntimeError) and not args.store else ""))
     if not rows:
-        return _err(f"trace: no capture {args.capture_id!r} in the catalogue")
+        return command_error(f"trace: no capture {args.capture_id!r} in the catalogue")
     rep = trace_report(rows[0])
     lines = [f"{s['stage']:<20}[{s['replica']}] start {s['start_ms']:>9.1f} ms  took {s['ms']:>8.1f} ms  waited {s['wait_ms']:>7.1f} ms"
              for s in rep["stages"]]
@@ -215,7 +217,7 @@ def cmd_record(args) -> int:
     try:
         client = _client(args)
     except RuntimeError as exc:
-        return _err(f"record: {exc}")
+        return command_error(f"record: {exc}")
     sock = client.subscribe(args.topics, hwm=100_000)
     rec = McapRecorder(args.output)
     t_end = time.time() + args.duration if args.duration else None
@@ -323,25 +325,25 @@ def cmd_replay(args) -> int:
 
     path = Path(args.recording)
     if not path.is_file():
-        return _err(f"replay: {path}: no such recording")
+        return command_error(f"replay: {path}: no such recording")
     try:
         records = list(read_recording(path))
     except RecordingError as exc:
-        return _err(f"replay: {exc}")
+        return command_error(f"replay: {exc}")
     replaced = set(args.replace or [])
     if replaced:
         chosen = [r for r in records if r[1].get("producer") in replaced]
     else:   # without --replace: re-inject what the devices produced, so the whole processing graph runs again
         chosen = [r for r in records if r[1].get("schema") in ("StereoPair", "DepthFrame")]
     if not chosen:
-        return _err(f"replay: {path}: no recorded messages from {', '.join(sorted(replaced)) or 'the device nodes'}")
+        return command_error(f"replay: {path}: no recorded messages from {', '.join(sorted(replaced)) or 'the device nodes'}")
     captures = sorted({r[1].get("capture_id", "") for r in chosen})
 
     if not args.launch:
         try:
             client = _client(args)
         except RuntimeError as exc:
-            return _err(f"replay: {exc}")
+            return command_error(f"replay: {exc}")
         n = inject(client.endpoints, iter(chosen), args.rate, client.curve)
         _out(args, {"injected": n, "captures": captures},
              f"replayed {n} messages of {len(captures)} capture(s) as new runs: the stages process them again and "
@@ -354,7 +356,7 @@ def cmd_replay(args) -> int:
     try:
         station = load_launch(args.launch, out=args.out, store=args.store, run_dir=args.run, drop=list(replaced))
     except LaunchError as exc:
-        return _err(f"replay: {exc}")
+        return command_error(f"replay: {exc}")
     result = {}
 
     def drive(launcher):
@@ -395,16 +397,16 @@ def cmd_keys(args) -> int:
     folder = Path(args.folder)
     if args.client_of:
         if (folder / "client.key_secret").exists():
-            return _err(f"keys: {folder} already holds a client key; remove it or choose another folder")
+            return command_error(f"keys: {folder} already holds a client key; remove it or choose another folder")
         try:
             rep = make_client_keys(folder, args.client_of)
         except (OSError, ValueError) as exc:
-            return _err(f"keys: {exc}")
+            return command_error(f"keys: {exc}")
         _out(args, rep, f"client keys in {folder}: copy {rep['client']} into the bus host's allowed/ folder "
                         f"(under a name of its own, e.g. {folder.name}.key), then launch this host with station.attach")
         return 0
     if (folder / "server.key_secret").exists():
-        return _err(f"keys: {folder} already holds keys; remove it or choose another folder")
+        return command_error(f"keys: {folder} already holds keys; remove it or choose another folder")
     rep = make_keys(folder)
     _out(args, rep, f"keys in {folder}: copy it to every host of the station (nodes need client.key_secret, "
                     f"the bus host server.key_secret); add more clients' public keys to {rep['allowed']}")
@@ -428,7 +430,7 @@ def cmd_bench_journal(args) -> int:
     from .bench_journal import bench_journal, print_report
 
     if args.dir and not Path(args.dir).is_dir():
-        return _err(f"bench journal: --dir {args.dir}: no such folder")
+        return command_error(f"bench journal: --dir {args.dir}: no such folder")
     rep = bench_journal(args.dir, captures=args.captures, photo_mb=args.photo_mb, small=args.small, large=args.large)
     if args.json:
         print(json.dumps(rep))

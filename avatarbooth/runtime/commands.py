@@ -9,10 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-
-def _err(msg: str, code: int = 1) -> int:
-    sys.stderr.write(msg.rstrip() + "\n")
-    return code
+from avatarbooth.cli import command_error
 
 
 def _out(args, obj, text: str | None = None) -> None:
@@ -101,13 +98,13 @@ def cmd_launch(args) -> int:
     try:
         station = load_launch(args.file, out=args.out, store=args.store, run_dir=args.run, replace=_replace_map(args.replace))
     except (LaunchError, ValueError) as exc:
-        return _err(f"launch: {exc}")
+        return command_error(f"launch: {exc}")
     if not args.recordings:
         return run_station(station, quiet=args.quiet)
 
     folders = list_captures(args.recordings) * max(1, args.repeat)
     if not folders:
-        return _err(f"launch: {args.recordings}: no capture folders (folders holding capture.json); check the path")
+        return command_error(f"launch: {args.recordings}: no capture folders (folders holding capture.json); check the path")
     timeout = args.timeout or max(60.0, station.capture_deadline_s + 2.0 * len(folders))
     result: dict = {}
 
@@ -165,7 +162,7 @@ def cmd_capture(args) -> int:
     try:
         client = _client(args)
     except RuntimeError as exc:
-        return _err(f"capture: {exc}")
+        return command_error(f"capture: {exc}")
     overrides = {}
     if args.gender:
         overrides["gender"] = args.gender
@@ -182,9 +179,9 @@ def cmd_capture(args) -> int:
     try:
         rep = client.request("coordinator", req)
     except TimeoutError as exc:
-        return _err(f"capture: {exc}")
+        return command_error(f"capture: {exc}")
     if "error" in rep:
-        return _err(f"capture: {rep['error']}")
+        return command_error(f"capture: {rep['error']}")
     if args.wait:
         rows = client.wait_terminal([rep["capture_id"]], args.wait)
         if rows:
@@ -221,10 +218,10 @@ def cmd_status(args) -> int:
     try:
         rows = _catalogue_rows(args)
     except (RuntimeError, LookupError, TimeoutError) as exc:
-        return _err(f"status: {exc}" + (" — or pass --store DIR to read a stopped station's catalogue"
+        return command_error(f"status: {exc}" + (" — or pass --store DIR to read a stopped station's catalogue"
                                           if isinstance(exc, RuntimeError) and not args.store else ""))
     if args.capture_id and not rows:
-        return _err(f"status: no capture {args.capture_id!r} in the catalogue")
+        return command_error(f"status: no capture {args.capture_id!r} in the catalogue")
     lines = []
     for r in rows:
         qa_bad = [q.get("advice") or q.get("check") for q in r.get("qa", []) if isinstance(q, dict) and not q.get("ok", True)]
@@ -244,9 +241,9 @@ def cmd_reprocess(args) -> int:
         client = _client(args)
         rep = client.request("coordinator", {"cmd": "reprocess", "capture_id": args.capture_id})
     except (RuntimeError, TimeoutError) as exc:
-        return _err(f"reprocess: {exc}")
+        return command_error(f"reprocess: {exc}")
     if "error" in rep:
-        return _err(f"reprocess: {rep['error']}")
+        return command_error(f"reprocess: {rep['error']}")
     if args.wait:
         rows = client.wait_terminal([args.capture_id], args.wait, progress=f"reprocess {args.capture_id}")
         rep = rows[0] if rows else rep
@@ -267,9 +264,9 @@ def cmd_forget(args) -> int:
         try:
             rep = _client(args).request("coordinator", {"cmd": "forget", "subject": args.subject})
         except (RuntimeError, TimeoutError) as exc:
-            return _err(f"forget: {exc} (or pass --store DIR [--out DIR] to edit a stopped station's store)")
+            return command_error(f"forget: {exc} (or pass --store DIR [--out DIR] to edit a stopped station's store)")
         if "error" in rep:
-            return _err(f"forget: {rep['error']}")
+            return command_error(f"forget: {rep['error']}")
     if not rep["captures"]:
         _out(args, rep, f"no captures of {args.subject!r} in the catalogue")
         return 0

@@ -32,12 +32,12 @@ What each piece does:
 - :func:`room_code` (``room_code.py``): the 6-character code of a capture that the console shows
   and the room accepts; :func:`parse_room_code` normalises what a visitor typed.
 """
-from .files import CONTENT_TYPES, check_id, file_response, safe_path, segments, serve_from, valid_id
+from .files import CONTENT_TYPES, check_id, file_response, safe_path, segments, serve_from, serve_vendor, valid_id
 from .guard import Guard, HostRule, is_loopback, new_token, token_cookie_name
 from .responses import EXCEPTION_HANDLERS, JSON, WebError, error_json
 from .room_code import parse_room_code, room_code
 from .serve import WebServer, serve
 
 __all__ = ["CONTENT_TYPES", "EXCEPTION_HANDLERS", "Guard", "HostRule", "JSON", "WebError", "WebServer", "check_id",
-           "error_json", "file_response", "is_loopback", "new_token", "parse_room_code", "room_code", "safe_path",
+           "error_json", "file_response", "is_loopback", "new_token", "parse_room_code", "room_code", "safe_path", "serve_vendor",
            "segments", "serve", "serve_from", "token_cookie_name", "valid_id"]

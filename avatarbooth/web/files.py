@@ -86,3 +86,11 @@ def serve_from(root, rel, cache_control: str = "no-cache", what: str = "file") -
         shown = rel if isinstance(rel, str) else "/".join(map(str, rel))
         raise WebError(404, f"{what} {shown[:200]!r}: not found")
     return file_response(path, cache_control)
+
+
+def serve_vendor(vendor_dir, rel: str, packages: tuple[str, ...], who: str = "this page") -> FileResponse:
+    """A file of one of ``packages`` (npm package names) inside ``vendor_dir`` (``tools/js/node_modules``):
+    the pages load three.js and its kin from there, never from a CDN. Anything else is a 404."""
+    if not any(rel.startswith(pkg + "/") for pkg in packages):
+        raise WebError(404, f"/vendor/{rel[:200]}: not a library {who} serves ({', '.join(packages)})")
+    return serve_from(vendor_dir, rel, cache_control="max-age=3600", what="library file")   # they never change

@@ -109,3 +109,22 @@ def serve(app, host: str = "127.0.0.1", port: int = 0, **kw) -> WebServer:
     ``<host name>.local`` are added, and a wildcard bind accepts any IP literal), ``extra_origins`` (more accepted Origins, exact
     ``scheme://host:port``), ``what`` (how refusals name the server)."""
     return WebServer(app, host, port, **kw)
+
+
+def open_for_command(prog: str, start, host: str, port: int):
+    """``start()`` -> a bound server, for a command (``avatarbooth console``, ``room``): (server, 0),
+    or (None, 1) after one line on stderr naming the problem (a port out of range, a refused host,
+    a busy port) and what to do."""
+    import sys
+
+    if not 0 <= port <= 65535:
+        sys.stderr.write(f"{prog}: --port {port}: use 0-65535 (0 picks a free port)\n")
+        return None, 1
+    try:
+        return start(), 0
+    except WebError as exc:
+        sys.stderr.write(f"{prog}: {exc}\n")
+    except OSError as exc:
+        sys.stderr.write(f"{prog}: cannot listen on {host}:{port} ({exc.strerror or exc}); "
+                         f"choose another --port (0 picks a free one)\n")
+    return None, 1

@@ -25,7 +25,7 @@ def register(subparsers) -> None:
 def cmd_room(args) -> int:
     from pathlib import Path
 
-    from avatarbooth.web import WebError
+    from avatarbooth.web.serve import open_for_command
 
     from .server import RoomServer
 
@@ -36,21 +36,13 @@ def cmd_room(args) -> int:
     if not args.out:
         sys.stderr.write("room: give --out DIR, the exporter's avatar folder (e.g. demo/avatars)\n")
         return 1
-    if not 0 <= args.port <= 65535:
-        sys.stderr.write(f"room: --port {args.port}: use 0-65535 (0 picks a free port)\n")
-        return 1
     if not Path(args.out).is_dir():
         sys.stderr.write(f"room: --out {args.out}: no such folder; give the exporter's avatar folder\n")
         return 1
-    try:
-        server = RoomServer(Path(args.out), host=args.host, port=args.port, allow_remote=args.allow_remote)
-    except WebError as exc:
-        sys.stderr.write(f"room: {exc}\n")
-        return 1
-    except OSError as exc:
-        sys.stderr.write(f"room: cannot listen on {args.host}:{args.port} ({exc.strerror or exc}); "
-                         f"choose another --port (0 picks a free one)\n")
-        return 1
+    server, code = open_for_command("room", lambda: RoomServer(Path(args.out), host=args.host, port=args.port,
+                                                               allow_remote=args.allow_remote), args.host, args.port)
+    if server is None:
+        return code
     n = len(server.room.avatars)
     if args.json:
         print(json.dumps({"url": server.url, "host": server.host, "port": server.port, "avatars": n}), flush=True)

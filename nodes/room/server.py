@@ -32,7 +32,7 @@ from starlette.routing import Route, WebSocketRoute
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from avatarbooth.gltf.names import VISEMES
-from avatarbooth.web import EXCEPTION_HANDLERS, JSON, WebError, file_response, parse_room_code, room_code, serve, serve_from
+from avatarbooth.web import EXCEPTION_HANDLERS, JSON, file_response, parse_room_code, room_code, serve, serve_from, serve_vendor
 
 from . import protocol as P
 
@@ -321,10 +321,7 @@ def make_app(out: Path, *, vendor_dir: Path | None = None, poll_s: float = INDEX
         return res
 
     async def vendor(request):
-        rel = request.path_params["path"]
-        if not any(rel.startswith(pkg + "/") for pkg in VENDOR_PACKAGES):
-            raise WebError(404, f"{rel}: not a library the room serves ({', '.join(VENDOR_PACKAGES)})")
-        return serve_from(vendor_dir, rel, cache_control="max-age=3600", what="library file")
+        return serve_vendor(vendor_dir, request.path_params["path"], VENDOR_PACKAGES, "the room")
 
     async def out_file(request):
         return serve_from(room.out, request.path_params["path"], what="avatar file")
