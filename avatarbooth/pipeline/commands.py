@@ -67,7 +67,7 @@ def cmd_evaluate(args) -> int:
             print(f"    IPD bias {s['ipd_mm_signed']['mean']:+.3f} mm, spread (sd) {s['ipd_mm_signed']['std']:.3f} mm "
                   f"(estimate − truth.json ipd_mm)")
         if s["ipd_mm_vs_eyeball_centres"]["n"]:
-            print(f"    vs eyeball centres {s['ipd_mm_vs_eyeball_centres']} (the old synth truth, for reference)")
+            print(f"    vs eyeball centres {s['ipd_mm_vs_eyeball_centres']} (an older recording's eyeball-centre truth)")
         print(f"  face weights RMSE {s['face_weights_rmse']} end to end (target <= 0.15); "
               f"{s['face_weights_rmse_1px']} from 1 px landmarks (target <= 0.05)")
         print(f"  gender accuracy  {s['gender_accuracy']}")

@@ -85,7 +85,9 @@ def evaluate_capture(capture, rig, result, rng: np.random.Generator, pipeline=No
     if face is not None:
         row["ipd_mm_signed"] = float(face.ipd_mm) - float(t["ipd_mm"])
         row["ipd_mm"] = abs(row["ipd_mm_signed"])
-        if "ipd_mm_eyeball_centres" in t:  # synth truth: ipd_mm = rendered pupils; the old truth for reference
+        # recordings made before truth.json's ipd_mm became the eyes' rotation centres (the far PD)
+        # held the rendered pupils there and the centres beside them: both are reported
+        if "ipd_mm_eyeball_centres" in t and t.get("ipd_source") != "rotation_centres":
             row["ipd_mm_eyeball_centres_signed"] = float(face.ipd_mm) - float(t["ipd_mm_eyeball_centres"])
             row["ipd_mm_eyeball_centres"] = abs(row["ipd_mm_eyeball_centres_signed"])
         tw = t.get("face_weights") or {}
