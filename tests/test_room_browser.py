@@ -4,11 +4,11 @@ browser with a fake microphone playing an espeak-ng sentence and a pause, WebXR 
 The Room node runs for real (its uvicorn server in this process, AvatarReady through the node's
 ``process`` on the wire codec); nodes/room/browser_drive.mjs drives the pages. Checked: every
 avatar of the folder loads on both pages; an avatar exported while they are open is listed on
-both (pushed within 2 s) and stands once its VRM is parsed; B sees A's mouth visemes above 0.2 while A
-speaks and below 0.05 in A's pause; A's emulated headset turning 45° turns A's avatar's head on B.
-Screenshots go to out/room/ (git-ignored). The push itself is timed by a Python client of the
-room's WebSocket (≤ 2 s); the pages' own listing and standing times are printed (software WebGL on
-a loaded machine holds a page's thread while it draws, so they get a looser bound).
+both and stands there — drawn in a frame — within 2 s of its export (the push itself timed by a
+Python client of the room's WebSocket, each page's load stages printed); B sees A's mouth visemes
+above 0.2 while A speaks and below 0.05 in A's pause; A's emulated headset turning 45° turns A's
+avatar's head on B, and A's right controller rolling 70° turns A's avatar's right hand on B.
+Screenshots go to out/room/ (git-ignored).
 """
 from __future__ import annotations
 
@@ -137,11 +137,12 @@ def test_two_visitors_meet_speak_and_turn(tmp_path):
         watcher.close()
         new = read_json_line(proc, 120)
         print(f"new avatar: pushed in {pushed_ms:.0f} ms;", new)
+        for page, t in zip("AB", new["timings"]):
+            print(f"page {page}: the new avatar's load stages (ms after its fetch began): {t}")
         assert pushed_ms <= 2000
-        # the pages act on it when their thread is free: under software WebGL on a loaded machine a
-        # frame holds it for up to a second, so the pages get a looser bound (their times are printed)
-        assert all(ms is not None and ms <= 5000 for ms in new["listed_ms"]), f"the pages did not list it: {new}"
+        # standing: the room's copy fetched, parsed, set up, pre-drawn, and a frame with it drawn by the GPU
         assert all(ms is not None for ms in new["standing_ms"]), f"the new avatar never stood on a page: {new}"
+        assert max(new["standing_ms"]) <= 2000, f"the new avatar stood {new['standing_ms']} ms after its export"
 
         vis = read_json_line(proc, 90)
         (SHOTS / "visemes.json").write_text(json.dumps(vis))     # A's microphone and B's view, for people to look at
@@ -163,10 +164,14 @@ def test_two_visitors_meet_speak_and_turn(tmp_path):
         assert xr["presenting"] is True
         turned = angle_deg(xr["before"], xr["after"])
         assert turned > 20, f"A's avatar's head turned only {turned:.1f}° on B"
+        wrist = read_json_line(proc, 60)
+        print(f"wrist: A's right hand on B turned {wrist['turned_deg']:.1f}° (controller rolled 70°), "
+              f"seen after {wrist['seen_after_ms']} ms")
+        assert wrist["step"] == "wrist" and 45 < wrist["turned_deg"] < 95, f"A's hand did not follow its controller: {wrist}"
         fps = read_json_line(proc, 60)
         print("fps:", fps["a"], fps["b"])
         assert proc.wait(60) == 0
-        for name in ("room_b_speaking.png", "room_b_sees_a_turn.png", "room_a_in_xr.png"):
+        for name in ("room_b_speaking.png", "room_b_sees_a_turn.png", "room_b_sees_a_wrist.png", "room_a_in_xr.png"):
             assert (SHOTS / name).stat().st_size > 10_000
     finally:
         if proc is not None and proc.poll() is None:

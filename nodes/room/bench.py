@@ -5,7 +5,8 @@
 - relay latency (p50/p95, a frame's send time to its arrival at another participant) with 4
   participants each sending 30 frames/s over loopback WebSockets to the real server;
 - AvatarReady → standing: an avatar exported while the page is open, AvatarReady through the Room
-  node, until the page has loaded it and stands it in its place (and until it was listed).
+  node (which makes its room copy, lod.py), until the page has drawn a frame with it in its place
+  (and until it was listed, and set up), with the page's own timings of each load stage.
 """
 from __future__ import annotations
 
@@ -120,7 +121,8 @@ def run_bench(*, as_json: bool = False, seconds: float = 10.0) -> int:
         proc.stdin.write(f"exported bench-new {t * 1e3:.0f}\n")
         proc.stdin.flush()
         new = json.loads(proc.stdout.readline() or "{}")
-        report["avatar_ready_ms"] = {"listed": new.get("listed_ms"), "standing": new.get("standing_ms")}
+        report["avatar_ready_ms"] = {"listed": new.get("listed_ms"), "loaded": new.get("loaded_ms"),
+                                     "standing": new.get("standing_ms"), "stages": new.get("timings")}
         proc.wait(30)
     finally:
         node.node.teardown()
@@ -132,5 +134,6 @@ def run_bench(*, as_json: bool = False, seconds: float = 10.0) -> int:
               f"p95 {f['p95']} ms over {f['n']} frames (all loaded in {f['load_all_ms']} ms)")
         print(f"relay latency, {r['participants']} participants at 30 Hz, loopback: p50 {r['p50']} ms, "
               f"p95 {r['p95']} ms over {r['n']} frames")
-        print(f"AvatarReady → listed on the page {a['listed']} ms, → standing {a['standing']} ms")
+        print(f"AvatarReady → listed on the page {a['listed']} ms, → set up {a['loaded']} ms, → standing (drawn) "
+              f"{a['standing']} ms; the page's load stages (ms after its fetch began): {a['stages']}")
     return 0

@@ -8,7 +8,8 @@
 // iwer (?xr=emulate). Steps: every avatar loads on both → prints {step:"ready"} and waits for a line
 // "exported <capture_id>" → times the new avatar's appearance and loading on both pages → samples A's
 // microphone level and B's view of A's visemes → A enters WebXR, the emulated headset turns and
-// the controllers move → B's view of A's head direction before/after → screenshots.
+// the controllers move → B's view of A's head direction before/after → A's right controller rolls →
+// B's view of A's right hand bone before/after → screenshots.
 import { createInterface } from 'node:readline';
 import { join } from 'node:path';
 import { launchChromium } from '../../tools/js/chromium.mjs';
@@ -60,13 +61,15 @@ async function e2e() {
   const tExport = Number(exportedMs);
   for (;;) {   // the pages stamp when they learnt of it and when it stood (their clocks = this machine's)
     const ss = await Promise.all([A.page, B.page].map(state));
-    if (ss.every((s) => s.avatars.some((a) => a.capture_id === newId && a.loaded))) break;
+    if (ss.every((s) => s.avatars.some((a) => a.capture_id === newId && a.standing_at_ms))) break;
     if (Date.now() - tExport > 90000) break;
     await sleep(200);
   }
   const seen = await Promise.all([A.page, B.page].map(async (p) => (await state(p)).avatars.find((x) => x.capture_id === newId)));
   out({ step: 'new_avatar', capture_id: newId, listed_ms: seen.map((a) => (a ? a.listed_at_ms - tExport : null)),
-    standing_ms: seen.map((a) => (a && a.loaded ? a.loaded_at_ms - tExport : null)) });
+    loaded_ms: seen.map((a) => (a && a.loaded ? a.loaded_at_ms - tExport : null)),
+    standing_ms: seen.map((a) => (a && a.standing_at_ms ? a.standing_at_ms - tExport : null)),
+    timings: seen.map((a) => a && a.timings) });
   // visemes: A's microphone level (A's page) against A's mouth as B sees it
   const cidA = (await state(A.page)).me.capture_id;
   const shown = [];   // B's avatar of A: the mouth it shows, sampled now and then
@@ -112,6 +115,24 @@ async function e2e() {
   const turnMs = Date.now() - tTurn;
   out({ step: 'xr', presenting: xr, before, after, turn_seen_after_ms: turnMs, xr_a: (await state(A.page)).xr });
   await B.page.screenshot({ path: join(shots, 'room_b_sees_a_turn.png') });
+  // the wrist: A's right controller rolls 70° about its length (thumb toward the centre); B's view
+  // of A's right hand bone must turn with it while the controller stays where it was
+  const handOnB = async () => (await state(B.page)).avatars.find((x) => x.capture_id === cidA).hands.right;
+  const handBefore = await handOnB();
+  await A.page.evaluate(() => {
+    const a = (70 * Math.PI) / 180;
+    window.avatarRoom.xrDevice.controllers.right.quaternion.set(0, 0, Math.sin(a / 2), Math.cos(a / 2));
+  });
+  const relDeg = (p, q) => (2 * Math.acos(Math.min(1, Math.abs(p[0] * q[0] + p[1] * q[1] + p[2] * q[2] + p[3] * q[3])))) * 180 / Math.PI;
+  let handAfter = handBefore;
+  const tWrist = Date.now();
+  while (Date.now() - tWrist < 20000) {
+    await sleep(500);
+    handAfter = await handOnB();
+    if (relDeg(handBefore, handAfter) > 45) break;
+  }
+  out({ step: 'wrist', before: handBefore, after: handAfter, turned_deg: relDeg(handBefore, handAfter), seen_after_ms: Date.now() - tWrist });
+  await B.page.screenshot({ path: join(shots, 'room_b_sees_a_wrist.png') });
   await A.page.screenshot({ path: join(shots, 'room_a_in_xr.png') });
   out({ step: 'fps', a: (await state(A.page)).fps, b: (await state(B.page)).fps,
     latencies: await B.page.evaluate(() => window.avatarRoom.latencies().slice(-300)) });
@@ -138,10 +159,12 @@ async function frames() {
   let a = null;
   while (Date.now() - t0 < 120000) {
     a = (await state(P.page)).avatars.find((x) => x.capture_id === newId);
-    if (a && a.loaded) break;
+    if (a && a.standing_at_ms) break;
     await sleep(200);
   }
-  out({ step: 'new_avatar', listed_ms: a ? a.listed_at_ms - t0 : null, standing_ms: a && a.loaded ? a.loaded_at_ms - t0 : null });
+  out({ step: 'new_avatar', listed_ms: a ? a.listed_at_ms - t0 : null, loaded_ms: a && a.loaded ? a.loaded_at_ms - t0 : null,
+    standing_ms: a && a.standing_at_ms ? a.standing_at_ms - t0 : null, timings: a && a.timings,
+    first: s.avatars.map((x) => x.timings) });
   await P.close();
 }
 

@@ -36,7 +36,7 @@ def entry_from_ready(msg, out: Path, capture_id: str) -> dict:
             exported_at = ""
     row = {"capture_id": capture_id, "subject": msg.subject, "ipd_mm": msg.ipd_mm, "height_m": msg.height_m,
            "vrm": rel.as_posix(), "exported_at": exported_at or f"{time.time():.3f}"}
-    return avatar_entry(row, announced_ms=time.time() * 1e3)
+    return avatar_entry(row, announced_ms=time.time() * 1e3, out=out)
 
 
 class Room(Node):

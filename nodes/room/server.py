@@ -35,6 +35,7 @@ from avatarbooth.gltf.names import VISEMES
 from avatarbooth.web import EXCEPTION_HANDLERS, JSON, file_response, parse_room_code, room_code, serve, serve_from, serve_vendor
 
 from . import protocol as P
+from .lod import room_copy
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 #: npm packages the page may load under /vendor/
@@ -43,11 +44,14 @@ SEND_QUEUE = 64
 INDEX_POLL_S = 0.25
 
 
-def avatar_entry(row: dict, announced_ms: float | None = None) -> dict | None:
+def avatar_entry(row: dict, announced_ms: float | None = None, out: Path | None = None) -> dict | None:
     """The page's view of one index row (OUT/index.json): id, subject, IPD, height, short code,
-    the .vrm's URL under /out/; None for a row without a capture id or a .vrm."""
+    the URL under /out/ of the room's copy of its .vrm (made here when ``out`` is given, see
+    lod.py; else the .vrm itself); None for a row without a capture id or a .vrm."""
     cid = row.get("capture_id")
     vrm = row.get("vrm")
+    if out is not None and isinstance(vrm, str) and vrm and isinstance(cid, str) and cid:
+        vrm = room_copy(out, vrm)
     if not isinstance(cid, str) or not cid or not isinstance(vrm, str) or not vrm:
         return None
     num = lambda x: float(x) if isinstance(x, (int, float)) else None  # noqa: E731
@@ -67,7 +71,7 @@ def read_entries(out: Path) -> list[dict]:
         index = read_index(out)
     except (FileNotFoundError, ValueError):
         return []
-    return [e for e in (avatar_entry(r) for r in index["avatars"] if isinstance(r, dict)) if e]
+    return [e for e in (avatar_entry(r, out=out) for r in index["avatars"] if isinstance(r, dict)) if e]
 
 
 class Peer:
@@ -114,17 +118,25 @@ class Room:
         self.refresh_index()
 
     # -- avatars
-    def refresh_index(self) -> bool:
-        """Re-read OUT/index.json when it changed; True when the avatar set changed."""
+    def index_changed(self) -> list[dict] | None:
+        """The entries of OUT/index.json (their room copies made) when it changed since the last
+        call, else None. Safe off the event loop (it only reads the folder and writes room copies)."""
         try:
             mtime = (self.out / "index.json").stat().st_mtime_ns
         except OSError:
             mtime = None
         if mtime == self._index_mtime:
-            return False
+            return None
         self._index_mtime = mtime
+        return read_entries(self.out)
+
+    def refresh_index(self, entries: list[dict] | None = None) -> bool:
+        """Take the index's entries (read now unless given); True when the avatar set changed."""
+        entries = self.index_changed() if entries is None else entries
+        if entries is None:
+            return False
         changed = False
-        for e in read_entries(self.out):
+        for e in entries:
             old = self.avatars.get(e["capture_id"])
             if old is None or old["exported_at"] != e["exported_at"]:
                 self.avatars[e["capture_id"]] = e
@@ -203,7 +215,8 @@ class Room:
         while True:
             await asyncio.sleep(self.poll_s)
             try:
-                if self.refresh_index():
+                # read (and make room copies) off the loop: the relay keeps its pace meanwhile
+                if self.refresh_index(await asyncio.to_thread(self.index_changed) or []):
                     self.broadcast_text(self.avatars_message())
             except Exception as exc:  # noqa: BLE001 — a bad index must not stop the room
                 print(f"room: cannot read {self.out / 'index.json'}: {exc}", flush=True)

@@ -9,9 +9,83 @@ const POSE_STALE_MS = 1500;
 const _q = new THREE.Quaternion(), _q2 = new THREE.Quaternion(), _q3 = new THREE.Quaternion();
 const _v = new THREE.Vector3(), _v2 = new THREE.Vector3(), _v3 = new THREE.Vector3(), _v4 = new THREE.Vector3();
 const FLIP_Y = new THREE.Quaternion().setFromAxisAngle(new THREE.Vector3(0, 1, 0), Math.PI);
+const WRIST_LIMIT_RAD = THREE.MathUtils.degToRad(100);
+// the hand bone's rotation (avatar frame) when its controller points straight ahead: from the
+// normalized rig's rest (T-pose: the left hand along +X, the right along −X, palms down) to
+// pointing forward (+Z) with the palm facing in, thumb up — how a controller is held
+const axisQ = (x, y, z, deg) => new THREE.Quaternion().setFromAxisAngle(new THREE.Vector3(x, y, z), THREE.MathUtils.degToRad(deg));
+const HAND_AHEAD = { left: axisQ(0, 0, 1, -90).multiply(axisQ(0, 1, 0, -90)),
+  right: axisQ(0, 0, 1, 90).multiply(axisQ(0, 1, 0, 90)) };
+const IDENTITY = new THREE.Quaternion();
+
+/** Rotate ``q`` back toward the identity so it turns at most ``limit`` radians. */
+function limitAngle(q, limit) {
+  const angle = 2 * Math.acos(Math.min(1, Math.abs(q.w)));
+  if (angle > limit) q.slerp(IDENTITY, 1 - limit / angle);
+  return q;
+}
 
 // seconds to the next blink: people blink every 2–10 s, ~4 s on average (an exponential tail)
 function nextBlinkS() { return 1.8 + -Math.log(1 - Math.random()) * 2.4; }
+
+/** A GLTFLoader plugin that times a load: each embedded texture's decode (ms) and the moment the
+ *  glTF itself is parsed, before the VRM plugin's afterRoot (register it before VRMLoaderPlugin). */
+export class LoadTimingPlugin {
+  constructor(parser) { this.parser = parser; this.name = 'avatarbooth_load_timing'; this.textureMs = []; }
+
+  loadTexture(index) {
+    const p = this.parser, source = p.json.textures[index].source;
+    if (p.json.images[source].uri) return null;          // only the embedded images of a .vrm
+    const t = performance.now();
+    return p.loadTextureImage(index, source, p.textureLoader).then((tex) => {
+      this.textureMs.push(Math.round(performance.now() - t));
+      return tex;
+    });
+  }
+
+  afterRoot(gltf) {
+    gltf.userData.parsedAt = performance.now();
+    gltf.userData.textureMs = this.textureMs;
+    return null;
+  }
+}
+
+/** Resolves once the GPU has done the commands issued so far (a fence, polled every 8 ms): the
+ *  texture uploads and mipmaps happen while the page's thread stays free. */
+export function gpuDone(gl) {
+  if (!gl.fenceSync) return Promise.resolve();
+  const fence = gl.fenceSync(gl.SYNC_GPU_COMMANDS_COMPLETE, 0);
+  gl.flush();
+  return new Promise((resolve) => {
+    const poll = () => {
+      if (gl.getSyncParameter(fence, gl.SYNC_STATUS) === gl.SIGNALED) { gl.deleteSync(fence); resolve(); } else setTimeout(poll, 8);
+    };
+    poll();
+  });
+}
+
+let warmTarget = null;
+/** Draw ``root`` alone (the scene's lights, nothing else) into a 1×1 target: the first draw's work —
+ *  vertex buffers, the morph-target texture, the rasteriser's routines — is done before the avatar
+ *  joins the room's frames, so its first frame costs what any frame costs. */
+function prewarm(renderer, scene, camera, root) {
+  if (!warmTarget) {
+    // drawn like the canvas (sRGB output, the renderer's tone mapping), so the programs compiled
+    // here are the ones the room's frames use: three.js treats an XR target's colour space so
+    warmTarget = new THREE.WebGLRenderTarget(1, 1, { colorSpace: THREE.SRGBColorSpace });
+    warmTarget.isXRRenderTarget = true;
+  }
+  const hidden = scene.children.filter((o) => o !== root && !o.isLight && o.visible);
+  hidden.forEach((o) => { o.visible = false; });
+  const before = renderer.getRenderTarget();
+  try {
+    renderer.setRenderTarget(warmTarget);
+    renderer.render(scene, camera);
+  } finally {
+    renderer.setRenderTarget(before);
+    hidden.forEach((o) => { o.visible = true; });
+  }
+}
 
 export class RoomAvatar {
   constructor(entry, visemeNames) {
@@ -30,12 +104,28 @@ export class RoomAvatar {
     this.blinkIn = nextBlinkS();
     this.blinkT = -1;
     this.energyAt = -1e9;        // performance.now() of the last clearly open mouth
-    this.loadedAt = null;
+    this.loadedAt = null;         // Date.now() when parsed and set up
+    this.standingAt = null;       // Date.now() after the first frame drawn with it
+    this.timings = {};
     this.listedAt = Date.now();   // when this page learnt of it (the push)
   }
 
-  async load(loader, idleAnimation) {
-    const gltf = await loader.loadAsync(this.entry.url);
+  /** Fetch, parse (glTF, then the VRM plugin), set up, compile its shaders and upload its textures
+   *  (off the frame loop's critical path where the browser allows: compileAsync); `this.timings` gets
+   *  each stage's end in ms after the start (performance.now()), `standing` is set by the room once a
+   *  frame with this avatar in it has been drawn. */
+  async load(loader, idleAnimation, { renderer = null, camera = null, scene = null } = {}) {
+    const t0 = performance.now(), mark = (k) => { this.timings[k] = Math.round(performance.now() - t0); };
+    this.timings = { started_ms: Date.now() };
+    const res = await fetch(this.entry.url);
+    if (!res.ok) throw new Error(`${this.entry.url}: HTTP ${res.status}`);
+    const buf = await res.arrayBuffer();
+    mark('fetched');
+    this.timings.bytes = buf.byteLength;
+    const gltf = await loader.parseAsync(buf, '');
+    if (gltf.userData.parsedAt) this.timings.gltf = Math.round(gltf.userData.parsedAt - t0);
+    this.timings.textures = gltf.userData.textureMs || null;
+    mark('vrm');
     const vrm = gltf.userData.vrm;
     if (!vrm) throw new Error(`${this.entry.url} is not a VRM`);
     vrm.scene.traverse((o) => { o.frustumCulled = false; });
@@ -66,6 +156,22 @@ export class RoomAvatar {
       if (!lower || !hand) continue;
       this.arm[side] = { a: lower.position.length(), b: hand.position.length(),
         dirA: lower.position.clone().normalize(), dirB: hand.position.clone().normalize() };
+    }
+    mark('setup');
+    if (renderer && camera) {
+      // the programs (shared by avatars of the same make) and the textures, before the first frame
+      await renderer.compileAsync(vrm.scene, camera, scene);
+      mark('compiled');
+      vrm.scene.traverse((o) => {
+        for (const m of [].concat(o.material || [])) for (const v of Object.values(m)) if (v && v.isTexture) renderer.initTexture(v);
+      });
+      await gpuDone(renderer.getContext());
+      mark('uploaded');
+      if (scene && !renderer.xr.isPresenting) {
+        prewarm(renderer, scene, camera, this.root);
+        await gpuDone(renderer.getContext());
+        mark('prewarmed');
+      }
     }
     this.loaded = true;
     this.loadedAt = Date.now();
@@ -171,13 +277,13 @@ export class RoomAvatar {
     neck.updateWorldMatrix(true, false);
     neck.getWorldQuaternion(_q3);
     const local = _q3.invert().multiply(want);
-    const angle = 2 * Math.acos(Math.min(1, Math.abs(local.w)));
-    if (angle > HEAD_LIMIT_RAD) local.slerp(new THREE.Quaternion(), 1 - HEAD_LIMIT_RAD / angle);
-    head.quaternion.copy(local);
+    head.quaternion.copy(limitAngle(local, HEAD_LIMIT_RAD));
   }
 
   /** Two-bone IK: upper and lower arm so the wrist reaches the hand position (avatar frame),
-   *  the elbow bent toward a pole down, out and back (law of cosines in the plane of the pole). */
+   *  the elbow bent toward a pole down, out and back (law of cosines in the plane of the pole);
+   *  then the wrist turns the hand as the controller (or tracked hand) is turned, relative to
+   *  holding it straight ahead (:data:`HAND_AHEAD`), at most 100° from the forearm. */
   poseArm(side, pose) {
     const arm = this.arm[side];
     if (!arm) return;
@@ -202,5 +308,19 @@ export class RoomAvatar {
     upper.parent.getWorldQuaternion(_q3);
     upper.quaternion.copy(_q3.invert().multiply(wA));
     lower.quaternion.copy(wA.clone().invert().multiply(wB));
+    const hand = this.bones[`${side}Hand`];
+    // controller (camera convention: points along −Z) → its turn from straight ahead → the hand
+    const wHand = _q2.set(pose[3], pose[4], pose[5], pose[6]).multiply(FLIP_Y).multiply(HAND_AHEAD[side]).premultiply(_q);
+    hand.quaternion.copy(limitAngle(wB.invert().multiply(wHand), WRIST_LIMIT_RAD));
+  }
+
+  /** World rotation [x, y, z, w] of the drawn (raw) hand bones, for tests and monitoring. */
+  handRotations() {
+    const out = {};
+    for (const side of ['left', 'right']) {
+      const bone = this.vrm?.humanoid.getRawBoneNode(`${side}Hand`);
+      out[side] = bone ? bone.getWorldQuaternion(_q).toArray() : null;
+    }
+    return out;
   }
 }

@@ -7,7 +7,7 @@ import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 import { VRMLoaderPlugin } from '@pixiv/three-vrm';
 import { VRMAnimationLoaderPlugin } from '@pixiv/three-vrm-animation';
-import { RoomAvatar } from './avatar.js';
+import { gpuDone, LoadTimingPlugin, RoomAvatar } from './avatar.js';
 
 const params = new URLSearchParams(location.search);
 // (a remote room's token came in the address once; the server answered with a cookie, which the
@@ -72,6 +72,7 @@ resize();
 
 // ---- avatars
 const loader = new GLTFLoader();
+loader.register((p) => new LoadTimingPlugin(p));
 loader.register((p) => new VRMLoaderPlugin(p));
 loader.register((p) => new VRMAnimationLoaderPlugin(p));
 const idle = loader.loadAsync('/static/idle.vrma').then((g) => g.userData.vrmAnimations?.[0] || null)
@@ -121,7 +122,7 @@ function syncAvatars(list) {
     avatars.set(e.capture_id, a);
     scene.add(a.root);
     added = true;
-    idle.then((clip) => a.load(loader, clip)).then(() => {
+    idle.then((clip) => a.load(loader, clip, { renderer, camera, scene })).then(() => {
       const label = labelSprite(`${e.subject || e.capture_id} · ${e.code}`);
       label.position.set(0, (e.height_m || 1.75) + 0.28, 0);
       a.root.add(label);
@@ -371,7 +372,10 @@ function gpuBusy() {
 }
 renderer.setAnimationLoop(() => {
   const t0 = performance.now();
-  if (LOW && lastFrameAt !== null && (t0 - lastFrameAt < LOW_FRAME_MS || gpuBusy())) {
+  // an avatar that has just been set up is drawn at once (it is "standing" from that frame on)
+  let arrival = false;
+  for (const a of avatars.values()) if (a.loaded && a.standingAt === null) arrival = true;
+  if (LOW && lastFrameAt !== null && !arrival && (t0 - lastFrameAt < LOW_FRAME_MS || gpuBusy())) {
     // not drawing this frame: in XR still take the headset's pose (the frames sent carry it)
     if (renderer.xr.isPresenting) renderer.xr.updateCamera(camera);
     return;
@@ -390,6 +394,11 @@ renderer.setAnimationLoop(() => {
   const t1 = performance.now();
   renderer.render(scene, camera);
   split.update = t1 - t0; split.render = performance.now() - t1;
+  if (arrival) {   // standing once the GPU has drawn that frame
+    const arrived = [...avatars.values()].filter((a) => a.loaded && a.standingAt === null);
+    arrived.forEach((a) => { a.standingAt = 0; a.timings.first_frame = Math.round(split.render); });
+    gpuDone(gl).then(() => arrived.forEach((a) => { a.standingAt = Date.now(); }));
+  }
   if (LOW && gl.fenceSync) { fence = gl.fenceSync(gl.SYNC_GPU_COMMANDS_COMPLETE, 0); gl.flush(); }
   frames += 1;
   if (lastFrameAt !== null) frameTimes.push(t0 - lastFrameAt);   // frame time: start to start
@@ -404,7 +413,8 @@ window.avatarRoom = {
   state() {
     return {
       avatars: [...avatars.values()].map((a) => ({ capture_id: a.entry.capture_id, loaded: a.loaded,
-        visemes: { ...a.targetVisemes }, head: a.headDirection(), loaded_at_ms: a.loadedAt, listed_at_ms: a.listedAt, announced_ms: a.entry.announced_ms })),
+        visemes: { ...a.targetVisemes }, head: a.headDirection(), hands: a.handRotations(), loaded_at_ms: a.loadedAt, standing_at_ms: a.standingAt,
+        listed_at_ms: a.listedAt, announced_ms: a.entry.announced_ms, timings: { ...a.timings } })),
       fps, split: { ...split },
       me: { ...me }, participants, errors: [...errors],
       mic: voice ? { running: voice.running, level: voice.level, error: voice.error, values: { ...voice.values } } : null,
@@ -414,6 +424,6 @@ window.avatarRoom = {
   frameTimes: () => [...frameTimes],
   latencies: () => [...latencies],
   timeline: () => timeline,
-  claim, startMic, enterXR, xrDevice, scene, renderer,
+  claim, startMic, enterXR, xrDevice, scene, renderer, camera, loader,
 };
 connect();
