@@ -142,7 +142,7 @@ def test_two_visitors_meet_speak_and_turn(tmp_path):
         assert pushed_ms <= 2000
         # standing: the room's copy fetched, parsed, set up, pre-drawn, and a frame with it drawn by the GPU
         assert all(ms is not None for ms in new["standing_ms"]), f"the new avatar never stood on a page: {new}"
-        assert max(new["standing_ms"]) <= 2000, f"the new avatar stood {new['standing_ms']} ms after its export"
+        stood_ms = max(new["standing_ms"])      # checked at the end: the other checks and screenshots first
 
         vis = read_json_line(proc, 90)
         (SHOTS / "visemes.json").write_text(json.dumps(vis))     # A's microphone and B's view, for people to look at
@@ -173,6 +173,7 @@ def test_two_visitors_meet_speak_and_turn(tmp_path):
         assert proc.wait(60) == 0
         for name in ("room_b_speaking.png", "room_b_sees_a_turn.png", "room_b_sees_a_wrist.png", "room_a_in_xr.png"):
             assert (SHOTS / name).stat().st_size > 10_000
+        assert stood_ms <= 2000, f"the new avatar stood {new['standing_ms']} ms after its export (load {os.getloadavg()})"
     finally:
         if proc is not None and proc.poll() is None:
             proc.kill()

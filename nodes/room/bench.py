@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -85,8 +86,9 @@ async def relay_latency(url: str, capture_ids: list[str], seconds: float = 5.0, 
     return lat
 
 
-def run_bench(*, as_json: bool = False, seconds: float = 10.0) -> int:
-    """Run the three measurements on 8 demo avatars in a temporary folder; print them."""
+def run_bench(*, as_json: bool = False, seconds: float = 10.0, shots: Path = Path("out") / "room") -> int:
+    """Run the three measurements on 8 demo avatars in a temporary folder; print them; a
+    screenshot of the 8 goes to ``shots`` (default out/room/ under the current folder)."""
     from avatarbooth.messages import AvatarReady
     from avatarbooth.runtime.testing import InlineNode
 
@@ -103,7 +105,10 @@ def run_bench(*, as_json: bool = False, seconds: float = 10.0) -> int:
         ids = [e["capture_id"] for e in read_entries(folder)][:4]
         lat = asyncio.run(relay_latency(url, ids))
         report["relay_latency_ms"] = {**percentiles(lat), "participants": len(ids), "hz": 30}
-        proc = subprocess.Popen(["node", str(DRIVER), "frames", url, str(seconds)], stdin=subprocess.PIPE,
+        shots.mkdir(parents=True, exist_ok=True)
+        shot = shots / "room_bench_8_avatars.png"
+        report["screenshot"] = str(shot)
+        proc = subprocess.Popen(["node", str(DRIVER), "frames", url, str(seconds), str(shot.resolve())], stdin=subprocess.PIPE,
                                 stdout=subprocess.PIPE, text=True)
         frames = json.loads(proc.stdout.readline() or "{}")
         if frames.get("step") != "frames":
@@ -134,6 +139,7 @@ def run_bench(*, as_json: bool = False, seconds: float = 10.0) -> int:
               f"p95 {f['p95']} ms over {f['n']} frames (all loaded in {f['load_all_ms']} ms)")
         print(f"relay latency, {r['participants']} participants at 30 Hz, loopback: p50 {r['p50']} ms, "
               f"p95 {r['p95']} ms over {r['n']} frames")
+        print(f"screenshot: {report['screenshot']}; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
         print(f"AvatarReady → listed on the page {a['listed']} ms, → set up {a['loaded']} ms, → standing (drawn) "
               f"{a['standing']} ms; the page's load stages (ms after its fetch began): {a['stages']}")
     return 0

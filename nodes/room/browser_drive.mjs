@@ -82,6 +82,9 @@ async function e2e() {
   const own = (await A.page.evaluate(() => window.avatarRoom.timeline().own)).filter((x) => x[0] >= t0 - 2000);
   const seenB = (await B.page.evaluate((c) => window.avatarRoom.timeline().seen[c] || [], cidA)).filter((x) => x[0] >= t0);
   out({ step: 'visemes', own, seen: seenB, shown, mic_a: (await state(A.page)).mic, mic_b: (await state(B.page)).mic });
+  await B.page.evaluate((c) => window.avatarRoom.lookAt(c), cidA);    // B turns to A for the pictures
+  await B.page.evaluate(() => window.avatarRoom.fullRate(4000));
+  await sleep(3000);
   await B.page.screenshot({ path: join(shots, 'room_b_speaking.png') });
   // WebXR: A enters immersive-vr on the emulated Quest 3; its headset turns 45° left and its hands rise
   const headOnB = async () => (await state(B.page)).avatars.find((x) => x.capture_id === cidA).head;
@@ -114,6 +117,8 @@ async function e2e() {
   }
   const turnMs = Date.now() - tTurn;
   out({ step: 'xr', presenting: xr, before, after, turn_seen_after_ms: turnMs, xr_a: (await state(A.page)).xr });
+  await B.page.evaluate(() => window.avatarRoom.fullRate(4000));
+  await sleep(3000);
   await B.page.screenshot({ path: join(shots, 'room_b_sees_a_turn.png') });
   // the wrist: A's right controller rolls 70° about its length (thumb toward the centre); B's view
   // of A's right hand bone must turn with it while the controller stays where it was
@@ -132,6 +137,8 @@ async function e2e() {
     if (relDeg(handBefore, handAfter) > 45) break;
   }
   out({ step: 'wrist', before: handBefore, after: handAfter, turned_deg: relDeg(handBefore, handAfter), seen_after_ms: Date.now() - tWrist });
+  await Promise.all([A.page, B.page].map((p) => p.evaluate(() => window.avatarRoom.fullRate(5000))));
+  await sleep(3500);
   await B.page.screenshot({ path: join(shots, 'room_b_sees_a_wrist.png') });
   await A.page.screenshot({ path: join(shots, 'room_a_in_xr.png') });
   out({ step: 'fps', a: (await state(A.page)).fps, b: (await state(B.page)).fps,

@@ -14,7 +14,8 @@ original) that keeps exactly what the room shows and drops the rest:
   halves with the same position; a moved vertex belongs only to the morphed half, so no crack
   opens when the face moves. The browser then builds its morph-target texture and runs its
   morph loop for the face's vertices only;
-- images larger than :data:`TEXTURE_PX` scaled down (area filter) and stored as JPEG when opaque.
+- images scaled down (area filter) to :data:`TEXTURE_PX` (the face's) or :data:`BODY_TEXTURE_PX`
+  (the rest), stored as JPEG when opaque.
 
 Geometry, skin, humanoid, spring bones, first person, look-at and materials are otherwise unchanged.
 """
@@ -36,8 +37,10 @@ from avatarbooth.gltf.names import VISEMES
 ROOM_PRESETS = ("blink", "blinkLeft", "blinkRight", "lookUp", "lookDown", "lookLeft", "lookRight",
                 "aa", "ih", "ou", "ee", "oh")
 ROOM_EXPRESSIONS = tuple(VISEMES)
-#: the longest side of a texture in the room (px)
+#: the longest side of a texture in the room (px): the face's, and the rest's (the clothes: flat
+#: colours and stripes, seen from a metre or more)
 TEXTURE_PX = 1024
+BODY_TEXTURE_PX = 512
 LOD_NAME = "avatar.room.vrm"
 _TYPES = {1: "SCALAR", 2: "VEC2", 3: "VEC3", 4: "VEC4", 16: "MAT4"}
 _CTYPE = {np.dtype(np.float32): 5126, np.dtype(np.uint8): 5121, np.dtype(np.uint16): 5123,
@@ -57,6 +60,7 @@ class _Writer:
     def __init__(self):
         self.layout = BufferLayout()
         self.accessors: list[dict] = []
+        self.quantised = False      # some data needs KHR_mesh_quantization
 
     def put(self, arr: np.ndarray, *, normalized: bool = False, target: int | None = ARRAY_BUFFER,
             minmax: bool = False, atype: str | None = None) -> int:
@@ -69,18 +73,35 @@ class _Writer:
         return len(self.accessors) - 1
 
     def put_delta(self, arr: np.ndarray, *, minmax: bool = False) -> int:
-        """A morph target's deltas (V, 3) float32: sparse (the moved rows only) when that is
+        """A morph target's deltas (V, 3): as normalized int16 (KHR_mesh_quantization; 1/32767 m
+        steps, 0.03 mm) when within ±1, else float32; sparse (the moved rows only) when that is
         smaller — a blink moves a tenth of a face's vertices, a viseme most of them."""
         rows = np.flatnonzero((arr != 0).any(axis=1))
-        if len(rows) == 0 or len(rows) * 16 >= arr.shape[0] * 12 * 0.8:
-            return self.put(arr.astype(np.float32), minmax=minmax)
-        vals = np.ascontiguousarray(arr[rows], np.float32)
-        idx = rows.astype(np.uint16 if arr.shape[0] < 65536 else np.uint32)
+        n = arr.shape[0]
+        if len(rows) == 0:          # moves nothing: an accessor without data is all zeros
+            self.accessors.append(accessor(None, 5126, n, "VEC3", **({"vmin": [0, 0, 0], "vmax": [0, 0, 0]} if minmax else {})))
+            return len(self.accessors) - 1
+        quantised = float(np.abs(arr).max()) <= 1.0
+        if quantised:
+            self.quantised = True
+            stored = np.round(np.asarray(arr, np.float64) * 32767).astype(np.int16)
+        else:
+            stored = np.asarray(arr, np.float32)
+        item = 6 if quantised else 12
+        if len(rows) * (item + 2 + 2 * (n >= 65536)) >= n * item * 0.8:
+            stored = np.ascontiguousarray(stored)
+            view = self.layout.add(np.pad(stored, ((0, 0), (0, 1))).tobytes() if quantised else stored.tobytes(),
+                                   ARRAY_BUFFER, 8 if quantised else None)
+            kw = {"vmin": stored.min(0), "vmax": stored.max(0)} if minmax else {}
+            self.accessors.append(accessor(view, _CTYPE[stored.dtype], n, "VEC3", normalized=quantised, **kw))
+            return len(self.accessors) - 1
+        vals = np.ascontiguousarray(stored[rows])
+        idx = rows.astype(np.uint16 if n < 65536 else np.uint32)
         iv, vv = self.layout.add(idx.tobytes()), self.layout.add(vals.tobytes())
         sparse = {"count": int(len(rows)), "indices": {"bufferView": iv, "componentType": _CTYPE[idx.dtype]},
                   "values": {"bufferView": vv}}
         kw = {"vmin": np.minimum(vals.min(0), 0), "vmax": np.maximum(vals.max(0), 0)} if minmax else {}
-        self.accessors.append(accessor(None, 5126, arr.shape[0], "VEC3", sparse=sparse, **kw))
+        self.accessors.append(accessor(None, _CTYPE[stored.dtype], n, "VEC3", sparse=sparse, normalized=quantised, **kw))
         return len(self.accessors) - 1
 
     def copy(self, doc: dict, binary: bytes, index: int, **kw) -> int:
@@ -198,7 +219,35 @@ def _small_image(data: bytes, mime: str, px: int) -> tuple[bytes, str]:
     return buf.tobytes(), "image/jpeg"
 
 
-def room_lod(data: bytes, *, texture_px: int = TEXTURE_PX) -> bytes:
+def _texture_indices(node) -> set[int]:
+    """Texture indices of every ``*Texture: {index}`` inside a material (incl. its extensions)."""
+    found = set()
+    if isinstance(node, dict):
+        for k, v in node.items():
+            if k.endswith("Texture") and isinstance(v, dict) and isinstance(v.get("index"), int):
+                found.add(v["index"])
+            found |= _texture_indices(v)
+    elif isinstance(node, list):
+        for v in node:
+            found |= _texture_indices(v)
+    return found
+
+
+def _face_images(doc: dict, meshes: list[dict], accessors: list[dict]) -> set[int]:
+    """Images of the face's materials (seen closest, kept sharpest): those most of whose vertices
+    lie on the morphed halves of ``meshes`` (the split meshes, with their ``accessors``)."""
+    moved: dict[int, list[int]] = {}
+    for m in meshes:
+        for p in m["primitives"]:
+            if "material" in p:
+                n = accessors[p["attributes"]["POSITION"]]["count"]
+                moved.setdefault(p["material"], [0, 0])[0 if p.get("targets") else 1] += n
+    mats = [i for i, (on, off) in moved.items() if on > off]
+    tex = set().union(*(_texture_indices(doc["materials"][i]) for i in mats)) if mats else set()
+    return {doc["textures"][t]["source"] for t in tex if "source" in doc["textures"][t]}
+
+
+def room_lod(data: bytes, *, texture_px: int = TEXTURE_PX, body_texture_px: int = BODY_TEXTURE_PX) -> bytes:
     """The room's copy of an exported .vrm (GLB bytes → GLB bytes); see the module docstring."""
     doc, binary = read_glb(data)
     if "VRMC_vrm" not in doc.get("extensions", {}):
@@ -222,11 +271,13 @@ def room_lod(data: bytes, *, texture_px: int = TEXTURE_PX) -> bytes:
         for s in anim["samplers"]:
             s["input"] = w.copy(doc, binary, s["input"], target=None, minmax=True)
             s["output"] = w.copy(doc, binary, s["output"], target=None)
-    for img in out.get("images", []):
+    face_images = _face_images(doc, out["meshes"], w.accessors)
+    for ii, img in enumerate(out.get("images", [])):
         if "bufferView" in img:
             v = doc["bufferViews"][img["bufferView"]]
             raw = binary[v.get("byteOffset", 0):v.get("byteOffset", 0) + v["byteLength"]]
-            small, mime = _small_image(raw, img.get("mimeType", "image/png"), texture_px)
+            px = texture_px if ii in face_images else body_texture_px
+            small, mime = _small_image(raw, img.get("mimeType", "image/png"), px)
             img["bufferView"] = w.layout.add(small)
             img["mimeType"] = mime
     # a node for each static half: the same skin and place, a sibling of the face's node
@@ -263,12 +314,16 @@ def room_lod(data: bytes, *, texture_px: int = TEXTURE_PX) -> bytes:
             kept[name] = e
         if group in ex:
             ex[group] = kept
+    if w.quantised:
+        for key in ("extensionsUsed", "extensionsRequired"):
+            out[key] = sorted(set(out.get(key, [])) | {"KHR_mesh_quantization"})
     out["accessors"] = w.accessors
     binary_out = w.layout.tobytes()
     out["bufferViews"] = w.layout.views
     out["buffers"] = [{"byteLength": len(binary_out)}]
     out.setdefault("asset", {}).setdefault("extras", {})["avatarbooth_room_lod"] = {
-        "morph_targets": {str(m): len(k) for m, k in keep.items()}, "texture_px": texture_px}
+        "morph_targets": {str(m): len(k) for m, k in keep.items()}, "texture_px": texture_px,
+        "body_texture_px": body_texture_px}
     return pack_glb(out, binary_out)
 
 

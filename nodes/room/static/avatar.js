@@ -64,29 +64,6 @@ export function gpuDone(gl) {
   });
 }
 
-let warmTarget = null;
-/** Draw ``root`` alone (the scene's lights, nothing else) into a 1×1 target: the first draw's work —
- *  vertex buffers, the morph-target texture, the rasteriser's routines — is done before the avatar
- *  joins the room's frames, so its first frame costs what any frame costs. */
-function prewarm(renderer, scene, camera, root) {
-  if (!warmTarget) {
-    // drawn like the canvas (sRGB output, the renderer's tone mapping), so the programs compiled
-    // here are the ones the room's frames use: three.js treats an XR target's colour space so
-    warmTarget = new THREE.WebGLRenderTarget(1, 1, { colorSpace: THREE.SRGBColorSpace });
-    warmTarget.isXRRenderTarget = true;
-  }
-  const hidden = scene.children.filter((o) => o !== root && !o.isLight && o.visible);
-  hidden.forEach((o) => { o.visible = false; });
-  const before = renderer.getRenderTarget();
-  try {
-    renderer.setRenderTarget(warmTarget);
-    renderer.render(scene, camera);
-  } finally {
-    renderer.setRenderTarget(before);
-    hidden.forEach((o) => { o.visible = true; });
-  }
-}
-
 export class RoomAvatar {
   constructor(entry, visemeNames) {
     this.entry = entry;
@@ -110,10 +87,11 @@ export class RoomAvatar {
     this.listedAt = Date.now();   // when this page learnt of it (the push)
   }
 
-  /** Fetch, parse (glTF, then the VRM plugin), set up, compile its shaders and upload its textures
-   *  (off the frame loop's critical path where the browser allows: compileAsync); `this.timings` gets
-   *  each stage's end in ms after the start (performance.now()), `standing` is set by the room once a
-   *  frame with this avatar in it has been drawn. */
+  /** Fetch, parse (glTF, then the VRM plugin), set up, compile its shaders (compileAsync: shared by
+   *  avatars of the same make, so only the first pays) and upload its textures, waiting for the GPU
+   *  without holding the page's thread; `this.timings` gets each stage's end in ms after the start
+   *  (performance.now()), the room adds its first frame's. (Drawing it once ahead into a tiny target
+   *  was tried: with software WebGL it repeats the vertex work, and the avatar stands later.) */
   async load(loader, idleAnimation, { renderer = null, camera = null, scene = null } = {}) {
     const t0 = performance.now(), mark = (k) => { this.timings[k] = Math.round(performance.now() - t0); };
     this.timings = { started_ms: Date.now() };
@@ -167,11 +145,6 @@ export class RoomAvatar {
       });
       await gpuDone(renderer.getContext());
       mark('uploaded');
-      if (scene && !renderer.xr.isPresenting) {
-        prewarm(renderer, scene, camera, this.root);
-        await gpuDone(renderer.getContext());
-        mark('prewarmed');
-      }
     }
     this.loaded = true;
     this.loadedAt = Date.now();

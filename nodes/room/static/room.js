@@ -128,7 +128,7 @@ function syncAvatars(list) {
       a.root.add(label);
       if (me.capture_id === e.capture_id) standAt(a);
       renderLobby();
-    }).catch((err) => { errors.push(`${e.capture_id}: ${err.message || err}`); status(`cannot load ${e.subject || e.capture_id}: ${err.message || err}`); });
+    }).catch((err) => { a.failed = true; errors.push(`${e.capture_id}: ${err.message || err}`); status(`cannot load ${e.subject || e.capture_id}: ${err.message || err}`); });
   }
   if (added) layout();
   renderLobby();
@@ -363,19 +363,29 @@ function speaker(now, exceptId) {   // the avatar whose mouth moved most recentl
 const LOW_FRAME_MS = 1000 / Math.max(0.2, Number(params.get('fps')) || 15);
 const gl = renderer.getContext();
 let fence = null;
+let fullRateUntil = 0;              // performance.now() until which every frame is drawn (screenshots)
+let fenceAt = 0, gpuFrameMs = 0;   // when the last frame's fence was set; how long the GPU took
 function gpuBusy() {
   if (!fence) return false;
   if (gl.getSyncParameter(fence, gl.SYNC_STATUS) !== gl.SIGNALED) return true;
   gl.deleteSync(fence);
   fence = null;
+  gpuFrameMs = performance.now() - fenceAt;
   return false;
 }
 renderer.setAnimationLoop(() => {
   const t0 = performance.now();
   // an avatar that has just been set up is drawn at once (it is "standing" from that frame on)
-  let arrival = false;
-  for (const a of avatars.values()) if (a.loaded && a.standingAt === null) arrival = true;
-  if (LOW && lastFrameAt !== null && !arrival && (t0 - lastFrameAt < LOW_FRAME_MS || gpuBusy())) {
+  let arrival = false, loading = false;
+  for (const a of avatars.values()) {
+    if (a.loaded && a.standingAt === null) arrival = true;
+    if (!a.loaded && !a.failed) loading = true;
+  }
+  // software WebGL draws on the same cores that fetch, decode and parse: while an avatar loads,
+  // frames leave them two thirds of the time
+  const gap = LOW && loading ? Math.max(LOW_FRAME_MS, 2 * gpuFrameMs) : LOW_FRAME_MS;
+  const busy = LOW && gpuBusy();     // polled every tick, so gpuFrameMs is the GPU's own time
+  if (LOW && lastFrameAt !== null && !arrival && t0 > fullRateUntil && (t0 - lastFrameAt < gap || busy)) {
     // not drawing this frame: in XR still take the headset's pose (the frames sent carry it)
     if (renderer.xr.isPresenting) renderer.xr.updateCamera(camera);
     return;
@@ -396,10 +406,10 @@ renderer.setAnimationLoop(() => {
   split.update = t1 - t0; split.render = performance.now() - t1;
   if (arrival) {   // standing once the GPU has drawn that frame
     const arrived = [...avatars.values()].filter((a) => a.loaded && a.standingAt === null);
-    arrived.forEach((a) => { a.standingAt = 0; a.timings.first_frame = Math.round(split.render); });
+    arrived.forEach((a) => { a.standingAt = 0; a.timings.first_frame = Math.round(split.render); a.timings.gpu_frame = Math.round(gpuFrameMs); });
     gpuDone(gl).then(() => arrived.forEach((a) => { a.standingAt = Date.now(); }));
   }
-  if (LOW && gl.fenceSync) { fence = gl.fenceSync(gl.SYNC_GPU_COMMANDS_COMPLETE, 0); gl.flush(); }
+  if (LOW && gl.fenceSync) { fence = gl.fenceSync(gl.SYNC_GPU_COMMANDS_COMPLETE, 0); gl.flush(); fenceAt = performance.now(); }
   frames += 1;
   if (lastFrameAt !== null) frameTimes.push(t0 - lastFrameAt);   // frame time: start to start
   lastFrameAt = t0;
@@ -425,5 +435,18 @@ window.avatarRoom = {
   latencies: () => [...latencies],
   timeline: () => timeline,
   claim, startMic, enterXR, xrDevice, scene, renderer, camera, loader,
+  /** Draw every frame for ``ms`` (an emulated headset shows only the frames drawn). */
+  fullRate(ms) { fullRateUntil = performance.now() + ms; },
+  /** Turn the desktop view toward an avatar's head (an attendant's "look at", and screenshots). */
+  lookAt(captureId) {
+    const a = avatars.get(captureId);
+    if (!a || !a.loaded) return false;
+    const d = a.headWorldPosition(new THREE.Vector3());
+    dolly.updateMatrixWorld(true);
+    dolly.worldToLocal(d).sub(camera.position);
+    look.yaw = Math.atan2(-d.x, -d.z);
+    look.pitch = Math.atan2(d.y, Math.hypot(d.x, d.z));
+    return true;
+  },
 };
 connect();

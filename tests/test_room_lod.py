@@ -1,0 +1,119 @@
+"""The room's copy of an exported avatar (nodes/room/lod.py): what the room drives is kept exactly,
+the rest dropped; a valid glTF (the Khronos validator); made once per export, beside the .vrm."""
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+from avatarbooth.gltf.glb import read_accessor, read_glb
+from avatarbooth.gltf.names import VISEMES
+from avatarbooth.gltf.validate import khronos_available, validate_files
+from avatarbooth.nodes.room.lod import LOD_NAME, ROOM_PRESETS, image_size, room_copy, room_lod
+
+from .room_helpers import export_avatars
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lod") / "out"
+    (res,) = export_avatars(out, ["lod-a"])
+    src = out / "lod-a" / "avatar.vrm"
+    return out, src, src.read_bytes()
+
+
+def _images(doc, binary):
+    for img in doc["images"]:
+        v = doc["bufferViews"][img["bufferView"]]
+        yield image_size(binary[v.get("byteOffset", 0):v.get("byteOffset", 0) + v["byteLength"]])
+
+
+def _moves(doc, binary, node: int, target: int | None) -> dict:
+    """{rest position (rounded to 0.01 mm): its delta under ``target``} over every vertex of
+    ``node``'s mesh (None: a mesh without targets, every delta 0)."""
+    out = {}
+    for prim in doc["meshes"][doc["nodes"][node]["mesh"]]["primitives"]:
+        p = read_accessor(doc, binary, prim["attributes"]["POSITION"])
+        d = read_accessor(doc, binary, prim["targets"][target]["POSITION"]) if target is not None else np.zeros_like(p)
+        out.update({tuple(np.round(x, 5)): y for x, y in zip(p, d)})
+    return out
+
+
+def test_room_copy_keeps_what_the_room_drives(exported):
+    _, _, data = exported
+    doc, binary = read_glb(data)
+    lod, lbin = read_glb(room_lod(data))
+    ex, lex = doc["extensions"]["VRMC_vrm"]["expressions"], lod["extensions"]["VRMC_vrm"]["expressions"]
+    assert sorted(lex["custom"]) == sorted(VISEMES)
+    assert sorted(lex["preset"]) == sorted(n for n in ROOM_PRESETS if n in ex["preset"])
+    n_orig = len(doc["meshes"][0]["primitives"][0]["targets"])
+    n_lod = len(lod["meshes"][0]["primitives"][0]["targets"])
+    assert n_lod < n_orig / 2, (n_lod, n_orig)
+    # every kept expression moves the same vertices by the same amounts as in the original (the
+    # face half with its targets, the static half at rest, together = the original posed)
+    for group, names in (("custom", VISEMES), ("preset", ("blink", "lookLeft", "aa"))):
+        for name in names:
+            binds, lbinds = ex[group][name]["morphTargetBinds"], lex[group][name]["morphTargetBinds"]
+            assert [b["node"] for b in binds] == [b["node"] for b in lbinds]
+            for b, lb in zip(binds, lbinds):
+                static = [i for i, n in enumerate(lod["nodes"]) if n.get("name") == lod["nodes"][b["node"]]["name"] + ".static"]
+                want = _moves(doc, binary, b["node"], b["index"])
+                got = _moves(lod, lbin, lb["node"], lb["index"])
+                if static:
+                    got = {**_moves(lod, lbin, static[0], None), **got}
+                assert got.keys() == want.keys(), (group, name)
+                # the same moves, to the int16 steps the room's copy stores them in (1/32767 m)
+                err = max(float(np.abs(got[k] - want[k]).max()) for k in want)
+                assert err < 2e-5, (group, name, err)
+    # the body's half without morph targets: a node with the same skin, parent and first-person rule
+    body = next(i for i, n in enumerate(lod["nodes"]) if n.get("name") == "Body.static")
+    orig = next(i for i, n in enumerate(doc["nodes"]) if n.get("name") == "Body")
+    assert lod["nodes"][body]["skin"] == doc["nodes"][orig]["skin"]
+    assert not any(p.get("targets") for p in lod["meshes"][lod["nodes"][body]["mesh"]]["primitives"])
+    ann = {a["node"]: a["type"] for a in lod["extensions"]["VRMC_vrm"]["firstPerson"]["meshAnnotations"]}
+    assert ann[body] == ann[orig]
+    tris = lambda d, b: sum(d["accessors"][p["indices"]]["count"] for m in d["meshes"] for p in m["primitives"])  # noqa: E731
+    assert tris(lod, lbin) == tris(doc, binary)      # every triangle kept, once
+    # textures at most 1024 px; the humanoid and the rest of VRMC_vrm unchanged
+    sizes = [max(s) for s in _images(lod, lbin)]
+    assert max(sizes) <= 1024 < max(max(s) for s in _images(doc, binary)) and 512 in sizes   # the body texture
+    for key in ("humanoid", "lookAt", "meta"):
+        assert lod["extensions"]["VRMC_vrm"][key] == doc["extensions"]["VRMC_vrm"][key]
+    assert len(room_lod(data)) < len(data)
+
+
+def test_room_copy_is_valid_gltf(exported, tmp_path):
+    ok, why = khronos_available()
+    assert ok, why
+    path = tmp_path / LOD_NAME
+    path.write_bytes(room_lod(exported[2]))
+    (res,) = validate_files([path])
+    assert res["khronos"]["errors"] == 0, res["khronos"]
+    # our own checks of an exported avatar hold too, but the one that wants every animation morph
+    failed = [c for c in res["checks"] if not c["ok"] and c["severity"] == "error"]
+    assert [c["check"] for c in failed] == ["morph_target_names"], failed
+
+
+def test_room_copy_made_once_beside_the_vrm(exported, capsys):
+    out, src, _ = exported
+    rel = room_copy(out, "lod-a/avatar.vrm")
+    assert rel == f"lod-a/{LOD_NAME}" and (out / rel).is_file()
+    made = (out / rel).stat().st_mtime_ns
+    assert room_copy(out, "lod-a/avatar.vrm") == rel and (out / rel).stat().st_mtime_ns == made
+    later = time.time() + 5
+    os.utime(src, (later, later))        # a new export of the same capture: made again
+    assert room_copy(out, "lod-a/avatar.vrm") == rel and (out / rel).stat().st_mtime_ns > made
+    (out / "broken").mkdir()
+    (out / "broken" / "avatar.vrm").write_bytes(b"glTF-not-really")
+    assert room_copy(out, "broken/avatar.vrm") == "broken/avatar.vrm"      # the full file, and why
+    assert "cannot make the room's copy" in capsys.readouterr().out
+
+
+def test_the_room_lists_the_copy(exported):
+    from avatarbooth.nodes.room.server import read_entries
+
+    out, _, _ = exported
+    (entry,) = read_entries(out)
+    assert entry["url"].startswith(f"/out/lod-a/{LOD_NAME}?v=")
