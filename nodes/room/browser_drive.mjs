@@ -156,7 +156,11 @@ async function frames() {
   const start = await P.page.evaluate(() => window.avatarRoom.frameTimes().length);
   await sleep(Number(seconds) * 1000);
   const times = await P.page.evaluate((n) => window.avatarRoom.frameTimes(), start);
-  if (shot) await P.page.screenshot({ path: shot });
+  if (shot) {   // the lobby folded, so the picture shows the room
+    await P.page.evaluate(() => { document.getElementById('fold').click(); window.avatarRoom.fullRate(4000); });
+    await sleep(3500);
+    await P.page.screenshot({ path: shot });
+  }
   const s = await state(P.page);
   out({ step: 'frames', load_ms: loaded.ms, avatars: s.avatars.length, loaded: s.avatars.filter((a) => a.loaded).length,
     frame_ms: times.slice(-Math.max(1, times.length - start)), fps: s.fps, split: s.split });
