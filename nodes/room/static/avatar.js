@@ -64,6 +64,33 @@ export function gpuDone(gl) {
   });
 }
 
+let prepTarget = null;
+/** Everything a first draw of ``root`` sets up — vertex buffers, the bone and morph-target
+ *  textures, the programs' uniforms — without the drawing: ``root`` alone (with the scene's lights)
+ *  "drawn" into a 1×1 target with every draw range empty. Its first frame in the room then costs
+ *  what any frame costs, and the GPU does the uploads while the page's thread stays free. */
+function prepareDraw(renderer, scene, camera, root) {
+  if (!prepTarget) {
+    // drawn like the canvas (sRGB output, the renderer's tone mapping), so the programs set up here
+    // are the ones the room's frames use: three.js treats an XR target's colour space so
+    prepTarget = new THREE.WebGLRenderTarget(1, 1, { colorSpace: THREE.SRGBColorSpace });
+    prepTarget.isXRRenderTarget = true;
+  }
+  const hidden = scene.children.filter((o) => o !== root && !o.isLight && o.visible);
+  const ranges = [];
+  root.traverse((o) => { if (o.geometry) { ranges.push([o.geometry, o.geometry.drawRange.count]); o.geometry.drawRange.count = 0; } });
+  hidden.forEach((o) => { o.visible = false; });
+  const before = renderer.getRenderTarget();
+  try {
+    renderer.setRenderTarget(prepTarget);
+    renderer.render(scene, camera);
+  } finally {
+    renderer.setRenderTarget(before);
+    hidden.forEach((o) => { o.visible = true; });
+    ranges.forEach(([g, n]) => { g.drawRange.count = n; });
+  }
+}
+
 export class RoomAvatar {
   constructor(entry, visemeNames) {
     this.entry = entry;
@@ -90,9 +117,8 @@ export class RoomAvatar {
   /** Fetch, parse (glTF, then the VRM plugin), set up, compile its shaders (compileAsync: shared by
    *  avatars of the same make, so only the first pays) and upload its textures, waiting for the GPU
    *  without holding the page's thread; `this.timings` gets each stage's end in ms after the start
-   *  (performance.now()), the room adds its first frame's. (Drawing it once ahead into a tiny target
-   *  was tried: with software WebGL it repeats the vertex work, and the avatar stands later.) */
-  async load(loader, idleAnimation, { renderer = null, camera = null, scene = null } = {}) {
+   *  (performance.now()), the room adds its first frame's. */
+  async load(loader, idleAnimation, { renderer = null, camera = null, scene = null, prepare = true } = {}) {
     const t0 = performance.now(), mark = (k) => { this.timings[k] = Math.round(performance.now() - t0); };
     this.timings = { started_ms: Date.now() };
     const res = await fetch(this.entry.url);
@@ -143,8 +169,10 @@ export class RoomAvatar {
       vrm.scene.traverse((o) => {
         for (const m of [].concat(o.material || [])) for (const v of Object.values(m)) if (v && v.isTexture) renderer.initTexture(v);
       });
-      await gpuDone(renderer.getContext());
-      mark('uploaded');
+      if (prepare && scene && !renderer.xr.isPresenting) prepareDraw(renderer, scene, camera, this.root);
+      // (not waiting for the GPU to take the uploads: the first frame with it queues behind them,
+      // and the room counts it standing when the GPU has drawn that frame)
+      mark('prepared');
     }
     this.loaded = true;
     this.loadedAt = Date.now();
