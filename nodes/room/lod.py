@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import struct
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -196,20 +197,28 @@ def image_size(data: bytes) -> tuple[int, int] | None:
     return None
 
 
-def _small_image(data: bytes, mime: str, px: int) -> tuple[bytes, str]:
-    """The image scaled so its longest side is at most ``px`` (area filter), JPEG (q 92) when
-    opaque, PNG when it has alpha; the original bytes when already small enough."""
+def _decoded(data: bytes, mime: str, px: int) -> np.ndarray | None:
+    """The image's pixels when it is larger than ``px`` (else None, without decoding it)."""
     import cv2
 
     size = image_size(data)
     if size is not None and max(size) <= px:
-        return data, mime
+        return None
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ValueError(f"an embedded {mime} image cannot be decoded")
-    h, w = img.shape[:2]
-    if max(h, w) <= px:
+    return img
+
+
+def _small_image(data: bytes, mime: str, px: int, img: np.ndarray | None) -> tuple[bytes, str]:
+    """The image (``img``: its pixels from :func:`_decoded`) scaled so its longest side is at most
+    ``px`` (area filter), JPEG (q 92) when opaque, PNG when it has alpha; the original bytes when
+    already small enough."""
+    import cv2
+
+    if img is None or max(img.shape[:2]) <= px:
         return data, mime
+    h, w = img.shape[:2]
     s = px / max(h, w)
     img = cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
     if img.ndim == 3 and img.shape[2] == 4:
@@ -252,6 +261,20 @@ def room_lod(data: bytes, *, texture_px: int = TEXTURE_PX, body_texture_px: int 
     doc, binary = read_glb(data)
     if "VRMC_vrm" not in doc.get("extensions", {}):
         raise ValueError("not a VRM 1.0 file (no VRMC_vrm extension)")
+    with ThreadPoolExecutor(1) as pool:   # the images decode (cv2, no GIL) while the meshes are cut
+        images = []
+        for img in doc.get("images", []):
+            if "bufferView" in img:
+                v = doc["bufferViews"][img["bufferView"]]
+                raw = binary[v.get("byteOffset", 0):v.get("byteOffset", 0) + v["byteLength"]]
+                mime = img.get("mimeType", "image/png")
+                images.append((raw, mime, pool.submit(_decoded, raw, mime, min(texture_px, body_texture_px))))
+            else:
+                images.append(None)
+        return _room_lod(doc, binary, images, texture_px, body_texture_px)
+
+
+def _room_lod(doc: dict, binary: bytes, images: list, texture_px: int, body_texture_px: int) -> bytes:
     keep = kept_targets(doc)
     out = copy.deepcopy({k: v for k, v in doc.items() if k not in ("accessors", "bufferViews", "buffers")})
     w = _Writer()
@@ -273,11 +296,10 @@ def room_lod(data: bytes, *, texture_px: int = TEXTURE_PX, body_texture_px: int 
             s["output"] = w.copy(doc, binary, s["output"], target=None)
     face_images = _face_images(doc, out["meshes"], w.accessors)
     for ii, img in enumerate(out.get("images", [])):
-        if "bufferView" in img:
-            v = doc["bufferViews"][img["bufferView"]]
-            raw = binary[v.get("byteOffset", 0):v.get("byteOffset", 0) + v["byteLength"]]
+        if images[ii] is not None:
+            raw, mime, pixels = images[ii]
             px = texture_px if ii in face_images else body_texture_px
-            small, mime = _small_image(raw, img.get("mimeType", "image/png"), px)
+            small, mime = _small_image(raw, mime, px, pixels.result())
             img["bufferView"] = w.layout.add(small)
             img["mimeType"] = mime
     # a node for each static half: the same skin and place, a sibling of the face's node
