@@ -111,9 +111,19 @@ def test_room_copy_made_once_beside_the_vrm(exported, capsys):
     assert "cannot make the room's copy" in capsys.readouterr().out
 
 
-def test_the_room_lists_the_copy(exported):
-    from avatarbooth.nodes.room.server import read_entries
+def test_the_room_lists_and_serves_the_copy(exported):
+    from starlette.testclient import TestClient
+
+    from avatarbooth.nodes.room.lod import recent_copy
+    from avatarbooth.nodes.room.server import make_app, read_entries
 
     out, _, _ = exported
     (entry,) = read_entries(out)
     assert entry["url"].startswith(f"/out/lod-a/{LOD_NAME}?v=")
+    on_disk = (out / "lod-a" / LOD_NAME).read_bytes()
+    assert recent_copy(out / "lod-a" / LOD_NAME) == on_disk        # made here: served from memory
+    with TestClient(make_app(out), base_url="http://127.0.0.1:8770") as client:
+        res = client.get(entry["url"])
+        assert res.status_code == 200 and res.content == on_disk
+        assert res.headers["content-type"].startswith("model/gltf-binary")
+        assert client.get("/out/lod-a/avatar.vrm").content == (out / "lod-a" / "avatar.vrm").read_bytes()

@@ -21,6 +21,7 @@ Geometry, skin, humanoid, spring bones, first person, look-at and materials are 
 """
 from __future__ import annotations
 
+import collections
 import copy
 import struct
 import threading
@@ -351,6 +352,22 @@ def _room_lod(doc: dict, binary: bytes, images: list, texture_px: int, body_text
 
 _locks: dict[Path, threading.Lock] = {}
 _locks_guard = threading.Lock()
+#: the latest room copies made, kept in memory {resolved path: (mtime_ns, bytes)}: the room serves
+#: a new avatar from here in one write, not in file chunks through threads
+_recent: collections.OrderedDict = collections.OrderedDict()
+RECENT_COPIES = 12
+
+
+def recent_copy(path: Path) -> bytes | None:
+    """The bytes of the room copy at ``path`` when this process made it and the file is unchanged."""
+    try:
+        key = Path(path).resolve()
+        mtime = key.stat().st_mtime_ns
+    except OSError:
+        return None
+    with _locks_guard:
+        hit = _recent.get(key)
+    return hit[1] if hit is not None and hit[0] == mtime else None
 
 
 def room_copy(out: Path, vrm: str) -> str:
@@ -368,7 +385,12 @@ def room_copy(out: Path, vrm: str) -> str:
         try:
             if dst.exists() and dst.stat().st_mtime_ns >= src.stat().st_mtime_ns:
                 return dst.relative_to(out).as_posix()
-            write_bytes_atomic(dst, room_lod(src.read_bytes()))
+            data = room_lod(src.read_bytes())
+            write_bytes_atomic(dst, data)
+            with _locks_guard:
+                _recent[dst.resolve()] = (dst.stat().st_mtime_ns, data)
+                while len(_recent) > RECENT_COPIES:
+                    _recent.popitem(last=False)
             return dst.relative_to(out).as_posix()
         except (OSError, ValueError, KeyError, IndexError) as exc:
             print(f"room: cannot make the room's copy of {src}: {exc}; the room loads the full file", flush=True)

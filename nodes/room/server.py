@@ -28,14 +28,16 @@ import urllib.parse
 from pathlib import Path
 
 from starlette.applications import Starlette
+from starlette.responses import Response
 from starlette.routing import Route, WebSocketRoute
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from avatarbooth.gltf.names import VISEMES
-from avatarbooth.web import EXCEPTION_HANDLERS, JSON, file_response, parse_room_code, room_code, serve, serve_from, serve_vendor
+from avatarbooth.web import EXCEPTION_HANDLERS, JSON, file_response, parse_room_code, room_code, safe_path, serve, serve_from, serve_vendor
+from avatarbooth.web.files import content_type
 
 from . import protocol as P
-from .lod import room_copy
+from .lod import LOD_NAME, recent_copy, room_copy
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 #: npm packages the page may load under /vendor/
@@ -337,7 +339,12 @@ def make_app(out: Path, *, vendor_dir: Path | None = None, poll_s: float = INDEX
         return serve_vendor(vendor_dir, request.path_params["path"], VENDOR_PACKAGES, "the room")
 
     async def out_file(request):
-        return serve_from(room.out, request.path_params["path"], what="avatar file")
+        rel = request.path_params["path"]
+        path = safe_path(room.out, rel)
+        data = recent_copy(path) if path is not None and path.name == LOD_NAME else None
+        if data is not None:    # a room copy this process just made: from memory, in one write
+            return Response(data, media_type=content_type(path), headers={"cache-control": "no-cache"})
+        return serve_from(room.out, rel, what="avatar file")
 
     @contextlib.asynccontextmanager
     async def lifespan(app):
