@@ -137,9 +137,12 @@ async function e2e() {
     if (relDeg(handBefore, handAfter) > 45) break;
   }
   out({ step: 'wrist', before: handBefore, after: handAfter, turned_deg: relDeg(handBefore, handAfter), seen_after_ms: Date.now() - tWrist });
-  await Promise.all([A.page, B.page].map((p) => p.evaluate(() => window.avatarRoom.fullRate(5000))));
+  await B.page.evaluate(() => window.avatarRoom.fullRate(5000));
   await sleep(3500);
   await B.page.screenshot({ path: join(shots, 'room_b_sees_a_wrist.png') });
+  // the emulated headset shows only the frames drawn (an XR frame not drawn is blank there)
+  await A.page.evaluate(() => window.avatarRoom.fullRate(8000));
+  await sleep(3500);
   await A.page.screenshot({ path: join(shots, 'room_a_in_xr.png') });
   out({ step: 'fps', a: (await state(A.page)).fps, b: (await state(B.page)).fps,
     latencies: await B.page.evaluate(() => window.avatarRoom.latencies().slice(-300)) });

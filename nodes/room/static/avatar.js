@@ -9,7 +9,8 @@ const POSE_STALE_MS = 1500;
 const _q = new THREE.Quaternion(), _q2 = new THREE.Quaternion(), _q3 = new THREE.Quaternion();
 const _v = new THREE.Vector3(), _v2 = new THREE.Vector3(), _v3 = new THREE.Vector3(), _v4 = new THREE.Vector3();
 const FLIP_Y = new THREE.Quaternion().setFromAxisAngle(new THREE.Vector3(0, 1, 0), Math.PI);
-const WRIST_LIMIT_RAD = THREE.MathUtils.degToRad(100);
+const WRIST_LIMIT_RAD = THREE.MathUtils.degToRad(85);
+const FOREARM_TWIST_RAD = THREE.MathUtils.degToRad(150);
 // the hand bone's rotation (avatar frame) when its controller points straight ahead: from the
 // normalized rig's rest (T-pose: the left hand along +X, the right along −X, palms down) to
 // pointing forward (+Z) with the palm facing in, thumb up — how a controller is held
@@ -17,6 +18,13 @@ const axisQ = (x, y, z, deg) => new THREE.Quaternion().setFromAxisAngle(new THRE
 const HAND_AHEAD = { left: axisQ(0, 0, 1, -90).multiply(axisQ(0, 1, 0, -90)),
   right: axisQ(0, 0, 1, 90).multiply(axisQ(0, 1, 0, 90)) };
 const IDENTITY = new THREE.Quaternion();
+
+/** The twist of rotation ``q`` about unit ``axis`` (swing–twist decomposition): a new quaternion. */
+function twistAbout(q, axis) {
+  const d = q.x * axis.x + q.y * axis.y + q.z * axis.z;
+  const t = new THREE.Quaternion(axis.x * d, axis.y * d, axis.z * d, q.w);
+  return t.lengthSq() < 1e-12 ? t.identity() : t.normalize();
+}
 
 /** Rotate ``q`` back toward the identity so it turns at most ``limit`` radians. */
 function limitAngle(q, limit) {
@@ -112,6 +120,7 @@ export class RoomAvatar {
     this.standingAt = null;       // Date.now() after the first frame drawn with it
     this.timings = {};
     this.listedAt = Date.now();   // when this page learnt of it (the push)
+    this.listedPerf = performance.now();
   }
 
   /** Fetch, parse (glTF, then the VRM plugin), set up, compile its shaders (compileAsync: shared by
@@ -283,8 +292,9 @@ export class RoomAvatar {
 
   /** Two-bone IK: upper and lower arm so the wrist reaches the hand position (avatar frame),
    *  the elbow bent toward a pole down, out and back (law of cosines in the plane of the pole);
-   *  then the wrist turns the hand as the controller (or tracked hand) is turned, relative to
-   *  holding it straight ahead (:data:`HAND_AHEAD`), at most 100° from the forearm. */
+   *  then the hand turns as the controller (or tracked hand) is turned, relative to holding it
+   *  straight ahead (HAND_AHEAD): its roll about the forearm turns the forearm (at most 150°), the
+   *  rest bends the wrist (at most 85°). */
   poseArm(side, pose) {
     const arm = this.arm[side];
     if (!arm) return;
@@ -310,9 +320,15 @@ export class RoomAvatar {
     upper.quaternion.copy(_q3.invert().multiply(wA));
     lower.quaternion.copy(wA.clone().invert().multiply(wB));
     const hand = this.bones[`${side}Hand`];
-    // controller (camera convention: points along −Z) → its turn from straight ahead → the hand
+    // controller (camera convention: points along −Z) → its turn from straight ahead → the hand;
+    // relative to the forearm, split into the twist about the forearm's axis (the forearm turns:
+    // pronation/supination) and the swing left for the wrist
     const wHand = _q2.set(pose[3], pose[4], pose[5], pose[6]).multiply(FLIP_Y).multiply(HAND_AHEAD[side]).premultiply(_q);
-    hand.quaternion.copy(limitAngle(wB.invert().multiply(wHand), WRIST_LIMIT_RAD));
+    const local = wB.invert().multiply(wHand);
+    const twist = twistAbout(local, arm.dirB);
+    limitAngle(twist, FOREARM_TWIST_RAD);
+    lower.quaternion.multiply(twist);
+    hand.quaternion.copy(limitAngle(twist.invert().multiply(local), WRIST_LIMIT_RAD));
   }
 
   /** World rotation [x, y, z, w] of the drawn (raw) hand bones, for tests and monitoring. */

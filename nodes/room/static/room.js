@@ -363,6 +363,7 @@ function speaker(now, exceptId) {   // the avatar whose mouth moved most recentl
 const LOW_FRAME_MS = 1000 / Math.max(0.2, Number(params.get('fps')) || 15);
 const gl = renderer.getContext();
 let fence = null;
+const LOAD_HOLD_MS = 2500;
 let fullRateUntil = 0;              // performance.now() until which every frame is drawn (screenshots)
 let fenceAt = 0, gpuFrameMs = 0;   // when the last frame's fence was set; how long the GPU took
 function gpuBusy() {
@@ -376,14 +377,18 @@ function gpuBusy() {
 renderer.setAnimationLoop(() => {
   const t0 = performance.now();
   // an avatar that has just been set up is drawn at once (it is "standing" from that frame on)
-  let arrival = false, loading = false;
+  let arrival = false, loading = false, holding = false;
   for (const a of avatars.values()) {
     if (a.loaded && a.standingAt === null) arrival = true;
-    if (!a.loaded && !a.failed) loading = true;
+    if (!a.loaded && !a.failed) {
+      loading = true;
+      if (t0 - a.listedPerf < LOAD_HOLD_MS) holding = true;
+    }
   }
-  // software WebGL draws on the same cores that fetch, decode and parse: while an avatar loads,
+  // software WebGL draws on the same cores that fetch, decode and parse: a new avatar's first
+  // LOAD_HOLD_MS get them whole (no frame starts, none is in flight when it arrives); after that,
   // frames leave them two thirds of the time
-  const gap = LOW && loading ? Math.max(LOW_FRAME_MS, 2 * gpuFrameMs) : LOW_FRAME_MS;
+  const gap = !LOW || !loading ? LOW_FRAME_MS : holding ? Infinity : Math.max(LOW_FRAME_MS, 2 * gpuFrameMs);
   const busy = LOW && gpuBusy();     // polled every tick, so gpuFrameMs is the GPU's own time
   if (LOW && lastFrameAt !== null && !arrival && t0 > fullRateUntil && (t0 - lastFrameAt < gap || busy)) {
     // not drawing this frame: in XR still take the headset's pose (the frames sent carry it)
