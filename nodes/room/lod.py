@@ -91,9 +91,12 @@ class _Writer:
             stored = np.asarray(arr, np.float32)
         item = 6 if quantised else 12
         if len(rows) * (item + 2 + 2 * (n >= 65536)) >= n * item * 0.8:
-            stored = np.ascontiguousarray(stored)
-            view = self.layout.add(np.pad(stored, ((0, 0), (0, 1))).tobytes() if quantised else stored.tobytes(),
-                                   ARRAY_BUFFER, 8 if quantised else None)
+            if quantised:       # int16 VEC3 rows padded to 8 bytes (a vertex stride is a multiple of 4)
+                rows4 = np.zeros((n, 4), np.int16)
+                rows4[:, :3] = stored
+                view = self.layout.add(rows4.tobytes(), ARRAY_BUFFER, 8)
+            else:
+                view = self.layout.add(np.ascontiguousarray(stored).tobytes(), ARRAY_BUFFER)
             kw = {"vmin": stored.min(0), "vmax": stored.max(0)} if minmax else {}
             self.accessors.append(accessor(view, _CTYPE[stored.dtype], n, "VEC3", normalized=quantised, **kw))
             return len(self.accessors) - 1
