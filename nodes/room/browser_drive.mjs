@@ -82,7 +82,8 @@ async function e2e() {
   const own = (await A.page.evaluate(() => window.avatarRoom.timeline().own)).filter((x) => x[0] >= t0 - 2000);
   const seenB = (await B.page.evaluate((c) => window.avatarRoom.timeline().seen[c] || [], cidA)).filter((x) => x[0] >= t0);
   out({ step: 'visemes', own, seen: seenB, shown, mic_a: (await state(A.page)).mic, mic_b: (await state(B.page)).mic });
-  await B.page.evaluate((c) => window.avatarRoom.lookAt(c), cidA);    // B turns to A for the pictures
+  // B turns to A for the pictures, drawn at full resolution from now on
+  await B.page.evaluate((c) => { window.avatarRoom.lookAt(c); window.avatarRoom.renderer.setPixelRatio(1); }, cidA);
   await B.page.evaluate(() => window.avatarRoom.fullRate(4000));
   await sleep(3000);
   await B.page.screenshot({ path: join(shots, 'room_b_speaking.png') });
