@@ -279,6 +279,7 @@ def room_lod(data: bytes, *, texture_px: int = TEXTURE_PX, body_texture_px: int 
 
 
 def _room_lod(doc: dict, binary: bytes, images: list, texture_px: int, body_texture_px: int) -> bytes:
+    """:func:`room_lod` on the parsed file, ``images`` [(bytes, mime, future of its pixels) | None]."""
     keep = kept_targets(doc)
     out = copy.deepcopy({k: v for k, v in doc.items() if k not in ("accessors", "bufferViews", "buffers")})
     w = _Writer()
