@@ -298,6 +298,8 @@ def test_room_node_serves_and_pushes_avatar_ready(tmp_path):
                 break
             time.sleep(0.02)
         assert body["avatars"] == [{"capture_id": "cap-z", "subject": "Zed", "ipd_mm": 62.0, "code": room_code("cap-z")}]
+        # the pages are promised the room's copy; this .vrm cannot be copied, so they get the file itself
+        assert urllib.request.urlopen(url + "out/cap-z/avatar.room.vrm?v=t1", timeout=10).read() == b"glTF"
         from avatarbooth.runtime.node import StageFailure
 
         with pytest.raises(StageFailure, match="outside the room's folder"):

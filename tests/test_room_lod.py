@@ -127,3 +127,25 @@ def test_the_room_lists_and_serves_the_copy(exported):
         assert res.status_code == 200 and res.content == on_disk
         assert res.headers["content-type"].startswith("model/gltf-binary")
         assert client.get("/out/lod-a/avatar.vrm").content == (out / "lod-a" / "avatar.vrm").read_bytes()
+
+
+def test_the_room_node_promises_the_copy_and_serves_it(tmp_path):
+    import urllib.request
+
+    from avatarbooth.messages import AvatarReady
+    from avatarbooth.nodes.room.node import Room
+    from avatarbooth.runtime.testing import InlineNode
+
+    out = tmp_path / "out"
+    node = InlineNode(Room, params={"out": str(out), "port": 0})
+    try:
+        (res,) = export_avatars(out, ["lod-b"])
+        node.run({"AvatarReady": AvatarReady(files=res.files, ipd_mm=res.sidecar["ipd_mm"],
+                                             height_m=res.sidecar["height_m"], subject="B")}, capture_id="lod-b")
+        entry = node.node.server.room.avatars["lod-b"]
+        assert entry["url"].startswith(f"/out/lod-b/{LOD_NAME}?v=") and entry["source"] == "lod-b/avatar.vrm"
+        got = urllib.request.urlopen(node.node.server.url + entry["url"].lstrip("/"), timeout=30).read()
+        assert got == (out / "lod-b" / LOD_NAME).read_bytes()
+        assert read_glb(got)[0]["asset"]["extras"]["avatarbooth_room_lod"]["texture_px"] == 1024
+    finally:
+        node.node.teardown()

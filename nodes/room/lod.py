@@ -374,6 +374,11 @@ def recent_copy(path: Path) -> bytes | None:
     return hit[1] if hit is not None and hit[0] == mtime else None
 
 
+def copy_path(vrm: str) -> str:
+    """Where the room's copy of OUT/``vrm`` goes (relative to OUT): beside it, as :data:`LOD_NAME`."""
+    return Path(vrm).with_name(LOD_NAME).as_posix()
+
+
 def room_copy(out: Path, vrm: str) -> str:
     """The room's copy of OUT/``vrm`` (a path relative to OUT), made when missing or older than the
     .vrm; returns its relative path — or ``vrm`` itself, with a printed reason, when the copy cannot
@@ -382,7 +387,7 @@ def room_copy(out: Path, vrm: str) -> str:
     from avatarbooth.recording import write_bytes_atomic
 
     src = Path(out) / vrm
-    dst = src.with_name(LOD_NAME)
+    dst = Path(out) / copy_path(vrm)
     with _locks_guard:
         lock = _locks.setdefault(dst.resolve(), threading.Lock())
     with lock:

@@ -14,9 +14,10 @@ from pathlib import Path
 from avatarbooth.runtime.node import Node, StageFailure
 
 
-def entry_from_ready(msg, out: Path, capture_id: str) -> dict:
+def entry_from_ready(msg, out: Path, capture_id: str, make: bool = True) -> dict:
     """The room's avatar entry for one AvatarReady: its files must lie inside ``out`` (the folder
-    the room serves); subject and IPD come from the message, the export time from avatar.json."""
+    the room serves); subject and IPD come from the message, the export time from avatar.json;
+    ``make``: make the room's copy now (else it is only promised, see server.avatar_entry)."""
     from .server import avatar_entry
 
     files = dict(msg.files or {})
@@ -36,7 +37,7 @@ def entry_from_ready(msg, out: Path, capture_id: str) -> dict:
             exported_at = ""
     row = {"capture_id": capture_id, "subject": msg.subject, "ipd_mm": msg.ipd_mm, "height_m": msg.height_m,
            "vrm": rel.as_posix(), "exported_at": exported_at or f"{time.time():.3f}"}
-    return avatar_entry(row, announced_ms=time.time() * 1e3, out=out)
+    return avatar_entry(row, announced_ms=time.time() * 1e3, out=out, make=make)
 
 
 class Room(Node):
@@ -64,8 +65,13 @@ class Room(Node):
             print(f"room: open {self.server.url} on the headset", file=sys.stderr, flush=True)
 
     def process(self, inputs, ctx):
-        entry = entry_from_ready(inputs["AvatarReady"], self.out, ctx.capture_id)
+        # pushed at once, the room's copy promised: the pages ask for it while it is being made here
+        entry = entry_from_ready(inputs["AvatarReady"], self.out, ctx.capture_id, make=False)
         self.server.room.announce(entry)
+        if "source" in entry:
+            from .lod import room_copy
+
+            room_copy(self.out, entry["source"])
         ctx.log("avatar pushed to the room", code=entry["code"], pages=len(self.server.room.peers))
         return []
 

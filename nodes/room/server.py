@@ -37,7 +37,7 @@ from avatarbooth.web import EXCEPTION_HANDLERS, JSON, file_response, parse_room_
 from avatarbooth.web.files import content_type
 
 from . import protocol as P
-from .lod import LOD_NAME, recent_copy, room_copy
+from .lod import LOD_NAME, copy_path, recent_copy, room_copy
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 #: npm packages the page may load under /vendor/
@@ -46,22 +46,27 @@ SEND_QUEUE = 64
 INDEX_POLL_S = 0.25
 
 
-def avatar_entry(row: dict, announced_ms: float | None = None, out: Path | None = None) -> dict | None:
+def avatar_entry(row: dict, announced_ms: float | None = None, out: Path | None = None, make: bool = True) -> dict | None:
     """The page's view of one index row (OUT/index.json): id, subject, IPD, height, short code,
-    the URL under /out/ of the room's copy of its .vrm (made here when ``out`` is given, see
-    lod.py; else the .vrm itself); None for a row without a capture id or a .vrm."""
+    the URL under /out/ of the room's copy of its .vrm when ``out`` is given (made here, see
+    lod.py; with ``make`` False only promised: ``GET`` of it waits until it is made), else of the
+    .vrm itself; None for a row without a capture id or a .vrm."""
     cid = row.get("capture_id")
     vrm = row.get("vrm")
-    if out is not None and isinstance(vrm, str) and vrm and isinstance(cid, str) and cid:
-        vrm = room_copy(out, vrm)
     if not isinstance(cid, str) or not cid or not isinstance(vrm, str) or not vrm:
         return None
+    served = vrm
+    if out is not None:
+        served = room_copy(out, vrm) if make else copy_path(vrm)
     num = lambda x: float(x) if isinstance(x, (int, float)) else None  # noqa: E731
-    return {"capture_id": cid, "subject": str(row.get("subject") or ""), "ipd_mm": num(row.get("ipd_mm")),
-            "height_m": num(row.get("height_m")), "code": room_code(cid),
-            "exported_at": str(row.get("exported_at") or ""),
-            "url": "/out/" + urllib.parse.quote(vrm) + "?v=" + urllib.parse.quote(str(row.get("exported_at") or "")),
-            "announced_ms": announced_ms if announced_ms is not None else time.time() * 1e3}
+    entry = {"capture_id": cid, "subject": str(row.get("subject") or ""), "ipd_mm": num(row.get("ipd_mm")),
+             "height_m": num(row.get("height_m")), "code": room_code(cid),
+             "exported_at": str(row.get("exported_at") or ""),
+             "url": "/out/" + urllib.parse.quote(served) + "?v=" + urllib.parse.quote(str(row.get("exported_at") or "")),
+             "announced_ms": announced_ms if announced_ms is not None else time.time() * 1e3}
+    if served != vrm:
+        entry["room_copy"], entry["source"] = served, vrm
+    return entry
 
 
 def read_entries(out: Path) -> list[dict]:
@@ -340,6 +345,11 @@ def make_app(out: Path, *, vendor_dir: Path | None = None, poll_s: float = INDEX
 
     async def out_file(request):
         rel = request.path_params["path"]
+        source = next((a["source"] for a in room.avatars.values() if a.get("room_copy") == rel), None)
+        if source is not None:   # a room copy promised to the pages: made (or being made) now
+            made = await asyncio.to_thread(room_copy, room.out, source)
+            if made != rel:      # it could not be made: the full file
+                return serve_from(room.out, source, what="avatar file")
         path = safe_path(room.out, rel)
         data = recent_copy(path) if path is not None and path.name == LOD_NAME else None
         if data is not None:    # a room copy this process just made: from memory, in one write
