@@ -31,3 +31,12 @@ def station_captures(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("station_caps")
     assert main(["synth", "--out", str(out), "--count", "3", "--seed", "5", "--scale", "0.5", "--same-station"]) == 0
     return out
+
+
+@pytest.fixture(scope="session")
+def template_rig():
+    """The template rig from assets/rig (paper §4), loaded once for the whole session: the rig every
+    stage runs on, so tests check the algorithms on the shapes the station uses."""
+    from avatarbooth.rig import load_rig
+
+    return load_rig()

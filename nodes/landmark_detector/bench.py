@@ -81,11 +81,6 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
     pool.shutdown()
 
     rig = load_rig()
-    rig_kind = "template rig"
-    if rig is None:
-        from avatarbooth.nodes.landmark_detector.synthetic import random_rig
-
-        rig, rig_kind = random_rig(), "stand-in rig (avatarbooth.rig not installed)"
     from avatarbooth.nodes.landmark_detector.synthetic import synthetic_landmarks
 
     rng = np.random.default_rng(0)
@@ -106,7 +101,7 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
         load = None
     return {
         "photos": {"size": list(PHOTO_SIZE), "jpeg_bytes": [len(c1), len(c2)], "source": "skimage.data.astronaut() rendered as a plane into both cameras"},
-        "backend": backend, "model_load_s": round(load_s, 3), "rig": rig_kind,
+        "backend": backend, "model_load_s": round(load_s, 3), "rig": "template rig",
         "stages": {"landmarks": _stats(lm_times, *BUDGETS["landmarks"]), "face_fit": _stats(fit_times, *BUDGETS["face_fit"])},
         "cpu_estimate_idle_2_cores": {"landmarks": _stats(idle, *BUDGETS["landmarks"]),
                                       "face_fit": _stats(fit_cpu, *BUDGETS["face_fit"])},

@@ -3,10 +3,6 @@
 A rig's 68 landmarks at random weights w ∈ [0, 1]^15 and a random near-frontal head pose are
 projected into both calibrated cameras, disturbed by Gaussian pixel noise and triangulated — the
 measurement the face fitter sees on a real capture, without the detector's own errors.
-
-:func:`random_rig` is a stand-in with the template rig's attributes (CONTRACTS.md, rig API) for
-when ``avatarbooth.rig`` is not installed: a face-like 68-point layout, 15 smooth random
-identity shapes (one a uniform head scale, ``head_size``) and two eyeballs that follow them.
 """
 from __future__ import annotations
 
@@ -24,84 +20,6 @@ def rotation_from_euler_deg(yaw: float, pitch: float, roll: float) -> np.ndarray
     Rx = np.array([[1, 0, 0], [0, math.cos(p), -math.sin(p)], [0, math.sin(p), math.cos(p)]])
     Rz = np.array([[math.cos(r), -math.sin(r), 0], [math.sin(r), math.cos(r), 0], [0, 0, 1]])
     return Ry @ Rx.T @ Rz  # pitch up: the face direction +z turns toward +y
-
-
-def _template_face_2d() -> np.ndarray:
-    """A frontal 68-point face (iBUG order) in metres, x to the subject's left, y up."""
-    s = np.linspace(0.05, math.pi - 0.05, 17)
-    jaw = np.stack([-0.070 * np.cos(s), 0.020 - 0.080 * np.sin(s)], 1)  # from the subject's right (-x)
-    brow_r = np.array([[-0.060 + 0.012 * i, 0.038 + 0.004 * math.sin(math.pi * i / 4)] for i in range(5)])
-    brow_l = brow_r[::-1] * [-1, 1]
-    nose_bridge = np.array([[0.0, 0.030 - 0.010 * i] for i in range(4)])
-    nose_base = np.array([[-0.014, -0.007], [-0.007, -0.009], [0.0, -0.010], [0.007, -0.009], [0.014, -0.007]])
-    eye = np.array([[-1, 0], [-0.5, 0.35], [0.5, 0.35], [1, 0], [0.5, -0.3], [-0.5, -0.3]]) * [0.0145, 0.012]
-    eye_r = eye + [-0.031, 0.020]
-    eye_l = eye[[3, 2, 1, 0, 5, 4]] * [-1, 1] + [0.031, 0.020]
-    a = np.linspace(math.pi, -math.pi, 13)[:12]  # from the right corner over the top lip
-    mouth_out = np.stack([0.025 * np.cos(a), -0.030 - 0.010 * np.sin(a)], 1)
-    mouth_out[:, 1] = -0.030 + 0.010 * np.sin(np.linspace(0, 2 * math.pi, 13)[:12])
-    mouth_in = np.array([[-0.020, -0.030], [-0.008, -0.029], [0.0, -0.029], [0.008, -0.029], [0.020, -0.030],
-                         [0.008, -0.031], [0.0, -0.031], [-0.008, -0.031]])
-    return np.vstack([jaw, brow_r, brow_l, nose_bridge, nose_base, eye_r, eye_l, mouth_out, mouth_in])
-
-
-class RandomRig:
-    """Stand-in for :class:`avatarbooth.rig` (the attributes the face fitter uses)."""
-
-    def __init__(self, seed: int = 1, n_weights: int = 15) -> None:
-        rng = np.random.default_rng(seed)
-        xy = _template_face_2d()
-        # depth: a face-like surface, nose forward, contour back
-        z = 0.095 - 60.0 * (xy[:, 0] ** 2) - 8.0 * np.maximum(0, xy[:, 1] - 0.03) ** 2
-        z[27:36] += np.array([0.004, 0.010, 0.016, 0.022, 0.010, 0.012, 0.013, 0.012, 0.010])
-        z[36:48] -= 0.004
-        head = np.array([0.0, 1.80, 0.0])
-        lm = np.column_stack([xy, z]) + head
-        # eyeballs: 40 vertices on a 12 mm sphere behind each eye's centre
-        dirs = rng.normal(size=(40, 3))
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        eye_c = np.array([lm[36:42].mean(0), lm[42:48].mean(0)]) - [0, 0, 0.012]
-        eyes = [c + 0.012 * dirs for c in eye_c]
-        extra = head + rng.normal(scale=0.05, size=(200, 3))  # other head vertices
-        self.neutral = np.vstack([lm, eyes[0], eyes[1], extra]).astype(np.float32)
-        V = len(self.neutral)
-        self.landmark_vertices = np.arange(68)
-        self.landmark_inner = np.arange(68) >= 17
-        self.eye_vertices = {"right": np.arange(68, 108), "left": np.arange(108, 148)}
-        names = [f"shape_{k:02d}" for k in range(n_weights - 1)] + ["head_size"]
-        self.face_names = names
-        deltas = np.zeros((n_weights, V, 3), np.float32)
-        centre = lm.mean(0)
-        for k in range(n_weights - 1):
-            # smooth random field: a few Gaussian bumps of ≈5–20 mm (MakeHuman extremes are cm-sized)
-            d = np.zeros((V, 3))
-            for _ in range(3):
-                c = centre + rng.normal(scale=[0.04, 0.04, 0.02])
-                amp = rng.normal(scale=0.012, size=3)
-                wgt = np.exp(-np.sum((self.neutral - c) ** 2, axis=1) / (2 * 0.03 ** 2))
-                d += wgt[:, None] * amp
-            # eyeballs move rigidly with their eye's landmarks
-            for side, sl in (("right", slice(36, 42)), ("left", slice(42, 48))):
-                d[self.eye_vertices[side]] = d[sl].mean(0)
-            deltas[k] = d
-        deltas[-1] = 0.25 * (self.neutral - centre)  # head_size: 0 → −12.5 %, 1 → +12.5 % about the middle
-        self.neutral = (self.neutral - 0.5 * deltas[-1]).astype(np.float32)
-        self.face_deltas = deltas
-        self.landmark_basis = deltas[:, self.landmark_vertices].astype(np.float64)
-
-    def face_mesh(self, w) -> np.ndarray:
-        return self.neutral + np.tensordot(np.asarray(w, np.float32), self.face_deltas, 1)
-
-    def face_landmarks(self, w) -> np.ndarray:
-        return self.face_mesh(w)[self.landmark_vertices]
-
-    def eye_centers(self, verts) -> np.ndarray:
-        verts = np.asarray(verts)
-        return np.stack([verts[self.eye_vertices["right"]].mean(0), verts[self.eye_vertices["left"]].mean(0)])
-
-
-def random_rig(seed: int = 1) -> RandomRig:
-    return RandomRig(seed)
 
 
 def synthetic_landmarks(rig, rng: np.random.Generator, calibration, noise_px: float = 1.0, w=None,
