@@ -40,16 +40,15 @@ def test_a_broken_feature_module_leaves_the_other_commands_working(monkeypatch, 
     del broken
 
 
-def test_face_picture_and_photo_listed_beside_each_avatar(tmp_path, capsys):
+def test_face_picture_and_photo_listed_beside_each_avatar(tmp_path, capsys, template_rig):
     """A real export writes face.jpg (the .vrm's thumbnail); the index names it, `avatars` prints
     its path and, given the store, the photo's (the landmark detector's face crop)."""
     import cv2
     import numpy as np
 
-    from avatarbooth.gltf.testrig import load_test_rig
     from avatarbooth.nodes.exporter.export import export_avatar
 
-    rig = load_test_rig()
+    rig = template_rig
     out, store = tmp_path / "out", tmp_path / "store"
     files = export_avatar(rig, "cap-7", np.full(len(rig.face_names), 0.5), np.zeros(len(rig.body_names)),
                           1.7, 63.0, rig.reference_texture(), out, extras={"subject": "Ada"})

@@ -1,6 +1,6 @@
 """Exporter: .glb/.vrm files read back with an independent reader (pygltflib + numpy).
 
-Runs on the stand-in rig (always) and on the real template rig when `avatarbooth.rig` loads.
+Runs on the template rig (assets/rig), the rig the station exports.
 """
 from __future__ import annotations
 
@@ -15,7 +15,6 @@ import pytest
 
 from avatarbooth.gltf import glb as G
 from avatarbooth.gltf.names import ANIM_NAMES, VISEMES, cmu_name
-from avatarbooth.gltf.testrig import StandInRig, load_test_rig
 from avatarbooth.nodes.exporter.export import ExportError, MAX_FILE_BYTES, export_avatar, export_avatar_full, get_template
 from avatarbooth.nodes.exporter.index import update_index
 
@@ -31,23 +30,9 @@ def _export(*args, **kw):
     return res
 
 
-def _rigs():
-    rigs = [pytest.param("test", id="testrig")]
-    try:
-        from avatarbooth.rig import load_rig  # noqa: F401
-        rigs.append(pytest.param("real", id="realrig"))
-    except ImportError:
-        pass
-    return rigs
-
-
-@pytest.fixture(scope="module", params=_rigs())
-def rig(request):
-    if request.param == "test":
-        return load_test_rig()
-    from avatarbooth.rig import load_rig
-
-    return load_rig()
+@pytest.fixture(scope="module")
+def rig(template_rig):
+    return template_rig
 
 
 def _inputs(rig, seed=3):
@@ -324,8 +309,7 @@ def test_head_keeps_metric_size(rig, tmp_path):
         d_fit = np.linalg.norm(eyes_fit[0] - eyes_fit[1])
         err = abs(np.linalg.norm(eyes[0] - eyes[1]) - d_fit)
         assert err < 0.5 * d_fit * (1 - b.scale) or h > 1.9   # the uncompensated error is d·(1 − s)
-        if not isinstance(rig, StandInRig):
-            assert err < 0.003
+        assert err < 0.003
         P = _head_points(rig, b.vertices)
         rms = np.sqrt((((P - P.mean(0)) - (P_fit - P_fit.mean(0))) ** 2).sum(1).mean())
         assert abs(rms - b.head_rms_m) < 1e-5 and rms < 0.004
@@ -436,8 +420,8 @@ def test_own_checks_pass_and_catch_breakage(exported):
     for k in ("glb", "vrm"):
         checks = avatar_checks(Path(res.files[k]).read_bytes(), expect_vrm=k == "vrm")
         assert all(c["ok"] for c in checks if c["severity"] == "error"), [c for c in checks if not c["ok"]]
-        if k == "vrm" and isinstance(rig, StandInRig):
-            # the stand-in rig's gaze units move the eyes the way their ARKit names say
+        if k == "vrm":
+            # the rig's gaze units move the eyes the way their ARKit names say
             assert {c["check"]: c["ok"] for c in checks}["vrm_gaze_directions"] is True
     # a file whose targetNames were dropped, and one without extras, fail our checks
     from avatarbooth.gltf import glb as G
@@ -452,8 +436,7 @@ def test_own_checks_pass_and_catch_breakage(exported):
 
 
 @pytest.mark.parametrize("case", ["texture_size", "weights_names", "weights_nan", "height"])
-def test_bad_input_names_the_capture(case, tmp_path):
-    rig = load_test_rig()
+def test_bad_input_names_the_capture(case, tmp_path, rig):
     w, v, tex = _inputs(rig)
     kw = dict(face_weights=w, body_weights=v, height_m=1.7, face_texture=tex)
     if case == "texture_size":
@@ -477,14 +460,13 @@ def test_bad_input_names_the_capture(case, tmp_path):
 def test_export_command_bad_input_is_one_clear_line(argv, says, tmp_path, capsys):
     from avatarbooth.cli import main
 
-    assert main(["stage", "export", "--test-rig", "--out", str(tmp_path)] + argv) == 1
+    assert main(["stage", "export", "--out", str(tmp_path)] + argv) == 1
     err = capsys.readouterr().err
     assert says in err and "Traceback" not in err
     assert not (tmp_path / "demo").exists()
 
 
-def test_out_dir_may_be_the_capture_folder(tmp_path):
-    rig = load_test_rig()
+def test_out_dir_may_be_the_capture_folder(tmp_path, rig):
     w, v, tex = _inputs(rig)
     files = _export(rig, "c9", w, v, 1.7, 63.0, tex, tmp_path / "c9").files
     assert Path(files["glb"]) == tmp_path / "c9" / "avatar.glb"

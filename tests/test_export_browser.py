@@ -19,19 +19,8 @@ def _browser_installed():
     assert ok, why
 
 
-def _rig():
-    try:
-        from avatarbooth.rig import load_rig
-
-        return load_rig()
-    except ImportError:
-        from avatarbooth.gltf.testrig import load_test_rig
-
-        return load_test_rig()
-
-
-def test_three_vrm_loads_poses_and_animates(tmp_path):
-    rig = _rig()
+def test_three_vrm_loads_poses_and_animates(tmp_path, template_rig):
+    rig = template_rig
     rng = np.random.default_rng(11)
     files = export_avatar(rig, "browser-1", rng.uniform(0.3, 0.7, len(rig.face_names)),
                              rng.uniform(0, 0.5, len(rig.body_names)), 1.72, 63.0,

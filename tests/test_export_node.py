@@ -15,7 +15,6 @@ from avatarbooth.messages import BodyShape, FaceShape, FaceTexture  # noqa: E402
 from avatarbooth.runtime import StageFailure  # noqa: E402
 from avatarbooth.runtime.testing import InlineNode  # noqa: E402
 
-from avatarbooth.gltf.testrig import load_test_rig  # noqa: E402
 from avatarbooth.nodes.exporter.node import Exporter
 
 
@@ -35,12 +34,12 @@ def _msgs(rig, size=1024, face_names=None):
 
 
 @pytest.fixture(scope="module")
-def node(tmp_path_factory):
+def node(tmp_path_factory, template_rig):
     out = tmp_path_factory.mktemp("node-out")
     store = tmp_path_factory.mktemp("store")
     (store / "cap-n1").mkdir()
     (store / "cap-n1" / "capture.json").write_text(json.dumps({"capture_id": "cap-n1", "subject": "Ada"}))
-    n = InlineNode(Exporter, {"out_dir": str(out), "rig": load_test_rig(), "store": str(store)})
+    n = InlineNode(Exporter, {"out_dir": str(out), "rig": template_rig, "store": str(store)})
     yield n, out
     n.close()
 
@@ -58,8 +57,8 @@ def test_node_exports_and_reports(node):
     assert "cap-n1" in [a["capture_id"] for a in idx["avatars"]]
 
 
-def test_node_helmet_param(tmp_path):
-    rig = load_test_rig()
+def test_node_helmet_param(tmp_path, template_rig):
+    rig = template_rig
     n = InlineNode(Exporter, {"out": str(tmp_path), "rig": rig, "helmet": "false"})
     [ready] = n.run(_msgs(rig), capture_id="cap-bare")
     assert json.loads(Path(ready.files["json"]).read_text())["helmet"] is False

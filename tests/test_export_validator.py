@@ -13,7 +13,6 @@ import pytest
 
 from avatarbooth.gltf import glb as G
 
-from avatarbooth.gltf.testrig import load_test_rig
 from avatarbooth.gltf.validate import khronos_available, validate_files
 from avatarbooth.nodes.exporter.export import export_avatar
 
@@ -24,30 +23,18 @@ def _khronos_validator_installed():
     assert ok, why
 
 
-def _rigs():
-    out = [load_test_rig]
-    try:
-        from avatarbooth.rig import load_rig
-
-        out.append(load_rig)
-    except ImportError:
-        pass
-    return out
-
-
 @pytest.fixture(scope="module")
-def files(tmp_path_factory):
+def files(tmp_path_factory, template_rig):
     out = tmp_path_factory.mktemp("val")
     paths = []
-    for r, loader in enumerate(_rigs()):
-        rig = loader()
-        rng = np.random.default_rng(r)
-        for helmet in (True, False):
-            w = rng.uniform(0, 1, len(rig.face_names))
-            v = rng.uniform(0, 1, len(rig.body_names))
-            files = export_avatar(rig, f"r{r}-h{int(helmet)}", w, v, 1.62 + 0.2 * helmet, 61.0,
-                                     rig.reference_texture(), out, helmet=helmet, skin_tone=(70, 120, 190))
-            paths += [files["glb"], files["vrm"]]
+    rig = template_rig
+    rng = np.random.default_rng(1)
+    for helmet in (True, False):
+        w = rng.uniform(0, 1, len(rig.face_names))
+        v = rng.uniform(0, 1, len(rig.body_names))
+        files = export_avatar(rig, f"r1-h{int(helmet)}", w, v, 1.62 + 0.2 * helmet, 61.0,
+                              rig.reference_texture(), out, helmet=helmet, skin_tone=(70, 120, 190))
+        paths += [files["glb"], files["vrm"]]
     return paths
 
 

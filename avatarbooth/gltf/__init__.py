@@ -8,7 +8,6 @@
 - `names`: morph target names consumers expect, the CMU → VRM bone map, expression presets.
 - `validate`: Khronos glTF Validator (Node.js, tools/js) + our own avatar checks.
 - `browser`: three.js + @pixiv/three-vrm in headless Chromium as a real consumer.
-- `testrig`: a small stand-in rig with the rig API, for tests and `--test-rig`.
 
 The stage function, node and commands live in `avatarbooth.nodes.exporter`.
 """

@@ -15,17 +15,13 @@ from .export import EXPORT_BUDGET_S, ExportError, MAX_FILE_BYTES, _TEMPLATES, ex
 # commands
 
 def _load_rig(args):
-    """The template rig (or the stand-in with --test-rig); ExportError when it does not load."""
-    if getattr(args, "test_rig", False):
-        from avatarbooth.gltf.testrig import load_test_rig
-
-        return load_test_rig()
+    """The template rig (assets/rig); ExportError when it does not load."""
     from avatarbooth.rig import RigError, load_rig
 
     try:
         return load_rig()
     except RigError as exc:
-        raise ExportError(f"{exc}; or use --test-rig for the stand-in rig") from None
+        raise ExportError(str(exc)) from None
 
 
 def _json_arg(value: str, option: str):
@@ -186,7 +182,6 @@ def register(subparsers) -> None:
     p.add_argument("--face-texture", help="1024² PNG/JPEG in the rig's face layout (default: the reference texture)")
     p.add_argument("--no-helmet", action="store_true")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--test-rig", action="store_true", help="use the small stand-in rig (avatarbooth.gltf.testrig)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_export)
 
@@ -199,6 +194,5 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("bench-export", help="time avatar exports against the 0.15 s budget")
     p.add_argument("-n", type=int, default=20)
     p.add_argument("--no-helmet", action="store_true")
-    p.add_argument("--test-rig", action="store_true")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
