@@ -10,7 +10,6 @@ import pytest
 cv2 = pytest.importorskip("cv2")
 
 from avatarbooth.likeness.metrics import colour_seam
-from avatarbooth.nodes.texture_builder.layout import StandInRig
 from avatarbooth.nodes.texture_builder.node import _drawn_face
 from avatarbooth.nodes.texture_builder.plan import build_texture_plan
 from avatarbooth.nodes.texture_builder.stage import build_face_texture
@@ -20,8 +19,8 @@ from tests.test_texture_builder import ASTRONAUT_POINTS
 
 
 @pytest.fixture(scope="module")
-def rig():
-    return StandInRig()
+def rig(template_rig):
+    return template_rig
 
 
 def texture_id(rig) -> np.ndarray:
@@ -31,9 +30,9 @@ def texture_id(rig) -> np.ndarray:
     return np.ascontiguousarray(face_id_texture(rig)[..., ::-1])
 
 
-def shaded_face(size: int = 400, tone=(120, 150, 200), edge_gain: float = 0.75):
+def shaded_face(p_ref, size: int = 400, tone=(120, 150, 200), edge_gain: float = 0.75):
     """A drawn face whose skin darkens toward the face's outline (a photo's shading)."""
-    img, pts = _drawn_face(size)
+    img, pts = _drawn_face(p_ref, size)
     img[(img == (120, 150, 200)).all(-1)] = tone
     c = pts[27:36].mean(0)
     r = np.linalg.norm(pts[0:17] - c, axis=1).mean()
@@ -52,7 +51,7 @@ def test_fade_ramp_is_one_at_the_edge_and_zero_inside():
 
 
 def test_feathered_band_removes_the_colour_seam(rig):
-    crop, pts = shaded_face()
+    crop, pts = shaded_face(rig.p_ref, edge_gain=0.65)
     seams = {}
     idm = texture_id(rig)     # the same bands either side of the face for both textures
     for feather in (0.0, FADE_FRACTION):
@@ -63,9 +62,8 @@ def test_feathered_band_removes_the_colour_seam(rig):
     assert seams[FADE_FRACTION] < 0.8 * seams[0.0]   # faded toward the tone over the band
 
 
-def test_smiling_mouth_is_painted_with_lip_colour():
+def test_smiling_mouth_is_painted_with_lip_colour(rig):
     skdata = pytest.importorskip("skimage.data")
-    rig = StandInRig()
     img = cv2.cvtColor(skdata.astronaut(), cv2.COLOR_RGB2BGR)
     x0, y0 = 120, 20
     crop, pts = np.ascontiguousarray(img[y0:260, x0:340]), ASTRONAUT_POINTS - [x0, y0]
@@ -87,7 +85,7 @@ def test_smiling_mouth_is_painted_with_lip_colour():
 
 
 def test_closed_mouth_is_left_alone(rig):
-    crop, pts = _drawn_face()
+    crop, pts = _drawn_face(rig.p_ref)
     assert not mouth_needs_fill(pts)
     assert not build_face_texture(crop, pts, rig).mouth_filled
 
@@ -116,23 +114,25 @@ def test_body_texture_skin_takes_the_subject_tone():
     np.testing.assert_array_equal(out[50, 50], body[50, 50])  # the suit keeps its colour
 
 
-class _RigWithDrawnBrow(StandInRig):
-    """The stand-in layout whose I_ref has a dark brow drawn where the subject's face never goes."""
+def _with_drawn_brow(rig):
+    """The rig with a dark brow drawn into I_ref where the subject's face never goes."""
+    import copy
 
-    def reference_texture(self):
-        ref = np.array(super().reference_texture())
-        cv2.line(ref, (200, 20), (300, 20), (40, 50, 70), 12)   # above the forehead, beyond the mask
-        return ref
+    ref = np.array(rig.reference_texture())
+    cv2.line(ref, (300, 20), (400, 20), (40, 50, 70), 12)   # above the forehead, beyond the mask
+    drawn = copy.copy(rig)
+    drawn.reference_texture = ref.copy
+    return drawn
 
 
-def test_template_features_do_not_show_beside_the_face():
-    rig = _RigWithDrawnBrow()
+def test_template_features_do_not_show_beside_the_face(template_rig):
+    rig = _with_drawn_brow(template_rig)
     plan = build_texture_plan(rig)
-    assert plan.mask[20, 250] < 0.01                       # the drawn brow lies outside the face
+    assert plan.mask[20, 350] < 0.01                       # the drawn brow lies outside the face
     colour = (90, 120, 170)
-    img, pts = _drawn_face()
+    img, pts = _drawn_face(rig.p_ref)
     img[(img == (120, 150, 200)).all(-1)] = colour
     tex = build_face_texture(img, pts, rig, plan=plan).image
-    np.testing.assert_allclose(tex[20, 250], tex[20, 170], atol=3)   # skin of the subject's tone
+    np.testing.assert_allclose(tex[20, 350], tex[20, 280], atol=3)   # skin of the subject's tone
     paper = build_face_texture(img, pts, rig, plan=plan, skin_blend=0.0).image
-    assert np.abs(paper[20, 250].astype(int) - tex[20, 170]).max() > 30   # Eq. 1 alone keeps it
+    assert np.abs(paper[20, 350].astype(int) - tex[20, 280]).max() > 30   # Eq. 1 alone keeps it

@@ -36,7 +36,7 @@ def head_scale_mapping(rig):
     """(scale_of_weight, weight_of_scale) for the rig's `head_size` shape (§5.3.1).
 
     The rig's own mapping (CONTRACTS.md: `head_size_scale(w) -> s`, `head_size_weight(s) -> w`;
-    the real rig has s(w) = 1 + (w − 0.5), the stand-in rig its own).
+    the template rig has s(w) = 1 + (w − 0.5)).
     """
     return (lambda w: float(rig.head_size_scale(w))), (lambda s: float(rig.head_size_weight(s)))
 

@@ -3,17 +3,6 @@ from __future__ import annotations
 
 from avatarbooth.rig.spec import ARKIT_NAMES, VISEME_NAMES
 
-#: the 31-joint CMU motion-capture skeleton, parent before child
-CMU_JOINTS = [
-    "Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase",
-    "RHipJoint", "RightUpLeg", "RightLeg", "RightFoot", "RightToeBase",
-    "LowerBack", "Spine", "Spine1", "Neck", "Neck1", "Head",
-    "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "LeftFingerBase", "LeftHandIndex1", "LThumb",
-    "RightShoulder", "RightArm", "RightForeArm", "RightHand", "RightFingerBase", "RightHandIndex1", "RThumb",
-]
-CMU_PARENTS = [-1, 0, 1, 2, 3, 4, 0, 6, 7, 8, 9, 0, 11, 12, 13, 14, 15,
-               13, 17, 18, 19, 20, 21, 20, 13, 24, 25, 26, 27, 28, 27]
-
 #: the rig's joint names (MakeHuman's cmu_mb rig) that differ from the CMU motion-capture
 #: skeleton's: MakeHuman calls the index finger's first joint `*HandFinger1`, CMU's BVH files
 #: (and retargeting tools reading them) call it `*HandIndex1`. The exporter writes CMU names.
@@ -51,17 +40,12 @@ VRM_REQUIRED_BONES = [
 ]
 
 #: the 15 visemes and 52 ARKit face units, named and ordered as the rig builds them
-#: (one list, in avatarbooth.rig.build, so the exporter and the rig cannot drift apart)
+#: (one list, in avatarbooth.rig.spec, so the exporter and the rig cannot drift apart)
 VISEMES = [f"viseme_{v}" for v in VISEME_NAMES]
 ARKIT = list(ARKIT_NAMES)
 ANIM_NAMES = VISEMES + ARKIT
 assert len(ANIM_NAMES) == 67 and len(set(ANIM_NAMES)) == 67
 
-#: stand-in face identity names (the real rig has its own; one of them is `head_size`)
-FACE_NAMES = ["head_size", "head_width", "head_height", "face_width", "jaw_width", "chin_height",
-              "eye_separation", "eye_height", "eye_size", "nose_width", "nose_length",
-              "nose_height", "mouth_width", "mouth_height", "brow_height"]
-BODY_NAMES = ["torso_upper", "torso_middle", "torso_lower", "female"]
 
 #: VRM expression presets → [(morph name, weight)] (VRMC_vrm expressions.md)
 VRM_PRESETS = {

@@ -3,9 +3,7 @@
 The photos are made from scikit-image's public-domain astronaut photo (Eileen Collins, NASA),
 upscaled by rendering it as a flat picture at head height into both 3456×5184 station cameras
 with sensor-like grain (σ = 6 grey levels) and JPEG-encoding at quality 92, so the file has a
-DSLR JPEG's size (several MB) and decode cost. The face fit
-runs on the template rig when it is installed, else on a random stand-in rig of the same size
-(the fit's cost depends only on the 68 landmarks and 15 weights).
+DSLR JPEG's size (several MB) and decode cost. The face fit runs on the template rig.
 """
 from __future__ import annotations
 

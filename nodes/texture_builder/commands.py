@@ -45,7 +45,7 @@ def cmd_texture(args) -> int:
     except LandmarkError as exc:
         return command_error(f"{args.capture_dir}: {exc}")
     try:
-        rig = load_texture_rig("stand-in" if args.stand_in_rig else None)
+        rig = load_texture_rig()
         res = build_face_texture(sl.crop, sl.crop_points, rig, debug=bool(args.debug), **_texture_opts(args))
     except TextureError as exc:
         return command_error(f"{args.capture_dir}: {exc}")
@@ -127,7 +127,7 @@ def cmd_bench_texture(args) -> int:
     """``avatarbooth bench texture``: warp + composite + inpaint timings vs budget and paper."""
     try:
         crop, pts, name = _capture_face(args.capture) if args.capture else _test_face(args.image)
-        rig = load_texture_rig("stand-in" if args.stand_in_rig else None)
+        rig = load_texture_rig()
     except TextureError as exc:
         return command_error(str(exc))
     t0 = time.perf_counter()
@@ -186,7 +186,7 @@ def cmd_eval_texture(args) -> int:
     import glob
 
     try:
-        rig = load_texture_rig("stand-in" if args.stand_in_rig else None)
+        rig = load_texture_rig()
     except TextureError as exc:
         return command_error(str(exc))
     plan = texture_plan(rig, args.kind, args.grid_step)
@@ -281,7 +281,6 @@ def register(subparsers) -> None:
         p.add_argument("--no-highlights", action="store_true", help="keep the eye highlights")
         p.add_argument("--skin-blend", type=float, default=1.0,
                        help="0..1: recolour I_ref's skin outside the mask toward the subject's tone (0 = paper Eq. 1)")
-        p.add_argument("--stand-in-rig", action="store_true", help="use the built-in stand-in layout instead of the rig")
         p.add_argument("--json", action="store_true", help="print one JSON object")
 
     p = subparsers.add_parser("texture", help="build a capture's 1024² face texture (paper §5.1)")

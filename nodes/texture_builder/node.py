@@ -8,7 +8,7 @@ import numpy as np
 from avatarbooth.runtime import Node, StageFailure
 from .control_points import SEGMENTS
 from .errors import TextureError
-from .layout import MEAN_SHAPE_1024, load_texture_rig
+from .layout import load_texture_rig
 from .plan import texture_plan
 from .png import encode_png
 from .stage import build_face_texture
@@ -27,12 +27,12 @@ class TextureBuilder(Node):
     outputs = ["FaceTexture"]
 
     def setup(self):
-        self.rig = load_texture_rig(self.params.get("rig"))
+        self.rig = load_texture_rig()
         self.opts = {k: self.params[k] for k in OPTION_KEYS if k in self.params}
         self.plan = texture_plan(self.rig, self.opts.get("kind", "affine"), self.opts.get("grid_step", 8),
                                  self.opts.get("alpha", 1.0))
         # warm-up on a drawn face so the first capture does not pay for first-touch allocations
-        crop, pts = _drawn_face()
+        crop, pts = _drawn_face(self.rig.p_ref)
         build_face_texture(crop, pts, self.rig, plan=self.plan)
 
     def process(self, inputs, ctx):
@@ -56,12 +56,16 @@ class TextureBuilder(Node):
                             timings_ms={k: round(float(v), 3) for k, v in timings.items()})]
 
 
-def _drawn_face(size: int = 400) -> tuple[np.ndarray, np.ndarray]:
-    """A flat skin-coloured crop with the contours of :data:`MEAN_SHAPE_1024` drawn in (warm-up)."""
+def _drawn_face(p_ref: np.ndarray, size: int = 400) -> tuple[np.ndarray, np.ndarray]:
+    """A flat skin-coloured (size, size, 3) uint8 BGR crop with the contours of the layout's
+    landmarks ``p_ref`` (68, 2) drawn in, the jaw half the crop wide, and those points (68, 2)
+    crop px (a warm-up face, and a face of known landmarks for the tests)."""
     import cv2
 
+    p_ref = np.asarray(p_ref, np.float64)
+    centre = (p_ref.min(0) + p_ref.max(0)) / 2
+    pts = (p_ref - centre) * (0.5 * size / (p_ref[16, 0] - p_ref[0, 0])) + size / 2
     img = np.full((size, size, 3), (120, 150, 200), np.uint8)
-    pts = (MEAN_SHAPE_1024 - 512) * (size / 1024 * 0.8) + size / 2
     for a, b in SEGMENTS:
         cv2.line(img, tuple(np.round(pts[a]).astype(int)), tuple(np.round(pts[b]).astype(int)), (40, 50, 70), 2)
     return img, pts
