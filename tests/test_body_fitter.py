@@ -1,4 +1,5 @@
-"""Tests of the depth-based body fit (paper §5.3.1) on synthetic depth maps of our own making."""
+"""Tests of the depth-based body fit (paper §5.3.1) on synthetic depth maps of our own making
+(the template rig rendered into the depth camera, and flat boxes)."""
 from __future__ import annotations
 
 import sys
@@ -18,12 +19,12 @@ from avatarbooth.nodes.body_fitter.stage import BodyFit, fit_body_shape
 from avatarbooth.nodes.body_fitter.torso import eq4_weight
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_body_synth import depth_capture, fake_rig, true_top
+from test_body_synth import depth_capture, true_top
 
 
 @pytest.fixture(scope="module")
-def rig():
-    return fake_rig()
+def rig(template_rig):
+    return template_rig
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from avatarbooth.nodes.body_fitter.node import BodyFitter
 from avatarbooth.runtime import StageFailure
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from test_body_synth import depth_capture, fake_rig  # noqa: E402
+from test_body_synth import depth_capture  # noqa: E402
 
 testing = importlib.import_module("avatarbooth.runtime.testing")
 messages = importlib.import_module("avatarbooth.messages")
@@ -34,16 +34,15 @@ def face():
 
 @pytest.fixture(scope="module")
 def node():
-    mp = pytest.MonkeyPatch()
-    mp.setattr(body_node, "_load_rig", fake_rig)
     n = testing.InlineNode(BodyFitter, params={"body_presets": PRESETS, "limits": {"max_lateral_m": 0.2}})
     yield n
     n.close()
-    mp.undo()
 
 
 def depth_msg(height=1.75, **kw):
-    d, bg, cam = depth_capture(fake_rig(), height, **kw)
+    from avatarbooth.rig import load_rig   # cached: the rig the node loaded
+
+    d, bg, cam = depth_capture(load_rig(), height, **kw)
     return messages.DepthFrame(depth=d, background=bg, depth_camera=cam.to_dict(), serial="test")
 
 
@@ -122,7 +121,6 @@ def test_no_face_in_crop_gives_advice(node, face):
     assert any(q["check"] == "gender_face" and not q["ok"] for q in shape.qa)
 
 
-def test_bad_preset_in_launch_file_is_reported_at_setup(monkeypatch):
-    monkeypatch.setattr(body_node, "_load_rig", fake_rig)
+def test_bad_preset_in_launch_file_is_reported_at_setup():
     with pytest.raises(BodyFitError, match="height_m"):
         testing.InlineNode(BodyFitter, params={"body_presets": {"x": {"weights": {}}}})
