@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from avatarbooth.nodes.body_fitter.limits import BODY_WEIGHT_NAMES, BodyFitError
-from avatarbooth.nodes.body_fitter import node as body_node
 from avatarbooth.nodes.body_fitter.node import BodyFitter
 from avatarbooth.runtime import StageFailure
 

@@ -4,9 +4,12 @@ vertex table's bookkeeping (split vertices, rows, triangles).
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
-from .makehuman import BaseMesh
-from .spec import BODY
+
+from .makehuman import BaseMesh, _read_gray
+from .spec import BODY, LANDMARKS_HM08, MPFB, TEETH, TONGUE
 
 def jaw_silhouette_landmarks(verts_dm: np.ndarray, landmarks: np.ndarray, head_bone_w: np.ndarray,
                              ears: np.ndarray, mirror: np.ndarray, visible: np.ndarray,
@@ -126,3 +129,165 @@ def _row_for(source: np.ndarray, v: int, sl: dict, prefer: str = "head") -> int:
 
 def _rows_of(source: np.ndarray, verts: np.ndarray, sl: dict) -> np.ndarray:
     return np.nonzero(np.isin(source, verts))[0]
+
+
+# ----------------------------------------------------------------------------------------
+# the build's steps: the head region, the split at UV seams, the vertex table
+# ----------------------------------------------------------------------------------------
+
+#: the parts of the vertex table, in its order
+PARTS_ORDER = ("body", "head", "teeth", "tongue", "eye_right", "eye_left", "helmet")
+
+
+def _uv_values(uv: np.ndarray, img: np.ndarray) -> np.ndarray:
+    """Values (M,) of a grey image (H, W) float at OBJ texture coordinates uv (M, 2) (v up)."""
+    return _sample(img, uv[:, 0] * img.shape[1] - 0.5, (1 - uv[:, 1]) * img.shape[0] - 0.5)
+
+
+@dataclass
+class HeadRegion:
+    """Which body quads carry the face texture (§4.1), and the landmarks and mouth cavity.
+
+    quads (Q, 4) hm08 body quads, quad_uvs (Q, 4) their OBJ UV indices; in_head (Q,) bool the
+    face-textured quads; landmarks (68,) the hm08 vertex of each iBUG landmark; cavity (N,) bool
+    the mouth-cavity vertices."""
+    quads: np.ndarray
+    quad_uvs: np.ndarray
+    in_head: np.ndarray
+    landmarks: np.ndarray
+    cavity: np.ndarray
+
+
+def head_region(b, fmid_a: np.ndarray) -> HeadRegion:
+    """The head part: quads inside the artist face mask (in body-UV space), outside the mouth
+    cavity, mostly bound to the head, facing the front on the w = 0.5 face ``fmid_a`` (N, 3) dm;
+    every landmark vertex keeps the quads around it (it must carry face-texture UVs, p_ref).
+    ``b``: the :class:`~avatarbooth.rig.base_body.BaseBody`."""
+    wheel, base, W = b.wheel, b.base, b.weights
+    n_all = len(base.verts)
+    jHead = b.head_joint
+    keep_faces_body = np.all(base.faces <= BODY[1], axis=1)
+    mouth_mask_img = _read_gray(wheel, MPFB + "textures/mpfb_inside-mouth.jpg")
+    fq = base.faces[keep_faces_body]
+    fu = base.face_uvs[keep_faces_body]
+    corner_uv = base.uvs[fu]  # (Q, 4, 2)
+    head_w = W[:, jHead] + W[:, b.skel.names.index("Neck1")]
+    pq = fmid_a[fq]
+    nq = np.cross(pq[:, 2] - pq[:, 0], pq[:, 3] - pq[:, 1])
+    ears = _uv_values(corner_uv.reshape(-1, 2), _read_gray(wheel, MPFB + "textures/mpfb_ears.jpg")).reshape(-1, 4).mean(1)
+    cand = np.all(head_w[fq] > 0.3, axis=1)
+    v_ears = np.zeros(n_all)
+    v_ears[base.faces.ravel()] = _uv_values(base.uvs[base.face_uvs.ravel()],
+                                            _read_gray(wheel, MPFB + "textures/mpfb_ears.jpg"))
+    visible = front_visible_vertices(fmid_a, fq[cand], n_all)
+    lm_hm08 = jaw_silhouette_landmarks(fmid_a, np.array(LANDMARKS_HM08), W[:, jHead], v_ears, base.mirror,
+                                       visible)
+    visible[lm_hm08] = True   # lid-margin landmarks sit on the silhouette
+    vmouth = np.zeros(n_all)
+    vmouth[base.faces.ravel()] = _uv_values(base.uvs[base.face_uvs.ravel()], mouth_mask_img)
+    cavity_v = mouth_cavity_vertices(fmid_a, lm_hm08, vmouth, visible)
+    in_head = ((ears < 0.3) & np.all(visible[fq], axis=1) & np.all(head_w[fq] > 0.5, axis=1)
+               & (nq[:, 2] > 0.05 * np.linalg.norm(nq, axis=1)))
+    in_head = _clean_region(fq, in_head, n_all)
+    in_head |= np.any(np.isin(fq, lm_hm08), axis=1) & np.all(head_w[fq] > 0.3, axis=1)
+    return HeadRegion(fq, fu, in_head, lm_hm08, cavity_v)
+
+
+@dataclass
+class PartSources:
+    """The hm08 vertex of each vertex of the mesh parts and their local triangles: the body split
+    at its UV seams (one vertex per hm08 vertex and OBJ UV, ``body_uvi`` the UV index), the head
+    one vertex per hm08 vertex (its UVs are the face layout's), teeth and tongue."""
+    body_src: np.ndarray
+    body_uvi: np.ndarray
+    body_tris: np.ndarray
+    head_src: np.ndarray
+    head_tris: np.ndarray
+    teeth_src: np.ndarray
+    teeth_tris: np.ndarray
+    tongue_src: np.ndarray
+    tongue_tris: np.ndarray
+
+    @property
+    def src_all(self) -> np.ndarray:
+        """(Vm,) the hm08 vertex of each mesh row (body, head, teeth, tongue)."""
+        return np.concatenate([self.body_src, self.head_src, self.teeth_src, self.tongue_src])
+
+
+def split_parts(base: BaseMesh, region: HeadRegion) -> PartSources:
+    """The mesh parts' vertices and triangles (see :class:`PartSources`)."""
+    fq, fu, in_head = region.quads, region.quad_uvs, region.in_head
+    body_q, body_quv = fq[~in_head], fu[~in_head]
+    head_q = fq[in_head]
+    key = body_q.astype(np.int64) * 100000 + body_quv
+    ukeys, inv = np.unique(key.ravel(), return_inverse=True)
+    body_src = (ukeys // 100000).astype(np.int64)
+    body_uvi = (ukeys % 100000).astype(np.int64)
+    body_tris_local = _quads_to_tris(inv.reshape(-1, 4))
+    head_src, hinv = np.unique(head_q.ravel(), return_inverse=True)
+    head_tris_local = _quads_to_tris(hinv.reshape(-1, 4))
+
+    def helper_faces(lo, hi):
+        sel = np.all((base.faces >= lo) & (base.faces <= hi), axis=1)
+        q = base.faces[sel]
+        src, qi = np.unique(q.ravel(), return_inverse=True)
+        return src, _quads_to_tris(qi.reshape(-1, 4))
+
+    teeth_src, teeth_tris_local = helper_faces(*TEETH)
+    tongue_src, tongue_tris_local = helper_faces(*TONGUE)
+    return PartSources(body_src, body_uvi, body_tris_local, head_src, head_tris_local,
+                       teeth_src, teeth_tris_local, tongue_src, tongue_tris_local)
+
+
+@dataclass
+class VertexTable:
+    """The rig's vertex table: body | head | teeth | tongue | eye_right | eye_left | helmet.
+
+    n: V; sl: part → slice of rows; starts (8,) the parts' first rows; tris: part → (T, 3)
+    triangles in table rows; source (V,) int64 the hm08 vertex of each row (−1 for eyes and
+    helmet); src_all (Vm,) the hm08 vertex of the mesh rows; neutral (V, 3) F0 in metres (the
+    head not yet scaled to head_size w = 0)."""
+    n: int
+    sl: dict
+    starts: np.ndarray
+    tris: dict
+    source: np.ndarray
+    src_all: np.ndarray
+    neutral: np.ndarray
+
+
+def vertex_table(parts: PartSources, neutral_mesh: np.ndarray, eyes, helmet_v: np.ndarray,
+                 helmet_t: np.ndarray) -> VertexTable:
+    """The vertex table of the mesh parts (their F0 ``neutral_mesh`` (Vm, 3) m), the eyeballs
+    (:class:`~avatarbooth.rig.eyeballs.Eyeballs`) and the helmet (vertices, triangles)."""
+    counts = [len(parts.body_src), len(parts.head_src), len(parts.teeth_src), len(parts.tongue_src),
+              len(eyes.verts["right"]), len(eyes.verts["left"]), len(helmet_v)]
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    V = int(starts[-1])
+    sl = {n: slice(int(starts[i]), int(starts[i + 1])) for i, n in enumerate(PARTS_ORDER)}
+    neutral = np.zeros((V, 3))
+    neutral[:sl["tongue"].stop] = neutral_mesh
+    neutral[sl["eye_right"]] = eyes.verts["right"]
+    neutral[sl["eye_left"]] = eyes.verts["left"]
+    neutral[sl["helmet"]] = helmet_v
+    src_all = parts.src_all
+    source = -np.ones(V, dtype=np.int64)
+    source[:sl["tongue"].stop] = src_all
+    tris = {
+        "body": parts.body_tris + starts[0], "head": parts.head_tris + starts[1],
+        "teeth": parts.teeth_tris + starts[2], "tongue": parts.tongue_tris + starts[3],
+        "eye_right": eyes.tris["right"] + starts[4], "eye_left": eyes.tris["left"] + starts[5],
+        "helmet": helmet_t + starts[6],
+    }
+    return VertexTable(V, sl, starts, tris, source, src_all, neutral)
+
+
+def landmark_rows(table: VertexTable, lm_hm08: np.ndarray) -> np.ndarray:
+    """(68,) the head-part row of each landmark's hm08 vertex; ValueError when one is not on
+    the face-textured head."""
+    sl = table.sl
+    lm_rows = np.array([_row_for(table.source, v, sl, prefer="head") for v in lm_hm08])
+    outside = [i for i, r_ in enumerate(lm_rows) if not sl["head"].start <= r_ < sl["head"].stop]
+    if outside:
+        raise ValueError(f"landmarks {outside} are not on the face-textured head part")
+    return lm_rows

@@ -141,7 +141,7 @@ def rig_body_ratios(rig, camera: Camera, limits: BodyLimits | None = None,
 
 
 def _load_rig():
-    """The template rig (a seam for tests)."""
+    """The template rig (assets/rig)."""
     from avatarbooth.rig import load_rig
 
     return load_rig()
