@@ -370,15 +370,58 @@ def test_macro_weights_match_makehuman():
         0.7 * 0.2 * 0.4 * 0.6 * 0.6)
 
 
+def _assert_same_rig_files(built, committed, atol=1e-9):
+    """The files of two rig builds agree: every float array of rig.npz and every float of rig.json
+    within ``atol``, everything else (integer arrays, names, the PNGs, LICENSES.md) exactly.
+
+    Floats get a tolerance because another machine's BLAS (a different summation order in the
+    matrix products of the fits) changes their last bits, ~1e-13 m here; a change of the builder
+    moves them by far more. The hashes that follow the npz bytes (its rig.json "files" entry and
+    the version made from them) are left out for the same reason."""
+    names = sorted(p.name for p in built.iterdir())
+    assert names == sorted(p.name for p in committed.iterdir() if p.is_file() and p.name in names)
+    with np.load(built / "rig.npz") as x, np.load(committed / "rig.npz") as y:
+        assert sorted(x.files) == sorted(y.files)
+        for k in x.files:
+            assert x[k].dtype == y[k].dtype and x[k].shape == y[k].shape, k
+            if np.issubdtype(x[k].dtype, np.floating):
+                np.testing.assert_allclose(x[k], y[k], rtol=0, atol=atol, err_msg=k)
+            else:
+                np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+
+    def close(u, v, where):
+        if isinstance(u, float) or isinstance(v, float):
+            assert isinstance(u, (int, float)) and isinstance(v, (int, float)) and abs(u - v) <= atol, where
+        elif isinstance(u, dict):
+            assert sorted(u) == sorted(v), where
+            for k in u:
+                close(u[k], v[k], f"{where}.{k}")
+        elif isinstance(u, list):
+            assert len(u) == len(v), where
+            for i, (p, q) in enumerate(zip(u, v)):
+                close(p, q, f"{where}[{i}]")
+        else:
+            assert u == v, where
+
+    mu, mv = (json.loads((d / "rig.json").read_text()) for d in (built, committed))
+    for m in (mu, mv):
+        m.pop("version")
+        m["files"].pop("rig.npz")
+    close(mu, mv, "rig.json")
+    for f in names:
+        if f not in ("rig.npz", "rig.json"):
+            assert (built / f).read_bytes() == (committed / f).read_bytes(), f"{f} differs from assets/rig"
+
+
 @pytest.mark.slow
 def test_build_is_deterministic_and_matches_the_committed_rig(tmp_path, rig):
     wheel = anny_wheel_data().path
     a, b = tmp_path / "a", tmp_path / "b"
     build.build_rig(wheel, a, log=lambda *x: None)
     build.build_rig(wheel, b, log=lambda *x: None)
-    for f in sorted(p.name for p in a.iterdir()):
+    for f in sorted(p.name for p in a.iterdir()):   # one machine, twice: the same bytes
         assert (a / f).read_bytes() == (b / f).read_bytes(), f
-        assert (a / f).read_bytes() == (rig.asset_dir / f).read_bytes(), f"{f} differs from assets/rig"
+    _assert_same_rig_files(a, rig.asset_dir)
 
 
 def test_preview_renders_the_texture_and_a_face(tmp_path, rig):
