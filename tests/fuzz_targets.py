@@ -140,7 +140,7 @@ def bus():
 
 def reset_bus(b) -> None:
     """Forget what one input registered and stored, so inputs do not accumulate (RSS stays flat)."""
-    from avatarbooth.runtime.bus import LRUSet
+    from avatarbooth.runtime.durable import LRUSet
 
     b.workers.clear()
     b.groups.clear()

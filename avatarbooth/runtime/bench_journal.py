@@ -105,7 +105,8 @@ def in_flight_messages(i: int, photo_mb: float, rng) -> list:
 
 def replay_time(folder: Path, captures: int = 50, photo_mb: float = 2.0, groups: list | None = None) -> dict:
     """Journal ``captures`` in-flight captures with one bus, "crash" it, time a new bus's replay."""
-    from .bus import Bus, Stored
+    from .bus import Bus
+    from .durable import Stored
 
     groups = groups if groups is not None else station_groups()
     jdir = folder / "replay-journal"

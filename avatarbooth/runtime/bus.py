@@ -1,6 +1,7 @@
 """The bus: a broker that makes the station's work edges lose nothing (DESIGN.md Messages rule 4).
 
-Majordomo / Paranoid-Pirate style over ROUTER/DEALER (protocol in ``protocol.py``):
+Majordomo / Paranoid-Pirate style over ROUTER/DEALER (protocol in ``protocol.py``; replica groups,
+dispatch and redelivery in ``replicas.py``, the journal side in ``durable.py``):
 
 - A producer PUTs each output; the bus validates it strictly (without copying its frames),
   stores it, and ACKs. A malformed message is NACKed with the reason (and, when its envelope
@@ -45,42 +46,13 @@ from avatarbooth.messages import (TERMINAL_STATES, MessageError, StageError, dec
 
 from . import journal as J
 from . import protocol as P
-from .durable import Durable, Item, LRUSet, Stored  # noqa: F401 — Stored, LRUSet: part of the bus API
+from .durable import Durable, Item, LRUSet, Stored
 from .introspection import Introspection
-from .lifecycle import Lifecycle, pid_alive
+from .lifecycle import Lifecycle
+from .replicas import Group, Replicas
 
 
-class Group:
-    def __init__(self, name, inputs, join=True, window=1, join_deadline_s=None):
-        self.name = name
-        self.inputs = list(inputs)
-        self.join = bool(join) and "*" not in self.inputs
-        self.window = max(1, int(window))
-        self.join_deadline_s = join_deadline_s
-        self.queue: collections.deque[Item] = collections.deque()
-        self.workers: list[bytes] = []
-        self.pending: dict[str, dict] = {}
-        self.rr = 0
-        self.done = 0
-        self.redelivered = 0
-        self.failed = 0
-
-
-class Worker:
-    def __init__(self, key, info):
-        self.key = key
-        self.group = info.get("group") or info.get("node")
-        self.node = info.get("node", self.group)
-        self.replica = int(info.get("replica", 0))
-        self.pid = int(info.get("pid", 0))
-        self.window = max(1, int(info.get("window", 1)))
-        self.address = str(info.get("address", ""))
-        self.inflight: dict[bytes, Item] = {}
-        self.last_seen = time.time()
-        self.stats: dict = {}
-
-
-class Bus(Durable, Introspection):
+class Bus(Replicas, Durable, Introspection):
     def __init__(self, endpoints: dict, *, queue_bytes: int = 256 << 20, heartbeat_s: float = 1.0,
                  liveness: int = 3, join_deadline_s: float = 30.0, max_attempts: int = 3,
                  groups: list | None = None, hwm: int = 16, curve: dict | None = None, journal: dict | None = None):
@@ -129,60 +101,6 @@ class Bus(Durable, Introspection):
         self.hb.bind(endpoints["hb"])
         self.ctl.bind(endpoints["ctl"])
         self.pub.bind(endpoints["pub"])
-
-    # ------------------------------------------------------------------ groups and workers
-    def declare(self, name, inputs, join=True, window=1, join_deadline_s=None) -> Group:
-        g = self.groups.get(name)
-        if g is None:
-            g = self.groups[name] = Group(name, inputs, join, window, join_deadline_s)
-        elif inputs and list(inputs) != g.inputs:
-            g.inputs = list(inputs)
-            g.join = bool(join) and "*" not in g.inputs
-        return g
-
-    def consumers(self, schema: str) -> list[Group]:
-        return [g for g in self.groups.values() if schema in g.inputs or ("*" in g.inputs)]
-
-    def on_hello(self, key, info):
-        g = self.declare(info.get("group") or info["node"], info.get("inputs", []), info.get("join", True),
-                         info.get("window", 1), info.get("join_deadline_s"))
-        old = self.workers.get(key)
-        w = Worker(key, info)
-        if old is not None:
-            w.inflight = old.inflight
-        self.workers[key] = w
-        if key not in g.workers:
-            g.workers.append(key)
-        self._send(key, [P.WELCOME, json.dumps({"heartbeat_s": self.heartbeat_s}).encode()])
-
-    def drop_worker(self, key, why=""):
-        w = self.workers.pop(key, None)
-        if w is None:
-            return
-        g = self.groups.get(w.group)
-        if g and key in g.workers:
-            g.workers.remove(key)
-        # a replica presumed dead whose process still runs (a starved heartbeat on a loaded host) is
-        # not counted against the item's attempts; a vanished process is
-        counts = not (self.local and w.pid and pid_alive(w.pid))
-        for item in sorted(w.inflight.values(), key=lambda i: i.sent_at, reverse=True):
-            item.worker = None
-            item.attempts += 1 if counts else 0
-            if g is None:
-                self.release(item)
-            elif item.attempts >= self.max_attempts:
-                g.failed += 1
-                self.emit_error(item.parts[0], g.name, "exception",
-                                f"{g.name} stopped {item.attempts} times while processing this capture "
-                                f"(crash, kill or out of memory); see the {g.name} log, fix, then reprocess it")
-                self.done_items.add(item.id)
-                self.finished(item)
-            else:
-                g.redelivered += 1
-                g.queue.appendleft(item)
-        self.log("info", f"replica {w.node}[{w.replica}] pid {w.pid} gone ({why}); "
-                         f"{len(w.inflight)} item(s) redelivered")
-        w.inflight = {}
 
     # ------------------------------------------------------------------ storing and routing
     def hold(self, stored: Stored):
@@ -345,48 +263,13 @@ class Bus(Durable, Introspection):
             self.groups[item.group].done += 1
             self.finished(item)
 
-    def dispatch(self):
-        for g in self.groups.values():
-            if not g.queue or not g.workers:
-                continue
-            n = len(g.workers)
-            for _ in range(n * 4):
-                if not g.queue:
-                    break
-                sent = False
-                for i in range(n):
-                    key = g.workers[(g.rr + i) % n]
-                    w = self.workers.get(key)
-                    if w is None or len(w.inflight) >= w.window:
-                        continue
-                    item = g.queue.popleft()
-                    if item.id in self.done_items:
-                        self.release(item)
-                        sent = True
-                        break
-                    header = json.dumps({"parts": [len(s.frames) for s in item.parts], "attempt": item.attempts}).encode()
-                    frames = [P.WORK, item.id, header]
-                    for s in item.parts:
-                        frames.extend(s.frames)
-                    if self._send(key, frames):
-                        item.worker, item.sent_at = key, time.time()
-                        w.inflight[item.id] = item
-                        g.rr = (g.rr + i + 1) % n
-                    else:
-                        g.queue.appendleft(item)
-                        self.drop_worker(key, "unreachable")
-                    sent = True
-                    break
-                if not sent or not g.workers:
-                    break
-                n = len(g.workers)
-
     def check_liveness(self):
+        """Replicas whose heartbeats stopped, and joins past their deadline (which fail their capture)."""
+        self.drop_silent_workers()
+        self.expire_joins()
+
+    def expire_joins(self):
         now = time.time()
-        limit = self.liveness * self.heartbeat_s
-        for key, w in list(self.workers.items()):
-            if now - w.last_seen > limit:
-                self.drop_worker(key, f"no heartbeat for {now - w.last_seen:.1f} s")
         for g in self.groups.values():
             deadline = g.join_deadline_s or self.join_deadline_s
             for run_key, p in list(g.pending.items()):

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 from avatarbooth.messages import Heartbeat, encode, make_envelope
 
 if TYPE_CHECKING:   # the bus's replica record (bus.py imports this module)
-    from .bus import Worker
+    from .replicas import Worker
 
 
 class Introspection:
