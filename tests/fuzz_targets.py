@@ -220,26 +220,28 @@ PTP_DATASETS = ("decode_device_info", "decode_object_info", "decode_eos_prop_val
 def fuzz_ptp_dataset(data: bytes) -> None:
     """One byte choosing the dataset, then its bytes; event records' typed views are all read."""
     from avatarbooth.devices import ptp_codec as pc
+    from avatarbooth.devices import ptp_eos as pe
 
     if not data:
         return
     out = getattr(pc, PTP_DATASETS[data[0] % len(PTP_DATASETS)])(data[1:])
     for r in out if isinstance(out, list) else ():
-        if isinstance(r, pc.EventRecord):
+        if isinstance(r, pe.EventRecord):
             (r.prop, r.value, r.values, r.object_handle, r.object_size, r.object_format, r.object_name)
 
 
 def ptp_dataset_seeds() -> list[bytes]:
     from avatarbooth.devices import ptp_codec as pc
+    from avatarbooth.devices import ptp_eos as pe
     from avatarbooth.devices.sim_camera import eos60d_device_info
 
     info = pc.encode_device_info(eos60d_device_info("0311C0FFEE01"))
     oi = pc.encode_object_info(pc.ObjectInfo(0x10001, pc.OFC_EXIF_JPEG, 0, 1234, 0, 0, 0, 0, 3456, 5184, 24, 0, 0, 0, 0,
                                              "IMG_0001.JPG", "20260101T120000", "", ""))
-    events = pc.encode_eos_events([pc.prop_changed(pc.DPC.ISOSpeed, 0x48), pc.avail_list(pc.DPC.ISOSpeed, [0x48, 0x50]),
-                                   pc.object_added(0x90000001, 0x10001, 5000, "IMG_0001.JPG")])
-    return [b"\x00" + info, b"\x01" + oi, b"\x02" + pc.encode_eos_prop_value(pc.DPC.ImageFormat, pc.IMAGE_FORMAT_LARGE_FINE_JPEG),
-            b"\x03" + pc.IMAGE_FORMAT_LARGE_FINE_JPEG, b"\x04" + events]
+    events = pe.encode_eos_events([pe.prop_changed(pc.DPC.ISOSpeed, 0x48), pe.avail_list(pc.DPC.ISOSpeed, [0x48, 0x50]),
+                                   pe.object_added(0x90000001, 0x10001, 5000, "IMG_0001.JPG")])
+    return [b"\x00" + info, b"\x01" + oi, b"\x02" + pe.encode_eos_prop_value(pc.DPC.ImageFormat, pe.IMAGE_FORMAT_LARGE_FINE_JPEG),
+            b"\x03" + pe.IMAGE_FORMAT_LARGE_FINE_JPEG, b"\x04" + events]
 
 
 def ptp_container_seeds() -> list[bytes]:
@@ -311,8 +313,9 @@ def fuzz_ptp_transport(data: bytes) -> None:
 
 def ptp_transport_seeds() -> list[bytes]:
     from avatarbooth.devices import ptp_codec as pc
+    from avatarbooth.devices import ptp_eos as pe
 
-    events = pc.encode_eos_events([pc.prop_changed(pc.DPC.ISOSpeed, 0x48)])
+    events = pe.encode_eos_events([pe.prop_changed(pc.DPC.ISOSpeed, 0x48)])
     tid = 100
     return [join([pc.data(pc.OC.EOS_GetEvent, tid, events), pc.response(pc.RC.OK, tid)]),
             join([pc.data(pc.OC.EOS_GetEvent, tid, events) + pc.response(pc.RC.OK, tid)]),

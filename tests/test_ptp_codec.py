@@ -6,6 +6,7 @@ import struct
 import pytest
 
 from avatarbooth.devices import ptp_codec as pc
+from avatarbooth.devices import ptp_eos as pe
 from avatarbooth.devices.ptp_trace import read_packets, read_transactions
 
 TRACES = ["canon-eos60d-debug.log", "canon-eos-60d.debug.log"]
@@ -87,9 +88,9 @@ def test_property_packets(trace):
         if cmd.code != pc.OC.EOS_SetDevicePropValueEx:
             continue
         d = pc.decode_container(t.data)
-        prop, value = pc.decode_eos_prop_value(d.payload)
-        assert pc.encode_eos_prop_value(prop, value) == d.payload
-        assert pc.data(cmd.code, cmd.transaction_id, pc.encode_eos_prop_value(prop, value)) == t.data
+        prop, value = pe.decode_eos_prop_value(d.payload)
+        assert pe.encode_eos_prop_value(prop, value) == d.payload
+        assert pc.data(cmd.code, cmd.transaction_id, pe.encode_eos_prop_value(prop, value)) == t.data
         seen.append((prop, value, pc.decode_container(t.response).code))
     assert (pc.DPC.CaptureDestination, pc.CAPTUREDEST_PC, pc.RC.OK) in seen
 
@@ -113,21 +114,21 @@ def test_event_packets(trace):
         if pc.decode_container(t.command).code != pc.OC.EOS_GetEvent:
             continue
         payload = pc.decode_container(t.data).payload
-        records = pc.decode_eos_events(payload)
-        assert pc.encode_eos_events(records) == payload
+        records = pe.decode_eos_events(payload)
+        assert pe.encode_eos_events(records) == payload
         # typed records rebuilt from their fields give the same bytes
         for r in records:
             if r.type == pc.EC.PropValueChanged:
-                assert pc.prop_changed(r.prop, r.value).body == r.body
+                assert pe.prop_changed(r.prop, r.value).body == r.body
                 props[r.prop] = r.value
             if r.type == pc.EC.AvailListChanged and len(r.body) == 12 + 4 * len(r.values):
                 dtype = struct.unpack_from("<I", r.body, 4)[0]
-                assert pc.avail_list(r.prop, r.values, dtype).body == r.body
+                assert pe.avail_list(r.prop, r.values, dtype).body == r.body
         n_records += len(records)
     assert n_records > 50
     # values the station checks (paper §3.2), as the 60D reported them
-    assert props[pc.DPC.ImageFormat] == pc.IMAGE_FORMAT_LARGE_FINE_JPEG
-    assert pc.decode_image_format(props[pc.DPC.ImageFormat]) == [{"kind": "jpeg", "size": 0, "compression": 3}]
+    assert props[pc.DPC.ImageFormat] == pe.IMAGE_FORMAT_LARGE_FINE_JPEG
+    assert pe.decode_image_format(props[pc.DPC.ImageFormat]) == [{"kind": "jpeg", "size": 0, "compression": 3}]
     assert props[pc.DPC.AutoExposureMode] in (2, 3)  # Av in one session, M in the other
 
 
@@ -145,11 +146,11 @@ def test_object_info_roundtrip(shared_data):
 
 
 def test_object_added_record_layout():
-    r = pc.object_added(0x90000123, 0x00010001, 6_543_210, "IMG_0001.JPG", parent=0x90000000)
-    back = pc.decode_eos_events(pc.encode_eos_events([r]))[0]
+    r = pe.object_added(0x90000123, 0x00010001, 6_543_210, "IMG_0001.JPG", parent=0x90000000)
+    back = pe.decode_eos_events(pe.encode_eos_events([r]))[0]
     assert back.object_handle == 0x90000123 and back.object_size == 6_543_210
     assert back.object_format == pc.OFC_EXIF_JPEG and back.object_name == "IMG_0001.JPG"
-    raw = pc.encode_eos_events([r])
+    raw = pe.encode_eos_events([r])
     assert struct.unpack_from("<I", raw, 0x1C)[0] == 6_543_210  # libgphoto2 PTP_ece_OA_Size
     assert raw[0x28:0x28 + 12] == b"IMG_0001.JPG"               # PTP_ece_OA_Name
 
@@ -158,7 +159,7 @@ def test_bad_input_is_named():
     with pytest.raises(pc.PTPFormatError, match="length field"):
         pc.decode_container(bytes.fromhex("10000000010014910200000001"))
     with pytest.raises(pc.PTPFormatError, match="terminator"):
-        pc.decode_eos_events(pc.encode_eos_events([pc.prop_changed(0xD101, 5)])[:-8])
+        pe.decode_eos_events(pe.encode_eos_events([pe.prop_changed(0xD101, 5)])[:-8])
 
 
 SUMMARIES = ["canon-eos-m50.txt", "canon-eos-r.txt", "canon-eos-r6.txt", "canon-eos5drs.txt", "canon-eos6d.txt",

@@ -1,7 +1,8 @@
 """Real capture devices of the station (paper §3) and their calibration (paper §3.2).
 
 Modules:
-    ptp_codec   PTP (ISO 15740) USB bulk containers and the datasets an EOS session uses
+    ptp_codec   PTP (ISO 15740) USB bulk containers, codes, DeviceInfo and ObjectInfo
+    ptp_eos     the Canon EOS datasets: SetDevicePropValueEx data, GetEvent records, ImageFormat
     ptp_trace   reader for `gphoto2 --debug` logs (the hex dumps of every USB packet)
     ptp_usb     PTP transactions over a pyusb device (command, data, response, class requests)
     eos         Canon EOS remote-capture session logic and the synchronised stereo pair

@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 
 from avatarbooth.devices import ptp_codec as pc
+from avatarbooth.devices import ptp_eos as pe
 from avatarbooth.devices.ptp_usb import PTPError, PTPResponseError, PTPTimeout, PTPUSBTransport
 
 #: AutoExposureMode (0xD105) values (libgphoto2 table): 3 = Manual
@@ -64,7 +65,7 @@ class CameraSettings:
     """What the station wants of each DSLR (paper §3.2); values are EOS property values."""
 
     capture_to_pc: bool = True
-    image_format: bytes = pc.IMAGE_FORMAT_LARGE_FINE_JPEG
+    image_format: bytes = pe.IMAGE_FORMAT_LARGE_FINE_JPEG
     focus_manual: bool = True
     fixed_wb: bool = True
     manual_exposure: bool = True
@@ -125,7 +126,7 @@ class EOSCamera:
         self.info: pc.DeviceInfo | None = None
         self.props: dict[int, int | bytes] = {}
         self.avail: dict[int, list[int]] = {}
-        self.pending_objects: list[pc.EventRecord] = []
+        self.pending_objects: list[pe.EventRecord] = []
         self.warnings: list[str] = []
         self.timings_ms: dict[str, float] = {}
         self.chunk_size = 1 << 20
@@ -154,10 +155,10 @@ class EOSCamera:
                     continue
                 raise
 
-    def poll_events(self) -> list[pc.EventRecord]:
+    def poll_events(self) -> list[pe.EventRecord]:
         """One GetEvent: update cached properties, queue new objects; returns the records."""
         res = self._tx(pc.OC.EOS_GetEvent, data_in=True, busy_deadline=time.monotonic() + 1.0)
-        records = pc.decode_eos_events(res.data) if res.data else []
+        records = pe.decode_eos_events(res.data) if res.data else []
         for r in records:
             if r.type == pc.EC.PropValueChanged and r.prop is not None:
                 self.props[r.prop] = r.value
@@ -173,7 +174,7 @@ class EOSCamera:
                 return
 
     def set_prop(self, prop: int, value: int | bytes, deadline: float) -> None:
-        self._tx(pc.OC.EOS_SetDevicePropValueEx, data_out=pc.encode_eos_prop_value(prop, value), busy_deadline=deadline)
+        self._tx(pc.OC.EOS_SetDevicePropValueEx, data_out=pe.encode_eos_prop_value(prop, value), busy_deadline=deadline)
 
     # -- session ------------------------------------------------------------------------------
     def open_session(self, session_id: int = 1) -> pc.DeviceInfo:
@@ -234,7 +235,7 @@ class EOSCamera:
         fmt = p.get(pc.DPC.ImageFormat)
         if fmt is not None and fmt != settings.image_format:
             try:
-                desc = pc.decode_image_format(fmt)
+                desc = pe.decode_image_format(fmt)
             except pc.PTPFormatError:
                 desc = fmt
             out.append(f"{self.label}: image quality is {desc}, not a single large fine JPEG; set it on the camera")
@@ -284,7 +285,7 @@ class EOSCamera:
                                    "check the lens cap, that the lens is in MF and the card/buffer is not full")
         return t
 
-    def wait_object(self, timeout_s: float, poll_s: float = 0.02) -> pc.EventRecord | None:
+    def wait_object(self, timeout_s: float, poll_s: float = 0.02) -> pe.EventRecord | None:
         """Poll GetEvent until a new object (ObjectAddedEx / RequestObjectTransfer) or timeout."""
         end = time.monotonic() + timeout_s
         while True:
@@ -297,7 +298,7 @@ class EOSCamera:
                 return None
             time.sleep(poll_s)
 
-    def download(self, obj: pc.EventRecord, deadline: float, max_chunk_retries: int = 3) -> bytes:
+    def download(self, obj: pe.EventRecord, deadline: float, max_chunk_retries: int = 3) -> bytes:
         """GetPartialObject chunks (Canon 0x9107 when supported, else 0x101B), then TransferComplete."""
         handle, size = obj.object_handle, obj.object_size or 0
         # libgphoto2's EOS capture path uses the standard GetPartialObject; the Canon one is the fallback

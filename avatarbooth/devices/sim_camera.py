@@ -34,6 +34,7 @@ import usb.backend
 import usb.core
 
 from avatarbooth.devices import ptp_codec as pc
+from avatarbooth.devices import ptp_eos as pe
 
 EOS60D_PRODUCT_ID = 0x3215
 _OPS_60D = [
@@ -61,8 +62,8 @@ def studio_props() -> dict[int, int | bytes]:
     D = pc.DPC
     return {D.AutoExposureMode: 3, D.FocusMode: 3, D.WhiteBalance: 1, D.Aperture: 0x40, D.ShutterSpeed: 0x6D,
             D.ISOSpeed: 0x48, D.DriveMode: 0, D.MeteringMode: 3, D.BatteryPower: 1, D.AvailableShots: 0x1F85,
-            D.CaptureDestination: 2, D.ImageFormat: pc.IMAGE_FORMAT_LARGE_FINE_JPEG,
-            D.ImageFormatSD: pc.IMAGE_FORMAT_LARGE_FINE_JPEG}
+            D.CaptureDestination: 2, D.ImageFormat: pe.IMAGE_FORMAT_LARGE_FINE_JPEG,
+            D.ImageFormatSD: pe.IMAGE_FORMAT_LARGE_FINE_JPEG}
 
 
 @dataclass
@@ -105,7 +106,7 @@ class SimulatedEOS:
         self.session_open = False
         self._out = bytearray()
         self._in: list[bytes] = []       # transfers queued for the host (each ends in a short packet)
-        self._events: list[pc.EventRecord] = []
+        self._events: list[pe.EventRecord] = []
         self._objects: dict[int, bytes] = {}
         self._next_handle = 0x9000_0001
         self._pending_release: list[float] = []
@@ -255,18 +256,18 @@ class SimulatedEOS:
             recs = []
             if self._first_getevent:
                 self._first_getevent = False
-                recs = [pc.prop_changed(k, v) for k, v in self.props.items()]
+                recs = [pe.prop_changed(k, v) for k, v in self.props.items()]
             recs += self._events
             self._events = []
-            self._send_data(op, tid, pc.encode_eos_events(recs))
+            self._send_data(op, tid, pe.encode_eos_events(recs))
             return self._respond(RC.OK, tid)
         if op == OC.EOS_SetDevicePropValueEx:
             if self.faults.busy_setprop > 0:
                 self.faults.busy_setprop -= 1
                 return self._respond(RC.DeviceBusy, tid)
-            prop, value = pc.decode_eos_prop_value(payload)
+            prop, value = pe.decode_eos_prop_value(payload)
             self.props[prop] = value
-            self._events.append(pc.prop_changed(prop, value))
+            self._events.append(pe.prop_changed(prop, value))
             return self._respond(RC.OK, tid)
         if op == OC.GetDevicePropValue:
             if p and p[0] == pc.BATTERY_LEVEL:
@@ -321,7 +322,7 @@ class SimulatedEOS:
             h = self._next_handle
             self._next_handle += 1
             self._objects[h] = blob
-            self._events.append(pc.object_added(h, 0x00010001, len(blob), f"IMG_{h & 0xFFFF:04d}.JPG", parent=0x90000000))
+            self._events.append(pe.object_added(h, 0x00010001, len(blob), f"IMG_{h & 0xFFFF:04d}.JPG", parent=0x90000000))
 
 
 class SimulatedBus(usb.backend.IBackend):
