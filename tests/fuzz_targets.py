@@ -214,7 +214,9 @@ def fuzz_ptp_container(data: bytes) -> None:
         pc.decode_header(data)
 
 
-PTP_DATASETS = ("decode_device_info", "decode_object_info", "decode_eos_prop_value", "decode_image_format", "decode_eos_events")
+#: (module, decoder) of each PTP dataset: standard PTP in ptp_codec, Canon's own in ptp_eos
+PTP_DATASETS = (("ptp_codec", "decode_device_info"), ("ptp_codec", "decode_object_info"),
+                ("ptp_eos", "decode_eos_prop_value"), ("ptp_eos", "decode_image_format"), ("ptp_eos", "decode_eos_events"))
 
 
 def fuzz_ptp_dataset(data: bytes) -> None:
@@ -224,7 +226,8 @@ def fuzz_ptp_dataset(data: bytes) -> None:
 
     if not data:
         return
-    out = getattr(pc, PTP_DATASETS[data[0] % len(PTP_DATASETS)])(data[1:])
+    module, decoder = PTP_DATASETS[data[0] % len(PTP_DATASETS)]
+    out = getattr(pc if module == "ptp_codec" else pe, decoder)(data[1:])
     for r in out if isinstance(out, list) else ():
         if isinstance(r, pe.EventRecord):
             (r.prop, r.value, r.values, r.object_handle, r.object_size, r.object_format, r.object_name)
