@@ -8,8 +8,8 @@ capture's face came from (the landmark detector's face crop).
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
+from avatarbooth.cli import command_error
 
 
 def read_index(out_root: str | Path) -> dict:
@@ -68,8 +68,7 @@ def _cmd_avatars(args) -> int:
     try:
         index = read_index(args.out)
     except (FileNotFoundError, ValueError) as exc:
-        print(f"avatarbooth avatars: {exc}", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth avatars: {exc}")
     if args.json:
         print(json.dumps(index))
     else:

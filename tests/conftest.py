@@ -40,3 +40,19 @@ def template_rig():
     from avatarbooth.rig import load_rig
 
     return load_rig()
+
+
+@pytest.fixture(scope="session")
+def depth_camera():
+    """The station's reference depth camera (DESIGN.md "The station": 512×424, 1.9 m from the mark)."""
+    from avatarbooth.nodes.body_fitter.render import default_depth_camera
+
+    return default_depth_camera()
+
+
+@pytest.fixture(scope="session")
+def body_ratios(template_rig, depth_camera):
+    """The template rig's torso-width ratios a_0, a_m in that camera (§5.3.1 Eq. 4), measured once."""
+    from avatarbooth.nodes.body_fitter.ratios import rig_body_ratios
+
+    return rig_body_ratios(template_rig, depth_camera)

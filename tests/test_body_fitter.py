@@ -13,7 +13,7 @@ from avatarbooth.nodes.body_fitter.height import height_from_depth_camera, metri
 from avatarbooth.nodes.body_fitter.limits import BodyFitError, BodyLimits, TORSO_NAMES
 from avatarbooth.nodes.body_fitter.presets import combine_body_shape, gender_override
 from avatarbooth.nodes.body_fitter.ratios import rig_body_ratios
-from avatarbooth.nodes.body_fitter.render import default_depth_camera, render_depth, simulate_depth_frame, station_plate
+from avatarbooth.nodes.body_fitter.render import render_depth, simulate_depth_frame, station_plate
 from avatarbooth.nodes.body_fitter.segmentation import fill_holes, row_largest_segments, segment_subject
 from avatarbooth.nodes.body_fitter.stage import BodyFit, fit_body_shape
 from avatarbooth.nodes.body_fitter.torso import eq4_weight
@@ -27,24 +27,14 @@ def rig(template_rig):
     return template_rig
 
 
-@pytest.fixture(scope="module")
-def cam():
-    return default_depth_camera()
-
-
-@pytest.fixture(scope="module")
-def ratios(rig, cam):
-    return rig_body_ratios(rig, cam)
-
-
-def box_scene(cam, boxes, wall_z=-1.2):
+def box_scene(depth_camera, boxes, wall_z=-1.2):
     """Depth/plate of axis-aligned boxes (x0, x1, y0, y1, z) — flat cut-outs facing the camera."""
-    plate = station_plate(cam, wall_z=wall_z)
-    w, h = cam.image_size
+    plate = station_plate(depth_camera, wall_z=wall_z)
+    w, h = depth_camera.image_size
     z = np.zeros((h, w), np.float32)
     for x0, x1, y0, y1, zz in boxes:
         verts = np.array([[x0, y0, zz], [x1, y0, zz], [x1, y1, zz], [x0, y1, zz]], float)
-        part = render_depth(verts, np.array([[0, 1, 2], [0, 2, 3]]), cam)
+        part = render_depth(verts, np.array([[0, 1, 2], [0, 2, 3]]), depth_camera)
         z = np.where((part > 0) & ((z == 0) | (part < z)), part, z)
     return simulate_depth_frame(z, plate, noise=False)
 
@@ -95,19 +85,19 @@ def test_fill_holes():
 # -- segmentation -----------------------------------------------------------------------------
 
 
-def test_segmentation_of_a_box_body(cam):
-    d, bg = box_scene(cam, t_pose_boxes(1.7))
-    seg = segment_subject(d, bg, cam)
+def test_segmentation_of_a_box_body(depth_camera):
+    d, bg = box_scene(depth_camera, t_pose_boxes(1.7))
+    seg = segment_subject(d, bg, depth_camera)
     # everything at 1.85–1.9 m depth
     assert 1.84 < seg.d_sub < 1.91
-    top = cam.project(np.array([[0.0, 1.7, 0.0]]))[0, 1]
+    top = depth_camera.project(np.array([[0.0, 1.7, 0.0]]))[0, 1]
     assert abs(seg.bbox[0] - top) <= 1.5
     assert seg.second_area_ratio == 0.0
 
 
-def test_unknown_pixels_are_handled(cam):
-    d, bg = box_scene(cam, t_pose_boxes(1.7))
-    seg0 = segment_subject(d, bg, cam)
+def test_unknown_pixels_are_handled(depth_camera):
+    d, bg = box_scene(depth_camera, t_pose_boxes(1.7))
+    seg0 = segment_subject(d, bg, depth_camera)
     d2, bg2 = d.copy(), bg.copy()
     # the plate has no reading behind the torso: the subject's reading there is plausible -> foreground
     r, c = np.nonzero(seg0.mask)
@@ -116,53 +106,53 @@ def test_unknown_pixels_are_handled(cam):
     rng = np.random.default_rng(3)
     d2[rng.random(d2.shape) < 0.03] = 0
     d2[200:204, 250:254] = 0
-    seg = segment_subject(d2, bg2, cam)
+    seg = segment_subject(d2, bg2, depth_camera)
     assert abs(int(seg.mask.sum()) - int(seg0.mask.sum())) < 0.02 * seg0.mask.sum()
     assert seg.mask[202, 252] == seg0.mask[202, 252]
 
 
-def test_far_readings_where_plate_is_empty_are_not_subject(cam):
-    d, bg = box_scene(cam, t_pose_boxes(1.7))
+def test_far_readings_where_plate_is_empty_are_not_subject(depth_camera):
+    d, bg = box_scene(depth_camera, t_pose_boxes(1.7))
     bg2 = bg.copy()
     bg2[:, :40] = 0       # plate lost a strip of wall; the depth map still sees the wall there (3 m)
-    seg = segment_subject(d, bg2, cam)
+    seg = segment_subject(d, bg2, depth_camera)
     assert seg.bbox[2] > 40
 
 
 # -- bad input --------------------------------------------------------------------------------
 
 
-def test_zero_depth_map_is_a_clear_error(cam):
-    d, bg = box_scene(cam, t_pose_boxes())
+def test_zero_depth_map_is_a_clear_error(depth_camera):
+    d, bg = box_scene(depth_camera, t_pose_boxes())
     with pytest.raises(BodyFitError, match="no readings"):
-        segment_subject(np.zeros_like(d), bg, cam)
+        segment_subject(np.zeros_like(d), bg, depth_camera)
 
 
-def test_no_subject_fails(cam, rig, ratios):
-    _, bg = box_scene(cam, [])
+def test_no_subject_fails(depth_camera, rig, body_ratios):
+    _, bg = box_scene(depth_camera, [])
     rng = np.random.default_rng(0)
     noisy = (bg.astype(float) + rng.normal(0, 8, bg.shape)).clip(0, 65535).astype(np.uint16)
     with pytest.raises(BodyFitError, match="no subject in front of the background plate"):
-        fit_body_shape(noisy, bg, cam, rig, ratios=ratios)
+        fit_body_shape(noisy, bg, depth_camera, rig, ratios=body_ratios)
 
 
-def test_plate_of_another_size(cam):
-    d, bg = box_scene(cam, t_pose_boxes())
+def test_plate_of_another_size(depth_camera):
+    d, bg = box_scene(depth_camera, t_pose_boxes())
     with pytest.raises(BodyFitError, match="background plate is 640x480"):
-        segment_subject(d, np.zeros((480, 640), np.uint16) + 3000, cam)
+        segment_subject(d, np.zeros((480, 640), np.uint16) + 3000, depth_camera)
 
 
-def test_calibration_of_another_size(cam):
-    d, bg = box_scene(cam, t_pose_boxes())
-    small = Camera((320, 240), cam.K, cam.dist, cam.R, cam.t)
+def test_calibration_of_another_size(depth_camera):
+    d, bg = box_scene(depth_camera, t_pose_boxes())
+    small = Camera((320, 240), depth_camera.K, depth_camera.dist, depth_camera.R, depth_camera.t)
     with pytest.raises(BodyFitError, match="calibration is for 320x240"):
         segment_subject(d, bg, small)
 
 
-def test_clipped_subject_gives_qa_advice(rig, cam, ratios):
+def test_clipped_subject_gives_qa_advice(rig, depth_camera, body_ratios):
     # 60 cm to the side: an arm leaves the frame
     d, bg, _ = depth_capture(rig, 1.8, shift=(0.75, 0.0), seed=2)
-    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
+    fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
     q = qa_by_check(fit.qa)
     assert not q["body_arms_in_view"]["ok"] and "cut off" in q["body_arms_in_view"]["advice"]
     assert not q["body_centred"]["ok"]
@@ -186,27 +176,27 @@ def test_unknown_limit_is_rejected():
 # -- QA ---------------------------------------------------------------------------------------
 
 
-def test_qa_t_pose_and_second_person(cam, rig, ratios):
-    d, bg = box_scene(cam, t_pose_boxes(1.7, arms=True))
-    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
+def test_qa_t_pose_and_second_person(depth_camera, rig, body_ratios):
+    d, bg = box_scene(depth_camera, t_pose_boxes(1.7, arms=True))
+    fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
     q = qa_by_check(fit.qa)
     assert q["body_t_pose"]["ok"] and q["body_one_person"]["ok"] and q["body_on_mark"]["ok"]
-    d, bg = box_scene(cam, t_pose_boxes(1.7, arms=False))
-    q = qa_by_check(fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
+    d, bg = box_scene(depth_camera, t_pose_boxes(1.7, arms=False))
+    q = qa_by_check(fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios).qa)
     assert not q["body_t_pose"]["ok"] and "T-pose" in q["body_t_pose"]["advice"]
     # a second person 0.9 m to the side, same size as the torso
     boxes = t_pose_boxes(1.7, arms=False) + [(0.75, 1.05, 0.0, 1.6, 0.0)]
-    d, bg = box_scene(cam, boxes)
-    q = qa_by_check(fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
+    d, bg = box_scene(depth_camera, boxes)
+    q = qa_by_check(fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios).qa)
     assert not q["body_one_person"]["ok"]
 
 
-def test_qa_off_the_mark(rig, cam, ratios):
+def test_qa_off_the_mark(rig, depth_camera, body_ratios):
     d, bg, _ = depth_capture(rig, 1.75, shift=(0.0, -0.35), seed=4)
-    q = qa_by_check(fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
+    q = qa_by_check(fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios).qa)
     assert not q["body_on_mark"]["ok"] and "step forward" in q["body_on_mark"]["advice"]
     d, bg, _ = depth_capture(rig, 1.75, shift=(0.0, 0.0), seed=4)
-    q = qa_by_check(fit_body_shape(d, bg, cam, rig, ratios=ratios).qa)
+    q = qa_by_check(fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios).qa)
     assert all(x["ok"] for x in q.values()), [x for x in q.values() if not x["ok"]]
 
 
@@ -214,9 +204,9 @@ def test_qa_off_the_mark(rig, cam, ratios):
 
 
 @pytest.mark.parametrize("height", [1.52, 1.68, 1.83, 1.97])
-def test_height_from_depth_camera_is_within_a_centimetre(rig, cam, ratios, height):
+def test_height_from_depth_camera_is_within_a_centimetre(rig, depth_camera, body_ratios, height):
     d, bg, _ = depth_capture(rig, height, seed=int(height * 100))
-    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
+    fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
     truth = true_top(rig, height)
     assert fit.height_method == "depth_camera"
     assert abs(fit.heights_m["depth_camera"] - truth) < 0.012
@@ -224,46 +214,46 @@ def test_height_from_depth_camera_is_within_a_centimetre(rig, cam, ratios, heigh
     assert set(fit.heights_m) == {"silhouette", "depth_camera"}
 
 
-def test_silhouette_top_underestimates_without_the_correction(rig, cam, ratios):
+def test_silhouette_top_underestimates_without_the_correction(rig, depth_camera, body_ratios):
     """The geometry the depth-camera height corrects: a ray grazing the head from below."""
     d, bg, _ = depth_capture(rig, 1.9, seed=7, noise=False)
-    seg = segment_subject(d, bg, cam)
+    seg = segment_subject(d, bg, depth_camera)
     naive = BodyLimits(head_vertex_behind_front_m=0.0, head_top_radius_m=0.0)
-    h_naive = height_from_depth_camera(seg, cam, naive).height_m
-    h = height_from_depth_camera(seg, cam).height_m
+    h_naive = height_from_depth_camera(seg, depth_camera, naive).height_m
+    h = height_from_depth_camera(seg, depth_camera).height_m
     truth = true_top(rig, 1.9)
     assert h_naive < truth - 0.02          # the head top behind the face plane reads low
     assert abs(h - truth) < 0.01
 
 
-def test_torso_weights_follow_the_blendshapes(rig, cam, ratios):
+def test_torso_weights_follow_the_blendshapes(rig, depth_camera, body_ratios):
     names = list(rig.body_names)
     for name, value in (("torso_middle", 0.6), ("torso_lower", 0.4), ("torso_upper", 1.0)):
         v = np.zeros(4)
         v[names.index(name)] = value
         d, bg, _ = depth_capture(rig, 1.75, v=v, seed=11)
-        fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
+        fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
         assert fit.weights[name] == pytest.approx(value, abs=0.2), (name, fit.weights)
     d, bg, _ = depth_capture(rig, 1.75, seed=12)
-    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
+    fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
     assert max(fit.weights.values()) < 0.2
 
 
-def test_female_compensation_keeps_torso_weights_low(rig, cam, ratios):
+def test_female_compensation_keeps_torso_weights_low(rig, depth_camera, body_ratios):
     v = np.array([0, 0, 0, 1.0])
     d, bg, _ = depth_capture(rig, 1.65, v=v, seed=13)
-    plain = fit_body_shape(d, bg, cam, rig, ratios=ratios, female_weight=0.0)
-    comp = fit_body_shape(d, bg, cam, rig, ratios=ratios, female_weight=1.0)
+    plain = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios, female_weight=0.0)
+    comp = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios, female_weight=1.0)
     assert comp.weights["torso_lower"] <= plain.weights["torso_lower"]
     assert comp.weights["torso_lower"] < 0.2
 
 
-def test_ratios_measured_from_the_rig(rig, cam, ratios):
+def test_ratios_measured_from_the_rig(rig, depth_camera, body_ratios):
     for n in TORSO_NAMES:
-        assert ratios.am[n] > ratios.a0[n] > 0.1
-    assert 0.8 < ratios.span_ratio < 1.2
-    again = rig_body_ratios(rig, cam)
-    assert again is ratios    # cached
+        assert body_ratios.am[n] > body_ratios.a0[n] > 0.1
+    assert 0.8 < body_ratios.span_ratio < 1.2
+    again = rig_body_ratios(rig, depth_camera)
+    assert again is body_ratios    # cached
 
 
 # -- overrides --------------------------------------------------------------------------------
@@ -283,15 +273,15 @@ def test_presets_and_gender_override():
         combine_body_shape(fit, g, {"body_preset": "short"}, presets)
 
 
-def test_head_without_readings_is_advice(rig, cam, ratios):
+def test_head_without_readings_is_advice(rig, depth_camera, body_ratios):
     """Dark hair: no readings on the top of the head -> the silhouette stops short; QA says so."""
     d, bg, _ = depth_capture(rig, 1.8, seed=21)
-    seg = segment_subject(d, bg, cam)
+    seg = segment_subject(d, bg, depth_camera)
     top = seg.bbox[0]
     d2 = d.copy()
     d2[: top + 40] = 0                       # ~20 cm of head without readings (a dark hood)
-    fit = fit_body_shape(d2, bg, cam, rig, ratios=ratios)
+    fit = fit_body_shape(d2, bg, depth_camera, rig, ratios=body_ratios)
     q = qa_by_check(fit.qa)
     assert not q["body_head_seen"]["ok"] and "hair" in q["body_head_seen"]["advice"]
-    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
+    fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
     assert qa_by_check(fit.qa)["body_head_seen"]["ok"]

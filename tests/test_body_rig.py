@@ -6,64 +6,52 @@ import numpy as np
 import pytest
 
 from avatarbooth.nodes.body_fitter.limits import TORSO_NAMES
-from avatarbooth.nodes.body_fitter.ratios import render_rig_frame, rig_body_ratios
-from avatarbooth.nodes.body_fitter.render import body_triangles, default_depth_camera, render_depth, simulate_depth_frame, station_plate, to_depth_mm
+from avatarbooth.nodes.body_fitter.ratios import render_rig_frame
+from avatarbooth.nodes.body_fitter.render import body_triangles, render_depth, simulate_depth_frame, station_plate, to_depth_mm
 from avatarbooth.nodes.body_fitter.segmentation import segment_subject
 from avatarbooth.nodes.body_fitter.stage import fit_body_shape
 from avatarbooth.nodes.body_fitter.torso import torso_widths
 
 
 @pytest.fixture(scope="module")
-def rig():
-    from avatarbooth.rig import load_rig
-
-    return load_rig()
+def rig(template_rig):
+    return template_rig
 
 
-@pytest.fixture(scope="module")
-def cam():
-    return default_depth_camera()
-
-
-@pytest.fixture(scope="module")
-def ratios(rig, cam):
-    return rig_body_ratios(rig, cam)
-
-
-def measured(rig, cam, v, limits=None):
-    plate = station_plate(cam)
-    z = render_rig_frame(rig, cam, 1.75, v=v)
+def measured(rig, depth_camera, v, limits=None):
+    plate = station_plate(depth_camera)
+    z = render_rig_frame(rig, depth_camera, 1.75, v=v)
     d, _ = simulate_depth_frame(z, plate, noise=False)
-    seg = segment_subject(d, to_depth_mm(plate), cam, limits)
-    return torso_widths(seg, cam, limits)
+    seg = segment_subject(d, to_depth_mm(plate), depth_camera, limits)
+    return torso_widths(seg, depth_camera, limits)
 
 
-def test_each_region_responds_most_to_its_own_shape(rig, cam):
+def test_each_region_responds_most_to_its_own_shape(rig, depth_camera):
     """The default regions sit where the rig's own B_m widen the silhouette (so Eq. 4 can see v_m)."""
     names = list(rig.body_names)
-    base = measured(rig, cam, np.zeros(len(names)))
+    base = measured(rig, depth_camera, np.zeros(len(names)))
     gain = {}
     for m in TORSO_NAMES:
         v = np.zeros(len(names))
         v[names.index(m)] = 1.0
-        w = measured(rig, cam, v)
+        w = measured(rig, depth_camera, v)
         gain[m] = {r: w[r] - base[r] for r in TORSO_NAMES}
     for r in TORSO_NAMES:
         assert gain[r][r] > 0.008, (r, gain[r])                     # ≥ 8 mm: visible to the sensor
         assert gain[r][r] >= max(gain[m][r] for m in TORSO_NAMES), (r, gain)
 
 
-def test_ratios_are_measured_from_the_rig(rig, ratios):
+def test_ratios_are_measured_from_the_rig(rig, body_ratios):
     for m in TORSO_NAMES:
-        assert ratios.am[m] > ratios.a0[m] > 0.05
-    assert 0.85 < ratios.span_ratio < 1.2          # a T-pose: arm span ≈ height
+        assert body_ratios.am[m] > body_ratios.a0[m] > 0.05
+    assert 0.85 < body_ratios.span_ratio < 1.2          # a T-pose: arm span ≈ height
 
 
 @pytest.mark.parametrize("height", [1.55, 1.95])
-def test_height_and_zero_weights_on_rendered_b0(rig, cam, ratios, height):
-    z = render_rig_frame(rig, cam, height)
-    d, bg = simulate_depth_frame(z, station_plate(cam, wall_z=-1.4), np.random.default_rng(int(height * 100)))
-    fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
+def test_height_and_zero_weights_on_rendered_b0(rig, depth_camera, body_ratios, height):
+    z = render_rig_frame(rig, depth_camera, height)
+    d, bg = simulate_depth_frame(z, station_plate(depth_camera, wall_z=-1.4), np.random.default_rng(int(height * 100)))
+    fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
     top = float(bf_top(rig, height))
     # B0 at w = 0 has the rig's smallest head (head_size 0, its vertex only ~6 cm behind the
     # forehead against ~10 cm for an adult head), so the head-top offset over-corrects here by
@@ -82,17 +70,17 @@ def bf_top(rig, height):
     return verts[body_triangles(rig).ravel(), 1].max()
 
 
-def test_heights_of_rig_made_subjects(rig, cam, ratios):
+def test_heights_of_rig_made_subjects(rig, depth_camera, body_ratios):
     """Subjects of the synthesizer (metric heads, random faces, girths, pose jitter): within 1.5 cm."""
     subject_mod = importlib.import_module("avatarbooth.synth.subject")
-    plate = station_plate(cam, wall_z=-1.3)
+    plate = station_plate(depth_camera, wall_z=-1.3)
     errs = []
     for i in range(6):
         rng = np.random.default_rng([4242, i])
         s = subject_mod.make_subject(rig, rng, "female" if i % 2 else "male")
-        z = render_depth(s.verts, np.concatenate(list(s.triangles.values())), cam)
+        z = render_depth(s.verts, np.concatenate(list(s.triangles.values())), depth_camera)
         d, bg = simulate_depth_frame(z, plate, rng)
-        fit = fit_body_shape(d, bg, cam, rig, ratios=ratios)
+        fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
         errs.append(fit.heights_m["depth_camera"] - s.height_m)
     errs = np.abs(errs)
     assert errs.max() < 0.015 and errs.mean() < 0.01, errs

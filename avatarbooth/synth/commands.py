@@ -5,6 +5,7 @@ import json
 import sys
 import time
 from pathlib import Path
+from avatarbooth.cli import command_error
 
 
 def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = None, dslr_scale: float = 1.0,
@@ -74,8 +75,7 @@ def cmd_synth(args) -> int:
         rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
                           args.same_station, args.gaze, eye_model, args.depth_noise, args.photo_shape)
     except FacePhotoError as exc:
-        print(f"synth: {exc}", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth synth: {exc}")
     except ModuleNotFoundError as exc:
         if exc.name and exc.name.startswith("avatarbooth.rig"):
             print("synth: the template rig (avatarbooth.rig) is not available in this checkout; build it first",

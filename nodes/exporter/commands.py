@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 import numpy as np
 from .export import EXPORT_BUDGET_S, ExportError, MAX_FILE_BYTES, _TEMPLATES, export_avatar_full, get_template
+from avatarbooth.cli import command_error
 
 
 # ---------------------------------------------------------------------------------------------
@@ -60,8 +61,7 @@ def _cmd_export(args) -> int:
         res = export_avatar_full(rig, args.capture_id, w, v, args.height, args.ipd, tex, args.out,
                                  helmet=not args.no_helmet)
     except ExportError as exc:
-        print(f"export: {exc}", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth export: {exc}")
     out = {"files": res.files, "sizes_bytes": res.sizes, "timings_ms": res.timings_ms,
            "height_m": res.sidecar["height_m"], "ipd_mm": res.sidecar["ipd_mm"]}
     if args.json:
@@ -105,8 +105,7 @@ def _cmd_validate(args) -> int:
     try:
         reports = validate_files(args.files, khronos=not args.no_khronos, rig=rig)
     except RuntimeError as exc:
-        print(f"validate: {exc}", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth validate: {exc}")
     ok = all(r["ok"] for r in reports)
     if args.json:
         print(json.dumps({"ok": ok, "files": reports}))
@@ -131,8 +130,7 @@ def _cmd_bench(args) -> int:
     try:
         rig = _load_rig(args)
     except ExportError as exc:
-        print(f"bench-export: {exc}", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth bench-export: {exc}")
     t0 = time.perf_counter()
     _TEMPLATES.clear()
     tpl = get_template(rig)

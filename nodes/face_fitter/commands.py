@@ -13,6 +13,7 @@ import numpy as np
 from avatarbooth.rig import load_rig
 from .eq2 import DEPTH_WEIGHT, IPD_METHOD, IPD_METHODS
 from .fit import fit_face_shape
+from avatarbooth.cli import command_error
 
 
 def fit_capture(folder, backend: str | None = None, limits: dict | None = None, rig=None, **fit_opts) -> dict:
@@ -133,8 +134,7 @@ def cmd_fit_face(args) -> int:
 
     folders = list_captures(args.capture_dir)
     if not folders:
-        print(f"avatarbooth stage fit-face: {args.capture_dir}: no capture folder (capture.json) here", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth stage fit-face: {args.capture_dir}: no capture folder (capture.json) here")
     opts = {}
     if args.depth_weight is not None:
         opts["depth_weight"] = args.depth_weight
@@ -149,8 +149,7 @@ def cmd_fit_face(args) -> int:
         except (LandmarkError, RecordingError, RuntimeError, ValueError) as exc:
             failed += 1
             if len(folders) == 1:
-                print(f"avatarbooth stage fit-face: {exc}", file=sys.stderr)
-                return 1
+                return command_error(f"avatarbooth stage fit-face: {exc}")
             rows.append({"capture": str(folder), "error": str(exc)})
     ok = [r for r in rows if "error" not in r]
     if len(folders) == 1:
@@ -190,13 +189,11 @@ def cmd_fit_face_model(args) -> int:
 
     rig = load_rig()
     if rig is None:
-        print("avatarbooth stage fit-face-model: the template rig is not installed; `avatarbooth rig build`", file=sys.stderr)
-        return 1
+        return command_error("avatarbooth stage fit-face-model: the template rig is not installed; `avatarbooth rig build`")
     samples, skipped = [], []
     for root in args.capture_dirs:
         if not Path(root).is_dir():
-            print(f"avatarbooth stage fit-face-model: {root}: no such folder (pass folders of synthetic captures)", file=sys.stderr)
-            return 1
+            return command_error(f"avatarbooth stage fit-face-model: {root}: no such folder (pass folders of synthetic captures)")
         for folder in list_captures(root):
             try:
                 cap = read_capture(folder)

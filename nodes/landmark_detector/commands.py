@@ -7,6 +7,7 @@ import sys
 import time
 from avatarbooth.nodes.landmark_detector.backends import BACKENDS, LandmarkError, get_backend, read_image_file
 from .stereo import DEFAULT_BACKEND
+from avatarbooth.cli import command_error
 
 
 def cmd_landmarks(args) -> int:
@@ -14,8 +15,7 @@ def cmd_landmarks(args) -> int:
     try:
         backend = get_backend(args.backend)
     except LandmarkError as exc:
-        print(f"avatarbooth stage landmarks: {exc}", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth stage landmarks: {exc}")
     out = []
     failed = False
     for path in args.images:
@@ -60,8 +60,7 @@ def cmd_landmarks_eval(args) -> int:
     try:
         r = evaluate_backends(args.dir, tuple(args.backend or BACKENDS), args.out)
     except LandmarkError as exc:
-        print(f"avatarbooth eval landmarks: {exc}", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth eval landmarks: {exc}")
     if args.json:
         print(json.dumps(r))
     else:
@@ -103,8 +102,7 @@ def cmd_bench_face(args) -> int:
     try:
         r = run_bench(repeats=args.repeats, backend=args.backend)
     except LandmarkError as exc:
-        print(f"avatarbooth bench face: {exc}", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth bench face: {exc}")
     if args.json:
         print(json.dumps(r))
     else:
