@@ -125,6 +125,18 @@ def list_orbbec() -> list[dict]:
     return out
 
 
+def attached_serials(found: list[dict], serial: str, name: str, device: str, advice: str) -> list[str]:
+    """The serials of the attached sensors (``found``: a ``list_*`` answer, whose first row holds an
+    ``error`` when the SDK saw none); DepthDeviceError saying what to check when none is attached,
+    or when the launch file's ``serial`` is not among them."""
+    if not found or "error" in found[0]:
+        raise DepthDeviceError(f"no {device} found: {advice} " + (f"({found[0]['error']})" if found else ""))
+    serials = [d["serial"] for d in found]
+    if serial and serial not in serials:
+        raise DepthDeviceError(f"{name} serial {serial} not found (attached: {serials}); fix depth serial in the launch file")
+    return serials
+
+
 class _ResamplingSource:
     """Shared tail of the SDK sources: deliver the decoded frame in the target intrinsics."""
 
@@ -172,13 +184,8 @@ class OrbbecSource(_ResamplingSource):
 
     def _open(self, serial: str, stream):
         ob = _import("pyorbbecsdk", "orbbec", "the Orbbec depth grabber")
-        found = list_orbbec()
-        if not found or "error" in found[0]:
-            raise DepthDeviceError("no Orbbec sensor found: check its USB 3 cable (and the power supply of a Femto Mega) "
-                                   + (f"({found[0]['error']})" if found else ""))
-        serials = [d["serial"] for d in found]
-        if serial and serial not in serials:
-            raise DepthDeviceError(f"Orbbec serial {serial} not found (attached: {serials}); fix depth serial in the launch file")
+        serials = attached_serials(list_orbbec(), serial, "Orbbec", "Orbbec sensor",
+                                   "check its USB 3 cable (and the power supply of a Femto Mega)")
         devices = ob.Context().query_devices()
         device = devices.get_device_by_serial_number(serial or serials[0])
         pipe = ob.Pipeline(device)
@@ -283,13 +290,8 @@ class AzureKinectSource(_ResamplingSource):
         k4a = _import("pyk4a", "azure-kinect", "the Azure Kinect depth grabber")
         if depth_mode not in K4A_DEPTH_MODES:
             raise DepthDeviceError(f"Azure Kinect depth_mode {depth_mode!r}; use one of {list(K4A_DEPTH_MODES)}")
-        found = list_k4a()
-        if not found or "error" in found[0]:
-            raise DepthDeviceError("no Azure Kinect found: check its power supply, its USB 3 cable and that libk4a is installed "
-                                   + (f"({found[0]['error']})" if found else ""))
-        serials = [d["serial"] for d in found]
-        if serial and serial not in serials:
-            raise DepthDeviceError(f"Azure Kinect serial {serial} not found (attached: {serials}); fix depth serial in the launch file")
+        serials = attached_serials(list_k4a(), serial, "Azure Kinect", "Azure Kinect",
+                                   "check its power supply, its USB 3 cable and that libk4a is installed")
         cfg = k4a.Config(depth_mode=getattr(k4a.DepthMode, depth_mode),
                          color_resolution=k4a.ColorResolution.RES_720P if colour else k4a.ColorResolution.OFF,
                          synchronized_images_only=bool(colour))
