@@ -65,8 +65,9 @@ def test_validate_command_json(files, tmp_path):
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
     assert out["ok"] and [f["file"] for f in out["files"]] == files[:2]
-    # relative paths, as an operator types them, from another working directory
-    rel = [os.path.relpath(f, tmp_path) for f in files[:2]]
+    # relative paths, as an operator types them, from another working directory (one file: the
+    # template rig's avatars take the validator seconds each)
+    rel = [os.path.relpath(f, tmp_path) for f in files[:1]]
     proc = subprocess.run([sys.executable, "-m", "avatarbooth.cli", "validate", *rel, "--json"],
                           capture_output=True, text=True, timeout=180, cwd=tmp_path,
                           env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
