@@ -9,23 +9,20 @@ import time
 from pathlib import Path
 import numpy as np
 from .export import EXPORT_BUDGET_S, ExportError, MAX_FILE_BYTES, _TEMPLATES, export_avatar_full, get_template
+from avatarbooth.cli import command_error
 
 
 # ---------------------------------------------------------------------------------------------
 # commands
 
 def _load_rig(args):
-    """The template rig (or the stand-in with --test-rig); ExportError when it does not load."""
-    if getattr(args, "test_rig", False):
-        from avatarbooth.gltf.testrig import load_test_rig
-
-        return load_test_rig()
+    """The template rig (assets/rig); ExportError when it does not load."""
     from avatarbooth.rig import RigError, load_rig
 
     try:
         return load_rig()
     except RigError as exc:
-        raise ExportError(f"{exc}; or use --test-rig for the stand-in rig") from None
+        raise ExportError(str(exc)) from None
 
 
 def _json_arg(value: str, option: str):
@@ -64,8 +61,7 @@ def _cmd_export(args) -> int:
         res = export_avatar_full(rig, args.capture_id, w, v, args.height, args.ipd, tex, args.out,
                                  helmet=not args.no_helmet)
     except ExportError as exc:
-        print(f"export: {exc}", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth export: {exc}")
     out = {"files": res.files, "sizes_bytes": res.sizes, "timings_ms": res.timings_ms,
            "height_m": res.sidecar["height_m"], "ipd_mm": res.sidecar["ipd_mm"]}
     if args.json:
@@ -109,8 +105,7 @@ def _cmd_validate(args) -> int:
     try:
         reports = validate_files(args.files, khronos=not args.no_khronos, rig=rig)
     except RuntimeError as exc:
-        print(f"validate: {exc}", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth validate: {exc}")
     ok = all(r["ok"] for r in reports)
     if args.json:
         print(json.dumps({"ok": ok, "files": reports}))
@@ -135,8 +130,7 @@ def _cmd_bench(args) -> int:
     try:
         rig = _load_rig(args)
     except ExportError as exc:
-        print(f"bench-export: {exc}", file=sys.stderr)
-        return 1
+        return command_error(f"avatarbooth bench-export: {exc}")
     t0 = time.perf_counter()
     _TEMPLATES.clear()
     tpl = get_template(rig)
@@ -186,7 +180,6 @@ def register(subparsers) -> None:
     p.add_argument("--face-texture", help="1024² PNG/JPEG in the rig's face layout (default: the reference texture)")
     p.add_argument("--no-helmet", action="store_true")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--test-rig", action="store_true", help="use the small stand-in rig (avatarbooth.gltf.testrig)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_export)
 
@@ -199,6 +192,5 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("bench-export", help="time avatar exports against the 0.15 s budget")
     p.add_argument("-n", type=int, default=20)
     p.add_argument("--no-helmet", action="store_true")
-    p.add_argument("--test-rig", action="store_true")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
