@@ -352,10 +352,15 @@ class FaceShape(Message, kw_only=True):
 
 
 class FaceTexture(Message, kw_only=True):
-    """The subject's face texture in the rig's layout: a 1024² sRGB PNG (paper §5.1)."""
+    """The subject's face texture in the rig's layout, 1024² sRGB (paper §5.1): as ``image``,
+    (size, size, 3) uint8 BGR pixels — what the texture builder sends, so the exporter encodes the
+    glb's image once and nothing decodes a PNG in between — or as ``png`` bytes (older senders,
+    tools). Exactly one of them is set; ``image`` was added with a default (a compatible change:
+    a PNG-only body still decodes), so the version stays 1."""
 
     version: ClassVar[int] = 1
-    png: Blob
+    png: Blob = b""
+    image: array("uint8", None, None, 3) = msgspec.field(default_factory=lambda: np.zeros((0, 0, 3), np.uint8))
     camera: str = ""
     size: int = 1024
     skin_tone: list[float] = []

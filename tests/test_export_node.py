@@ -117,3 +117,32 @@ def test_subject_from_the_store_catalogue(tmp_path):
     cat.close()
     assert _exporter_subject(str(tmp_path), "cap-cat") == "Grace Hopper"
     assert _exporter_subject(str(tmp_path), "no-such") == ""
+
+
+def test_texture_as_pixels_exports_the_same_avatar_as_its_png(tmp_path):
+    """FaceTexture's ``image`` (what the texture builder sends) and the same pixels as a PNG give
+    byte-identical glb and vrm files: the pixels are used as they arrive, nothing is decoded."""
+    rig = load_test_rig()
+    files = {}
+    for kind in ("png", "image"):
+        msgs = _msgs(rig)
+        if kind == "image":
+            t = msgs["FaceTexture"]
+            msgs["FaceTexture"] = FaceTexture(image=rig.reference_texture(), camera=t.camera, size=t.size,
+                                              skin_tone=t.skin_tone)
+            assert msgs["FaceTexture"].png == b""
+        n = InlineNode(Exporter, {"out": str(tmp_path / kind), "rig": rig})
+        try:
+            [ready] = n.run(msgs, capture_id="cap-tex")
+        finally:
+            n.close()
+        files[kind] = {k: Path(ready.files[k]).read_bytes() for k in ("glb", "vrm")}
+    assert files["image"] == files["png"]
+
+
+def test_texture_of_the_wrong_shape_fails_the_capture(node):
+    n, _ = node
+    msgs = _msgs(n.node.rig)
+    msgs["FaceTexture"] = FaceTexture(image=np.zeros((512, 512, 3), np.uint8), camera="c1", size=1024)
+    with pytest.raises(StageFailure, match="capture cap-shape: face texture is uint8 \\(512, 512, 3\\)"):
+        n.run(msgs, capture_id="cap-shape")

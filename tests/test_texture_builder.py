@@ -11,6 +11,7 @@ import pytest
 
 cv2 = importlib.import_module("cv2")
 
+from avatarbooth.messages.codec import roundtrip
 from avatarbooth.nodes.texture_builder.checks import check_texture_inputs
 from avatarbooth.nodes.texture_builder.commands import _crop_like_detector
 from avatarbooth.nodes.texture_builder.control_points import N_CONTROL_POINTS, SEGMENTS, augmented_control_points
@@ -345,12 +346,15 @@ def test_node_builds_a_face_texture_and_keeps_serving(astronaut):
             node.run({"FaceLandmarks": _landmarks_message(crop, bad)})
         (out,) = node.run({"FaceLandmarks": _landmarks_message(crop, pts)})
         assert out.schema == "FaceTexture" and out.camera == "c2" and out.size == 1024
-        img = cv2.imdecode(np.frombuffer(bytes(out.png), np.uint8), cv2.IMREAD_COLOR)
-        assert img.shape == (1024, 1024, 3)
+        # the pixels themselves travel (no PNG encoded here, none decoded by the exporter): exactly
+        # the stage function's image, and unchanged by a trip through the codec
+        assert out.png == b"" and out.image.shape == (1024, 1024, 3) and out.image.dtype == np.uint8
+        expected = build_face_texture(crop, pts, StandInRig()).image
+        np.testing.assert_array_equal(out.image, expected)
+        np.testing.assert_array_equal(roundtrip(out).image, expected)
         assert len(out.skin_tone) == 3 and "texture" in out.timings_ms
         (generic,) = node.run({"FaceLandmarks": _landmarks_message(crop, pts)}, overrides={"generic_face": True})
-        img = cv2.imdecode(np.frombuffer(bytes(generic.png), np.uint8), cv2.IMREAD_COLOR)
-        np.testing.assert_array_equal(img, StandInRig().reference_texture())
+        np.testing.assert_array_equal(generic.image, StandInRig().reference_texture())
     finally:
         node.close()
 

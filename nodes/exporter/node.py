@@ -53,7 +53,7 @@ class Exporter(Node):
             raise StageFailure(f"capture {cid}: face texture is {tex.size}² but the rig's layout is {size}²; "
                                "rebuild it with the texture stage for this rig")
         try:
-            img = _check_texture(bytes(tex.png), size, cid)
+            img = _check_texture(tex.image if tex.image.size else bytes(tex.png), size, cid)   # pixels, or a PNG
             helmet = self.helmet
             if "helmet" in (ctx.overrides or {}):   # a per-capture choice from the CaptureRequest
                 helmet = _as_bool(ctx.overrides["helmet"])

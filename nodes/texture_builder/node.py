@@ -1,8 +1,6 @@
 """The texture_builder node: FaceLandmarks -> FaceTexture (paper §5.1)."""
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from avatarbooth.runtime import Node, StageFailure
@@ -10,7 +8,6 @@ from .control_points import SEGMENTS
 from .errors import TextureError
 from .layout import MEAN_SHAPE_1024, load_texture_rig
 from .plan import texture_plan
-from .png import encode_png
 from .stage import build_face_texture
 
 
@@ -48,10 +45,9 @@ class TextureBuilder(Node):
             except TextureError as exc:
                 raise StageFailure(f"face texture ({lm.best_camera}): {exc}") from exc
             image, tone, timings = res.image, res.skin_tone, dict(res.timings_ms)
-        t0 = time.perf_counter()
-        png = encode_png(image)
-        timings["png"] = (time.perf_counter() - t0) * 1e3
-        return [FaceTexture(png=png, camera=str(lm.best_camera), size=int(image.shape[0]),
+        # the pixels travel as one frame: the exporter encodes the glb's image from them once (a PNG
+        # here cost an encode and, in the exporter, a decode of the same pixels)
+        return [FaceTexture(image=np.ascontiguousarray(image, np.uint8), camera=str(lm.best_camera), size=int(image.shape[0]),
                             skin_tone=[float(x) for x in tone],
                             timings_ms={k: round(float(v), 3) for k, v in timings.items()})]
 
