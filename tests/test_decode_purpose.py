@@ -75,3 +75,26 @@ def test_bad_files_are_named(pair):
         decode.decode_reduced_gray(pair[1][: len(pair[1]) // 2], 8, "c2.jpg")
     with pytest.raises(LandmarkError, match="c1.jpg: not a readable"):
         decode.decode_full(b"\xff\xd8" + b"garbage" * 100 + b"\xff\xd9", "c1.jpg")
+
+
+def test_a_reused_decode_buffer_gives_the_same_pixels_and_landmarks(pair, cal):
+    """Decoding into a lent buffer (no fresh pages per photo) changes no pixel, and what the
+    landmark detector returns owns its pixels: a later capture reusing the buffer leaves it alone."""
+    fresh = decode.decode_full(pair[0], "c1.jpg")
+    buffers = decode.DecodeBuffers(keep=1)
+    with buffers.lend(fresh.nbytes + 10) as buf:
+        buf[:] = 7
+        img = decode.decode_full(pair[0], "c1.jpg", buf)
+        assert np.shares_memory(img, buf)
+        np.testing.assert_array_equal(img, fresh)
+    with buffers.lend(fresh.nbytes) as again:
+        assert again is buf                           # kept for the next photo
+    with buffers.lend(fresh.nbytes) as a, buffers.lend(fresh.nbytes) as b:
+        assert a is not b                             # two photos at once never share one
+    first = detect_stereo_landmarks(pair[0], pair[1], cal)
+    crop = first.crop.copy()
+    second = detect_stereo_landmarks(pair[0], pair[1], cal)   # decodes into the same buffers
+    assert not any(np.shares_memory(first.crop, b) for b in decode.DECODE_BUFFERS._free)
+    np.testing.assert_array_equal(first.crop, crop)
+    np.testing.assert_array_equal(second.crop, crop)
+    np.testing.assert_array_equal(second.points_2d, first.points_2d)

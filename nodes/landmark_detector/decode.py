@@ -116,19 +116,61 @@ def jpeg_size(data, where: str = "photo") -> tuple[int, int]:
     return int(w), int(h)
 
 
-def decode_full(data, where: str = "photo") -> np.ndarray:
+class DecodeBuffers:
+    """Full-resolution decode buffers kept for the next photo (``with buffers.lend(nbytes) as buf``).
+
+    A fresh 54 MB array per 18 MP decode costs the kernel ≈ 14,000 page faults, each zeroing a
+    page that the decoder then overwrites: a quarter of the decode's CPU time (35 → 27 ms
+    measured). A lent buffer is the caller's until the ``with`` ends — the photo's pixels must
+    not be used after it; at most ``keep`` buffers wait for reuse (two per capture in flight)."""
+
+    def __init__(self, keep: int = 4) -> None:
+        import threading
+
+        self._free: list[np.ndarray] = []
+        self._keep = keep
+        self._lock = threading.Lock()
+
+    def lend(self, nbytes: int):
+        import contextlib
+
+        @contextlib.contextmanager
+        def lent():
+            with self._lock:
+                fits = [k for k, b in enumerate(self._free) if b.nbytes >= nbytes]
+                buf = self._free.pop(min(fits, key=lambda k: self._free[k].nbytes)) if fits else None
+            if buf is None:
+                buf = np.empty(nbytes, np.uint8)
+            try:
+                yield buf
+            finally:
+                with self._lock:
+                    if len(self._free) < self._keep:
+                        self._free.append(buf)
+
+        return lent()
+
+
+#: the decode buffers of this process (landmark detector threads share them)
+DECODE_BUFFERS = DecodeBuffers()
+
+
+def decode_full(data, where: str = "photo", out: np.ndarray | None = None) -> np.ndarray:
     """(H, W, 3) uint8 BGR of a JPEG at full resolution, EXIF orientation applied.
 
     simplejpeg (libjpeg-turbo, bundled in its wheel) decodes straight into BGR: on an 18 MP photo
     40 ms against 113 ms for ``cv2.imdecode``, with the same pixels (both are libjpeg-turbo with
-    the same IDCT and upsampling).
+    the same IDCT and upsampling). ``out``: a writable uint8 buffer of at least H·W·3 bytes to
+    decode into (:class:`DecodeBuffers`; the result is then a view of it), else a new array.
     """
     import simplejpeg
 
     mv = check_jpeg(data, where)
     try:
         h, w, _, _ = simplejpeg.decode_jpeg_header(mv)
-        img = simplejpeg.decode_jpeg(mv, colorspace="BGR") if w > 0 and h > 0 else None
+        if out is not None and out.nbytes < h * w * 3:
+            out = None
+        img = simplejpeg.decode_jpeg(mv, colorspace="BGR", buffer=out) if w > 0 and h > 0 else None
     except ValueError as exc:
         raise LandmarkError(f"{where}: not a readable JPEG ({exc}); the file is corrupt — capture again") from None
     if img is None or img.shape[:2] != (h, w):

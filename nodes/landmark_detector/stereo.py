@@ -10,7 +10,8 @@ triangulates both pupils (MediaPipe iris model) for the IPD.
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 import numpy as np
 from avatarbooth.nodes.landmark_detector.backends import Face, LandmarkError, decode_image, get_backend
@@ -83,15 +84,16 @@ def _check_size(size: tuple[int, int], where: str, expected_size) -> None:
                             "or set the camera back to the calibrated size")
 
 
-def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict):
+def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict, buffers: ExitStack | None = None):
     """dlib faces of a JPEG decoded for each purpose: -> (full-resolution BGR or None, faces).
 
     Detection reads DCT-scaled grey decodes (1/8 first); the full colour decode is made once,
     when the shape predictor asks for the first face's region, and serves the 68 points, the
-    pupils and the texture's crop."""
+    pupils and the texture's crop. With ``buffers`` it is decoded into a buffer of
+    :data:`.decode.DECODE_BUFFERS` lent until that stack closes (the pixels are not used after)."""
     import cv2
 
-    from .decode import check_jpeg, decode_full, decode_reduced_gray, exif_orientation, jpeg_size
+    from .decode import DECODE_BUFFERS, check_jpeg, decode_full, decode_reduced_gray, exif_orientation, jpeg_size
 
     mv = check_jpeg(data, where)
     w, h = jpeg_size(mv, where)
@@ -109,7 +111,8 @@ def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict):
     def full_bgr():
         if not full:
             t = time.perf_counter()
-            full.append(decode_full(mv, where))
+            out = buffers.enter_context(DECODE_BUFFERS.lend(w * h * 3)) if buffers is not None else None
+            full.append(decode_full(mv, where, out))
             spent["full"] += time.perf_counter() - t
         return full[0]
 
@@ -126,7 +129,7 @@ def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict):
 
 
 def _detect_photo(data, where: str, backend_name: str, expected_size: tuple[int, int] | None,
-                  pupils: bool = True, decode: str = "purpose"):
+                  pupils: bool = True, decode: str = "purpose", buffers: ExitStack | None = None):
     """Decode one photo, detect its faces and the largest face's pupils: -> (bgr, faces, pupils, timings).
 
     ``decode`` (:data:`DECODES`): "purpose" decodes what each step needs (dlib backend, JPEG
@@ -136,7 +139,7 @@ def _detect_photo(data, where: str, backend_name: str, expected_size: tuple[int,
     t0 = time.perf_counter()
     c0 = time.thread_time()
     if decode == "purpose" and backend_name == "dlib" and bytes(memoryview(data)[:2]) == b"\xff\xd8":
-        bgr, faces = _faces_decoded_for_purpose(data, where, expected_size, timings)
+        bgr, faces = _faces_decoded_for_purpose(data, where, expected_size, timings, buffers)
     else:
         bgr = decode_image(data, where)
         timings["decode_ms"] = 1000 * (time.perf_counter() - t0)
@@ -190,7 +193,7 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
         LandmarkError: unreadable photo, size not matching the calibration, no face, a second large
             face, a face too small — the message names the photo.
     """
-    from avatarbooth.cameras import Calibration, CalibrationError, triangulate
+    from avatarbooth.cameras import Calibration, CalibrationError
 
     t_all = time.perf_counter()
     try:
@@ -204,13 +207,26 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
     datas = [c1_jpeg, c2_jpeg]
     own_pool = pool is None
     pool = pool or ThreadPoolExecutor(2, thread_name_prefix="landmarks")
+    # the photos' full decodes go into reused buffers, lent until the crop is cut below
+    buffers = [ExitStack(), ExitStack()]
     try:
         futs = [pool.submit(_detect_photo, datas[k], names[k], backend_name, cams[k].image_size, pupils,
-                             decode) for k in (0, 1)]
+                             decode, buffers[k]) for k in (0, 1)]
+        wait(futs)   # both photos done (also when one failed) before their buffers go back
         results = [f.result() for f in futs]
+        return _stereo_result(results, cal, limits, backend_name, names, t_all)
     finally:
+        for stack in buffers:
+            stack.close()
         if own_pool:
             pool.shutdown(wait=False)
+
+
+def _stereo_result(results: list, cal, limits: dict | None, backend_name: str, names: tuple[str, str],
+                   t_all: float) -> StereoLandmarks:
+    """Triangulation, best camera, QA and the face crop from both photos' (bgr, faces, pupils, timings)."""
+    from avatarbooth.cameras import triangulate
+
     t_detect = time.perf_counter()
     ratios = [check_faces(results[k][1], names[k], limits) for k in (0, 1)]
     p = np.stack([results[k][1][0].points for k in (0, 1)])
@@ -226,7 +242,7 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
     b = 0 if best == "c1" else 1
     bgr = results[b][0]
     x0, y0, x1, y1 = geometry.face_crop_box(p[b], (bgr.shape[1], bgr.shape[0]))
-    crop = np.ascontiguousarray(bgr[y0:y1, x0:x1])
+    crop = bgr[y0:y1, x0:x1].copy()   # its own pixels: the photo's buffer is reused after this call
     crop_points = p[b] - [x0, y0]
     lo, hi = np.floor(p[b].min(0)).astype(int), np.ceil(p[b].max(0)).astype(int)
     sharp = geometry.face_sharpness(bgr[max(0, lo[1]):hi[1] + 1, max(0, lo[0]):hi[0] + 1], float(hi[0] - lo[0]))
