@@ -113,12 +113,14 @@ def decode_envelope(frame) -> Envelope:
         raise MessageError(f"bad envelope: {exc}") from None
 
 
-def decode(frames, materialize: bool = True):
+def decode(frames, materialize: bool = True, blob_views: bool = False):
     """Frames -> (Envelope, Message). Strict; raises MessageError naming the problem.
 
     With ``materialize=False`` the arrays and blobs are validated (dtype, shape, size) but not
     copied out of the frames, and the returned message is None — what the bus does.
-    Arrays come back as writable numpy arrays, blobs as ``bytes``.
+    Arrays come back as writable numpy arrays, blobs as ``bytes`` — or, with ``blob_views=True``
+    (a receiver that only reads them, e.g. the landmark detector's JPEG decoder), as read-only
+    ``memoryview`` s of the received frames: the photo is not copied out of the frame.
     """
     frames = list(frames)
     if len(frames) < 2:
@@ -146,6 +148,7 @@ def decode(frames, materialize: bool = True):
     for step in steps:   # an older version with registered upgrades (e.g. from a recording)
         raw = step(raw)
     used = set()
+    views: dict[str, memoryview] = {}
     for name, spec in cls.frame_fields.items():
         ref = raw.get(name)
         if ref is None:
@@ -173,7 +176,11 @@ def decode(frames, materialize: bool = True):
         else:
             if ref.get("nbytes") is not None and ref["nbytes"] != buf.nbytes:
                 raise MessageError(f"truncated {env.schema}.{name}: declared {ref['nbytes']} bytes, frame has {buf.nbytes}")
-            raw[name] = bytes(buf) if materialize else b""
+            if blob_views and materialize:
+                views[name] = buf.toreadonly()
+                raw[name] = b""   # the view is set after validation: __post_init__ would copy it into bytes
+            else:
+                raw[name] = bytes(buf) if materialize else b""
     if not materialize:
         _check_fields(cls, raw, env)
         return env, None
@@ -183,6 +190,8 @@ def decode(frames, materialize: bool = True):
         raise MessageError(f"{env.schema}: {exc}") from None
     except MessageError:
         raise
+    for name, view in views.items():
+        setattr(msg, name, view)
     return env, msg
 
 

@@ -175,3 +175,22 @@ def test_a_v1_body_that_is_malformed_is_named_not_crashed():
 
     out = face_landmarks_v1_to_v2(dict(body))
     assert out["backend"] == "" and out["faces"] == ["x"]
+
+
+def test_blob_views_read_the_received_frames_without_a_copy():
+    """``decode(..., blob_views=True)`` hands a blob out as a read-only view of its frame (the
+    landmark detector reads JPEGs so); by default it is ``bytes`` of its own."""
+    import zmq
+
+    from avatarbooth.messages import StereoPair, decode, encode, make_envelope
+
+    jpeg = bytes(range(256)) * 64
+    msg = StereoPair(c1_jpeg=jpeg, c2_jpeg=b"\xff\xd8\xff\xd9", calibration={}, serials={}, captured_at="")
+    frames = [zmq.Frame(bytes(f)) for f in encode(msg, make_envelope(msg, "cap-1"))]
+    _, copied = decode(frames)
+    assert isinstance(copied.c1_jpeg, bytes) and copied.c1_jpeg == jpeg
+    _, viewed = decode(frames, blob_views=True)
+    assert isinstance(viewed.c1_jpeg, memoryview) and viewed.c1_jpeg.readonly
+    assert viewed.c1_jpeg == jpeg and bytes(viewed.c2_jpeg) == b"\xff\xd8\xff\xd9"
+    frame = next(f for f in frames if len(f.buffer) == len(jpeg))
+    assert np.shares_memory(np.frombuffer(viewed.c1_jpeg, np.uint8), np.frombuffer(frame.buffer, np.uint8))

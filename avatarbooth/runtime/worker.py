@@ -223,7 +223,7 @@ class Runtime:
             part = rest[pos:pos + c]
             pos += c
             try:
-                env, msg = decode(part)
+                env, msg = decode(part, blob_views=bool(getattr(self.node, "blob_views", False)))
                 first_env = first_env or env
                 inputs[env.schema] = msg
                 envelopes[env.schema] = env

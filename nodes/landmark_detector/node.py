@@ -21,6 +21,9 @@ class LandmarkDetector(Node):
     name = "landmark_detector"
     inputs = ["StereoPair"]
     outputs = ["FaceLandmarks"]
+    #: the JPEGs arrive as read-only views of the bus's frames (messages.codec.decode): the decoders
+    #: read them where they are, no copy of a photo is made in this process
+    blob_views = True
 
     def setup(self):
         self.backend = backend_for(self.params)
@@ -42,7 +45,7 @@ class LandmarkDetector(Node):
 
         pair = inputs["StereoPair"]
         try:
-            # the JPEGs as the bus delivered them (buffers of the received frames): not copied
+            # the JPEGs as the bus delivered them (views of the received frames): not copied
             r = detect_stereo_landmarks(pair.c1_jpeg, pair.c2_jpeg, pair.calibration, self.backend, self.limits,
                                         pool=self.pool, pupils=bool(self.params.get("pupils", True)),
                                         decode=self.decode)
