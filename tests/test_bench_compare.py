@@ -59,3 +59,27 @@ def test_scaling_rejects_a_bad_size_argument(capsys):
 
     assert main(["bench", "scaling", "--sizes", "18"]) == 2
     assert "LABEL=FOLDER" in capsys.readouterr().err
+
+
+def test_station_rss_sums_every_process_under_the_bench(tmp_path):
+    """The whole station's peak RSS counts each child process (here one holding ≈ 200 MB)."""
+    import subprocess
+    import sys
+    import time
+
+    from avatarbooth.pipeline.station import StationRss
+
+    flag = tmp_path / "ready"
+    code = ("import numpy as np, pathlib, time; a = np.ones(200 * 2**20, np.uint8); "
+            f"pathlib.Path({str(flag)!r}).write_text('1'); time.sleep(30)")
+    with StationRss(period=0.02) as rss:
+        child = subprocess.Popen([sys.executable, "-c", code])
+        try:
+            t0 = time.time()
+            while not flag.exists() and time.time() - t0 < 30:
+                time.sleep(0.05)
+            time.sleep(0.2)
+        finally:
+            child.kill()
+            child.wait(10)
+    assert flag.exists() and rss.peak_mb is not None and rss.peak_mb >= 200

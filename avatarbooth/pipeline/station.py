@@ -95,6 +95,42 @@ class _Driver:
             return 1
 
 
+class StationRss:
+    """Peak resident memory of the whole station: every process under this one (the launcher's
+    nodes and the bus), summed, sampled every ``period`` s in a thread while ``with`` runs (MB)."""
+
+    def __init__(self, period: float = 0.05):
+        import threading
+
+        self.period = period
+        self.peak_mb: float | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True, name="station-rss")
+
+    def _loop(self):
+        import psutil
+
+        me = psutil.Process()
+        while not self._stop.is_set():
+            total = 0
+            for p in me.children(recursive=True):
+                try:
+                    total += p.memory_info().rss
+                except (psutil.NoSuchProcess, psutil.AccessDenied):
+                    pass
+            if total:
+                self.peak_mb = max(self.peak_mb or 0.0, round(total / 2**20, 1))
+            self._stop.wait(self.period)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(2)
+
+
 def _latency_summary(rows: list[dict], skip_first: bool = True) -> dict:
     ms = [1000.0 * (r["finished_at"] - r["requested_at"]) for r in rows
           if r.get("finished_at") and r["state"] == "exported"]
@@ -138,7 +174,8 @@ def measure_station(recordings: str | Path, landmark_replicas: int, seconds: flo
     with tempfile.TemporaryDirectory(prefix="avatarbooth-station-") as tmp:
         station = _launch_station(Path(recordings), landmark_replicas, Path(tmp))
         driver = _Driver(station, folders, latency_count, seconds, backlog, drain_s)
-        code = run_station(station, until=driver, quiet=True)
+        with StationRss() as rss:
+            code = run_station(station, until=driver, quiet=True)
         # the station is stopped now; the catalogue outlives it: read the backlog's rows from the store
         from avatarbooth.store import CaptureStore
 
@@ -165,6 +202,7 @@ def measure_station(recordings: str | Path, landmark_replicas: int, seconds: flo
         "preview_ms": {"one_in_flight": _preview_summary(driver.latency, skip_first=True),
                        f"backlog_{backlog}": _preview_summary(tp_rows)},
         "per_min": per_min, "window_s": round(window, 1) if window else None,
+        "peak_rss_mb_station": rss.peak_mb,
         "submitted": len(driver.submitted), "exported": len(done),
         "failed": sum(r["state"] == "failed" for r in tp_rows),
         "lost": len(driver.submitted) - sum(r["state"] in ("exported", "failed") for r in tp_rows),
