@@ -83,3 +83,4 @@ def test_station_rss_sums_every_process_under_the_bench(tmp_path):
             child.kill()
             child.wait(10)
     assert flag.exists() and rss.peak_mb is not None and rss.peak_mb >= 200
+    assert rss.peak_pss_mb is not None and rss.peak_pss_mb >= 150 and max(rss.per_node_mb.values()) >= 200

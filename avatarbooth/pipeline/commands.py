@@ -153,8 +153,10 @@ def _bench(args) -> int:
     print(f"station throughput per min (landmark replicas): {doc['throughput_per_min']} (budget >= 100)")
     for r, run in (doc["station"].get("runs") or {}).items():
         if run and run.get("peak_rss_mb_station") is not None:
-            print(f"peak RSS of the whole station (every process, summed), {r} landmark replica(s): "
-                  f"{run['peak_rss_mb_station']:.0f} MB (budget <= 1536)")
+            print(f"peak memory of the whole station, {r} landmark replica(s): RSS summed over its processes "
+                  f"{run['peak_rss_mb_station']:.0f} MB, PSS summed {run.get('peak_pss_mb_station') or 0:.0f} MB "
+                  "(budget <= 1536); per node RSS: " + ", ".join(
+                      f"{k} {v:.0f}" for k, v in sorted((run.get("peak_rss_mb_per_node") or {}).items())))
         if run and run.get("preview_ms"):
             print(f"landmarks preview ms (photos in -> preview written), {r} landmark replica(s): "
                   + "; ".join(f"{k} p50 {v['p50']} p95 {v['p95']} (n {v['n']})" for k, v in run["preview_ms"].items()))

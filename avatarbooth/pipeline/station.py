@@ -96,30 +96,59 @@ class _Driver:
 
 
 class StationRss:
-    """Peak resident memory of the whole station: every process under this one (the launcher's
-    nodes and the bus), summed, sampled every ``period`` s in a thread while ``with`` runs (MB)."""
+    """Peak memory of the whole station: every process under this one (the launcher's nodes and
+    the bus), sampled in a thread while ``with`` runs (MB). ``peak_mb``: the processes' RSS summed
+    every ``period`` s (each counts the shared libraries it maps, so this overstates);
+    ``peak_pss_mb``: their proportional set sizes summed (shared pages split between the processes
+    that map them: the machine's memory the station takes) every ``pss_every`` samples;
+    ``per_node_mb``: each node's own peak RSS."""
 
-    def __init__(self, period: float = 0.05):
+    def __init__(self, period: float = 0.05, pss_every: int = 10):
         import threading
 
-        self.period = period
+        self.period, self.pss_every = period, pss_every
         self.peak_mb: float | None = None
+        self.peak_pss_mb: float | None = None
+        self.per_node_mb: dict[str, float] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True, name="station-rss")
+
+    @staticmethod
+    def _node_name(proc) -> str:
+        import json
+
+        try:
+            cmd = proc.cmdline()
+            spec = json.loads(cmd[-1]) if cmd and cmd[-1].startswith("{") else {}
+            name = spec.get("name") or ("bus" if any(c.endswith("runtime.bus") for c in cmd) else "")
+            return f"{name}#{spec['replica']}" if name and "replica" in spec else (name or proc.name())
+        except Exception:  # noqa: BLE001 - a process that ended or is not ours: name it plainly
+            return "?"
 
     def _loop(self):
         import psutil
 
         me = psutil.Process()
+        names: dict[int, str] = {}
+        k = 0
         while not self._stop.is_set():
-            total = 0
+            total = pss = 0
+            with_pss = k % self.pss_every == 0
+            k += 1
             for p in me.children(recursive=True):
                 try:
-                    total += p.memory_info().rss
-                except (psutil.NoSuchProcess, psutil.AccessDenied):
-                    pass
+                    rss = p.memory_info().rss
+                    if with_pss:
+                        pss += p.memory_full_info().pss
+                except (psutil.NoSuchProcess, psutil.AccessDenied, AttributeError):
+                    continue
+                total += rss
+                name = names.setdefault(p.pid, self._node_name(p))
+                self.per_node_mb[name] = max(self.per_node_mb.get(name, 0.0), round(rss / 2**20, 1))
             if total:
                 self.peak_mb = max(self.peak_mb or 0.0, round(total / 2**20, 1))
+            if pss:
+                self.peak_pss_mb = max(self.peak_pss_mb or 0.0, round(pss / 2**20, 1))
             self._stop.wait(self.period)
 
     def __enter__(self):
@@ -128,7 +157,7 @@ class StationRss:
 
     def __exit__(self, *exc):
         self._stop.set()
-        self._thread.join(2)
+        self._thread.join(5)
 
 
 def _latency_summary(rows: list[dict], skip_first: bool = True) -> dict:
@@ -202,7 +231,8 @@ def measure_station(recordings: str | Path, landmark_replicas: int, seconds: flo
         "preview_ms": {"one_in_flight": _preview_summary(driver.latency, skip_first=True),
                        f"backlog_{backlog}": _preview_summary(tp_rows)},
         "per_min": per_min, "window_s": round(window, 1) if window else None,
-        "peak_rss_mb_station": rss.peak_mb,
+        "peak_rss_mb_station": rss.peak_mb, "peak_pss_mb_station": rss.peak_pss_mb,
+        "peak_rss_mb_per_node": rss.per_node_mb,
         "submitted": len(driver.submitted), "exported": len(done),
         "failed": sum(r["state"] == "failed" for r in tp_rows),
         "lost": len(driver.submitted) - sum(r["state"] in ("exported", "failed") for r in tp_rows),
