@@ -122,9 +122,10 @@ class DecodeBuffers:
     A fresh 54 MB array per 18 MP decode costs the kernel ≈ 14,000 page faults, each zeroing a
     page that the decoder then overwrites: a quarter of the decode's CPU time (35 → 27 ms
     measured). A lent buffer is the caller's until the ``with`` ends — the photo's pixels must
-    not be used after it; at most ``keep`` buffers wait for reuse (two per capture in flight)."""
+    not be used after it; at most ``keep`` buffers wait for reuse (the two photos of one capture:
+    a landmark replica works on one capture at a time)."""
 
-    def __init__(self, keep: int = 4) -> None:
+    def __init__(self, keep: int = 2) -> None:
         import threading
 
         self._free: list[np.ndarray] = []
