@@ -148,7 +148,7 @@ def bench_transport(size_mb: float = 8.0, count: int = 30, small: int = 3000, jo
             put(StereoPair(c1_jpeg=payload, c2_jpeg=b"", calibration={}), f"big-{i}", f"b{i}".encode())
             fr = take()
             dt = (time.perf_counter() - t) * 1e3
-            assert len(fr[-1]) == len(payload)
+            assert any(len(f) == len(payload) for f in fr[2:])   # the relayed png frame (its image frame is empty)
             if i >= 3:
                 e2e.append(dt)
         e2e = np.array(e2e)
