@@ -84,3 +84,20 @@ def test_station_rss_sums_every_process_under_the_bench(tmp_path):
             child.wait(10)
     assert flag.exists() and rss.peak_mb is not None and rss.peak_mb >= 200
     assert rss.peak_pss_mb is not None and rss.peak_pss_mb >= 150 and max(rss.per_node_mb.values()) >= 200
+
+
+def test_perf_targets_are_judged_from_the_bench_figures():
+    from avatarbooth.pipeline.bench import PERF_TARGETS, perf_target_rows
+
+    run = {"per_min": 320.0, "peak_pss_mb_station": 1200.0, "peak_rss_mb_station": 1700.0,
+           "preview_ms": {"one_in_flight": {"p50": 170.0}}}
+    rows = {r["target"]: r for r in perf_target_rows({"landmarks": {"p50_ms": 55.0}},
+                                                      {"runs": {"1": run, "2": None},
+                                                       "latency_ms": {"p50": 240.0, "p95": 510.0}})}
+    assert set(rows) == set(PERF_TARGETS)
+    assert rows["landmarks_p50_ms"]["met"] and rows["capture_to_avatar_p50_ms"]["met"]
+    assert rows["capture_to_avatar_p95_ms"]["met"] is False and rows["preview_p50_ms"]["met"] is False
+    assert rows["throughput_per_min"]["met"] and rows["throughput_per_min"]["at_least"]
+    assert rows["station_peak_mb"]["ours"] == 1200.0 and "1700" in rows["station_peak_mb"]["note"]
+    empty = perf_target_rows({}, {"runs": {}})
+    assert all(r["met"] is None for r in empty)

@@ -128,3 +128,36 @@ def table1_rows(stages: dict, processing: dict) -> list[dict]:
                  "ours_p50_ms": None if io is None or processing.get("p50") is None else round(io + processing["p50"], 2),
                  "met": None})
     return rows
+
+
+#: the performance targets on 2 cores (the booth's machine): (what, target, at most or at least)
+PERF_TARGETS = {"landmarks_p50_ms": 60.0, "capture_to_avatar_p50_ms": 250.0, "capture_to_avatar_p95_ms": 500.0,
+                "throughput_per_min": 300.0, "preview_p50_ms": 150.0, "station_peak_mb": 1536.0}
+
+
+def perf_target_rows(stages: dict, station: dict) -> list[dict]:
+    """One row per :data:`PERF_TARGETS` entry: {target, limit, ours, met (None when not measured)}.
+
+    capture to avatar: the station's latency with one subject (requested -> exported); the
+    preview: both photos published -> the landmark detector done, one capture in flight; memory:
+    the station's processes' PSS summed (shared pages split), its RSS sum beside it in ``note``."""
+    runs = [r for r in (station.get("runs") or {}).values() if r]
+    lat = station.get("latency_ms") or {}
+    previews = [r["preview_ms"]["one_in_flight"]["p50"] for r in runs
+                if (r.get("preview_ms") or {}).get("one_in_flight", {}).get("p50") is not None]
+    per_min = [r["per_min"] for r in runs if r.get("per_min") is not None]
+    pss = [r["peak_pss_mb_station"] for r in runs if r.get("peak_pss_mb_station") is not None]
+    rss = [r["peak_rss_mb_station"] for r in runs if r.get("peak_rss_mb_station") is not None]
+    ours = {"landmarks_p50_ms": (stages.get("landmarks") or {}).get("p50_ms"),
+            "capture_to_avatar_p50_ms": lat.get("p50"), "capture_to_avatar_p95_ms": lat.get("p95"),
+            "throughput_per_min": max(per_min) if per_min else None,
+            "preview_p50_ms": min(previews) if previews else None,
+            "station_peak_mb": max(pss) if pss else None}
+    rows = []
+    for key, limit in PERF_TARGETS.items():
+        v = ours[key]
+        at_least = key == "throughput_per_min"
+        met = None if v is None else (v >= limit if at_least else v <= limit)
+        note = f"RSS summed {max(rss):.0f} MB" if key == "station_peak_mb" and rss else ""
+        rows.append({"target": key, "limit": limit, "at_least": at_least, "ours": v, "met": met, "note": note})
+    return rows

@@ -105,7 +105,8 @@ def _bench_compare(args) -> int:
 
 
 def _bench(args) -> int:
-    from .bench import BUDGET_THROUGHPUT_PER_MIN, BUDGETS_MS, PAPER_TABLE1_S, bench_in_process, table1_rows
+    from .bench import (BUDGET_THROUGHPUT_PER_MIN, BUDGETS_MS, PAPER_TABLE1_S, bench_in_process, perf_target_rows,
+                        table1_rows)
     from .station import bench_station
 
     def progress(res):
@@ -140,6 +141,7 @@ def _bench(args) -> int:
         "budget_throughput_per_min": BUDGET_THROUGHPUT_PER_MIN,
         "not_measured": not_measured,
     }
+    doc["targets"] = perf_target_rows(doc["stages"], doc["station"])
     if args.json:
         print(json.dumps(jsonable(doc)))
         return 0
@@ -160,6 +162,12 @@ def _bench(args) -> int:
         if run and run.get("preview_ms"):
             print(f"landmarks preview ms (photos in -> preview written), {r} landmark replica(s): "
                   + "; ".join(f"{k} p50 {v['p50']} p95 {v['p95']} (n {v['n']})" for k, v in run["preview_ms"].items()))
+    print("targets on 2 cores:")
+    for t in doc["targets"]:
+        ours = "-" if t["ours"] is None else f"{t['ours']:.0f}"
+        met = "-" if t["met"] is None else "yes" if t["met"] else "NO"
+        print(f"  {t['target']:26s} {'>=' if t['at_least'] else '<='} {t['limit']:6.0f}   ours {ours:>6s}  {met}"
+              + (f"  ({t['note']})" if t["note"] else ""))
     for m in not_measured:
         print(f"not measured: {m}")
     return 0
