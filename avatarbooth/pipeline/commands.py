@@ -105,7 +105,8 @@ def _bench_compare(args) -> int:
 
 
 def _bench(args) -> int:
-    from .bench import BUDGET_THROUGHPUT_PER_MIN, BUDGETS_MS, PAPER_TABLE1_S, bench_in_process, table1_rows
+    from .bench import (BUDGET_THROUGHPUT_PER_MIN, BUDGETS_MS, PAPER_TABLE1_S, bench_in_process, perf_target_rows,
+                        table1_rows)
     from .station import bench_station
 
     def progress(res):
@@ -140,6 +141,7 @@ def _bench(args) -> int:
         "budget_throughput_per_min": BUDGET_THROUGHPUT_PER_MIN,
         "not_measured": not_measured,
     }
+    doc["targets"] = perf_target_rows(doc["stages"], doc["station"])
     if args.json:
         print(json.dumps(jsonable(doc)))
         return 0
@@ -152,9 +154,20 @@ def _bench(args) -> int:
     print(f"sequential in-process throughput: {doc['in_process']['sequential_throughput_per_min']} /min")
     print(f"station throughput per min (landmark replicas): {doc['throughput_per_min']} (budget >= 100)")
     for r, run in (doc["station"].get("runs") or {}).items():
+        if run and run.get("peak_rss_mb_station") is not None:
+            print(f"peak memory of the whole station, {r} landmark replica(s): RSS summed over its processes "
+                  f"{run['peak_rss_mb_station']:.0f} MB, PSS summed {run.get('peak_pss_mb_station') or 0:.0f} MB "
+                  "(budget <= 1536); per node RSS: " + ", ".join(
+                      f"{k} {v:.0f}" for k, v in sorted((run.get("peak_rss_mb_per_node") or {}).items())))
         if run and run.get("preview_ms"):
             print(f"landmarks preview ms (photos in -> preview written), {r} landmark replica(s): "
                   + "; ".join(f"{k} p50 {v['p50']} p95 {v['p95']} (n {v['n']})" for k, v in run["preview_ms"].items()))
+    print("targets on 2 cores:")
+    for t in doc["targets"]:
+        ours = "-" if t["ours"] is None else f"{t['ours']:.0f}"
+        met = "-" if t["met"] is None else "yes" if t["met"] else "NO"
+        print(f"  {t['target']:26s} {'>=' if t['at_least'] else '<='} {t['limit']:6.0f}   ours {ours:>6s}  {met}"
+              + (f"  ({t['note']})" if t["note"] else ""))
     for m in not_measured:
         print(f"not measured: {m}")
     return 0
