@@ -78,6 +78,15 @@ ITEMS = [
         "sets": ["default", "licence_clean"],
     },
     {
+        "name": "MakeHuman system hair, eyebrows, eyelashes (assets/rig/hair/, derived by `rig hair`)",
+        "used_by": "exporter (the bare head without the helmet)",
+        "package": "assets/rig/hair/ (from makehumancommunity/makehuman-assets, commit 8cf9645b975a)",
+        "licence": "CC0 1.0 (MakeHuman assets; hair textures from the MakeHuman 1.1 data of the same styles)",
+        "terms": "No restriction (the assets' README also allows their earlier AGPL/GPL licences).",
+        "commercial_use": True,
+        "sets": ["default", "licence_clean"],
+    },
+    {
         "name": "Face Units (ARKit-style blendshapes of the rig)",
         "used_by": "rig (anim_deltas), exporter",
         "package": "assets/rig/",

@@ -116,6 +116,18 @@ def exported_geometry_check(doc: dict, binary: bytes, rig, *, template=None) -> 
     per_mesh, problems, checked = {}, [], 0
     for mesh in doc.get("meshes", []):
         group = by_name.get(mesh.get("name"))
+        proxy_ref = _proxy_reference(rig, extras, mesh.get("name"))
+        if proxy_ref is not None:      # hair, eyebrows, eyelashes: against their own template
+            prim = mesh["primitives"][0]
+            pos = G.read_accessor(doc, binary, prim["attributes"]["POSITION"]).astype(np.float64)
+            idx = G.read_accessor(doc, binary, prim["indices"]).astype(np.int64).reshape(-1, 3)
+            if len(pos) != len(proxy_ref):
+                problems.append(f"mesh {mesh.get('name')}: {len(pos)} vertices do not match its hair asset")
+                continue
+            rep = mesh_flaws(pos, proxy_ref, idx, scale)
+            checked += rep.triangles
+            per_mesh[str(mesh.get("name"))] = rep
+            continue
         if group is None:
             problems.append(f"mesh {mesh.get('name')!r} is not one of the rig's")
             continue
@@ -136,3 +148,26 @@ def exported_geometry_check(doc: dict, binary: bytes, rig, *, template=None) -> 
     if problems:
         detail = "; ".join(problems) + ("; " + detail if detail else "")
     return {"ok": not bad and not problems, "detail": detail, "per_mesh": per_mesh}
+
+
+def _proxy_reference(rig, extras: dict, mesh_name) -> np.ndarray | None:
+    """(n, 3) template positions of a hair/eyebrow/eyelash mesh of an exported file (its proxy on
+    the mid identity, from the rig's hair assets), None for any other mesh."""
+    from .hair import NODE_NAMES
+
+    kind = {v: k for k, v in NODE_NAMES.items()}.get(mesh_name)
+    record = extras.get("hair") or {}
+    if kind is None or not record.get("drawn"):
+        return None
+    from avatarbooth.rig.hair_fit import HairAssetError, load_hair
+
+    name = {"hair": record.get("style"), "eyebrows": record.get("eyebrows"),
+            "eyelashes": record.get("eyelashes")}[kind]
+    try:
+        proxy = load_hair(rig).proxies.get(name)
+    except HairAssetError:
+        return None
+    if proxy is None:
+        return None
+    w = np.full(len(rig.face_names), 0.5)      # the mid identity, as template_mesh
+    return np.asarray(proxy.neutral, np.float64) + np.tensordot(w, np.asarray(proxy.face, np.float64), 1)

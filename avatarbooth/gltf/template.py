@@ -42,6 +42,9 @@ MTOON = {
     "eye": {"shadeColorFactor": [0.9, 0.9, 0.9], "shade_texture": True},
     "body": {"shadeColorFactor": [0.78, 0.78, 0.80], "shade_texture": True},
     "helmet": {"shadeColorFactor": [0.70, 0.71, 0.74], "shade_texture": False},
+    "hair": {"shadeColorFactor": [0.62, 0.60, 0.60], "shade_texture": True},
+    "eyebrows": {"shadeColorFactor": [0.75, 0.72, 0.72], "shade_texture": True},
+    "eyelashes": {"shadeColorFactor": [0.8, 0.8, 0.8], "shade_texture": True},
 }
 
 
@@ -292,8 +295,8 @@ class ExportTemplate:
 
     def build(self, baked, face_image: bytes, face_mime: str, *, helmet: bool, asset_extras: dict,
               vrm_ext: dict | None = None, vrm_builder=None,
-              thumbnail: bytes | None = None, body_image: tuple[bytes, str] | None = None
-              ) -> tuple[dict, dict, bytes, bytes]:
+              thumbnail: bytes | None = None, body_image: tuple[bytes, str] | None = None,
+              proxies: list | None = None, normals: np.ndarray | None = None) -> tuple[dict, dict, bytes, bytes]:
         """(glb document, vrm document, glb BIN chunk, vrm BIN chunk) for one baked identity;
         `body_image` (bytes, mime) replaces the template's body texture (e.g. toned to the
         subject's skin).
@@ -302,7 +305,7 @@ class ExportTemplate:
         bytes) becomes the .vrm's meta.thumbnailImage (an image only the .vrm carries).
         """
         verts = baked.vertices
-        normals = self.vertex_normals(verts)
+        normals = self.vertex_normals(verts) if normals is None else normals   # (already made for the hair)
         buf = G.BufferLayout()
         accessors, meshes, nodes = [], [], []
         J = baked.joints
@@ -371,6 +374,20 @@ class ExportTemplate:
         images = [{"name": "face", "mimeType": face_mime, "bufferView": buf.add(face_image)},
                   {"name": "body", "mimeType": body_image[1] if body_image else self.body_mime,
                    "bufferView": buf.add(body_image[0] if body_image else self.body_image)}]
+        textures = [{"sampler": 0, "source": 0, "name": "face"}, {"sampler": 1, "source": 1, "name": "body"}]
+        samplers = [{"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071},
+                    {"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497}]
+        if proxies:
+            from .hair import add_proxy_meshes
+
+            for node_i, fp, names in add_proxy_meshes(
+                    proxies, head_joint=self.joint_names.index("Head"), anim_names=self.anim_names,
+                    anim_scale=float(anim_scale), buf=buf, accessors=accessors, meshes=meshes, nodes=nodes,
+                    materials=materials, textures=textures, images=images, samplers=samplers):
+                mesh_nodes.append(node_i)
+                first_person[node_i] = fp
+                if names:
+                    morph_nodes[node_i] = names
         binary = buf.tobytes()
         doc = {
             "asset": {"version": "2.0", "generator": "avatarbooth exporter",
@@ -382,9 +399,8 @@ class ExportTemplate:
             "meshes": meshes,
             "skins": [{"name": "CMU", "inverseBindMatrices": ibm_acc, "joints": list(range(nj)), "skeleton": root}],
             "materials": materials,
-            "textures": [{"sampler": 0, "source": 0, "name": "face"}, {"sampler": 1, "source": 1, "name": "body"}],
-            "samplers": [{"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071},
-                         {"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497}],
+            "textures": textures,
+            "samplers": samplers,
             "images": images,
             "accessors": accessors,
             "bufferViews": buf.views,

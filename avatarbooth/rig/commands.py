@@ -1,4 +1,4 @@
-"""`avatarbooth rig build | info | preview` (paper §4: the template rig)."""
+"""`avatarbooth rig build | hair | info | preview` (paper §4: the template rig)."""
 from __future__ import annotations
 
 import json
@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("rig", help="template rig: build, info, preview")
+    p = subparsers.add_parser("rig", help="template rig: build, hair, info, preview")
     sub = p.add_subparsers(dest="rig_command", metavar="SUBCOMMAND")
     b = sub.add_parser("build", help="build assets/rig/ from the anny wheel (MakeHuman CC0 data)")
     b.add_argument("--wheel", default=None, help="the anny 0.6.2 wheel (default: $AVATARBOOTH_ANNY_WHEEL, else the "
@@ -14,6 +14,14 @@ def register(subparsers) -> None:
     b.add_argument("--out", default=None, help="output folder (default: assets/rig/ of this checkout)")
     b.add_argument("--json", action="store_true", help="print the build summary as JSON")
     b.set_defaults(func=cmd_build)
+    h = sub.add_parser("hair", help="build assets/rig/hair/ from MakeHuman's CC0 hair, eyebrow and eyelash proxies")
+    h.add_argument("--source", required=True, help="folder of MakeHuman proxies with hair/, eyebrows/, eyelashes/ "
+                   "(e.g. ../shared/data/makehuman_hair)")
+    h.add_argument("--wheel", default=None, help="the anny wheel the rig was built from (default as `rig build`)")
+    h.add_argument("--rig", default=None, help="rig folder (default assets/rig/)")
+    h.add_argument("--out", default=None, help="output folder (default: hair/ inside the rig folder)")
+    h.add_argument("--json", action="store_true", help="print the summary as JSON")
+    h.set_defaults(func=cmd_hair)
     i = sub.add_parser("info", help="what the rig holds")
     i.add_argument("--rig", default=None, help="rig folder (default assets/rig/)")
     i.add_argument("--json", action="store_true")
@@ -45,6 +53,28 @@ def cmd_build(args) -> int:
         print(f"built {out}: version {summary['version']}, {summary['vertices']} vertices, "
               f"{summary['triangles']} triangles, height {summary['height_measured_m']} m, "
               f"{summary['build_seconds']} s")
+    return 0
+
+
+def cmd_hair(args) -> int:
+    from .hair import build_hair
+    from .wheel import WheelNotFound, anny_wheel
+
+    rig = _load(args, "hair")
+    if rig is None:
+        return 1
+    out = Path(args.out) if args.out else Path(rig.asset_dir) / "hair"
+    try:
+        meta = build_hair(anny_wheel(args.wheel), args.source, rig, out,
+                          log=(lambda *a: None) if args.json else (lambda *a: print(*a, file=sys.stderr)))
+    except (WheelNotFound, FileNotFoundError, KeyError, ValueError) as exc:
+        print(f"rig hair: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(meta, sort_keys=True))
+    else:
+        total = sum(f["bytes"] for f in meta["files"].values())
+        print(f"built {out}: {len(meta['proxies'])} proxies, {total / 1e6:.2f} MB, for rig {meta['rig_version']}")
     return 0
 
 

@@ -138,7 +138,9 @@ def export_avatar(rig, capture_id, face_weights, body_weights, height_m, ipd_mm,
     so the head keeps its metric size after scaling, §5.3.1); body_weights (4,) or {name: v};
     height_m: top of head over the floor (metres); ipd_mm; face_texture (1024, 1024, 3) uint8 BGR;
     out_dir: OUT (or OUT/<capture_id>); helmet: the paper's astronaut helmet (off: the face's skin
-    tone is carried onto the bare head, option `skin_tone` (3,) BGR); extras: dict stored in the
+    tone is carried onto the bare head, option `skin_tone` (3,) BGR, and it gets hair, eyebrows
+    and eyelashes, option `hair`: {"style": NAME | "none", "hair_class", "hair_rgb", "eyebrow_rgb",
+    "iris_rgb"} from the texture stage and the operator); extras: dict stored in the
     sidecar (subject, uncertainties, qa...). Other options: `vrm_meta` (relax the VRM permissions
     explicitly), `update_index` (default True), `jpeg_quality` (face texture, default 90).
     """
@@ -148,7 +150,7 @@ def export_avatar(rig, capture_id, face_weights, body_weights, height_m, ipd_mm,
 
 def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ipd_mm, face_texture, out_dir,
                        helmet=True, extras=None, *, skin_tone=None, vrm_meta=None, update_index=True,
-                       jpeg_quality=90, template=None) -> ExportResult:
+                       jpeg_quality=90, template=None, hair=None) -> ExportResult:
     """`export_avatar` returning the sidecar, file sizes and timings as well."""
     import cv2
 
@@ -220,9 +222,21 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
         return vrm_ext.vrmc_vrm(rig.joint_names, morph_nodes, first_person, look_offset, capture_id,
                                 str(rig.version), vrm_meta, subject=subject)
 
+    proxies, hair_record, normals = [], None, None
+    if not helmet:   # the bare head gets hair, eyebrows and eyelashes (with the helmet nothing changes)
+        from .hair import hair_proxies
+
+        try:
+            normals = tpl.vertex_normals(baked.vertices)
+            proxies, hair_record = hair_proxies(rig, baked, hair, capture_id, normals)
+        except ValueError as exc:
+            raise ExportError(f"capture {capture_id}: {exc}") from None
+        asset_extras["hair"] = hair_record
+        timings["hair_ms"] = (time.perf_counter() - t2) * 1e3
     glb_doc, vrm_doc, binary, vrm_binary = tpl.build(baked, face_image, "image/jpeg", helmet=helmet,
                                                      asset_extras=asset_extras, vrm_builder=vrm_builder,
-                                                     thumbnail=thumb, body_image=body_image)
+                                                     thumbnail=thumb, body_image=body_image, proxies=proxies,
+                                                     normals=normals)
     t3 = time.perf_counter()
     timings["build_ms"] = (t3 - t2) * 1e3
 

@@ -1,0 +1,137 @@
+"""Hair, eyebrow and eyelash meshes of an exported avatar (the bare head, without the helmet).
+
+Each proxy (avatarbooth.rig.hair_fit) becomes one mesh node skinned wholly to the Head bone,
+with an alpha-tested (MASK), double-sided material whose grey texture is tinted by the colour
+measured in the photo (baseColorFactor, linear). The eyebrows and eyelashes carry the 67
+animation morphs (brows rise, lashes close with eyeBlink*), so VRM expressions drive them with
+the face; the hair carries none. In the .vrm every proxy node is firstPerson thirdPersonOnly.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import glb as G
+
+#: node names and material names of the proxies by kind
+NODE_NAMES = {"hair": "Hair", "eyebrows": "Eyebrows", "eyelashes": "Eyelashes"}
+#: PBR of the proxies: hair a little glossy, brows and lashes matte; the alpha cut-out of the
+#: down-scaled strands (MakeHuman draws them with alpha-to-coverage)
+ROUGHNESS = {"hair": 0.55, "eyebrows": 0.8, "eyelashes": 0.8}
+ALPHA_CUTOFF = 0.4
+#: default colours (sRGB 0–255) when the photo gave none: dark brown hair, near-black lashes
+DEFAULT_RGB = {"hair": (70, 50, 38), "eyebrows": (60, 45, 35), "eyelashes": (25, 20, 18)}
+
+
+def srgb_to_linear(c) -> np.ndarray:
+    """sRGB components in [0, 1] → linear (IEC 61966-2-1)."""
+    c = np.clip(np.asarray(c, np.float64), 0.0, 1.0)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def tint_factor(rgb255, texture_mean_linear: float) -> list[float]:
+    """baseColorFactor (linear RGBA) that gives the grey texture (mean linear value
+    `texture_mean_linear` under its cut-out) the measured sRGB colour `rgb255` (3,) on average;
+    a factor above 1 is scaled down with the hue kept (very light hair then renders a little
+    darker than measured, never yellower)."""
+    lin = srgb_to_linear(np.asarray(rgb255, np.float64) / 255.0) / max(float(texture_mean_linear), 1e-3)
+    lin = lin / max(1.0, float(lin.max()))
+    return [round(float(x), 5) for x in lin] + [1.0]
+
+
+@dataclass
+class ProxyMesh:
+    """One fitted proxy ready to write: kind, positions (n, 3) float32, uv (n, 2) float32,
+    tris (T, 3), texture PNG bytes, baseColorFactor, anim deltas (67, n, 3) or None."""
+    kind: str
+    name: str
+    positions: np.ndarray
+    uv: np.ndarray
+    tris: np.ndarray
+    png: bytes
+    color_factor: list
+    anim: np.ndarray | None = None
+
+
+def proxy_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """(n, 3) float32 area-weighted unit vertex normals of a card mesh."""
+    fn = np.cross(verts[tris[:, 1]] - verts[tris[:, 0]], verts[tris[:, 2]] - verts[tris[:, 0]])
+    n = np.zeros_like(verts, dtype=np.float64)
+    for k in range(3):
+        np.add.at(n, tris[:, k], fn)
+    ln = np.linalg.norm(n, axis=1, keepdims=True)
+    n = np.where(ln > 1e-20, n / np.where(ln > 1e-20, ln, 1.0), (0.0, 1.0, 0.0))
+    return n.astype(np.float32)
+
+
+def add_proxy_meshes(proxies: list[ProxyMesh], *, head_joint: int, anim_names: list[str], anim_scale: float,
+                     buf, accessors: list, meshes: list, nodes: list, materials: list, textures: list,
+                     images: list, samplers: list) -> list[tuple[int, str, list]]:
+    """Append the proxies' meshes, materials, textures and images to a glTF document being built.
+
+    Returns [(node index, VRM firstPerson type, morph target names or [])] of the new mesh nodes
+    (skin 0, every vertex bound to `head_joint` with weight 1)."""
+    out = []
+    sampler = len(samplers)
+    samplers.append({"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497})
+    for p in proxies:
+        n = len(p.positions)
+        pos = np.ascontiguousarray(p.positions, np.float32)
+        images.append({"name": p.name, "mimeType": "image/png", "bufferView": buf.add(p.png)})
+        textures.append({"sampler": sampler, "source": len(images) - 1, "name": p.name})
+        materials.append({"name": p.kind,
+                          "pbrMetallicRoughness": {"baseColorTexture": {"index": len(textures) - 1},
+                                                   "baseColorFactor": list(p.color_factor),
+                                                   "metallicFactor": 0.0, "roughnessFactor": ROUGHNESS[p.kind]},
+                          "alphaMode": "MASK", "alphaCutoff": ALPHA_CUTOFF, "doubleSided": True})
+        attrs = {}
+        accessors.append(G.accessor(buf.add(pos.tobytes(), G.ARRAY_BUFFER), G.FLOAT, n, "VEC3",
+                                    vmin=pos.min(0), vmax=pos.max(0)))
+        attrs["POSITION"] = len(accessors) - 1
+        accessors.append(G.accessor(buf.add(proxy_normals(pos, p.tris).tobytes(), G.ARRAY_BUFFER), G.FLOAT, n, "VEC3"))
+        attrs["NORMAL"] = len(accessors) - 1
+        accessors.append(G.accessor(buf.add(np.ascontiguousarray(p.uv, np.float32).tobytes(), G.ARRAY_BUFFER),
+                                    G.FLOAT, n, "VEC2"))
+        attrs["TEXCOORD_0"] = len(accessors) - 1
+        joints = np.zeros((n, 4), np.uint8)
+        joints[:, 0] = head_joint
+        weights = np.zeros((n, 4), np.float32)
+        weights[:, 0] = 1.0
+        accessors.append(G.accessor(buf.add(joints.tobytes(), G.ARRAY_BUFFER), G.UBYTE, n, "VEC4"))
+        attrs["JOINTS_0"] = len(accessors) - 1
+        accessors.append(G.accessor(buf.add(weights.tobytes(), G.ARRAY_BUFFER), G.FLOAT, n, "VEC4"))
+        attrs["WEIGHTS_0"] = len(accessors) - 1
+        itype, dtype = (G.USHORT, np.uint16) if n < 65535 else (G.UINT, np.uint32)
+        idx = np.ascontiguousarray(p.tris, dtype).reshape(-1)
+        accessors.append(G.accessor(buf.add(idx.tobytes(), G.ELEMENT_ARRAY_BUFFER), itype, len(idx), "SCALAR"))
+        prim = {"attributes": attrs, "indices": len(accessors) - 1, "material": len(materials) - 1, "mode": 4}
+        mesh = {"name": NODE_NAMES[p.kind], "primitives": [prim]}
+        morph_names = []
+        if p.anim is not None:
+            prim["targets"] = _morph_targets(np.asarray(p.anim, np.float32) * np.float32(anim_scale), buf, accessors)
+            morph_names = list(anim_names)
+            mesh["extras"] = {"targetNames": morph_names}
+        meshes.append(mesh)
+        nodes.append({"name": NODE_NAMES[p.kind], "mesh": len(meshes) - 1, "skin": 0})
+        out.append((len(nodes) - 1, "thirdPersonOnly", morph_names))
+    return out
+
+
+def _morph_targets(anim: np.ndarray, buf, accessors: list) -> list:
+    """POSITION morph targets (67) of a small mesh: the moving ones dense, the others zeros (an
+    accessor without a bufferView)."""
+    n = anim.shape[1]
+    zero = None
+    targets = []
+    for d in anim:
+        if np.abs(d).max() > 1e-9:
+            accessors.append(G.accessor(buf.add(np.ascontiguousarray(d).tobytes(), G.ARRAY_BUFFER), G.FLOAT, n, "VEC3",
+                                        vmin=d.min(0), vmax=d.max(0)))
+            targets.append({"POSITION": len(accessors) - 1})
+        else:
+            if zero is None:
+                accessors.append(G.accessor(None, G.FLOAT, n, "VEC3", vmin=[0, 0, 0], vmax=[0, 0, 0]))
+                zero = len(accessors) - 1
+            targets.append({"POSITION": zero})
+    return targets

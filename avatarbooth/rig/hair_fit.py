@@ -1,0 +1,224 @@
+"""The rig's hair assets (assets/rig/hair/, built by `avatarbooth rig hair`) and their fit to
+one avatar's head.
+
+A proxy (a hair style, the eyebrows, the eyelashes) holds the same linear model as the rig:
+P(w, v) = P0 + Σ_k w_k D^face_k + Σ_m v_m D^body_m, so the exporter places it on a baked
+identity with the identity's own weights, floor offset and scale (``fit_proxy``), a few
+thousand multiply-adds per shape. ``scalp_fit`` measures how the hair sits on the head: no
+poke-through (no hair vertex under the skin) and no gap (scalp under the hair within a few mm of
+it).
+"""
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+#: hair styles by the photo's hair class when the operator names none
+NONE = "none"
+
+
+class HairAssetError(RuntimeError):
+    """The hair assets are missing or do not belong to this rig."""
+
+
+@dataclass(frozen=True)
+class Proxy:
+    """One proxy mesh: neutral (n, 3) float32 metres on F0, uv (n, 2), tris (T, 3), shape deltas
+    face (15, n, 3) / body (4, n, 3) (dense), anim (67, n, 3) or None, its texture PNG bytes."""
+    name: str
+    kind: str            # "hair" | "eyebrows" | "eyelashes"
+    hair_class: str
+    neutral: np.ndarray
+    uv: np.ndarray
+    tris: np.ndarray
+    face: np.ndarray
+    body: np.ndarray
+    anim: np.ndarray | None
+    png: bytes
+
+
+class HairAssets:
+    """assets/rig/hair/: the styles, eyebrows and eyelashes of one rig version."""
+
+    def __init__(self, asset_dir: str | Path, rig):
+        self.asset_dir = Path(asset_dir)
+        meta_path, npz_path = self.asset_dir / "hair.json", self.asset_dir / "hair.npz"
+        if not meta_path.is_file() or not npz_path.is_file():
+            raise HairAssetError(f"{self.asset_dir}: hair.json/hair.npz missing — build them with "
+                                 "`avatarbooth rig hair --source DIR` (MakeHuman's CC0 hair proxies)")
+        self.meta = json.loads(meta_path.read_text())
+        if self.meta.get("rig_version") != rig.version:
+            raise HairAssetError(f"{self.asset_dir}: built for rig {self.meta.get('rig_version')}, the rig is "
+                                 f"{rig.version} — rebuild with `avatarbooth rig hair --source DIR`")
+        npz = np.load(npz_path, allow_pickle=False)
+        nf, nb, na = len(rig.face_names), len(rig.body_names), len(rig.anim_names)
+        self.proxies: dict[str, Proxy] = {}
+        for name, info in self.meta["proxies"].items():
+            n = len(npz[f"{name}_neutral"])
+
+            def dense(group, count):
+                key = f"{name}_{group}"
+                if key not in npz:
+                    return None
+                out = np.zeros((count, n, 3), np.float32)
+                out[npz[key + "_ids"]] = npz[key]
+                return out
+
+            self.proxies[name] = Proxy(name, info["kind"], info["class"], npz[f"{name}_neutral"],
+                                       npz[f"{name}_uv"], npz[f"{name}_tris"].astype(np.int64),
+                                       dense("face", nf), dense("body", nb), dense("anim", na),
+                                       (self.asset_dir / info["texture"]).read_bytes())
+        self.class_default: dict[str, str] = dict(self.meta["class_default"])
+        self.eyebrows: str = self.meta["eyebrows"]
+        self.eyelashes: str = self.meta["eyelashes"]
+
+    def texture_mean_linear(self, name: str) -> float:
+        """Mean linear grey of a proxy's texture under its cut-out (for tinting to a colour)."""
+        return float(self.meta["proxies"][name].get("texture_mean_linear", 1.0))
+
+    @property
+    def styles(self) -> list[str]:
+        """Names of the hair styles (the values `--hair` takes besides `none`)."""
+        return [n for n, p in self.proxies.items() if p.kind == "hair"]
+
+    def style_for(self, requested: str | None, hair_class: str | None) -> str | None:
+        """The style to draw: the operator's `requested` (a style name or "none") first, else the
+        default style of the photo's `hair_class` ("bald" → None). Raises ValueError naming
+        the styles for an unknown name."""
+        if requested:
+            r = str(requested).strip().lower()
+            if r == NONE:
+                return None
+            if r not in self.styles:
+                raise ValueError(f"hair style {requested!r} is unknown: choose one of {', '.join(self.styles)} or none")
+            return r
+        if not hair_class or hair_class == "bald":
+            return None
+        return self.class_default.get(hair_class)
+
+
+def default_hair_dir() -> Path:
+    from . import default_asset_dir
+
+    return default_asset_dir() / "hair"
+
+
+@functools.lru_cache(maxsize=4)
+def _load(asset_dir: str, rig_id: int, rig) -> HairAssets:
+    return HairAssets(asset_dir, rig)
+
+
+def load_hair(rig, asset_dir: str | Path | None = None) -> HairAssets:
+    """The hair assets next to the rig (cached per process and rig)."""
+    d = Path(asset_dir) if asset_dir else Path(rig.asset_dir) / "hair"
+    return _load(str(d), id(rig), rig)
+
+
+def fit_proxy(proxy: Proxy, face_weights, body_weights, floor_offset: float, scale: float) -> np.ndarray:
+    """The proxy on one baked identity (identity.BakedIdentity's final face weights (15,), body
+    weights (4,), floor offset and scale): (n, 3) float32 metres, soles on y = 0."""
+    w = np.asarray(face_weights, np.float32)
+    v = np.asarray(body_weights, np.float32)
+    p = proxy.neutral + np.tensordot(w, proxy.face, 1) + np.tensordot(v, proxy.body, 1)
+    p[:, 1] -= np.float32(floor_offset)
+    return (p * np.float32(scale)).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _scalp_rows(rig, min_head_weight: float) -> np.ndarray:
+    rows = np.concatenate([np.arange(rig.parts[p].vertices.start, rig.parts[p].vertices.stop)
+                           for p in ("body", "head")])
+    j = list(rig.joint_names).index("Head")
+    sj, sw = np.asarray(rig.skin_joints)[rows], np.asarray(rig.skin_weights)[rows]
+    return rows[np.where(sj == j, sw, 0).sum(1) > min_head_weight]
+
+
+def scalp_rows(rig, min_head_weight: float = 0.6) -> np.ndarray:
+    """Rig rows of the skin skinned to the Head bone by more than `min_head_weight` (the scalp,
+    forehead, face, ears); cached per rig."""
+    return _scalp_rows(rig, float(min_head_weight))
+
+
+def surface_samples(verts: np.ndarray, tris: np.ndarray, n: int = 3) -> np.ndarray:
+    """Points spread over a triangle mesh: (T·n(n+1)/2, 3) at the barycentric grid of step 1/n
+    on every triangle (the hair's surface as points, for distances to it)."""
+    bary = np.array([(i, j, n - i - j) for i in range(n + 1) for j in range(n + 1 - i)], np.float32) / n
+    return np.einsum("sk,tkc->tsc", bary, verts[tris]).reshape(-1, 3)
+
+
+def skin_rows(rig) -> np.ndarray:
+    """Rig rows of the skin (body and head parts)."""
+    return np.concatenate([np.arange(rig.parts[p].vertices.start, rig.parts[p].vertices.stop)
+                           for p in ("body", "head")])
+
+
+def scalp_fit(skin_verts: np.ndarray, skin_normals: np.ndarray, hair: np.ndarray, hair_tris: np.ndarray,
+              covered: np.ndarray, near_m: float = 0.02) -> dict:
+    """How a hair mesh sits on a head (metres). skin_verts, skin_normals (S, 3): the skin (unit
+    normals); hair (n, 3), hair_tris (T, 3): the fitted hair; covered (S,) bool: the skin the
+    style covers (the scalp under it).
+
+    poke-through: hair vertices within `near_m` of the skin that lie under it — signed distance
+    along the nearest skin vertex's normal below −1 mm (the skin shows through the hair there);
+    gap: for every covered skin vertex the distance to the hair's surface (its inner layer),
+    max and 95th percentile. Returns {"poke_through": count, "min_signed_mm", "gap_max_mm",
+    "gap_p95_mm"}."""
+    from scipy.spatial import cKDTree
+
+    dist, j = cKDTree(skin_verts).query(hair)
+    near = dist < near_m
+    signed = np.einsum("nc,nc->n", hair[near] - skin_verts[j[near]], skin_normals[j[near]])
+    d, _ = cKDTree(surface_samples(hair, hair_tris)).query(skin_verts[covered])
+    return {"poke_through": int((signed < -1e-3).sum()),
+            "min_signed_mm": round(float(signed.min()) * 1e3, 2) if len(signed) else 0.0,
+            "gap_max_mm": round(float(d.max()) * 1e3, 2) if len(d) else 0.0,
+            "gap_p95_mm": round(float(np.percentile(d, 95)) * 1e3, 2) if len(d) else 0.0}
+
+
+@functools.lru_cache(maxsize=32)
+def _smoothing(tris_key: bytes, n: int):
+    """(n, n) sparse row-normalised adjacency (with self) of a triangle mesh."""
+    from scipy import sparse
+
+    tris = np.frombuffer(tris_key, np.int64).reshape(-1, 3)
+    i = np.concatenate([tris[:, 0], tris[:, 1], tris[:, 2], tris[:, 1], tris[:, 2], tris[:, 0], np.arange(n)])
+    j = np.concatenate([tris[:, 1], tris[:, 2], tris[:, 0], tris[:, 0], tris[:, 1], tris[:, 2], np.arange(n)])
+    a = sparse.csr_matrix((np.ones(len(i), np.float32), (i, j)), shape=(n, n))
+    a.data[:] = 1.0
+    return sparse.diags(1.0 / np.asarray(a.sum(1)).ravel()) @ a
+
+
+def push_out_of_skin(hair: np.ndarray, skin_verts: np.ndarray, skin_normals: np.ndarray,
+                     margin_m: float = 0.0015, near_m: float = 0.02, tree=None, tris=None,
+                     smooth_steps: int = 4) -> tuple[np.ndarray, int]:
+    """Hair vertices that lie under the skin (or closer above it than `margin_m`), within `near_m`
+    of it, moved out along the nearest skin vertex's normal to `margin_m` above it — where a
+    subject's ears or head bulge through a style. With the hair's triangles `tris` the push is
+    spread over the neighbours (`smooth_steps` rounds of averaging, never below a vertex's own
+    push), so the cards bend instead of folding. hair (n, 3), skin_verts / skin_normals (S, 3)
+    metres (unit normals) → (hair (n, 3) float32, vertices pushed)."""
+    from scipy.spatial import cKDTree
+
+    tree = tree or cKDTree(skin_verts)
+    dist, j = tree.query(hair, distance_upper_bound=near_m)
+    near = np.isfinite(dist)
+    idx = np.flatnonzero(near)
+    n = skin_normals[j[idx]]
+    signed = np.einsum("nc,nc->n", hair[idx] - skin_verts[j[idx]], n)
+    low = signed < margin_m
+    push = np.zeros((len(hair), 3), np.float32)
+    push[idx[low]] = ((margin_m - signed[low])[:, None] * n[low]).astype(np.float32)
+    if tris is not None and low.any() and smooth_steps:
+        a = _smoothing(np.ascontiguousarray(tris, np.int64).tobytes(), len(hair))
+        own = np.linalg.norm(push, axis=1)
+        spread = push
+        for _ in range(smooth_steps):
+            spread = a @ spread
+            keep = own > np.linalg.norm(spread, axis=1)
+            spread[keep] = push[keep]
+        push = spread.astype(np.float32)
+    return (np.asarray(hair, np.float32) + push), int(low.sum())

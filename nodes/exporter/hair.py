@@ -1,0 +1,49 @@
+"""The bare head's hair, eyebrows and eyelashes for one export (without the helmet only).
+
+:func:`hair_proxies` picks the style (the operator's ``--hair NAME|none`` first, else the default
+style of the class the texture stage measured in the photo), fits the style, the eyebrows and the
+eyelashes to the baked identity (avatarbooth.rig.hair_fit: the same face and body weights as the
+skin) and tints them with the measured colours.
+"""
+from __future__ import annotations
+
+from avatarbooth.gltf.hair import DEFAULT_RGB, ProxyMesh, tint_factor
+from avatarbooth.rig.hair_fit import HairAssetError, fit_proxy, load_hair, push_out_of_skin, scalp_rows
+
+
+def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=None) -> tuple[list, dict]:
+    """(ProxyMesh list, sidecar record) for one avatar. ``hair``: the photo's measurements
+    {"hair_class", "hair_rgb", "eyebrow_rgb", "iris_rgb"} (sRGB 0–255, each optional) and the
+    operator's {"style": NAME | "none"}; skin_normals (V, 3) of the baked mesh (the hair is moved
+    out where the subject's head or ears would poke through it). Raises ValueError naming the styles for an unknown
+    style; without hair assets for this rig the avatar keeps a bare scalp (recorded in the
+    sidecar)."""
+    hair = dict(hair or {})
+    try:
+        assets = load_hair(rig)
+    except HairAssetError as exc:
+        return [], {"drawn": False, "reason": str(exc)}
+    requested = hair.get("style") or None
+    style = assets.style_for(requested, hair.get("hair_class"))
+    colours = {"hair": hair.get("hair_rgb"), "eyebrows": hair.get("eyebrow_rgb") or hair.get("hair_rgb"),
+               "eyelashes": None}
+    names = ([style] if style else []) + [assets.eyebrows, assets.eyelashes]
+    out, pushed = [], 0
+    for name in names:
+        p = assets.proxies[name]
+        rgb = colours.get(p.kind)
+        if rgb is None or len(rgb) != 3:
+            rgb = DEFAULT_RGB[p.kind]
+        pos = fit_proxy(p, baked.face_weights, baked.body_weights, baked.floor_offset, baked.scale)
+        if p.kind == "hair" and skin_normals is not None:
+            rows = scalp_rows(rig)
+            for _ in range(2):   # a moved vertex can meet another part of the skin: once more
+                pos, moved = push_out_of_skin(pos, baked.vertices[rows], skin_normals[rows], tris=p.tris)
+                pushed += moved
+        out.append(ProxyMesh(p.kind, name, pos, p.uv, p.tris, p.png,
+                             tint_factor(rgb, assets.texture_mean_linear(name)), p.anim))
+    record = {"drawn": True, "style": style or "none", "chosen_by": "operator" if requested else "photo",
+              "hair_class": hair.get("hair_class"), "hair_rgb": hair.get("hair_rgb"),
+              "eyebrow_rgb": hair.get("eyebrow_rgb"), "iris_rgb": hair.get("iris_rgb"),
+              "eyebrows": assets.eyebrows, "eyelashes": assets.eyelashes, "hair_vertices_pushed_out": pushed}
+    return out, record
