@@ -198,7 +198,8 @@ class Envelope(msgspec.Struct, kw_only=True):
 # --------------------------------------------------------------------------------------------
 # Overrides (paper §7)
 
-OVERRIDE_KEYS = {"gender": ("female", "male"), "body_preset": str, "generic_face": bool, "helmet": bool}
+OVERRIDE_KEYS = {"gender": ("female", "male"), "body_preset": str, "generic_face": bool, "helmet": bool,
+                 "hair": str}
 
 
 def validate_overrides(overrides) -> dict:
@@ -210,7 +211,8 @@ def validate_overrides(overrides) -> dict:
     out = {}
     for key, value in overrides.items():
         if key not in OVERRIDE_KEYS:
-            raise MessageError(f"unknown override {key!r}; allowed: gender (female|male), body_preset (name), generic_face (true|false), helmet (true|false)")
+            raise MessageError(f"unknown override {key!r}; allowed: gender (female|male), body_preset (name), generic_face (true|false), helmet (true|false), "
+                               "hair (a style name or none)")
         allowed = OVERRIDE_KEYS[key]
         if isinstance(allowed, tuple):
             if value not in allowed:
@@ -359,6 +361,14 @@ class FaceTexture(Message, kw_only=True):
     camera: str = ""
     size: int = 1024
     skin_tone: list[float] = []
+    #: the hair the photo shows (nodes/texture_builder/hair.py): class bald | short | medium |
+    #: long | volume ("" = not measured), sRGB 0–255 colours of the hair, eyebrows and irises
+    #: ([] = not found), for the bare head's hair. Compatible additions with defaults: version
+    #: stays 1.
+    hair_class: str = ""
+    hair_rgb: list[float] = []
+    eyebrow_rgb: list[float] = []
+    iris_rgb: list[float] = []
     timings_ms: dict = {}
 
 

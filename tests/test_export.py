@@ -362,10 +362,12 @@ def test_helmet_off_carries_skin_tone(rig, tmp_path):
         assert np.abs(im[y - 2:y + 3, x - 2:x + 3].astype(int) - tex[y - 2:y + 3, x - 2:x + 3]).mean() < 12
     side = json.loads(Path(res.files["json"]).read_text())
     assert side["helmet"] is False
-    # the VRM first-person annotations no longer mention a helmet node
+    # the VRM first-person annotations no longer mention a helmet node (the bare head's eyebrows,
+    # eyelashes and hair of the real rig are annotated instead)
     vg, _ = _load(res.files["vrm"])
     ann = vg.extensions["VRMC_vrm"]["firstPerson"]["meshAnnotations"]
-    assert sorted(vg.nodes[a["node"]].name for a in ann) == ["Body", "HeadMesh"]
+    names = {vg.nodes[a["node"]].name for a in ann}
+    assert {"Body", "HeadMesh"} <= names and names - {"Body", "HeadMesh"} <= {"Hair", "Eyebrows", "Eyelashes"}
 
 
 def test_vrm_extension(exported):

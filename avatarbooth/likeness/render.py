@@ -105,7 +105,9 @@ def render_avatars(jobs: list[RenderJob], rig, out_dir: str | Path, timeout_s: f
                          "three_quarter_deg": 35, "other_id_blue": OTHER_ID_BLUE,
                          "id_textures": {"face": "../ids/face.png", "body": "../ids/body.png"}})
         (root / "jobs.json").write_text(json.dumps(docs))
-        with serve(root) as base:
+        served = {("ids", n): ids / n for n in ("face.png", "body.png")}
+        served.update({(f"a{i}", job.avatar.name): job.avatar.resolve() for i, job in enumerate(jobs)})
+        with serve(tools, served) as base:
             proc = subprocess.run(["node", str(tools / "likeness.mjs"), base, str(root / "jobs.json"), str(out)],
                                   cwd=tools, capture_output=True, text=True, timeout=timeout_s)
     if proc.returncode != 0:

@@ -24,6 +24,13 @@ def cmd_process(args) -> int:
         overrides["generic_face"] = True
     if args.no_helmet:
         overrides["helmet"] = False
+    if args.hair:
+        from avatarbooth.rig.hair_fit import hair_override
+
+        try:
+            overrides.update(hair_override(args.hair))
+        except ValueError as exc:
+            return command_error(f"avatarbooth process: {exc}")
     try:
         with Pipeline(Path(args.out), launch=args.launch) as pipeline:
             res = pipeline.run(args.capture, overrides=overrides)
@@ -165,6 +172,8 @@ def register(subparsers) -> None:
     p.add_argument("capture", help="a capture folder (capture.json, calibration.json, c1.jpg, c2.jpg, depth.png, background.png)")
     p.add_argument("--out", required=True, help="output root; the avatar goes to OUT/<capture_id>/")
     p.add_argument("--no-helmet", action="store_true", help="export without the helmet")
+    p.add_argument("--hair", metavar="NAME|none", help="the bare head's hair style instead of the one the photo "
+                   "suggests, or none (implies --no-helmet)")
     p.add_argument("--generic-face", action="store_true", help="use the reference texture instead of the photo (paper §7)")
     p.add_argument("--launch", default="replay",
                    help="the launch file whose nodes and parameters to run (default: the shipped replay.yaml)")

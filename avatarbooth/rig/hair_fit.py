@@ -17,8 +17,20 @@ from pathlib import Path
 
 import numpy as np
 
-#: hair styles by the photo's hair class when the operator names none
+#: the operator's word for "no hair" (a bald bare head)
 NONE = "none"
+#: the style of a female subject whose hair has the short silhouette from the front
+TIED_BACK = "ponytail01"
+
+
+def style_names(asset_dir: str | Path | None = None) -> list[str]:
+    """The hair styles in assets/rig/hair/hair.json (for the CLI's --hair), [] without assets."""
+    d = Path(asset_dir) if asset_dir else default_hair_dir()
+    try:
+        meta = json.loads((d / "hair.json").read_text())
+    except (OSError, ValueError):
+        return []
+    return [n for n, p in meta.get("proxies", {}).items() if p.get("kind") == "hair"]
 
 
 class HairAssetError(RuntimeError):
@@ -85,10 +97,11 @@ class HairAssets:
         """Names of the hair styles (the values `--hair` takes besides `none`)."""
         return [n for n, p in self.proxies.items() if p.kind == "hair"]
 
-    def style_for(self, requested: str | None, hair_class: str | None) -> str | None:
+    def style_for(self, requested: str | None, hair_class: str | None, gender: str | None = None) -> str | None:
         """The style to draw: the operator's `requested` (a style name or "none") first, else the
-        default style of the photo's `hair_class` ("bald" → None). Raises ValueError naming
-        the styles for an unknown name."""
+        default style of the photo's `hair_class` ("bald" → None); short-silhouette hair of a
+        female subject is most often long hair tied back: the tied-back style (ponytail01).
+        Raises ValueError naming the styles for an unknown name."""
         if requested:
             r = str(requested).strip().lower()
             if r == NONE:
@@ -98,7 +111,20 @@ class HairAssets:
             return r
         if not hair_class or hair_class == "bald":
             return None
+        if hair_class == "short" and gender == "female" and TIED_BACK in self.styles:
+            return TIED_BACK
         return self.class_default.get(hair_class)
+
+
+def hair_override(name: str, asset_dir: str | Path | None = None) -> dict:
+    """The capture overrides of the operator's ``--hair NAME|none``: {"hair": name, "helmet":
+    False} (hair shows on the bare head only). Raises ValueError naming the styles."""
+    n = str(name).strip().lower()
+    styles = style_names(asset_dir)
+    if n != NONE and n not in styles:
+        raise ValueError(f"--hair {name!r}: no such style; choose one of {', '.join(styles) or '(no hair assets: '}"
+                         f"{'' if styles else 'build them with `avatarbooth rig hair --source DIR`)'} or none")
+    return {"hair": n, "helmet": False}
 
 
 def default_hair_dir() -> Path:
@@ -114,6 +140,8 @@ def _load(asset_dir: str, rig_id: int, rig) -> HairAssets:
 
 def load_hair(rig, asset_dir: str | Path | None = None) -> HairAssets:
     """The hair assets next to the rig (cached per process and rig)."""
+    if asset_dir is None and getattr(rig, "asset_dir", None) is None:
+        raise HairAssetError("this rig has no asset folder, hence no hair assets")
     d = Path(asset_dir) if asset_dir else Path(rig.asset_dir) / "hair"
     return _load(str(d), id(rig), rig)
 
@@ -220,5 +248,29 @@ def push_out_of_skin(hair: np.ndarray, skin_verts: np.ndarray, skin_normals: np.
             spread = a @ spread
             keep = own > np.linalg.norm(spread, axis=1)
             spread[keep] = push[keep]
+        # every vertex under the skin still gets its own push along its skin normal
+        moved = idx[low]
+        need = margin_m - signed[low] - np.einsum("nc,nc->n", spread[moved], n[low])
+        spread[moved] += np.maximum(need, 0.0)[:, None] * n[low]
         push = spread.astype(np.float32)
     return (np.asarray(hair, np.float32) + push), int(low.sum())
+
+
+def fit_hair_to_head(proxy: Proxy, baked, skin_normals: np.ndarray, rig, passes: int = 6) -> tuple[np.ndarray, int]:
+    """A hair style on one baked identity (BakedIdentity), pushed out of the scalp where the
+    subject's head or ears would poke through it (`passes` rounds: a moved vertex can meet
+    another part of the skin). skin_normals (V, 3) of the baked mesh. Returns ((n, 3) float32
+    metres, vertices pushed)."""
+    from scipy.spatial import cKDTree
+
+    pos = fit_proxy(proxy, baked.face_weights, baked.body_weights, baked.floor_offset, baked.scale)
+    rows = scalp_rows(rig)
+    skin, normals = baked.vertices[rows], skin_normals[rows]
+    tree = cKDTree(skin)
+    pushed = 0
+    for _ in range(passes):
+        pos, moved = push_out_of_skin(pos, skin, normals, tree=tree, tris=proxy.tris)
+        pushed += moved
+        if not moved:
+            break
+    return pos, pushed

@@ -55,6 +55,8 @@ def register(subparsers) -> None:
     p.add_argument("--body-preset", metavar="NAME")
     p.add_argument("--generic-face", action="store_true", help="use the generic face (subject's face cannot be captured)")
     p.add_argument("--no-helmet", action="store_true", help="export the avatar without the helmet")
+    p.add_argument("--hair", metavar="NAME|none", help="the bare head's hair style instead of the one the photo "
+                   "suggests, or none (implies --no-helmet; an unknown name lists the styles)")
     p.add_argument("--notes", default="")
     p.add_argument("--wait", type=float, default=0.0, metavar="S", help="wait up to S seconds for a terminal state")
     _station_args(p)
@@ -172,6 +174,13 @@ def cmd_capture(args) -> int:
         overrides["generic_face"] = True
     if args.no_helmet:
         overrides["helmet"] = False
+    if args.hair:
+        from avatarbooth.rig.hair_fit import hair_override
+
+        try:
+            overrides.update(hair_override(args.hair))
+        except ValueError as exc:
+            return command_error(f"capture: {exc}")
     req = {"cmd": "capture", "subject": args.subject, "overrides": overrides, "notes": args.notes,
            "capture_id": args.capture_id}
     if args.recording:

@@ -8,13 +8,13 @@ skin) and tints them with the measured colours.
 from __future__ import annotations
 
 from avatarbooth.gltf.hair import DEFAULT_RGB, ProxyMesh, tint_factor
-from avatarbooth.rig.hair_fit import HairAssetError, fit_proxy, load_hair, push_out_of_skin, scalp_rows
+from avatarbooth.rig.hair_fit import HairAssetError, fit_hair_to_head, fit_proxy, load_hair
 
 
 def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=None) -> tuple[list, dict]:
     """(ProxyMesh list, sidecar record) for one avatar. ``hair``: the photo's measurements
-    {"hair_class", "hair_rgb", "eyebrow_rgb", "iris_rgb"} (sRGB 0–255, each optional) and the
-    operator's {"style": NAME | "none"}; skin_normals (V, 3) of the baked mesh (the hair is moved
+    {"hair_class", "hair_rgb", "eyebrow_rgb", "iris_rgb"} (sRGB 0–255, each optional), the
+    subject's "gender" (female | male) and the operator's {"style": NAME | "none"}; skin_normals (V, 3) of the baked mesh (the hair is moved
     out where the subject's head or ears would poke through it). Raises ValueError naming the styles for an unknown
     style; without hair assets for this rig the avatar keeps a bare scalp (recorded in the
     sidecar)."""
@@ -24,7 +24,7 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
     except HairAssetError as exc:
         return [], {"drawn": False, "reason": str(exc)}
     requested = hair.get("style") or None
-    style = assets.style_for(requested, hair.get("hair_class"))
+    style = assets.style_for(requested, hair.get("hair_class"), hair.get("gender"))
     colours = {"hair": hair.get("hair_rgb"), "eyebrows": hair.get("eyebrow_rgb") or hair.get("hair_rgb"),
                "eyelashes": None}
     names = ([style] if style else []) + [assets.eyebrows, assets.eyelashes]
@@ -34,16 +34,14 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
         rgb = colours.get(p.kind)
         if rgb is None or len(rgb) != 3:
             rgb = DEFAULT_RGB[p.kind]
-        pos = fit_proxy(p, baked.face_weights, baked.body_weights, baked.floor_offset, baked.scale)
         if p.kind == "hair" and skin_normals is not None:
-            rows = scalp_rows(rig)
-            for _ in range(2):   # a moved vertex can meet another part of the skin: once more
-                pos, moved = push_out_of_skin(pos, baked.vertices[rows], skin_normals[rows], tris=p.tris)
-                pushed += moved
+            pos, pushed = fit_hair_to_head(p, baked, skin_normals, rig)
+        else:   # eyebrows and eyelashes lie on the skin as bound
+            pos = fit_proxy(p, baked.face_weights, baked.body_weights, baked.floor_offset, baked.scale)
         out.append(ProxyMesh(p.kind, name, pos, p.uv, p.tris, p.png,
                              tint_factor(rgb, assets.texture_mean_linear(name)), p.anim))
     record = {"drawn": True, "style": style or "none", "chosen_by": "operator" if requested else "photo",
-              "hair_class": hair.get("hair_class"), "hair_rgb": hair.get("hair_rgb"),
+              "hair_class": hair.get("hair_class"), "gender": hair.get("gender"), "hair_rgb": hair.get("hair_rgb"),
               "eyebrow_rgb": hair.get("eyebrow_rgb"), "iris_rgb": hair.get("iris_rgb"),
               "eyebrows": assets.eyebrows, "eyelashes": assets.eyelashes, "hair_vertices_pushed_out": pushed}
     return out, record

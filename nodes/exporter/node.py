@@ -16,7 +16,7 @@ class Exporter(Node):
     """FaceShape + FaceTexture + BodyShape (joined by capture id) → avatar files → AvatarReady.
 
     Params: `out_dir` (or `out`: the OUT folder, default "out"), `helmet` (default true; a
-    capture's overrides may carry `helmet`), `jpeg_quality`, `store` (optional capture store:
+    capture's overrides may carry `helmet`, and `hair`: the bare head's style or none), `jpeg_quality`, `store` (optional capture store:
     the subject's name is read from STORE/<capture_id>/capture.json), `rig` (tests only).
     """
 
@@ -65,10 +65,13 @@ class Exporter(Node):
                       "ipd_mm_eyeballs": _finite(face.ipd_mm_eyeballs), "texture_camera": tex.camera,
                       "ipd_uncertainty_mm": _finite(face.ipd_uncertainty_mm),
                       "height_uncertainty_m": _finite(body.height_uncertainty_m)}
+            hair = {"hair_class": tex.hair_class or None, "hair_rgb": list(tex.hair_rgb) or None,
+                    "eyebrow_rgb": list(tex.eyebrow_rgb) or None, "iris_rgb": list(tex.iris_rgb) or None,
+                    "style": (ctx.overrides or {}).get("hair"), "gender": (body.gender or {}).get("label")}
             res = export_avatar_full(self.rig, cid, dict(face.weights), dict(body.weights), body.height_m,
                                      face.ipd_mm, img, self.out, helmet=helmet, extras=extras, skin_tone=tone,
                                      jpeg_quality=int(self.params.get("jpeg_quality", 90)),
-                                     template=self.template)
+                                     template=self.template, hair=hair)
         except ExportError as exc:
             raise StageFailure(str(exc)) from None
         ctx.log("avatar exported", files=res.files, export_ms=round(res.timings_ms["export_ms"], 1))

@@ -28,6 +28,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 HAIR_CLASSES = ("bald", "short", "medium", "long", "volume")
+#: the longer side of the crop as measured (pixels)
+MEASURE_PX = 256
 #: Lab distance (OpenCV 8-bit Lab, lightness weighted half) beyond which a pixel is not skin /
 #: not background, in units of that model's robust spread (floored)
 SKIN_K, BACKGROUND_K = 3.0, 4.0
@@ -73,6 +75,7 @@ def _poly_mask(shape, pts) -> np.ndarray:
 
 def _model(lab_pixels: np.ndarray, spread_min: float) -> tuple[np.ndarray, float]:
     """(median Lab (3,), robust spread): the median and 1.4826 × the median absolute distance."""
+    lab_pixels = lab_pixels[:: max(1, len(lab_pixels) // 4000)]    # a subsample is plenty
     med = np.median(lab_pixels, axis=0)
     d = _dist(lab_pixels, med)
     return med, max(spread_min, 1.4826 * float(np.median(d)))
@@ -152,13 +155,14 @@ def silhouette_top(fg: np.ndarray, p: np.ndarray) -> float:
     return float(top)
 
 
-def hair_labels(bgr: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+def hair_labels(bgr: np.ndarray, p: np.ndarray, lab: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """(hair (h, w) bool, foreground (h, w) bool — not backdrop —, models) of a face crop.
 
     The crown (the upper quarter of the head between its silhouette's top and the brows) gives
     the hair's colour model unless it is the skin's colour (a bald head: no hair at all);
-    hair is then foreground nearer the hair model than the skin model, within its spread."""
-    lab = _lab(bgr)
+    hair is then foreground nearer the hair model than the skin model, within its spread.
+    `lab`: the crop in OpenCV Lab (float32) when already converted."""
+    lab = _lab(bgr) if lab is None else lab
     bg, centres = backdrop_mask(lab, p)
     skin, s_spread = skin_model(lab, p)
     # a pale forehead can be as near the backdrop as the skin: it is foreground when it is
@@ -242,9 +246,9 @@ def classify_hair(hair: np.ndarray, fg: np.ndarray, p: np.ndarray) -> tuple[str,
     return cls, s
 
 
-def eyebrow_rgb(bgr: np.ndarray, p: np.ndarray) -> tuple | None:
+def eyebrow_rgb(bgr: np.ndarray, p: np.ndarray, lab: np.ndarray | None = None) -> tuple | None:
     """Median colour of the darker half of the brow regions (landmarks 17–21, 22–26, widened)."""
-    lab = _lab(bgr)
+    lab = _lab(bgr) if lab is None else lab
     px = []
     for poly in (p[17:22], p[22:27]):
         thick = 0.12 * float(np.linalg.norm(poly[-1] - poly[0]))
@@ -260,20 +264,24 @@ def iris_rgb(bgr: np.ndarray, p: np.ndarray, pupils: np.ndarray | None = None) -
     width, the iris ≈ 11.7 mm of a ≈ 28 mm eye) around each pupil (the iris model's, else the
     eye outline's centre), inside the eye outline, without highlights (the brightest 10 %)."""
     h, w = bgr.shape[:2]
-    yy, xx = np.mgrid[0:h, 0:w]
     px = []
     for k, eye in enumerate((p[36:42], p[42:48])):
         c = np.asarray(pupils[k], float) if pupils is not None else eye.mean(0)
         r = 0.21 * float(np.linalg.norm(eye[3] - eye[0]))
-        if r < 2:
+        if r < 2 or not np.all(np.isfinite(c)):
             continue
+        x0, y0 = int(max(0, c[0] - r - 1)), int(max(0, c[1] - r - 1))
+        x1, y1 = int(min(w, c[0] + r + 2)), int(min(h, c[1] + r + 2))
+        if x1 <= x0 or y1 <= y0:
+            continue
+        yy, xx = np.mgrid[y0:y1, x0:x1]
         d = np.hypot(xx - c[0], yy - c[1])
-        m = (d > 0.45 * r) & (d < 0.95 * r) & _poly_mask(bgr.shape, eye)
+        m = (d > 0.45 * r) & (d < 0.95 * r) & _poly_mask((y1 - y0, x1 - x0), eye - [x0, y0])
         if m.sum() < 6:
             continue
-        v = bgr[m].astype(np.float32)
-        lum = v.mean(1)
-        px.append(bgr[m][lum <= np.percentile(lum, 90)])
+        win = bgr[y0:y1, x0:x1][m]
+        lum = win.astype(np.float32).mean(1)
+        px.append(win[lum <= np.percentile(lum, 90)])
     return _rgb(np.concatenate(px)) if px else None
 
 
@@ -284,11 +292,19 @@ def measure_hair(bgr: np.ndarray, points: np.ndarray, pupils: np.ndarray | None 
     the face box at the sides, 1.0 above); points: (68, 2) iBUG landmarks in crop pixels;
     pupils: (2, 2) [subject's right, left] in crop pixels or None. Raises ValueError for a crop
     too small to measure."""
-    bgr = np.asarray(bgr)
-    p = np.asarray(points, np.float64).reshape(68, 2)
-    if bgr.ndim != 3 or bgr.shape[2] != 3 or min(bgr.shape[:2]) < 32:
-        raise ValueError(f"the face crop is {bgr.shape}; expected (h, w, 3) of at least 32 px")
-    hair, fg, models = hair_labels(bgr, p)
+    import cv2
+
+    full = np.asarray(bgr)
+    p_full = np.asarray(points, np.float64).reshape(68, 2)
+    if full.ndim != 3 or full.shape[2] != 3 or min(full.shape[:2]) < 32:
+        raise ValueError(f"the face crop is {full.shape}; expected (h, w, 3) of at least 32 px")
+    # the regions and colours need no detail: measured on the crop reduced to MEASURE_PX (the
+    # irises on the full crop, in windows round the eyes)
+    f = min(1.0, MEASURE_PX / max(full.shape[:2]))
+    bgr = cv2.resize(full, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1.0 else full
+    p = p_full * f
+    lab = _lab(bgr)
+    hair, fg, models = hair_labels(bgr, p, lab)
     cls, scores = classify_hair(hair, fg, p)
     W = float(np.linalg.norm(p[16] - p[0]))
     brow_y, chin_y = float(p[17:27, 1].min()), float(p[8, 1])
@@ -299,7 +315,31 @@ def measure_hair(bgr: np.ndarray, points: np.ndarray, pupils: np.ndarray | None 
     region[:y1, int(max(0, cx - 0.9 * W)):int(cx + 0.9 * W)] = True
     colour = _rgb(bgr[hair & region]) if cls != "bald" else None
     scores = {**scores, "hair_pixels": int((hair & region).sum())}
-    return HairMeasurement(cls, colour, eyebrow_rgb(bgr, p), iris_rgb(bgr, p, pupils), {**scores, **{
+    return HairMeasurement(cls, colour, eyebrow_rgb(bgr, p, lab), iris_rgb(full, p_full, pupils), {**scores, **{
         "skin_lab": [round(x, 1) for x in models["skin_lab"]],
         "background_lab": [[round(x, 1) for x in c] for c in models["background_lab"]],
         "crown_minus_skin": models.get("crown_minus_skin"), "crown_lab": models.get("crown_lab")}})
+
+
+def photo_hair(lm, timings: dict | None = None) -> dict:
+    """FaceTexture's hair fields from a FaceLandmarks message (its crop, crop points and the best
+    camera's pupils): {"hair_class", "hair_rgb", "eyebrow_rgb", "iris_rgb"}; empty values when
+    the crop cannot be measured (the exporter then uses its defaults)."""
+    import time
+
+    t0 = time.perf_counter()
+    pupils = None
+    if getattr(lm, "pupils", None) is not None:
+        pts = (lm.pupils.points_2d or {}).get(str(lm.best_camera))
+        if pts is not None and len(pts) == 2:
+            pupils = np.asarray(pts, np.float64) - np.asarray(lm.crop_offset, np.float64)[:2]
+    try:
+        m = measure_hair(np.asarray(lm.crop), np.asarray(lm.crop_points), pupils)
+    except ValueError:
+        return {"hair_class": "", "hair_rgb": [], "eyebrow_rgb": [], "iris_rgb": []}
+    finally:
+        if timings is not None:
+            timings["hair"] = (time.perf_counter() - t0) * 1e3
+    return {"hair_class": m.hair_class, "hair_rgb": [float(x) for x in m.hair_rgb or []],
+            "eyebrow_rgb": [float(x) for x in m.eyebrow_rgb or []],
+            "iris_rgb": [float(x) for x in m.iris_rgb or []]}

@@ -8,6 +8,7 @@ import numpy as np
 from avatarbooth.runtime import Node, StageFailure
 from .control_points import SEGMENTS
 from .errors import TextureError
+from .hair import photo_hair
 from .layout import MEAN_SHAPE_1024, load_texture_rig
 from .plan import texture_plan
 from .png import encode_png
@@ -51,8 +52,9 @@ class TextureBuilder(Node):
         t0 = time.perf_counter()
         png = encode_png(image)
         timings["png"] = (time.perf_counter() - t0) * 1e3
+        hair = photo_hair(lm, timings)
         return [FaceTexture(png=png, camera=str(lm.best_camera), size=int(image.shape[0]),
-                            skin_tone=[float(x) for x in tone],
+                            skin_tone=[float(x) for x in tone], **hair,
                             timings_ms={k: round(float(v), 3) for k, v in timings.items()})]
 
 
