@@ -18,7 +18,7 @@ from . import glb as G
 NODE_NAMES = {"hair": "Hair", "eyebrows": "Eyebrows", "eyelashes": "Eyelashes"}
 #: PBR of the proxies: hair a little glossy, brows and lashes matte; the alpha cut-out of the
 #: down-scaled strands (MakeHuman draws them with alpha-to-coverage)
-ROUGHNESS = {"hair": 0.55, "eyebrows": 0.8, "eyelashes": 0.8}
+ROUGHNESS = {"hair": 0.8, "eyebrows": 0.9, "eyelashes": 0.9}
 ALPHA_CUTOFF = 0.4
 #: default colours (sRGB 0–255) when the photo gave none: dark brown hair, near-black lashes
 DEFAULT_RGB = {"hair": (70, 50, 38), "eyebrows": (60, 45, 35), "eyelashes": (25, 20, 18)}

@@ -13,6 +13,9 @@ def register(subparsers) -> None:
                    "user cache, where pip downloads it once; see avatarbooth/rig/wheel.py)")
     b.add_argument("--out", default=None, help="output folder (default: assets/rig/ of this checkout)")
     b.add_argument("--json", action="store_true", help="print the build summary as JSON")
+    b.add_argument("--hair-source", metavar="DIR", default=None,
+                   help="then rebuild the hair assets for the new rig from this folder of MakeHuman proxies "
+                        "(as `rig hair --source DIR`; the hair assets belong to one rig version)")
     b.set_defaults(func=cmd_build)
     h = sub.add_parser("hair", help="build assets/rig/hair/ from MakeHuman's CC0 hair, eyebrow and eyelash proxies")
     h.add_argument("--source", required=True, help="folder of MakeHuman proxies with hair/, eyebrows/, eyelashes/ "
@@ -53,6 +56,11 @@ def cmd_build(args) -> int:
         print(f"built {out}: version {summary['version']}, {summary['vertices']} vertices, "
               f"{summary['triangles']} triangles, height {summary['height_measured_m']} m, "
               f"{summary['build_seconds']} s")
+    if args.hair_source:
+        from types import SimpleNamespace
+
+        return cmd_hair(SimpleNamespace(source=args.hair_source, wheel=args.wheel, rig=str(out), out=None,
+                                        json=args.json))
     return 0
 
 

@@ -146,8 +146,9 @@ def split_at_uv_seams(fv: np.ndarray, ft: np.ndarray) -> tuple[np.ndarray, np.nd
 
 def grey_cutout(rgba: np.ndarray, size: int) -> np.ndarray:
     """The diffuse RGBA texture as tintable grey detail: luminance normalised so the bright
-    strands are 1 (its 90th percentile under the cut-out), alpha kept; resized to size².
-    (H, W, 4) uint8 BGRA → (size, size, 4) uint8."""
+    strands are 1 (its 90th percentile under the cut-out) and its contrast halved (square root:
+    tinted dark, the artist's highlights would read as grey streaks), alpha kept; resized to
+    size². (H, W, 4) uint8 BGRA → (size, size, 4) uint8."""
     import cv2
 
     if rgba.ndim != 3 or rgba.shape[2] != 4:
@@ -156,7 +157,7 @@ def grey_cutout(rgba: np.ndarray, size: int) -> np.ndarray:
     lum = small[..., :3].astype(np.float32) @ np.array([0.114, 0.587, 0.299], np.float32)
     on = small[..., 3] > 127
     ref = float(np.percentile(lum[on], 90)) if on.any() else 255.0
-    g = np.clip(lum / max(ref, 1.0) * 255.0, 0, 255).astype(np.uint8)
+    g = np.round(np.sqrt(np.clip(lum / max(ref, 1.0), 0, 1)) * 255.0).astype(np.uint8)
     out = np.dstack([g, g, g, small[..., 3]])
     return out
 
