@@ -19,7 +19,7 @@ NODE_NAMES = {"hair": "Hair", "eyebrows": "Eyebrows", "eyelashes": "Eyelashes"}
 #: PBR of the proxies: hair a little glossy, brows and lashes matte; the alpha cut-out of the
 #: down-scaled strands (MakeHuman draws them with alpha-to-coverage)
 ROUGHNESS = {"hair": 0.8, "eyebrows": 0.9, "eyelashes": 0.9}
-ALPHA_CUTOFF = 0.4
+ALPHA_CUTOFF = {"hair": 0.4, "eyebrows": 0.3, "eyelashes": 0.4}
 #: default colours (sRGB 0–255) when the photo gave none: dark brown hair, near-black lashes
 DEFAULT_RGB = {"hair": (70, 50, 38), "eyebrows": (60, 45, 35), "eyelashes": (25, 20, 18)}
 
@@ -84,7 +84,7 @@ def add_proxy_meshes(proxies: list[ProxyMesh], *, head_joint: int, anim_names: l
                           "pbrMetallicRoughness": {"baseColorTexture": {"index": len(textures) - 1},
                                                    "baseColorFactor": list(p.color_factor),
                                                    "metallicFactor": 0.0, "roughnessFactor": ROUGHNESS[p.kind]},
-                          "alphaMode": "MASK", "alphaCutoff": ALPHA_CUTOFF, "doubleSided": True})
+                          "alphaMode": "MASK", "alphaCutoff": ALPHA_CUTOFF[p.kind], "doubleSided": True})
         attrs = {}
         accessors.append(G.accessor(buf.add(pos.tobytes(), G.ARRAY_BUFFER), G.FLOAT, n, "VEC3",
                                     vmin=pos.min(0), vmax=pos.max(0)))

@@ -158,8 +158,12 @@ def grey_cutout(rgba: np.ndarray, size: int) -> np.ndarray:
     on = small[..., 3] > 127
     ref = float(np.percentile(lum[on], 90)) if on.any() else 255.0
     g = np.round(np.sqrt(np.clip(lum / max(ref, 1.0), 0, 1)) * 255.0).astype(np.uint8)
-    out = np.dstack([g, g, g, small[..., 3]])
-    return out
+    # a faint cut-out (the eyebrows' strands stay under 70 % alpha) is stretched so its strands
+    # pass the exporter's alpha test
+    a = small[..., 3].astype(np.float32)
+    top = float(np.percentile(a[a > 10], 97)) if (a > 10).any() else 255.0
+    alpha = np.clip(a * (255.0 / max(top, 64.0)), 0, 255).astype(np.uint8)
+    return np.dstack([g, g, g, alpha])
 
 
 class _RigState:
@@ -275,7 +279,7 @@ def build_hair(wheel_path, source: str | Path, rig, out_dir: str | Path, log=pri
     state = _RigState(wheel_path, rig)
     log(f"hm08 rebuilt in the rig's state: {state.rebuild_error_m * 1e3:.3f} mm off the rig's neutral")
     arrays, proxies = {}, {}
-    todo = [("hair", s, HAIR_TEX) for s in HAIR_STYLES] + [("eyebrows", EYEBROWS, SMALL_TEX),
+    todo = [("hair", s, HAIR_TEX) for s in HAIR_STYLES] + [("eyebrows", EYEBROWS, HAIR_TEX),
                                                            ("eyelashes", EYELASHES, SMALL_TEX)]
     for kind, name, tex_size in todo:
         d = _proxy_dir(source, kind, name)

@@ -256,9 +256,10 @@ def push_out_of_skin(hair: np.ndarray, skin_verts: np.ndarray, skin_normals: np.
     return (np.asarray(hair, np.float32) + push), int(low.sum())
 
 
-def fit_hair_to_head(proxy: Proxy, baked, skin_normals: np.ndarray, rig, passes: int = 6) -> tuple[np.ndarray, int]:
-    """A hair style on one baked identity (BakedIdentity), pushed out of the scalp where the
-    subject's head or ears would poke through it (`passes` rounds: a moved vertex can meet
+def fit_hair_to_head(proxy: Proxy, baked, skin_normals: np.ndarray, rig, passes: int = 6,
+                     margin_m: float = 0.0015) -> tuple[np.ndarray, int]:
+    """A hair style (or the eyebrows) on one baked identity (BakedIdentity), pushed out to
+    `margin_m` above the scalp where the subject's head or ears would poke through it (`passes` rounds: a moved vertex can meet
     another part of the skin). skin_normals (V, 3) of the baked mesh. Returns ((n, 3) float32
     metres, vertices pushed)."""
     from scipy.spatial import cKDTree
@@ -269,7 +270,7 @@ def fit_hair_to_head(proxy: Proxy, baked, skin_normals: np.ndarray, rig, passes:
     tree = cKDTree(skin)
     pushed = 0
     for _ in range(passes):
-        pos, moved = push_out_of_skin(pos, skin, normals, tree=tree, tris=proxy.tris)
+        pos, moved = push_out_of_skin(pos, skin, normals, margin_m=margin_m, tree=tree, tris=proxy.tris)
         pushed += moved
         if not moved:
             break

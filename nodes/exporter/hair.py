@@ -10,6 +10,9 @@ from __future__ import annotations
 from avatarbooth.gltf.hair import DEFAULT_RGB, ProxyMesh, tint_factor
 from avatarbooth.rig.hair_fit import HairAssetError, fit_hair_to_head, fit_proxy, load_hair
 
+#: how far above the skin the eyebrows are drawn (metres)
+EYEBROW_LIFT_M = 0.0006
+
 
 def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=None) -> tuple[list, dict]:
     """(ProxyMesh list, sidecar record) for one avatar. ``hair``: the photo's measurements
@@ -36,7 +39,11 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
             rgb = DEFAULT_RGB[p.kind]
         if p.kind == "hair" and skin_normals is not None:
             pos, pushed = fit_hair_to_head(p, baked, skin_normals, rig)
-        else:   # eyebrows and eyelashes lie on the skin as bound
+        elif p.kind == "eyebrows" and skin_normals is not None:
+            # bound a fraction of a millimetre under the rig's brow: lifted onto the skin, else
+            # only their edge shows, as a thin line
+            pos, _ = fit_hair_to_head(p, baked, skin_normals, rig, passes=2, margin_m=EYEBROW_LIFT_M)
+        else:   # the eyelashes sit on the lids as bound
             pos = fit_proxy(p, baked.face_weights, baked.body_weights, baked.floor_offset, baked.scale)
         out.append(ProxyMesh(p.kind, name, pos, p.uv, p.tris, p.png,
                              tint_factor(rgb, assets.texture_mean_linear(name)), p.anim))
