@@ -57,9 +57,8 @@ class ProxyMesh:
 def proxy_normals(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
     """(n, 3) float32 area-weighted unit vertex normals of a card mesh."""
     fn = np.cross(verts[tris[:, 1]] - verts[tris[:, 0]], verts[tris[:, 2]] - verts[tris[:, 0]])
-    n = np.zeros_like(verts, dtype=np.float64)
-    for k in range(3):
-        np.add.at(n, tris[:, k], fn)
+    idx = np.asarray(tris).reshape(-1)
+    n = np.stack([np.bincount(idx, np.repeat(fn[:, c], 3), minlength=len(verts)) for c in range(3)], 1)
     ln = np.linalg.norm(n, axis=1, keepdims=True)
     n = np.where(ln > 1e-20, n / np.where(ln > 1e-20, ln, 1.0), (0.0, 1.0, 0.0))
     return n.astype(np.float32)

@@ -222,22 +222,24 @@ def _smoothing(tris_key: bytes, n: int):
 
 def push_out_of_skin(hair: np.ndarray, skin_verts: np.ndarray, skin_normals: np.ndarray,
                      margin_m: float = 0.0015, near_m: float = 0.02, tree=None, tris=None,
-                     smooth_steps: int = 4) -> tuple[np.ndarray, int]:
+                     smooth_steps: int = 4, candidates: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Hair vertices that lie under the skin (or closer above it than `margin_m`), within `near_m`
     of it, moved out along the nearest skin vertex's normal to `margin_m` above it — where a
     subject's ears or head bulge through a style. With the hair's triangles `tris` the push is
     spread over the neighbours (`smooth_steps` rounds of averaging, never below a vertex's own
     push), so the cards bend instead of folding. hair (n, 3), skin_verts / skin_normals (S, 3)
-    metres (unit normals) → (hair (n, 3) float32, vertices pushed)."""
+    metres (unit normals); `candidates`: the only vertices that can be near the skin (indices),
+    to look up fewer → (hair (n, 3) float32, vertices pushed)."""
     from scipy.spatial import cKDTree
 
     tree = tree or cKDTree(skin_verts)
-    dist, j = tree.query(hair, distance_upper_bound=near_m)
+    cand = np.arange(len(hair)) if candidates is None else np.asarray(candidates, np.int64)
+    dist, j = tree.query(np.asarray(hair)[cand], distance_upper_bound=near_m)
     near = np.isfinite(dist)
-    idx = np.flatnonzero(near)
-    n = skin_normals[j[idx]]
-    signed = np.einsum("nc,nc->n", hair[idx] - skin_verts[j[idx]], n)
-    low = signed < margin_m
+    idx, j = cand[near], j[near]
+    n = skin_normals[j]
+    signed = np.einsum("nc,nc->n", hair[idx] - skin_verts[j], n)
+    low = signed < margin_m - 1e-4          # (those already pushed to the margin stay)
     push = np.zeros((len(hair), 3), np.float32)
     push[idx[low]] = ((margin_m - signed[low])[:, None] * n[low]).astype(np.float32)
     if tris is not None and low.any() and smooth_steps:
@@ -256,7 +258,7 @@ def push_out_of_skin(hair: np.ndarray, skin_verts: np.ndarray, skin_normals: np.
     return (np.asarray(hair, np.float32) + push), int(low.sum())
 
 
-def fit_hair_to_head(proxy: Proxy, baked, skin_normals: np.ndarray, rig, passes: int = 6,
+def fit_hair_to_head(proxy: Proxy, baked, skin_normals: np.ndarray, rig, passes: int = 8,
                      margin_m: float = 0.0015) -> tuple[np.ndarray, int]:
     """A hair style (or the eyebrows) on one baked identity (BakedIdentity), pushed out to
     `margin_m` above the scalp where the subject's head or ears would poke through it (`passes` rounds: a moved vertex can meet
@@ -268,9 +270,16 @@ def fit_hair_to_head(proxy: Proxy, baked, skin_normals: np.ndarray, rig, passes:
     rows = scalp_rows(rig)
     skin, normals = baked.vertices[rows], skin_normals[rows]
     tree = cKDTree(skin)
+    # the vertices that can come near the scalp: within 4 cm of it (a push moves a few mm)
+    d, _ = tree.query(pos, distance_upper_bound=0.04)
+    cand = np.flatnonzero(np.isfinite(d))
     pushed = 0
     for _ in range(passes):
-        pos, moved = push_out_of_skin(pos, skin, normals, margin_m=margin_m, tree=tree, tris=proxy.tris)
+        before = pos
+        pos, moved = push_out_of_skin(pos, skin, normals, margin_m=margin_m, tree=tree, tris=proxy.tris,
+                                      candidates=cand)
+        # a push spread along a card can carry a far vertex towards the skin: look it up next time
+        cand = np.union1d(cand, np.flatnonzero(np.any(pos != before, axis=1)))
         pushed += moved
         if not moved:
             break

@@ -147,7 +147,8 @@ def _cmd_bench(args) -> int:
             w, v, tex = _demo_inputs(rig, i)
             c0 = time.process_time()
             res = export_avatar_full(rig, f"bench{i:03d}", w, v, 1.5 + 0.4 * (i % 5) / 4, 63.0, tex, tmp,
-                                     helmet=not args.no_helmet, template=tpl)
+                                     helmet=not args.no_helmet, template=tpl,
+                                     hair={"style": args.hair} if getattr(args, "hair", None) else None)
             if i == 0:
                 continue  # warm-up
             times.append(res.timings_ms["export_ms"] / 1e3)
@@ -199,6 +200,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("bench-export", help="time avatar exports against the 0.15 s budget")
     p.add_argument("-n", type=int, default=20)
     p.add_argument("--no-helmet", action="store_true")
+    p.add_argument("--hair", metavar="NAME", help="with --no-helmet: draw this hair style (e.g. bob01, the largest)")
     p.add_argument("--test-rig", action="store_true")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bench)
