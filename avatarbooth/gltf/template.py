@@ -42,9 +42,11 @@ MTOON = {
     "eye": {"shadeColorFactor": [0.9, 0.9, 0.9], "shade_texture": True},
     "body": {"shadeColorFactor": [0.78, 0.78, 0.80], "shade_texture": True},
     "helmet": {"shadeColorFactor": [0.70, 0.71, 0.74], "shade_texture": False},
-    "hair": {"shadeColorFactor": [0.62, 0.60, 0.60], "shade_texture": True},
-    "eyebrows": {"shadeColorFactor": [0.75, 0.72, 0.72], "shade_texture": True},
-    "eyelashes": {"shadeColorFactor": [0.8, 0.8, 0.8], "shade_texture": True},
+    # the proxies' grey textures are tinted by baseColorFactor, which MToon's shade does not
+    # take: their shade is that tint times the factor here (else the shaded side reads grey)
+    "hair": {"shadeColorFactor": [0.62, 0.60, 0.60], "shade_texture": True, "shade_from_base": True},
+    "eyebrows": {"shadeColorFactor": [0.75, 0.72, 0.72], "shade_texture": True, "shade_from_base": True},
+    "eyelashes": {"shadeColorFactor": [0.8, 0.8, 0.8], "shade_texture": True, "shade_from_base": True},
 }
 
 
@@ -52,7 +54,11 @@ def mtoon_material(material: dict, name: str) -> dict:
     """A copy of one glTF material with its VRMC_materials_mtoon extension (VRM 1.0 MToon:
     base colour = the lit colour, shadeColorFactor × shadeMultiplyTexture = the shaded colour)."""
     spec = MTOON[name]
-    ext = {"specVersion": "1.0", "shadeColorFactor": list(spec["shadeColorFactor"]),
+    shade = list(spec["shadeColorFactor"])
+    if spec.get("shade_from_base"):
+        base = (material.get("pbrMetallicRoughness") or {}).get("baseColorFactor", [1.0, 1.0, 1.0, 1.0])
+        shade = [round(float(b) * s, 5) for b, s in zip(base[:3], shade)]
+    ext = {"specVersion": "1.0", "shadeColorFactor": shade,
            "shadingShiftFactor": 0.0, "shadingToonyFactor": 0.5, "giEqualizationFactor": 0.9}
     tex = (material.get("pbrMetallicRoughness") or {}).get("baseColorTexture")
     if spec["shade_texture"] and tex is not None:

@@ -28,8 +28,10 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
         return [], {"drawn": False, "reason": str(exc)}
     requested = hair.get("style") or None
     style = assets.style_for(requested, hair.get("hair_class"), hair.get("gender"))
-    colours = {"hair": hair.get("hair_rgb"), "eyebrows": hair.get("eyebrow_rgb") or hair.get("hair_rgb"),
-               "eyelashes": None}
+    # a style the operator chose over a head the photo showed bald has no hair colour measured:
+    # it takes the eyebrows' (they mostly match the hair)
+    colours = {"hair": hair.get("hair_rgb") or hair.get("eyebrow_rgb"),
+               "eyebrows": hair.get("eyebrow_rgb") or hair.get("hair_rgb"), "eyelashes": None}
     names = ([style] if style else []) + [assets.eyebrows, assets.eyelashes]
     out, pushed = [], 0
     for name in names:
