@@ -166,6 +166,27 @@ def grey_cutout(rgba: np.ndarray, size: int) -> np.ndarray:
     return np.dstack([g, g, g, alpha])
 
 
+#: where the photo's eyebrows lie in the face texture: the 68 landmarks 17–26 trace the brows'
+#: upper edge, the brow's middle is this far below them (metres)
+BROW_BELOW_LANDMARKS_M = 0.0035
+
+
+def align_eyebrows(neutral: np.ndarray, face: np.ndarray, rig) -> np.ndarray:
+    """The eyebrow proxy moved up or down, each side on its own, so that on the mid identity its
+    middle lies BROW_BELOW_LANDMARKS_M under the rig's brow landmarks 17–21 / 22–26 — where the
+    face texture paints the photo's own brows (MakeHuman's brows sit lower, and drawn there they
+    show as a second line under the painted ones). neutral (n, 3), face (15, n, 3) → (n, 3)."""
+    w = np.full(len(rig.face_names), 0.5)
+    mid = neutral + np.tensordot(w, face, 1)
+    lm = rig.face_landmarks(w)
+    out = neutral.copy()
+    for side, rows in ((-1, slice(17, 22)), (1, slice(22, 27))):
+        sel = np.sign(mid[:, 0]) == side
+        if sel.any():
+            out[sel, 1] += float(lm[rows, 1].mean()) - BROW_BELOW_LANDMARKS_M - float(mid[sel, 1].mean())
+    return out
+
+
 class _RigState:
     """hm08 rebuilt in the rig's state (every vertex, helpers included), and its shape deltas."""
 
@@ -288,6 +309,8 @@ def build_hair(wheel_path, source: str | Path, rig, out_dir: str | Path, log=pri
         if len(v) != len(b.refs):
             raise ValueError(f"{d}: the .obj has {len(v)} vertices, the .mhclo binds {len(b.refs)}")
         shapes = state.proxy(b)
+        if kind == "eyebrows":
+            shapes["neutral"] = align_eyebrows(shapes["neutral"], shapes["face"], rig)
         vsrc, uvi, tris = split_at_uv_seams(fv, ft)
         key = name
         arrays[f"{key}_neutral"] = shapes["neutral"][vsrc].astype(np.float32)
