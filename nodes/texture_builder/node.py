@@ -6,6 +6,7 @@ import numpy as np
 from avatarbooth.runtime import Node, StageFailure
 from .control_points import SEGMENTS
 from .errors import TextureError
+from .hair import photo_hair
 from .layout import load_texture_rig
 from .plan import texture_plan
 from .stage import build_face_texture
@@ -45,10 +46,11 @@ class TextureBuilder(Node):
             except TextureError as exc:
                 raise StageFailure(f"face texture ({lm.best_camera}): {exc}") from exc
             image, tone, timings = res.image, res.skin_tone, dict(res.timings_ms)
+        hair = photo_hair(lm, timings)
         # the pixels travel as one frame: the exporter encodes the glb's image from them once (a PNG
         # here cost an encode and, in the exporter, a decode of the same pixels)
         return [FaceTexture(image=np.ascontiguousarray(image, np.uint8), camera=str(lm.best_camera), size=int(image.shape[0]),
-                            skin_tone=[float(x) for x in tone],
+                            skin_tone=[float(x) for x in tone], **hair,
                             timings_ms={k: round(float(v), 3) for k, v in timings.items()})]
 
 
