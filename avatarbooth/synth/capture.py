@@ -35,8 +35,10 @@ from avatarbooth.synth.station import scaled_camera, station_calibration
 from avatarbooth.synth.subject import make_subject
 from .depth import render_depth_pair
 from .options import SynthOptions
-from .dslr import render_dslr_jpeg, soft_box_shading
-from .textures import _face_texture, eyeball_layout_px, photo_pupils_layout_px, rendered_pupils, texture_atlas
+from .dslr import photo_lit_weight, render_dslr_jpeg, soft_box_shading
+from .textures import (_face_texture, _rig_textures, eyeball_layout_px, photo_pupils_layout_px, rendered_pupils,
+                       synthesis_mask,
+                       texture_atlas)
 
 BASE_TIME = _dt.datetime(2026, 1, 1, 9, 0, 0, tzinfo=_dt.timezone.utc)
 
@@ -65,16 +67,18 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     if options.dslr_scale != 1.0:
         calibration = Calibration({k: scaled_camera(c, options.dslr_scale) for k, c in calibration.cameras.items()},
                                   calibration.depth)
-    face_weights = None
+    face_weights = residual = None
     if options.photo_shape:
-        from avatarbooth.synth.photo_shape import photo_face_weights
+        from avatarbooth.synth.photo_shape import photo_face_weights, photo_shape_offsets
 
         face_weights = photo_face_weights(rig, photo.points)
-    subject = make_subject(rig, rng, photo.gender, face_weights=face_weights)
+        pupils_px = photo_pupils_layout_px(photo, rig)
+        residual = lambda w: photo_shape_offsets(rig, w, photo.points, pupils_px)  # noqa: E731
+    subject = make_subject(rig, rng, photo.gender, face_weights=face_weights, face_residual=residual)
     t_subject = time.perf_counter()
 
     face_tex, gain = _face_texture(photo, rig)
-    face_verts = rig.face_mesh(subject.face_weights)
+    face_verts = subject.face_mesh(rig)
     eye_px = eyeball_layout_px(rig, face_verts)
     pupils_px = photo_pupils_layout_px(photo, rig)
     if pupils_px is not None:
@@ -90,7 +94,7 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     atlas, atlas_px = texture_atlas(rig, face_tex, gain, eye_px)
     tris = np.concatenate(list(subject.triangles.values()))
     normals = vertex_normals(subject.verts, tris)
-    shade = soft_box_shading(subject, rig, normals, rng)
+    shade = soft_box_shading(subject, rig, normals, rng, photo_lit_weight(rig, synthesis_mask(rig, _rig_textures(rig)[1])))
     backdrop = np.array([150, 150, 148], np.float32) * (1 + rng.uniform(-0.08, 0.08))
     white = (1 + rng.uniform(-0.03, 0.03, 3)).astype(np.float32)
     atlas_wb = np.clip(atlas.astype(np.float32) * white, 0, 255).astype(np.uint8)

@@ -15,16 +15,43 @@ JPEG_QUALITY = 92
 # ---------------------------------------------------------------------------- DSLR images
 
 
-def soft_box_shading(subject: Subject, rig, normals: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def soft_box_shading(subject: Subject, rig, normals: np.ndarray, rng: np.random.Generator,
+                     photo_lit: np.ndarray | None = None) -> np.ndarray:
     """(V,) Lambert shading by the four soft boxes of paper §3.1 (two each side at ±45°, 50 cm
-    from the subject, approximated as two area lights at face height) plus an ambient term."""
-    head = subject.verts[rig.parts["head"].vertices]
-    c = head.mean(axis=0)
+    from the subject, approximated as two area lights at face height) plus an ambient term.
+
+    ``photo_lit`` (V,) in [0, 1] marks the vertices textured by the face photo
+    (:func:`photo_lit_weight`): the photo already shows its skin under a studio's soft frontal
+    light, so there the shading is the soft boxes' level on a frontal normal (the face is lit
+    once, as a real subject in the booth is), blending into Lambert shading over the mask's feather."""
     lights = np.array([[np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)], [-np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)]])
     inten = 0.45 * (1 + rng.uniform(-0.08, 0.08, 2))
     ambient = 0.36 + rng.uniform(-0.03, 0.03)
-    del c
-    return lambert_shading(normals, lights, inten, ambient)
+    shade = lambert_shading(normals, lights, inten, ambient)
+    if photo_lit is None:
+        return shade
+    front = float(lambert_shading(np.array([[0.0, 0.0, 1.0]]), lights, inten, ambient)[0])
+    a = np.clip(np.asarray(photo_lit, np.float64), 0.0, 1.0)
+    return (a * front + (1.0 - a) * shade).astype(shade.dtype)
+
+
+def photo_lit_weight(rig, mask: np.ndarray) -> np.ndarray:
+    """(V,) how much each vertex shows the face photo: the synthesis face mask (S, S) in [0, 1]
+    sampled at the face-textured vertices' texture coordinates; 1 on the eyeballs, 0 elsewhere."""
+    import cv2
+
+    out = np.zeros(len(rig.neutral))
+    uv = np.asarray(rig.uv, np.float64)
+    size = mask.shape[0]
+    m = cv2.GaussianBlur(np.asarray(mask, np.float32), (0, 0), 2.0)
+    for part in rig.parts.values():
+        s = part.vertices
+        if part.material == "eye":
+            out[s] = 1.0
+        elif part.material == "face":
+            px = np.clip(np.round(uv[s] * size - 0.5).astype(int), 0, size - 1)
+            out[s] = m[px[:, 1], px[:, 0]]
+    return out
 
 
 def behind_face_bias(camera: Camera, verts: np.ndarray, rig, bias_m: float = 0.015) -> np.ndarray:

@@ -50,3 +50,82 @@ def photo_face_weights(rig, photo_points: np.ndarray, iterations: int = 6, prior
         y_aug = np.concatenate([y, prior * scale * np.full(len(fit), 0.5)])
         w[fit] = lsq_linear(A_aug, y_aug, bounds=(0.0, 1.0)).x
     return w
+
+
+def photo_shape_offsets(rig, w: np.ndarray, photo_points: np.ndarray, pupils_px: np.ndarray | None = None,
+                        reach_m: float = 0.045, max_offset_m: float = 0.012, max_eye_shift_m: float = 0.003
+                        ) -> np.ndarray:
+    """Vertex offsets (V, 3) metres that finish what the face weights ``w`` cannot express: the
+    frontal (x, y) of the detector's 68 points on ``face_mesh(w)`` are moved onto ``photo_points``
+    (68, 2) image px, after the similarity that best maps the photo onto them, so a synthetic
+    subject has the photographed person's exact proportions (as a real person has shape beyond
+    the rig's 15 identity shapes, §4.2). The fitter's truth stays ``w``; this is the residual.
+
+    The 68 residuals (x, y; z = 0) are spread over the head by a thin-plate radial basis
+    interpolation in 3D, pinned to zero on the head's vertices farther than ``reach_m`` from every
+    landmark (the skull, the ears' backs, the neck), and faded out down the neck; each eyeball
+    moves rigidly with the offset at its centre. Residuals are clipped to ``max_offset_m``.
+
+    ``pupils_px`` (2, 2) [right, left], the face-texture pixels of the photo's pupils: each
+    eyeball is then also moved across (x, y, at most ``max_eye_shift_m``) so that its front pole
+    lies behind the skin point that shows the photo's pupil — the photographed eyes look straight
+    ahead out of the lids' opening, and the eyeball turns only to fixate the cameras.
+    """
+    from scipy.interpolate import RBFInterpolator
+    from scipy.spatial import cKDTree
+
+    from avatarbooth.likeness.metrics import similarity_transform
+
+    M = np.asarray(rig.face_mesh(w), np.float64)
+    base, B = detector_landmark_model(rig)
+    m = base + np.tensordot(np.asarray(w, np.float64), B, 1)              # (68, 2) rig frame
+    p = np.asarray(photo_points, np.float64) * np.array([1.0, -1.0])
+    s, R, t = similarity_transform(p, m)
+    r = (s * (R @ p.T)).T + t - m
+    norm = np.linalg.norm(r, axis=1, keepdims=True)
+    r = r * np.minimum(1.0, max_offset_m / np.maximum(norm, 1e-12))
+    P = M[rig.landmark_vertices]
+    head = np.zeros(len(M), bool)
+    for name in ("body", "head", "teeth", "tongue"):
+        head[rig.parts[name].vertices] = True
+    chin_y = P[8, 1]
+    near_head = head & (M[:, 1] > chin_y - 0.06)
+    dist, _ = cKDTree(P).query(M)
+    far = np.nonzero(near_head & (dist > reach_m) & (M[:, 1] > chin_y - 0.03))[0]
+    anchors = M[far[:: max(1, len(far) // 300)]]
+    centres = np.concatenate([P, anchors])
+    values = np.concatenate([np.c_[r, np.zeros(len(r))], np.zeros((len(anchors), 3))])
+    field = RBFInterpolator(centres, values, kernel="thin_plate_spline", smoothing=1e-7)
+    out = np.zeros_like(M)
+    idx = np.nonzero(near_head)[0]
+    fade = np.clip((M[idx, 1] - (chin_y - 0.05)) / 0.03, 0.0, 1.0)[:, None]
+    fade = fade * np.clip((reach_m + 0.03 - dist[idx]) / 0.03, 0.0, 1.0)[:, None]
+    out[idx] = field(M[idx]) * fade
+    out[:, 2] = 0.0
+    for k, side in enumerate(("right", "left")):
+        ev = rig.eye_vertices[side]
+        shift = field(M[ev].mean(0)[None])[0, :2]
+        if pupils_px is not None:
+            centre = M[ev].mean(0)[:2] + shift
+            xy = pupil_skin_xy(rig, M + out, np.asarray(pupils_px[k], np.float64), M[ev].mean(0))
+            if xy is not None:
+                d = xy - centre
+                shift = shift + d * min(1.0, max_eye_shift_m / max(float(np.linalg.norm(d)), 1e-12))
+        out[ev] = np.r_[shift, 0.0]
+    return out
+
+
+def pupil_skin_xy(rig, face_verts: np.ndarray, pupil_px: np.ndarray, eye_centre: np.ndarray) -> np.ndarray | None:
+    """(2,) the frontal (x, y) of the skin point that shows face-texture pixel ``pupil_px`` (2,):
+    linear interpolation of the head vertices' (x, y) over their texture pixels, among the
+    vertices within 3 cm of the eye centre (3,) and in front of it; None outside them."""
+    from scipy.interpolate import LinearNDInterpolator
+
+    head = rig.parts["head"].vertices
+    hv = np.asarray(face_verts[head], np.float64)
+    huv = np.asarray(rig.uv[head], np.float64) * rig.face_texture_size - 0.5
+    near = (np.linalg.norm(hv[:, :2] - eye_centre[:2], axis=1) < 0.03) & (hv[:, 2] > eye_centre[2])
+    if near.sum() < 4:
+        return None
+    xy = LinearNDInterpolator(huv[near], hv[near, :2])(pupil_px[None])[0]
+    return xy if np.all(np.isfinite(xy)) else None

@@ -50,6 +50,8 @@ class Subject:
         pupils: (2, 3) eyeball centres [right, left] (the rendered pupils, which the photo's irises
             place, are computed in capture.py: truth.json `pupils_3d`).
         params: the random parameters beyond the rig's weights (for truth.json "extras").
+        face_offsets: (V, 3) unposed offsets added to ``face_mesh(face_weights)`` (shape the rig's
+            weights cannot express), or None.
     """
 
     verts: np.ndarray
@@ -60,6 +62,13 @@ class Subject:
     height_m: float
     pupils: np.ndarray
     params: dict = field(default_factory=dict)
+    face_offsets: np.ndarray | None = None
+
+    def face_mesh(self, rig) -> np.ndarray:
+        """(V, 3) the subject's unposed face: ``rig.face_mesh(face_weights)`` plus the offsets
+        beyond the rig's shapes (the photo's exact proportions), if any."""
+        m = np.asarray(rig.face_mesh(self.face_weights), np.float64)
+        return m if self.face_offsets is None else m + self.face_offsets
 
     @property
     def ipd_mm(self) -> float:
@@ -176,7 +185,8 @@ def metric_head_weight(rig, verts: np.ndarray, ramp_m: float = 0.05) -> np.ndarr
 
 
 def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | None = None,
-                 face_weights: np.ndarray | None = None, face_jitter: float = 0.05) -> Subject:
+                 face_weights: np.ndarray | None = None, face_jitter: float = 0.05,
+                 face_residual=None) -> Subject:
     """Draw one synthetic subject (see the module docstring).
 
     Args:
@@ -185,6 +195,8 @@ def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | N
         height_m: top of head over the floor; drawn from 1.50–2.00 m when None.
         face_weights: (15,) the face's shape (e.g. the photo's, :mod:`.photo_shape`), jittered by
             ``face_jitter``; None draws every weight uniformly.
+        face_residual: a function of the drawn weights (15,) giving (V, 3) unposed vertex offsets
+            beyond the rig's shapes (:func:`.photo_shape.photo_shape_offsets`), or None.
     """
     if gender not in ("female", "male"):
         gender = "female" if rng.random() < 0.5 else "male"
@@ -210,6 +222,10 @@ def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | N
         else:
             v[i] = rng.beta(1.3, 2.0)
     U = np.asarray(rig.body_mesh(w, v), np.float64)
+    offsets = None
+    if face_residual is not None:
+        offsets = np.asarray(face_residual(w), np.float64)
+        U = U + offsets
     base_h = float(rig.height_m)
 
     # girth bumps (chest, waist, hips, thighs) about the bone axes of the trunk and legs
@@ -266,4 +282,4 @@ def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | N
     params = {"body_scale": round(float(k), 5), "leg_scale": round(leg_scale, 4), "arm_scale": round(arm_scale, 4),
               "girth_bumps": [[round(a, 4), m, s] for a, m, s in bumps], "pose_deg": pose,
               "head_height_m": round(target_head, 4)}
-    return Subject(X, tris, gender, w, v, height_true, pupils, params)
+    return Subject(X, tris, gender, w, v, height_true, pupils, params, offsets)
