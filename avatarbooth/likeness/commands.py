@@ -10,15 +10,15 @@ from pathlib import Path
 
 
 def _process_all(folders, out: Path, helmet: bool) -> dict:
-    from avatarbooth.pipeline import run_pipeline
-    from avatarbooth.recording import read_capture
-    from avatarbooth.rig import load_rig
+    from avatarbooth.pipeline.inprocess import Pipeline
 
-    rig = load_rig()
     status = {}
-    for f in folders:
-        res = run_pipeline(read_capture(f), rig, out, helmet=helmet)
-        status[res.capture_id] = res.status if res.status == "exported" else f"{res.status} at {res.stage}: {res.reason}"
+    overrides = {} if helmet else {"helmet": False}
+    with Pipeline(out) as pipeline:
+        for f in folders:
+            res = pipeline.run(f, overrides=overrides)
+            status[res.capture_id] = (res.status if res.status == "exported"
+                                      else f"{res.status} at {res.stage}: {res.reason}")
     return status
 
 

@@ -90,22 +90,18 @@ def render_avatars(jobs: list[RenderJob], rig, out_dir: str | Path, timeout_s: f
     out.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="avb-likeness-") as tmp:
         root = Path(tmp)
-        (root / "js").symlink_to(tools.resolve())
-        ids = root / "ids"
-        ids.mkdir()
-        cv2.imwrite(str(ids / "face.png"), cv2.cvtColor(face_id_texture(rig), cv2.COLOR_RGB2BGR))
-        cv2.imwrite(str(ids / "body.png"), cv2.cvtColor(body_id_texture(rig), cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(root / "face.png"), cv2.cvtColor(face_id_texture(rig), cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(root / "body.png"), cv2.cvtColor(body_id_texture(rig), cv2.COLOR_RGB2BGR))
+        served = {("ids", "face.png"): root / "face.png", ("ids", "body.png"): root / "body.png"}
         docs = []
         for i, job in enumerate(jobs):
-            d = root / f"a{i}"
-            d.mkdir()
-            (d / job.avatar.name).symlink_to(job.avatar.resolve())
+            served[(f"a{i}", job.avatar.name)] = job.avatar.resolve()
             docs.append({"url": f"../a{i}/{job.avatar.name}", "camera": _camera_json(job.camera),
                          "window": [int(v) for v in job.window], "out_size": [int(v) for v in job.out_size],
                          "three_quarter_deg": 35, "other_id_blue": OTHER_ID_BLUE,
                          "id_textures": {"face": "../ids/face.png", "body": "../ids/body.png"}})
         (root / "jobs.json").write_text(json.dumps(docs))
-        with serve(root) as base:
+        with serve(tools, served) as base:
             proc = subprocess.run(["node", str(tools / "likeness.mjs"), base, str(root / "jobs.json"), str(out)],
                                   cwd=tools, capture_output=True, text=True, timeout=timeout_s)
     if proc.returncode != 0:
