@@ -193,6 +193,22 @@ class ExportTemplate:
         self.normal_matrix = _normal_matrix(np.asarray(rig.neutral), all_tris)
         self.all_tris = all_tris
 
+        # the body part's skin inside the head's openings moves to the face primitive
+        # (avatarbooth.rig.face_holes): the photo's eyes, nostrils and mouth corners, not toned rims
+        from avatarbooth.rig.face_holes import face_hole_triangles
+
+        hole_t, hole_src, hole_px = face_hole_triangles(rig)
+        hole_keep = {}
+        hole_tris = np.zeros((0, 3), np.int64)
+        hole_uv = np.zeros((0, 2), np.float32)
+        if len(hole_t) and "body" in rig.parts:
+            keep = np.ones(len(rig.parts["body"].triangles), bool)
+            keep[hole_t] = False
+            hole_keep["body"] = keep
+            hole_tris = np.asarray(rig.parts["body"].triangles, np.int64)[hole_t]
+            hole_uv = ((np.asarray(hole_px, np.float64) + 0.5) / rig.face_texture_size).astype(np.float32)
+        self.face_hole_triangles = int(len(hole_t))
+
         # group the parts into meshes and primitives
         by_material = {}
         for part in rig.parts.values():
@@ -210,16 +226,25 @@ class ExportTemplate:
                 vidx = np.concatenate([np.arange(nv)[p.vertices] for p in parts])
                 local = np.full(nv, -1, np.int64)
                 local[vidx] = np.arange(len(vidx))
-                tris = np.concatenate([np.asarray(p.triangles, np.int64) for p in parts])
+                tris = np.concatenate([np.asarray(p.triangles, np.int64)[hole_keep[p.name]]
+                                       if p.name in hole_keep else np.asarray(p.triangles, np.int64) for p in parts])
                 lt = local[tris]
                 if (lt < 0).any():
                     raise ValueError(f"rig part triangles of material {mat!r} use vertices outside their parts")
+                prim_uv = uv[vidx]
+                if mat == "face" and len(hole_src):
+                    # the body skin seen through the head's openings, drawn with the face texture
+                    extra = np.full(nv, -1, np.int64)
+                    extra[hole_src] = len(vidx) + np.arange(len(hole_src))
+                    lt = np.concatenate([lt, extra[hole_tris]])
+                    vidx = np.concatenate([vidx, hole_src])
+                    prim_uv = np.concatenate([prim_uv, hole_uv])
                 itype = G.USHORT if len(vidx) < 65535 else G.UINT
                 idx = lt.astype(np.uint16 if itype == G.USHORT else np.uint32).reshape(-1)
                 prims.append(Primitive(
                     material=mat, parts=[p.name for p in parts], vidx=vidx,
                     indices=idx.tobytes(), index_type=itype, n_indices=len(idx),
-                    uv=None if mat == "helmet" else uv[vidx].tobytes(),
+                    uv=None if mat == "helmet" else np.ascontiguousarray(prim_uv, np.float32).tobytes(),
                     joints=joints[vidx].tobytes(), weights=weights[vidx].tobytes()))
             if not prims:
                 continue

@@ -4,7 +4,6 @@ rendered (the truth the IPD is measured against), the texture atlas the DSLR ren
 from __future__ import annotations
 
 import numpy as np
-from avatarbooth.cameras import Camera
 from avatarbooth.synth.faces import (FacePhoto, face_texture_from_photo, iris_model_pupils,
                                     layout_points_of_photo_points, photo_warp_maps)
 from avatarbooth.synth.subject import Subject
@@ -142,19 +141,6 @@ def eyeball_layout_px(rig, face_verts: np.ndarray, eye_verts: dict[str, np.ndarr
     return out
 
 
-def layout_camera(rig) -> Camera | None:
-    """The rig's face-texture layout as a pinhole camera (rig.json "face_layout": a virtual camera
-    ``distance`` in front of ``origin`` with focal ``focal`` px, principal point (cx, cy))."""
-    lay = (getattr(rig, "meta", None) or {}).get("face_layout")
-    if not lay:
-        return None
-    size = rig.face_texture_size
-    K = np.array([[lay["focal"], 0, lay["cx"]], [0, lay["focal"], lay["cy"]], [0, 0, 1.0]])
-    R = np.diag([1.0, -1.0, -1.0])
-    centre = np.asarray(lay["origin"], float) + [0, 0, lay["distance"]]
-    return Camera((size, size), K, np.zeros(5), R, -R @ centre, "layout")
-
-
 def face_holes_in_head(rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Body-part triangles that the face layout sees inside the face mask (rig 1.0.0 leaves a band
     of chin skin under the lower lip, and the eye sockets, in the body part with body-texture
@@ -170,36 +156,10 @@ def face_holes_in_head(rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     key = ("holes", id(rig), rig.version)
     if key in _TEXTURE_CACHE:
         return _TEXTURE_CACHE[key]
-    from avatarbooth.render import rasterize_attributes
+    from avatarbooth.rig.face_holes import face_hole_triangles
 
-    empty = (np.zeros(0, int), np.zeros(0, int), np.zeros((0, 2))) * 2
-    cam = layout_camera(rig)
-    if cam is None:
-        _TEXTURE_CACHE[key] = empty
-        return empty
-    body_t = np.asarray(rig.parts["body"].triangles)
+    picked, src, px = face_hole_triangles(rig)
     head_t = np.asarray(rig.parts["head"].triangles)
-    neutral = np.asarray(rig.neutral, np.float64)
-    # where the head part covers the layout (its own z-buffer) ...
-    _, head_depth = rasterize_attributes(cam, neutral, head_t, None)
-    covered = head_depth < 0.999 * 100.0
-    # ... and which body triangle is in front at every layout pixel (body alone: the body part also
-    # holds a copy of the face skin that coincides with the head part at w = 0)
-    verts = neutral[body_t.reshape(-1)]
-    ids = np.repeat(np.arange(len(body_t)) + 1, 3).astype(np.float64) / (len(body_t) + 1)
-    attr, _ = rasterize_attributes(cam, verts, np.arange(len(verts)).reshape(-1, 3), ids[:, None])
-    tid = np.round(attr[..., 0] * (len(body_t) + 1)).astype(int) - 1
-    import cv2
-
-    hull = np.zeros(covered.shape, np.uint8)  # the face proper: inside the jaw line and brows
-    cv2.fillConvexPoly(hull, cv2.convexHull(np.round(rig.p_ref[:27]).astype(np.int32)), 1)
-    seen = (rig.face_mask() > 0.3) & (hull > 0) & ~covered & (tid >= 0)
-    picked = np.unique(tid[seen])
-    # only skin above the chin (landmark 8): the neck below a small neutral head is also in view
-    chin_y = float(neutral[rig.landmark_vertices[8], 1])
-    picked = picked[(neutral[body_t[picked], 1] > chin_y + 0.002).all(axis=1)]
-    src = np.unique(body_t[picked])
-    px = cam.project(neutral[src])
     # head skin whose layout triangle is folded over (under the chin, behind the jaw) shares texels
     # with the lips and chin in front of it: give it plain skin (the painted-over teeth patch)
     uvp = np.asarray(rig.uv, np.float64)[head_t]
