@@ -28,8 +28,9 @@ def layout_camera(rig):
 
 
 def face_hole_triangles(rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The body-part triangles the face layout sees inside the face (mask > 0.3, within the hull of
-    the jaw and brows, above the chin; on the mid identity the layout was made on) where the head part does not cover the layout.
+    """The body-part triangles inside the face in the layout (mask > 0.3, within the hull of the jaw
+    and brows, above the chin; on the mid identity the layout was made on): those it sees where the
+    head part does not cover it, and those whose corners all project there where the head part does not cover the layout.
 
     Returns (indices into ``rig.parts["body"].triangles`` (T,), their vertices (global ids, (n,)),
     the face-texture pixels of those vertices (n, 2)); empty arrays for a rig without a layout.
@@ -71,8 +72,16 @@ def _face_hole_triangles(rig):
     tid = np.round(attr[..., 0] * (len(body_t) + 1)).astype(int) - 1
     hull = np.zeros(covered.shape, np.uint8)  # the face proper: inside the jaw line and brows
     cv2.fillConvexPoly(hull, cv2.convexHull(np.round(rig.p_ref[:27]).astype(np.int32)), 1)
-    seen = (rig.face_mask() > 0.3) & (hull > 0) & ~covered & (tid >= 0)
+    inside = (rig.face_mask() > 0.3) & (hull > 0)
+    seen = inside & ~covered & (tid >= 0)
     picked = np.unique(tid[seen])
+    # and the slivers the layout sees edge-on (between the lids and the eyeball, inside the lips):
+    # every body triangle whose corners all project inside the face; those coinciding with the
+    # head skin show the same texels as the head skin there
+    corners = cam.project(verts).reshape(-1, 3, 2)
+    ij = np.clip(np.round(corners).astype(int), 0, inside.shape[0] - 1)
+    within = inside[ij[..., 1], ij[..., 0]].all(axis=1)
+    picked = np.union1d(picked, np.nonzero(within)[0])
     # only skin above the chin (landmark 8): the neck below a small neutral head is also in view
     chin_y = float(neutral[rig.landmark_vertices[8], 1])
     picked = picked[(neutral[body_t[picked], 1] > chin_y + 0.002).all(axis=1)]
