@@ -349,6 +349,10 @@ class FaceShape(Message, kw_only=True):
     #: ``{check, ok, value, limit, advice}``; advice only — a poor fit never fails the capture
     #: (DESIGN, QA). Compatible addition with a default: version stays 1.
     qa: list[dict] = []
+    #: (68, 2) metres, or empty: each landmark's frontal (x, y) residual in the rig frame that the
+    #: weights could not fit; the exporter spreads it over the face (shape beyond the 15 identity
+    #: shapes). Compatible addition with a default: version stays 1.
+    landmark_offsets: list[list[float]] = []
 
 
 class FaceTexture(Message, kw_only=True):

@@ -61,20 +61,16 @@ def photo_shape_offsets(rig, w: np.ndarray, photo_points: np.ndarray, pupils_px:
     subject has the photographed person's exact proportions (as a real person has shape beyond
     the rig's 15 identity shapes, §4.2). The fitter's truth stays ``w``; this is the residual.
 
-    The 68 residuals (x, y; z = 0) are spread over the head by a thin-plate radial basis
-    interpolation in 3D, pinned to zero on the head's vertices farther than ``reach_m`` from every
-    landmark (the skull, the ears' backs, the neck), and faded out down the neck; each eyeball
-    moves rigidly with the offset at its centre. Residuals are clipped to ``max_offset_m``.
+    The 68 residuals (x, y; z = 0), clipped to ``max_offset_m``, are spread over the head by
+    :func:`avatarbooth.rig.face_offsets.spread_landmark_offsets`.
 
     ``pupils_px`` (2, 2) [right, left], the face-texture pixels of the photo's pupils: each
     eyeball is then also moved across (x, y, at most ``max_eye_shift_m``) so that its front pole
     lies behind the skin point that shows the photo's pupil — the photographed eyes look straight
     ahead out of the lids' opening, and the eyeball turns only to fixate the cameras.
     """
-    from scipy.interpolate import RBFInterpolator
-    from scipy.spatial import cKDTree
-
     from avatarbooth.likeness.metrics import similarity_transform
+    from avatarbooth.rig.face_offsets import spread_landmark_offsets
 
     M = np.asarray(rig.face_mesh(w), np.float64)
     base, B = detector_landmark_model(rig)
@@ -84,24 +80,7 @@ def photo_shape_offsets(rig, w: np.ndarray, photo_points: np.ndarray, pupils_px:
     r = (s * (R @ p.T)).T + t - m
     norm = np.linalg.norm(r, axis=1, keepdims=True)
     r = r * np.minimum(1.0, max_offset_m / np.maximum(norm, 1e-12))
-    P = M[rig.landmark_vertices]
-    head = np.zeros(len(M), bool)
-    for name in ("body", "head", "teeth", "tongue"):
-        head[rig.parts[name].vertices] = True
-    chin_y = P[8, 1]
-    near_head = head & (M[:, 1] > chin_y - 0.06)
-    dist, _ = cKDTree(P).query(M)
-    far = np.nonzero(near_head & (dist > reach_m) & (M[:, 1] > chin_y - 0.03))[0]
-    anchors = M[far[:: max(1, len(far) // 300)]]
-    centres = np.concatenate([P, anchors])
-    values = np.concatenate([np.c_[r, np.zeros(len(r))], np.zeros((len(anchors), 3))])
-    field = RBFInterpolator(centres, values, kernel="thin_plate_spline", smoothing=1e-7)
-    out = np.zeros_like(M)
-    idx = np.nonzero(near_head)[0]
-    fade = np.clip((M[idx, 1] - (chin_y - 0.05)) / 0.03, 0.0, 1.0)[:, None]
-    fade = fade * np.clip((reach_m + 0.03 - dist[idx]) / 0.03, 0.0, 1.0)[:, None]
-    out[idx] = field(M[idx]) * fade
-    out[:, 2] = 0.0
+    out, field = spread_landmark_offsets(rig, M, r, reach_m)
     for k, side in enumerate(("right", "left")):
         ev = rig.eye_vertices[side]
         shift = field(M[ev].mean(0)[None])[0, :2]

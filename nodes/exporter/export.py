@@ -148,8 +148,12 @@ def export_avatar(rig, capture_id, face_weights, body_weights, height_m, ipd_mm,
 
 def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ipd_mm, face_texture, out_dir,
                        helmet=True, extras=None, *, skin_tone=None, vrm_meta=None, update_index=True,
-                       jpeg_quality=90, template=None) -> ExportResult:
-    """`export_avatar` returning the sidecar, file sizes and timings as well."""
+                       jpeg_quality=90, template=None, landmark_offsets=None) -> ExportResult:
+    """`export_avatar` returning the sidecar, file sizes and timings as well.
+
+    ``landmark_offsets`` (68, 2) metres: the face fit's frontal landmark residuals
+    (FaceShape.landmark_offsets), spread over the face beyond the weights' shapes
+    (:func:`avatarbooth.rig.face_offsets.spread_landmark_offsets`, the eyes kept)."""
     import cv2
 
     from avatarbooth.gltf import vrm as vrm_ext
@@ -177,6 +181,12 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
 
     baked = bake_identity(rig, w, v, height_m, basis=tpl.basis, skin_mask=tpl.skin_mask,
                           sole_mask=tpl.sole_mask, mapping=tpl.mapping)
+    if landmark_offsets is not None and np.asarray(landmark_offsets).size == 136:
+        from avatarbooth.rig.face_offsets import spread_landmark_offsets
+
+        # metric offsets on the metric head (the bake keeps the head's size)
+        off, _ = spread_landmark_offsets(rig, rig.face_mesh(w), np.asarray(landmark_offsets, np.float64), pin_eyes=True)
+        baked.vertices = (np.asarray(baked.vertices, np.float64) + off).astype(np.asarray(baked.vertices).dtype)
     meas = measure_avatar(rig, baked.vertices, baked.joints, tpl.skin_mask, tpl.sole_mask)
     t1 = time.perf_counter()
     timings["bake_ms"] = (t1 - t0) * 1e3

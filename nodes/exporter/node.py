@@ -68,7 +68,9 @@ class Exporter(Node):
             res = export_avatar_full(self.rig, cid, dict(face.weights), dict(body.weights), body.height_m,
                                      face.ipd_mm, img, self.out, helmet=helmet, extras=extras, skin_tone=tone,
                                      jpeg_quality=int(self.params.get("jpeg_quality", 90)),
-                                     template=self.template)
+                                     template=self.template,
+                                     landmark_offsets=(np.asarray(face.landmark_offsets, np.float64)
+                                                       if len(face.landmark_offsets or []) == 68 else None))
         except ExportError as exc:
             raise StageFailure(str(exc)) from None
         ctx.log("avatar exported", files=res.files, export_ms=round(res.timings_ms["export_ms"], 1))

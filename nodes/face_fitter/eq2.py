@@ -64,6 +64,9 @@ class FaceFit:
     residuals_mm: np.ndarray | None = None
     method: str = "eq2"
     timings_ms: dict = field(default_factory=dict)
+    #: (68, 2) what the weights could not fit: each landmark's frontal (x, y) residual in the rig
+    #: frame, metres (:func:`.fit.frontal_landmark_offsets`), or None
+    landmark_offsets: np.ndarray | None = None
 
 
 def landmark_scales(inner: np.ndarray, depth_weight: float = 1.0) -> np.ndarray:

@@ -160,6 +160,7 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
         method_ipd = "pupils"
     if method_ipd == "pupils" and "pupils" not in estimates:
         method_ipd = IPD_FALLBACK
+    offsets = frontal_landmark_offsets(q, F0m + np.tensordot(w, B, 1), R, t)
     t_end = time.perf_counter()
     return FaceFit(
         weights=w, rotation=R, translation=t,
@@ -170,7 +171,26 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
         rms_mm=float(np.sqrt(np.mean(res_mm ** 2))), iterations=int(iters), cost=float(cost), converged=converged,
         ipd_method=method_ipd, residuals_mm=res_mm, method=method,
         timings_ms={"fit_ms": round(1000 * (t_fit - t0), 3), "total_ms": round(1000 * (t_end - t0), 3)},
+        landmark_offsets=offsets,
     )
+
+
+#: the largest frontal landmark offset an avatar takes beyond its weights (a detection gone wrong
+#: must not pull the face out of shape)
+MAX_LANDMARK_OFFSET_M = 0.005
+
+
+def frontal_landmark_offsets(q: np.ndarray, model: np.ndarray, R: np.ndarray, t: np.ndarray,
+                             max_m: float = MAX_LANDMARK_OFFSET_M) -> np.ndarray:
+    """(68, 2) metres: the measured landmarks ``q`` (68, 3, station) brought into the rig frame
+    (Rᵀ(q − t)) less the fitted model's landmarks ``model`` (68, 3, rig frame), across the face
+    (x, y) only — the face width, jaw line and feature placement the 15 weights could not reach
+    (§4.2's shapes are few). Each offset is clipped to ``max_m``; the depth, noisiest in the
+    stereo triangulation, is left to the weights."""
+    local = (np.asarray(q, np.float64) - np.asarray(t, np.float64)) @ np.asarray(R, np.float64)
+    r = (local - np.asarray(model, np.float64))[:, :2]
+    n = np.linalg.norm(r, axis=1, keepdims=True)
+    return r * np.minimum(1.0, max_m / np.maximum(n, 1e-12))
 
 
 def fit_with_scipy(landmarks_3d: np.ndarray, rig, init_weights: float = 0.5):
@@ -208,6 +228,7 @@ def face_shape_message(fit: FaceFit, rig):
         rms_mm=float(fit.rms_mm), iterations=int(fit.iterations), timings_ms=dict(fit.timings_ms),
         ipd_method=str(fit.ipd_method), ipd_mm_pupils=float(fit.ipd_mm_pupils),
         ipd_uncertainty_mm=float(fit.ipd_uncertainty_mm),
+        landmark_offsets=[] if fit.landmark_offsets is None else np.round(fit.landmark_offsets, 6).tolist(),
     )
 
 
