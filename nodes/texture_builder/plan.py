@@ -16,6 +16,7 @@ from .checks import check_control_points
 from .skin import robust_skin_tone, skin_likeness, skin_sample_mask
 from .highlights import EyeROI, eye_rois
 from .tone import FADE_FRACTION, edge_ramp, low_frequencies, low_resolution, mouth_region
+from .delight import layout_normals, skin_fit_mask
 
 @dataclass
 class TexturePlan:
@@ -51,6 +52,8 @@ class TexturePlan:
     mouth_box: tuple[int, int, int, int] | None = None  # (x0, y0, x1, y1) round the layout's lips
     inner_mouth: np.ndarray | None = None   # (h, w) float32 weight of the inner mouth (60–67) in mouth_box
     lips: np.ndarray | None = None          # (h, w) bool the lips in mouth_box
+    normals_low_box: np.ndarray | None = None  # (h/8, w/8, 3) float32 layout normals in the box (delight.py), NaN off the head
+    delight_mask: np.ndarray | None = None     # (h/8, w/8) bool skin where the photo's light is fitted
     build_ms: float = 0.0
 
 
@@ -143,10 +146,11 @@ def non_skin_parts_mask(rig, size: int, parts=("teeth", "tongue"), grow_px: int 
 
 
 def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: float = 1.0,
-                       contour_guard: bool = True, fade: float = FADE_FRACTION) -> TexturePlan:
+                       contour_guard: bool = True, fade: float = FADE_FRACTION, delight: bool = True) -> TexturePlan:
     """Precompute the rig-dependent part of the texture stage (see :class:`TexturePlan`);
     ``fade``: the band (fraction of the texture side) inside the mask over which the face's
-    colour fades into the skin tone (0: none)."""
+    colour fades into the skin tone (0: none); ``delight``: prepare the photo's de-lighting
+    (:mod:`.delight`; needs the rig's layout camera)."""
     import cv2
 
     t0 = time.perf_counter()
@@ -194,6 +198,10 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
         not_skin_kept=((likeness < 0.5) & ~features).astype(np.uint8),
         fade_box=None if ramp is None else low_resolution(ramp[y0:y1, x0:x1]),
         reference_low_box=low_frequencies(np.ascontiguousarray(reference_skin[y0:y1, x0:x1])))
+    if delight:
+        plan.normals_low_box = layout_normals(rig, box)
+        if plan.normals_low_box is not None:
+            plan.delight_mask = skin_fit_mask(p_ref, low_resolution(plan.mask_box), box)
     plan.build_ms = (time.perf_counter() - t0) * 1e3
     return plan
 

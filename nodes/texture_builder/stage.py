@@ -16,7 +16,8 @@ from .highlights import remove_eye_highlights
 from .plan import TexturePlan, texture_plan
 from .warp import check_fold_over, crop_texture_scale, warp_map
 from .composite import composite_face_texture
-from .tone import fade_to_tone, fill_inner_mouth, mouth_needs_fill
+from .tone import fade_to_tone, fill_inner_mouth, low_frequencies, mouth_needs_fill
+from .delight import apply_gain, delight_gain
 
 @dataclass
 class FaceTextureResult:
@@ -39,6 +40,7 @@ class FaceTextureResult:
     control_points_ref: np.ndarray | None = None   # (178, 2) in texture pixels
     pyramid_levels: int = 0                        # times the crop was halved before the warp
     mouth_filled: bool = False                     # the inner mouth was painted with lip colour
+    delight: dict = field(default_factory=dict)        # the de-lighting: applied, r2, light (delight.py)
     debug: dict = field(default_factory=dict)
 
 
@@ -46,13 +48,14 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
                        grid_step: int = 8, alpha: float = 1.0, exact: bool = False,
                        remove_highlights: bool = True, skin_blend: float = 1.0,
                        highlight_min_value: float = 175.0, highlight_min_contrast: float = 40.0,
-                       prefilter: bool = True, mouth_fill: bool = True,
+                       prefilter: bool = True, mouth_fill: bool = True, delight: bool = True,
                        debug: bool = False, plan: TexturePlan | None = None) -> FaceTextureResult:
     """The face texture of one capture (§5.1): MLS-warp the crop onto the rig's layout, composite
     by Eq. 1 over I_ref, inpaint the eye highlights.
 
     crop: (h, w, 3) uint8 BGR face crop of the best camera; crop_points: (68, 2) its landmarks in
-    crop pixels; rig: anything with ``face_texture_size``, ``reference_texture()``,
+    crop pixels; ``delight`` takes the photo's shading out (:mod:`.delight`, when the plan has the
+    layout's normals); rig: anything with ``face_texture_size``, ``reference_texture()``,
     ``face_mask()``, ``p_ref``. Options: ``kind`` affine | similarity | rigid; ``grid_step``
     coarse grid spacing in texture px; ``exact`` per-pixel MLS (slow, for tests);
     ``skin_blend`` in [0, 1], how far I_ref's skin outside the mask moves to the subject's tone
@@ -105,6 +108,11 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
             raise TextureError(f"the face crop covers only {coverage:.0%} of the texture's face region — the crop "
                                "is cut too tight or the landmarks are wrong; check the landmark detector's crop")
         mask_box = plan.mask_box * upsample_grid_box(valid, plan.grid_range, plan.box, step)
+    delight_info = {"applied": False, "reason": "off" if not delight else "no layout normals"}
+    if delight and plan.normals_low_box is not None:  # the photo's shading out before the tone is measured
+        gain_small, delight_info = delight_gain(low_frequencies(warped), plan.normals_low_box, plan.delight_mask)
+        if gain_small is not None:
+            warped = apply_gain(warped, gain_small)
     samples = warped[plan.skin_rows, plan.skin_cols]
     if mask_box is not None:
         samples = samples[mask_box[plan.skin_rows, plan.skin_cols] > 0.5]
@@ -133,7 +141,7 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     result = FaceTextureResult(image=image, skin_tone=skin_tone, timings_ms=timings, coverage=coverage,
                                highlight_pixels=int((hl_mask > 0).sum()) if hl_mask is not None else 0,
                                control_points=q * 2.0 ** levels, control_points_ref=plan.control_ref,
-                               pyramid_levels=levels, mouth_filled=mouth_filled)
+                               pyramid_levels=levels, mouth_filled=mouth_filled, delight=delight_info)
     if debug:
         warped_full = np.zeros((S, S, 3), np.uint8)
         warped_full[y0:y1, x0:x1] = warped
