@@ -21,7 +21,7 @@ def test_spread_offsets_move_the_landmarks_and_keep_skull_and_eyes(rig):
     r = np.zeros((68, 2))
     r[:, 0] = 0.004 * (P[:, 0] - P[30, 0]) / np.ptp(P[:, 0])   # a wider face ...
     r += np.random.default_rng(3).normal(0.0, 0.0005, (68, 2))   # ... and detail the shapes lack
-    off, _ = spread_landmark_offsets(rig, M, r, pin_eyes=True)
+    off, _ = spread_landmark_offsets(rig, r, pin_eyes=True)
     moved = np.r_[0:36, 48:68]
     assert np.abs(off[rig.landmark_vertices[moved], :2] - r[moved]).max() < 1e-5
     assert np.abs(off[rig.landmark_vertices[36:48]]).max() < 1e-5    # the lids stay with the eyes

@@ -208,6 +208,10 @@ class ExportTemplate:
             hole_tris = np.asarray(rig.parts["body"].triangles, np.int64)[hole_t]
             hole_uv = ((np.asarray(hole_px, np.float64) + 0.5) / rig.face_texture_size).astype(np.float32)
         self.face_hole_triangles = int(len(hole_t))
+        # the face-offset spreading's per-rig matrices, built now rather than on the first export
+        from avatarbooth.rig.face_offsets import spread_landmark_offsets
+
+        spread_landmark_offsets(rig, np.zeros((68, 2)), pin_eyes=True)
 
         # group the parts into meshes and primitives
         by_material = {}

@@ -80,7 +80,7 @@ def photo_shape_offsets(rig, w: np.ndarray, photo_points: np.ndarray, pupils_px:
     r = (s * (R @ p.T)).T + t - m
     norm = np.linalg.norm(r, axis=1, keepdims=True)
     r = r * np.minimum(1.0, max_offset_m / np.maximum(norm, 1e-12))
-    out, field = spread_landmark_offsets(rig, M, r, reach_m)
+    out, field = spread_landmark_offsets(rig, r, reach_m)
     for k, side in enumerate(("right", "left")):
         ev = rig.eye_vertices[side]
         shift = field(M[ev].mean(0)[None])[0, :2]

@@ -185,7 +185,7 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
         from avatarbooth.rig.face_offsets import spread_landmark_offsets
 
         # metric offsets on the metric head (the bake keeps the head's size)
-        off, _ = spread_landmark_offsets(rig, rig.face_mesh(w), np.asarray(landmark_offsets, np.float64), pin_eyes=True)
+        off, _ = spread_landmark_offsets(rig, np.asarray(landmark_offsets, np.float64), pin_eyes=True)
         baked.vertices = (np.asarray(baked.vertices, np.float64) + off).astype(np.asarray(baked.vertices).dtype)
     meas = measure_avatar(rig, baked.vertices, baked.joints, tpl.skin_mask, tpl.sole_mask)
     t1 = time.perf_counter()
