@@ -128,4 +128,4 @@ def apply_gain(warped_box: np.ndarray, gain_small: np.ndarray) -> np.ndarray:
 
     h, w = warped_box.shape[:2]
     g = cv2.resize(cv2.GaussianBlur(gain_small, (0, 0), 1.0), (w, h), interpolation=cv2.INTER_LINEAR)
-    return np.clip(warped_box.astype(np.float32) * g[..., None] + 0.5, 0, 255).astype(np.uint8)
+    return cv2.multiply(np.ascontiguousarray(warped_box), cv2.merge([g, g, g]), dtype=cv2.CV_8U)  # rounds, saturates
