@@ -22,7 +22,7 @@ def test_spread_offsets_move_the_landmarks_and_keep_skull_and_eyes(rig):
     r[:, 0] = 0.004 * (P[:, 0] - P[30, 0]) / np.ptp(P[:, 0])   # a wider face ...
     r += np.random.default_rng(3).normal(0.0, 0.0005, (68, 2))   # ... and detail the shapes lack
     off, _ = spread_landmark_offsets(rig, r, pin_eyes=True)
-    moved = np.r_[0:36, 48:68]
+    moved = np.r_[0:36, 48:60]
     assert np.abs(off[rig.landmark_vertices[moved], :2] - r[moved]).max() < 1e-5
     assert np.abs(off[rig.landmark_vertices[36:48]]).max() < 1e-5    # the lids stay with the eyes
     head = rig.parts["head"].vertices
@@ -34,6 +34,24 @@ def test_spread_offsets_move_the_landmarks_and_keep_skull_and_eyes(rig):
     tris = np.asarray(rig.parts["head"].triangles)
     d = np.linalg.norm(off[tris[:, 0]] - off[tris[:, 1]], axis=1)
     assert d.max() < 0.003
+
+
+def test_offsets_fold_no_triangle(rig):
+    """Offsets as large as the fit passes on (σ 2 mm, clipped at 5 mm) turn no triangle of the
+    head or of the openings' skin past the geometry check's 60° (the closed lips move in pairs)."""
+    from avatarbooth.gltf.geometry import mesh_flaws, template_mesh
+    from avatarbooth.rig.face_holes import face_hole_triangles
+    from avatarbooth.rig.face_offsets import spread_landmark_offsets
+
+    ref = template_mesh(rig)
+    holes, _, _ = face_hole_triangles(rig)
+    tris = np.concatenate([np.asarray(rig.parts["head"].triangles), np.asarray(rig.parts["body"].triangles)[holes]])
+    for seed in range(3):
+        r = np.random.default_rng(seed).normal(0.0, 0.002, (68, 2))
+        r *= np.minimum(1.0, 0.005 / np.linalg.norm(r, axis=1, keepdims=True))
+        off, _ = spread_landmark_offsets(rig, r, pin_eyes=True)
+        rep = mesh_flaws(ref + off, ref, tris)
+        assert rep.ok, rep.summary()
 
 
 def test_fit_reports_what_the_weights_cannot_fit(rig):

@@ -85,6 +85,11 @@ def spread_landmark_offsets(rig, offsets_xy: np.ndarray, reach_m: float = 0.045,
 
     plan = _plan(rig, reach_m, pin_eyes)
     r = np.array(offsets_xy, np.float64).reshape(68, 2)
+    # the closed mouth's inner lips coincide in pairs, and its inner corners sit on the outer
+    # ones: they move together, or the lips fold over
+    for a, b in ((61, 67), (62, 66), (63, 65)):
+        r[a] = r[b] = 0.5 * (r[a] + r[b])
+    r[60], r[64] = r[48], r[54]
     if pin_eyes:
         r[36:48] = 0.0
     rhs = np.zeros((len(plan.centres) + 4, 3))
