@@ -62,6 +62,9 @@ def cmd_evaluate(args) -> int:
         s = summary
         print(f"{s['count']} captures, {s['exported']} exported")
         print(f"  height error cm  {s['height_cm']}   (target mean <= 1.0)")
+        for name, w in s["torso_widths_cm"].items():
+            print(f"  {name} width error cm  mean {w['mean']}, max {w['max']}, bias {w['bias']:+.3f} (n {w['n']}; "
+                  "vs the same measurement on noise-free depth; target max <= 1.5)")
         print(f"  IPD error mm     {s['ipd_mm']}   (target mean <= 1.0)")
         if s["ipd_mm_signed"]["n"]:
             print(f"    IPD bias {s['ipd_mm_signed']['mean']:+.3f} mm, spread (sd) {s['ipd_mm_signed']['std']:.3f} mm "

@@ -15,7 +15,7 @@ from avatarbooth.progress import track
 from avatarbooth.uncertainty import signed_stats
 
 #: DESIGN.md accuracy targets
-TARGETS = {"height_cm_mean": 1.0, "ipd_mm_mean": 1.0, "face_weights_rmse": 0.15, "landmark_nme": 0.05,
+TARGETS = {"height_cm_mean": 1.0, "torso_width_cm_max": 1.5, "ipd_mm_mean": 1.0, "face_weights_rmse": 0.15, "landmark_nme": 0.05,
            "face_weights_rmse_1px": 0.05}
 
 
@@ -77,6 +77,9 @@ def evaluate_capture(capture, rig, result, rng: np.random.Generator, pipeline=No
     if body is not None:
         row["height_cm_signed"] = (float(body.height_m) - float(t["height_m"])) * 100.0
         row["height_cm"] = abs(row["height_cm_signed"])
+        for name, true_w in (t.get("torso_widths_m") or {}).items():
+            if name in (body.widths_m or {}):
+                row[f"width_cm_signed_{name}"] = (float(body.widths_m[name]) - float(true_w)) * 100.0
         torso = [n for n in rig.body_names if n != "female" and n in body.weights and n in t.get("body_weights", {})]
         if torso:
             row["torso_weights_mae"] = float(np.mean([abs(body.weights[n] - t["body_weights"][n]) for n in torso]))
@@ -145,6 +148,9 @@ def summarize_evaluation(rows: list[dict]) -> dict:
         "landmark_3d_mm": _stats(col("landmark_3d_mm")),
         "landmark_3d_inner_mm": _stats(col("landmark_3d_inner_mm")),
         "torso_weights_mae": _stats(col("torso_weights_mae"))["mean"],
+        # the fitted torso widths against truth.json's (avatarbooth.synth.body_truth), cm
+        "torso_widths_cm": {k[len("width_cm_signed_"):]: {**_stats(col(k)), "bias": _signed_mean(col(k))}
+                            for k in sorted({k for r in rows for k in r if k.startswith("width_cm_signed_")})},
         "targets": TARGETS,
     }
     checks = {}
@@ -158,6 +164,9 @@ def summarize_evaluation(rows: list[dict]) -> dict:
         checks["face_weights_rmse_1px"] = out["face_weights_rmse_1px"] <= TARGETS["face_weights_rmse_1px"]
     if out["landmark_nme"]["mean"] is not None:
         checks["landmark_nme"] = out["landmark_nme"]["mean"] <= TARGETS["landmark_nme"]
+    if out["torso_widths_cm"]:
+        checks["torso_width_cm_max"] = all(v["max"] is not None and v["max"] <= TARGETS["torso_width_cm_max"]
+                                           for v in out["torso_widths_cm"].values())
     out["met"] = checks
     return out
 

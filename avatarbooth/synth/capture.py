@@ -23,16 +23,21 @@ on the seed and its index.
 """
 from __future__ import annotations
 
+import dataclasses
 import datetime as _dt
 import time
 import numpy as np
 from avatarbooth.cameras import Calibration
 from avatarbooth.recording import Capture
 from avatarbooth.render import vertex_normals
-from avatarbooth.synth.gaze import iris_follows_gaze, look, magnify_iris_px, turned_eyeballs
+from avatarbooth.synth.eyelids import open_upper_lids
+from avatarbooth.synth.iris_centre import painted_iris_centres, rims_layout_px
+from avatarbooth.synth.gaze import head_rotation_of, iris_follows_gaze, look, magnify_iris_px, turned_eyeballs
 from avatarbooth.synth.faces import (FacePhoto)
 from avatarbooth.synth.station import scaled_camera, station_calibration
 from avatarbooth.synth.subject import make_subject
+from .body_truth import true_torso_widths_m
+from .clothing import draw_garment, loose_shirt
 from .depth import render_depth_pair
 from .options import SynthOptions
 from .dslr import render_dslr_jpeg, soft_box_shading
@@ -80,13 +85,24 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     if pupils_px is not None:
         eye_px = magnify_iris_px(eye_px, pupils_px, options.eye_model.iris_scale)
     pupils = photo_pupils = None if pupils_px is None else rendered_pupils(rig, face_verts, subject.verts, eye_px, pupils_px)
-    target = None
+    if pupils is not None:
+        # the pupil a camera sees: the centre of the iris's rim as painted (the warps bend the iris)
+        rims = rims_layout_px(photo, rig)
+        if rims is not None:
+            pupils = photo_pupils = painted_iris_centres(rig, face_verts, subject.verts, eye_px, rims,
+                                                         subject.pupils, pupils)
+    target = lids = None
     if pupils is not None:
         subject, pupils, target, turns = look(rig, subject, face_verts, pupils, calibration, options.gaze,
                                               options.eye_model, np.random.default_rng([int(seed), int(index), 2]))
+        # the upper lids open as far as a real eye's would over its pupil (the rig's may hide it)
+        verts, lid_verts, lids = open_upper_lids(
+            rig, subject.verts, face_verts, subject.pupils, pupils, head_rotation_of(rig, face_verts, subject.verts),
+            (calibration.c1, calibration.c2), np.random.default_rng([int(seed), int(index), 3]))
+        subject = dataclasses.replace(subject, verts=verts)
         # the iris turns with the eyeball; the photo's lids and sclera painted around it stay put
         eye_px = iris_follows_gaze(rig, face_verts, eye_px, turns,
-                                   eyeball_layout_px(rig, face_verts, turned_eyeballs(rig, face_verts, turns)))
+                                   eyeball_layout_px(rig, lid_verts, turned_eyeballs(rig, face_verts, turns)))
     atlas, atlas_px = texture_atlas(rig, face_tex, gain, eye_px)
     tris = np.concatenate(list(subject.triangles.values()))
     normals = vertex_normals(subject.verts, tris)
@@ -99,7 +115,14 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
         jpegs[name], infos[name] = render_dslr_jpeg(calibration.cameras[name], subject, rig, atlas_wb, atlas_px,
                                                     shade, backdrop, rng, options.jpeg_quality)
     t_dslr = time.perf_counter()
-    depth, background, dinfo = render_depth_pair(calibration.depth, subject, rng, options)
+    # the torso widths the body fitter would measure on perfect depth of the body itself
+    widths = true_torso_widths_m(calibration.depth, subject.verts, tris)
+    garment = None
+    seen = subject
+    if options.clothing == "loose":  # only the depth sensor sees the shirt
+        garment = draw_garment(np.random.default_rng([int(seed), int(index), 4]))
+        seen = dataclasses.replace(subject, verts=loose_shirt(rig, subject.verts, normals, subject.height_m, garment))
+    depth, background, dinfo = render_depth_pair(calibration.depth, seen, rng, options)
     t_depth = time.perf_counter()
 
     capture_id = f"syn-{seed:04d}-{index:03d}"
@@ -112,6 +135,8 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     }
     truth = {
         "height_m": round(subject.height_m, 6),
+        "torso_widths_m": {k: round(v, 5) for k, v in widths.items()},
+        "torso_widths_source": "body_fitter.torso_widths on noise-free depth of the body",
         # the far PD: the eyes' centres of rotation (the eyeball centres), what a headset needs
         "ipd_mm": round(subject.ipd_mm, 4),
         "ipd_source": "rotation_centres",
@@ -121,6 +146,8 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
         "gaze": options.gaze if pupils is not None else "photo",
         "fixation_point_3d": None if target is None else np.round(target, 6).tolist(),
         "eye_model": options.eye_model.to_json(),
+        "eyelids": None if lids is None else lids.to_json(),
+        "clothing": {"kind": options.clothing, **({} if garment is None else garment.to_json())},
         "gender": subject.gender,
         "face_weights": {n: round(float(x), 6) for n, x in zip(rig.face_names, subject.face_weights)},
         "body_weights": {n: round(float(x), 6) for n, x in zip(rig.body_names, subject.body_weights)},

@@ -9,7 +9,8 @@ from pathlib import Path
 
 def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = None, dslr_scale: float = 1.0,
                start: int = 0, progress=None, same_station: bool = False, gaze: str = "camera",
-               eye_model=None, depth_noise: str = "basic", photo_shape: bool = False) -> list[dict]:
+               eye_model=None, depth_noise: str = "basic", photo_shape: bool = False,
+               clothing: str = "none") -> list[dict]:
     """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
@@ -23,7 +24,7 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
     photos = load_face_photos(str(Path(faces).resolve()) if faces else None)
     options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station, gaze=gaze,
                            eye_model=eye_model or EyeModel(), depth_noise=depth_noise,
-                           photo_shape=photo_shape)
+                           photo_shape=photo_shape, clothing=clothing)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -72,7 +73,8 @@ def cmd_synth(args) -> int:
 
     try:
         rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
-                          args.same_station, args.gaze, eye_model, args.depth_noise, args.photo_shape)
+                          args.same_station, args.gaze, eye_model, args.depth_noise, args.photo_shape,
+                          args.clothing)
     except FacePhotoError as exc:
         print(f"synth: {exc}", file=sys.stderr)
         return 1
@@ -120,5 +122,8 @@ def register(subparsers) -> None:
     p.add_argument("--photo-shape", action="store_true",
                    help="give each subject the face photo's proportions (face weights fitted to its landmarks) "
                         "instead of random face weights: the subject looks like the person (for eval likeness)")
+    p.add_argument("--clothing", choices=("none", "loose"), default="none",
+                   help="loose: the depth map sees a loose shirt over the trunk (1-3 cm of ease, hanging from the "
+                        "chest; avatarbooth.synth.clothing); truth.json keeps the body's own torso widths")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_synth)

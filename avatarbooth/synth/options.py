@@ -29,6 +29,8 @@ class SynthOptions:
         photo_shape: the subject's face shape follows the face photo's landmarks
             (:func:`avatarbooth.synth.photo_shape.photo_face_weights`, jittered a little) instead
             of uniformly random face weights, so the rendered subject looks like the person.
+        clothing: "none" (fitted clothes: the depth sees the body) or "loose" (a loose shirt
+            over the trunk in the depth map, :mod:`avatarbooth.synth.clothing`).
     """
 
     dslr_scale: float = 1.0
@@ -41,3 +43,4 @@ class SynthOptions:
     depth_noise: str = "basic"
     eye_model: EyeModel = EyeModel()
     photo_shape: bool = False
+    clothing: str = "none"

@@ -86,7 +86,7 @@ def fit_capture(folder, limits=None, classifier=None, gender_override_label=None
     out["setup_ms"] = setup_ms
     out["capture_id"] = cap.capture_id
     if cap.truth is not None:
-        out["truth"] = {k: cap.truth.get(k) for k in ("height_m", "gender", "body_weights")}
+        out["truth"] = {k: cap.truth.get(k) for k in ("height_m", "gender", "body_weights", "torso_widths_m")}
     return out
 
 
@@ -140,10 +140,12 @@ def _cmd_eval_body(args) -> int:
         row = {"capture": str(f), "height_m": out["height_m"], "heights_m": out["heights_m"],
                "truth_height_m": truth.get("height_m"), "weights": out["weights"],
                "truth_weights": truth.get("body_weights"), "gender": out["gender"],
-               "truth_gender": truth.get("gender"), "timings_ms": out["timings_ms"]}
+               "truth_gender": truth.get("gender"), "widths_m": out["widths_m"],
+               "truth_widths_m": truth.get("torso_widths_m"), "timings_ms": out["timings_ms"]}
         rows.append(row)
     summary = evaluate_heights(rows)
     summary["weights"] = evaluate_weights(rows)
+    summary["widths"] = evaluate_widths(rows)
     if args.gender:
         from avatarbooth.nodes.body_fitter.fisher import confusion
 
@@ -161,6 +163,9 @@ def _cmd_eval_body(args) -> int:
             s = summary[method]
             print(f"{method}: n={s['n']} mean abs error {100 * s['mean_abs_m']:.2f} cm, max {100 * s['max_abs_m']:.2f} cm, "
                   f"mean signed {100 * s['mean_signed_m']:+.2f} cm")
+        for name, w in summary["widths"].items():
+            print(f"width {name}: n={w['n']} mean abs error {100 * w['mean_abs_m']:.2f} cm, max {100 * w['max_abs_m']:.2f} cm, "
+                  f"mean signed {100 * w['mean_signed_m']:+.2f} cm")
         for name, w in summary["weights"].items():
             print(f"weight {name}: n={w['n']} RMSE {w['rmse']:.3f}, correlation {w['corr']:.2f}")
         if "gender" in summary:
@@ -180,6 +185,20 @@ def evaluate_heights(rows: list[dict]) -> dict:
             e = np.asarray(err)
             out[method] = {"n": int(e.size), "mean_abs_m": float(np.abs(e).mean()), "max_abs_m": float(np.abs(e).max()),
                            "mean_signed_m": float(e.mean())}
+    return out
+
+
+def evaluate_widths(rows: list[dict]) -> dict:
+    """Mean/max absolute and mean signed error of the torso widths against truth.json's
+    ``torso_widths_m`` (the same measurement on noise-free depth, ``avatarbooth.synth.body_truth``)."""
+    out = {}
+    for name in TORSO_NAMES:
+        err = [r["widths_m"][name] - r["truth_widths_m"][name] for r in rows
+               if name in (r.get("widths_m") or {}) and name in (r.get("truth_widths_m") or {})]
+        if err:
+            e = np.asarray(err)
+            out[name] = {"n": int(e.size), "mean_abs_m": float(np.abs(e).mean()), "max_abs_m": float(np.abs(e).max()),
+                         "mean_signed_m": float(e.mean())}
     return out
 
 

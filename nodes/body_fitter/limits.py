@@ -43,6 +43,8 @@ class BodyLimits:
     region_lower: tuple[float, float] = (0.290, 0.395)
     percentiles: tuple[float, float, float] = (50.0, 90.0, 50.0)
     flying_reject_m: float = 0.25  # torso rows ignore readings this far from d_sub (flying pixels)
+    mixed_band_px: int = 5  # torso widths: pixels beyond each end of a row's torso counted by their coverage
+    width_rows_mean: int = 5  # torso widths with mixed pixels: running mean over this many rows
     height_method: str = "depth_camera"
     # head-top geometry for the depth-camera height (metres; see height_from_depth_camera)
     head_vertex_behind_front_m: float = 0.070

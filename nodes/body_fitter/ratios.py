@@ -113,7 +113,7 @@ def rig_body_ratios(rig, camera: Camera, limits: BodyLimits | None = None,
             top = float(verts[shown, 1].max())
             d, _ = simulate_depth_frame(render_depth(verts, tris, camera), plate, noise=False)
             seg = segment_subject(d, bg, camera, limits)
-            w = torso_widths(seg, camera, limits)
+            w = torso_widths(seg, camera, limits, d, bg)
             scale = top if limits.ratio_scale == "height" else body_scale_m(seg, camera)
             ratios.append({n: w[n] / scale for n in TORSO_NAMES})
             spans.append(metric_from_pixels(arm_span_px(seg), seg.d_sub, f) / top)

@@ -78,7 +78,7 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     if ratios is None:
         ratios = rig_body_ratios(rig, camera, limits)
     t3 = time.perf_counter()
-    widths = torso_widths(seg, camera, limits)
+    widths = torso_widths(seg, camera, limits, depth, background)
     scale = height if limits.ratio_scale == "height" else body_scale_m(seg, camera)
     weights = body_weights(widths, scale, ratios, female_weight, limits.compensate_female)
     qa = body_qa(seg, camera, ratios, height, limits) + extra_qa

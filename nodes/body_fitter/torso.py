@@ -38,20 +38,94 @@ def torso_regions(seg: Segmentation, limits: BodyLimits) -> dict[str, tuple[int,
     return out
 
 
-def torso_widths(seg: Segmentation, camera: Camera, limits: BodyLimits | None = None) -> dict[str, float]:
+def mixed_pixel_coverage(depth_m: np.ndarray, plate_m: np.ndarray, d_sub: float) -> np.ndarray:
+    """Fraction of each pixel's footprint covered by the subject, from a mixed ("flying") reading.
+
+    A time-of-flight pixel that straddles the silhouette receives light from the subject and from
+    the wall behind it and reports a depth between the two, to first order the mix weighted by
+    the share of the footprint each covers (the mixed-pixel model of ToF cameras: Hansard, Lee,
+    Choi & Horaud 2013, *Time-of-Flight Cameras*, §1.3 "mixed pixels"; Godbaz, Cree & Dorrington
+    2012, "Understanding and ameliorating mixed pixels"). Inverting it, the subject covers
+    c = (z_plate − z) / (z_plate − d_sub) of the pixel, clipped to [0, 1]; 0 without a reading
+    or a plate.
+
+    Args:
+        depth_m, plate_m: arrays of the reading and the background plate at the same pixels,
+            metres (0 = none); d_sub: the subject's depth, metres.
+    """
+    z = np.asarray(depth_m, np.float64)
+    b = np.asarray(plate_m, np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = (b - z) / (b - d_sub)
+    return np.where((z > 0) & (b > d_sub + 0.05), np.clip(np.nan_to_num(c), 0.0, 1.0), 0.0)
+
+
+def row_widths_with_mixed_edges(core: np.ndarray, coverage: np.ndarray, band_px: int) -> np.ndarray:
+    """(H,) row widths in pixels: the longest run of ``core`` (readings on the subject, or holes
+    inside it) plus the subject's coverage of the ``band_px`` pixels beyond each of its ends,
+    where the sensor's mixed pixels lie (inside the silhouette as well as outside it, so a mixed
+    reading can also cut the run short: those pixels are counted by their coverage too).
+
+    Args:
+        core: (H, W) bool; coverage: (H, W) subject coverage of each pixel in [0, 1]
+            (1 on ``core``); band_px: how far beyond the run mixed pixels are looked for.
+    """
+    core = np.asarray(core, bool)
+    h, w = core.shape
+    out = np.zeros(h, np.float64)
+    for r in range(h):
+        row = core[r]
+        if not row.any():
+            continue
+        padded = np.concatenate([[0], row.astype(np.int8), [0]])
+        edges = np.flatnonzero(np.diff(padded))
+        starts, ends = edges[0::2], edges[1::2]   # runs [start, end)
+        k = int(np.argmax(ends - starts))
+        s0, e0 = int(starts[k]), int(ends[k])
+        out[r] = (e0 - s0) + float(coverage[r, max(0, s0 - band_px):s0].sum()) \
+            + float(coverage[r, e0:min(w, e0 + band_px)].sum())
+    return out
+
+
+def torso_widths(seg: Segmentation, camera: Camera, limits: BodyLimits | None = None,
+                 depth: np.ndarray | None = None, background: np.ndarray | None = None) -> dict[str, float]:
     """Torso widths x_m (metres) of the upper, middle and lower regions (§5.3.1, Eq. 3).
 
     Each region is scanned row by row; the largest segment of silhouette in a row is the torso;
     the region's width is a percentile (50th, 90th, 50th) of its rows' widths, scaled by Eq. 3.
+    Readings farther than ``flying_reject_m`` from d_sub are flying pixels: without the
+    ``background`` plate ((H, W) uint16 mm) they are left out of the torso, which makes it
+    narrower by the width of the sensor's mixed-pixel band (≈ 2 cm on a Kinect v2 class
+    sensor); with the ``depth`` map and the ``background`` plate ((H, W) uint16 mm, D and D_bg)
+    every pixel within ``limits.mixed_band_px`` of the torso's ends counts for the subject's
+    share of its footprint (:func:`mixed_pixel_coverage`, :func:`row_widths_with_mixed_edges`).
+    On noise-free depth both give the same widths.
     """
     limits = limits or BodyLimits()
     cols = slice(seg.bbox[2], seg.bbox[3] + 1)
     dm = seg.depth_m[:, cols]
     flying = (dm > 0) & (np.abs(dm - seg.d_sub) > limits.flying_reject_m)
-    seg_px = row_largest_segments(seg.mask[:, cols] & ~flying)
+    regions = torso_regions(seg, limits)
+    if depth is None or background is None:
+        seg_px = row_largest_segments(seg.mask[:, cols] & ~flying).astype(np.float64)
+    else:
+        r0, r1 = min(a for a, _ in regions.values()), max(b for _, b in regions.values())
+        core = seg.mask[r0:r1, cols] & ~flying[r0:r1]
+        cover = mixed_pixel_coverage(np.asarray(depth, np.float64)[r0:r1, cols] * 1e-3,
+                                     np.asarray(background, np.float64)[r0:r1, cols] * 1e-3, seg.d_sub)
+        cover = np.where(core, 1.0, np.where(seg.mask[r0:r1, cols] & (dm[r0:r1] == 0), 1.0, cover))
+        seg_px = np.zeros(seg.mask.shape[0], np.float64)
+        cover = np.where(cover >= 0.05, cover, 0.0)   # the plate's own noise is no coverage
+        rows = row_widths_with_mixed_edges(core, cover, limits.mixed_band_px)
+        # the edge pixels' mixes are independent from row to row: a running mean over a few rows
+        # keeps their noise out of the regions' percentiles (the 90th would pick it up)
+        k = max(1, int(limits.width_rows_mean))
+        if k > 1 and len(rows) >= k:
+            rows = np.convolve(np.pad(rows, (k // 2, k - 1 - k // 2), mode="edge"), np.ones(k) / k, mode="valid")
+        seg_px[r0:r1] = rows
     f = float(camera.K[0, 0])
     out = {}
-    for (name, (r0, r1)), pct in zip(torso_regions(seg, limits).items(), limits.percentiles):
+    for (name, (r0, r1)), pct in zip(regions.items(), limits.percentiles):
         w = seg_px[r0:r1]
         out[name] = float(metric_from_pixels(float(np.percentile(w, pct)), seg.d_sub, f))
     return out

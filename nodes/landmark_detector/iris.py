@@ -28,6 +28,11 @@ class IrisModel:
     def pupil(self, bgr: np.ndarray, outer: np.ndarray, inner: np.ndarray, flip: bool) -> np.ndarray:
         """(2,) pupil centre in image pixels of the eye between two corner points. ``flip``
         mirrors the crop for the eye on the image's right (the model sees image-left eyes)."""
+        return self.iris(bgr, outer, inner, flip)[0]
+
+    def iris(self, bgr: np.ndarray, outer: np.ndarray, inner: np.ndarray, flip: bool) -> np.ndarray:
+        """(5, 2) the model's iris points in image pixels: the centre, then four points on the
+        iris's rim, for the eye between two corner points (``flip`` as in :meth:`pupil`)."""
         import cv2
 
         a, b = (outer, inner) if not flip else (inner, outer)  # a: the corner on the image's left
@@ -42,9 +47,9 @@ class IrisModel:
         with self._nets.take() as net:
             net.setInput(np.ascontiguousarray(blob))
             _, iris = net.forward(["output_eyes_contours_and_brows", "output_iris"])
-        c = iris.reshape(5, 3)[0, :2].astype(np.float64)
+        c = iris.reshape(5, 3)[:, :2].astype(np.float64)
         Ainv = cv2.invertAffineTransform(A)
-        return Ainv[:, :2] @ c + Ainv[:, 2]
+        return c @ Ainv[:, :2].T + Ainv[:, 2]
 
     def pupils(self, bgr: np.ndarray, points68: np.ndarray) -> np.ndarray:
         """(2, 2) pupil centres [subject's right (36–41), left (42–47)] in image pixels."""
