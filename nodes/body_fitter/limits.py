@@ -45,6 +45,7 @@ class BodyLimits:
     flying_reject_m: float = 0.25  # torso rows ignore readings this far from d_sub (flying pixels)
     mixed_band_px: int = 5  # torso widths: pixels beyond each end of a row's torso counted by their coverage
     width_rows_mean: int = 5  # torso widths with mixed pixels: running mean over this many rows
+    floor_from_plate: bool = True  # the head's height over the floor plane fitted to D_bg (floor.py)
     height_method: str = "depth_camera"
     # head-top geometry for the depth-camera height (metres; see height_from_depth_camera)
     head_vertex_behind_front_m: float = 0.070

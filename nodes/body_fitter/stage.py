@@ -13,6 +13,7 @@ from .limits import BodyFitError, BodyLimits
 from .segmentation import segment_subject
 from .height import height_from_depth_camera, height_from_silhouette
 from .torso import body_scale_m, body_weights, torso_widths
+from .floor import fit_floor_plane, head_top_point, height_over_floor
 from .ratios import RigRatios, rig_body_ratios
 from .qa import body_qa, qa_item
 from .uncertainty import height_uncertainty_m, silhouette_height_uncertainty_m
@@ -65,6 +66,10 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     try:
         head = height_from_depth_camera(seg, camera, limits)
         heights["depth_camera"] = head.height_m
+        # over the floor the background plate shows, not the calibrated y = 0 (a tilted view)
+        floor = fit_floor_plane(background, camera) if limits.floor_from_plate else None
+        if floor is not None:
+            heights["depth_camera"] = height_over_floor(head_top_point(head, camera), floor)
     except BodyFitError as exc:
         extra_qa.append(qa_item("body_head_depth", False, None, None,
                                 f"{exc} (the height falls back to the silhouette, Eq. 3)"))

@@ -64,7 +64,8 @@ def row_widths_with_mixed_edges(core: np.ndarray, coverage: np.ndarray, band_px:
     """(H,) row widths in pixels: the longest run of ``core`` (readings on the subject, or holes
     inside it) plus the subject's coverage of the ``band_px`` pixels beyond each of its ends,
     where the sensor's mixed pixels lie (inside the silhouette as well as outside it, so a mixed
-    reading can also cut the run short: those pixels are counted by their coverage too).
+    reading can also cut the run short: those pixels are counted by their coverage too). The band
+    stops where three core pixels in a row begin another part of the body (an arm).
 
     Args:
         core: (H, W) bool; coverage: (H, W) subject coverage of each pixel in [0, 1]
@@ -82,8 +83,16 @@ def row_widths_with_mixed_edges(core: np.ndarray, coverage: np.ndarray, band_px:
         starts, ends = edges[0::2], edges[1::2]   # runs [start, end)
         k = int(np.argmax(ends - starts))
         s0, e0 = int(starts[k]), int(ends[k])
-        out[r] = (e0 - s0) + float(coverage[r, max(0, s0 - band_px):s0].sum()) \
-            + float(coverage[r, e0:min(w, e0 + band_px)].sum())
+        width = float(e0 - s0)
+        for step, start in ((-1, s0 - 1), (1, e0)):
+            for j in range(start, start + step * band_px, step):
+                if j < 0 or j >= w:
+                    break
+                ahead = row[j:j + 3] if step > 0 else row[max(0, j - 2):j + 1]
+                if len(ahead) == 3 and ahead.all():
+                    break   # another part of the body (an arm) begins: not this edge's pixels
+                width += float(coverage[r, j])
+        out[r] = width
     return out
 
 

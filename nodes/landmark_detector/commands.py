@@ -58,7 +58,7 @@ def cmd_landmarks_eval(args) -> int:
     from avatarbooth.nodes.landmark_detector.evaluate import evaluate_backends
 
     try:
-        r = evaluate_backends(args.dir, tuple(args.backend or BACKENDS), args.out)
+        r = evaluate_backends(args.dir, tuple(args.backend or BACKENDS), args.out, tuple(args.roll or ()))
     except LandmarkError as exc:
         print(f"avatarbooth eval landmarks: {exc}", file=sys.stderr)
         return 1
@@ -130,6 +130,9 @@ def register(subparsers) -> None:
     p.add_argument("dir", metavar="DIR")
     p.add_argument("--backend", choices=BACKENDS, action="append", help="only this backend (repeatable)")
     p.add_argument("--out", default=None, help="write a picture of each miss (annotation green, points red) here")
+    p.add_argument("--roll", type=float, action="append", metavar="DEG",
+                   help="also evaluate each photo turned in its plane by DEG degrees, annotation alike (repeatable; "
+                        "e.g. --roll -30 --roll 30 for heads rolled up to 30°)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_landmarks_eval)
 

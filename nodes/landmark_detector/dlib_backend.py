@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 import numpy as np
 from .backends import Face, LandmarkError, OUTER_EYE_CORNERS, ObjectPool, _lock, get_backend
+from .roll import detect_rolled
 
 # ----------------------------------------------------------------------------- dlib
 
@@ -61,6 +62,8 @@ class DlibBackend:
     #: mean point distance between dlib's shape and MediaPipe's mesh (fraction of the outer eye
     #: corners' distance) above which the mesh's points replace dlib's on a fallback face
     shape_disagreement = 0.15
+    #: when no HOG face reaches confident_score, try the photo turned (heads rolled, roll.py)
+    roll_sweep = True
 
     def __init__(self) -> None:
         import dlib
@@ -73,8 +76,9 @@ class DlibBackend:
         with self._detectors.take() as det:
             return det.run(gray, upsample, threshold)
 
-    def detect(self, bgr: np.ndarray, timings: dict | None = None) -> list[Face]:
-        """(H, W, 3) uint8 BGR -> faces with 68 points, largest first."""
+    def detect(self, bgr: np.ndarray, timings: dict | None = None, roll: bool = True) -> list[Face]:
+        """(H, W, 3) uint8 BGR -> faces with 68 points, largest first (``roll``: with the
+        turned-photo sweep of :mod:`.roll` when HOG is unsure)."""
         import cv2
 
         def reduced(factor):
@@ -83,10 +87,10 @@ class DlibBackend:
             return cv2.cvtColor(small, cv2.COLOR_BGR2GRAY)
 
         return self.detect_views(bgr.shape[:2], reduced, lambda x0, y0, x1, y1: cv2.cvtColor(
-            bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY), timings, full=lambda: bgr)
+            bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY), timings, full=lambda: bgr, roll=roll)
 
     def detect_views(self, size_hw: tuple[int, int], reduced, region, timings: dict | None = None,
-                     full=None) -> list[Face]:
+                     full=None, roll: bool = True) -> list[Face]:
         """Faces with 68 points, largest first, from two views of one photo of ``size_hw`` (H, W):
         ``reduced(factor)`` -> the grey photo at 1/factor (detection), ``region(x0, y0, x1, y1)`` ->
         the full-resolution grey pixels of that box (the shape predictor), ``full()`` -> the whole
@@ -166,6 +170,11 @@ class DlibBackend:
             faces.append(Face((float(x0), float(y0), float(x1), float(y1)), float(s), pts, extra))
         timings["predict_ms"] = timings.get("predict_ms", 0.0) + 1000 * (time.perf_counter() - t1)
         faces.sort(key=lambda f: -f.area)
+        if roll and self.roll_sweep and full is not None:
+            # no confident upright HOG face: the photo turned both ways (a rolled head, roll.py)
+            t2 = time.perf_counter()
+            faces = detect_rolled(lambda img: self.detect(img, roll=False), full(), faces, self.confident_score)
+            timings["roll_ms"] = timings.get("roll_ms", 0.0) + 1000 * (time.perf_counter() - t2)
         return faces
 
 

@@ -69,24 +69,47 @@ def match_face(faces: list[Face], truth: np.ndarray) -> Face | None:
     return min(inside, key=lambda f: float(np.mean(np.linalg.norm(f.points - truth, axis=1))))
 
 
-def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe"), out: str | os.PathLike | None = None) -> dict:
+def rolled(img: np.ndarray, points: np.ndarray, degrees: float) -> tuple[np.ndarray, np.ndarray]:
+    """The photo turned in its plane by ``degrees`` (counter-clockwise as seen) about its centre,
+    on a canvas grown to hold all of it (edges replicated), and its (68, 2) annotation turned
+    alike: a head rolled that far, with exact landmarks."""
+    import cv2
+
+    h, w = img.shape[:2]
+    A = cv2.getRotationMatrix2D((w / 2.0, h / 2.0), float(degrees), 1.0)
+    c, s = abs(A[0, 0]), abs(A[0, 1])
+    W, H = int(np.ceil(h * s + w * c)), int(np.ceil(h * c + w * s))
+    A[0, 2] += W / 2.0 - w / 2.0
+    A[1, 2] += H / 2.0 - h / 2.0
+    out = cv2.warpAffine(img, A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out, np.asarray(points, np.float64) @ A[:, :2].T + A[:, 2]
+
+
+def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe"), out: str | os.PathLike | None = None,
+                      rolls: tuple[float, ...] = ()) -> dict:
     """NME per image and backend over the annotated photos under ``root``; the misses
     (:mod:`.misses`) per backend, and with ``out`` a picture of each written there.
 
     Returns ``{"images": [{"image", "nme": {backend: value|None}, "faces": {backend: n},
     "error": {backend: str}}], "mean_nme": {backend: value}, "detected": {backend: n},
     "best": backend, "misses": {backend: [{"image", "nme", "picture"}]}}``; the mean is over the
-    images every backend detected.
+    images every backend detected. ``rolls``: each photo is also evaluated turned in its plane
+    by each of these angles (degrees, :func:`rolled`), as "IMAGE@ANGLE".
     """
     pairs = find_annotated_images(root)
     if not pairs:
         raise LandmarkError(f"{root}: no annotated images (IMAGE + IMAGE.pts or .ljson) found")
     rows = []
     misses: dict[str, list] = {name: [] for name in backends}
-    for img_path, ann_path in track(pairs, "eval landmarks"):
+    views = [(i, a, p) for i, a in pairs for p in (None, *rolls)]
+    for img_path, ann_path, roll in track(views, "eval landmarks"):
         truth = read_pts(ann_path) if ann_path.suffix == ".pts" else read_ljson(ann_path)
         img = read_image_file(img_path)
-        row = {"image": str(img_path), "nme": {}, "faces": {}, "error": {}}
+        label = str(img_path)
+        if roll is not None:
+            img, truth = rolled(img, truth, roll)
+            label = f"{img_path}@{roll:+g}"
+        row = {"image": label, "nme": {}, "faces": {}, "error": {}}
         for name in backends:
             faces = get_backend(name).detect(img)
             row["faces"][name] = len(faces)
@@ -95,9 +118,10 @@ def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe"), o
             if f is None:
                 row["error"][name] = "annotated face not found" if faces else "no face found"
             if is_miss(row["nme"][name]):
-                miss = {"image": str(img_path), "nme": row["nme"][name], "picture": None}
+                miss = {"image": label, "nme": row["nme"][name], "picture": None}
                 if out is not None:
-                    miss["picture"] = write_miss_picture(out, img_path, name, img, truth,
+                    named = img_path if roll is None else img_path.with_name(f"{img_path.stem}@{roll:+g}{img_path.suffix}")
+                    miss["picture"] = write_miss_picture(out, named, name, img, truth,
                                                          None if f is None else f.points, row["nme"][name])
                 misses[name].append(miss)
         rows.append(row)
