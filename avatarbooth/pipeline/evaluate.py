@@ -48,7 +48,9 @@ def face_weights_from_noisy_landmarks(pipeline, landmarks, capture, sigma_px: fl
 
     from avatarbooth.cameras import triangulate
 
-    q = np.asarray(capture.truth["landmarks_3d"], float)
+    # the face identity's own landmarks (truth.json keeps them apart when the synthesizer opened
+    # the lids, an expression the identity weights do not hold)
+    q = np.asarray(capture.truth.get("landmarks_3d_identity") or capture.truth["landmarks_3d"], float)
     cal = capture.calibration
     p1 = cal.c1.project(q) + rng.normal(0, sigma_px, (68, 2))
     p2 = cal.c2.project(q) + rng.normal(0, sigma_px, (68, 2))

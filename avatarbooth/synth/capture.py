@@ -15,8 +15,10 @@ mapped onto its head (:mod:`avatarbooth.synth.faces`), imaged by a jittered synt
   pupils fixate a point between the DSLRs or look straight ahead, :mod:`avatarbooth.synth.gaze`;
   the turned pupils' distance is ``ipd_mm_pupils_rendered``, the pupils where the photo had them,
   found by the iris model and mapped through the photo→texture warp and the eyeballs' texture
-  coordinates onto the eyeball surfaces, :func:`rendered_pupils`, ``ipd_mm_pupils_photo``), gender, face and body weights, the
-  68 landmark vertices.
+  coordinates onto the eyeball surfaces, :func:`rendered_pupils`, ``ipd_mm_pupils_photo``; the pupil is the centre
+  of the painted iris rim, :mod:`avatarbooth.synth.iris_centre`, and the upper lids are opened over it,
+  :mod:`avatarbooth.synth.eyelids`), gender, face and body weights, the 68 landmark vertices, the torso widths
+  the body fitter would measure on perfect depth (:mod:`avatarbooth.synth.body_truth`).
 
 Every random draw comes from ``numpy.random.default_rng([seed, index])``: a capture depends only
 on the seed and its index.
@@ -92,6 +94,8 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
             pupils = photo_pupils = painted_iris_centres(rig, face_verts, subject.verts, eye_px, rims,
                                                          subject.pupils, pupils)
     target = lids = None
+    # the 68 landmark vertices of the face identity alone (before the lids open, an expression)
+    identity_landmarks = subject.verts[rig.landmark_vertices].copy()
     if pupils is not None:
         subject, pupils, target, turns = look(rig, subject, face_verts, pupils, calibration, options.gaze,
                                               options.eye_model, np.random.default_rng([int(seed), int(index), 2]))
@@ -152,6 +156,7 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
         "face_weights": {n: round(float(x), 6) for n, x in zip(rig.face_names, subject.face_weights)},
         "body_weights": {n: round(float(x), 6) for n, x in zip(rig.body_names, subject.body_weights)},
         "landmarks_3d": np.round(subject.verts[rig.landmark_vertices], 6).tolist(),
+        "landmarks_3d_identity": np.round(identity_landmarks, 6).tolist(),
         "pupils_3d": np.round(subject.pupils if pupils is None else pupils, 6).tolist(),
         "eyeball_centres_3d": np.round(subject.pupils, 6).tolist(),
         "extras": {

@@ -17,7 +17,7 @@ model renders:
 - a floor a few degrees off level against the calibration (``tilt_deg``: the station as the
   sensor sees it is turned about the mark, while the calibration written is the nominal one).
 
-Loose clothing is not modelled here (it changes the surface, not the sensor).
+Loose clothing changes the surface, not the sensor: :mod:`avatarbooth.synth.clothing` (``synth --clothing loose``).
 """
 from __future__ import annotations
 
