@@ -62,7 +62,7 @@ class DlibBackend:
     #: mean point distance between dlib's shape and MediaPipe's mesh (fraction of the outer eye
     #: corners' distance) above which the mesh's points replace dlib's on a fallback face
     shape_disagreement = 0.15
-    #: when no HOG face reaches confident_score, try the photo turned (heads rolled, roll.py)
+    #: when HOG finds no face at all, try the photo turned (heads rolled, roll.py)
     roll_sweep = True
 
     def __init__(self) -> None:
@@ -171,9 +171,10 @@ class DlibBackend:
         timings["predict_ms"] = timings.get("predict_ms", 0.0) + 1000 * (time.perf_counter() - t1)
         faces.sort(key=lambda f: -f.area)
         if roll and self.roll_sweep and full is not None:
-            # no confident upright HOG face: the photo turned both ways (a rolled head, roll.py)
+            # no upright HOG face at all (none, or only MediaPipe's boxes): the photo turned both
+            # ways (a rolled head, roll.py); a weak HOG face is kept without the sweep's cost
             t2 = time.perf_counter()
-            faces = detect_rolled(lambda img: self.detect(img, roll=False), full(), faces, self.confident_score)
+            faces = detect_rolled(lambda img: self.detect(img, roll=False), full(), faces, self.weak_threshold)
             timings["roll_ms"] = timings.get("roll_ms", 0.0) + 1000 * (time.perf_counter() - t2)
         return faces
 

@@ -2,8 +2,8 @@
 
 dlib's HOG detector was trained on upright faces and loses a head rolled by more than ≈ 15–20°
 (measured with ``eval landmarks --roll``: on a small face in a large photo it found nothing at
-+15° and +30° and put the points elsewhere at −30°). When the detector finds no face, or only a
-weak HOG response (SVM margin below ``confident_score``), :func:`detect_rolled` runs it again on
++15° and +30° and put the points elsewhere at −30°). When the detector finds no upright HOG face
+(nothing, or only boxes from MediaPipe's detector), :func:`detect_rolled` runs it again on
 the photo turned by each of :data:`ROLL_ANGLES_DEG`; a face found there (box and points turned
 back into the photo) replaces the upright detection of the same face when its HOG margin is
 higher, and is added when it is a face the upright pass missed.
