@@ -70,18 +70,12 @@ def match_face(faces: list[Face], truth: np.ndarray) -> Face | None:
 
 
 def rolled(img: np.ndarray, points: np.ndarray, degrees: float) -> tuple[np.ndarray, np.ndarray]:
-    """The photo turned in its plane by ``degrees`` (counter-clockwise as seen) about its centre,
-    on a canvas grown to hold all of it (edges replicated), and its (68, 2) annotation turned
-    alike: a head rolled that far, with exact landmarks."""
-    import cv2
+    """The photo turned in its plane by ``degrees`` (counter-clockwise as seen) about its centre
+    (:func:`.roll.turned`) and its (68, 2) annotation turned alike: a head rolled that far,
+    with exact landmarks."""
+    from .roll import turned
 
-    h, w = img.shape[:2]
-    A = cv2.getRotationMatrix2D((w / 2.0, h / 2.0), float(degrees), 1.0)
-    c, s = abs(A[0, 0]), abs(A[0, 1])
-    W, H = int(np.ceil(h * s + w * c)), int(np.ceil(h * c + w * s))
-    A[0, 2] += W / 2.0 - w / 2.0
-    A[1, 2] += H / 2.0 - h / 2.0
-    out = cv2.warpAffine(img, A, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out, A = turned(img, degrees)
     return out, np.asarray(points, np.float64) @ A[:, :2].T + A[:, 2]
 
 
