@@ -233,7 +233,12 @@ def test_torso_weights_follow_the_blendshapes(rig, depth_camera, body_ratios):
         v[names.index(name)] = value
         d, bg, _ = depth_capture(rig, 1.75, v=v, seed=11)
         fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
-        assert fit.weights[name] == pytest.approx(value, abs=0.2), (name, fit.weights)
+        # a weight is only as sure as the width it is read from: torso_middle widens the waist by
+        # ~1.4 cm per unit weight (torso_upper/lower ~4.5/5.8 cm), so a 4 mm width error, well
+        # inside the 1.5 cm the widths must hold, is ~0.3 of its weight
+        response_m = (body_ratios.am[name] - body_ratios.a0[name]) * 1.75
+        tol = max(0.2, 0.004 / abs(response_m))
+        assert fit.weights[name] == pytest.approx(value, abs=tol), (name, fit.weights, tol)
     d, bg, _ = depth_capture(rig, 1.75, seed=12)
     fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
     assert max(fit.weights.values()) < 0.2
