@@ -7,8 +7,11 @@ import wave
 from pathlib import Path
 
 
-def export_avatars(out: Path, ids: list[str], *, seed: int = 0) -> list[dict]:
-    """Export real avatars (the real rig, demo weights) into ``out``; returns their sidecars."""
+def export_avatars(out: Path, ids: list[str], *, seed: int = 0, helmet: bool = True,
+                   hair: dict | None = None) -> list[dict]:
+    """Export real avatars (the real rig, demo weights) into ``out``, with the helmet or with the
+    bare head's hair (``hair``: the photo's measurements), eyebrows and eyelashes; returns
+    their sidecars."""
     from avatarbooth.nodes.exporter.commands import _demo_inputs
     from avatarbooth.nodes.exporter.export import export_avatar_full, get_template
     from avatarbooth.rig import load_rig
@@ -19,7 +22,7 @@ def export_avatars(out: Path, ids: list[str], *, seed: int = 0) -> list[dict]:
     for i, cid in enumerate(ids):
         w, v, tex = _demo_inputs(rig, seed + i)
         r = export_avatar_full(rig, cid, w, v, 1.62 + 0.05 * i, 59.0 + 2.5 * i, tex, out, template=tpl,
-                               extras={"subject": f"Visitor {cid}"})
+                               extras={"subject": f"Visitor {cid}"}, helmet=helmet, hair=hair)
         res.append(r)
     return res
 

@@ -6,8 +6,10 @@ every face-bearing primitive, and a 2048² body texture. The room drives only th
 blinks and the look shapes, so :func:`room_lod` writes a copy (``avatar.room.vrm`` beside the
 original) that keeps exactly what the room shows and drops the rest:
 
-- morph targets: only those bound by the expressions the room drives (:data:`ROOM_EXPRESSIONS`);
-  the other expressions go, the kept binds are renumbered;
+- morph targets: on every mesh that has them (the face, and on the bare head the eyebrows and
+  eyelashes), only those bound by the expressions the room drives (:data:`ROOM_EXPRESSIONS`,
+  :data:`ROOM_PRESETS`); the other expressions go, the kept binds are renumbered per mesh, and a
+  mesh that none of its kept targets moves loses its targets and its binds;
 - each morphed primitive split in two: the triangles touching a vertex that some kept target moves
   (the face) keep the targets; the rest (the body) becomes a primitive without morph targets on
   a new node with the same skin and first-person annotation. A vertex on the cut belongs to both
@@ -329,15 +331,23 @@ def _room_lod(doc: dict, binary: bytes, images: list, texture_px: int, body_text
         for ann in list(annotations):
             if ann.get("node") == ni:
                 annotations.append({**ann, "node": nj})
-    # expressions: only the room's, binds renumbered to the kept targets
+    # expressions: only the room's, binds renumbered to the kept targets of each bound mesh (the
+    # face, eyebrows, eyelashes, ...); a bind on a mesh that none of its kept targets moves goes
+    # with that mesh's targets (it moved nothing)
     ex = vrm.get("expressions", {})
+    morphed = {mi for mi, m in enumerate(faces) if any(p.get("targets") for p in m["primitives"])}
     for group, names in (("preset", ROOM_PRESETS), ("custom", ROOM_EXPRESSIONS)):
         kept = {}
         for name, e in ex.get(group, {}).items():
             if name not in names:
                 continue
+            binds = []
             for b in e.get("morphTargetBinds", []):
-                b["index"] = keep[doc["nodes"][b["node"]]["mesh"]].index(int(b["index"]))
+                mi = doc["nodes"][b["node"]]["mesh"]
+                if mi in morphed:
+                    binds.append({**b, "index": keep[mi].index(int(b["index"]))})
+            if "morphTargetBinds" in e:
+                e["morphTargetBinds"] = binds
             kept[name] = e
         if group in ex:
             ex[group] = kept
