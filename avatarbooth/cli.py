@@ -103,6 +103,26 @@ class _Placer:
         return parser
 
 
+def capture_overrides(args: argparse.Namespace) -> dict:
+    """The per-capture overrides an operator's flags ask for (``capture`` and ``process`` share
+    them): gender, body preset, generic face, no helmet, hair style. Raises ValueError naming a
+    hair style that does not exist."""
+    overrides: dict = {}
+    if getattr(args, "gender", None):
+        overrides["gender"] = args.gender
+    if getattr(args, "body_preset", None):
+        overrides["body_preset"] = args.body_preset
+    if getattr(args, "generic_face", False):
+        overrides["generic_face"] = True
+    if getattr(args, "no_helmet", False):
+        overrides["helmet"] = False
+    if getattr(args, "hair", None):
+        from avatarbooth.rig.hair_fit import hair_override
+
+        overrides.update(hair_override(args.hair))
+    return overrides
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="avatarbooth",

@@ -5,7 +5,7 @@ import json
 from pathlib import Path
 
 from .inprocess import STAGES, jsonable
-from avatarbooth.cli import command_error
+from avatarbooth.cli import capture_overrides, command_error
 
 
 def cmd_process(args) -> int:
@@ -19,18 +19,10 @@ def cmd_process(args) -> int:
         read_capture_meta(args.capture)   # a folder that is not a capture: say so before loading any model
     except RecordingError as exc:
         return command_error(f"avatarbooth process: {exc}")
-    overrides = {}
-    if args.generic_face:
-        overrides["generic_face"] = True
-    if args.no_helmet:
-        overrides["helmet"] = False
-    if args.hair:
-        from avatarbooth.rig.hair_fit import hair_override
-
-        try:
-            overrides.update(hair_override(args.hair))
-        except ValueError as exc:
-            return command_error(f"avatarbooth process: {exc}")
+    try:
+        overrides = capture_overrides(args)
+    except ValueError as exc:
+        return command_error(f"avatarbooth process: {exc}")
     try:
         with Pipeline(Path(args.out), launch=args.launch) as pipeline:
             res = pipeline.run(args.capture, overrides=overrides)

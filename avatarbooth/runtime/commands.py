@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from avatarbooth.cli import command_error
+from avatarbooth.cli import capture_overrides, command_error
 
 
 def _out(args, obj, text: str | None = None) -> None:
@@ -165,22 +165,10 @@ def cmd_capture(args) -> int:
         client = _client(args)
     except RuntimeError as exc:
         return command_error(f"capture: {exc}")
-    overrides = {}
-    if args.gender:
-        overrides["gender"] = args.gender
-    if args.body_preset:
-        overrides["body_preset"] = args.body_preset
-    if args.generic_face:
-        overrides["generic_face"] = True
-    if args.no_helmet:
-        overrides["helmet"] = False
-    if args.hair:
-        from avatarbooth.rig.hair_fit import hair_override
-
-        try:
-            overrides.update(hair_override(args.hair))
-        except ValueError as exc:
-            return command_error(f"capture: {exc}")
+    try:
+        overrides = capture_overrides(args)
+    except ValueError as exc:
+        return command_error(f"capture: {exc}")
     req = {"cmd": "capture", "subject": args.subject, "overrides": overrides, "notes": args.notes,
            "capture_id": args.capture_id}
     if args.recording:
