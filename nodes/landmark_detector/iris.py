@@ -30,16 +30,33 @@ class IrisModel:
         mirrors the crop for the eye on the image's right (the model sees image-left eyes)."""
         return self.iris(bgr, outer, inner, flip)[0]
 
-    def iris(self, bgr: np.ndarray, outer: np.ndarray, inner: np.ndarray, flip: bool) -> np.ndarray:
+    def iris(self, bgr: np.ndarray, outer: np.ndarray, inner: np.ndarray, flip: bool,
+             recentre: int = 3) -> np.ndarray:
         """(5, 2) the model's iris points in image pixels: the centre, then four points on the
-        iris's rim, for the eye between two corner points (``flip`` as in :meth:`pupil`)."""
-        import cv2
+        iris's rim, for the eye between two corner points (``flip`` as in :meth:`pupil`).
 
+        The crop is MediaPipe's (centred between the corners, 2.3 × their distance, turned with
+        them); then ``recentre`` times again centred on the iris just found. The model's answer
+        depends on where the eye sits in its crop: a corner pair placed on the lower lid's crease
+        rather than the lid margin (the 68-point detectors do on some eyes) leaves the eye in the
+        crop's top and the model's iris several millimetres low; centred on the iris, the crop
+        shows the eye as the model was trained on it, and an iris already near the centre stays
+        where it was."""
         a, b = (outer, inner) if not flip else (inner, outer)  # a: the corner on the image's left
         d = np.asarray(b, float) - np.asarray(a, float)
         angle = math.atan2(d[1], d[0])
-        centre = 0.5 * (np.asarray(a, float) + np.asarray(b, float))
-        A = roi_affine(centre, self.roi_scale * float(np.hypot(*d)), angle, self.size)
+        side = self.roi_scale * float(np.hypot(*d))
+        c = self._iris_in_crop(bgr, 0.5 * (np.asarray(a, float) + np.asarray(b, float)), side, angle, flip)
+        for _ in range(int(recentre)):
+            c = self._iris_in_crop(bgr, c[0], side, angle, flip)
+        return c
+
+    def _iris_in_crop(self, bgr: np.ndarray, centre: np.ndarray, side: float, angle: float, flip: bool) -> np.ndarray:
+        """(5, 2) iris points, image pixels, of the model run on the square crop of ``side`` pixels
+        centred at ``centre`` (2,) and turned by ``angle`` radians (mirrored when ``flip``)."""
+        import cv2
+
+        A = roi_affine(centre, side, angle, self.size)
         if flip:
             A = np.array([[-1.0, 0, self.size], [0, 1, 0]]) @ np.vstack([A, [0, 0, 1]])
         patch = cv2.warpAffine(bgr, A, (self.size, self.size), flags=cv2.INTER_LINEAR)
