@@ -326,4 +326,5 @@ def iris_model_pupils(bgr: np.ndarray, points: np.ndarray) -> np.ndarray | None:
     and pushed off the catchlight, while the iris model sits on the iris centre."""
     from avatarbooth.nodes.landmark_detector.iris import get_iris_model
 
-    return np.asarray(get_iris_model().pupils(bgr, points), np.float64)
+    # a frontal studio photo: MediaPipe's own crop between its corners (as :mod:`.iris_centre`)
+    return np.asarray(get_iris_model().pupils(bgr, points, recentre=0), np.float64)

@@ -32,8 +32,11 @@ def photo_iris_rims_px(photo) -> np.ndarray | None:
     except LandmarkError:
         return None
     p = np.asarray(photo.points, np.float64)
-    return np.stack([model.iris(photo.image, p[36], p[39], flip=False)[1:5],
-                     model.iris(photo.image, p[45], p[42], flip=True)[1:5]])
+    # a frontal studio photo: MediaPipe's own crop between its corners, the rims the painted-dot
+    # measurement above was made with (re-centring the crop on the iris, as the detector does on
+    # the DSLR photos, moves these rims; on seed 11 it widened the far-PD errors, mean 0.29 -> 0.40 mm)
+    return np.stack([model.iris(photo.image, p[36], p[39], flip=False, recentre=0)[1:5],
+                     model.iris(photo.image, p[45], p[42], flip=True, recentre=0)[1:5]])
 
 
 def rims_layout_px(photo, rig) -> np.ndarray | None:

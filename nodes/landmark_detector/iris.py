@@ -25,10 +25,12 @@ class IrisModel:
             raise LandmarkError(f"{path} is missing; reinstall avatarbooth (the model ships in its assets)")
         self._nets = ObjectPool(lambda: cv2.dnn.readNetFromTFLite(str(path)))
 
-    def pupil(self, bgr: np.ndarray, outer: np.ndarray, inner: np.ndarray, flip: bool) -> np.ndarray:
+    def pupil(self, bgr: np.ndarray, outer: np.ndarray, inner: np.ndarray, flip: bool,
+              recentre: int = 3) -> np.ndarray:
         """(2,) pupil centre in image pixels of the eye between two corner points. ``flip``
-        mirrors the crop for the eye on the image's right (the model sees image-left eyes)."""
-        return self.iris(bgr, outer, inner, flip)[0]
+        mirrors the crop for the eye on the image's right (the model sees image-left eyes);
+        ``recentre`` as in :meth:`iris`."""
+        return self.iris(bgr, outer, inner, flip, recentre)[0]
 
     def iris(self, bgr: np.ndarray, outer: np.ndarray, inner: np.ndarray, flip: bool,
              recentre: int = 3) -> np.ndarray:
@@ -41,7 +43,7 @@ class IrisModel:
         rather than the lid margin (the 68-point detectors do on some eyes) leaves the eye in the
         crop's top and the model's iris several millimetres low; centred on the iris, the crop
         shows the eye as the model was trained on it, and an iris already near the centre stays
-        where it was."""
+        where it was. ``recentre=0`` is MediaPipe's own crop alone."""
         a, b = (outer, inner) if not flip else (inner, outer)  # a: the corner on the image's left
         d = np.asarray(b, float) - np.asarray(a, float)
         angle = math.atan2(d[1], d[0])
@@ -68,10 +70,11 @@ class IrisModel:
         Ainv = cv2.invertAffineTransform(A)
         return c @ Ainv[:, :2].T + Ainv[:, 2]
 
-    def pupils(self, bgr: np.ndarray, points68: np.ndarray) -> np.ndarray:
-        """(2, 2) pupil centres [subject's right (36–41), left (42–47)] in image pixels."""
+    def pupils(self, bgr: np.ndarray, points68: np.ndarray, recentre: int = 3) -> np.ndarray:
+        """(2, 2) pupil centres [subject's right (36–41), left (42–47)] in image pixels
+        (``recentre`` as in :meth:`iris`)."""
         p = np.asarray(points68, float)
-        return np.stack([self.pupil(bgr, p[36], p[39], flip=False), self.pupil(bgr, p[45], p[42], flip=True)])
+        return np.stack([self.pupil(bgr, p[36], p[39], False, recentre), self.pupil(bgr, p[45], p[42], True, recentre)])
 
 
 _iris: list = []
