@@ -64,10 +64,12 @@ def test_pair_release_downloads_both_jpegs_and_measures_the_skew(virtual_camera)
         ("VC", "0.1", "usb:001,001", "50%", "2.5.11")]
     specs = camera_specs({"cameras": {"c1": {"port": "usb:001,001"}, "c2": {"serial": "0.1", "port": "usb:001,001"}}})
     bodies, warnings = open_bodies(specs)
-    rig = PairRig(bodies, object_timeout_s=2.0)
+    # bounds for a loaded CI machine (libgphoto2's virtual camera answers in ~0.1 s when idle; one
+    # CI run with the test suite beside other work ran past 5 s)
+    rig = PairRig(bodies, object_timeout_s=8.0)
     try:
         for _ in range(2):   # a second capture must not pick up the first one's files
-            shots = rig.capture(5.0)
+            shots = rig.capture(20.0)
             assert shots["c1"].jpeg == jpeg and shots["c2"].jpeg == jpeg
             skew = trigger_skew_ms(shots)
             assert abs(skew["c1_c2"]) < 1000.0   # measured from the two release times, sign = c2 after c1

@@ -16,6 +16,7 @@ class IrisModel:
 
     size = 64
     roi_scale = 2.3  # MediaPipe iris_landmark_landmarks_to_roi: 2.3 × the corner distance, square
+    recentre_stop = 0.005  # stop re-centring once the iris moves less than this share of the crop side (~1 px)
 
     def __init__(self) -> None:
         import cv2
@@ -50,7 +51,10 @@ class IrisModel:
         side = self.roi_scale * float(np.hypot(*d))
         c = self._iris_in_crop(bgr, 0.5 * (np.asarray(a, float) + np.asarray(b, float)), side, angle, flip)
         for _ in range(int(recentre)):
-            c = self._iris_in_crop(bgr, c[0], side, angle, flip)
+            moved = c[0]
+            c = self._iris_in_crop(bgr, moved, side, angle, flip)
+            if float(np.hypot(*(c[0] - moved))) < self.recentre_stop * side:
+                break   # the iris was where the crop was centred: another pass changes nothing
         return c
 
     def _iris_in_crop(self, bgr: np.ndarray, centre: np.ndarray, side: float, angle: float, flip: bool) -> np.ndarray:
