@@ -41,6 +41,7 @@ def lines(path):
     return Path(path).read_text().split("\n")[:-1] if Path(path).exists() else []
 
 
+@pytest.mark.slow   # the default run's chaos test kills replicas and stages too
 def test_two_replicas_one_sigkilled_all_50_exported_none_twice(tmp_path):
     rec = make_recording(tmp_path / "recs" / "r", capture_id="r")
     lm_log, ex_log = tmp_path / "lm.log", tmp_path / "ex.log"

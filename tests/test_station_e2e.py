@@ -55,6 +55,7 @@ def test_launched_station_exports_every_capture_with_valid_files(captures, tmp_p
     assert all(r["khronos"]["errors"] == 0 for r in reports)
 
 
+@pytest.mark.slow   # the default run's chaos test kills replicas and stages too
 def test_a_stage_killed_mid_run_loses_no_capture(captures, tmp_path):
     out, store, run = tmp_path / "out", tmp_path / "store", short_run_dir(tmp_path)
     st = StationProc(REPLAY, run, "--out", str(out), "--store", str(store), "--run", str(run), timeout=120)
