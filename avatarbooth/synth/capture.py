@@ -81,7 +81,9 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
         face_weights = photo_face_weights(rig, photo.points)
         pupils_px = photo_pupils_layout_px(photo, rig)
         residual = lambda w: photo_shape_offsets(rig, w, photo.points, pupils_px)  # noqa: E731
-    subject = make_subject(rig, rng, photo.gender, face_weights=face_weights, face_residual=residual)
+    yaw = None if options.head_turn_deg is None else options.head_turn_deg * (1.0 if index % 2 == 0 else -1.0)
+    subject = make_subject(rig, rng, photo.gender, face_weights=face_weights, face_residual=residual,
+                           head_yaw_deg=yaw)
     t_subject = time.perf_counter()
 
     face_tex, gain = _face_texture(photo, rig)
@@ -114,7 +116,8 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     atlas, atlas_px = texture_atlas(rig, face_tex, gain, eye_px)
     tris = np.concatenate(list(subject.triangles.values()))
     normals = vertex_normals(subject.verts, tris)
-    shade = soft_box_shading(subject, rig, normals, rng, photo_lit_weight(rig, synthesis_mask(rig, _rig_textures(rig)[1])))
+    shade = soft_box_shading(subject, rig, normals, rng, photo_lit_weight(rig, synthesis_mask(rig, _rig_textures(rig)[1])),
+                             options.side_light)
     backdrop = np.array([150, 150, 148], np.float32) * (1 + rng.uniform(-0.08, 0.08))
     white = (1 + rng.uniform(-0.03, 0.03, 3)).astype(np.float32)
     atlas_wb = np.clip(atlas.astype(np.float32) * white, 0, 255).astype(np.uint8)
@@ -171,7 +174,7 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
             "dslr_scale": options.dslr_scale,
             "photo_shape": bool(options.photo_shape),
             "subject": subject.params,
-            "render": {**{k: v for k, v in infos.items()}, "depth": dinfo},
+            "render": {**{k: v for k, v in infos.items()}, "depth": dinfo, "side_light": options.side_light},
         },
     }
     capture = Capture(meta, calibration, jpegs["c1"], jpegs["c2"], depth, background, truth)

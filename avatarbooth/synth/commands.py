@@ -11,7 +11,8 @@ from avatarbooth.cli import command_error
 def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = None, dslr_scale: float = 1.0,
                start: int = 0, progress=None, same_station: bool = False, gaze: str = "camera",
                eye_model=None, depth_noise: str = "basic", photo_shape: bool = False,
-               clothing: str = "none") -> list[dict]:
+               clothing: str = "none", head_turn_deg: float | None = None,
+               side_light: float = 0.0) -> list[dict]:
     """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
@@ -25,7 +26,8 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
     photos = load_face_photos(str(Path(faces).resolve()) if faces else None)
     options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station, gaze=gaze,
                            eye_model=eye_model or EyeModel(), depth_noise=depth_noise,
-                           photo_shape=photo_shape, clothing=clothing)
+                           photo_shape=photo_shape, clothing=clothing, head_turn_deg=head_turn_deg,
+                           side_light=side_light)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -64,6 +66,12 @@ def cmd_synth(args) -> int:
               f"--cornea-bulge-mm 0..3 (got {args.eyeball_scale}, {args.iris_scale}, {args.cornea_bulge_mm})",
               file=sys.stderr)
         return 2
+    if args.head_turn is not None and not 0.0 <= args.head_turn <= 40.0:
+        print(f"synth: --head-turn must be 0..40 degrees (got {args.head_turn})", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.side_light <= 0.9:
+        print(f"synth: --side-light must be 0..0.9 (got {args.side_light})", file=sys.stderr)
+        return 2
     eye_model = EyeModel(eyeball_scale=args.eyeball_scale, iris_scale=args.iris_scale,
                          cornea_bulge_mm=args.cornea_bulge_mm)
 
@@ -75,7 +83,7 @@ def cmd_synth(args) -> int:
     try:
         rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
                           args.same_station, args.gaze, eye_model, args.depth_noise, args.photo_shape,
-                          args.clothing)
+                          args.clothing, args.head_turn, args.side_light)
     except FacePhotoError as exc:
         return command_error(f"avatarbooth synth: {exc}")
     except ModuleNotFoundError as exc:
@@ -125,5 +133,12 @@ def register(subparsers) -> None:
     p.add_argument("--clothing", choices=("none", "loose"), default="none",
                    help="loose: the depth map sees a loose shirt over the trunk (1-3 cm of ease, hanging from the "
                         "chest; avatarbooth.synth.clothing); truth.json keeps the body's own torso widths")
+    p.add_argument("--head-turn", type=float, default=None, metavar="DEG",
+                   help="turn every head DEG degrees (0..40), left and right in turn, to test the landmarks "
+                        "on turned heads (`eval landmarks --captures`); default: facing the cameras")
+    p.add_argument("--side-light", type=float, default=0.0, metavar="F",
+                   help="strong side light for `eval landmarks`: a hard light 80° to the subject's left of "
+                        "0.9 F while the soft boxes dim (F 0..0.9; avatarbooth.synth.dslr.soft_box_shading); "
+                        "default 0 (the booth's balanced soft boxes)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_synth)

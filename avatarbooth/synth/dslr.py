@@ -16,17 +16,29 @@ JPEG_QUALITY = 92
 
 
 def soft_box_shading(subject: Subject, rig, normals: np.ndarray, rng: np.random.Generator,
-                     photo_lit: np.ndarray | None = None) -> np.ndarray:
+                     photo_lit: np.ndarray | None = None, side_light: float = 0.0) -> np.ndarray:
     """(V,) Lambert shading by the four soft boxes of paper §3.1 (two each side at ±45°, 50 cm
     from the subject, approximated as two area lights at face height) plus an ambient term.
 
     ``photo_lit`` (V,) in [0, 1] marks the vertices textured by the face photo
     (:func:`photo_lit_weight`): the photo already shows its skin under a studio's soft frontal
     light, so there the shading is the soft boxes' level on a frontal normal (the face is lit
-    once, as a real subject in the booth is), blending into Lambert shading over the mask's feather."""
+    once, as a real subject in the booth is), blending into Lambert shading over the mask's feather.
+
+    ``side_light`` in [0, 0.9] adds a hard light 80° to the subject's left (a window or a
+    spotlight beside the booth) of ``0.9 side_light`` while the soft boxes and the ambient dim by
+    ``1 - 0.6 side_light`` and ``1 - 0.7 side_light``; the face photo is shaded by them too (its
+    own soft light stays under it): strong side light for the landmarks.
+    """
     lights = np.array([[np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)], [-np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)]])
     inten = 0.45 * (1 + rng.uniform(-0.08, 0.08, 2))
     ambient = 0.36 + rng.uniform(-0.03, 0.03)
+    if side_light:
+        side = np.radians(80.0)
+        lights = np.vstack([lights, [np.sin(side), 0.1, np.cos(side)]])
+        inten = np.append(inten * (1.0 - 0.6 * side_light), 0.9 * side_light)
+        ambient = ambient * (1.0 - 0.7 * side_light)
+        photo_lit = None
     shade = lambert_shading(normals, lights, inten, ambient)
     if photo_lit is None:
         return shade

@@ -31,6 +31,11 @@ class SynthOptions:
             of uniformly random face weights, so the rendered subject looks like the person.
         clothing: "none" (fitted clothes: the depth sees the body) or "loose" (a loose shirt
             over the trunk in the depth map, :mod:`avatarbooth.synth.clothing`).
+        head_turn_deg: every subject's head turned this far (degrees), to the subject's left on
+            even capture indices and to the right on odd ones (a hard view for the landmark
+            detector); None keeps the small random pose of a subject facing the cameras.
+        side_light: 0 (the booth's soft boxes alone) up to 0.9: a hard light beside the subject
+            (:func:`avatarbooth.synth.dslr.soft_box_shading`).
     """
 
     dslr_scale: float = 1.0
@@ -44,3 +49,5 @@ class SynthOptions:
     eye_model: EyeModel = EyeModel()
     photo_shape: bool = False
     clothing: str = "none"
+    head_turn_deg: float | None = None
+    side_light: float = 0.0

@@ -163,11 +163,17 @@ def pose_rotations(rig, rng: np.random.Generator, arm_deg: float = 4.0, leg_deg:
     return R, drawn
 
 
-def head_rotation(rng: np.random.Generator, head_deg: float = 2.5) -> tuple[np.ndarray, list[float]]:
-    """(3, 3) small random head rotation (yaw, pitch up to ``head_deg``, roll half of it)."""
+def head_rotation(rng: np.random.Generator, head_deg: float = 2.5,
+                  yaw_deg: float | None = None) -> tuple[np.ndarray, list[float]]:
+    """(3, 3) small random head rotation (yaw, pitch up to ``head_deg``, roll half of it), and
+    its angles [yaw, pitch, roll] in degrees. ``yaw_deg`` fixes the yaw (a head turned that far
+    toward the subject's left, negative to the right); the same random numbers are drawn either
+    way, so the rest of the subject does not change with it."""
     X, Y, Z = np.eye(3)
     angles = [float(rng.uniform(-head_deg, head_deg)), float(rng.uniform(-head_deg, head_deg)),
               float(rng.uniform(-head_deg / 2, head_deg / 2))]
+    if yaw_deg is not None:
+        angles[0] = float(yaw_deg)
     M = rotation_about(Z, np.radians(angles[2])) @ rotation_about(X, np.radians(angles[1])) @ rotation_about(
         Y, np.radians(angles[0]))
     return M, [round(a, 3) for a in angles]
@@ -186,7 +192,7 @@ def metric_head_weight(rig, verts: np.ndarray, ramp_m: float = 0.05) -> np.ndarr
 
 def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | None = None,
                  face_weights: np.ndarray | None = None, face_jitter: float = 0.05,
-                 face_residual=None) -> Subject:
+                 face_residual=None, head_yaw_deg: float | None = None) -> Subject:
     """Draw one synthetic subject (see the module docstring).
 
     Args:
@@ -197,6 +203,8 @@ def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | N
             ``face_jitter``; None draws every weight uniformly.
         face_residual: a function of the drawn weights (15,) giving (V, 3) unposed vertex offsets
             beyond the rig's shapes (:func:`.photo_shape.photo_shape_offsets`), or None.
+        head_yaw_deg: the head turned this far (degrees, + toward the subject's left) instead of
+            a small random yaw (:func:`head_rotation`).
     """
     if gender not in ("female", "male"):
         gender = "female" if rng.random() < 0.5 else "male"
@@ -261,7 +269,7 @@ def make_subject(rig, rng: np.random.Generator, gender: str, height_m: float | N
     # the head turns rigidly about the top of the neck (skinning would blend it with the neck)
     joints = np.asarray(rig.joint_positions(U), np.float64)
     pivot = joints[idx["Neck1"]] if "Neck1" in idx else joints[idx["Head"]]
-    R_head, pose["Head"] = head_rotation(rng)
+    R_head, pose["Head"] = head_rotation(rng, yaw_deg=head_yaw_deg)
     a = metric_head_weight(rig, U)[:, None]
     U = U + a * ((U - pivot) @ R_head.T + pivot - U)
 

@@ -71,6 +71,8 @@ def cmd_landmarks_eval(args) -> int:
                 (f"{row['nme'][n]:.4f}" if row["nme"][n] is not None else "—").rjust(12) for n in names))
         print("mean (images all found)".ljust(40) + "".join(
             (f"{r['mean_nme'][n]:.4f}" if r["mean_nme"][n] is not None else "—").rjust(12) for n in names))
+        print("mean, inner 51 points".ljust(40) + "".join(
+            (f"{r['mean_nme_inner'][n]:.4f}" if r["mean_nme_inner"][n] is not None else "—").rjust(12) for n in names))
         print(f"most accurate: {r['best']}")
         for n in names:
             ms = r["misses"][n]
