@@ -57,3 +57,27 @@ def test_dlib_finds_heads_turned_30_degrees(tmp_path, template_rig):
     r = evaluate_backends(tmp_path, ("dlib",))
     assert r["n_images"] == 4 and not r["misses"]["dlib"]
     assert r["mean_nme_inner"]["dlib"] < 0.10  # frontal synthetic views: about 0.03
+
+
+def test_side_light_and_a_partly_closed_eye(tmp_path, template_rig):
+    import json
+
+    import cv2
+
+    from avatarbooth.nodes.landmark_detector.evaluate import capture_views
+    from avatarbooth.synth.commands import synthesize
+
+    synthesize(tmp_path, 1, seed=21, dslr_scale=0.12, side_light=0.8, droop_lid_mm=0.5)
+    (photo, truth, label), _ = capture_views(tmp_path)
+    assert label.endswith("side light 0.8 right lid low")
+    lids = json.loads((photo.parent / "truth.json").read_text())["eyelids"]
+    # the right lid came down to the pupil's margin, the left stayed open
+    assert lids["droop_blink_right"] > 0 and lids["mrd1_mm"][0] <= 0.75 and lids["mrd1_mm"][1] >= 2.5
+    img = cv2.imread(str(photo)).astype(float).mean(2)
+
+    def patch(c, r=4):
+        x, y = np.round(c).astype(int)
+        return img[y - r:y + r, x - r:x + r].mean()
+
+    right_cheek, left_cheek = patch(0.5 * (truth[2] + truth[31])), patch(0.5 * (truth[14] + truth[35]))
+    assert left_cheek > 1.3 * right_cheek  # the hard light is on the subject's left

@@ -32,7 +32,7 @@ import numpy as np
 from avatarbooth.cameras import Calibration
 from avatarbooth.recording import Capture
 from avatarbooth.render import vertex_normals
-from avatarbooth.synth.eyelids import open_upper_lids
+from avatarbooth.synth.eyelids import lower_upper_lid, open_upper_lids
 from avatarbooth.synth.iris_centre import painted_iris_centres, rims_layout_px
 from avatarbooth.synth.gaze import head_rotation_of, iris_follows_gaze, look, magnify_iris_px, turned_eyeballs
 from avatarbooth.synth.faces import (FacePhoto)
@@ -109,6 +109,12 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
         verts, lid_verts, lids = open_upper_lids(
             rig, subject.verts, face_verts, subject.pupils, pupils, head_rotation_of(rig, face_verts, subject.verts),
             (calibration.c1, calibration.c2), np.random.default_rng([int(seed), int(index), 3]))
+        if options.droop_lid_mm is not None:
+            # the subject's right upper lid partly closed (after the opening: the lid ends where asked)
+            verts, lid_verts, blink, reached = lower_upper_lid(
+                rig, verts, lid_verts, subject.pupils, pupils, head_rotation_of(rig, face_verts, subject.verts),
+                (calibration.c1, calibration.c2), options.droop_lid_mm, eye=0)
+            lids = dataclasses.replace(lids, mrd1_mm=(reached, lids.mrd1_mm[1]), droop_blink=blink)
         subject = dataclasses.replace(subject, verts=verts)
         # the iris turns with the eyeball; the photo's lids and sclera painted around it stay put
         eye_px = iris_follows_gaze(rig, face_verts, eye_px, turns,

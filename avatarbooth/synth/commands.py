@@ -12,7 +12,7 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
                start: int = 0, progress=None, same_station: bool = False, gaze: str = "camera",
                eye_model=None, depth_noise: str = "basic", photo_shape: bool = False,
                clothing: str = "none", head_turn_deg: float | None = None,
-               side_light: float = 0.0) -> list[dict]:
+               side_light: float = 0.0, droop_lid_mm: float | None = None) -> list[dict]:
     """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
@@ -27,7 +27,7 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
     options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station, gaze=gaze,
                            eye_model=eye_model or EyeModel(), depth_noise=depth_noise,
                            photo_shape=photo_shape, clothing=clothing, head_turn_deg=head_turn_deg,
-                           side_light=side_light)
+                           side_light=side_light, droop_lid_mm=droop_lid_mm)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -72,6 +72,9 @@ def cmd_synth(args) -> int:
     if not 0.0 <= args.side_light <= 0.9:
         print(f"synth: --side-light must be 0..0.9 (got {args.side_light})", file=sys.stderr)
         return 2
+    if args.droop_lid is not None and not 0.0 <= args.droop_lid <= 3.0:
+        print(f"synth: --droop-lid must be 0..3 mm (got {args.droop_lid})", file=sys.stderr)
+        return 2
     eye_model = EyeModel(eyeball_scale=args.eyeball_scale, iris_scale=args.iris_scale,
                          cornea_bulge_mm=args.cornea_bulge_mm)
 
@@ -83,7 +86,7 @@ def cmd_synth(args) -> int:
     try:
         rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
                           args.same_station, args.gaze, eye_model, args.depth_noise, args.photo_shape,
-                          args.clothing, args.head_turn, args.side_light)
+                          args.clothing, args.head_turn, args.side_light, args.droop_lid)
     except FacePhotoError as exc:
         return command_error(f"avatarbooth synth: {exc}")
     except ModuleNotFoundError as exc:
@@ -140,5 +143,8 @@ def register(subparsers) -> None:
                    help="strong side light for `eval landmarks`: a hard light 80° to the subject's left of "
                         "0.9 F while the soft boxes dim (F 0..0.9; avatarbooth.synth.dslr.soft_box_shading); "
                         "default 0 (the booth's balanced soft boxes)")
+    p.add_argument("--droop-lid", type=float, default=None, metavar="MM",
+                   help="a partly closed eye: the subject's right upper lid lowered to MM above the pupil "
+                        "(0..3; 0 = on the pupil) for `eval landmarks` and `eval captures`; default: both eyes open")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_synth)

@@ -41,11 +41,16 @@ class LidOpening:
     mrd1_before_mm: tuple[float, float]
     mrd1_mm: tuple[float, float]
     target_mm: float
+    #: the right eye's ``eyeBlink`` weight when it was then partly closed (:func:`lower_upper_lid`)
+    droop_blink: float | None = None
 
     def to_json(self) -> dict:
-        return {"eye_wide": [round(w, 4) for w in self.wide],
-                "mrd1_before_mm": [round(m, 2) for m in self.mrd1_before_mm],
-                "mrd1_mm": [round(m, 2) for m in self.mrd1_mm], "mrd1_target_mm": round(self.target_mm, 2)}
+        out = {"eye_wide": [round(w, 4) for w in self.wide],
+               "mrd1_before_mm": [round(m, 2) for m in self.mrd1_before_mm],
+               "mrd1_mm": [round(m, 2) for m in self.mrd1_mm], "mrd1_target_mm": round(self.target_mm, 2)}
+        if self.droop_blink is not None:
+            out["droop_blink_right"] = round(self.droop_blink, 4)
+        return out
 
 
 def ray_hits(origins: np.ndarray, targets: np.ndarray, tris: np.ndarray, eps: float = 1e-6) -> np.ndarray:
@@ -154,3 +159,44 @@ def open_upper_lids(rig, verts: np.ndarray, face_verts: np.ndarray, centres: np.
         before.append(m0)
         after.append(mrd(0.0) if w == 0.0 else mrd1_mm(centres[k], pupils[k], up, cameras, X[tris]))
     return X, F, LidOpening(tuple(wide), tuple(before), tuple(after), target)
+
+
+BLINK_SHAPES = ("eyeBlinkRight", "eyeBlinkLeft")
+
+
+def lower_upper_lid(rig, verts: np.ndarray, face_verts: np.ndarray, centres: np.ndarray, pupils: np.ndarray,
+                    head_rotation: np.ndarray, cameras, mrd1_target_mm: float, eye: int = 0
+                    ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """A partly closed eye: lower the upper lid of ``eye`` (0 the subject's right, 1 the left)
+    with the rig's ``eyeBlink`` shape, the least weight that brings its MRD1 (:func:`mrd1_mm`)
+    down to ``mrd1_target_mm`` (0: the lid margin on the pupil; a drooping lid, ptosis, or a
+    squint against the light), by bisection on the weight in [0, 1].
+
+    Args: as :func:`open_upper_lids`. Returns: (verts (V, 3), face_verts (V, 3), the blink
+    weight, the MRD1 reached, mm).
+    """
+    names = list(rig.anim_names)
+    shape = BLINK_SHAPES[eye]
+    R = np.asarray(head_rotation, np.float64)
+    up = R @ np.array([0.0, 1.0, 0.0])
+    delta = np.asarray(rig.anim_deltas[names.index(shape)], np.float64)
+    moved = np.linalg.norm(delta, axis=1) > 0
+    X = np.array(verts, np.float64, copy=True)
+    F = np.array(face_verts, np.float64, copy=True)
+    tris = _near_eye_triangles(rig, X, centres[eye])
+
+    def mrd(w: float) -> float:
+        Y = X.copy()
+        Y[moved] += w * delta[moved] @ R.T
+        return mrd1_mm(centres[eye], pupils[eye], up, cameras, Y[tris])
+
+    lo, hi = 0.0, 1.0
+    if mrd(0.0) <= mrd1_target_mm:
+        hi = 0.0
+    else:
+        for _ in range(8):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if mrd(mid) <= mrd1_target_mm else (mid, hi)
+    X[moved] += hi * delta[moved] @ R.T
+    F[moved] += hi * delta[moved]
+    return X, F, float(hi), mrd(0.0) if hi == 0.0 else mrd1_mm(centres[eye], pupils[eye], up, cameras, X[tris])

@@ -36,6 +36,9 @@ class SynthOptions:
             detector); None keeps the small random pose of a subject facing the cameras.
         side_light: 0 (the booth's soft boxes alone) up to 0.9: a hard light beside the subject
             (:func:`avatarbooth.synth.dslr.soft_box_shading`).
+        droop_lid_mm: the subject's right upper lid lowered until its margin is this far above
+            the pupil, mm (0: on the pupil; :func:`avatarbooth.synth.eyelids.lower_upper_lid`),
+            a partly closed eye; None leaves both eyes open.
     """
 
     dslr_scale: float = 1.0
@@ -51,3 +54,4 @@ class SynthOptions:
     clothing: str = "none"
     head_turn_deg: float | None = None
     side_light: float = 0.0
+    droop_lid_mm: float | None = None

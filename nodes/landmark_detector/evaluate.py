@@ -64,7 +64,7 @@ def capture_views(root: str | os.PathLike) -> list[tuple[Path, np.ndarray, str]]
     by the capture's calibrated camera (with its lens distortion). On a turned head the jaw-line
     points stay the rig's vertices, which a detector places on the visible outline instead, so
     the inner 51 points are the fairer figure there (:func:`nme` ``points``). The label names
-    the head's yaw and any side light (``synth --side-light``).
+    the head's yaw, any side light (``synth --side-light``) and a partly closed eye (``--droop-lid``).
     """
     from avatarbooth.cameras import Calibration
 
@@ -80,6 +80,7 @@ def capture_views(root: str | os.PathLike) -> list[tuple[Path, np.ndarray, str]]
         turn = f" yaw {head[0]:+.0f}" if head else ""
         side = truth.get("extras", {}).get("render", {}).get("side_light") or 0.0
         turn += f" side light {side:g}" if side else ""
+        turn += " right lid low" if "droop_blink_right" in (truth.get("eyelids") or {}) else ""
         for name, cam in (("c1", calib.c1), ("c2", calib.c2)):
             photo = folder / f"{name}.jpg"
             if photo.is_file():
