@@ -33,18 +33,27 @@ class FloorPlane:
 
 
 def fit_floor_plane(background: np.ndarray, camera: Camera, band_m: float = 0.12, reach_m: float = 1.5,
-                    min_points: int = 300) -> FloorPlane | None:
+                    min_points: int = 300, stride: int = 3) -> FloorPlane | None:
     """The floor plane from the background plate's readings within ``band_m`` of y = 0 and
     ``reach_m`` of the mark (sideways and in depth), or None when fewer than ``min_points``
     readings are floor (the sensor does not see it).
 
+    Three parameters need far fewer than the plate's 200 000 readings: every ``stride``-th row
+    and column (a 512×424 plate gives ≈ 5 000 floor points at 3) keeps the fit's noise a few
+    hundredths of a degree while back-projecting a ninth of the pixels (the fit was two thirds
+    of the body stage's time on the full plate).
+
     Args:
         background: (H, W) uint16 mm, D_bg; camera: the depth camera (station frame).
     """
-    v, u = np.nonzero(background > 0)
+    s = max(1, int(stride))
+    sub = background[::s, ::s]
+    v, u = np.nonzero(sub > 0)
+    bg_mm = sub[v, u]
+    v, u = v * s, u * s
     if not len(u):
         return None
-    X = backproject(camera, u, v, background[v, u].astype(np.float64) * 1e-3)
+    X = backproject(camera, u, v, bg_mm.astype(np.float64) * 1e-3)
     keep = (np.abs(X[:, 1]) < band_m) & (np.abs(X[:, 0]) < reach_m) & (np.abs(X[:, 2]) < reach_m)
     P = X[keep]
     for _ in range(3):
@@ -68,7 +77,7 @@ def height_over_floor(point: np.ndarray, plane: FloorPlane) -> float:
 def head_top_point(head: HeadTop, camera: Camera) -> np.ndarray:
     """(3,) the head top of :func:`~.height.height_from_depth_camera` as a station point: on the
     grazing ray at the vertex's depth, lowered by the skull-curvature term it applied."""
-    ray = pixel_rays(camera, np.array([head.centre_col]), np.array([head.top_row - 0.5]))[0]
+    ray = pixel_rays(camera, np.array([head.centre_col]), np.array([head.ray_row]))[0]
     C = camera.center
     s = (head.vertex_z - C[2]) / ray[2]
     p = C + s * ray

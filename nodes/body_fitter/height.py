@@ -12,6 +12,7 @@ from avatarbooth.cameras import Camera
 
 from .limits import BodyFitError, BodyLimits
 from .segmentation import Segmentation
+from .crown import CrownEdge, crown_edge
 
 def metric_from_pixels(x_pix: np.ndarray | float, d_sub: float, f_d: float) -> np.ndarray | float:
     """Eq. 3: in-plane metric body dimension x_m = d_sub · x_pix / f_d (metres)."""
@@ -63,9 +64,18 @@ class HeadTop:
     top_row: float
     centre_col: float
     n_front: int = 0
+    #: the grazing ray's image row: the head's sub-pixel upper edge (crown.py), else top_row − ½
+    crown_row: float = float("nan")
+    #: columns whose mixed-pixel edges located the crown (0: the integer edge top_row − ½)
+    crown_columns: int = 0
+
+    @property
+    def ray_row(self) -> float:
+        return self.crown_row if np.isfinite(self.crown_row) else self.top_row - 0.5
 
 
-def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimits | None = None) -> HeadTop:
+def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimits | None = None,
+                             depth: np.ndarray | None = None, background: np.ndarray | None = None) -> HeadTop:
     """h_sub as the top of the head over the floor plane y = 0 (station frame), §5.3.1.
 
     Geometry. The depth camera (≈1 m high, level, 1.9 m away) looks *up* at the head, so the top
@@ -90,7 +100,9 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
     Without the correction (Δ = ρ = 0) the head reads 2–4.5 cm low.
 
     The floor is y = 0 of the calibrated station frame; the feet (which vanish into the floor
-    within the 5 cm tolerance) are not needed.
+    within the 5 cm tolerance) are not needed. With the raw ``depth`` map and the ``background``
+    plate ((H, W) uint16 mm) the upper edge of step 1 is the crown's sub-pixel edge from the
+    mixed pixels around it (:func:`.crown.crown_edge`), not the first row with a reading.
     """
     limits = limits or BodyLimits()
     mask = seg.mask
@@ -128,8 +140,16 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
     pts = backproject(camera, cols, rows, seg.depth_m[rows, cols])
     front_z = float(np.median(pts[:, 2]))
     vertex_z = front_z - limits.head_vertex_behind_front_m
-    # the grazing ray through the upper edge of the top row (pixel centres are integers)
-    ray = pixel_rays(camera, np.array([u_c]), np.array([t_row - 0.5]))[0]
+    # the grazing ray through the head's upper edge (pixel centres are integers: the top row's
+    # upper edge is t_row - 0.5; the mixed pixels around it place the edge within that pixel)
+    crown = CrownEdge(t_row - 0.5, u_c, 0)
+    if depth is not None and background is not None:
+        near = consistent[t_row - top + 2:t_row - top + 8, max(0, c0):c1]
+        zn = hd[t_row - top + 2:t_row - top + 8, max(0, c0):c1][near]
+        if zn.size:
+            crown = crown_edge(np.asarray(depth, np.float32) * 1e-3, np.asarray(background, np.float32) * 1e-3,
+                               t_row, u_c, float(np.median(zn)), px_per_m)
+    ray = pixel_rays(camera, np.array([u_c]), np.array([crown.row]))[0]
     C = camera.center
     if abs(ray[2]) < 1e-9:
         raise BodyFitError("depth camera looks parallel to the subject's mark plane: check the depth calibration")
@@ -139,4 +159,5 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
     phi = math.atan2(ray[1], horiz)
     rho = limits.head_top_radius_m
     height = y_ray - rho * (1.0 / math.cos(phi) - 1.0) if phi > 0 else y_ray
-    return HeadTop(float(height), math.degrees(phi), front_z, vertex_z, y_ray, float(t_row), u_c, int(len(pts)))
+    return HeadTop(float(height), math.degrees(phi), front_z, vertex_z, y_ray, float(t_row), u_c, int(len(pts)),
+                   float(crown.row), int(crown.n_columns))

@@ -64,7 +64,7 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     head = None
     extra_qa = []
     try:
-        head = height_from_depth_camera(seg, camera, limits)
+        head = height_from_depth_camera(seg, camera, limits, depth, background)
         heights["depth_camera"] = head.height_m
         # over the floor the background plate shows, not the calibrated y = 0 (a tilted view)
         floor = fit_floor_plane(background, camera) if limits.floor_from_plate else None
