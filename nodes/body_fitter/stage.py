@@ -3,7 +3,7 @@ rig, limits) -> BodyFit`` (docs/CONTRACTS.md): segmentation, height, torso width
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
@@ -14,6 +14,7 @@ from .segmentation import segment_subject
 from .height import height_from_depth_camera, height_from_silhouette
 from .torso import body_scale_m, body_weights, torso_widths
 from .floor import fit_floor_plane, head_top_point, height_over_floor
+from .level import level_depth_frame, level_subject_depth
 from .ratios import RigRatios, rig_body_ratios
 from .qa import body_qa, qa_item
 from .uncertainty import height_uncertainty_m, silhouette_height_uncertainty_m
@@ -63,11 +64,12 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     heights = {"silhouette": height_from_silhouette(seg, camera)}
     head = None
     extra_qa = []
+    # the floor the background plate shows (a view a few degrees off level): the height is
+    # measured over it and the torso widths on the frame as a level sensor would see it
+    floor = fit_floor_plane(background, camera) if limits.floor_from_plate else None
     try:
         head = height_from_depth_camera(seg, camera, limits, depth, background)
         heights["depth_camera"] = head.height_m
-        # over the floor the background plate shows, not the calibrated y = 0 (a tilted view)
-        floor = fit_floor_plane(background, camera) if limits.floor_from_plate else None
         if floor is not None:
             heights["depth_camera"] = height_over_floor(head_top_point(head, camera), floor)
     except BodyFitError as exc:
@@ -83,8 +85,13 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     if ratios is None:
         ratios = rig_body_ratios(rig, camera, limits)
     t3 = time.perf_counter()
-    widths = torso_widths(seg, camera, limits, depth, background)
-    scale = height if limits.ratio_scale == "height" else body_scale_m(seg, camera)
+    level_d, level_bg = level_depth_frame(depth, background, camera, floor)
+    seg_w = seg
+    if level_d is not depth:
+        seg_w = replace(segment_subject(level_d, level_bg, camera, limits),
+                        d_sub=level_subject_depth(seg, camera, floor))
+    widths = torso_widths(seg_w, camera, limits, level_d, level_bg)
+    scale = height if limits.ratio_scale == "height" else body_scale_m(seg_w, camera)
     weights = body_weights(widths, scale, ratios, female_weight, limits.compensate_female)
     qa = body_qa(seg, camera, ratios, height, limits) + extra_qa
     t4 = time.perf_counter()
