@@ -25,7 +25,7 @@ def test_each_column_edge_is_found_to_a_fraction_of_a_pixel():
 
 def test_the_crown_is_the_apex_of_the_columns_edges():
     depth, plate = _head_top(21.7, 43.2, 0.03)
-    crown = crown_edge(depth, plate, top_row=22, centre_col=41.0, head_z=1.95, px_per_m=190.0)
+    crown = crown_edge(depth, plate, top_row=22, centre_col=41.0, head_z=1.95, px_per_m=190.0, half_width_m=0.05)
     assert crown.n_columns >= 15
     assert abs(crown.row - 21.7) < 0.05 and abs(crown.col - 43.2) < 0.5
 

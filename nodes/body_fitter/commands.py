@@ -141,11 +141,14 @@ def _cmd_eval_body(args) -> int:
                "truth_height_m": truth.get("height_m"), "weights": out["weights"],
                "truth_weights": truth.get("body_weights"), "gender": out["gender"],
                "truth_gender": truth.get("gender"), "widths_m": out["widths_m"],
-               "truth_widths_m": truth.get("torso_widths_m"), "timings_ms": out["timings_ms"]}
+               "truth_widths_m": truth.get("torso_widths_m"), "timings_ms": out["timings_ms"],
+               "qa_failed": [q["check"] for q in out.get("qa", []) if not q["ok"]]}
         rows.append(row)
     summary = evaluate_heights(rows)
     summary["weights"] = evaluate_weights(rows)
     summary["widths"] = evaluate_widths(rows)
+    fitted = [r for r in rows if "qa_failed" in r]
+    summary["qa_failed"] = {c: sum(c in r["qa_failed"] for r in fitted) for c in sorted({c for r in fitted for c in r["qa_failed"]})}
     if args.gender:
         from avatarbooth.nodes.body_fitter.fisher import confusion
 
@@ -166,6 +169,8 @@ def _cmd_eval_body(args) -> int:
         for name, w in summary["widths"].items():
             print(f"width {name}: n={w['n']} mean abs error {100 * w['mean_abs_m']:.2f} cm, max {100 * w['max_abs_m']:.2f} cm, "
                   f"mean signed {100 * w['mean_signed_m']:+.2f} cm")
+        for check, n in summary["qa_failed"].items():
+            print(f"qa {check}: failed on {n} of {len(fitted)} captures")
         for name, w in summary["weights"].items():
             print(f"weight {name}: n={w['n']} RMSE {w['rmse']:.3f}, correlation {w['corr']:.2f}")
         if "gender" in summary:

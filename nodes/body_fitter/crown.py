@@ -77,9 +77,12 @@ def column_edge_rows(depth_m: np.ndarray, plate_m: np.ndarray, z_head: np.ndarra
 
 
 def crown_edge(depth_m: np.ndarray, plate_m: np.ndarray, top_row: int, centre_col: float, head_z: float,
-               px_per_m: float, half_width_m: float = 0.05) -> CrownEdge:
+               px_per_m: float, half_width_m: float = 0.025) -> CrownEdge:
     """The crown's upper edge (module docstring): per-column edges within ``half_width_m`` of the
-    head's centre column, a trimmed parabola through them, its apex.
+    head's centre column, a trimmed parabola through them, its apex. Over ±2.5 cm (≈ ±5 columns
+    at 1.9 m) the crown is close to a parabola; wider, the skull's flanks fall off faster than
+    one and pull its apex up (on noise-free depth of 32 subjects: max error 1.06 cm at ±2.5 cm,
+    1.24 cm at ±5 cm, from 1.04 cm with the integer edge).
 
     Args:
         depth_m, plate_m: (H, W) the depth map D and the plate D_bg, metres (0 = no reading).

@@ -61,6 +61,7 @@ class BodyLimits:
     max_second_body_ratio: float = 0.15  # area of the 2nd largest blob / the body's
     max_missing_fraction: float = 0.25   # silhouette pixels without a reading
     max_torso_missing_fraction: float = 0.3   # torso pixels without a reading: the capture fails above it
+    max_hem_step_m: float = 0.02   # the torso front stepping back this much going down: a loose shirt's hem
     min_height_m: float = 1.30
     min_head_above_arms_m: float = 0.17  # silhouette above the T-pose arm line (head + neck)
     max_height_m: float = 2.15

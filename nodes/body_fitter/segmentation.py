@@ -23,6 +23,9 @@ class Segmentation:
         second_area_ratio: area of the second largest blob / the body's (0 when none).
         missing_fraction: silhouette pixels without a reading / silhouette pixels.
         foreground_px: foreground pixels before taking the largest body.
+        bridged: (H, W) bool, the mask and the dropouts (no reading where the plate has one)
+            touching the body: what the silhouette would be if the sensor had read them (a hole
+            across a forearm cuts the arm's run of the mask, not of this).
     """
 
     mask: np.ndarray
@@ -32,6 +35,7 @@ class Segmentation:
     second_area_ratio: float
     missing_fraction: float
     foreground_px: int
+    bridged: np.ndarray | None = field(default=None, repr=False)
     _row_segments: np.ndarray | None = field(default=None, repr=False)
 
     @property
@@ -131,8 +135,21 @@ def segment_subject(depth: np.ndarray, background: np.ndarray, camera: Camera,
             "no subject in front of the background plate (nothing nearer than the plate by "
             f"{100 * limits.tolerance_m:.0f} cm): ask the subject to stand on the mark facing the sensor, "
             "or record a new background plate if the room changed")
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(fg_u8, connectivity=8)
-    areas = stats[1:, cv2.CC_STAT_AREA]
+    # the sensor's dropouts (no reading where the plate has one) join what they separate: a hole
+    # across a wrist leaves the hand on the body, not a blob of its own (they only connect: the
+    # silhouette is still the foreground's)
+    dropout = ~has_d & has_b
+    joint = (fg_u8 > 0) | dropout
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(joint.astype(np.uint8), connectivity=8)
+    if n > 1:
+        fg_per_label = np.bincount(labels[fg_u8 > 0], minlength=n)[1:]
+        areas = fg_per_label
+    else:
+        areas = np.zeros(0, np.int64)
+    if not len(areas):
+        raise BodyFitError(
+            "no subject in front of the background plate (only small blobs of noise): ask the subject to "
+            "stand on the mark facing the sensor and capture again")
     order = np.argsort(areas)[::-1]
     body_label = int(order[0]) + 1
     if areas[order[0]] < limits.min_subject_px:
@@ -140,7 +157,8 @@ def segment_subject(depth: np.ndarray, background: np.ndarray, camera: Camera,
             "no subject in front of the background plate (only small blobs of noise): ask the subject to "
             "stand on the mark facing the sensor and capture again")
     second = float(areas[order[1]] / areas[order[0]]) if len(order) > 1 else 0.0
-    mask = fill_holes(labels == body_label)
+    body = labels == body_label
+    mask = fill_holes(body & (fg_u8 > 0))
     depth_sub = np.where(mask & has_d, d, 0.0).astype(np.float32)
     vals = depth_sub[depth_sub > 0]
     if vals.size == 0:
@@ -152,7 +170,7 @@ def segment_subject(depth: np.ndarray, background: np.ndarray, camera: Camera,
     cols = np.flatnonzero(mask.any(axis=0))
     bbox = (int(rows[0]), int(rows[-1]), int(cols[0]), int(cols[-1]))
     missing = float(np.count_nonzero(mask & ~has_d) / max(1, np.count_nonzero(mask)))
-    return Segmentation(mask, depth_sub, d_sub, bbox, second, missing, foreground_px)
+    return Segmentation(mask, depth_sub, d_sub, bbox, second, missing, foreground_px, mask | (body & dropout))
 
 
 def row_largest_segments(mask: np.ndarray) -> np.ndarray:

@@ -12,7 +12,8 @@ from avatarbooth.cameras import Camera
 from .limits import BodyFitError, BodyLimits
 from .segmentation import segment_subject
 from .height import height_from_depth_camera, height_from_silhouette
-from .torso import body_scale_m, body_weights, torso_widths
+from .torso import arm_line_row, body_scale_m, body_weights, torso_widths
+from .clothing import hem_depth_step, loose_clothing_qa
 from .floor import fit_floor_plane, head_top_point, height_over_floor
 from .level import level_depth_frame, level_subject_depth
 from .ratios import RigRatios, rig_body_ratios
@@ -93,7 +94,8 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     widths = torso_widths(seg_w, camera, limits, level_d, level_bg)
     scale = height if limits.ratio_scale == "height" else body_scale_m(seg_w, camera)
     weights = body_weights(widths, scale, ratios, female_weight, limits.compensate_female)
-    qa = body_qa(seg, camera, ratios, height, limits) + extra_qa
+    step, step_row = hem_depth_step(seg_w, arm_line_row(seg_w))
+    qa = body_qa(seg_w, camera, ratios, height, limits) + [loose_clothing_qa(step, step_row, limits.max_hem_step_m)] + extra_qa
     t4 = time.perf_counter()
     return BodyFit(
         height_m=height, height_method=method, height_uncertainty_m=float(height_sigma), heights_m={k: float(v) for k, v in heights.items()},
