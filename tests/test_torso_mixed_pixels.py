@@ -47,3 +47,37 @@ def test_noise_free_depth_gives_the_run_itself():
     core[0, 5:25] = True
     cover = core.astype(float)
     assert row_widths_with_mixed_edges(core, cover, 5)[0] == 20.0
+
+
+def _row_widths_one_row_at_a_time(core, coverage, band_px):
+    """The definition of row_widths_with_mixed_edges, pixel by pixel (its docstring)."""
+    out = np.zeros(core.shape[0])
+    for r, row in enumerate(core):
+        if not row.any():
+            continue
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], row.astype(np.int8), [0]])))
+        starts, ends = edges[0::2], edges[1::2]
+        k = int(np.argmax(ends - starts))
+        s0, e0 = int(starts[k]), int(ends[k])
+        width = float(e0 - s0)
+        for step, start in ((-1, s0 - 1), (1, e0)):
+            for j in range(start, start + step * band_px, step):
+                if j < 0 or j >= len(row):
+                    break
+                ahead = row[j:j + 3] if step > 0 else row[max(0, j - 2):j + 1]
+                if len(ahead) == 3 and ahead.all():
+                    break
+                width += float(coverage[r, j])
+        out[r] = width
+    return out
+
+
+def test_the_vectorised_row_widths_follow_the_definition():
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        h, w = int(rng.integers(1, 20)), int(rng.integers(1, 50))
+        core = rng.random((h, w)) < rng.uniform(0.2, 0.95)
+        cover = np.where(core, 1.0, rng.random((h, w)) * (rng.random((h, w)) < 0.5))
+        for band in (0, 2, 5):
+            assert np.array_equal(row_widths_with_mixed_edges(core, cover, band),
+                                  _row_widths_one_row_at_a_time(core, cover, band))

@@ -248,7 +248,7 @@ def _cmd_bench_body(args) -> int:
     cams = [f[2] if isinstance(f[2], Camera) else Camera.from_dict(f[2]) for f in frames]
     ratios = [rig_body_ratios(rig, c, limits) for c in cams]
     setup_ms = 1e3 * (time.perf_counter() - t0) / len(cams)
-    body_ms, gender_ms, total_ms, cpu_ms = [], [], [], []
+    body_ms, gender_ms, total_ms, cpu_ms, steps = [], [], [], [], {}
     for i in range(max(1, args.repeat)):
         k = i % len(frames)
         d, bg, _, crop, pts = frames[k]
@@ -260,8 +260,10 @@ def _cmd_bench_body(args) -> int:
             except GenderError:
                 pass
         t1 = time.perf_counter()
-        fit_body_shape(d, bg, cams[k], rig, limits, ratios=ratios[k])
+        fit = fit_body_shape(d, bg, cams[k], rig, limits, ratios=ratios[k])
         t2 = time.perf_counter()
+        for step, ms in fit.timings_ms.items():
+            steps.setdefault(step, []).append(ms)
         cpu_ms.append(1e3 * (time.process_time() - c0))
         gender_ms.append(1e3 * (t1 - t0))
         body_ms.append(1e3 * (t2 - t1))
@@ -274,6 +276,7 @@ def _cmd_bench_body(args) -> int:
         "repeat": len(total_ms), "inputs": "captures" if args.captures else "synthetic",
         "setup_ms_rig_ratios_per_camera": setup_ms,
         "body_fit_ms": {"p50": float(np.median(body_ms)), "max": float(np.max(body_ms))},
+        "body_fit_steps_ms_p50": {k: float(np.median(v)) for k, v in steps.items()},
         "gender_ms": {"p50": float(np.median(gender_ms)), "max": float(np.max(gender_ms))},
         "total_ms": {"p50": float(np.median(total_ms)), "p95": float(np.percentile(total_ms, 95))},
         "cpu_ms_per_capture": {"p50": float(np.median(cpu_ms))},
@@ -288,6 +291,7 @@ def _cmd_bench_body(args) -> int:
               f"(paper 100 ms), total p50 {res['total_ms']['p50']:.1f} ms / p95 {res['total_ms']['p95']:.1f} ms, "
               f"budget 30 ms; CPU {res['cpu_ms_per_capture']['p50']:.1f} ms per capture; one-off rig ratios {setup_ms:.0f} ms "
               f"per camera; load average {load}")
+        print("body fit steps p50: " + ", ".join(f"{k} {v:.1f} ms" for k, v in res["body_fit_steps_ms_p50"].items()))
     return 0
 
 

@@ -10,6 +10,7 @@ along that plane's normal.
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,3 +84,29 @@ def head_top_point(head: HeadTop, camera: Camera) -> np.ndarray:
     p = C + s * ray
     p[1] -= head.ray_height_at_vertex - head.height_m
     return p
+
+
+_PLATE_FLOORS: dict[tuple[str, bytes], FloorPlane | None] = {}
+_PLATE_LOCK = threading.Lock()
+
+
+def plate_floor(background: np.ndarray, camera: Camera) -> FloorPlane | None:
+    """:func:`fit_floor_plane` of a background plate, once per plate and camera: the plate is
+    recorded once with nobody on the mark and comes with every depth frame, so its floor is
+    looked up by a digest of its bytes (≈ 0.3 ms for a 512×424 plate, a tenth of the fit).
+    Keeps the last 8 plates."""
+    import hashlib
+
+    digest = hashlib.blake2b(np.ascontiguousarray(background).tobytes(), digest_size=16).hexdigest()
+    cam = b"".join(np.ascontiguousarray(np.asarray(a, np.float64)).tobytes()
+                   for a in (camera.K, camera.R, camera.t, camera.dist))
+    key = (f"{digest}{background.shape}", cam)
+    with _PLATE_LOCK:
+        if key in _PLATE_FLOORS:
+            return _PLATE_FLOORS[key]
+    floor = fit_floor_plane(background, camera)
+    with _PLATE_LOCK:
+        while len(_PLATE_FLOORS) >= 8:
+            _PLATE_FLOORS.pop(next(iter(_PLATE_FLOORS)))
+        _PLATE_FLOORS[key] = floor
+    return floor

@@ -55,20 +55,52 @@ def levelling_homography(camera: Camera, floor: FloorPlane) -> np.ndarray:
     return H / H[2, 2]
 
 
-def level_depth_frame(depth: np.ndarray, background: np.ndarray, camera: Camera, floor: FloorPlane | None,
-                      min_tilt_deg: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
-    """(depth, background) uint16 mm resampled into the level view (module docstring); the
-    inputs themselves when there is no floor or it is level within ``min_tilt_deg`` (the regions
-    then move by less than half a row; the plate's fit reads a level floor 0.1–0.2° off)."""
+#: below this floor tilt the frame is used as it is (the regions move by less than half a row;
+#: the plate's fit reads a level floor 0.1–0.2° off)
+MIN_TILT_DEG = 0.25
+
+
+def _warp(a: np.ndarray, H: np.ndarray) -> np.ndarray:
     import cv2
 
+    return cv2.warpPerspective(a, H, (a.shape[1], a.shape[0]), flags=cv2.INTER_NEAREST,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+def level_depth_frame(depth: np.ndarray, background: np.ndarray, camera: Camera, floor: FloorPlane | None,
+                      min_tilt_deg: float = MIN_TILT_DEG) -> tuple[np.ndarray, np.ndarray]:
+    """(depth, background) uint16 mm resampled into the level view (module docstring); the
+    inputs themselves when there is no floor or it is level within ``min_tilt_deg``."""
     if floor is None or floor.tilt_deg < min_tilt_deg:
         return depth, background
     H = levelling_homography(camera, floor)
-    size = (depth.shape[1], depth.shape[0])
-    warp = lambda a: cv2.warpPerspective(a, H, size, flags=cv2.INTER_NEAREST,  # noqa: E731
-                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    return warp(depth), warp(background)
+    return _warp(depth, H), _warp(background, H)
+
+
+def level_segmentation(seg: Segmentation, depth: np.ndarray, background: np.ndarray, camera: Camera,
+                       floor: FloorPlane | None, min_tilt_deg: float = MIN_TILT_DEG
+                       ) -> tuple[Segmentation, np.ndarray, np.ndarray]:
+    """The segmentation, the depth map and the plate in the level view (module docstring).
+
+    The silhouette and its readings are resampled with the frame (the same nearest-reading
+    homography: segmenting the resampled frame again gives the same mask, at twice the cost);
+    d_sub is :func:`level_subject_depth`. Returns the inputs when the floor is level.
+    """
+    import dataclasses
+
+    if floor is None or floor.tilt_deg < min_tilt_deg:
+        return seg, depth, background
+    H = levelling_homography(camera, floor)
+    mask = _warp(seg.mask.astype(np.uint8), H).astype(bool)
+    if not mask.any():
+        return seg, depth, background
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    bridged = None if seg.bridged is None else _warp(seg.bridged.astype(np.uint8), H).astype(bool)
+    out = dataclasses.replace(seg, mask=mask, depth_m=_warp(seg.depth_m, H), d_sub=level_subject_depth(seg, camera, floor),
+                              bbox=(int(rows[0]), int(rows[-1]), int(cols[0]), int(cols[-1])), bridged=bridged,
+                              _row_segments=None)
+    return out, _warp(depth, H), _warp(background, H)
 
 
 def level_subject_depth(seg: Segmentation, camera: Camera, floor: FloorPlane | None, step: int = 4) -> float:

@@ -3,7 +3,7 @@ rig, limits) -> BodyFit`` (docs/CONTRACTS.md): segmentation, height, torso width
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -14,8 +14,8 @@ from .segmentation import segment_subject
 from .height import height_from_depth_camera, height_from_silhouette
 from .torso import arm_line_row, body_scale_m, body_weights, torso_widths
 from .clothing import hem_depth_step, loose_clothing_qa
-from .floor import fit_floor_plane, head_top_point, height_over_floor
-from .level import level_depth_frame, level_subject_depth
+from .floor import head_top_point, height_over_floor, plate_floor
+from .level import level_segmentation
 from .ratios import RigRatios, rig_body_ratios
 from .qa import body_qa, qa_item
 from .uncertainty import height_uncertainty_m, silhouette_height_uncertainty_m
@@ -67,7 +67,8 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     extra_qa = []
     # the floor the background plate shows (a view a few degrees off level): the height is
     # measured over it and the torso widths on the frame as a level sensor would see it
-    floor = fit_floor_plane(background, camera) if limits.floor_from_plate else None
+    floor = plate_floor(background, camera) if limits.floor_from_plate else None
+    t_floor = time.perf_counter()
     try:
         head = height_from_depth_camera(seg, camera, limits, depth, background)
         heights["depth_camera"] = head.height_m
@@ -86,12 +87,10 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
     if ratios is None:
         ratios = rig_body_ratios(rig, camera, limits)
     t3 = time.perf_counter()
-    level_d, level_bg = level_depth_frame(depth, background, camera, floor)
-    seg_w = seg
-    if level_d is not depth:
-        seg_w = replace(segment_subject(level_d, level_bg, camera, limits),
-                        d_sub=level_subject_depth(seg, camera, floor))
+    seg_w, level_d, level_bg = level_segmentation(seg, depth, background, camera, floor)
+    t_level = time.perf_counter()
     widths = torso_widths(seg_w, camera, limits, level_d, level_bg)
+    t_widths = time.perf_counter()
     scale = height if limits.ratio_scale == "height" else body_scale_m(seg_w, camera)
     weights = body_weights(widths, scale, ratios, female_weight, limits.compensate_female)
     step, step_row = hem_depth_step(seg_w, arm_line_row(seg_w))
@@ -101,5 +100,6 @@ def fit_body_shape(depth: np.ndarray, background: np.ndarray, depth_camera, rig,
         height_m=height, height_method=method, height_uncertainty_m=float(height_sigma), heights_m={k: float(v) for k, v in heights.items()},
         weights=weights, widths_m=widths, qa=qa, d_sub_m=seg.d_sub, bbox=seg.bbox,
         head_top=asdict(head) if head is not None else {},
-        timings_ms={"segment": 1e3 * (t1 - t0), "height": 1e3 * (t2 - t1), "rig_ratios": 1e3 * (t3 - t2),
-                    "widths_qa": 1e3 * (t4 - t3)})
+        timings_ms={"segment": 1e3 * (t1 - t0), "floor": 1e3 * (t_floor - t1), "height": 1e3 * (t2 - t_floor),
+                    "rig_ratios": 1e3 * (t3 - t2), "level": 1e3 * (t_level - t3), "widths": 1e3 * (t_widths - t_level),
+                    "weights_qa": 1e3 * (t4 - t_widths)})

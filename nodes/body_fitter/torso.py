@@ -72,28 +72,34 @@ def row_widths_with_mixed_edges(core: np.ndarray, coverage: np.ndarray, band_px:
             (1 on ``core``); band_px: how far beyond the run mixed pixels are looked for.
     """
     core = np.asarray(core, bool)
+    cov = np.asarray(coverage, np.float64)
     h, w = core.shape
-    out = np.zeros(h, np.float64)
-    for r in range(h):
-        row = core[r]
-        if not row.any():
-            continue
-        padded = np.concatenate([[0], row.astype(np.int8), [0]])
-        edges = np.flatnonzero(np.diff(padded))
-        starts, ends = edges[0::2], edges[1::2]   # runs [start, end)
-        k = int(np.argmax(ends - starts))
-        s0, e0 = int(starts[k]), int(ends[k])
-        width = float(e0 - s0)
-        for step, start in ((-1, s0 - 1), (1, e0)):
-            for j in range(start, start + step * band_px, step):
-                if j < 0 or j >= w:
-                    break
-                ahead = row[j:j + 3] if step > 0 else row[max(0, j - 2):j + 1]
-                if len(ahead) == 3 and ahead.all():
-                    break   # another part of the body (an arm) begins: not this edge's pixels
-                width += float(coverage[r, j])
-        out[r] = width
-    return out
+    if h == 0 or w == 0:
+        return np.zeros(h, np.float64)
+    # each row's first longest run [s0, e0): the run length at a pixel is its column minus the
+    # column of the last pixel off the core before it
+    cols = np.arange(1, w + 1, dtype=np.int64)
+    run = cols[None, :] - np.maximum.accumulate(np.where(core, 0, cols[None, :]), axis=1)
+    e0 = np.argmax(run, axis=1) + 1
+    length = run[np.arange(h), e0 - 1]
+    s0 = e0 - length
+    # three core pixels in a row starting at each column (another part of the body begins)
+    three = np.zeros((h, w), bool)
+    if w >= 3:
+        three[:, :w - 2] = core[:, :-2] & core[:, 1:-1] & core[:, 2:]
+    rows = np.arange(h)
+    width = length.astype(np.float64)
+    for side in (-1, 1):
+        alive = length > 0
+        for i in range(band_px):
+            j = s0 - 1 - i if side < 0 else e0 + i
+            alive &= (j >= 0) & (j < w)
+            jc = np.clip(j, 0, w - 1)
+            start3 = j - 2 if side < 0 else j            # the three pixels ending (left) or starting (right) at j
+            ok3 = (start3 >= 0) & (start3 + 2 < w)
+            alive &= ~(ok3 & three[rows, np.clip(start3, 0, w - 1)])
+            width += np.where(alive, cov[rows, jc], 0.0)
+    return np.where(length > 0, width, 0.0)
 
 
 def torso_widths(seg: Segmentation, camera: Camera, limits: BodyLimits | None = None,
