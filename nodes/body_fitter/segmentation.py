@@ -140,10 +140,9 @@ def segment_subject(depth: np.ndarray, background: np.ndarray, camera: Camera,
     # silhouette is still the foreground's)
     dropout = ~has_d & has_b
     joint = (fg_u8 > 0) | dropout
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(joint.astype(np.uint8), connectivity=8)
-    # component areas with their dropouts (the sensor's scattered single dropouts make tiny
-    # components of their own; a body's holes add to its area what they hide of it)
-    areas = stats[1:, cv2.CC_STAT_AREA]
+    n, labels = cv2.connectedComponents(joint.astype(np.uint8), connectivity=8)
+    # the body is the component with the most foreground (a patch of dropouts is no subject)
+    areas = np.bincount(labels[fg_u8 > 0], minlength=n)[1:] if n > 1 else np.zeros(0, np.int64)
     if not len(areas):
         raise BodyFitError(
             "no subject in front of the background plate (only small blobs of noise): ask the subject to "
@@ -157,10 +156,6 @@ def segment_subject(depth: np.ndarray, background: np.ndarray, camera: Camera,
     second = float(areas[order[1]] / areas[order[0]]) if len(order) > 1 else 0.0
     body = labels == body_label
     mask = fill_holes(body & (fg_u8 > 0))
-    if np.count_nonzero(mask) < limits.min_subject_px:   # the largest part was the sensor's dropouts
-        raise BodyFitError(
-            "no subject in front of the background plate (the depth map has a large patch without readings "
-            "instead): check that nothing covers the sensor, ask the subject to stand on the mark and capture again")
     depth_sub = np.where(mask & has_d, d, 0.0).astype(np.float32)
     vals = depth_sub[depth_sub > 0]
     if vals.size == 0:

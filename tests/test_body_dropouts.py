@@ -1,0 +1,36 @@
+"""The sensor's dropouts in the segmentation (nodes/body_fitter/segmentation.py): a hole across
+an arm keeps the hand on the body; a patch without readings is no subject."""
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from avatarbooth.nodes.body_fitter.limits import BodyLimits
+from avatarbooth.nodes.body_fitter.ratios import arm_span_px
+from avatarbooth.nodes.body_fitter.segmentation import segment_subject
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_body_fitter import box_scene, t_pose_boxes  # noqa: E402
+
+
+def test_a_hole_across_the_forearm_keeps_the_hand_and_the_span(depth_camera):
+    d, bg = box_scene(depth_camera, t_pose_boxes())
+    limits = BodyLimits()
+    whole = segment_subject(d, bg, depth_camera, limits)
+    cut = d.copy()
+    c = whole.bbox[3] - 25                          # 25 px in from the right hand's tip
+    cut[:, c - 6:c + 6] = 0                          # no readings in a 12 px band: the arm is cut
+    seg = segment_subject(cut, bg, depth_camera, limits)
+    assert seg.bbox[3] == whole.bbox[3]              # the hand beyond the hole is still the body's
+    assert abs(arm_span_px(seg) - arm_span_px(whole)) <= 1
+    assert seg.second_area_ratio == 0.0
+
+
+def test_a_patch_without_readings_does_not_take_the_subjects_place(depth_camera):
+    d, bg = box_scene(depth_camera, t_pose_boxes())
+    limits = BodyLimits()
+    whole = segment_subject(d, bg, depth_camera, limits)
+    blinded = d.copy()
+    blinded[:150, :90] = 0                           # a sunlit corner: larger than the body, no readings
+    seg = segment_subject(blinded, bg, depth_camera, limits)
+    assert seg.bbox == whole.bbox and np.array_equal(seg.mask, whole.mask)
