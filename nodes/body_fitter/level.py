@@ -99,7 +99,7 @@ def level_segmentation(seg: Segmentation, depth: np.ndarray, background: np.ndar
     bridged = None if seg.bridged is None else _warp(seg.bridged.astype(np.uint8), H).astype(bool)
     out = dataclasses.replace(seg, mask=mask, depth_m=_warp(seg.depth_m, H), d_sub=level_subject_depth(seg, camera, floor),
                               bbox=(int(rows[0]), int(rows[-1]), int(cols[0]), int(cols[-1])), bridged=bridged,
-                              _row_segments=None)
+                              _row_segments=None, _bridged_segments=None)
     return out, _warp(depth, H), _warp(background, H)
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from avatarbooth.cameras import Camera
 
 from .limits import BodyLimits, TORSO_NAMES
-from .segmentation import Segmentation, mark_depth, row_largest_segments, segment_subject
+from .segmentation import Segmentation, mark_depth, segment_subject
 from .height import metric_from_pixels
 from .torso import arm_line_row, body_scale_m, torso_widths
 from .render import body_triangles, render_depth, simulate_depth_frame, station_plate, to_depth_mm
@@ -61,9 +61,7 @@ def arm_elevation_deg(seg: Segmentation) -> float:
 def arm_span_px(seg: Segmentation) -> float:
     """Widest largest-segment over the silhouette's rows (T-pose: the arm span), pixels; the
     sensor's dropouts on the body (``seg.bridged``) do not cut a row's run."""
-    if seg.bridged is None:
-        return float(seg.row_segments.max())
-    return float(row_largest_segments(seg.bridged[seg.bbox[0]:seg.bbox[1] + 1]).max())
+    return float(seg.bridged_row_segments[seg.bbox[0]:seg.bbox[1] + 1].max())
 
 
 def render_rig_frame(rig, camera: Camera, height_m: float, v: np.ndarray | None = None,

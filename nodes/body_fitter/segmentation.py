@@ -37,6 +37,7 @@ class Segmentation:
     foreground_px: int
     bridged: np.ndarray | None = field(default=None, repr=False)
     _row_segments: np.ndarray | None = field(default=None, repr=False)
+    _bridged_segments: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def row_segments(self) -> np.ndarray:
@@ -44,6 +45,16 @@ class Segmentation:
         if self._row_segments is None:
             self._row_segments = row_largest_segments(self.mask[:, self.bbox[2]:self.bbox[3] + 1])
         return self._row_segments
+
+    @property
+    def bridged_row_segments(self) -> np.ndarray:
+        """(H,) longest run per row of ``bridged`` (the sensor's dropouts on the body do not cut
+        it), pixels; ``row_segments`` without dropouts (computed once)."""
+        if self.bridged is None:
+            return self.row_segments
+        if self._bridged_segments is None:
+            self._bridged_segments = row_largest_segments(self.bridged)
+        return self._bridged_segments
 
 
 def mark_depth(camera: Camera) -> float:

@@ -17,9 +17,11 @@ if TYPE_CHECKING:   # ratios.py measures with this module's functions
 
 def arm_line_row(seg: Segmentation) -> int:
     """Row of the T-pose arm line: the median row of the rows whose largest segment is at least
-    half the widest (the outstretched arms)."""
+    half the widest (the outstretched arms). The segments are the silhouette's with the sensor's
+    dropouts on the body bridged (``seg.bridged_row_segments``): a hole that cuts off a hand
+    would lower "the widest" and add the shoulders' rows above the arms to the set."""
     top, bottom = seg.bbox[0], seg.bbox[1]
-    w = seg.row_segments[top:bottom + 1]
+    w = seg.bridged_row_segments[top:bottom + 1]
     return int(np.median(np.flatnonzero(w >= 0.5 * w.max()))) + top
 
 
