@@ -34,3 +34,23 @@ def test_a_patch_without_readings_does_not_take_the_subjects_place(depth_camera)
     blinded[:150, :90] = 0                           # a sunlit corner: larger than the body, no readings
     seg = segment_subject(blinded, bg, depth_camera, limits)
     assert seg.bbox == whole.bbox and np.array_equal(seg.mask, whole.mask)
+
+
+def test_a_torso_mostly_without_readings_fails_with_what_to_do(depth_camera, template_rig):
+    import pytest
+
+    from avatarbooth.nodes.body_fitter.limits import BodyFitError
+    from avatarbooth.nodes.body_fitter.stage import fit_body_shape
+
+    d, bg = box_scene(depth_camera, t_pose_boxes())
+    seg = segment_subject(d, bg, depth_camera, BodyLimits())
+    top, bottom = seg.bbox[:2]
+    r0, r1 = top + int(0.25 * (bottom - top)), top + int(0.45 * (bottom - top))
+    c = int(np.median(np.nonzero(seg.mask[r0:r1])[1]))
+    dark = d.copy()
+    rng = np.random.default_rng(1)
+    torso = np.zeros_like(seg.mask)
+    torso[r0:r1, c - 25:c + 25] = True
+    dark[torso & seg.mask & (rng.random(d.shape) < 0.6)] = 0    # a dark top: 60 % of its readings missing
+    with pytest.raises(BodyFitError, match="depth has holes at the torso.*dark or shiny top"):
+        fit_body_shape(dark, bg, depth_camera, template_rig, BodyLimits())
