@@ -141,11 +141,14 @@ def _cmd_eval_body(args) -> int:
                "truth_height_m": truth.get("height_m"), "weights": out["weights"],
                "truth_weights": truth.get("body_weights"), "gender": out["gender"],
                "truth_gender": truth.get("gender"), "widths_m": out["widths_m"],
-               "truth_widths_m": truth.get("torso_widths_m"), "timings_ms": out["timings_ms"]}
+               "truth_widths_m": truth.get("torso_widths_m"), "timings_ms": out["timings_ms"],
+               "qa_failed": [q["check"] for q in out.get("qa", []) if not q["ok"]]}
         rows.append(row)
     summary = evaluate_heights(rows)
     summary["weights"] = evaluate_weights(rows)
     summary["widths"] = evaluate_widths(rows)
+    fitted = [r for r in rows if "qa_failed" in r]
+    summary["qa_failed"] = {c: sum(c in r["qa_failed"] for r in fitted) for c in sorted({c for r in fitted for c in r["qa_failed"]})}
     if args.gender:
         from avatarbooth.nodes.body_fitter.fisher import confusion
 
@@ -166,6 +169,8 @@ def _cmd_eval_body(args) -> int:
         for name, w in summary["widths"].items():
             print(f"width {name}: n={w['n']} mean abs error {100 * w['mean_abs_m']:.2f} cm, max {100 * w['max_abs_m']:.2f} cm, "
                   f"mean signed {100 * w['mean_signed_m']:+.2f} cm")
+        for check, n in summary["qa_failed"].items():
+            print(f"qa {check}: failed on {n} of {len(fitted)} captures")
         for name, w in summary["weights"].items():
             print(f"weight {name}: n={w['n']} RMSE {w['rmse']:.3f}, correlation {w['corr']:.2f}")
         if "gender" in summary:
@@ -243,7 +248,7 @@ def _cmd_bench_body(args) -> int:
     cams = [f[2] if isinstance(f[2], Camera) else Camera.from_dict(f[2]) for f in frames]
     ratios = [rig_body_ratios(rig, c, limits) for c in cams]
     setup_ms = 1e3 * (time.perf_counter() - t0) / len(cams)
-    body_ms, gender_ms, total_ms, cpu_ms = [], [], [], []
+    body_ms, gender_ms, total_ms, cpu_ms, steps = [], [], [], [], {}
     for i in range(max(1, args.repeat)):
         k = i % len(frames)
         d, bg, _, crop, pts = frames[k]
@@ -255,8 +260,10 @@ def _cmd_bench_body(args) -> int:
             except GenderError:
                 pass
         t1 = time.perf_counter()
-        fit_body_shape(d, bg, cams[k], rig, limits, ratios=ratios[k])
+        fit = fit_body_shape(d, bg, cams[k], rig, limits, ratios=ratios[k])
         t2 = time.perf_counter()
+        for step, ms in fit.timings_ms.items():
+            steps.setdefault(step, []).append(ms)
         cpu_ms.append(1e3 * (time.process_time() - c0))
         gender_ms.append(1e3 * (t1 - t0))
         body_ms.append(1e3 * (t2 - t1))
@@ -269,6 +276,7 @@ def _cmd_bench_body(args) -> int:
         "repeat": len(total_ms), "inputs": "captures" if args.captures else "synthetic",
         "setup_ms_rig_ratios_per_camera": setup_ms,
         "body_fit_ms": {"p50": float(np.median(body_ms)), "max": float(np.max(body_ms))},
+        "body_fit_steps_ms_p50": {k: float(np.median(v)) for k, v in steps.items()},
         "gender_ms": {"p50": float(np.median(gender_ms)), "max": float(np.max(gender_ms))},
         "total_ms": {"p50": float(np.median(total_ms)), "p95": float(np.percentile(total_ms, 95))},
         "cpu_ms_per_capture": {"p50": float(np.median(cpu_ms))},
@@ -283,6 +291,7 @@ def _cmd_bench_body(args) -> int:
               f"(paper 100 ms), total p50 {res['total_ms']['p50']:.1f} ms / p95 {res['total_ms']['p95']:.1f} ms, "
               f"budget 30 ms; CPU {res['cpu_ms_per_capture']['p50']:.1f} ms per capture; one-off rig ratios {setup_ms:.0f} ms "
               f"per camera; load average {load}")
+        print("body fit steps p50: " + ", ".join(f"{k} {v:.1f} ms" for k, v in res["body_fit_steps_ms_p50"].items()))
     return 0
 
 

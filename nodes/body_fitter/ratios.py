@@ -59,8 +59,9 @@ def arm_elevation_deg(seg: Segmentation) -> float:
 
 
 def arm_span_px(seg: Segmentation) -> float:
-    """Widest largest-segment over the silhouette's rows (T-pose: the arm span), pixels."""
-    return float(seg.row_segments.max())
+    """Widest largest-segment over the silhouette's rows (T-pose: the arm span), pixels; the
+    sensor's dropouts on the body (``seg.bridged``) do not cut a row's run."""
+    return float(seg.bridged_row_segments[seg.bbox[0]:seg.bbox[1] + 1].max())
 
 
 def render_rig_frame(rig, camera: Camera, height_m: float, v: np.ndarray | None = None,
