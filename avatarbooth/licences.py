@@ -114,6 +114,17 @@ ITEMS = [
         "sets": ["default", "licence_clean"],
     },
     {
+        "name": "libjpeg-turbo (the system's libjpeg62-turbo, linked by the C extension avatarbooth.jpeg._turbo)",
+        "used_by": "landmark_detector (cropped and DCT-scaled decodes of the photos; without the extension "
+                   "the decodes fall back to simplejpeg's and OpenCV's bundled copies of the same library)",
+        "package": "avatarbooth.jpeg._turbo",
+        "licence": "IJG License and BSD-3-Clause (libjpeg-turbo; its SIMD code also zlib)",
+        "terms": "Permissive; a binary distribution states that it is based in part on the work of the "
+                 "Independent JPEG Group and keeps the BSD notice.",
+        "commercial_use": True,
+        "sets": ["default", "licence_clean"],
+    },
+    {
         "name": "scikit-image astronaut photo (benchmarks and tests only)",
         "used_by": "bench-face, tests",
         "package": "scikit-image",

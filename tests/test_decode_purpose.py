@@ -35,11 +35,18 @@ def test_purpose_gives_the_naive_result(pair, cal):
     naive = detect_stereo_landmarks(pair[0], pair[1], cal, decode="full")
     purpose = detect_stereo_landmarks(memoryview(pair[0]), memoryview(pair[1]), cal, decode="purpose")
     assert purpose.best_camera == naive.best_camera
-    np.testing.assert_allclose(purpose.points_2d, naive.points_2d, atol=1.0)
-    assert purpose.crop_offset == naive.crop_offset and purpose.crop.shape == naive.crop.shape
-    assert np.abs(purpose.crop.astype(int) - naive.crop.astype(int)).mean() < 1.0   # same pixels up to IDCT rounding
+    # the face region decoded alone has the whole photo's pixels: the same points and crop exactly
+    np.testing.assert_array_equal(purpose.points_2d, naive.points_2d)
+    assert purpose.crop_offset == naive.crop_offset
+    np.testing.assert_array_equal(purpose.crop, naive.crop)
+    # the iris crops are warped from the region with shifted coordinates: the same up to the warp's rounding
     if naive.pupils_3d is not None:
+        np.testing.assert_allclose(purpose.pupils_2d, naive.pupils_2d, atol=0.1)
         np.testing.assert_allclose(purpose.pupils_3d, naive.pupils_3d, atol=5e-4)
+    w, h = cal.c1.image_size
+    for cam in ("c1", "c2"):   # the face region only, not the whole photo
+        assert 0 < purpose.timings_ms["decoded_mp"][cam] < 0.6 * w * h / 1e6, purpose.timings_ms["decoded_mp"]
+        assert naive.timings_ms["decoded_mp"][cam] == round(w * h / 1e6, 2)
     assert "decode_reduced_ms" in str(purpose.timings_ms) or purpose.timings_ms["decode_ms"]["c1"] > 0
 
 

@@ -81,9 +81,9 @@ def test_scaled_decodes_are_opencvs_reduced_decodes(scale):
 
 def test_the_fallback_gives_the_same_pixels():
     data = _photo(640, 480, seed=3)
-    np.testing.assert_array_equal(jpeg._decode_region_cv2(data, 33, 21, 100, 200, 1, False),
+    np.testing.assert_array_equal(jpeg._decode_region_fallback(data, 33, 21, 100, 200, 1, False),
                                   jpeg.decode_region(data, 33, 21, 100, 200))
-    np.testing.assert_array_equal(jpeg._decode_region_cv2(data, 3, 2, 50, 40, 4, True),
+    np.testing.assert_array_equal(jpeg._decode_region_fallback(data, 3, 2, 50, 40, 4, True),
                                   jpeg.decode_region(data, 3, 2, 50, 40, 4, True))
 
 

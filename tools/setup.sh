@@ -9,8 +9,17 @@ PY=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
+# the optional C extension avatarbooth.jpeg._turbo (cropped JPEG decodes) builds against the
+# system's libjpeg-turbo: its headers and a C compiler (Debian: libjpeg62-turbo-dev, build-essential)
+if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null &&
+   { [ ! -f /usr/include/jpeglib.h ] || ! command -v cc >/dev/null; }; then
+  echo "setup: installing libjpeg62-turbo-dev and build-essential (Debian packages) for avatarbooth.jpeg's C extension" >&2
+  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libjpeg62-turbo-dev build-essential >/dev/null) ||
+    echo "setup: could not install them; avatarbooth.jpeg falls back to whole-photo decodes (tests/test_jpeg.py fails naming it)" >&2
+fi
 stamp=.venv/.avatarbooth-installed
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ setup.py -nt "$stamp" ]; then
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] || [ setup.py -nt "$stamp" ] ||
+   [ avatarbooth/jpeg/_turbo.c -nt "$stamp" ]; then
   .venv/bin/python -m pip install -q --upgrade pip wheel setuptools
   .venv/bin/python -m pip install -q -e '.[test]'
   touch "$stamp"

@@ -7,9 +7,9 @@ Both come from libjpeg-turbo through the C extension ``avatarbooth.jpeg._turbo``
 ``pip install`` against the system's libjpeg-turbo: Debian ``libjpeg62-turbo-dev``), which
 skips the rows above the box without their inverse DCT (``jpeg_skip_scanlines``), decodes
 only the box's iMCU columns (``jpeg_crop_scanline``), stops after its last row, and runs
-without the GIL. The extension is optional: without it both functions decode with OpenCV
-(``cv2.imdecode``, the whole photo or its DCT-reduced decode, then the box is cut out), with
-the same pixels, only slower. :data:`BACKEND` names the path in use.
+without the GIL. The extension is optional: without it both functions decode the whole photo
+(simplejpeg at full size, ``cv2.imdecode`` DCT-reduced) and cut the box out, with the same
+pixels, only slower. :data:`BACKEND` names the path in use.
 
 Pixels are those of the EXIF-oriented image (DESIGN "The station"): boxes are given and
 images returned as the photo is shown, BGR (like OpenCV) or grey, uint8.
@@ -33,7 +33,7 @@ SCALES = (1, 2, 4, 8)
 if _turbo is not None:
     BACKEND = f"libjpeg-turbo {_turbo.LIBJPEG_TURBO_VERSION} (avatarbooth.jpeg._turbo: cropped and scaled decodes)"
 else:
-    BACKEND = (f"OpenCV cv2.imdecode (whole-photo decodes; the C extension avatarbooth.jpeg._turbo is not built: "
+    BACKEND = (f"simplejpeg / OpenCV (whole-photo decodes; the C extension avatarbooth.jpeg._turbo is not built: "
                f"{_WHY_NOT}; install libjpeg-turbo's headers, e.g. Debian libjpeg62-turbo-dev, and reinstall)")
 
 
@@ -149,7 +149,7 @@ def decode_region(data, x: int, y: int, w: int, h: int, scale_denom: int = 1, gr
         raise JpegError(f"the box x={x} y={y} w={w} h={h} is not inside the {W}×{H} image")
     bx, by, bw, bh = stored_box(o, (W, H), (x, y, w, h))
     if _turbo is None:
-        return _decode_region_cv2(data, x, y, w, h, scale_denom, gray)
+        return _decode_region_fallback(data, x, y, w, h, scale_denom, gray)
     if out is None:
         # numpy maps a big array with transparent huge pages: a fresh 54 MB buffer from C
         # (4 KiB pages) costs ~13,000 page faults, more than the decode itself
@@ -169,14 +169,24 @@ def decode_scaled(data, scale_denom: int = 1, gray: bool = False, out: np.ndarra
     return decode_region(data, 0, 0, scaled_size(w, scale_denom), scaled_size(h, scale_denom), scale_denom, gray, out)
 
 
-def _decode_region_cv2(data, x: int, y: int, w: int, h: int, scale_denom: int, gray: bool) -> np.ndarray:
-    """The fallback without the C extension: OpenCV's (reduced) decode of the whole file, cut to the box."""
+def _decode_region_fallback(data, x: int, y: int, w: int, h: int, scale_denom: int, gray: bool) -> np.ndarray:
+    """Without the C extension: the whole file decoded, cut to the box. Colour at full size by
+    simplejpeg (libjpeg-turbo in its wheel, ~2.5× as fast as ``cv2.imdecode``), grey or reduced
+    by OpenCV (``IMREAD_REDUCED_*``); both give the same pixels as the extension."""
     import cv2
 
-    flag = {(1, False): cv2.IMREAD_COLOR, (1, True): cv2.IMREAD_GRAYSCALE}.get(
-        (int(scale_denom), bool(gray)),
-        getattr(cv2, f"IMREAD_REDUCED_{'GRAYSCALE' if gray else 'COLOR'}_{int(scale_denom)}", None))
-    img = cv2.imdecode(np.frombuffer(memoryview(data).cast("B"), np.uint8), flag)
-    if img is None:
-        raise JpegError("not a readable JPEG (OpenCV could not decode it)")
+    mv = memoryview(data).cast("B")
+    if int(scale_denom) == 1 and not gray:
+        import simplejpeg
+
+        try:
+            img = orient(simplejpeg.decode_jpeg(mv, colorspace="BGR"), exif_orientation(mv))
+        except ValueError as exc:
+            raise JpegError(f"not a readable JPEG ({exc})") from None
+    else:
+        flag = cv2.IMREAD_GRAYSCALE if int(scale_denom) == 1 else getattr(
+            cv2, f"IMREAD_REDUCED_{'GRAYSCALE' if gray else 'COLOR'}_{int(scale_denom)}")
+        img = cv2.imdecode(np.frombuffer(mv, np.uint8), flag)
+        if img is None:
+            raise JpegError("not a readable JPEG (OpenCV could not decode it)")
     return np.ascontiguousarray(img[y:y + h, x:x + w])

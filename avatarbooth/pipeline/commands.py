@@ -107,6 +107,8 @@ def _bench_compare(args) -> int:
 
 
 def _bench(args) -> int:
+    from avatarbooth import jpeg
+
     from .bench import (BUDGET_THROUGHPUT_PER_MIN, BUDGETS_MS, PAPER_TABLE1_S, bench_in_process, perf_target_rows,
                         table1_rows)
     from .station import bench_station
@@ -142,6 +144,7 @@ def _bench(args) -> int:
         "budgets_ms": BUDGETS_MS,
         "budget_throughput_per_min": BUDGET_THROUGHPUT_PER_MIN,
         "not_measured": not_measured,
+        "jpeg_decode": jpeg.BACKEND,
     }
     doc["targets"] = perf_target_rows(doc["stages"], doc["station"])
     if args.json:
@@ -153,6 +156,7 @@ def _bench(args) -> int:
             return "-" if x is None else f"{x:.0f}" if x >= 10 else f"{x:.1f}"
         print(f"{r['stage']:48s} {f(r['paper_ms']):>9s} {f(r['budget_ms']):>10s} {f(r['ours_p50_ms']):>9s}  "
               f"{'-' if r['met'] is None else 'yes' if r['met'] else 'NO'}")
+    print(f"JPEG decode: {doc['jpeg_decode']}")
     print(f"sequential in-process throughput: {doc['in_process']['sequential_throughput_per_min']} /min")
     print(f"station throughput per min (landmark replicas): {doc['throughput_per_min']} (budget >= 100)")
     for r, run in (doc["station"].get("runs") or {}).items():

@@ -243,6 +243,9 @@ def compare_paths(recordings, repeats: int = 3, warmup: int = 1, limit: int | No
 
 
 def print_compare(doc: dict) -> None:
+    from avatarbooth import jpeg
+
+    print(f"JPEG decode: {jpeg.BACKEND}")
     print(f"naive (decode: full) vs purpose, interleaved on the same {doc['captures']} captures × {doc['repeats']} "
           "(ratio = naive / purpose; > 1 is faster)")
     print(f"{'stage':14s} {'naive p50':>10s} {'p95':>8s} {'RSS MB':>7s} | {'purpose p50':>11s} {'p95':>8s} "

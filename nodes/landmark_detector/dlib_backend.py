@@ -174,7 +174,7 @@ class DlibBackend:
             # no upright HOG face at all (none, or only MediaPipe's boxes): the photo turned both
             # ways (a rolled head, roll.py); a weak HOG face is kept without the sweep's cost
             t2 = time.perf_counter()
-            faces = detect_rolled(lambda img: self.detect(img, roll=False), full(), faces, self.weak_threshold)
+            faces = detect_rolled(lambda img: self.detect(img, roll=False), full, faces, self.weak_threshold)
             timings["roll_ms"] = timings.get("roll_ms", 0.0) + 1000 * (time.perf_counter() - t2)
         return faces
 

@@ -63,7 +63,7 @@ def _iou(a, b) -> float:
     return inter / union if union > 0 else 0.0
 
 
-def detect_rolled(detect, bgr: np.ndarray, faces: list[Face], confident_score: float,
+def detect_rolled(detect, bgr, faces: list[Face], confident_score: float,
                   angles=ROLL_ANGLES_DEG, overlap: float = 0.3) -> list[Face]:
     """``faces`` (what ``detect(bgr)`` found upright), completed from the photo turned by each of
     ``angles`` when they hold no confident HOG face: a face found turned (and turned back) takes
@@ -72,11 +72,13 @@ def detect_rolled(detect, bgr: np.ndarray, faces: list[Face], confident_score: f
 
     Args:
         detect: (H, W, 3) BGR -> list[Face] (the backend's detection without this sweep).
-        bgr: the photo; faces: its upright detections; confident_score: the HOG margin at
+        bgr: the photo, or a function giving it (called only when the turns are tried: the
+            whole photo need not be decoded otherwise); faces: its upright detections; confident_score: the HOG margin at
             which the upright detections are kept without trying turns.
     """
     if _hog_score(faces) >= confident_score:
         return faces
+    bgr = bgr() if callable(bgr) else bgr
     out = list(faces)
     for a in angles:
         img, A = turned(bgr, a)

@@ -84,22 +84,85 @@ def _check_size(size: tuple[int, int], where: str, expected_size) -> None:
                             "or set the camera back to the calibrated size")
 
 
-def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict, buffers: ExitStack | None = None):
-    """dlib faces of a JPEG decoded for each purpose: -> (full-resolution BGR or None, faces).
+@dataclass
+class PhotoPixels:
+    """The full-resolution pixels decoded of one photo: the whole photo, or the region around the
+    face that the 68 points, the pupils and the texture's crop need.
 
-    Detection reads DCT-scaled grey decodes (1/8 first); the full colour decode is made once,
-    when the shape predictor asks for the first face's region, and serves the 68 points, the
-    pupils and the texture's crop. With ``buffers`` it is decoded into a buffer of
+    Attributes:
+        image: (h, w, 3) uint8 BGR, the pixels of the box at ``offset``.
+        offset: (x0, y0) of the image in the photo, pixels.
+        size: (width, height) of the whole photo, pixels.
+    """
+
+    image: np.ndarray
+    offset: tuple[int, int]
+    size: tuple[int, int]
+
+    def covers(self, box) -> bool:
+        x0, y0, x1, y1 = box
+        ox, oy = self.offset
+        return ox <= x0 and oy <= y0 and x1 <= ox + self.image.shape[1] and y1 <= oy + self.image.shape[0]
+
+    def cut(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """The pixels of the photo's box (x0, y0, x1, y1), which must lie inside :attr:`image` (a view)."""
+        ox, oy = self.offset
+        assert self.covers((x0, y0, x1, y1)), ((x0, y0, x1, y1), self.offset, self.image.shape)
+        return self.image[y0 - oy:y1 - oy, x0 - ox:x1 - ox]
+
+
+#: how far the face region decoded at full resolution reaches beyond the shape predictor's region
+#: (the detection box grown by half its size; dlib_backend), as fractions of that region's width
+#: (each side) and height (above, below): on the station's synthetic captures the texture's face
+#: crop (geometry.face_crop_box) reached up to 0.69 / 0.85 / 0.66 of the detection box beyond
+#: it (sides / above / below), the predictor's region 0.5, so the region is the box grown by
+#: 0.8 / 1.0 / 0.8; a face whose needs it misses gets a second decode of the missing box
+FACE_REGION_GROWTH = (0.15, 0.25, 0.15)
+
+
+def face_region(predictor_box, size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) of the full-resolution region decoded for a face, from the shape
+    predictor's box (x0, y0, x1, y1) in a photo of ``size`` (width, height), clipped to it."""
+    x0, y0, x1, y1 = predictor_box
+    gx, ga, gb = FACE_REGION_GROWTH
+    w, h = x1 - x0, y1 - y0
+    return (max(0, int(x0 - gx * w)), max(0, int(y0 - ga * h)), min(size[0], int(np.ceil(x1 + gx * w))),
+            min(size[1], int(np.ceil(y1 + gb * h))))
+
+
+def face_needs(points: np.ndarray, size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) the later steps read of a face with 68 ``points`` (68, 2) in a photo of
+    ``size``: the texture's face crop and each eye's iris crops (a square of the iris model's
+    roi_scale × the corner distance, turned, re-centred by up to a fifth of its side, plus a
+    pixel for the bilinear warp), clipped to the photo."""
+    from .iris import IrisModel
+
+    x0, y0, x1, y1 = geometry.face_crop_box(points, size)
+    for a, b in ((points[36], points[39]), (points[42], points[45])):
+        c, side = 0.5 * (a + b), IrisModel.roi_scale * float(np.hypot(*(b - a)))
+        r = (0.5 * np.sqrt(2.0) + 0.2) * side + 2.0
+        x0, y0 = min(x0, int(np.floor(c[0] - r))), min(y0, int(np.floor(c[1] - r)))
+        x1, y1 = max(x1, int(np.ceil(c[0] + r)) + 1), max(y1, int(np.ceil(c[1] + r)) + 1)
+    return max(0, x0), max(0, y0), min(size[0], x1), min(size[1], y1)
+
+
+def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict, buffers: ExitStack | None = None):
+    """dlib faces of a JPEG decoded for each purpose: -> (PhotoPixels or None, faces).
+
+    Detection reads DCT-scaled grey decodes (1/8 first); when the shape predictor asks for a
+    face's region, the face region (:func:`face_region`) is decoded alone at full resolution,
+    and it serves the 68 points, the pupils and the texture's crop (a second box is decoded if
+    the largest face's needs, :func:`face_needs`, reach beyond it). The whole photo is decoded
+    only when MediaPipe's detector is consulted. With ``buffers`` the pixels go into buffers of
     :data:`.decode.DECODE_BUFFERS` lent until that stack closes (the pixels are not used after)."""
     import cv2
 
-    from .decode import DECODE_BUFFERS, check_jpeg, decode_full, decode_reduced_gray, exif_orientation, jpeg_size
+    from .decode import DECODE_BUFFERS, check_jpeg, decode_box, decode_reduced_gray, jpeg_size
 
     mv = check_jpeg(data, where)
-    w, h = jpeg_size(mv, where)
-    size = (h, w) if exif_orientation(mv) in (5, 6, 7, 8) else (w, h)
+    size = jpeg_size(mv, where)
     _check_size(size, where, expected_size)
-    full: list = []
+    decoded: list[PhotoPixels] = []
     spent = {"reduced": 0.0, "full": 0.0}   # seconds decoding, inside the detector's and the predictor's times
 
     def reduced(factor):
@@ -108,29 +171,39 @@ def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict, b
         spent["reduced"] += time.perf_counter() - t
         return img
 
-    def full_bgr():
-        if not full:
-            t = time.perf_counter()
-            out = buffers.enter_context(DECODE_BUFFERS.lend(w * h * 3)) if buffers is not None else None
-            full.append(decode_full(mv, where, out))
-            spent["full"] += time.perf_counter() - t
-        return full[0]
+    def pixels(box) -> PhotoPixels:
+        for px in decoded:
+            if px.covers(box):
+                return px
+        t = time.perf_counter()
+        x0, y0, x1, y1 = box
+        out = buffers.enter_context(DECODE_BUFFERS.lend((x1 - x0) * (y1 - y0) * 3)) if buffers is not None else None
+        decoded.append(PhotoPixels(decode_box(mv, box, where, out), (x0, y0), size))
+        spent["full"] += time.perf_counter() - t
+        return decoded[-1]
 
     def region(x0, y0, x1, y1):
-        return cv2.cvtColor(full_bgr()[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY)
+        box = (x0, y0, x1, y1)
+        if not any(px.covers(box) for px in decoded):
+            pixels(face_region(box, size))
+        return cv2.cvtColor(pixels(box).cut(x0, y0, x1, y1), cv2.COLOR_BGR2GRAY)
 
-    faces = get_backend("dlib").detect_views((size[1], size[0]), reduced, region, timings, full=full_bgr)
+    faces = get_backend("dlib").detect_views((size[1], size[0]), reduced, region, timings,
+                                             full=lambda: pixels((0, 0) + tuple(size)).image)
+    in_predictor = spent["full"]       # the region decodes the predictor asked for, inside its time
+    px = pixels(face_needs(faces[0].points, size)) if faces else None
     timings["decode_reduced_ms"] = 1000 * spent["reduced"]
     timings["decode_full_ms"] = 1000 * spent["full"]
     timings["decode_ms"] = timings["decode_reduced_ms"] + timings["decode_full_ms"]
     timings["detect_ms"] = timings.get("detect_ms", 0.0) - timings["decode_reduced_ms"]
-    timings["predict_ms"] = timings.get("predict_ms", 0.0) - timings["decode_full_ms"]
-    return (full[0] if full else None), faces
+    timings["predict_ms"] = timings.get("predict_ms", 0.0) - 1000 * in_predictor
+    timings["decoded_px"] = int(sum(p.image.shape[0] * p.image.shape[1] for p in decoded))
+    return px, faces
 
 
 def _detect_photo(data, where: str, backend_name: str, expected_size: tuple[int, int] | None,
                   pupils: bool = True, decode: str = "purpose", buffers: ExitStack | None = None):
-    """Decode one photo, detect its faces and the largest face's pupils: -> (bgr, faces, pupils, timings).
+    """Decode one photo, detect its faces and the largest face's pupils: -> (PhotoPixels, faces, pupils, timings).
 
     ``decode`` (:data:`DECODES`): "purpose" decodes what each step needs (dlib backend, JPEG
     photos; the MediaPipe backend and other image files are read whole either way), "full"
@@ -139,20 +212,22 @@ def _detect_photo(data, where: str, backend_name: str, expected_size: tuple[int,
     t0 = time.perf_counter()
     c0 = time.thread_time()
     if decode == "purpose" and backend_name == "dlib" and bytes(memoryview(data)[:2]) == b"\xff\xd8":
-        bgr, faces = _faces_decoded_for_purpose(data, where, expected_size, timings, buffers)
+        px, faces = _faces_decoded_for_purpose(data, where, expected_size, timings, buffers)
     else:
         bgr = decode_image(data, where)
         timings["decode_ms"] = 1000 * (time.perf_counter() - t0)
         _check_size((bgr.shape[1], bgr.shape[0]), where, expected_size)
         faces = get_backend(backend_name).detect(bgr, timings)
+        px = PhotoPixels(bgr, (0, 0), (bgr.shape[1], bgr.shape[0]))
+        timings["decoded_px"] = bgr.shape[0] * bgr.shape[1]
     pup = None
     iris = get_iris_model() if pupils and faces else None
     if iris is not None:
         t1 = time.perf_counter()
-        pup = iris.pupils(bgr, faces[0].points)
+        pup = iris.pupils(px.image, faces[0].points - px.offset) + px.offset
         timings["pupils_ms"] = 1000 * (time.perf_counter() - t1)
     timings["cpu_ms"] = 1000 * (time.thread_time() - c0)  # this thread's CPU time: what an idle core would take
-    return bgr, faces, pup, timings
+    return px, faces, pup, timings
 
 
 def check_faces(faces: list[Face], where: str, limits: dict) -> float:
@@ -224,7 +299,7 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
 
 def _stereo_result(results: list, cal, limits: dict | None, backend_name: str, names: tuple[str, str],
                    t_all: float) -> StereoLandmarks:
-    """Triangulation, best camera, QA and the face crop from both photos' (bgr, faces, pupils, timings)."""
+    """Triangulation, best camera, QA and the face crop from both photos' (PhotoPixels, faces, pupils, timings)."""
     from avatarbooth.cameras import triangulate
 
     t_detect = time.perf_counter()
@@ -240,12 +315,13 @@ def _stereo_result(results: list, cal, limits: dict | None, backend_name: str, n
     offset_deg = L.get("pitch_offset_deg", geometry.FACE_PLANE_PITCH_OFFSET_DEG)
     best, angles = geometry.best_camera(q, centers, offset_deg)
     b = 0 if best == "c1" else 1
-    bgr = results[b][0]
-    x0, y0, x1, y1 = geometry.face_crop_box(p[b], (bgr.shape[1], bgr.shape[0]))
-    crop = bgr[y0:y1, x0:x1].copy()   # its own pixels: the photo's buffer is reused after this call
+    px = results[b][0]
+    x0, y0, x1, y1 = geometry.face_crop_box(p[b], px.size)
+    crop = px.cut(x0, y0, x1, y1).copy()   # its own pixels: the photo's buffer is reused after this call
     crop_points = p[b] - [x0, y0]
     lo, hi = np.floor(p[b].min(0)).astype(int), np.ceil(p[b].max(0)).astype(int)
-    sharp = geometry.face_sharpness(bgr[max(0, lo[1]):hi[1] + 1, max(0, lo[0]):hi[0] + 1], float(hi[0] - lo[0]))
+    sharp = geometry.face_sharpness(px.cut(max(0, lo[0]), max(0, lo[1]), min(px.size[0], hi[0] + 1), min(px.size[1], hi[1] + 1)),
+                                    float(hi[0] - lo[0]))
     n_faces = {"c1": len(results[0][1]), "c2": len(results[1][1])}
     qa = geometry.qa_checks(p[b], q, n_faces, max(ratios), sharp, err, L)
     yaw, pitch, roll = geometry.yaw_pitch_roll(geometry.face_frame(q, offset_deg))
@@ -256,6 +332,8 @@ def _stereo_result(results: list, cal, limits: dict | None, backend_name: str, n
         "predict_ms": {n: round(results[k][3].get("predict_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
         "pupils_ms": {n: round(results[k][3].get("pupils_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
         "cpu_ms": {n: round(results[k][3].get("cpu_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        # full-resolution megapixels decoded per photo (the face region; the whole photo is 18 MP)
+        "decoded_mp": {n: round(results[k][3].get("decoded_px", 0) / 1e6, 2) for k, n in enumerate(("c1", "c2"))},
         "photos_ms": round(1000 * (t_detect - t_all), 2),
         "geometry_ms": round(1000 * (t_end - t_detect), 2),
         "total_ms": round(1000 * (t_end - t_all), 2),
