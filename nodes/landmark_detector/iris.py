@@ -17,6 +17,12 @@ class IrisModel:
     size = 64
     roi_scale = 2.3  # MediaPipe iris_landmark_landmarks_to_roi: 2.3 × the corner distance, square
     recentre_stop = 0.005  # stop re-centring once the iris moves less than this share of the crop side (~1 px)
+    #: MediaPipe's crop is kept (one model run) when the iris it finds lies within this share of the
+    #: crop side from the crop's centre. Chosen on the synthetic IPD sets (seed 11, 20 captures; seed 7,
+    #: 6): half the eyes' first iris lies within 5 % (their re-centred pupils moved 1–3 px, the IPDs
+    #: 0.5 mm at most, mean error 0.39 vs 0.40 mm), while eye corners on the lower lid's crease put
+    #: it 14 % off, which is re-centred as before
+    centred_enough = 0.05
 
     def __init__(self) -> None:
         import cv2
@@ -27,14 +33,14 @@ class IrisModel:
         self._nets = ObjectPool(lambda: cv2.dnn.readNetFromTFLite(str(path)))
 
     def pupil(self, bgr: np.ndarray, outer: np.ndarray, inner: np.ndarray, flip: bool,
-              recentre: int = 3) -> np.ndarray:
+              recentre: int = 3, stats: dict | None = None) -> np.ndarray:
         """(2,) pupil centre in image pixels of the eye between two corner points. ``flip``
         mirrors the crop for the eye on the image's right (the model sees image-left eyes);
-        ``recentre`` as in :meth:`iris`."""
-        return self.iris(bgr, outer, inner, flip, recentre)[0]
+        ``recentre`` and ``stats`` as in :meth:`iris`."""
+        return self.iris(bgr, outer, inner, flip, recentre, stats)[0]
 
     def iris(self, bgr: np.ndarray, outer: np.ndarray, inner: np.ndarray, flip: bool,
-             recentre: int = 3) -> np.ndarray:
+             recentre: int = 3, stats: dict | None = None) -> np.ndarray:
         """(5, 2) the model's iris points in image pixels: the centre, then four points on the
         iris's rim, for the eye between two corner points (``flip`` as in :meth:`pupil`).
 
@@ -43,18 +49,26 @@ class IrisModel:
         depends on where the eye sits in its crop: a corner pair placed on the lower lid's crease
         rather than the lid margin (the 68-point detectors do on some eyes) leaves the eye in the
         crop's top and the model's iris several millimetres low; centred on the iris, the crop
-        shows the eye as the model was trained on it, and an iris already near the centre stays
-        where it was. ``recentre=0`` is MediaPipe's own crop alone."""
+        shows the eye as the model was trained on it. An iris found within
+        :attr:`centred_enough` of the first crop's centre is kept without re-centring, as is
+        one that moves less than :attr:`recentre_stop` when re-centred. ``recentre=0`` is
+        MediaPipe's own crop alone. ``stats``: a dict whose ``"runs"`` counts the model runs."""
         a, b = (outer, inner) if not flip else (inner, outer)  # a: the corner on the image's left
         d = np.asarray(b, float) - np.asarray(a, float)
         angle = math.atan2(d[1], d[0])
         side = self.roi_scale * float(np.hypot(*d))
-        c = self._iris_in_crop(bgr, 0.5 * (np.asarray(a, float) + np.asarray(b, float)), side, angle, flip)
-        for _ in range(int(recentre)):
-            moved = c[0]
-            c = self._iris_in_crop(bgr, moved, side, angle, flip)
-            if float(np.hypot(*(c[0] - moved))) < self.recentre_stop * side:
-                break   # the iris was where the crop was centred: another pass changes nothing
+        centre = 0.5 * (np.asarray(a, float) + np.asarray(b, float))
+        c = self._iris_in_crop(bgr, centre, side, angle, flip)
+        runs = 1
+        if float(np.hypot(*(c[0] - centre))) >= self.centred_enough * side:
+            for _ in range(int(recentre)):
+                moved = c[0]
+                c = self._iris_in_crop(bgr, moved, side, angle, flip)
+                runs += 1
+                if float(np.hypot(*(c[0] - moved))) < self.recentre_stop * side:
+                    break   # the iris was where the crop was centred: another pass changes nothing
+        if stats is not None:
+            stats["runs"] = stats.get("runs", 0) + runs
         return c
 
     def _iris_in_crop(self, bgr: np.ndarray, centre: np.ndarray, side: float, angle: float, flip: bool) -> np.ndarray:
@@ -74,11 +88,12 @@ class IrisModel:
         Ainv = cv2.invertAffineTransform(A)
         return c @ Ainv[:, :2].T + Ainv[:, 2]
 
-    def pupils(self, bgr: np.ndarray, points68: np.ndarray, recentre: int = 3) -> np.ndarray:
+    def pupils(self, bgr: np.ndarray, points68: np.ndarray, recentre: int = 3, stats: dict | None = None) -> np.ndarray:
         """(2, 2) pupil centres [subject's right (36–41), left (42–47)] in image pixels
-        (``recentre`` as in :meth:`iris`)."""
+        (``recentre`` and ``stats`` as in :meth:`iris`)."""
         p = np.asarray(points68, float)
-        return np.stack([self.pupil(bgr, p[36], p[39], False, recentre), self.pupil(bgr, p[45], p[42], True, recentre)])
+        return np.stack([self.pupil(bgr, p[36], p[39], False, recentre, stats),
+                         self.pupil(bgr, p[45], p[42], True, recentre, stats)])
 
 
 _iris: list = []

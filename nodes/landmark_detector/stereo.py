@@ -224,8 +224,10 @@ def _detect_photo(data, where: str, backend_name: str, expected_size: tuple[int,
     iris = get_iris_model() if pupils and faces else None
     if iris is not None:
         t1 = time.perf_counter()
-        pup = iris.pupils(px.image, faces[0].points - px.offset) + px.offset
+        stats: dict = {}
+        pup = iris.pupils(px.image, faces[0].points - px.offset, stats=stats) + px.offset
         timings["pupils_ms"] = 1000 * (time.perf_counter() - t1)
+        timings["iris_runs"] = stats["runs"]
     timings["cpu_ms"] = 1000 * (time.thread_time() - c0)  # this thread's CPU time: what an idle core would take
     return px, faces, pup, timings
 
@@ -332,6 +334,8 @@ def _stereo_result(results: list, cal, limits: dict | None, backend_name: str, n
         "predict_ms": {n: round(results[k][3].get("predict_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
         "pupils_ms": {n: round(results[k][3].get("pupils_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
         "cpu_ms": {n: round(results[k][3].get("cpu_ms", 0.0), 2) for k, n in enumerate(("c1", "c2"))},
+        # iris model runs per photo (two eyes: 2 when both irises sat near their first crop's centre)
+        "iris_runs": {n: results[k][3].get("iris_runs", 0) for k, n in enumerate(("c1", "c2"))},
         # full-resolution megapixels decoded per photo (the face region; the whole photo is 18 MP)
         "decoded_mp": {n: round(results[k][3].get("decoded_px", 0) / 1e6, 2) for k, n in enumerate(("c1", "c2"))},
         "photos_ms": round(1000 * (t_detect - t_all), 2),
