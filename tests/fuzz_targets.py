@@ -383,6 +383,26 @@ def photo_seeds() -> list[bytes]:
     return [cv2.imencode(".jpg", img)[1].tobytes(), cv2.imencode(".png", img)[1].tobytes()]
 
 
+def fuzz_photo_region(data: bytes) -> None:
+    """The landmark detector's decodes for the purpose (avatarbooth.jpeg's C extension): header,
+    the 1/8 grey decode, a box in the middle at full resolution, the whole photo."""
+    from avatarbooth.nodes.landmark_detector import decode
+
+    w, h = decode.jpeg_size(data, "c1.jpg")
+    decode.decode_reduced_gray(data, 8, "c1.jpg")
+    decode.decode_box(data, (w // 4, h // 4, max(w // 4 + 1, 3 * w // 4), max(h // 4 + 1, 3 * h // 4)), "c1.jpg")
+    decode.decode_full(data, "c1.jpg")
+
+
+def photo_region_seeds() -> list[bytes]:
+    import cv2
+
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (40, 56, 3), dtype=np.uint8)
+    return [cv2.imencode(".jpg", img)[1].tobytes(),
+            cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1, cv2.IMWRITE_JPEG_RST_INTERVAL, 2])[1].tobytes()]
+
+
 CAPTURE_FILES = ("capture.json", "calibration.json", "depth.png", "background.png", "c1.jpg", "truth.json")
 
 
@@ -487,6 +507,7 @@ def _targets() -> dict[str, Target]:
         Target("mcap_recording", fuzz_mcap, (RecordingError,), mcap_seeds),
         Target("depth_png", fuzz_depth_png, (RecordingError,), depth_png_seeds),
         Target("photo", fuzz_photo, (LandmarkError,), photo_seeds),
+        Target("photo_region", fuzz_photo_region, (LandmarkError,), photo_region_seeds),
         Target("capture_folder", fuzz_capture_folder, (), capture_seeds),
         Target("launch_file", fuzz_launch_file, (LaunchError,), launch_seeds),
         Target("calibration_file", fuzz_calibration_file, (CalibrationError,), calibration_seeds),
