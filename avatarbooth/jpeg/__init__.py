@@ -22,9 +22,11 @@ import numpy as np
 
 try:
     from . import _turbo
-except ImportError as exc:   # built without libjpeg-turbo's headers or a C compiler
+except ImportError as exc:   # built without libjpeg-turbo's headers or a C compiler, or its library gone
+    import importlib.util
+
     _turbo = None
-    _WHY_NOT = str(exc)
+    _WHY_NOT = "was not built" if importlib.util.find_spec(f"{__name__}._turbo") is None else f"does not load ({exc})"
 
 #: the largest image decoded (width × height as stored); a bigger header is a corrupt or hostile file
 MAX_PIXELS = 100_000_000
@@ -33,7 +35,7 @@ SCALES = (1, 2, 4, 8)
 if _turbo is not None:
     BACKEND = f"libjpeg-turbo {_turbo.LIBJPEG_TURBO_VERSION} (avatarbooth.jpeg._turbo: cropped and scaled decodes)"
 else:
-    BACKEND = (f"simplejpeg / OpenCV (whole-photo decodes; the C extension avatarbooth.jpeg._turbo is not built: "
+    BACKEND = (f"simplejpeg / OpenCV (whole-photo decodes; the C extension avatarbooth.jpeg._turbo "
                f"{_WHY_NOT}; install libjpeg-turbo's headers, e.g. Debian libjpeg62-turbo-dev, and reinstall)")
 
 
@@ -149,7 +151,7 @@ def decode_region(data, x: int, y: int, w: int, h: int, scale_denom: int = 1, gr
         raise JpegError(f"the box x={x} y={y} w={w} h={h} is not inside the {W}×{H} image")
     bx, by, bw, bh = stored_box(o, (W, H), (x, y, w, h))
     if _turbo is None:
-        return _decode_region_fallback(data, x, y, w, h, scale_denom, gray)
+        return _decode_region_fallback(data, x, y, w, h, scale_denom, gray, out)
     if out is None:
         # numpy maps a big array with transparent huge pages: a fresh 54 MB buffer from C
         # (4 KiB pages) costs ~13,000 page faults, more than the decode itself
@@ -169,18 +171,27 @@ def decode_scaled(data, scale_denom: int = 1, gray: bool = False, out: np.ndarra
     return decode_region(data, 0, 0, scaled_size(w, scale_denom), scaled_size(h, scale_denom), scale_denom, gray, out)
 
 
-def _decode_region_fallback(data, x: int, y: int, w: int, h: int, scale_denom: int, gray: bool) -> np.ndarray:
-    """Without the C extension: the whole file decoded, cut to the box. Colour at full size by
-    simplejpeg (libjpeg-turbo in its wheel, ~2.5× as fast as ``cv2.imdecode``), grey or reduced
-    by OpenCV (``IMREAD_REDUCED_*``); both give the same pixels as the extension."""
+def _decode_region_fallback(data, x: int, y: int, w: int, h: int, scale_denom: int, gray: bool,
+                            out: np.ndarray | None = None) -> np.ndarray:
+    """Without the C extension: the whole file decoded, cut to the box (copied into ``out`` when
+    given). Colour at full size by simplejpeg (libjpeg-turbo in its wheel, ~2.5× as fast as
+    ``cv2.imdecode``; straight into ``out`` for the whole upright photo), grey or reduced by
+    OpenCV (``IMREAD_REDUCED_*``); both give the same pixels as the extension."""
     import cv2
 
     mv = memoryview(data).cast("B")
+    shape = (h, w) if gray else (h, w, 3)
+    if out is not None and out.nbytes < int(np.prod(shape)):
+        raise JpegError(f"out holds {out.nbytes} bytes, the box needs {int(np.prod(shape))}")
     if int(scale_denom) == 1 and not gray:
         import simplejpeg
 
+        o = exif_orientation(mv)
         try:
-            img = orient(simplejpeg.decode_jpeg(mv, colorspace="BGR"), exif_orientation(mv))
+            whole = (x, y) == (0, 0) and o == 1 and simplejpeg.decode_jpeg_header(mv)[:2] == (h, w)
+            if whole and out is not None:
+                return simplejpeg.decode_jpeg(mv, colorspace="BGR", buffer=out.reshape(-1)[: h * w * 3])
+            img = orient(simplejpeg.decode_jpeg(mv, colorspace="BGR"), o)
         except ValueError as exc:
             raise JpegError(f"not a readable JPEG ({exc})") from None
     else:
@@ -189,4 +200,8 @@ def _decode_region_fallback(data, x: int, y: int, w: int, h: int, scale_denom: i
         img = cv2.imdecode(np.frombuffer(mv, np.uint8), flag)
         if img is None:
             raise JpegError("not a readable JPEG (OpenCV could not decode it)")
-    return np.ascontiguousarray(img[y:y + h, x:x + w])
+    if out is None:
+        return np.ascontiguousarray(img[y:y + h, x:x + w])
+    dst = out.reshape(-1)[: int(np.prod(shape))].reshape(shape)
+    dst[...] = img[y:y + h, x:x + w]
+    return dst
