@@ -105,3 +105,22 @@ def test_a_reused_decode_buffer_gives_the_same_pixels_and_landmarks(pair, cal):
     np.testing.assert_array_equal(first.crop, crop)
     np.testing.assert_array_equal(second.crop, crop)
     np.testing.assert_array_equal(second.points_2d, first.points_2d)
+
+
+def test_the_landmarks_are_handed_over_before_the_pupils(pair, cal):
+    """``on_landmarks`` (the node's preview) gets the points, QA and crop while the pupils are
+    still being found; the finished result is the one without the hand-over."""
+    seen = []
+
+    def early(r):
+        seen.append((r.pupils_3d is None, r.points_2d.copy(), r.crop.copy()))
+
+    whole = detect_stereo_landmarks(pair[0], pair[1], cal)
+    handed = detect_stereo_landmarks(pair[0], pair[1], cal, on_landmarks=early)
+    assert len(seen) == 1 and seen[0][0]                       # no pupils yet when handed over
+    np.testing.assert_array_equal(seen[0][1], whole.points_2d)
+    np.testing.assert_array_equal(seen[0][2], whole.crop)
+    assert whole.pupils_3d is not None
+    np.testing.assert_array_equal(handed.pupils_3d, whole.pupils_3d)
+    assert handed.timings_ms["landmarks_ms"] <= handed.timings_ms["total_ms"]
+    assert handed.timings_ms["iris_runs"]["c1"] >= 2 and handed.timings_ms["pupils_ms"]["c2"] > 0

@@ -421,6 +421,9 @@ def test_node_writes_the_landmark_preview_into_the_store(pair, cal, tmp_path):
         img = cv2.imread(str(path))
         assert img is not None and img.shape[0] == PREVIEW_HEIGHT_PX
         assert out[0].timings_ms["preview_ms"] >= 0
+        # written once the points were known, while the pupils were found; they are in the message
+        assert out[0].timings_ms["preview_written_ms"] >= out[0].timings_ms["landmarks_ms"]
+        assert out[0].pupils is not None
         assert not list((store / "cap-7").glob(".*tmp*"))   # written atomically: no temporary left
     finally:
         runner.close()

@@ -44,19 +44,11 @@ class LandmarkDetector(Node):
         from avatarbooth.runtime import StageFailure
 
         pair = inputs["StereoPair"]
-        try:
-            # the JPEGs as the bus delivered them (views of the received frames): not copied
-            r = detect_stereo_landmarks(pair.c1_jpeg, pair.c2_jpeg, pair.calibration, self.backend, self.limits,
-                                        pool=self.pool, pupils=bool(self.params.get("pupils", True)),
-                                        decode=self.decode)
-        except LandmarkError as exc:
-            raise StageFailure(str(exc)) from None
-        for item in r.qa:
-            if not item["ok"]:
-                ctx.log(f"QA: {item['advice']}", level="warning", check=item["check"])
-        timings = dict(r.timings_ms)
         path = preview_path(self.store, ctx.capture_id)
-        if path is not None:
+        preview: dict = {}
+
+        def write_preview(r):
+            """The operator's preview, as soon as the points, QA and crop are known (before the pupils)."""
             t0 = time.perf_counter()
             try:
                 from avatarbooth.recording import write_bytes_atomic
@@ -65,7 +57,21 @@ class LandmarkDetector(Node):
                 write_bytes_atomic(path, draw_landmark_preview(r.crop, r.crop_points, r.qa))
             except (OSError, ValueError) as exc:   # the preview is for the operator only: never fail the capture
                 ctx.log(f"landmark preview not written to {path}: {exc}", level="warning")
-            timings["preview_ms"] = round(1000 * (time.perf_counter() - t0), 2)
+            preview["preview_ms"] = round(1000 * (time.perf_counter() - t0), 2)
+            # from the stage's start to the preview on disk
+            preview["preview_written_ms"] = round(r.timings_ms["total_ms"] + preview["preview_ms"], 2)
+
+        try:
+            # the JPEGs as the bus delivered them (views of the received frames): not copied
+            r = detect_stereo_landmarks(pair.c1_jpeg, pair.c2_jpeg, pair.calibration, self.backend, self.limits,
+                                        pool=self.pool, pupils=bool(self.params.get("pupils", True)),
+                                        decode=self.decode, on_landmarks=write_preview if path is not None else None)
+        except LandmarkError as exc:
+            raise StageFailure(str(exc)) from None
+        for item in r.qa:
+            if not item["ok"]:
+                ctx.log(f"QA: {item['advice']}", level="warning", check=item["check"])
+        timings = {**r.timings_ms, **preview}
         return [FaceLandmarks(
             points_2d=r.points_2d.astype(np.float32), landmarks_3d=r.landmarks_3d.astype(np.float64),
             reprojection_px=r.reprojection_px.astype(np.float32), best_camera=r.best_camera, backend=r.backend,

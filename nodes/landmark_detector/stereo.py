@@ -220,15 +220,21 @@ def _detect_photo(data, where: str, backend_name: str, expected_size: tuple[int,
         faces = get_backend(backend_name).detect(bgr, timings)
         px = PhotoPixels(bgr, (0, 0), (bgr.shape[1], bgr.shape[0]))
         timings["decoded_px"] = bgr.shape[0] * bgr.shape[1]
-    pup = None
-    iris = get_iris_model() if pupils and faces else None
-    if iris is not None:
-        t1 = time.perf_counter()
-        stats: dict = {}
-        pup = iris.pupils(px.image, faces[0].points - px.offset, stats=stats) + px.offset
-        timings["pupils_ms"] = 1000 * (time.perf_counter() - t1)
-        timings["iris_runs"] = stats["runs"]
     timings["cpu_ms"] = 1000 * (time.thread_time() - c0)  # this thread's CPU time: what an idle core would take
+    return _photo_pupils(px, faces, None, timings) if pupils else (px, faces, None, timings)
+
+
+def _photo_pupils(px: PhotoPixels, faces: list[Face], pup, timings: dict):
+    """One photo's (PhotoPixels, faces, pupils, timings) with the largest face's pupils found
+    (MediaPipe iris model; None without a face), their time and model runs in ``timings``."""
+    if not faces:
+        return px, faces, pup, timings
+    c0, t1 = time.thread_time(), time.perf_counter()
+    stats: dict = {}
+    pup = get_iris_model().pupils(px.image, faces[0].points - px.offset, stats=stats) + px.offset
+    timings["pupils_ms"] = 1000 * (time.perf_counter() - t1)
+    timings["iris_runs"] = stats["runs"]
+    timings["cpu_ms"] = timings.get("cpu_ms", 0.0) + 1000 * (time.thread_time() - c0)
     return px, faces, pup, timings
 
 
@@ -254,7 +260,7 @@ def check_faces(faces: list[Face], where: str, limits: dict) -> float:
 def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detector: str | None = None,
                             limits: dict | None = None, names: tuple[str, str] = ("c1.jpg", "c2.jpg"),
                             pool: ThreadPoolExecutor | None = None, pupils: bool = True,
-                            decode: str = "purpose") -> StereoLandmarks:
+                            decode: str = "purpose", on_landmarks=None) -> StereoLandmarks:
     """Stereo landmarks, 3-D landmarks, best camera, QA and face crop of one capture (paper §5.1).
 
     Args:
@@ -266,6 +272,9 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
         pupils: also find both pupils in both photos (MediaPipe iris model, when installed) and
             triangulate them: the direct IPD measurement.
         decode: how the JPEGs become pixels (:data:`DECODES`); the result is the same.
+        on_landmarks: called with the result before its pupils are found (points, QA and crop
+            final; ``pupils_*`` None), while the photos' threads find them: the node writes the
+            operator's landmark preview there, so it does not wait for the iris model.
     Raises:
         LandmarkError: unreadable photo, size not matching the calibration, no face, a second large
             face, a face too small — the message names the photo.
@@ -287,16 +296,54 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
     # the photos' full decodes go into reused buffers, lent until the crop is cut below
     buffers = [ExitStack(), ExitStack()]
     try:
-        futs = [pool.submit(_detect_photo, datas[k], names[k], backend_name, cams[k].image_size, pupils,
+        later = pupils and on_landmarks is not None   # the pupils after on_landmarks was handed the rest
+        futs = [pool.submit(_detect_photo, datas[k], names[k], backend_name, cams[k].image_size, pupils and not later,
                              decode, buffers[k]) for k in (0, 1)]
         wait(futs)   # both photos done (also when one failed) before their buffers go back
         results = [f.result() for f in futs]
-        return _stereo_result(results, cal, limits, backend_name, names, t_all)
+        r = _stereo_result(results, cal, limits, backend_name, names, t_all)
+        if later:
+            futs = [pool.submit(_photo_pupils, *results[k]) for k in (0, 1)]
+            try:
+                on_landmarks(r)   # e.g. the operator's preview, drawn while the photos' threads find the pupils
+            finally:
+                wait(futs)
+            r = _with_pupils(r, [f.result() for f in futs], cal, t_all)
+        return r
     finally:
         for stack in buffers:
             stack.close()
         if own_pool:
             pool.shutdown(wait=False)
+
+
+def _triangulated_pupils(results: list, cal):
+    """(pupils_2d (2, 2, 2), pupils_3d (2, 3), reprojection (2,)) from both photos' pupils, or Nones."""
+    from avatarbooth.cameras import triangulate
+
+    if results[0][2] is None or results[1][2] is None:
+        return None, None, None
+    pupils_2d = np.stack([results[0][2], results[1][2]])
+    pupils_3d, err = triangulate(cal.c1, cal.c2, pupils_2d[0], pupils_2d[1])
+    return pupils_2d, pupils_3d, err
+
+
+def _per_photo(results: list, key: str, digits: int | None = 2) -> dict:
+    """{c1, c2}: one entry of both photos' timings (0 when absent), rounded to ``digits``."""
+    return {n: (round(results[k][3].get(key, 0.0), digits) if digits is not None else results[k][3].get(key, 0))
+            for k, n in enumerate(("c1", "c2"))}
+
+
+def _with_pupils(r: StereoLandmarks, results: list, cal, t_all: float) -> StereoLandmarks:
+    """The stereo landmarks ``r`` completed with both photos' pupils (``results`` after
+    :func:`_photo_pupils`): triangulated, and their times in ``timings_ms``."""
+    r.pupils_2d, r.pupils_3d, r.pupils_reprojection_px = _triangulated_pupils(results, cal)
+    r.timings_ms["pupils_ms"] = _per_photo(results, "pupils_ms")
+    r.timings_ms["cpu_ms"] = _per_photo(results, "cpu_ms")
+    r.timings_ms["iris_runs"] = _per_photo(results, "iris_runs", None)
+    r.timings_ms["landmarks_ms"] = r.timings_ms["total_ms"]   # the points, QA and crop were ready then
+    r.timings_ms["total_ms"] = round(1000 * (time.perf_counter() - t_all), 2)
+    return r
 
 
 def _stereo_result(results: list, cal, limits: dict | None, backend_name: str, names: tuple[str, str],
@@ -308,10 +355,7 @@ def _stereo_result(results: list, cal, limits: dict | None, backend_name: str, n
     ratios = [check_faces(results[k][1], names[k], limits) for k in (0, 1)]
     p = np.stack([results[k][1][0].points for k in (0, 1)])
     q, err = triangulate(cal.c1, cal.c2, p[0], p[1])
-    pupils_2d = pupils_3d = pupils_err = None
-    if results[0][2] is not None and results[1][2] is not None:
-        pupils_2d = np.stack([results[0][2], results[1][2]])
-        pupils_3d, pupils_err = triangulate(cal.c1, cal.c2, pupils_2d[0], pupils_2d[1])
+    pupils_2d, pupils_3d, pupils_err = _triangulated_pupils(results, cal)
     centers = {"c1": cal.c1.center, "c2": cal.c2.center}
     L = {**geometry.DEFAULT_LIMITS, **(limits or {})}
     offset_deg = L.get("pitch_offset_deg", geometry.FACE_PLANE_PITCH_OFFSET_DEG)
