@@ -170,3 +170,12 @@ def face_colour_difference(render_bgr: np.ndarray, photo_bgr: np.ndarray, id_bgr
     if inner.sum() < 50:
         return None
     return float(deltaE_ciede2000(_lab(render_bgr)[inner].mean(0), _lab(photo_bgr)[inner].mean(0)))
+
+
+def srgb_difference(rgb_a, rgb_b) -> float:
+    """CIEDE2000 between two sRGB colours (3,) 0–255 (e.g. the hair colour the station measured
+    and the one a synthetic subject's hair was tinted to)."""
+    from skimage.color import deltaE_ciede2000, rgb2lab
+
+    lab = rgb2lab(np.array([[rgb_a, rgb_b]], np.float64) / 255.0)[0]
+    return float(deltaE_ciede2000(lab[0], lab[1]))

@@ -72,7 +72,11 @@ def cmd_evaluate(args) -> int:
             print(f"    vs eyeball centres {s['ipd_mm_vs_eyeball_centres']} (an older recording's eyeball-centre truth)")
         print(f"  face weights RMSE {s['face_weights_rmse']} end to end (target <= 0.15); "
               f"{s['face_weights_rmse_1px']} from 1 px landmarks (target <= 0.05)")
-        print(f"  gender accuracy  {s['gender_accuracy']}")
+        print(f"  gender accuracy  {s['gender_accuracy']} ({s['gender_correct']})")
+        if s["hair_class_accuracy"] is not None:
+            print(f"  hair class       {s['hair_class_accuracy']} ({s['hair_class_correct']}; truth->read "
+                  f"{s['hair_class_confusions'] or 'none wrong'})")
+            print(f"  hair colour ΔE00 {s['hair_colour_de00']}")
         print(f"  reprojection px  {s['reprojection_px']}")
         print(f"  landmark NME     {s['landmark_nme']}   (target mean <= 0.05)")
         for f in s["failed"]:

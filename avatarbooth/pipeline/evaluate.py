@@ -2,7 +2,8 @@
 
 Each capture folder holding a ``truth.json`` (``avatarbooth synth``) runs through
 :class:`avatarbooth.pipeline.inprocess.Pipeline`; the absolute errors (height, IPD, face weights,
-gender, reprojection, landmarks) are reported beside DESIGN.md's accuracy targets.
+gender, reprojection, landmarks, the hair's class and colour) are reported beside DESIGN.md's
+accuracy targets.
 """
 from __future__ import annotations
 
@@ -119,8 +120,27 @@ def evaluate_capture(capture, rig, result, rng: np.random.Generator, pipeline=No
             if w1 is not None:
                 w_true = np.array([t["face_weights"][n] for n in rig.face_names], float)
                 row["face_weights_se_1px"] = float(np.mean((w1 - w_true) ** 2))
+    row.update(hair_errors(t.get("hair"), result.messages.get("texture")))
     row["processing_ms"] = result.timings_ms.get("processing")
     return row
+
+
+def hair_errors(truth_hair: dict | None, texture) -> dict:
+    """The hair the texture stage read (FaceTexture ``hair_class``, ``hair_rgb``) against the hair a
+    synthetic subject wears (truth.json ``hair``: its front-view class and the sRGB colour it was
+    tinted to): {"hair_class_true", "hair_class_read", "hair_class_correct", "hair_colour_de00"}
+    (CIEDE2000; only when both colours exist); {} for recordings without hair truth."""
+    if not truth_hair or texture is None:
+        return {}
+    from avatarbooth.likeness.metrics import srgb_difference
+
+    read = str(getattr(texture, "hair_class", "") or "")
+    out = {"hair_class_true": truth_hair.get("class"), "hair_class_read": read,
+           "hair_class_correct": read == truth_hair.get("class")}
+    rgb_true, rgb_read = truth_hair.get("rgb"), list(getattr(texture, "hair_rgb", []) or [])
+    if rgb_true and len(rgb_read) == 3:
+        out["hair_colour_de00"] = srgb_difference(rgb_read, rgb_true)
+    return out
 
 
 def summarize_evaluation(rows: list[dict]) -> dict:
@@ -131,6 +151,12 @@ def summarize_evaluation(rows: list[dict]) -> dict:
     se = col("face_weights_se")
     se1 = col("face_weights_se_1px")
     g = col("gender_correct")
+    hc = col("hair_class_correct")
+    confusions: dict[str, int] = {}
+    for r in rows:
+        if r.get("hair_class_correct") is False:
+            key = f"{r['hair_class_true']}->{r['hair_class_read'] or 'unmeasured'}"
+            confusions[key] = confusions.get(key, 0) + 1
     out = {
         "count": len(rows),
         "exported": sum(r["status"] == "exported" for r in rows),
@@ -142,6 +168,12 @@ def summarize_evaluation(rows: list[dict]) -> dict:
         "face_weights_rmse": round(math.sqrt(float(np.mean(se))), 4) if se else None,
         "face_weights_rmse_1px": round(math.sqrt(float(np.mean(se1))), 4) if se1 else None,
         "gender_accuracy": round(float(np.mean(g)), 4) if g else None,
+        "gender_correct": f"{sum(g)}/{len(g)}" if g else None,
+        # the texture stage's hair class and colour against the synthetic subject's hair
+        "hair_class_accuracy": round(float(np.mean(hc)), 4) if hc else None,
+        "hair_class_correct": f"{sum(hc)}/{len(hc)}" if hc else None,
+        "hair_class_confusions": dict(sorted(confusions.items())),
+        "hair_colour_de00": _stats(col("hair_colour_de00")),
         "reprojection_px": _stats(col("reprojection_px"))["mean"],
         "landmark_nme": _stats(col("landmark_nme")),
         "landmark_nme_inner": _stats(col("landmark_nme_inner")),

@@ -18,7 +18,10 @@ mapped onto its head (:mod:`avatarbooth.synth.faces`), imaged by a jittered synt
   coordinates onto the eyeball surfaces, :func:`rendered_pupils`, ``ipd_mm_pupils_photo``; the pupil is the centre
   of the painted iris rim, :mod:`avatarbooth.synth.iris_centre`, and the upper lids are opened over it,
   :mod:`avatarbooth.synth.eyelids`), gender, face and body weights, the 68 landmark vertices, the torso widths
-  the body fitter would measure on perfect depth (:mod:`avatarbooth.synth.body_truth`).
+  the body fitter would measure on perfect depth (:mod:`avatarbooth.synth.body_truth`), and the hair
+  the subject wears (:mod:`avatarbooth.synth.hair`: the style the source photo shows, fitted to
+  the head and tinted to the photo's hair colour; its class and colour are what the station's
+  texture stage should read).
 
 Every random draw comes from ``numpy.random.default_rng([seed, index])``: a capture depends only
 on the seed and its index.
@@ -41,8 +44,9 @@ from avatarbooth.synth.subject import make_subject
 from .body_truth import true_torso_widths_m
 from .clothing import draw_garment, loose_shirt
 from .depth import render_depth_pair
+from .hair import hair_depth_triangles, hair_shading, make_subject_hair
 from .options import SynthOptions
-from .dslr import photo_lit_weight, render_dslr_jpeg, soft_box_shading
+from .dslr import photo_lit_weight, render_dslr_jpeg, soft_box_lights, soft_box_shading
 from .textures import (_face_texture, _rig_textures, eyeball_layout_px, photo_pupils_layout_px, rendered_pupils,
                        synthesis_mask,
                        texture_atlas)
@@ -114,14 +118,24 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     atlas, atlas_px = texture_atlas(rig, face_tex, gain, eye_px)
     tris = np.concatenate(list(subject.triangles.values()))
     normals = vertex_normals(subject.verts, tris)
-    shade = soft_box_shading(subject, rig, normals, rng, photo_lit_weight(rig, synthesis_mask(rig, _rig_textures(rig)[1])))
+    boxes = soft_box_lights(rng)
+    shade = soft_box_shading(subject, rig, normals, rng, photo_lit_weight(rig, synthesis_mask(rig, _rig_textures(rig)[1])),
+                             boxes)
     backdrop = np.array([150, 150, 148], np.float32) * (1 + rng.uniform(-0.08, 0.08))
     white = (1 + rng.uniform(-0.03, 0.03, 3)).astype(np.float32)
     atlas_wb = np.clip(atlas.astype(np.float32) * white, 0, 255).astype(np.uint8)
+    t_hair0 = time.perf_counter()
+    # the subject's hair (the style the source photo shows, fitted to this head; none: bald)
+    hair = make_subject_hair(rig, subject, photo, options.hair, white)
+    hair_shade = None
+    if hair.verts is not None:
+        middle = 0.5 * (calibration.c1.center + calibration.c2.center)
+        hair_shade = hair_shading(hair, boxes, middle)
+    t_hair = time.perf_counter() - t_hair0
     jpegs, infos = {}, {}
     for name in ("c1", "c2"):
         jpegs[name], infos[name] = render_dslr_jpeg(calibration.cameras[name], subject, rig, atlas_wb, atlas_px,
-                                                    shade, backdrop, rng, options.jpeg_quality)
+                                                    shade, backdrop, rng, options.jpeg_quality, hair, hair_shade)
     t_dslr = time.perf_counter()
     # the torso widths the body fitter would measure on perfect depth of the body itself
     widths = true_torso_widths_m(calibration.depth, subject.verts, tris)
@@ -130,6 +144,10 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     if options.clothing == "loose":  # only the depth sensor sees the shirt
         garment = draw_garment(np.random.default_rng([int(seed), int(index), 4]))
         seen = dataclasses.replace(subject, verts=loose_shirt(rig, subject.verts, normals, subject.height_m, garment))
+    if options.hair_depth and hair.verts is not None:  # the depth sensor sees the hair's opaque cards
+        V = len(seen.verts)
+        seen = dataclasses.replace(seen, verts=np.concatenate([seen.verts, hair.verts]),
+                                   triangles={**seen.triangles, "hair": hair_depth_triangles(hair) + V})
     depth, background, dinfo = render_depth_pair(calibration.depth, seen, rng, options)
     t_depth = time.perf_counter()
 
@@ -157,6 +175,8 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
         "eyelids": None if lids is None else lids.to_json(),
         "clothing": {"kind": options.clothing, **({} if garment is None else garment.to_json())},
         "gender": subject.gender,
+        # the hair drawn: its style, the class the station should read and the colour it is tinted to
+        "hair": {**hair.to_json(), "in_depth": bool(options.hair_depth and hair.verts is not None)},
         "face_weights": {n: round(float(x), 6) for n, x in zip(rig.face_names, subject.face_weights)},
         "body_weights": {n: round(float(x), 6) for n, x in zip(rig.body_names, subject.body_weights)},
         "landmarks_3d": np.round(subject.verts[rig.landmark_vertices], 6).tolist(),
@@ -176,5 +196,5 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     }
     capture = Capture(meta, calibration, jpegs["c1"], jpegs["c2"], depth, background, truth)
     timings = {"subject_ms": (t_subject - t0) * 1e3, "dslr_ms": (t_dslr - t_subject) * 1e3,
-               "depth_ms": (t_depth - t_dslr) * 1e3, "total_ms": (t_depth - t0) * 1e3}
+               "depth_ms": (t_depth - t_dslr) * 1e3, "hair_fit_ms": t_hair * 1e3, "total_ms": (t_depth - t0) * 1e3}
     return capture, timings

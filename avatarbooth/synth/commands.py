@@ -11,7 +11,7 @@ from avatarbooth.cli import command_error
 def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = None, dslr_scale: float = 1.0,
                start: int = 0, progress=None, same_station: bool = False, gaze: str = "camera",
                eye_model=None, depth_noise: str = "basic", photo_shape: bool = False,
-               clothing: str = "none") -> list[dict]:
+               clothing: str = "none", hair: str = "auto", hair_depth: bool = False) -> list[dict]:
     """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
@@ -25,7 +25,7 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
     photos = load_face_photos(str(Path(faces).resolve()) if faces else None)
     options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station, gaze=gaze,
                            eye_model=eye_model or EyeModel(), depth_noise=depth_noise,
-                           photo_shape=photo_shape, clothing=clothing)
+                           photo_shape=photo_shape, clothing=clothing, hair=hair, hair_depth=hair_depth)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -40,7 +40,7 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
         t = capture.truth
         row = {"folder": str(folder), "capture_id": capture.capture_id, "subject": capture.subject,
                "height_m": t["height_m"], "ipd_mm": t["ipd_mm"], "gender": t["gender"],
-               "face_photo": t["extras"]["face_photo"], "timings_ms": {k: round(v, 1) for k, v in timings.items()}}
+               "face_photo": t["extras"]["face_photo"], "hair": t["hair"]["style"], "timings_ms": {k: round(v, 1) for k, v in timings.items()}}
         rows.append(row)
         if progress:
             progress(row)
@@ -64,18 +64,25 @@ def cmd_synth(args) -> int:
               f"--cornea-bulge-mm 0..3 (got {args.eyeball_scale}, {args.iris_scale}, {args.cornea_bulge_mm})",
               file=sys.stderr)
         return 2
+    from avatarbooth.rig.hair_fit import NONE, style_names
+
+    hair = str(args.hair).strip().lower()
+    styles = style_names()
+    if hair not in ("auto", NONE, *styles):
+        return command_error(f"avatarbooth synth: --hair {args.hair!r}: choose auto, none or a style of assets/rig/hair "
+                             f"({', '.join(styles) or 'none built: `avatarbooth rig hair --source DIR`'})", 2)
     eye_model = EyeModel(eyeball_scale=args.eyeball_scale, iris_scale=args.iris_scale,
                          cornea_bulge_mm=args.cornea_bulge_mm)
 
     def progress(row):
         if not args.json:
             print(f"{row['capture_id']}  {row['gender']:6s} height {row['height_m']:.3f} m  IPD {row['ipd_mm']:.1f} mm"
-                  f"  face {row['face_photo']}  {row['timings_ms']['total_ms'] / 1000:.1f} s", flush=True)
+                  f"  face {row['face_photo']}  hair {row['hair']}  {row['timings_ms']['total_ms'] / 1000:.1f} s", flush=True)
 
     try:
         rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
                           args.same_station, args.gaze, eye_model, args.depth_noise, args.photo_shape,
-                          args.clothing)
+                          args.clothing, hair, args.hair_depth)
     except FacePhotoError as exc:
         return command_error(f"avatarbooth synth: {exc}")
     except ModuleNotFoundError as exc:
@@ -125,5 +132,12 @@ def register(subparsers) -> None:
     p.add_argument("--clothing", choices=("none", "loose"), default="none",
                    help="loose: the depth map sees a loose shirt over the trunk (1-3 cm of ease, hanging from the "
                         "chest; avatarbooth.synth.clothing); truth.json keeps the body's own torso widths")
+    p.add_argument("--hair", default="auto",
+                   help="the subjects' hair: auto (the default: the style the station's classifier reads in each "
+                        "source photo, tinted to the colour measured there), none (bald) or a style of "
+                        "assets/rig/hair (short04, short01, short03, bob02, bob01, ponytail01, long01, braid01)")
+    p.add_argument("--hair-depth", action="store_true",
+                   help="the depth map sees the hair too (default: the DSLR photos only; truth.json's height is "
+                        "the scalp's top, which hair would hide from the depth sensor)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_synth)

@@ -3,9 +3,11 @@ camera under soft-box shading, with sensor noise, written as JPEG.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from avatarbooth.cameras import Camera
-from avatarbooth.render import Roi, lambert_shading, projected_roi, render_textured
+from avatarbooth.render import Z_FAR, Roi, lambert_shading, projected_roi, render_depth, render_textured
 from avatarbooth.synth.subject import Subject
 from .textures import render_mesh
 
@@ -15,18 +17,36 @@ JPEG_QUALITY = 92
 # ---------------------------------------------------------------------------- DSLR images
 
 
+@dataclass(frozen=True)
+class SoftBoxes:
+    """The four soft boxes of paper §3.1 as two area lights at face height (±45°) plus ambient:
+    directions (2, 3) toward the lights, intensities (2,), ambient."""
+
+    directions: np.ndarray
+    intensities: np.ndarray
+    ambient: float
+
+
+def soft_box_lights(rng: np.random.Generator) -> SoftBoxes:
+    """The capture's soft boxes: intensities 0.45 ± 8 %, ambient 0.36 ± 0.03 (drawn from ``rng``)."""
+    lights = np.array([[np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)], [-np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)]])
+    inten = 0.45 * (1 + rng.uniform(-0.08, 0.08, 2))
+    ambient = 0.36 + rng.uniform(-0.03, 0.03)
+    return SoftBoxes(lights, inten, float(ambient))
+
+
 def soft_box_shading(subject: Subject, rig, normals: np.ndarray, rng: np.random.Generator,
-                     photo_lit: np.ndarray | None = None) -> np.ndarray:
+                     photo_lit: np.ndarray | None = None, boxes: SoftBoxes | None = None) -> np.ndarray:
     """(V,) Lambert shading by the four soft boxes of paper §3.1 (two each side at ±45°, 50 cm
-    from the subject, approximated as two area lights at face height) plus an ambient term.
+    from the subject, approximated as two area lights at face height) plus an ambient term;
+    ``boxes`` (:func:`soft_box_lights`) or drawn from ``rng``.
 
     ``photo_lit`` (V,) in [0, 1] marks the vertices textured by the face photo
     (:func:`photo_lit_weight`): the photo already shows its skin under a studio's soft frontal
     light, so there the shading is the soft boxes' level on a frontal normal (the face is lit
     once, as a real subject in the booth is), blending into Lambert shading over the mask's feather."""
-    lights = np.array([[np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)], [-np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)]])
-    inten = 0.45 * (1 + rng.uniform(-0.08, 0.08, 2))
-    ambient = 0.36 + rng.uniform(-0.03, 0.03)
+    boxes = boxes or soft_box_lights(rng)
+    lights, inten, ambient = boxes.directions, boxes.intensities, boxes.ambient
     shade = lambert_shading(normals, lights, inten, ambient)
     if photo_lit is None:
         return shade
@@ -70,13 +90,20 @@ def behind_face_bias(camera: Camera, verts: np.ndarray, rig, bias_m: float = 0.0
     return out
 
 
-def dslr_roi(camera: Camera, subject: Subject, rig) -> Roi:
+def dslr_roi(camera: Camera, subject: Subject, rig, hair_verts: np.ndarray | None = None) -> Roi:
     """The head region of a DSLR image: the head's projection grown by 35 % and extended down
-    to include the neck and upper shoulders."""
+    to include the neck and upper shoulders; grown to hold the hair's projection too
+    (``hair_verts`` (n, 3), a style hanging past the shoulders)."""
     head = subject.verts[rig.parts["head"].vertices]
     roi = projected_roi(camera, head, margin=0.35)
     extra = int(0.45 * roi.h)
-    return Roi(roi.x0, roi.y0, roi.w, roi.h + extra).clip(camera)
+    roi = Roi(roi.x0, roi.y0, roi.w, roi.h + extra)
+    if hair_verts is not None and len(hair_verts):
+        h = projected_roi(camera, hair_verts, margin=0.02)
+        x0, y0 = min(roi.x0, h.x0), min(roi.y0, h.y0)
+        x1, y1 = max(roi.x0 + roi.w, h.x0 + h.w), max(roi.y0 + roi.h, h.y0 + h.h)
+        roi = Roi(x0, y0, x1 - x0, y1 - y0)
+    return roi.clip(camera)
 
 
 def add_sensor_noise(img: np.ndarray, rng: np.random.Generator, read_dn: float = 1.5, shot_gain: float = 0.08
@@ -97,15 +124,28 @@ def add_sensor_noise(img: np.ndarray, rng: np.random.Generator, read_dn: float =
 
 def render_dslr_jpeg(camera: Camera, subject: Subject, rig, atlas: np.ndarray, atlas_px: np.ndarray,
                      shade: np.ndarray, backdrop: np.ndarray, rng: np.random.Generator,
-                     quality: int = JPEG_QUALITY) -> tuple[bytes, dict]:
-    """Render one DSLR photo: textured head region over a flat backdrop, lens blur, sensor
-    noise (read σ ≈ 1.5 DN plus shot noise), JPEG. Returns (JPEG bytes, info)."""
+                     quality: int = JPEG_QUALITY, hair=None, hair_shade: np.ndarray | None = None
+                     ) -> tuple[bytes, dict]:
+    """Render one DSLR photo: textured head region over a flat backdrop, the subject's hair
+    (``hair``: :class:`avatarbooth.synth.hair.SubjectHair` with cards, shaded by ``hair_shade``
+    (n,)), lens blur, sensor noise (read σ ≈ 1.5 DN plus shot noise), JPEG. Returns (JPEG bytes,
+    info)."""
     import cv2
 
-    roi = dslr_roi(camera, subject, rig)
+    has_hair = hair is not None and hair.verts is not None
+    roi = dslr_roi(camera, subject, rig, hair.verts if has_hair else None)
     verts, tris, px, sh = render_mesh(rig, subject, atlas_px, shade)
     verts = behind_face_bias(camera, verts, rig)
     img, mask = render_textured(camera, verts, tris, px, atlas, sh, roi, background=backdrop)
+    hair_px = 0
+    if has_hair:
+        from .hair import composite_hair
+
+        depth = render_depth(camera, verts, tris, roi)
+        depth[~np.isfinite(depth)] = Z_FAR
+        img, covered = composite_hair(camera, roi, hair, hair_shade, img, depth.astype(np.float32))
+        mask |= covered
+        hair_px = int(covered.sum())
     img = cv2.GaussianBlur(img, (0, 0), 0.6 * camera.image_size[0] / 3456 + 0.2)
     img = add_sensor_noise(img, rng)
     w, h = camera.image_size
@@ -115,4 +155,5 @@ def render_dslr_jpeg(camera: Camera, subject: Subject, rig, atlas: np.ndarray, a
     ok, buf = cv2.imencode(".jpg", full, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise RuntimeError("JPEG encoding failed")
-    return buf.tobytes(), {"roi": [roi.x0, roi.y0, roi.w, roi.h], "coverage": float(mask.mean())}
+    return buf.tobytes(), {"roi": [roi.x0, roi.y0, roi.w, roi.h], "coverage": float(mask.mean()),
+                           "hair_pixels": hair_px}

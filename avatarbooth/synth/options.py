@@ -31,6 +31,10 @@ class SynthOptions:
             of uniformly random face weights, so the rendered subject looks like the person.
         clothing: "none" (fitted clothes: the depth sees the body) or "loose" (a loose shirt
             over the trunk in the depth map, :mod:`avatarbooth.synth.clothing`).
+        hair: "auto" (the style the source photo shows, :mod:`avatarbooth.synth.hair`), "none"
+            (bald) or a style name of assets/rig/hair.
+        hair_depth: the depth map sees the hair too (default: the DSLRs only; truth.json's height
+            is the scalp's top).
     """
 
     dslr_scale: float = 1.0
@@ -44,3 +48,5 @@ class SynthOptions:
     eye_model: EyeModel = EyeModel()
     photo_shape: bool = False
     clothing: str = "none"
+    hair: str = "auto"
+    hair_depth: bool = False
