@@ -200,3 +200,33 @@ def test_hair_errors_compare_the_station_with_the_truth():
     assert s["hair_class_accuracy"] == 0.5 and s["hair_class_correct"] == "1/2"
     assert s["hair_class_confusions"] == {"medium->short": 1}
     assert s["hair_colour_de00"]["n"] == 1
+
+
+def test_a_fringe_over_the_eyes_is_trimmed_to_the_brows(rig):
+    from avatarbooth.rig.hair_fit import clear_of_eyes, fit_proxy, load_hair
+
+    assets = load_hair(rig)
+    w, v = np.full(len(rig.face_names), 0.5), np.zeros(len(rig.body_names))
+    lm = np.asarray(rig.body_mesh(w, v), np.float64)[rig.landmark_vertices]
+    eye_y = lm[36:48, 1].mean()
+    for name, trimmed in (("bob02", True), ("bob01", True), ("short01", False), ("ponytail01", False)):
+        p = assets.proxies[name]
+        pos = fit_proxy(p, w, v, 0.0, 1.0)
+        kept = clear_of_eyes(pos, p.tris, lm)
+        assert (len(kept) < len(p.tris)) == trimmed, name
+        # nothing left in front of the eyes between the outer corners
+        c = pos[kept.ravel()]
+        over = ((c[:, 0] > lm[36, 0] + 0.005) & (c[:, 0] < lm[45, 0] - 0.005) & (np.abs(c[:, 1] - eye_y) < 0.01)
+                & (c[:, 2] > lm[36, 2]))
+        assert not over.any(), name
+
+
+def test_the_likeness_window_falls_back_on_the_truth_landmarks():
+    from avatarbooth.likeness.evaluate import LikenessError, c1_window
+
+    blank = np.full((800, 600, 3), 128, np.uint8)
+    with pytest.raises(LikenessError, match="no face"):
+        c1_window(blank)
+    pts = np.stack([np.linspace(250, 350, 68), np.linspace(300, 420, 68)], 1)
+    x0, y0, w, h = c1_window(blank, pts)
+    assert w == h > 120 and x0 < 250 and x0 + w > 350 and y0 < 300 and y0 + h > 420

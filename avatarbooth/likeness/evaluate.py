@@ -62,17 +62,19 @@ def source_photo(name: str, faces_dir: Path | None, notes: str) -> np.ndarray:
     raise LikenessError(f"the source photo {name!r} was not found; pass --faces with the folder given to synth")
 
 
-def c1_window(c1_bgr: np.ndarray) -> tuple[int, int, int, int]:
+def c1_window(c1_bgr: np.ndarray, truth_points: np.ndarray | None = None) -> tuple[int, int, int, int]:
     """A square window (x0, y0, w, h) of the c1 photo round the face (dlib on a quarter-size
-    copy), WINDOW_SCALE × the 68 landmarks' larger extent."""
+    copy), WINDOW_SCALE × the 68 landmarks' larger extent. Where dlib finds no face (hair over
+    part of it), the window is placed on ``truth_points`` (68, 2): the truth's 68 landmark
+    vertices projected into c1; the c1 photo's own readings then show the face as not found."""
     import cv2
 
     f = 0.25
     small = cv2.resize(c1_bgr, None, fx=f, fy=f, interpolation=cv2.INTER_AREA)
     reading = metrics.read_face(small)
-    if reading is None:
+    if reading is None and truth_points is None:
         raise LikenessError("no face found in the capture's c1 photo")
-    pts = reading.landmarks / f
+    pts = np.asarray(truth_points, np.float64) if reading is None else reading.landmarks / f
     lo, hi = pts.min(0), pts.max(0)
     side = int(round(WINDOW_SCALE * max(hi - lo)))
     c = (lo + hi) / 2
@@ -106,7 +108,9 @@ def load_subject(folder: Path, avatars_dir: Path | None, faces_dir: Path | None,
     if s < 1:
         photo = cv2.resize(photo, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
     c1 = cv2.imdecode(np.frombuffer(cap.c1_jpeg, np.uint8), cv2.IMREAD_COLOR)
-    window = c1_window(c1)
+    truth_points = cap.calibration.c1.project(np.asarray(truth["landmarks_3d"], np.float64)) \
+        if truth.get("landmarks_3d") else None
+    window = c1_window(c1, truth_points)
     avatar = None
     if avatars_dir is not None:
         p = avatars_dir / cap.capture_id / f"avatar.{fmt}"

@@ -52,7 +52,8 @@ def cmd_evaluate(args) -> int:
             print(f"{row['capture_id']}: {row['status']} {' '.join(bits)}", flush=True)
 
     try:
-        summary = evaluate_recordings(args.recordings, args.out, args.limit, progress)
+        summary = evaluate_recordings(args.recordings, args.out, args.limit, progress,
+                                      {"helmet": False} if args.no_helmet else None)
     except FileNotFoundError as exc:
         return command_error(f"avatarbooth eval captures: {exc}")
     if args.json:
@@ -196,6 +197,8 @@ def register(subparsers) -> None:
     p.add_argument("recordings", help="a folder of capture folders with truth.json (or one capture folder)")
     p.add_argument("--out", default=None, help="keep the avatars here (default: a temporary folder)")
     p.add_argument("--limit", type=int, default=None, help="at most this many captures")
+    p.add_argument("--no-helmet", action="store_true",
+                   help="export every avatar without the helmet (the bare head with the hair the photo shows)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_evaluate)
 

@@ -206,8 +206,9 @@ def summarize_evaluation(rows: list[dict]) -> dict:
 
 
 def evaluate_recordings(recordings: str | Path, out_dir: str | Path | None = None, limit: int | None = None,
-                        progress=None) -> dict:
-    """Process every capture folder with a truth.json under ``recordings`` and compare."""
+                        progress=None, overrides: dict | None = None) -> dict:
+    """Process every capture folder with a truth.json under ``recordings`` and compare;
+    ``overrides``: the operator's per-capture overrides for every capture (e.g. {"helmet": False})."""
     from avatarbooth.recording import list_captures, read_capture
     from avatarbooth.rig import load_rig
 
@@ -226,7 +227,7 @@ def evaluate_recordings(recordings: str | Path, out_dir: str | Path | None = Non
             Pipeline(Path(out_dir) if out_dir else Path(tmp)) as pipeline:
         for folder in track(folders, "eval captures"):
             cap = read_capture(folder)
-            result = pipeline.run(folder)
+            result = pipeline.run(folder, overrides=overrides)
             row = evaluate_capture(cap, rig, result, rng, pipeline)
             rows.append(row)
             if progress:

@@ -284,3 +284,29 @@ def fit_hair_to_head(proxy: Proxy, baked, skin_normals: np.ndarray, rig, passes:
         if not moved:
             break
     return pos, pushed
+
+
+#: the eyes' box a fringe is trimmed out of: the outer eye corners' span (landmarks 36, 45) grown
+#: by this fraction of it on each side, from the chin (8) up to this far above the brows' top
+#: (17–26, metres), everything in front of the outer eye corners less this depth (metres)
+FRINGE_SIDE_FRACTION = 0.08
+FRINGE_ABOVE_BROWS_M = 0.004
+FRINGE_BEHIND_CORNERS_M = 0.01
+
+
+def clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
+    """The hair's triangles without those in front of the eyes and brows: a fringe trimmed to the
+    brows. MakeHuman's bobs sweep a fringe over one eye, which a photo whose 68 landmarks were
+    all found does not show (the eyes and brows were seen) and which hides an eye from the
+    cameras. verts (n, 3) metres (y up, the face toward +z), tris (T, 3), landmarks (68, 3) of
+    the same head → (T', 3), the triangles with no vertex in the box."""
+    v = np.asarray(verts, np.float64)
+    p = np.asarray(landmarks, np.float64)
+    x0, x1 = sorted((p[36, 0], p[45, 0]))
+    grow = FRINGE_SIDE_FRACTION * (x1 - x0)
+    top = p[17:27, 1].max() + FRINGE_ABOVE_BROWS_M
+    front = min(p[36, 2], p[45, 2]) - FRINGE_BEHIND_CORNERS_M
+    inside = ((v[:, 0] > x0 - grow) & (v[:, 0] < x1 + grow) & (v[:, 1] < top) & (v[:, 1] > p[8, 1])
+              & (v[:, 2] > front))
+    t = np.asarray(tris)
+    return t[~inside[t].any(axis=1)]

@@ -16,7 +16,8 @@ measure see hair on synthetic captures as they do on real ones:
   pushed out of the subject's actual skin by the exporter's code
   (:func:`avatarbooth.rig.hair_fit.fit_hair_to_head`) in the rig's frame, then moved rigidly with
   the head (the subject's head turns and its height change move the head rigidly,
-  :mod:`avatarbooth.synth.subject`);
+  :mod:`avatarbooth.synth.subject`); a fringe over the eyes is trimmed to the brows
+  (:func:`avatarbooth.rig.hair_fit.clear_of_eyes`: the source photo shows both eyes);
 - **colour**: the grey cut-out texture tinted as the exporter tints it
   (:func:`avatarbooth.gltf.hair.tint_factor`) to the hair colour the classifier measured in the
   source photo;
@@ -202,10 +203,11 @@ def make_subject_hair(rig, subject, photo, requested: str, white: np.ndarray) ->
     proxy = assets.proxies[style]
     from scipy.spatial import cKDTree
 
-    from avatarbooth.rig.hair_fit import scalp_rows
+    from avatarbooth.rig.hair_fit import clear_of_eyes, scalp_rows
 
     verts, pushed, _ = fit_subject_hair(rig, subject, proxy)
-    tris = np.asarray(proxy.tris, np.int64)
+    # the source photo shows the eyes and brows (its 68 landmarks were found): no fringe over them
+    tris = clear_of_eyes(verts, np.asarray(proxy.tris, np.int64), subject.verts[rig.landmark_vertices])
     lift, _ = cKDTree(subject.verts[scalp_rows(rig)]).query(verts[tris].mean(1))
     tex = tinted_texture(proxy.png, rgb, assets.texture_mean_linear(style), white)
     return SubjectHair(style, cls, rgb, by, verts, tris, np.asarray(proxy.uv, np.float64), tex, pushed, scores,

@@ -8,7 +8,7 @@ skin) and tints them with the measured colours.
 from __future__ import annotations
 
 from avatarbooth.gltf.hair import DEFAULT_RGB, ProxyMesh, tint_factor
-from avatarbooth.rig.hair_fit import HairAssetError, fit_hair_to_head, fit_proxy, load_hair
+from avatarbooth.rig.hair_fit import HairAssetError, clear_of_eyes, fit_hair_to_head, fit_proxy, load_hair
 
 #: how far above the skin the eyebrows are drawn (metres)
 EYEBROW_LIFT_M = 0.0006
@@ -47,7 +47,8 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
             pos, _ = fit_hair_to_head(p, baked, skin_normals, rig, passes=2, margin_m=EYEBROW_LIFT_M)
         else:   # the eyelashes sit on the lids as bound
             pos = fit_proxy(p, baked.face_weights, baked.body_weights, baked.floor_offset, baked.scale)
-        out.append(ProxyMesh(p.kind, name, pos, p.uv, p.tris, p.png,
+        tris = clear_of_eyes(pos, p.tris, baked.vertices[rig.landmark_vertices]) if p.kind == "hair" else p.tris
+        out.append(ProxyMesh(p.kind, name, pos, p.uv, tris, p.png,
                              tint_factor(rgb, assets.texture_mean_linear(name)), p.anim))
     record = {"drawn": True, "style": style or "none", "chosen_by": "operator" if requested else "photo",
               "hair_class": hair.get("hair_class"), "gender": hair.get("gender"), "hair_rgb": hair.get("hair_rgb"),
