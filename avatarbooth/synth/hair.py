@@ -247,19 +247,28 @@ def composite_hair(camera, roi, hair: SubjectHair, shade: np.ndarray, img: np.nd
     """
     import cv2
 
-    from avatarbooth.render import Z_FAR, rasterize_attributes
+    from avatarbooth.render import Z_FAR, Roi, projected_roi, rasterize_attributes
 
+    # only the hair's own window of the ROI is rasterized
+    box = projected_roi(camera, hair.verts, margin=0.01)
+    x0, y0 = max(roi.x0, box.x0), max(roi.y0, box.y0)
+    x1, y1 = min(roi.x0 + roi.w, box.x0 + box.w), min(roi.y0 + roi.h, box.y0 + box.h)
+    out = img.copy()
+    covered = np.zeros(subject_depth.shape, bool)
+    if x1 <= x0 or y1 <= y0:
+        return out, covered
+    sub = Roi(x0, y0, x1 - x0, y1 - y0)
+    sl = (slice(y0 - roi.y0, y1 - roi.y0), slice(x0 - roi.x0, x1 - roi.x0))
     tex = hair.texture
     th, tw = tex.shape[:2]
     attrs = np.stack([np.clip(hair.uv[:, 0], 0, 1), np.clip(hair.uv[:, 1], 0, 1),
                       np.clip(shade / 2.0, 0, 1)], axis=1)
-    best = subject_depth.copy()
-    out = img.copy()
-    covered = np.zeros(best.shape, bool)
+    best = subject_depth[sl].copy()
+    win, cov = out[sl], covered[sl]          # views: written in place
     for tris in hair_layers(hair):
         # a fresh depth buffer (OpenCV round-trips a given one through its projection, moving it a
         # few micrometres): this layer's nearest card, kept where it is in front of what is drawn
-        a, d = rasterize_attributes(camera, hair.verts, tris, attrs, roi)
+        a, d = rasterize_attributes(camera, hair.verts, tris, attrs, sub)
         drawn = (d < Z_FAR * 0.999) & (d < best)
         if not drawn.any():
             continue
@@ -267,10 +276,9 @@ def composite_hair(camera, roi, hair: SubjectHair, shade: np.ndarray, img: np.nd
         my = a[..., 1] * th - 0.5
         texel = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         take = drawn & (texel[..., 3] >= ALPHA_CUTOFF)
-        colour = texel[..., :3].astype(np.float32) * (2.0 * a[..., 2:3])
-        out[take] = colour[take]
+        win[take] = texel[..., :3][take].astype(np.float32) * (2.0 * a[..., 2][take])[:, None]
         best[take] = d[take]
-        covered |= take
+        cov |= take
     return out, covered
 
 
