@@ -35,7 +35,7 @@ import numpy as np
 from avatarbooth.cameras import Calibration
 from avatarbooth.recording import Capture
 from avatarbooth.render import vertex_normals
-from avatarbooth.synth.eyelids import open_upper_lids
+from avatarbooth.synth.eyelids import lower_upper_lid, open_upper_lids
 from avatarbooth.synth.iris_centre import painted_iris_centres, rims_layout_px
 from avatarbooth.synth.gaze import head_rotation_of, iris_follows_gaze, look, magnify_iris_px, turned_eyeballs
 from avatarbooth.synth.faces import (FacePhoto)
@@ -85,7 +85,9 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
         face_weights = photo_face_weights(rig, photo.points)
         pupils_px = photo_pupils_layout_px(photo, rig)
         residual = lambda w: photo_shape_offsets(rig, w, photo.points, pupils_px)  # noqa: E731
-    subject = make_subject(rig, rng, photo.gender, face_weights=face_weights, face_residual=residual)
+    yaw = None if options.head_turn_deg is None else options.head_turn_deg * (1.0 if index % 2 == 0 else -1.0)
+    subject = make_subject(rig, rng, photo.gender, face_weights=face_weights, face_residual=residual,
+                           head_yaw_deg=yaw)
     t_subject = time.perf_counter()
 
     face_tex, gain = _face_texture(photo, rig)
@@ -111,6 +113,12 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
         verts, lid_verts, lids = open_upper_lids(
             rig, subject.verts, face_verts, subject.pupils, pupils, head_rotation_of(rig, face_verts, subject.verts),
             (calibration.c1, calibration.c2), np.random.default_rng([int(seed), int(index), 3]))
+        if options.droop_lid_mm is not None:
+            # the subject's right upper lid partly closed (after the opening: the lid ends where asked)
+            verts, lid_verts, blink, reached = lower_upper_lid(
+                rig, verts, lid_verts, subject.pupils, pupils, head_rotation_of(rig, face_verts, subject.verts),
+                (calibration.c1, calibration.c2), options.droop_lid_mm, eye=0)
+            lids = dataclasses.replace(lids, mrd1_mm=(reached, lids.mrd1_mm[1]), droop_blink=blink)
         subject = dataclasses.replace(subject, verts=verts)
         # the iris turns with the eyeball; the photo's lids and sclera painted around it stay put
         eye_px = iris_follows_gaze(rig, face_verts, eye_px, turns,
@@ -118,9 +126,9 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     atlas, atlas_px = texture_atlas(rig, face_tex, gain, eye_px)
     tris = np.concatenate(list(subject.triangles.values()))
     normals = vertex_normals(subject.verts, tris)
-    boxes = soft_box_lights(rng)
+    boxes = soft_box_lights(rng, options.side_light)
     shade = soft_box_shading(subject, rig, normals, rng, photo_lit_weight(rig, synthesis_mask(rig, _rig_textures(rig)[1])),
-                             boxes)
+                             boxes=boxes)
     backdrop = np.array([150, 150, 148], np.float32) * (1 + rng.uniform(-0.08, 0.08))
     white = (1 + rng.uniform(-0.03, 0.03, 3)).astype(np.float32)
     atlas_wb = np.clip(atlas.astype(np.float32) * white, 0, 255).astype(np.uint8)
@@ -191,7 +199,7 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
             "dslr_scale": options.dslr_scale,
             "photo_shape": bool(options.photo_shape),
             "subject": subject.params,
-            "render": {**{k: v for k, v in infos.items()}, "depth": dinfo},
+            "render": {**{k: v for k, v in infos.items()}, "depth": dinfo, "side_light": options.side_light},
         },
     }
     capture = Capture(meta, calibration, jpegs["c1"], jpegs["c2"], depth, background, truth)

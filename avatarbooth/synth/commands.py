@@ -11,7 +11,9 @@ from avatarbooth.cli import command_error
 def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = None, dslr_scale: float = 1.0,
                start: int = 0, progress=None, same_station: bool = False, gaze: str = "camera",
                eye_model=None, depth_noise: str = "basic", photo_shape: bool = False,
-               clothing: str = "none", hair: str = "auto", hair_depth: bool = False) -> list[dict]:
+               clothing: str = "none", head_turn_deg: float | None = None,
+               side_light: float = 0.0, droop_lid_mm: float | None = None, hair: str = "auto",
+               hair_depth: bool = False) -> list[dict]:
     """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
@@ -25,7 +27,8 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
     photos = load_face_photos(str(Path(faces).resolve()) if faces else None)
     options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station, gaze=gaze,
                            eye_model=eye_model or EyeModel(), depth_noise=depth_noise,
-                           photo_shape=photo_shape, clothing=clothing, hair=hair, hair_depth=hair_depth)
+                           photo_shape=photo_shape, clothing=clothing, head_turn_deg=head_turn_deg,
+                           side_light=side_light, droop_lid_mm=droop_lid_mm, hair=hair, hair_depth=hair_depth)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -71,6 +74,15 @@ def cmd_synth(args) -> int:
     if hair not in ("auto", NONE, *styles):
         return command_error(f"avatarbooth synth: --hair {args.hair!r}: choose auto, none or a style of assets/rig/hair "
                              f"({', '.join(styles) or 'none built: `avatarbooth rig hair --source DIR`'})", 2)
+    if args.head_turn is not None and not 0.0 <= args.head_turn <= 40.0:
+        print(f"synth: --head-turn must be 0..40 degrees (got {args.head_turn})", file=sys.stderr)
+        return 2
+    if not 0.0 <= args.side_light <= 0.9:
+        print(f"synth: --side-light must be 0..0.9 (got {args.side_light})", file=sys.stderr)
+        return 2
+    if args.droop_lid is not None and not 0.0 <= args.droop_lid <= 3.0:
+        print(f"synth: --droop-lid must be 0..3 mm (got {args.droop_lid})", file=sys.stderr)
+        return 2
     eye_model = EyeModel(eyeball_scale=args.eyeball_scale, iris_scale=args.iris_scale,
                          cornea_bulge_mm=args.cornea_bulge_mm)
 
@@ -82,7 +94,7 @@ def cmd_synth(args) -> int:
     try:
         rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
                           args.same_station, args.gaze, eye_model, args.depth_noise, args.photo_shape,
-                          args.clothing, hair, args.hair_depth)
+                          args.clothing, args.head_turn, args.side_light, args.droop_lid, hair, args.hair_depth)
     except FacePhotoError as exc:
         return command_error(f"avatarbooth synth: {exc}")
     except ModuleNotFoundError as exc:
@@ -139,5 +151,15 @@ def register(subparsers) -> None:
     p.add_argument("--hair-depth", action="store_true",
                    help="the depth map sees the hair too (default: the DSLR photos only; truth.json's height is "
                         "the scalp's top, which hair would hide from the depth sensor)")
+    p.add_argument("--head-turn", type=float, default=None, metavar="DEG",
+                   help="turn every head DEG degrees (0..40), left and right in turn, to test the landmarks "
+                        "on turned heads (`eval landmarks --captures`); default: facing the cameras")
+    p.add_argument("--side-light", type=float, default=0.0, metavar="F",
+                   help="strong side light for `eval landmarks`: a hard light 80° to the subject's left of "
+                        "0.9 F while the soft boxes dim (F 0..0.9; avatarbooth.synth.dslr.soft_box_shading); "
+                        "default 0 (the booth's balanced soft boxes)")
+    p.add_argument("--droop-lid", type=float, default=None, metavar="MM",
+                   help="a partly closed eye: the subject's right upper lid lowered to MM above the pupil "
+                        "(0..3; 0 = on the pupil) for `eval landmarks` and `eval captures`; default: both eyes open")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_synth)

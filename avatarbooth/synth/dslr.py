@@ -19,34 +19,51 @@ JPEG_QUALITY = 92
 
 @dataclass(frozen=True)
 class SoftBoxes:
-    """The four soft boxes of paper §3.1 as two area lights at face height (±45°) plus ambient:
-    directions (2, 3) toward the lights, intensities (2,), ambient."""
+    """The capture's lights: the four soft boxes of paper §3.1 as two area lights at face height
+    (±45°), a side light when asked for, and ambient: directions (L, 3) toward the lights,
+    intensities (L,), ambient, and the side light's strength F (0: none)."""
 
     directions: np.ndarray
     intensities: np.ndarray
     ambient: float
+    side_light: float = 0.0
 
 
-def soft_box_lights(rng: np.random.Generator) -> SoftBoxes:
-    """The capture's soft boxes: intensities 0.45 ± 8 %, ambient 0.36 ± 0.03 (drawn from ``rng``)."""
+def soft_box_lights(rng: np.random.Generator, side_light: float = 0.0) -> SoftBoxes:
+    """The capture's lights: soft-box intensities 0.45 ± 8 %, ambient 0.36 ± 0.03 (drawn from
+    ``rng``). ``side_light`` in [0, 0.9] adds a hard light 80° to the subject's left (a window or
+    a spotlight beside the booth) of ``0.9 side_light`` while the soft boxes and the ambient dim
+    by ``1 - 0.6 side_light`` and ``1 - 0.7 side_light``."""
     lights = np.array([[np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)], [-np.sin(np.pi / 4), 0.1, np.cos(np.pi / 4)]])
     inten = 0.45 * (1 + rng.uniform(-0.08, 0.08, 2))
     ambient = 0.36 + rng.uniform(-0.03, 0.03)
-    return SoftBoxes(lights, inten, float(ambient))
+    if side_light:
+        side = np.radians(80.0)
+        lights = np.vstack([lights, [np.sin(side), 0.1, np.cos(side)]])
+        inten = np.append(inten * (1.0 - 0.6 * side_light), 0.9 * side_light)
+        ambient = ambient * (1.0 - 0.7 * side_light)
+    return SoftBoxes(lights, inten, float(ambient), float(side_light))
 
 
 def soft_box_shading(subject: Subject, rig, normals: np.ndarray, rng: np.random.Generator,
-                     photo_lit: np.ndarray | None = None, boxes: SoftBoxes | None = None) -> np.ndarray:
+                     photo_lit: np.ndarray | None = None, side_light: float = 0.0,
+                     boxes: SoftBoxes | None = None) -> np.ndarray:
     """(V,) Lambert shading by the four soft boxes of paper §3.1 (two each side at ±45°, 50 cm
     from the subject, approximated as two area lights at face height) plus an ambient term;
-    ``boxes`` (:func:`soft_box_lights`) or drawn from ``rng``.
+    ``boxes`` (:func:`soft_box_lights`) or drawn from ``rng`` with ``side_light``.
 
     ``photo_lit`` (V,) in [0, 1] marks the vertices textured by the face photo
     (:func:`photo_lit_weight`): the photo already shows its skin under a studio's soft frontal
     light, so there the shading is the soft boxes' level on a frontal normal (the face is lit
-    once, as a real subject in the booth is), blending into Lambert shading over the mask's feather."""
-    boxes = boxes or soft_box_lights(rng)
+    once, as a real subject in the booth is), blending into Lambert shading over the mask's feather.
+
+    With a side light (:func:`soft_box_lights`) the face photo is shaded by the lights too (its
+    own soft light stays under it): strong side light for the landmarks.
+    """
+    boxes = boxes or soft_box_lights(rng, side_light)
     lights, inten, ambient = boxes.directions, boxes.intensities, boxes.ambient
+    if boxes.side_light:
+        photo_lit = None
     shade = lambert_shading(normals, lights, inten, ambient)
     if photo_lit is None:
         return shade

@@ -35,6 +35,14 @@ class SynthOptions:
             (bald) or a style name of assets/rig/hair.
         hair_depth: the depth map sees the hair too (default: the DSLRs only; truth.json's height
             is the scalp's top).
+        head_turn_deg: every subject's head turned this far (degrees), to the subject's left on
+            even capture indices and to the right on odd ones (a hard view for the landmark
+            detector); None keeps the small random pose of a subject facing the cameras.
+        side_light: 0 (the booth's soft boxes alone) up to 0.9: a hard light beside the subject
+            (:func:`avatarbooth.synth.dslr.soft_box_shading`).
+        droop_lid_mm: the subject's right upper lid lowered until its margin is this far above
+            the pupil, mm (0: on the pupil; :func:`avatarbooth.synth.eyelids.lower_upper_lid`),
+            a partly closed eye; None leaves both eyes open.
     """
 
     dslr_scale: float = 1.0
@@ -50,3 +58,6 @@ class SynthOptions:
     clothing: str = "none"
     hair: str = "auto"
     hair_depth: bool = False
+    head_turn_deg: float | None = None
+    side_light: float = 0.0
+    droop_lid_mm: float | None = None
