@@ -69,7 +69,8 @@ def test_hair_fits_the_subject_head_without_poke_through(rig, astronaut):
     assets = load_hair(rig)
     subject = make_subject(rig, np.random.default_rng(3), "female")
     proxy = assets.proxies["bob01"]
-    verts, pushed, res = fit_subject_hair(rig, subject, proxy)
+    verts, kept, pushed, res = fit_subject_hair(rig, subject, proxy)
+    assert 0 < len(kept) < len(proxy.tris)          # bob01's fringe trimmed
     # the head moved rigidly (head turn, height): the rigid move fits it to a few micrometres
     assert res < 2e-5
     tris = np.concatenate([subject.triangles["body"], subject.triangles["head"]])

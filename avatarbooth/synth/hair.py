@@ -147,16 +147,17 @@ def rigid_transform(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.nd
     return R, t, res
 
 
-def fit_subject_hair(rig, subject, proxy) -> tuple[np.ndarray, int, float]:
-    """A hair style on a synthetic subject: (verts (n, 3) float64 station metres, vertices pushed
-    out of the skin, RMS of the head's rigid move in metres).
+def fit_subject_hair(rig, subject, proxy) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """A hair style on a synthetic subject: (verts (n, 3) float64 station metres, the triangles
+    kept (T', 3), vertices pushed out of the skin, RMS of the head's rigid move in metres).
 
     The style is evaluated with the subject's face and body weights and pushed out of the
-    subject's skin (face offsets included) in the rig's frame, by the exporter's fit; the head's
-    rotation and the height change are rigid above the chin, so the same rigid move (fitted on the
-    head vertices there) carries the hair onto the subject."""
+    subject's skin (face offsets included) in the rig's frame, by the exporter's fit, and a fringe
+    over the eyes is trimmed to the brows there (the head facing +z: the source photo shows both
+    eyes); the head's rotation and the height change are rigid above the chin, so the same rigid
+    move (fitted on the head vertices there) carries the hair onto the subject."""
     from avatarbooth.render import vertex_normals
-    from avatarbooth.rig.hair_fit import fit_hair_to_head
+    from avatarbooth.rig.hair_fit import clear_of_eyes, fit_hair_to_head
 
     from .subject import metric_head_weight
 
@@ -170,7 +171,8 @@ def fit_subject_hair(rig, subject, proxy) -> tuple[np.ndarray, int, float]:
     normals = vertex_normals(U, tris)
     pos, pushed = fit_hair_to_head(proxy, _RigFrameHead(U.astype(np.float32), subject.face_weights,
                                                         subject.body_weights), normals, rig)
-    return np.asarray(pos, np.float64) @ R.T + t, pushed, res
+    kept = clear_of_eyes(pos, np.asarray(proxy.tris, np.int64), U[rig.landmark_vertices])
+    return np.asarray(pos, np.float64) @ R.T + t, kept, pushed, res
 
 
 def tinted_texture(png: bytes, rgb, texture_mean_linear: float, white: np.ndarray) -> np.ndarray:
@@ -203,11 +205,9 @@ def make_subject_hair(rig, subject, photo, requested: str, white: np.ndarray) ->
     proxy = assets.proxies[style]
     from scipy.spatial import cKDTree
 
-    from avatarbooth.rig.hair_fit import clear_of_eyes, scalp_rows
+    from avatarbooth.rig.hair_fit import scalp_rows
 
-    verts, pushed, _ = fit_subject_hair(rig, subject, proxy)
-    # the source photo shows the eyes and brows (its 68 landmarks were found): no fringe over them
-    tris = clear_of_eyes(verts, np.asarray(proxy.tris, np.int64), subject.verts[rig.landmark_vertices])
+    verts, tris, pushed, _ = fit_subject_hair(rig, subject, proxy)
     lift, _ = cKDTree(subject.verts[scalp_rows(rig)]).query(verts[tris].mean(1))
     tex = tinted_texture(proxy.png, rgb, assets.texture_mean_linear(style), white)
     return SubjectHair(style, cls, rgb, by, verts, tris, np.asarray(proxy.uv, np.float64), tex, pushed, scores,
