@@ -52,7 +52,8 @@ def cmd_evaluate(args) -> int:
             print(f"{row['capture_id']}: {row['status']} {' '.join(bits)}", flush=True)
 
     try:
-        summary = evaluate_recordings(args.recordings, args.out, args.limit, progress)
+        summary = evaluate_recordings(args.recordings, args.out, args.limit, progress,
+                                      {"helmet": False} if args.no_helmet else None)
     except FileNotFoundError as exc:
         return command_error(f"avatarbooth eval captures: {exc}")
     if args.json:
@@ -72,7 +73,11 @@ def cmd_evaluate(args) -> int:
             print(f"    vs eyeball centres {s['ipd_mm_vs_eyeball_centres']} (an older recording's eyeball-centre truth)")
         print(f"  face weights RMSE {s['face_weights_rmse']} end to end (target <= 0.15); "
               f"{s['face_weights_rmse_1px']} from 1 px landmarks (target <= 0.05)")
-        print(f"  gender accuracy  {s['gender_accuracy']}")
+        print(f"  gender accuracy  {s['gender_accuracy']} ({s['gender_correct']})")
+        if s["hair_class_accuracy"] is not None:
+            print(f"  hair class       {s['hair_class_accuracy']} ({s['hair_class_correct']}; truth->read "
+                  f"{s['hair_class_confusions'] or 'none wrong'})")
+            print(f"  hair colour ΔE00 {s['hair_colour_de00']}")
         print(f"  reprojection px  {s['reprojection_px']}")
         print(f"  landmark NME     {s['landmark_nme']}   (target mean <= 0.05)")
         for f in s["failed"]:
@@ -196,6 +201,8 @@ def register(subparsers) -> None:
     p.add_argument("recordings", help="a folder of capture folders with truth.json (or one capture folder)")
     p.add_argument("--out", default=None, help="keep the avatars here (default: a temporary folder)")
     p.add_argument("--limit", type=int, default=None, help="at most this many captures")
+    p.add_argument("--no-helmet", action="store_true",
+                   help="export every avatar without the helmet (the bare head with the hair the photo shows)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_evaluate)
 

@@ -12,7 +12,8 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
                start: int = 0, progress=None, same_station: bool = False, gaze: str = "camera",
                eye_model=None, depth_noise: str = "basic", photo_shape: bool = False,
                clothing: str = "none", head_turn_deg: float | None = None,
-               side_light: float = 0.0, droop_lid_mm: float | None = None) -> list[dict]:
+               side_light: float = 0.0, droop_lid_mm: float | None = None, hair: str = "auto",
+               hair_depth: bool = False) -> list[dict]:
     """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
@@ -27,7 +28,7 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
     options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station, gaze=gaze,
                            eye_model=eye_model or EyeModel(), depth_noise=depth_noise,
                            photo_shape=photo_shape, clothing=clothing, head_turn_deg=head_turn_deg,
-                           side_light=side_light, droop_lid_mm=droop_lid_mm)
+                           side_light=side_light, droop_lid_mm=droop_lid_mm, hair=hair, hair_depth=hair_depth)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -42,7 +43,7 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
         t = capture.truth
         row = {"folder": str(folder), "capture_id": capture.capture_id, "subject": capture.subject,
                "height_m": t["height_m"], "ipd_mm": t["ipd_mm"], "gender": t["gender"],
-               "face_photo": t["extras"]["face_photo"], "timings_ms": {k: round(v, 1) for k, v in timings.items()}}
+               "face_photo": t["extras"]["face_photo"], "hair": t["hair"]["style"], "timings_ms": {k: round(v, 1) for k, v in timings.items()}}
         rows.append(row)
         if progress:
             progress(row)
@@ -66,6 +67,13 @@ def cmd_synth(args) -> int:
               f"--cornea-bulge-mm 0..3 (got {args.eyeball_scale}, {args.iris_scale}, {args.cornea_bulge_mm})",
               file=sys.stderr)
         return 2
+    from avatarbooth.rig.hair_fit import NONE, style_names
+
+    hair = str(args.hair).strip().lower()
+    styles = style_names()
+    if hair not in ("auto", NONE, *styles):
+        return command_error(f"avatarbooth synth: --hair {args.hair!r}: choose auto, none or a style of assets/rig/hair "
+                             f"({', '.join(styles) or 'none built: `avatarbooth rig hair --source DIR`'})", 2)
     if args.head_turn is not None and not 0.0 <= args.head_turn <= 40.0:
         print(f"synth: --head-turn must be 0..40 degrees (got {args.head_turn})", file=sys.stderr)
         return 2
@@ -81,12 +89,12 @@ def cmd_synth(args) -> int:
     def progress(row):
         if not args.json:
             print(f"{row['capture_id']}  {row['gender']:6s} height {row['height_m']:.3f} m  IPD {row['ipd_mm']:.1f} mm"
-                  f"  face {row['face_photo']}  {row['timings_ms']['total_ms'] / 1000:.1f} s", flush=True)
+                  f"  face {row['face_photo']}  hair {row['hair']}  {row['timings_ms']['total_ms'] / 1000:.1f} s", flush=True)
 
     try:
         rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
                           args.same_station, args.gaze, eye_model, args.depth_noise, args.photo_shape,
-                          args.clothing, args.head_turn, args.side_light, args.droop_lid)
+                          args.clothing, args.head_turn, args.side_light, args.droop_lid, hair, args.hair_depth)
     except FacePhotoError as exc:
         return command_error(f"avatarbooth synth: {exc}")
     except ModuleNotFoundError as exc:
@@ -136,6 +144,13 @@ def register(subparsers) -> None:
     p.add_argument("--clothing", choices=("none", "loose"), default="none",
                    help="loose: the depth map sees a loose shirt over the trunk (1-3 cm of ease, hanging from the "
                         "chest; avatarbooth.synth.clothing); truth.json keeps the body's own torso widths")
+    p.add_argument("--hair", default="auto",
+                   help="the subjects' hair: auto (the default: the style the station's classifier reads in each "
+                        "source photo, tinted to the colour measured there), none (bald) or a style of "
+                        "assets/rig/hair (short04, short01, short03, bob02, bob01, ponytail01, long01, braid01)")
+    p.add_argument("--hair-depth", action="store_true",
+                   help="the depth map sees the hair too (default: the DSLR photos only; truth.json's height is "
+                        "the scalp's top, which hair would hide from the depth sensor)")
     p.add_argument("--head-turn", type=float, default=None, metavar="DEG",
                    help="turn every head DEG degrees (0..40), left and right in turn, to test the landmarks "
                         "on turned heads (`eval landmarks --captures`); default: facing the cameras")

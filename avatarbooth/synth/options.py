@@ -31,6 +31,10 @@ class SynthOptions:
             of uniformly random face weights, so the rendered subject looks like the person.
         clothing: "none" (fitted clothes: the depth sees the body) or "loose" (a loose shirt
             over the trunk in the depth map, :mod:`avatarbooth.synth.clothing`).
+        hair: "auto" (the style the source photo shows, :mod:`avatarbooth.synth.hair`), "none"
+            (bald) or a style name of assets/rig/hair.
+        hair_depth: the depth map sees the hair too (default: the DSLRs only; truth.json's height
+            is the scalp's top).
         head_turn_deg: every subject's head turned this far (degrees), to the subject's left on
             even capture indices and to the right on odd ones (a hard view for the landmark
             detector); None keeps the small random pose of a subject facing the cameras.
@@ -52,6 +56,8 @@ class SynthOptions:
     eye_model: EyeModel = EyeModel()
     photo_shape: bool = False
     clothing: str = "none"
+    hair: str = "auto"
+    hair_depth: bool = False
     head_turn_deg: float | None = None
     side_light: float = 0.0
     droop_lid_mm: float | None = None
