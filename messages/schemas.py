@@ -165,12 +165,22 @@ def describe_schema(cls: type[Message]) -> dict:
 
 
 class TraceEntry(msgspec.Struct, kw_only=True, array_like=True):
-    """One stage's visit: the node, its replica, when it received its inputs and how long it took."""
+    """One stage's visit: the node, its replica, when it received its inputs and how long it took.
+
+    The three times before ``started_at`` split the wait between the producer and the work
+    (``avatarbooth bench``'s per-stage breakdown): ``input_at`` the newest input's envelope
+    ``created_at`` (its producer finished), ``ready_at`` the bus held every input (a join
+    complete), ``sent_at`` the bus sent the work item to this replica. 0 where not known (a
+    trace made in one process, or by an older station; trailing fields, so old traces decode).
+    """
 
     stage: str
     replica: int = 0
     started_at: float = 0.0   # epoch seconds when process() began
     ms: float = 0.0           # wall time of process(), milliseconds
+    input_at: float = 0.0     # epoch seconds: the newest input was made (its envelope's created_at)
+    ready_at: float = 0.0     # epoch seconds: the bus held all inputs, the item queued
+    sent_at: float = 0.0      # epoch seconds: the bus sent the item to this replica
 
 
 class Envelope(msgspec.Struct, kw_only=True):

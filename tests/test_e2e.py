@@ -119,12 +119,28 @@ def test_process_rejects_a_folder_that_is_not_a_capture(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_bench_through_the_launched_station(capture_dir):
-    """Latency and a short throughput window through launch/replay.yaml (slow: starts the station)."""
+def test_bench_through_the_launched_station(capture_dir, tmp_path):
+    """Latency, a burst of two, a short throughput window through launch/replay.yaml, where the
+    time went and a profile per process (slow: starts the station)."""
     from avatarbooth.pipeline.station import measure_station
+    from avatarbooth.runtime.breakdown import SEGMENTS
 
-    res = measure_station(capture_dir.parent, 1, seconds=8, latency_count=2, backlog=3, drain_s=120)
+    res = measure_station(capture_dir.parent, 1, seconds=8, latency_count=2, backlog=3, drain_s=120, in_flight=(2,),
+                          profile=tmp_path / "prof")
     assert res["error"] == "" and res["exit_code"] == 0
     assert res["latency_ms"]["n"] >= 1 and res["latency_ms"]["p50"] > 0
     assert res["submitted"] >= 3 and res["lost"] == 0 and res["failed"] == 0
     assert res["per_min"] is None or res["per_min"] > 0
+    assert res["in_flight"]["2"]["preview_ms"]["n"] == 2 and res["in_flight"]["2"]["latency_ms"]["n"] == 2
+    # every segment measured through the real bus, none negative (the clocks are one host's)
+    b = res["breakdown"]["backlog_3"]
+    assert b["n"] >= 3 and b["path_stages"][0] == "coordinator" and b["path_stages"][-1] == "exporter"
+    assert "landmark_detector" in b["path_stages"]
+    for stage, segs in b["stages"].items():
+        for k, v in segs.items():
+            assert stage == "coordinator" or v["p50"] is not None, (stage, k)
+            assert v["p50"] is None or v["p50"] >= -1.0, (stage, k, v)
+    assert all(b["path"][k]["p50"] >= -1.0 for k in SEGMENTS) and b["admission"]["p50"] >= 0
+    procs = res["profiles"]["processes"]
+    assert {"bus", "landmark_detector-0", "exporter-0"} <= set(procs), sorted(procs)
+    assert procs["landmark_detector-0"]["calls"] >= 5 and procs["landmark_detector-0"]["top"]

@@ -123,6 +123,24 @@ def test_join_delivers_one_bundle_in_input_order_and_ignores_duplicates(bus_fact
     assert exp.nothing()
 
 
+def test_work_header_says_when_the_join_was_complete_and_when_it_was_sent(bus_factory):
+    eps, bus = bus_factory()
+    exp = Client(eps, "exporter", ["FaceShape", "FaceTexture"])
+    src = Client(eps)
+    t0 = time.time()
+    assert src.put(FaceTexture(png=b"png"), "c1") == P.ACK
+    time.sleep(0.05)
+    t1 = time.time()
+    assert src.put(shape(), "c1") == P.ACK
+    wid, msgs, header = exp.work()
+    parts, ready_at, sent_at = P.parse_work_header(json.dumps(header).encode(), sum(header["parts"]))
+    assert parts == header["parts"]
+    assert t1 <= ready_at <= sent_at <= time.time()     # ready when the second input came, not the first
+    assert msgs[1][0].created_at >= t0
+    exp.done(wid)
+    assert P.parse_work_header(b'{"parts": [2]}', 2) == ([2], 0.0, 0.0)   # an older bus: no times
+
+
 def test_fan_out_to_every_consuming_group_and_one_replica_each(bus_factory):
     eps, bus = bus_factory()
     a1, a2 = Client(eps, "face", ["FaceShape"]), Client(eps, "face", ["FaceShape"])

@@ -11,6 +11,14 @@ the ratio A/B, and the landmark stage's parts.
 
     python tools/bench_ab.py --a ../main --b . CAPTURES [--rounds 3] [--json OUT]
 
+With ``--station`` it compares the launched station instead (``launch/replay.yaml``, one process
+per node, the bus between them): per round, each checkout launches its station in turn (A B,
+then B A, ...) for a latency run (one capture at a time), a burst of ``--burst`` captures
+requested at once and a short backlog; printed per checkout: capture-to-avatar p50/p95, the
+landmarks preview p50/p95 (one in flight and in the burst), throughput and the load average.
+
+    python tools/bench_ab.py --station --a ../main --b . CAPTURES [--rounds 3] [--seconds 20]
+
 Each checkout needs its own ``.venv`` (``bash tools/setup.sh``). Timings are printed, never
 asserted.
 """
@@ -57,6 +65,57 @@ def worker() -> None:
                               "landmark_parts_ms": parts, "load": os.getloadavg()[0]}), flush=True)
 
 
+STATION_RUN = """
+import json, sys
+from avatarbooth.pipeline import station as S
+caps, seconds, burst, latency = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+kw = {"in_flight": (burst,)} if "in_flight" in S.measure_station.__code__.co_varnames else {}
+res = S.measure_station(caps, 1, seconds=seconds, latency_count=latency, backlog=burst, drain_s=300, **kw)
+if not kw:   # an older checkout: its backlog rows are the burst's stand-in
+    res["in_flight"] = {}
+print("RESULT " + json.dumps(res, default=str))
+"""
+
+
+def station_main(args, trees) -> int:
+    """``--station``: the launched stations of both checkouts, alternately (see the docstring)."""
+    import os
+
+    runs: dict[str, list] = {k: [] for k in trees}
+    for n in range(args.rounds):
+        for key in (("A", "B") if n % 2 == 0 else ("B", "A")):
+            load0 = os.getloadavg()[0]
+            proc = subprocess.run([str(trees[key] / ".venv" / "bin" / "python"), "-c", STATION_RUN, args.captures,
+                                   str(args.seconds), str(args.burst), str(args.latency)],
+                                  cwd=trees[key], capture_output=True, text=True, timeout=1800)
+            line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+            if proc.returncode or not line:
+                print(f"bench_ab: the station of {trees[key]} failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
+                return 1
+            res = json.loads(line[-1][len("RESULT "):])
+            res["load"] = [round(load0, 1), round(os.getloadavg()[0], 1)]
+            runs[key].append(res)
+            lat, pv = res["latency_ms"], res["preview_ms"]["one_in_flight"]
+            burst = (res.get("in_flight") or {}).get(str(args.burst)) or {}
+            print(f"round {n + 1} {key}: latency p50 {lat['p50']} p95 {lat['p95']} ms, preview p50 {pv['p50']} ms, "
+                  f"burst of {args.burst} preview p50 {(burst.get('preview_ms') or {}).get('p50')} p95 "
+                  f"{(burst.get('preview_ms') or {}).get('p95')} ms, {res['per_min']}/min, load {res['load']}", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"trees": {k: str(v) for k, v in trees.items()}, "runs": runs}, default=str))
+    print(f"A = {trees['A']}, B = {trees['B']}: {args.rounds} station launches each, alternating")
+    for key, rs in runs.items():
+        def med(get):
+            vals = [v for v in (get(r) for r in rs) if v is not None]
+            return percentile(vals, 50)
+        print(f"  {key}: median over launches: latency p50 {med(lambda r: r['latency_ms']['p50'])} "
+              f"p95 {med(lambda r: r['latency_ms']['p95'])} ms; preview one in flight p50 "
+              f"{med(lambda r: r['preview_ms']['one_in_flight']['p50'])} ms, burst of {args.burst} p50 "
+              f"{med(lambda r: ((r.get('in_flight') or {}).get(str(args.burst)) or {}).get('preview_ms', {}).get('p50'))} "
+              f"ms; throughput {med(lambda r: r['per_min'])}/min; peak PSS {med(lambda r: r['peak_pss_mb_station'])} MB; "
+              f"load {min(x for r in rs for x in r['load'])}-{max(x for r in rs for x in r['load'])}")
+    return 0
+
+
 def percentile(values, q):
     import numpy as np
 
@@ -70,12 +129,18 @@ def main() -> int:
     ap.add_argument("--b", required=True, help="checkout B (e.g. a branch), with its .venv")
     ap.add_argument("--rounds", type=int, default=3, help="passes over the captures (default 3)")
     ap.add_argument("--json", default=None, help="also write every run's figures here")
+    ap.add_argument("--station", action="store_true", help="compare the launched stations, not the in-process pipelines")
+    ap.add_argument("--seconds", type=float, default=20.0, help="--station: the backlog's window per launch (default 20)")
+    ap.add_argument("--burst", type=int, default=8, help="--station: captures requested at once (default 8)")
+    ap.add_argument("--latency", type=int, default=6, help="--station: captures one at a time per launch (default 6)")
     args = ap.parse_args()
     caps = sorted(str(p.resolve()) for p in Path(args.captures).iterdir() if (p / "capture.json").is_file())
     if not caps:
         print(f"bench_ab: {args.captures} holds no capture folders; make some with `avatarbooth synth`", file=sys.stderr)
         return 2
     trees = {"A": Path(args.a).resolve(), "B": Path(args.b).resolve()}
+    if args.station:
+        return station_main(args, trees)
     procs = {}
     for key, tree in trees.items():
         py = tree / ".venv" / "bin" / "python"

@@ -86,7 +86,7 @@ def cmd_bench(args) -> int:
     from .compare import CpuHog
 
     with CpuHog() if args.load else contextlib.nullcontext():
-        if args.compare or args.profile:
+        if args.compare:
             return _bench_compare(args)
         return _bench(args)
 
@@ -109,6 +109,8 @@ def _bench_compare(args) -> int:
 def _bench(args) -> int:
     from .bench import (BUDGET_THROUGHPUT_PER_MIN, BUDGETS_MS, PAPER_TABLE1_S, bench_in_process, perf_target_rows,
                         table1_rows)
+    from avatarbooth.runtime.breakdown import format_breakdown
+
     from .station import bench_station
 
     def progress(res):
@@ -123,7 +125,8 @@ def _bench(args) -> int:
         station = {"latency_ms": None, "throughput_per_min": {"1": None, "2": None},
                    "not_measured": ["station latency and throughput: skipped (--no-station)"]}
     else:
-        station = bench_station(args.recordings, args.seconds, backlog=args.backlog)
+        station = bench_station(args.recordings, args.seconds, replicas=args.replicas, backlog=args.backlog,
+                                in_flight=args.in_flight, profile=args.profile)
     not_measured = list(station.get("not_measured", []))
     processing = dict(local["processing_ms"], source="in_process")
     if station.get("latency_ms") and station["latency_ms"].get("p50") is not None:
@@ -156,11 +159,24 @@ def _bench(args) -> int:
     print(f"sequential in-process throughput: {doc['in_process']['sequential_throughput_per_min']} /min")
     print(f"station throughput per min (landmark replicas): {doc['throughput_per_min']} (budget >= 100)")
     for r, run in (doc["station"].get("runs") or {}).items():
+        if run and run.get("load_avg_1min"):
+            print(f"station run with {r} landmark replica(s): the machine's 1-min load average {run['load_avg_1min']['start']} "
+                  f"at its start, {run['load_avg_1min']['end']} at its end" + (" (with the --load CPU hog)" if args.load else ""))
         if run and run.get("peak_rss_mb_station") is not None:
             print(f"peak memory of the whole station, {r} landmark replica(s): RSS summed over its processes "
                   f"{run['peak_rss_mb_station']:.0f} MB, PSS summed {run.get('peak_pss_mb_station') or 0:.0f} MB "
                   "(budget <= 1536); per node RSS: " + ", ".join(
                       f"{k} {v:.0f}" for k, v in sorted((run.get("peak_rss_mb_per_node") or {}).items())))
+        for key, summary in ((run or {}).get("breakdown") or {}).items():
+            for line in format_breakdown(summary, f"where the time goes, {r} landmark replica(s), {key.replace('_', ' ')}"):
+                print(line)
+        for n, burst in ((run or {}).get("in_flight") or {}).items():
+            pv, lt = burst["preview_ms"], burst["latency_ms"]
+            print(f"{n:>2s} requested at once, {r} landmark replica(s): preview ms p50 {pv['p50']} p95 {pv['p95']}, "
+                  f"capture-to-avatar ms p50 {lt['p50']} p95 {lt['p95']} (n {lt['n']}, failed {lt['failed']})")
+        for name, prof in (((run or {}).get("profiles") or {}).get("processes") or {}).items():
+            print(f"  profile {name} ({prof['calls']} calls, {prof['seconds']} s): "
+                  + "; ".join(f"{t['function']} {t['self_ms']} ms" for t in prof["top"]))
         if run and run.get("preview_ms"):
             print(f"landmarks preview ms (photos in -> preview written), {r} landmark replica(s): "
                   + "; ".join(f"{k} p50 {v['p50']} p95 {v['p95']} (n {v['n']})" for k, v in run["preview_ms"].items()))
@@ -173,6 +189,19 @@ def _bench(args) -> int:
     for m in not_measured:
         print(f"not measured: {m}")
     return 0
+
+
+def _replica_counts(text: str) -> tuple[int, ...]:
+    """``--replicas`` / ``--in-flight``: comma-separated counts of at least 1."""
+    import argparse
+
+    try:
+        counts = tuple(int(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        counts = ()
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: give counts of at least 1, comma-separated (e.g. 1,2)")
+    return counts
 
 
 def register(subparsers) -> None:
@@ -202,13 +231,19 @@ def register(subparsers) -> None:
     p.add_argument("--limit", type=int, default=None, help="at most this many captures")
     p.add_argument("--seconds", type=float, default=60.0, help="throughput window through the station (default 60)")
     p.add_argument("--no-station", action="store_true", help="only the in-process part")
+    p.add_argument("--replicas", type=_replica_counts, default=(1, 2), metavar="N[,N...]",
+                   help="landmark replica counts to launch the station with, one run each (default 1,2)")
+    p.add_argument("--in-flight", type=_replica_counts, default=(), metavar="N[,N...]",
+                   help="after the latency run, each many captures requested at once: the preview and latency "
+                        "with that many subjects in flight (e.g. 1,2,4,8,16)")
     p.add_argument("--backlog", type=int, default=16,
                    help="captures kept in flight through the station for the throughput (default 16)")
     p.add_argument("--compare", action="store_true",
                    help="the landmark detector's naive full decode and its decode for the purpose, interleaved on "
                         "the same captures: per stage p50/p95, peak RSS and the ratio")
     p.add_argument("--profile", metavar="DIR", default=None,
-                   help="with --compare: one pyinstrument profile per stage and path into DIR")
+                   help="one pyinstrument profile per stage into DIR: with --compare per stage and decode path, "
+                        "else per process of the launched station (each node replica's work items, the bus's loop)")
     p.add_argument("--load", action="store_true", help="keep one core busy with a CPU hog during the bench")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=cmd_bench)

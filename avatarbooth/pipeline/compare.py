@@ -24,6 +24,7 @@ from pathlib import Path
 
 
 from .bench import percentile
+from avatarbooth.runtime.profiling import top_costs
 
 PATHS = ("full", "purpose")
 LANDMARK_NODE = "landmark_detector"
@@ -144,25 +145,6 @@ class StageProfiles:
             stem.with_suffix(".html").write_text(prof.output_html())
             tops[f"{name}-{path}"] = top_costs(prof.last_session)
         return tops
-
-
-def top_costs(session, n: int = 3) -> list[dict]:
-    """The ``n`` functions with the most self time in a pyinstrument session (ms, share)."""
-    own: dict[str, float] = {}
-    root = session.root_frame()
-    if root is None:
-        return []
-    stack = [root]
-    while stack:
-        f = stack.pop()
-        stack.extend(f.children)
-        if f.function.startswith("["):   # pyinstrument's synthetic [self]/[await] frames: the parent's own time
-            continue
-        key = f"{f.function} ({Path(f.file_path or '?').name}:{f.line_no})"
-        own[key] = own.get(key, 0.0) + f.time - sum(c.time for c in f.children if not c.function.startswith("["))
-    total = max(root.time, 1e-9)
-    best = sorted(own.items(), key=lambda kv: -kv[1])[:n]
-    return [{"function": k, "self_ms": round(1000 * v, 1), "share": round(v / total, 3)} for k, v in best]
 
 
 def compare_paths(recordings, repeats: int = 3, warmup: int = 1, limit: int | None = None,

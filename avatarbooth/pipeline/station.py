@@ -6,11 +6,14 @@ kept ``backlog`` deep for ``seconds`` (sustained throughput), once per landmark 
 """
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from pathlib import Path
 
 from .bench import percentile
+from avatarbooth.runtime.breakdown import breakdown_summary
+from avatarbooth.runtime.profiling import ENV as PROFILE_ENV, read_tops
 from .inprocess import LAUNCH
 from avatarbooth.progress import track
 
@@ -31,9 +34,15 @@ class _Driver:
     """The ``until`` callback of ``run_station``: latency one capture at a time, then a backlog
     replayed under new capture ids for ``seconds`` (kept ``backlog`` deep), then the drain."""
 
-    def __init__(self, station, folders, latency_count: int, seconds: float, backlog: int, drain_s: float):
+    def __init__(self, station, folders, latency_count: int, seconds: float, backlog: int, drain_s: float,
+                 in_flight=()):
         self.station, self.folders = station, folders
         self.latency_count, self.seconds, self.backlog, self.drain_s = latency_count, seconds, backlog, drain_s
+        #: burst sizes: after the latency phase, each many captures requested at once (the preview
+        #: of each, with that many subjects in flight), one burst finished before the next
+        self.in_flight = list(in_flight)
+        self.bursts: dict[int, list[dict]] = {}
+        self.burst: tuple[int, list[str], float] | None = None
         self.client = None
         self.phase = "latency"
         self.n = 0
@@ -65,7 +74,7 @@ class _Driver:
             if self.phase == "latency":
                 if self.current is None:
                     if len(self.latency) >= self.latency_count:
-                        self.phase, self.t0 = "throughput", now
+                        self.phase, self.t0 = ("bursts" if self.in_flight else "throughput"), now
                         return None
                     self.current = (self.submit("lat"), now)
                     return None
@@ -75,6 +84,22 @@ class _Driver:
                     self.current = None
                 elif now - self.current[1] > self.station.capture_deadline_s + 30:
                     self.error = f"capture {self.current[0]} not terminal after {now - self.current[1]:.0f} s"
+                    return 1
+                return None
+            if self.phase == "bursts":
+                if self.burst is None:
+                    n = self.in_flight.pop(0)
+                    self.burst = (n, [self.submit(f"b{n}-") for _ in range(n)], now)
+                    return None
+                n, ids, t_b = self.burst
+                rows = self.rows(ids)
+                if len(rows) == len(ids) and all(r["state"] in ("exported", "failed") for r in rows):
+                    self.bursts[n] = rows
+                    self.burst = None
+                    if not self.in_flight:
+                        self.phase, self.t0 = "throughput", now
+                elif now - t_b > self.station.capture_deadline_s + 30:
+                    self.error = f"a burst of {n} captures not terminal after {now - t_b:.0f} s"
                     return 1
                 return None
             open_ids = [r["capture_id"] for r in self.rows(self.submitted) if r["state"] not in ("exported", "failed")]
@@ -176,7 +201,7 @@ def _preview_summary(rows: list[dict], skip_first: bool = False) -> dict:
     ms = []
     for r in rows:
         ends = {}
-        for stage, _replica, started, dur in r.get("trace") or []:
+        for stage, _replica, started, dur, *_bus_times in r.get("trace") or []:
             if stage in ("dslr_trigger", "landmark_detector"):
                 ends[stage] = max(ends.get(stage, 0.0), started + dur / 1000.0)
         if len(ends) == 2:
@@ -187,9 +212,13 @@ def _preview_summary(rows: list[dict], skip_first: bool = False) -> dict:
 
 
 def measure_station(recordings: str | Path, landmark_replicas: int, seconds: float = 60.0, latency_count: int = 6,
-                    backlog: int = 16, drain_s: float = 180.0) -> dict:
-    """Latency (one capture at a time) and sustained throughput (a backlog for ``seconds``)
-    through ``launch/replay.yaml`` with ``landmark_replicas`` landmark detectors (DESIGN Budgets).
+                    backlog: int = 16, drain_s: float = 180.0, in_flight=(), profile: str | Path | None = None) -> dict:
+    """Latency (one capture at a time), the preview and latency with each of ``in_flight``
+    captures requested at once, and sustained throughput (a backlog for ``seconds``) through
+    ``launch/replay.yaml`` with ``landmark_replicas`` landmark detectors (DESIGN Budgets).
+
+    ``profile``: a folder for one pyinstrument profile per node replica and the bus (their top
+    three costs under "profiles").
 
     Throughput counts captures exported in the window [first export of the backlog,
     +``seconds``]; "lost" are submitted captures that never reached a terminal state.
@@ -202,9 +231,16 @@ def measure_station(recordings: str | Path, landmark_replicas: int, seconds: flo
         raise FileNotFoundError(f"{recordings}: no capture folders")
     with tempfile.TemporaryDirectory(prefix="avatarbooth-station-") as tmp:
         station = _launch_station(Path(recordings), landmark_replicas, Path(tmp))
-        driver = _Driver(station, folders, latency_count, seconds, backlog, drain_s)
-        with StationRss() as rss:
-            code = run_station(station, until=driver, quiet=True)
+        driver = _Driver(station, folders, latency_count, seconds, backlog, drain_s, in_flight)
+        load_start = os.getloadavg()[0]
+        prof_dir = Path(profile) / f"station-{landmark_replicas}-replicas" if profile else None
+        if prof_dir is not None:      # every process the launcher starts inherits it
+            os.environ[PROFILE_ENV] = str(prof_dir.resolve())
+        try:
+            with StationRss() as rss:
+                code = run_station(station, until=driver, quiet=True)
+        finally:
+            os.environ.pop(PROFILE_ENV, None)
         # the station is stopped now; the catalogue outlives it: read the backlog's rows from the store
         from avatarbooth.store import CaptureStore
 
@@ -213,6 +249,7 @@ def measure_station(recordings: str | Path, landmark_replicas: int, seconds: flo
             tp_rows = [store.catalogue.get(cid) for cid in driver.submitted]
         finally:
             store.close()
+    load_end = os.getloadavg()[0]
     tp_rows = [r for r in tp_rows if r is not None]
     done = sorted(r["finished_at"] for r in tp_rows if r["state"] == "exported" and r.get("finished_at"))
     per_min = None
@@ -227,9 +264,15 @@ def measure_station(recordings: str | Path, landmark_replicas: int, seconds: flo
     return {
         "landmark_replicas": landmark_replicas,
         "exit_code": code, "error": driver.error,
+        "load_avg_1min": {"start": round(load_start, 2), "end": round(load_end, 2)},
         "latency_ms": _latency_summary(driver.latency),
+        "breakdown": {"one_in_flight": breakdown_summary(driver.latency[1:]),
+                      f"backlog_{backlog}": breakdown_summary(tp_rows)},
         "preview_ms": {"one_in_flight": _preview_summary(driver.latency, skip_first=True),
                        f"backlog_{backlog}": _preview_summary(tp_rows)},
+        "in_flight": {str(n): {"preview_ms": _preview_summary(rows), "latency_ms": _latency_summary(rows, skip_first=False),
+                               "breakdown": breakdown_summary(rows)} for n, rows in driver.bursts.items()},
+        "profiles": {"dir": str(prof_dir), "processes": read_tops(prof_dir)} if prof_dir else None,
         "per_min": per_min, "window_s": round(window, 1) if window else None,
         "peak_rss_mb_station": rss.peak_mb, "peak_pss_mb_station": rss.peak_pss_mb,
         "peak_rss_mb_per_node": rss.per_node_mb,
@@ -241,14 +284,15 @@ def measure_station(recordings: str | Path, landmark_replicas: int, seconds: flo
 
 
 def bench_station(recordings: str | Path, seconds: float, replicas=(1, 2), latency_count: int = 6,
-                  backlog: int = 16) -> dict:
+                  backlog: int = 16, in_flight=(), profile: str | Path | None = None) -> dict:
     """Latency and throughput through the launched station (``launch/replay.yaml``), one launch
     per landmark replica count. Returns what was measured and, under "not_measured", what could
     not be and why."""
     out: dict = {"not_measured": [], "runs": {}}
     for r in track(replicas, "bench station (replicas)"):
         try:
-            res = measure_station(recordings, r, seconds, latency_count, backlog=backlog)
+            res = measure_station(recordings, r, seconds, latency_count, backlog=backlog, in_flight=in_flight,
+                                  profile=profile)
         except Exception as exc:  # noqa: BLE001 - report, do not hide
             out["runs"][str(r)] = None
             out["not_measured"].append(f"station with {r} landmark replica(s): {type(exc).__name__}: {exc}")

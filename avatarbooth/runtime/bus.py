@@ -417,12 +417,19 @@ def main(argv=None) -> int:
               liveness=spec.get("liveness", 3), join_deadline_s=spec.get("join_deadline_s", 30.0),
               max_attempts=spec.get("max_attempts", 3), groups=spec.get("groups"), curve=spec.get("curve"),
               journal=spec.get("journal"))
+    from .profiling import from_environment
+
+    profile = from_environment("bus", idle=("poll",), interval=0.005)
+    if profile is not None:   # profile mode: the whole loop (its top costs leave out the idle poll)
+        bus.serve = profile.wrap(bus.serve)
     life.serving()
     Lifecycle.signal_ready(spec.get("ready_fd"))
     try:
         bus.serve(life.stop)
     finally:
         bus.close()
+        if profile is not None:
+            profile.write()
     return 0
 
 

@@ -169,7 +169,7 @@ def trace_report(row: dict) -> dict:
     t0 = entries[0][2]
     stages = []
     prev_end = t0
-    for stage, replica, started, ms in entries:
+    for stage, replica, started, ms, *_bus_times in entries:
         if stage == "done":
             continue
         stages.append({"stage": stage, "replica": replica, "start_ms": round((started - t0) * 1e3, 2), "ms": round(ms, 2),

@@ -15,7 +15,7 @@ Work socket: every node has one DEALER connected to the bus's ROUTER. Frames (af
 | ``ACK`` seq | the message is stored (and will be delivered to every consuming group) |
 | ``BUSY`` seq | the bus's byte budget is full: send the same message again later (backpressure) |
 | ``NACK`` seq reason | the message is malformed; ``reason`` names the problem (not retried) |
-| ``WORK`` work_id json(parts) *messages | one work item: one message, or a joined bundle (parts = frame counts) |
+| ``WORK`` work_id json(parts, ready_at, sent_at) *messages | one work item: one message, or a joined bundle (parts = frame counts; when it was ready and sent, epoch s) |
 
 Heartbeat socket (a second DEALER, driven by a thread, so liveness never waits behind 10 MB
 frames): ``HB`` worker_key json(stats) -> ``HB`` ``ok``|``unknown`` (unknown = register again).
@@ -88,15 +88,19 @@ def parse_hello(frame: bytes) -> dict:
     return info
 
 
-def parse_work_header(frame: bytes, n_frames: int) -> list[int]:
-    """A WORK item's JSON header -> the frame count of each part; they must add up to ``n_frames``."""
+def parse_work_header(frame: bytes, n_frames: int) -> tuple[list[int], float, float]:
+    """A WORK item's JSON header -> (the frame count of each part, which must add up to
+    ``n_frames``; ``ready_at`` and ``sent_at``: epoch seconds when the bus held all the item's
+    inputs and when it sent it, 0.0 where absent — the queue wait is their difference)."""
     header = _json_frame(frame, "WORK header")
     parts = header.get("parts") if isinstance(header, dict) else None
     if not isinstance(parts, list) or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 2 for c in parts):
         raise ProtocolError("WORK header.parts must be a list of frame counts (at least 2 each)")
     if sum(parts) != n_frames:
         raise ProtocolError(f"WORK header.parts adds up to {sum(parts)} frames, the item has {n_frames}")
-    return parts
+    times = [header.get(k, 0.0) for k in ("ready_at", "sent_at")]
+    times = [float(t) if isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t) else 0.0 for t in times]
+    return parts, times[0], times[1]
 
 
 def parse_stats(frame: bytes) -> dict:

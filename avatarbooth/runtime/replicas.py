@@ -122,7 +122,8 @@ class Replicas:
                         self.release(item)
                         sent = True
                         break
-                    header = json.dumps({"parts": [len(s.frames) for s in item.parts], "attempt": item.attempts}).encode()
+                    header = json.dumps({"parts": [len(s.frames) for s in item.parts], "attempt": item.attempts,
+                                         "ready_at": item.ready_at, "sent_at": time.time()}).encode()
                     frames = [P.WORK, item.id, header]
                     for s in item.parts:
                         frames.extend(s.frames)

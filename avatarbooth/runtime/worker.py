@@ -211,7 +211,7 @@ class Runtime:
     def handle_work(self, frames) -> None:
         work_id = frames[1].bytes
         try:
-            counts = P.parse_work_header(frames[2].bytes, len(frames) - 3)
+            counts, ready_at, sent_at = P.parse_work_header(frames[2].bytes, len(frames) - 3)
         except P.ProtocolError as exc:
             self.logger(f"malformed WORK frame from the bus ({exc}); ignored", level="error")
             return
@@ -256,7 +256,9 @@ class Runtime:
             outputs, ok = call_process(self.node, inputs, ctx)
             self.stats["processed" if ok else "failed"] += 1
         ms = (time.time() - t0) * 1e3
-        trace = trace + [TraceEntry(stage=self.node.name, replica=self.replica, started_at=t0, ms=ms)]
+        input_at = max((e.created_at for e in envelopes.values()), default=0.0)
+        trace = trace + [TraceEntry(stage=self.node.name, replica=self.replica, started_at=t0, ms=ms,
+                                    input_at=input_at, ready_at=ready_at, sent_at=sent_at)]
         for out in outputs:
             self.publish(out, capture_id, run_id=run_id, overrides=overrides, trace=trace, work_id=work_id, k=next(k_counter))
         self.work.send_multipart([P.DONE, work_id])
@@ -347,6 +349,11 @@ def main(argv=None) -> int:
         fail(f"{spec.get('name') or spec['node']}: setup failed: {type(exc).__name__}: {exc}", 3)
         return 3
     rt = Runtime(node, spec, life)
+    from .profiling import from_environment
+
+    profile = from_environment(f"{node.name}-{rt.replica}")
+    if profile is not None:   # profile mode: each work item, from its decode to its outputs' ACKs
+        rt.handle_work = profile.wrap(rt.handle_work)
     life.serving()
     try:
         rt.serve()
@@ -357,6 +364,8 @@ def main(argv=None) -> int:
             node.teardown()
         finally:
             rt.close()
+            if profile is not None:
+                profile.write()
     return 0
 
 

@@ -206,15 +206,21 @@ class Coordinator(Node):
             except BusBusy:     # still full: try again next tick
                 break
             self.unsent.popleft()
-        while (self.waiting and sum(1 for c in self.live.values() if c["triggered"]) < self.max_in_flight
-               and not self.disk_problem()):
-            if self.trigger(self.waiting.popleft()) is False:
-                break
+        self.admit()
         for cid, c in list(self.live.items()):
             if c["triggered"] and now > c["deadline"]:
                 self.finish(cid, "failed", stage=NEXT_STAGE.get(c["state"], c["state"]),
                             reason=f"not finished within {self.deadline_s:.0f} s (last state: {c['state']}); "
                                    f"check `avatarbooth bus nodes` for a stopped stage, then reprocess")
+
+    def admit(self):
+        """Admission control: trigger waiting captures while fewer than ``max_in_flight`` run.
+        Called as soon as a capture is requested or one ends (not only on the 0.1 s tick, which
+        would add up to 100 ms to every capture's latency)."""
+        while (self.waiting and sum(1 for c in self.live.values() if c["triggered"]) < self.max_in_flight
+               and not self.disk_problem()):
+            if self.trigger(self.waiting.popleft()) is False:
+                break
 
     # ------------------------------------------------------------------ control requests
     def on_ctl(self, sock):
@@ -236,6 +242,8 @@ class Coordinator(Node):
             except Exception as exc:  # noqa: BLE001 — a bad request must not kill the coordinator
                 rep = {"error": f"{type(exc).__name__}: {exc}"}
             sock.send_multipart([ident, b"", json.dumps(rep, default=str).encode()])
+            if self.waiting and self.rt is not None:   # a capture requested (or reprocessed): trigger it now
+                self.admit()
 
     def handle(self, req: dict) -> dict:
         cmd = req.get("cmd")
@@ -470,7 +478,8 @@ class Coordinator(Node):
             self.waiting.remove(cid)
         fields = dict(state=state, stage=stage, reason=reason, qa=c["qa"], warnings=c["warnings"], finished_at=time.time())
         if trace is not None:
-            fields["trace"] = [[e.stage, e.replica, e.started_at, e.ms] for e in trace.trace] + [["done", 0, trace.created_at, 0.0]]
+            fields["trace"] = ([[e.stage, e.replica, e.started_at, e.ms, e.input_at, e.ready_at, e.sent_at] for e in trace.trace]
+                               + [["done", 0, trace.created_at, 0.0]])
         self.store.catalogue.update(cid, **fields)
         self.finished[cid] = state
         while len(self.finished) > 10_000:
@@ -478,6 +487,8 @@ class Coordinator(Node):
         c["state"] = state
         self.status(cid, c, stage=stage, reason=reason, files=files or {})
         self.log(f"capture {cid} {state}" + (f" at {stage}: {reason}" if reason else ""), level="info" if state == "exported" else "warning")
+        if self.waiting and self.rt is not None:   # a slot is free: the next capture in line goes now
+            self.admit()
 
     def status(self, cid, c=None, stage="", reason="", files=None):
         c = c or self.live.get(cid)
