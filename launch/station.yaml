@@ -96,5 +96,6 @@ nodes:
     module: avatarbooth.nodes.room.node:Room
     params:
       out: ${out}                # the exporter's folder: every AvatarReady is pushed to the open pages
+      nice: 10                   # its copy of each avatar for the room yields the cores to the captures' stages
       port: 8770                 # open http://127.0.0.1:8770/ (a headset on the LAN: allow_remote: true + the printed token)
       allow_remote: false

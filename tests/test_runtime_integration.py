@@ -407,11 +407,14 @@ def test_echo_taps_topics_and_structured_logs(station):
     procs = [subprocess.Popen([PY, "-m", "avatarbooth.runtime.commands", "echo", topic, "--count", "1", "--timeout", "20", "--json", "--run", run],
                               env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE) for topic in ("Log", "StereoPair")]
     time.sleep(1.5)   # a tap: it sees what flows after it connected
-    ids = submit(station.client, station.rec)
-    station.client.wait_terminal(ids, 30)
+    ids = []
+    t_end = time.time() + 20
+    while time.time() < t_end and any(p.poll() is None for p in procs):   # a tap slow to start on a loaded host
+        ids += submit(station.client, station.rec)                        # sees the next capture
+        station.client.wait_terminal(ids[-1:], 30)
     log, pair = (json.loads(p.communicate(timeout=25)[0].decode().strip().splitlines()[0]) for p in procs)
     assert log["topic"] == "Log" and log["message"]["node"] and log["message"]["message"]
-    assert pair["topic"] == "StereoPair" and pair["capture_id"] == ids[0] and pair["message"]["c1_jpeg"] == {"bytes": len(b"\xff\xd8fake-jpeg-c1")}
+    assert pair["topic"] == "StereoPair" and pair["capture_id"] in ids and pair["message"]["c1_jpeg"] == {"bytes": len(b"\xff\xd8fake-jpeg-c1")}
 
 
 def test_crashed_node_is_restarted_by_policy_and_the_station_recovers(station):

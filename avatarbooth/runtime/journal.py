@@ -130,7 +130,12 @@ class Journal:
         self.appended = 0                # records appended ...
         self.synced = 0                  # ... and how many of them are known to be on disk
         self.synced_at = 0.0
+        #: one long-lived fsync thread (starting a thread per fsync made the bus's loop wait for
+        #: each new thread to be scheduled); ``sync_want``: the record count it is syncing up to
         self.sync_thread: threading.Thread | None = None
+        self.sync_cv = threading.Condition()
+        self.sync_want: int | None = None
+        self.sync_closing = False
         self.sync_error: JournalError | None = None
         #: segment number -> ({run key: bytes of its records}, {message record id: bytes of its records})
         self.contents: dict[int, tuple[dict, dict]] = {}
@@ -293,18 +298,47 @@ class Journal:
         self.synced_at = time.time()
 
     def start_sync(self) -> None:
-        """``fsync`` in a thread what was appended so far (the caller keeps serving meanwhile);
-        :meth:`syncing` says when it is done, :meth:`take_sync_error` whether it failed."""
+        """``fsync`` in the journal's fsync thread what was appended so far (the caller keeps
+        serving meanwhile); :meth:`syncing` says when it is done, :meth:`take_sync_error`
+        whether it failed."""
         self.wait_sync()
-        if self.dirty:
-            self.sync_thread = threading.Thread(target=self._fsync, args=(self.appended,), name="journal-fsync", daemon=True)
+        if not self.dirty:
+            return
+        if self.sync_thread is None:
+            self.sync_closing = False
+            self.sync_thread = threading.Thread(target=self._sync_loop, name="journal-fsync", daemon=True)
             self.sync_thread.start()
+        with self.sync_cv:
+            self.sync_want = self.appended
+            self.sync_cv.notify_all()
+
+    def _sync_loop(self) -> None:
+        while True:
+            with self.sync_cv:
+                while self.sync_want is None and not self.sync_closing:
+                    self.sync_cv.wait()
+                if self.sync_want is None:
+                    return
+                upto = self.sync_want
+            self._fsync(upto)
+            with self.sync_cv:
+                self.sync_want = None
+                self.sync_cv.notify_all()
 
     def syncing(self) -> bool:
-        return self.sync_thread is not None and self.sync_thread.is_alive()
+        return self.sync_want is not None
 
     def wait_sync(self) -> None:
+        with self.sync_cv:
+            while self.sync_want is not None:
+                self.sync_cv.wait()
+
+    def stop_sync_thread(self) -> None:
+        self.wait_sync()
         if self.sync_thread is not None:
+            with self.sync_cv:
+                self.sync_closing = True
+                self.sync_cv.notify_all()
             self.sync_thread.join()
             self.sync_thread = None
 
@@ -372,6 +406,7 @@ class Journal:
         self.contents.pop(n, None)
 
     def close(self) -> None:
+        self.stop_sync_thread()
         if self.fd is not None:
             try:
                 self.sync()

@@ -80,6 +80,8 @@ class Runtime:
         self.work.connect(spec["endpoints"]["work"])
         self.seq = itertools.count(1)
         self.backlog: collections.deque = collections.deque()
+        #: PUTs sent with ``wait_ack=False``, by seq: [frames, work_id, sent at, resend at (after a BUSY), schema]
+        self.unacked: dict[bytes, list] = {}
         self.rehello = threading.Event()
         self.stats = {"state": "starting", "processed": 0, "failed": 0, "busy_s": 0.0, "node": node.name,
                       "replica": self.replica, "pid": os.getpid()}
@@ -137,13 +139,19 @@ class Runtime:
 
     # ------------------------------------------------------------------ sending
     def publish(self, msg: Message, capture_id: str, *, run_id: str = "", overrides=None, trace=None,
-                work_id: bytes = b"", k: int | None = None, wait_busy: bool = True) -> None:
+                work_id: bytes = b"", k: int | None = None, wait_busy: bool = True, wait_ack: bool = True) -> None:
         """PUT one message and wait for its ACK; BUSY -> wait and resend (backpressure), or raise
-        :class:`BusBusy` when ``wait_busy`` is False."""
+        :class:`BusBusy` when ``wait_busy`` is False. ``wait_ack=False`` (a node's status reports,
+        which nothing waits for): send and return; the ACK is taken when it comes, and the PUT is
+        sent again after a BUSY or when no ACK came within ``ack_timeout_s`` (see :meth:`resend_unacked`)."""
         env = make_envelope(msg, capture_id, producer=self.node.name, run_id=run_id, trace=trace, overrides=overrides)
         frames = encode(msg, env)
         n = next(self.seq)
         seq = f"{k if k is not None else 'x'}:{n}".encode()
+        if not wait_ack:
+            self.work.send_multipart([P.PUT, seq, work_id, *frames], copy=False)
+            self.unacked[seq] = [frames, work_id, time.time(), 0.0, msg.schema]
+            return
         delay = 0.02
         t_busy = None
         while True:
@@ -157,6 +165,8 @@ class Runtime:
                     cmd = fr[0].bytes
                     if cmd in (P.ACK, P.BUSY, P.NACK) and len(fr) > 1 and fr[1].bytes == seq:
                         reply = cmd, fr
+                    elif cmd in (P.ACK, P.BUSY, P.NACK):
+                        self.settle(cmd, fr)
                     elif cmd == P.WORK:
                         self.backlog.append(fr)
                 elif bus_was_known and self.rehello.is_set():
@@ -183,6 +193,34 @@ class Runtime:
             if self.life.stop.wait(delay):
                 raise InterruptedError("stopping while the bus was full; the item will be redelivered")
             delay = min(delay * 2, 0.5)
+
+    def settle(self, cmd: bytes, fr) -> None:
+        """The bus's reply to a PUT sent without waiting: ACK -> done, BUSY -> send again in
+        0.1 s, NACK -> logged (the message was malformed; nothing to resend)."""
+        seq = fr[1].bytes if len(fr) > 1 else b""
+        entry = self.unacked.get(seq)
+        if entry is None:
+            if cmd == P.NACK:
+                self.logger(f"bus: {fr[-1].bytes.decode(errors='replace')}", level="warning")
+            return
+        if cmd == P.ACK:
+            del self.unacked[seq]
+        elif cmd == P.BUSY:
+            entry[3] = time.time() + 0.1
+        else:
+            del self.unacked[seq]
+            self.logger(f"the bus refused {entry[4]}: {fr[-1].bytes.decode(errors='replace')}", level="error")
+
+    def resend_unacked(self, everything: bool = False) -> None:
+        """PUTs sent without waiting whose BUSY wait is over, or with no answer within
+        ``ack_timeout_s`` (``everything``: all of them, to a bus restarted since); the bus
+        deduplicates a PUT it already stored."""
+        now = time.time()
+        for seq, entry in list(self.unacked.items()):
+            frames, work_id, sent, retry_at, _schema = entry
+            if everything or (retry_at and now >= retry_at) or (not retry_at and now - sent > self.ack_timeout_s):
+                self.work.send_multipart([P.PUT, seq, work_id, *frames], copy=False)
+                entry[2], entry[3] = now, 0.0
 
     def telemetry(self, msg: Message, capture_id: str = "") -> None:
         env = make_envelope(msg, capture_id, producer=self.node.name)
@@ -281,6 +319,7 @@ class Runtime:
         while not self.life.stop.is_set():
             if self.rehello.is_set():
                 self.hello()
+                self.resend_unacked(everything=True)
             if self.backlog:
                 frames = self.backlog.popleft()
                 events = {}
@@ -294,8 +333,8 @@ class Runtime:
                     cmd = frames[0].bytes
                     if cmd == P.WORK and len(frames) >= 3:
                         self.handle_work(frames)
-                    elif cmd == P.NACK:
-                        self.logger(f"bus: {frames[-1].bytes.decode(errors='replace')}", level="warning")
+                    elif cmd in (P.ACK, P.BUSY, P.NACK):
+                        self.settle(cmd, frames)
                 for sock, handler in handlers.items():
                     if sock in events:
                         handler(sock)
@@ -303,6 +342,8 @@ class Runtime:
                 if now - last_tick >= 0.1:
                     last_tick = now
                     self.node.tick()
+                    if self.unacked:
+                        self.resend_unacked()
             except InterruptedError as exc:
                 self.logger(str(exc), level="warning")
                 break

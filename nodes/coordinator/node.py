@@ -494,12 +494,10 @@ class Coordinator(Node):
         c = c or self.live.get(cid)
         if c is None or self.rt is None:
             return
-        from avatarbooth.runtime.worker import BusBusy
-
         msg = CaptureStatus(state=c["state"], subject=c["subject"], stage=stage, reason=reason, qa=c["qa"],
                             warnings=c["warnings"], files=files or {})
-        try:   # never block: a full bus (or a full journal folder) must not stop the control endpoint
-            self.rt.publish(msg, cid, run_id=c["run_id"], overrides=c["overrides"], wait_busy=False)
-        except BusBusy:
-            if msg.state in TERMINAL_STATES:    # the bus drops the run on this one: send it later
-                self.unsent.append((msg, cid, c["run_id"], c["overrides"]))
+        # never block: a full bus (or a full journal folder) must not stop the control endpoint, nor
+        # the fsync before the bus's ACK delay the next capture; the runtime sends it again after a
+        # BUSY or a lost ACK, and a terminal one lost with this process is announced again at its
+        # restart (resume_or_fail_unfinished)
+        self.rt.publish(msg, cid, run_id=c["run_id"], overrides=c["overrides"], wait_ack=False)
