@@ -329,8 +329,10 @@ class Launcher:
                     pass
 
 
-def run_station(station: Station, *, until=None, quiet: bool = False, poll_s: float = 0.1) -> int:
-    """Start, supervise until SIGINT/SIGTERM (or until ``until(launcher)`` returns a code), stop."""
+def run_station(station: Station, *, until=None, quiet: bool = False, poll_s: float = 0.1,
+                stop_grace_s: float = 3.0) -> int:
+    """Start, supervise until SIGINT/SIGTERM (or until ``until(launcher)`` returns a code), stop
+    (SIGKILL to what still runs ``stop_grace_s`` after SIGTERM)."""
     launcher = Launcher(station, quiet=quiet)
     stop = {"flag": False}
 
@@ -359,7 +361,7 @@ def run_station(station: Station, *, until=None, quiet: bool = False, poll_s: fl
             else:
                 code = 130 if until is not None else 0
     finally:
-        launcher.stop()
+        launcher.stop(grace_s=stop_grace_s)
         for s, h in old.items():
             signal.signal(s, h)
     return code

@@ -189,6 +189,29 @@ def test_unacked_work_is_redelivered_when_a_replica_leaves_or_stops_beating(bus_
     assert bus.groups["slow"].redelivered == 1
 
 
+def test_free_brings_the_next_item_and_a_freed_item_is_still_redelivered(bus_factory):
+    eps, bus = bus_factory(heartbeat_s=0.1)
+    w1 = Client(eps, "fit", ["FaceShape"])             # window 1
+    src = Client(eps)
+    src.put(shape(), "c1")
+    src.put(shape(), "c2")
+    wid1, msgs, _ = w1.work()
+    assert msgs[0][0].capture_id == "c1" and w1.nothing(0.3)     # one at a time
+    w1.sock.send_multipart([P.FREE, wid1])              # processed, its outputs not yet ACKed
+    wid2, msgs, _ = w1.work()
+    assert msgs[0][0].capture_id == "c2"
+    w1.sock.close(0)                                    # dies before DONE of either
+    w2 = Client(eps, "fit", ["FaceShape"])
+    got = []
+    for _ in range(2):                                  # both come again, the freed one too
+        wid, msgs, hdr = w2.work(timeout=3.0)
+        got.append(msgs[0][0].capture_id)
+        assert hdr["attempt"] == 1
+        w2.done(wid)
+    assert sorted(got) == ["c1", "c2"] and w2.nothing(0.3)
+    assert bus.groups["fit"].redelivered == 2
+
+
 def test_an_item_that_kills_every_replica_fails_its_capture(bus_factory):
     # groups declared up front, as the launcher does from the launch file
     eps, bus = bus_factory(max_attempts=2, groups=[{"name": "fragile", "inputs": ["FaceShape"]}])

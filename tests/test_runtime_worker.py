@@ -82,6 +82,9 @@ def expect_output_then_done(work, ident, wid):
     f = work.recv_multipart()
     assert f[1] == P.PUT and f[3] == wid
     env, msg = decode(f[4:])
+    assert work.poll(5000)        # processed, the output sent: the next item may come ...
+    assert work.recv_multipart()[1:] == [P.FREE, wid]
+    assert not work.poll(200)     # ... but it is not done before its output is ACKed
     work.send_multipart([ident, P.ACK, f[2]])
     assert work.poll(5000)
     done = work.recv_multipart()

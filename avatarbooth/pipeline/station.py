@@ -238,7 +238,8 @@ def measure_station(recordings: str | Path, landmark_replicas: int, seconds: flo
             os.environ[PROFILE_ENV] = str(prof_dir.resolve())
         try:
             with StationRss() as rss:
-                code = run_station(station, until=driver, quiet=True)
+                # profile mode: each process writes its profile as it stops, which takes a while
+                code = run_station(station, until=driver, quiet=True, stop_grace_s=60.0 if prof_dir else 3.0)
         finally:
             os.environ.pop(PROFILE_ENV, None)
         # the station is stopped now; the catalogue outlives it: read the backlog's rows from the store

@@ -12,7 +12,8 @@ dispatch and redelivery in ``replicas.py``, the journal side in ``durable.py``):
   stay stateless; a join that is not complete within its deadline fails the capture.
 - Within a group, a work item goes to one ready replica with credit (``window`` items in flight
   per replica, 1 by default). The replica sends DONE only after ``process`` finished and all its
-  outputs were ACKed. When a replica's heartbeats stop (``liveness`` intervals) or it says BYE,
+  outputs were ACKed; it says FREE as soon as ``process`` is over and its outputs are sent, so
+  its next item comes while their records are fsync'd (the item stays in flight until DONE). When a replica's heartbeats stop (``liveness`` intervals) or it says BYE,
   its in-flight items are redelivered, first in line; an item that killed ``max_attempts``
   replicas fails its capture instead of killing more.
 - Idempotency: one work item per (group, run) for join groups, outputs deduplicated per
@@ -372,6 +373,10 @@ class Bus(Replicas, Durable, Introspection):
             self.on_put(key, f[2:])
         elif cmd == P.DONE and len(f) > 2:
             self.on_done(key, f[2].bytes)
+        elif cmd == P.FREE and len(f) > 2:
+            item = w.inflight.get(f[2].bytes) if w is not None else None
+            if item is not None:
+                item.freed = True
         elif cmd == P.HELLO and len(f) > 2:
             try:
                 info = P.parse_hello(f[2].bytes)
@@ -427,9 +432,9 @@ def main(argv=None) -> int:
     try:
         bus.serve(life.stop)
     finally:
-        bus.close()
-        if profile is not None:
+        if profile is not None:   # first: the launcher's stop grace is short
             profile.write()
+        bus.close()
     return 0
 
 

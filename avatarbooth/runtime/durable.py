@@ -51,7 +51,7 @@ class Stored:
 
 
 class Item:
-    __slots__ = ("id", "group", "parts", "attempts", "worker", "sent_at", "run_key", "capture_id", "ready_at")
+    __slots__ = ("id", "group", "parts", "attempts", "worker", "sent_at", "run_key", "capture_id", "ready_at", "freed")
 
     def __init__(self, group, parts, key):
         # named by its idempotency key, so the item rebuilt from the journal after a crash has the
@@ -65,6 +65,7 @@ class Item:
         self.run_key = parts[0].run_key
         self.capture_id = parts[0].env.capture_id
         self.ready_at = time.time()   # all its inputs held: queued from now (the trace's queue wait)
+        self.freed = False            # its replica said FREE: processed, waiting for its outputs' ACKs
 
 
 class Durable:

@@ -6,6 +6,7 @@ Work socket: every node has one DEALER connected to the bus's ROUTER. Frames (af
 |---|---|
 | ``HELLO`` json | register: {node, group, replica, pid, inputs, join, window, join_deadline_s} |
 | ``PUT`` seq work_id *message | store this message (``work_id`` = the work item it derives from, or empty) |
+| ``FREE`` work_id | the work item's ``process`` is over and its outputs are sent, not yet ACKed: send this replica its next item (the item stays in flight, redelivered if the replica dies) |
 | ``DONE`` work_id | the work item is finished and all its outputs were ACKed: forget it |
 | ``BYE`` | clean disconnect: requeue anything still in flight now |
 
@@ -33,8 +34,8 @@ import os
 import tempfile
 from pathlib import Path
 
-HELLO, WELCOME, PUT, ACK, BUSY, NACK, DONE, WORK, BYE, HB, TEL = (
-    b"HELLO", b"WELCOME", b"PUT", b"ACK", b"BUSY", b"NACK", b"DONE", b"WORK", b"BYE", b"HB", b"TEL")
+HELLO, WELCOME, PUT, ACK, BUSY, NACK, DONE, WORK, BYE, HB, TEL, FREE = (
+    b"HELLO", b"WELCOME", b"PUT", b"ACK", b"BUSY", b"NACK", b"DONE", b"WORK", b"BYE", b"HB", b"TEL", b"FREE")
 
 ENDPOINT_NAMES = ("work", "hb", "ctl", "pub", "coordinator")
 

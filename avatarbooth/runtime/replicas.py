@@ -1,5 +1,6 @@
 """The bus's replica groups (DESIGN.md Messages rule 4): each group is the replicas of one node;
-a work item goes to one ready replica with credit (``window`` items in flight), round robin; a
+a work item goes to one ready replica with credit (``window`` items in flight and not yet FREE:
+processed, their outputs only waiting for ACKs), round robin; a
 replica whose heartbeats stop or that says BYE is dropped and its in-flight items are redelivered
 first in line, and an item that stopped ``max_attempts`` replicas fails its capture instead.
 
@@ -45,6 +46,11 @@ class Worker:
         self.inflight: dict[bytes, Item] = {}
         self.last_seen = time.time()
         self.stats: dict = {}
+
+    def busy(self) -> int:
+        """Items in flight that count against the credit: sent and not yet FREE (an item whose
+        outputs only wait for their ACKs does not keep the replica from its next one)."""
+        return sum(1 for it in self.inflight.values() if not it.freed)
 
 
 class Replicas:
@@ -115,7 +121,7 @@ class Replicas:
                 for i in range(n):
                     key = g.workers[(g.rr + i) % n]
                     w = self.workers.get(key)
-                    if w is None or len(w.inflight) >= w.window:
+                    if w is None or w.busy() >= w.window:
                         continue
                     item = g.queue.popleft()
                     if item.id in self.done_items:
@@ -128,7 +134,7 @@ class Replicas:
                     for s in item.parts:
                         frames.extend(s.frames)
                     if self._send(key, frames):
-                        item.worker, item.sent_at = key, time.time()
+                        item.worker, item.sent_at, item.freed = key, time.time(), False
                         w.inflight[item.id] = item
                         g.rr = (g.rr + i + 1) % n
                     else:

@@ -82,6 +82,8 @@ class Runtime:
         self.backlog: collections.deque = collections.deque()
         #: PUTs sent with ``wait_ack=False``, by seq: [frames, work_id, sent at, resend at (after a BUSY), schema]
         self.unacked: dict[bytes, list] = {}
+        #: work id -> seqs of its outputs not yet ACKed (its DONE waits for them)
+        self.undone: dict[bytes, set] = {}
         self.rehello = threading.Event()
         self.stats = {"state": "starting", "processed": 0, "failed": 0, "busy_s": 0.0, "node": node.name,
                       "replica": self.replica, "pid": os.getpid()}
@@ -139,11 +141,12 @@ class Runtime:
 
     # ------------------------------------------------------------------ sending
     def publish(self, msg: Message, capture_id: str, *, run_id: str = "", overrides=None, trace=None,
-                work_id: bytes = b"", k: int | None = None, wait_busy: bool = True, wait_ack: bool = True) -> None:
+                work_id: bytes = b"", k: int | None = None, wait_busy: bool = True, wait_ack: bool = True) -> bytes | None:
         """PUT one message and wait for its ACK; BUSY -> wait and resend (backpressure), or raise
         :class:`BusBusy` when ``wait_busy`` is False. ``wait_ack=False`` (a node's status reports,
         which nothing waits for): send and return; the ACK is taken when it comes, and the PUT is
-        sent again after a BUSY or when no ACK came within ``ack_timeout_s`` (see :meth:`resend_unacked`)."""
+        sent again after a BUSY or when no ACK came within ``ack_timeout_s`` (see :meth:`resend_unacked`);
+        returns its seq."""
         env = make_envelope(msg, capture_id, producer=self.node.name, run_id=run_id, trace=trace, overrides=overrides)
         frames = encode(msg, env)
         n = next(self.seq)
@@ -151,7 +154,7 @@ class Runtime:
         if not wait_ack:
             self.work.send_multipart([P.PUT, seq, work_id, *frames], copy=False)
             self.unacked[seq] = [frames, work_id, time.time(), 0.0, msg.schema]
-            return
+            return seq
         delay = 0.02
         t_busy = None
         while True:
@@ -196,20 +199,27 @@ class Runtime:
 
     def settle(self, cmd: bytes, fr) -> None:
         """The bus's reply to a PUT sent without waiting: ACK -> done, BUSY -> send again in
-        0.1 s, NACK -> logged (the message was malformed; nothing to resend)."""
+        0.1 s, NACK -> logged (the message was malformed; nothing to resend). A work item whose
+        last output this settles is DONE."""
         seq = fr[1].bytes if len(fr) > 1 else b""
         entry = self.unacked.get(seq)
         if entry is None:
             if cmd == P.NACK:
                 self.logger(f"bus: {fr[-1].bytes.decode(errors='replace')}", level="warning")
             return
-        if cmd == P.ACK:
-            del self.unacked[seq]
-        elif cmd == P.BUSY:
+        if cmd == P.BUSY:
             entry[3] = time.time() + 0.1
-        else:
-            del self.unacked[seq]
+            return
+        del self.unacked[seq]
+        if cmd == P.NACK:   # the bus failed the capture with the reason (a StageError) if it could name it
             self.logger(f"the bus refused {entry[4]}: {fr[-1].bytes.decode(errors='replace')}", level="error")
+        work_id = entry[1]
+        waiting = self.undone.get(work_id)
+        if waiting is not None:
+            waiting.discard(seq)
+            if not waiting:       # every output of the item is stored: it is done
+                del self.undone[work_id]
+                self.work.send_multipart([P.DONE, work_id])
 
     def resend_unacked(self, everything: bool = False) -> None:
         """PUTs sent without waiting whose BUSY wait is over, or with no answer within
@@ -297,10 +307,40 @@ class Runtime:
         input_at = max((e.created_at for e in envelopes.values()), default=0.0)
         trace = trace + [TraceEntry(stage=self.node.name, replica=self.replica, started_at=t0, ms=ms,
                                     input_at=input_at, ready_at=ready_at, sent_at=sent_at)]
-        for out in outputs:
-            self.publish(out, capture_id, run_id=run_id, overrides=overrides, trace=trace, work_id=work_id, k=next(k_counter))
-        self.work.send_multipart([P.DONE, work_id])
+        # the outputs go without waiting for their ACKs (the bus fsyncs their records first): FREE
+        # gets this replica its next item meanwhile, DONE follows once every output is ACKed
+        # (settle), so a crash before then still has the bus redeliver the item
+        seqs = {self.publish(out, capture_id, run_id=run_id, overrides=overrides, trace=trace, work_id=work_id,
+                             k=next(k_counter), wait_ack=False) for out in outputs}
+        if seqs:
+            self.undone[work_id] = seqs
+            self.settle_earlier(work_id)
+            self.work.send_multipart([P.FREE, work_id])
+        else:
+            self.work.send_multipart([P.DONE, work_id])
         self.stats["state"] = "ready"
+
+    def settle_earlier(self, work_id: bytes) -> None:
+        """Wait until no item but ``work_id`` has outputs without an ACK: one item's outputs at
+        most wait while the next is processed, so a full bus (BUSY) still stops this replica
+        (backpressure) and holds at most two items' outputs in it."""
+        t_busy = None
+        while any(w != work_id for w in self.undone):
+            if self.work.poll(100):
+                fr = self.work.recv_multipart(copy=False)
+                cmd = fr[0].bytes
+                if cmd in (P.ACK, P.BUSY, P.NACK):
+                    self.settle(cmd, fr)
+                elif cmd == P.WORK:
+                    self.backlog.append(fr)
+            t_busy = t_busy or (time.time() if any(e[3] for e in self.unacked.values()) else None)
+            if self.rehello.is_set():
+                return    # a restarted bus: the serve loop registers again and resends them all
+            self.resend_unacked()
+            if self.life.stop.is_set():
+                raise InterruptedError("stopping while outputs waited for the bus; their items will be redelivered")
+        if t_busy is not None:
+            self.stats["busy_s"] += time.time() - t_busy
 
     def serve(self) -> None:
         zmq = self.zmq
@@ -401,12 +441,12 @@ def main(argv=None) -> int:
     except TimeoutError as exc:
         fail(str(exc), 4)
     finally:
+        if profile is not None:   # first: the launcher's stop grace is short
+            profile.write()
         try:
             node.teardown()
         finally:
             rt.close()
-            if profile is not None:
-                profile.write()
     return 0
 
 
