@@ -81,18 +81,20 @@ def encode(msg: Message, envelope: Envelope) -> list:
         raise MessageError(f"can only send avatarbooth.messages schemas, got {type(msg).__name__}")
     extra: list = []
     body = {}
-    for f in msgspec.structs.fields(msg):
-        value = getattr(msg, f.name)
-        spec = msg.frame_fields.get(f.name)
+    # the field names in order from the class (msgspec.structs.fields() would rebuild them from
+    # the annotations on every call: two thirds of a small message's encode)
+    for name in type(msg).__struct_fields__:
+        value = getattr(msg, name)
+        spec = msg.frame_fields.get(name)
         if isinstance(spec, ArraySpec):
             arr = np.ascontiguousarray(value)
-            body[f.name] = {FRAME_REF: len(extra), "dtype": arr.dtype.str, "shape": list(arr.shape)}
+            body[name] = {FRAME_REF: len(extra), "dtype": arr.dtype.str, "shape": list(arr.shape)}
             extra.append(memoryview(arr).cast("B") if arr.size else b"")
         elif isinstance(spec, BlobSpec):
-            body[f.name] = {FRAME_REF: len(extra), "nbytes": len(value)}
+            body[name] = {FRAME_REF: len(extra), "nbytes": len(value)}
             extra.append(value)
         else:
-            body[f.name] = value
+            body[name] = value
     envelope.schema = msg.schema
     envelope.version = msg.version
     envelope.frames = len(extra)
