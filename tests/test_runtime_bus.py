@@ -123,6 +123,24 @@ def test_join_delivers_one_bundle_in_input_order_and_ignores_duplicates(bus_fact
     assert exp.nothing()
 
 
+def test_work_header_says_when_the_join_was_complete_and_when_it_was_sent(bus_factory):
+    eps, bus = bus_factory()
+    exp = Client(eps, "exporter", ["FaceShape", "FaceTexture"])
+    src = Client(eps)
+    t0 = time.time()
+    assert src.put(FaceTexture(png=b"png"), "c1") == P.ACK
+    time.sleep(0.05)
+    t1 = time.time()
+    assert src.put(shape(), "c1") == P.ACK
+    wid, msgs, header = exp.work()
+    parts, ready_at, sent_at = P.parse_work_header(json.dumps(header).encode(), sum(header["parts"]))
+    assert parts == header["parts"]
+    assert t1 <= ready_at <= sent_at <= time.time()     # ready when the second input came, not the first
+    assert msgs[1][0].created_at >= t0
+    exp.done(wid)
+    assert P.parse_work_header(b'{"parts": [2]}', 2) == ([2], 0.0, 0.0)   # an older bus: no times
+
+
 def test_fan_out_to_every_consuming_group_and_one_replica_each(bus_factory):
     eps, bus = bus_factory()
     a1, a2 = Client(eps, "face", ["FaceShape"]), Client(eps, "face", ["FaceShape"])
@@ -169,6 +187,29 @@ def test_unacked_work_is_redelivered_when_a_replica_leaves_or_stops_beating(bus_
     wid2, msgs2, hdr2 = w2.work(timeout=3.0)           # ... so after 3 intervals its item moves here
     assert wid2 == wid and msgs2[0][0].capture_id == "c1" and hdr2["attempt"] == 1
     assert bus.groups["slow"].redelivered == 1
+
+
+def test_free_brings_the_next_item_and_a_freed_item_is_still_redelivered(bus_factory):
+    eps, bus = bus_factory(heartbeat_s=0.1)
+    w1 = Client(eps, "fit", ["FaceShape"])             # window 1
+    src = Client(eps)
+    src.put(shape(), "c1")
+    src.put(shape(), "c2")
+    wid1, msgs, _ = w1.work()
+    assert msgs[0][0].capture_id == "c1" and w1.nothing(0.3)     # one at a time
+    w1.sock.send_multipart([P.FREE, wid1])              # processed, its outputs not yet ACKed
+    wid2, msgs, _ = w1.work()
+    assert msgs[0][0].capture_id == "c2"
+    w1.sock.close(0)                                    # dies before DONE of either
+    w2 = Client(eps, "fit", ["FaceShape"])
+    got = []
+    for _ in range(2):                                  # both come again, the freed one too
+        wid, msgs, hdr = w2.work(timeout=3.0)
+        got.append(msgs[0][0].capture_id)
+        assert hdr["attempt"] == 1
+        w2.done(wid)
+    assert sorted(got) == ["c1", "c2"] and w2.nothing(0.3)
+    assert bus.groups["fit"].redelivered == 2
 
 
 def test_an_item_that_kills_every_replica_fails_its_capture(bus_factory):

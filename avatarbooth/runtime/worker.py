@@ -80,6 +80,10 @@ class Runtime:
         self.work.connect(spec["endpoints"]["work"])
         self.seq = itertools.count(1)
         self.backlog: collections.deque = collections.deque()
+        #: PUTs sent with ``wait_ack=False``, by seq: [frames, work_id, sent at, resend at (after a BUSY), schema]
+        self.unacked: dict[bytes, list] = {}
+        #: work id -> seqs of its outputs not yet ACKed (its DONE waits for them)
+        self.undone: dict[bytes, set] = {}
         self.rehello = threading.Event()
         self.stats = {"state": "starting", "processed": 0, "failed": 0, "busy_s": 0.0, "node": node.name,
                       "replica": self.replica, "pid": os.getpid()}
@@ -137,13 +141,20 @@ class Runtime:
 
     # ------------------------------------------------------------------ sending
     def publish(self, msg: Message, capture_id: str, *, run_id: str = "", overrides=None, trace=None,
-                work_id: bytes = b"", k: int | None = None, wait_busy: bool = True) -> None:
+                work_id: bytes = b"", k: int | None = None, wait_busy: bool = True, wait_ack: bool = True) -> bytes | None:
         """PUT one message and wait for its ACK; BUSY -> wait and resend (backpressure), or raise
-        :class:`BusBusy` when ``wait_busy`` is False."""
+        :class:`BusBusy` when ``wait_busy`` is False. ``wait_ack=False`` (a node's status reports,
+        which nothing waits for): send and return; the ACK is taken when it comes, and the PUT is
+        sent again after a BUSY or when no ACK came within ``ack_timeout_s`` (see :meth:`resend_unacked`);
+        returns its seq."""
         env = make_envelope(msg, capture_id, producer=self.node.name, run_id=run_id, trace=trace, overrides=overrides)
         frames = encode(msg, env)
         n = next(self.seq)
         seq = f"{k if k is not None else 'x'}:{n}".encode()
+        if not wait_ack:
+            self.work.send_multipart([P.PUT, seq, work_id, *frames], copy=False)
+            self.unacked[seq] = [frames, work_id, time.time(), 0.0, msg.schema]
+            return seq
         delay = 0.02
         t_busy = None
         while True:
@@ -157,6 +168,8 @@ class Runtime:
                     cmd = fr[0].bytes
                     if cmd in (P.ACK, P.BUSY, P.NACK) and len(fr) > 1 and fr[1].bytes == seq:
                         reply = cmd, fr
+                    elif cmd in (P.ACK, P.BUSY, P.NACK):
+                        self.settle(cmd, fr)
                     elif cmd == P.WORK:
                         self.backlog.append(fr)
                 elif bus_was_known and self.rehello.is_set():
@@ -183,6 +196,41 @@ class Runtime:
             if self.life.stop.wait(delay):
                 raise InterruptedError("stopping while the bus was full; the item will be redelivered")
             delay = min(delay * 2, 0.5)
+
+    def settle(self, cmd: bytes, fr) -> None:
+        """The bus's reply to a PUT sent without waiting: ACK -> done, BUSY -> send again in
+        0.1 s, NACK -> logged (the message was malformed; nothing to resend). A work item whose
+        last output this settles is DONE."""
+        seq = fr[1].bytes if len(fr) > 1 else b""
+        entry = self.unacked.get(seq)
+        if entry is None:
+            if cmd == P.NACK:
+                self.logger(f"bus: {fr[-1].bytes.decode(errors='replace')}", level="warning")
+            return
+        if cmd == P.BUSY:
+            entry[3] = time.time() + 0.1
+            return
+        del self.unacked[seq]
+        if cmd == P.NACK:   # the bus failed the capture with the reason (a StageError) if it could name it
+            self.logger(f"the bus refused {entry[4]}: {fr[-1].bytes.decode(errors='replace')}", level="error")
+        work_id = entry[1]
+        waiting = self.undone.get(work_id)
+        if waiting is not None:
+            waiting.discard(seq)
+            if not waiting:       # every output of the item is stored: it is done
+                del self.undone[work_id]
+                self.work.send_multipart([P.DONE, work_id])
+
+    def resend_unacked(self, everything: bool = False) -> None:
+        """PUTs sent without waiting whose BUSY wait is over, or with no answer within
+        ``ack_timeout_s`` (``everything``: all of them, to a bus restarted since); the bus
+        deduplicates a PUT it already stored."""
+        now = time.time()
+        for seq, entry in list(self.unacked.items()):
+            frames, work_id, sent, retry_at, _schema = entry
+            if everything or (retry_at and now >= retry_at) or (not retry_at and now - sent > self.ack_timeout_s):
+                self.work.send_multipart([P.PUT, seq, work_id, *frames], copy=False)
+                entry[2], entry[3] = now, 0.0
 
     def telemetry(self, msg: Message, capture_id: str = "") -> None:
         env = make_envelope(msg, capture_id, producer=self.node.name)
@@ -211,7 +259,7 @@ class Runtime:
     def handle_work(self, frames) -> None:
         work_id = frames[1].bytes
         try:
-            counts = P.parse_work_header(frames[2].bytes, len(frames) - 3)
+            counts, ready_at, sent_at = P.parse_work_header(frames[2].bytes, len(frames) - 3)
         except P.ProtocolError as exc:
             self.logger(f"malformed WORK frame from the bus ({exc}); ignored", level="error")
             return
@@ -256,11 +304,43 @@ class Runtime:
             outputs, ok = call_process(self.node, inputs, ctx)
             self.stats["processed" if ok else "failed"] += 1
         ms = (time.time() - t0) * 1e3
-        trace = trace + [TraceEntry(stage=self.node.name, replica=self.replica, started_at=t0, ms=ms)]
-        for out in outputs:
-            self.publish(out, capture_id, run_id=run_id, overrides=overrides, trace=trace, work_id=work_id, k=next(k_counter))
-        self.work.send_multipart([P.DONE, work_id])
+        input_at = max((e.created_at for e in envelopes.values()), default=0.0)
+        trace = trace + [TraceEntry(stage=self.node.name, replica=self.replica, started_at=t0, ms=ms,
+                                    input_at=input_at, ready_at=ready_at, sent_at=sent_at)]
+        # the outputs go without waiting for their ACKs (the bus fsyncs their records first): FREE
+        # gets this replica its next item meanwhile, DONE follows once every output is ACKed
+        # (settle), so a crash before then still has the bus redeliver the item
+        seqs = {self.publish(out, capture_id, run_id=run_id, overrides=overrides, trace=trace, work_id=work_id,
+                             k=next(k_counter), wait_ack=False) for out in outputs}
+        if seqs:
+            self.undone[work_id] = seqs
+            self.settle_earlier(work_id)
+            self.work.send_multipart([P.FREE, work_id])
+        else:
+            self.work.send_multipart([P.DONE, work_id])
         self.stats["state"] = "ready"
+
+    def settle_earlier(self, work_id: bytes) -> None:
+        """Wait until no item but ``work_id`` has outputs without an ACK: one item's outputs at
+        most wait while the next is processed, so a full bus (BUSY) still stops this replica
+        (backpressure) and holds at most two items' outputs in it."""
+        t_busy = None
+        while any(w != work_id for w in self.undone):
+            if self.work.poll(100):
+                fr = self.work.recv_multipart(copy=False)
+                cmd = fr[0].bytes
+                if cmd in (P.ACK, P.BUSY, P.NACK):
+                    self.settle(cmd, fr)
+                elif cmd == P.WORK:
+                    self.backlog.append(fr)
+            t_busy = t_busy or (time.time() if any(e[3] for e in self.unacked.values()) else None)
+            if self.rehello.is_set():
+                return    # a restarted bus: the serve loop registers again and resends them all
+            self.resend_unacked()
+            if self.life.stop.is_set():
+                raise InterruptedError("stopping while outputs waited for the bus; their items will be redelivered")
+        if t_busy is not None:
+            self.stats["busy_s"] += time.time() - t_busy
 
     def serve(self) -> None:
         zmq = self.zmq
@@ -279,6 +359,7 @@ class Runtime:
         while not self.life.stop.is_set():
             if self.rehello.is_set():
                 self.hello()
+                self.resend_unacked(everything=True)
             if self.backlog:
                 frames = self.backlog.popleft()
                 events = {}
@@ -292,8 +373,8 @@ class Runtime:
                     cmd = frames[0].bytes
                     if cmd == P.WORK and len(frames) >= 3:
                         self.handle_work(frames)
-                    elif cmd == P.NACK:
-                        self.logger(f"bus: {frames[-1].bytes.decode(errors='replace')}", level="warning")
+                    elif cmd in (P.ACK, P.BUSY, P.NACK):
+                        self.settle(cmd, frames)
                 for sock, handler in handlers.items():
                     if sock in events:
                         handler(sock)
@@ -301,6 +382,8 @@ class Runtime:
                 if now - last_tick >= 0.1:
                     last_tick = now
                     self.node.tick()
+                    if self.unacked:
+                        self.resend_unacked()
             except InterruptedError as exc:
                 self.logger(str(exc), level="warning")
                 break
@@ -347,12 +430,19 @@ def main(argv=None) -> int:
         fail(f"{spec.get('name') or spec['node']}: setup failed: {type(exc).__name__}: {exc}", 3)
         return 3
     rt = Runtime(node, spec, life)
+    from .profiling import from_environment
+
+    profile = from_environment(f"{node.name}-{rt.replica}")
+    if profile is not None:   # profile mode: each work item, from its decode to its outputs' ACKs
+        rt.handle_work = profile.wrap(rt.handle_work)
     life.serving()
     try:
         rt.serve()
     except TimeoutError as exc:
         fail(str(exc), 4)
     finally:
+        if profile is not None:   # first: the launcher's stop grace is short
+            profile.write()
         try:
             node.teardown()
         finally:
