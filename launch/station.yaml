@@ -73,6 +73,8 @@ nodes:
 
   - name: texture_builder
     module: avatarbooth.nodes.texture_builder.node:TextureBuilder
+    params:
+      helmet: &helmet true       # the exporter's setting (below): hair is measured only for a bare head
 
   - name: body_fitter
     module: avatarbooth.nodes.body_fitter.node:BodyFitter
@@ -90,7 +92,7 @@ nodes:
     params:
       out_dir: ${out}
       store: ${store}            # to name the subject in the sidecar
-      helmet: true
+      helmet: *helmet            # the astronaut helmet (false: the bare head with the photo's hair)
 
   - name: room
     module: avatarbooth.nodes.room.node:Room

@@ -422,3 +422,37 @@ def test_texture_command_on_a_synthetic_capture(tmp_path, capsys, rig):
     assert found is not None
     d = np.linalg.norm(found - rig.p_ref, axis=1) / 1024   # as in _alignment: inner points, all 68
     assert d[17:].mean() <= 0.015 and d.mean() <= 0.025
+
+
+def test_node_measures_the_hair_only_for_a_bare_head(astronaut):
+    """With the helmet (the default, as the exporter's) no hair is measured: no "hair" timing, no
+    hair fields; a capture's ``helmet: false`` override or the node's own setting measures them.
+    The launch files give both stages one setting."""
+    import yaml
+
+    from pathlib import Path
+
+    testing = importlib.import_module("avatarbooth.runtime.testing")
+    crop, pts = astronaut
+    msg = _landmarks_message(crop, pts)
+    node = testing.InlineNode(TextureBuilder, params={})
+    try:
+        (helmet,) = node.run({"FaceLandmarks": msg})
+        assert "hair" not in helmet.timings_ms
+        assert helmet.hair_class == "" and list(helmet.iris_rgb) == [] and list(helmet.hair_rgb) == []
+        (bare,) = node.run({"FaceLandmarks": msg}, overrides={"helmet": False})
+        assert "hair" in bare.timings_ms and bare.hair_class in ("bald", "short", "medium", "long", "volume")
+        assert len(bare.eyebrow_rgb) == 3
+        np.testing.assert_array_equal(bare.image, helmet.image)
+    finally:
+        node.close()
+    node = testing.InlineNode(TextureBuilder, params={"helmet": "false"})
+    try:
+        (bare,) = node.run({"FaceLandmarks": msg})
+        assert "hair" in bare.timings_ms
+    finally:
+        node.close()
+    for name in ("station.yaml", "replay.yaml"):
+        graph = yaml.safe_load((Path(__file__).parents[1] / "launch" / name).read_text())
+        params = {n["name"]: n.get("params") or {} for n in graph["nodes"]}
+        assert params["texture_builder"]["helmet"] is params["exporter"]["helmet"] is True, name

@@ -62,3 +62,16 @@ def helmet_uvs(uv_px: np.ndarray, table, mid: np.ndarray, centre: np.ndarray) ->
         patch[0] + inset + (ang / (2 * np.pi) + 0.5) * (patch[2] - 2 * inset),
         patch[1] + inset + np.clip(1 - (hv[:, 1] + 0.15) / 0.3, 0, 1) * (patch[3] - 2 * inset)], 1)
     return patch
+
+
+def helmet_on(setting, overrides: dict | None = None) -> bool:
+    """Whether one capture's avatar wears the helmet: the node's ``helmet`` launch parameter
+    (``setting``: bool, or a string such as "false"/"off"/"0"), unless the capture's overrides
+    carry their own ``helmet`` (the operator's ``--no-helmet``/``--hair``). The texture stage and
+    the exporter ask the same question (one answer: hair is measured only for a bare head)."""
+    overrides = overrides or {}
+    if "helmet" in overrides:
+        setting = overrides["helmet"]
+    if isinstance(setting, str):
+        return setting.strip().lower() not in ("0", "false", "no", "off", "")
+    return bool(setting)

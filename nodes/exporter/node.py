@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 import numpy as np
+from avatarbooth.rig.helmet import helmet_on
 from avatarbooth.runtime import Node, StageFailure
 from .export import ExportError, _check_texture, export_avatar_full, get_template
 
@@ -31,7 +32,7 @@ class Exporter(Node):
         self.template = get_template(self.rig)   # static parts once, at node start
         self.out = Path(self.params.get("out_dir") or self.params.get("out") or "out")
         self.store = self.params.get("store")   # optional: the capture store, to name the subject
-        self.helmet = _as_bool(self.params.get("helmet", True))
+        self.helmet = self.params.get("helmet", True)
 
     def _subject(self, capture_id: str) -> str:
         return _exporter_subject(self.store, capture_id)
@@ -54,9 +55,7 @@ class Exporter(Node):
                                "rebuild it with the texture stage for this rig")
         try:
             img = _check_texture(tex.image if tex.image.size else bytes(tex.png), size, cid)   # pixels, or a PNG
-            helmet = self.helmet
-            if "helmet" in (ctx.overrides or {}):   # a per-capture choice from the CaptureRequest
-                helmet = _as_bool(ctx.overrides["helmet"])
+            helmet = helmet_on(self.helmet, ctx.overrides)   # a capture's overrides may choose
             tone = list(tex.skin_tone) if len(tex.skin_tone or []) == 3 else None
             extras = {"subject": self._subject(cid), "run_id": getattr(ctx, "run_id", ""),
                       "height_method": body.height_method, "gender": dict(body.gender or {}),
@@ -117,11 +116,4 @@ def _finite(x):
     except (TypeError, ValueError):
         return None
     return x if np.isfinite(x) else None
-
-
-def _as_bool(x) -> bool:
-    if isinstance(x, str):
-        return x.strip().lower() not in ("0", "false", "no", "off", "")
-    return bool(x)
-
 

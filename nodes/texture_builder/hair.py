@@ -321,6 +321,10 @@ def measure_hair(bgr: np.ndarray, points: np.ndarray, pupils: np.ndarray | None 
         "crown_minus_skin": models.get("crown_minus_skin"), "crown_lab": models.get("crown_lab")}})
 
 
+#: FaceTexture's hair fields when nothing was measured (the exporter then uses its defaults)
+NO_HAIR = {"hair_class": "", "hair_rgb": [], "eyebrow_rgb": [], "iris_rgb": []}
+
+
 def photo_hair(lm, timings: dict | None = None) -> dict:
     """FaceTexture's hair fields from a FaceLandmarks message (its crop, crop points and the best
     camera's pupils): {"hair_class", "hair_rgb", "eyebrow_rgb", "iris_rgb"}; empty values when
@@ -336,7 +340,7 @@ def photo_hair(lm, timings: dict | None = None) -> dict:
     try:
         m = measure_hair(np.asarray(lm.crop), np.asarray(lm.crop_points), pupils)
     except ValueError:
-        return {"hair_class": "", "hair_rgb": [], "eyebrow_rgb": [], "iris_rgb": []}
+        return dict(NO_HAIR)
     finally:
         if timings is not None:
             timings["hair"] = (time.perf_counter() - t0) * 1e3

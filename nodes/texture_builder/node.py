@@ -3,10 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from avatarbooth.rig.helmet import helmet_on
 from avatarbooth.runtime import Node, StageFailure
 from .control_points import SEGMENTS
 from .errors import TextureError
-from .hair import photo_hair
+from .hair import NO_HAIR, photo_hair
 from .layout import load_texture_rig
 from .plan import texture_plan
 from .stage import build_face_texture
@@ -18,7 +19,11 @@ OPTION_KEYS = ("kind", "grid_step", "alpha", "remove_highlights", "skin_blend",
 
 
 class TextureBuilder(Node):
-    """FaceLandmarks → FaceTexture: :func:`build_face_texture` on the best camera's face crop."""
+    """FaceLandmarks → FaceTexture: :func:`build_face_texture` on the best camera's face crop.
+
+    Params: the :data:`OPTION_KEYS` of :func:`build_face_texture`, and ``helmet`` (default true,
+    the exporter's setting; a capture's overrides may carry ``helmet``): the hair, eyebrow and
+    iris colours are measured in the photo only for a bare head."""
 
     name = "texture_builder"
     inputs = ["FaceLandmarks"]
@@ -26,6 +31,9 @@ class TextureBuilder(Node):
 
     def setup(self):
         self.rig = load_texture_rig()
+        # the exporter's helmet setting (the launch files share it): with the helmet on, the
+        # avatar draws no hair, so the photo's hair is not measured
+        self.helmet = self.params.get("helmet", True)
         self.opts = {k: self.params[k] for k in OPTION_KEYS if k in self.params}
         self.plan = texture_plan(self.rig, self.opts.get("kind", "affine"), self.opts.get("grid_step", 8),
                                  self.opts.get("alpha", 1.0))
@@ -46,7 +54,7 @@ class TextureBuilder(Node):
             except TextureError as exc:
                 raise StageFailure(f"face texture ({lm.best_camera}): {exc}") from exc
             image, tone, timings = res.image, res.skin_tone, dict(res.timings_ms)
-        hair = photo_hair(lm, timings)
+        hair = dict(NO_HAIR) if helmet_on(self.helmet, ctx.overrides) else photo_hair(lm, timings)
         # the pixels travel as one frame: the exporter encodes the glb's image from them once (a PNG
         # here cost an encode and, in the exporter, a decode of the same pixels)
         return [FaceTexture(image=np.ascontiguousarray(image, np.uint8), camera=str(lm.best_camera), size=int(image.shape[0]),
@@ -67,3 +75,4 @@ def _drawn_face(p_ref: np.ndarray, size: int = 400) -> tuple[np.ndarray, np.ndar
     for a, b in SEGMENTS:
         cv2.line(img, tuple(np.round(pts[a]).astype(int)), tuple(np.round(pts[b]).astype(int)), (40, 50, 70), 2)
     return img, pts
+
