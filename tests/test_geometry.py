@@ -16,9 +16,10 @@ import numpy as np
 import pytest
 
 from avatarbooth.gltf import glb as G
-from avatarbooth.gltf.geometry import exported_geometry_check, mesh_flaws, part_flaws
+from avatarbooth.gltf.geometry import (exported_geometry_check, fold_check, identity_displacement, mesh_flaws,
+                                      part_flaws, unfold_identity)
 from avatarbooth.gltf.identity import bake_identity
-from avatarbooth.nodes.exporter.export import export_avatar_full
+from avatarbooth.nodes.exporter.export import ExportError, export_avatar_full, unfold_face
 from avatarbooth.rig import load_rig
 
 
@@ -125,5 +126,74 @@ def test_validate_reports_a_spike_in_a_file(real_rig, tmp_path):
     assert geo[res.files["glb"]]["ok"]
     detail = geo[str(bad)]["detail"]
     assert not geo[str(bad)]["ok"] and detail.startswith("Body/body"), detail
+    assert geo[str(bad)]["severity"] == "error" and not bad_r["ok"] and good_r["ok"]
     stretched = int(re.search(r"(\d+) with an edge", detail).group(1))
     assert 1 <= stretched <= 12, detail         # the spike's fan of triangles, nothing else
+
+
+def _face_extremes(rig, corners: int, seed: int = 0):
+    """Face weights at their extremes: every weight alone at 0 and at 1 (the others mid), all at 1,
+    and random corners of the box (``head_size`` there at 1: below ~0.2 the rig's head-size shape
+    folds the lips by itself, see test_a_fold_left_is_an_export_error)."""
+    nf = len(rig.face_names)
+    k_hs = list(rig.face_names).index("head_size")
+    out = [("all1", np.ones(nf))]
+    for i in range(nf):
+        for x in (0.0, 1.0):
+            if i == k_hs and x == 0.0:
+                continue
+            w = np.full(nf, 0.5)
+            w[i] = x
+            out.append((f"{rig.face_names[i]}={x:g}", w))
+    rng = np.random.default_rng(seed)
+    for c in range(corners):
+        w = rng.integers(0, 2, nf).astype(float)
+        w[k_hs] = 1.0
+        out.append((f"corner{c}", w))
+    return out
+
+
+def _unfold_sweep(rig, cases, heights, bodies):
+    chk = fold_check(rig)
+    folded_before, left = 0, {}
+    for (name, w), h, v in itertools.product(cases, heights, bodies):
+        b = bake_identity(rig, w, v, h)
+        r = unfold_identity(b.vertices, lambda: identity_displacement(rig, b.face_weights, b.scale), chk, b.scale)
+        before = part_flaws(rig, b.vertices, b.scale)
+        after = part_flaws(rig, r.vertices, b.scale)
+        folded_before += any(not x.ok for x in before.values())
+        bad = {p: x.summary() for p, x in after.items() if not x.ok}
+        if bad:
+            left[f"{name} h={h} body={v.tolist()}"] = bad
+    return folded_before, left
+
+
+def test_face_extremes_are_unfolded(real_rig):
+    """Face weights at their extremes fold the lips, nostrils and jaw (all at 1: ~100 triangles);
+    the exporter's damping (unfold_identity) leaves none past the limits, on every part."""
+    nb = len(real_rig.body_names)
+    cases = [c for c in _face_extremes(real_rig, 2) if c[0] in ("all1", "mouth_height=0", "corner0", "corner1")]
+    folded_before, left = _unfold_sweep(real_rig, cases, (1.55,), [np.ones(nb)])
+    assert folded_before >= 3 and not left, left
+
+
+@pytest.mark.slow
+def test_face_extremes_are_unfolded_everywhere(real_rig):
+    """Every face weight alone at 0 and 1, all at 1 and 12 random corners, short and tall, with
+    no body shape and with all of them."""
+    nb = len(real_rig.body_names)
+    folded_before, left = _unfold_sweep(real_rig, _face_extremes(real_rig, 12), (1.55, 1.90),
+                                        [np.zeros(nb), np.ones(nb)])
+    assert folded_before >= 20 and not left, left
+
+
+def test_a_fold_left_is_an_export_error(real_rig, tmp_path):
+    """What the damping cannot unfold (a small head: the head-size shape at 0 folds the lips on its
+    own) stops the export with a message naming the fold and what to do; nothing is written."""
+    nb = len(real_rig.body_names)
+    w = np.full(15, 0.5)
+    w[list(real_rig.face_names).index("head_size")] = 0.0
+    with pytest.raises(ExportError, match=r"fold \d+ triangles .*head_size.*retake"):
+        export_avatar_full(real_rig, "small-head", w, np.zeros(nb), 1.90, 63.0, real_rig.reference_texture(),
+                           tmp_path, update_index=False)
+    assert not list(tmp_path.rglob("avatar.glb"))

@@ -18,6 +18,8 @@ import numpy as np
 
 MAX_NORMAL_DEG = 60.0
 MAX_EDGE_RATIO = 3.0
+#: the head-size weight above which the rig's head-size shape alone folds nothing
+HEAD_SIZE_FOLD_FREE = 0.25
 
 
 @dataclass
@@ -96,8 +98,137 @@ def part_flaws(rig, verts: np.ndarray, scale: float, parts=None) -> dict[str, Ge
     return out
 
 
+class FoldCheck:
+    """:func:`mesh_flaws` of one rig's moving triangles, the template's side computed once.
+
+    rig: the template rig; the triangles checked are those of every part that a face shape
+    moves (all but ``head_size``, see :func:`identity_displacement`): a few thousand of the
+    ~30 000, the only ones a face displacement can fold. ``failing(verts, scale)`` → (k,)
+    indices into ``tris`` past ``normal_deg`` / ``edge_ratio``."""
+
+    def __init__(self, rig, normal_deg: float = MAX_NORMAL_DEG, edge_ratio: float = MAX_EDGE_RATIO,
+                 min_area_m2: float = 1e-10):
+        names = list(rig.face_names)
+        deltas = np.asarray(rig.face_deltas)
+        moved = np.zeros(deltas.shape[1], bool)
+        for k, n in enumerate(names):
+            if n != "head_size":
+                moved |= (np.abs(deltas[k]) > 1e-9).any(1)
+        tris = np.concatenate([np.asarray(p.triangles, np.int64) for p in rig.parts.values()])
+        self.tris = tris[moved[tris].any(1)]
+        self.template = template_mesh(rig)
+        n_t, area_t = triangle_normals(self.template, self.tris)
+        self.ok_t = area_t > min_area_m2
+        self.n_t = n_t
+        self.e_t = np.maximum(edge_lengths(self.template, self.tris), 1e-9)
+        self.cos_min = float(np.cos(np.radians(normal_deg)))
+        self.edge_ratio = float(edge_ratio)
+        _, group = np.unique(np.round(self.template * 1e6).astype(np.int64), axis=0, return_inverse=True)
+        self.group = group.reshape(-1)          # vertices at one template position share a group
+        self.n_groups = int(self.group.max()) + 1
+
+    def failing(self, verts: np.ndarray, scale: float = 1.0, *, normal_deg: float | None = None,
+                edge_ratio: float | None = None) -> np.ndarray:
+        cos_min = self.cos_min if normal_deg is None else float(np.cos(np.radians(normal_deg)))
+        ratio_max = self.edge_ratio if edge_ratio is None else float(edge_ratio)
+        n_a, _ = triangle_normals(verts, self.tris)
+        turned = (n_a * self.n_t).sum(1) < cos_min
+        stretched = (edge_lengths(verts, self.tris) / (float(scale) * self.e_t)).max(1) > ratio_max
+        return np.flatnonzero((turned | stretched) & self.ok_t)
+
+
+_FOLD_CHECKS: dict = {}
+
+
+def fold_check(rig) -> FoldCheck:
+    """The :class:`FoldCheck` of a rig, built once per rig object."""
+    hit = _FOLD_CHECKS.get(id(rig))
+    if hit is None or hit[0] is not rig:
+        hit = _FOLD_CHECKS[id(rig)] = (rig, FoldCheck(rig))
+    return hit[1]
+
+
+@dataclass
+class Unfolded:
+    """What :func:`unfold_identity` did: the vertices (V, 3), the triangles failing the check's
+    margins before and after, the vertices damped and the smallest factor."""
+    vertices: np.ndarray
+    failing_before: int
+    failing_after: int
+    damped: int
+    min_factor: float
+    rounds: int
+
+
+def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: float = 1.0, *,
+                    normal_deg: float = 55.0, edge_ratio: float = 2.8, step: float = 0.7,
+                    smooth_iters: int = 3, max_rounds: int = 40) -> Unfolded:
+    """Damp an avatar's identity displacement where it folds the mesh (paper §4.2: M(w) = F0 +
+    Σ w_k (F_k − F0), each shape authored alone; at combined extremes small triangles of the
+    lips, nostrils and jaw turn over).
+
+    verts (V, 3) m the baked avatar; displacement (V, 3) m the part of it that may be damped
+    (:func:`identity_displacement`; or a function returning it, called only if something fails), so that ``verts − displacement`` is a fold-free mesh (the
+    mid face with the subject's head size and body); check: the rig's :class:`FoldCheck`;
+    scale the avatar's uniform scale. Per vertex, x' = x − (1 − f) d: the factor f of the
+    vertices of every triangle past the tighter margins (``normal_deg``, ``edge_ratio``, under
+    the 60° / 3× limits) shrinks by ``step``, spread to its neighbours as a ramp
+    (``smooth_iters`` rings, the minimum), round after round until none fails. Vertices at one
+    template position (UV seams, the head–body junction) share one factor, so no crack opens.
+    Returns :class:`Unfolded` (``failing_after`` > 0 when ``max_rounds`` did not suffice).
+    """
+    from avatarbooth.rig.foldfree import vertex_adjacency
+
+    v = np.asarray(verts, np.float64)
+    tris, group = check.tris, check.group
+
+    def failing(x):
+        return check.failing(x, scale, normal_deg=normal_deg, edge_ratio=edge_ratio)
+
+    bad = failing(v)
+    before = len(bad)
+    if not before:
+        return Unfolded(np.asarray(verts), 0, 0, 0, 1.0, 0)
+    d = np.asarray(displacement() if callable(displacement) else displacement, np.float64)
+    n_g = check.n_groups
+    avg = vertex_adjacency(group[tris], n_g)
+    linked = np.asarray((avg != 0).sum(1)).ravel() > 0     # groups with a neighbour among the tris
+    raw = np.ones(n_g)            # the factors of the failing vertices themselves
+    f, rounds, x = raw, 0, v
+    while len(bad) and rounds < max_rounds:
+        hit = np.zeros(n_g, bool)
+        hit[group[tris[bad]].ravel()] = True
+        raw = np.where(hit, raw * step, raw)
+        f = raw
+        for _ in range(smooth_iters):   # a ramp over a few rings, so the damping folds nothing itself
+            f = np.where(linked, np.minimum(f, avg @ f), f)
+        x = v - (1.0 - f[group])[:, None] * d
+        bad = failing(x)
+        rounds += 1
+    fv = f[group]
+    return Unfolded(x.astype(np.asarray(verts).dtype), before, len(bad), int((fv < 1 - 1e-9).sum()),
+                    float(fv.min()), rounds)
+
+
+def identity_displacement(rig, face_weights: np.ndarray, scale: float, offsets: np.ndarray | None = None) -> np.ndarray:
+    """(V, 3) m: the face shapes' departure from the mid identity in a baked avatar,
+    s · Σ_k (w_k − ½) (F_k − F0) over every face shape but the uniform ``head_size`` (a scale of
+    the whole head about its pivot: damped locally it would tear the head), plus the landmark
+    ``offsets`` (V, 3) m if any — what :func:`unfold_identity` may damp."""
+    w = np.asarray(face_weights, np.float64) - 0.5
+    names = list(rig.face_names)
+    if "head_size" in names:
+        k = names.index("head_size")
+        # the head-size shape is no pure scale at the jaw (the lips follow the jaw bone): below
+        # HEAD_SIZE_FOLD_FREE it folds the lips, so the part below that may be damped too
+        w[k] = min(0.0, w[k] + 0.5 - HEAD_SIZE_FOLD_FREE)
+    d = float(scale) * np.tensordot(w, np.asarray(rig.face_deltas, np.float64), 1)
+    return d if offsets is None else d + np.asarray(offsets, np.float64)
+
+
 def exported_geometry_check(doc: dict, binary: bytes, rig, *, template=None) -> dict:
-    """{"ok", "detail", "per_mesh"}: `mesh_flaws` of every mesh primitive of an exported avatar.
+    """{"ok", "detail", "per_mesh", "folded", "problems"}: `mesh_flaws` of every mesh primitive
+    of an exported avatar ("folded": the meshes with a flaw; "problems": what could not be checked).
 
     The primitives of an avatarbooth file hold the rig's parts in the exporter's order
     (`ExportTemplate.groups`), so the template's position of each exported vertex is known;
@@ -147,7 +278,8 @@ def exported_geometry_check(doc: dict, binary: bytes, rig, *, template=None) -> 
     detail = "; ".join(f"{k}: {r.summary()}" for k, r in bad.items()) or f"{checked} triangles within limits"
     if problems:
         detail = "; ".join(problems) + ("; " + detail if detail else "")
-    return {"ok": not bad and not problems, "detail": detail, "per_mesh": per_mesh}
+    return {"ok": not bad and not problems, "detail": detail, "per_mesh": per_mesh,
+            "folded": sorted(bad), "problems": problems}
 
 
 def _proxy_reference(rig, extras: dict, mesh_name) -> np.ndarray | None:

@@ -258,9 +258,13 @@ def geometry_checks(data: bytes, rig, template=None) -> list[dict]:
     except (G.GlbError, KeyError, IndexError, TypeError, ValueError) as exc:
         _check(checks, "geometry", False, f"{type(exc).__name__}: {exc}", severity="warning")
         return checks
-    # a warning until the rig's identity shapes are fold-free over their whole weight box
-    # (today some combinations of extremes and the female body shape still fail it)
-    _check(checks, "geometry", res["ok"], res["detail"], severity="warning")
+    # a flipped or stretched triangle is an error (the exporter damps the face shapes where they
+    # fold and refuses what it cannot unfold); a file it cannot check (another rig) only warns
+    if res["folded"]:
+        _check(checks, "geometry", False, res["detail"] + " — re-export it with this version "
+               "(the exporter unfolds the face shapes) or re-fit the face", severity="error")
+    else:
+        _check(checks, "geometry", res["ok"], res["detail"], severity="warning")
     return checks
 
 

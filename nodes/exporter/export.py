@@ -148,6 +148,27 @@ def export_avatar(rig, capture_id, face_weights, body_weights, height_m, ipd_mm,
                               out_dir, helmet=helmet, extras=extras, **opts).files
 
 
+def unfold_face(rig, baked, offsets, capture_id: str):
+    """Damp the face shapes where their combination folds the mesh (``geometry.unfold_identity``)
+    and check every moving triangle against the geometry limits (normal within 60° of the
+    template's, edge ≤ 3× its length): ``baked.vertices`` replaced; returns the ``Unfolded``
+    record. Raises :class:`ExportError` naming the fold when damping does not clear it."""
+    from avatarbooth.gltf.geometry import MAX_EDGE_RATIO, MAX_NORMAL_DEG, fold_check, identity_displacement, unfold_identity
+
+    check = fold_check(rig)
+    res = unfold_identity(baked.vertices, lambda: identity_displacement(rig, baked.face_weights, baked.scale, offsets),
+                          check, baked.scale)
+    baked.vertices = res.vertices
+    left = check.failing(np.asarray(baked.vertices, np.float64), baked.scale)
+    if len(left):
+        raise ExportError(f"capture {capture_id}: the face shapes fold {len(left)} triangles of the mesh (normal "
+                          f"> {MAX_NORMAL_DEG:.0f}° from the template's or an edge > {MAX_EDGE_RATIO:.0f}× its length) "
+                          f"even with the face weights damped there; the face fit is at its extremes "
+                          f"({', '.join(n for n, x in zip(rig.face_names, baked.face_weights) if x <= 0.02 or x >= 0.98) or 'none at 0 or 1'}) "
+                          "— retake with the face frontal and neutral, or export with the generic face")
+    return res
+
+
 def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ipd_mm, face_texture, out_dir,
                        helmet=True, extras=None, *, skin_tone=None, vrm_meta=None, update_index=True,
                        jpeg_quality=90, template=None, hair=None, landmark_offsets=None) -> ExportResult:
@@ -183,12 +204,14 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
 
     baked = bake_identity(rig, w, v, height_m, basis=tpl.basis, skin_mask=tpl.skin_mask,
                           sole_mask=tpl.sole_mask, mapping=tpl.mapping)
+    off = None
     if landmark_offsets is not None and np.asarray(landmark_offsets).size == 136:
         from avatarbooth.rig.face_offsets import spread_landmark_offsets
 
         # metric offsets on the metric head (the bake keeps the head's size)
         off, _ = spread_landmark_offsets(rig, np.asarray(landmark_offsets, np.float64), pin_eyes=True)
         baked.vertices = (np.asarray(baked.vertices, np.float64) + off).astype(np.asarray(baked.vertices).dtype)
+    unfolded = unfold_face(rig, baked, off, capture_id)
     meas = measure_avatar(rig, baked.vertices, baked.joints, tpl.skin_mask, tpl.sole_mask)
     t1 = time.perf_counter()
     timings["bake_ms"] = (t1 - t0) * 1e3
@@ -222,6 +245,9 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
         "scale": baked.scale,
         "head_size_fit": baked.head_size_fit,
     }
+    if unfolded.failing_before:
+        asset_extras["unfolded"] = {"triangles": unfolded.failing_before, "vertices_damped": unfolded.damped,
+                                    "min_factor": round(unfolded.min_factor, 4)}
     eyes = np.asarray(meas["eye_centers_m"])
     head_j = baked.joints[list(rig.joint_names).index("Head")]
     look_offset = np.float32(eyes.mean(0) - head_j)
