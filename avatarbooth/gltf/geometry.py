@@ -99,24 +99,16 @@ def part_flaws(rig, verts: np.ndarray, scale: float, parts=None) -> dict[str, Ge
 
 
 class FoldCheck:
-    """:func:`mesh_flaws` of one rig's moving triangles, the template's side computed once.
+    """:func:`mesh_flaws` of a fixed set of triangles, the template's side computed once.
 
-    rig: the template rig; the triangles checked are those of every part that a face shape
-    moves (all but ``head_size``, see :func:`identity_displacement`): a few thousand of the
-    ~30 000, the only ones a face displacement can fold. ``failing(verts, scale)`` → (k,)
-    indices into ``tris`` past ``normal_deg`` / ``edge_ratio``."""
+    template (V, 3) m the reference mesh; tris (T, 3) the triangles checked (:meth:`for_rig`: a
+    rig's triangles that a face shape moves). ``failing(verts, scale)`` → (k,) indices into
+    ``tris`` past ``normal_deg`` / ``edge_ratio``."""
 
-    def __init__(self, rig, normal_deg: float = MAX_NORMAL_DEG, edge_ratio: float = MAX_EDGE_RATIO,
-                 min_area_m2: float = 1e-10):
-        names = list(rig.face_names)
-        deltas = np.asarray(rig.face_deltas)
-        moved = np.zeros(deltas.shape[1], bool)
-        for k, n in enumerate(names):
-            if n != "head_size":
-                moved |= (np.abs(deltas[k]) > 1e-9).any(1)
-        tris = np.concatenate([np.asarray(p.triangles, np.int64) for p in rig.parts.values()])
-        self.tris = tris[moved[tris].any(1)]
-        self.template = template_mesh(rig)
+    def __init__(self, template: np.ndarray, tris: np.ndarray, normal_deg: float = MAX_NORMAL_DEG,
+                 edge_ratio: float = MAX_EDGE_RATIO, min_area_m2: float = 1e-10):
+        self.template = np.asarray(template, np.float64)
+        self.tris = np.asarray(tris, np.int64)
         n_t, area_t = triangle_normals(self.template, self.tris)
         self.ok_t = area_t > min_area_m2
         self.n_t = n_t
@@ -126,6 +118,18 @@ class FoldCheck:
         _, group = np.unique(np.round(self.template * 1e6).astype(np.int64), axis=0, return_inverse=True)
         self.group = group.reshape(-1)          # vertices at one template position share a group
         self.n_groups = int(self.group.max()) + 1
+
+    @classmethod
+    def for_rig(cls, rig) -> "FoldCheck":
+        """The rig's triangles (every part) that a face shape but ``head_size`` moves: a few
+        thousand of the ~30 000, the only ones a face displacement can fold."""
+        deltas = np.asarray(rig.face_deltas)
+        moved = np.zeros(deltas.shape[1], bool)
+        for k, n in enumerate(rig.face_names):
+            if n != "head_size":
+                moved |= (np.abs(deltas[k]) > 1e-9).any(1)
+        tris = np.concatenate([np.asarray(p.triangles, np.int64) for p in rig.parts.values()])
+        return cls(template_mesh(rig), tris[moved[tris].any(1)])
 
     def failing(self, verts: np.ndarray, scale: float = 1.0, *, normal_deg: float | None = None,
                 edge_ratio: float | None = None) -> np.ndarray:
@@ -144,7 +148,7 @@ def fold_check(rig) -> FoldCheck:
     """The :class:`FoldCheck` of a rig, built once per rig object."""
     hit = _FOLD_CHECKS.get(id(rig))
     if hit is None or hit[0] is not rig:
-        hit = _FOLD_CHECKS[id(rig)] = (rig, FoldCheck(rig))
+        hit = _FOLD_CHECKS[id(rig)] = (rig, FoldCheck.for_rig(rig))
     return hit[1]
 
 

@@ -14,6 +14,32 @@ from avatarbooth.rig.hair_fit import HairAssetError, fit_hair_to_head, fit_proxy
 EYEBROW_LIFT_M = 0.0006
 
 
+def unfold_proxy(rig, proxy, name: str, pos, bound, scale: float, capture_id: str):
+    """``pos`` (n, 3) m, a proxy fitted to the head, with the fit's push (``pos − bound``, bound
+    the proxy placed by the weights alone) damped where it turns a triangle past the geometry
+    check (``geometry.unfold_identity`` against the proxy on the mid identity, as the check of
+    the exported file). Raises ValueError naming the proxy when that does not clear it."""
+    import numpy as np
+
+    from avatarbooth.gltf.geometry import FoldCheck, unfold_identity
+
+    hit = _proxy_checks.get((id(rig), name))
+    if hit is None or hit[0] is not rig:
+        w = np.full(len(rig.face_names), 0.5)      # the mid identity, as geometry.template_mesh
+        ref = np.asarray(proxy.neutral, np.float64) + np.tensordot(w, np.asarray(proxy.face, np.float64), 1)
+        hit = _proxy_checks[(id(rig), name)] = (rig, FoldCheck(ref, proxy.tris))
+    check = hit[1]
+    res = unfold_identity(pos, np.asarray(pos, np.float64) - np.asarray(bound, np.float64), check, scale)
+    if len(check.failing(np.asarray(res.vertices, np.float64), scale)):
+        raise ValueError(f"the {name} fitted to the head fold {res.failing_after} triangles; "
+                         "export without hair (--hair none) or choose another style")
+    return res.vertices
+
+
+#: (id(rig), proxy name) → (rig, FoldCheck), built once per rig and proxy
+_proxy_checks: dict = {}
+
+
 def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=None) -> tuple[list, dict]:
     """(ProxyMesh list, sidecar record) for one avatar. ``hair``: the photo's measurements
     {"hair_class", "hair_rgb", "eyebrow_rgb", "iris_rgb"} (sRGB 0–255, each optional), the
@@ -39,6 +65,7 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
         rgb = colours.get(p.kind)
         if rgb is None or len(rgb) != 3:
             rgb = DEFAULT_RGB[p.kind]
+        bound = fit_proxy(p, baked.face_weights, baked.body_weights, baked.floor_offset, baked.scale)
         if p.kind == "hair" and skin_normals is not None:
             pos, pushed = fit_hair_to_head(p, baked, skin_normals, rig)
         elif p.kind == "eyebrows" and skin_normals is not None:
@@ -46,7 +73,9 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
             # only their edge shows, as a thin line
             pos, _ = fit_hair_to_head(p, baked, skin_normals, rig, passes=2, margin_m=EYEBROW_LIFT_M)
         else:   # the eyelashes sit on the lids as bound
-            pos = fit_proxy(p, baked.face_weights, baked.body_weights, baked.floor_offset, baked.scale)
+            pos = bound
+        if pos is not bound:   # the push onto the head may crease a strand: damped back there
+            pos = unfold_proxy(rig, p, name, pos, bound, baked.scale, capture_id)
         out.append(ProxyMesh(p.kind, name, pos, p.uv, p.tris, p.png,
                              tint_factor(rgb, assets.texture_mean_linear(name)), p.anim))
     record = {"drawn": True, "style": style or "none", "chosen_by": "operator" if requested else "photo",
