@@ -15,7 +15,8 @@ import pytest
 
 from avatarbooth.gltf import glb as G
 from avatarbooth.gltf.names import ANIM_NAMES, VISEMES, cmu_name
-from avatarbooth.nodes.exporter.export import ExportError, MAX_FILE_BYTES, export_avatar, export_avatar_full, get_template
+from avatarbooth.nodes.exporter.export import (ExportError, MAX_FILE_BYTES, bake_avatar, export_avatar, export_avatar_full,
+                                               get_template)
 from avatarbooth.nodes.exporter.index import update_index
 
 pygltflib = importlib.import_module("pygltflib")
@@ -206,9 +207,8 @@ def test_skin_morph_names_and_textures(exported):
 
 def test_bind_pose_skinning_reproduces_baked_mesh(exported):
     rig, out, res, w, v = exported
-    from avatarbooth.gltf.identity import bake_identity
 
-    baked = bake_identity(rig, w, v, 1.68)
+    baked, _ = bake_avatar(rig, w, v, 1.68, get_template(rig))   # the exported mesh: lips shut, unfolded
     g, blob = _load(res.files["glb"])
     world = _world(g)
     tpl = get_template(rig)
@@ -226,9 +226,8 @@ def test_bind_pose_skinning_reproduces_baked_mesh(exported):
 def test_posed_skinning_matches_rig_lbs(exported):
     """A posed arm skinned from the file equals the rig's own linear blend skinning."""
     rig, out, res, w, v = exported
-    from avatarbooth.gltf.identity import bake_identity
 
-    baked = bake_identity(rig, w, v, 1.68)
+    baked, _ = bake_avatar(rig, w, v, 1.68, get_template(rig))   # the exported mesh: lips shut, unfolded
     g, blob = _load(res.files["glb"])
     names = list(rig.joint_names)
     rot = np.tile(np.eye(3), (31, 1, 1))

@@ -37,9 +37,10 @@ def test_spread_offsets_move_the_landmarks_and_keep_skull_and_eyes(rig):
 
 
 def test_offsets_fold_no_triangle(rig):
-    """Offsets as large as the fit passes on (σ 2 mm, clipped at 5 mm) turn no triangle of the
+    """Offsets as large as the fit passes on (σ 2 mm, clipped at MAX_LANDMARK_OFFSET_M) turn no triangle of the
     head or of the openings' skin past the geometry check's 60° (the closed lips move in pairs)."""
     from avatarbooth.gltf.geometry import mesh_flaws, template_mesh
+    from avatarbooth.nodes.face_fitter.fit import MAX_LANDMARK_OFFSET_M
     from avatarbooth.rig.face_holes import face_hole_triangles
     from avatarbooth.rig.face_offsets import spread_landmark_offsets
 
@@ -48,7 +49,7 @@ def test_offsets_fold_no_triangle(rig):
     tris = np.concatenate([np.asarray(rig.parts["head"].triangles), np.asarray(rig.parts["body"].triangles)[holes]])
     for seed in range(3):
         r = np.random.default_rng(seed).normal(0.0, 0.002, (68, 2))
-        r *= np.minimum(1.0, 0.005 / np.linalg.norm(r, axis=1, keepdims=True))
+        r *= np.minimum(1.0, MAX_LANDMARK_OFFSET_M / np.linalg.norm(r, axis=1, keepdims=True))
         off, _ = spread_landmark_offsets(rig, r, pin_eyes=True)
         rep = mesh_flaws(ref + off, ref, tris)
         assert rep.ok, rep.summary()

@@ -148,6 +148,28 @@ def export_avatar(rig, capture_id, face_weights, body_weights, height_m, ipd_mm,
                               out_dir, helmet=helmet, extras=extras, **opts).files
 
 
+def bake_avatar(rig, face_weights, body_weights, height_m: float, tpl, landmark_offsets=None, capture_id: str = ""):
+    """The avatar's bind-pose mesh as exported: the identity baked (paper §4.2, §4.4, §5.3.1),
+    the face fit's landmark offsets spread over the face, the closed lips' slit shut
+    (avatarbooth.rig.lip_seam) and the face shapes unfolded where they fold (:func:`unfold_face`).
+    Returns (BakedIdentity with those vertices, the Unfolded record)."""
+    from avatarbooth.gltf.identity import bake_identity
+    from avatarbooth.rig.lip_seam import close_lip_seam, lip_seam
+
+    baked = bake_identity(rig, face_weights, body_weights, height_m, basis=tpl.basis, skin_mask=tpl.skin_mask,
+                          sole_mask=tpl.sole_mask, mapping=tpl.mapping)
+    off = None
+    if landmark_offsets is not None and np.asarray(landmark_offsets).size == 136:
+        from avatarbooth.rig.face_offsets import spread_landmark_offsets
+
+        # metric offsets on the metric head (the bake keeps the head's size)
+        off, _ = spread_landmark_offsets(rig, np.asarray(landmark_offsets, np.float64), pin_eyes=True)
+        baked.vertices = (np.asarray(baked.vertices, np.float64) + off).astype(np.asarray(baked.vertices).dtype)
+    # the closed mouth's slit between the lips shut (the teeth showed through it as white dashes)
+    baked.vertices = close_lip_seam(baked.vertices, np.asarray(baked.vertices)[rig.landmark_vertices], lip_seam(rig))
+    return baked, unfold_face(rig, baked, off, capture_id)
+
+
 def unfold_face(rig, baked, offsets, capture_id: str):
     """Damp the face shapes where their combination folds the mesh (``geometry.unfold_identity``)
     and check every moving triangle against the geometry limits (normal within 60° of the
@@ -180,7 +202,7 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
     import cv2
 
     from avatarbooth.gltf import vrm as vrm_ext
-    from avatarbooth.gltf.identity import bake_identity, bare_head_texture, measure_avatar
+    from avatarbooth.gltf.identity import bare_head_texture, measure_avatar
 
     capture_id = str(capture_id)
     if not capture_id or "/" in capture_id or capture_id in (".", ".."):
@@ -202,16 +224,7 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
         raise ExportError(f"capture {capture_id}: IPD {ipd_mm:.1f} mm is outside 40–85 mm; check the face fit")
     timings = {"template_ms": (t0 - t_tpl) * 1e3}
 
-    baked = bake_identity(rig, w, v, height_m, basis=tpl.basis, skin_mask=tpl.skin_mask,
-                          sole_mask=tpl.sole_mask, mapping=tpl.mapping)
-    off = None
-    if landmark_offsets is not None and np.asarray(landmark_offsets).size == 136:
-        from avatarbooth.rig.face_offsets import spread_landmark_offsets
-
-        # metric offsets on the metric head (the bake keeps the head's size)
-        off, _ = spread_landmark_offsets(rig, np.asarray(landmark_offsets, np.float64), pin_eyes=True)
-        baked.vertices = (np.asarray(baked.vertices, np.float64) + off).astype(np.asarray(baked.vertices).dtype)
-    unfolded = unfold_face(rig, baked, off, capture_id)
+    baked, unfolded = bake_avatar(rig, w, v, height_m, tpl, landmark_offsets, capture_id)
     meas = measure_avatar(rig, baked.vertices, baked.joints, tpl.skin_mask, tpl.sole_mask)
     t1 = time.perf_counter()
     timings["bake_ms"] = (t1 - t0) * 1e3

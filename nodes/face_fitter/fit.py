@@ -176,8 +176,9 @@ def fit_face_shape(landmarks_3d: np.ndarray, rig, *, tol: float = 1e-10, max_ite
 
 
 #: the largest frontal landmark offset an avatar takes beyond its weights (a detection gone wrong
-#: must not pull the face out of shape)
-MAX_LANDMARK_OFFSET_M = 0.005
+#: must not pull the face out of shape). 8 mm, not 5: on 8 London captures the brows' offsets were
+#: clipped (a third of the 68 on some faces), and the render's shape NME fell 0.0716 -> 0.0699
+MAX_LANDMARK_OFFSET_M = 0.008
 
 
 def frontal_landmark_offsets(q: np.ndarray, model: np.ndarray, R: np.ndarray, t: np.ndarray,
