@@ -18,7 +18,8 @@ def unfold_proxy(rig, proxy, name: str, pos, bound, scale: float, capture_id: st
     """``pos`` (n, 3) m, a proxy fitted to the head, with the fit's push (``pos − bound``, bound
     the proxy placed by the weights alone) damped where it turns a triangle past the geometry
     check (``geometry.unfold_identity`` against the proxy on the mid identity, as the check of
-    the exported file). Raises ValueError naming the proxy when that does not clear it."""
+    the exported file). Returns (positions (n, 3), the triangles kept, how many were left out:
+    those the damping could not clear)."""
     import numpy as np
 
     from avatarbooth.gltf.geometry import FoldCheck, unfold_identity
@@ -30,10 +31,12 @@ def unfold_proxy(rig, proxy, name: str, pos, bound, scale: float, capture_id: st
         hit = _proxy_checks[(id(rig), name)] = (rig, FoldCheck(ref, proxy.tris))
     check = hit[1]
     res = unfold_identity(pos, np.asarray(pos, np.float64) - np.asarray(bound, np.float64), check, scale)
-    if len(check.failing(np.asarray(res.vertices, np.float64), scale)):
-        raise ValueError(f"the {name} fitted to the head fold {res.failing_after} triangles; "
-                         "export without hair (--hair none) or choose another style")
-    return res.vertices
+    left = check.failing(np.asarray(res.vertices, np.float64), scale)
+    # what is still turned was turned by the proxy's own shapes (a strand of a ponytail over the
+    # shoulders of a large body): those few cards are left out, not drawn flipped
+    keep = np.ones(len(check.tris), bool)
+    keep[left] = False
+    return res.vertices, np.asarray(proxy.tris)[keep], int(len(left))
 
 
 #: (id(rig), proxy name) → (rig, FoldCheck), built once per rig and proxy
@@ -59,7 +62,7 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
     colours = {"hair": hair.get("hair_rgb") or hair.get("eyebrow_rgb"),
                "eyebrows": hair.get("eyebrow_rgb") or hair.get("hair_rgb"), "eyelashes": None}
     names = ([style] if style else []) + [assets.eyebrows, assets.eyelashes]
-    out, pushed = [], 0
+    out, pushed, left_out = [], 0, {}
     for name in names:
         p = assets.proxies[name]
         rgb = colours.get(p.kind)
@@ -74,12 +77,16 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
             pos, _ = fit_hair_to_head(p, baked, skin_normals, rig, passes=2, margin_m=EYEBROW_LIFT_M)
         else:   # the eyelashes sit on the lids as bound
             pos = bound
+        tris = p.tris
         if pos is not bound:   # the push onto the head may crease a strand: damped back there
-            pos = unfold_proxy(rig, p, name, pos, bound, baked.scale, capture_id)
-        out.append(ProxyMesh(p.kind, name, pos, p.uv, p.tris, p.png,
+            pos, tris, n_out = unfold_proxy(rig, p, name, pos, bound, baked.scale, capture_id)
+            if n_out:
+                left_out[name] = n_out
+        out.append(ProxyMesh(p.kind, name, pos, p.uv, tris, p.png,
                              tint_factor(rgb, assets.texture_mean_linear(name)), p.anim))
     record = {"drawn": True, "style": style or "none", "chosen_by": "operator" if requested else "photo",
               "hair_class": hair.get("hair_class"), "gender": hair.get("gender"), "hair_rgb": hair.get("hair_rgb"),
               "eyebrow_rgb": hair.get("eyebrow_rgb"), "iris_rgb": hair.get("iris_rgb"),
-              "eyebrows": assets.eyebrows, "eyelashes": assets.eyelashes, "hair_vertices_pushed_out": pushed}
+              "eyebrows": assets.eyebrows, "eyelashes": assets.eyelashes, "hair_vertices_pushed_out": pushed,
+              "triangles_left_out": left_out}
     return out, record
