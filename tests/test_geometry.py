@@ -19,7 +19,7 @@ from avatarbooth.gltf import glb as G
 from avatarbooth.gltf.geometry import (exported_geometry_check, fold_check, identity_displacement, mesh_flaws,
                                       part_flaws, unfold_identity)
 from avatarbooth.gltf.identity import bake_identity
-from avatarbooth.nodes.exporter.export import ExportError, export_avatar_full, unfold_face
+from avatarbooth.nodes.exporter.export import export_avatar_full
 from avatarbooth.rig import load_rig
 
 
@@ -134,7 +134,7 @@ def test_validate_reports_a_spike_in_a_file(real_rig, tmp_path):
 def _face_extremes(rig, corners: int, seed: int = 0):
     """Face weights at their extremes: every weight alone at 0 and at 1 (the others mid), all at 1,
     and random corners of the box (``head_size`` there at 1: below ~0.2 the rig's head-size shape
-    folds the lips by itself, see test_a_fold_left_is_an_export_error)."""
+    folds the lips by itself, see test_a_fold_left_is_named_and_an_error_of_validate)."""
     nf = len(rig.face_names)
     k_hs = list(rig.face_names).index("head_size")
     out = [("all1", np.ones(nf))]
@@ -187,13 +187,18 @@ def test_face_extremes_are_unfolded_everywhere(real_rig):
     assert folded_before >= 20 and not left, left
 
 
-def test_a_fold_left_is_an_export_error(real_rig, tmp_path):
+def test_a_fold_left_is_named_and_an_error_of_validate(real_rig, tmp_path):
     """What the damping cannot unfold (a small head: the head-size shape at 0 folds the lips on its
-    own) stops the export with a message naming the fold and what to do; nothing is written."""
+    own) is named in the sidecar, and `validate` fails the file with the geometry check."""
+    from avatarbooth.gltf.validate import validate_files
+
     nb = len(real_rig.body_names)
     w = np.full(15, 0.5)
     w[list(real_rig.face_names).index("head_size")] = 0.0
-    with pytest.raises(ExportError, match=r"fold \d+ triangles .*head_size.*retake"):
-        export_avatar_full(real_rig, "small-head", w, np.zeros(nb), 1.90, 63.0, real_rig.reference_texture(),
-                           tmp_path, update_index=False)
-    assert not list(tmp_path.rglob("avatar.glb"))
+    res = export_avatar_full(real_rig, "small-head", w, np.zeros(nb), 1.90, 63.0, real_rig.reference_texture(),
+                             tmp_path, update_index=False)
+    rec = res.sidecar["unfolded"]
+    assert rec["folded_left"] > 0 and re.search(r"fold \d+ triangles .*head size 0.00.*retake", rec["detail"])
+    (rep,) = validate_files([res.files["glb"]], khronos=False, rig=real_rig)
+    geo = next(c for c in rep["checks"] if c["check"] == "geometry")
+    assert not rep["ok"] and not geo["ok"] and geo["severity"] == "error" and "re-fit the face" in geo["detail"]

@@ -155,13 +155,16 @@ def fold_check(rig) -> FoldCheck:
 @dataclass
 class Unfolded:
     """What :func:`unfold_identity` did: the vertices (V, 3), the triangles failing the check's
-    margins before and after, the vertices damped and the smallest factor."""
+    margins before and after, the vertices damped and the smallest factor; ``left`` and
+    ``detail`` are the exporter's (triangles still past the check's limits, and a message)."""
     vertices: np.ndarray
     failing_before: int
     failing_after: int
     damped: int
     min_factor: float
     rounds: int
+    left: int = 0
+    detail: str = ""
 
 
 def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: float = 1.0, *,

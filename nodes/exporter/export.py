@@ -174,7 +174,9 @@ def unfold_face(rig, baked, offsets, capture_id: str):
     """Damp the face shapes where their combination folds the mesh (``geometry.unfold_identity``)
     and check every moving triangle against the geometry limits (normal within 60° of the
     template's, edge ≤ 3× its length): ``baked.vertices`` replaced; returns the ``Unfolded``
-    record. Raises :class:`ExportError` naming the fold when damping does not clear it."""
+    record, with ``left`` (the triangles still past the limits: a head size at the end of its
+    range, whose shape folds the lips or the throat on its own) and ``detail`` (a message naming
+    them, for the sidecar and the log; ``avatarbooth validate`` reports such a file as an error)."""
     from avatarbooth.gltf.geometry import MAX_EDGE_RATIO, MAX_NORMAL_DEG, fold_check, identity_displacement, unfold_identity
 
     check = fold_check(rig)
@@ -182,12 +184,14 @@ def unfold_face(rig, baked, offsets, capture_id: str):
                           check, baked.scale)
     baked.vertices = res.vertices
     left = check.failing(np.asarray(baked.vertices, np.float64), baked.scale)
+    res.left, res.detail = int(len(left)), ""
     if len(left):
-        raise ExportError(f"capture {capture_id}: the face shapes fold {len(left)} triangles of the mesh (normal "
-                          f"> {MAX_NORMAL_DEG:.0f}° from the template's or an edge > {MAX_EDGE_RATIO:.0f}× its length) "
-                          f"even with the face weights damped there; the face fit is at its extremes "
-                          f"({', '.join(n for n, x in zip(rig.face_names, baked.face_weights) if x <= 0.02 or x >= 0.98) or 'none at 0 or 1'}) "
-                          "— retake with the face frontal and neutral, or export with the generic face")
+        extremes = [n for n, x in zip(rig.face_names, baked.face_weights) if x <= 0.02 or x >= 0.98]
+        res.detail = (f"capture {capture_id}: the face shapes fold {len(left)} triangles of the mesh (normal "
+                      f"> {MAX_NORMAL_DEG:.0f}° from the template's or an edge > {MAX_EDGE_RATIO:.0f}× its length) "
+                      f"even with the face weights damped there (weights at 0 or 1: {', '.join(extremes) or 'none'}; "
+                      f"head size {baked.face_weights[list(rig.face_names).index('head_size')]:.2f}) — retake with the "
+                      "face frontal and neutral, or export with the generic face")
     return res
 
 
@@ -260,7 +264,9 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
     }
     if unfolded.failing_before:
         asset_extras["unfolded"] = {"triangles": unfolded.failing_before, "vertices_damped": unfolded.damped,
-                                    "min_factor": round(unfolded.min_factor, 4)}
+                                    "min_factor": round(unfolded.min_factor, 4), "folded_left": unfolded.left}
+        if unfolded.left:
+            asset_extras["unfolded"]["detail"] = unfolded.detail
     eyes = np.asarray(meas["eye_centers_m"])
     head_j = baked.joints[list(rig.joint_names).index("Head")]
     look_offset = np.float32(eyes.mean(0) - head_j)

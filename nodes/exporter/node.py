@@ -76,6 +76,9 @@ class Exporter(Node):
         except ExportError as exc:
             raise StageFailure(str(exc)) from None
         ctx.log("avatar exported", files=res.files, export_ms=round(res.timings_ms["export_ms"], 1))
+        folded = (res.sidecar.get("unfolded") or {}).get("detail")
+        if folded:   # the files fail `avatarbooth validate`'s geometry check: say so now
+            ctx.log(folded, level="warning")
         # AvatarReady names the avatar files (glb, vrm, json); face.jpg is found through the index
         files = {k: res.files[k] for k in ("glb", "vrm", "json")}
         return [AvatarReady(files=files, ipd_mm=float(face.ipd_mm), height_m=float(res.sidecar["height_m"]),
