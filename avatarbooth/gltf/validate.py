@@ -259,7 +259,7 @@ def geometry_checks(data: bytes, rig, template=None) -> list[dict]:
         _check(checks, "geometry", False, f"{type(exc).__name__}: {exc}", severity="warning")
         return checks
     # a flipped or stretched triangle is an error (the exporter damps the face shapes where they
-    # fold and refuses what it cannot unfold); a file it cannot check (another rig) only warns
+    # fold and names what it cannot unfold); a file it cannot check (another rig) only warns
     if res["folded"]:
         _check(checks, "geometry", False, res["detail"] + " — re-export it with this version "
                "(the exporter unfolds the face shapes) or re-fit the face", severity="error")

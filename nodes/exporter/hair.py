@@ -14,7 +14,7 @@ from avatarbooth.rig.hair_fit import HairAssetError, fit_hair_to_head, fit_proxy
 EYEBROW_LIFT_M = 0.0006
 
 
-def unfold_proxy(rig, proxy, name: str, pos, bound, scale: float, capture_id: str):
+def unfold_proxy(rig, proxy, name: str, pos, bound, scale: float):
     """``pos`` (n, 3) m, a proxy fitted to the head, with the fit's push (``pos − bound``, bound
     the proxy placed by the weights alone) damped where it turns a triangle past the geometry
     check (``geometry.unfold_identity`` against the proxy on the mid identity, as the check of
@@ -79,7 +79,7 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
             pos = bound
         tris = p.tris
         if pos is not bound:   # the push onto the head may crease a strand: damped back there
-            pos, tris, n_out = unfold_proxy(rig, p, name, pos, bound, baked.scale, capture_id)
+            pos, tris, n_out = unfold_proxy(rig, p, name, pos, bound, baked.scale)
             if n_out:
                 left_out[name] = n_out
         out.append(ProxyMesh(p.kind, name, pos, p.uv, tris, p.png,
