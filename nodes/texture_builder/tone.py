@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 
 #: width of the band inside the face mask over which the face's colour fades into the skin tone,
-#: as a fraction of the texture side (0.08, not 0.05: on 8 London captures the render's seam
-#: across the mask's edge fell from ΔE00 3.32 to 3.02, most under the chin and at the cheeks)
-FADE_FRACTION = 0.08
+#: as a fraction of the texture side (0.08 lowered the London renders' seam, ΔE00 3.42 -> 3.08,
+#: but brought I_ref's painted shading back into the de-lit face: docs/LIKENESS.md)
+FADE_FRACTION = 0.05
 #: inner-lip gap over mouth width above which the photo's mouth counts as open (closed ≈ 0–0.05)
 MOUTH_OPEN_RATIO = 0.06
 #: the mouth corners this far (fraction of the mouth width) above the lips' centre line: a smile
