@@ -14,6 +14,35 @@ from avatarbooth.rig.hair_fit import HairAssetError, clear_of_eyes, fit_hair_to_
 EYEBROW_LIFT_M = 0.0006
 
 
+def unfold_proxy(rig, proxy, name: str, pos, bound, scale: float):
+    """``pos`` (n, 3) m, a proxy fitted to the head, with the fit's push (``pos − bound``, bound
+    the proxy placed by the weights alone) damped where it turns a triangle past the geometry
+    check (``geometry.unfold_identity`` against the proxy on the mid identity, as the check of
+    the exported file). Returns (positions (n, 3), the triangles kept, how many were left out:
+    those the damping could not clear)."""
+    import numpy as np
+
+    from avatarbooth.gltf.geometry import FoldCheck, unfold_identity
+
+    hit = _proxy_checks.get((id(rig), name))
+    if hit is None or hit[0] is not rig:
+        w = np.full(len(rig.face_names), 0.5)      # the mid identity, as geometry.template_mesh
+        ref = np.asarray(proxy.neutral, np.float64) + np.tensordot(w, np.asarray(proxy.face, np.float64), 1)
+        hit = _proxy_checks[(id(rig), name)] = (rig, FoldCheck(ref, proxy.tris))
+    check = hit[1]
+    res = unfold_identity(pos, np.asarray(pos, np.float64) - np.asarray(bound, np.float64), check, scale)
+    left = check.failing(np.asarray(res.vertices, np.float64), scale)
+    # what is still turned was turned by the proxy's own shapes (a strand of a ponytail over the
+    # shoulders of a large body): those few cards are left out, not drawn flipped
+    keep = np.ones(len(check.tris), bool)
+    keep[left] = False
+    return res.vertices, np.asarray(proxy.tris)[keep], int(len(left))
+
+
+#: (id(rig), proxy name) → (rig, FoldCheck), built once per rig and proxy
+_proxy_checks: dict = {}
+
+
 def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=None) -> tuple[list, dict]:
     """(ProxyMesh list, sidecar record) for one avatar. ``hair``: the photo's measurements
     {"hair_class", "hair_rgb", "eyebrow_rgb", "iris_rgb"} (sRGB 0–255, each optional), the
@@ -33,12 +62,13 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
     colours = {"hair": hair.get("hair_rgb") or hair.get("eyebrow_rgb"),
                "eyebrows": hair.get("eyebrow_rgb") or hair.get("hair_rgb"), "eyelashes": None}
     names = ([style] if style else []) + [assets.eyebrows, assets.eyelashes]
-    out, pushed = [], 0
+    out, pushed, left_out = [], 0, {}
     for name in names:
         p = assets.proxies[name]
         rgb = colours.get(p.kind)
         if rgb is None or len(rgb) != 3:
             rgb = DEFAULT_RGB[p.kind]
+        bound = fit_proxy(p, baked.face_weights, baked.body_weights, baked.floor_offset, baked.scale)
         if p.kind == "hair" and skin_normals is not None:
             pos, pushed = fit_hair_to_head(p, baked, skin_normals, rig)
         elif p.kind == "eyebrows" and skin_normals is not None:
@@ -46,12 +76,19 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
             # only their edge shows, as a thin line
             pos, _ = fit_hair_to_head(p, baked, skin_normals, rig, passes=2, margin_m=EYEBROW_LIFT_M)
         else:   # the eyelashes sit on the lids as bound
-            pos = fit_proxy(p, baked.face_weights, baked.body_weights, baked.floor_offset, baked.scale)
-        tris = clear_of_eyes(pos, p.tris, baked.vertices[rig.landmark_vertices]) if p.kind == "hair" else p.tris
+            pos = bound
+        tris = p.tris
+        if pos is not bound:   # the push onto the head may crease a strand: damped back there
+            pos, tris, n_out = unfold_proxy(rig, p, name, pos, bound, baked.scale)
+            if n_out:
+                left_out[name] = n_out
+        if p.kind == "hair":   # a fringe is trimmed at the brows so it never hides an eye
+            tris = clear_of_eyes(pos, tris, baked.vertices[rig.landmark_vertices])
         out.append(ProxyMesh(p.kind, name, pos, p.uv, tris, p.png,
                              tint_factor(rgb, assets.texture_mean_linear(name)), p.anim))
     record = {"drawn": True, "style": style or "none", "chosen_by": "operator" if requested else "photo",
               "hair_class": hair.get("hair_class"), "gender": hair.get("gender"), "hair_rgb": hair.get("hair_rgb"),
               "eyebrow_rgb": hair.get("eyebrow_rgb"), "iris_rgb": hair.get("iris_rgb"),
-              "eyebrows": assets.eyebrows, "eyelashes": assets.eyelashes, "hair_vertices_pushed_out": pushed}
+              "eyebrows": assets.eyebrows, "eyelashes": assets.eyelashes, "hair_vertices_pushed_out": pushed,
+              "triangles_left_out": left_out}
     return out, record
