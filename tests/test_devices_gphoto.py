@@ -131,7 +131,7 @@ def test_capture_through_the_gphoto2_node_in_the_station(tmp_path, virtual_camer
         rep = st.client.request("coordinator", {"cmd": "capture", "subject": "Live Subject"}, timeout_s=20)
         assert "error" not in rep, rep
         row = st.client.wait_terminal([rep["capture_id"]], 60)[0]
-        assert row["state"] == "exported", row
+        assert row["state"] == "exported", json.dumps(row)  # the failure reason in full
         store = next((tmp_path / "store").glob(f"*{rep['capture_id']}*"))
         assert (store / "c1.jpg").read_bytes() == jpeg and (store / "c2.jpg").read_bytes() == jpeg
         timing = json.loads((store / "dslr_timing.json").read_text())
