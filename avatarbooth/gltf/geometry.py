@@ -53,7 +53,7 @@ def edge_lengths(verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
     """(T, 3) lengths of the edges (0→1, 1→2, 2→0) of each triangle, in the units of `verts`."""
     v = np.asarray(verts, np.float64)
     t = np.asarray(tris, np.int64)
-    return np.stack([np.linalg.norm(v[t[:, a]] - v[t[:, b]], axis=1) for a, b in ((0, 1), (1, 2), (2, 0))], 1)
+    return np.linalg.norm(v[t] - v[t[:, [1, 2, 0]]], axis=2)
 
 
 def mesh_flaws(verts: np.ndarray, template: np.ndarray, tris: np.ndarray, scale: float = 1.0, *,
@@ -113,6 +113,7 @@ class FoldCheck:
         self.ok_t = area_t > min_area_m2
         self.n_t = n_t
         self.e_t = np.maximum(edge_lengths(self.template, self.tris), 1e-9)
+        self._next = self.tris[:, [1, 2, 0]]      # each edge's far end, for the squared lengths
         self.cos_min = float(np.cos(np.radians(normal_deg)))
         self.edge_ratio = float(edge_ratio)
         _, group = np.unique(np.round(self.template * 1e6).astype(np.int64), axis=0, return_inverse=True)
@@ -135,9 +136,17 @@ class FoldCheck:
                 edge_ratio: float | None = None) -> np.ndarray:
         cos_min = self.cos_min if normal_deg is None else float(np.cos(np.radians(normal_deg)))
         ratio_max = self.edge_ratio if edge_ratio is None else float(edge_ratio)
-        n_a, _ = triangle_normals(verts, self.tris)
-        turned = (n_a * self.n_t).sum(1) < cos_min
-        stretched = (edge_lengths(verts, self.tris) / (float(scale) * self.e_t)).max(1) > ratio_max
+        # the unfolding calls this every round: the same tests as mesh_flaws without a square
+        # root per edge or a division per normal (n·n_t < cos_min |n|; a degenerate triangle,
+        # |n| = 0, counts as turned as its zero unit normal would)
+        v = np.asarray(verts, np.float64)
+        e = v[self._next] - v[self.tris]                    # (T, 3 edges, 3)
+        n = np.cross(e[:, 0], -e[:, 2])
+        ln = np.sqrt(np.einsum("ij,ij->i", n, n))
+        dot = np.einsum("ij,ij->i", n, self.n_t)
+        turned = np.where(ln > 0, dot < cos_min * ln, 0.0 < cos_min)
+        e2 = np.einsum("tej,tej->te", e, e)
+        stretched = (e2 / (float(scale) * self.e_t) ** 2).max(1) > ratio_max ** 2
         return np.flatnonzero((turned | stretched) & self.ok_t)
 
 
