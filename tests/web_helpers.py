@@ -35,9 +35,14 @@ def raw(srv, method, path, body=None, headers=None):
         elif body is not None:            # an iterator of chunks: chunked transfer encoding
             conn.putheader("Transfer-Encoding", "chunked")
             conn.endheaders()
-            for chunk in body:
-                conn.send(b"%x\r\n%s\r\n" % (len(chunk), chunk))
-            conn.send(b"0\r\n\r\n")
+            try:
+                for chunk in body:
+                    conn.send(b"%x\r\n%s\r\n" % (len(chunk), chunk))
+                conn.send(b"0\r\n\r\n")
+            except BrokenPipeError:
+                # a server refusing the body (413) may answer and close before all of it is sent
+                # (RFC 9110 §15.5.14); its answer is already in this socket's receive buffer
+                pass
         else:
             conn.endheaders()
         res = conn.getresponse()
