@@ -74,6 +74,16 @@ def _gphoto2():
 #: (the skew the pair measures and reports includes it); the waits are sliced so that neither
 #: body's events wait long for the other's.
 _LIB_LOCK = threading.RLock()
+#: how long a body's thread keeps off the lock between two sliced waits, seconds
+LOCK_HANDOVER_S = 0.002
+
+
+def hand_over_the_lock() -> None:
+    """Between two sliced waits: stay off :data:`_LIB_LOCK` a moment. A Python lock released
+    and at once taken again by the same thread is seldom won by the thread waiting for it, so
+    on a loaded machine one body's event loop could keep the other's from ever being served
+    (seen as "did not take a picture" on the body starved)."""
+    time.sleep(LOCK_HANDOVER_S)
 
 
 class LibGPhoto2:
@@ -128,6 +138,7 @@ class LibGPhoto2:
                 return data.folder, data.name
             if kind == gp.GP_EVENT_TIMEOUT and time.monotonic() >= end:
                 return None
+            hand_over_the_lock()
 
     def drain(self, cam, max_events: int = 20) -> list[tuple[str, str]]:
         """Read pending events without waiting; the new files among them."""
@@ -138,6 +149,7 @@ class LibGPhoto2:
                 kind, data = cam.wait_for_event(1)
             if kind == gp.GP_EVENT_TIMEOUT:
                 break
+            hand_over_the_lock()
             if kind == gp.GP_EVENT_FILE_ADDED:
                 files.append((data.folder, data.name))
         return files
