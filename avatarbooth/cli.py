@@ -188,6 +188,9 @@ def _group_help(parser: argparse.ArgumentParser):
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["evaluate"]:   # the command's name before the commands were grouped
+        argv = ["eval", "captures", *argv[1:]]
     args = parser.parse_args(argv)
     func = getattr(args, "func", None)
     if func is None:

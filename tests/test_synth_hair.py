@@ -231,3 +231,26 @@ def test_the_likeness_window_falls_back_on_the_truth_landmarks():
     pts = np.stack([np.linspace(250, 350, 68), np.linspace(300, 420, 68)], 1)
     x0, y0, w, h = c1_window(blank, pts)
     assert w == h > 120 and x0 < 250 and x0 + w > 350 and y0 < 300 and y0 + h > 420
+
+
+def test_hair_not_measured_under_the_helmet_is_not_a_wrong_reading():
+    from types import SimpleNamespace
+
+    from avatarbooth.pipeline.evaluate import hair_errors, summarize_evaluation
+
+    truth = {"class": "medium", "rgb": [90, 60, 40]}
+    helmet = hair_errors(truth, SimpleNamespace(hair_class="", hair_rgb=[]))
+    assert "hair_class_correct" not in helmet
+    ok = hair_errors(truth, SimpleNamespace(hair_class="medium", hair_rgb=[]))
+    rows = [{"capture_id": str(i), "status": "exported", "stage": None, "reason": None, **r}
+            for i, r in enumerate((helmet, ok))]
+    s = summarize_evaluation(rows)
+    assert s["hair_class_correct"] == "1/1" and s["hair_unmeasured"] == 1 and s["hair_class_confusions"] == {}
+
+
+def test_evaluate_is_the_old_name_of_eval_captures(capsys):
+    from avatarbooth.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--help"])
+    assert capsys.readouterr().out.startswith("usage: avatarbooth eval captures")

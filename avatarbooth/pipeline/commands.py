@@ -78,6 +78,9 @@ def cmd_evaluate(args) -> int:
             print(f"  hair class       {s['hair_class_accuracy']} ({s['hair_class_correct']}; truth->read "
                   f"{s['hair_class_confusions'] or 'none wrong'})")
             print(f"  hair colour ΔE00 {s['hair_colour_de00']}")
+        elif s.get("hair_unmeasured"):
+            print(f"  hair class       not measured on {s['hair_unmeasured']} capture(s): the helmet is on "
+                  "(--no-helmet measures the bare head's hair)")
         print(f"  reprojection px  {s['reprojection_px']}")
         print(f"  landmark NME     {s['landmark_nme']}   (target mean <= 0.05)")
         for f in s["failed"]:

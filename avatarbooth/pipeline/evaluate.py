@@ -135,8 +135,10 @@ def hair_errors(truth_hair: dict | None, texture) -> dict:
     from avatarbooth.likeness.metrics import srgb_difference
 
     read = str(getattr(texture, "hair_class", "") or "")
-    out = {"hair_class_true": truth_hair.get("class"), "hair_class_read": read,
-           "hair_class_correct": read == truth_hair.get("class")}
+    out = {"hair_class_true": truth_hair.get("class"), "hair_class_read": read}
+    if not read:   # not measured (the helmet was on): not a wrong reading
+        return out
+    out["hair_class_correct"] = read == truth_hair.get("class")
     rgb_true, rgb_read = truth_hair.get("rgb"), list(getattr(texture, "hair_rgb", []) or [])
     if rgb_true and len(rgb_read) == 3:
         out["hair_colour_de00"] = srgb_difference(rgb_read, rgb_true)
@@ -173,6 +175,7 @@ def summarize_evaluation(rows: list[dict]) -> dict:
         "hair_class_accuracy": round(float(np.mean(hc)), 4) if hc else None,
         "hair_class_correct": f"{sum(hc)}/{len(hc)}" if hc else None,
         "hair_class_confusions": dict(sorted(confusions.items())),
+        "hair_unmeasured": sum(1 for r in rows if "hair_class_read" in r and not r["hair_class_read"]),
         "hair_colour_de00": _stats(col("hair_colour_de00")),
         "reprojection_px": _stats(col("reprojection_px"))["mean"],
         "landmark_nme": _stats(col("landmark_nme")),
