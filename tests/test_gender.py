@@ -206,3 +206,27 @@ def test_london_accuracy(shared_data):
     assert res["n"] == 30 and res["errors"] == 0
     assert res["accuracy"] >= 0.9
     assert res["max_female_weight_for_male"] <= 0.5
+
+
+@pytest.mark.slow
+def test_the_demo_subjects_are_stylised_as_the_woman_they_are():
+    """tools/demo.sh's three captures (seed 1, the built-in astronaut photo, `--photo-shape`):
+    the face keeps the photo's proportions, so the gender network reads the woman she is.
+    With random face weights the third subject's face is stretched into a grimace and read
+    as male (p_female 0.01), which is why the demo passes `--photo-shape`."""
+    import cv2
+
+    from avatarbooth.rig import load_rig
+    from avatarbooth.synth.capture import synthesize_capture
+    from avatarbooth.synth.faces import load_face_photos
+    from avatarbooth.synth.options import SynthOptions
+
+    demo = open(__import__("pathlib").Path(__file__).parents[1] / "tools" / "demo.sh").read()
+    assert "--seed 1 --photo-shape" in demo
+    rig, photos = load_rig(), load_face_photos(None)
+    for index in range(3):
+        capture, _ = synthesize_capture(index, 1, photos, rig, SynthOptions(dslr_scale=0.35, photo_shape=True))
+        assert capture.truth["gender"] == "female"
+        bgr = cv2.imdecode(np.frombuffer(capture.c1_jpeg, np.uint8), cv2.IMREAD_COLOR)
+        crop, pts = detect_face_crop_image(bgr)
+        assert classify_gender(crop, pts).label == "female", index
