@@ -74,6 +74,12 @@ def cmd_landmarks_eval(args) -> int:
         print("mean, inner 51 points".ljust(40) + "".join(
             (f"{r['mean_nme_inner'][n]:.4f}" if r["mean_nme_inner"][n] is not None else "—").rjust(12) for n in names))
         print(f"most accurate: {r['best']}")
+        print("by skin tone (ITA° of the cheeks in the photo, Chardon's groups)".ljust(40))
+        for g in r["by_skin"]:
+            ita = f"ITA {min(g['ita_deg']):+.0f}..{max(g['ita_deg']):+.0f}°" if g["ita_deg"] else ""
+            print(f"  {g['skin']:13s} {g['views']:3d} views {ita:16s}".ljust(40) + "".join(
+                (f"{g['mean_nme'][n]:.4f}" if g["mean_nme"][n] is not None else "—").rjust(12) for n in names)
+                + "   misses " + ", ".join(f"{n} {g['misses'][n]}" for n in names))
         for n in names:
             ms = r["misses"][n]
             print(f"misses ({n}, NME > 0.5 or no face): {len(ms)} of {r['n_images']}"

@@ -21,6 +21,7 @@ from avatarbooth.progress import track
 
 from .backends import OUTER_EYE_CORNERS, Face, LandmarkError, get_backend, read_image_file
 from .misses import is_miss, write_miss_picture
+from .skin_tone import ITA_GROUPS, cheek_ita_deg, ita_group
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".ppm", ".bmp")
 
@@ -126,8 +127,8 @@ def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe"), o
     (:mod:`.misses`) per backend, and with ``out`` a picture of each written there.
 
     Returns ``{"images": [{"image", "nme": {backend: value|None}, "faces": {backend: n},
-    "error": {backend: str}}], "mean_nme": {backend: value}, "mean_nme_inner" (the 51 inner points), "detected": {backend: n},
-    "best": backend, "misses": {backend: [{"image", "nme", "picture"}]}}``; the mean is over the
+    "error": {backend: str}, "ita_deg", "skin"}], "mean_nme": {backend: value}, "mean_nme_inner" (the 51 inner points), "detected": {backend: n},
+    "best": backend, "misses": {backend: [{"image", "nme", "picture"}]}, "by_skin": [...] (:func:`by_skin_tone`)}``; the mean is over the
     images every backend detected. ``rolls``: each photo is also evaluated turned in its plane
     by each of these angles (degrees, :func:`rolled`), as "IMAGE@ANGLE".
     """
@@ -146,7 +147,9 @@ def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe"), o
         if roll is not None:
             img, truth = rolled(img, truth, roll)
             label = f"{label}@{roll:+g}"
-        row = {"image": label, "nme": {}, "nme_inner": {}, "faces": {}, "error": {}}
+        ita = cheek_ita_deg(img, truth)
+        row = {"image": label, "nme": {}, "nme_inner": {}, "faces": {}, "error": {},
+               "ita_deg": None if ita is None else round(ita, 1), "skin": ita_group(ita)}
         for name in backends:
             faces = get_backend(name).detect(img)
             row["faces"][name] = len(faces)
@@ -174,4 +177,21 @@ def evaluate_backends(root: str | os.PathLike, backends=("dlib", "mediapipe"), o
     # the default is chosen by accuracy on the photos every backend found the annotated face in
     best = min(backends, key=lambda b: mean[b] if mean[b] is not None else 9.0)
     return {"root": str(root), "images": rows, "mean_nme": mean, "mean_nme_inner": mean_inner, "detected": detected,
-            "n_images": len(rows), "n_common": len(common), "best": best, "misses": misses}
+            "n_images": len(rows), "n_common": len(common), "best": best, "misses": misses,
+            "by_skin": by_skin_tone(rows, backends)}
+
+
+def by_skin_tone(rows: list[dict], backends) -> list[dict]:
+    """Per skin-tone group (:mod:`.skin_tone`, lightest first, then the grey photos): the views,
+    each backend's mean NME over the views it found and its misses there."""
+    groups = []
+    for name in [g for _, g in ITA_GROUPS] + [None]:
+        members = [r for r in rows if r["skin"] == name]
+        if not members:
+            continue
+        found = {b: [r["nme"][b] for r in members if r["nme"][b] is not None] for b in backends}
+        groups.append({"skin": name or "grey photo", "views": len(members),
+                       "ita_deg": [r["ita_deg"] for r in members if r["ita_deg"] is not None],
+                       "mean_nme": {b: (round(float(np.mean(v)), 5) if v else None) for b, v in found.items()},
+                       "misses": {b: sum(is_miss(r["nme"][b]) for r in members) for b in backends}})
+    return groups
