@@ -41,6 +41,7 @@ from avatarbooth.synth.gaze import head_rotation_of, iris_follows_gaze, look, ma
 from avatarbooth.synth.faces import (FacePhoto)
 from avatarbooth.synth.station import scaled_camera, station_calibration
 from avatarbooth.synth.subject import make_subject
+from .accessories import brow_colour_bgr, draw_glasses, paint_beard, paint_glasses
 from .body_truth import true_torso_widths_m
 from .clothing import draw_garment, loose_shirt
 from .depth import render_depth_pair
@@ -91,6 +92,17 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
     t_subject = time.perf_counter()
 
     face_tex, gain = _face_texture(photo, rig)
+    accessories = {}
+    if options.glasses or options.beard:
+        acc_rng = np.random.default_rng([int(seed), int(index), 5])   # the other draws stay as they were
+        if options.beard:
+            colour = brow_colour_bgr(face_tex, rig.p_ref)
+            face_tex = paint_beard(face_tex, rig.p_ref, colour, options.beard, acc_rng)
+            accessories["beard"] = {"density": options.beard, "colour_bgr": list(colour)}
+        if options.glasses:
+            glasses = draw_glasses(acc_rng)
+            face_tex = paint_glasses(face_tex, rig.p_ref, glasses)
+            accessories["glasses"] = glasses.to_json()
     face_verts = subject.face_mesh(rig)
     eye_px = eyeball_layout_px(rig, face_verts)
     pupils_px = photo_pupils_layout_px(photo, rig)
@@ -198,6 +210,7 @@ def synthesize_capture(index: int, seed: int, photos: tuple[FacePhoto, ...], rig
             "index": int(index),
             "dslr_scale": options.dslr_scale,
             "photo_shape": bool(options.photo_shape),
+            "accessories": accessories,
             "subject": subject.params,
             "render": {**{k: v for k, v in infos.items()}, "depth": dinfo, "side_light": options.side_light},
         },

@@ -13,7 +13,7 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
                eye_model=None, depth_noise: str = "basic", photo_shape: bool = False,
                clothing: str = "none", head_turn_deg: float | None = None,
                side_light: float = 0.0, droop_lid_mm: float | None = None, hair: str = "auto",
-               hair_depth: bool = False) -> list[dict]:
+               hair_depth: bool = False, glasses: bool = False, beard: float = 0.0) -> list[dict]:
     """Write ``count`` capture folders ``OUT/syn-SSSS-III`` (index ``start`` on); returns one
     summary dict per capture (folder, capture_id, truth highlights, timings)."""
     from avatarbooth.recording import write_capture
@@ -28,7 +28,8 @@ def synthesize(out: str | Path, count: int, seed: int = 0, faces: str | None = N
     options = SynthOptions(dslr_scale=dslr_scale, same_station=same_station, gaze=gaze,
                            eye_model=eye_model or EyeModel(), depth_noise=depth_noise,
                            photo_shape=photo_shape, clothing=clothing, head_turn_deg=head_turn_deg,
-                           side_light=side_light, droop_lid_mm=droop_lid_mm, hair=hair, hair_depth=hair_depth)
+                           side_light=side_light, droop_lid_mm=droop_lid_mm, hair=hair, hair_depth=hair_depth,
+                           glasses=glasses, beard=beard)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -83,6 +84,9 @@ def cmd_synth(args) -> int:
     if args.droop_lid is not None and not 0.0 <= args.droop_lid <= 3.0:
         print(f"synth: --droop-lid must be 0..3 mm (got {args.droop_lid})", file=sys.stderr)
         return 2
+    if not 0.0 <= args.beard <= 1.0:
+        print(f"synth: --beard must be 0..1 (got {args.beard})", file=sys.stderr)
+        return 2
     eye_model = EyeModel(eyeball_scale=args.eyeball_scale, iris_scale=args.iris_scale,
                          cornea_bulge_mm=args.cornea_bulge_mm)
 
@@ -94,7 +98,8 @@ def cmd_synth(args) -> int:
     try:
         rows = synthesize(args.out, args.count, args.seed, args.faces, args.scale, args.start, progress,
                           args.same_station, args.gaze, eye_model, args.depth_noise, args.photo_shape,
-                          args.clothing, args.head_turn, args.side_light, args.droop_lid, hair, args.hair_depth)
+                          args.clothing, args.head_turn, args.side_light, args.droop_lid, hair, args.hair_depth,
+                          args.glasses, args.beard)
     except FacePhotoError as exc:
         return command_error(f"avatarbooth synth: {exc}")
     except ModuleNotFoundError as exc:
@@ -154,6 +159,12 @@ def register(subparsers) -> None:
     p.add_argument("--head-turn", type=float, default=None, metavar="DEG",
                    help="turn every head DEG degrees (0..40), left and right in turn, to test the landmarks "
                         "on turned heads (`eval landmarks --captures`); default: facing the cameras")
+    p.add_argument("--glasses", action="store_true",
+                   help="every subject wears full-rim glasses (a random frame and tint, painted on the face; "
+                        "avatarbooth.synth.accessories), a hard view for `eval landmarks`")
+    p.add_argument("--beard", type=float, default=0.0, metavar="F",
+                   help="every subject has a beard and moustache of density F (0 shaven, the default, .. 1 full), "
+                        "in the colour of the subject's brows")
     p.add_argument("--side-light", type=float, default=0.0, metavar="F",
                    help="strong side light for `eval landmarks`: a hard light 80° to the subject's left of "
                         "0.9 F while the soft boxes dim (F 0..0.9; avatarbooth.synth.dslr.soft_box_shading); "

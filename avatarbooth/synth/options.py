@@ -43,6 +43,9 @@ class SynthOptions:
         droop_lid_mm: the subject's right upper lid lowered until its margin is this far above
             the pupil, mm (0: on the pupil; :func:`avatarbooth.synth.eyelids.lower_upper_lid`),
             a partly closed eye; None leaves both eyes open.
+        glasses: the subject wears full-rim glasses (painted on the face texture,
+            :mod:`avatarbooth.synth.accessories`).
+        beard: 0 (shaven) up to 1 (a full beard and moustache in the brows' colour).
     """
 
     dslr_scale: float = 1.0
@@ -61,3 +64,5 @@ class SynthOptions:
     head_turn_deg: float | None = None
     side_light: float = 0.0
     droop_lid_mm: float | None = None
+    glasses: bool = False
+    beard: float = 0.0

@@ -65,7 +65,8 @@ def capture_views(root: str | os.PathLike) -> list[tuple[Path, np.ndarray, str]]
     by the capture's calibrated camera (with its lens distortion). On a turned head the jaw-line
     points stay the rig's vertices, which a detector places on the visible outline instead, so
     the inner 51 points are the fairer figure there (:func:`nme` ``points``). The label names
-    the head's yaw, any side light (``synth --side-light``) and a partly closed eye (``--droop-lid``).
+    the head's yaw, any side light (``synth --side-light``), a partly closed eye (``--droop-lid``),
+    glasses (``--glasses``) and a beard (``--beard``).
     """
     from avatarbooth.cameras import Calibration
 
@@ -82,6 +83,9 @@ def capture_views(root: str | os.PathLike) -> list[tuple[Path, np.ndarray, str]]
         side = truth.get("extras", {}).get("render", {}).get("side_light") or 0.0
         turn += f" side light {side:g}" if side else ""
         turn += " right lid low" if "droop_blink_right" in (truth.get("eyelids") or {}) else ""
+        worn = truth.get("extras", {}).get("accessories") or {}
+        turn += " glasses" if "glasses" in worn else ""
+        turn += f" beard {worn['beard']['density']:g}" if "beard" in worn else ""
         for name, cam in (("c1", calib.c1), ("c2", calib.c2)):
             photo = folder / f"{name}.jpg"
             if photo.is_file():
