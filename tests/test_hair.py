@@ -247,3 +247,51 @@ def test_classifier_on_the_london_faces(shared_data):
         assert m.iris_rgb is not None and m.eyebrow_rgb is not None, key
     print("\n".join(map(str, rows)))
     assert right >= 25, f"{right} of {len(labels)} right"
+
+
+@pytest.mark.parametrize("rgb", [(225, 200, 150), (240, 235, 220), (200, 160, 90)])
+def test_light_hair_keeps_its_colour_on_every_style(assets, rgb):
+    """A colour lighter than a grey texture allows (a factor above 1) lifts the texture, so the
+    hair's mean colour is the measured one; a darker colour keeps the texture as it is. The
+    factor alone (`tint_factor`, clipped at 1 with the hue kept) left blonde hair dark."""
+    import cv2
+
+    from avatarbooth.gltf.hair import srgb_to_linear, tint_factor, tinted_proxy_texture
+
+    want = srgb_to_linear(np.asarray(rgb) / 255.0)
+    for name, p in assets.proxies.items():
+        if p.kind != "hair":
+            continue
+        mean0 = assets.texture_mean_linear(name)
+        png, factor = tinted_proxy_texture(p.png, rgb, mean0)
+        img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+        on = img[..., 3] > 127
+        got = np.asarray(factor[:3]) * srgb_to_linear(img[..., 0][on] / 255.0).mean()
+        assert np.allclose(got, want, rtol=0.06), (name, got, want)
+        assert max(factor[:3]) <= 1.0
+        if want.max() > mean0 * 1.1:       # the clipped factor alone would be too dark
+            assert (np.asarray(tint_factor(rgb, mean0)[:3]) * mean0).max() < 0.92 * want.max()
+        dark_png, _ = tinted_proxy_texture(p.png, (70, 50, 38), mean0)
+        assert dark_png is p.png
+
+
+def test_exported_blonde_hair_has_the_measured_colour(rig, tmp_path):
+    import cv2
+
+    from avatarbooth.gltf.hair import srgb_to_linear
+    from avatarbooth.nodes.exporter.export import export_avatar_full
+
+    nf = len(rig.face_names)
+    hair = {"hair_class": "long", "hair_rgb": [230, 205, 150], "eyebrow_rgb": [170, 140, 100], "iris_rgb": [60, 90, 120]}
+    res = export_avatar_full(rig, "blonde", np.full(nf, 0.5), np.array([0.2, 0.1, 0.3, 1.0]), 1.68, 62.0,
+                             rig.reference_texture(), tmp_path, helmet=False, hair=hair)
+    doc, binary = _doc(res.files["glb"])
+    mat = next(m for m in doc["materials"] if m["name"] == "hair")
+    pbr = mat["pbrMetallicRoughness"]
+    image = doc["images"][doc["textures"][pbr["baseColorTexture"]["index"]]["source"]]
+    view = doc["bufferViews"][image["bufferView"]]
+    png = binary[view.get("byteOffset", 0):view.get("byteOffset", 0) + view["byteLength"]]
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    on = img[..., 3] > 127
+    got = np.asarray(pbr["baseColorFactor"][:3]) * srgb_to_linear(img[..., 0][on] / 255.0).mean()
+    assert np.allclose(got, srgb_to_linear(np.array([230, 205, 150]) / 255.0), rtol=0.06)

@@ -8,6 +8,7 @@ the face; the hair carries none. In the .vrm every proxy node is firstPerson thi
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,59 @@ def tint_factor(rgb255, texture_mean_linear: float) -> list[float]:
     lin = srgb_to_linear(np.asarray(rgb255, np.float64) / 255.0) / max(float(texture_mean_linear), 1e-3)
     lin = lin / max(1.0, float(lin.max()))
     return [round(float(x), 5) for x in lin] + [1.0]
+
+
+#: a lifted hair texture's contrast is rounded to this step (one PNG per style and step)
+LIFT_STEP = 1.0 / 64
+
+
+def linear_to_srgb(c) -> np.ndarray:
+    """Linear components in [0, 1] → sRGB (IEC 61966-2-1)."""
+    c = np.clip(np.asarray(c, np.float64), 0.0, 1.0)
+    return np.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1 / 2.4) - 0.055)
+
+
+@functools.lru_cache(maxsize=16)
+def _grey_cutout(png: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """A grey cut-out texture's (H, W) linear grey and (H, W) uint8 alpha, decoded once."""
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 3 or img.shape[2] != 4:
+        raise ValueError("a hair texture is not an RGBA PNG: rebuild the hair assets (`avatarbooth rig hair`)")
+    return srgb_to_linear(img[..., 0].astype(np.float64) / 255.0), img[..., 3].copy()
+
+
+@functools.lru_cache(maxsize=32)
+def lifted_texture(png: bytes, contrast: float) -> tuple[bytes, float]:
+    """A grey cut-out texture (PNG bytes, grey in RGB, alpha) lifted toward white in linear
+    light, g → 1 − (1 − g)·contrast (0 < contrast ≤ 1: lighter, every strand's difference
+    from white scaled alike, nothing clipped) → (PNG bytes, its mean linear grey under the
+    cut-out)."""
+    import cv2
+
+    lin, alpha = _grey_cutout(png)
+    lifted = 1.0 - (1.0 - lin) * contrast
+    grey = np.clip(linear_to_srgb(lifted) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    out = cv2.imencode(".png", np.dstack([grey, grey, grey, alpha]), [cv2.IMWRITE_PNG_COMPRESSION, 3])[1]
+    on = alpha > 127
+    return out.tobytes(), float(lifted[on].mean()) if on.any() else 1.0
+
+
+def tinted_proxy_texture(png: bytes, rgb255, texture_mean_linear: float) -> tuple[bytes, list[float]]:
+    """The texture and baseColorFactor that give a grey cut-out texture the measured sRGB
+    colour ``rgb255`` on average. A colour lighter than the texture allows (a factor above 1:
+    blonde or white hair on a darker texture) lifts the texture toward white
+    (:func:`lifted_texture`) just enough that its mean equals the colour's largest linear
+    component, so the factor is at most 1; else the texture is kept as it is. The contrast is
+    rounded down to :data:`LIFT_STEP` (cached per texture and step: one encode per process)."""
+    target = float(np.max(srgb_to_linear(np.asarray(rgb255, np.float64) / 255.0)))
+    mean = float(texture_mean_linear)
+    if target <= mean * (1.0 + 1e-6) or mean >= 1.0:
+        return png, tint_factor(rgb255, mean)
+    contrast = max(LIFT_STEP, np.floor((1.0 - target) / (1.0 - mean) / LIFT_STEP) * LIFT_STEP)
+    out, lifted_mean = lifted_texture(png, float(contrast))
+    return out, tint_factor(rgb255, lifted_mean)
 
 
 @dataclass

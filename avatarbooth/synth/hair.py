@@ -79,13 +79,6 @@ class SubjectHair:
                 "source_photo_scores": self.scores or {}}
 
 
-def linear_to_srgb(c) -> np.ndarray:
-    """Linear components in [0, 1] → sRGB in [0, 1] (IEC 61966-2-1; the inverse of
-    :func:`avatarbooth.gltf.hair.srgb_to_linear`)."""
-    c = np.clip(np.asarray(c, np.float64), 0.0, 1.0)
-    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * c ** (1 / 2.4) - 0.055)
-
-
 def source_photo_hair(photo):
     """The project's hair measurement (``measure_hair``: class, colours, scores) of a source face
     photo, on the crop the landmark stage would take round its 68 points (``face_crop_box``: 0.6
@@ -177,16 +170,18 @@ def fit_subject_hair(rig, subject, proxy) -> tuple[np.ndarray, np.ndarray, int, 
 
 def tinted_texture(png: bytes, rgb, texture_mean_linear: float, white: np.ndarray) -> np.ndarray:
     """(S, S, 4) uint8 BGRA: the proxy's grey cut-out (PNG bytes, grey in RGB, alpha) tinted as the
-    exporter's baseColorFactor does (linear grey × :func:`avatarbooth.gltf.hair.tint_factor`),
-    back to sRGB, times the capture's white balance ``white`` (3,) BGR."""
+    exporter tints it (the texture, brightened for light hair, and its linear grey × the
+    baseColorFactor: :func:`avatarbooth.gltf.hair.tinted_proxy_texture`), back to sRGB, times
+    the capture's white balance ``white`` (3,) BGR."""
     import cv2
 
-    from avatarbooth.gltf.hair import DEFAULT_RGB, srgb_to_linear, tint_factor
+    from avatarbooth.gltf.hair import DEFAULT_RGB, linear_to_srgb, srgb_to_linear, tinted_proxy_texture
 
+    png, factor = tinted_proxy_texture(png, rgb if rgb is not None else DEFAULT_RGB["hair"], texture_mean_linear)
+    factor = np.asarray(factor[:3])
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None or img.ndim != 3 or img.shape[2] != 4:
         raise ValueError("a hair texture is not an RGBA PNG: rebuild the hair assets (`avatarbooth rig hair`)")
-    factor = np.asarray(tint_factor(rgb if rgb is not None else DEFAULT_RGB["hair"], texture_mean_linear)[:3])
     grey = srgb_to_linear(img[..., 0].astype(np.float64) / 255.0)
     srgb = linear_to_srgb(grey[..., None] * factor[None, None, ::-1]) * 255.0 * np.asarray(white, np.float64)
     return np.dstack([np.clip(srgb + 0.5, 0, 255).astype(np.uint8), img[..., 3]])

@@ -7,7 +7,7 @@ skin) and tints them with the measured colours.
 """
 from __future__ import annotations
 
-from avatarbooth.gltf.hair import DEFAULT_RGB, ProxyMesh, tint_factor
+from avatarbooth.gltf.hair import DEFAULT_RGB, ProxyMesh, tinted_proxy_texture
 from avatarbooth.rig.hair_fit import HairAssetError, clear_of_eyes, fit_hair_to_head, fit_proxy, load_hair
 
 #: how far above the skin the eyebrows are drawn (metres)
@@ -84,8 +84,8 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
                 left_out[name] = n_out
         if p.kind == "hair":   # a fringe is trimmed at the brows so it never hides an eye
             tris = clear_of_eyes(pos, tris, baked.vertices[rig.landmark_vertices])
-        out.append(ProxyMesh(p.kind, name, pos, p.uv, tris, p.png,
-                             tint_factor(rgb, assets.texture_mean_linear(name)), p.anim))
+        png, factor = tinted_proxy_texture(p.png, rgb, assets.texture_mean_linear(name))
+        out.append(ProxyMesh(p.kind, name, pos, p.uv, tris, png, factor, p.anim))
     record = {"drawn": True, "style": style or "none", "chosen_by": "operator" if requested else "photo",
               "hair_class": hair.get("hair_class"), "gender": hair.get("gender"), "hair_rgb": hair.get("hair_rgb"),
               "eyebrow_rgb": hair.get("eyebrow_rgb"), "iris_rgb": hair.get("iris_rgb"),
