@@ -16,10 +16,14 @@ with the mixed-pixel model instead of thresholded:
 2. with a pixel r covering rows [r − ½, r + ½], a column whose first solid pixel is r_s has its
    edge at e = r_s − ½ − Σ_{r < r_s} c(r) (the shares above the solid run add up to the part of
    the pixels above r_s − ½ that the head covers);
-3. the crown's occluding contour is smooth: a parabola e(u) = e₀ + a (u − u₀)² (the top of
-   the head's ellipse seen from below, to second order) fitted to the columns' edges, twice
-   trimmed of columns off by more than 1.5 px (holes, a stray mix), gives the crown's edge e₀
-   at its apex.
+3. the crown's occluding contour is smooth and, seen from the front, symmetric about the
+   head's centre column u_c (the silhouette's): a parabola e(u) = e₀ + a (u − u_c)², a ≥ 0 (the
+   top of the head's ellipse seen from below, to second order), fitted to the columns' edges,
+   twice trimmed of columns off by more than 1.5 px (holes, a stray mix), gives the crown's
+   edge e₀. The apex is not a free parameter: over ±2.5 cm (±5 columns) it is poorly
+   determined, and where a hole or a run of mixed pixels leaves usable columns on one side
+   only, a free parabola extrapolates its apex rows above the head (2.7 px, +1.7 cm of height,
+   on one capture of the seed-101 Kinect v2 set).
 
 On depth without mixed pixels the shares above r_s are 0 and e = r_s − ½, which is the edge the
 integer-row estimate used (so the head-geometry constants fitted with it stay valid).
@@ -79,8 +83,8 @@ def column_edge_rows(depth_m: np.ndarray, plate_m: np.ndarray, z_head: np.ndarra
 def crown_edge(depth_m: np.ndarray, plate_m: np.ndarray, top_row: int, centre_col: float, head_z: float,
                px_per_m: float, half_width_m: float = 0.025) -> CrownEdge:
     """The crown's upper edge (module docstring): per-column edges within ``half_width_m`` of the
-    head's centre column, a trimmed parabola through them, its apex. Over ±2.5 cm (≈ ±5 columns
-    at 1.9 m) the crown is close to a parabola; wider, the skull's flanks fall off faster than
+    head's centre column, a trimmed parabola through them symmetric about that column, its
+    apex. Over ±2.5 cm (≈ ±5 columns at 1.9 m) the crown is close to a parabola; wider, the skull's flanks fall off faster than
     one and pull its apex up (on noise-free depth of 32 subjects: max error 1.06 cm at ±2.5 cm,
     1.24 cm at ±5 cm, from 1.04 cm with the integer edge).
 
@@ -90,7 +94,8 @@ def crown_edge(depth_m: np.ndarray, plate_m: np.ndarray, top_row: int, centre_co
         centre_col: the head's centre column; head_z: the head's depth near the crown (camera
             z, metres); px_per_m: pixels per metre at the head's depth.
     Returns:
-        CrownEdge; with fewer than 5 usable columns the integer estimate top_row − ½.
+        CrownEdge (``col`` is ``centre_col``); with fewer than 3 usable columns the integer
+        estimate top_row − ½.
     """
     H, W = depth_m.shape
     half = max(3, int(round(half_width_m * px_per_m)))
@@ -103,22 +108,18 @@ def crown_edge(depth_m: np.ndarray, plate_m: np.ndarray, top_row: int, centre_co
     z = depth_m[r0:r1, c0:c1]
     z_head = np.full(c1 - c0, float(head_z))
     e = column_edge_rows(z, plate_m[r0:r1, c0:c1], z_head) + r0
-    u = np.arange(c0, c1, dtype=np.float64)
+    du = np.arange(c0, c1, dtype=np.float64) - centre_col
     ok = np.isfinite(e)
     for _ in range(3):
-        if ok.sum() < 5:
+        if ok.sum() < 3:
             return fallback
-        A = np.stack([(u[ok] - centre_col) ** 2, u[ok] - centre_col, np.ones(ok.sum())], 1)
-        coef, *_ = np.linalg.lstsq(A, e[ok], rcond=None)
-        res = e - (coef[0] * (u - centre_col) ** 2 + coef[1] * (u - centre_col) + coef[2])
+        A = np.stack([du[ok] ** 2, np.ones(ok.sum())], 1)
+        (a, e0), *_ = np.linalg.lstsq(A, e[ok], rcond=None)
+        if a < 0:   # a crown cannot be hollow: noise; the level of the columns' edges
+            a, e0 = 0.0, float(np.median(e[ok]))
+        res = e - (a * du ** 2 + e0)
         keep = ok & (np.abs(np.nan_to_num(res, nan=np.inf)) < 1.5)
         if keep.sum() == ok.sum():
             break
         ok = keep
-    a, b, c = coef
-    if a > 1e-6:
-        du = float(np.clip(-b / (2 * a), c0 - centre_col, c1 - 1 - centre_col))
-    else:   # a flat or noisy top: the fitted edge at the centre column
-        du = 0.0
-    row = float(a * du ** 2 + b * du + c)
-    return CrownEdge(row, float(centre_col + du), int(ok.sum()))
+    return CrownEdge(float(e0), float(centre_col), int(ok.sum()))
