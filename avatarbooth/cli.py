@@ -47,6 +47,7 @@ PLACEMENT = {
     "landmarks": ("stage", "landmarks"),
     "fit-face": ("stage", "fit-face"),
     "fit-face-model": ("stage", "fit-face-model"),
+    "fit-head-model": ("stage", "fit-head-model"),
     "texture": ("stage", "texture"),
     "fit-body": ("stage", "fit-body"),
     "gender": ("stage", "gender"),

@@ -39,8 +39,10 @@ def register(subparsers) -> None:
     e.add_argument("--gender", action="store_true", help="also classify gender from c1.jpg and score it")
     e.set_defaults(func=_cmd_eval_body)
     from .gender_commands import register as register_gender
+    from .head_model_commands import register as register_head_model
 
     register_gender(subparsers)
+    register_head_model(subparsers)
 
 
 def fit_capture(folder, limits=None, classifier=None, gender_override_label=None, use_gender=True) -> dict:

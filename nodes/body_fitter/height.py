@@ -13,6 +13,7 @@ from avatarbooth.cameras import Camera
 from .limits import BodyFitError, BodyLimits
 from .segmentation import Segmentation
 from .crown import CrownEdge, crown_edge
+from .head_flanks import HeadFlanks, head_flanks, vertex_offset_m
 
 def metric_from_pixels(x_pix: np.ndarray | float, d_sub: float, f_d: float) -> np.ndarray | float:
     """Eq. 3: in-plane metric body dimension x_m = d_sub · x_pix / f_d (metres)."""
@@ -68,6 +69,11 @@ class HeadTop:
     crown_row: float = float("nan")
     #: columns whose mixed-pixel edges located the crown (0: the integer edge top_row − ½)
     crown_columns: int = 0
+    #: Δ, the vertex's distance behind the forehead used (metres; head_flanks.py)
+    vertex_offset_m: float = float("nan")
+    #: the head's transverse section it came from (metres; NaN: not measured, Δ fixed)
+    flank_recession_m: float = float("nan")
+    head_half_breadth_m: float = float("nan")
 
     @property
     def ray_row(self) -> float:
@@ -87,16 +93,16 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
     1. the grazing ray through the upper edge of the silhouette's top row at the head's centre
        column, from the calibrated camera centre, in the station frame (rise angle φ);
     2. the forehead's station z from the depth readings 3–8 cm below the top, central columns;
-    3. the vertex lies ``head_vertex_behind_front_m`` behind it; a skull top of sagittal radius
-       ρ (``head_top_radius_m``) centred below the vertex is tangent to the ray where the ray's
-       height at the vertex' z exceeds the vertex by ρ (sec φ − 1), so
-       top = y_ray(z_vertex) − ρ (sec φ − 1).
+    3. the vertex lies Δ behind it; a skull top of sagittal radius ρ (``head_top_radius_m``)
+       centred below the vertex is tangent to the ray where the ray's height at the vertex' z
+       exceeds the vertex by ρ (sec φ − 1), so top = y_ray(z_vertex) − ρ (sec φ − 1).
 
     Over the rise angles of the station (φ ≈ 12–27° for 1.5–2.0 m) the two terms are nearly
-    collinear (tan φ vs. sec φ − 1), so one effective offset carries both: the defaults
-    (Δ = 0.070 m, ρ = 0) are the least-squares fit of the residual y_ray(z_front) − top =
-    Δ tan φ over 40 subjects made from the rig's own head shapes at metric head size (random face
-    weights, heights 1.5–2.0 m), rendered with sensor noise: mean |residual| 0.38 cm, max 1.0 cm.
+    collinear (tan φ vs. sec φ − 1), so one effective offset carries both (ρ = 0). Δ is this
+    head's (``head_vertex_model`` "flanks", :mod:`.head_flanks`): Δ = α + β r + γ a from the
+    flank recession r and half-breadth a of the head's transverse section at the temples, fitted
+    over synthetic captures of the rig's own head shapes; where the flanks are not measured, and
+    with ``head_vertex_model`` "fixed", ``head_vertex_behind_front_m`` (the same captures' mean).
     Without the correction (Δ = ρ = 0) the head reads 2–4.5 cm low.
 
     The floor is y = 0 of the calibrated station frame; the feet (which vanish into the floor
@@ -139,7 +145,6 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
     cols = fu + max(0, c0)
     pts = backproject(camera, cols, rows, seg.depth_m[rows, cols])
     front_z = float(np.median(pts[:, 2]))
-    vertex_z = front_z - limits.head_vertex_behind_front_m
     # the grazing ray through the head's upper edge (pixel centres are integers: the top row's
     # upper edge is t_row - 0.5; the mixed pixels around it place the edge within that pixel)
     crown = CrownEdge(t_row - 0.5, u_c, 0)
@@ -149,6 +154,14 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
         if zn.size:
             crown = crown_edge(np.asarray(depth, np.float32) * 1e-3, np.asarray(background, np.float32) * 1e-3,
                                t_row, u_c, float(np.median(zn)), px_per_m)
+    flanks = HeadFlanks(float("nan"), float("nan"), 0, 0)
+    if depth is not None and background is not None and limits.head_vertex_model == "flanks":
+        z_front_cam = float(np.median(seg.depth_m[rows, cols]))
+        mask_b = seg.bridged if seg.bridged is not None else mask
+        flanks = head_flanks(np.asarray(depth, np.float32) * 1e-3, np.asarray(background, np.float32) * 1e-3,
+                             mask_b, crown.row, u_c, z_front_cam, f / max(z_front_cam, 0.3))
+    delta = vertex_offset_m(flanks, limits.head_vertex_behind_front_m)
+    vertex_z = front_z - delta
     ray = pixel_rays(camera, np.array([u_c]), np.array([crown.row]))[0]
     C = camera.center
     if abs(ray[2]) < 1e-9:
@@ -160,4 +173,4 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
     rho = limits.head_top_radius_m
     height = y_ray - rho * (1.0 / math.cos(phi) - 1.0) if phi > 0 else y_ray
     return HeadTop(float(height), math.degrees(phi), front_z, vertex_z, y_ray, float(t_row), u_c, int(len(pts)),
-                   float(crown.row), int(crown.n_columns))
+                   float(crown.row), int(crown.n_columns), float(delta), flanks.recession_m, flanks.half_breadth_m)

@@ -13,6 +13,10 @@ BODY_WEIGHT_NAMES = TORSO_NAMES + ("female",)
 HEIGHT_METHODS = ("depth_camera", "silhouette")
 
 
+#: how the depth-camera height places the vertex behind the forehead (height_from_depth_camera)
+HEAD_VERTEX_MODELS = ("flanks", "fixed")
+
+
 class BodyFitError(ValueError):
     """The depth input cannot give a body fit; the message names the problem and what to do."""
 
@@ -47,8 +51,10 @@ class BodyLimits:
     width_rows_mean: int = 5  # torso widths with mixed pixels: running mean over this many rows
     floor_from_plate: bool = True  # the head's height over the floor plane fitted to D_bg (floor.py)
     height_method: str = "depth_camera"
-    # head-top geometry for the depth-camera height (metres; see height_from_depth_camera)
-    head_vertex_behind_front_m: float = 0.070
+    # head-top geometry for the depth-camera height (metres; see height_from_depth_camera):
+    # the vertex offset from the head's flanks (head_flanks.py) or fixed
+    head_vertex_model: str = "flanks"
+    head_vertex_behind_front_m: float = 0.0726
     head_top_radius_m: float = 0.0
     compensate_female: bool = True
     ratio_scale: str = "body"      # Eq. 4 ratios over "body" (arm line to feet) or "height" (h_sub)
@@ -86,6 +92,8 @@ class BodyLimits:
         out = cls(**kw)
         if out.ratio_scale not in ("body", "height"):
             raise BodyFitError(f"ratio_scale must be 'body' or 'height', got {out.ratio_scale!r}")
+        if out.head_vertex_model not in HEAD_VERTEX_MODELS:
+            raise BodyFitError(f"head_vertex_model must be one of {HEAD_VERTEX_MODELS}, got {out.head_vertex_model!r}")
         if out.height_method not in HEIGHT_METHODS:
             raise BodyFitError(f"height_method must be one of {HEIGHT_METHODS}, got {out.height_method!r}")
         return out
