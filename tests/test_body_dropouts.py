@@ -54,3 +54,16 @@ def test_a_torso_mostly_without_readings_fails_with_what_to_do(depth_camera, tem
     dark[torso & seg.mask & (rng.random(d.shape) < 0.6)] = 0    # a dark top: 60 % of its readings missing
     with pytest.raises(BodyFitError, match="depth has holes at the torso.*dark or shiny top"):
         fit_body_shape(dark, bg, depth_camera, template_rig, BodyLimits())
+
+
+def test_arms_at_different_heights_keep_the_whole_span(depth_camera):
+    """No row crosses both arms when one is held a little higher than the other; the span is
+    still hand tip to hand tip (the T-pose check compares it with the height)."""
+    h = 1.7
+    boxes = t_pose_boxes(h, arms=False)[:4]          # head and neck, torso, legs
+    boxes += [(-0.5 * h, -0.17, 0.80 * h, 0.84 * h, 0.0), (0.17, 0.5 * h, 0.74 * h, 0.78 * h, 0.0)]
+    d, bg = box_scene(depth_camera, boxes)
+    seg = segment_subject(d, bg, depth_camera, BodyLimits())
+    widest_row = float(seg.bridged_row_segments[seg.bbox[0]:seg.bbox[1] + 1].max())
+    assert arm_span_px(seg) == seg.bbox[3] - seg.bbox[2] + 1
+    assert arm_span_px(seg) > 1.5 * widest_row

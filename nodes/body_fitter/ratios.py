@@ -59,9 +59,17 @@ def arm_elevation_deg(seg: Segmentation) -> float:
 
 
 def arm_span_px(seg: Segmentation) -> float:
-    """Widest largest-segment over the silhouette's rows (T-pose: the arm span), pixels; the
-    sensor's dropouts on the body (``seg.bridged``) do not cut a row's run."""
-    return float(seg.bridged_row_segments[seg.bbox[0]:seg.bbox[1] + 1].max())
+    """The arm span, pixels: the horizontal extent of the silhouette's upper half (hand tip to
+    hand tip in a T-pose), with the sensor's dropouts on the body (``seg.bridged``) counted as
+    body. Not the widest single row: arms held a few degrees apart (one a little raised, the
+    other a little lowered, or the view rolled by a floor off level) share no row across both
+    hands, and the widest row then ends at one shoulder (a T-pose failed on 1 of 12 seed-31
+    Kinect v2 captures for that). Whether the arms are level is the elevation check's
+    (:func:`arm_elevation_deg`)."""
+    top, bottom, _, _ = seg.bbox
+    body = seg.bridged if seg.bridged is not None else seg.mask
+    cols = np.flatnonzero(body[top:top + (bottom - top) // 2 + 1].any(axis=0))
+    return float(cols[-1] - cols[0] + 1) if cols.size else 0.0
 
 
 def render_rig_frame(rig, camera: Camera, height_m: float, v: np.ndarray | None = None,
