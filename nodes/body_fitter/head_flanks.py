@@ -17,12 +17,17 @@ at the temples, on the rows 4–14 cm below the crown:
   surface a distance δ inside the lateral edge is c (1 − √(1 − (1 − δ/a)²)) behind the front,
   which grows with c.
 
-The vertex offset is the affine model Δ = α + β r + γ a, its coefficients the least-squares fit
-over synthetic captures of the rig's own head shapes (``synth --seed 101`` with the Kinect v2
-class sensor and ``--seed 102`` with the basic one, 30 each; :func:`fit_vertex_model`, run by
-``avatarbooth body head-model``): Δ residual 1.3 cm → 0.9 cm (cm), the height error there max
-1.45 → 0.85 cm. Where the flanks cannot be measured (a hole over the temples, fewer than 20
-readings) the fixed offset stays.
+The vertex offset is the affine model Δ = α + β r + γ a (γ < 0: at a given length a broader
+section's surface δ inside its edge is further back, so r over-reads a broad head), and the skull
+top's sagittal radius ρ of :func:`.height.height_from_depth_camera` (the grazing ray touches the
+skull ρ (sec φ − 1) above the vertex) comes with it. The four are the least-squares fit over
+synthetic captures of the rig's own head shapes, never the evaluation sets: ``synth --seed 101``
+(Kinect v2 class sensor) and ``--seed 102`` (basic sensor), 30 each, and the first 10 of
+seed 102 through the Kinect v2 model (:func:`fit_vertex_model`, run by ``avatarbooth stage
+fit-head-model``). There the height's residual went from mean 0.38 / max 1.41 cm (one Δ for
+all) to 0.25 / 0.71 cm; fitted on two of the three sets and tried on the third, 0.28 / 0.87 cm.
+Where the flanks cannot be measured (a hole over the temples: fewer than 20 readings or 5
+rows) the fixed offset of ``BodyLimits.head_vertex_behind_front_m`` stays.
 """
 from __future__ import annotations
 
@@ -30,8 +35,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: Δ = α + β r + γ a (metres): fitted by :func:`fit_vertex_model` on seeds 101 (kinect_v2) and 102 (basic)
-VERTEX_MODEL = (0.0471, 2.0705, -0.1371)
+#: (α, β, γ, ρ) of Δ = α + β r + γ a and the skull-top radius ρ (metres): :func:`fit_vertex_model`
+#: on seeds 101 (kinect_v2), 102 (basic) and 102 (kinect_v2, 10)
+VERTEX_MODEL = (0.0739, 2.109, -0.244, 0.1035)
 #: the rows of the transverse section, metres below the crown's edge
 SECTION_ROWS_M = (0.04, 0.14)
 #: the flank readings, metres inside the section's lateral edges
@@ -121,24 +127,32 @@ def head_flanks(depth_m: np.ndarray, plate_m: np.ndarray, mask: np.ndarray, crow
     return HeadFlanks(float(np.median(z[flank]) - z_front_m), float(np.mean(half[ok]) / px_per_m), n, int(ok.sum()))
 
 
-def vertex_offset_m(flanks: HeadFlanks, fixed_m: float, model: tuple[float, float, float] = VERTEX_MODEL) -> float:
-    """Δ, the vertex's distance behind the forehead (metres): α + β r + γ a from the measured
-    flanks, within :data:`VERTEX_RANGE_M`; ``fixed_m`` where they were not measured."""
+def vertex_geometry(flanks: HeadFlanks, fixed_m: float, fixed_radius_m: float,
+                    model: tuple[float, float, float, float] = VERTEX_MODEL) -> tuple[float, float]:
+    """(Δ, ρ), metres: the vertex's distance behind the forehead, α + β r + γ a from the measured
+    flanks within :data:`VERTEX_RANGE_M`, and the model's skull-top radius; ``fixed_m`` and
+    ``fixed_radius_m`` where the flanks were not measured."""
     if not flanks.measured or not np.isfinite(flanks.recession_m):
-        return float(fixed_m)
-    alpha, beta, gamma = model
+        return float(fixed_m), float(fixed_radius_m)
+    alpha, beta, gamma, rho = model
     delta = alpha + beta * flanks.recession_m + gamma * flanks.half_breadth_m
-    return float(np.clip(delta, *VERTEX_RANGE_M))
+    return float(np.clip(delta, *VERTEX_RANGE_M)), float(rho)
 
 
-def fit_vertex_model(samples: list[tuple[float, float, float]]) -> tuple[tuple[float, float, float], float]:
-    """Least-squares (α, β, γ) of Δ = α + β r + γ a over ``samples`` of (r, a, Δ_true) in metres,
-    and the residual's standard deviation. Δ_true of a synthetic capture is the offset that puts
-    the fitted head top at the truth's height (:func:`.head_model_commands.vertex_offset_for_height`)."""
+def fit_vertex_model(samples: list[tuple[float, float, float, float]]) -> tuple[tuple[float, float, float, float], float]:
+    """Least-squares (α, β, γ, ρ) over ``samples`` of (r, a, φ, Δ_true) (metres, radians) and the
+    residual's standard deviation (metres of Δ).
+
+    Δ_true of a synthetic capture is the offset that puts the head top, read on the grazing ray
+    of rise φ at the vertex' depth without the radius term, at the truth's height
+    (:func:`.head_model_commands.vertex_offset_for_height`). The radius term lowers that top by
+    ρ (sec φ − 1), as a Δ shorter by ρ (sec φ − 1) / tan φ = ρ tan(φ / 2), so
+    Δ_true = α + β r + γ a − ρ tan(φ / 2) is linear in the four.
+    """
     S = np.asarray(samples, np.float64)
-    if S.ndim != 2 or S.shape[1] != 3 or len(S) < 4:
-        raise ValueError("the head model needs at least 4 captures with measured flanks (r, a, Δ)")
-    X = np.c_[np.ones(len(S)), S[:, 0], S[:, 1]]
-    coef, *_ = np.linalg.lstsq(X, S[:, 2], rcond=None)
-    res = S[:, 2] - X @ coef
-    return (float(coef[0]), float(coef[1]), float(coef[2])), float(res.std())
+    if S.ndim != 2 or S.shape[1] != 4 or len(S) < 6:
+        raise ValueError("the head model needs at least 6 captures with measured flanks (r, a, φ, Δ)")
+    X = np.c_[np.ones(len(S)), S[:, 0], S[:, 1], -np.tan(S[:, 2] / 2.0)]
+    coef, *_ = np.linalg.lstsq(X, S[:, 3], rcond=None)
+    res = S[:, 3] - X @ coef
+    return tuple(float(c) for c in coef), float(res.std())

@@ -54,22 +54,25 @@ def head_model_samples(folders, limits: BodyLimits | None = None) -> list[dict]:
 
 
 def fit_head_model(folders, limits: BodyLimits | None = None) -> dict:
-    """The least-squares (α, β, γ) over the captures, the fixed Δ (their mean) and the height
-    residuals (metres) either way."""
+    """The least-squares (α, β, γ, ρ) over the captures, the fixed Δ (their mean, ρ = 0) and the
+    height residuals (metres) either way."""
     rows = head_model_samples(folders, limits)
     used = [r for r in rows if np.isfinite(r["recession_m"]) and np.isfinite(r["half_breadth_m"])]
-    coef, sd = fit_vertex_model([(r["recession_m"], r["half_breadth_m"], r["delta_true_m"]) for r in used])
+    phi = np.radians([r["phi_deg"] for r in used])
+    coef, sd = fit_vertex_model([(r["recession_m"], r["half_breadth_m"], p, r["delta_true_m"]) for r, p in zip(used, phi)])
     d = np.array([r["delta_true_m"] for r in used])
-    tan = np.tan(np.radians([r["phi_deg"] for r in used]))
-    pred = coef[0] + coef[1] * np.array([r["recession_m"] for r in used]) + coef[2] * np.array([r["half_breadth_m"] for r in used])
+    a, b, g, rho = coef
+    pred = (a + b * np.array([r["recession_m"] for r in used]) + g * np.array([r["half_breadth_m"] for r in used])
+            - rho * np.tan(phi / 2.0))
     fixed = float(d.mean())
-    h_model, h_fixed = (pred - d) * tan, (fixed - d) * tan
+    h_model, h_fixed = (pred - d) * np.tan(phi), (fixed - d) * np.tan(phi)
+
+    def stats(e):
+        return {"mean_abs": float(np.abs(e).mean()), "max_abs": float(np.abs(e).max()), "sd": float(e.std())}
+
     return {"n": len(used), "n_captures": len(rows), "model": [round(c, 4) for c in coef], "delta_sd_m": sd,
             "fixed_delta_m": fixed, "fixed_delta_sd_m": float(d.std()),
-            "height_residual_m": {"model": {"mean_abs": float(np.abs(h_model).mean()), "max_abs": float(np.abs(h_model).max()),
-                                            "sd": float(h_model.std())},
-                                  "fixed": {"mean_abs": float(np.abs(h_fixed).mean()), "max_abs": float(np.abs(h_fixed).max()),
-                                            "sd": float(h_fixed.std())}}}
+            "height_residual_m": {"model": stats(h_model), "fixed": stats(h_fixed)}}
 
 
 def _cmd_fit_head_model(args) -> int:
@@ -88,8 +91,8 @@ def _cmd_fit_head_model(args) -> int:
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
-    a, b, g = out["model"]
-    print(f"head model over {out['n']} of {out['n_captures']} captures: Δ = {a:.4f} + {b:.3f} r + {g:.3f} a  "
+    a, b, g, rho = out["model"]
+    print(f"head model over {out['n']} of {out['n_captures']} captures: Δ = {a:.4f} + {b:.3f} r + {g:.3f} a, ρ = {rho:.4f}  "
           f"(Δ residual {100 * out['delta_sd_m']:.2f} cm; fixed Δ {100 * out['fixed_delta_m']:.2f} ± "
           f"{100 * out['fixed_delta_sd_m']:.2f} cm)")
     for k in ("model", "fixed"):

@@ -13,7 +13,7 @@ from avatarbooth.cameras import Camera
 from .limits import BodyFitError, BodyLimits
 from .segmentation import Segmentation
 from .crown import CrownEdge, crown_edge
-from .head_flanks import HeadFlanks, head_flanks, vertex_offset_m
+from .head_flanks import HeadFlanks, head_flanks, vertex_geometry
 
 def metric_from_pixels(x_pix: np.ndarray | float, d_sub: float, f_d: float) -> np.ndarray | float:
     """Eq. 3: in-plane metric body dimension x_m = d_sub · x_pix / f_d (metres)."""
@@ -98,11 +98,12 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
        exceeds the vertex by ρ (sec φ − 1), so top = y_ray(z_vertex) − ρ (sec φ − 1).
 
     Over the rise angles of the station (φ ≈ 12–27° for 1.5–2.0 m) the two terms are nearly
-    collinear (tan φ vs. sec φ − 1), so one effective offset carries both (ρ = 0). Δ is this
+    collinear (tan φ vs. sec φ − 1): one offset alone carries both nearly as well. Δ is this
     head's (``head_vertex_model`` "flanks", :mod:`.head_flanks`): Δ = α + β r + γ a from the
-    flank recession r and half-breadth a of the head's transverse section at the temples, fitted
-    over synthetic captures of the rig's own head shapes; where the flanks are not measured, and
-    with ``head_vertex_model`` "fixed", ``head_vertex_behind_front_m`` (the same captures' mean).
+    flank recession r and half-breadth a of the head's transverse section at the temples, with
+    its ρ, fitted over synthetic captures of the rig's own head shapes; where the flanks are not
+    measured, and with ``head_vertex_model`` "fixed", ``head_vertex_behind_front_m`` (the same
+    captures' mean) and ``head_top_radius_m`` (0).
     Without the correction (Δ = ρ = 0) the head reads 2–4.5 cm low.
 
     The floor is y = 0 of the calibrated station frame; the feet (which vanish into the floor
@@ -160,7 +161,7 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
         mask_b = seg.bridged if seg.bridged is not None else mask
         flanks = head_flanks(np.asarray(depth, np.float32) * 1e-3, np.asarray(background, np.float32) * 1e-3,
                              mask_b, crown.row, u_c, z_front_cam, f / max(z_front_cam, 0.3))
-    delta = vertex_offset_m(flanks, limits.head_vertex_behind_front_m)
+    delta, rho = vertex_geometry(flanks, limits.head_vertex_behind_front_m, limits.head_top_radius_m)
     vertex_z = front_z - delta
     ray = pixel_rays(camera, np.array([u_c]), np.array([crown.row]))[0]
     C = camera.center
@@ -170,7 +171,6 @@ def height_from_depth_camera(seg: Segmentation, camera: Camera, limits: BodyLimi
     y_ray = float(C[1] + s * ray[1])
     horiz = math.hypot(ray[0], ray[2])
     phi = math.atan2(ray[1], horiz)
-    rho = limits.head_top_radius_m
     height = y_ray - rho * (1.0 / math.cos(phi) - 1.0) if phi > 0 else y_ray
     return HeadTop(float(height), math.degrees(phi), front_z, vertex_z, y_ray, float(t_row), u_c, int(len(pts)),
                    float(crown.row), int(crown.n_columns), float(delta), flanks.recession_m, flanks.half_breadth_m)

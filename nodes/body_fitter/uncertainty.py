@@ -9,8 +9,10 @@ vertex' horizontal distance L from the camera and z_vertex = z_front − Δ. Thr
   σ_top = L / cos² φ · σ_row / f;
 - the forehead's depth z_front: the median of n readings, each with the sensor's axial noise
   σ_z(Z), ≈ 1.25 σ_z / √n, enters through ∂top/∂z_front = tan φ;
-- the head model (the vertex Δ behind the forehead): its residual over the rig's head shapes,
-  0.38 cm mean absolute (docs: height.py), i.e. σ ≈ 0.48 cm.
+- the head model (the vertex Δ behind the forehead): its height residual over the captures
+  of the rig's head shapes it was fitted on (``avatarbooth stage fit-head-model``), σ ≈ 0.31 cm
+  with Δ from the head's flanks (head_flanks.py), 0.50 cm with the fixed Δ where they were not
+  measured.
 
 They are independent; the variance is their sum.
 """
@@ -18,8 +20,10 @@ from __future__ import annotations
 
 import math
 
-#: the head-model residual of the Δ tan φ correction, metres (one standard deviation)
-HEAD_MODEL_SIGMA_M = 0.0048
+#: the head-model residual of the Δ tan φ correction, metres (one standard deviation): Δ from
+#: the head's flanks, and the fixed Δ
+HEAD_MODEL_SIGMA_M = 0.0031
+FIXED_HEAD_MODEL_SIGMA_M = 0.0050
 #: uncertainty of the silhouette's top edge, depth pixels
 TOP_ROW_SIGMA_PX = 0.5
 
@@ -47,7 +51,9 @@ def height_uncertainty_m(head_top: dict, camera, n_front: int | None = None, sig
     n = max(1, int(n_front if n_front is not None else head_top.get("n_front", 1) or 1))
     z = abs(float(head_top["front_z"]) - float(C[2]))
     s_front = abs(math.tan(phi)) * 1.25 * depth_sigma_m(z, sigma_at_2m) / math.sqrt(n)
-    return math.sqrt(s_top ** 2 + s_front ** 2 + HEAD_MODEL_SIGMA_M ** 2)
+    flanks = head_top.get("flank_recession_m")
+    s_model = HEAD_MODEL_SIGMA_M if flanks is not None and math.isfinite(float(flanks)) else FIXED_HEAD_MODEL_SIGMA_M
+    return math.sqrt(s_top ** 2 + s_front ** 2 + s_model ** 2)
 
 
 def silhouette_height_uncertainty_m(d_sub: float, camera, sigma_at_2m: float = 0.0015) -> float:
