@@ -21,11 +21,12 @@ The vertex offset is the affine model Δ = α + β r + γ a (γ < 0: at a given 
 section's surface δ inside its edge is further back, so r over-reads a broad head), and the skull
 top's sagittal radius ρ of :func:`.height.height_from_depth_camera` (the grazing ray touches the
 skull ρ (sec φ − 1) above the vertex) comes with it. The four are the least-squares fit over
-synthetic captures of the rig's own head shapes, never the evaluation sets: ``synth --seed 101``
-(Kinect v2 class sensor) and ``--seed 102`` (basic sensor), 30 each, and the first 10 of
-seed 102 through the Kinect v2 model (:func:`fit_vertex_model`, run by ``avatarbooth stage
-fit-head-model``). There the height's residual went from mean 0.38 / max 1.41 cm (one Δ for
-all) to 0.25 / 0.71 cm; fitted on two of the three sets and tried on the third, 0.28 / 0.87 cm.
+synthetic captures of the rig's own head shapes, never the evaluation sets: 130 captures of
+``synth --seed 101`` and ``103`` (Kinect v2 class sensor, 30 each), ``102`` and ``104`` (basic
+sensor, 30 each) and the first 10 of seed 102 through the Kinect v2 model
+(:func:`fit_vertex_model`, run by ``avatarbooth stage fit-head-model``). There the height's
+residual went from mean 0.39 / max 1.30 cm (one Δ for all) to 0.27 / 0.91 cm; fitted on four
+of the five sets and tried on the fifth, 0.29 / 0.92 cm.
 Where the flanks cannot be measured (a hole over the temples: fewer than 20 readings or 5
 rows) the fixed offset of ``BodyLimits.head_vertex_behind_front_m`` stays.
 """
@@ -36,8 +37,8 @@ from dataclasses import dataclass
 import numpy as np
 
 #: (α, β, γ, ρ) of Δ = α + β r + γ a and the skull-top radius ρ (metres): :func:`fit_vertex_model`
-#: on seeds 101 (kinect_v2), 102 (basic) and 102 (kinect_v2, 10)
-VERTEX_MODEL = (0.0739, 2.109, -0.244, 0.1035)
+#: on seeds 101, 103 (kinect_v2), 102, 104 (basic) and 102 (kinect_v2, 10)
+VERTEX_MODEL = (0.0644, 1.7253, -0.1033, 0.0802)
 #: the rows of the transverse section, metres below the crown's edge
 SECTION_ROWS_M = (0.04, 0.14)
 #: the flank readings, metres inside the section's lateral edges

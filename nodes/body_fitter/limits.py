@@ -54,7 +54,7 @@ class BodyLimits:
     # head-top geometry for the depth-camera height (metres; see height_from_depth_camera):
     # the vertex offset from the head's flanks (head_flanks.py) or fixed
     head_vertex_model: str = "flanks"
-    head_vertex_behind_front_m: float = 0.0718
+    head_vertex_behind_front_m: float = 0.0698
     head_top_radius_m: float = 0.0
     compensate_female: bool = True
     ratio_scale: str = "body"      # Eq. 4 ratios over "body" (arm line to feet) or "height" (h_sub)

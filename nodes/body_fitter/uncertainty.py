@@ -10,8 +10,8 @@ vertex' horizontal distance L from the camera and z_vertex = z_front − Δ. Thr
 - the forehead's depth z_front: the median of n readings, each with the sensor's axial noise
   σ_z(Z), ≈ 1.25 σ_z / √n, enters through ∂top/∂z_front = tan φ;
 - the head model (the vertex Δ behind the forehead): its height residual over the captures
-  of the rig's head shapes it was fitted on (``avatarbooth stage fit-head-model``), σ ≈ 0.31 cm
-  with Δ from the head's flanks (head_flanks.py), 0.50 cm with the fixed Δ where they were not
+  of the rig's head shapes it was fitted on (``avatarbooth stage fit-head-model``), σ ≈ 0.33 cm
+  with Δ from the head's flanks (head_flanks.py), 0.48 cm with the fixed Δ where they were not
   measured.
 
 They are independent; the variance is their sum.
@@ -22,8 +22,8 @@ import math
 
 #: the head-model residual of the Δ tan φ correction, metres (one standard deviation): Δ from
 #: the head's flanks, and the fixed Δ
-HEAD_MODEL_SIGMA_M = 0.0031
-FIXED_HEAD_MODEL_SIGMA_M = 0.0050
+HEAD_MODEL_SIGMA_M = 0.0033
+FIXED_HEAD_MODEL_SIGMA_M = 0.0048
 #: uncertainty of the silhouette's top edge, depth pixels
 TOP_ROW_SIGMA_PX = 0.5
 
