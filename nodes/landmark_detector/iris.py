@@ -88,12 +88,22 @@ class IrisModel:
         Ainv = cv2.invertAffineTransform(A)
         return c @ Ainv[:, :2].T + Ainv[:, 2]
 
+    #: the eyes of the 68 points: (outer corner, inner corner, mirrored crop) of the subject's
+    #: right eye (36–41, on the image's left) and left eye (42–47)
+    EYES = ((36, 39, False), (45, 42, True))
+
+    def eye_pupil(self, bgr: np.ndarray, points68: np.ndarray, eye: int, recentre: int = 3,
+                  stats: dict | None = None) -> np.ndarray:
+        """(2,) pupil centre in image pixels of one eye of the 68 points (68, 2) px: ``eye`` 0 the
+        subject's right, 1 the left (:attr:`EYES`; ``recentre`` and ``stats`` as in :meth:`iris`)."""
+        p = np.asarray(points68, float)
+        outer, inner, flip = self.EYES[eye]
+        return self.pupil(bgr, p[outer], p[inner], flip, recentre, stats)
+
     def pupils(self, bgr: np.ndarray, points68: np.ndarray, recentre: int = 3, stats: dict | None = None) -> np.ndarray:
         """(2, 2) pupil centres [subject's right (36–41), left (42–47)] in image pixels
         (``recentre`` and ``stats`` as in :meth:`iris`)."""
-        p = np.asarray(points68, float)
-        return np.stack([self.pupil(bgr, p[36], p[39], False, recentre, stats),
-                         self.pupil(bgr, p[45], p[42], True, recentre, stats)])
+        return np.stack([self.eye_pupil(bgr, points68, eye, recentre, stats) for eye in (0, 1)])
 
 
 _iris: list = []

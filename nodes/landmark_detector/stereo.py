@@ -10,7 +10,7 @@ triangulates both pupils (MediaPipe iris model) for the IPD.
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor, wait
+from concurrent.futures import ThreadPoolExecutor, as_completed, wait
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 import numpy as np
@@ -202,8 +202,8 @@ def _faces_decoded_for_purpose(data, where: str, expected_size, timings: dict, b
 
 
 def _detect_photo(data, where: str, backend_name: str, expected_size: tuple[int, int] | None,
-                  pupils: bool = True, decode: str = "purpose", buffers: ExitStack | None = None):
-    """Decode one photo, detect its faces and the largest face's pupils: -> (PhotoPixels, faces, pupils, timings).
+                  decode: str = "purpose", buffers: ExitStack | None = None):
+    """Decode one photo and detect its faces: -> (PhotoPixels, faces, None (no pupils yet), timings).
 
     ``decode`` (:data:`DECODES`): "purpose" decodes what each step needs (dlib backend, JPEG
     photos; the MediaPipe backend and other image files are read whole either way), "full"
@@ -221,21 +221,30 @@ def _detect_photo(data, where: str, backend_name: str, expected_size: tuple[int,
         px = PhotoPixels(bgr, (0, 0), (bgr.shape[1], bgr.shape[0]))
         timings["decoded_px"] = bgr.shape[0] * bgr.shape[1]
     timings["cpu_ms"] = 1000 * (time.thread_time() - c0)  # this thread's CPU time: what an idle core would take
-    return _photo_pupils(px, faces, None, timings) if pupils else (px, faces, None, timings)
+    return px, faces, None, timings
 
 
-def _photo_pupils(px: PhotoPixels, faces: list[Face], pup, timings: dict):
-    """One photo's (PhotoPixels, faces, pupils, timings) with the largest face's pupils found
-    (MediaPipe iris model; None without a face), their time and model runs in ``timings``."""
-    if not faces:
-        return px, faces, pup, timings
-    c0, t1 = time.thread_time(), time.perf_counter()
+def _eye_pupil(px: PhotoPixels, face: Face, eye: int) -> tuple[np.ndarray, dict]:
+    """One eye's pupil centre (2,) in photo pixels (``eye`` 0: the subject's right, 1: the left;
+    MediaPipe iris model) and its {pupils_ms, cpu_ms, iris_runs}: one task of the photos' pool."""
+    c0, t0 = time.thread_time(), time.perf_counter()
     stats: dict = {}
-    pup = get_iris_model().pupils(px.image, faces[0].points - px.offset, stats=stats) + px.offset
-    timings["pupils_ms"] = 1000 * (time.perf_counter() - t1)
-    timings["iris_runs"] = stats["runs"]
-    timings["cpu_ms"] = timings.get("cpu_ms", 0.0) + 1000 * (time.thread_time() - c0)
-    return px, faces, pup, timings
+    pupil = get_iris_model().eye_pupil(px.image, face.points - px.offset, eye, stats=stats) + px.offset
+    return pupil, {"pupils_ms": 1000 * (time.perf_counter() - t0), "cpu_ms": 1000 * (time.thread_time() - c0),
+                   "iris_runs": stats["runs"]}
+
+
+def _photo_pupils(result: tuple, eyes: list) -> tuple:
+    """One photo's (PhotoPixels, faces, pupils, timings) with both eyes' pupils (2, 2) from the
+    finished :func:`_eye_pupil` futures ``eyes`` (none without a face), their times summed."""
+    px, faces, _, timings = result
+    if not eyes:
+        return result
+    done = [f.result() for f in eyes]
+    timings = dict(timings)
+    for key in ("pupils_ms", "cpu_ms", "iris_runs"):
+        timings[key] = timings.get(key, 0) + sum(t[key] for _, t in done)
+    return px, faces, np.stack([p for p, _ in done]), timings
 
 
 def check_faces(faces: list[Face], where: str, limits: dict) -> float:
@@ -269,11 +278,15 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
         detector: backend name ("dlib" default, "mediapipe").
         limits: QA limits overriding :data:`geometry.DEFAULT_LIMITS`.
         names: how errors name the two photos.
+        pool: the threads (two: one per photo) the photos and then their eyes run in.
         pupils: also find both pupils in both photos (MediaPipe iris model, when installed) and
-            triangulate them: the direct IPD measurement.
+            triangulate them: the direct IPD measurement. Each eye is a task of ``pool``, queued
+            as soon as its photo's points are known: they run beside the other photo's
+            detection, the triangulation and ``on_landmarks``, and the eyes of the photo that
+            needs more iris runs are shared between both threads.
         decode: how the JPEGs become pixels (:data:`DECODES`); the result is the same.
         on_landmarks: called with the result before its pupils are found (points, QA and crop
-            final; ``pupils_*`` None), while the photos' threads find them: the node writes the
+            final; ``pupils_*`` None), while the pool's threads find them: the node writes the
             operator's landmark preview there, so it does not wait for the iris model.
     Raises:
         LandmarkError: unreadable photo, size not matching the calibration, no face, a second large
@@ -293,24 +306,26 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
     datas = [c1_jpeg, c2_jpeg]
     own_pool = pool is None
     pool = pool or ThreadPoolExecutor(2, thread_name_prefix="landmarks")
-    # the photos' full decodes go into reused buffers, lent until the crop is cut below
+    # the photos' full decodes go into reused buffers, lent until the crop is cut and the pupils found
     buffers = [ExitStack(), ExitStack()]
+    futs = [pool.submit(_detect_photo, datas[k], names[k], backend_name, cams[k].image_size, decode, buffers[k])
+            for k in (0, 1)]
+    eyes: dict[int, list] = {}
     try:
-        later = pupils and on_landmarks is not None   # the pupils after on_landmarks was handed the rest
-        futs = [pool.submit(_detect_photo, datas[k], names[k], backend_name, cams[k].image_size, pupils and not later,
-                             decode, buffers[k]) for k in (0, 1)]
-        wait(futs)   # both photos done (also when one failed) before their buffers go back
+        for f in as_completed(futs):
+            k = futs.index(f)
+            if pupils and f.exception() is None and f.result()[1]:
+                px, faces = f.result()[:2]
+                eyes[k] = [pool.submit(_eye_pupil, px, faces[0], eye) for eye in (0, 1)]
         results = [f.result() for f in futs]
         r = _stereo_result(results, cal, limits, backend_name, names, t_all)
-        if later:
-            futs = [pool.submit(_photo_pupils, *results[k]) for k in (0, 1)]
-            try:
-                on_landmarks(r)   # e.g. the operator's preview, drawn while the photos' threads find the pupils
-            finally:
-                wait(futs)
-            r = _with_pupils(r, [f.result() for f in futs], cal, t_all)
+        if on_landmarks is not None:
+            on_landmarks(r)   # e.g. the operator's preview, drawn while the pool's threads find the pupils
+        if pupils:
+            r = _with_pupils(r, [_photo_pupils(results[k], eyes.get(k, [])) for k in (0, 1)], cal, t_all)
         return r
     finally:
+        wait(futs + [f for fs in eyes.values() for f in fs])   # nothing reads the buffers after this
         for stack in buffers:
             stack.close()
         if own_pool:
