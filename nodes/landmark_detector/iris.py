@@ -3,16 +3,51 @@ fitter triangulates for the IPD (paper §5.2).
 """
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
+
 import numpy as np
 from .backends import LandmarkError, ObjectPool, _lock
 from .mediapipe_backend import mediapipe_model_dir, roi_affine
 
 # ----------------------------------------------------------------------------- pupils (MediaPipe iris)
 
+def litert_interpreter(path):
+    """A LiteRT (TensorFlow Lite) interpreter of the ``.tflite`` file at ``path``, tensors
+    allocated, one thread (the photos' threads run the model side by side): XNNPACK's kernels
+    run the iris model in a third of OpenCV DNN's time, and ``invoke`` releases the GIL."""
+    try:
+        from ai_edge_litert.interpreter import Interpreter
+    except ImportError as exc:
+        raise LandmarkError(f"the LiteRT runtime does not load ({exc}); install it with `pip install ai-edge-litert` "
+                            "(or `bash tools/setup.sh`)") from None
+    with _stderr_silenced():   # LiteRT writes "INFO: Created TensorFlow Lite XNNPACK delegate" without a newline
+        interpreter = Interpreter(model_path=str(path), num_threads=1)
+        interpreter.allocate_tensors()
+    return interpreter
+
+
+@contextlib.contextmanager
+def _stderr_silenced():
+    """File descriptor 2 sent to /dev/null for the block: the C++ runtime's own log lines would
+    break the node's log records (one JSON object a line) on the same stream."""
+    sys.stderr.flush()
+    saved, null = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
 class IrisModel:
     """MediaPipe iris landmarks (``iris_landmark.tflite``, Apache-2.0) on 64² eye crops: the pupil
-    centre of each eye, found from the 68-point eye corners (any backend)."""
+    centre of each eye, found from the 68-point eye corners (any backend). Run by LiteRT
+    (:func:`litert_interpreter`); its points are OpenCV DNN's to 3·10⁻⁵ crop pixels."""
 
     size = 64
     roi_scale = 2.3  # MediaPipe iris_landmark_landmarks_to_roi: 2.3 × the corner distance, square
@@ -25,12 +60,14 @@ class IrisModel:
     centred_enough = 0.05
 
     def __init__(self) -> None:
-        import cv2
-
         path = mediapipe_model_dir() / "iris_landmark.tflite"
         if not path.is_file():
             raise LandmarkError(f"{path} is missing; reinstall avatarbooth (the model ships in its assets)")
-        self._nets = ObjectPool(lambda: cv2.dnn.readNetFromTFLite(str(path)))
+        # an interpreter serves one thread at a time: one per thread that runs the model at once
+        self._nets = ObjectPool(lambda: litert_interpreter(path))
+        with self._nets.take() as net, self._nets.take():   # a second for the other photo's thread, built now
+            self._input = net.get_input_details()[0]["index"]   # (1, 64, 64, 3) float32 RGB in [0, 1]
+            self._output = {d["name"]: d["index"] for d in net.get_output_details()}["output_iris"]   # (1, 15)
 
     def pupil(self, bgr: np.ndarray, outer: np.ndarray, inner: np.ndarray, flip: bool,
               recentre: int = 3, stats: dict | None = None) -> np.ndarray:
@@ -80,10 +117,11 @@ class IrisModel:
         if flip:
             A = np.array([[-1.0, 0, self.size], [0, 1, 0]]) @ np.vstack([A, [0, 0, 1]])
         patch = cv2.warpAffine(bgr, A, (self.size, self.size), flags=cv2.INTER_LINEAR)
-        blob = (patch[..., ::-1].astype(np.float32) / 255.0).transpose(2, 0, 1)[None]
+        rgb = (patch[None, :, :, ::-1].astype(np.float32) / 255.0)
         with self._nets.take() as net:
-            net.setInput(np.ascontiguousarray(blob))
-            _, iris = net.forward(["output_eyes_contours_and_brows", "output_iris"])
+            net.set_tensor(self._input, np.ascontiguousarray(rgb))
+            net.invoke()
+            iris = net.get_tensor(self._output)
         c = iris.reshape(5, 3)[:, :2].astype(np.float64)
         Ainv = cv2.invertAffineTransform(A)
         return c @ Ainv[:, :2].T + Ainv[:, 2]
