@@ -48,6 +48,22 @@ def _stats(xs: list[float], budget: float, paper: float) -> dict:
             "within_budget": bool(np.median(a) <= budget), "speedup_vs_paper": round(paper / float(np.median(a)), 1)}
 
 
+#: the landmark stage's steps the bench reports (timings_ms keys; per photo, summed over both)
+PARTS = ("decode_ms", "detect_ms", "predict_ms", "pupils_ms", "pupils_cpu_ms", "cpu_ms", "iris_runs", "decoded_mp",
+         "geometry_ms", "landmarks_ms", "total_ms")
+
+
+def parts_p50(parts: list[dict]) -> dict:
+    """{step: p50 over the repeats} of the stage's timings (:data:`PARTS`; a per-photo step summed
+    over both photos: CPU work, not wall time, when the photos run side by side)."""
+    out = {}
+    for key in PARTS:
+        xs = [sum(p[key].values()) if isinstance(p.get(key), dict) else p[key] for p in parts if key in p]
+        if xs:
+            out[key] = round(float(np.median(xs)), 2)
+    return out
+
+
 def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
     """Time decode + landmarks of both photos (2 threads) and the face fit, warm, ``repeats`` times."""
     from concurrent.futures import ThreadPoolExecutor
@@ -73,9 +89,12 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
         cpu_all = time.process_time() - c
         parts.append({**r.timings_ms, "process_cpu_ms": round(1000 * cpu_all, 2)})
         # CPU-time estimate of the wall time on two idle cores (immune to other processes sharing
-        # the machine): the slower photo's thread CPU time plus the serial geometry step, or half
-        # the process's CPU time (OpenCV's own worker threads included), whichever is larger
-        idle.append(max((max(r.timings_ms["cpu_ms"].values()) + r.timings_ms["geometry_ms"]) / 1000.0, cpu_all / 2))
+        # the machine): the slower photo's CPU time before its eyes plus the serial geometry step
+        # (the eyes are tasks of either thread, beside the geometry), or half the process's CPU
+        # time (OpenCV's own worker threads included), whichever is larger
+        t = r.timings_ms
+        photo = max(t["cpu_ms"][k] - t.get("pupils_cpu_ms", {}).get(k, 0.0) for k in t["cpu_ms"])
+        idle.append(max((photo + t["geometry_ms"]) / 1000.0, cpu_all / 2))
     pool.shutdown()
 
     rig = load_rig()
@@ -105,6 +124,7 @@ def run_bench(repeats: int = 5, backend: str = "dlib") -> dict:
                                       "face_fit": _stats(fit_cpu, *BUDGETS["face_fit"])},
         "load_average_1min": load, "cpu_count": os.cpu_count(),
         "landmark_parts_ms_last": parts[-1] if parts else {},
+        "landmark_parts_ms_p50": parts_p50(parts),
         "face_fit_iterations": {"mean": float(np.mean(iters)), "max": int(np.max(iters))},
         "face_fit_method": fit.method,
         "best_camera": r.best_camera if r else None,

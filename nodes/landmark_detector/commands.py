@@ -115,6 +115,8 @@ def cmd_bench_face(args) -> int:
             for k, v in stages.items():
                 print(f"  {k:10s} p50 {v['p50_s']:.3f} s  min {v['min_s']:.3f} s  max {v['max_s']:.3f} s   budget ≤ {v['budget_s']} s"
                       f"   paper {v['paper_s']} s   {'OK' if v['within_budget'] else 'OVER BUDGET'}")
+        print("landmark steps, p50 (per-photo steps summed over both photos): " +
+              ", ".join(f"{k} {v}" for k, v in r["landmark_parts_ms_p50"].items()))
     return 0
 
 

@@ -244,6 +244,7 @@ def _photo_pupils(result: tuple, eyes: list) -> tuple:
     timings = dict(timings)
     for key in ("pupils_ms", "cpu_ms", "iris_runs"):
         timings[key] = timings.get(key, 0) + sum(t[key] for _, t in done)
+    timings["pupils_cpu_ms"] = sum(t["cpu_ms"] for _, t in done)   # of cpu_ms, on whichever thread ran the eye
     return px, faces, np.stack([p for p, _ in done]), timings
 
 
@@ -355,6 +356,7 @@ def _with_pupils(r: StereoLandmarks, results: list, cal, t_all: float) -> Stereo
     r.pupils_2d, r.pupils_3d, r.pupils_reprojection_px = _triangulated_pupils(results, cal)
     r.timings_ms["pupils_ms"] = _per_photo(results, "pupils_ms")
     r.timings_ms["cpu_ms"] = _per_photo(results, "cpu_ms")
+    r.timings_ms["pupils_cpu_ms"] = _per_photo(results, "pupils_cpu_ms")
     r.timings_ms["iris_runs"] = _per_photo(results, "iris_runs", None)
     r.timings_ms["landmarks_ms"] = r.timings_ms["total_ms"]   # the points, QA and crop were ready then
     r.timings_ms["total_ms"] = round(1000 * (time.perf_counter() - t_all), 2)
