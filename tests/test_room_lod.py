@@ -12,6 +12,7 @@ from avatarbooth.gltf.glb import pack_glb, read_accessor, read_glb
 from avatarbooth.gltf.names import VISEMES
 from avatarbooth.gltf.validate import khronos_available, validate_files
 from avatarbooth.nodes.room.lod import LOD_NAME, ROOM_PRESETS, image_size, room_copy, room_lod
+from avatarbooth.nodes.room.server import INDEX_POLL_S
 
 from .room_helpers import export_avatars
 
@@ -191,11 +192,12 @@ def test_the_room_lists_and_serves_the_copy(exported):
     out, _, _ = exported
     (entry,) = read_entries(out)
     assert entry["url"].startswith(f"/out/lod-a/{LOD_NAME}?v=")
-    on_disk = (out / "lod-a" / LOD_NAME).read_bytes()
-    assert recent_copy(out / "lod-a" / LOD_NAME) == on_disk        # made here: served from memory
     with TestClient(make_app(out), base_url="http://127.0.0.1:8770") as client:
         res = client.get(entry["url"])
+        on_disk = (out / "lod-a" / LOD_NAME).read_bytes()
         assert res.status_code == 200 and res.content == on_disk
+        assert recent_copy(out / "lod-a" / LOD_NAME) == on_disk    # made here: served from memory
+        assert client.get(entry["url"]).content == on_disk
         assert res.headers["content-type"].startswith("model/gltf-binary")
         assert client.get("/out/lod-a/avatar.vrm").content == (out / "lod-a" / "avatar.vrm").read_bytes()
 
@@ -215,6 +217,8 @@ def test_the_room_node_promises_the_copy_and_serves_it(tmp_path):
                                              height_m=res.sidecar["height_m"], subject="B")}, capture_id="lod-b")
         entry = node.node.server.room.avatars["lod-b"]
         assert entry["url"].startswith(f"/out/lod-b/{LOD_NAME}?v=") and entry["source"] == "lod-b/avatar.vrm"
+        time.sleep(2 * INDEX_POLL_S)         # the index poll has seen the export: it promises, makes nothing
+        assert not (out / "lod-b" / LOD_NAME).exists()      # made when a page asks for it, not before
         got = urllib.request.urlopen(node.node.server.url + entry["url"].lstrip("/"), timeout=30).read()
         assert got == (out / "lod-b" / LOD_NAME).read_bytes()
         assert read_glb(got)[0]["asset"]["extras"]["avatarbooth_room_lod"]["texture_px"] == 1024

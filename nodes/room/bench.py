@@ -5,7 +5,7 @@
 - relay latency (p50/p95, a frame's send time to its arrival at another participant) with 4
   participants each sending 30 frames/s over loopback WebSockets to the real server;
 - AvatarReady → standing: an avatar exported while the page is open, AvatarReady through the Room
-  node (which makes its room copy, lod.py), until the page has drawn a frame with it in its place
+  node (the room copy, lod.py, made when the page asks for it), until the page has drawn a frame with it in its place
   (and until it was listed, and set up), with the page's own timings of each load stage.
 """
 from __future__ import annotations

@@ -65,13 +65,10 @@ class Room(Node):
             print(f"room: open {self.server.url} on the headset", file=sys.stderr, flush=True)
 
     def process(self, inputs, ctx):
-        # pushed at once, the room's copy promised: the pages ask for it while it is being made here
+        # pushed at once, the room's copy promised: it is made when a page asks for it (the
+        # server's GET), so an avatar nobody views in the room costs the station nothing here
         entry = entry_from_ready(inputs["AvatarReady"], self.out, ctx.capture_id, make=False)
         self.server.room.announce(entry)
-        if "source" in entry:
-            from .lod import room_copy
-
-            room_copy(self.out, entry["source"])
         ctx.log("avatar pushed to the room", code=entry["code"], pages=len(self.server.room.peers))
         return []
 

@@ -69,16 +69,17 @@ def avatar_entry(row: dict, announced_ms: float | None = None, out: Path | None 
     return entry
 
 
-def read_entries(out: Path) -> list[dict]:
+def read_entries(out: Path, make: bool = False) -> list[dict]:
     """Every avatar of OUT/index.json as :func:`avatar_entry` rows ([] before the first export;
-    an unreadable index is [] too — the exporter rewrites it atomically, so that is rare)."""
+    an unreadable index is [] too — the exporter rewrites it atomically, so that is rare); their
+    room copies promised (made when a page asks for one), or made now with ``make``."""
     from avatarbooth.avatars import read_index
 
     try:
         index = read_index(out)
     except (FileNotFoundError, ValueError):
         return []
-    return [e for e in (avatar_entry(r, out=out) for r in index["avatars"] if isinstance(r, dict)) if e]
+    return [e for e in (avatar_entry(r, out=out, make=make) for r in index["avatars"] if isinstance(r, dict)) if e]
 
 
 class Peer:
@@ -126,8 +127,8 @@ class Room:
 
     # -- avatars
     def index_changed(self) -> list[dict] | None:
-        """The entries of OUT/index.json (their room copies made) when it changed since the last
-        call, else None. Safe off the event loop (it only reads the folder and writes room copies)."""
+        """The entries of OUT/index.json (their room copies promised) when it changed since the
+        last call, else None. Safe off the event loop (it only reads the folder)."""
         try:
             mtime = (self.out / "index.json").stat().st_mtime_ns
         except OSError:
@@ -222,7 +223,7 @@ class Room:
         while True:
             await asyncio.sleep(self.poll_s)
             try:
-                # read (and make room copies) off the loop: the relay keeps its pace meanwhile
+                # read off the loop: the relay keeps its pace meanwhile
                 if self.refresh_index(await asyncio.to_thread(self.index_changed) or []):
                     self.broadcast_text(self.avatars_message())
             except Exception as exc:  # noqa: BLE001 — a bad index must not stop the room
