@@ -202,3 +202,31 @@ def test_a_fold_left_is_named_and_an_error_of_validate(real_rig, tmp_path):
     (rep,) = validate_files([res.files["glb"]], khronos=False, rig=real_rig)
     geo = next(c for c in rep["checks"] if c["check"] == "geometry")
     assert not rep["ok"] and not geo["ok"] and geo["severity"] == "error" and "re-fit the face" in geo["detail"]
+
+
+def test_unfolding_tests_only_the_moved_triangles_and_finds_the_same(real_rig, monkeypatch):
+    """Each round of unfold_identity tests only the triangles with a damped vertex; testing all of
+    them every round gives the same vertices, rounds and factors (all weights at 1: 17 rounds)."""
+    nb = len(real_rig.body_names)
+    b = bake_identity(real_rig, np.ones(len(real_rig.face_names)), np.ones(nb), 1.55)
+    disp = identity_displacement(real_rig, b.face_weights, b.scale)
+    chk = fold_check(real_rig)
+    tested = []
+    full = type(chk).failing
+
+    def counted(self, verts, scale=1.0, *, rows=None, **kw):
+        tested.append(len(self.tris) if rows is None else len(rows))
+        return full(self, verts, scale, rows=rows, **kw)
+
+    monkeypatch.setattr(type(chk), "failing", counted)
+    fast = unfold_identity(b.vertices, disp, chk, b.scale)
+    assert fast.rounds >= 3 and fast.failing_after == 0
+    assert max(tested[1:]) < len(chk.tris) / 4, tested         # a fraction of the moving triangles
+
+    def everything(self, verts, scale=1.0, *, rows=None, **kw):    # every triangle, every round
+        return full(self, verts, scale, **kw)
+
+    monkeypatch.setattr(type(chk), "failing", everything)
+    slow = unfold_identity(b.vertices, disp, chk, b.scale)
+    assert np.array_equal(fast.vertices, slow.vertices)
+    assert (fast.rounds, fast.damped, fast.min_factor) == (slow.rounds, slow.damped, slow.min_factor)

@@ -103,7 +103,8 @@ class FoldCheck:
 
     template (V, 3) m the reference mesh; tris (T, 3) the triangles checked (:meth:`for_rig`: a
     rig's triangles that a face shape moves). ``failing(verts, scale)`` → (k,) indices into
-    ``tris`` past ``normal_deg`` / ``edge_ratio``."""
+    ``tris`` past ``normal_deg`` / ``edge_ratio``; ``failing(verts, scale, rows=r)`` the same
+    tests on the triangles ``tris[r]`` only (indices into ``tris`` again)."""
 
     def __init__(self, template: np.ndarray, tris: np.ndarray, normal_deg: float = MAX_NORMAL_DEG,
                  edge_ratio: float = MAX_EDGE_RATIO, min_area_m2: float = 1e-10):
@@ -133,21 +134,27 @@ class FoldCheck:
         return cls(template_mesh(rig), tris[moved[tris].any(1)])
 
     def failing(self, verts: np.ndarray, scale: float = 1.0, *, normal_deg: float | None = None,
-                edge_ratio: float | None = None) -> np.ndarray:
+                edge_ratio: float | None = None, rows: np.ndarray | None = None) -> np.ndarray:
         cos_min = self.cos_min if normal_deg is None else float(np.cos(np.radians(normal_deg)))
         ratio_max = self.edge_ratio if edge_ratio is None else float(edge_ratio)
+        tris, nxt, n_t, e_t, ok_t = self.tris, self._next, self.n_t, self.e_t, self.ok_t
+        if rows is not None:
+            rows = np.asarray(rows, np.int64)
+            tris, nxt, n_t, e_t, ok_t = tris[rows], nxt[rows], n_t[rows], e_t[rows], ok_t[rows]
         # the unfolding calls this every round: the same tests as mesh_flaws without a square
         # root per edge or a division per normal (n·n_t < cos_min |n|; a degenerate triangle,
-        # |n| = 0, counts as turned as its zero unit normal would)
+        # |n| = 0, counts as turned as its zero unit normal would); row by row, so a triangle's
+        # verdict does not depend on which others are tested with it
         v = np.asarray(verts, np.float64)
-        e = v[self._next] - v[self.tris]                    # (T, 3 edges, 3)
+        e = v[nxt] - v[tris]                                # (T, 3 edges, 3)
         n = np.cross(e[:, 0], -e[:, 2])
         ln = np.sqrt(np.einsum("ij,ij->i", n, n))
-        dot = np.einsum("ij,ij->i", n, self.n_t)
+        dot = np.einsum("ij,ij->i", n, n_t)
         turned = np.where(ln > 0, dot < cos_min * ln, 0.0 < cos_min)
         e2 = np.einsum("tej,tej->te", e, e)
-        stretched = (e2 / (float(scale) * self.e_t) ** 2).max(1) > ratio_max ** 2
-        return np.flatnonzero((turned | stretched) & self.ok_t)
+        stretched = (e2 / (float(scale) * e_t) ** 2).max(1) > ratio_max ** 2
+        bad = np.flatnonzero((turned | stretched) & ok_t)
+        return bad if rows is None else rows[bad]
 
 
 _FOLD_CHECKS: dict = {}
@@ -192,14 +199,19 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
     (``smooth_iters`` rings, the minimum), round after round until none fails. Vertices at one
     template position (UV seams, the head–body junction) share one factor, so no crack opens.
     Returns :class:`Unfolded` (``failing_after`` > 0 when ``max_rounds`` did not suffice).
+
+    Each round tests only the triangles with a damped vertex: every other vertex is where it was
+    (x = v − 0·d = v exactly), so every other triangle keeps its first verdict — passed, as a
+    failing one has all its vertices damped (f ≤ its raw factor < 1). The same triangles fail
+    as when all are tested.
     """
     from avatarbooth.rig.foldfree import vertex_adjacency
 
     v = np.asarray(verts, np.float64)
     tris, group = check.tris, check.group
 
-    def failing(x):
-        return check.failing(x, scale, normal_deg=normal_deg, edge_ratio=edge_ratio)
+    def failing(x, rows=None):
+        return check.failing(x, scale, normal_deg=normal_deg, edge_ratio=edge_ratio, rows=rows)
 
     bad = failing(v)
     before = len(bad)
@@ -211,15 +223,21 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
     linked = np.asarray((avg != 0).sum(1)).ravel() > 0     # groups with a neighbour among the tris
     raw = np.ones(n_g)            # the factors of the failing vertices themselves
     f, rounds, x = raw, 0, v
+    tri_groups = group[tris]      # (T, 3)
     while len(bad) and rounds < max_rounds:
         hit = np.zeros(n_g, bool)
-        hit[group[tris[bad]].ravel()] = True
+        hit[tri_groups[bad].ravel()] = True
         raw = np.where(hit, raw * step, raw)
-        f = raw
-        for _ in range(smooth_iters):   # a ramp over a few rings, so the damping folds nothing itself
-            f = np.where(linked, np.minimum(f, avg @ f), f)
-        x = v - (1.0 - f[group])[:, None] * d
-        bad = failing(x)
+        # a ramp over a few rings, so the damping folds nothing itself: f = min(f, A f), A the
+        # neighbour average, taken on the damping u = 1 − f (u = max(u, A u), the same as A's rows
+        # sum to 1): an undamped ring keeps u = 0 exactly, where A f would give 1 ± a few ulps
+        u = 1.0 - raw
+        for _ in range(smooth_iters):
+            u = np.where(linked, np.maximum(u, avg @ u), u)
+        f = 1.0 - u
+        x = v - u[group][:, None] * d
+        damped = np.flatnonzero((u > 0.0)[tri_groups].any(1))   # the only triangles that moved
+        bad = failing(x, damped)
         rounds += 1
     fv = f[group]
     return Unfolded(x.astype(np.asarray(verts).dtype), before, len(bad), int((fv < 1 - 1e-9).sum()),
