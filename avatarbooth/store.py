@@ -8,11 +8,22 @@ Layout under the store root::
                                trace), avatars (files, IPD, height)
 
 The coordinator is the only writer while a station runs; the command line reads it (WAL mode),
-and writes only for ``forget`` when no station is up. ``forget(subject)`` deletes a visitor's
+and writes only for ``forget`` when no station is up.
+
+Durability of each write (WAL mode): a write is in the file once its commit returns, so a crash
+of any process loses nothing. Against a power loss or an OS crash, the writes a restart cannot
+redo are ``fsync``'d before the commit returns (``synchronous=FULL``): a new capture (its id is
+given back to the requester), a terminal state, a forget. A capture's progress on its way
+(``update(..., durable=False)``: captured, processing, the QA advice so far; an avatar row, which
+the terminal update that follows makes durable) is committed without an ``fsync``
+(``synchronous=NORMAL``); the next durable write's ``fsync`` of the write-ahead log makes it
+durable too. Lost to a power cut, such a capture is still not terminal in the catalogue and its
+run still in the bus's journal, so the restarted coordinator follows it again. ``forget(subject)`` deletes a visitor's
 capture folders, avatar folders and every catalogue row: a person's likeness is theirs.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -86,11 +97,28 @@ class Catalogue:
         self.db = sqlite3.connect(str(self.path), timeout=10.0, check_same_thread=False)
         self.db.row_factory = sqlite3.Row
         try:
-            self.db.execute("PRAGMA journal_mode=WAL")
+            mode = self.db.execute("PRAGMA journal_mode=WAL").fetchone()[0]
         except sqlite3.OperationalError:
-            pass
+            mode = ""
+        #: commits without an fsync are safe only with the write-ahead log (in rollback-journal
+        #: mode a power loss could corrupt the file): elsewhere every write is durable
+        self.wal = str(mode).lower() == "wal"
+        self.db.execute("PRAGMA synchronous=FULL")
+        self._synchronous = "FULL"
         self.db.executescript(SCHEMA)
         self.db.commit()
+
+    @contextlib.contextmanager
+    def _transaction(self, durable: bool = True):
+        """One write transaction; ``durable``: fsync'd before the commit returns (see the module
+        docstring for which writes need it)."""
+        level = "FULL" if durable or not self.wal else "NORMAL"
+        with self._lock:
+            if level != self._synchronous:     # a connection's setting, changed between transactions
+                self.db.execute(f"PRAGMA synchronous={level}")
+                self._synchronous = level
+            with self.db:
+                yield self.db
 
     def close(self):
         self.db.close()
@@ -99,25 +127,27 @@ class Catalogue:
     def add_capture(self, capture_id: str, subject: str, *, recording: str = "", store_dir: str = "",
                     overrides: dict | None = None, notes: str = "", run_id: str = "", state: str = "requested") -> None:
         now = time.time()
-        with self._lock, self.db:
+        with self._transaction():
             self.db.execute("INSERT OR IGNORE INTO subjects(name, created_at) VALUES (?, ?)", (subject, now))
             self.db.execute(
                 "INSERT INTO captures(capture_id, subject, state, run_id, recording, store_dir, overrides, notes,"
                 " requested_at, updated_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (capture_id, subject, state, run_id, recording, store_dir, json.dumps(overrides or {}), notes, now, now))
 
-    def update(self, capture_id: str, **fields) -> None:
+    def update(self, capture_id: str, *, durable: bool = True, **fields) -> None:
+        """Set ``fields`` of a capture; ``durable=False`` for progress a restart can redo (no fsync)."""
         bad = [k for k in fields if k not in CAPTURE_COLUMNS]
         if bad:
             raise StoreError(f"unknown capture column(s) {bad}")
         fields.setdefault("updated_at", time.time())
         cols = ", ".join(f"{k} = ?" for k in fields)
         vals = [json.dumps(v, default=str) if k in JSON_COLUMNS else v for k, v in fields.items()]
-        with self._lock, self.db:
+        with self._transaction(durable):
             self.db.execute(f"UPDATE captures SET {cols} WHERE capture_id = ?", (*vals, capture_id))
 
-    def add_avatar(self, capture_id: str, subject: str, files: dict, ipd_mm=None, height_m=None) -> None:
-        with self._lock, self.db:
+    def add_avatar(self, capture_id: str, subject: str, files: dict, ipd_mm=None, height_m=None, *,
+                   durable: bool = True) -> None:
+        with self._transaction(durable):
             self.db.execute("INSERT OR REPLACE INTO avatars(capture_id, subject, files, ipd_mm, height_m, created_at)"
                             " VALUES (?, ?, ?, ?, ?, ?)", (capture_id, subject, json.dumps(files), ipd_mm, height_m, time.time()))
 
@@ -183,7 +213,7 @@ class Catalogue:
 
     def forget(self, subject: str) -> dict:
         """Delete a subject's rows; returns {captures: [ids], avatars: [{capture_id, files}]}."""
-        with self._lock, self.db:
+        with self._transaction():
             ids = [r[0] for r in self.db.execute("SELECT capture_id FROM captures WHERE subject = ?", (subject,))]
             avatars = [self._row(r) for r in self.db.execute("SELECT * FROM avatars WHERE subject = ?", (subject,))]
             stores = [r[0] for r in self.db.execute("SELECT store_dir FROM captures WHERE subject = ?", (subject,))]

@@ -62,3 +62,41 @@ def test_coordinator_start_fails_captures_of_a_stopped_station_and_follows_those
         assert {cat.get(c)["state"] for c in ("mid-run", "queued")} == {"failed"}
     finally:
         co.teardown()
+
+
+def test_progress_is_committed_without_an_fsync_and_survives_a_killed_writer(tmp_path):
+    """WAL mode: the writes a restart can redo go without an fsync (synchronous=NORMAL), the others
+    with one (FULL); a writer killed (SIGKILL) right after its non-durable commits loses none."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from avatarbooth.store import Catalogue
+
+    cat = Catalogue(tmp_path / "catalogue.sqlite")
+    level = lambda: cat.db.execute("PRAGMA synchronous").fetchone()[0]  # noqa: E731 — 1 NORMAL, 2 FULL
+    assert cat.wal
+    cat.add_capture("c1", "Ada")
+    assert level() == 2
+    cat.update("c1", state="processing", qa=[{"check": "blur"}], durable=False)
+    assert level() == 1
+    cat.update("c1", state="exported")
+    assert level() == 2
+    cat.close()
+    script = ("import os, sys, signal\nfrom avatarbooth.store import Catalogue\n"
+              "cat = Catalogue(sys.argv[1])\n"
+              "for i in range(20):\n"
+              "    cat.add_capture(f'k{i}', 'Bob')\n"
+              "    cat.update(f'k{i}', state='processing', durable=False)\n"
+              "    cat.add_avatar(f'k{i}', 'Bob', {'vrm': 'x.vrm'}, durable=False)\n"
+              "print('written', flush=True)\n"
+              "os.kill(os.getpid(), signal.SIGKILL)\n")
+    res = subprocess.run([sys.executable, "-c", script, str(tmp_path / "catalogue.sqlite")], capture_output=True,
+                         text=True, timeout=60)
+    assert res.returncode == -signal.SIGKILL and "written" in res.stdout, res.stderr
+    cat = Catalogue(tmp_path / "catalogue.sqlite")
+    rows = {r["capture_id"]: r for r in cat.captures_with_avatars(limit=100)}
+    assert all(rows[f"k{i}"]["state"] == "processing" and rows[f"k{i}"]["avatar"] for i in range(20))
+    assert rows["c1"]["state"] == "exported" and os.path.getsize(tmp_path / "catalogue.sqlite") > 0
+    cat.close()

@@ -412,10 +412,12 @@ class Coordinator(Node):
                 c["qa"].extend(q for q in msg.qa if isinstance(q, dict))
                 if c["state"] in ("requested", "captured"):
                     c["state"] = "processing"
-                self.store.catalogue.update(cid, state=c["state"], qa=c["qa"], warnings=c["warnings"])
+                # progress a restart redoes (the bus keeps the run): committed without an fsync
+                self.store.catalogue.update(cid, state=c["state"], qa=c["qa"], warnings=c["warnings"], durable=False)
                 self.status(cid)
             elif schema == "AvatarReady":
-                self.store.catalogue.add_avatar(cid, c["subject"], msg.files, msg.ipd_mm, msg.height_m)
+                # made durable by the terminal update's fsync that follows at once (finish)
+                self.store.catalogue.add_avatar(cid, c["subject"], msg.files, msg.ipd_mm, msg.height_m, durable=False)
                 self.finish(cid, "exported", trace=ctx.envelopes.get("AvatarReady"), files=msg.files)
                 return []
         if not c.get("captured") and {"StereoPair", "DepthFrame"} <= c["got"]:
@@ -423,7 +425,7 @@ class Coordinator(Node):
             self.write_capture_json(cid, c)
             if c["state"] == "requested":
                 c["state"] = "captured"
-            self.store.catalogue.update(cid, state=c["state"], warnings=c["warnings"])
+            self.store.catalogue.update(cid, state=c["state"], warnings=c["warnings"], durable=False)
             self.status(cid)
         return []
 
