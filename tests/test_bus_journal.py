@@ -110,6 +110,25 @@ def pair():
     return StereoPair(c1_jpeg=b"\xff\xd8" + bytes(range(256)) * 40, c2_jpeg=b"\xff\xd8c2", calibration={})
 
 
+def test_records_carry_zlibs_crc32_computed_by_isa_l(tmp_path):
+    """The checksum is zlib's CRC-32 (the record format is unchanged) computed with ISA-L's, which
+    the bus's journal uses (a missing isal package is this test's failure)."""
+    import zlib
+
+    assert J.crc32.__module__ == "isal.isal_zlib"
+    path, written = write_records(tmp_path, n=4, seed=3)
+    data = path.read_bytes()
+    pos = 0
+    for frames in written:
+        nparts = J.HEADER.unpack_from(data, pos)[3]
+        lengths = np.frombuffer(data, "<u4", nparts, pos + J.HEADER.size)
+        stop = pos + J.HEADER.size + 4 * nparts + int(lengths.sum())
+        assert J.CRC.unpack_from(data, stop)[0] == zlib.crc32(data[pos:stop])
+        assert [bytes(data[stop - sum(lengths[1:]):stop])] == [b"".join(frames)]
+        pos = stop + J.CRC.size
+    assert pos == len(data)
+
+
 def test_a_restarted_bus_redelivers_the_same_item_and_still_deduplicates_its_outputs(tmp_path):
     jdir = tmp_path / "journal"
     b1 = BusThread(jdir, GROUPS)

@@ -33,9 +33,13 @@ import os
 import struct
 import threading
 import time
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
+
+try:   # ISA-L's CRC-32: zlib's polynomial and values (the records are the same), several times faster
+    from isal.isal_zlib import crc32
+except ImportError:     # the same checksums from zlib, slower on the big frames (photos, textures)
+    from zlib import crc32
 
 MAGIC = b"AJ"
 VERSION = 1
@@ -72,9 +76,9 @@ def encode_header(kind: int, parts) -> bytes:
 
 
 def record_crc(header: bytes, parts) -> int:
-    crc = zlib.crc32(header)
+    crc = crc32(header)
     for p in parts:
-        crc = zlib.crc32(p, crc)
+        crc = crc32(p, crc)
     return crc
 
 
@@ -99,7 +103,7 @@ def parse_records(buf, start: int = 0):
         if sum(lengths) != body:
             break
         (crc,) = CRC.unpack_from(view, data + body)
-        if zlib.crc32(view[pos:data + body]) != crc:
+        if crc32(view[pos:data + body]) != crc:
             break
         frames, p = [], data
         for n in lengths:
