@@ -24,7 +24,7 @@ Geometry, skin, humanoid, spring bones, first person, look-at and materials are 
 from __future__ import annotations
 
 import collections
-import copy
+import json
 import struct
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -49,6 +49,22 @@ LOD_NAME = "avatar.room.vrm"
 _TYPES = {1: "SCALAR", 2: "VEC2", 3: "VEC3", 4: "VEC4", 16: "MAT4"}
 _CTYPE = {np.dtype(np.float32): 5126, np.dtype(np.uint8): 5121, np.dtype(np.uint16): 5123,
           np.dtype(np.uint32): 5125, np.dtype(np.int8): 5120, np.dtype(np.int16): 5122}
+
+
+def nonzero_rows(arr: np.ndarray) -> np.ndarray:
+    """bool (V,): the rows of ``arr`` (V, C) with a nonzero entry (−0.0 counts as zero), one
+    comparison per column (a reduction over a short last axis is several times slower)."""
+    arr = np.asarray(arr)
+    out = arr[:, 0] != 0
+    for c in range(1, arr.shape[1]):
+        out |= arr[:, c] != 0
+    return out
+
+
+def _json_copy(obj):
+    """A deep copy of a parsed glTF document's part (JSON data: dicts, lists, str, numbers, bools,
+    None), through the JSON codec — equal to ``copy.deepcopy`` and several times faster."""
+    return json.loads(json.dumps(obj))
 
 
 def _raw(doc: dict, binary: bytes, index: int) -> tuple[np.ndarray, bool]:
@@ -76,11 +92,12 @@ class _Writer:
                                        normalized=normalized, **kw))
         return len(self.accessors) - 1
 
-    def put_delta(self, arr: np.ndarray, *, minmax: bool = False) -> int:
+    def put_delta(self, arr: np.ndarray, *, minmax: bool = False, moved: np.ndarray | None = None) -> int:
         """A morph target's deltas (V, 3): as normalized int16 (KHR_mesh_quantization; 1/32767 m
         steps, 0.03 mm) when within ±1, else float32; sparse (the moved rows only) when that is
-        smaller — a blink moves a tenth of a face's vertices, a viseme most of them."""
-        rows = np.flatnonzero((arr != 0).any(axis=1))
+        smaller — a blink moves a tenth of a face's vertices, a viseme most of them. ``moved``:
+        :func:`nonzero_rows` of ``arr`` when the caller has it."""
+        rows = np.flatnonzero(nonzero_rows(arr) if moved is None else moved)
         n = arr.shape[0]
         if len(rows) == 0:          # moves nothing: an accessor without data is all zeros
             self.accessors.append(accessor(None, 5126, n, "VEC3", **({"vmin": [0, 0, 0], "vmax": [0, 0, 0]} if minmax else {})))
@@ -135,8 +152,10 @@ def split_by_motion(tris: np.ndarray, moved: np.ndarray) -> np.ndarray:
     return moved[tris].any(axis=1)
 
 
-def _sub_primitive(w: _Writer, doc, binary, prim: dict, tris: np.ndarray, attrs: dict, deltas: list | None) -> dict:
-    """A primitive of the triangles ``tris`` (original vertex indices), its vertices compacted."""
+def _sub_primitive(w: _Writer, doc, binary, prim: dict, tris: np.ndarray, attrs: dict, deltas: list | None,
+                   moved: list | None = None) -> dict:
+    """A primitive of the triangles ``tris`` (original vertex indices), its vertices compacted;
+    ``moved``: per target, {attribute: :func:`nonzero_rows` of its deltas}."""
     used, local = np.unique(tris.ravel(), return_inverse=True)
     out = {k: v for k, v in prim.items() if k not in ("attributes", "indices", "targets")}
     out["attributes"] = {}
@@ -145,14 +164,15 @@ def _sub_primitive(w: _Writer, doc, binary, prim: dict, tris: np.ndarray, attrs:
     idx = local.reshape(-1, 3).astype(np.uint16 if len(used) < 65536 else np.uint32)
     out["indices"] = w.put(idx.reshape(-1, 1), target=ELEMENT_ARRAY_BUFFER)
     if deltas is not None:
-        out["targets"] = [{k: w.put_delta(d[used], minmax=k == "POSITION") for k, d in t.items()} for t in deltas]
+        out["targets"] = [{k: w.put_delta(d[used], minmax=k == "POSITION", moved=None if moved is None else moved[i][k][used])
+                           for k, d in t.items()} for i, t in enumerate(deltas)]
     return out
 
 
 def _lod_mesh(w: _Writer, doc: dict, binary: bytes, mesh: dict, keep: list[int] | None) -> tuple[dict, dict | None]:
     """The mesh with only the ``keep`` targets on its face part, and the mesh of its static part
     (None when nothing is static or the mesh has no targets)."""
-    face, body = copy.deepcopy({k: v for k, v in mesh.items() if k != "primitives"}), None
+    face, body = _json_copy({k: v for k, v in mesh.items() if k != "primitives"}), None
     face["primitives"] = []
     static = []
     for prim in mesh["primitives"]:
@@ -163,13 +183,14 @@ def _lod_mesh(w: _Writer, doc: dict, binary: bytes, mesh: dict, keep: list[int] 
             continue
         deltas = [{k: read_accessor(doc, binary, prim["targets"][t][k]) for k in prim["targets"][t]} for t in keep or []]
         n = len(attrs["POSITION"][0])
+        rows = [{k: nonzero_rows(d) for k, d in t.items()} for t in deltas]
         moved = np.zeros(n, bool)
-        for t in deltas:
-            for d in t.values():
-                moved |= (d != 0).any(axis=1)
+        for t in rows:
+            for m in t.values():
+                moved |= m
         on_face = split_by_motion(tris, moved)
         if on_face.any():
-            face["primitives"].append(_sub_primitive(w, doc, binary, prim, tris[on_face], attrs, deltas))
+            face["primitives"].append(_sub_primitive(w, doc, binary, prim, tris[on_face], attrs, deltas, rows))
         if not on_face.all():
             static.append(_sub_primitive(w, doc, binary, prim, tris[~on_face], attrs, None))
     if keep is not None:
@@ -283,7 +304,7 @@ def room_lod(data: bytes, *, texture_px: int = TEXTURE_PX, body_texture_px: int 
 def _room_lod(doc: dict, binary: bytes, images: list, texture_px: int, body_texture_px: int) -> bytes:
     """:func:`room_lod` on the parsed file, ``images`` [(bytes, mime, future of its pixels) | None]."""
     keep = kept_targets(doc)
-    out = copy.deepcopy({k: v for k, v in doc.items() if k not in ("accessors", "bufferViews", "buffers")})
+    out = _json_copy({k: v for k, v in doc.items() if k not in ("accessors", "bufferViews", "buffers")})
     w = _Writer()
     faces, statics, static_of = [], [], {}
     for mi, mesh in enumerate(doc.get("meshes", [])):
