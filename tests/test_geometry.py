@@ -230,3 +230,26 @@ def test_unfolding_tests_only_the_moved_triangles_and_finds_the_same(real_rig, m
     slow = unfold_identity(b.vertices, disp, chk, b.scale)
     assert np.array_equal(fast.vertices, slow.vertices)
     assert (fast.rounds, fast.damped, fast.min_factor) == (slow.rounds, slow.damped, slow.min_factor)
+
+
+def test_the_triangles_left_past_the_limits_are_among_those_that_moved(real_rig):
+    """What unfold_face tests after the damping (the moved triangles only) finds what testing every
+    triangle finds, on face extremes that fold, one beyond repair (a small head) included."""
+    chk = fold_check(real_rig)
+    nb = len(real_rig.body_names)
+    k_hs = list(real_rig.face_names).index("head_size")
+    cases = [w for name, w in _face_extremes(real_rig, 4, seed=2)][:12]
+    small = np.full(len(real_rig.face_names), 0.5)
+    small[k_hs] = 0.0
+    seen_left = 0
+    for w, h in [(w, 1.55) for w in cases] + [(small, 1.90)]:
+        b = bake_identity(real_rig, w, np.zeros(nb), h)
+        r = unfold_identity(b.vertices, lambda: identity_displacement(real_rig, b.face_weights, b.scale), chk, b.scale)
+        assert r.settled
+        full = chk.failing(np.asarray(r.vertices, np.float64), b.scale)
+        assert np.array_equal(chk.failing(np.asarray(r.vertices, np.float64), b.scale, rows=r.moved), full)
+        seen_left += len(full) > 0
+    assert seen_left >= 1       # the small head keeps folded triangles: the test sees one
+    loose = unfold_identity(b.vertices, lambda: identity_displacement(real_rig, b.face_weights, b.scale), chk,
+                            b.scale, normal_deg=65.0)
+    assert not loose.settled    # margins looser than the limits: every triangle is tested again

@@ -12,7 +12,7 @@ Triangles degenerate in the template (area ≈ 0) have no meaningful normal and 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -181,6 +181,11 @@ class Unfolded:
     rounds: int
     left: int = 0
     detail: str = ""
+    #: (m,) indices into the check's triangles of those with a damped vertex (the only ones that
+    #: moved); ``settled``: every other triangle passed margins within the check's limits, so a
+    #: test against those limits needs only ``moved`` (:meth:`FoldCheck.failing` ``rows``)
+    moved: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    settled: bool = False
 
 
 def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: float = 1.0, *,
@@ -213,10 +218,12 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
     def failing(x, rows=None):
         return check.failing(x, scale, normal_deg=normal_deg, edge_ratio=edge_ratio, rows=rows)
 
+    # margins at least as tight as the check's limits: a triangle that passes them passes those
+    settled = (np.cos(np.radians(normal_deg)) >= check.cos_min) and edge_ratio <= check.edge_ratio
     bad = failing(v)
     before = len(bad)
     if not before:
-        return Unfolded(np.asarray(verts), 0, 0, 0, 1.0, 0)
+        return Unfolded(np.asarray(verts), 0, 0, 0, 1.0, 0, settled=settled)
     d = np.asarray(displacement() if callable(displacement) else displacement, np.float64)
     n_g = check.n_groups
     avg = vertex_adjacency(group[tris], n_g)
@@ -224,6 +231,7 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
     raw = np.ones(n_g)            # the factors of the failing vertices themselves
     f, rounds, x = raw, 0, v
     tri_groups = group[tris]      # (T, 3)
+    damped = bad                  # no round yet: what may be past the limits is what failed
     while len(bad) and rounds < max_rounds:
         hit = np.zeros(n_g, bool)
         hit[tri_groups[bad].ravel()] = True
@@ -241,7 +249,7 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
         rounds += 1
     fv = f[group]
     return Unfolded(x.astype(np.asarray(verts).dtype), before, len(bad), int((fv < 1 - 1e-9).sum()),
-                    float(fv.min()), rounds)
+                    float(fv.min()), rounds, moved=damped, settled=settled)
 
 
 def identity_displacement(rig, face_weights: np.ndarray, scale: float, offsets: np.ndarray | None = None) -> np.ndarray:

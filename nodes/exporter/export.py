@@ -183,7 +183,9 @@ def unfold_face(rig, baked, offsets, capture_id: str):
     res = unfold_identity(baked.vertices, lambda: identity_displacement(rig, baked.face_weights, baked.scale, offsets),
                           check, baked.scale)
     baked.vertices = res.vertices
-    left = check.failing(np.asarray(baked.vertices, np.float64), baked.scale)
+    # the triangles that did not move passed the damping's tighter margins: only the moved ones
+    # can be past the limits (all of them when the margins were not tighter)
+    left = check.failing(np.asarray(baked.vertices, np.float64), baked.scale, rows=res.moved if res.settled else None)
     res.left, res.detail = int(len(left)), ""
     if len(left):
         extremes = [n for n, x in zip(rig.face_names, baked.face_weights) if x <= 0.02 or x >= 0.98]
