@@ -17,7 +17,7 @@ then B A, ...) for a latency run (one capture at a time), a burst of ``--burst``
 requested at once and a short backlog; printed per checkout: capture-to-avatar p50/p95, the
 landmarks preview p50/p95 (one in flight and in the burst), throughput and the load average.
 
-    python tools/bench_ab.py --station --a ../main --b . CAPTURES [--rounds 3] [--seconds 20]
+    python tools/bench_ab.py --station --a ../main --b . CAPTURES [--rounds 3] [--seconds 20] [--replicas 2]
 
 Each checkout needs its own ``.venv`` (``bash tools/setup.sh``). Timings are printed, never
 asserted.
@@ -68,9 +68,9 @@ def worker() -> None:
 STATION_RUN = """
 import json, sys
 from avatarbooth.pipeline import station as S
-caps, seconds, burst, latency = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+caps, seconds, burst, latency, replicas = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
 kw = {"in_flight": (burst,)} if "in_flight" in S.measure_station.__code__.co_varnames else {}
-res = S.measure_station(caps, 1, seconds=seconds, latency_count=latency, backlog=burst, drain_s=300, **kw)
+res = S.measure_station(caps, replicas, seconds=seconds, latency_count=latency, backlog=burst, drain_s=300, **kw)
 if not kw:   # an older checkout: its backlog rows are the burst's stand-in
     res["in_flight"] = {}
 print("RESULT " + json.dumps(res, default=str))
@@ -86,7 +86,7 @@ def station_main(args, trees) -> int:
         for key in (("A", "B") if n % 2 == 0 else ("B", "A")):
             load0 = os.getloadavg()[0]
             proc = subprocess.run([str(trees[key] / ".venv" / "bin" / "python"), "-c", STATION_RUN, args.captures,
-                                   str(args.seconds), str(args.burst), str(args.latency)],
+                                   str(args.seconds), str(args.burst), str(args.latency), str(args.replicas)],
                                   cwd=trees[key], capture_output=True, text=True, timeout=1800)
             line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
             if proc.returncode or not line:
@@ -102,7 +102,8 @@ def station_main(args, trees) -> int:
                   f"{(burst.get('preview_ms') or {}).get('p95')} ms, {res['per_min']}/min, load {res['load']}", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps({"trees": {k: str(v) for k, v in trees.items()}, "runs": runs}, default=str))
-    print(f"A = {trees['A']}, B = {trees['B']}: {args.rounds} station launches each, alternating")
+    print(f"A = {trees['A']}, B = {trees['B']}: {args.rounds} station launches each, alternating, "
+          f"{args.replicas} landmark replica(s)")
     for key, rs in runs.items():
         def med(get):
             vals = [v for v in (get(r) for r in rs) if v is not None]
@@ -133,6 +134,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0, help="--station: the backlog's window per launch (default 20)")
     ap.add_argument("--burst", type=int, default=8, help="--station: captures requested at once (default 8)")
     ap.add_argument("--latency", type=int, default=6, help="--station: captures one at a time per launch (default 6)")
+    ap.add_argument("--replicas", type=int, default=1, help="--station: landmark detector replicas (default 1)")
     args = ap.parse_args()
     caps = sorted(str(p.resolve()) for p in Path(args.captures).iterdir() if (p / "capture.json").is_file())
     if not caps:
