@@ -158,6 +158,10 @@ def bake_avatar(rig, face_weights, body_weights, height_m: float, tpl, landmark_
 
     baked = bake_identity(rig, face_weights, body_weights, height_m, basis=tpl.basis, skin_mask=tpl.skin_mask,
                           sole_mask=tpl.sole_mask, mapping=tpl.mapping)
+    # the head's face shapes at the size the fit measured, not shrunk with the body
+    from avatarbooth.rig.metric_head import metric_head
+
+    baked.vertices = metric_head(rig, baked.vertices, face_weights).astype(np.asarray(baked.vertices).dtype)
     off = None
     if landmark_offsets is not None and np.asarray(landmark_offsets).size == 136:
         from avatarbooth.rig.face_offsets import spread_landmark_offsets
