@@ -20,6 +20,7 @@ def test_baked_face_is_the_fitted_face(rig, height_m):
     # a long chin, a narrow and short face: the shapes whose size the body scale used to shrink
     w[names.index("chin_height")], w[names.index("head_scale_vert")], w[names.index("head_scale_horiz")] = 1.0, 0.1, 0.2
     baked, _ = bake_avatar(rig, w, np.zeros(len(rig.body_names)), height_m, get_template(rig))
+    assert baked.head_rms_m < 2e-4      # the lips' slit shut is what is left
     got = np.asarray(baked.vertices, np.float64)[rig.landmark_vertices]
     want = np.asarray(rig.face_landmarks(w), np.float64)
     got, want = got - got.mean(0), want - want.mean(0)
@@ -34,7 +35,8 @@ def test_metric_head_blends_into_the_body(rig):
     from avatarbooth.rig.metric_head import metric_head
 
     v = np.asarray(rig.body_mesh(np.full(len(rig.face_names), 0.5), np.zeros(len(rig.body_names)), 1.6), np.float64)
-    out = metric_head(rig, v, np.full(len(rig.face_names), 0.5))
+    out, rms = metric_head(rig, v, np.full(len(rig.face_names), 0.5))
+    assert rms < 1e-6
     body = np.asarray(rig.head_weight) == 0
     assert np.array_equal(out[body], v[body])      # below the neck nothing moves
     moved = np.linalg.norm(out - v, axis=1)

@@ -18,21 +18,32 @@ from __future__ import annotations
 import numpy as np
 
 
-def metric_head(rig, vertices: np.ndarray, face_weights_fit: np.ndarray) -> np.ndarray:
+def metric_head(rig, vertices: np.ndarray, face_weights_fit: np.ndarray) -> tuple[np.ndarray, float]:
     """The baked avatar's vertices with the head replaced by the face fit's metric M(w).
 
     Args:
-        rig: the template rig (``face_mesh``, ``head_weight``, ``landmark_vertices``).
+        rig: the template rig (``neutral``, ``face_deltas``, ``head_weight``, ``landmark_vertices``,
+            ``eye_vertices``).
         vertices: (V, 3) metres, the baked avatar (scaled to the subject's height).
         face_weights_fit: (15,) the face fit's weights (its own ``head_size``, not the
             compensated one): M(w) on the 2.00 m rig is the metric head it measured.
     Returns:
-        (V, 3) float64 metres: v + β (M(w) + τ − v), β the rig's ``head_weight`` (V,) in [0, 1] and
-        τ (3,) the translation that puts M(w)'s 68 landmark vertices on the baked ones' centroid.
+        ((V, 3) float64 metres: v + β (M(w) + τ − v), β the rig's ``head_weight`` (V,) in [0, 1]
+        and τ (3,) the translation that puts M(w)'s 68 landmark vertices on the baked ones'
+        centroid; the RMS distance, metres, of the result's centred 68 landmarks and two eyeball
+        centres from M(w)'s — what is left of the head's departure from the fit).
     """
-    v = np.asarray(vertices, np.float64)
-    M = np.asarray(rig.face_mesh(np.asarray(face_weights_fit, np.float64)), np.float64)
+    v = np.asarray(vertices, np.float64).copy()
+    beta = np.asarray(rig.head_weight, np.float64)
+    idx = np.nonzero(beta > 0)[0]       # the head and the neck's top: the rest keeps the body's scale
+    w = np.asarray(face_weights_fit, np.float64)
+    M = np.asarray(rig.neutral, np.float64)[idx] + np.tensordot(w, np.asarray(rig.face_deltas)[:, idx], 1)
     lv = np.asarray(rig.landmark_vertices)
-    tau = (v[lv] - M[lv]).mean(0)
-    beta = np.asarray(rig.head_weight, np.float64)[:, None]
-    return v + beta * (M + tau - v)
+    pos = np.searchsorted(idx, lv)      # the landmark vertices all lie on the head (β = 1)
+    tau = (v[lv] - M[pos]).mean(0)
+    v[idx] += beta[idx, None] * (M + tau - v[idx])
+    sides = [np.searchsorted(idx, rig.eye_vertices[k]) for k in ("right", "left")]
+    fitted = np.concatenate([M[pos], [M[e].mean(0) for e in sides]])
+    got = np.concatenate([v[lv], [v[idx[e]].mean(0) for e in sides]])
+    d = (got - got.mean(0)) - (fitted - fitted.mean(0))
+    return v, float(np.sqrt((d ** 2).sum(1).mean()))

@@ -161,7 +161,8 @@ def bake_avatar(rig, face_weights, body_weights, height_m: float, tpl, landmark_
     # the head's face shapes at the size the fit measured, not shrunk with the body
     from avatarbooth.rig.metric_head import metric_head
 
-    baked.vertices = metric_head(rig, baked.vertices, face_weights).astype(np.asarray(baked.vertices).dtype)
+    vertices, baked.head_rms_m = metric_head(rig, baked.vertices, face_weights)
+    baked.vertices = vertices.astype(np.asarray(baked.vertices).dtype)
     off = None
     if landmark_offsets is not None and np.asarray(landmark_offsets).size == 136:
         from avatarbooth.rig.face_offsets import spread_landmark_offsets
@@ -339,7 +340,8 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
                  "method": "landmarks",
                  "rms_to_fit_mm": round(baked.head_rms_m * 1e3, 3),
                  "note": "head_size re-set so the scaled head matches the fitted 68 landmarks + eyeball "
-                         "centres in least squares (paper §5.3.1); rms_to_fit_mm is the residual"},
+                         "centres in least squares (paper §5.3.1), then the head given the fitted shape "
+                         "M(w) itself (rig.metric_head); rms_to_fit_mm is what is left of the difference"},
         "subject": extras.get("subject", ""),
         "files": {"glb": "avatar.glb", "vrm": "avatar.vrm", "face": "face.jpg"},
         "sizes_bytes": dict(sizes),
