@@ -58,7 +58,7 @@ def sole_vertex_mask(rig) -> np.ndarray:
 
 def bake_identity(rig, face_weights, body_weights, height_m: float, *, basis=None,
                   skin_mask=None, sole_mask=None, mapping=None, iterations: int = 40,
-                  method: str = "landmarks") -> BakedIdentity:
+                  method: str = "landmarks", metric_shapes: bool = True) -> BakedIdentity:
     """Identity mesh M(w) + Σ v_m (B_m − B0), scaled uniformly to `height_m` with the head kept metric.
 
     §4.2 M(w) = F0 + Σ w_k (F_k − F0); §4.4 body blendshapes and the scale-down to the subject's
@@ -74,6 +74,12 @@ def bake_identity(rig, face_weights, body_weights, height_m: float, *, basis=Non
     Height depends on w' (the head grows about the neck), so s and w' are solved together by
     fixed-point iteration (it contracts: the head is a small part of the height). `basis` is the
     precomputed (19, V·3) stack of face and body deltas.
+
+    ``metric_shapes`` (default): the other face shapes keep the size the fit measured too — the
+    avatar is s·(M + w' D_hs) + (1 − s)·S, S = Σ_{k ≠ head_size} w_k (F_k − F0)
+    (:func:`avatarbooth.rig.metric_head.restored_face_shapes`), and w' matches the head points
+    with S at full size. Without it the scale shrank them: the jaw 3.6 % wider and the lower face
+    6–7 % shorter over the eye width than the fitted M(w) on the London captures.
 
     face_weights (15,), body_weights (4,), height_m metres → BakedIdentity.
     """
@@ -103,16 +109,27 @@ def bake_identity(rig, face_weights, body_weights, height_m: float, *, basis=Non
     d_hs = np.asarray(rig.face_deltas[k])
     y0, dy = mesh0[skin_mask, 1], d_hs[skin_mask, 1]
     floor = float(mesh0[sole_mask, 1].min())  # head_size does not move the soles
+    S = np.zeros_like(mesh0)
+    if metric_shapes:                         # the face shapes at full size: (1 − s) S added
+        from avatarbooth.rig.metric_head import restored_face_shapes
+
+        S = restored_face_shapes(rig, w, 0.0, basis=basis).astype(np.float32)
+    yS = S[skin_mask, 1]
+
+    def restore(scale):
+        """(1/s − 1): the share of S the scaled mesh gets added before the scale."""
+        return 1.0 / scale - 1.0 if metric_shapes else 0.0
     if method == "landmarks":
         # the fitted head geometry (68 landmarks + 2 eyeball centres, centred): P_fit; the
         # scaled avatar's s·(P0 + w' D) should match it in least squares -> closed form in w'
-        P0, D = _head_points(rig, mesh0), _head_points(rig, d_hs)
+        P0, D, PS = _head_points(rig, mesh0), _head_points(rig, d_hs), _head_points(rig, S)
         Pf = P0 + w_fit * D
-        P0c, Dc, Pfc = P0 - P0.mean(0), D - D.mean(0), Pf - Pf.mean(0)
+        P0c, Dc, Pfc, PSc = P0 - P0.mean(0), D - D.mean(0), Pf - Pf.mean(0), PS - PS.mean(0)
         q = head_point_weights(len(P0))
 
         def weight_for(scale):
-            return float((q * Dc * (Pfc / scale - P0c)).sum() / (q * Dc * Dc).sum())
+            P0e = P0c + restore(scale) * PSc
+            return float((q * Dc * (Pfc / scale - P0e)).sum() / (q * Dc * Dc).sum())
     elif method == "mapping":
         def weight_for(scale):
             return weight_of(sigma / scale)
@@ -120,7 +137,7 @@ def bake_identity(rig, face_weights, body_weights, height_m: float, *, basis=Non
         raise ValueError(f"head-size method {method!r}: expected 'landmarks' or 'mapping'")
     w_hs, s, clamped = w_fit, 1.0, False
     for _ in range(iterations):
-        top = float((y0 + w_hs * dy).max())
+        top = float((y0 + w_hs * dy + restore(s) * yS).max())
         s = height_m / (top - floor)
         w_new = weight_for(s)
         clamped = not (0.0 <= w_new <= 1.0)
@@ -129,15 +146,18 @@ def bake_identity(rig, face_weights, body_weights, height_m: float, *, basis=Non
             w_hs = w_new
             break
         w_hs = w_new
-    top = float((y0 + w_hs * dy).max())
-    s = height_m / (top - floor)
-    mesh = mesh0 + np.float32(w_hs) * d_hs
+    for _ in range(iterations):               # s at this w': the restored share depends on s
+        s_new = height_m / (float((y0 + w_hs * dy + restore(s) * yS).max()) - floor)
+        if abs(s_new - s) < 1e-12:
+            break
+        s = s_new
+    mesh = mesh0 + np.float32(w_hs) * d_hs + np.float32(restore(s)) * S
     mesh[:, 1] -= np.float32(floor)
     mesh *= np.float32(s)
     w[k] = w_hs
     verts = mesh.astype(np.float32)
     if method == "landmarks":
-        err = s * (P0c + w_hs * Dc) - Pfc
+        err = s * (P0c + restore(s) * PSc + w_hs * Dc) - Pfc
     else:
         P0, D = _head_points(rig, mesh0), _head_points(rig, d_hs)
         Pf, Pw = P0 + w_fit * D, P0 + w_hs * D

@@ -1,49 +1,47 @@
-"""The avatar's head as the face fit measured it (paper §5.2, §5.3.1, §4.4).
+"""The avatar's face shapes at the size the face fit measured (paper §5.2, §5.3.1, §4.4).
 
 The face fit finds the identity weights w on the 2.00 m rig, in metres: M(w) is the subject's
-metric head. The avatar is then scaled down to the subject's height (§4.4, s = height / 2 m, about
+metric head. The avatar is then scaled to the subject's height (§4.4, s = height / 2 m, about
 0.75) and ``head_size`` re-set so that the head keeps its metric *size*
 (:func:`avatarbooth.gltf.identity.bake_identity`). But ``head_size`` is a uniform scale of the
 neutral head only: the other face shapes' deltas (the chin's height, the jaw's bones, the face's
-width and length) stay shrunk by s. The baked face therefore drifts back toward the neutral
-proportions: on the 20 London captures its nose-top-to-chin height was 3 % shorter than the
-fitted M(w)'s, the upper-lip-to-chin 8 % and the inner-lip-to-chin 12 % shorter, the jaw at
-landmarks 4–12 4 % narrower over the eye width — the short chin and wide-looking jaw of the
-renders. :func:`metric_head` puts the fitted M(w) itself back on the head, translated onto the
-baked one, blended into the scaled body by the rig's per-vertex head weight (1 on the head,
-fading down the neck), so the face shapes keep the size the fit measured.
+width and length) stayed shrunk by s, and the baked face drifted back toward the neutral
+proportions. On 6 London captures its jaw (landmarks 0–16) came out 3.6 % wider over the eye
+width than the fitted M(w)'s, the upper-lip-to-chin height 6 % and the inner-lip-to-chin 7 %
+shorter (mean head points' RMS from the fit up to 4 mm): the short chin and wide-looking jaw
+of the renders. The bake now adds back what the scale took, (1 − s) S with
+S = Σ_{k ≠ head_size} w_k (F_k − F0) (:func:`restored_face_shapes`), and re-sets ``head_size``
+with S at full size. The shapes' deltas fade over the head and the neck themselves, so nothing of
+the body moves (replacing the head by M(w) outright, blended by the rig's head weight, folded
+the neck where the 2.00 m rig's neck and the scaled one part by centimetres).
 """
 from __future__ import annotations
 
 import numpy as np
 
 
-def metric_head(rig, vertices: np.ndarray, face_weights_fit: np.ndarray) -> tuple[np.ndarray, float]:
-    """The baked avatar's vertices with the head replaced by the face fit's metric M(w).
+def restored_face_shapes(rig, face_weights: np.ndarray, scale: float, basis: np.ndarray | None = None) -> np.ndarray:
+    """(V, 3) m: (1 − s) Σ_k w_k (F_k − F0) over every face shape but the uniform ``head_size``
+    — what the avatar's uniform scale ``scale`` (s) takes from the face shapes.
 
-    Args:
-        rig: the template rig (``neutral``, ``face_deltas``, ``head_weight``, ``landmark_vertices``,
-            ``eye_vertices``).
-        vertices: (V, 3) metres, the baked avatar (scaled to the subject's height).
-        face_weights_fit: (15,) the face fit's weights (its own ``head_size``, not the
-            compensated one): M(w) on the 2.00 m rig is the metric head it measured.
-    Returns:
-        ((V, 3) float64 metres: v + β (M(w) + τ − v), β the rig's ``head_weight`` (V,) in [0, 1]
-        and τ (3,) the translation that puts M(w)'s 68 landmark vertices on the baked ones'
-        centroid; the RMS distance, metres, of the result's centred 68 landmarks and two eyeball
-        centres from M(w)'s — what is left of the head's departure from the fit).
-    """
-    v = np.asarray(vertices, np.float64).copy()
-    beta = np.asarray(rig.head_weight, np.float64)
-    idx = np.nonzero(beta > 0)[0]       # the head and the neck's top: the rest keeps the body's scale
-    w = np.asarray(face_weights_fit, np.float64)
-    M = np.asarray(rig.neutral, np.float64)[idx] + np.tensordot(w, np.asarray(rig.face_deltas)[:, idx], 1)
-    lv = np.asarray(rig.landmark_vertices)
-    pos = np.searchsorted(idx, lv)      # the landmark vertices all lie on the head (β = 1)
-    tau = (v[lv] - M[pos]).mean(0)
-    v[idx] += beta[idx, None] * (M + tau - v[idx])
-    sides = [np.searchsorted(idx, rig.eye_vertices[k]) for k in ("right", "left")]
-    fitted = np.concatenate([M[pos], [M[e].mean(0) for e in sides]])
-    got = np.concatenate([v[lv], [v[idx[e]].mean(0) for e in sides]])
-    d = (got - got.mean(0)) - (fitted - fitted.mean(0))
-    return v, float(np.sqrt((d ** 2).sum(1).mean()))
+    face_weights (15,) the fit's; ``basis`` the exporter's (19, V·3) stack of the face and body
+    deltas (face first), or None for the rig's ``face_deltas``."""
+    w = np.asarray(face_weights, np.float64).copy()
+    w[list(rig.face_names).index("head_size")] = 0.0
+    if basis is not None:
+        d = (w.astype(np.float32) @ np.asarray(basis)[:len(w)]).reshape(-1, 3).astype(np.float64)
+    else:
+        d = np.tensordot(w, np.asarray(rig.face_deltas, np.float64), 1)
+    return (1.0 - float(scale)) * d
+
+
+def metric_shapes_displacement(rig, face_weights: np.ndarray, scale: float, offsets: np.ndarray | None = None,
+                               basis: np.ndarray | None = None) -> np.ndarray:
+    """(V, 3) m: the face shapes' departure from the mid identity in a baked avatar whose face
+    shapes keep their metric size — the part the exporter's unfolding may damp:
+    :func:`avatarbooth.gltf.geometry.identity_displacement` at the avatar's ``scale`` plus
+    :func:`restored_face_shapes`, so that the avatar less it is the scaled mid identity; plus the
+    landmark ``offsets`` (V, 3) m if any. face_weights (15,) the baked ones."""
+    from avatarbooth.gltf.geometry import identity_displacement
+
+    return identity_displacement(rig, face_weights, scale, offsets) + restored_face_shapes(rig, face_weights, scale, basis)

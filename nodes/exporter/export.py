@@ -158,11 +158,6 @@ def bake_avatar(rig, face_weights, body_weights, height_m: float, tpl, landmark_
 
     baked = bake_identity(rig, face_weights, body_weights, height_m, basis=tpl.basis, skin_mask=tpl.skin_mask,
                           sole_mask=tpl.sole_mask, mapping=tpl.mapping)
-    # the head's face shapes at the size the fit measured, not shrunk with the body
-    from avatarbooth.rig.metric_head import metric_head
-
-    vertices, baked.head_rms_m = metric_head(rig, baked.vertices, face_weights)
-    baked.vertices = vertices.astype(np.asarray(baked.vertices).dtype)
     off = None
     if landmark_offsets is not None and np.asarray(landmark_offsets).size == 136:
         from avatarbooth.rig.face_offsets import spread_landmark_offsets
@@ -172,20 +167,23 @@ def bake_avatar(rig, face_weights, body_weights, height_m: float, tpl, landmark_
         baked.vertices = (np.asarray(baked.vertices, np.float64) + off).astype(np.asarray(baked.vertices).dtype)
     # the closed mouth's slit between the lips shut (the teeth showed through it as white dashes)
     baked.vertices = close_lip_seam(baked.vertices, np.asarray(baked.vertices)[rig.landmark_vertices], lip_seam(rig))
-    return baked, unfold_face(rig, baked, off, capture_id)
+    return baked, unfold_face(rig, baked, off, capture_id, tpl.basis)
 
 
-def unfold_face(rig, baked, offsets, capture_id: str):
+def unfold_face(rig, baked, offsets, capture_id: str, basis=None):
     """Damp the face shapes where their combination folds the mesh (``geometry.unfold_identity``)
     and check every moving triangle against the geometry limits (normal within 60° of the
     template's, edge ≤ 3× its length): ``baked.vertices`` replaced; returns the ``Unfolded``
     record, with ``left`` (the triangles still past the limits: a head size at the end of its
     range, whose shape folds the lips or the throat on its own) and ``detail`` (a message naming
     them, for the sidecar and the log; ``avatarbooth validate`` reports such a file as an error)."""
-    from avatarbooth.gltf.geometry import MAX_EDGE_RATIO, MAX_NORMAL_DEG, fold_check, identity_displacement, unfold_identity
+    from avatarbooth.gltf.geometry import MAX_EDGE_RATIO, MAX_NORMAL_DEG, fold_check, unfold_identity
 
     check = fold_check(rig)
-    res = unfold_identity(baked.vertices, lambda: identity_displacement(rig, baked.face_weights, baked.scale, offsets),
+    from avatarbooth.rig.metric_head import metric_shapes_displacement
+
+    # the bake keeps the face shapes at their metric size (rig.metric_head): they may be damped too
+    res = unfold_identity(baked.vertices, lambda: metric_shapes_displacement(rig, baked.face_weights, baked.scale, offsets, basis),
                           check, baked.scale)
     baked.vertices = res.vertices
     left = check.failing(np.asarray(baked.vertices, np.float64), baked.scale)
@@ -340,8 +338,8 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
                  "method": "landmarks",
                  "rms_to_fit_mm": round(baked.head_rms_m * 1e3, 3),
                  "note": "head_size re-set so the scaled head matches the fitted 68 landmarks + eyeball "
-                         "centres in least squares (paper §5.3.1), then the head given the fitted shape "
-                         "M(w) itself (rig.metric_head); rms_to_fit_mm is what is left of the difference"},
+                         "centres in least squares (paper §5.3.1), the other face shapes kept at their "
+                         "metric size (rig.metric_head); rms_to_fit_mm is the residual"},
         "subject": extras.get("subject", ""),
         "files": {"glb": "avatar.glb", "vrm": "avatar.vrm", "face": "face.jpg"},
         "sizes_bytes": dict(sizes),
