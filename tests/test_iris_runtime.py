@@ -61,3 +61,22 @@ def test_two_threads_find_the_pupils_of_one_thread(face):
 def test_loading_the_model_writes_nothing_to_stderr(capfd):
     IrisModel()
     assert capfd.readouterr().err == ""
+
+
+def test_the_eyes_as_pool_tasks_give_the_pupils_of_the_sequential_run():
+    """detect_stereo_landmarks runs each eye as a task of the photos' pool, beside the other
+    photo and the triangulation: the pupils are exactly those of the same photos run on one
+    thread, and each eye's iris runs and CPU time are reported."""
+    from avatarbooth.nodes.landmark_detector.bench import station_calibration
+    from avatarbooth.nodes.landmark_detector.stereo import detect_stereo_landmarks
+    from avatarbooth.nodes.landmark_detector.synthetic import planar_face_photos, scaled_calibration
+
+    cal = scaled_calibration(station_calibration(), 4)
+    pair = planar_face_photos(cal)
+    with ThreadPoolExecutor(2) as pool:
+        r = detect_stereo_landmarks(pair[0], pair[1], cal, pool=pool)
+    alone = detect_stereo_landmarks(pair[0], pair[1], cal)
+    for k in (0, 1):
+        np.testing.assert_array_equal(r.pupils_2d[k], alone.pupils_2d[k])
+        np.testing.assert_array_equal(r.points_2d[k], alone.points_2d[k])
+    assert sum(r.timings_ms["iris_runs"].values()) >= 4 and all(v > 0 for v in r.timings_ms["pupils_cpu_ms"].values())
