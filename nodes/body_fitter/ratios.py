@@ -94,8 +94,11 @@ def rig_body_ratios(rig, camera: Camera, limits: BodyLimits | None = None,
     """a_0 and a_m of Eq. 4 measured from the rig's own shapes with the fitting code (§5.3.1).
 
     B0 and B0 + B_m (and B0 + B_female) are rendered into ``camera`` standing on the mark,
-    scaled to each of ``heights_m``, without noise, in front of an empty plate, then segmented
-    and measured by :func:`segment_subject` and :func:`torso_widths` exactly as a capture;
+    baked to each of ``heights_m`` as the exporter bakes an avatar (mid face, the head kept at
+    its metric size: :func:`avatarbooth.gltf.identity.bake_identity`, so the weights found give
+    the exported avatar the measured widths; the plain ``rig.body_mesh`` scaling read a zero body's
+    waist as torso_middle ≈ 0.18 on the test captures, ≈ 0.07 this way), without noise, in front
+    of an empty plate, then segmented and measured by :func:`segment_subject` and :func:`torso_widths` exactly as a capture;
     a = x_m / h with h the rendered mesh's true top of head (the rig's ``height_m`` is the
     2.00 m frame, not the top of B0's head), averaged over the heights (the sensor's 5 mm
     pixels quantise a single rendering). Cached per (rig version, camera, limits); ~1 s the
@@ -112,13 +115,15 @@ def rig_body_ratios(rig, camera: Camera, limits: BodyLimits | None = None,
     names = list(rig.body_names)
     tris = body_triangles(rig)
     shown = np.unique(tris)
-    w0 = np.zeros(len(rig.face_names))
+    from avatarbooth.gltf.identity import bake_identity
+
+    w_mid = np.full(len(rig.face_names), 0.5)
     f = float(camera.K[0, 0])
 
     def measure(v):
         ratios, spans, offsets = [], [], []
         for h in heights_m:
-            verts = rig.body_mesh(w0, v, height_m=h)
+            verts = np.asarray(bake_identity(rig, w_mid, v, h).vertices, np.float64)
             top = float(verts[shown, 1].max())
             d, _ = simulate_depth_frame(render_depth(verts, tris, camera), plate, noise=False)
             seg = segment_subject(d, bg, camera, limits)
