@@ -226,6 +226,27 @@ def test_silhouette_top_underestimates_without_the_correction(rig, depth_camera,
     assert abs(h - truth) < 0.01
 
 
+def test_a_hole_at_the_torso_edge_does_not_narrow_it(rig, depth_camera, body_ratios):
+    """A sensor dropout over the hip's side (no reading where the plate has one, 12 px wide, as a
+    Kinect v2 loses at a silhouette edge) cuts the rows' silhouettes short; the widths are read
+    across it, so the hips keep their width (it read 6 cm narrow with the rows taken as seen)."""
+    from avatarbooth.nodes.body_fitter.torso import torso_regions, torso_widths
+
+    d, bg, _ = depth_capture(rig, 1.75, seed=5)
+    seg = segment_subject(d, bg, depth_camera)
+    before = torso_widths(seg, depth_camera, BodyLimits(), d, bg)
+    r0, r1 = torso_regions(seg, BodyLimits())["torso_lower"]
+    rows = slice(r0 + 2, r1 - 2)               # most of the region's rows
+    left = int(np.argmax(seg.mask[(r0 + r1) // 2]))
+    holed = d.copy()
+    holed[rows, left - 3:left + 9] = 0          # from outside the body into it
+    seg_h = segment_subject(holed, bg, depth_camera)
+    assert (seg_h.bridged_row_segments[rows] > seg_h.row_segments[rows] + 1).mean() > 0.8   # the hole is there
+    after = torso_widths(seg_h, depth_camera, BodyLimits(), holed, bg)
+    assert after["torso_lower"] == pytest.approx(before["torso_lower"], abs=0.01), (before, after)
+    assert after["torso_upper"] == pytest.approx(before["torso_upper"], abs=0.002)
+
+
 def test_torso_weights_follow_the_blendshapes(rig, depth_camera, body_ratios):
     names = list(rig.body_names)
     for name, value in (("torso_middle", 0.6), ("torso_lower", 0.4), ("torso_upper", 1.0)):

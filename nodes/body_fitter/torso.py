@@ -134,6 +134,7 @@ def torso_widths(seg: Segmentation, camera: Camera, limits: BodyLimits | None = 
         seg_px = np.zeros(seg.mask.shape[0], np.float64)
         cover = np.where(cover >= 0.05, cover, 0.0)   # the plate's own noise is no coverage
         rows = row_widths_with_mixed_edges(core, cover, limits.mixed_band_px)
+        rows = widths_through_edge_holes(rows, seg, r0, r1)
         # the edge pixels' mixes are independent from row to row: a running mean over a few rows
         # keeps their noise out of the regions' percentiles (the 90th would pick it up)
         k = max(1, int(limits.width_rows_mean))
@@ -146,6 +147,37 @@ def torso_widths(seg: Segmentation, camera: Camera, limits: BodyLimits | None = 
         w = seg_px[r0:r1]
         out[name] = float(metric_from_pixels(float(np.percentile(w, pct)), seg.d_sub, f))
     return out
+
+
+def widths_through_edge_holes(rows: np.ndarray, seg: Segmentation, r0: int, r1: int) -> np.ndarray:
+    """(r1 − r0,) row widths, pixels, with the rows whose body edge lies in a sensor hole read
+    across the hole.
+
+    A dropout (no reading where the plate has one) at the torso's side cuts the row's silhouette
+    short: its run without the dropouts (``seg.row_segments``) is shorter than with them
+    (``seg.bridged_row_segments``), and the body's edge lies somewhere in the hole. On a seed-37
+    Kinect v2 capture a 12 px hole at the hip read 15 of the region's 29 rows 6–7 cm narrow, and
+    the median with them. Such a row's width is the bridged run — the widest the body can be
+    there — capped at the wider of the nearest rows above and below whose edges were read, so a
+    hole reaching past the body into the background widens no row beyond its neighbours (the
+    chest's 90th percentile would pick it). Interpolating between those neighbours instead read
+    the hips of a hole over most of the region short (they widen down the region) and did worse
+    on the Kinect v2 sets. ``rows`` is :func:`row_widths_with_mixed_edges`' output for rows
+    r0..r1 of ``seg``."""
+    if seg.bridged is None:
+        return rows
+    rows = np.asarray(rows, np.float64)
+    lo = np.asarray(seg.row_segments[r0:r1], np.float64)
+    hi = np.asarray(seg.bridged_row_segments[r0:r1], np.float64)
+    hidden = hi > lo + 1.0          # a pixel of the run's own jitter is no hole
+    if not hidden.any() or hidden.all():
+        return rows
+    idx = np.arange(len(rows))
+    seen = idx[~hidden]
+    above = seen[np.clip(np.searchsorted(seen, idx, side="right") - 1, 0, len(seen) - 1)]
+    below = seen[np.clip(np.searchsorted(seen, idx), 0, len(seen) - 1)]
+    cap = np.maximum(rows[above], rows[below])
+    return np.where(hidden, np.maximum(rows, np.minimum(hi, cap)), rows)
 
 
 def eq4_weight(ratio: float, a0: float, am: float) -> float:
