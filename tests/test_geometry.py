@@ -154,11 +154,13 @@ def _face_extremes(rig, corners: int, seed: int = 0):
 
 
 def _unfold_sweep(rig, cases, heights, bodies):
+    from avatarbooth.rig.metric_head import metric_shapes_displacement
+
     chk = fold_check(rig)
     folded_before, left = 0, {}
     for (name, w), h, v in itertools.product(cases, heights, bodies):
         b = bake_identity(rig, w, v, h)
-        r = unfold_identity(b.vertices, lambda: identity_displacement(rig, b.face_weights, b.scale), chk, b.scale)
+        r = unfold_identity(b.vertices, lambda: metric_shapes_displacement(rig, b.face_weights, b.scale), chk, b.scale)
         before = part_flaws(rig, b.vertices, b.scale)
         after = part_flaws(rig, r.vertices, b.scale)
         folded_before += any(not x.ok for x in before.values())
@@ -187,10 +189,16 @@ def test_face_extremes_are_unfolded_everywhere(real_rig):
     assert folded_before >= 20 and not left, left
 
 
-def test_a_fold_left_is_named_and_an_error_of_validate(real_rig, tmp_path):
-    """What the damping cannot unfold (a small head: the head-size shape at 0 folds the lips on its
-    own) is named in the sidecar, and `validate` fails the file with the geometry check."""
+def test_a_fold_left_is_named_and_an_error_of_validate(real_rig, tmp_path, monkeypatch):
+    """What the damping does not unfold is named in the sidecar, and `validate` fails the file with
+    the geometry check. A small head (the head-size shape at 0 folds the lips on its own) takes the
+    damping 50 rounds; cut to 3, folds are left."""
+    import functools
+
+    from avatarbooth.gltf import geometry
     from avatarbooth.gltf.validate import validate_files
+
+    monkeypatch.setattr(geometry, "unfold_identity", functools.partial(geometry.unfold_identity, max_rounds=3))
 
     nb = len(real_rig.body_names)
     w = np.full(15, 0.5)
@@ -206,10 +214,13 @@ def test_a_fold_left_is_named_and_an_error_of_validate(real_rig, tmp_path):
 
 def test_unfolding_tests_only_the_moved_triangles_and_finds_the_same(real_rig, monkeypatch):
     """Each round of unfold_identity tests only the triangles with a damped vertex; testing all of
-    them every round gives the same vertices, rounds and factors (all weights at 1: 17 rounds)."""
+    them every round gives the same vertices, rounds and factors (all weights at 1, the exporter's
+    displacement: 37 rounds)."""
+    from avatarbooth.rig.metric_head import metric_shapes_displacement
+
     nb = len(real_rig.body_names)
     b = bake_identity(real_rig, np.ones(len(real_rig.face_names)), np.ones(nb), 1.55)
-    disp = identity_displacement(real_rig, b.face_weights, b.scale)
+    disp = metric_shapes_displacement(real_rig, b.face_weights, b.scale)
     chk = fold_check(real_rig)
     tested = []
     full = type(chk).failing

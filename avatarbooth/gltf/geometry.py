@@ -190,7 +190,7 @@ class Unfolded:
 
 def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: float = 1.0, *,
                     normal_deg: float = 55.0, edge_ratio: float = 2.8, step: float = 0.7,
-                    smooth_iters: int = 3, max_rounds: int = 40) -> Unfolded:
+                    smooth_iters: int = 3, max_rounds: int = 100) -> Unfolded:
     """Damp an avatar's identity displacement where it folds the mesh (paper §4.2: M(w) = F0 +
     Σ w_k (F_k − F0), each shape authored alone; at combined extremes small triangles of the
     lips, nostrils and jaw turn over).

@@ -9,11 +9,12 @@ width and length) stayed shrunk by s, and the baked face drifted back toward the
 proportions. On 6 London captures its jaw (landmarks 0–16) came out 3.6 % wider over the eye
 width than the fitted M(w)'s, the upper-lip-to-chin height 6 % and the inner-lip-to-chin 7 %
 shorter (mean head points' RMS from the fit up to 4 mm): the short chin and wide-looking jaw
-of the renders. The bake now adds back what the scale took, (1 − s) S with
-S = Σ_{k ≠ head_size} w_k (F_k − F0) (:func:`restored_face_shapes`), and re-sets ``head_size``
-with S at full size. The shapes' deltas fade over the head and the neck themselves, so nothing of
-the body moves (replacing the head by M(w) outright, blended by the rig's head weight, folded
-the neck where the 2.00 m rig's neck and the scaled one part by centimetres).
+of the renders. The bake now adds back what the scale took on the head, (1 − s) β S with
+S = Σ_{k ≠ head_size} w_k (F_k − F0) and β the head-size shape's own per-vertex weight (1 on the
+head, fading down the neck; :func:`restored_face_shapes`), and re-sets ``head_size`` with S at
+full size. (Replacing the head by M(w) outright, blended by β, folded the neck where the 2.00 m
+rig's neck and the scaled one part by centimetres; S unweighted folded the neck and shoulders
+of extreme faces on a short body, the shapes reaching below the head.)
 """
 from __future__ import annotations
 
@@ -21,8 +22,9 @@ import numpy as np
 
 
 def restored_face_shapes(rig, face_weights: np.ndarray, scale: float, basis: np.ndarray | None = None) -> np.ndarray:
-    """(V, 3) m: (1 − s) Σ_k w_k (F_k − F0) over every face shape but the uniform ``head_size``
-    — what the avatar's uniform scale ``scale`` (s) takes from the face shapes.
+    """(V, 3) m: (1 − s) β Σ_k w_k (F_k − F0) over every face shape but the uniform ``head_size``
+    — what the avatar's uniform scale ``scale`` (s) takes from the face shapes on the head (β the
+    rig's ``head_weight`` (V,): 1 on the head, fading down the neck).
 
     face_weights (15,) the fit's; ``basis`` the exporter's (19, V·3) stack of the face and body
     deltas (face first), or None for the rig's ``face_deltas``."""
@@ -32,7 +34,9 @@ def restored_face_shapes(rig, face_weights: np.ndarray, scale: float, basis: np.
         d = (w.astype(np.float32) @ np.asarray(basis)[:len(w)]).reshape(-1, 3).astype(np.float64)
     else:
         d = np.tensordot(w, np.asarray(rig.face_deltas, np.float64), 1)
-    return (1.0 - float(scale)) * d
+    # on the head only, fading down the neck as the head's own size does (the head-size shape's
+    # per-vertex weight): the shapes reach into the neck, whose scale is the body's
+    return (1.0 - float(scale)) * np.asarray(rig.head_weight, np.float64)[:, None] * d
 
 
 def metric_shapes_displacement(rig, face_weights: np.ndarray, scale: float, offsets: np.ndarray | None = None,
