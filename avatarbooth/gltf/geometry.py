@@ -203,7 +203,9 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
     the 60° / 3× limits) shrinks by ``step``, spread to its neighbours as a ramp
     (``smooth_iters`` rings, the minimum), round after round until none fails. Vertices at one
     template position (UV seams, the head–body junction) share one factor, so no crack opens.
-    Returns :class:`Unfolded` (``failing_after`` > 0 when ``max_rounds`` did not suffice).
+    Returns :class:`Unfolded` (``failing_after`` > 0 when ``max_rounds`` did not suffice). The
+    face shapes kept at their metric size (:mod:`avatarbooth.rig.metric_head`) give a larger
+    displacement to damp: all weights at 1 take 37 rounds, a small head (head size 0) 50.
 
     Each round tests only the triangles with a damped vertex: every other vertex is where it was
     (x = v − 0·d = v exactly), so every other triangle keeps its first verdict — passed, as a
