@@ -215,7 +215,11 @@ def test_the_room_node_promises_the_copy_and_serves_it(tmp_path):
         (res,) = export_avatars(out, ["lod-b"])
         node.run({"AvatarReady": AvatarReady(files=res.files, ipd_mm=res.sidecar["ipd_mm"],
                                              height_m=res.sidecar["height_m"], subject="B")}, capture_id="lod-b")
-        entry = node.node.server.room.avatars["lod-b"]
+        room = node.node.server.room
+        deadline = time.monotonic() + 10.0   # announce hands the entry to the server's loop
+        while "lod-b" not in room.avatars and time.monotonic() < deadline:
+            time.sleep(0.02)
+        entry = room.avatars["lod-b"]
         assert entry["url"].startswith(f"/out/lod-b/{LOD_NAME}?v=") and entry["source"] == "lod-b/avatar.vrm"
         time.sleep(2 * INDEX_POLL_S)         # the index poll has seen the export: it promises, makes nothing
         assert not (out / "lod-b" / LOD_NAME).exists()      # made when a page asks for it, not before
