@@ -353,6 +353,34 @@ def test_helmet_off_carries_skin_tone(rig, tmp_path):
     assert {"Body", "HeadMesh"} <= names and names - {"Body", "HeadMesh"} <= {"Hair", "Eyebrows", "Eyelashes"}
 
 
+def test_the_head_below_the_collar_wears_the_suit(rig, tmp_path):
+    """The head's triangles that reach below the collar (at the jaw's corners) show the suit in the
+    exported face texture, not skin: their plain skin drew tan saw-teeth over the white suit."""
+    import cv2
+
+    from avatarbooth.rig.textures import COLLAR, SKIN, SUIT
+
+    w, v, tex = _inputs(rig)
+    tex = np.empty_like(tex)
+    tex[:] = SKIN                                   # a texture of plain skin everywhere
+    res = _export(rig, "collar", w, v, 1.8, 64.0, tex, tmp_path, helmet=False, skin_tone=SKIN)
+    g, blob = _load(res.files["glb"])
+    img = next(i for i in g.images if i.name == "face")
+    bv = g.bufferViews[img.bufferView]
+    im = cv2.imdecode(np.frombuffer(blob[bv.byteOffset:bv.byteOffset + bv.byteLength], np.uint8), 1).astype(float)
+    tpl = get_template(rig)
+    suit = tpl.suit_alpha > 0.95
+    assert suit.sum() > 1000                        # the head reaches below the collar on both sides
+    fabric = suit & (np.abs(tpl.suit_colour - SUIT).max(-1) < 1)
+    ring = suit & (np.abs(tpl.suit_colour - COLLAR).sum(-1) < np.abs(tpl.suit_colour - SUIT).sum(-1))
+    assert fabric.sum() > 300 and ring.sum() > 100          # the fabric and the collar's ring
+    assert np.abs(np.median(im[fabric], axis=0) - SUIT).max() < 8
+    assert np.median(np.abs(im[ring] - tpl.suit_colour[ring]).max(-1)) < 12
+    assert np.abs(np.median(im[ring], axis=0) - SKIN).max() > 40     # orange, not skin
+    # the rest of the head keeps its skin
+    assert np.abs(np.median(im[tpl.suit_alpha == 0], axis=0) - SKIN).max() < 4
+
+
 def test_vrm_extension(exported):
     rig, out, res, *_ = exported
     g, _ = _load(res.files["vrm"])

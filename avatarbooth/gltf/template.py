@@ -151,6 +151,24 @@ def _normal_matrix(verts: np.ndarray, tris: np.ndarray):
     return (W @ (W.T @ inc)).tocsr()
 
 
+def _suit_paint(rig, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The suit drawn on the face map where the head part reaches below the collar
+    (:func:`avatarbooth.rig.textures.suit_on_the_face_map`), on the mid identity the rig's
+    textures were drawn on: (alpha (size, size), colour (size, size, 3) BGR)."""
+    from avatarbooth.rig.spec import JOINT_NAMES
+    from avatarbooth.rig.texturing import collar_top_m
+    from avatarbooth.rig.textures import suit_on_the_face_map
+
+    mid = np.asarray(rig.neutral, np.float64) + 0.5 * np.asarray(rig.face_deltas, np.float64).sum(0)
+    joints = rig.joint_positions(mid)
+    top = collar_top_m(mid, np.asarray(rig.landmark_vertices), joints)
+    head = rig.parts["head"]
+    sl = head.vertices
+    uv_px = np.asarray(rig.uv, np.float64)[sl] * size - 0.5
+    return suit_on_the_face_map(uv_px, np.asarray(head.triangles) - sl.start, mid[sl, 1], top,
+                                float(joints[JOINT_NAMES.index("Neck"), 1]), size)
+
+
 def _keep_mask(rig, face_mask: np.ndarray) -> np.ndarray:
     """(H, W) float32 in [0, 1]: texels a bare (helmet-less) head keeps from the face texture.
 
@@ -292,6 +310,7 @@ class ExportTemplate:
         self.body_mime = mime
         self.face_mask = np.asarray(rig.face_mask(), np.float32)
         self.bare_head_keep = _keep_mask(rig, self.face_mask)
+        self.suit_alpha, self.suit_colour = _suit_paint(rig, int(rig.face_texture_size))
 
     def _normal_deltas(self, rig, anim):
         """NORMAL morph deltas, once per rig: n(M_ref + Δ_t) − n(M_ref) on each target's sparse set.

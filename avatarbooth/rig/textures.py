@@ -20,6 +20,7 @@ TEETH = (215, 232, 240)
 TONGUE = (88, 80, 168)
 MOUTH = (55, 45, 110)
 COLLAR = (40, 120, 230)
+SUIT = (226, 228, 232)      # the suit's fabric (body_suit), before its noise and seams
 
 
 def _noise(size: int, scale: float, seed: int) -> np.ndarray:
@@ -196,3 +197,49 @@ def body_suit(uv_px: np.ndarray, tris: np.ndarray, attrs: dict, helmet_patch: li
     ramp = np.linspace(0, 1, max(h, 1))[:, None]
     f[yy:yy + h, x:x + w] = np.array([238, 240, 244], np.float32) - 16 * ramp[..., None]
     return np.round(np.clip(f, 0, 255)).astype(np.uint8)
+
+
+def suit_on_the_face_map(uv_px: np.ndarray, tris: np.ndarray, y_mid: np.ndarray, collar_top: float,
+                         neck_y: float, size: int, soft_m: float = 0.003) -> tuple[np.ndarray, np.ndarray]:
+    """Where the head part's own triangles reach below the suit's collar, the suit as the body
+    texture draws it: the collar ring, and the fabric below it.
+
+    The head and the body are two primitives with a border along triangle edges; at the jaw's
+    corners the head's triangles reach 1–2 cm below the collar line, so their plain skin showed
+    as tan saw-teeth over the white suit (every render, front and three-quarter). Painted by the
+    mid identity's height ``y_mid`` (V,) m per pixel (barycentric, so the line is as smooth as
+    the body texture's, :func:`body_suit`): the fabric below ``neck_y`` + 5 mm, the ring from
+    there to ``collar_top``, each edge ramped over ``soft_m``.
+
+    uv_px (V, 2) the head part's texture pixels, tris (T, 3) its local triangles, ``size`` the
+    face texture's side. Returns (alpha (size, size) float32 in [0, 1], colour (size, size, 3)
+    float32 BGR); the texture becomes colour·alpha + texture·(1 − alpha). Alpha bleeds 2 texels
+    into the gutters beside the painted triangles (filtering reads there).
+    """
+    import cv2
+
+    y = np.asarray(y_mid, np.float64)
+    tris = np.asarray(tris)
+    near = (y[tris].min(1) < collar_top + 2 * soft_m)        # only triangles that reach the collar
+    alpha = np.zeros((size, size), np.float32)
+    colour = np.zeros((size, size, 3), np.float32)
+    if not near.any():
+        return alpha, colour
+    ring_bottom = neck_y + 0.005
+    below_top = np.clip((collar_top - y) / soft_m + 0.5, 0, 1).astype(np.float32)
+    below_ring = np.clip((ring_bottom - y) / soft_m + 0.5, 0, 1).astype(np.float32)
+    a_top, cov = rasterize_attribute(uv_px, tris[near], below_top, size)
+    a_ring, _ = rasterize_attribute(uv_px, tris[near], below_ring, size)
+    head_cov = np.zeros((size, size), np.uint8)
+    cv2.fillPoly(head_cov, np.round(np.asarray(uv_px, np.float64)[tris]).astype(np.int32), 1)
+    head_cov = head_cov.astype(bool)
+    fabric = np.clip(a_ring / np.maximum(a_top, 1e-6), 0, 1)[..., None]
+    colour[:] = fabric * np.asarray(SUIT, np.float32) + (1 - fabric) * np.asarray(COLLAR, np.float32)
+    alpha = np.where(cov, a_top, 0.0).astype(np.float32)
+    # the gutters next to the painted texels take their paint (bilinear and mip filtering)
+    grown = cv2.dilate(alpha, np.ones((5, 5), np.uint8))
+    grown_colour = cv2.dilate(colour * alpha[..., None], np.ones((5, 5), np.uint8))
+    gutter = ~head_cov & (grown > alpha)
+    colour[gutter] = grown_colour[gutter] / np.maximum(grown[gutter], 1e-6)[:, None]
+    alpha[gutter] = grown[gutter]
+    return alpha, colour
