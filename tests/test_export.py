@@ -353,32 +353,39 @@ def test_helmet_off_carries_skin_tone(rig, tmp_path):
     assert {"Body", "HeadMesh"} <= names and names - {"Body", "HeadMesh"} <= {"Hair", "Eyebrows", "Eyelashes"}
 
 
-def test_the_head_below_the_collar_wears_the_suit(rig, tmp_path):
-    """The head's triangles that reach below the collar (at the jaw's corners) show the suit in the
-    exported face texture, not skin: their plain skin drew tan saw-teeth over the white suit."""
+def test_the_collar_runs_below_the_head(rig, tmp_path):
+    """The suit's collar lies below the head part, on the body's triangles alone: the neck's body
+    triangles between the ring and the head's lowest vertex are skin (the subject's tone), the ring
+    below them orange, the suit below that white. The head's triangles reach below the rig's
+    collar at the jaw's corners, and their skin drew tan saw-teeth over the white suit there."""
     import cv2
 
-    from avatarbooth.rig.textures import COLLAR, SKIN, SUIT
+    from avatarbooth.rig.textures import COLLAR, SUIT
 
+    tone = (60, 110, 180)
     w, v, tex = _inputs(rig)
-    tex = np.empty_like(tex)
-    tex[:] = SKIN                                   # a texture of plain skin everywhere
-    res = _export(rig, "collar", w, v, 1.8, 64.0, tex, tmp_path, helmet=False, skin_tone=SKIN)
+    res = _export(rig, "collar", w, v, 1.8, 64.0, tex, tmp_path, helmet=False, skin_tone=tone)
     g, blob = _load(res.files["glb"])
-    img = next(i for i in g.images if i.name == "face")
+    img = next(i for i in g.images if i.name == "body")
     bv = g.bufferViews[img.bufferView]
-    im = cv2.imdecode(np.frombuffer(blob[bv.byteOffset:bv.byteOffset + bv.byteLength], np.uint8), 1).astype(float)
-    tpl = get_template(rig)
-    suit = tpl.suit_alpha > 0.95
-    assert suit.sum() > 1000                        # the head reaches below the collar on both sides
-    fabric = suit & (np.abs(tpl.suit_colour - SUIT).max(-1) < 1)
-    ring = suit & (np.abs(tpl.suit_colour - COLLAR).sum(-1) < np.abs(tpl.suit_colour - SUIT).sum(-1))
-    assert fabric.sum() > 300 and ring.sum() > 100          # the fabric and the collar's ring
-    assert np.abs(np.median(im[fabric], axis=0) - SUIT).max() < 8
-    assert np.median(np.abs(im[ring] - tpl.suit_colour[ring]).max(-1)) < 12
-    assert np.abs(np.median(im[ring], axis=0) - SKIN).max() > 40     # orange, not skin
-    # the rest of the head keeps its skin
-    assert np.abs(np.median(im[tpl.suit_alpha == 0], axis=0) - SKIN).max() < 4
+    im = cv2.imdecode(np.frombuffer(blob[bv.byteOffset:bv.byteOffset + bv.byteLength], np.uint8), 1).astype(int)
+    from avatarbooth.rig.raster import rasterize_attribute
+
+    mid = np.asarray(rig.neutral, np.float64) + 0.5 * np.asarray(rig.face_deltas, np.float64).sum(0)
+    head_low = mid[rig.parts["head"].vertices, 1].min()
+    body = rig.parts["body"]
+    tris = np.asarray(body.triangles) - body.vertices.start
+    vb = mid[body.vertices]
+    near = (np.abs(vb[tris, 0]).max(1) < 0.12) & (np.abs(vb[tris, 1] - head_low).max(1) < 0.05)
+    px = np.asarray(rig.uv, np.float64)[body.vertices] * im.shape[0] - 0.5
+    yy, cov = rasterize_attribute(px, tris[near], vb[:, 1].astype(np.float32), im.shape[0])
+    skin = cov & (yy > head_low + 0.001) & (yy < head_low + 0.006)     # beside the head's lowest vertices
+    ring = cov & (yy > head_low - 0.0055) & (yy < head_low - 0.0035)
+    suit = cov & (yy > head_low - 0.03) & (yy < head_low - 0.012)
+    assert skin.sum() > 200 and ring.sum() > 100 and suit.sum() > 500
+    assert np.abs(np.median(im[skin], axis=0) - tone).max() < 12
+    assert np.abs(np.median(im[ring], axis=0) - COLLAR).max() < 12
+    assert np.abs(np.median(im[suit], axis=0) - SUIT).max() < 12
 
 
 def test_vrm_extension(exported):

@@ -151,22 +151,23 @@ def _normal_matrix(verts: np.ndarray, tris: np.ndarray):
     return (W @ (W.T @ inc)).tocsr()
 
 
-def _suit_paint(rig, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """The suit drawn on the face map where the head part reaches below the collar
-    (:func:`avatarbooth.rig.textures.suit_on_the_face_map`), on the mid identity the rig's
-    textures were drawn on: (alpha (size, size), colour (size, size, 3) BGR)."""
+def _collar_below_the_head(rig, body_bgr: np.ndarray) -> np.ndarray:
+    """The body texture with its collar below the head part
+    (:func:`avatarbooth.rig.textures.collar_below_the_head`), on the mid identity the rig's
+    textures were drawn on."""
     from avatarbooth.rig.spec import JOINT_NAMES
     from avatarbooth.rig.texturing import collar_top_m
-    from avatarbooth.rig.textures import suit_on_the_face_map
+    from avatarbooth.rig.textures import collar_below_the_head
 
     mid = np.asarray(rig.neutral, np.float64) + 0.5 * np.asarray(rig.face_deltas, np.float64).sum(0)
     joints = rig.joint_positions(mid)
     top = collar_top_m(mid, np.asarray(rig.landmark_vertices), joints)
-    head = rig.parts["head"]
-    sl = head.vertices
-    uv_px = np.asarray(rig.uv, np.float64)[sl] * size - 0.5
-    return suit_on_the_face_map(uv_px, np.asarray(head.triangles) - sl.start, mid[sl, 1], top,
-                                float(joints[JOINT_NAMES.index("Neck"), 1]), size)
+    neck_y = float(joints[JOINT_NAMES.index("Neck"), 1])
+    head, body = rig.parts["head"], rig.parts["body"]
+    s = body_bgr.shape[0]
+    return collar_below_the_head(body_bgr, np.asarray(rig.uv, np.float64)[body.vertices] * s - 0.5,
+                                 np.asarray(body.triangles) - body.vertices.start, mid[body.vertices],
+                                 (neck_y + 0.005, top), float(mid[head.vertices, 1].min()))
 
 
 def _keep_mask(rig, face_mask: np.ndarray) -> np.ndarray:
@@ -299,18 +300,23 @@ class ExportTemplate:
         if with_normal_targets:
             self._normal_deltas(rig, anim)
 
-        # textures: the body texture is re-encoded once if it is a large PNG
+        # textures: the body texture with its collar below the head part, encoded once (JPEG
+        # when the PNG is large)
         body = rig.body_texture_png()
         mime = "image/png" if body[:8] == b"\x89PNG\r\n\x1a\n" else "image/jpeg"
-        if mime == "image/png" and len(body) > max_body_png_bytes:
-            img = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)
-            ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, body_jpeg_quality])
-            body, mime = buf.tobytes(), "image/jpeg"
+        img = cv2.imdecode(np.frombuffer(body, np.uint8), cv2.IMREAD_COLOR)
+        if img is not None:
+            img = _collar_below_the_head(rig, img)
+            if mime == "image/png" and len(body) > max_body_png_bytes:
+                ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, body_jpeg_quality])
+                mime = "image/jpeg"
+            else:
+                ok, buf = cv2.imencode(".png" if mime == "image/png" else ".jpg", img)
+            body = buf.tobytes()
         self.body_image = body
         self.body_mime = mime
         self.face_mask = np.asarray(rig.face_mask(), np.float32)
         self.bare_head_keep = _keep_mask(rig, self.face_mask)
-        self.suit_alpha, self.suit_colour = _suit_paint(rig, int(rig.face_texture_size))
 
     def _normal_deltas(self, rig, anim):
         """NORMAL morph deltas, once per rig: n(M_ref + Δ_t) − n(M_ref) on each target's sparse set.

@@ -174,7 +174,7 @@ def body_suit(uv_px: np.ndarray, tris: np.ndarray, attrs: dict, helmet_patch: li
     y, ax, hand, foot, head, mouth, headbone = (field[..., i] for i in range(len(keys)))
     neck_y, shoulder_x = attrs["neck_y"], attrs["shoulder_x"]
     f = np.zeros((size, size, 3), np.float32)
-    f[:] = (226, 228, 232)
+    f[:] = SUIT
     fabric = _noise(size, 6, 2) * 4 + _noise(size, 40, 3) * 6
     f += fabric[..., None]
     seams = np.zeros((size, size), np.float32)
@@ -199,47 +199,46 @@ def body_suit(uv_px: np.ndarray, tris: np.ndarray, attrs: dict, helmet_patch: li
     return np.round(np.clip(f, 0, 255)).astype(np.uint8)
 
 
-def suit_on_the_face_map(uv_px: np.ndarray, tris: np.ndarray, y_mid: np.ndarray, collar_top: float,
-                         neck_y: float, size: int, soft_m: float = 0.003) -> tuple[np.ndarray, np.ndarray]:
-    """Where the head part's own triangles reach below the suit's collar, the suit as the body
-    texture draws it: the collar ring, and the fabric below it.
+def collar_below_the_head(body_bgr: np.ndarray, uv_px: np.ndarray, tris: np.ndarray, verts_mid: np.ndarray,
+                          ring: tuple[float, float], head_low: float, gap_m: float = 0.002,
+                          max_ax: float = 0.13) -> np.ndarray:
+    """The body texture (S, S, 3) uint8 BGR with the suit's collar moved below the head part.
 
-    The head and the body are two primitives with a border along triangle edges; at the jaw's
-    corners the head's triangles reach 1–2 cm below the collar line, so their plain skin showed
-    as tan saw-teeth over the white suit (every render, front and three-quarter). Painted by the
-    mid identity's height ``y_mid`` (V,) m per pixel (barycentric, so the line is as smooth as
-    the body texture's, :func:`body_suit`): the fabric below ``neck_y`` + 5 mm, the ring from
-    there to ``collar_top``, each edge ramped over ``soft_m``.
+    The head and the body are two primitives bordered along triangle edges, and at the jaw's
+    corners the head's triangles (all skin, on the face map) reach 1–2 cm below the collar that
+    :func:`body_suit` draws at ``ring`` = (bottom, top) m: their skin drew tan saw-teeth over the
+    white suit and cut the ring, in every render. Here the neck's body texels from the head part's
+    lowest vertex ``head_low`` − ``gap_m`` (m, mid identity) up become skin, and the ring, of the
+    same height, is drawn just below that line, on the body's triangles alone: the suit's edge
+    follows the mesh's height per texel (barycentric), not a triangle border, and the ring runs
+    unbroken round the neck.
 
-    uv_px (V, 2) the head part's texture pixels, tris (T, 3) its local triangles, ``size`` the
-    face texture's side. Returns (alpha (size, size) float32 in [0, 1], colour (size, size, 3)
-    float32 BGR); the texture becomes colour·alpha + texture·(1 − alpha). Alpha bleeds 2 texels
-    into the gutters beside the painted triangles (filtering reads there).
-    """
+    uv_px (V, 2) the body part's texture pixels, tris (T, 3) its local triangles, verts_mid
+    (V, 3) m the mid identity's body vertices; the neck is where |x| < ``max_ax``, as the rig
+    build draws the ring. The changed texels also spill 3 texels into the gutters beside them
+    (filtering reads there). Returns a new image."""
     import cv2
 
-    y = np.asarray(y_mid, np.float64)
+    v = np.asarray(verts_mid, np.float64)
     tris = np.asarray(tris)
-    near = (y[tris].min(1) < collar_top + 2 * soft_m)        # only triangles that reach the collar
-    alpha = np.zeros((size, size), np.float32)
-    colour = np.zeros((size, size, 3), np.float32)
+    lo, hi = ring
+    new_hi = head_low - gap_m
+    new_lo = new_hi - (hi - lo)
+    y, x = v[:, 1], np.abs(v[:, 0])
+    near = (y[tris].max(1) > new_lo - 0.01) & (y[tris].min(1) < hi + 0.01) & (x[tris].min(1) < max_ax + 0.02)
+    out = np.array(body_bgr, np.uint8, copy=True)
     if not near.any():
-        return alpha, colour
-    ring_bottom = neck_y + 0.005
-    below_top = np.clip((collar_top - y) / soft_m + 0.5, 0, 1).astype(np.float32)
-    below_ring = np.clip((ring_bottom - y) / soft_m + 0.5, 0, 1).astype(np.float32)
-    a_top, cov = rasterize_attribute(uv_px, tris[near], below_top, size)
-    a_ring, _ = rasterize_attribute(uv_px, tris[near], below_ring, size)
-    head_cov = np.zeros((size, size), np.uint8)
-    cv2.fillPoly(head_cov, np.round(np.asarray(uv_px, np.float64)[tris]).astype(np.int32), 1)
-    head_cov = head_cov.astype(bool)
-    fabric = np.clip(a_ring / np.maximum(a_top, 1e-6), 0, 1)[..., None]
-    colour[:] = fabric * np.asarray(SUIT, np.float32) + (1 - fabric) * np.asarray(COLLAR, np.float32)
-    alpha = np.where(cov, a_top, 0.0).astype(np.float32)
-    # the gutters next to the painted texels take their paint (bilinear and mip filtering)
-    grown = cv2.dilate(alpha, np.ones((5, 5), np.uint8))
-    grown_colour = cv2.dilate(colour * alpha[..., None], np.ones((5, 5), np.uint8))
-    gutter = ~head_cov & (grown > alpha)
-    colour[gutter] = grown_colour[gutter] / np.maximum(grown[gutter], 1e-6)[:, None]
-    alpha[gutter] = grown[gutter]
-    return alpha, colour
+        return out
+    size = out.shape[0]
+    yy, cov = rasterize_attribute(uv_px, tris[near], y.astype(np.float32), size)
+    xx, _ = rasterize_attribute(uv_px, tris[near], x.astype(np.float32), size)
+    neck = cov & (xx < max_ax)
+    skin = np.abs(out.astype(np.float32) - np.asarray(SKIN, np.float32)).max(-1) <= 40
+    to_skin = neck & (yy > new_hi) & (yy <= hi + 0.003) & ~skin      # the old suit and ring above the line
+    to_ring = neck & (yy > new_lo) & (yy <= new_hi)
+    grow = np.ones((7, 7), np.uint8)
+    gutter = ~cov
+    for sel, colour in ((to_skin, SKIN), (to_ring, COLLAR)):
+        spill = sel | (cv2.dilate(sel.astype(np.uint8), grow).astype(bool) & gutter)
+        out[spill] = colour
+    return out

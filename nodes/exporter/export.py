@@ -67,20 +67,6 @@ def toned_body_image(tpl, skin_tone, jpeg_quality: int = 90) -> tuple[bytes, str
     return (jpg.tobytes(), "image/jpeg") if ok else None
 
 
-def dress_neck(tex: np.ndarray, alpha: np.ndarray, colour: np.ndarray) -> np.ndarray:
-    """The face texture (S, S, 3) uint8 BGR with the suit painted where the head's triangles reach
-    below the collar (``ExportTemplate.suit_alpha`` / ``suit_colour``,
-    :func:`avatarbooth.rig.textures.suit_on_the_face_map`); a new image."""
-    rows = np.flatnonzero(alpha.any(1))
-    if alpha.shape != tex.shape[:2] or not len(rows):
-        return tex
-    out = np.array(tex, np.uint8, copy=True)
-    r0, r1 = int(rows[0]), int(rows[-1]) + 1      # a band of rows at the neck: blend only there
-    a = alpha[r0:r1, :, None]
-    out[r0:r1] = np.clip(np.round(out[r0:r1] * (1.0 - a) + colour[r0:r1] * a), 0, 255).astype(np.uint8)
-    return out
-
-
 # ---------------------------------------------------------------------------------------------
 # input checks
 
@@ -254,7 +240,6 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
 
     if not helmet:
         tex = bare_head_texture(tex, tpl.bare_head_keep, skin_tone)
-    tex = dress_neck(tex, tpl.suit_alpha, tpl.suit_colour)
     ok, jpg = cv2.imencode(".jpg", tex, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     if not ok:
         raise ExportError(f"capture {capture_id}: could not encode the face texture")
