@@ -213,6 +213,32 @@ def test_skin_tone_is_sampled_and_outside_blends_to_it(rig, plan):
     assert np.abs(res0.image[outside].astype(int) - ref[outside]).mean() < 1
 
 
+def test_the_photos_hair_at_the_faces_edge_becomes_skin(rig, plan):
+    """Dark hair over the top of the forehead in the photo (left in the texture, it showed as dark
+    smudges where the avatar's hair cards do not reach) is taken for skin in the hairline band; the
+    brows keep their dark."""
+    import dataclasses
+
+    colour = (90, 120, 170)
+    crop, pts = synthetic_face(rig.p_ref, colour=colour)
+    brow_y = pts[17:27, 1].min()
+    hair_rows = int(brow_y - 0.45 * (pts[33, 1] - pts[27, 1]))
+    crop[:hair_rows] = (30, 35, 45)                    # dark hair above the forehead
+    res = build_face_texture(crop, pts, rig)
+    bare = build_face_texture(crop, pts, rig, plan=dataclasses.replace(plan, hairline_box=None))
+    x0, y0, x1, y1 = plan.box
+    band = np.zeros(plan.mask.shape, bool)
+    band[y0:y1, x0:x1] = plan.hairline_box > 0.8
+    hair = band & (bare.image.astype(int).sum(-1) < 300)   # the texels the hair reached
+    assert hair.sum() > 500 and res.hair_removed > 0.005
+    assert np.abs(np.median(res.image[hair], axis=0) - colour).max() < 15      # skin now
+    assert np.abs(np.median(bare.image[hair], axis=0) - colour).max() > 40     # hair without it
+    brows = np.zeros(plan.mask.shape, np.uint8)
+    cv2.fillConvexPoly(brows, np.round(cv2.convexHull(rig.p_ref[17:22].astype(np.float32))).astype(np.int32), 1)
+    brows = brows.astype(bool)
+    assert np.abs(res.image[brows].astype(int) - bare.image[brows]).max() <= 2          # brows untouched
+
+
 def test_skin_likeness_spares_teeth_and_eye_whites():
     tone = np.array([150.0, 170.0, 205.0])
     img = np.zeros((1, 3, 3), np.uint8)

@@ -13,7 +13,7 @@ from .control_points import augmented_control_points
 from .mls import MLSOperator
 from .grid import coarse_grid_positions, grid_range_for_box
 from .checks import check_control_points
-from .skin import robust_skin_tone, skin_likeness, skin_sample_mask
+from .skin import hairline_band, robust_skin_tone, skin_likeness, skin_sample_mask
 from .highlights import EyeROI, eye_rois
 from .tone import FADE_FRACTION, edge_ramp, low_frequencies, low_resolution, mouth_region
 from .delight import layout_normals, skin_fit_mask
@@ -48,6 +48,7 @@ class TexturePlan:
     made_skin: np.ndarray | None = None       # (S, S) bool I_ref's drawn features that reference_skin makes skin
     not_skin_kept: np.ndarray | None = None   # (S, S) uint8 1 where I_ref stays not skin (teeth, tongue, cavity)
     fade_box: np.ndarray | None = None        # (h/8, w/8) float32 in the box: how far the face's colour moves to the tone
+    hairline_box: np.ndarray | None = None    # (h, w) float32 in the box: the upper face's edge band where hair may lie (skin.hairline_band)
     reference_low_box: np.ndarray | None = None  # (h/8, w/8, 3) float32 low frequencies of reference_skin in the box
     mouth_box: tuple[int, int, int, int] | None = None  # (x0, y0, x1, y1) round the layout's lips
     inner_mouth: np.ndarray | None = None   # (h, w) float32 weight of the inner mouth (60–67) in mouth_box
@@ -197,7 +198,8 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
         keep=(parts > 0.5).astype(np.uint8), made_skin=features,
         not_skin_kept=((likeness < 0.5) & ~features).astype(np.uint8),
         fade_box=None if ramp is None else low_resolution(ramp[y0:y1, x0:x1]),
-        reference_low_box=low_frequencies(np.ascontiguousarray(reference_skin[y0:y1, x0:x1])))
+        reference_low_box=low_frequencies(np.ascontiguousarray(reference_skin[y0:y1, x0:x1])),
+        hairline_box=np.ascontiguousarray(hairline_band(mask, p_ref, size)[y0:y1, x0:x1]))
     if delight:
         plan.normals_low_box = layout_normals(rig, box)
         if plan.normals_low_box is not None:

@@ -57,3 +57,49 @@ def skin_likeness(image_bgr: np.ndarray, tone_bgr: np.ndarray, sigma: float = 12
     d[..., 0] *= 0.5 * 100.0 / 255.0
     d2 = np.square(d).sum(-1)
     return np.exp(-d2 / (2 * sigma * sigma)).astype(np.float32)
+
+
+#: the hairline band: how deep inside the face mask's edge (fraction of the texture side)
+HAIRLINE_BAND = 0.10
+
+
+def hairline_band(mask: np.ndarray, p_ref: np.ndarray, size: int, band: float = HAIRLINE_BAND) -> np.ndarray:
+    """(size, size) float32 in [0, 1]: where the photo's hair may lie inside the face mask — a band
+    ``band`` · size deep along the mask's edge, above the nose's tip (landmark 30; a beard below
+    is the subject's), off the brows and eyes (landmarks 17–26, 36–47, grown by 4 % of the side)
+    and feathered. The texture stage takes skin for the dark, not-skin texels there."""
+    import cv2
+
+    from .tone import edge_ramp
+
+    p = np.asarray(p_ref, np.float64)
+    w = edge_ramp(mask, band * size)
+    w[int(round(p[30, 1])):] = 0.0
+    keep = np.zeros((size, size), np.uint8)
+    for idx in (range(17, 22), range(22, 27), range(36, 42), range(42, 48)):
+        cv2.fillConvexPoly(keep, np.round(cv2.convexHull(p[list(idx)].astype(np.float32))).astype(np.int32), 1)
+    grow = max(1, int(round(0.04 * size)))
+    keep = cv2.dilate(keep, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1)))
+    w = w * (1.0 - keep.astype(np.float32))
+    return cv2.GaussianBlur(w.astype(np.float32), (0, 0), 4.0)
+
+
+def hair_in_band(image_bgr: np.ndarray, band: np.ndarray, tone_bgr: np.ndarray, darker: float = 0.85) -> np.ndarray:
+    """(h, w) float32 in [0, 1]: how much of each texel of ``image_bgr`` (h, w, 3) uint8 in the
+    hairline ``band`` (h, w) is the photo's hair, not skin — not skin-like
+    (:func:`skin_likeness` of the subject's ``tone_bgr``) and darker than ``darker`` × the tone's
+    luma (hair left in the texture where the avatar's hair cards do not reach drew dark smudges
+    at the temples and along the forehead's top)."""
+    import cv2
+
+    h, w = image_bgr.shape[:2]
+    k = 4           # read at a quarter of the resolution: the smudges are broad, and it is 16× cheaper
+    small = cv2.resize(image_bgr, (max(1, w // k), max(1, h // k)), interpolation=cv2.INTER_AREA)
+    band_small = cv2.resize(np.asarray(band, np.float32), (small.shape[1], small.shape[0]), interpolation=cv2.INTER_AREA)
+    lum_w = np.array([0.114, 0.587, 0.299], np.float32)
+    lum = small.astype(np.float32) @ lum_w
+    tone_lum = float(np.asarray(tone_bgr, np.float32) @ lum_w)
+    dark = np.clip((darker * tone_lum - lum) / max(0.1 * tone_lum, 1.0) + 0.5, 0.0, 1.0)
+    hair = band_small * (1.0 - skin_likeness(small, tone_bgr)) * dark
+    hair = cv2.GaussianBlur(hair.astype(np.float32), (0, 0), 0.75)
+    return np.clip(cv2.resize(hair, (w, h), interpolation=cv2.INTER_LINEAR), 0.0, 1.0)

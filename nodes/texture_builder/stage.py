@@ -11,7 +11,7 @@ from .errors import TextureError
 from .mls import mls_deform_points
 from .grid import upsample_grid_box
 from .checks import MIN_CROP_PX, check_texture_inputs
-from .skin import robust_skin_tone
+from .skin import hair_in_band, robust_skin_tone
 from .highlights import remove_eye_highlights
 from .plan import TexturePlan, texture_plan
 from .warp import check_fold_over, crop_texture_scale, warp_map
@@ -41,6 +41,7 @@ class FaceTextureResult:
     pyramid_levels: int = 0                        # times the crop was halved before the warp
     mouth_filled: bool = False                     # the inner mouth was painted with lip colour
     delight: dict = field(default_factory=dict)        # the de-lighting: applied, r2, light (delight.py)
+    hair_removed: float = 0.0                      # share of the face mask the photo's hair at its edge took (skin.hair_in_band)
     debug: dict = field(default_factory=dict)
 
 
@@ -119,6 +120,12 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     skin_tone = robust_skin_tone(samples) if len(samples) >= 8 else plan.reference_tone.copy()
     gain = np.clip(skin_tone / np.maximum(plan.reference_tone, 1.0), 0.25, 4.0)
     gain = 1.0 + float(skin_blend) * (gain - 1.0)
+    hair_removed = 0.0
+    if plan.hairline_box is not None and skin_blend > 0:  # the photo's hair at the face's edge becomes skin
+        hair = hair_in_band(warped, plan.hairline_box, skin_tone)
+        base = plan.mask_box if mask_box is None else mask_box
+        mask_box = (base * (1.0 - hair)).astype(np.float32)
+        hair_removed = float((hair * base).sum() / max(float(base.sum()), 1.0))
     if plan.fade_box is not None and skin_blend > 0:  # the face fades into the tone at its edge (Fig. 16)
         warped = fade_to_tone(warped, plan.fade_box * float(skin_blend),
                               plan.reference_low_box * gain.astype(np.float32))
@@ -141,7 +148,8 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     result = FaceTextureResult(image=image, skin_tone=skin_tone, timings_ms=timings, coverage=coverage,
                                highlight_pixels=int((hl_mask > 0).sum()) if hl_mask is not None else 0,
                                control_points=q * 2.0 ** levels, control_points_ref=plan.control_ref,
-                               pyramid_levels=levels, mouth_filled=mouth_filled, delight=delight_info)
+                               pyramid_levels=levels, mouth_filled=mouth_filled, delight=delight_info,
+                               hair_removed=hair_removed)
     if debug:
         warped_full = np.zeros((S, S, 3), np.uint8)
         warped_full[y0:y1, x0:x1] = warped
