@@ -311,7 +311,8 @@ class ExportTemplate:
                 ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, body_jpeg_quality])
                 mime = "image/jpeg"
             else:
-                ok, buf = cv2.imencode(".png" if mime == "image/png" else ".jpg", img)
+                params = [cv2.IMWRITE_PNG_COMPRESSION, 6] if mime == "image/png" else [cv2.IMWRITE_JPEG_QUALITY, body_jpeg_quality]
+                ok, buf = cv2.imencode(".png" if mime == "image/png" else ".jpg", img, params)
             body = buf.tobytes()
         self.body_image = body
         self.body_mime = mime
