@@ -7,10 +7,10 @@ backend - the libgphoto2 call layer (autodetect, port and abilities lookup, init
 trigger_capture, wait_for_event, file_get) inside libgphoto2's ptp2 camera driver, the pair release
 through a barrier, the skew, the store writes - with no camera attached. What is not: real USB
 transfers and a real body's timing (the virtual camera answers in microseconds), and a distinct
-second body (every virtual body in a process serves the same folder and reports the same serial,
-so c1 and c2 are two sessions of the virtual camera on the same port). The virtual camera also
-stops answering after about 25 pictures in one process (its release then fails with libgphoto2
-error -1), so each test takes only a few.
+second body (the virtual camera is one emulated body per process, with one picture tree and one
+event queue, so c1 and c2 share one session of it on the same port and each release adds its own
+picture). The virtual camera declares its store full at its 26th picture in one process (its
+release then fails with libgphoto2 error -1), so each test takes only a few.
 """
 from __future__ import annotations
 
@@ -68,9 +68,12 @@ def test_pair_release_downloads_both_jpegs_and_measures_the_skew(virtual_camera)
     # CI run with the test suite beside other work ran past 5 s)
     rig = PairRig(bodies, object_timeout_s=8.0)
     try:
-        for _ in range(2):   # a second capture must not pick up the first one's files
+        for _ in range(4):   # a later capture must not pick up an earlier one's files
             shots = rig.capture(20.0)
             assert shots["c1"].jpeg == jpeg and shots["c2"].jpeg == jpeg
+            # released once: with a session per role the two took each other's events and every third
+            # capture waited out the 8 s object timeout before releasing again
+            assert shots["c1"].timings_ms["attempts"] == shots["c2"].timings_ms["attempts"] == 1
             skew = trigger_skew_ms(shots)
             assert abs(skew["c1_c2"]) < 1000.0   # measured from the two release times, sign = c2 after c1
             for s in shots.values():
@@ -81,6 +84,16 @@ def test_pair_release_downloads_both_jpegs_and_measures_the_skew(virtual_camera)
     assert warnings == []
     assert meta["c1"] == {"backend": "gphoto2", "model": "VC", "serial": "0.1", "port": "usb:001,001",
                           "focal_length_mm": 55.0, "lens": ""}   # focal length from the JPEG's EXIF
+
+
+def test_two_roles_on_one_real_port_are_refused_with_what_to_do(monkeypatch):
+    from avatarbooth.devices.eos import CaptureError
+    from avatarbooth.devices.pair import open_gphoto_body
+
+    monkeypatch.delenv("VCAMERADIR", raising=False)   # real hardware: no virtual camera selected
+    with pytest.raises(CaptureError, match=r"camera c2: port usb:001,005 is already the other camera's.*"
+                                           r"avatarbooth devices"):
+        open_gphoto_body(None, "c2", "", "usb:001,005", {"usb:001,005"})
 
 
 def test_a_camera_not_found_is_named_with_what_libgphoto2_found(virtual_camera):

@@ -86,11 +86,24 @@ def hand_over_the_lock() -> None:
     time.sleep(LOCK_HANDOVER_S)
 
 
+def virtual_camera_selected() -> bool:
+    """True when libgphoto2 is pointed at its virtual camera (:func:`use_virtual_camera`)."""
+    return bool(os.environ.get("VCAMERADIR"))
+
+
 class LibGPhoto2:
-    """The libgphoto2 call layer: every call into python-gphoto2 goes through here, under one lock."""
+    """The libgphoto2 call layer: every call into python-gphoto2 goes through here, under one lock.
+
+    libgphoto2's virtual camera is one emulated body per process: its picture tree and its queue of
+    PTP events are process-wide (static in ``vcamera.c``), so two sessions opened on it would take
+    each other's "object added" events, and a role whose event the other session had read waited out
+    its timeout (every third pair capture did). On the virtual camera the roles therefore share one
+    session (reference-counted); each release still adds its own picture and event to it. Two real
+    bodies never share a port: there a second open of a port is refused (see ``pair.py``)."""
 
     def __init__(self):
         self.gp = _gphoto2()
+        self._shared: dict[str, list] = {}   # port -> [camera, users], virtual camera only
 
     def autodetect(self) -> list[tuple[str, str]]:
         """[(model, port)] of the cameras libgphoto2 finds (e.g. ("Canon EOS 60D", "usb:001,007"))."""
@@ -99,8 +112,12 @@ class LibGPhoto2:
         return [(found.get_name(i), found.get_value(i)) for i in range(found.count())]
 
     def open(self, model: str, port: str):
-        """An initialised ``gphoto2.Camera`` on ``port`` using the driver for ``model``."""
+        """An initialised ``gphoto2.Camera`` on ``port`` using the driver for ``model`` (on the
+        virtual camera, the session already open on ``port`` when there is one)."""
         gp = self.gp
+        if virtual_camera_selected() and port in self._shared:
+            self._shared[port][1] += 1
+            return self._shared[port][0]
         with _LIB_LOCK:
             cam = gp.Camera()
             ports = gp.PortInfoList()
@@ -110,6 +127,8 @@ class LibGPhoto2:
             abilities.load()
             cam.set_abilities(abilities[abilities.lookup_model(model)])
             cam.init()
+        if virtual_camera_selected():
+            self._shared[port] = [cam, 1]
         return cam
 
     def config_value(self, cam, name: str) -> str | None:
@@ -167,6 +186,12 @@ class LibGPhoto2:
             pass  # read-only stores (a card locked, the virtual camera's folder) keep the file
 
     def close(self, cam) -> None:
+        for port, (shared, users) in list(self._shared.items()):
+            if shared is cam:
+                if users > 1:
+                    self._shared[port][1] -= 1
+                    return
+                del self._shared[port]
         try:
             with _LIB_LOCK:
                 cam.exit()

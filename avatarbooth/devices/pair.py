@@ -249,8 +249,12 @@ def camera_specs(params: dict) -> dict[str, dict]:
 def open_gphoto_body(lib, role: str, serial: str, port: str, taken: set):
     """The libgphoto2 body for ``role``: on ``port`` when given, else the first body not yet taken
     (with ``serial`` when given). Raises CaptureError naming the camera and what was found."""
-    from avatarbooth.devices.gphoto import GPhotoBody, GPhotoCameraError
+    from avatarbooth.devices.gphoto import GPhotoBody, GPhotoCameraError, virtual_camera_selected
 
+    if port and port in taken and not virtual_camera_selected():
+        raise CaptureError(f"camera {role}: port {port} is already the other camera's; each body of the pair has "
+                           "its own USB port: run `avatarbooth devices` and put each camera's serial or port into "
+                           "the launch file")
     found = lib.autodetect()
     candidates = [(m, p) for m, p in found if (p == port if port else p not in taken)]
     problems = []
