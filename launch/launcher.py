@@ -9,6 +9,7 @@ Launch file::
       store: captures              # capture store + catalogue.sqlite
       capture_deadline_s: 120
       logs: {max_mb: 10, keep: 3}  # each node's log RUN/logs/NAME.R.log rotates by size (LOG.1 .. LOG.keep)
+      threads_per_node: 1          # OpenCV/BLAS/OpenMP pool size in each node process; 0 = the libraries' default
     bus: {queue_bytes: 268435456, heartbeat_s: 1.0, liveness: 3, join_deadline_s: 60, max_attempts: 3,
           journal: {dir: null, segment_mb: 64}}   # journal: OUT/.bus-journal by default; false = none
     endpoints: {}                  # optional: work/hb/ctl/pub/coordinator -> ipc:// or tcp://127.0.0.1:PORT
@@ -46,6 +47,24 @@ from avatarbooth.runtime.lifecycle import pid_alive, rotate_log
 from avatarbooth.launch.launchfile import (
     LaunchError, Station, journal_spec,
 )
+
+
+#: the variables by which OpenCV (its parallel_for pool), OpenBLAS and OpenMP size their thread pools
+THREAD_VARIABLES = ("OPENCV_FOR_THREADS_NUM", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def thread_limits(threads_per_node: int) -> dict[str, str]:
+    """Environment for a node process: each library's pool sized to ``threads_per_node`` (0: left
+    alone), except where the operator's environment already sets the variable.
+
+    The station's parallelism is across processes (one per node, subjects pipelined through them),
+    so on a saturated station every core already has a process to run; a library pool inside a node
+    then only adds threads that wait for each other on a busy core (OpenCV's resize in the gender
+    chip spent most of its wall time so). Measured with `bench station` on 2 cores: 168 -> 208
+    captures per minute, the one-in-flight latency unchanged."""
+    if threads_per_node <= 0:
+        return {}
+    return {k: str(threads_per_node) for k in THREAD_VARIABLES if k not in os.environ}
 
 
 class Proc:
@@ -179,7 +198,7 @@ class Launcher:
         module = "avatarbooth.runtime.bus" if p.name == "bus" else "avatarbooth.runtime.worker"
         p.log_path = self.station.run_dir / "logs" / f"{p.name}.{p.replica}.log"
         logf = open(p.log_path, "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1", **p.env)
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **thread_limits(self.station.threads_per_node), **p.env)
         p.popen = subprocess.Popen([sys.executable, "-m", module, json.dumps(spec)], stdin=subprocess.DEVNULL,
                                    stdout=logf, stderr=subprocess.STDOUT, pass_fds=(w,), env=env, close_fds=True,
                                    process_group=0)   # own group: a terminal's Ctrl-C reaches the launcher only,

@@ -68,6 +68,7 @@ class Station:
     attach: bool = False                # no bus here: the nodes join the bus of another host at ``endpoints``
     log_max_bytes: int = 10 << 20
     log_keep: int = 3
+    threads_per_node: int = 1           # OpenCV / BLAS / OpenMP threads in each node process (0: the libraries' own choice)
 
 
 def resolve_launch_path(path: str | os.PathLike) -> Path:
@@ -188,7 +189,8 @@ def load_launch(path: str | os.PathLike, *, out: str | None = None, store: str |
     return Station(path=path, name=name, run_dir=run, out=out_dir, store=store_dir, endpoints=endpoints, bus=bus,
                    nodes=nodes, capture_deadline_s=deadline, curve=curve, attach=attach,
                    log_max_bytes=int(_number(logs.get("max_mb", 10), f"{path}: station.logs.max_mb") * (1 << 20)),
-                   log_keep=max(1, int(_number(logs.get("keep", 3), f"{path}: station.logs.keep", integer=True))))
+                   log_keep=max(1, int(_number(logs.get("keep", 3), f"{path}: station.logs.keep", integer=True))),
+                   threads_per_node=_threads_per_node(st.get("threads_per_node", 1), f"{path}: station.threads_per_node"))
 
 
 def journal_spec(st: Station) -> dict | None:
@@ -229,6 +231,11 @@ def _number(value, where: str, integer: bool = False) -> float:
     if not ok:
         raise LaunchError(f"{where} must be a positive {'integer' if integer else 'number'}, got {value!r:.80}")
     return float(value)
+
+
+def _threads_per_node(value, where: str) -> int:
+    """``station.threads_per_node``: 0 (the libraries' own pools) or a positive integer."""
+    return 0 if value == 0 and not isinstance(value, bool) else int(_number(value, f"{where} (or 0)", integer=True))
 
 
 def _substitute(obj, subst, memo=None):

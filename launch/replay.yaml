@@ -5,6 +5,7 @@ station:
   out: out
   store: captures
   capture_deadline_s: 120
+  threads_per_node: 1          # OpenCV/BLAS threads per node process: the station parallelises across processes
 
 bus:
   queue_bytes: 268435456       # 256 MB held at most; producers beyond it wait (backpressure)

@@ -264,3 +264,21 @@ def test_the_triangles_left_past_the_limits_are_among_those_that_moved(real_rig)
     loose = unfold_identity(b.vertices, lambda: identity_displacement(real_rig, b.face_weights, b.scale), chk,
                             b.scale, normal_deg=65.0)
     assert not loose.settled    # margins looser than the limits: every triangle is tested again
+
+
+def test_unfolding_stops_once_a_fold_is_damped_to_the_floor(real_rig):
+    """A triangle folded without the displacement (the fold-free mesh is not fold-free there) cannot
+    be unfolded by damping: the rounds stop once its vertices are damped to the floor (a micrometre
+    of a 10 mm displacement) instead of running all of ``max_rounds``; it is reported as left."""
+    from avatarbooth.gltf.geometry import template_mesh
+
+    chk = fold_check(real_rig)
+    v = template_mesh(real_rig).astype(np.float64).copy()
+    a, b, c = chk.tris[len(chk.tris) // 2]
+    v[a] = v[b] + v[c] - v[a]                  # a reflected across the edge bc: the triangle turned over
+    d = np.zeros_like(v)
+    d[[a, b, c]] = [0.01, 0.0, 0.0]            # 10 mm the damping may take back, which cannot mend it
+    stopped = unfold_identity(v + d, d, chk)
+    assert stopped.failing_after >= 1 and stopped.rounds <= 30
+    assert stopped.min_factor <= 1e-4
+    assert unfold_identity(v + d, d, chk, floor=0.0).rounds == 100   # without the floor: every round

@@ -75,3 +75,20 @@ def test_yaml_errors_name_the_file(tmp_path):
     p.write_text("station: {}\n")
     with pytest.raises(LaunchError, match="`nodes:` list"):
         load_launch(p)
+
+
+def test_each_node_process_gets_one_library_thread_unless_the_operator_says_otherwise(tmp_path, monkeypatch):
+    from avatarbooth.launch.launcher import THREAD_VARIABLES, thread_limits
+
+    for k in THREAD_VARIABLES:
+        monkeypatch.delenv(k, raising=False)
+    doc = {"station": {"run_dir": str(tmp_path / "r")}, "nodes": [{"name": "exporter", "module": "a.b:C"}]}
+    assert load_launch(write(tmp_path, doc)).threads_per_node == 1
+    assert thread_limits(1) == {k: "1" for k in THREAD_VARIABLES}
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")              # the operator's own setting wins
+    assert "OMP_NUM_THREADS" not in thread_limits(1) and thread_limits(2)["OPENCV_FOR_THREADS_NUM"] == "2"
+    doc["station"]["threads_per_node"] = 0
+    assert load_launch(write(tmp_path, doc)).threads_per_node == 0 and thread_limits(0) == {}
+    doc["station"]["threads_per_node"] = "many"
+    with pytest.raises(LaunchError, match="station.threads_per_node"):
+        load_launch(write(tmp_path, doc))

@@ -190,7 +190,7 @@ class Unfolded:
 
 def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: float = 1.0, *,
                     normal_deg: float = 55.0, edge_ratio: float = 2.8, step: float = 0.7,
-                    smooth_iters: int = 3, max_rounds: int = 100) -> Unfolded:
+                    smooth_iters: int = 3, max_rounds: int = 100, floor: float = 1e-4) -> Unfolded:
     """Damp an avatar's identity displacement where it folds the mesh (paper §4.2: M(w) = F0 +
     Σ w_k (F_k − F0), each shape authored alone; at combined extremes small triangles of the
     lips, nostrils and jaw turn over).
@@ -203,7 +203,11 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
     the 60° / 3× limits) shrinks by ``step``, spread to its neighbours as a ramp
     (``smooth_iters`` rings, the minimum), round after round until none fails. Vertices at one
     template position (UV seams, the head–body junction) share one factor, so no crack opens.
-    Returns :class:`Unfolded` (``failing_after`` > 0 when ``max_rounds`` did not suffice). The
+    Returns :class:`Unfolded` (``failing_after`` > 0 when ``max_rounds`` did not suffice, or
+    when every vertex of the triangles still failing is damped to ``floor`` or less: they fold
+    without the displacement too, e.g. a head size at the end of its range, and further rounds
+    could move them by at most ``floor`` × d, a micrometre; such a capture stopped after 26
+    rounds instead of running all 100, 160 -> 40 ms of its export). The
     face shapes kept at their metric size (:mod:`avatarbooth.rig.metric_head`) give a larger
     displacement to damp: all weights at 1 take 37 rounds, a small head (head size 0) 50.
 
@@ -235,6 +239,8 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
     tri_groups = group[tris]      # (T, 3)
     damped = bad                  # no round yet: what may be past the limits is what failed
     while len(bad) and rounds < max_rounds:
+        if rounds and raw[tri_groups[bad]].max() <= floor:
+            break             # damped all the way (to the fold-free mesh within floor × d) and still failing
         hit = np.zeros(n_g, bool)
         hit[tri_groups[bad].ravel()] = True
         raw = np.where(hit, raw * step, raw)
