@@ -572,3 +572,17 @@ def test_morph_normals_are_unit_after_the_morph(exported):
     dev = np.abs(np.linalg.norm(n + dn, axis=1)[moved] - 1)
     assert np.percentile(dev, 95) < 0.05 and dev.max() < 0.3
     assert np.abs(dn[~moved]).max() == 0
+
+
+def test_the_index_lists_one_avatar_per_line(tmp_path):
+    """index.json is one JSON document with one avatar per line (readable, diffable, and written by
+    json's C encoder: an indent made the index update the export's slowest step with many avatars)."""
+    from avatarbooth.nodes.exporter.index import index_json
+
+    idx = {"version": 1, "updated_at": "2026-12-22T10:00:00Z",
+           "avatars": [{"capture_id": f"c{i}", "subject": "Zoë Ó", "glb": f"c{i}/avatar.glb"} for i in range(3)]}
+    text = index_json(idx).decode("ascii")
+    assert json.loads(text) == idx
+    lines = text.splitlines()
+    assert [json.loads(ln.rstrip(","))["capture_id"] for ln in lines[2:5]] == ["c0", "c1", "c2"]
+    assert json.loads(index_json(dict(idx, avatars=[]))) == dict(idx, avatars=[])
