@@ -115,14 +115,22 @@ def decode_envelope(frame) -> Envelope:
         raise MessageError(f"bad envelope: {exc}") from None
 
 
-def decode(frames, materialize: bool = True, blob_views: bool = False):
+#: with ``array_views``, arrays of at least this many bytes are views of their frame (smaller ones,
+#: landmarks and matrices, are copied: cheap, and writable as a node may expect)
+ARRAY_VIEW_MIN_BYTES = 1 << 16
+
+
+def decode(frames, materialize: bool = True, blob_views: bool = False, array_views: bool = False):
     """Frames -> (Envelope, Message). Strict; raises MessageError naming the problem.
 
     With ``materialize=False`` the arrays and blobs are validated (dtype, shape, size) but not
     copied out of the frames, and the returned message is None — what the bus does.
     Arrays come back as writable numpy arrays, blobs as ``bytes`` — or, with ``blob_views=True``
     (a receiver that only reads them, e.g. the landmark detector's JPEG decoder), as read-only
-    ``memoryview`` s of the received frames: the photo is not copied out of the frame.
+    ``memoryview`` s of the received frames: the photo is not copied out of the frame. With
+    ``array_views=True`` (a receiver that only reads its input arrays) the large arrays
+    (:data:`ARRAY_VIEW_MIN_BYTES`) are read-only numpy views of the received frames: the 7 MP
+    face crop (21 MB) is not copied into each of its three consumers.
     """
     frames = list(frames)
     if len(frames) < 2:
@@ -174,7 +182,12 @@ def decode(frames, materialize: bool = True, blob_views: bool = False):
             n = math.prod(shape) * dtype.itemsize   # exact: no int64 wrap-around
             if buf.nbytes != n:
                 raise MessageError(f"truncated {env.schema}.{name}: {spec.describe()} {shape} needs {n} bytes, frame has {buf.nbytes}")
-            raw[name] = np.frombuffer(buf, dtype=spec.dtype).reshape(shape).copy() if materialize else np.empty((0,) * len(shape), spec.dtype)
+            if not materialize:
+                raw[name] = np.empty((0,) * len(shape), spec.dtype)
+            elif array_views and n >= ARRAY_VIEW_MIN_BYTES:
+                raw[name] = np.frombuffer(buf.toreadonly(), dtype=spec.dtype).reshape(shape)
+            else:
+                raw[name] = np.frombuffer(buf, dtype=spec.dtype).reshape(shape).copy()
         else:
             if ref.get("nbytes") is not None and ref["nbytes"] != buf.nbytes:
                 raise MessageError(f"truncated {env.schema}.{name}: declared {ref['nbytes']} bytes, frame has {buf.nbytes}")

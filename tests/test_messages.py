@@ -194,3 +194,27 @@ def test_blob_views_read_the_received_frames_without_a_copy():
     assert viewed.c1_jpeg == jpeg and bytes(viewed.c2_jpeg) == b"\xff\xd8\xff\xd9"
     frame = next(f for f in frames if len(f.buffer) == len(jpeg))
     assert np.shares_memory(np.frombuffer(viewed.c1_jpeg, np.uint8), np.frombuffer(frame.buffer, np.uint8))
+
+
+def test_array_views_read_large_arrays_in_their_frames_and_copy_small_ones():
+    """``decode(..., array_views=True)`` hands a large array out as a read-only view of its frame
+    (the texture builder, body and face fitters read the 21 MB face crop so); a small one, and
+    every array by default, is a writable copy of its own."""
+    import zmq
+
+    from avatarbooth.messages import DepthFrame, decode, encode, make_envelope
+
+    depth = np.arange(256 * 256, dtype=np.uint16).reshape(256, 256)        # 128 KB: a view
+    msg = DepthFrame(depth=depth, background=depth.copy(), depth_camera={"fx": 1.0})
+    frames = [zmq.Frame(bytes(f)) for f in encode(msg, make_envelope(msg, "cap-1"))]
+    _, copied = decode(frames)
+    assert copied.depth.flags.writeable and np.array_equal(copied.depth, depth)
+    _, viewed = decode(frames, array_views=True)
+    assert not viewed.depth.flags.writeable and np.array_equal(viewed.depth, depth)
+    frame = next(f for f in frames if len(f.buffer) == depth.nbytes)
+    assert np.shares_memory(viewed.depth, np.frombuffer(frame.buffer, np.uint8))
+    with pytest.raises(ValueError, match="read-only"):
+        viewed.depth[0, 0] = 1
+    small = DepthFrame(depth=depth[:8, :8].copy(), background=depth[:8, :8].copy(), depth_camera={})
+    _, tiny = decode([zmq.Frame(bytes(f)) for f in encode(small, make_envelope(small, "cap-2"))], array_views=True)
+    assert tiny.depth.flags.writeable      # under ARRAY_VIEW_MIN_BYTES: copied

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 from avatarbooth.messages import Message, MessageError, StageError, TraceEntry, decode, encode, make_envelope
 
-from .node import Context, Node, call_process, default_logger
+from .node import Context, Node, call_process, default_logger, input_views
 from .worker import merge_traces, resolve_node_class
 
 
@@ -165,7 +165,7 @@ class InProcessGraph:
         inputs, envelopes, bad = {}, {}, None
         for part in parts:
             try:
-                env, msg = decode(part.frames)
+                env, msg = decode(part.frames, **input_views(node))
             except MessageError as exc:        # what the station's worker answers to a malformed message
                 bad = str(exc)
                 continue

@@ -111,6 +111,10 @@ class Node:
     join: bool = True
     #: seconds a join waits for all of ``inputs`` of one capture before failing it (None = bus default)
     join_deadline_s: float | None = None
+    #: the node only reads its inputs' blobs / large arrays: they arrive as read-only views of the
+    #: received frames instead of copies (:func:`messages.codec.decode`; see :func:`input_views`)
+    blob_views: bool = False
+    array_views: bool = False
 
     def __init__(self, params: dict | None = None, *, name: str | None = None, replica: int = 0):
         self.params = dict(params or {})
@@ -180,3 +184,10 @@ def call_process(node: Node, inputs: dict[str, Message], ctx: Context) -> tuple[
         ctx.log(f"process raised {type(exc).__name__}: {exc}", level="error", traceback=tb)
         return [StageError(stage=node.name, reason=f"{type(exc).__name__}: {exc}", kind="exception", node=node.name,
                            traceback=tb[-4000:])], False
+
+
+def input_views(node) -> dict:
+    """The decode options of ``node``'s inputs ({blob_views, array_views}), the same in a node
+    process and on the in-process transport, so a node writing into a read-only input fails in
+    the tests as it would in the station."""
+    return {"blob_views": bool(getattr(node, "blob_views", False)), "array_views": bool(getattr(node, "array_views", False))}

@@ -26,7 +26,7 @@ from avatarbooth.messages import (Log, Message, MessageError, StageError, TraceE
 
 from . import protocol as P
 from .lifecycle import Lifecycle, fail
-from .node import Context, Node, call_process
+from .node import Context, Node, call_process, input_views
 
 
 def resolve_node_class(target: str) -> type[Node]:
@@ -271,7 +271,7 @@ class Runtime:
             part = rest[pos:pos + c]
             pos += c
             try:
-                env, msg = decode(part, blob_views=bool(getattr(self.node, "blob_views", False)))
+                env, msg = decode(part, **input_views(self.node))
                 first_env = first_env or env
                 inputs[env.schema] = msg
                 envelopes[env.schema] = env

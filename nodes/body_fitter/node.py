@@ -25,6 +25,8 @@ class BodyFitter(Node):
     name = "body_fitter"
     inputs = ["DepthFrame", "FaceLandmarks"]
     outputs = ["BodyShape"]
+    #: the face crop (gender) and the depth frame are read, never written: the large arrays arrive as read-only views of the bus's frames
+    array_views = True
 
     def setup(self):
         from avatarbooth.nodes.body_fitter.gender import GenderClassifier

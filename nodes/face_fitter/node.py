@@ -15,6 +15,8 @@ class FaceFitter(Node):
     name = "face_fitter"
     inputs = ["FaceLandmarks"]
     outputs = ["FaceShape"]
+    #: the face crop of FaceLandmarks is not read here at all: the large arrays arrive as read-only views of the bus's frames
+    array_views = True
 
     def setup(self):
         from avatarbooth.rig import load_rig

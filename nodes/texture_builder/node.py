@@ -28,6 +28,8 @@ class TextureBuilder(Node):
     name = "texture_builder"
     inputs = ["FaceLandmarks"]
     outputs = ["FaceTexture"]
+    #: the face crop is read (warped, sampled), never written: the large arrays arrive as read-only views of the bus's frames
+    array_views = True
 
     def setup(self):
         self.rig = load_texture_rig()
