@@ -239,6 +239,37 @@ def test_the_photos_hair_at_the_faces_edge_becomes_skin(rig, plan):
     assert np.abs(res.image[brows].astype(int) - bare.image[brows]).max() <= 2          # brows untouched
 
 
+def test_the_dark_edge_at_the_cheeks_sides_becomes_skin_and_a_chin_beard_stays(rig, plan):
+    """The photo's dark silhouette edge beside the cheeks, down to the lower lip, is taken for skin
+    (cut at the nose's tip, it drew a dark streak down the avatar's cheek); a beard on the chin,
+    below the lower lip, is the subject's and stays."""
+    import dataclasses
+
+    colour = (90, 120, 170)
+    crop, pts = synthetic_face(rig.p_ref, colour=colour)
+    side = int(pts[2, 0] + 0.06 * (pts[16, 0] - pts[0, 0]))
+    crop[int(pts[33, 1]):int(pts[57, 1]), :side] = (30, 35, 45)          # dark beside the left cheek
+    chin = (slice(int(pts[57, 1]) + 4, int(pts[8, 1])), slice(int(pts[6, 0]), int(pts[10, 0])))
+    crop[chin] = (40, 45, 55)                                             # a beard on the chin
+    res = build_face_texture(crop, pts, rig)
+    bare = build_face_texture(crop, pts, rig, plan=dataclasses.replace(plan, hairline_box=None))
+    from avatarbooth.nodes.texture_builder.tone import edge_ramp
+
+    near_edge = (edge_ramp(plan.mask, 0.05 * plan.size) > 0.8) & (plan.mask > 0.5)   # the mask's edge, inside
+    p = rig.p_ref
+    rows = np.zeros(plan.mask.shape, bool)
+    rows[int(p[33, 1]):int(p[57, 1]) - 8] = True
+    dark = bare.image.astype(int).sum(-1) < 300
+    streak = near_edge & rows & dark
+    assert streak.sum() > 200
+    assert np.abs(np.median(res.image[streak], axis=0) - colour).max() < 15          # skin now
+    beard = np.zeros(plan.mask.shape, bool)
+    beard[int(p[57, 1]) + 16:int(p[8, 1]) - 8, int(p[7, 0]):int(p[9, 0])] = True
+    beard &= dark & (plan.mask > 0.95)
+    assert beard.sum() > 200
+    assert np.abs(res.image[beard].astype(int) - bare.image[beard]).max() <= 2          # the beard stays
+
+
 def test_skin_likeness_spares_teeth_and_eye_whites():
     tone = np.array([150.0, 170.0, 205.0])
     img = np.zeros((1, 3, 3), np.uint8)

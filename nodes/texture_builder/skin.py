@@ -65,16 +65,20 @@ HAIRLINE_BAND = 0.10
 
 def hairline_band(mask: np.ndarray, p_ref: np.ndarray, size: int, band: float = HAIRLINE_BAND) -> np.ndarray:
     """(size, size) float32 in [0, 1]: where the photo's hair may lie inside the face mask — a band
-    ``band`` · size deep along the mask's edge, above the nose's tip (landmark 30; a beard below
-    is the subject's), off the brows and eyes (landmarks 17–26, 36–47, grown by 4 % of the side)
-    and feathered. The texture stage takes skin for the dark, not-skin texels there."""
+    ``band`` · size deep along the mask's edge, above the lower lip's bottom (landmark 57: the
+    hairline, temples and sideburns, and the dark silhouette edge the photo shows at the cheeks'
+    sides; a beard on the chin below is the subject's), off the brows and eyes (landmarks 17–26,
+    36–47, grown by 4 % of the side) and feathered. The texture stage takes skin for the dark,
+    not-skin texels there. Cut at the nose's tip (landmark 30), the cheeks' lower sides kept the
+    dark line; on the 20 London captures the cut at 57 took the seam 3.14 → 2.98 and the shape
+    NME 0.0535 → 0.0526, the distance 0.558 → 0.557 (at the chin, 8: distance 0.560)."""
     import cv2
 
     from .tone import edge_ramp
 
     p = np.asarray(p_ref, np.float64)
     w = edge_ramp(mask, band * size)
-    w[int(round(p[30, 1])):] = 0.0
+    w[int(round(p[57, 1])):] = 0.0
     keep = np.zeros((size, size), np.uint8)
     for idx in (range(17, 22), range(22, 27), range(36, 42), range(42, 48)):
         cv2.fillConvexPoly(keep, np.round(cv2.convexHull(p[list(idx)].astype(np.float32))).astype(np.int32), 1)
