@@ -254,3 +254,39 @@ def test_evaluate_is_the_old_name_of_eval_captures(capsys):
     with pytest.raises(SystemExit):
         main(["evaluate", "--help"])
     assert capsys.readouterr().out.startswith("usage: avatarbooth eval captures")
+
+
+def test_a_fringe_is_cut_along_the_box_not_in_a_staircase(rig):
+    """cut_clear_of_eyes keeps what clear_of_eyes keeps and the crossing triangles' pieces outside
+    the fringe box: nothing of the kept mesh lies inside the box, every triangle clear_of_eyes keeps
+    is still there, the kept area grows (the staircase's lost pieces come back), and the cut
+    points' UVs and animation deltas are interpolated along their edges."""
+    from avatarbooth.rig.hair_fit import clear_of_eyes, cut_clear_of_eyes, fit_proxy, fringe_box, load_hair
+
+    assets = load_hair(rig)
+    w, v = np.full(len(rig.face_names), 0.5), np.zeros(len(rig.body_names))
+    lm = np.asarray(rig.body_mesh(w, v), np.float64)[rig.landmark_vertices]
+    p = assets.proxies["bob02"]
+    pos = fit_proxy(p, w, v, 0.0, 1.0)
+    # per-vertex attributes linear in the position, so a cut point's must be the same function of its
+    # position (the hair's own deltas are None; the eyelashes' would be (K, n, 3))
+    lin_uv = pos[:, :2] * 3.0 + 0.25
+    lin_anim = np.stack([pos * (k + 1) for k in range(3)], axis=1)          # (n, K, 3): vertex axis first
+    new_v, new_t, (new_uv, new_anim) = cut_clear_of_eyes(pos, p.tris, lm, (lin_uv, lin_anim))
+    old_t = clear_of_eyes(pos, p.tris, lm)
+    n = len(pos)
+    assert len(new_v) > n and np.array_equal(new_v[:n], pos) and len(new_uv) == len(new_anim) == len(new_v)
+    assert {tuple(t) for t in old_t} <= {tuple(t) for t in new_t}
+    lo, hi = fringe_box(lm)
+    centres = new_v[new_t].mean(axis=1)
+    assert not np.all((centres > lo + 1e-7) & (centres < hi - 1e-7), axis=1).any()
+
+    def area(vv, tt):
+        return 0.5 * np.linalg.norm(np.cross(vv[tt[:, 1]] - vv[tt[:, 0]], vv[tt[:, 2]] - vv[tt[:, 0]]), axis=1).sum()
+
+    assert area(new_v, new_t) > area(pos, old_t) * 1.002
+    # every cut point lies on a face of the box, its attributes interpolated as its position
+    on_face = np.isclose(new_v[n:], lo, atol=1e-9) | np.isclose(new_v[n:], hi, atol=1e-9)
+    assert on_face.any(axis=1).all()
+    assert np.allclose(new_uv, new_v[:, :2] * 3.0 + 0.25, atol=1e-6)
+    assert np.allclose(new_anim, np.stack([new_v * (k + 1) for k in range(3)], axis=1), atol=1e-6)

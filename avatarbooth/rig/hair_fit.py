@@ -294,19 +294,108 @@ FRINGE_ABOVE_BROWS_M = 0.004
 FRINGE_BEHIND_CORNERS_M = 0.01
 
 
+def fringe_box(landmarks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(lo (3,), hi (3,)) metres: the box in front of the eyes and brows a fringe is trimmed out
+    of (:data:`FRINGE_SIDE_FRACTION` ...), for the head's 68 ``landmarks`` (68, 3) (y up, the
+    face toward +z); open toward +z (hi[2] = inf)."""
+    p = np.asarray(landmarks, np.float64)
+    x0, x1 = sorted((p[36, 0], p[45, 0]))
+    grow = FRINGE_SIDE_FRACTION * (x1 - x0)
+    lo = np.array([x0 - grow, p[8, 1], min(p[36, 2], p[45, 2]) - FRINGE_BEHIND_CORNERS_M])
+    hi = np.array([x1 + grow, p[17:27, 1].max() + FRINGE_ABOVE_BROWS_M, np.inf])
+    return lo, hi
+
+
+def _inside_box(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    return np.all((v > lo) & (v < hi), axis=-1)
+
+
 def clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray) -> np.ndarray:
     """The hair's triangles without those in front of the eyes and brows: a fringe trimmed to the
     brows. MakeHuman's bobs sweep a fringe over one eye, which a photo whose 68 landmarks were
     all found does not show (the eyes and brows were seen) and which hides an eye from the
     cameras. verts (n, 3) metres (y up, the face toward +z), tris (T, 3), landmarks (68, 3) of
-    the same head → (T', 3), the triangles with no vertex in the box."""
-    v = np.asarray(verts, np.float64)
-    p = np.asarray(landmarks, np.float64)
-    x0, x1 = sorted((p[36, 0], p[45, 0]))
-    grow = FRINGE_SIDE_FRACTION * (x1 - x0)
-    top = p[17:27, 1].max() + FRINGE_ABOVE_BROWS_M
-    front = min(p[36, 2], p[45, 2]) - FRINGE_BEHIND_CORNERS_M
-    inside = ((v[:, 0] > x0 - grow) & (v[:, 0] < x1 + grow) & (v[:, 1] < top) & (v[:, 1] > p[8, 1])
-              & (v[:, 2] > front))
+    the same head → (T', 3), the triangles with no vertex in the box (:func:`fringe_box`).
+    Whole triangles go, so the fringe's edge is a staircase of the cards' triangles;
+    :func:`cut_clear_of_eyes` cuts them along the box instead."""
+    lo, hi = fringe_box(landmarks)
+    inside = _inside_box(np.asarray(verts, np.float64), lo, hi)
     t = np.asarray(tris)
     return t[~inside[t].any(axis=1)]
+
+
+def cut_clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray,
+                      attributes: tuple = ()) -> tuple[np.ndarray, np.ndarray, list]:
+    """:func:`clear_of_eyes` with a straight edge: the triangles with some vertices in the fringe
+    box and some out are split along the box's faces and only their pieces outside kept, so the
+    fringe ends in straight cuts along the brows and beside the eyes instead of a staircase of
+    whole triangles (a bob's side lock showed a notch beside the eye).
+
+    verts (n, 3) metres, tris (T, 3), landmarks (68, 3); ``attributes``: per-vertex arrays
+    interpolated at the cuts like the positions, each (n, ...) or, for the animation deltas,
+    (K, n, 3) (pass it with the vertex axis first: ``anim.transpose(1, 0, 2)``). Returns
+    (verts (n', 3), tris (T', 3), [attributes with n' vertices]); the first n vertices are the
+    input's, the new ones (the cut points) follow. A triangle with no vertex in the box is kept
+    whole, as by :func:`clear_of_eyes`."""
+    lo, hi = fringe_box(landmarks)
+    v = [np.asarray(verts, np.float64)]
+    attrs = [[np.asarray(a)] for a in attributes]
+    n0 = len(v[0])
+    t = np.asarray(tris, np.int64)
+    inside = _inside_box(v[0], lo, hi)
+    hit = inside[t]
+    keep = t[~hit.any(axis=1)]
+    crossing = t[hit.any(axis=1) & ~hit.all(axis=1)]
+    extra_v: list[np.ndarray] = []
+    extra_a: list[list[np.ndarray]] = [[] for _ in attributes]
+    cache: dict[tuple, int] = {}
+
+    def point(i: int) -> np.ndarray:
+        return v[0][i] if i < n0 else extra_v[i - n0]
+
+    def attr(k: int, i: int):
+        return attrs[k][0][i] if i < n0 else extra_a[k][i - n0]
+
+    def cut(i: int, j: int, axis: int, c: float) -> int:
+        a, b = (i, j) if i < j else (j, i)      # one cut point per edge and plane, whichever triangle asks
+        key = (a, b, axis, c)
+        if key not in cache:
+            pa, pb = point(a), point(b)
+            s = (c - pa[axis]) / (pb[axis] - pa[axis])
+            extra_v.append(pa + s * (pb - pa))
+            for k in range(len(attributes)):
+                xa, xb = np.asarray(attr(k, a), np.float64), np.asarray(attr(k, b), np.float64)
+                extra_a[k].append(xa + s * (xb - xa))
+            cache[key] = n0 + len(extra_v) - 1
+        return cache[key]
+
+    def split(poly: list[int], axis: int, c: float) -> list[list[int]]:
+        """A convex polygon (vertex ids) -> its pieces below and above the plane x[axis] = c."""
+        side = [point(i)[axis] < c for i in poly]
+        if all(side) or not any(side):
+            return [poly]
+        below, above = [], []
+        for k, i in enumerate(poly):
+            j = poly[(k + 1) % len(poly)]
+            (below if side[k] else above).append(i)
+            if side[k] != side[(k + 1) % len(poly)]:
+                m = cut(i, j, axis, c)
+                below.append(m)
+                above.append(m)
+        return [q for q in (below, above) if len(q) >= 3]
+
+    planes = [(ax, float(c)) for ax in range(3) for c in (lo[ax], hi[ax]) if np.isfinite(c)]
+    pieces = []
+    for tri in crossing:
+        polys = [list(map(int, tri))]
+        for ax, c in planes:
+            polys = [q for poly in polys for q in split(poly, ax, c)]
+        for poly in polys:
+            centre = np.mean([point(i) for i in poly], axis=0)
+            if not _inside_box(centre, lo, hi):
+                pieces += [[poly[0], poly[k], poly[k + 1]] for k in range(1, len(poly) - 1)]
+    out_t = np.concatenate([keep, np.asarray(pieces, np.int64).reshape(-1, 3)])
+    out_v = np.concatenate([v[0], np.asarray(extra_v, np.float64).reshape(-1, 3)])
+    out_a = [np.concatenate([attrs[k][0], np.asarray(extra_a[k], np.float64).reshape((-1,) + attrs[k][0].shape[1:])
+                             .astype(attrs[k][0].dtype)]) for k in range(len(attributes))]
+    return out_v.astype(np.asarray(verts).dtype), out_t, out_a

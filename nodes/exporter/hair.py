@@ -7,8 +7,10 @@ skin) and tints them with the measured colours.
 """
 from __future__ import annotations
 
+import numpy as np
+
 from avatarbooth.gltf.hair import DEFAULT_RGB, ProxyMesh, tinted_proxy_texture
-from avatarbooth.rig.hair_fit import HairAssetError, clear_of_eyes, fit_hair_to_head, fit_proxy, load_hair
+from avatarbooth.rig.hair_fit import HairAssetError, cut_clear_of_eyes, fit_hair_to_head, fit_proxy, load_hair
 
 #: how far above the skin the eyebrows are drawn (metres)
 EYEBROW_LIFT_M = 0.0006
@@ -82,10 +84,14 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
             pos, tris, n_out = unfold_proxy(rig, p, name, pos, bound, baked.scale)
             if n_out:
                 left_out[name] = n_out
-        if p.kind == "hair":   # a fringe is trimmed at the brows so it never hides an eye
-            tris = clear_of_eyes(pos, tris, baked.vertices[rig.landmark_vertices])
+        uv, anim = p.uv, p.anim
+        if p.kind == "hair":   # a fringe is cut at the brows (a straight edge) so it never hides an eye
+            per_vertex = (uv,) if anim is None else (uv, np.asarray(anim).transpose(1, 0, 2))
+            pos, tris, cut = cut_clear_of_eyes(pos, tris, baked.vertices[rig.landmark_vertices], per_vertex)
+            uv = cut[0]
+            anim = None if anim is None else np.ascontiguousarray(cut[1].transpose(1, 0, 2))
         png, factor = tinted_proxy_texture(p.png, rgb, assets.texture_mean_linear(name))
-        out.append(ProxyMesh(p.kind, name, pos, p.uv, tris, png, factor, p.anim))
+        out.append(ProxyMesh(p.kind, name, pos, uv, tris, png, factor, anim))
     record = {"drawn": True, "style": style or "none", "chosen_by": "operator" if requested else "photo",
               "hair_class": hair.get("hair_class"), "gender": hair.get("gender"), "hair_rgb": hair.get("hair_rgb"),
               "eyebrow_rgb": hair.get("eyebrow_rgb"), "iris_rgb": hair.get("iris_rgb"),
