@@ -386,13 +386,16 @@ def cut_clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray
 
     planes = [(ax, float(c)) for ax in range(3) for c in (lo[ax], hi[ax]) if np.isfinite(c)]
     pieces = []
+    box = [(float(lo[ax]), float(hi[ax])) for ax in range(3)]
     for tri in crossing:
         polys = [list(map(int, tri))]
+        corners = v[0][tri]
         for ax, c in planes:
-            polys = [q for poly in polys for q in split(poly, ax, c)]
+            if corners[:, ax].min() < c < corners[:, ax].max():   # only the faces the triangle straddles
+                polys = [q for poly in polys for q in split(poly, ax, c)]
         for poly in polys:
-            centre = np.mean([point(i) for i in poly], axis=0)
-            if not _inside_box(centre, lo, hi):
+            centre = [sum(point(i)[ax] for i in poly) / len(poly) for ax in range(3)]
+            if not all(a < x < b for x, (a, b) in zip(centre, box)):
                 pieces += [[poly[0], poly[k], poly[k + 1]] for k in range(1, len(poly) - 1)]
     out_t = np.concatenate([keep, np.asarray(pieces, np.int64).reshape(-1, 3)])
     out_v = np.concatenate([v[0], np.asarray(extra_v, np.float64).reshape(-1, 3)])
