@@ -125,6 +125,7 @@ def exported(rig, tmp_path_factory):
                                    hair={**hair, "style": "none"}),
         "helmet": export_avatar_full(rig, "helmet", w, v, 1.68, 62.0, tex, out, helmet=True, hair=hair),
         "plain": export_avatar_full(rig, "plain", w, v, 1.68, 62.0, tex, out, helmet=True),
+        "bob": export_avatar_full(rig, "bob", w, v, 1.68, 62.0, tex, out, helmet=False, hair={**hair, "style": "bob01"}),
     }
     return res
 
@@ -160,6 +161,25 @@ def test_bare_head_has_hair_eyebrows_eyelashes(rig, exported):
                     assert fp[i] == "thirdPersonOnly"
     side = exported["bare"].sidecar
     assert side["hair"]["style"] == "long01" and side["hair"]["chosen_by"] == "photo"
+
+
+def test_a_cut_fringe_is_checked_against_its_asset_and_validates(rig, exported):
+    """The bob's fringe is cut along its box (cut points appended to the style's vertices, their
+    parents in the sidecar's hair record), and the files still pass the Khronos validator and the
+    geometry check, the cut points rebuilt on the asset's template."""
+    from avatarbooth.gltf.validate import validate_files
+
+    rec = exported["bob"].sidecar["hair"]
+    assert rec["style"] == "bob01" and len(rec["fringe_cut"]) > 20
+    doc, binary = _doc(exported["bob"].files["glb"])
+    hair = next(m for m in doc["meshes"] if m["name"] == "Hair")
+    n = G.read_accessor(doc, binary, hair["primitives"][0]["attributes"]["POSITION"]).shape[0]
+    from avatarbooth.rig.hair_fit import load_hair
+
+    assert n == len(load_hair(rig).proxies["bob01"].neutral) + len(rec["fringe_cut"])
+    for rep in validate_files([exported["bob"].files["glb"], exported["bob"].files["vrm"]], rig=rig):
+        geo = next(c for c in rep["checks"] if c["check"] == "geometry")
+        assert rep["ok"] and geo["ok"] and "do not match" not in geo["detail"], rep
 
 
 def test_operator_none_and_helmet(exported):

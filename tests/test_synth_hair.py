@@ -261,7 +261,8 @@ def test_a_fringe_is_cut_along_the_box_not_in_a_staircase(rig):
     the fringe box: nothing of the kept mesh lies inside the box, every triangle clear_of_eyes keeps
     is still there, the kept area grows (the staircase's lost pieces come back), and the cut
     points' UVs and animation deltas are interpolated along their edges."""
-    from avatarbooth.rig.hair_fit import clear_of_eyes, cut_clear_of_eyes, fit_proxy, fringe_box, load_hair
+    from avatarbooth.rig.hair_fit import (clear_of_eyes, cut_clear_of_eyes, extend_by_cuts, fit_proxy, fringe_box,
+                                          load_hair)
 
     assets = load_hair(rig)
     w, v = np.full(len(rig.face_names), 0.5), np.zeros(len(rig.body_names))
@@ -272,7 +273,7 @@ def test_a_fringe_is_cut_along_the_box_not_in_a_staircase(rig):
     # position (the hair's own deltas are None; the eyelashes' would be (K, n, 3))
     lin_uv = pos[:, :2] * 3.0 + 0.25
     lin_anim = np.stack([pos * (k + 1) for k in range(3)], axis=1)          # (n, K, 3): vertex axis first
-    new_v, new_t, (new_uv, new_anim) = cut_clear_of_eyes(pos, p.tris, lm, (lin_uv, lin_anim))
+    new_v, new_t, (new_uv, new_anim), cuts = cut_clear_of_eyes(pos, p.tris, lm, (lin_uv, lin_anim))
     old_t = clear_of_eyes(pos, p.tris, lm)
     n = len(pos)
     assert len(new_v) > n and np.array_equal(new_v[:n], pos) and len(new_uv) == len(new_anim) == len(new_v)
@@ -290,3 +291,4 @@ def test_a_fringe_is_cut_along_the_box_not_in_a_staircase(rig):
     assert on_face.any(axis=1).all()
     assert np.allclose(new_uv, new_v[:, :2] * 3.0 + 0.25, atol=1e-6)
     assert np.allclose(new_anim, np.stack([new_v * (k + 1) for k in range(3)], axis=1), atol=1e-6)
+    assert np.allclose(extend_by_cuts(pos, cuts), new_v)       # the cuts rebuild the cut points

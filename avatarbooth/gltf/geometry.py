@@ -352,4 +352,12 @@ def _proxy_reference(rig, extras: dict, mesh_name) -> np.ndarray | None:
     if proxy is None:
         return None
     w = np.full(len(rig.face_names), 0.5)      # the mid identity, as template_mesh
-    return np.asarray(proxy.neutral, np.float64) + np.tensordot(w, np.asarray(proxy.face, np.float64), 1)
+    ref = np.asarray(proxy.neutral, np.float64) + np.tensordot(w, np.asarray(proxy.face, np.float64), 1)
+    if kind == "hair" and record.get("fringe_cut"):   # the fringe's cut points follow the style's vertices
+        from avatarbooth.rig.hair_fit import extend_by_cuts
+
+        try:
+            ref = extend_by_cuts(ref, record["fringe_cut"])
+        except (ValueError, TypeError):
+            return None
+    return ref

@@ -325,7 +325,7 @@ def clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray) ->
 
 
 def cut_clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray,
-                      attributes: tuple = ()) -> tuple[np.ndarray, np.ndarray, list]:
+                      attributes: tuple = ()) -> tuple[np.ndarray, np.ndarray, list, list]:
     """:func:`clear_of_eyes` with a straight edge: the triangles with some vertices in the fringe
     box and some out are split along the box's faces and only their pieces outside kept, so the
     fringe ends in straight cuts along the brows and beside the eyes instead of a staircase of
@@ -334,9 +334,11 @@ def cut_clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray
     verts (n, 3) metres, tris (T, 3), landmarks (68, 3); ``attributes``: per-vertex arrays
     interpolated at the cuts like the positions, each (n, ...) or, for the animation deltas,
     (K, n, 3) (pass it with the vertex axis first: ``anim.transpose(1, 0, 2)``). Returns
-    (verts (n', 3), tris (T', 3), [attributes with n' vertices]); the first n vertices are the
-    input's, the new ones (the cut points) follow. A triangle with no vertex in the box is kept
-    whole, as by :func:`clear_of_eyes`."""
+    (verts (n', 3), tris (T', 3), [attributes with n' vertices], cuts); the first n vertices are
+    the input's, the new ones (the cut points) follow, vertex n + k at ``a + s (b − a)`` of
+    ``cuts[k] = (a, b, s)`` (a, b earlier vertices): what lets a checker rebuild the cut on the
+    asset's template (:func:`extend_by_cuts`). A triangle with no vertex in the box is kept whole,
+    as by :func:`clear_of_eyes`."""
     lo, hi = fringe_box(landmarks)
     v = [np.asarray(verts, np.float64)]
     attrs = [[np.asarray(a)] for a in attributes]
@@ -349,6 +351,7 @@ def cut_clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray
     extra_v: list[np.ndarray] = []
     extra_a: list[list[np.ndarray]] = [[] for _ in attributes]
     cache: dict[tuple, int] = {}
+    cuts: list[tuple[int, int, float]] = []
 
     def point(i: int) -> np.ndarray:
         return v[0][i] if i < n0 else extra_v[i - n0]
@@ -363,6 +366,7 @@ def cut_clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray
             pa, pb = point(a), point(b)
             s = (c - pa[axis]) / (pb[axis] - pa[axis])
             extra_v.append(pa + s * (pb - pa))
+            cuts.append((a, b, float(s)))
             for k in range(len(attributes)):
                 xa, xb = np.asarray(attr(k, a), np.float64), np.asarray(attr(k, b), np.float64)
                 extra_a[k].append(xa + s * (xb - xa))
@@ -401,4 +405,23 @@ def cut_clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray
     out_v = np.concatenate([v[0], np.asarray(extra_v, np.float64).reshape(-1, 3)])
     out_a = [np.concatenate([attrs[k][0], np.asarray(extra_a[k], np.float64).reshape((-1,) + attrs[k][0].shape[1:])
                              .astype(attrs[k][0].dtype)]) for k in range(len(attributes))]
-    return out_v.astype(np.asarray(verts).dtype), out_t, out_a
+    return out_v.astype(np.asarray(verts).dtype), out_t, out_a, cuts
+
+
+def extend_by_cuts(values: np.ndarray, cuts) -> np.ndarray:
+    """``values`` (n, ...) per vertex extended by the cut points of :func:`cut_clear_of_eyes`
+    (``cuts`` [(a, b, s)], in order): (n + len(cuts), ...) — e.g. the hair asset's template
+    positions for the exported, cut fringe."""
+    out = [np.asarray(values, np.float64)]
+    extra: list[np.ndarray] = []
+    n = len(out[0])
+
+    def at(i):
+        return out[0][i] if i < n else extra[i - n]
+
+    for a, b, s in cuts:
+        a, b = int(a), int(b)
+        if not (0 <= a < n + len(extra) and 0 <= b < n + len(extra)):
+            raise ValueError(f"a cut refers to vertex {max(a, b)} of {n + len(extra)}")
+        extra.append(at(a) + float(s) * (at(b) - at(a)))
+    return np.concatenate([out[0], np.asarray(extra, np.float64).reshape((-1,) + out[0].shape[1:])])

@@ -64,7 +64,7 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
     colours = {"hair": hair.get("hair_rgb") or hair.get("eyebrow_rgb"),
                "eyebrows": hair.get("eyebrow_rgb") or hair.get("hair_rgb"), "eyelashes": None}
     names = ([style] if style else []) + [assets.eyebrows, assets.eyelashes]
-    out, pushed, left_out = [], 0, {}
+    out, pushed, left_out, cuts = [], 0, {}, []
     for name in names:
         p = assets.proxies[name]
         rgb = colours.get(p.kind)
@@ -87,7 +87,7 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
         uv, anim = p.uv, p.anim
         if p.kind == "hair":   # a fringe is cut at the brows (a straight edge) so it never hides an eye
             per_vertex = (uv,) if anim is None else (uv, np.asarray(anim).transpose(1, 0, 2))
-            pos, tris, cut = cut_clear_of_eyes(pos, tris, baked.vertices[rig.landmark_vertices], per_vertex)
+            pos, tris, cut, cuts = cut_clear_of_eyes(pos, tris, baked.vertices[rig.landmark_vertices], per_vertex)
             uv = cut[0]
             anim = None if anim is None else np.ascontiguousarray(cut[1].transpose(1, 0, 2))
         png, factor = tinted_proxy_texture(p.png, rgb, assets.texture_mean_linear(name))
@@ -96,5 +96,7 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
               "hair_class": hair.get("hair_class"), "gender": hair.get("gender"), "hair_rgb": hair.get("hair_rgb"),
               "eyebrow_rgb": hair.get("eyebrow_rgb"), "iris_rgb": hair.get("iris_rgb"),
               "eyebrows": assets.eyebrows, "eyelashes": assets.eyelashes, "hair_vertices_pushed_out": pushed,
-              "triangles_left_out": left_out}
+              "triangles_left_out": left_out,
+              # the fringe's cut points, appended to the style's vertices: [a, b, s] each, at a + s (b − a)
+              "fringe_cut": [[int(a), int(b), round(float(t), 6)] for a, b, t in cuts]}
     return out, record
