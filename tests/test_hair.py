@@ -276,7 +276,7 @@ def test_light_hair_keeps_its_colour_on_every_style(assets, rgb):
     factor alone (`tint_factor`, clipped at 1 with the hue kept) left blonde hair dark."""
     import cv2
 
-    from avatarbooth.gltf.hair import srgb_to_linear, tint_factor, tinted_proxy_texture
+    from avatarbooth.gltf.hair import bled_cutout, srgb_to_linear, tint_factor, tinted_proxy_texture
 
     want = srgb_to_linear(np.asarray(rgb) / 255.0)
     for name, p in assets.proxies.items():
@@ -292,7 +292,7 @@ def test_light_hair_keeps_its_colour_on_every_style(assets, rgb):
         if want.max() > mean0 * 1.1:       # the clipped factor alone would be too dark
             assert (np.asarray(tint_factor(rgb, mean0)[:3]) * mean0).max() < 0.92 * want.max()
         dark_png, _ = tinted_proxy_texture(p.png, (70, 50, 38), mean0)
-        assert dark_png is p.png
+        assert dark_png is bled_cutout(p.png)     # the texture as it is (its transparent texels filled)
 
 
 def test_exported_blonde_hair_has_the_measured_colour(rig, tmp_path):
@@ -315,3 +315,26 @@ def test_exported_blonde_hair_has_the_measured_colour(rig, tmp_path):
     on = img[..., 3] > 127
     got = np.asarray(pbr["baseColorFactor"][:3]) * srgb_to_linear(img[..., 0][on] / 255.0).mean()
     assert np.allclose(got, srgb_to_linear(np.array([230, 205, 150]) / 255.0), rtol=0.06)
+
+
+def test_a_cut_out_keeps_its_strands_colour_when_mipmapped(rig):
+    """The hair textures' transparent texels are black; a renderer's mipmaps mixed that into the
+    strands (short01 at mip 4, a head a few metres away: 8 % darker). The exported texture has
+    them filled with the strands' own colour (alpha and every visible texel unchanged)."""
+    import cv2
+
+    from avatarbooth.gltf.hair import bled_cutout
+    from avatarbooth.rig.hair_fit import load_hair
+
+    png = load_hair(rig).proxies["short01"].png
+
+    def mip4_grey(data):
+        im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED).astype(np.float32)
+        full = im[..., 0][im[..., 3] > 127].mean()
+        small = cv2.resize(im, (im.shape[1] // 16, im.shape[0] // 16), interpolation=cv2.INTER_AREA)
+        return small[..., 0][small[..., 3] >= 127.5].mean() / full, im
+
+    before, a = mip4_grey(png)
+    after, b = mip4_grey(bled_cutout(png))
+    assert before < 0.95 and after > 0.96, (before, after)
+    assert np.array_equal(a[..., 3], b[..., 3]) and np.array_equal(a[a[..., 3] > 0], b[a[..., 3] > 0])

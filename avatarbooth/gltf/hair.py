@@ -62,6 +62,46 @@ def _grey_cutout(png: bytes) -> tuple[np.ndarray, np.ndarray]:
     return srgb_to_linear(img[..., 0].astype(np.float64) / 255.0), img[..., 3].copy()
 
 
+def bleed_into_transparent(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """(H, W, C) colours with every fully transparent texel (``alpha`` (H, W) == 0) given the
+    alpha-weighted colour of the nearest cut-out texels (a push-pull over an area pyramid);
+    the other texels keep theirs. A cut-out's transparent texels are black in MakeHuman's hair,
+    and a renderer's bilinear and mipmap filtering mixed that black into the strands' edges: a
+    dark line along every card."""
+    import cv2
+
+    w = alpha.astype(np.float32) / 255.0
+    c = rgb.astype(np.float32) * w[..., None]
+    levels = [(c, w)]
+    while min(levels[-1][1].shape) > 1:
+        c, w = levels[-1]
+        size = (max(1, w.shape[1] // 2), max(1, w.shape[0] // 2))
+        levels.append((cv2.resize(c, size, interpolation=cv2.INTER_AREA).reshape(size[1], size[0], -1),
+                       cv2.resize(w, size, interpolation=cv2.INTER_AREA)))
+    c, w = levels[-1]
+    fill = c / np.maximum(w, 1e-6)[..., None]
+    for c, w in reversed(levels[:-1]):
+        up = cv2.resize(fill, (w.shape[1], w.shape[0]), interpolation=cv2.INTER_LINEAR).reshape(c.shape)
+        fill = np.where((w > 1e-6)[..., None], c / np.maximum(w, 1e-6)[..., None], up)
+    out = rgb.copy()
+    hole = alpha == 0
+    out[hole] = np.clip(fill[hole] + 0.5, 0, 255).astype(rgb.dtype)
+    return out
+
+
+@functools.lru_cache(maxsize=32)
+def bled_cutout(png: bytes) -> bytes:
+    """A cut-out texture (RGBA PNG bytes) with :func:`bleed_into_transparent` applied (alpha and
+    every visible texel unchanged); once per texture and process."""
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 3 or img.shape[2] != 4 or not (img[..., 3] == 0).any():
+        return png
+    img[..., :3] = bleed_into_transparent(img[..., :3], img[..., 3])
+    return cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])[1].tobytes()
+
+
 @functools.lru_cache(maxsize=32)
 def lifted_texture(png: bytes, contrast: float) -> tuple[bytes, float]:
     """A grey cut-out texture (PNG bytes, grey in RGB, alpha) lifted toward white in linear
@@ -85,6 +125,7 @@ def tinted_proxy_texture(png: bytes, rgb255, texture_mean_linear: float) -> tupl
     (:func:`lifted_texture`) just enough that its mean equals the colour's largest linear
     component, so the factor is at most 1; else the texture is kept as it is. The contrast is
     rounded down to :data:`LIFT_STEP` (cached per texture and step: one encode per process)."""
+    png = bled_cutout(png)   # no black under the strands' edges (the mean is under the cut-out: unchanged)
     target = float(np.max(srgb_to_linear(np.asarray(rgb255, np.float64) / 255.0)))
     mean = float(texture_mean_linear)
     if target <= mean * (1.0 + 1e-6) or mean >= 1.0:
