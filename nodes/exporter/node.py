@@ -33,6 +33,15 @@ class Exporter(Node):
         self.out = Path(self.params.get("out_dir") or self.params.get("out") or "out")
         self.store = self.params.get("store")   # optional: the capture store, to name the subject
         self.helmet = self.params.get("helmet", True)
+        if not self.helmet:   # the bare head's hair textures prepared now, not in the first capture's export
+            from avatarbooth.gltf.hair import bled_cutout
+            from avatarbooth.rig.hair_fit import HairAssetError, load_hair
+
+            try:
+                for proxy in load_hair(self.rig).proxies.values():
+                    bled_cutout(proxy.png)
+            except HairAssetError:
+                pass   # named by the export itself (its hair record says why nothing was drawn)
 
     def _subject(self, capture_id: str) -> str:
         return _exporter_subject(self.store, capture_id)
