@@ -292,7 +292,7 @@ def test_light_hair_keeps_its_colour_on_every_style(assets, rgb):
         if want.max() > mean0 * 1.1:       # the clipped factor alone would be too dark
             assert (np.asarray(tint_factor(rgb, mean0)[:3]) * mean0).max() < 0.92 * want.max()
         dark_png, _ = tinted_proxy_texture(p.png, (70, 50, 38), mean0)
-        assert dark_png is bled_cutout(p.png)     # the texture as it is (its transparent texels filled)
+        assert dark_png == bled_cutout(p.png)     # the texture as it is (its transparent texels filled)
 
 
 def test_exported_blonde_hair_has_the_measured_colour(rig, tmp_path):
@@ -338,3 +338,28 @@ def test_a_cut_out_keeps_its_strands_colour_when_mipmapped(rig):
     after, b = mip4_grey(bled_cutout(png))
     assert before < 0.95 and after > 0.96, (before, after)
     assert np.array_equal(a[..., 3], b[..., 3]) and np.array_equal(a[a[..., 3] > 0], b[a[..., 3] > 0])
+
+
+def test_the_hairs_dark_rims_take_the_strands_colour(rig):
+    """bob01's strands darken toward black over their anti-aliased rims (grey 0.67 of the opaque
+    texels' mean at alpha 128–254), which alpha-tested stayed as dark lines along the cards; the
+    hair's exported texture gives them the colour of the opaque texels beside them (0.79: the
+    strands are darker near their edges), the eyebrows' keep their soft edge."""
+    import cv2
+
+    from avatarbooth.gltf.hair import bled_cutout
+    from avatarbooth.rig.hair_fit import load_hair
+
+    png = load_hair(rig).proxies["bob01"].png
+
+    def rim_ratio(data):
+        im = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        a, g = im[..., 3], im[..., 0].astype(float)
+        return g[(a >= 128) & (a < 255)].mean() / g[a == 255].mean(), im
+
+    before, a = rim_ratio(png)
+    after, b = rim_ratio(bled_cutout(png, rims=True))
+    assert before < 0.7 and after > 0.77, (before, after)
+    assert np.array_equal(a[..., 3], b[..., 3]) and np.array_equal(a[a[..., 3] == 255], b[a[..., 3] == 255])
+    soft, _ = rim_ratio(bled_cutout(png))            # without rims: only the transparent texels filled
+    assert abs(soft - before) < 1e-9

@@ -62,15 +62,19 @@ def _grey_cutout(png: bytes) -> tuple[np.ndarray, np.ndarray]:
     return srgb_to_linear(img[..., 0].astype(np.float64) / 255.0), img[..., 3].copy()
 
 
-def bleed_into_transparent(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """(H, W, C) colours with every fully transparent texel (``alpha`` (H, W) == 0) given the
-    alpha-weighted colour of the nearest cut-out texels (a push-pull over an area pyramid);
-    the other texels keep theirs. A cut-out's transparent texels are black in MakeHuman's hair,
-    and a renderer's bilinear and mipmap filtering mixed that black into the strands' edges: a
-    dark line along every card."""
+def bleed_into_transparent(rgb: np.ndarray, alpha: np.ndarray, rims: bool = False) -> np.ndarray:
+    """(H, W, C) colours with every fully transparent texel (``alpha`` (H, W) == 0) — with
+    ``rims`` every texel not fully opaque (< 255) — given the colour of the nearest cut-out
+    texels (alpha-weighted; with ``rims`` the opaque ones), a push-pull over an area pyramid; the
+    others keep theirs. MakeHuman's cut-outs are black where transparent, and a renderer's
+    bilinear and mipmap filtering mixed that into the strands; its hair also darkens toward black
+    over the strands' anti-aliased rims (bob01: grey 114–127 at alpha 128–254 against 182
+    inside), which alpha-tested at 0.5 stayed as dark lines along the cards, near black in
+    MToon's shade. (The eyebrows' rims are their soft edge: filled, the brows grew heavier and
+    the likeness distance rose 0.556 -> 0.564, so they keep theirs.)"""
     import cv2
 
-    w = alpha.astype(np.float32) / 255.0
+    w = (alpha == 255).astype(np.float32) if rims else alpha.astype(np.float32) / 255.0
     c = rgb.astype(np.float32) * w[..., None]
     levels = [(c, w)]
     while min(levels[-1][1].shape) > 1:
@@ -84,21 +88,21 @@ def bleed_into_transparent(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
         up = cv2.resize(fill, (w.shape[1], w.shape[0]), interpolation=cv2.INTER_LINEAR).reshape(c.shape)
         fill = np.where((w > 1e-6)[..., None], c / np.maximum(w, 1e-6)[..., None], up)
     out = rgb.copy()
-    hole = alpha == 0
+    hole = alpha < 255 if rims else alpha == 0
     out[hole] = np.clip(fill[hole] + 0.5, 0, 255).astype(rgb.dtype)
     return out
 
 
 @functools.lru_cache(maxsize=32)
-def bled_cutout(png: bytes) -> bytes:
+def bled_cutout(png: bytes, rims: bool = False) -> bytes:
     """A cut-out texture (RGBA PNG bytes) with :func:`bleed_into_transparent` applied (alpha and
-    every visible texel unchanged); once per texture and process."""
+    every opaque texel unchanged); once per texture, option and process."""
     import cv2
 
     img = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None or img.ndim != 3 or img.shape[2] != 4 or not (img[..., 3] == 0).any():
+    if img is None or img.ndim != 3 or img.shape[2] != 4 or not (img[..., 3] == 0).any() or not (img[..., 3] == 255).any():
         return png
-    img[..., :3] = bleed_into_transparent(img[..., :3], img[..., 3])
+    img[..., :3] = bleed_into_transparent(img[..., :3], img[..., 3], rims)
     return cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])[1].tobytes()
 
 
@@ -118,14 +122,14 @@ def lifted_texture(png: bytes, contrast: float) -> tuple[bytes, float]:
     return out.tobytes(), float(lifted[on].mean()) if on.any() else 1.0
 
 
-def tinted_proxy_texture(png: bytes, rgb255, texture_mean_linear: float) -> tuple[bytes, list[float]]:
+def tinted_proxy_texture(png: bytes, rgb255, texture_mean_linear: float, rims: bool = False) -> tuple[bytes, list[float]]:
     """The texture and baseColorFactor that give a grey cut-out texture the measured sRGB
     colour ``rgb255`` on average. A colour lighter than the texture allows (a factor above 1:
     blonde or white hair on a darker texture) lifts the texture toward white
     (:func:`lifted_texture`) just enough that its mean equals the colour's largest linear
     component, so the factor is at most 1; else the texture is kept as it is. The contrast is
     rounded down to :data:`LIFT_STEP` (cached per texture and step: one encode per process)."""
-    png = bled_cutout(png)   # no black under the strands' edges (the mean is under the cut-out: unchanged)
+    png = bled_cutout(png, rims)   # no black under the strands' edges (:func:`bleed_into_transparent`)
     target = float(np.max(srgb_to_linear(np.asarray(rgb255, np.float64) / 255.0)))
     mean = float(texture_mean_linear)
     if target <= mean * (1.0 + 1e-6) or mean >= 1.0:

@@ -90,7 +90,7 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
             pos, tris, cut, cuts = cut_clear_of_eyes(pos, tris, baked.vertices[rig.landmark_vertices], per_vertex)
             uv = cut[0]
             anim = None if anim is None else np.ascontiguousarray(cut[1].transpose(1, 0, 2))
-        png, factor = tinted_proxy_texture(p.png, rgb, assets.texture_mean_linear(name))
+        png, factor = tinted_proxy_texture(p.png, rgb, assets.texture_mean_linear(name), rims=p.kind == "hair")
         out.append(ProxyMesh(p.kind, name, pos, uv, tris, png, factor, anim))
     record = {"drawn": True, "style": style or "none", "chosen_by": "operator" if requested else "photo",
               "hair_class": hair.get("hair_class"), "gender": hair.get("gender"), "hair_rgb": hair.get("hair_rgb"),

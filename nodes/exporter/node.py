@@ -39,7 +39,7 @@ class Exporter(Node):
 
             try:
                 for proxy in load_hair(self.rig).proxies.values():
-                    bled_cutout(proxy.png)
+                    bled_cutout(proxy.png, proxy.kind == "hair")
             except HairAssetError:
                 pass   # named by the export itself (its hair record says why nothing was drawn)
 
