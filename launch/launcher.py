@@ -60,8 +60,8 @@ def thread_limits(threads_per_node: int) -> dict[str, str]:
     The station's parallelism is across processes (one per node, subjects pipelined through them),
     so on a saturated station every core already has a process to run; a library pool inside a node
     then only adds threads that wait for each other on a busy core (OpenCV's resize in the gender
-    chip spent most of its wall time so). Measured with `bench station` on 2 cores: 168 -> 208
-    captures per minute, the one-in-flight latency unchanged."""
+    chip spent most of its wall time so). Measured with `bench station` on 2 cores, one sitting: 199 -> 246
+    captures per minute, the one-in-flight latency unchanged (docs/perf.md, fourth round)."""
     if threads_per_node <= 0:
         return {}
     return {k: str(threads_per_node) for k in THREAD_VARIABLES if k not in os.environ}

@@ -276,7 +276,7 @@ def test_light_hair_keeps_its_colour_on_every_style(assets, rgb):
     factor alone (`tint_factor`, clipped at 1 with the hue kept) left blonde hair dark."""
     import cv2
 
-    from avatarbooth.gltf.hair import bled_cutout, srgb_to_linear, tint_factor, tinted_proxy_texture
+    from avatarbooth.gltf.hair import srgb_to_linear, tint_factor, tinted_proxy_texture
 
     want = srgb_to_linear(np.asarray(rgb) / 255.0)
     for name, p in assets.proxies.items():
@@ -292,7 +292,7 @@ def test_light_hair_keeps_its_colour_on_every_style(assets, rgb):
         if want.max() > mean0 * 1.1:       # the clipped factor alone would be too dark
             assert (np.asarray(tint_factor(rgb, mean0)[:3]) * mean0).max() < 0.92 * want.max()
         dark_png, _ = tinted_proxy_texture(p.png, (70, 50, 38), mean0)
-        assert dark_png == bled_cutout(p.png)     # the texture as it is (its transparent texels filled)
+        assert dark_png is p.png
 
 
 def test_exported_blonde_hair_has_the_measured_colour(rig, tmp_path):

@@ -206,7 +206,7 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
     Returns :class:`Unfolded` (``failing_after`` > 0 when ``max_rounds`` did not suffice, or
     when every vertex of the triangles still failing is damped to ``floor`` or less: they fold
     without the displacement too, e.g. a head size at the end of its range, and further rounds
-    could move them by at most ``floor`` × d, a micrometre; such a capture stopped after 26
+    could move them by at most ``floor`` × d, a micrometre; such a capture stopped after 28
     rounds instead of running all 100, 160 -> 40 ms of its export). The
     face shapes kept at their metric size (:mod:`avatarbooth.rig.metric_head`) give a larger
     displacement to damp: all weights at 1 take 37 rounds, a small head (head size 0) 50.

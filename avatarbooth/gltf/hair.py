@@ -122,14 +122,13 @@ def lifted_texture(png: bytes, contrast: float) -> tuple[bytes, float]:
     return out.tobytes(), float(lifted[on].mean()) if on.any() else 1.0
 
 
-def tinted_proxy_texture(png: bytes, rgb255, texture_mean_linear: float, rims: bool = False) -> tuple[bytes, list[float]]:
+def tinted_proxy_texture(png: bytes, rgb255, texture_mean_linear: float) -> tuple[bytes, list[float]]:
     """The texture and baseColorFactor that give a grey cut-out texture the measured sRGB
     colour ``rgb255`` on average. A colour lighter than the texture allows (a factor above 1:
     blonde or white hair on a darker texture) lifts the texture toward white
     (:func:`lifted_texture`) just enough that its mean equals the colour's largest linear
     component, so the factor is at most 1; else the texture is kept as it is. The contrast is
     rounded down to :data:`LIFT_STEP` (cached per texture and step: one encode per process)."""
-    png = bled_cutout(png, rims)   # no black under the strands' edges (:func:`bleed_into_transparent`)
     target = float(np.max(srgb_to_linear(np.asarray(rgb255, np.float64) / 255.0)))
     mean = float(texture_mean_linear)
     if target <= mean * (1.0 + 1e-6) or mean >= 1.0:

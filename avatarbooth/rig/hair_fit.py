@@ -340,12 +340,11 @@ def cut_clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray
     asset's template (:func:`extend_by_cuts`). A triangle with no vertex in the box is kept whole,
     as by :func:`clear_of_eyes`."""
     lo, hi = fringe_box(landmarks)
-    v = [np.asarray(verts, np.float64)]
-    attrs = [[np.asarray(a)] for a in attributes]
-    n0 = len(v[0])
+    v0 = np.asarray(verts, np.float64)
+    a0 = [np.asarray(a) for a in attributes]
+    n0 = len(v0)
     t = np.asarray(tris, np.int64)
-    inside = _inside_box(v[0], lo, hi)
-    hit = inside[t]
+    hit = _inside_box(v0, lo, hi)[t]
     keep = t[~hit.any(axis=1)]
     crossing = t[hit.any(axis=1) & ~hit.all(axis=1)]
     extra_v: list[np.ndarray] = []
@@ -354,10 +353,7 @@ def cut_clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray
     cuts: list[tuple[int, int, float]] = []
 
     def point(i: int) -> np.ndarray:
-        return v[0][i] if i < n0 else extra_v[i - n0]
-
-    def attr(k: int, i: int):
-        return attrs[k][0][i] if i < n0 else extra_a[k][i - n0]
+        return v0[i] if i < n0 else extra_v[i - n0]
 
     def cut(i: int, j: int, axis: int, c: float) -> int:
         a, b = (i, j) if i < j else (j, i)      # one cut point per edge and plane, whichever triangle asks
@@ -367,8 +363,9 @@ def cut_clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray
             s = (c - pa[axis]) / (pb[axis] - pa[axis])
             extra_v.append(pa + s * (pb - pa))
             cuts.append((a, b, float(s)))
-            for k in range(len(attributes)):
-                xa, xb = np.asarray(attr(k, a), np.float64), np.asarray(attr(k, b), np.float64)
+            for k, base in enumerate(a0):
+                xa = np.asarray(base[a] if a < n0 else extra_a[k][a - n0], np.float64)
+                xb = np.asarray(base[b] if b < n0 else extra_a[k][b - n0], np.float64)
                 extra_a[k].append(xa + s * (xb - xa))
             cache[key] = n0 + len(extra_v) - 1
         return cache[key]
@@ -389,22 +386,22 @@ def cut_clear_of_eyes(verts: np.ndarray, tris: np.ndarray, landmarks: np.ndarray
         return [q for q in (below, above) if len(q) >= 3]
 
     planes = [(ax, float(c)) for ax in range(3) for c in (lo[ax], hi[ax]) if np.isfinite(c)]
-    pieces = []
     box = [(float(lo[ax]), float(hi[ax])) for ax in range(3)]
+    pieces = []
     for tri in crossing:
         polys = [list(map(int, tri))]
-        corners = v[0][tri]
+        corners = v0[tri]
         for ax, c in planes:
             if corners[:, ax].min() < c < corners[:, ax].max():   # only the faces the triangle straddles
                 polys = [q for poly in polys for q in split(poly, ax, c)]
         for poly in polys:
             centre = [sum(point(i)[ax] for i in poly) / len(poly) for ax in range(3)]
-            if not all(a < x < b for x, (a, b) in zip(centre, box)):
+            if not all(lo_ < x < hi_ for x, (lo_, hi_) in zip(centre, box)):
                 pieces += [[poly[0], poly[k], poly[k + 1]] for k in range(1, len(poly) - 1)]
     out_t = np.concatenate([keep, np.asarray(pieces, np.int64).reshape(-1, 3)])
-    out_v = np.concatenate([v[0], np.asarray(extra_v, np.float64).reshape(-1, 3)])
-    out_a = [np.concatenate([attrs[k][0], np.asarray(extra_a[k], np.float64).reshape((-1,) + attrs[k][0].shape[1:])
-                             .astype(attrs[k][0].dtype)]) for k in range(len(attributes))]
+    out_v = np.concatenate([v0, np.asarray(extra_v, np.float64).reshape(-1, 3)])
+    out_a = [np.concatenate([base, np.asarray(extra, np.float64).reshape((-1,) + base.shape[1:]).astype(base.dtype)])
+             for base, extra in zip(a0, extra_a)]
     return out_v.astype(np.asarray(verts).dtype), out_t, out_a, cuts
 
 
@@ -412,16 +409,14 @@ def extend_by_cuts(values: np.ndarray, cuts) -> np.ndarray:
     """``values`` (n, ...) per vertex extended by the cut points of :func:`cut_clear_of_eyes`
     (``cuts`` [(a, b, s)], in order): (n + len(cuts), ...) — e.g. the hair asset's template
     positions for the exported, cut fringe."""
-    out = [np.asarray(values, np.float64)]
+    base = np.asarray(values, np.float64)
+    n = len(base)
     extra: list[np.ndarray] = []
-    n = len(out[0])
-
-    def at(i):
-        return out[0][i] if i < n else extra[i - n]
-
     for a, b, s in cuts:
         a, b = int(a), int(b)
         if not (0 <= a < n + len(extra) and 0 <= b < n + len(extra)):
             raise ValueError(f"a cut refers to vertex {max(a, b)} of {n + len(extra)}")
-        extra.append(at(a) + float(s) * (at(b) - at(a)))
-    return np.concatenate([out[0], np.asarray(extra, np.float64).reshape((-1,) + out[0].shape[1:])])
+        xa = base[a] if a < n else extra[a - n]
+        xb = base[b] if b < n else extra[b - n]
+        extra.append(xa + float(s) * (xb - xa))
+    return np.concatenate([base, np.asarray(extra, np.float64).reshape((-1,) + base.shape[1:])])

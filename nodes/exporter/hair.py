@@ -9,8 +9,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from avatarbooth.gltf.hair import DEFAULT_RGB, ProxyMesh, tinted_proxy_texture
+from avatarbooth.gltf.hair import DEFAULT_RGB, ProxyMesh, bled_cutout, tinted_proxy_texture
 from avatarbooth.rig.hair_fit import HairAssetError, cut_clear_of_eyes, fit_hair_to_head, fit_proxy, load_hair
+
+def exported_cutout(proxy) -> bytes:
+    """A proxy's cut-out texture as exported (PNG bytes): no black under the strands' edges
+    (:func:`avatarbooth.gltf.hair.bleed_into_transparent`), the hair's dark rims filled too, the
+    eyebrows' and eyelashes' soft rims kept; cached per texture and process."""
+    return bled_cutout(proxy.png, proxy.kind == "hair")
+
 
 #: how far above the skin the eyebrows are drawn (metres)
 EYEBROW_LIFT_M = 0.0006
@@ -90,7 +97,7 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
             pos, tris, cut, cuts = cut_clear_of_eyes(pos, tris, baked.vertices[rig.landmark_vertices], per_vertex)
             uv = cut[0]
             anim = None if anim is None else np.ascontiguousarray(cut[1].transpose(1, 0, 2))
-        png, factor = tinted_proxy_texture(p.png, rgb, assets.texture_mean_linear(name), rims=p.kind == "hair")
+        png, factor = tinted_proxy_texture(exported_cutout(p), rgb, assets.texture_mean_linear(name))
         out.append(ProxyMesh(p.kind, name, pos, uv, tris, png, factor, anim))
     record = {"drawn": True, "style": style or "none", "chosen_by": "operator" if requested else "photo",
               "hair_class": hair.get("hair_class"), "gender": hair.get("gender"), "hair_rgb": hair.get("hair_rgb"),

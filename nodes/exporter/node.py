@@ -34,12 +34,13 @@ class Exporter(Node):
         self.store = self.params.get("store")   # optional: the capture store, to name the subject
         self.helmet = self.params.get("helmet", True)
         if not self.helmet:   # the bare head's hair textures prepared now, not in the first capture's export
-            from avatarbooth.gltf.hair import bled_cutout
             from avatarbooth.rig.hair_fit import HairAssetError, load_hair
+
+            from .hair import exported_cutout
 
             try:
                 for proxy in load_hair(self.rig).proxies.values():
-                    bled_cutout(proxy.png, proxy.kind == "hair")
+                    exported_cutout(proxy)
             except HairAssetError:
                 pass   # named by the export itself (its hair record says why nothing was drawn)
 
