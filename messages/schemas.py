@@ -312,7 +312,9 @@ class FaceLandmarks(Message, kw_only=True):
     backend: the detector that found the points ("dlib" | "mediapipe"), which the face fit uses
     to choose its error model; pupils: the triangulated pupils, None when the iris model found
     none; view_angles_deg: per camera, the angle between its view and the face direction (Fig. 8);
-    head_pose_deg: {yaw, pitch, roll}; faces: per camera the detected faces [{box, score}].
+    head_pose_deg: {yaw, pitch, roll}; faces: per camera the detected faces [{box, score}];
+    crop: the best camera's face, its box at ``crop_offset`` in that photo, ``crop_scale`` crop
+    px per photo px (:meth:`photo_to_crop`).
 
     Version 2 made backend, pupils, view angles and head pose typed fields; version 1 carried them
     inside ``faces`` and ``timings_ms`` (upgraded on decode, so v1 recordings replay).
@@ -331,9 +333,19 @@ class FaceLandmarks(Message, kw_only=True):
     crop: array("uint8", None, None, 3)
     crop_offset: list[int]
     crop_points: array("float32", 68, 2)
+    #: (sx, sy) crop px per photo px: the crop is the photo's box at ``crop_offset`` resampled to
+    #: the face texture's resolution (1, 1: full resolution, as every v1 recording)
+    crop_scale: list[float] = msgspec.field(default_factory=lambda: [1.0, 1.0])
     calibration: dict
     faces: dict = {}
     timings_ms: dict = {}
+
+
+    def photo_to_crop(self, points) -> np.ndarray:
+        """(n, 2) pixels of the best photo -> (n, 2) pixels of :attr:`crop` (pixel centres mapped)."""
+        sx, sy = (list(self.crop_scale) + [1.0, 1.0])[:2]
+        d = np.asarray(points, np.float64).reshape(-1, 2) - np.asarray(self.crop_offset, np.float64)[:2]
+        return (d + 0.5) * np.array([sx, sy]) - 0.5
 
 
 class FaceShape(Message, kw_only=True):

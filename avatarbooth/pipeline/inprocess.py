@@ -210,6 +210,7 @@ class Pipeline:
                 "status": "ok", "best_camera": lm.best_camera, "landmarks_3d": np.round(lm.landmarks_3d, 5).tolist(),
                 "reprojection_px_mean": float(np.mean(lm.reprojection_px)), "qa": jsonable(lm.qa),
                 "crop_offset": list(map(int, lm.crop_offset)), "crop_shape": list(lm.crop.shape),
+                "crop_scale": [round(float(v), 5) for v in lm.crop_scale],
                 "head_pose_deg": jsonable(getattr(lm, "head_pose_deg", None) or extra.get("head_pose_deg", {})),
                 "backend": getattr(lm, "backend", None) or extra.get("backend"),
                 "timings_ms": jsonable({k: v for k, v in extra.items() if isinstance(v, (int, float))})}

@@ -166,3 +166,33 @@ def face_crop_box(points: np.ndarray, image_size: tuple[int, int], margin: float
     y0 = int(max(0, math.floor(lo[1] - top * size[1])))
     y1 = int(min(h, math.ceil(hi[1] + margin * size[1]) + 1))
     return x0, y0, x1, y1
+
+
+def texture_resolution_crop(crop: np.ndarray, crop_points: np.ndarray, layout_points: np.ndarray,
+                            px_per_texel: float = 1.0) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
+    """The face crop at the resolution the face texture needs (§5.1: the texture builder samples
+    the crop once per texel): -> (crop, crop_points, scale).
+
+    crop: (h, w, 3) uint8 BGR, the best photo's box at full resolution; crop_points: (68, 2) its
+    landmarks, crop px; layout_points: (68, 2) the same landmarks in the face texture's layout
+    (the rig's p_ref, texels). The crop's resolution on the texture is sqrt|det| of the best affine
+    map from layout to crop points (crop px per texel, 1.5–1.8 for an 18 MP photo at the booth's
+    distance, so the texture builder's bilinear remap skipped pixels anyway); above ``px_per_texel``
+    the crop is shrunk, bilinearly, to it — never enlarged. Returns a new array (not a view of
+    ``crop``), the points in its pixels (pixel centres mapped: (x + 0.5)·s − 0.5) and ``scale``
+    (sx, sy), its pixels per photo pixel.
+    """
+    import cv2
+
+    q = np.asarray(crop_points, np.float64)
+    P = np.c_[np.asarray(layout_points, np.float64), np.ones(len(q))]
+    A = np.linalg.lstsq(P, q, rcond=None)[0][:2]
+    have = float(np.sqrt(abs(np.linalg.det(A))))
+    h, w = crop.shape[:2]
+    if not (np.isfinite(have) and px_per_texel > 0 and have > px_per_texel):
+        return np.array(crop), q.copy(), (1.0, 1.0)
+    s = px_per_texel / have
+    size = (max(1, int(round(w * s))), max(1, int(round(h * s))))
+    scale = (size[0] / w, size[1] / h)
+    out = cv2.resize(crop, size, interpolation=cv2.INTER_LINEAR)
+    return out, (q + 0.5) * np.array(scale) - 0.5, scale

@@ -16,7 +16,9 @@ class LandmarkDetector(Node):
     """StereoPair -> FaceLandmarks (replicable). Parameters: ``backend`` (dlib|mediapipe),
     ``licence_clean`` (true selects mediapipe), ``limits`` (or ``qa``: QA limits, see geometry.DEFAULT_LIMITS),
     ``decode`` (purpose|full: how the JPEGs become pixels, stereo.DECODES), ``store`` (optional capture store: the landmark preview for the operator console is written to
-    STORE/<capture_id>/landmarks_preview.jpg before FaceLandmarks is published; none without a store)."""
+    STORE/<capture_id>/landmarks_preview.jpg before FaceLandmarks is published; none without a store),
+    ``crop_px_per_texel`` (default 1.0: the face crop travels at the face texture's resolution,
+    geometry.texture_resolution_crop; 0 keeps the full resolution)."""
 
     name = "landmark_detector"
     inputs = ["StereoPair"]
@@ -33,6 +35,13 @@ class LandmarkDetector(Node):
         self.pool = ThreadPoolExecutor(2, thread_name_prefix="landmarks")
         self.store = self.params.get("store") or None
         self.decode = str(self.params.get("decode", "purpose"))
+        # the crop at the texture's resolution: the texture layout's landmarks (the rig's p_ref)
+        self.crop_px_per_texel = float(self.params.get("crop_px_per_texel", 1.0) or 0.0)
+        self.texture_layout = None
+        if self.crop_px_per_texel > 0:
+            from avatarbooth.rig import load_rig
+
+            self.texture_layout = load_rig().p_ref
         if self.decode not in DECODES:
             raise ValueError(f"landmark_detector: decode must be one of {', '.join(DECODES)}, not {self.decode!r}")
 
@@ -65,7 +74,8 @@ class LandmarkDetector(Node):
             # the JPEGs as the bus delivered them (views of the received frames): not copied
             r = detect_stereo_landmarks(pair.c1_jpeg, pair.c2_jpeg, pair.calibration, self.backend, self.limits,
                                         pool=self.pool, pupils=bool(self.params.get("pupils", True)),
-                                        decode=self.decode, on_landmarks=write_preview if path is not None else None)
+                                        decode=self.decode, on_landmarks=write_preview if path is not None else None,
+                                        texture_layout=self.texture_layout, crop_px_per_texel=self.crop_px_per_texel)
         except LandmarkError as exc:
             raise StageFailure(str(exc)) from None
         for item in r.qa:
@@ -77,6 +87,7 @@ class LandmarkDetector(Node):
             reprojection_px=r.reprojection_px.astype(np.float32), best_camera=r.best_camera, backend=r.backend,
             pupils=r.pupils_message(), view_angles_deg=r.view_angles_deg, head_pose_deg=r.head_pose_deg, qa=r.qa,
             crop=r.crop, crop_offset=[int(v) for v in r.crop_offset], crop_points=r.crop_points.astype(np.float32),
+            crop_scale=[float(v) for v in r.crop_scale],
             calibration=pair.calibration, faces=r.faces, timings_ms=timings,
         )]
 

@@ -4,7 +4,8 @@
 threads: dlib and OpenCV release the GIL), triangulates q_i from p_1,i and p_2,i with P_1, P_2 of
 the calibration, chooses the best camera C_b from the head pose (§5.1, Fig. 8), runs the capture
 QA (only no face or a second face of at least half the largest's area fails the capture), cuts
-the best camera's full-resolution face crop (no later stage decodes an 18 MP JPEG again) and
+the best camera's face crop (no later stage decodes an 18 MP JPEG again; at the face texture's
+resolution when given its layout) and
 triangulates both pupils (MediaPipe iris model) for the IPD.
 """
 from __future__ import annotations
@@ -34,9 +35,10 @@ class StereoLandmarks:
     reprojection_px: np.ndarray      # (68,)
     best_camera: str                 # "c1" | "c2"
     qa: list[dict]
-    crop: np.ndarray                 # (h, w, 3) uint8 BGR, full resolution, from the best camera
-    crop_offset: tuple[int, int]     # (x0, y0) of the crop in the best photo
+    crop: np.ndarray                 # (h, w, 3) uint8 BGR from the best camera, at the texture's resolution
+    crop_offset: tuple[int, int]     # (x0, y0) of the crop's box in the best photo
     crop_points: np.ndarray          # (68, 2) in crop pixels
+    crop_scale: tuple[float, float] = (1.0, 1.0)    # (sx, sy) crop px per photo px
     faces: dict = field(default_factory=dict)       # per camera: [{box, score, points}]
     view_angles_deg: dict = field(default_factory=dict)
     head_pose_deg: dict = field(default_factory=dict)
@@ -270,7 +272,8 @@ def check_faces(faces: list[Face], where: str, limits: dict) -> float:
 def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detector: str | None = None,
                             limits: dict | None = None, names: tuple[str, str] = ("c1.jpg", "c2.jpg"),
                             pool: ThreadPoolExecutor | None = None, pupils: bool = True,
-                            decode: str = "purpose", on_landmarks=None) -> StereoLandmarks:
+                            decode: str = "purpose", on_landmarks=None, texture_layout: np.ndarray | None = None,
+                            crop_px_per_texel: float = 1.0) -> StereoLandmarks:
     """Stereo landmarks, 3-D landmarks, best camera, QA and face crop of one capture (paper §5.1).
 
     Args:
@@ -289,6 +292,10 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
         on_landmarks: called with the result before its pupils are found (points, QA and crop
             final; ``pupils_*`` None), while the pool's threads find them: the node writes the
             operator's landmark preview there, so it does not wait for the iris model.
+        texture_layout: (68, 2) the face texture layout's landmarks (the rig's ``p_ref``, texels):
+            the crop is then shrunk to ``crop_px_per_texel`` crop px per texel where it has more
+            (:func:`geometry.texture_resolution_crop`, ``crop_scale``); None keeps it at full
+            resolution.
     Raises:
         LandmarkError: unreadable photo, size not matching the calibration, no face, a second large
             face, a face too small — the message names the photo.
@@ -319,7 +326,7 @@ def detect_stereo_landmarks(c1_jpeg: bytes, c2_jpeg: bytes, calibration, detecto
                 px, faces = f.result()[:2]
                 eyes[k] = [pool.submit(_eye_pupil, px, faces[0], eye) for eye in (0, 1)]
         results = [f.result() for f in futs]
-        r = _stereo_result(results, cal, limits, backend_name, names, t_all)
+        r = _stereo_result(results, cal, limits, backend_name, names, t_all, texture_layout, crop_px_per_texel)
         if on_landmarks is not None:
             on_landmarks(r)   # e.g. the operator's preview, drawn while the pool's threads find the pupils
         if pupils:
@@ -364,7 +371,8 @@ def _with_pupils(r: StereoLandmarks, results: list, cal, t_all: float) -> Stereo
 
 
 def _stereo_result(results: list, cal, limits: dict | None, backend_name: str, names: tuple[str, str],
-                   t_all: float) -> StereoLandmarks:
+                   t_all: float, texture_layout: np.ndarray | None = None,
+                   crop_px_per_texel: float = 1.0) -> StereoLandmarks:
     """Triangulation, best camera, QA and the face crop from both photos' (PhotoPixels, faces, pupils, timings)."""
     from avatarbooth.cameras import triangulate
 
@@ -380,8 +388,12 @@ def _stereo_result(results: list, cal, limits: dict | None, backend_name: str, n
     b = 0 if best == "c1" else 1
     px = results[b][0]
     x0, y0, x1, y1 = geometry.face_crop_box(p[b], px.size)
-    crop = px.cut(x0, y0, x1, y1).copy()   # its own pixels: the photo's buffer is reused after this call
-    crop_points = p[b] - [x0, y0]
+    if texture_layout is None:
+        crop, crop_points, crop_scale = px.cut(x0, y0, x1, y1).copy(), p[b] - [x0, y0], (1.0, 1.0)
+    else:   # at the texture's resolution: 0.3–0.4 of the full-resolution bytes through the bus
+        crop, crop_points, crop_scale = geometry.texture_resolution_crop(
+            px.cut(x0, y0, x1, y1), p[b] - [x0, y0], texture_layout, crop_px_per_texel)
+    # (either way the crop has its own pixels: the photo's buffer is reused after this call)
     lo, hi = np.floor(p[b].min(0)).astype(int), np.ceil(p[b].max(0)).astype(int)
     sharp = geometry.face_sharpness(px.cut(max(0, lo[0]), max(0, lo[1]), min(px.size[0], hi[0] + 1), min(px.size[1], hi[1] + 1)),
                                     float(hi[0] - lo[0]))
@@ -405,7 +417,7 @@ def _stereo_result(results: list, cal, limits: dict | None, backend_name: str, n
     }
     return StereoLandmarks(
         points_2d=p, landmarks_3d=q, reprojection_px=err, best_camera=best, qa=qa, crop=crop,
-        crop_offset=(int(x0), int(y0)), crop_points=crop_points,
+        crop_offset=(int(x0), int(y0)), crop_points=crop_points, crop_scale=crop_scale,
         faces={n: [f.to_json() for f in results[k][1]] for k, n in enumerate(("c1", "c2"))},
         view_angles_deg={k: round(v, 2) for k, v in angles.items()},
         head_pose_deg={"yaw": round(yaw, 2), "pitch": round(pitch, 2), "roll": round(roll, 2)},

@@ -41,11 +41,15 @@ def cmd_texture(args) -> int:
     except ImportError as exc:
         return command_error(f"the landmark detector is not available ({exc})")
     try:
-        sl = detect_stereo_landmarks(capture.c1_jpeg, capture.c2_jpeg, capture.calibration, args.detector)
+        rig = load_texture_rig()
+        # the crop as the station's landmark detector forwards it: at the texture's resolution
+        sl = detect_stereo_landmarks(capture.c1_jpeg, capture.c2_jpeg, capture.calibration, args.detector,
+                                     texture_layout=rig.p_ref)
     except LandmarkError as exc:
         return command_error(f"{args.capture_dir}: {exc}")
+    except TextureError as exc:
+        return command_error(str(exc))
     try:
-        rig = load_texture_rig()
         res = build_face_texture(sl.crop, sl.crop_points, rig, debug=bool(args.debug), **_texture_opts(args))
     except TextureError as exc:
         return command_error(f"{args.capture_dir}: {exc}")
@@ -117,7 +121,7 @@ def _capture_face(folder: str) -> tuple[np.ndarray, np.ndarray, str]:
 
     try:
         cap = read_capture(folder)
-        sl = detect_stereo_landmarks(cap.c1_jpeg, cap.c2_jpeg, cap.calibration)
+        sl = detect_stereo_landmarks(cap.c1_jpeg, cap.c2_jpeg, cap.calibration, texture_layout=load_texture_rig().p_ref)
     except (RecordingError, LandmarkError, OSError) as exc:
         raise TextureError(f"{folder}: {exc}") from exc
     return sl.crop, sl.crop_points, f"{folder} ({sl.best_camera})"

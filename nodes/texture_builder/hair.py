@@ -336,7 +336,7 @@ def photo_hair(lm, timings: dict | None = None) -> dict:
     if getattr(lm, "pupils", None) is not None:
         pts = (lm.pupils.points_2d or {}).get(str(lm.best_camera))
         if pts is not None and len(pts) == 2:
-            pupils = np.asarray(pts, np.float64) - np.asarray(lm.crop_offset, np.float64)[:2]
+            pupils = lm.photo_to_crop(pts)
     try:
         m = measure_hair(np.asarray(lm.crop), np.asarray(lm.crop_points), pupils)
     except ValueError:
