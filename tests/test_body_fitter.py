@@ -235,7 +235,7 @@ def test_a_hole_at_the_torso_edge_does_not_narrow_it(rig, depth_camera, body_rat
     d, bg, _ = depth_capture(rig, 1.75, seed=5)
     seg = segment_subject(d, bg, depth_camera)
     before = torso_widths(seg, depth_camera, BodyLimits(), d, bg)
-    r0, r1 = torso_regions(seg, BodyLimits())["torso_lower"]
+    r0, r1 = torso_regions(seg, BodyLimits(), depth_camera)["torso_lower"]   # the rows torso_widths reads
     rows = slice(r0 + 2, r1 - 2)               # most of the region's rows
     left = int(np.argmax(seg.mask[(r0 + r1) // 2]))
     holed = d.copy()
@@ -249,20 +249,27 @@ def test_a_hole_at_the_torso_edge_does_not_narrow_it(rig, depth_camera, body_rat
 
 def test_torso_weights_follow_the_blendshapes(rig, depth_camera, body_ratios):
     names = list(rig.body_names)
+
+    def tol(name):
+        # a weight is only as sure as the width it is read from: torso_middle widens the waist by
+        # ~1.4 cm per unit weight (torso_upper/lower ~4.5/5.8 cm), so a 4 mm width error, well
+        # inside the 1.5 cm the widths must hold, is ~0.3 of its weight
+        response_m = (body_ratios.am[name] - body_ratios.a0[name]) * 1.75
+        return max(0.2, 0.004 / abs(response_m))
+
     for name, value in (("torso_middle", 0.6), ("torso_lower", 0.4), ("torso_upper", 1.0)):
         v = np.zeros(4)
         v[names.index(name)] = value
         d, bg, _ = depth_capture(rig, 1.75, v=v, seed=11)
         fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
-        # a weight is only as sure as the width it is read from: torso_middle widens the waist by
-        # ~1.4 cm per unit weight (torso_upper/lower ~4.5/5.8 cm), so a 4 mm width error, well
-        # inside the 1.5 cm the widths must hold, is ~0.3 of its weight
-        response_m = (body_ratios.am[name] - body_ratios.a0[name]) * 1.75
-        tol = max(0.2, 0.004 / abs(response_m))
-        assert fit.weights[name] == pytest.approx(value, abs=tol), (name, fit.weights, tol)
+        assert fit.weights[name] == pytest.approx(value, abs=tol(name)), (name, fit.weights, tol(name))
+    # a body without the shapes: each weight within what a 4 mm width error makes of it (the
+    # waist's 90th percentile reads 24.3–24.9 cm over noise seeds 12–19 of this body: middle
+    # weights 0–0.26)
     d, bg, _ = depth_capture(rig, 1.75, seed=12)
     fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
-    assert max(fit.weights.values()) < 0.2
+    for name in TORSO_NAMES:
+        assert fit.weights[name] < tol(name), (name, fit.weights)
 
 
 def test_female_compensation_keeps_torso_weights_low(rig, depth_camera, body_ratios):
@@ -311,3 +318,31 @@ def test_head_without_readings_is_advice(rig, depth_camera, body_ratios):
     assert not q["body_head_seen"]["ok"] and "hair" in q["body_head_seen"]["advice"]
     fit = fit_body_shape(d, bg, depth_camera, rig, ratios=body_ratios)
     assert qa_by_check(fit.qa)["body_head_seen"]["ok"]
+
+
+def test_the_torso_regions_hold_when_the_sensor_loses_the_feet_and_hand_tips(rig, depth_camera):
+    """The regions hang from the arm line, measured to a fraction of a row along the arms, down
+    to the floor beneath the subject (the calibration's, at the subject's depth): a sensor that
+    loses the feet's last rows to the floor and the hand tips to mixed pixels moves neither (a
+    seed-13 Kinect v2 capture read its feet 4 rows short and its waist 2.15 cm narrow when the
+    regions were placed on the silhouette's bottom and the median of its widest rows)."""
+    from avatarbooth.nodes.body_fitter.torso import torso_region_spans, torso_widths
+
+    d, bg, _ = depth_capture(rig, 1.75, seed=5, noise=False)
+    seg = segment_subject(d, bg, depth_camera)
+    lost = d.copy()
+    top, bottom, left, right = seg.bbox
+    lost[bottom - 3:bottom + 1] = bg[bottom - 3:bottom + 1]     # the feet's last 4 rows read as floor
+    lost[:, left:left + 6] = bg[:, left:left + 6]                 # the hand tips as background
+    lost[:, right - 5:right + 1] = bg[:, right - 5:right + 1]
+    seg_l = segment_subject(lost, bg, depth_camera)
+    assert seg_l.bbox[1] <= bottom - 3                            # the silhouette is shorter
+    limits = BodyLimits()
+    spans, spans_l = torso_region_spans(seg, limits, depth_camera), torso_region_spans(seg_l, limits, depth_camera)
+    for name in TORSO_NAMES:
+        assert np.allclose(spans[name], spans_l[name], atol=0.3), (name, spans[name], spans_l[name])
+    # placed on the silhouette's bottom instead, they move by a row and more
+    assert abs(torso_region_spans(seg, limits)["torso_lower"][1] - torso_region_spans(seg_l, limits)["torso_lower"][1]) > 1.0
+    w, w_l = torso_widths(seg, depth_camera, limits, d, bg), torso_widths(seg_l, depth_camera, limits, lost, bg)
+    for name in TORSO_NAMES:
+        assert abs(w[name] - w_l[name]) < 0.0005, (name, w, w_l)   # 1.1 mm at the hips on the old placement

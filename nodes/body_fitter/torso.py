@@ -25,19 +25,91 @@ def arm_line_row(seg: Segmentation) -> int:
     return int(np.median(np.flatnonzero(w >= 0.5 * w.max()))) + top
 
 
-def torso_regions(seg: Segmentation, limits: BodyLimits) -> dict[str, tuple[int, int]]:
-    """Row ranges [r0, r1) of the three torso regions (Figure 11), in proportion to the
-    silhouette below the arm line: fractions of the rows from the T-pose arm line (0) to the
-    bottom of the silhouette (1). Anchoring at the arms rather than the top keeps the regions on
-    the torso whatever the head's size; the crotch is not used (thighs that touch hide it)."""
-    r_arm = arm_line_row(seg)
-    h = seg.bbox[1] - r_arm
-    out = {}
-    for name, (a, b) in zip(TORSO_NAMES, (limits.region_upper, limits.region_middle, limits.region_lower)):
-        r0 = r_arm + int(round(a * h))
-        r1 = max(r0 + 1, r_arm + int(round(b * h)))
-        out[name] = (r0, r1)
-    return out
+def arm_line_y(seg: Segmentation, window_px: int = 40, max_arm_px: int = 40) -> float:
+    """The T-pose arm line to a fraction of a row (continuous rows: row i spans [i, i + 1)): the
+    mean of the middle half, over the columns where the silhouette near :func:`arm_line_row` is
+    an arm alone, of the midpoint between the arm's upper and lower edge.
+
+    The rows "at least half the widest" that :func:`arm_line_row` takes the median of are decided
+    at the hands, whose tips the sensor's mixed pixels eat: on noisy depth that set, and the arm
+    line with it, moves by a row or two from the clean frame's, and the regions hung from it with
+    it (≈ 1 cm of waist per row where the hips begin to flare). Each column of an arm gives the
+    arm's centre independently; the mean of their middle half moves by a small fraction of a row.
+
+    Args:
+        seg: the segmentation; window_px: rows either side of the integer arm line searched;
+            max_arm_px: a column's run through the arm line longer than this is not an arm
+            alone (the torso, a hand held down).
+    Returns the row coordinate; the integer line's centre (``arm_line_row + 0.5``) when fewer
+    than 8 columns show an arm.
+    """
+    r = arm_line_row(seg)
+    mask = seg.mask
+    lo, hi = max(0, r - window_px), min(mask.shape[0], r + window_px + 1)
+    win = mask[lo:hi, seg.bbox[2]:seg.bbox[3] + 1]
+    k = r - lo
+    on = win[k]
+    # each column's run through row r: rows above r still on the silhouette, and below
+    above = np.cumprod(win[k::-1], axis=0).sum(0)          # includes row r
+    below = np.cumprod(win[k:], axis=0).sum(0)              # includes row r
+    top, bottom = k - above + 1, k + below                  # [top, bottom) in window rows
+    closed = on & (top > 0) & (bottom < win.shape[0]) & (bottom - top <= max_arm_px)
+    if int(closed.sum()) < 8:
+        return r + 0.5
+    mids = np.sort(0.5 * (top[closed] + bottom[closed]))
+    n = len(mids)
+    return float(lo + mids[n // 4: n - n // 4].mean())   # the middle half's mean: a median not held to half rows
+
+
+def floor_row_y(seg: Segmentation, camera: Camera) -> float:
+    """The row (continuous, as :func:`arm_line_y`) where the floor (station y = 0) lies beneath
+    the subject at its depth d_sub: the bottom the torso regions are measured to. The
+    silhouette's lowest row is the feet's, and on noisy depth the feet's last rows merge with
+    the floor's readings (4 rows short on a seed-13 Kinect v2 capture, which moved the regions
+    by 1–2 rows); the calibration's floor at the subject's depth does not move with the noise."""
+    from .height import backproject
+
+    c = 0.5 * (seg.bbox[2] + seg.bbox[3])
+    P = backproject(camera, np.array([c]), np.array([float(arm_line_row(seg))]), np.array([seg.d_sub]))[0]
+    return float(camera.project(np.array([[P[0], 0.0, P[2]]]))[0, 1]) + 0.5
+
+
+def torso_region_spans(seg: Segmentation, limits: BodyLimits, camera: Camera | None = None) -> dict[str, tuple[float, float]]:
+    """Row spans [y0, y1) of the three torso regions (Figure 11), to a fraction of a row: the
+    fractions ``limits.region_*`` of the rows from the arm line (:func:`arm_line_y`, 0) to the
+    floor beneath the subject (:func:`floor_row_y`, 1; without ``camera``, the silhouette's
+    bottom). Anchoring at the arms rather than the top keeps the regions on the torso whatever
+    the head's size; the crotch is not used (thighs that touch hide it)."""
+    a = arm_line_y(seg)
+    b = floor_row_y(seg, camera) if camera is not None else seg.bbox[1] + 1.0
+    h = b - a
+    return {name: (a + f0 * h, a + max(f1 * h, f0 * h + 1.0))
+            for name, (f0, f1) in zip(TORSO_NAMES, (limits.region_upper, limits.region_middle, limits.region_lower))}
+
+
+def torso_regions(seg: Segmentation, limits: BodyLimits, camera: Camera | None = None) -> dict[str, tuple[int, int]]:
+    """Row ranges [r0, r1) of the rows the three torso regions touch (:func:`torso_region_spans`)."""
+    return {name: (int(np.floor(y0)), int(np.ceil(y1))) for name, (y0, y1) in torso_region_spans(seg, limits, camera).items()}
+
+
+def weighted_percentile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
+    """The ``q``-th percentile of ``values`` whose weights are ``weights`` (the rows a region
+    covers in part count in part): linear between the sorted values placed at the midpoints of
+    their cumulative weights."""
+    v, w = np.asarray(values, np.float64), np.asarray(weights, np.float64)
+    keep = w > 0
+    v, w = v[keep], w[keep]
+    order = np.argsort(v, kind="stable")
+    v, w = v[order], w[order]
+    pos = (np.cumsum(w) - 0.5 * w) / w.sum()
+    return float(np.interp(q / 100.0, pos, v))
+
+
+def span_row_weights(y0: float, y1: float) -> tuple[int, np.ndarray]:
+    """(first row, (n,) weights): how much of each row [i, i + 1) the span [y0, y1) covers."""
+    r0, r1 = int(np.floor(y0)), int(np.ceil(y1))
+    i = np.arange(r0, r1, dtype=np.float64)
+    return r0, np.clip(np.minimum(i + 1, y1) - np.maximum(i, y0), 0.0, 1.0)
 
 
 def mixed_pixel_coverage(depth_m: np.ndarray, plate_m: np.ndarray, d_sub: float) -> np.ndarray:
@@ -122,7 +194,8 @@ def torso_widths(seg: Segmentation, camera: Camera, limits: BodyLimits | None = 
     cols = slice(seg.bbox[2], seg.bbox[3] + 1)
     dm = seg.depth_m[:, cols]
     flying = (dm > 0) & (np.abs(dm - seg.d_sub) > limits.flying_reject_m)
-    regions = torso_regions(seg, limits)
+    spans = torso_region_spans(seg, limits, camera)
+    regions = torso_regions(seg, limits, camera)
     if depth is None or background is None:
         seg_px = row_largest_segments(seg.mask[:, cols] & ~flying).astype(np.float64)
     else:
@@ -143,9 +216,10 @@ def torso_widths(seg: Segmentation, camera: Camera, limits: BodyLimits | None = 
         seg_px[r0:r1] = rows
     f = float(camera.K[0, 0])
     out = {}
-    for (name, (r0, r1)), pct in zip(regions.items(), limits.percentiles):
-        w = seg_px[r0:r1]
-        out[name] = float(metric_from_pixels(float(np.percentile(w, pct)), seg.d_sub, f))
+    for (name, (y0, y1)), pct in zip(spans.items(), limits.percentiles):
+        r0, weights = span_row_weights(y0, y1)
+        w = seg_px[r0:r0 + len(weights)]
+        out[name] = float(metric_from_pixels(weighted_percentile(w, weights[:len(w)], pct), seg.d_sub, f))
     return out
 
 
@@ -196,7 +270,7 @@ def body_scale_m(seg: Segmentation, camera: Camera) -> float:
     (default) Eq. 4's ratios x_m / h_sub become x_m / (this length), on the rig as on the
     subject; ``"height"`` keeps the paper's h_sub.
     """
-    return float(metric_from_pixels(seg.bbox[1] - arm_line_row(seg) + 1, seg.d_sub, float(camera.K[1, 1])))
+    return float(metric_from_pixels(floor_row_y(seg, camera) - arm_line_y(seg), seg.d_sub, float(camera.K[1, 1])))
 
 
 def body_weights(widths_m: dict[str, float], height_m: float, ratios: "RigRatios",
