@@ -61,6 +61,7 @@ nodes:
       out_dir: ${out}
       store: ${store}            # to name the subject in the sidecar
       helmet: *helmet            # the astronaut helmet (false: the bare head with the photo's hair)
+      brows_and_lashes: auto     # the bare head's eyebrows and eyelashes: the photo's own (auto, photo) or MakeHuman's cards (meshes)
 
   - name: room
     module: avatarbooth.nodes.room.node:Room

@@ -118,9 +118,12 @@ def exported(rig, tmp_path_factory):
     nf, nb = len(rig.face_names), len(rig.body_names)
     w, v = np.full(nf, 0.55), np.array([0.2, 0.1, 0.3, 0.0])
     tex = rig.reference_texture()
-    hair = {"hair_class": "long", "hair_rgb": [120, 70, 40], "eyebrow_rgb": [80, 50, 30], "iris_rgb": [60, 90, 120]}
+    hair = {"hair_class": "long", "hair_rgb": [120, 70, 40], "eyebrow_rgb": [80, 50, 30], "iris_rgb": [60, 90, 120],
+            "brows_and_lashes": "meshes"}
     res = {
         "bare": export_avatar_full(rig, "bare", w, v, 1.68, 62.0, tex, out, helmet=False, hair=hair),
+        "photo": export_avatar_full(rig, "photo", w, v, 1.68, 62.0, tex, out, helmet=False,
+                                    hair={k: x for k, x in hair.items() if k != "brows_and_lashes"}),
         "none": export_avatar_full(rig, "none", w, v, 1.68, 62.0, tex, out, helmet=False,
                                    hair={**hair, "style": "none"}),
         "helmet": export_avatar_full(rig, "helmet", w, v, 1.68, 62.0, tex, out, helmet=True, hair=hair),
@@ -180,6 +183,23 @@ def test_a_cut_fringe_is_checked_against_its_asset_and_validates(rig, exported):
     for rep in validate_files([exported["bob"].files["glb"], exported["bob"].files["vrm"]], rig=rig):
         geo = next(c for c in rep["checks"] if c["check"] == "geometry")
         assert rep["ok"] and geo["ok"] and "do not match" not in geo["detail"], rep
+
+
+def test_the_photos_brows_and_lashes_by_default_the_cards_on_request(exported):
+    """Over a photo's face the eyebrows and eyelashes are the photo's own (in the face texture):
+    MakeHuman's cards drew a generic brow arc and dark spikes round the eyes over them. The
+    cards come with brows_and_lashes "meshes" (the exporter's auto: over the generic face)."""
+    from avatarbooth.nodes.exporter.node import _resolve_brows_and_lashes
+
+    doc, _ = _doc(exported["photo"].files["glb"])
+    names = {m["name"] for m in doc["meshes"]}
+    assert "Hair" in names and not names & {"Eyebrows", "Eyelashes"}, names
+    rec = exported["photo"].sidecar["hair"]
+    assert rec["brows_and_lashes"] == "photo" and rec["eyebrows"] is None and rec["eyelashes"] is None
+    assert exported["bare"].sidecar["hair"]["brows_and_lashes"] == "meshes"
+    assert _resolve_brows_and_lashes("auto", {}) == "photo"
+    assert _resolve_brows_and_lashes("auto", {"generic_face": True}) == "meshes"
+    assert _resolve_brows_and_lashes("photo", {"generic_face": True}) == "photo"
 
 
 def test_operator_none_and_helmet(exported):

@@ -27,7 +27,7 @@ def exported(tmp_path_factory):
 
 #: the two kinds of export the room shows: the helmet, and the bare head with hair, eyebrows and
 #: eyelashes (the latter two carry the animation morphs and are bound in the expressions)
-HAIR = {"hair_class": "long", "hair_rgb": [120, 70, 40], "eyebrow_rgb": [80, 50, 30]}
+HAIR = {"hair_class": "long", "hair_rgb": [120, 70, 40], "eyebrow_rgb": [80, 50, 30], "brows_and_lashes": "meshes"}
 
 
 @pytest.fixture(scope="module")

@@ -52,10 +52,32 @@ def unfold_proxy(rig, proxy, name: str, pos, bound, scale: float):
 _proxy_checks: dict = {}
 
 
+#: where the bare head's eyebrows and eyelashes come from (the exporter's ``brows_and_lashes``):
+#: "photo" — the face texture's own (the photo's, or I_ref's painted ones); "meshes" — MakeHuman's
+#: eyebrow and eyelash cards over the face, tinted to the photo's brow colour. Measured with
+#: ``eval likeness --no-helmet`` on the 20 London captures (seed 1, --photo-shape): the cards
+#: drew a generic arc outlined over the subject's brows and a ring of dark spikes round each eye
+#: in the consumer's render; without them the mean distance to the photo fell 0.555 -> 0.520,
+#: verified 15 -> 17 of 20, ranked first 19 -> 20 (without the eyebrows alone 0.524, without the
+#: eyelashes alone 0.553). "auto" (the node's default) is "photo" unless the capture asked for
+#: the generic face (§7), where the cards give it the photo's brow colour.
+BROWS_AND_LASHES = ("auto", "photo", "meshes")
+
+
+def brows_and_lashes(hair: dict | None) -> str:
+    """"photo" or "meshes" for a ``hair`` dict (its "brows_and_lashes"; absent or "auto": "photo")."""
+    value = str((hair or {}).get("brows_and_lashes") or "photo")
+    if value not in BROWS_AND_LASHES:
+        raise ValueError(f"brows_and_lashes must be one of {', '.join(BROWS_AND_LASHES)}, not {value!r}")
+    return "photo" if value == "auto" else value
+
+
 def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=None) -> tuple[list, dict]:
     """(ProxyMesh list, sidecar record) for one avatar. ``hair``: the photo's measurements
     {"hair_class", "hair_rgb", "eyebrow_rgb", "iris_rgb"} (sRGB 0–255, each optional), the
-    subject's "gender" (female | male) and the operator's {"style": NAME | "none"}; skin_normals (V, 3) of the baked mesh (the hair is moved
+    subject's "gender" (female | male), the operator's {"style": NAME | "none"} and
+    "brows_and_lashes" (:data:`BROWS_AND_LASHES`: the eyebrow and eyelash cards only with
+    "meshes"); skin_normals (V, 3) of the baked mesh (the hair is moved
     out where the subject's head or ears would poke through it). Raises ValueError naming the styles for an unknown
     style; without hair assets for this rig the avatar keeps a bare scalp (recorded in the
     sidecar)."""
@@ -70,7 +92,11 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
     # it takes the eyebrows' (they mostly match the hair)
     colours = {"hair": hair.get("hair_rgb") or hair.get("eyebrow_rgb"),
                "eyebrows": hair.get("eyebrow_rgb") or hair.get("hair_rgb"), "eyelashes": None}
-    names = ([style] if style else []) + [assets.eyebrows, assets.eyelashes]
+    # the photo's own eyebrows and eyelashes are in the face texture; MakeHuman's cards over them
+    # drew a generic brow arc and spiky lashes on the subject's (20 London subjects: mean
+    # distance to the photo 0.555 with them, 0.520 without, BROWS_AND_LASHES)
+    cards = brows_and_lashes(hair) == "meshes"
+    names = ([style] if style else []) + ([assets.eyebrows, assets.eyelashes] if cards else [])
     out, pushed, left_out, cuts = [], 0, {}, []
     for name in names:
         p = assets.proxies[name]
@@ -102,7 +128,9 @@ def hair_proxies(rig, baked, hair: dict | None, capture_id: str, skin_normals=No
     record = {"drawn": True, "style": style or "none", "chosen_by": "operator" if requested else "photo",
               "hair_class": hair.get("hair_class"), "gender": hair.get("gender"), "hair_rgb": hair.get("hair_rgb"),
               "eyebrow_rgb": hair.get("eyebrow_rgb"), "iris_rgb": hair.get("iris_rgb"),
-              "eyebrows": assets.eyebrows, "eyelashes": assets.eyelashes, "hair_vertices_pushed_out": pushed,
+              "brows_and_lashes": "meshes" if cards else "photo",
+              "eyebrows": assets.eyebrows if cards else None, "eyelashes": assets.eyelashes if cards else None,
+              "hair_vertices_pushed_out": pushed,
               "triangles_left_out": left_out,
               # the fringe's cut points, appended to the style's vertices: [a, b, s] each, at a + s (b − a)
               "fringe_cut": [[int(a), int(b), round(float(t), 6)] for a, b, t in cuts]}

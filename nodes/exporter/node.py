@@ -17,7 +17,10 @@ class Exporter(Node):
     """FaceShape + FaceTexture + BodyShape (joined by capture id) → avatar files → AvatarReady.
 
     Params: `out_dir` (or `out`: the OUT folder, default "out"), `helmet` (default true; a
-    capture's overrides may carry `helmet`, and `hair`: the bare head's style or none), `jpeg_quality`, `store` (optional capture store:
+    capture's overrides may carry `helmet`, and `hair`: the bare head's style or none),
+    `brows_and_lashes` (auto | photo | meshes, hair.BROWS_AND_LASHES: the bare head's eyebrows and
+    eyelashes from the face texture, or MakeHuman's cards; auto: the cards over the generic face
+    only), `jpeg_quality`, `store` (optional capture store:
     the subject's name is read from STORE/<capture_id>/capture.json), `rig` (tests only).
     """
 
@@ -33,6 +36,12 @@ class Exporter(Node):
         self.out = Path(self.params.get("out_dir") or self.params.get("out") or "out")
         self.store = self.params.get("store")   # optional: the capture store, to name the subject
         self.helmet = self.params.get("helmet", True)
+        from .hair import BROWS_AND_LASHES
+
+        self.brows_and_lashes = str(self.params.get("brows_and_lashes", "auto"))
+        if self.brows_and_lashes not in BROWS_AND_LASHES:
+            raise ValueError(f"exporter: brows_and_lashes must be one of {', '.join(BROWS_AND_LASHES)}, "
+                             f"not {self.brows_and_lashes!r}")
         if not self.helmet:   # the bare head's hair textures prepared now, not in the first capture's export
             from avatarbooth.rig.hair_fit import HairAssetError, load_hair
 
@@ -43,6 +52,9 @@ class Exporter(Node):
                     exported_cutout(proxy)
             except HairAssetError:
                 pass   # named by the export itself (its hair record says why nothing was drawn)
+
+    def _brows_and_lashes(self, overrides: dict | None) -> str:
+        return _resolve_brows_and_lashes(self.brows_and_lashes, overrides)
 
     def _subject(self, capture_id: str) -> str:
         return _exporter_subject(self.store, capture_id)
@@ -76,7 +88,8 @@ class Exporter(Node):
                       "height_uncertainty_m": _finite(body.height_uncertainty_m)}
             hair = {"hair_class": tex.hair_class or None, "hair_rgb": list(tex.hair_rgb) or None,
                     "eyebrow_rgb": list(tex.eyebrow_rgb) or None, "iris_rgb": list(tex.iris_rgb) or None,
-                    "style": (ctx.overrides or {}).get("hair"), "gender": (body.gender or {}).get("label")}
+                    "style": (ctx.overrides or {}).get("hair"), "gender": (body.gender or {}).get("label"),
+                    "brows_and_lashes": self._brows_and_lashes(ctx.overrides)}
             res = export_avatar_full(self.rig, cid, dict(face.weights), dict(body.weights), body.height_m,
                                      face.ipd_mm, img, self.out, helmet=helmet, extras=extras, skin_tone=tone,
                                      jpeg_quality=int(self.params.get("jpeg_quality", 90)),
@@ -93,6 +106,14 @@ class Exporter(Node):
         files = {k: res.files[k] for k in ("glb", "vrm", "json")}
         return [AvatarReady(files=files, ipd_mm=float(face.ipd_mm), height_m=float(res.sidecar["height_m"]),
                             subject=extras["subject"], timings_ms={"export": res.timings_ms["export_ms"]})]
+
+
+def _resolve_brows_and_lashes(setting: str, overrides: dict | None) -> str:
+    """The exporter's ``brows_and_lashes`` for one capture: "auto" is "meshes" over the generic
+    face (the ``generic_face`` override: no photo brows in the texture), else "photo"."""
+    if setting != "auto":
+        return setting
+    return "meshes" if (overrides or {}).get("generic_face") else "photo"
 
 
 def _exporter_subject(store, capture_id: str) -> str:
