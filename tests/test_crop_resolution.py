@@ -113,3 +113,12 @@ def test_the_landmark_node_forwards_the_crop_at_the_textures_resolution(tmp_path
     assert np.linalg.norm(pupil - eye) < 0.25 * np.linalg.norm(lm.crop_points[36] - lm.crop_points[39])
     full = run_inline(LandmarkDetector, {"StereoPair": pair}, {"backend": "dlib", "crop_px_per_texel": 0})[0]
     assert list(full.crop_scale) == [1.0, 1.0] and full.crop.nbytes > 2.5 * lm.crop.nbytes
+
+
+def test_a_bad_crop_resolution_parameter_is_named():
+    from avatarbooth.nodes.landmark_detector.node import LandmarkDetector
+    from avatarbooth.runtime.testing import InlineNode
+
+    for bad in ("sharp", -1):
+        with pytest.raises(ValueError, match="crop_px_per_texel"):
+            InlineNode(LandmarkDetector, {"backend": "dlib", "crop_px_per_texel": bad})

@@ -383,3 +383,11 @@ def test_the_hairs_dark_rims_take_the_strands_colour(rig):
     assert np.array_equal(a[..., 3], b[..., 3]) and np.array_equal(a[a[..., 3] == 255], b[a[..., 3] == 255])
     soft, _ = rim_ratio(bled_cutout(png))            # without rims: only the transparent texels filled
     assert abs(soft - before) < 1e-9
+
+
+def test_a_bad_brows_and_lashes_setting_is_named():
+    from avatarbooth.nodes.exporter.node import Exporter
+    from avatarbooth.runtime.testing import InlineNode
+
+    with pytest.raises(ValueError, match="brows_and_lashes must be one of auto, photo, meshes"):
+        InlineNode(Exporter, {"brows_and_lashes": "cards"})

@@ -31,17 +31,18 @@ class Exporter(Node):
     def setup(self):
         from avatarbooth.rig import load_rig
 
-        self.rig = self.params.get("rig") or load_rig()
-        self.template = get_template(self.rig)   # static parts once, at node start
-        self.out = Path(self.params.get("out_dir") or self.params.get("out") or "out")
-        self.store = self.params.get("store")   # optional: the capture store, to name the subject
-        self.helmet = self.params.get("helmet", True)
         from .hair import BROWS_AND_LASHES
 
         self.brows_and_lashes = str(self.params.get("brows_and_lashes", "auto"))
         if self.brows_and_lashes not in BROWS_AND_LASHES:
             raise ValueError(f"exporter: brows_and_lashes must be one of {', '.join(BROWS_AND_LASHES)}, "
                              f"not {self.brows_and_lashes!r}")
+
+        self.rig = self.params.get("rig") or load_rig()
+        self.template = get_template(self.rig)   # static parts once, at node start
+        self.out = Path(self.params.get("out_dir") or self.params.get("out") or "out")
+        self.store = self.params.get("store")   # optional: the capture store, to name the subject
+        self.helmet = self.params.get("helmet", True)
         if not self.helmet:   # the bare head's hair textures prepared now, not in the first capture's export
             from avatarbooth.rig.hair_fit import HairAssetError, load_hair
 

@@ -36,7 +36,14 @@ class LandmarkDetector(Node):
         self.store = self.params.get("store") or None
         self.decode = str(self.params.get("decode", "purpose"))
         # the crop at the texture's resolution: the texture layout's landmarks (the rig's p_ref)
-        self.crop_px_per_texel = float(self.params.get("crop_px_per_texel", 1.0) or 0.0)
+        try:
+            self.crop_px_per_texel = float(self.params.get("crop_px_per_texel", 1.0) or 0.0)
+        except (TypeError, ValueError):
+            raise ValueError("landmark_detector: crop_px_per_texel must be a number (1.0: the face crop at the "
+                             "texture's resolution; 0: full resolution), not "
+                             f"{self.params.get('crop_px_per_texel')!r}") from None
+        if not np.isfinite(self.crop_px_per_texel) or self.crop_px_per_texel < 0:
+            raise ValueError(f"landmark_detector: crop_px_per_texel must be ≥ 0, not {self.crop_px_per_texel}")
         self.texture_layout = None
         if self.crop_px_per_texel > 0:
             from avatarbooth.rig import load_rig
