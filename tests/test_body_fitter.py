@@ -346,3 +346,20 @@ def test_the_torso_regions_hold_when_the_sensor_loses_the_feet_and_hand_tips(rig
     w, w_l = torso_widths(seg, depth_camera, limits, d, bg), torso_widths(seg_l, depth_camera, limits, lost, bg)
     for name in TORSO_NAMES:
         assert abs(w[name] - w_l[name]) < 0.0005, (name, w, w_l)   # 1.1 mm at the hips on the old placement
+
+
+def test_a_floor_the_calibration_puts_away_from_the_feet_falls_back_to_the_silhouette(rig, depth_camera):
+    """A depth calibration whose floor lies far from the feet the sensor sees (wrong extrinsics,
+    a subject on a step): the regions are measured to the silhouette's bottom, not to that floor."""
+    import dataclasses
+
+    from avatarbooth.nodes.body_fitter.torso import body_bottom_y, floor_row_y
+
+    d, bg, _ = depth_capture(rig, 1.75, seed=5, noise=False)
+    seg = segment_subject(d, bg, depth_camera)
+    assert abs(body_bottom_y(seg, depth_camera) - floor_row_y(seg, depth_camera)) < 1e-9   # agrees: the floor
+    assert abs(floor_row_y(seg, depth_camera) - (seg.bbox[1] + 1)) < 12
+    # the camera 0.4 m lower than calibrated: its floor row lands far below the feet
+    wrong = dataclasses.replace(depth_camera, t=np.asarray(depth_camera.t, float) + depth_camera.R @ np.array([0.0, -0.4, 0.0]))
+    assert abs(floor_row_y(seg, wrong) - (seg.bbox[1] + 1)) > 40
+    assert body_bottom_y(seg, wrong) == seg.bbox[1] + 1.0

@@ -38,8 +38,8 @@ class BodyLimits:
     open_px: int = 3
     close_px: int = 5
     min_subject_px: int = 1500     # fewer foreground pixels than this: nobody in front of the plate
-    # torso regions (Figure 11) as fractions of the silhouette below the T-pose arm line (0) to
-    # the feet (1), see torso_regions; placed where the rig's own B_m widen its silhouette most
+    # torso regions (Figure 11) as fractions of the rows from the T-pose arm line (0) to the
+    # floor beneath the subject (1), see torso.torso_region_spans; placed where the rig's own B_m widen its silhouette most
     # (row_largest_segments on renders of B0 and B0 + B_m; tests/test_body_fitter.py checks that
     # each region responds most to its own shape)
     region_upper: tuple[float, float] = (0.065, 0.165)

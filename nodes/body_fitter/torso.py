@@ -74,15 +74,35 @@ def floor_row_y(seg: Segmentation, camera: Camera) -> float:
     return float(camera.project(np.array([[P[0], 0.0, P[2]]]))[0, 1]) + 0.5
 
 
+#: how far (a fraction of the rows from the arm line to the feet) the calibration's floor row may
+#: lie from the silhouette's bottom before the bottom is used instead (a floor the calibration
+#: puts elsewhere than the feet: a wrong depth calibration, a subject on a step)
+FLOOR_ROW_TOLERANCE = 0.1
+
+
+def body_bottom_y(seg: Segmentation, camera: Camera | None = None, arm_y: float | None = None) -> float:
+    """The bottom the torso regions and Eq. 4's body length are measured to (continuous rows):
+    :func:`floor_row_y` where it agrees with the silhouette's bottom within
+    :data:`FLOOR_ROW_TOLERANCE`, else (or without ``camera``) the silhouette's bottom."""
+    bottom = seg.bbox[1] + 1.0
+    if camera is None:
+        return bottom
+    a = arm_line_y(seg) if arm_y is None else arm_y
+    floor = floor_row_y(seg, camera)
+    if not np.isfinite(floor) or abs(floor - bottom) > FLOOR_ROW_TOLERANCE * max(bottom - a, 1.0):
+        return bottom
+    return floor
+
+
 def torso_region_spans(seg: Segmentation, limits: BodyLimits, camera: Camera | None = None) -> dict[str, tuple[float, float]]:
     """Row spans [y0, y1) of the three torso regions (Figure 11), to a fraction of a row: the
     fractions ``limits.region_*`` of the rows from the arm line (:func:`arm_line_y`, 0) to the
-    floor beneath the subject (:func:`floor_row_y`, 1; without ``camera``, the silhouette's
-    bottom). Anchoring at the arms rather than the top keeps the regions on the torso whatever
-    the head's size; the crotch is not used (thighs that touch hide it)."""
+    floor beneath the subject (:func:`body_bottom_y`, 1). Anchoring at the arms rather than the
+    top keeps the regions on the torso whatever the head's size; the crotch is not used (thighs
+    that touch hide it)."""
     a = arm_line_y(seg)
-    b = floor_row_y(seg, camera) if camera is not None else seg.bbox[1] + 1.0
-    h = b - a
+    b = body_bottom_y(seg, camera, a)
+    h = max(b - a, 1.0)
     return {name: (a + f0 * h, a + max(f1 * h, f0 * h + 1.0))
             for name, (f0, f1) in zip(TORSO_NAMES, (limits.region_upper, limits.region_middle, limits.region_lower))}
 
@@ -181,7 +201,8 @@ def torso_widths(seg: Segmentation, camera: Camera, limits: BodyLimits | None = 
     """Torso widths x_m (metres) of the upper, middle and lower regions (§5.3.1, Eq. 3).
 
     Each region is scanned row by row; the largest segment of silhouette in a row is the torso;
-    the region's width is a percentile (50th, 90th, 50th) of its rows' widths, scaled by Eq. 3.
+    the region's width is a percentile (50th, 90th, 50th) of its rows' widths, the rows it
+    covers in part weighted in part (:func:`torso_region_spans`), scaled by Eq. 3.
     Readings farther than ``flying_reject_m`` from d_sub are flying pixels: without the
     ``background`` plate ((H, W) uint16 mm) they are left out of the torso, which makes it
     narrower by the width of the sensor's mixed-pixel band (≈ 2 cm on a Kinect v2 class
@@ -270,7 +291,8 @@ def body_scale_m(seg: Segmentation, camera: Camera) -> float:
     (default) Eq. 4's ratios x_m / h_sub become x_m / (this length), on the rig as on the
     subject; ``"height"`` keeps the paper's h_sub.
     """
-    return float(metric_from_pixels(floor_row_y(seg, camera) - arm_line_y(seg), seg.d_sub, float(camera.K[1, 1])))
+    a = arm_line_y(seg)
+    return float(metric_from_pixels(body_bottom_y(seg, camera, a) - a, seg.d_sub, float(camera.K[1, 1])))
 
 
 def body_weights(widths_m: dict[str, float], height_m: float, ratios: "RigRatios",
