@@ -61,7 +61,7 @@ def arm_line_y(seg: Segmentation, window_px: int = 40, max_arm_px: int = 40) -> 
     return float(lo + mids[n // 4: n - n // 4].mean())   # the middle half's mean: a median not held to half rows
 
 
-def floor_row_y(seg: Segmentation, camera: Camera) -> float:
+def floor_row_y(seg: Segmentation, camera: Camera, arm_y: float | None = None) -> float:
     """The row (continuous, as :func:`arm_line_y`) where the floor (station y = 0) lies beneath
     the subject at its depth d_sub: the bottom the torso regions are measured to. The
     silhouette's lowest row is the feet's, and on noisy depth the feet's last rows merge with
@@ -70,7 +70,8 @@ def floor_row_y(seg: Segmentation, camera: Camera) -> float:
     from .height import backproject
 
     c = 0.5 * (seg.bbox[2] + seg.bbox[3])
-    P = backproject(camera, np.array([c]), np.array([float(arm_line_row(seg))]), np.array([seg.d_sub]))[0]
+    row = float(arm_line_row(seg)) if arm_y is None else arm_y - 0.5   # any row of the torso: the ray's depth is d_sub
+    P = backproject(camera, np.array([c]), np.array([row]), np.array([seg.d_sub]))[0]
     return float(camera.project(np.array([[P[0], 0.0, P[2]]]))[0, 1]) + 0.5
 
 
@@ -88,7 +89,7 @@ def body_bottom_y(seg: Segmentation, camera: Camera | None = None, arm_y: float 
     if camera is None:
         return bottom
     a = arm_line_y(seg) if arm_y is None else arm_y
-    floor = floor_row_y(seg, camera)
+    floor = floor_row_y(seg, camera, a)
     if not np.isfinite(floor) or abs(floor - bottom) > FLOOR_ROW_TOLERANCE * max(bottom - a, 1.0):
         return bottom
     return floor
@@ -107,9 +108,14 @@ def torso_region_spans(seg: Segmentation, limits: BodyLimits, camera: Camera | N
             for name, (f0, f1) in zip(TORSO_NAMES, (limits.region_upper, limits.region_middle, limits.region_lower))}
 
 
+def rows_touched(spans: dict[str, tuple[float, float]]) -> dict[str, tuple[int, int]]:
+    """Row ranges [r0, r1) of the rows each span [y0, y1) touches."""
+    return {name: (int(np.floor(y0)), int(np.ceil(y1))) for name, (y0, y1) in spans.items()}
+
+
 def torso_regions(seg: Segmentation, limits: BodyLimits, camera: Camera | None = None) -> dict[str, tuple[int, int]]:
     """Row ranges [r0, r1) of the rows the three torso regions touch (:func:`torso_region_spans`)."""
-    return {name: (int(np.floor(y0)), int(np.ceil(y1))) for name, (y0, y1) in torso_region_spans(seg, limits, camera).items()}
+    return rows_touched(torso_region_spans(seg, limits, camera))
 
 
 def weighted_percentile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
@@ -216,7 +222,7 @@ def torso_widths(seg: Segmentation, camera: Camera, limits: BodyLimits | None = 
     dm = seg.depth_m[:, cols]
     flying = (dm > 0) & (np.abs(dm - seg.d_sub) > limits.flying_reject_m)
     spans = torso_region_spans(seg, limits, camera)
-    regions = torso_regions(seg, limits, camera)
+    regions = rows_touched(spans)
     if depth is None or background is None:
         seg_px = row_largest_segments(seg.mask[:, cols] & ~flying).astype(np.float64)
     else:

@@ -64,11 +64,17 @@ _proxy_checks: dict = {}
 BROWS_AND_LASHES = ("auto", "photo", "meshes")
 
 
+def brows_and_lashes_setting(value, where: str = "brows_and_lashes") -> str:
+    """``value`` as one of :data:`BROWS_AND_LASHES`; ValueError naming ``where`` and the choices."""
+    value = str(value)
+    if value not in BROWS_AND_LASHES:
+        raise ValueError(f"{where} must be one of {', '.join(BROWS_AND_LASHES)}, not {value!r}")
+    return value
+
+
 def brows_and_lashes(hair: dict | None) -> str:
     """"photo" or "meshes" for a ``hair`` dict (its "brows_and_lashes"; absent or "auto": "photo")."""
-    value = str((hair or {}).get("brows_and_lashes") or "photo")
-    if value not in BROWS_AND_LASHES:
-        raise ValueError(f"brows_and_lashes must be one of {', '.join(BROWS_AND_LASHES)}, not {value!r}")
+    value = brows_and_lashes_setting((hair or {}).get("brows_and_lashes") or "photo")
     return "photo" if value == "auto" else value
 
 

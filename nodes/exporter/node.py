@@ -31,12 +31,10 @@ class Exporter(Node):
     def setup(self):
         from avatarbooth.rig import load_rig
 
-        from .hair import BROWS_AND_LASHES
+        from .hair import brows_and_lashes_setting
 
-        self.brows_and_lashes = str(self.params.get("brows_and_lashes", "auto"))
-        if self.brows_and_lashes not in BROWS_AND_LASHES:
-            raise ValueError(f"exporter: brows_and_lashes must be one of {', '.join(BROWS_AND_LASHES)}, "
-                             f"not {self.brows_and_lashes!r}")
+        self.brows_and_lashes = brows_and_lashes_setting(self.params.get("brows_and_lashes", "auto"),
+                                                         "exporter: brows_and_lashes")
 
         self.rig = self.params.get("rig") or load_rig()
         self.template = get_template(self.rig)   # static parts once, at node start
@@ -53,9 +51,6 @@ class Exporter(Node):
                     exported_cutout(proxy)
             except HairAssetError:
                 pass   # named by the export itself (its hair record says why nothing was drawn)
-
-    def _brows_and_lashes(self, overrides: dict | None) -> str:
-        return _resolve_brows_and_lashes(self.brows_and_lashes, overrides)
 
     def _subject(self, capture_id: str) -> str:
         return _exporter_subject(self.store, capture_id)
@@ -90,7 +85,7 @@ class Exporter(Node):
             hair = {"hair_class": tex.hair_class or None, "hair_rgb": list(tex.hair_rgb) or None,
                     "eyebrow_rgb": list(tex.eyebrow_rgb) or None, "iris_rgb": list(tex.iris_rgb) or None,
                     "style": (ctx.overrides or {}).get("hair"), "gender": (body.gender or {}).get("label"),
-                    "brows_and_lashes": self._brows_and_lashes(ctx.overrides)}
+                    "brows_and_lashes": _resolve_brows_and_lashes(self.brows_and_lashes, ctx.overrides)}
             res = export_avatar_full(self.rig, cid, dict(face.weights), dict(body.weights), body.height_m,
                                      face.ipd_mm, img, self.out, helmet=helmet, extras=extras, skin_tone=tone,
                                      jpeg_quality=int(self.params.get("jpeg_quality", 90)),

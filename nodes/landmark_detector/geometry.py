@@ -177,8 +177,9 @@ def texture_resolution_crop(crop: np.ndarray, crop_points: np.ndarray, layout_po
 
     crop: (h, w, 3) uint8 BGR, the best photo's box at full resolution; crop_points: (68, 2) its
     landmarks, crop px; layout_points: (68, 2) the same landmarks in the face texture's layout
-    (the rig's p_ref, texels). The crop's resolution on the texture is sqrt|det| of the best affine
-    map from layout to crop points (crop px per texel, 1.5–1.8 for an 18 MP photo at the booth's
+    (the rig's p_ref, texels). The crop's resolution on the texture is the texture builder's own
+    measure (:func:`avatarbooth.nodes.texture_builder.warp.crop_texture_scale`: sqrt|det| of the
+    best affine map from layout to crop points; crop px per texel, 1.5–1.8 for an 18 MP photo at the booth's
     distance, so the texture builder's bilinear remap skipped pixels anyway); above ``px_per_texel``
     the crop is shrunk, bilinearly, to it — never enlarged. Returns a new array (not a view of
     ``crop``), the points in its pixels (pixel centres mapped: (x + 0.5)·s − 0.5) and ``scale``
@@ -186,10 +187,10 @@ def texture_resolution_crop(crop: np.ndarray, crop_points: np.ndarray, layout_po
     """
     import cv2
 
+    from avatarbooth.nodes.texture_builder.warp import crop_texture_scale
+
     q = np.asarray(crop_points, np.float64)
-    P = np.c_[np.asarray(layout_points, np.float64), np.ones(len(q))]
-    A = np.linalg.lstsq(P, q, rcond=None)[0][:2]
-    have = float(np.sqrt(abs(np.linalg.det(A))))
+    have = crop_texture_scale(q, np.asarray(layout_points, np.float64))
     h, w = crop.shape[:2]
     if not (np.isfinite(have) and px_per_texel > 0 and have > px_per_texel):
         return np.array(crop), q.copy(), (1.0, 1.0)
