@@ -432,6 +432,11 @@ def test_vrm_extension(exported):
     for m in g.materials:
         mt = m.extensions["VRMC_materials_mtoon"]
         assert mt["specVersion"] == "1.0" and len(mt["shadeColorFactor"]) == 3
+    # the skin's shade: one for the face and the body (else the materials part at the neck), and
+    # faint, as the face texture already holds the photo's own shading of its features
+    shades = {m.name: m.extensions["VRMC_materials_mtoon"]["shadeColorFactor"] for m in g.materials}
+    assert shades["face"] == shades["body"], shades
+    assert min(shades["face"]) >= 0.85, shades["face"]
     gg, _ = _load(res.files["glb"])
     assert not any(m.extensions for m in gg.materials) and "VRMC_materials_mtoon" not in (gg.extensionsUsed or [])
     # the thumbnail: a face image only the .vrm carries, the same bytes as face.jpg

@@ -35,12 +35,20 @@ GROUPS = [
     ("HeadMesh", ("face", "eye"), "thirdPersonOnly"),
     ("Helmet", ("helmet",), "thirdPersonOnly"),
 ]
+#: MToon's shaded colour of the skin, as a fraction of its lit colour (a faint warm shade). The
+#: face texture keeps the photo's own shading of the nose, eyes and mouth (de-lighting takes out
+#: only the low-order light, texture_builder/delight.py), so a deep shade would darken it twice
+#: on the side away from the light; 20 London faces in the viewer's light, the seam across the
+#: face mask's edge ΔE00 3.09 -> 2.83 (under the chin, where the jaw turns from the light, 4.9–5.7
+#: before) with the descriptor distance unchanged (0.521). One shade for the face and the body
+#: (scalp, ears, neck), or the two materials would part where the head meets the neck.
+SKIN_SHADE = [0.96, 0.93, 0.92]
 #: VRMC_materials_mtoon (VRM 1.0 MToon) per material: a soft toon ramp (shadingToonyFactor
-#: 0.5, no shift) with a warm shade for skin, so the face is lit like the rest of a VRM scene
+#: 0.5, no shift), so the avatar is lit like the rest of a VRM scene
 MTOON = {
-    "face": {"shadeColorFactor": [0.86, 0.74, 0.70], "shade_texture": True},
+    "face": {"shadeColorFactor": SKIN_SHADE, "shade_texture": True},
     "eye": {"shadeColorFactor": [0.9, 0.9, 0.9], "shade_texture": True},
-    "body": {"shadeColorFactor": [0.78, 0.78, 0.80], "shade_texture": True},
+    "body": {"shadeColorFactor": SKIN_SHADE, "shade_texture": True},
     "helmet": {"shadeColorFactor": [0.70, 0.71, 0.74], "shade_texture": False},
     # the proxies' grey textures are tinted by baseColorFactor, which MToon's shade does not
     # take: their shade is that tint times the factor here (else the shaded side reads grey)
