@@ -10,6 +10,7 @@ inputs of each target for the fuzzers to start from.
 """
 from __future__ import annotations
 
+import atexit
 import functools
 import json
 import shutil
@@ -44,7 +45,9 @@ def join(frames, sep: bytes = SEP) -> bytes:
 @functools.lru_cache(maxsize=1)
 def workdir() -> Path:
     """One scratch folder per process (files of the file-reading targets, the bus's sockets)."""
-    return Path(tempfile.mkdtemp(prefix="abfz-"))
+    d = Path(tempfile.mkdtemp(prefix="abfz-"))
+    atexit.register(shutil.rmtree, d, True)   # removed when the process ends
+    return d
 
 
 # ---------------------------------------------------------------------------- messages

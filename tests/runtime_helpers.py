@@ -1,8 +1,10 @@
 """Helpers of the runtime integration tests: tiny recordings, launch files, a station in a subprocess."""
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -59,7 +61,9 @@ def short_run_dir(tmp: Path) -> Path:
     """ipc:// paths must stay under 107 characters: a short directory beside the tmp dir."""
     key = str(abs(hash(str(tmp))) % 10**8)
     d = Path(tempfile.gettempdir()) / f"abrt-{os.getuid()}-{key}"
-    d.mkdir(exist_ok=True)
+    if not d.exists():
+        d.mkdir()
+        atexit.register(shutil.rmtree, d, True)   # removed when the test process ends
     return d
 
 

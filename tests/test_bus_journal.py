@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import random
+import shutil
 import signal
 import tempfile
 import threading
@@ -79,7 +80,8 @@ class BusThread:
     """A bus with a journal in a thread of this process (the fast, exact tests)."""
 
     def __init__(self, journal_dir, groups, **kw):
-        self.eps = P.ipc_endpoints(tempfile.mkdtemp(prefix="abjn-", dir="/tmp"))
+        self.run = tempfile.mkdtemp(prefix="abjn-", dir="/tmp")
+        self.eps = P.ipc_endpoints(self.run)
         self.stop = threading.Event()
         box = {}
 
@@ -101,6 +103,7 @@ class BusThread:
     def close(self):
         self.stop.set()
         self.th.join(5)
+        shutil.rmtree(self.run, ignore_errors=True)
 
 
 GROUPS = [{"name": "lm", "inputs": ["StereoPair"]}, {"name": "ex", "inputs": ["FaceShape"]}]

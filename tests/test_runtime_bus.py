@@ -3,6 +3,7 @@ poison items, backpressure. Fast and exact; the process-level behaviour is in te
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 import threading
 import time
@@ -41,13 +42,14 @@ def bus_factory():
         th.start()
         while "bus" not in box:
             time.sleep(0.01)
-        made.append((stop, th))
+        made.append((stop, th, run))
         return eps, box["bus"]
 
     yield make
-    for stop, th in made:
+    for stop, th, run in made:
         stop.set()
         th.join(5)
+        shutil.rmtree(run, ignore_errors=True)
 
 
 class Client:

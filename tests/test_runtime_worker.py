@@ -3,6 +3,7 @@ the node are each answered with a StageError naming the problem, and the node ke
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 import threading
 import time
@@ -71,6 +72,7 @@ def node_and_fake_bus():
     time.sleep(0.2)
     work.close(0)
     hb.close(0)
+    shutil.rmtree(run, ignore_errors=True)
 
 
 def send_work(work, ident, wid, frames):
