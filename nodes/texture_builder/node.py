@@ -21,7 +21,9 @@ OPTION_KEYS = ("kind", "grid_step", "alpha", "remove_highlights", "skin_blend",
 class TextureBuilder(Node):
     """FaceLandmarks → FaceTexture: :func:`build_face_texture` on the best camera's face crop.
 
-    Params: the :data:`OPTION_KEYS` of :func:`build_face_texture`, and ``helmet`` (default true,
+    Params: the :data:`OPTION_KEYS` of :func:`build_face_texture`, ``projection`` (default true: the
+    texels the best camera sees take its photo by projection onto the head registered to the
+    triangulated landmarks, projection.py; false: the paper's landmark warp alone), and ``helmet`` (default true,
     the exporter's setting; a capture's overrides may carry ``helmet``): the hair, eyebrow and
     iris colours are measured in the photo only for a bare head."""
 
@@ -37,11 +39,16 @@ class TextureBuilder(Node):
         # avatar draws no hair, so the photo's hair is not measured
         self.helmet = self.params.get("helmet", True)
         self.opts = {k: self.params[k] for k in OPTION_KEYS if k in self.params}
+        # the texels the best camera sees take its photo by projection onto the head (projection.py)
+        self.projection = bool(self.params.get("projection", True))
         self.plan = texture_plan(self.rig, self.opts.get("kind", "affine"), self.opts.get("grid_step", 8),
                                  self.opts.get("alpha", 1.0))
         # warm-up on a drawn face so the first capture does not pay for first-touch allocations
         crop, pts = _drawn_face(self.rig.p_ref)
         build_face_texture(crop, pts, self.rig, plan=self.plan)
+
+    def _projection(self, lm) -> dict | None:
+        return _projection_inputs(lm, self.projection)
 
     def process(self, inputs, ctx):
         from avatarbooth.messages import FaceTexture
@@ -52,6 +59,7 @@ class TextureBuilder(Node):
         else:
             try:
                 res = build_face_texture(np.asarray(lm.crop), np.asarray(lm.crop_points), self.rig, plan=self.plan,
+                                         projection=self._projection(lm),
                                          **{k: v for k, v in self.opts.items() if k not in ("kind", "grid_step", "alpha")})
             except TextureError as exc:
                 raise StageFailure(f"face texture ({lm.best_camera}): {exc}") from exc
@@ -62,6 +70,22 @@ class TextureBuilder(Node):
         return [FaceTexture(image=np.ascontiguousarray(image, np.uint8), camera=str(lm.best_camera), size=int(image.shape[0]),
                             skin_tone=[float(x) for x in tone], **hair,
                             timings_ms={k: round(float(v), 3) for k, v in timings.items()})]
+
+
+def _projection_inputs(lm, enabled: bool) -> dict | None:
+    """The texture by projection's inputs from FaceLandmarks (projection.py): the best camera of
+    its calibration, the triangulated landmarks and the crop's photo px -> crop px map; None when
+    off or the message lacks them."""
+    if not enabled or lm.calibration is None or len(lm.landmarks_3d) != 68:
+        return None
+    from avatarbooth.cameras import Calibration, CalibrationError
+
+    try:
+        cal = lm.calibration if isinstance(lm.calibration, Calibration) else Calibration.from_dict(lm.calibration)
+    except CalibrationError:
+        return None
+    camera = cal.c1 if lm.best_camera == "c1" else cal.c2
+    return {"camera": camera, "landmarks_3d": np.asarray(lm.landmarks_3d, np.float64), "photo_to_crop": lm.photo_to_crop}
 
 
 def _drawn_face(p_ref: np.ndarray, size: int = 400) -> tuple[np.ndarray, np.ndarray]:

@@ -55,6 +55,7 @@ class TexturePlan:
     lips: np.ndarray | None = None          # (h, w) bool the lips in mouth_box
     normals_low_box: np.ndarray | None = None  # (h/8, w/8, 3) float32 layout normals in the box (delight.py), NaN off the head
     delight_mask: np.ndarray | None = None     # (h/8, w/8) bool skin where the photo's light is fitted
+    surface: object | None = None              # projection.LayoutSurface at the grid points (None: no layout camera)
     build_ms: float = 0.0
 
 
@@ -200,6 +201,10 @@ def build_texture_plan(rig, kind: str = "affine", grid_step: int = 8, alpha: flo
         fade_box=None if ramp is None else low_resolution(ramp[y0:y1, x0:x1]),
         reference_low_box=low_frequencies(np.ascontiguousarray(reference_skin[y0:y1, x0:x1])),
         hairline_box=np.ascontiguousarray(hairline_band(mask, p_ref, size)[y0:y1, x0:x1]))
+    # the head behind each grid point, for the texture by projection (projection.py)
+    from .projection import layout_surface
+
+    plan.surface = layout_surface(rig, grid)
     if delight:
         plan.normals_low_box = layout_normals(rig, box)
         if plan.normals_low_box is not None:

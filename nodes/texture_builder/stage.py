@@ -41,6 +41,7 @@ class FaceTextureResult:
     pyramid_levels: int = 0                        # times the crop was halved before the warp
     mouth_filled: bool = False                     # the inner mouth was painted with lip colour
     delight: dict = field(default_factory=dict)        # the de-lighting: applied, r2, light (delight.py)
+    projection: dict | None = None                     # the texture by projection: scale, rms_mm, residual_px, weight_mean (projection.py)
     hair_removed: float = 0.0                      # share of the face mask the photo's hair at its edge took (skin.hair_in_band)
     debug: dict = field(default_factory=dict)
 
@@ -50,7 +51,8 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
                        remove_highlights: bool = True, skin_blend: float = 1.0,
                        highlight_min_value: float = 175.0, highlight_min_contrast: float = 40.0,
                        prefilter: bool = True, mouth_fill: bool = True, delight: bool = True,
-                       debug: bool = False, plan: TexturePlan | None = None) -> FaceTextureResult:
+                       debug: bool = False, plan: TexturePlan | None = None,
+                       projection: dict | None = None) -> FaceTextureResult:
     """The face texture of one capture (§5.1): MLS-warp the crop onto the rig's layout, composite
     by Eq. 1 over I_ref, inpaint the eye highlights.
 
@@ -62,7 +64,10 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     ``skin_blend`` in [0, 1], how far I_ref's skin outside the mask moves to the subject's tone
     (0 = the paper's Eq. 1); ``prefilter`` halves the crop (``cv2.pyrDown``) while it has ≥ 2
     crop px per texture px, so the bilinear remap does not alias. Raises :class:`TextureError` on
-    bad input.
+    bad input. ``projection`` ({"camera", "landmarks_3d", "photo_to_crop"}: the best camera, the
+    triangulated landmarks (68, 3) and the photo px -> crop px map of the crop): the texels the
+    camera sees take the photo by projection onto the registered head (:mod:`.projection`), the
+    rest keep the MLS warp; None (or ``exact``) is the warp alone.
     """
     import cv2
 
@@ -82,9 +87,22 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
 
     # --- warp: backward map texture → crop, inside the mask's bounding box only
     grid_map, fmap = warp_map(plan, q)
+    check_fold_over(grid_map, plan.mask_grid)   # the landmarks' own warp: crossed landmarks fail here
+    projected = None
+    if projection is not None and plan.surface is not None and not exact:
+        from .control_points import augmented_control_points
+        from .projection import projection_grid_map
+
+        to_crop, shrink = projection["photo_to_crop"], 2.0 ** levels
+        pg, pw, projected = projection_grid_map(
+            plan.surface, np.asarray(projection["landmarks_3d"], np.float64), projection["camera"],
+            lambda x: np.asarray(to_crop(x), np.float64) / shrink, q[:68],
+            lambda r: plan.operator.apply(augmented_control_points(r)))
+        grid_map = (pw[..., None] * pg + (1.0 - pw[..., None]) * grid_map).astype(np.float32)
+        fmap = upsample_grid_box(grid_map, plan.grid_range, plan.box, step)
+        projected["weight_mean"] = round(float((pw * plan.mask_grid).sum() / max(float(plan.mask_grid.sum()), 1e-9)), 3)
     inside = ((grid_map[..., 0] >= -0.5) & (grid_map[..., 0] <= w - 0.5)
               & (grid_map[..., 1] >= -0.5) & (grid_map[..., 1] <= h - 0.5))
-    check_fold_over(grid_map, plan.mask_grid)
     x0, y0, x1, y1 = plan.box
     if exact:
         gy, gx = np.mgrid[y0:y1, x0:x1]
@@ -148,7 +166,7 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     result = FaceTextureResult(image=image, skin_tone=skin_tone, timings_ms=timings, coverage=coverage,
                                highlight_pixels=int((hl_mask > 0).sum()) if hl_mask is not None else 0,
                                control_points=q * 2.0 ** levels, control_points_ref=plan.control_ref,
-                               pyramid_levels=levels, mouth_filled=mouth_filled, delight=delight_info,
+                               pyramid_levels=levels, mouth_filled=mouth_filled, delight=delight_info, projection=projected,
                                hair_removed=hair_removed)
     if debug:
         warped_full = np.zeros((S, S, 3), np.uint8)

@@ -1,0 +1,166 @@
+"""The face texture by projection: the best camera's photo projected through its calibrated
+camera onto the template head, registered to the triangulated landmarks (a step beyond §5.1's
+landmark warp).
+
+§5.1 warps the photo into the texture layout by moving least squares on the 178 control points:
+each landmark of the photo lands on its layout point, and between them the warp is smooth in
+2-D. The head is a 3-D surface seen in perspective, though, and the detector does not fire on the
+rig's landmark vertices (the chin's landmark, for one, is detected 6 mm above and 2 cm in front of
+its vertex, which lies under the chin: error_model.py), so the rendered chin, mouth corners and
+lids came out where the warp put them, not where the photo has them. Here each texel of the
+layout is a point of the mid-identity head (:func:`layout_surface`, once per rig); per capture the
+head is placed on the triangulated landmarks by a similarity (the rig's landmark vertices plus
+the detector's measured offsets against the landmarks, :func:`register_similarity`), every texel's
+point is projected into the best camera's crop, and the inner landmarks' remaining 2-D residuals
+(the subject's features against the mid head's) are spread by the same MLS operator as the warp
+(:func:`projection_grid_map`), so the texel of each inner landmark's detection point still lands
+on the photo's landmark; the jaw's contour is left to the projection. Texels the camera sees at a
+grazing angle or not at all (under the nose, the jaw's sides) keep the landmark warp
+(:func:`projection_weight`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: facing (cosine between the surface normal and the direction to the camera) below which a
+#: texel keeps the landmark warp, and the band over which the projection takes over
+FACING_MIN, FACING_BAND = 0.25, 0.3
+#: how far (metres) behind the nearest surface seen at its pixel a texel may lie and count as seen
+OCCLUSION_TOLERANCE_M = 0.004
+#: the z-buffer's cell, in crop pixels (the grid's texels are 8 apart, ≈ 12 crop px)
+ZBUFFER_CELL_PX = 8.0
+
+
+@dataclass
+class LayoutSurface:
+    """The mid-identity head seen in the texture layout, at the plan's coarse grid points.
+
+    Attributes:
+        points: (ny, nx, 3) rig-frame points, metres (NaN where no head is).
+        normals: (ny, nx, 3) unit normals, rig frame.
+        landmarks: (68, 3) where the detector fires on the mid head: its landmark vertices plus
+            the detector's measured mean offsets (error_model.py), rig frame, metres.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    landmarks: np.ndarray
+
+
+def layout_surface(rig, grid: np.ndarray, detector: str = "dlib") -> LayoutSurface | None:
+    """The head's point and normal behind each grid point (ny, nx, 2) texel coordinates of the
+    face layout (the rig's layout camera renders the mid identity's head as the layout shows it);
+    None for a rig without a layout camera."""
+    import cv2
+
+    from avatarbooth.nodes.landmark_detector.error_model import load_error_model
+    from avatarbooth.render import rasterize_attributes, vertex_normals
+    from avatarbooth.rig.face_holes import layout_camera
+
+    cam = layout_camera(rig)
+    if cam is None or "head" not in getattr(rig, "parts", {}):
+        return None
+    verts = np.asarray(rig.face_mesh(np.full(len(rig.face_names), 0.5)), np.float64)
+    tris = np.asarray(rig.parts["head"].triangles)
+    lo, hi = verts.min(0), verts.max(0)
+    pos, depth = rasterize_attributes(cam, verts, tris, (verts - lo) / (hi - lo))
+    nrm, _ = rasterize_attributes(cam, verts, tris, (vertex_normals(verts, tris) + 1.0) / 2.0)
+    seen = (depth < 0.999 * float(depth.max())).astype(np.float32)
+    gx, gy = (np.ascontiguousarray(grid[..., k], dtype=np.float32) for k in (0, 1))
+    sample = lambda img: cv2.remap(np.ascontiguousarray(img, np.float32), gx, gy, cv2.INTER_LINEAR,  # noqa: E731
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    cover = sample(seen)
+    points = np.stack([sample(pos[..., k]) for k in range(3)], -1) * (hi - lo) + lo
+    normals = np.stack([sample(nrm[..., k]) for k in range(3)], -1) * 2.0 - 1.0
+    normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-9)
+    off = cover < 0.999          # at the head's outline a sample mixes head and background
+    points[off], normals[off] = np.nan, np.nan
+    model = load_error_model(detector, rig)
+    landmarks = verts[np.asarray(rig.landmark_vertices)] + (model.offset if model is not None else 0.0)
+    return LayoutSurface(points.astype(np.float64), normals.astype(np.float64), landmarks)
+
+
+def register_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """(s, R, t) minimising Σ |s R src_i + t − dst_i|² (Umeyama 1991): src, dst (n, 3)."""
+    a, b = np.asarray(src, np.float64), np.asarray(dst, np.float64)
+    ca, cb = a.mean(0), b.mean(0)
+    A, B = a - ca, b - cb
+    U, S, Vt = np.linalg.svd(B.T @ A / len(a))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / (np.sum(A * A) / len(a)))
+    return s, R, cb - s * R @ ca
+
+
+#: the landmarks the head is placed by: the inner face (brows, nose, eyes, outer lips); the jaw's
+#: triangulated depth is the noisiest (σ ≈ 16 mm, error_model.py)
+REGISTRATION_LANDMARKS = np.arange(17, 60)
+
+
+def projection_weight(points: np.ndarray, normals: np.ndarray, camera_center: np.ndarray,
+                      depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(n,) in [0, 1]: how far a texel takes the projection — facing the camera (cosine past
+    :data:`FACING_MIN` over :data:`FACING_BAND`) and not hidden behind the head itself (its camera
+    depth within :data:`OCCLUSION_TOLERANCE_M` of the nearest texel's in its z-buffer cell).
+    points, normals (n, 3) station frame; depth (n,) camera z, metres; uv (n, 2) crop px."""
+    view = np.asarray(camera_center, np.float64)[None] - points
+    view /= np.maximum(np.linalg.norm(view, axis=1, keepdims=True), 1e-12)
+    facing = np.sum(view * normals, axis=1)
+    t = np.clip((facing - FACING_MIN) / FACING_BAND, 0.0, 1.0)
+    w = t * t * (3.0 - 2.0 * t)
+    cell = np.floor(uv / ZBUFFER_CELL_PX).astype(np.int64)
+    cell -= cell.min(0)
+    shape = tuple(cell.max(0) + 1)
+    zbuf = np.full(shape, np.inf)
+    np.minimum.at(zbuf, (cell[:, 0], cell[:, 1]), depth)
+    # a texel is compared with the nearest surface of its cell and the cells beside it
+    padded = np.pad(zbuf, 1, constant_values=np.inf)
+    near = np.min([padded[1 + dx:1 + dx + shape[0], 1 + dy:1 + dy + shape[1]]
+                   for dx in (-1, 0, 1) for dy in (-1, 0, 1)], axis=0)
+    hidden = depth > near[cell[:, 0], cell[:, 1]] + OCCLUSION_TOLERANCE_M
+    return np.where(hidden, 0.0, w)
+
+
+def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera, photo_to_crop,
+                        crop_points: np.ndarray, residual_field) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The backward map texel → crop at the grid points by projection, and its weight.
+
+    Args:
+        surface: :func:`layout_surface` of the plan's grid.
+        landmarks_3d: (68, 3) triangulated landmarks, station metres.
+        camera: the best camera (:class:`avatarbooth.cameras.Camera`).
+        photo_to_crop: (n, 2) photo px -> (n, 2) crop px (the crop's offset and scale).
+        crop_points: (68, 2) the landmarks in crop px.
+        residual_field: (68, 2) residuals at the landmarks -> (ny·nx, 2) spread over the grid
+            (the warp's MLS operator on the augmented control points).
+    Returns:
+        (grid_map (ny, nx, 2) float32 crop px, weight (ny, nx) float32, info {scale, rms_mm,
+        residual_px}).
+    """
+    ny, nx = surface.points.shape[:2]
+    sel = REGISTRATION_LANDMARKS
+    s, R, t = register_similarity(surface.landmarks[sel], np.asarray(landmarks_3d, np.float64)[sel])
+    placed = s * surface.landmarks @ R.T + t
+    rms_mm = 1000.0 * float(np.sqrt(np.mean(np.sum((placed[sel] - landmarks_3d[sel]) ** 2, axis=1))))
+    residual = np.asarray(crop_points, np.float64) - photo_to_crop(camera.project(placed))
+    P = surface.points.reshape(-1, 3)
+    have = np.all(np.isfinite(P), axis=1)
+    X = s * P[have] @ R.T + t
+    N = surface.normals.reshape(-1, 3)[have] @ R.T
+    uv = photo_to_crop(camera.project(X))
+    depth = camera.to_camera(X)[:, 2]
+    grid_map = np.zeros((ny * nx, 2))
+    weight = np.zeros(ny * nx)
+    grid_map[have] = uv
+    weight[have] = projection_weight(X, N, camera.center, depth, uv)
+    # the inner face's residuals are the subject's features against the mid head's (the brows'
+    # height, the mouth's width): spread over the face, or the photo's brows would lie on the mid
+    # head's brow ridge; the jaw's are the contour seen at the silhouette, which the projection
+    # places already (spread, they pulled the chin back onto its vertex under the chin)
+    residual[:17] = 0.0
+    grid_map += residual_field(residual)
+    info = {"scale": round(s, 4), "rms_mm": round(rms_mm, 2),
+            "residual_px": round(float(np.median(np.linalg.norm(residual, axis=1))), 2)}
+    return grid_map.reshape(ny, nx, 2).astype(np.float32), weight.reshape(ny, nx).astype(np.float32), info

@@ -1,0 +1,85 @@
+"""The face texture by projection (nodes/texture_builder/projection.py): the texels the best camera
+sees take the photo at their own point of the registered head; the inner landmarks still land on
+the photo's; texels turned away or hidden keep the landmark warp."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def plan():
+    from avatarbooth.nodes.texture_builder.plan import texture_plan
+    from avatarbooth.rig import load_rig
+
+    return texture_plan(load_rig())
+
+
+def test_register_similarity_recovers_a_known_similarity():
+    from avatarbooth.nodes.texture_builder.projection import register_similarity
+
+    rng = np.random.default_rng(3)
+    src = rng.normal(size=(40, 3)) * 0.05
+    a = 0.3
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    dst = 1.07 * src @ R.T + np.array([0.02, 1.6, 0.1])
+    s, R2, t = register_similarity(src, dst)
+    assert s == pytest.approx(1.07, abs=1e-9)
+    assert np.allclose(R2, R, atol=1e-9) and np.allclose(t, [0.02, 1.6, 0.1], atol=1e-9)
+
+
+def test_texels_turned_away_or_hidden_keep_the_warp():
+    from avatarbooth.nodes.texture_builder.projection import projection_weight
+
+    cam = np.array([0.0, 0.0, 2.0])
+    pts = np.array([[0.0, 0.0, 0.1], [0.05, 0.0, 0.0], [0.0, 0.0, 0.05], [0.3, 0.0, 0.1]])
+    nrm = np.array([[0, 0, 1.0], [1.0, 0, 0], [0, 0, 1.0], [0, 0, 1.0]])   # facing, edge-on, facing, facing
+    depth = 2.0 - pts[:, 2]
+    uv = np.array([[100.0, 100.0], [300.0, 100.0], [101.0, 101.0], [900.0, 100.0]])  # 2 lies behind 0
+    w = projection_weight(pts, nrm, cam, depth, uv)
+    assert w[0] == pytest.approx(1.0) and w[3] > 0.99
+    assert w[1] == 0.0            # the camera sees it edge-on
+    assert w[2] == 0.0            # 5 cm behind the surface seen at its pixel
+
+
+def test_seen_texels_take_the_photo_at_their_own_point_and_the_inner_landmarks_land(plan):
+    """A perfect capture: the mid head itself, turned and placed in front of the station's c1 at
+    its own size, its landmarks where the detector fires on it. The projection's map is then the
+    camera's projection of each texel's head point (the landmark warp's is not: 3-D perspective
+    and the detector's offsets), and the inner landmarks' texels map onto the photo's landmarks."""
+    from avatarbooth.nodes.landmark_detector.bench import station_calibration
+    from avatarbooth.nodes.texture_builder.control_points import augmented_control_points
+    from avatarbooth.nodes.texture_builder.projection import projection_grid_map
+    from avatarbooth.nodes.texture_builder.warp import warp_map
+
+    surf = plan.surface
+    assert surf is not None
+    cam = station_calibration().c1
+    a = np.radians(4.0)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    centre = np.nanmean(surf.points.reshape(-1, 3), axis=0)
+    t = np.array([0.0, 1.65, 0.0]) - centre @ R.T
+    q3 = surf.landmarks @ R.T + t
+    offset = cam.project(q3).min(0) - 300.0          # a crop round the face
+    to_crop = lambda x: np.asarray(x, np.float64) - offset  # noqa: E731
+    crop_points = to_crop(cam.project(q3))
+    grid_map, weight, info = projection_grid_map(surf, q3, cam, to_crop, crop_points,
+                                                 lambda r: plan.operator.apply(augmented_control_points(r)))
+    assert info["rms_mm"] < 0.01 and info["residual_px"] < 0.01 and info["scale"] == pytest.approx(1.0, abs=1e-6)
+    seen = (weight > 0.999) & (plan.mask_grid > 0.5)
+    assert seen.sum() > 0.5 * (plan.mask_grid > 0.5).sum()
+    P = surf.points[seen]
+    want = to_crop(cam.project(P @ R.T + t))
+    assert np.max(np.linalg.norm(grid_map[seen] - want, axis=1)) < 0.01
+    # the landmark warp alone puts much of the face elsewhere (px)
+    mls, _ = warp_map(plan, augmented_control_points(crop_points))
+    assert np.percentile(np.linalg.norm(mls[seen] - want, axis=1), 90) > 3.0
+    # the residuals are spread: shift the photo's inner landmarks, their texels follow
+    moved = crop_points.copy()
+    moved[48] += [6.0, 0.0]
+    gm2, _, _ = projection_grid_map(surf, q3, cam, to_crop, moved,
+                                    lambda r: plan.operator.apply(augmented_control_points(r)))
+    d = np.linalg.norm(gm2 - grid_map, axis=-1)
+    iy, ix = np.unravel_index(np.argmax(d), d.shape)
+    corner = plan.p_ref[48]
+    assert np.linalg.norm(plan.grid[iy, ix] - corner) < 3 * plan.grid_step
