@@ -67,7 +67,20 @@ def test_seen_texels_take_the_photo_at_their_own_point_and_the_inner_landmarks_l
                                                  lambda r: plan.operator.apply(augmented_control_points(r)))
     assert info["rms_mm"] < 0.01 and info["residual_px"] < 0.01 and info["scale"] == pytest.approx(1.0, abs=1e-6)
     seen = (weight > 0.999) & (plan.mask_grid > 0.5)
-    assert seen.sum() > 0.5 * (plan.mask_grid > 0.5).sum()
+    assert seen.sum() > 0.35 * (plan.mask_grid > 0.5).sum()
+    # nothing is taken from beyond the photo's jaw contour (hair, ears, the background behind
+    # the cheek): a face narrower in the photo than the head leaves its sides to the warp
+    import cv2
+
+    narrow = crop_points.copy()
+    c = narrow[:17].mean(0)
+    narrow[:17] = c + 0.8 * (narrow[:17] - c)
+    gm_narrow, w_narrow, _ = projection_grid_map(surf, q3, cam, to_crop, narrow,
+                                                 lambda r: plan.operator.apply(augmented_control_points(r)))
+    hull = cv2.convexHull(np.concatenate([narrow[:17], [[narrow[16, 0], -1e4], [narrow[0, 0], -1e4]]]).astype(np.float32))
+    taken = gm_narrow[w_narrow > 0.5]
+    assert len(taken) > 0.2 * (plan.mask_grid > 0.5).sum() and (w_narrow < weight - 0.5).sum() > 50
+    assert all(cv2.pointPolygonTest(hull, (float(x), float(y)), False) >= 0 for x, y in taken)
     P = surf.points[seen]
     want = to_crop(cam.project(P @ R.T + t))
     assert np.max(np.linalg.norm(grid_map[seen] - want, axis=1)) < 0.01

@@ -27,6 +27,8 @@ import numpy as np
 #: facing (cosine between the surface normal and the direction to the camera) below which a
 #: texel keeps the landmark warp, and the band over which the projection takes over
 FACING_MIN, FACING_BAND = 0.25, 0.3
+#: σ, in grid cells, of the weight's smoothing
+WEIGHT_BLUR_CELLS = 1.5
 #: how far (metres) behind the nearest surface seen at its pixel a texel may lie and count as seen
 OCCLUSION_TOLERANCE_M = 0.004
 #: the z-buffer's cell, in crop pixels (the grid's texels are 8 apart, ≈ 12 crop px)
@@ -123,6 +125,34 @@ def projection_weight(points: np.ndarray, normals: np.ndarray, camera_center: np
     return np.where(hidden, 0.0, w)
 
 
+#: how far inside the photo's jaw contour (fraction of the jaw's width) a texel's projection must
+#: fall: beyond it the photo shows hair, ears or the background behind the cheek
+FACE_INSET = 0.04
+
+
+def inside_face(uv: np.ndarray, crop_points: np.ndarray) -> np.ndarray:
+    """(n,) bool: crop points ``uv`` (n, 2) inside the photo's face — the jaw contour's hull (68
+    landmarks ``crop_points`` (68, 2), crop px) and the band straight above its ends, drawn in by
+    :data:`FACE_INSET` of the jaw's width."""
+    import cv2
+
+    jaw = np.asarray(crop_points, np.float64)[:17]
+    width = float(np.linalg.norm(jaw[16] - jaw[0]))
+    top = float(np.min(np.asarray(crop_points)[:, 1])) - 2.0 * width
+    poly = np.concatenate([jaw, [[jaw[16, 0], top], [jaw[0, 0], top]]])
+    # the hull drawn at a quarter of the crop's resolution, its inside's distance to the edge
+    f = 0.25
+    lo = np.floor(np.minimum(poly.min(0), uv.min(0))) - 4.0
+    hi = np.ceil(np.maximum(poly.max(0), uv.max(0))) + 4.0
+    size = np.ceil((hi - lo) * f).astype(int) + 1
+    mask = np.zeros((size[1], size[0]), np.uint8)
+    cv2.fillConvexPoly(mask, np.round((cv2.convexHull(poly.astype(np.float32))[:, 0] - lo) * f * 16).astype(np.int32), 1,
+                       cv2.LINE_8, 4)
+    dist = cv2.distanceTransform(mask, cv2.DIST_L2, 3)
+    idx = np.clip(np.round((uv - lo) * f).astype(int), 0, size - 1)
+    return dist[idx[:, 1], idx[:, 0]] >= FACE_INSET * width * f
+
+
 def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera, photo_to_crop,
                         crop_points: np.ndarray, residual_field) -> tuple[np.ndarray, np.ndarray, dict]:
     """The backward map texel → crop at the grid points by projection, and its weight.
@@ -161,6 +191,12 @@ def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera
     # places already (spread, they pulled the chin back onto its vertex under the chin)
     residual[:17] = 0.0
     grid_map += residual_field(residual)
+    # a smooth hand-over to the warp: the z-buffer's cells and the grid's step would otherwise
+    # draw a jagged edge across the cheeks, seen from the side
+    import cv2
+
+    weight = np.where(inside_face(grid_map, crop_points), weight, 0.0)
+    weight = cv2.GaussianBlur(weight.reshape(ny, nx).astype(np.float32), (0, 0), WEIGHT_BLUR_CELLS).reshape(-1) * have
     info = {"scale": round(s, 4), "rms_mm": round(rms_mm, 2),
             "residual_px": round(float(np.median(np.linalg.norm(residual, axis=1))), 2)}
     return grid_map.reshape(ny, nx, 2).astype(np.float32), weight.reshape(ny, nx).astype(np.float32), info
