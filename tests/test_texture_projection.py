@@ -96,3 +96,18 @@ def test_seen_texels_take_the_photo_at_their_own_point_and_the_inner_landmarks_l
     iy, ix = np.unravel_index(np.argmax(d), d.shape)
     corner = plan.p_ref[48]
     assert np.linalg.norm(plan.grid[iy, ix] - corner) < 3 * plan.grid_step
+
+
+def test_landmarks_far_from_the_head_leave_the_warp_alone(plan):
+    """Triangulated landmarks that no head matches (a wrong calibration: all 68 on a line far off)
+    give no projection weight, not a huge z-buffer or an exception."""
+    from avatarbooth.nodes.landmark_detector.bench import station_calibration
+    from avatarbooth.nodes.texture_builder.control_points import augmented_control_points
+    from avatarbooth.nodes.texture_builder.projection import projection_grid_map
+
+    cam = station_calibration().c1
+    q3 = np.c_[np.linspace(-50, 50, 68), np.full(68, 1.6), np.full(68, 1.99)]   # 1 cm before the lens, 100 m wide
+    crop_points = np.c_[np.linspace(100, 400, 68), np.linspace(100, 500, 68)]
+    _, weight, _ = projection_grid_map(plan.surface, q3, cam, lambda x: np.asarray(x, np.float64), crop_points,
+                                       lambda r: plan.operator.apply(augmented_control_points(r)))
+    assert np.all(np.isfinite(weight)) and float(weight.max()) < 1e-6

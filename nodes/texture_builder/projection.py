@@ -181,10 +181,19 @@ def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera
     N = surface.normals.reshape(-1, 3)[have] @ R.T
     uv = photo_to_crop(camera.project(X))
     depth = camera.to_camera(X)[:, 2]
+    # a texel projected far from the photo's face (a registration gone wrong on bad landmarks)
+    # or behind the camera takes nothing: the z-buffer and the face test stay the face's size
+    cp = np.asarray(crop_points, np.float64)
+    span = float(np.max(np.ptp(cp, axis=0)))
+    near_face = (np.all(np.isfinite(uv), axis=1) & (depth > 0) & np.isfinite(s) & (s > 0)
+                 & np.all(uv >= cp.min(0) - span, axis=1) & np.all(uv <= cp.max(0) + span, axis=1))
     grid_map = np.zeros((ny * nx, 2))
     weight = np.zeros(ny * nx)
-    grid_map[have] = uv
-    weight[have] = projection_weight(X, N, camera.center, depth, uv)
+    grid_map[have] = np.where(near_face[:, None], uv, 0.0)
+    w = np.zeros(len(uv))
+    if near_face.any():
+        w[near_face] = projection_weight(X[near_face], N[near_face], camera.center, depth[near_face], uv[near_face])
+    weight[have] = w
     # the inner face's residuals are the subject's features against the mid head's (the brows'
     # height, the mouth's width): spread over the face, or the photo's brows would lie on the mid
     # head's brow ridge; the jaw's are the contour seen at the silhouette, which the projection
@@ -195,7 +204,11 @@ def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera
     # draw a jagged edge across the cheeks, seen from the side
     import cv2
 
-    weight = np.where(inside_face(grid_map, crop_points), weight, 0.0)
+    inside = np.zeros(ny * nx, bool)
+    cand = weight > 0
+    if cand.any():
+        inside[cand] = inside_face(grid_map[cand], crop_points)
+    weight = np.where(inside, weight, 0.0)
     weight = cv2.GaussianBlur(weight.reshape(ny, nx).astype(np.float32), (0, 0), WEIGHT_BLUR_CELLS).reshape(-1) * have
     info = {"scale": round(s, 4), "rms_mm": round(rms_mm, 2),
             "residual_px": round(float(np.median(np.linalg.norm(residual, axis=1))), 2)}
