@@ -111,3 +111,33 @@ def test_landmarks_far_from_the_head_leave_the_warp_alone(plan):
     _, weight, _ = projection_grid_map(plan.surface, q3, cam, lambda x: np.asarray(x, np.float64), crop_points,
                                        lambda r: plan.operator.apply(augmented_control_points(r)))
     assert np.all(np.isfinite(weight)) and float(weight.max()) < 1e-6
+
+
+def test_the_fitted_shape_moves_the_projections_head(plan, template_rig):
+    """With the face weights the projection's head has the subject's proportions: the mid weights
+    give the mid head's map exactly; a longer chin moves the chin's texels and leaves the eyes'."""
+    from avatarbooth.nodes.landmark_detector.bench import station_calibration
+    from avatarbooth.nodes.texture_builder.control_points import augmented_control_points
+    from avatarbooth.nodes.texture_builder.projection import projection_grid_map
+
+    surf = plan.surface
+    assert surf.deltas is not None and surf.deltas.shape[0] == len(template_rig.face_names)
+    cam = station_calibration().c1
+    centre = np.nanmean(surf.points.reshape(-1, 3), axis=0)
+    t = np.array([0.0, 1.65, 0.0]) - centre
+    q3 = surf.landmarks + t
+    offset = cam.project(q3).min(0) - 300.0
+    to_crop = lambda x: np.asarray(x, np.float64) - offset  # noqa: E731
+    crop_points = to_crop(cam.project(q3))
+    field = lambda r: plan.operator.apply(augmented_control_points(r))  # noqa: E731
+    mid, _, _ = projection_grid_map(surf, q3, cam, to_crop, crop_points, field)
+    same, _, _ = projection_grid_map(surf, q3, cam, to_crop, crop_points, field, np.full(len(template_rig.face_names), 0.5))
+    assert np.allclose(same, mid, atol=1e-4)
+    w = np.full(len(template_rig.face_names), 0.5)
+    w[list(template_rig.face_names).index("chin_height")] = 1.0
+    chin, _, _ = projection_grid_map(surf, q3, cam, to_crop, crop_points, field, w)
+    moved = np.linalg.norm(chin - mid, axis=-1)
+    def at(k):
+        g = np.linalg.norm(plan.grid - plan.p_ref[k], axis=-1)
+        return moved[np.unravel_index(np.argmin(g), g.shape)]
+    assert at(8) > 2.0 * at(37) and at(8) > 1.0   # crop px: the chin's texels move, the eye's less

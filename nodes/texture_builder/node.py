@@ -48,7 +48,7 @@ class TextureBuilder(Node):
         build_face_texture(crop, pts, self.rig, plan=self.plan)
 
     def _projection(self, lm) -> dict | None:
-        return _projection_inputs(lm, self.projection)
+        return _projection_inputs(lm, self.projection, self.rig)
 
     def process(self, inputs, ctx):
         from avatarbooth.messages import FaceTexture
@@ -72,10 +72,10 @@ class TextureBuilder(Node):
                             timings_ms={k: round(float(v), 3) for k, v in timings.items()})]
 
 
-def _projection_inputs(lm, enabled: bool) -> dict | None:
+def _projection_inputs(lm, enabled: bool, rig=None) -> dict | None:
     """The texture by projection's inputs from FaceLandmarks (projection.py): the best camera of
-    its calibration, the triangulated landmarks and the crop's photo px -> crop px map; None when
-    off or the message lacks them."""
+    its calibration, the triangulated landmarks, the crop's photo px -> crop px map and, with the
+    ``rig``, the face weights fitted to those landmarks; None when off or the message lacks them."""
     if not enabled or lm.calibration is None or len(lm.landmarks_3d) != 68:
         return None
     from avatarbooth.cameras import Calibration, CalibrationError
@@ -85,7 +85,18 @@ def _projection_inputs(lm, enabled: bool) -> dict | None:
     except CalibrationError:
         return None
     camera = cal.c1 if lm.best_camera == "c1" else cal.c2
-    return {"camera": camera, "landmarks_3d": np.asarray(lm.landmarks_3d, np.float64), "photo_to_crop": lm.photo_to_crop}
+    q = np.asarray(lm.landmarks_3d, np.float64)
+    weights = None
+    if rig is not None:
+        # the face's shape (§5.2's fit of the same landmarks, ≈ 8 ms; the face fitter makes the
+        # same one in parallel): the projection's head then has the subject's proportions
+        from avatarbooth.nodes.face_fitter.fit import fit_face_shape
+
+        try:
+            weights = fit_face_shape(q, rig, detector=lm.backend).weights
+        except ValueError:
+            weights = None   # landmarks no fit takes: the mid head's proportions
+    return {"camera": camera, "landmarks_3d": q, "photo_to_crop": lm.photo_to_crop, "weights": weights}
 
 
 def _drawn_face(p_ref: np.ndarray, size: int = 400) -> tuple[np.ndarray, np.ndarray]:

@@ -8,8 +8,9 @@ each landmark of the photo lands on its layout point, and between them the warp 
 rig's landmark vertices (the chin's landmark, for one, is detected 6 mm above and 2 cm in front of
 its vertex, which lies under the chin: error_model.py), so the rendered chin, mouth corners and
 lids came out where the warp put them, not where the photo has them. Here each texel of the
-layout is a point of the mid-identity head (:func:`layout_surface`, once per rig); per capture the
-head is placed on the triangulated landmarks by a similarity (the rig's landmark vertices plus
+layout is a point of the mid-identity head (:func:`layout_surface`, once per rig, with each face
+shape's displacement there), moved by the face weights fitted to the same landmarks; per
+capture the head is placed on the triangulated landmarks by a similarity (the rig's landmark vertices plus
 the detector's measured offsets against the landmarks, :func:`register_similarity`), every texel's
 point is projected into the best camera's crop, and the inner landmarks' remaining 2-D residuals
 (the subject's features against the mid head's) are spread by the same MLS operator as the warp
@@ -49,6 +50,8 @@ class LayoutSurface:
     points: np.ndarray
     normals: np.ndarray
     landmarks: np.ndarray
+    deltas: np.ndarray | None = None            # (k, ny, nx, 3) the face shapes' displacement per unit weight
+    landmark_deltas: np.ndarray | None = None   # (k, 68, 3)
 
 
 def layout_surface(rig, grid: np.ndarray, detector: str = "dlib") -> LayoutSurface | None:
@@ -81,7 +84,16 @@ def layout_surface(rig, grid: np.ndarray, detector: str = "dlib") -> LayoutSurfa
     points[off], normals[off] = np.nan, np.nan
     model = load_error_model(detector, rig)
     landmarks = verts[np.asarray(rig.landmark_vertices)] + (model.offset if model is not None else 0.0)
-    return LayoutSurface(points.astype(np.float64), normals.astype(np.float64), landmarks)
+    D = np.asarray(rig.face_deltas, np.float64)
+    deltas = []
+    for d in D:
+        dl, dh = d.min(0), d.max(0)
+        img, _ = rasterize_attributes(cam, verts, tris, (d - dl) / np.maximum(dh - dl, 1e-12))
+        deltas.append(np.stack([sample(img[..., k]) for k in range(3)], -1) * (dh - dl) + dl)
+    deltas = np.array(deltas)
+    deltas[:, off] = 0.0
+    return LayoutSurface(points.astype(np.float64), normals.astype(np.float64), landmarks, deltas,
+                         D[:, np.asarray(rig.landmark_vertices)])
 
 
 def register_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -154,7 +166,7 @@ def inside_face(uv: np.ndarray, crop_points: np.ndarray) -> np.ndarray:
 
 
 def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera, photo_to_crop,
-                        crop_points: np.ndarray, residual_field) -> tuple[np.ndarray, np.ndarray, dict]:
+                        crop_points: np.ndarray, residual_field, weights=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """The backward map texel → crop at the grid points by projection, and its weight.
 
     Args:
@@ -165,17 +177,23 @@ def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera
         crop_points: (68, 2) the landmarks in crop px.
         residual_field: (68, 2) residuals at the landmarks -> (ny·nx, 2) spread over the grid
             (the warp's MLS operator on the augmented control points).
+        weights: (k,) the face weights fitted to the landmarks (§5.2), or None: the mid head.
     Returns:
         (grid_map (ny, nx, 2) float32 crop px, weight (ny, nx) float32, info {scale, rms_mm,
         residual_px}).
     """
     ny, nx = surface.points.shape[:2]
     sel = REGISTRATION_LANDMARKS
-    s, R, t = register_similarity(surface.landmarks[sel], np.asarray(landmarks_3d, np.float64)[sel])
-    placed = s * surface.landmarks @ R.T + t
+    lms, pts = surface.landmarks, surface.points
+    if weights is not None and surface.deltas is not None:
+        dw = np.asarray(weights, np.float64) - 0.5
+        lms = lms + np.tensordot(dw, surface.landmark_deltas, 1)
+        pts = pts + np.tensordot(dw, surface.deltas, 1)
+    s, R, t = register_similarity(lms[sel], np.asarray(landmarks_3d, np.float64)[sel])
+    placed = s * lms @ R.T + t
     rms_mm = 1000.0 * float(np.sqrt(np.mean(np.sum((placed[sel] - landmarks_3d[sel]) ** 2, axis=1))))
     residual = np.asarray(crop_points, np.float64) - photo_to_crop(camera.project(placed))
-    P = surface.points.reshape(-1, 3)
+    P = pts.reshape(-1, 3)
     have = np.all(np.isfinite(P), axis=1)
     X = s * P[have] @ R.T + t
     N = surface.normals.reshape(-1, 3)[have] @ R.T
