@@ -25,13 +25,11 @@ MIN_R2 = 0.15
 SCALE = 8
 
 
-def layout_normals(rig, box) -> np.ndarray | None:
-    """(h/8, w/8, 3) float32 unit surface normals of the head skin seen in the face layout inside
-    ``box`` (x0, y0, x1, y1) (the mid identity, the rig's frame: +z toward the layout camera), NaN
-    where no head skin is; None for a rig without a layout camera."""
-    import cv2
-
-    from avatarbooth.render import rasterize_attributes, vertex_normals
+def layout_head(rig):
+    """(the rig's layout camera, the mid identity's vertices (V, 3) rig frame, the head's triangles
+    (T, 3), their vertex normals (V, 3)): the head as the face layout shows it; None for a rig
+    without a layout camera or head."""
+    from avatarbooth.render import vertex_normals
     from avatarbooth.rig.face_holes import layout_camera
 
     cam = layout_camera(rig)
@@ -39,7 +37,21 @@ def layout_normals(rig, box) -> np.ndarray | None:
         return None
     verts = np.asarray(rig.face_mesh(np.full(len(rig.face_names), 0.5)), np.float64)
     tris = np.asarray(rig.parts["head"].triangles)
-    n = vertex_normals(verts, tris)
+    return cam, verts, tris, vertex_normals(verts, tris)
+
+
+def layout_normals(rig, box) -> np.ndarray | None:
+    """(h/8, w/8, 3) float32 unit surface normals of the head skin seen in the face layout inside
+    ``box`` (x0, y0, x1, y1) (the mid identity, the rig's frame: +z toward the layout camera), NaN
+    where no head skin is; None for a rig without a layout camera."""
+    import cv2
+
+    from avatarbooth.render import rasterize_attributes
+
+    head = layout_head(rig)
+    if head is None:
+        return None
+    cam, verts, tris, n = head
     attr, depth = rasterize_attributes(cam, verts, tris, (n + 1.0) / 2.0)
     x0, y0, x1, y1 = box
     nrm = attr[y0:y1, x0:x1] * 2.0 - 1.0

@@ -61,17 +61,17 @@ def layout_surface(rig, grid: np.ndarray, detector: str = "dlib") -> LayoutSurfa
     import cv2
 
     from avatarbooth.nodes.landmark_detector.error_model import load_error_model
-    from avatarbooth.render import rasterize_attributes, vertex_normals
-    from avatarbooth.rig.face_holes import layout_camera
+    from avatarbooth.render import rasterize_attributes
 
-    cam = layout_camera(rig)
-    if cam is None or "head" not in getattr(rig, "parts", {}):
+    from .delight import layout_head
+
+    head = layout_head(rig)
+    if head is None:
         return None
-    verts = np.asarray(rig.face_mesh(np.full(len(rig.face_names), 0.5)), np.float64)
-    tris = np.asarray(rig.parts["head"].triangles)
+    cam, verts, tris, vnormals = head
     lo, hi = verts.min(0), verts.max(0)
     pos, depth = rasterize_attributes(cam, verts, tris, (verts - lo) / (hi - lo))
-    nrm, _ = rasterize_attributes(cam, verts, tris, (vertex_normals(verts, tris) + 1.0) / 2.0)
+    nrm, _ = rasterize_attributes(cam, verts, tris, (vnormals + 1.0) / 2.0)
     seen = (depth < 0.999 * float(depth.max())).astype(np.float32)
     gx, gy = (np.ascontiguousarray(grid[..., k], dtype=np.float32) for k in (0, 1))
     sample = lambda img: cv2.remap(np.ascontiguousarray(img, np.float32), gx, gy, cv2.INTER_LINEAR,  # noqa: E731
@@ -182,6 +182,8 @@ def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera
         (grid_map (ny, nx, 2) float32 crop px, weight (ny, nx) float32, info {scale, rms_mm,
         residual_px}).
     """
+    import cv2
+
     ny, nx = surface.points.shape[:2]
     sel = REGISTRATION_LANDMARKS
     lms, pts = surface.landmarks, surface.points
@@ -220,8 +222,6 @@ def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera
     grid_map += residual_field(residual)
     # a smooth hand-over to the warp: the z-buffer's cells and the grid's step would otherwise
     # draw a jagged edge across the cheeks, seen from the side
-    import cv2
-
     inside = np.zeros(ny * nx, bool)
     cand = weight > 0
     if cand.any():
