@@ -63,8 +63,7 @@ def test_seen_texels_take_the_photo_at_their_own_point_and_the_inner_landmarks_l
     offset = cam.project(q3).min(0) - 300.0          # a crop round the face
     to_crop = lambda x: np.asarray(x, np.float64) - offset  # noqa: E731
     crop_points = to_crop(cam.project(q3))
-    grid_map, weight, info = projection_grid_map(surf, q3, cam, to_crop, crop_points,
-                                                 lambda r: plan.operator.apply(augmented_control_points(r)))
+    grid_map, weight, info = projection_grid_map(surf, q3, cam, to_crop, crop_points)
     assert info["rms_mm"] < 0.01 and info["residual_px"] < 0.01 and info["scale"] == pytest.approx(1.0, abs=1e-6)
     seen = (weight > 0.999) & (plan.mask_grid > 0.5)
     assert seen.sum() > 0.35 * (plan.mask_grid > 0.5).sum()
@@ -75,8 +74,7 @@ def test_seen_texels_take_the_photo_at_their_own_point_and_the_inner_landmarks_l
     narrow = crop_points.copy()
     c = narrow[:17].mean(0)
     narrow[:17] = c + 0.8 * (narrow[:17] - c)
-    gm_narrow, w_narrow, _ = projection_grid_map(surf, q3, cam, to_crop, narrow,
-                                                 lambda r: plan.operator.apply(augmented_control_points(r)))
+    gm_narrow, w_narrow, _ = projection_grid_map(surf, q3, cam, to_crop, narrow)
     hull = cv2.convexHull(np.concatenate([narrow[:17], [[narrow[16, 0], -1e4], [narrow[0, 0], -1e4]]]).astype(np.float32))
     taken = gm_narrow[w_narrow > 0.5]
     assert len(taken) > 0.2 * (plan.mask_grid > 0.5).sum() and (w_narrow < weight - 0.5).sum() > 50
@@ -87,29 +85,28 @@ def test_seen_texels_take_the_photo_at_their_own_point_and_the_inner_landmarks_l
     # the landmark warp alone puts much of the face elsewhere (px)
     mls, _ = warp_map(plan, augmented_control_points(crop_points))
     assert np.percentile(np.linalg.norm(mls[seen] - want, axis=1), 90) > 3.0
-    # the residuals are spread: shift the photo's inner landmarks, their texels follow
-    moved = crop_points.copy()
-    moved[48] += [6.0, 0.0]
-    gm2, _, _ = projection_grid_map(surf, q3, cam, to_crop, moved,
-                                    lambda r: plan.operator.apply(augmented_control_points(r)))
+    # the fit's landmark offsets move the head as the exporter's spread moves the avatar: a
+    # mouth corner 6 mm farther out moves the texels about its layout point, not the eyes'
+    off = np.zeros((68, 2))
+    off[48] = [-0.006, 0.0]
+    gm2, _, _ = projection_grid_map(surf, q3, cam, to_crop, crop_points, landmark_offsets=off)
     d = np.linalg.norm(gm2 - grid_map, axis=-1)
     iy, ix = np.unravel_index(np.argmax(d), d.shape)
-    corner = plan.p_ref[48]
-    assert np.linalg.norm(plan.grid[iy, ix] - corner) < 3 * plan.grid_step
+    assert np.linalg.norm(plan.grid[iy, ix] - plan.p_ref[48]) < 4 * plan.grid_step and d.max() > 3.0
+    near_eye = np.linalg.norm(plan.grid - plan.p_ref[36:48].mean(0), axis=-1) < 2 * plan.grid_step
+    assert d[near_eye & seen].max() < 0.1 * d.max()
 
 
 def test_landmarks_far_from_the_head_leave_the_warp_alone(plan):
     """Triangulated landmarks that no head matches (a wrong calibration: all 68 on a line far off)
     give no projection weight, not a huge z-buffer or an exception."""
     from avatarbooth.nodes.landmark_detector.bench import station_calibration
-    from avatarbooth.nodes.texture_builder.control_points import augmented_control_points
     from avatarbooth.nodes.texture_builder.projection import projection_grid_map
 
     cam = station_calibration().c1
     q3 = np.c_[np.linspace(-50, 50, 68), np.full(68, 1.6), np.full(68, 1.99)]   # 1 cm before the lens, 100 m wide
     crop_points = np.c_[np.linspace(100, 400, 68), np.linspace(100, 500, 68)]
-    _, weight, _ = projection_grid_map(plan.surface, q3, cam, lambda x: np.asarray(x, np.float64), crop_points,
-                                       lambda r: plan.operator.apply(augmented_control_points(r)))
+    _, weight, _ = projection_grid_map(plan.surface, q3, cam, lambda x: np.asarray(x, np.float64), crop_points)
     assert np.all(np.isfinite(weight)) and float(weight.max()) < 1e-6
 
 
@@ -117,7 +114,6 @@ def test_the_fitted_shape_moves_the_projections_head(plan, template_rig):
     """With the face weights the projection's head has the subject's proportions: the mid weights
     give the mid head's map exactly; a longer chin moves the chin's texels and leaves the eyes'."""
     from avatarbooth.nodes.landmark_detector.bench import station_calibration
-    from avatarbooth.nodes.texture_builder.control_points import augmented_control_points
     from avatarbooth.nodes.texture_builder.projection import projection_grid_map
 
     surf = plan.surface
@@ -129,13 +125,12 @@ def test_the_fitted_shape_moves_the_projections_head(plan, template_rig):
     offset = cam.project(q3).min(0) - 300.0
     to_crop = lambda x: np.asarray(x, np.float64) - offset  # noqa: E731
     crop_points = to_crop(cam.project(q3))
-    field = lambda r: plan.operator.apply(augmented_control_points(r))  # noqa: E731
-    mid, _, _ = projection_grid_map(surf, q3, cam, to_crop, crop_points, field)
-    same, _, _ = projection_grid_map(surf, q3, cam, to_crop, crop_points, field, np.full(len(template_rig.face_names), 0.5))
+    mid, _, _ = projection_grid_map(surf, q3, cam, to_crop, crop_points)
+    same, _, _ = projection_grid_map(surf, q3, cam, to_crop, crop_points, np.full(len(template_rig.face_names), 0.5))
     assert np.allclose(same, mid, atol=1e-4)
     w = np.full(len(template_rig.face_names), 0.5)
     w[list(template_rig.face_names).index("chin_height")] = 1.0
-    chin, _, _ = projection_grid_map(surf, q3, cam, to_crop, crop_points, field, w)
+    chin, _, _ = projection_grid_map(surf, q3, cam, to_crop, crop_points, w)
     moved = np.linalg.norm(chin - mid, axis=-1)
     def at(k):
         g = np.linalg.norm(plan.grid - plan.p_ref[k], axis=-1)

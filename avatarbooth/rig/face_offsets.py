@@ -46,17 +46,28 @@ class _SpreadPlan:
         Pm = np.c_[np.ones(n), self.centres]
         self.system_inv = np.linalg.inv(np.block([[K, Pm], [Pm.T, np.zeros((4, 4))]]))
         self.idx = np.nonzero(near_head & (dist < reach_m + 0.03))[0]
-        X = M[self.idx]
-        fade = np.clip((X[:, 1] - (chin_y - 0.05)) / 0.03, 0.0, 1.0)
-        fade = fade * np.clip((reach_m + 0.03 - dist[self.idx]) / 0.03, 0.0, 1.0)
+        self.chin_y, self.reach_m, self._landmark_tree = chin_y, reach_m, cKDTree(P)
         # the fade folded into the evaluation matrix: offsets = E @ coefficients
-        self.evaluation = (np.c_[_tps_kernel(cdist(X, self.centres, "sqeuclidean")), np.ones(len(X)), X]
-                           * fade[:, None]).astype(np.float32)
+        self.evaluation = self.faded_evaluation(M[self.idx], dist[self.idx]).astype(np.float32)
         self.n_vertices = len(M)
         self.eyes = {side: rig.eye_vertices[side] for side in ("left", "right")}
         self.eye_centres = {side: M[v].mean(0) for side, v in self.eyes.items()}
         self.pin_eyes = pin_eyes
         self.n_landmarks = len(P)
+
+
+    def faded_evaluation(self, X: np.ndarray, dist: np.ndarray | None = None) -> np.ndarray:
+        """(n, centres + 4): the spline's basis at points ``X`` (n, 3) rig frame, metres, faded
+        out down the neck and beyond the landmarks' reach (``dist`` (n,): to the nearest
+        landmark vertex, computed when None)."""
+        from scipy.spatial.distance import cdist
+
+        X = np.asarray(X, np.float64)
+        if dist is None:
+            dist, _ = self._landmark_tree.query(X)
+        fade = np.clip((X[:, 1] - (self.chin_y - 0.05)) / 0.03, 0.0, 1.0)
+        fade = fade * np.clip((self.reach_m + 0.03 - dist) / 0.03, 0.0, 1.0)
+        return np.c_[_tps_kernel(cdist(X, self.centres, "sqeuclidean")), np.ones(len(X)), X] * fade[:, None]
 
 
 def _plan(rig, reach_m: float, pin_eyes: bool) -> _SpreadPlan:
@@ -68,6 +79,30 @@ def _plan(rig, reach_m: float, pin_eyes: bool) -> _SpreadPlan:
     if key not in per_rig:
         per_rig[key] = _SpreadPlan(rig, reach_m, pin_eyes)
     return per_rig[key]
+
+
+def landmark_offset_conditioning(pin_eyes: bool) -> np.ndarray:
+    """(68, 68): the offsets the spline takes from the measured ones, r' = A r. The closed
+    mouth's inner lips coincide in pairs, and its inner corners sit on the outer ones: they move
+    together, or the lips fold over; ``pin_eyes``: the eyes' landmarks 36–47 stay put."""
+    A = np.eye(68)
+    for a, b in ((61, 67), (62, 66), (63, 65)):
+        A[a] = A[b] = 0.0
+        A[a, a] = A[a, b] = A[b, a] = A[b, b] = 0.5
+    A[60], A[64] = A[48], A[54]
+    if pin_eyes:
+        A[36:48] = 0.0
+    return A
+
+
+def landmark_offset_operator(rig, points: np.ndarray, reach_m: float = 0.045, pin_eyes: bool = True) -> np.ndarray:
+    """(n, 68): the linear map from the 68 frontal landmark offsets (68, 2) to the offsets
+    :func:`spread_landmark_offsets` gives at any ``points`` (n, 3) of the mid head, rig frame,
+    metres (the same spline and fade; x and y alike, z = 0): ``operator @ offsets`` (n, 2). Built
+    once per rig for a fixed set of points (the texture layout's grid), it costs a product a
+    capture. The eyeballs' own rule (rigid, or pinned) is not applied: ``points`` are skin."""
+    plan = _plan(rig, reach_m, pin_eyes)
+    return plan.faded_evaluation(points) @ plan.system_inv[:, : plan.n_landmarks] @ landmark_offset_conditioning(pin_eyes)
 
 
 def spread_landmark_offsets(rig, offsets_xy: np.ndarray, reach_m: float = 0.045, pin_eyes: bool = False):
@@ -84,14 +119,7 @@ def spread_landmark_offsets(rig, offsets_xy: np.ndarray, reach_m: float = 0.045,
     from scipy.spatial.distance import cdist
 
     plan = _plan(rig, reach_m, pin_eyes)
-    r = np.array(offsets_xy, np.float64).reshape(68, 2)
-    # the closed mouth's inner lips coincide in pairs, and its inner corners sit on the outer
-    # ones: they move together, or the lips fold over
-    for a, b in ((61, 67), (62, 66), (63, 65)):
-        r[a] = r[b] = 0.5 * (r[a] + r[b])
-    r[60], r[64] = r[48], r[54]
-    if pin_eyes:
-        r[36:48] = 0.0
+    r = landmark_offset_conditioning(pin_eyes) @ np.asarray(offsets_xy, np.float64).reshape(68, 2)
     rhs = np.zeros((len(plan.centres) + 4, 3))
     rhs[: plan.n_landmarks, :2] = r
     coef = plan.system_inv @ rhs

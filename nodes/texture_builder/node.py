@@ -83,7 +83,7 @@ def _projection_inputs(lm, enabled: bool, rig=None) -> dict | None:
         return None
     camera = cal.c1 if lm.best_camera == "c1" else cal.c2
     q = np.asarray(lm.landmarks_3d, np.float64)
-    weights = None
+    weights = offsets = None
     if rig is not None:
         # the face's shape (§5.2's fit of the same landmarks, 8–14 ms with its robust rounds; the
         # face fitter makes the same one in parallel): the projection's head then has the
@@ -92,10 +92,12 @@ def _projection_inputs(lm, enabled: bool, rig=None) -> dict | None:
         from avatarbooth.nodes.face_fitter.fit import fit_face_shape
 
         try:
-            weights = fit_face_shape(q, rig, detector=lm.backend).weights
+            fit = fit_face_shape(q, rig, detector=lm.backend)
+            weights, offsets = fit.weights, fit.landmark_offsets
         except ValueError:
-            weights = None   # landmarks no fit takes: the mid head's proportions
-    return {"camera": camera, "landmarks_3d": q, "photo_to_crop": lm.photo_to_crop, "weights": weights}
+            pass   # landmarks no fit takes: the mid head's proportions
+    return {"camera": camera, "landmarks_3d": q, "photo_to_crop": lm.photo_to_crop, "weights": weights,
+            "landmark_offsets": offsets}
 
 
 def _drawn_face(p_ref: np.ndarray, size: int = 400) -> tuple[np.ndarray, np.ndarray]:

@@ -9,15 +9,14 @@ rig's landmark vertices (the chin's landmark, for one, is detected 6 mm above an
 its vertex, which lies under the chin: error_model.py), so the rendered chin, mouth corners and
 lids came out where the warp put them, not where the photo has them. Here each texel of the
 layout is a point of the mid-identity head (:func:`layout_surface`, once per rig, with each face
-shape's displacement there), moved by the face weights fitted to the same landmarks; per
-capture the head is placed on the triangulated landmarks by a similarity (the rig's landmark vertices plus
-the detector's measured offsets against the landmarks, :func:`register_similarity`), every texel's
-point is projected into the best camera's crop, and the inner landmarks' remaining 2-D residuals
-(the subject's features against the mid head's) are spread by the same MLS operator as the warp
-(:func:`projection_grid_map`), so the texel of each inner landmark's detection point still lands
-on the photo's landmark; the jaw's contour is left to the projection. Texels the camera sees at a
-grazing angle or not at all (under the nose, the jaw's sides) keep the landmark warp
-(:func:`projection_weight`).
+shape's displacement there and the linear map from the fit's frontal landmark offsets to the
+texel's offset), moved by the face weights and offsets fitted to the same landmarks (§5.2's fit,
+the exporter's spread of the offsets: the avatar's own head); per capture that head is placed on
+the triangulated landmarks by a similarity (the rig's landmark vertices plus the detector's
+measured offsets against the landmarks, :func:`register_similarity`) and every texel's point is
+projected into the best camera's crop (:func:`projection_grid_map`). Texels the camera sees at a
+grazing angle or not at all (under the nose, the jaw's sides), or that fall beyond the photo's
+jaw contour, keep the landmark warp (:func:`projection_weight`, :func:`inside_face`).
 """
 from __future__ import annotations
 
@@ -52,6 +51,8 @@ class LayoutSurface:
     landmarks: np.ndarray
     deltas: np.ndarray | None = None            # (k, ny, nx, 3) the face shapes' displacement per unit weight
     landmark_deltas: np.ndarray | None = None   # (k, 68, 3)
+    offsets: np.ndarray | None = None           # (ny·nx, 68) frontal landmark offsets -> the grid's (the exporter's spread)
+    landmark_offsets: np.ndarray | None = None  # (68, 68) the same at the detector's landmarks
 
 
 def layout_surface(rig, grid: np.ndarray, detector: str = "dlib") -> LayoutSurface | None:
@@ -92,8 +93,17 @@ def layout_surface(rig, grid: np.ndarray, detector: str = "dlib") -> LayoutSurfa
         deltas.append(np.stack([sample(img[..., k]) for k in range(3)], -1) * (dh - dl) + dl)
     deltas = np.array(deltas)
     deltas[:, off] = 0.0
+    # the face fit's frontal landmark offsets spread over the head as the exporter spreads them
+    # (the eyes kept), so the projection's head is the avatar's
+    from avatarbooth.rig.face_offsets import landmark_offset_operator
+
+    flat = points.reshape(-1, 3)
+    have = np.all(np.isfinite(flat), axis=1)
+    offsets = np.zeros((len(flat), 68))
+    offsets[have] = landmark_offset_operator(rig, flat[have], pin_eyes=True)
     return LayoutSurface(points.astype(np.float64), normals.astype(np.float64), landmarks, deltas,
-                         D[:, np.asarray(rig.landmark_vertices)])
+                         D[:, np.asarray(rig.landmark_vertices)], offsets,
+                         landmark_offset_operator(rig, landmarks, pin_eyes=True))
 
 
 def register_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -166,7 +176,8 @@ def inside_face(uv: np.ndarray, crop_points: np.ndarray) -> np.ndarray:
 
 
 def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera, photo_to_crop,
-                        crop_points: np.ndarray, residual_field, weights=None) -> tuple[np.ndarray, np.ndarray, dict]:
+                        crop_points: np.ndarray, weights=None,
+                        landmark_offsets=None) -> tuple[np.ndarray, np.ndarray, dict]:
     """The backward map texel → crop at the grid points by projection, and its weight.
 
     Args:
@@ -175,12 +186,12 @@ def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera
         camera: the best camera (:class:`avatarbooth.cameras.Camera`).
         photo_to_crop: (n, 2) photo px -> (n, 2) crop px (the crop's offset and scale).
         crop_points: (68, 2) the landmarks in crop px.
-        residual_field: (68, 2) residuals at the landmarks -> (ny·nx, 2) spread over the grid
-            (the warp's MLS operator on the augmented control points).
         weights: (k,) the face weights fitted to the landmarks (§5.2), or None: the mid head.
+        landmark_offsets: (68, 2) metres, the same fit's frontal landmark offsets
+            (FaceShape.landmark_offsets), spread over the head as the exporter does; or None.
     Returns:
         (grid_map (ny, nx, 2) float32 crop px, weight (ny, nx) float32, info {scale, rms_mm,
-        residual_px}).
+        residual_px: the median distance between the photo's landmarks and the placed head's}).
     """
     import cv2
 
@@ -191,6 +202,10 @@ def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera
         dw = np.asarray(weights, np.float64) - 0.5
         lms = lms + np.tensordot(dw, surface.landmark_deltas, 1)
         pts = pts + np.tensordot(dw, surface.deltas, 1)
+    if landmark_offsets is not None and surface.offsets is not None:
+        r = np.asarray(landmark_offsets, np.float64).reshape(68, 2)
+        lms = lms + np.c_[surface.landmark_offsets @ r, np.zeros(68)]
+        pts = pts + np.c_[surface.offsets @ r, np.zeros(len(surface.offsets))].reshape(pts.shape)
     s, R, t = register_similarity(lms[sel], np.asarray(landmarks_3d, np.float64)[sel])
     placed = s * lms @ R.T + t
     rms_mm = 1000.0 * float(np.sqrt(np.mean(np.sum((placed[sel] - landmarks_3d[sel]) ** 2, axis=1))))
@@ -214,12 +229,6 @@ def projection_grid_map(surface: LayoutSurface, landmarks_3d: np.ndarray, camera
     if near_face.any():
         w[near_face] = projection_weight(X[near_face], N[near_face], camera.center, depth[near_face], uv[near_face])
     weight[have] = w
-    # the inner face's residuals are the subject's features against the mid head's (the brows'
-    # height, the mouth's width): spread over the face, or the photo's brows would lie on the mid
-    # head's brow ridge; the jaw's are the contour seen at the silhouette, which the projection
-    # places already (spread, they pulled the chin back onto its vertex under the chin)
-    residual[:17] = 0.0
-    grid_map += residual_field(residual)
     # a smooth hand-over to the warp: the z-buffer's cells and the grid's step would otherwise
     # draw a jagged edge across the cheeks, seen from the side
     inside = np.zeros(ny * nx, bool)

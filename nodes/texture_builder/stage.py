@@ -64,9 +64,10 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     ``skin_blend`` in [0, 1], how far I_ref's skin outside the mask moves to the subject's tone
     (0 = the paper's Eq. 1); ``prefilter`` halves the crop (``cv2.pyrDown``) while it has ≥ 2
     crop px per texture px, so the bilinear remap does not alias. Raises :class:`TextureError` on
-    bad input. ``projection`` ({"camera", "landmarks_3d", "photo_to_crop"[, "weights"]}: the best
-    camera, the triangulated landmarks (68, 3), the photo px -> crop px map of the crop and the
-    fitted face weights (15,), None for the mid head): the texels the
+    bad input. ``projection`` ({"camera", "landmarks_3d", "photo_to_crop"[, "weights",
+    "landmark_offsets"]}: the best camera, the triangulated landmarks (68, 3), the photo px ->
+    crop px map of the crop, the fitted face weights (15,) and frontal landmark offsets (68, 2)
+    metres, None for the mid head): the texels the
     camera sees take the photo by projection onto the registered head (:mod:`.projection`), the
     rest keep the MLS warp; None (or ``exact``) is the warp alone.
     """
@@ -91,14 +92,13 @@ def build_face_texture(crop: np.ndarray, crop_points: np.ndarray, rig, *, kind: 
     check_fold_over(grid_map, plan.mask_grid)   # the landmarks' own warp: crossed landmarks fail here
     projected = None
     if projection is not None and plan.surface is not None and not exact:
-        from .control_points import augmented_control_points
         from .projection import projection_grid_map
 
         to_crop, shrink = projection["photo_to_crop"], 2.0 ** levels
         pg, pw, projected = projection_grid_map(
             plan.surface, np.asarray(projection["landmarks_3d"], np.float64), projection["camera"],
-            lambda x: np.asarray(to_crop(x), np.float64) / shrink, q[:68],
-            lambda r: plan.operator.apply(augmented_control_points(r)), projection.get("weights"))
+            lambda x: np.asarray(to_crop(x), np.float64) / shrink, q[:68], projection.get("weights"),
+            projection.get("landmark_offsets"))
         grid_map = (pw[..., None] * pg + (1.0 - pw[..., None]) * grid_map).astype(np.float32)
         fmap = upsample_grid_box(grid_map, plan.grid_range, plan.box, step)
         projected["weight_mean"] = round(float((pw * plan.mask_grid).sum() / max(float(plan.mask_grid.sum()), 1e-9)), 3)
