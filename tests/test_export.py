@@ -208,7 +208,7 @@ def test_skin_morph_names_and_textures(exported):
 def test_bind_pose_skinning_reproduces_baked_mesh(exported):
     rig, out, res, w, v = exported
 
-    baked, _ = bake_avatar(rig, w, v, 1.68, get_template(rig))   # the exported mesh: lips shut, unfolded
+    baked, _, _ = bake_avatar(rig, w, v, 1.68, get_template(rig))   # the exported mesh: lips shut, unfolded
     g, blob = _load(res.files["glb"])
     world = _world(g)
     tpl = get_template(rig)
@@ -223,11 +223,42 @@ def test_bind_pose_skinning_reproduces_baked_mesh(exported):
     assert np.abs(J - rig.joint_positions(baked.vertices)).max() < 1e-5
 
 
+def test_face_texels_follow_the_geometry_moved_after_the_texture(exported):
+    """The closed lips' seam and the unfolding move vertices the face texture was made for in
+    their unmoved place: in the file each such vertex of the face material takes the texel of
+    its new place in the face layout; every other vertex keeps the rig's."""
+    rig, out, res, w, v = exported
+    tpl = get_template(rig)
+    baked, _, moved = bake_avatar(rig, w, v, 1.68, tpl)
+    assert (np.abs(moved).max(1) > 1e-6).sum() > 20        # the lips' seam at least
+    g, blob = _load(res.files["glb"])
+    group = next(gr for gr in tpl.groups if any(p.material == "face" for p in gr.primitives))
+    mesh = _mesh(g, group.name)
+    S = rig.face_texture_size
+    M = np.asarray(rig.face_mesh(np.full(len(rig.face_names), 0.5)), np.float64)
+    cam = tpl.layout_camera
+    for p, prim in zip(group.primitives, mesh.primitives):
+        if p.material != "face":
+            continue
+        uv = _acc(g, blob, prim.attributes.TEXCOORD_0)
+        rig_uv = np.frombuffer(p.uv, np.float32).reshape(-1, 2).astype(np.float64)
+        d = moved[p.vidx]
+        still = np.abs(d).max(1) <= 1e-7
+        assert still.any() and np.abs(uv[still] - rig_uv[still]).max() < 1e-7
+        # where the rig's texel is the layout's view of the vertex, the new one is its new place's
+        on_layout = np.linalg.norm(rig_uv * S - 0.5 - cam.project(M[p.vidx]), axis=1) < 0.01
+        sel = ~still & on_layout & (np.linalg.norm(d, axis=1) > 2e-4)
+        assert sel.sum() > 10
+        want = cam.project(M[p.vidx][sel] + d[sel])
+        assert np.abs(uv[sel] * S - 0.5 - want).max() < 0.05
+        assert np.percentile(np.linalg.norm((uv[sel] - rig_uv[sel]) * S, axis=1), 90) > 0.5
+
+
 def test_posed_skinning_matches_rig_lbs(exported):
     """A posed arm skinned from the file equals the rig's own linear blend skinning."""
     rig, out, res, w, v = exported
 
-    baked, _ = bake_avatar(rig, w, v, 1.68, get_template(rig))   # the exported mesh: lips shut, unfolded
+    baked, _, _ = bake_avatar(rig, w, v, 1.68, get_template(rig))   # the exported mesh: lips shut, unfolded
     g, blob = _load(res.files["glb"])
     names = list(rig.joint_names)
     rot = np.tile(np.eye(3), (31, 1, 1))

@@ -244,6 +244,13 @@ class ExportTemplate:
             hole_tris = np.asarray(rig.parts["body"].triangles, np.int64)[hole_t]
             hole_uv = ((np.asarray(hole_px, np.float64) + 0.5) / rig.face_texture_size).astype(np.float32)
         self.face_hole_triangles = int(len(hole_t))
+        # where each vertex lies in the face layout (the layout camera on the mid identity), for
+        # the texture coordinates of geometry moved after the texture was made (texel_shift)
+        from avatarbooth.rig.face_holes import layout_camera
+
+        self.layout_camera = layout_camera(rig)
+        self.layout_points = (np.asarray(rig.face_mesh(np.full(nf, 0.5)), np.float64)
+                              if self.layout_camera is not None else None)
         # the face-offset spreading's per-rig matrices, built now rather than on the first export
         from avatarbooth.rig.face_offsets import spread_landmark_offsets
 
@@ -362,13 +369,33 @@ class ExportTemplate:
         n[bad] = (0.0, 1.0, 0.0)
         return n.astype(np.float32)
 
+    def texel_shift(self, moved: np.ndarray) -> np.ndarray | None:
+        """(V, 2) texture-coordinate offsets (glTF UV units) for vertices moved by ``moved`` (V, 3)
+        metres after the face texture was made for their unmoved place (the closed lips' seam and
+        the unfolding of folded face shapes: the texture builder's head has neither): each such
+        vertex takes the texel its new place has in the face layout, as the layout camera sees the
+        head, so it shows what the photo shows there rather than carrying its old texel along
+        (a mouth damped 5 mm lower otherwise wore the photo's lips 5 mm low: a pouty mouth).
+        None when nothing moved or the rig has no layout camera."""
+        d = np.asarray(moved, np.float64)
+        rows = np.flatnonzero(np.abs(d).max(1) > 1e-7)
+        if self.layout_camera is None or not len(rows):
+            return None
+        at = self.layout_points[rows]
+        cam = self.layout_camera
+        out = np.zeros((len(d), 2), np.float32)
+        out[rows] = (cam.project(at + d[rows]) - cam.project(at)) / float(self.rig.face_texture_size)
+        return out
+
     def build(self, baked, face_image: bytes, face_mime: str, *, helmet: bool, asset_extras: dict,
               vrm_ext: dict | None = None, vrm_builder=None,
               thumbnail: bytes | None = None, body_image: tuple[bytes, str] | None = None,
-              proxies: list | None = None, normals: np.ndarray | None = None) -> tuple[dict, dict, bytes, bytes]:
+              proxies: list | None = None, normals: np.ndarray | None = None,
+              uv_shift: np.ndarray | None = None) -> tuple[dict, dict, bytes, bytes]:
         """(glb document, vrm document, glb BIN chunk, vrm BIN chunk) for one baked identity;
         `body_image` (bytes, mime) replaces the template's body texture (e.g. toned to the
-        subject's skin).
+        subject's skin); `uv_shift` (V, 2) is added to the face material's texture coordinates
+        (:meth:`texel_shift`).
 
         `vrm_builder(morph_nodes, first_person)` returns the VRMC_vrm object; `thumbnail` (JPEG
         bytes) becomes the .vrm's meta.thumbnailImage (an image only the .vrm carries).
@@ -416,7 +443,10 @@ class ExportTemplate:
                                             len(pos), "VEC3"))
                 attrs["NORMAL"] = len(accessors) - 1
                 if p.uv is not None:
-                    accessors.append(G.accessor(buf.add(p.uv, G.ARRAY_BUFFER), G.FLOAT, len(pos), "VEC2"))
+                    uv = p.uv
+                    if uv_shift is not None and p.material == "face":
+                        uv = (np.frombuffer(p.uv, np.float32).reshape(-1, 2) + uv_shift[p.vidx]).astype(np.float32).tobytes()
+                    accessors.append(G.accessor(buf.add(uv, G.ARRAY_BUFFER), G.FLOAT, len(pos), "VEC2"))
                     attrs["TEXCOORD_0"] = len(accessors) - 1
                 accessors.append(G.accessor(buf.add(p.joints, G.ARRAY_BUFFER), G.UBYTE, len(pos), "VEC4"))
                 attrs["JOINTS_0"] = len(accessors) - 1

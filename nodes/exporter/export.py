@@ -152,7 +152,8 @@ def bake_avatar(rig, face_weights, body_weights, height_m: float, tpl, landmark_
     """The avatar's bind-pose mesh as exported: the identity baked (paper §4.2, §4.4, §5.3.1),
     the face fit's landmark offsets spread over the face, the closed lips' slit shut
     (avatarbooth.rig.lip_seam) and the face shapes unfolded where they fold (:func:`unfold_face`).
-    Returns (BakedIdentity with those vertices, the Unfolded record)."""
+    Returns (BakedIdentity with those vertices, the Unfolded record, (V, 3) metres: how far the
+    last two moved each vertex — the texture builder's head is the mesh before them)."""
     from avatarbooth.gltf.identity import bake_identity
     from avatarbooth.rig.lip_seam import close_lip_seam, lip_seam
 
@@ -165,9 +166,11 @@ def bake_avatar(rig, face_weights, body_weights, height_m: float, tpl, landmark_
         # metric offsets on the metric head (the bake keeps the head's size)
         off, _ = spread_landmark_offsets(rig, np.asarray(landmark_offsets, np.float64), pin_eyes=True)
         baked.vertices = (np.asarray(baked.vertices, np.float64) + off).astype(np.asarray(baked.vertices).dtype)
+    before = np.array(baked.vertices, np.float64)
     # the closed mouth's slit between the lips shut (the teeth showed through it as white dashes)
     baked.vertices = close_lip_seam(baked.vertices, np.asarray(baked.vertices)[rig.landmark_vertices], lip_seam(rig))
-    return baked, unfold_face(rig, baked, off, capture_id, tpl.basis)
+    unfolded = unfold_face(rig, baked, off, capture_id, tpl.basis)
+    return baked, unfolded, np.asarray(baked.vertices, np.float64) - before
 
 
 def unfold_face(rig, baked, offsets, capture_id: str, basis=None):
@@ -233,7 +236,7 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
         raise ExportError(f"capture {capture_id}: IPD {ipd_mm:.1f} mm is outside 40–85 mm; check the face fit")
     timings = {"template_ms": (t0 - t_tpl) * 1e3}
 
-    baked, unfolded = bake_avatar(rig, w, v, height_m, tpl, landmark_offsets, capture_id)
+    baked, unfolded, moved = bake_avatar(rig, w, v, height_m, tpl, landmark_offsets, capture_id)
     meas = measure_avatar(rig, baked.vertices, baked.joints, tpl.skin_mask, tpl.sole_mask)
     t1 = time.perf_counter()
     timings["bake_ms"] = (t1 - t0) * 1e3
@@ -296,7 +299,7 @@ def export_avatar_full(rig, capture_id, face_weights, body_weights, height_m, ip
     glb_doc, vrm_doc, binary, vrm_binary = tpl.build(baked, face_image, "image/jpeg", helmet=helmet,
                                                      asset_extras=asset_extras, vrm_builder=vrm_builder,
                                                      thumbnail=thumb, body_image=body_image, proxies=proxies,
-                                                     normals=normals)
+                                                     normals=normals, uv_shift=tpl.texel_shift(moved))
     t3 = time.perf_counter()
     timings["build_ms"] = (t3 - t2) * 1e3
 
