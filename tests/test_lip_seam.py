@@ -44,3 +44,33 @@ def test_the_slit_between_the_lips_is_shut(real_rig):
             return sum(len(r.flipped) + len(r.stretched) for r in part_flaws(real_rig, x, scale).values())
 
         assert flaws(closed) <= flaws(M), name
+
+
+def test_the_lips_stay_shut_when_the_unfolding_damps_them(real_rig, monkeypatch):
+    """A fitted face whose export damps the lips' face shapes where they fold (a real capture's
+    fit, tests/fixtures/face_fit_lips_damped.json): damped with one factor along the seam, the
+    lips stay shut (a few specks of teeth); each vertex damped on its own, the lower lip's shapes
+    went and the upper's stayed, and ~100 mm² of teeth showed between the parted lips."""
+    import json
+    from pathlib import Path
+
+    from avatarbooth.gltf import geometry
+    from avatarbooth.nodes.exporter.export import bake_avatar, get_template
+
+    fit = json.loads((Path(__file__).parent / "fixtures" / "face_fit_lips_damped.json").read_text())
+    w = np.array([fit["face_weights"][n] for n in real_rig.face_names])
+    offsets = np.asarray(fit["landmark_offsets_mm"], np.float64) / 1000.0
+    nb = len(real_rig.body_names)
+    baked, unfolded, _ = bake_avatar(real_rig, w, np.zeros(nb), fit["height_m"], get_template(real_rig), offsets)
+    assert unfolded.damped > 100 and unfolded.left == 0
+    assert _seen(real_rig, baked.vertices) < 200
+
+    untied = geometry.unfold_identity
+
+    def without_tie(*a, **k):
+        k.pop("tie", None)
+        return untied(*a, **k)
+
+    monkeypatch.setattr(geometry, "unfold_identity", without_tie)
+    apart, _, _ = bake_avatar(real_rig, w, np.zeros(nb), fit["height_m"], get_template(real_rig), offsets)
+    assert _seen(real_rig, apart.vertices) > 5000

@@ -190,7 +190,8 @@ class Unfolded:
 
 def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: float = 1.0, *,
                     normal_deg: float = 55.0, edge_ratio: float = 2.8, step: float = 0.7,
-                    smooth_iters: int = 3, max_rounds: int = 100, floor: float = 1e-4) -> Unfolded:
+                    smooth_iters: int = 3, max_rounds: int = 100, floor: float = 1e-4,
+                    tie: np.ndarray | None = None) -> Unfolded:
     """Damp an avatar's identity displacement where it folds the mesh (paper §4.2: M(w) = F0 +
     Σ w_k (F_k − F0), each shape authored alone; at combined extremes small triangles of the
     lips, nostrils and jaw turn over).
@@ -210,6 +211,11 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
     rounds instead of running all 100, 160 -> 40 ms of its export). The
     face shapes kept at their metric size (:mod:`avatarbooth.rig.metric_head`) give a larger
     displacement to damp: all weights at 1 take 37 rounds, a small head (head size 0) 50.
+
+    ``tie`` (k,) vertex rows that take one factor, the smallest among them (the closed lips'
+    seam, :mod:`avatarbooth.rig.lip_seam`: damped apart, the upper lip's shapes kept and the
+    lower lip's taken away, the lips parted by up to 5 mm and the teeth showed between them;
+    moved by one factor, the seam stays as shut as in the undamped and in the mid face).
 
     Each round tests only the triangles with a damped vertex: every other vertex is where it was
     (x = v − 0·d = v exactly), so every other triangle keeps its first verdict — passed, as a
@@ -238,6 +244,7 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
     f, rounds, x = raw, 0, v
     tri_groups = group[tris]      # (T, 3)
     damped = bad                  # no round yet: what may be past the limits is what failed
+    tied = np.unique(group[np.asarray(tie, np.int64)]) if tie is not None and len(tie) else None
     while len(bad) and rounds < max_rounds:
         if rounds and raw[tri_groups[bad]].max() <= floor:
             break             # damped all the way (to the fold-free mesh within floor × d) and still failing
@@ -248,8 +255,12 @@ def unfold_identity(verts: np.ndarray, displacement, check: FoldCheck, scale: fl
         # neighbour average, taken on the damping u = 1 − f (u = max(u, A u), the same as A's rows
         # sum to 1): an undamped ring keeps u = 0 exactly, where A f would give 1 ± a few ulps
         u = 1.0 - raw
+        if tied is not None:
+            u[tied] = u[tied].max()
         for _ in range(smooth_iters):
             u = np.where(linked, np.maximum(u, avg @ u), u)
+            if tied is not None:
+                u[tied] = u[tied].max()
         f = 1.0 - u
         x = v - u[group][:, None] * d
         damped = np.flatnonzero((u > 0.0)[tri_groups].any(1))   # the only triangles that moved

@@ -167,9 +167,13 @@ def bake_avatar(rig, face_weights, body_weights, height_m: float, tpl, landmark_
         off, _ = spread_landmark_offsets(rig, np.asarray(landmark_offsets, np.float64), pin_eyes=True)
         baked.vertices = (np.asarray(baked.vertices, np.float64) + off).astype(np.asarray(baked.vertices).dtype)
     before = np.array(baked.vertices, np.float64)
-    # the closed mouth's slit between the lips shut (the teeth showed through it as white dashes)
-    baked.vertices = close_lip_seam(baked.vertices, np.asarray(baked.vertices)[rig.landmark_vertices], lip_seam(rig))
+    # the closed mouth's slit between the lips shut (the teeth showed through it as white dashes),
+    # and shut again where the unfolding damped the lips' shapes open
+    seam = lip_seam(rig)
+    baked.vertices = close_lip_seam(baked.vertices, np.asarray(baked.vertices)[rig.landmark_vertices], seam)
     unfolded = unfold_face(rig, baked, off, capture_id, tpl.basis)
+    if unfolded.damped:
+        baked.vertices = close_lip_seam(baked.vertices, np.asarray(baked.vertices)[rig.landmark_vertices], seam)
     return baked, unfolded, np.asarray(baked.vertices, np.float64) - before
 
 
@@ -186,8 +190,10 @@ def unfold_face(rig, baked, offsets, capture_id: str, basis=None):
     from avatarbooth.rig.metric_head import metric_shapes_displacement
 
     # the bake keeps the face shapes at their metric size (rig.metric_head): they may be damped too
+    from avatarbooth.rig.lip_seam import lip_seam
+
     res = unfold_identity(baked.vertices, lambda: metric_shapes_displacement(rig, baked.face_weights, baked.scale, offsets, basis),
-                          check, baked.scale)
+                          check, baked.scale, tie=lip_seam(rig).rows)
     baked.vertices = res.vertices
     # the triangles that did not move passed the damping's tighter margins: only the moved ones
     # can be past the limits (all of them when the margins were not tighter)
