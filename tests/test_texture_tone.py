@@ -136,3 +136,30 @@ def test_template_features_do_not_show_beside_the_face(template_rig):
     np.testing.assert_allclose(tex[20, 350], tex[20, 280], atol=3)   # skin of the subject's tone
     paper = build_face_texture(img, pts, rig, plan=plan, skin_blend=0.0).image
     assert np.abs(paper[20, 350].astype(int) - tex[20, 280]).max() > 30   # Eq. 1 alone keeps it
+
+
+def test_a_fringe_painted_on_the_forehead_becomes_skin(rig):
+    """The photo's fringe reaching down over the forehead (deeper than the hairline band along the
+    mask's edge) is taken for hair and left to the skin tone: the avatar's own hair draws the
+    fringe, and where its cards are cut clear of the brows the forehead shows skin, not the
+    photo's hair; the brows below stay the photo's."""
+    from avatarbooth.nodes.texture_builder.skin import hairline_band
+
+    plan = build_texture_plan(rig)
+    p = np.asarray(rig.p_ref, np.float64)
+    size = rig.face_texture_size
+    band = hairline_band(plan.mask, p, size)
+    brow_top = float(p[17:27, 1].min())
+    y = int(round(brow_top - 0.08 * size))                 # mid forehead, deeper than the band along the edge
+    x = int(round(p[27, 0]))
+    assert plan.mask[y, x] > 0.99 and band[y, x] > 0.9
+    assert band[int(round(p[19, 1])), int(round(p[19, 0]))] < 0.05   # not the brows
+    img, pts = _drawn_face(rig.p_ref)
+    # a dark brown fringe over the crop's forehead, ending just above the brows
+    top = int(round(pts[17:27, 1].min() - 6))
+    cv2.rectangle(img, (int(pts[17, 0]), 0), (int(pts[26, 0]), top), (30, 45, 70), -1)
+    tex = build_face_texture(img, pts, rig, plan=plan).image
+    skin = tex[int(round(p[33, 1])) - 30, int(round(p[31, 0]))].astype(int)   # the cheek beside the nose
+    assert np.abs(tex[y, x].astype(int) - skin).max() < 25
+    paper = build_face_texture(img, pts, rig, plan=plan, skin_blend=0.0).image
+    assert np.abs(paper[y, x].astype(int) - (30, 45, 70)).max() < 25   # Eq. 1 alone keeps the fringe

@@ -68,7 +68,11 @@ def hairline_band(mask: np.ndarray, p_ref: np.ndarray, size: int, band: float = 
     ``band`` · size deep along the mask's edge, above the lower lip's bottom (landmark 57: the
     hairline, temples and sideburns, and the dark silhouette edge the photo shows at the cheeks'
     sides; a beard on the chin below is the subject's), off the brows and eyes (landmarks 17–26,
-    36–47, grown by 4 % of the side) and feathered. The texture stage takes skin for the dark,
+    36–47, grown by 4 % of the side) and feathered; and the whole forehead down to 4 % of the side
+    above the brows (a fringe in the photo reaches further down than the band, and where the
+    avatar's fringe is cut clear of the brows the photo's painted one showed as a dark notch; on
+    the 10 other London faces' fringes the forehead then shows skin, elsewhere nothing changed:
+    d 0.437 → 0.438 on the 20 London captures, 0.471 → 0.470 on the others, seam unchanged). The texture stage takes skin for the dark,
     not-skin texels there. Cut at the nose's tip (landmark 30), the cheeks' lower sides kept the
     dark line; on the 20 London captures the cut at 57 took the seam 3.14 → 2.98 and the shape
     NME 0.0535 → 0.0526, the distance 0.558 → 0.557 (at the chin, 8: distance 0.560)."""
@@ -79,6 +83,9 @@ def hairline_band(mask: np.ndarray, p_ref: np.ndarray, size: int, band: float = 
     p = np.asarray(p_ref, np.float64)
     w = edge_ramp(mask, band * size)
     w[int(round(p[57, 1])):] = 0.0
+    # the forehead above the brows too: a fringe reaches further down than the band is deep
+    top = int(round(float(p[17:27, 1].min()) - 0.04 * size))
+    w[:max(0, top)] = np.maximum(w[:max(0, top)], (mask[:max(0, top)] > 0.5).astype(np.float32))
     keep = np.zeros((size, size), np.uint8)
     for idx in (range(17, 22), range(22, 27), range(36, 42), range(42, 48)):
         cv2.fillConvexPoly(keep, np.round(cv2.convexHull(p[list(idx)].astype(np.float32))).astype(np.int32), 1)
