@@ -90,3 +90,63 @@ def test_bad_folder_is_a_clear_message(tmp_path, capsys):
     assert "no such folder of captures" in capsys.readouterr().err
     assert main(["eval", "likeness", str(tmp_path), "--out", str(tmp_path / "o")]) == 1
     assert "make them with `avatarbooth synth" in capsys.readouterr().err
+
+
+def _two_quads_glb(path):
+    """A glTF of two 10 cm quads seen by the station's c1: a single-sided "face" quad, and 5 cm
+    in front of it a double-sided "hair" card turned away from the camera (its back face seen,
+    as the back of a hair card is)."""
+    import pygltflib
+
+    def quad(z, facing_camera):
+        x0, x1, y0, y1 = -0.05, 0.05, 1.75, 1.85
+        p = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]], np.float32)
+        idx = np.array([0, 1, 2, 0, 2, 3] if facing_camera else [0, 2, 1, 0, 3, 2], np.uint16)
+        return p, idx
+
+    blob, views, accessors, meshes = b"", [], [], []
+    for k, (z, facing) in enumerate(((0.0, True), (0.05, False))):
+        p, idx = quad(z, facing)
+        uv = np.array([[0.45, 0.45], [0.55, 0.45], [0.55, 0.55], [0.45, 0.55]], np.float32)
+        prims = {}
+        for name, arr, target in (("POSITION", p, 34962), ("TEXCOORD_0", uv, 34962), ("indices", idx, 34963)):
+            views.append(pygltflib.BufferView(buffer=0, byteOffset=len(blob), byteLength=arr.nbytes, target=target))
+            kind = {"POSITION": "VEC3", "TEXCOORD_0": "VEC2", "indices": "SCALAR"}[name]
+            acc = pygltflib.Accessor(bufferView=len(views) - 1, componentType=5123 if name == "indices" else 5126,
+                                     count=len(arr), type=kind)
+            if name == "POSITION":
+                acc.min, acc.max = p.min(0).tolist(), p.max(0).tolist()
+            accessors.append(acc)
+            prims[name] = len(accessors) - 1
+            blob += arr.tobytes() + b"\0" * (-arr.nbytes % 4)
+        meshes.append(pygltflib.Mesh(primitives=[pygltflib.Primitive(
+            attributes=pygltflib.Attributes(POSITION=prims["POSITION"], TEXCOORD_0=prims["TEXCOORD_0"]),
+            indices=prims["indices"], material=k)]))
+    g = pygltflib.GLTF2(
+        scene=0, scenes=[pygltflib.Scene(nodes=[0, 1])], nodes=[pygltflib.Node(name="Head", mesh=0), pygltflib.Node(mesh=1)],
+        meshes=meshes, accessors=accessors, bufferViews=views, buffers=[pygltflib.Buffer(byteLength=len(blob))],
+        materials=[pygltflib.Material(name="face"), pygltflib.Material(name="hair", doubleSided=True)])
+    g.set_binary_blob(blob)
+    g.save_binary(str(path))
+
+
+def test_the_id_pass_hides_the_face_where_the_render_does(tmp_path, template_rig):
+    """The id pass draws each material on the sides the avatar's material is drawn: the back of a
+    double-sided hair card in front of the face is hair in the id render as in the render (on its
+    front side only, the id pass showed the face behind it, and the seam took hair for skin)."""
+    from avatarbooth.gltf.browser import browser_available
+    from avatarbooth.likeness.render import OTHER_ID_BLUE, RenderJob, render_avatars
+    from avatarbooth.nodes.landmark_detector.bench import station_calibration
+
+    ok, why = browser_available()
+    assert ok, why
+    _two_quads_glb(tmp_path / "quads.glb")
+    cam = station_calibration().c1
+    c = cam.project(np.array([[0.0, 1.8, 0.0]]))[0]
+    window = (int(c[0]) - 200, int(c[1]) - 200, 400, 400)
+    (res,) = render_avatars([RenderJob(tmp_path / "quads.glb", cam, window, (200, 200))], template_rig, tmp_path / "out")
+    assert "error" not in res
+    centre = res["id"][95:105, 95:105].reshape(-1, 3).astype(int)
+    assert np.all(np.abs(centre[:, 0] - OTHER_ID_BLUE) <= 8), centre[:3]   # the hair card, not the face behind it
+    front = res["front"][95:105, 95:105].reshape(-1, 3).astype(int)
+    assert np.ptp(front, axis=0).max() < 40 and front.mean() > 5          # the card is drawn in the render too

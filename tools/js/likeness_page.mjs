@@ -91,18 +91,29 @@ window.renderAvatar = async function renderAvatar(job) {
   const ids = {};
   for (const [k, url] of Object.entries(job.id_textures || {})) ids[k] = new THREE.MeshBasicMaterial({ map: await loadTexture(url) });
   ids.other = new THREE.MeshBasicMaterial({ color: new THREE.Color().setRGB(0, 0, job.other_id_blue / 255, THREE.SRGBColorSpace) });
+  // each id material drawn on the sides its material is (the hair's cards are double-sided: an
+  // id material on their front side only left their back faces out, and the skin behind showed
+  // in the id pass where the render shows hair)
+  const bySide = new Map();
+  const idFor = (m) => {
+    const base = ids[materialKey(m && m.name, job.id_textures || {})] || ids.other;
+    const side = m && m.side !== undefined ? m.side : THREE.FrontSide;
+    const key = `${base.uuid}:${side}`;
+    if (!bySide.has(key)) { const c = base.clone(); c.side = side; bySide.set(key, c); }
+    return bySide.get(key);
+  };
   const saved = [];
   root.traverse((o) => {
     if (!o.isMesh) return;
     saved.push([o, o.material]);
-    const one = (m) => ids[materialKey(m && m.name, job.id_textures || {})] || ids.other;
-    o.material = Array.isArray(o.material) ? o.material.map(one) : one(o.material);
+    o.material = Array.isArray(o.material) ? o.material.map(idFor) : idFor(o.material);
   });
   renderer.setClearColor(0x000000, 1);
   renderer.render(scene, camera);
   out.id = renderer.domElement.toDataURL('image/png');
   for (const [o, m] of saved) o.material = m;
   Object.values(ids).forEach((m) => { if (m.map) m.map.dispose(); m.dispose(); });
+  bySide.forEach((m) => m.dispose());
   scene.remove(root);
   if (vrm) VRMUtils.deepDispose(root);
   const gl = renderer.getContext();
