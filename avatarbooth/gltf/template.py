@@ -445,7 +445,8 @@ class ExportTemplate:
                 if p.uv is not None:
                     uv = p.uv
                     if uv_shift is not None and p.material == "face":
-                        uv = (np.frombuffer(p.uv, np.float32).reshape(-1, 2) + uv_shift[p.vidx]).astype(np.float32).tobytes()
+                        uv = np.frombuffer(p.uv, np.float32).reshape(-1, 2) + uv_shift[p.vidx]
+                        uv = uv.astype(np.float32).tobytes()
                     accessors.append(G.accessor(buf.add(uv, G.ARRAY_BUFFER), G.FLOAT, len(pos), "VEC2"))
                     attrs["TEXCOORD_0"] = len(accessors) - 1
                 accessors.append(G.accessor(buf.add(p.joints, G.ARRAY_BUFFER), G.UBYTE, len(pos), "VEC4"))

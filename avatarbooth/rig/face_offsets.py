@@ -102,7 +102,8 @@ def landmark_offset_operator(rig, points: np.ndarray, reach_m: float = 0.045, pi
     once per rig for a fixed set of points (the texture layout's grid), it costs a product a
     capture. The eyeballs' own rule (rigid, or pinned) is not applied: ``points`` are skin."""
     plan = _plan(rig, reach_m, pin_eyes)
-    return plan.faded_evaluation(points) @ plan.system_inv[:, : plan.n_landmarks] @ landmark_offset_conditioning(pin_eyes)
+    to_coefficients = plan.system_inv[:, : plan.n_landmarks] @ landmark_offset_conditioning(pin_eyes)
+    return plan.faded_evaluation(points) @ to_coefficients
 
 
 def spread_landmark_offsets(rig, offsets_xy: np.ndarray, reach_m: float = 0.045, pin_eyes: bool = False):

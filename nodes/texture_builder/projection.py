@@ -51,7 +51,7 @@ class LayoutSurface:
     landmarks: np.ndarray
     deltas: np.ndarray | None = None            # (k, ny, nx, 3) the face shapes' displacement per unit weight
     landmark_deltas: np.ndarray | None = None   # (k, 68, 3)
-    offsets: np.ndarray | None = None           # (ny·nx, 68) frontal landmark offsets -> the grid's (the exporter's spread)
+    offsets: np.ndarray | None = None           # (ny·nx, 68) frontal landmark offsets -> the grid's (as exported)
     landmark_offsets: np.ndarray | None = None  # (68, 68) the same at the detector's landmarks
 
 

@@ -69,11 +69,9 @@ def hairline_band(mask: np.ndarray, p_ref: np.ndarray, size: int, band: float = 
     hairline, temples and sideburns, and the dark silhouette edge the photo shows at the cheeks'
     sides; a beard on the chin below is the subject's), off the brows and eyes (landmarks 17–26,
     36–47, grown by 4 % of the side) and feathered; and the whole forehead down to 4 % of the side
-    above the brows (a fringe in the photo reaches further down than the band, and where the
-    avatar's fringe is cut clear of the brows the photo's painted one showed as a dark notch; on
-    the 10 other London faces' fringes the forehead then shows skin, elsewhere nothing changed:
-    d 0.437 → 0.438 on the 20 London captures, 0.471 → 0.470 on the others, seam unchanged). The texture stage takes skin for the dark,
-    not-skin texels there. Cut at the nose's tip (landmark 30), the cheeks' lower sides kept the
+    above the brows (a fringe reaches deeper than the band, and where the avatar's fringe is cut
+    clear of the brows the photo's painted one showed as a dark notch; docs/LIKENESS.md). The
+    texture stage takes skin for the dark, not-skin texels there. Cut at the nose's tip (landmark 30), the cheeks' lower sides kept the
     dark line; on the 20 London captures the cut at 57 took the seam 3.14 → 2.98 and the shape
     NME 0.0535 → 0.0526, the distance 0.558 → 0.557 (at the chin, 8: distance 0.560)."""
     import cv2
